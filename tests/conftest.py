@@ -1,0 +1,44 @@
+"""Test-wide set-up: DDS stays on loopback, on a domain of this run's own.
+
+These variables must be set before anything imports rclpy, which is why they
+are set at import time of this conftest (pytest imports it first).
+"""
+
+import os
+import random
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(10, 99)))
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh rclpy context for one test, shut down afterwards.
+
+    Yields the ``rclpy.context.Context``; create nodes with ``context=ctx``.
+    """
+    rclpy = pytest.importorskip("rclpy")
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def spin_until(executor, predicate, timeout=30.0):
+    """Spin ``executor`` until ``predicate()`` is true; return whether it became true.
+
+    Waits on a condition with a generous time-out (never a fixed sleep).
+    """
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=0.05)
+    return predicate()
