@@ -122,8 +122,10 @@ MUSCLES: tuple[Muscle, ...] = (
     Muscle("shoulder_abductor", "shoulder", 1, +1, 0.045, 600.0),
     Muscle("shoulder_abductor_2", "shoulder", 1, +1, 0.045, 600.0),
     Muscle("shoulder_adductor", "shoulder", 1, -1, 0.045, 600.0),
-    Muscle("shoulder_internal_rotator", "shoulder", 2, +1, 0.030, 300.0),
-    Muscle("shoulder_external_rotator", "shoulder", 2, -1, 0.030, 300.0),
+    # 500 N (not 300 N): holding the rated load with the upper arm abducted and
+    # the elbow flexed takes up to ~11.4 N m about the humerus (ltdm_sim statics test).
+    Muscle("shoulder_internal_rotator", "shoulder", 2, +1, 0.030, 500.0),
+    Muscle("shoulder_external_rotator", "shoulder", 2, -1, 0.030, 500.0),
     Muscle("elbow_flexor", "elbow", 3, +1, 0.035, 600.0),
     Muscle("elbow_extensor", "elbow", 3, -1, 0.035, 600.0),
     Muscle("forearm_pronator", "forearm", 4, +1, 0.020, 200.0),
@@ -156,6 +158,21 @@ MUSCLE_MOMENT_ARM = _readonly([m.moment_arm for m in MUSCLES])
 MAX_TENSION = _readonly([m.max_tension for m in MUSCLES])
 #: Smallest commandable tension per channel (N), shape (15,).
 MIN_TENSION = _readonly([PRETENSION] * len(MUSCLES))
+
+#: Radius of every motor's cable winch (m): a motor turn of +1 rad reels in
+#: SPOOL_RADIUS of cable and shortens its muscle by as much.
+SPOOL_RADIUS = 0.01
+#: Muscle (tendon) lengths of the MuJoCo model at q = 0 (m), shape (15,);
+#: the motor position is zero there. Muscle length and motor position (rad)
+#: map as ``length = MUSCLE_LENGTH_AT_ZERO - SPOOL_RADIUS * motor_position``.
+#: Generated from ltdm_sim's model (a test there keeps the two equal).
+MUSCLE_LENGTH_AT_ZERO = _readonly(
+    [
+        0.196134147, 0.178134083, 0.212809184, 0.212809184, 0.163308057,
+        0.145579940, 0.112579320, 0.219833678, 0.164883243, 0.105871317,
+        0.074470557, 0.130263329, 0.130263329, 0.130263329, 0.130263329,
+    ]
+)  # fmt: skip
 
 
 def muscles_of_joint(joint: int) -> tuple[int, ...]:
