@@ -1,0 +1,534 @@
+"""Conversions between numpy arrays and the common_interfaces messages of the LTDM topics.
+
+Every builder takes a :class:`~ltdm_msgs_py.msgtypes.TypeProvider` (``types=``;
+default: the ROS-free :func:`~ltdm_msgs_py.msgtypes.plain_types`) and every
+reader infers the provider from the message, so the same code serves the nodes
+(rclpy classes) and the ROS-free runner and analysis tools (rosbags classes).
+
+Units: SI (s, m, rad, N). Times are float seconds or int nanoseconds.
+
+Validation policy (NaN):
+
+* **Commands** (tension command, activation) are rejected if any value is NaN
+  or infinite, on encode and on decode: a NaN command must never reach a motor.
+* **Measured data** (joint and muscle states, end-effector positions) may hold
+  NaN: it is how a sensor dropout is recorded honestly, and the analysis masks
+  it. An empty ``velocity``/``effort`` field of a JointState (allowed by its
+  spec) decodes to an all-NaN array.
+* Sizes and names are always checked: a 14- or 16-element command, or a
+  JointState whose names differ from ``arm.JOINT_NAMES``/``arm.MUSCLE_NAMES``,
+  raises :class:`~ltdm_msgs_py.errors.ConversionError` naming the problem.
+
+Fast path: :class:`FixedLayout` precomputes the CDR bytes of the fixed layouts
+recorded at every control step (JointState with fixed names, a labelled
+Float64MultiArray of fixed size, PointStamped) and only packs the stamp and the
+floats; ``FixedLayout.decode`` decodes many such messages at once with numpy.
+Its bytes equal rosbags' ``serialize_cdr`` exactly, and rclpy's
+``serialize_message`` on every byte that is not CDR alignment padding (Fast-CDR
+leaves padding bytes uninitialised and returns a few bytes of slack at the end,
+which CDR readers ignore).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from . import arm
+from .errors import ConversionError
+from .msgtypes import TypeProvider, plain_types, provider_of, typename_of
+from .topics import BASE_FRAME
+
+_NS = 1_000_000_000
+
+# --------------------------------------------------------------------------- time
+
+
+def ns_from_sec(t: float) -> int:
+    """Float seconds -> int nanoseconds (rounded to the nearest ns)."""
+    if not math.isfinite(t):
+        raise ConversionError(f"time {t} is not finite")
+    return int(round(t * _NS))
+
+
+def time_msg(t: float | int, types: TypeProvider | None = None, *, ns: bool = False) -> Any:
+    """A builtin_interfaces/Time from float seconds (or int ns if ``ns``).
+
+    Negative times follow ROS: ``sec`` is floored, ``nanosec`` in [0, 1e9).
+    """
+    types = types or plain_types()
+    n = int(t) if ns else ns_from_sec(float(t))
+    sec, nsec = divmod(n, _NS)
+    if not -(2**31) <= sec < 2**31:
+        raise ConversionError(f"time {n} ns does not fit builtin_interfaces/Time")
+    return types.make("builtin_interfaces/msg/Time", sec=sec, nanosec=nsec)
+
+
+def time_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time -> int nanoseconds."""
+    return int(stamp.sec) * _NS + int(stamp.nanosec)
+
+
+def time_to_sec(stamp: Any) -> float:
+    """builtin_interfaces/Time -> float seconds."""
+    return time_to_ns(stamp) / _NS
+
+
+def clock_msg(t: float | int, types: TypeProvider | None = None, *, ns: bool = False) -> Any:
+    """A rosgraph_msgs/Clock at ``t`` (float s, or int ns if ``ns``)."""
+    types = types or plain_types()
+    return types.make("rosgraph_msgs/msg/Clock", clock=time_msg(t, types, ns=ns))
+
+
+def clock_to_sec(msg: Any) -> float:
+    """rosgraph_msgs/Clock -> float seconds."""
+    return time_to_sec(msg.clock)
+
+
+def header_msg(t: float | int, frame_id: str = BASE_FRAME, types: TypeProvider | None = None, *, ns=False):
+    """A std_msgs/Header stamped ``t`` (float s, or int ns if ``ns``)."""
+    types = types or plain_types()
+    return types.make("std_msgs/msg/Header", stamp=time_msg(t, types, ns=ns), frame_id=frame_id)
+
+
+# --------------------------------------------------------------------------- arrays
+
+
+def _vector(values: Any, n: int | None, what: str, *, finite: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConversionError(f"{what}: not an array of numbers") from None
+    if arr.ndim != 1:
+        raise ConversionError(f"{what}: expected a 1-D array, got shape {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ConversionError(f"{what}: expected {n} values, got {arr.shape[0]}")
+    if finite and not np.all(np.isfinite(arr)):
+        bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+        raise ConversionError(f"{what}: value {bad} is {arr[bad]} (commands must be finite)")
+    return arr
+
+
+def _check_names(got: Sequence[str], expected: Sequence[str], what: str) -> None:
+    got = list(got)
+    if len(got) != len(expected):
+        raise ConversionError(f"{what}: expected {len(expected)} names, got {len(got)}")
+    for i, (g, e) in enumerate(zip(got, expected, strict=True)):
+        if g != e:
+            raise ConversionError(f"{what}: name {i} is {g!r}, expected {e!r}")
+
+
+def joint_state_msg(
+    t: float | int,
+    names: Sequence[str],
+    position: Any,
+    velocity: Any = None,
+    effort: Any = None,
+    *,
+    frame_id: str = BASE_FRAME,
+    types: TypeProvider | None = None,
+    ns: bool = False,
+) -> Any:
+    """A sensor_msgs/JointState.
+
+    Args:
+        t: stamp, float s (int ns if ``ns``).
+        names: joint (or muscle) names, length n.
+        position, velocity, effort: shape (n,) each; velocity/effort may be None (sent empty).
+            NaN is allowed (measured data).
+    """
+    types = types or plain_types()
+    n = len(names)
+    fields = {}
+    for key, val in (("position", position), ("velocity", velocity), ("effort", effort)):
+        arr = np.zeros(0) if val is None else _vector(val, n, f"JointState.{key}", finite=False)
+        fields[key] = types.float_seq(arr)
+    return types.make(
+        "sensor_msgs/msg/JointState",
+        header=header_msg(t, frame_id, types, ns=ns),
+        name=list(names),
+        **fields,
+    )
+
+
+def joint_state_to_arrays(msg: Any, names: Sequence[str] | None = None) -> tuple[float, np.ndarray, ...]:
+    """sensor_msgs/JointState -> (t s, position (n,), velocity (n,), effort (n,)).
+
+    ``names`` (if given) must match the message's names exactly, in order.
+    Empty velocity/effort decode to NaN arrays.
+    """
+    msg_names = list(msg.name)
+    if names is not None:
+        _check_names(msg_names, names, "JointState")
+    n = len(msg_names)
+    out = []
+    for key in ("position", "velocity", "effort"):
+        arr = np.asarray(getattr(msg, key), dtype=np.float64)
+        if arr.size == 0 and key != "position":
+            arr = np.full(n, np.nan)
+        elif arr.shape != (n,):
+            raise ConversionError(f"JointState.{key}: expected {n} values, got {arr.size}")
+        out.append(arr.copy())
+    return (time_to_sec(msg.header.stamp), *out)
+
+
+def joints_msg(t, q, dq=None, tau=None, **kw) -> Any:
+    """JointState of the 7 arm joints: q (7,) rad, dq (7,) rad/s, tau (7,) N m."""
+    return joint_state_msg(t, arm.JOINT_NAMES, q, dq, tau, **kw)
+
+
+def msg_to_joints(msg: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """JointState of the 7 joints -> (t, q (7,), dq (7,), tau (7,)); names checked."""
+    return joint_state_to_arrays(msg, arm.JOINT_NAMES)
+
+
+def muscles_msg(t, length, velocity=None, tension=None, **kw) -> Any:
+    """JointState of the 15 muscles: length (15,) m, velocity (15,) m/s, tension (15,) N."""
+    return joint_state_msg(t, arm.MUSCLE_NAMES, length, velocity, tension, **kw)
+
+
+def msg_to_muscles(msg: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """JointState of the 15 muscles -> (t, length, velocity, tension), each (15,); names checked."""
+    return joint_state_to_arrays(msg, arm.MUSCLE_NAMES)
+
+
+def float_array_msg(
+    values: Any,
+    label: str = "muscles",
+    size: int | None = arm.N_MUSCLES,
+    *,
+    finite: bool = True,
+    types: TypeProvider | None = None,
+) -> Any:
+    """A labelled 1-D std_msgs/Float64MultiArray: one dim (label, size, stride=size).
+
+    Args:
+        values: shape (size,). ``size=None`` accepts any length.
+        finite: reject NaN/inf (True for commands).
+    """
+    types = types or plain_types()
+    arr = _vector(values, size, f"Float64MultiArray[{label}]", finite=finite)
+    n = arr.shape[0]
+    dim = types.make("std_msgs/msg/MultiArrayDimension", label=label, size=n, stride=n)
+    layout = types.make("std_msgs/msg/MultiArrayLayout", dim=[dim], data_offset=0)
+    return types.make("std_msgs/msg/Float64MultiArray", layout=layout, data=types.float_seq(arr))
+
+
+def float_array_to_numpy(
+    msg: Any, label: str | None = "muscles", size: int | None = arm.N_MUSCLES, *, finite: bool = True
+) -> np.ndarray:
+    """Labelled Float64MultiArray -> array (size,); layout, label, size and (if ``finite``) NaN checked."""
+    dims = list(msg.layout.dim)
+    data = np.array(msg.data, dtype=np.float64)
+    what = f"Float64MultiArray[{label}]"
+    if len(dims) != 1:
+        raise ConversionError(f"{what}: expected a 1-D layout, got {len(dims)} dims")
+    dim = dims[0]
+    if label is not None and dim.label != label:
+        raise ConversionError(f"{what}: layout label is {dim.label!r}")
+    if msg.layout.data_offset != 0:
+        raise ConversionError(f"{what}: data_offset {msg.layout.data_offset} is not 0")
+    if dim.size != data.size:
+        raise ConversionError(f"{what}: layout size {dim.size} but {data.size} values")
+    return _vector(data, size, what, finite=finite)
+
+
+def tension_command_msg(tension: Any, **kw) -> Any:
+    """Tension command (15,) N -> Float64MultiArray labelled "muscles" (finite values only)."""
+    return float_array_msg(tension, "muscles", arm.N_MUSCLES, finite=True, **kw)
+
+
+def msg_to_tension_command(msg: Any) -> np.ndarray:
+    """Float64MultiArray -> tension command (15,) N; wrong size, label or NaN raise ConversionError."""
+    return float_array_to_numpy(msg, "muscles", arm.N_MUSCLES, finite=True)
+
+
+activation_msg = tension_command_msg
+msg_to_activation = msg_to_tension_command
+
+
+def point_stamped_msg(
+    t: float | int, xyz: Any, *, frame_id: str = BASE_FRAME, types: TypeProvider | None = None, ns=False
+) -> Any:
+    """geometry_msgs/PointStamped at ``xyz`` (3,) m (NaN allowed: a lost marker)."""
+    types = types or plain_types()
+    p = _vector(xyz, 3, "PointStamped", finite=False)
+    point = types.make("geometry_msgs/msg/Point", x=float(p[0]), y=float(p[1]), z=float(p[2]))
+    return types.make(
+        "geometry_msgs/msg/PointStamped", header=header_msg(t, frame_id, types, ns=ns), point=point
+    )
+
+
+def point_stamped_to_numpy(msg: Any) -> tuple[float, np.ndarray]:
+    """PointStamped -> (t s, xyz (3,) m)."""
+    p = msg.point
+    return time_to_sec(msg.header.stamp), np.array([p.x, p.y, p.z], dtype=np.float64)
+
+
+_LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
+_LEVEL_NAMES = {v: k for k, v in _LEVELS.items()}
+
+
+def diagnostic_array_msg(
+    t: float | int,
+    statuses: Sequence[Mapping[str, Any]] | Mapping[str, Mapping[str, Any]],
+    *,
+    types=None,
+    ns=False,
+) -> Any:
+    """diagnostic_msgs/DiagnosticArray from a plain description.
+
+    Args:
+        statuses: a list of dicts ``{"name", "level" ("OK"|"WARN"|"ERROR"|"STALE" or 0..3),
+            "message", "hardware_id", "values": {key: value}}`` (only "name" is required),
+            or a dict name -> such a dict.
+    """
+    types = types or plain_types()
+    if isinstance(statuses, Mapping):
+        statuses = [{"name": k, **v} for k, v in statuses.items()]
+    out = []
+    for i, s in enumerate(statuses):
+        if not isinstance(s, Mapping) or "name" not in s:
+            raise ConversionError(f"diagnostic status {i}: expected a dict with a 'name'")
+        unknown = set(s) - {"name", "level", "message", "hardware_id", "values"}
+        if unknown:
+            raise ConversionError(f"diagnostic status {s['name']!r}: unknown keys {sorted(unknown)}")
+        level = s.get("level", 0)
+        if isinstance(level, str):
+            if level.upper() not in _LEVELS:
+                raise ConversionError(f"diagnostic status {s['name']!r}: unknown level {level!r}")
+            level = _LEVELS[level.upper()]
+        if level not in _LEVEL_NAMES:
+            raise ConversionError(f"diagnostic status {s['name']!r}: level {level!r} is not 0..3")
+        values = [
+            types.make("diagnostic_msgs/msg/KeyValue", key=str(k), value=str(v))
+            for k, v in dict(s.get("values", {})).items()
+        ]
+        out.append(
+            types.make(
+                "diagnostic_msgs/msg/DiagnosticStatus",
+                level=bytes([level]) if types.kind == "ros" else level,
+                name=str(s["name"]),
+                message=str(s.get("message", "")),
+                hardware_id=str(s.get("hardware_id", "")),
+                values=values,
+            )
+        )
+    return types.make(
+        "diagnostic_msgs/msg/DiagnosticArray", header=header_msg(t, "", types, ns=ns), status=out
+    )
+
+
+def diagnostic_array_to_dicts(msg: Any) -> list[dict[str, Any]]:
+    """DiagnosticArray -> list of ``{"name", "level" (str), "message", "hardware_id", "values"}``."""
+    out = []
+    for s in msg.status:
+        level = s.level[0] if isinstance(s.level, bytes) else int(s.level)
+        out.append(
+            {
+                "name": s.name,
+                "level": _LEVEL_NAMES.get(level, str(level)),
+                "message": s.message,
+                "hardware_id": s.hardware_id,
+                "values": {kv.key: kv.value for kv in s.values},
+            }
+        )
+    return out
+
+
+def string_msg(text: str, types: TypeProvider | None = None) -> Any:
+    """A std_msgs/String."""
+    return (types or plain_types()).make("std_msgs/msg/String", data=str(text))
+
+
+# --------------------------------------------------------------------------- fast CDR
+
+
+class _CdrBuilder:
+    """Little-endian CDR (XCDR1 plain, as ROS 2 uses) with alignment bookkeeping."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(b"\x00\x01\x00\x00")  # encapsulation: CDR_LE
+        self.padding: list[int] = []
+
+    def align(self, n: int) -> None:
+        while (len(self.buf) - 4) % n:
+            self.padding.append(len(self.buf))
+            self.buf.append(0)
+
+    def u32(self, v: int) -> int:
+        self.align(4)
+        off = len(self.buf)
+        self.buf += struct.pack("<I", v)
+        return off
+
+    def string(self, s: str) -> None:
+        raw = s.encode() + b"\x00"
+        self.u32(len(raw))
+        self.buf += raw
+
+    def f64s(self, n: int) -> int:
+        self.u32(n)
+        if n:
+            self.align(8)
+        off = len(self.buf)
+        self.buf += bytes(8 * n)
+        return off
+
+    def f64_fixed(self, n: int) -> int:
+        self.align(8)
+        off = len(self.buf)
+        self.buf += bytes(8 * n)
+        return off
+
+
+class FixedLayout:
+    """Precomputed CDR of one fixed message layout; only stamp and floats vary.
+
+    Build with :meth:`joint_state`, :meth:`float_array` or :meth:`point_stamped`.
+
+    Attributes:
+        typename: "pkg/msg/Name".
+        template: the CDR bytes with zero stamp and zero floats.
+        stamp_offset: byte offset of the header stamp (None: no header).
+        blocks: ((offset, n), ...) byte offset and count of each float64 block.
+        padding: indices of the alignment padding bytes (read-only int array).
+    """
+
+    def __init__(self, typename: str, b: _CdrBuilder, stamp_offset: int | None, blocks):
+        self.typename = typename
+        self.template = bytes(b.buf)
+        self.size = len(self.template)
+        self.stamp_offset = stamp_offset
+        self.blocks = tuple(blocks)
+        self.padding = np.array(b.padding, dtype=np.int64)
+        self.padding.setflags(write=False)
+        self.n_floats = sum(n for _, n in self.blocks)
+        self._contig = all(
+            self.blocks[i][0] + 8 * self.blocks[i][1] == self.blocks[i + 1][0]
+            for i in range(len(self.blocks) - 1)
+        )
+        self._fmt = struct.Struct(f"<{self.n_floats}d")
+        const = np.ones(self.size, dtype=bool)
+        if stamp_offset is not None:
+            const[stamp_offset : stamp_offset + 8] = False
+        for off, n in self.blocks:
+            const[off : off + 8 * n] = False
+        const[self.padding] = False
+        self._const_idx = np.flatnonzero(const)
+        self._const_val = np.frombuffer(self.template, dtype=np.uint8)[self._const_idx]
+
+    # -- builders
+    @classmethod
+    def joint_state(cls, names: Sequence[str], frame_id: str = BASE_FRAME, fields: int = 3) -> FixedLayout:
+        """JointState with fixed ``names``; ``fields`` = 1..3 of position, velocity, effort (others empty)."""
+        b = _CdrBuilder()
+        stamp = b.u32(0)
+        b.u32(0)
+        b.string(frame_id)
+        b.u32(len(names))
+        for nm in names:
+            b.string(nm)
+        blocks = [
+            (b.f64s(len(names) if k < fields else 0), len(names) if k < fields else 0) for k in range(3)
+        ]
+        return cls("sensor_msgs/msg/JointState", b, stamp, [bl for bl in blocks if bl[1]])
+
+    @classmethod
+    def float_array(cls, label: str = "muscles", size: int = arm.N_MUSCLES) -> FixedLayout:
+        """Float64MultiArray with one dim (label, size, stride=size), data_offset 0."""
+        b = _CdrBuilder()
+        b.u32(1)
+        b.string(label)
+        b.u32(size)
+        b.u32(size)
+        b.u32(0)
+        return cls("std_msgs/msg/Float64MultiArray", b, None, [(b.f64s(size), size)])
+
+    @classmethod
+    def point_stamped(cls, frame_id: str = BASE_FRAME) -> FixedLayout:
+        """PointStamped in ``frame_id``."""
+        b = _CdrBuilder()
+        stamp = b.u32(0)
+        b.u32(0)
+        b.string(frame_id)
+        return cls("geometry_msgs/msg/PointStamped", b, stamp, [(b.f64_fixed(3), 3)])
+
+    # -- encode
+    def encode(self, stamp_ns: int, *blocks: Any) -> bytes:
+        """CDR bytes of one message.
+
+        Args:
+            stamp_ns: header stamp (int ns; ignored when the type has no header).
+            blocks: one array per float block, shapes (n,) in the order of ``blocks``
+                (no size or NaN checks here: this is the recorder's hot path).
+        """
+        buf = bytearray(self.template)
+        if self.stamp_offset is not None:
+            sec, nsec = divmod(stamp_ns, _NS)
+            struct.pack_into("<iI", buf, self.stamp_offset, sec, nsec)
+        if self._contig:
+            flat = (
+                np.concatenate([np.asarray(x, dtype="<f8").ravel() for x in blocks])
+                if len(blocks) > 1
+                else blocks[0]
+            )
+            buf[self.blocks[0][0] : self.blocks[0][0] + 8 * self.n_floats] = np.asarray(
+                flat, dtype="<f8"
+            ).tobytes()
+        else:
+            for (off, n), x in zip(self.blocks, blocks, strict=True):
+                buf[off : off + 8 * n] = np.asarray(x, dtype="<f8").tobytes()
+        return bytes(buf)
+
+    # -- decode
+    def matches(self, rows: np.ndarray) -> np.ndarray:
+        """Which rows (N, size) uint8 have this layout's constant bytes: bool (N,)."""
+        if rows.ndim != 2 or rows.shape[1] != self.size:
+            return np.zeros(len(rows), dtype=bool)
+        return np.all(rows[:, self._const_idx] == self._const_val, axis=1)
+
+    def decode(self, rows: np.ndarray) -> tuple[np.ndarray | None, list[np.ndarray]]:
+        """Decode many messages at once.
+
+        Args:
+            rows: uint8 array (N, size), one message's CDR bytes per row.
+
+        Returns:
+            (stamps int64 ns (N,) or None, [float block arrays (N, n) ...]).
+
+        Raises:
+            ConversionError: if a row is not of this layout (other names, label, size...).
+        """
+        rows = np.ascontiguousarray(rows, dtype=np.uint8)
+        ok = self.matches(rows)
+        if not np.all(ok):
+            bad = int(np.flatnonzero(~ok)[0]) if rows.ndim == 2 and rows.shape[1] == self.size else 0
+            raise ConversionError(f"message {bad} is not a {self.typename} of the expected layout")
+        stamps = None
+        if self.stamp_offset is not None:
+            o = self.stamp_offset
+            sec = rows[:, o : o + 4].copy().view("<i4")[:, 0].astype(np.int64)
+            nsec = rows[:, o + 4 : o + 8].copy().view("<u4")[:, 0].astype(np.int64)
+            stamps = sec * _NS + nsec
+        out = [rows[:, off : off + 8 * n].copy().view("<f8").astype(np.float64) for off, n in self.blocks]
+        return stamps, out
+
+
+def serialize(msg: Any) -> bytes:
+    """CDR bytes of ``msg`` with its own provider (rclpy or rosbags)."""
+    return provider_of(msg).serialize(msg, typename_of(msg))
+
+
+def deserialize(data: bytes, typename: str, types: TypeProvider | None = None) -> Any:
+    """A ``typename`` message from CDR bytes, as ``types``' classes (default plain)."""
+    try:
+        return (types or plain_types()).deserialize(data, typename)
+    except ConversionError:
+        raise
+    except Exception as exc:  # the two libraries raise different things for bad bytes
+        raise ConversionError(f"cannot decode {typename} from {len(data)} bytes: {exc}") from exc

@@ -1,0 +1,147 @@
+"""rclpy glue for the plain-data specs (imports rclpy lazily, inside functions).
+
+* :func:`qos_profile` turns a :class:`~ltdm_msgs_py.topics.QosSpec` into an
+  ``rclpy.qos.QoSProfile``;
+* :func:`declare_params` declares a :class:`~ltdm_msgs_py.params.ParamSet` on a
+  node with full ParameterDescriptors and returns the values;
+* :func:`param_callback` builds the on-set-parameters callback that validates
+  with ``Param.validate``, so every node rejects a bad value with the same
+  reason the ROS-free runner gives.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from .errors import LtdmError, ParameterError
+from .params import ParamSet
+from .topics import QosSpec
+
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def qos_profile(spec: QosSpec):
+    """``rclpy.qos.QoSProfile`` of a QosSpec."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    try:
+        return QoSProfile(
+            reliability={
+                "reliable": ReliabilityPolicy.RELIABLE,
+                "best_effort": ReliabilityPolicy.BEST_EFFORT,
+            }[spec.reliability],
+            durability={
+                "volatile": DurabilityPolicy.VOLATILE,
+                "transient_local": DurabilityPolicy.TRANSIENT_LOCAL,
+            }[spec.durability],
+            history={"keep_last": HistoryPolicy.KEEP_LAST, "keep_all": HistoryPolicy.KEEP_ALL}[spec.history],
+            depth=spec.depth,
+        )
+    except KeyError as exc:
+        raise ParameterError(f"QoS {spec}: unknown policy {exc}") from None
+
+
+def _descriptor(p):
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+
+    ptype = {
+        "bool": ParameterType.PARAMETER_BOOL,
+        "int": ParameterType.PARAMETER_INTEGER,
+        "double": ParameterType.PARAMETER_DOUBLE,
+        "string": ParameterType.PARAMETER_STRING,
+        "double_array": ParameterType.PARAMETER_DOUBLE_ARRAY,
+        "string_array": ParameterType.PARAMETER_STRING_ARRAY,
+    }[p.type]
+    d = ParameterDescriptor(name=p.name, type=ptype, description=p.description, read_only=p.read_only)
+    constraints = []
+    if p.min is not None or p.max is not None:
+        if p.type == "int":
+            lo = int(p.min) if p.min is not None else _INT64[0]
+            hi = int(p.max) if p.max is not None else _INT64[1]
+            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
+        elif p.type == "double":
+            lo = float(p.min) if p.min is not None else -float("inf")
+            hi = float(p.max) if p.max is not None else float("inf")
+            d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+        if p.type == "double_array":  # ROS ranges do not apply to arrays: say it in text
+            constraints.append(f"every element in [{p.min}, {p.max}]")
+    if p.choices is not None:
+        constraints.append("one of: " + ", ".join(p.choices))
+    if p.length is not None:
+        constraints.append(f"exactly {p.length} values")
+    d.additional_constraints = "; ".join(constraints)
+    return d
+
+
+def param_callback(paramset: ParamSet, on_change: Callable[[dict[str, Any]], None] | None = None):
+    """An ``add_on_set_parameters_callback`` callback validating with ``paramset``.
+
+    Parameters not in ``paramset`` (``use_sim_time`` ...) pass untouched. When
+    every value is valid, ``on_change(values)`` is called with the validated
+    values by name; an LtdmError it raises rejects the change with its message.
+
+    Returns:
+        callable(list[rclpy.parameter.Parameter]) -> SetParametersResult(successful, reason).
+    """
+
+    def callback(params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        values = {}
+        for prm in params:
+            spec = paramset.by_name.get(prm.name)
+            if spec is None:
+                continue
+            if prm.value is None and spec.type.endswith("_array") and len(spec.default) == 0:
+                values[prm.name] = []  # an empty array default is declared as "not set"
+                continue
+            try:
+                values[prm.name] = spec.validate(prm.value)
+            except ParameterError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        if values and on_change is not None:
+            try:
+                on_change(values)
+            except LtdmError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True, reason="")
+
+    return callback
+
+
+def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]], None] | None = None):
+    """Declare every parameter of ``paramset`` on ``node``; return {name: value}.
+
+    Each gets a ParameterDescriptor (type, description, read_only, integer or
+    floating-point range from min/max, additional_constraints text for
+    choices/length/array ranges). The validating :func:`param_callback` is
+    registered *before* declaring, so launch-file overrides are checked too;
+    ``on_change(values)`` is called for later changes only.
+
+    Raises:
+        ParameterError: if an override (launch file, YAML) is invalid, with the reason.
+    """
+    from rclpy.exceptions import InvalidParameterValueException
+    from rclpy.parameter import Parameter
+
+    declared = []  # on_change only sees changes after the declaration (not the initial values)
+
+    def changed(values):
+        if declared and on_change is not None:
+            on_change(values)
+
+    node.add_on_set_parameters_callback(param_callback(paramset, changed))
+    values = {}
+    for p in paramset:
+        default = p.default
+        if p.type.endswith("_array") and len(default) == 0:
+            default = Parameter.Type.DOUBLE_ARRAY if p.type == "double_array" else Parameter.Type.STRING_ARRAY
+        try:
+            got = node.declare_parameter(p.name, default, _descriptor(p))
+        except InvalidParameterValueException as exc:
+            raise ParameterError(f"{p.name}: {exc}") from None
+        value = got.value
+        values[p.name] = p.validate(value if value is not None else p.default)
+    declared.append(True)
+    return values

@@ -1,0 +1,353 @@
+"""Conversions between numpy and the LTDM messages, on both type providers, through real CDR."""
+
+import numpy as np
+import pytest
+from ltdm_msgs_py.errors import ConversionError, ParameterError
+from ltdm_msgs_py.msgtypes import plain_types, provider_of, ros_types
+from ltdm_msgs_py.params import Param, ParamSet
+
+from ltdm_msgs_py import arm, convert
+
+PROVIDERS = ["plain", "ros"]
+RNG = np.random.default_rng(7)
+
+
+def _types(kind):
+    if kind == "ros":
+        pytest.importorskip("rclpy")
+        return ros_types()
+    return plain_types()
+
+
+def _both_cdr(build):
+    """CDR of the same content built with each provider: (plain bytes, rclpy bytes)."""
+    return plain_types().serialize(build(plain_types())), ros_types().serialize(build(ros_types()))
+
+
+def _equal_but_padding(layout, ros_bytes, exact):
+    """rclpy bytes equal ``exact`` except CDR padding (uninitialised by Fast-CDR) and trailing slack."""
+    assert len(ros_bytes) >= len(exact)
+    a = np.frombuffer(ros_bytes[: len(exact)], np.uint8).copy()
+    a[layout.padding] = 0
+    return a.tobytes() == exact
+
+
+# ---------------------------------------------------------------- time
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_time_round_trips_and_negative_times_follow_ros(kind):
+    types = _types(kind)
+    for ns in (0, 1, 999_999_999, 1_000_000_000, 123_456_789_012, -1, -1_700_000_000):
+        msg = convert.time_msg(ns, types, ns=True)
+        assert 0 <= msg.nanosec < 1_000_000_000
+        assert convert.time_to_ns(msg) == ns
+    m = convert.time_msg(-1.7, types)
+    assert (m.sec, m.nanosec) == (-2, 300_000_000)
+    assert convert.time_to_sec(convert.time_msg(12.345, types)) == pytest.approx(12.345, abs=1e-9)
+    clk = convert.clock_msg(3.25, types)
+    assert convert.clock_to_sec(types.deserialize(types.serialize(clk), "rosgraph_msgs/msg/Clock")) == 3.25
+    with pytest.raises(ConversionError, match="not finite"):
+        convert.time_msg(float("nan"), types)
+    with pytest.raises(ConversionError, match="does not fit"):
+        convert.time_msg(2**31 * 10**9, types, ns=True)
+
+
+# ---------------------------------------------------------------- JointState / arrays
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_muscle_state_round_trip_through_cdr(kind):
+    types = _types(kind)
+    x = RNG.normal(size=(3, arm.N_MUSCLES))
+    x[1, 4] = np.nan  # measured data may hold NaN (sensor dropout)
+    msg = convert.muscles_msg(7.001, *x, types=types)
+    back = types.deserialize(types.serialize(msg), "sensor_msgs/msg/JointState")
+    assert provider_of(back) is types
+    t, length, vel, tension = convert.msg_to_muscles(back)
+    assert t == pytest.approx(7.001, abs=1e-9)
+    np.testing.assert_array_equal(length, x[0])
+    np.testing.assert_array_equal(vel, x[1])
+    np.testing.assert_array_equal(tension, x[2])
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_joint_state_names_and_lengths_are_checked(kind):
+    types = _types(kind)
+    q = np.linspace(0, 0.3, arm.N_JOINTS)
+    msg = convert.joints_msg(0.0, q, types=types)
+    _, q2, dq, tau = convert.msg_to_joints(msg)
+    np.testing.assert_array_equal(q2, q)
+    assert np.isnan(dq).all() and np.isnan(tau).all()  # empty fields decode to NaN
+    names = list(arm.JOINT_NAMES)
+    names[3] = "elbow"
+    bad = convert.joint_state_msg(0.0, names, q, types=types)
+    with pytest.raises(ConversionError, match=r"name 3 is 'elbow', expected 'elbow_flexion'"):
+        convert.msg_to_joints(bad)
+    with pytest.raises(ConversionError, match="expected 7 names"):
+        convert.msg_to_joints(convert.muscles_msg(0.0, np.zeros(15), types=types))
+    with pytest.raises(ConversionError, match="expected 7 values, got 6"):
+        convert.joints_msg(0.0, q[:6], types=types)
+    short = convert.joints_msg(0.0, q, types=types)
+    short.velocity = types.float_seq(np.zeros(3))
+    with pytest.raises(ConversionError, match="velocity: expected 7 values, got 3"):
+        convert.msg_to_joints(short)
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+@pytest.mark.parametrize("n", [14, 16])
+def test_wrong_sized_command_is_rejected_both_ways(kind, n):
+    types = _types(kind)
+    with pytest.raises(ConversionError, match=f"expected 15 values, got {n}"):
+        convert.tension_command_msg(np.ones(n), types=types)
+    # A foreign publisher's wrong-sized (but self-consistent) message is refused on decode.
+    msg = convert.float_array_msg(np.ones(n), "muscles", None, types=types)
+    back = types.deserialize(types.serialize(msg), "std_msgs/msg/Float64MultiArray")
+    with pytest.raises(ConversionError, match=f"expected 15 values, got {n}"):
+        convert.msg_to_tension_command(back)
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_command_layout_label_and_nan_checked(kind):
+    types = _types(kind)
+    f = np.linspace(2, 100, 15)
+    msg = types.deserialize(
+        types.serialize(convert.tension_command_msg(f, types=types)), "std_msgs/msg/Float64MultiArray"
+    )
+    np.testing.assert_array_equal(convert.msg_to_tension_command(msg), f)
+    assert (
+        msg.layout.dim[0].label == "muscles"
+        and msg.layout.dim[0].size == 15
+        and msg.layout.dim[0].stride == 15
+    )
+    with pytest.raises(ConversionError, match="label is 'joints'"):
+        convert.msg_to_tension_command(convert.float_array_msg(f, "joints", types=types))
+    nan = f.copy()
+    nan[5] = np.nan
+    with pytest.raises(ConversionError, match="value 5 is nan"):
+        convert.tension_command_msg(nan, types=types)
+    with pytest.raises(ConversionError, match="value 5 is nan"):
+        convert.msg_to_tension_command(convert.float_array_msg(nan, finite=False, types=types))
+    lying = convert.tension_command_msg(f, types=types)
+    lying.layout.dim[0].size = 14
+    with pytest.raises(ConversionError, match="layout size 14 but 15 values"):
+        convert.msg_to_tension_command(lying)
+    with pytest.raises(ConversionError, match="1-D array"):
+        convert.tension_command_msg(np.ones((3, 5)), types=types)
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_point_and_diagnostics(kind):
+    types = _types(kind)
+    p = np.array([0.1, -0.2, -0.9])
+    msg = types.deserialize(
+        types.serialize(convert.point_stamped_msg(1.5, p, types=types)), "geometry_msgs/msg/PointStamped"
+    )
+    t, p2 = convert.point_stamped_to_numpy(msg)
+    assert t == 1.5 and msg.header.frame_id == "ltdm_base"
+    np.testing.assert_array_equal(p2, p)
+    desc = [
+        {"name": "hub", "level": "WARN", "message": "late", "hardware_id": "h1", "values": {"rtt_ms": 1.5}},
+        {"name": "muscle 3", "level": 2, "message": "slack"},
+    ]
+    d = convert.diagnostic_array_msg(2.0, desc, types=types)
+    back = convert.diagnostic_array_to_dicts(
+        types.deserialize(types.serialize(d), "diagnostic_msgs/msg/DiagnosticArray")
+    )
+    assert back[0] == {
+        "name": "hub",
+        "level": "WARN",
+        "message": "late",
+        "hardware_id": "h1",
+        "values": {"rtt_ms": "1.5"},
+    }
+    assert back[1]["level"] == "ERROR" and back[1]["values"] == {}
+    with pytest.raises(ConversionError, match="unknown level 'BAD'"):
+        convert.diagnostic_array_msg(0.0, [{"name": "x", "level": "BAD"}], types=types)
+    with pytest.raises(ConversionError, match="unknown keys"):
+        convert.diagnostic_array_msg(0.0, {"x": {"lvl": 0}}, types=types)
+
+
+# ---------------------------------------------------------------- both sides give the same CDR
+
+
+def test_both_providers_give_identical_cdr():
+    pytest.importorskip("rclpy")
+    x = RNG.normal(size=(3, 15))
+    cases = [
+        (
+            lambda T: convert.muscles_msg(123_456_789_012, *x, types=T, ns=True),
+            convert.FixedLayout.joint_state(arm.MUSCLE_NAMES),
+        ),
+        (
+            lambda T: convert.joints_msg(1.25, x[0, :7], x[1, :7], x[2, :7], types=T),
+            convert.FixedLayout.joint_state(arm.JOINT_NAMES),
+        ),
+        (lambda T: convert.tension_command_msg(x[0] ** 2, types=T), None),
+        (lambda T: convert.clock_msg(5.5, T), None),
+        (lambda T: convert.string_msg("running 3", T), None),
+        (lambda T: convert.point_stamped_msg(2.0, x[0, :3], types=T), convert.FixedLayout.point_stamped()),
+        (
+            lambda T: convert.diagnostic_array_msg(
+                1.0, [{"name": "a", "level": 1, "values": {"k": "v"}}], types=T
+            ),
+            0,
+        ),
+    ]
+    for build, layout in cases:
+        plain, ros = _both_cdr(build)
+        if layout is None:
+            # No padding in these layouts; rclpy may append slack after the message end.
+            assert ros[: len(plain)] == plain
+        elif layout == 0:
+            # Variable layout with padding: compare decoded content across providers instead.
+            assert plain_types().deserialize(
+                ros, "diagnostic_msgs/msg/DiagnosticArray"
+            ) == plain_types().deserialize(plain, "diagnostic_msgs/msg/DiagnosticArray")
+        else:
+            assert _equal_but_padding(layout, ros, plain)
+        # Each side reads the other's bytes.
+        typename = build(plain_types()).__msgtype__
+        assert plain_types().serialize(plain_types().deserialize(ros, typename)) == plain
+        assert ros_types().deserialize(plain, typename) == build(ros_types())
+
+
+def test_fixed_layouts_are_byte_identical_to_both_serializers():
+    pytest.importorskip("rclpy")
+    x = RNG.normal(size=(3, 15))
+    t = 61_000_000_001
+    cases = [
+        (
+            convert.FixedLayout.joint_state(arm.MUSCLE_NAMES),
+            (t, *x),
+            lambda T: convert.muscles_msg(t, *x, types=T, ns=True),
+        ),
+        (
+            convert.FixedLayout.joint_state(arm.JOINT_NAMES),
+            (t, *x[:, :7]),
+            lambda T: convert.joints_msg(t, *x[:, :7], types=T, ns=True),
+        ),
+        (
+            convert.FixedLayout.joint_state(arm.MUSCLE_NAMES, fields=1),
+            (t, x[0]),
+            lambda T: convert.muscles_msg(t, x[0], types=T, ns=True),
+        ),
+        (
+            convert.FixedLayout.float_array("muscles", 15),
+            (0, x[1]),
+            lambda T: convert.tension_command_msg(x[1], types=T),
+        ),
+        (
+            convert.FixedLayout.point_stamped(),
+            (t, x[2, :3]),
+            lambda T: convert.point_stamped_msg(t, x[2, :3], types=T, ns=True),
+        ),
+    ]
+    for layout, args, build in cases:
+        fast = layout.encode(*args)
+        plain, ros = _both_cdr(build)
+        assert fast == plain, layout.typename
+        assert _equal_but_padding(layout, ros, fast), layout.typename
+        stamps, blocks = layout.decode(np.frombuffer(fast, np.uint8)[None, :])
+        if layout.stamp_offset is not None:
+            assert stamps[0] == args[0]
+        for got, want in zip(blocks, args[1:], strict=True):
+            np.testing.assert_array_equal(got[0], want)
+
+
+def test_fixed_layout_batch_decode_rejects_other_layouts():
+    layout = convert.FixedLayout.joint_state(arm.MUSCLE_NAMES)
+    x = RNG.normal(size=(50, 3, 15))
+    rows = np.stack([np.frombuffer(layout.encode(i * 1_000_000, *x[i]), np.uint8) for i in range(50)])
+    stamps, (pos, vel, eff) = layout.decode(rows)
+    np.testing.assert_array_equal(stamps, np.arange(50) * 1_000_000)
+    np.testing.assert_array_equal(pos, x[:, 0])
+    np.testing.assert_array_equal(eff, x[:, 2])
+    names = list(arm.MUSCLE_NAMES)
+    names[0] = "shoulder_flexer"  # same length, other bytes
+    other = np.frombuffer(convert.FixedLayout.joint_state(names).encode(0, *x[0]), np.uint8)
+    rows[17] = other
+    with pytest.raises(ConversionError, match="message 17 is not a sensor_msgs/msg/JointState"):
+        layout.decode(rows)
+
+
+# ---------------------------------------------------------------- ros.py
+
+
+def test_qos_profile_matches_spec():
+    pytest.importorskip("rclpy")
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from ltdm_msgs_py import topics
+
+    q = qos_profile(topics.SENSOR)
+    assert q.reliability == ReliabilityPolicy.BEST_EFFORT and q.depth == 1
+    q = qos_profile(topics.LATCHED)
+    assert q.reliability == ReliabilityPolicy.RELIABLE and q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+
+
+PSET = ParamSet(
+    (
+        Param("gain", "double", 1.0, "learning gain (1)", min=0.0, max=2.0),
+        Param("iterations", "int", 10, "number of trials", min=1),
+        Param("mode", "string", "ddilc", "controller", choices=("ddilc", "cmc", "pid")),
+        Param("period", "double", 0.001, "control period (s)", read_only=True),
+        Param("weights", "double_array", [1.0, 1.0, 1.0], "weights", min=0.0, length=3),
+        Param("tags", "string_array", [], "free tags"),
+    )
+)
+
+
+@pytest.mark.ros
+def test_declare_params_on_a_real_node(ros_context):
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    changes = []
+    node = rclpy.create_node("convert_params_test", context=ros_context)
+    try:
+        values = declare_params(node, PSET, on_change=changes.append)
+        assert values == PSET.defaults()
+        d = node.describe_parameter("gain")
+        assert d.description == "learning gain (1)"
+        assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (0.0, 2.0)
+        assert node.describe_parameter("iterations").integer_range[0].from_value == 1
+        assert "ddilc, cmc, pid" in node.describe_parameter("mode").additional_constraints
+        assert "exactly 3 values" in node.describe_parameter("weights").additional_constraints
+        assert node.describe_parameter("period").read_only
+
+        r = node.set_parameters([Parameter("mode", value="bogus")])[0]
+        assert not r.successful and "'bogus' is not one of ddilc, cmc, pid" in r.reason
+        r = node.set_parameters([Parameter("weights", value=[1.0, 2.0])])[0]
+        assert not r.successful and "expected 3 values, got 2" in r.reason
+        r = node.set_parameters([Parameter("gain", value=5.0)])[0]
+        assert not r.successful
+        r = node.set_parameters([Parameter("period", value=0.002)])[0]
+        assert not r.successful and "read-only" in r.reason
+        assert node.get_parameter("period").value == 0.001 and node.get_parameter("mode").value == "ddilc"
+        assert changes == []
+
+        r = node.set_parameters([Parameter("mode", value="cmc")])[0]
+        assert r.successful
+        assert node.get_parameter("mode").value == "cmc"
+        assert changes == [{"mode": "cmc"}]
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_declare_params_rejects_bad_override(ros_context):
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    node = rclpy.create_node(
+        "convert_params_override", context=ros_context, parameter_overrides=[Parameter("mode", value="nope")]
+    )
+    try:
+        with pytest.raises(ParameterError, match="mode"):
+            declare_params(node, PSET)
+    finally:
+        node.destroy_node()
