@@ -1,0 +1,211 @@
+"""The common interface of every controller of the arm, and shared helpers.
+
+A controller turns measurements into muscle excitations ``u`` in [0, 1],
+shape (15,). The experiment lifecycle is the same for all of them:
+
+* ``begin_trial(k, trajectory)``: trial (iteration) ``k`` of a repeated task
+  starts; ``trajectory`` holds the desired path (duck-typed: attributes ``t``
+  (N,) s, ``p`` (N, 3) m, ``q`` (N, 7) rad, ``y`` (N, 15) m desired muscle
+  lengths, ``yd`` (N, 15) m/s, ``dt`` s).
+* ``step(i, measurement) -> u``: sample ``i`` (0..N-1); ``measurement`` is
+  duck-typed with ``q``, ``qd`` (7,), ``muscle_length``, ``muscle_velocity``,
+  ``tension`` (15,), ``ee_pos`` (3,). Called at the control rate; cheap.
+* ``end_trial() -> dict``: per-trial statistics; learning controllers update
+  their learned state here (the iteration-axis update of ILC).
+* ``state_dict()`` / ``load_state_dict()`` and ``save(path)`` / ``load(path)``
+  (``.npz``): the learned state (feed-forward, estimates, iteration count).
+* ``reset_learning()``: forget everything learned.
+
+The helpers below are shared by DDILC and the baselines: the antagonistic
+distribution of joint torques onto cable tensions, a static (gravity-holding)
+activation baseline along a joint path, and a zero-phase low-pass filter.
+"""
+
+from __future__ import annotations
+
+import abc
+import os
+from typing import Any
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import ControlError
+
+N_MUSCLES = arm.N_MUSCLES
+N_JOINTS = arm.N_JOINTS
+
+
+class Controller(abc.ABC):
+    """Measurements in, excitations out (see the module docs for the lifecycle).
+
+    Subclasses set ``name`` and implement ``begin_trial``, ``step``,
+    ``end_trial`` and, if they learn, ``state_dict``/``load_state_dict``/
+    ``reset_learning``.
+    """
+
+    name: str = "controller"
+
+    def __init__(self) -> None:
+        self.iteration = 0
+        self._trial_open = False
+
+    @abc.abstractmethod
+    def begin_trial(self, k: int, trajectory: Any) -> None:
+        """Prepare trial ``k`` on ``trajectory``."""
+
+    @abc.abstractmethod
+    def step(self, i: int, measurement: Any) -> np.ndarray:
+        """Excitations (15,) in [0, 1] for sample ``i``."""
+
+    @abc.abstractmethod
+    def end_trial(self) -> dict[str, Any]:
+        """Close the trial: learning update and per-trial statistics."""
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The learned state as named arrays (copies)."""
+        return {"iteration": np.array(self.iteration, dtype=np.int64)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a learned state made by :meth:`state_dict`."""
+        if "iteration" not in state:
+            raise ControlError(f"{self.name}: state has no 'iteration' entry")
+        self.iteration = int(np.asarray(state["iteration"]))
+
+    def reset_learning(self) -> None:
+        """Forget the learned state."""
+        self.iteration = 0
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write :meth:`state_dict` to ``path`` (numpy ``.npz``)."""
+        state = self.state_dict()
+        state["controller"] = np.array(self.name)
+        np.savez(path, **state)
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Read a state written by :meth:`save` (checks the controller kind)."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                state = {k: f[k] for k in f.files}
+        except (OSError, ValueError) as exc:
+            raise ControlError(f"{self.name}: cannot read learned state {path}: {exc}") from exc
+        kind = str(state.pop("controller", ""))
+        if kind != self.name:
+            raise ControlError(f"{path}: state of controller {kind!r}, not {self.name!r}")
+        self.load_state_dict(state)
+
+
+def check_trajectory(trajectory: Any, need: tuple[str, ...] = ("y",)) -> int:
+    """Check the arrays a controller needs and return the sample count N."""
+    try:
+        n = len(trajectory.t)
+        dt = float(trajectory.dt)
+    except (AttributeError, TypeError) as exc:
+        raise ControlError(f"trajectory lacks t/dt: {exc}") from exc
+    if n < 2 or not dt > 0:
+        raise ControlError(f"trajectory needs >= 2 samples and dt > 0, got N={n}, dt={dt}")
+    widths = {"y": N_MUSCLES, "yd": N_MUSCLES, "q": N_JOINTS, "p": 3}
+    for name in need:
+        a = np.asarray(getattr(trajectory, name, None))
+        if a.shape != (n, widths[name]):
+            raise ControlError(f"trajectory.{name}: expected shape ({n}, {widths[name]}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ControlError(f"trajectory.{name} holds non-finite values")
+    return n
+
+
+def zero_phase_lowpass(x: np.ndarray, cutoff: float, dt: float, order: int = 2) -> np.ndarray:
+    """Zero-phase Butterworth low-pass along axis 0 (the Q-filter of ILC).
+
+    Args:
+        x: signal, shape (N,) or (N, m).
+        cutoff: -3 dB frequency (Hz) of each pass; <= 0 returns a copy.
+        dt: sample period (s).
+        order: Butterworth order of each (forward and backward) pass.
+
+    Returns:
+        The filtered signal, same shape (forward-backward, so no phase lag;
+        edges padded by reflection).
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    x = np.asarray(x, dtype=float)
+    if cutoff <= 0:
+        return x.copy()
+    nyq = 0.5 / dt
+    if cutoff >= nyq:
+        raise ControlError(f"Q-filter cut-off {cutoff} Hz is not below the Nyquist frequency {nyq} Hz")
+    sos = butter(order, cutoff / nyq, output="sos")
+    padlen = min(x.shape[0] - 1, 3 * (2 * order + 1) * 10)
+    return sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+class TorqueDistributor:
+    """Joint torques -> cable tensions by one-sided pull on top of a pretension.
+
+    Each cable can only pull. For every joint j, all its muscles carry the
+    pretension ``f_pre``; the torque still needed, ``tau_j`` minus the net
+    torque of the pretensions, is produced by the muscles whose pull has
+    the sign of that torque only (agonists for positive, antagonists for
+    negative), with the least-squares split ``extra_i = need_j a_i / sum a^2``
+    over that group (``a_i`` the torque per newton of muscle i, N m/N).
+
+    The torque of tensions f (15,) N is ``-R.T @ f`` with ``R = dl/dq``
+    (15, 7) m/rad, the convention of ``ltdm_msgs_py.arm``.
+    """
+
+    def __init__(self, pretension: np.ndarray | float = arm.PRETENSION) -> None:
+        self.joint = np.asarray(arm.MUSCLE_JOINT)
+        self.f_pre = np.broadcast_to(np.asarray(pretension, dtype=float), (N_MUSCLES,)).copy()
+        if np.any(self.f_pre < arm.MIN_TENSION) or np.any(self.f_pre > arm.MAX_TENSION):
+            raise ControlError("pretension outside [MIN_TENSION, MAX_TENSION]")
+        self._rows = np.arange(N_MUSCLES)
+
+    def tensions(self, tau: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+        """Tensions (15,) N, clipped to the cable limits, for joint torques tau (7,) N m.
+
+        ``R`` (15, 7) is the moment-arm matrix at the current posture
+        (default: the nominal one).
+        """
+        if R is None:
+            R = _NOMINAL_R
+        a = -R[self._rows, self.joint]
+        pre_torque = np.bincount(self.joint, a * self.f_pre, minlength=N_JOINTS)
+        need = np.asarray(tau, dtype=float) - pre_torque
+        need_m = need[self.joint]
+        sel = (a * need_m) > 0.0
+        denom = np.bincount(self.joint, np.where(sel, a * a, 0.0), minlength=N_JOINTS)
+        denom_m = denom[self.joint]
+        extra = np.where(sel, need_m * a / np.where(denom_m > 0, denom_m, 1.0), 0.0)
+        return np.clip(self.f_pre + extra, arm.MIN_TENSION, arm.MAX_TENSION)
+
+
+_NOMINAL_R = arm.nominal_moment_arm_matrix()
+_NOMINAL_R.setflags(write=False)
+
+
+def gravity_torques(model: Any, q: np.ndarray, data: Any = None) -> np.ndarray:
+    """Joint torques (7,) N m that hold the posture(s) ``q`` still against gravity.
+
+    Uses MuJoCo inverse dynamics (``mj_inverse`` with zero velocity and
+    acceleration) on a scratch ``MjData`` of ``model``; q is (7,) or (N, 7)
+    and the result has the same shape. Only the first 7 dofs are set (the
+    arm's joints come first in the model, as ltdm_sim builds it).
+    """
+    import mujoco
+
+    q = np.asarray(q, dtype=float)
+    single = q.ndim == 1
+    qs = np.atleast_2d(q)
+    if qs.shape[1] != N_JOINTS:
+        raise ControlError(f"gravity_torques: q must have {N_JOINTS} columns, got {qs.shape}")
+    d = data if data is not None else mujoco.MjData(model)
+    out = np.empty_like(qs)
+    for n, qn in enumerate(qs):
+        d.qpos[:N_JOINTS] = qn
+        d.qvel[:] = 0.0
+        d.qacc[:] = 0.0
+        mujoco.mj_inverse(model, d)
+        out[n] = d.qfrc_inverse[:N_JOINTS]
+    return out[0] if single else out

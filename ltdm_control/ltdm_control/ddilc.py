@@ -1,0 +1,530 @@
+"""Data-driven iterative learning control (DDILC), paper section 3, eq. 17-26, Table 1.
+
+The law combines a feedback along the time axis, whose gains Xi are learned
+online through a controller-side dynamic linearisation (the family of Hou and
+Zhu's model-free adaptive control), with a P-type feed-forward along the
+iteration axis:
+
+    u(t,k) = sat(u_b(t,k) + u_f(t,k), u_floor, 1)                       (25)
+    u_b(t,k) = u_b(t-1,k) + du_b(t,k),   du_b(t,k) = Xi(t,k) dE          (26, 28)
+    u_f(t,k) = Q[u_f(t,k-1) + beta e(t+d,k-1)]                           (25, with lead d, Q-filter)
+
+with outputs y = the m measured muscle lengths (m = 15 on the arm, square
+system eq. 16), e = y_d - y (m), u the excitations in [0, 1].
+
+How this module reads the points where the paper's notation slips
+(see also /work/shared/DESIGN.md, "Reading the DDILC section"):
+
+* Regressor dE (eq. 26-28). ``dE(t+1,k) = [de(t+1), de(t), ..., de(t-l_e+2)]``
+  (m*l_e,), de(t) = e(t) - e(t-1). It holds e(t+1), unknown at time t.
+  Two readings, parameter ``causality``:
+  - ``"lag"`` (default): use errors measured up to t, one step of lag:
+    ``du_b(t) = Xi dE(t) = Xi [de(t), ..., de(t-l_e+1)]``. With a constant Xi
+    and l_e = 2 this is exactly an incremental PD law (Xi_1 = -(kp + kd/dt),
+    Xi_2 = kd/dt): the initial Xi is built that way from ``kp``, ``kd``.
+  - ``"fixed_point"``: replace de(t+1) by its prediction from eq. 23,
+    de^(t+1) = e^(t+1) - e(t) = dy_d(t+1) - Phi du_b(t), which itself depends on
+    du_b(t); the fixed point is the m x m linear solve
+    ``(I + Xi_1 Phi) du_b = Xi_1 dy_d(t+1) + Xi_rest [de(t), ..., de(t-l_e+2)]``.
+* Phi's projection estimator (eq. 22) is written with du_b, but the plant
+  answers the whole applied input increment du = u(t-1) - u(t-2) (feedback,
+  feed-forward and saturation). Default ``phi_increment="total"``: driving
+  eq. 22 by du_b only would credit Phi with the output change caused by u_f.
+  ``"feedback"`` keeps the paper's literal form.
+* Phi's reset rules (after eq. 22; garbled in the paper). Read as the MIMO
+  MFAC rules of Hou and Jin, consistent with Assumption 1 (|Phi_ij| <= c1,
+  i != j; diagonal dominant with |Phi_ii| in [c2, a c2]): element-wise,
+  a diagonal entry is reset to its initial value when |Phi_ii| < c2, or
+  |Phi_ii| > a c2, or its sign differs from the initial sign; an off-diagonal
+  entry is reset when |Phi_ij| > c1 or (its initial value being nonzero) its
+  sign changed. "Initial value" Phi(1,k) is read as the configured start
+  Phi0 = phi0 * I (constant over trials), the robust choice when Phi is
+  carried over trials. Table 1's sat(Phi) is the same projection.
+* Xi's gradient update (eq. 19-20) minimises Q = 1/2 |e(t+1)|^2 + 1/2 lambda
+  |du_b(t)|^2 (eq. 18). Applied causally: at time t it corrects the decision
+  taken at t-1, whose regressor was r and whose outcome e(t) is now measured:
+  ``Xi(t) = Xi(t-1) + eta Phi^T e(t) r^T - eta lambda Xi(t-1) r r^T``.
+  With ``causality="fixed_point"``, r is the paper's dE(t,k) (its predicted
+  first block replaced by the measured de(t)), i.e. eq. 20 as printed; with
+  ``"lag"``, r = dE(t-1). The paper writes Phi e; the gradient of Q is Phi^T e
+  (identical for a symmetric Phi). Table 1's sat(Xi): entries that start
+  nonzero stay within [1/r, r] times their start (same sign), entries that
+  start at zero within +-``xi_off_bound``. Xi's start may be perturbed at
+  random (Table 1 "randomly initialise"; ``xi_random``, seeded).
+* Feed-forward (eq. 25): ``u_f(t,k) = u_f(t,k-1) + beta e(t+1,k-1)`` assumes
+  u(t) shows in y(t+1). At 1 kHz the arm answers through activation
+  dynamics (10/40 ms) and second-order mechanics, tens of ms later, so the
+  update takes a learning lead of d samples and a zero-phase low-pass
+  Q-filter (Bristow, Tharayil and Alleyne 2006):
+  ``u_f(.,k) = Q[u_f(.,k-1) + beta e(. + d, k-1) (+ u_b(., k-1))]``.
+  The paper's form is ``lead=1, q_cutoff=0, absorb_feedback=False``.
+  ``absorb_feedback`` adds the last trial's feedback action into u_f (the
+  feedback as a learning signal, "current-iteration ILC"): the feed-forward
+  then takes over what the feedback had to do, and u_b starts each trial at 0.
+* Sign. More excitation shortens a muscle: dy/du < 0 on the diagonal. So
+  beta < 0, Phi0 < 0 and the diagonal of Xi_1 < 0.
+* Saturation and anti-windup (Table 1, sat(u)): u is clipped to
+  [u_floor, 1]; u_b is then back-calculated as u - u_f so it never winds up
+  beyond what the saturation lets through; u_f is clipped to [u_floor, 1]
+  after every learning update.
+* Co-contraction. An antagonist pair's lengths move oppositely with the joint,
+  so y sees only the difference of their pulls, never their common level. The
+  common level is set by the floor u_floor and by the start of u_f: the
+  caller passes a static solution (activations that hold gravity along the
+  desired path on top of a pretension, see
+  ``ltdm_control.controller.StaticBaseline``) or a constant u_floor.
+* Memory across trials (``memory``): Phi and Xi restart each trial from their
+  initial values (``"restart"``), or carry over from the end of the last trial
+  (``"carry"``, default: the estimates keep improving over a repeated task).
+  A per-time-index memory would cost N x m x m(l_e+1) floats (0.3 GB for a
+  60 s trial at 1 kHz) and is not offered.
+
+Iteration count: a parameter of the experiment, not of this module.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ltdm_msgs_py.params import ParameterError
+
+from . import ControlError
+from .controller import Controller, check_trajectory, zero_phase_lowpass
+from .controller_params import DDILC_PARAMS, section
+
+# ---------------------------------------------------------------------------
+# The steps of Table 1, each a pure function (testable against a hand computation)
+# ---------------------------------------------------------------------------
+
+
+def projection_update(phi: np.ndarray, dy: np.ndarray, du: np.ndarray, rho: float, mu: float) -> np.ndarray:
+    """Eq. 22: one step of the improved projection estimator of Phi.
+
+    ``Phi + rho (dy - Phi du) du^T / (mu + |du|^2)``.
+
+    Args:
+        phi: current estimate Phi(t-1), shape (m, m) (m per unit excitation).
+        dy: output increment y(t) - y(t-1), shape (m,) (m).
+        du: input increment that caused it, u(t-1) - u(t-2), shape (m,).
+        rho: step in (0, 1]. mu: regulariser > 0.
+
+    Returns:
+        The new estimate, shape (m, m) (a new array).
+    """
+    resid = dy - phi @ du
+    return phi + np.outer(resid, du) * (rho / (mu + du @ du))
+
+
+def reset_phi(
+    phi: np.ndarray, phi_init: np.ndarray, c1: float, c2: float, a: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reset rules of eq. 22 (see the module docs for this reading).
+
+    Args:
+        phi: estimate, shape (m, m). phi_init: initial value, shape (m, m).
+        c1: bound on |Phi_ij|, i != j. c2, a: |Phi_ii| must lie in [c2, a c2].
+
+    Returns:
+        (phi with offending entries reset to phi_init, boolean mask (m, m) of
+        the entries that were reset).
+    """
+    m = phi.shape[0]
+    diag = np.eye(m, dtype=bool)
+    mag = np.abs(phi)
+    s0 = np.sign(phi_init)
+    sign_changed = (s0 != 0) & (np.sign(phi) != s0)
+    bad_diag = diag & ((mag < c2) | (mag > a * c2) | sign_changed)
+    bad_off = ~diag & ((mag > c1) | sign_changed)
+    mask = bad_diag | bad_off
+    return np.where(mask, phi_init, phi), mask
+
+
+def predicted_error(yd_next: np.ndarray, y: np.ndarray, phi: np.ndarray, du_b: np.ndarray) -> np.ndarray:
+    """Eq. 23: e^(t+1) = y_d(t+1) - y(t) - Phi(t) du_b(t), shape (m,) (m)."""
+    return yd_next - y - phi @ du_b
+
+
+def xi_update(
+    xi: np.ndarray, phi: np.ndarray, e: np.ndarray, reg: np.ndarray, eta: float, lam: float
+) -> np.ndarray:
+    """Eq. 20: gradient step on Q (eq. 18) for the feedback gains Xi.
+
+    ``Xi + eta Phi^T e r^T - eta lambda Xi r r^T``.
+
+    Args:
+        xi: gains, shape (m, m*l_e) (excitation per m).
+        phi: pseudo-Jacobian estimate, shape (m, m).
+        e: error measured after the decision, shape (m,) (m).
+        reg: the regressor dE that decision used, shape (m*l_e,) (m).
+        eta: step >= 0. lam: input-increment weight lambda >= 0.
+
+    Returns:
+        The new gains (a new array).
+    """
+    return xi + np.outer(eta * (phi.T @ e) - (eta * lam) * (xi @ reg), reg)
+
+
+def fixed_point_increment(
+    xi: np.ndarray, phi: np.ndarray, dyd_next: np.ndarray, reg_rest: np.ndarray
+) -> np.ndarray:
+    """du_b(t) solving du_b = Xi_1 (dy_d(t+1) - Phi du_b) + Xi_rest reg_rest (eq. 23 in eq. 26).
+
+    Args:
+        xi: (m, m*l_e). phi: (m, m). dyd_next: y_d(t+1) - y_d(t), (m,).
+        reg_rest: [de(t), ..., de(t-l_e+2)], shape (m*(l_e-1),) (empty if l_e = 1).
+
+    Returns:
+        du_b, shape (m,).
+    """
+    m = phi.shape[0]
+    xi1 = xi[:, :m]
+    rhs = xi1 @ dyd_next
+    if reg_rest.size:
+        rhs = rhs + xi[:, m:] @ reg_rest
+    try:
+        return np.linalg.solve(np.eye(m) + xi1 @ phi, rhs)
+    except np.linalg.LinAlgError as exc:
+        raise ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})") from exc
+
+
+def feedforward_update(
+    u_f: np.ndarray,
+    e: np.ndarray,
+    beta: float | np.ndarray,
+    lead: int,
+    *,
+    u_b: np.ndarray | None = None,
+    q_cutoff: float = 0.0,
+    q_order: int = 2,
+    dt: float = 1.0e-3,
+    lower: float = 0.0,
+    upper: float = 1.0,
+) -> np.ndarray:
+    """Eq. 25 along the iteration axis, with lead and Q-filter.
+
+    ``clip(Q[u_f + beta e(. + lead) (+ u_b)], lower, upper)``; e(t + lead) past
+    the end of the trial is held at the last sample.
+
+    Args:
+        u_f: last trial's feed-forward, shape (N, m).
+        e: last trial's errors y_d - y, shape (N, m) (m).
+        beta: gain (1/m), scalar or (m,), negative for muscles.
+        lead: d >= 0 samples.
+        u_b: last trial's feedback to absorb, (N, m), or None.
+        q_cutoff: Q-filter cut-off (Hz), 0 = none. q_order: its order. dt: sample period (s).
+
+    Returns:
+        The new feed-forward, shape (N, m).
+    """
+    if u_f.shape != e.shape:
+        raise ControlError(f"feedforward_update: u_f {u_f.shape} and e {e.shape} differ")
+    if lead < 0:
+        raise ControlError(f"feedforward_update: lead must be >= 0, got {lead}")
+    n = e.shape[0]
+    idx = np.minimum(np.arange(n) + lead, n - 1)
+    new = u_f + np.asarray(beta) * e[idx]
+    if u_b is not None:
+        new = new + u_b
+    new = zero_phase_lowpass(new, q_cutoff, dt, q_order)
+    return np.clip(new, lower, upper)
+
+
+# ---------------------------------------------------------------------------
+# The algorithm on arrays
+# ---------------------------------------------------------------------------
+
+
+class DdilcCore:
+    """DDILC on a square m-output system, arrays only (no arm specifics).
+
+    Args:
+        m: number of outputs = inputs.
+        dt: sample period (s).
+        params: ``ddilc.*`` values without the prefix (validated against
+            DDILC_PARAMS; missing ones take their defaults).
+    """
+
+    def __init__(self, m: int, dt: float, params: dict[str, Any] | None = None) -> None:
+        if m < 1 or not dt > 0:
+            raise ControlError(f"DdilcCore needs m >= 1 and dt > 0, got m={m}, dt={dt}")
+        try:
+            p = section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
+        except ParameterError as exc:
+            raise ControlError(f"DDILC parameters: {exc}") from exc
+        self.p = p
+        self.m = m
+        self.dt = float(dt)
+        self.le = p["window"]
+        self.phi_init = np.eye(m) * p["phi0"]
+        self.phi_init.setflags(write=False)
+        self.xi_init, self.xi_lo, self.xi_hi = self._initial_xi()
+        self.u_f: np.ndarray | None = None
+        self.iteration = 0
+        self.reset_estimates()
+        self.yd: np.ndarray | None = None
+
+    def _initial_xi(self):
+        m, le, p, dt = self.m, self.le, self.p, self.dt
+        xi = np.zeros((m, m * le))
+        eye = np.eye(m)
+        kd = p["kd"] if le >= 2 else 0.0
+        xi[:, :m] = -(p["kp"] + kd / dt) * eye
+        if le >= 2:
+            xi[:, m : 2 * m] = (kd / dt) * eye
+        if p["xi_random"] > 0:
+            rng = np.random.default_rng(p["seed"])
+            xi = xi * (1.0 + p["xi_random"] * rng.uniform(-1.0, 1.0, xi.shape) * (xi != 0))
+        r = p["xi_ratio"]
+        lo = np.where(xi < 0, xi * r, np.where(xi > 0, xi / r, -p["xi_off_bound"]))
+        hi = np.where(xi < 0, xi / r, np.where(xi > 0, xi * r, p["xi_off_bound"]))
+        for a in (xi, lo, hi):
+            a.setflags(write=False)
+        return xi, lo, hi
+
+    def reset_estimates(self) -> None:
+        """Phi and Xi back to their initial values."""
+        self.phi = self.phi_init.copy()
+        self.xi = self.xi_init.copy()
+
+    def reset_learning(self) -> None:
+        """Forget u_f, Phi, Xi and the iteration count."""
+        self.reset_estimates()
+        self.u_f = None
+        self.iteration = 0
+
+    def begin_trial(self, yd: np.ndarray, u_f0: np.ndarray | None = None) -> None:
+        """Start a trial on desired outputs ``yd`` (N, m) (m).
+
+        ``u_f0`` (N, m) is the feed-forward to start from when none has been
+        learned yet for this length (e.g. a static co-contraction baseline);
+        default: the constant u_floor.
+        """
+        yd = np.asarray(yd, dtype=float)
+        if yd.ndim != 2 or yd.shape[1] != self.m or yd.shape[0] < 2:
+            raise ControlError(f"DDILC: desired outputs must be (N >= 2, {self.m}), got {yd.shape}")
+        n = yd.shape[0]
+        self.yd = yd
+        if self.u_f is None or self.u_f.shape != yd.shape:
+            if u_f0 is None:
+                self.u_f = np.full(yd.shape, self.p["u_floor"])
+            else:
+                u_f0 = np.asarray(u_f0, dtype=float)
+                if u_f0.shape != yd.shape:
+                    raise ControlError(f"DDILC: u_f0 must be {yd.shape}, got {u_f0.shape}")
+                self.u_f = np.clip(u_f0, self.p["u_floor"], 1.0)
+        if self.p["memory"] == "restart":
+            self.reset_estimates()
+        m, le = self.m, self.le
+        self.e_log = np.zeros((n, m))
+        self.ub_log = np.zeros((n, m))
+        self.u_log = np.zeros((n, m))
+        self._hist = np.zeros(m * le)
+        self._reg = np.zeros(m * le)
+        self._e_prev = np.zeros(m)
+        self._y_prev = np.zeros(m)
+        self._u_prev = np.zeros(m)
+        self._du = np.zeros(m)
+        self._ub = np.zeros(m)
+        self._dub = np.zeros(m)
+        self.phi_resets = 0
+        self.saturated = 0
+        self._n = n
+        self._fixed = self.p["causality"] == "fixed_point"
+        self._total = self.p["phi_increment"] == "total"
+
+    def step(self, i: int, y: np.ndarray) -> np.ndarray:
+        """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m)."""
+        p, m = self.p, self.m
+        e = self.yd[i] - y
+        if i > 0:
+            de = e - self._e_prev
+            # Step 3 of Table 1: Phi by eq. 22 and its reset rules.
+            du = self._du if self._total else self._dub
+            self.phi = projection_update(self.phi, y - self._y_prev, du, p["rho"], p["mu"])
+            self.phi, mask = reset_phi(self.phi, self.phi_init, p["phi_c1"], p["phi_c2"], p["phi_a"])
+            self.phi_resets += int(mask.sum())
+            # Shift the history of error increments: hist = [de(t), ..., de(t-l_e+1)].
+            hist = self._hist
+            hist[m:] = hist[:-m]
+            hist[:m] = de
+            # Step 4: Xi by eq. 20, for the decision whose outcome e(t) we now see.
+            reg_used = hist if self._fixed else self._reg
+            self.xi = np.clip(
+                xi_update(self.xi, self.phi, e, reg_used, p["eta"], p["lam"]), self.xi_lo, self.xi_hi
+            )
+            # Step 2: the feedback increment (eq. 26, 28).
+            if self._fixed:
+                i1 = min(i + 1, self._n - 1)
+                dub = fixed_point_increment(
+                    self.xi, self.phi, self.yd[i1] - self.yd[i], hist[: m * (self.le - 1)]
+                )
+            else:
+                self._reg = hist.copy()
+                dub = self.xi @ hist
+            ub = self._ub + dub
+        else:
+            ub = np.zeros(m)
+        uf = self.u_f[i]
+        u = ub + uf
+        lo = p["u_floor"]
+        if u.min() < lo or u.max() > 1.0:
+            self.saturated += 1
+            u = np.clip(u, lo, 1.0)
+            ub = u - uf  # anti-windup: back-calculate the feedback state
+        self._dub = ub - self._ub
+        self._du = u - self._u_prev
+        self._ub = ub
+        self._u_prev = u
+        self._e_prev = e
+        self._y_prev = y
+        self.e_log[i] = e
+        self.ub_log[i] = ub
+        self.u_log[i] = u
+        return u
+
+    def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
+        """Learning update of u_f (eq. 25 on the iteration axis) and the trial's statistics.
+
+        ``n_steps``: samples actually run (default all); a trial cut short
+        does not update u_f.
+        """
+        if self.yd is None:
+            raise ControlError("DDILC: end_trial without begin_trial")
+        n = self._n if n_steps is None else int(n_steps)
+        err = np.abs(self.e_log[:n])
+        stats = {
+            "iteration": self.iteration,
+            "y_error_mean_mm": float(err.mean() * 1e3) if n else float("nan"),
+            "y_error_rms_mm": float(np.sqrt((err**2).mean()) * 1e3) if n else float("nan"),
+            "y_error_max_mm": float(err.max() * 1e3) if n else float("nan"),
+            "phi_resets": self.phi_resets,
+            "saturated_fraction": self.saturated / max(n, 1),
+            "u_mean": float(self.u_log[:n].mean()) if n else float("nan"),
+            "xi_diag_mean": float(np.mean(np.diag(self.xi[:, : self.m]))),
+            "learned": n == self._n,
+        }
+        if n == self._n:
+            p = self.p
+            self.u_f = feedforward_update(
+                self.u_f,
+                self.e_log,
+                p["beta"],
+                p["lead"],
+                u_b=self.ub_log if p["absorb_feedback"] else None,
+                q_cutoff=p["q_cutoff"],
+                q_order=p["q_order"],
+                dt=self.dt,
+                lower=p["u_floor"],
+                upper=1.0,
+            )
+            self.iteration += 1
+        self.yd = None
+        return stats
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """u_f (N, m) (or an empty array), Phi, Xi, iteration."""
+        return {
+            "u_f": np.array(self.u_f) if self.u_f is not None else np.zeros((0, self.m)),
+            "phi": self.phi.copy(),
+            "xi": self.xi.copy(),
+            "iteration": np.array(self.iteration, dtype=np.int64),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (checks shapes)."""
+        try:
+            u_f = np.asarray(state["u_f"], dtype=float)
+            phi = np.asarray(state["phi"], dtype=float)
+            xi = np.asarray(state["xi"], dtype=float)
+            it = int(np.asarray(state["iteration"]))
+        except KeyError as exc:
+            raise ControlError(f"DDILC state lacks {exc}") from None
+        if phi.shape != self.phi_init.shape or xi.shape != self.xi_init.shape:
+            raise ControlError(
+                f"DDILC state shapes Phi {phi.shape}, Xi {xi.shape} do not match "
+                f"{self.phi_init.shape}, {self.xi_init.shape} (window l_e={self.le})"
+            )
+        if u_f.ndim != 2 or u_f.shape[1] != self.m:
+            raise ControlError(f"DDILC state u_f must be (N, {self.m}), got {u_f.shape}")
+        self.u_f = u_f.copy() if u_f.shape[0] else None
+        self.phi = phi.copy()
+        self.xi = xi.copy()
+        self.iteration = it
+
+
+# ---------------------------------------------------------------------------
+# The controller of the arm
+# ---------------------------------------------------------------------------
+
+
+class DdilcController(Controller):
+    """DDILC on the arm: y = the 15 measured muscle lengths, u = 15 excitations.
+
+    Args:
+        params: ``ddilc.*`` values (with or without the prefix).
+        baseline: optional callable ``trajectory -> u0 (N, 15)``, the static
+            co-contraction baseline that starts u_f (``ddilc.baseline="static"``);
+            see ``controller.StaticBaseline``. Without it the constant floor is used.
+    """
+
+    name = "ddilc"
+
+    def __init__(self, params: dict[str, Any] | None = None, *, baseline=None) -> None:
+        super().__init__()
+        self.params = {k.removeprefix("ddilc."): v for k, v in (params or {}).items()}
+        self.baseline = baseline
+        self.core: DdilcCore | None = None
+        self._pending_state: dict | None = None
+
+    def _ensure_core(self, dt: float) -> DdilcCore:
+        if self.core is None or abs(self.core.dt - dt) > 1e-12:
+            self.core = DdilcCore(15, dt, self.params)
+            if self._pending_state is not None:
+                self.core.load_state_dict(self._pending_state)
+                self._pending_state = None
+        return self.core
+
+    def begin_trial(self, k: int, trajectory: Any) -> None:
+        check_trajectory(trajectory, ("y",))
+        core = self._ensure_core(float(trajectory.dt))
+        u0 = None
+        needs_start = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
+        if needs_start and core.p["baseline"] == "static" and self.baseline is not None:
+            u0 = self.baseline(trajectory)
+        core.begin_trial(np.asarray(trajectory.y, dtype=float), u0)
+        self.k = k
+        self._trial_open = True
+
+    def step(self, i: int, measurement: Any) -> np.ndarray:
+        return self.core.step(i, measurement.muscle_length)
+
+    def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
+        if not self._trial_open:
+            raise ControlError("ddilc: end_trial without begin_trial")
+        self._trial_open = False
+        stats = self.core.end_trial(n_steps)
+        self.iteration = self.core.iteration
+        return stats
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        if self.core is None:
+            if self._pending_state is not None:
+                return dict(self._pending_state)
+            raise ControlError("ddilc: no state yet (run a trial or load one first)")
+        return self.core.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.core is None:
+            self._pending_state = dict(state)
+            self.iteration = int(np.asarray(state["iteration"]))
+        else:
+            self.core.load_state_dict(state)
+            self.iteration = self.core.iteration
+
+    def reset_learning(self) -> None:
+        super().reset_learning()
+        self._pending_state = None
+        if self.core is not None:
+            self.core.reset_learning()
