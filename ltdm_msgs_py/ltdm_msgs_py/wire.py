@@ -605,25 +605,18 @@ def _decode_small(ptype: int, session: int, seq: int, values: tuple) -> _Packet:
 
 # --- hub units: motor (spool) angle <-> muscle length --------------------------------------------
 
-#: Fallbacks used until arm.py defines them (m): spool radius, muscle length at zero motor angle.
-_FALLBACK_SPOOL_RADIUS = 0.01
-_FALLBACK_LENGTH_AT_ZERO = 0.30
-
 
 def spool_radius() -> np.ndarray:
-    """Spool radius of each motor (m), shape (15,), from arm.SPOOL_RADIUS (or a fallback)."""
-    r = np.broadcast_to(np.asarray(getattr(arm, "SPOOL_RADIUS", _FALLBACK_SPOOL_RADIUS), float), (N_MUSCLES,))
-    return r
+    """Spool radius of each motor (m), shape (15,) (read-only), from arm.SPOOL_RADIUS."""
+    return np.broadcast_to(np.asarray(arm.SPOOL_RADIUS, float), (N_MUSCLES,))
 
 
 def length_at_zero() -> np.ndarray:
-    """Muscle length at zero motor angle (m), shape (15,), from arm.MUSCLE_LENGTH_AT_ZERO (or a fallback)."""
-    return np.broadcast_to(
-        np.asarray(getattr(arm, "MUSCLE_LENGTH_AT_ZERO", _FALLBACK_LENGTH_AT_ZERO), float), (N_MUSCLES,)
-    )
+    """Muscle length at zero motor angle (m), shape (15,) (read-only), from arm.MUSCLE_LENGTH_AT_ZERO."""
+    return np.broadcast_to(np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, float), (N_MUSCLES,))
 
 
-def motor_from_length(length: np.ndarray, velocity: np.ndarray | None = None):
+def motor_from_length(length, velocity=None) -> tuple[np.ndarray, np.ndarray | None]:
     """Motor angle (rad) and velocity (rad/s) of muscle length (m) and velocity (m/s), shapes (15,).
 
     ``motor_pos = (MUSCLE_LENGTH_AT_ZERO - length) / SPOOL_RADIUS``: reeling in
@@ -635,7 +628,7 @@ def motor_from_length(length: np.ndarray, velocity: np.ndarray | None = None):
     return pos, vel
 
 
-def length_from_motor(motor_pos: np.ndarray, motor_vel: np.ndarray | None = None):
+def length_from_motor(motor_pos, motor_vel=None) -> tuple[np.ndarray, np.ndarray | None]:
     """Muscle length (m) and velocity (m/s) of motor angle (rad) and velocity (rad/s), shapes (15,)."""
     r = spool_radius()
     length = length_at_zero() - np.asarray(motor_pos, float) * r

@@ -1,0 +1,329 @@
+"""The hub emulator over real UDP on loopback: protocol behaviour and fault injection.
+
+These unit tests use a tiny stand-in plant (defined here, test-only) so that
+the applied tensions are visible and the tests stay fast; the end-to-end tests
+in test_driver_*.py run the emulator on the real ArmPlant.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from ltdm_msgs_py.errors import WireError
+from ltdm_sim.hub_emulator import HubConfig, HubEmulator, HubError, HubFaults
+
+from ltdm_msgs_py import arm, wire
+
+TIMEOUT = 10.0
+
+
+@dataclass(frozen=True)
+class _M:
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    muscle_length: np.ndarray
+    muscle_velocity: np.ndarray
+    tension: np.ndarray
+    ee_pos: np.ndarray
+
+
+class StandInPlant:
+    """Test-only plant: measured tension = applied tension, joints still."""
+
+    def __init__(self, dt=0.001):
+        self.dt = dt
+        self.t = 0.0
+        self.q = np.zeros(7)
+        self.applied = []
+
+    def _m(self, tension):
+        return _M(
+            self.t,
+            self.q.copy(),
+            np.zeros(7),
+            np.array(arm.MUSCLE_LENGTH_AT_ZERO),
+            np.zeros(15),
+            np.array(tension, float),
+            np.zeros(3),
+        )
+
+    def reset(self, q0):
+        self.t = 0.0
+        self.q = np.array(q0, float)
+        return self._m(arm.MIN_TENSION)
+
+    def step(self, tension):
+        self.t += self.dt
+        self.applied.append(np.array(tension))
+        return self._m(tension)
+
+
+class Client:
+    """A raw UDP client speaking the wire format (what the driver does, minimally)."""
+
+    def __init__(self, hub):
+        self.hub_addr = hub.address
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.session = 4242
+        self.seq = 0
+
+    def send(self, pkt):
+        self.sock.sendto(pkt.encode(), self.hub_addr)
+
+    def hello(self, vmin=1, vmax=1):
+        self.send(wire.Hello(self.session, self._seq(), 0, vmin, vmax))
+        return self.wait(lambda p, _a: isinstance(p, wire.HelloAck))
+
+    def command(self, tensions, flags=wire.FLAG_ENABLE, seq=None, session=None):
+        self.send(
+            wire.Command(
+                self.session if session is None else session,
+                self._seq() if seq is None else seq,
+                0,
+                flags,
+                np.broadcast_to(np.asarray(tensions, float), (15,)),
+            )
+        )
+
+    def _seq(self):
+        self.seq += 1
+        return self.seq
+
+    def recv(self):
+        """(packet or WireError, source address) or None on time-out."""
+        try:
+            data, addr = self.sock.recvfrom(4096)
+        except TimeoutError:
+            return None
+        try:
+            return wire.decode(data), addr
+        except WireError as exc:
+            return exc, addr
+
+    def wait(self, pred, timeout=TIMEOUT):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            got = self.recv()
+            if got is not None and pred(*got):
+                return got[0]
+        raise AssertionError("condition not met before the time-out")
+
+    def collect(self, n, timeout=TIMEOUT):
+        out = []
+        deadline = time.monotonic() + timeout
+        while len(out) < n and time.monotonic() < deadline:
+            got = self.recv()
+            if got is not None:
+                out.append(got)
+        return out
+
+    def close(self):
+        self.sock.close()
+
+
+@pytest.fixture
+def hub():
+    plant = StandInPlant()
+    h = HubEmulator(plant, HubConfig(rate_hz=500.0, command_timeout_s=0.2, seed=7)).start()
+    try:
+        yield h
+    finally:
+        h.stop()
+
+
+@pytest.fixture
+def client(hub):
+    c = Client(hub)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def test_config_and_fault_validation():
+    with pytest.raises(HubError, match="rate_hz"):
+        HubConfig(rate_hz=0.0)
+    with pytest.raises(HubError, match="command_timeout_s"):
+        HubConfig(command_timeout_s=-1)
+    with pytest.raises(HubError, match="hub_id"):
+        HubConfig(hub_id="x" * 40)
+    with pytest.raises(HubError, match="q0"):
+        HubConfig(q0=(0.0,))
+    with pytest.raises(HubError, match="probability"):
+        HubFaults(drop=1.5)
+    with pytest.raises(HubError, match="channel_faults"):
+        HubFaults(channel_faults=(1, 2))
+    with pytest.raises(HubError, match="plant must have"):
+        HubEmulator(object())
+    h = HubEmulator(StandInPlant())
+    with pytest.raises(HubError, match="not started"):
+        _ = h.address
+    with pytest.raises(HubError, match="unknown fault"):
+        h.set_faults(nonsense=1)
+
+
+def test_handshake_and_feedback_stream(hub, client):
+    ack = client.hello()
+    assert ack.version == wire.PROTOCOL_VERSION and ack.echo_session == client.session
+    assert (ack.n_muscles, ack.n_joints, ack.rate_hz, ack.hub_id) == (15, 7, 500, "ltdm-hub-emu")
+    assert ack.session == hub.session
+    got = [p for p, _ in client.collect(50) if isinstance(p, wire.Feedback)]
+    assert len(got) >= 40
+    seqs = [p.seq for p in got]
+    assert all(b == a + 1 for a, b in zip(seqs, seqs[1:], strict=False))
+    fb = got[-1]
+    assert fb.command_seq == 0xFFFFFFFF and fb.status & wire.STATUS_COMMAND_TIMEOUT
+    np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+    # muscle length at zero motor angle: the stand-in reports MUSCLE_LENGTH_AT_ZERO
+    np.testing.assert_allclose(fb.motor_pos, 0.0, atol=1e-12)
+    np.testing.assert_allclose(fb.joint_pos, arm.JOINT_MID)
+
+
+def test_version_negotiation_refuses(hub, client):
+    ack = client.hello(vmin=2, vmax=3)
+    assert ack.version == 0
+    assert client.collect(5, timeout=0.3) == []  # no association: no feedback
+
+
+def test_commands_applied_rejected_stale_foreign(hub, client):
+    client.hello()
+    client.command(10.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    np.testing.assert_allclose(fb.tension, 10.0)
+    good_seq = fb.command_seq
+    # out of range: rejected, previous command still applied
+    client.command(arm.MAX_TENSION + 1.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_REJECTED)
+    assert fb.command_seq == good_seq
+    np.testing.assert_allclose(fb.tension, 10.0)
+    # stale (old sequence number) and foreign session: ignored
+    client.command(20.0, seq=good_seq)
+    client.command(20.0, session=99)
+    client.command(11.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and np.allclose(p.tension, 11.0))
+    reasons = [r.reason for r in hub.received]
+    assert reasons.count("stale") == 1 and reasons.count("foreign session") == 1
+    assert reasons.count("out of range") == 1
+    assert hub.counters.commands_accepted == fb.commands_received == 2
+    # not enabled: pretension
+    client.command(30.0, flags=0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ENABLED)
+    np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+    # garbage counts as an rx error reported in feedback
+    client.sock.sendto(b"garbage", hub.address)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.rx_errors == 1)
+
+
+def test_command_timeout_holds_pretension(hub, client):
+    client.hello()
+    client.command(15.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and np.allclose(p.tension, 15.0))
+    t0 = time.monotonic()
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_TIMEOUT)
+    assert time.monotonic() - t0 >= 0.15  # the hub's timeout is 0.2 s
+    np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+
+
+def test_estop_latches_until_reset_and_button(hub, client):
+    client.hello()
+    client.command(12.0, flags=wire.FLAG_ENABLE | wire.FLAG_ESTOP)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    client.command(12.0)  # enable alone does not clear the latch
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert fb.status & wire.STATUS_ESTOP
+    np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+    client.command(12.0, flags=wire.FLAG_ENABLE | wire.FLAG_RESET)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
+    # the hardware button: reset has no effect while pressed
+    hub.press_estop()
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    client.command(12.0, flags=wire.FLAG_ENABLE | wire.FLAG_RESET)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert fb.status & wire.STATUS_ESTOP
+    hub.release_estop()
+    client.command(12.0, flags=wire.FLAG_ENABLE | wire.FLAG_RESET)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
+
+
+def test_forced_status_and_channel_faults(hub, client):
+    client.hello()
+    client.command(9.0)
+    faults = [0] * 15
+    faults[3] = wire.CH_OVERCURRENT
+    hub.set_faults(status_bits=wire.STATUS_OVERTEMP, channel_faults=faults)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_OVERTEMP)
+    assert fb.status & wire.STATUS_CHANNEL_FAULT and fb.channel_faults[3] == wire.CH_OVERCURRENT
+    assert not fb.status & wire.STATUS_ENABLED  # a faulted hub holds pretension
+    hub.clear_faults()
+    client.command(9.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+
+
+def test_drop_silent_corrupt_duplicate_spoof(hub, client):
+    client.hello()
+    hub.set_faults(silent=True)
+    assert client.collect(3, timeout=0.3) == []
+    hub.set_faults(silent=False, corrupt=1.0)
+    got = client.collect(20)
+    assert got and all(isinstance(p, WireError) for p, _ in got)
+    hub.set_faults(corrupt=0.0, duplicate=1.0)
+    client.collect(10)  # let the queue turn over
+    seqs = [p.seq for p, _ in client.collect(40) if isinstance(p, wire.Feedback)]
+    assert len(seqs) >= 30 and len(set(seqs)) <= len(seqs) // 2 + 1
+    hub.set_faults(duplicate=0.0, spoof=1.0)
+    got = client.collect(40)
+    sources = {a for _, a in got}
+    assert hub.address in sources and len(sources) == 2
+    spoofed = [p for p, a in got if a != hub.address]
+    assert spoofed and all(isinstance(p, wire.Feedback) and p.tension[0] == 999.0 for p in spoofed)
+    hub.set_faults(spoof=0.0, drop=1.0)
+    client.collect(5, timeout=0.1)
+    assert client.collect(3, timeout=0.3) == []
+
+
+def test_reorder_and_delay(hub, client):
+    client.hello()
+    hub.set_faults(reorder=0.3)
+    seqs = [p.seq for p, _ in client.collect(100) if isinstance(p, wire.Feedback)]
+    assert any(b < a for a, b in zip(seqs, seqs[1:], strict=False))
+    hub.set_faults(reorder=0.0, delay=0.05, delay_s=0.05)
+    seqs = [p.seq for p, _ in client.collect(200) if isinstance(p, wire.Feedback)]
+    late = [b for a, b in zip(seqs, seqs[1:], strict=False) if b < a - 10]
+    assert late and hub.counters.tx_delayed > 0
+
+
+def test_restart_gives_new_session(hub, client):
+    ack = client.hello()
+    client.command(9.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    hub.restart()
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.session != ack.session)
+    assert fb.seq < 5 and not fb.status & wire.STATUS_ENABLED
+    client.command(9.0)  # the old association is gone
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.commands_received == 0 and p.seq > 5)
+    assert hub.received[-1].reason == "foreign session"
+    ack2 = client.hello()
+    assert ack2.session == fb.session
+    client.command(9.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+
+
+def test_fault_injection_is_deterministic_for_a_seed():
+    def run(seed):
+        h = HubEmulator(StandInPlant(), HubConfig(seed=seed))
+        out = []
+        h._send = lambda data, addr, sock=None: out.append(data)
+        h.set_faults(drop=0.3, corrupt=0.2, duplicate=0.2, reorder=0.2)
+        for k in range(300):
+            h._emit(k.to_bytes(4, "little") * 4, ("127.0.0.1", 9))
+        return out, h.session
+
+    a, b, c = run(1), run(1), run(2)
+    assert a == b and a != c
