@@ -1,0 +1,983 @@
+"""MCAP recording of experiments (rosbag2-compatible) and reading logs back fast.
+
+Writing: :class:`Recorder` writes one MCAP file per run, profile "ros2",
+``ros2msg`` schemas in rosbag2's format, CDR messages, channel metadata
+``offered_qos_profiles`` (rosbag2 Jazzy YAML) and ``topic_type_hash`` (RIHS01),
+and MCAP metadata records with the experiment's parameters and code version.
+It is its own small MCAP writer (the format is simple) because the hot path
+matters: a whole control step (7 fixed-layout messages) is one numpy scatter
+into a precomputed byte template.
+
+Crash safety: schemas and channels are written (and flushed) before any chunk;
+:meth:`Recorder.end_iteration` closes the chunk, writes the iteration's
+metadata record and flushes, so a run killed with SIGKILL keeps every
+completed iteration. :func:`read_log` reads files without a summary section.
+
+Recorded topics (``STEP_TOPICS`` every control step, at the control rate):
+
+* ``/ltdm/joint_states`` JointState (7): position rad, velocity rad/s
+* ``/ltdm/muscle_states`` JointState (15): length m, velocity m/s, tension N
+* ``/ltdm/muscle_states/desired`` JointState (15): desired length m (position only)
+* ``/ltdm/tension_command`` Float64MultiArray (15, N), ``/ltdm/activation`` (15, [0, 1])
+* ``/ltdm/end_effector/measured`` and ``/desired`` PointStamped (m)
+
+and per trial ``/ltdm/experiment/state`` ("running k" at the start, "done k"
+at the end) and ``/ltdm/iteration`` (the summary, ``topics.ITERATION`` layout).
+``log_time`` = ``publish_time`` = the step's time stamp (sim time) in ns.
+
+Reading: :func:`read_log` returns a :class:`Log` of :class:`Trial` arrays from
+(a) our files, (b) bags of ``ros2 bag record`` on the same topics, MCAP or
+sqlite3, single file or bag folder (via rosbags). Fixed layouts are decoded
+with vectorised numpy straight from the CDR bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from ltdm_msgs_py.convert import FixedLayout
+from ltdm_msgs_py.msgtypes import plain_types
+
+from ltdm_msgs_py import arm, topics
+
+from . import ControlError
+
+MUSCLE_DESIRED = topics.Topic(
+    f"{topics.NAMESPACE}/muscle_states/desired", "sensor_msgs/msg/JointState", topics.SENSOR
+)
+
+#: Topics written at every control step, in this order.
+STEP_TOPICS = (
+    topics.JOINT_STATES,
+    topics.MUSCLE_STATES,
+    MUSCLE_DESIRED,
+    topics.TENSION_COMMAND,
+    topics.ACTIVATION,
+    topics.EE_MEASURED,
+    topics.EE_DESIRED,
+)
+#: Every topic of a log.
+LOG_TOPICS = (*STEP_TOPICS, topics.ITERATION, topics.EXPERIMENT_STATE)
+
+#: Fields of the /ltdm/iteration summary (topics.ITERATION), in order.
+SUMMARY_FIELDS = ("iteration", "mean_mm", "rms_mm", "max_mm", "mean_pct", "samples")
+
+_MAGIC = b"\x89MCAP0\r\n"
+_INF_DURATION = {"sec": 9223372036, "nsec": 854775807}  # rclpy's "infinite" Duration, as rosbag2 writes it
+
+
+def _layouts() -> dict[str, FixedLayout]:
+    return {
+        topics.JOINT_STATES.name: FixedLayout.joint_state(arm.JOINT_NAMES, fields=2),
+        topics.MUSCLE_STATES.name: FixedLayout.joint_state(arm.MUSCLE_NAMES, fields=3),
+        MUSCLE_DESIRED.name: FixedLayout.joint_state(arm.MUSCLE_NAMES, fields=1),
+        topics.TENSION_COMMAND.name: FixedLayout.float_array("muscles", arm.N_MUSCLES),
+        topics.ACTIVATION.name: FixedLayout.float_array("muscles", arm.N_MUSCLES),
+        topics.EE_MEASURED.name: FixedLayout.point_stamped(),
+        topics.EE_DESIRED.name: FixedLayout.point_stamped(),
+        topics.ITERATION.name: FixedLayout.float_array("iteration", len(SUMMARY_FIELDS)),
+    }
+
+
+def qos_yaml(spec: topics.QosSpec) -> str:
+    """rosbag2 (Jazzy) ``offered_qos_profiles`` YAML for one publisher with ``spec``."""
+    d = _INF_DURATION
+    dur = f"\n    sec: {d['sec']}\n    nsec: {d['nsec']}"
+    return (
+        f"- history: {spec.history}\n  depth: {spec.depth}\n  reliability: {spec.reliability}\n"
+        f"  durability: {spec.durability}\n  deadline:{dur}\n  lifespan:{dur}\n  liveliness: automatic\n"
+        f"  liveliness_lease_duration:{dur}\n  avoid_ros_namespace_conventions: false"
+    )
+
+
+def message_definition(typename: str) -> str:
+    """The complete ``ros2msg`` definition of ``typename`` as rosbag2 writes it.
+
+    The top-level .msg first, then each dependency after a line of 80 '=' and
+    ``MSG: pkg/msg/Name`` (rosbag2's docs/message_definition_encoding.md).
+    """
+    text, _ = plain_types().store.generate_msgdef(typename, ros_version=2)
+    out = []
+    for line in text.split("\n"):
+        if line.startswith("MSG: ") and "/msg/" not in line:
+            pkg, name = line[5:].split("/")
+            line = f"MSG: {pkg}/msg/{name}"
+        out.append(line)
+    return "\n".join(out).rstrip("\n") + "\n"
+
+
+def code_version() -> str:
+    """``git describe --always --dirty`` of this source tree, or the package version."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--tags"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return "ltdm_control (no git)"
+
+
+# ----------------------------------------------------------------------------- MCAP primitives
+
+
+def _s(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("<I", len(raw)) + raw
+
+
+def _map(d: Mapping[str, str]) -> bytes:
+    body = b"".join(_s(str(k)) + _s(str(v)) for k, v in d.items())
+    return struct.pack("<I", len(body)) + body
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _msg_record(channel: int, seq: int, t_ns: int, data: bytes) -> bytes:
+    return struct.pack("<BQHIQQ", 0x05, 22 + len(data), channel, seq, t_ns, t_ns) + data
+
+
+class _StepEncoder:
+    """One control step (7 message records) as a byte template and scatter indices."""
+
+    def __init__(self, channels: list[int], layouts: list[FixedLayout]):
+        parts, self.rec_offsets = [], []
+        float_dst, stamp_dst, stamp_src, seq_dst, time_dst = [], [], [], [], []
+        pos = 0
+        for ch, lay in zip(channels, layouts, strict=True):
+            rec = _msg_record(ch, 0, 0, lay.template)
+            self.rec_offsets.append(pos)
+            seq_dst.append(np.arange(pos + 11, pos + 15))
+            time_dst.append(np.arange(pos + 15, pos + 31))
+            base = pos + 31
+            if lay.stamp_offset is not None:
+                stamp_dst.append(np.arange(base + lay.stamp_offset, base + lay.stamp_offset + 8))
+            for off, n in lay.blocks:
+                float_dst.append(np.arange(base + off, base + off + 8 * n))
+            parts.append(rec)
+            pos += len(rec)
+        self.template = np.frombuffer(b"".join(parts), dtype=np.uint8).copy()
+        self.size = len(self.template)
+        self.float_dst = np.concatenate(float_dst)
+        self.seq_dst = np.concatenate(seq_dst)
+        self.time_dst = np.concatenate(time_dst)
+        self.stamp_dst = np.concatenate(stamp_dst)
+        self.n_records = len(channels)
+        self.n_floats = len(self.float_dst) // 8
+
+    def encode(self, seq: int, t_ns: int, floats: np.ndarray) -> bytes:
+        buf = self.template.copy()
+        buf[self.float_dst] = floats.view(np.uint8)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        small = np.frombuffer(struct.pack("<IQQiI", seq, t_ns, t_ns, sec, nsec), dtype=np.uint8)
+        buf[self.seq_dst] = np.tile(small[0:4], self.n_records)
+        buf[self.time_dst] = np.tile(small[4:20], self.n_records)
+        buf[self.stamp_dst] = np.tile(small[20:28], len(self.stamp_dst) // 8)
+        return buf.tobytes()
+
+
+class Recorder:
+    """Write one experiment run to an MCAP file.
+
+    Use as a context manager::
+
+        with Recorder("run.mcap", metadata={"controller": "ddilc", ...}) as rec:
+            rec.begin_iteration(0, t)
+            rec.write_step(t, q=..., dq=..., length=..., ...)   # every control step
+            rec.end_iteration(0, t, summary={...})
+
+    Args:
+        path: the .mcap file to create.
+        metadata: experiment description (parameters, controller, model ...):
+            written as MCAP metadata record "ltdm_experiment" (values as strings,
+            nested values as JSON), plus "ltdm_code" with the code version.
+        overwrite: replace an existing file (else ControlError).
+        compression: "zstd" (default), "lz4" or "" (none).
+        chunk_size: close a chunk when its uncompressed size exceeds this (bytes).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        overwrite: bool = False,
+        compression: str = "zstd",
+        chunk_size: int = 4 * 1024 * 1024,
+    ):
+        self.path = Path(path)
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor(level=1).compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        elif compression == "":
+            self._compress = bytes
+        else:
+            raise ControlError(f"unknown MCAP compression {compression!r} (zstd, lz4 or '')")
+        self._compression = compression
+        self.chunk_size = int(chunk_size)
+        try:
+            self._f = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise ControlError(f"{self.path} exists (pass overwrite=True to replace it)") from None
+        except OSError as exc:
+            raise ControlError(f"cannot create {self.path}: {exc}") from None
+        self._pos = 0
+        self._schemas: dict[str, int] = {}
+        self._schema_records: list[bytes] = []
+        self._channels: dict[str, int] = {}
+        self._channel_records: list[bytes] = []
+        self._seq: dict[int, int] = {}
+        self._counts: dict[int, int] = {}
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._t_min, self._t_max = None, None
+        self._iteration: int | None = None
+        self._iteration_start = 0
+        self._closed = False
+        self._reset_chunk()
+        self._write(_MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
+        self._layouts = _layouts()
+        for topic in LOG_TOPICS:
+            self.channel(topic)
+        chans = [self._channels[t.name] for t in STEP_TOPICS]
+        self._step = _StepEncoder(chans, [self._layouts[t.name] for t in STEP_TOPICS])
+        self._step_channels = chans
+        self._step_seq = 0
+        meta = {
+            k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
+            for k, v in (metadata or {}).items()
+        }
+        self.write_metadata("ltdm_experiment", meta)
+        self.write_metadata("ltdm_code", {"version": code_version(), "format": "ltdm-log 1"})
+        self._f.flush()
+
+    # ------------------------------------------------------------------ low level
+    def _write(self, data: bytes) -> None:
+        self._f.write(data)
+        self._pos += len(data)
+
+    def _reset_chunk(self) -> None:
+        self._chunk: list[bytes] = []
+        self._chunk_len = 0
+        self._chunk_t0, self._chunk_t1 = None, None
+        self._index: dict[int, list[tuple[int, int]]] = {}
+        self._step_starts: list[tuple[int, int]] = []  # (log_time, offset of the step in the chunk)
+
+    def channel(self, topic: topics.Topic) -> int:
+        """Register ``topic`` (schema + channel records); return its channel id."""
+        if topic.name in self._channels:
+            return self._channels[topic.name]
+        sid = self._schemas.get(topic.type)
+        if sid is None:
+            sid = len(self._schemas) + 1
+            rec = _record(
+                0x03,
+                struct.pack("<H", sid) + _s(topic.type) + _s("ros2msg") + _s(message_definition(topic.type)),
+            )
+            self._schemas[topic.type] = sid
+            self._schema_records.append(rec)
+            self._write(rec)
+        cid = len(self._channels) + 1
+        meta = {
+            "offered_qos_profiles": qos_yaml(topic.qos),
+            "topic_type_hash": plain_types().store.hash_rihs01(topic.type),
+        }
+        rec = _record(0x04, struct.pack("<HH", cid, sid) + _s(topic.name) + _s("cdr") + _map(meta))
+        self._channels[topic.name] = cid
+        self._channel_records.append(rec)
+        self._seq[cid] = 0
+        self._counts[cid] = 0
+        self._write(rec)
+        return cid
+
+    def _span(self, t_ns: int) -> None:
+        if self._chunk_t0 is None:
+            self._chunk_t0 = t_ns
+        self._chunk_t0 = min(self._chunk_t0, t_ns)
+        self._chunk_t1 = t_ns if self._chunk_t1 is None else max(self._chunk_t1, t_ns)
+
+    def write_raw(self, topic: topics.Topic, t_ns: int, data: bytes) -> None:
+        """Write one CDR-encoded message on ``topic`` at ``t_ns`` (log and publish time)."""
+        self._check_open()
+        cid = self.channel(topic)
+        self._index.setdefault(cid, []).append((t_ns, self._chunk_len))
+        rec = _msg_record(cid, self._seq[cid], t_ns, data)
+        self._seq[cid] += 1
+        self._counts[cid] += 1
+        self._chunk.append(rec)
+        self._chunk_len += len(rec)
+        self._span(t_ns)
+        if self._chunk_len >= self.chunk_size:
+            self.flush_chunk()
+
+    def write_message(self, topic: topics.Topic, t: float, msg: Any) -> None:
+        """Write a message object (either provider) on ``topic`` at ``t`` s."""
+        from ltdm_msgs_py.convert import ns_from_sec, serialize
+
+        self.write_raw(topic, ns_from_sec(t), serialize(msg))
+
+    def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
+        """Write an MCAP metadata record (outside chunks; string values)."""
+        self._check_open()
+        self.flush_chunk()
+        offset = self._pos
+        rec = _record(0x0C, _s(name) + _map({k: str(v) for k, v in values.items()}))
+        self._write(rec)
+        self._metadata_indexes.append(_record(0x0D, struct.pack("<QQ", offset, len(rec)) + _s(name)))
+
+    def flush_chunk(self) -> None:
+        """Close the open chunk (with its message indexes) and flush the file."""
+        if not self._chunk:
+            return
+        for t_step, off in self._step_starts:
+            for cid, rel in zip(self._step_channels, self._step.rec_offsets, strict=True):
+                self._index.setdefault(cid, []).append((t_step, off + rel))
+        raw = b"".join(self._chunk)
+        data = self._compress(raw)
+        body = (
+            struct.pack("<QQQI", self._chunk_t0, self._chunk_t1, len(raw), zlib.crc32(raw))
+            + _s(self._compression)
+            + struct.pack("<Q", len(data))
+        )
+        chunk_start = self._pos
+        rec = _record(0x06, body + data)
+        self._write(rec)
+        idx_start = self._pos
+        offsets = {}
+        for cid, entries in sorted(self._index.items()):
+            arr = np.array(sorted(entries), dtype="<u8")
+            offsets[cid] = self._pos
+            self._write(_record(0x07, struct.pack("<HI", cid, arr.nbytes) + arr.tobytes()))
+        idx_len = self._pos - idx_start
+        omap = b"".join(struct.pack("<HQ", c, o) for c, o in offsets.items())
+        self._chunk_indexes.append(
+            _record(
+                0x08,
+                struct.pack("<QQQQ", self._chunk_t0, self._chunk_t1, chunk_start, len(rec))
+                + struct.pack("<I", len(omap))
+                + omap
+                + struct.pack("<Q", idx_len)
+                + _s(self._compression)
+                + struct.pack("<QQ", len(data), len(raw)),
+            )
+        )
+        self._t_min = self._chunk_t0 if self._t_min is None else min(self._t_min, self._chunk_t0)
+        self._t_max = self._chunk_t1 if self._t_max is None else max(self._t_max, self._chunk_t1)
+        self._reset_chunk()
+        self._f.flush()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ControlError(f"{self.path}: recorder is closed")
+
+    # ------------------------------------------------------------------ experiment API
+    def write_step(
+        self,
+        t: float,
+        *,
+        q,
+        dq,
+        length,
+        velocity,
+        tension,
+        length_desired,
+        command,
+        activation,
+        ee,
+        ee_desired,
+    ) -> None:
+        """Record one control step at ``t`` s (sim time).
+
+        Args:
+            q, dq: joint angles (rad) and velocities (rad/s), shape (7,).
+            length, velocity, tension: measured muscle lengths (m), velocities (m/s),
+                tensions (N), shape (15,).
+            length_desired: desired muscle lengths y_d(t) (m), shape (15,).
+            command: tension command (N), shape (15,).
+            activation: activations u(t) in [0, 1], shape (15,).
+            ee, ee_desired: measured and desired end-effector position (m), shape (3,).
+        """
+        self._check_open()
+        parts = (q, dq, length, velocity, tension, length_desired, command, activation, ee, ee_desired)
+        try:
+            floats = np.concatenate(parts).astype("<f8", copy=False)
+        except ValueError as exc:
+            raise ControlError(f"write_step: {exc}") from None
+        if floats.shape != (self._step.n_floats,):
+            sizes = [np.size(p) for p in parts]
+            raise ControlError(
+                f"write_step: array sizes {sizes}, expected [7, 7, 15, 15, 15, 15, 15, 15, 3, 3]"
+            )
+        t_ns = int(round(t * 1e9))
+        self._step_starts.append((t_ns, self._chunk_len))
+        data = self._step.encode(self._step_seq, t_ns, floats)
+        self._step_seq += 1
+        for cid in self._step_channels:
+            self._counts[cid] += 1
+        self._chunk.append(data)
+        self._chunk_len += len(data)
+        self._span(t_ns)
+        if self._chunk_len >= self.chunk_size:
+            self.flush_chunk()
+
+    def begin_iteration(self, k: int, t: float) -> None:
+        """Mark the start of trial ``k`` at ``t`` s ("running k" on the experiment state topic)."""
+        from ltdm_msgs_py.convert import string_msg
+
+        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"running {k}"))
+        self._iteration, self._iteration_start = int(k), int(round(t * 1e9))
+
+    def write_iteration(self, t: float, summary: Mapping[str, float] | Any) -> None:
+        """Write a trial summary on /ltdm/iteration (``SUMMARY_FIELDS``; dict or (6,) array)."""
+        if isinstance(summary, Mapping):
+            try:
+                values = [float(summary[k]) for k in SUMMARY_FIELDS]
+            except KeyError as exc:
+                raise ControlError(f"iteration summary lacks {exc}") from None
+        else:
+            values = np.asarray(summary, dtype=float)
+            if values.shape != (len(SUMMARY_FIELDS),):
+                raise ControlError(f"iteration summary: expected {len(SUMMARY_FIELDS)} values")
+        t_ns = int(round(t * 1e9))
+        self.write_raw(
+            topics.ITERATION, t_ns, self._layouts[topics.ITERATION.name].encode(0, np.asarray(values, "<f8"))
+        )
+
+    def end_iteration(self, k: int, t: float, summary: Mapping[str, float] | None = None) -> None:
+        """End trial ``k`` at ``t`` s: summary (optional), "done k", close the chunk, metadata, flush."""
+        from ltdm_msgs_py.convert import string_msg
+
+        if summary is not None:
+            self.write_iteration(t, summary)
+        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"done {k}"))
+        start = self._iteration_start if self._iteration == k else int(round(t * 1e9))
+        self.write_metadata("ltdm_iteration", {"k": int(k), "start_ns": start, "end_ns": int(round(t * 1e9))})
+        self._iteration = None
+        self._f.flush()
+
+    # ------------------------------------------------------------------ closing
+    def close(self) -> None:
+        """Flush the last chunk and write the summary section and footer."""
+        if self._closed:
+            return
+        self.flush_chunk()
+        self._write(_record(0x0F, struct.pack("<I", 0)))  # DataEnd (no data CRC)
+        summary_start = self._pos
+        groups = []
+
+        def group(op, records):
+            if records:
+                start = self._pos
+                self._write(b"".join(records))
+                groups.append((op, start, self._pos - start))
+
+        group(0x03, self._schema_records)
+        group(0x04, self._channel_records)
+        cmap = b"".join(struct.pack("<HQ", c, n) for c, n in sorted(self._counts.items()))
+        stats = struct.pack(
+            "<QHIIII",
+            sum(self._counts.values()),
+            len(self._schemas),
+            len(self._channels),
+            0,
+            len(self._metadata_indexes),
+            len(self._chunk_indexes),
+        )
+        stats += struct.pack("<QQ", self._t_min or 0, self._t_max or 0) + struct.pack("<I", len(cmap)) + cmap
+        group(0x0B, [_record(0x0B, stats)])
+        group(0x08, self._chunk_indexes)
+        group(0x0D, self._metadata_indexes)
+        offsets_start = self._pos
+        self._write(b"".join(_record(0x0E, struct.pack("<BQQ", op, s, n)) for op, s, n in groups))
+        self._f.flush()
+        # Footer CRC covers the summary section through summary_offset_start.
+        head = struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start)
+        with open(self.path, "rb") as fh:
+            fh.seek(summary_start)
+            crc = zlib.crc32(head, zlib.crc32(fh.read(self._pos - summary_start)))
+        self._write(head + struct.pack("<I", crc) + _MAGIC)
+        self._f.close()
+        self._closed = True
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ============================================================================= reading
+
+
+@dataclass
+class Trial:
+    """One trial (iteration) of a log. Arrays have N rows, one per control step.
+
+    Attributes:
+        k: iteration index.
+        complete: False if the trial was not ended (e.g. the run was killed).
+        t: time (s), (N,).
+        q, dq: joint angles (rad) / velocities (rad/s), (N, 7).
+        length, velocity, tension: measured muscle lengths (m), velocities (m/s), tensions (N), (N, 15).
+        length_desired: desired muscle lengths (m), (N, 15) (NaN if not recorded).
+        command: tension command (N), (N, 15); activation: (N, 15).
+        ee, ee_desired: measured / desired end-effector position (m), (N, 3).
+        summary: the recorded /ltdm/iteration summary {field: value}, or None.
+    """
+
+    k: int
+    complete: bool
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    length: np.ndarray
+    velocity: np.ndarray
+    tension: np.ndarray
+    length_desired: np.ndarray
+    command: np.ndarray
+    activation: np.ndarray
+    ee: np.ndarray
+    ee_desired: np.ndarray
+    summary: dict[str, float] | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class Log:
+    """A log read back: trials plus the file's metadata.
+
+    Attributes:
+        path: the file or bag folder.
+        trials: the trials in order.
+        metadata: MCAP metadata records, name -> [dict, ...] (empty for sqlite3 bags).
+        truncated: the file ended mid-record or without a summary (a killed run).
+        message_count: messages decoded.
+    """
+
+    path: Path
+    trials: list[Trial]
+    metadata: dict[str, list[dict[str, str]]] = field(default_factory=dict)
+    truncated: bool = False
+    message_count: int = 0
+
+    @property
+    def experiment(self) -> dict[str, str]:
+        """The "ltdm_experiment" metadata record ({} if none)."""
+        recs = self.metadata.get("ltdm_experiment") or [{}]
+        return recs[0]
+
+    def complete_trials(self) -> list[Trial]:
+        """Trials that were ended properly."""
+        return [tr for tr in self.trials if tr.complete]
+
+
+class _Channel:
+    """Messages of one channel gathered while reading: blocks of equal-length raw CDR rows."""
+
+    def __init__(self, topic: str, typename: str):
+        self.topic, self.typename = topic, typename
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # (log_time (n,), rows (n, L) uint8)
+        self.singles: list[tuple[int, bytes]] = []
+
+    def rows(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """All messages as (log_times, rows) groups of equal length, singles stacked."""
+        out = list(self.blocks)
+        by_len: dict[int, list[tuple[int, bytes]]] = {}
+        for t, d in self.singles:
+            by_len.setdefault(len(d), []).append((t, d))
+        for length, items in by_len.items():
+            ts = np.array([t for t, _ in items], dtype=np.int64)
+            rows = np.frombuffer(b"".join(d for _, d in items), dtype=np.uint8).reshape(len(items), length)
+            out.append((ts, rows))
+        return out
+
+
+def _read_str(buf, pos):
+    (n,) = struct.unpack_from("<I", buf, pos)
+    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+
+
+class _McapScan:
+    """Sequential MCAP reader that tolerates a truncated tail, with a periodic fast path."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, _Channel] = {}
+        self.metadata: dict[str, list[dict[str, str]]] = {}
+        self.truncated = False
+        self.profile = ""
+
+    def run(self) -> None:
+        data = self.path.read_bytes()
+        if data[:8] != _MAGIC:
+            raise ControlError(f"{self.path}: not an MCAP file")
+        pos, n, ended = 8, len(data), False
+        while pos < n:
+            if pos + 9 > n:
+                self.truncated = True
+                break
+            op, length = struct.unpack_from("<BQ", data, pos)
+            body = pos + 9
+            if body + length > n:
+                self.truncated = True
+                break
+            if op == 0x06:
+                self._chunk(data, body, length)
+            elif op == 0x0F:
+                ended = True
+                break
+            else:
+                self._record(op, data, body, length)
+            pos = body + length
+        if not ended:
+            self.truncated = True
+
+    def _record(self, op, buf, body, length):
+        if op == 0x01:
+            self.profile, _ = _read_str(buf, body)
+        elif op == 0x03:
+            (sid,) = struct.unpack_from("<H", buf, body)
+            name, _ = _read_str(buf, body + 2)
+            self.schemas[sid] = name
+        elif op == 0x04:
+            cid, sid = struct.unpack_from("<HH", buf, body)
+            topic, p = _read_str(buf, body + 4)
+            enc, _ = _read_str(buf, p)
+            if cid not in self.channels and enc == "cdr":
+                self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
+        elif op == 0x05:
+            cid, _seq, t = struct.unpack_from("<HIQ", buf, body)
+            ch = self.channels.get(cid)
+            if ch is not None:
+                ch.singles.append((t, bytes(buf[body + 22 : body + length])))
+        elif op == 0x0C:
+            name, p = _read_str(buf, body)
+            (mlen,) = struct.unpack_from("<I", buf, p)
+            p, end, d = p + 4, p + 4 + mlen, {}
+            while p < end:
+                k, p = _read_str(buf, p)
+                v, p = _read_str(buf, p)
+                d[k] = v
+            self.metadata.setdefault(name, []).append(d)
+
+    def _chunk(self, data, body, length):
+        _t0, _t1, usize, crc = struct.unpack_from("<QQQI", data, body)
+        comp, p = _read_str(data, body + 28)
+        (csize,) = struct.unpack_from("<Q", data, p)
+        raw = data[p + 8 : p + 8 + csize]
+        try:
+            if comp == "zstd":
+                import zstandard
+
+                raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
+            elif comp == "lz4":
+                import lz4.frame
+
+                raw = lz4.frame.decompress(raw)
+            elif comp != "":
+                raise ControlError(f"{self.path}: unknown chunk compression {comp!r}")
+        except ControlError:
+            raise
+        except Exception as exc:
+            raise ControlError(f"{self.path}: corrupt chunk at byte {body - 9}: {exc}") from None
+        if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
+            raise ControlError(f"{self.path}: chunk at byte {body - 9} fails its size/CRC check")
+        self._records(bytes(raw))
+
+    def _records(self, buf: bytes) -> None:
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        n, pos = len(buf), 0
+        last: dict[tuple[int, int], int] = {}
+        while pos < n:
+            op, length = struct.unpack_from("<BQ", buf, pos)
+            body = pos + 9
+            if op == 0x05:
+                cid = struct.unpack_from("<H", buf, body)[0]
+                key = (cid, length)
+                prev = last.get(key)
+                last[key] = pos
+                if prev is not None:
+                    jumped = self._periodic(buf, arr, prev, pos)
+                    if jumped:
+                        pos += jumped
+                        last.clear()
+                        continue
+            self._record(op, buf, body, length)
+            pos = body + length
+
+    def _periodic(self, buf, arr, start, pos) -> int:
+        """If the records in [start, pos) repeat from pos on, decode all repeats at once; bytes consumed."""
+        period = pos - start
+        n = len(buf)
+        # Structure of one period: (offset, channel, length) of each record.
+        recs, p = [], start
+        while p < pos:
+            op, length = struct.unpack_from("<BQ", buf, p)
+            if op != 0x05:
+                return 0
+            recs.append((p - start, struct.unpack_from("<H", buf, p + 9)[0], length))
+            p += 9 + length
+        struct_cols = np.concatenate([np.arange(o, o + 11) for o, _, _ in recs])
+        reps = (n - pos) // period
+        if reps < 1:
+            return 0
+        proto = arr[start:pos][struct_cols]
+        if not np.array_equal(arr[pos : pos + period][struct_cols], proto):
+            return 0
+        block = arr[pos : pos + reps * period].reshape(reps, period)
+        ok = np.all(block[:, struct_cols] == proto, axis=1)
+        good = reps if ok.all() else int(np.argmin(ok))
+        block = block[:good]  # the first instance [start, pos) was read record by record
+        for off, cid, length in recs:
+            ch = self.channels.get(cid)
+            if ch is None:
+                continue
+            ts = block[:, off + 15 : off + 23].copy().view("<u8")[:, 0].astype(np.int64)
+            ch.blocks.append((ts, block[:, off + 31 : off + 9 + length]))
+        return good * period
+
+
+def _scan_mcap(path: Path) -> tuple[dict[str, _Channel], dict, bool]:
+    scan = _McapScan(path)
+    scan.run()
+    return {ch.topic: ch for ch in scan.channels.values()}, scan.metadata, scan.truncated
+
+
+def _scan_bag(path: Path) -> tuple[dict[str, _Channel], dict, bool]:
+    """Raw messages of a rosbag2 bag (folder, .mcap or .db3) via rosbags."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2.errors import ReaderError
+
+    target = path.parent if path.suffix == ".db3" else path
+    try:
+        with Reader(target) as reader:
+            chans = {c.topic: _Channel(c.topic, c.msgtype) for c in reader.connections}
+            wanted = [c for c in reader.connections if c.topic in {t.name for t in LOG_TOPICS}]
+            for conn, t, raw in reader.messages(connections=wanted):
+                chans[conn.topic].singles.append((t, bytes(raw)))
+    except ReaderError as exc:
+        raise ControlError(f"{path}: not a readable rosbag2 bag: {exc}") from None
+    return chans, {}, False
+
+
+def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
+    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time."""
+    ts_all, blocks_all = [], [[] for _ in range(n_blocks)]
+    for log_t, rows in ch.rows():
+        if layout is not None and rows.shape[1] == layout.size and layout.matches(rows).all():
+            stamps, blocks = layout.decode(rows)
+        else:
+            stamps, blocks = _decode_slow(ch, rows, n_blocks)
+        ts_all.append(log_t if stamps is None else stamps)
+        for i, b in enumerate(blocks):
+            blocks_all[i].append(b)
+    if not ts_all:
+        return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in range(n_blocks)]
+    ts = np.concatenate(ts_all)
+    order = np.argsort(ts, kind="stable")
+    return ts[order], [np.concatenate(b)[order] for b in blocks_all]
+
+
+def _decode_slow(ch: _Channel, rows: np.ndarray, n_blocks: int):
+    """Per-message decode (other layouts, e.g. foreign frame ids) with full checks."""
+    from ltdm_msgs_py.errors import ConversionError
+
+    from ltdm_msgs_py import convert
+
+    types = plain_types()
+    stamps, cols = [], [[] for _ in range(n_blocks)]
+    try:
+        for row in rows:
+            msg = convert.deserialize(row.tobytes(), ch.typename, types)
+            if ch.typename == "sensor_msgs/msg/JointState":
+                names = arm.JOINT_NAMES if ch.topic == topics.JOINT_STATES.name else arm.MUSCLE_NAMES
+                t, *vals = convert.joint_state_to_arrays(msg, names)
+                stamps.append(convert.time_to_ns(msg.header.stamp))
+            elif ch.typename == "geometry_msgs/msg/PointStamped":
+                _, p = convert.point_stamped_to_numpy(msg)
+                vals = [p]
+                stamps.append(convert.time_to_ns(msg.header.stamp))
+            elif ch.typename == "std_msgs/msg/Float64MultiArray":
+                vals = [np.asarray(msg.data, dtype=float)]
+            else:
+                raise ControlError(f"topic {ch.topic}: unexpected type {ch.typename}")
+            for i in range(n_blocks):
+                cols[i].append(vals[i])
+    except ConversionError as exc:
+        raise ControlError(f"topic {ch.topic}: {exc}") from None
+    st = np.array(stamps, dtype=np.int64) if stamps else None
+    if st is None:
+        raise _NeedLogTime
+    return st, [np.array(c, dtype=float).reshape(len(rows), -1) for c in cols]
+
+
+class _NeedLogTime(Exception):
+    pass
+
+
+def _decode_channel(ch, layout, n_blocks):
+    try:
+        return _decode_rows(ch, layout, n_blocks)
+    except _NeedLogTime:
+        # Float64MultiArray has no header: use log times.
+        from ltdm_msgs_py import convert
+
+        ts, vals = [], []
+        for log_t, rows in ch.rows():
+            for t, row in zip(log_t, rows, strict=True):
+                msg = convert.deserialize(row.tobytes(), ch.typename)
+                ts.append(int(t))
+                vals.append(np.asarray(msg.data, dtype=float))
+        order = np.argsort(ts, kind="stable")
+        return np.asarray(ts, np.int64)[order], [np.array(vals)[order]]
+
+
+def read_log(path: str | os.PathLike, *, require=(topics.EE_MEASURED, topics.EE_DESIRED)) -> Log:
+    """Read an experiment log into trials.
+
+    Args:
+        path: an MCAP file written by :class:`Recorder` or ``ros2 bag record``, a
+            rosbag2 sqlite3 ``.db3`` file, or a rosbag2 bag folder.
+        require: topics that must be present (ControlError if missing).
+
+    The time base of a trial is the measured end-effector stamps; every other
+    topic is aligned to it by zero-order hold on its header stamp (log time for
+    Float64MultiArray), NaN before its first message. Trials are split at the
+    ``running k`` experiment-state messages (ended by the next state message,
+    or the log end: then ``complete=False``); with no state messages the whole
+    log is one trial k=0.
+
+    Raises:
+        ControlError: missing file, not a log (foreign file), corrupt chunk, missing topics.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ControlError(f"{path}: no such file or bag folder")
+    with open(path, "rb") if path.is_file() else open(os.devnull, "rb") as fh:
+        head = fh.read(8)
+    if path.is_file() and head == _MAGIC:
+        chans, metadata, truncated = _scan_mcap(path)
+    elif path.is_dir() or path.suffix == ".db3":
+        chans, metadata, truncated = _scan_bag(path)
+    else:
+        raise ControlError(f"{path}: neither an MCAP file nor a rosbag2 bag")
+    missing = [
+        t.name for t in require if t.name not in chans or not (chans[t.name].blocks or chans[t.name].singles)
+    ]
+    if missing:
+        raise ControlError(f"{path}: no messages on {', '.join(missing)}")
+    layouts = _layouts()
+    count = 0
+
+    def get(topic, n_blocks, width):
+        nonlocal count
+        ch = chans.get(topic.name)
+        if ch is None or not (ch.blocks or ch.singles):
+            return None
+        ts, vals = _decode_channel(ch, layouts.get(topic.name), n_blocks)
+        count += len(ts)
+        for v in vals:
+            if v.shape[1:] != (width,):
+                raise ControlError(
+                    f"{path}: {topic.name} has {v.shape[1:]} values per message, expected {width}"
+                )
+        return ts, vals
+
+    ee_t, (ee,) = get(topics.EE_MEASURED, 1, 3)
+    series = {"ee": ee}
+
+    def hold(topic, n_blocks, width, names):
+        got = get(topic, n_blocks, width)
+        if got is None:
+            for nm in names:
+                series[nm] = np.full((len(ee_t), width), np.nan)
+            return
+        ts, vals = got
+        idx = np.searchsorted(ts, ee_t, side="right") - 1
+        for nm, v in zip(names, vals, strict=True):
+            out = v[np.clip(idx, 0, None)]
+            out[idx < 0] = np.nan
+            series[nm] = out
+
+    hold(topics.EE_DESIRED, 1, 3, ["ee_desired"])
+    hold(topics.JOINT_STATES, 2, arm.N_JOINTS, ["q", "dq"])
+    hold(topics.MUSCLE_STATES, 3, arm.N_MUSCLES, ["length", "velocity", "tension"])
+    hold(MUSCLE_DESIRED, 1, arm.N_MUSCLES, ["length_desired"])
+    hold(topics.TENSION_COMMAND, 1, arm.N_MUSCLES, ["command"])
+    hold(topics.ACTIVATION, 1, arm.N_MUSCLES, ["activation"])
+
+    summaries: dict[int, dict[str, float]] = {}
+    got = get(topics.ITERATION, 1, len(SUMMARY_FIELDS))
+    if got is not None:
+        for row in got[1][0]:
+            summaries[int(row[0])] = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
+    events = _state_events(chans.get(topics.EXPERIMENT_STATE.name))
+    trials = []
+    spans = _spans(events, int(ee_t[0]) if len(ee_t) else 0, int(ee_t[-1]) + 1 if len(ee_t) else 0)
+    for k, t0, t1, complete in spans:
+        sel = (ee_t >= t0) & (ee_t < t1) if complete else ee_t >= t0
+        trials.append(
+            Trial(
+                k=k,
+                complete=complete,
+                t=ee_t[sel] / 1e9,
+                summary=summaries.get(k),
+                **{nm: v[sel] for nm, v in series.items()},
+            )
+        )
+    return Log(path=path, trials=trials, metadata=metadata, truncated=truncated, message_count=count)
+
+
+def _state_events(ch: _Channel | None) -> list[tuple[int, str]]:
+    if ch is None:
+        return []
+    types = plain_types()
+    out = []
+    for t, rows in ch.rows():
+        for ti, row in zip(t, rows, strict=True):
+            out.append((int(ti), types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
+    out.sort(key=lambda e: e[0])
+    return out
+
+
+def _spans(events, t_first, t_end):
+    """(k, start ns, end ns, complete) per trial from the experiment-state events."""
+    starts = [(i, t, s) for i, (t, s) in enumerate(events) if s.startswith("running ")]
+    if not starts:
+        return [(0, t_first, t_end, True)]
+    spans = []
+    for i, t, s in starts:
+        try:
+            k = int(s.split()[1])
+        except (IndexError, ValueError):
+            raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
+        nxt = events[i + 1] if i + 1 < len(events) else None
+        if nxt is None:
+            spans.append((k, t, t_end, False))
+        else:
+            spans.append((k, t, nxt[0] + 1, True))
+    return spans

@@ -1,0 +1,306 @@
+"""MCAP recording read back by independent readers; rosbag2 bags; crash safety; refusal of bad files."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from ltdm_control.recording import MUSCLE_DESIRED, STEP_TOPICS, Recorder, message_definition, read_log
+from ltdm_msgs_py.msgtypes import plain_types
+
+from ltdm_control import ControlError
+from ltdm_msgs_py import arm, convert, topics
+
+STEPS = 300
+ITERS = 3
+
+
+def _step(rng):
+    return dict(
+        q=rng.uniform(0, 1, 7),
+        dq=rng.normal(size=7),
+        length=rng.uniform(0.2, 0.4, 15),
+        velocity=rng.normal(size=15),
+        tension=rng.uniform(2, 300, 15),
+        length_desired=rng.uniform(0.2, 0.4, 15),
+        command=rng.uniform(2, 300, 15),
+        activation=rng.uniform(0, 1, 15),
+        ee=rng.normal(size=3),
+        ee_desired=rng.normal(size=3),
+    )
+
+
+def _record(path, steps=STEPS, iters=ITERS, seed=1, **kw):
+    """Write a log; return the expected data [(k, [(t, step dict)...])]."""
+    rng = np.random.default_rng(seed)
+    expected = []
+    with Recorder(
+        path, metadata={"controller": "ddilc", "gains": {"beta": 0.3}, "model": "test"}, **kw
+    ) as rec:
+        for k in range(iters):
+            t0 = 10.0 * k
+            rec.begin_iteration(k, t0)
+            rows = []
+            for i in range(steps):
+                t = t0 + i * arm.CONTROL_PERIOD
+                s = _step(rng)
+                rec.write_step(t, **s)
+                rows.append((t, s))
+            rec.end_iteration(k, t0 + steps * arm.CONTROL_PERIOD, summary=_summary(k))
+            expected.append((k, rows))
+    return expected
+
+
+def _summary(k):
+    return {
+        "iteration": k,
+        "mean_mm": 1.0 + k,
+        "rms_mm": 2.0,
+        "max_mm": 3.0,
+        "mean_pct": 0.1,
+        "samples": STEPS,
+    }
+
+
+def _check_trials(log, expected):
+    assert [tr.k for tr in log.trials] == [k for k, _ in expected]
+    for tr, (_, rows) in zip(log.trials, expected, strict=True):
+        assert len(tr) == len(rows)
+        np.testing.assert_allclose(tr.t, [t for t, _ in rows], rtol=0, atol=1e-9)
+        for key in rows[0][1]:
+            np.testing.assert_array_equal(getattr(tr, key), np.array([s[key] for _, s in rows]), err_msg=key)
+
+
+@pytest.fixture(scope="module")
+def log_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    # Small chunks: several chunks per trial, and periodic runs cut at chunk ends.
+    return path, _record(path, chunk_size=64 * 1024)
+
+
+def test_read_log_returns_exact_values(log_file):
+    path, expected = log_file
+    log = read_log(path)
+    assert not log.truncated
+    _check_trials(log, expected)
+    assert all(tr.complete for tr in log.trials)
+    assert log.trials[2].summary["mean_mm"] == 3.0
+    assert log.experiment["controller"] == "ddilc"
+    assert log.experiment["gains"] == '{"beta": 0.3}'
+    assert log.metadata["ltdm_code"][0]["version"]
+    assert [int(m["k"]) for m in log.metadata["ltdm_iteration"]] == [0, 1, 2]
+
+
+def test_mcap_reader_with_ros2_decoder_sees_the_same(log_file):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path, expected = log_file
+    flat = [(t, s) for _, rows in expected for t, s in rows]
+    got = {t.name: [] for t in STEP_TOPICS}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert reader.get_header().profile == "ros2"
+        assert summary.statistics.message_count == len(flat) * 7 + ITERS * 3
+        for schema, channel, message, msg in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            assert message.log_time == message.publish_time
+            if channel.topic in got:
+                got[channel.topic].append((message.log_time, msg))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["ltdm_experiment"]["model"] == "test"
+        for ch in summary.channels.values():
+            qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+            topic = next(
+                t for t in (*STEP_TOPICS, topics.ITERATION, topics.EXPERIMENT_STATE) if t.name == ch.topic
+            )
+            assert qos[0]["reliability"] == topic.qos.reliability and qos[0]["depth"] == topic.qos.depth
+            assert qos[0]["history"] == topic.qos.history and qos[0]["durability"] == topic.qos.durability
+            assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
+    ms = got[topics.MUSCLE_STATES.name]
+    assert len(ms) == len(flat)
+    for (log_time, msg), (t, s) in zip(ms, flat, strict=True):
+        assert log_time == round(t * 1e9)
+        assert list(msg.name) == list(arm.MUSCLE_NAMES)
+        assert list(msg.position) == list(s["length"]) and list(msg.effort) == list(s["tension"])
+    for (_, msg), (_, s) in zip(got[topics.TENSION_COMMAND.name], flat, strict=True):
+        assert msg.layout.dim[0].label == "muscles"
+        assert list(msg.data) == list(s["command"])
+    for (_, msg), (_, s) in zip(got[topics.EE_DESIRED.name], flat, strict=True):
+        assert [msg.point.x, msg.point.y, msg.point.z] == list(s["ee_desired"])
+    for (_, msg), (_, s) in zip(got[MUSCLE_DESIRED.name], flat, strict=True):
+        assert list(msg.position) == list(s["length_desired"]) and len(msg.velocity) == 0
+
+
+def test_rosbags_anyreader_sees_the_same(log_file):
+    from rosbags.highlevel import AnyReader
+
+    path, expected = log_file
+    flat = [(t, s) for _, rows in expected for t, s in rows]
+    with AnyReader([Path(path)], default_typestore=plain_types().store) as reader:
+        conns = {c.topic: c for c in reader.connections}
+        assert conns[topics.TENSION_COMMAND.name].ext.offered_qos_profiles[0].reliability.name == "RELIABLE"
+        joints = [
+            reader.deserialize(raw, c.msgtype)
+            for c, _, raw in reader.messages([conns[topics.JOINT_STATES.name]])
+        ]
+        acts = [
+            reader.deserialize(raw, c.msgtype)
+            for c, _, raw in reader.messages([conns[topics.ACTIVATION.name]])
+        ]
+    assert len(joints) == len(flat)
+    for msg, act, (t, s) in zip(joints, acts, flat, strict=True):
+        assert convert.time_to_ns(msg.header.stamp) == round(t * 1e9)
+        np.testing.assert_array_equal(msg.position, s["q"])
+        np.testing.assert_array_equal(msg.velocity, s["dq"])
+        np.testing.assert_array_equal(act.data, s["activation"])
+
+
+def test_schema_text_is_rosbag2_ros2msg():
+    text = message_definition("sensor_msgs/msg/JointState")
+    sections = text.split("=" * 80 + "\n")
+    assert sections[0].startswith("std_msgs/Header header\n")
+    assert {s.split("\n", 1)[0] for s in sections[1:]} == {
+        "MSG: std_msgs/msg/Header",
+        "MSG: builtin_interfaces/msg/Time",
+    }
+
+
+def test_existing_file_is_not_overwritten(tmp_path):
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"precious")
+    with pytest.raises(ControlError, match="exists"):
+        Recorder(path)
+    assert path.read_bytes() == b"precious"
+    _record(path, steps=5, iters=1, overwrite=True)
+    assert len(read_log(path).trials[0]) == 5
+
+
+@pytest.mark.timeout(120)
+def test_sigkill_mid_iteration_keeps_completed_iterations(tmp_path):
+    path = tmp_path / "killed.mcap"
+    flag = tmp_path / "two_done"
+    child = textwrap.dedent(
+        f"""
+        import numpy as np, pathlib
+        from ltdm_control.recording import Recorder
+        rng = np.random.default_rng(3)
+        rec = Recorder({str(path)!r}, metadata={{"controller": "ddilc"}})
+        k = 0
+        while True:
+            rec.begin_iteration(k, k * 10.0)
+            for i in range(200 if k < 2 else 10**9):
+                rec.write_step(k * 10.0 + i * 1e-3, q=rng.random(7), dq=rng.random(7), length=rng.random(15),
+                               velocity=rng.random(15), tension=rng.random(15), length_desired=rng.random(15),
+                               command=rng.random(15), activation=rng.random(15), ee=rng.random(3),
+                               ee_desired=rng.random(3))
+                if k == 2 and i == 3000:
+                    pathlib.Path({str(flag)!r}).touch()
+            rec.end_iteration(k, k * 10.0 + 0.2)
+            k += 1
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child], cwd=tmp_path)
+    try:
+        import time
+
+        deadline = time.monotonic() + 90
+        while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert flag.exists(), "child did not reach the third iteration"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = read_log(path)
+    assert log.truncated
+    done = log.complete_trials()
+    assert [tr.k for tr in done] == [0, 1]
+    assert [len(tr) for tr in done] == [200, 200]
+    rng = np.random.default_rng(3)
+    first = rng.random(7)
+    np.testing.assert_array_equal(done[0].q[0], first)
+    # The killed iteration is reported, flagged incomplete, with whatever reached the disk.
+    assert log.trials[-1].k == 2 and not log.trials[-1].complete
+
+
+def _write_bag(path, storage, steps=50):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    types = plain_types()
+    rng = np.random.default_rng(5)
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    rows = []
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns = {
+            t.name: w.add_connection(t.name, t.type, typestore=types.store)
+            for t in (*STEP_TOPICS, topics.EXPERIMENT_STATE)
+        }
+        w.write(conns[topics.EXPERIMENT_STATE.name], 0, types.serialize(convert.string_msg("running 4")))
+        for i in range(steps):
+            t = 1_000_000 * (i + 1)
+            s = _step(rng)
+            # Another frame id than ours: the reader must take the slow, checked path.
+            ee = convert.point_stamped_msg(t, s["ee"], frame_id="world", ns=True)
+            msgs = {
+                topics.JOINT_STATES.name: convert.joints_msg(t, s["q"], s["dq"], ns=True),
+                topics.MUSCLE_STATES.name: convert.muscles_msg(
+                    t, s["length"], s["velocity"], s["tension"], ns=True
+                ),
+                MUSCLE_DESIRED.name: convert.muscles_msg(t, s["length_desired"], ns=True),
+                topics.TENSION_COMMAND.name: convert.tension_command_msg(s["command"]),
+                topics.ACTIVATION.name: convert.activation_msg(s["activation"]),
+                topics.EE_MEASURED.name: ee,
+                topics.EE_DESIRED.name: convert.point_stamped_msg(t, s["ee_desired"], ns=True),
+            }
+            for name, msg in msgs.items():
+                w.write(conns[name], t, types.serialize(msg))
+            rows.append((t / 1e9, s))
+        w.write(conns[topics.EXPERIMENT_STATE.name], 10**9, types.serialize(convert.string_msg("done 4")))
+    return [(4, rows)]
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_ros2_bag_folders_and_files(tmp_path, storage):
+    bag = tmp_path / f"bag_{storage}"
+    expected = _write_bag(bag, storage)
+    _check_trials(read_log(bag), expected)
+    single = next(bag.glob("*.mcap" if storage == "mcap" else "*.db3"))
+    _check_trials(read_log(single), expected)
+
+
+def test_bad_inputs_raise_control_error(tmp_path, log_file):
+    with pytest.raises(ControlError, match="no such file"):
+        read_log(tmp_path / "nope.mcap")
+    foreign = tmp_path / "notes.txt"
+    foreign.write_text("hello")
+    with pytest.raises(ControlError, match="neither an MCAP file nor a rosbag2 bag"):
+        read_log(foreign)
+    # A chunk cut in half: the complete part before it is read, the file is flagged truncated.
+    data = log_file[0].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    log = read_log(cut)
+    assert log.truncated and 0 < sum(len(tr) for tr in log.trials) < STEPS * ITERS
+    # Corrupt chunk payload: CRC or decompression failure is an error, not garbage.
+    bad = bytearray(data)
+    i = data.index(b"zstd") + 40
+    bad[i : i + 16] = bytes(16)
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    with pytest.raises(ControlError, match="chunk"):
+        read_log(tmp_path / "bad.mcap")
+    # A recording without the end-effector topics cannot be analysed.
+    empty = tmp_path / "empty.mcap"
+    with Recorder(empty):
+        pass
+    with pytest.raises(ControlError, match="no messages on /ltdm/end_effector/measured"):
+        read_log(empty)
+    with pytest.raises(ControlError, match="array sizes"), Recorder(tmp_path / "x.mcap") as rec:
+        rec.write_step(0.0, **{**_step(np.random.default_rng(0)), "command": np.zeros(14)})
