@@ -158,7 +158,7 @@ class _StepEncoder:
 
     def __init__(self, channels: list[int], layouts: list[FixedLayout]):
         parts, self.rec_offsets = [], []
-        float_dst, stamp_dst, stamp_src, seq_dst, time_dst = [], [], [], [], []
+        float_dst, stamp_dst, seq_dst, time_dst = [], [], [], []
         pos = 0
         for ch, lay in zip(channels, layouts, strict=True):
             rec = _msg_record(ch, 0, 0, lay.template)
