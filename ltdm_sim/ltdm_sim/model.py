@@ -29,8 +29,10 @@ Joints: hinge, ``limited="true"``, damping 0.05 N m s/rad and frictionloss
 that the muscles make), armature 2e-4 kg m^2 (reflected inertia of the cable,
 pulley and tension sensor, which also keeps the low-inertia roll joints of
 the segments well conditioned). The joint-limit constraint is stiffened
-(``solreflimit`` 2 ms, ``solimplimit`` 0.95-0.99) so that a muscle at full tension cannot push a joint
-more than a few mrad past its stop.
+(``solreflimit`` 1 ms, MuJoCo raises it to two physics steps; ``solimplimit``
+0.99-0.999): a muscle at full tension holds a joint within ~1 mrad of its
+stop; slamming into a stop at speed overshoots transiently by up to ~0.04 rad
+(compliant printed stops do much the same).
 
 Muscles: each of the 15 spatial tendons (names ``arm.MUSCLE_NAMES``) starts at
 an anchor site on the parent body of its joint, wraps around a pulley
@@ -250,7 +252,7 @@ def build_mjcf(timestep: float = DEFAULT_TIMESTEP) -> str:
         "  <default>",
         f'    <joint type="hinge" limited="true" damping="{JOINT_DAMPING}" '
         f'frictionloss="{JOINT_FRICTIONLOSS}" armature="{JOINT_ARMATURE}" '
-        'solreflimit="0.002 1" solimplimit="0.95 0.99 0.001"/>',
+        'solreflimit="0.001 1" solimplimit="0.99 0.999 0.001"/>',
         '    <geom contype="0" conaffinity="0"/>',
         '    <default class="bone"><geom rgba="0.85 0.85 0.8 1"/></default>',
         '    <default class="ring"><geom type="sphere" size="0.02" rgba="0.4 0.4 0.4 1"/></default>',

@@ -5,7 +5,7 @@
     <flag contact="disable"/>
   </option>
   <default>
-    <joint type="hinge" limited="true" damping="0.05" frictionloss="0.02" armature="0.0002" solreflimit="0.002 1" solimplimit="0.95 0.99 0.001"/>
+    <joint type="hinge" limited="true" damping="0.05" frictionloss="0.02" armature="0.0002" solreflimit="0.001 1" solimplimit="0.99 0.999 0.001"/>
     <geom contype="0" conaffinity="0"/>
     <default class="bone"><geom rgba="0.85 0.85 0.8 1"/></default>
     <default class="ring"><geom type="sphere" size="0.02" rgba="0.4 0.4 0.4 1"/></default>

@@ -1,0 +1,223 @@
+"""Hardware-like effects of the simulated arm, each off by default.
+
+:class:`EffectsConfig` says which effects are on and how strong;
+:class:`Effects` applies them inside :class:`ltdm_sim.plant.ArmPlant`. Pure
+numpy, deterministic for a given seed (one ``numpy.random.Generator``).
+
+Command path (applied in this order, once per control period):
+
+1. latency: the command takes effect ``latency_steps`` control periods late
+   (the UDP/EtherCAT round trip); until then the pretension is applied.
+2. motor force-loop lag: the motor-side tension follows the command as a
+   first-order lag with time constant ``force_lag_tau`` (s), discretised
+   exactly for a command held over one period.
+3. sheath friction (capstan): the tension that reaches the joint is
+   ``T_joint = T_motor * exp(mu_phi * tanh(v / friction_v0))`` with v the
+   muscle's lengthening velocity (m/s). A shortening cable (v < 0, the motor
+   reels in) loses up to ``1 - exp(-mu_phi)`` of its tension on the way; a
+   cable pulled out by the arm (v > 0) arrives with more. The tanh smooths the
+   static band of width ~``friction_v0``. This makes a direction-dependent
+   loss, i.e. a hysteresis loop in tension vs. length.
+
+Sensor path: the tension sensor sits at the motor end (it measures
+``T_motor``, not what reaches the joint), plus Gaussian noise; joint angles
+get a fixed calibration bias (drawn at reset), noise and encoder
+quantisation; muscle lengths come from the motor encoders (quantised in motor
+radians through ``arm.SPOOL_RADIUS``) plus noise; velocities and the
+end-effector position (the external visual sensor) get noise.
+
+Payload is not an effect here; it is ``PlantConfig.payload`` /
+``ArmPlant.set_payload``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import SimError
+
+
+@dataclass(frozen=True)
+class EffectsConfig:
+    """Strength of each hardware-like effect; every default is "off".
+
+    Attributes:
+        angle_noise_std: joint angle sensor noise, standard deviation (rad).
+        angle_bias_std: per-joint calibration offset drawn at reset, std (rad).
+        angle_resolution: joint angle encoder step (rad); 0: not quantised.
+        joint_velocity_noise_std: joint velocity noise, std (rad/s).
+        tension_noise_std: tension sensor noise, std (N).
+        length_noise_std: muscle length noise, std (m).
+        motor_resolution: motor encoder step (rad of motor); the muscle length
+            is quantised to ``SPOOL_RADIUS * motor_resolution``; 0: off.
+        length_velocity_noise_std: muscle velocity noise, std (m/s).
+        ee_noise_std: end-effector (visual sensor) noise per axis, std (m).
+        force_lag_tau: motor force-loop time constant (s); 0: no lag.
+        friction_mu_phi: capstan exponent mu*phi of the cable sheath
+            (friction coefficient times wrap angle, dimensionless); 0: off.
+        friction_v0: velocity scale of the static band (m/s), > 0.
+        latency_steps: command latency in control periods (>= 0).
+    """
+
+    angle_noise_std: float = 0.0
+    angle_bias_std: float = 0.0
+    angle_resolution: float = 0.0
+    joint_velocity_noise_std: float = 0.0
+    tension_noise_std: float = 0.0
+    length_noise_std: float = 0.0
+    motor_resolution: float = 0.0
+    length_velocity_noise_std: float = 0.0
+    ee_noise_std: float = 0.0
+    force_lag_tau: float = 0.0
+    friction_mu_phi: float = 0.0
+    friction_v0: float = 0.002
+    latency_steps: int = 0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "latency_steps":
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= 1000:
+                    raise SimError(f"effects.latency_steps must be an integer in [0, 1000], got {v!r}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise SimError(f"effects.{f.name} must be a finite number >= 0, got {v!r}")
+        if self.friction_v0 <= 0:
+            raise SimError(f"effects.friction_v0 must be > 0 m/s, got {self.friction_v0!r}")
+        if self.friction_mu_phi > 2.0:
+            raise SimError(f"effects.friction_mu_phi {self.friction_mu_phi} is implausibly large (> 2)")
+
+    @classmethod
+    def prototype(cls) -> EffectsConfig:
+        """A stand-in for the LTDM-Arm prototype (paper section 5.2).
+
+        The paper blames the prototype's larger errors on manufacturing
+        tolerances, nonlinear joint friction, sensor quantisation and cable
+        transmission errors. The numbers are plausible for the hardware it
+        describes, not measured:
+
+        * joint angle: 14-bit absolute encoders (2*pi/16384 = 0.38 mrad),
+          0.3 mrad noise, 2 mrad calibration offsets (assembly tolerance);
+        * motors: 4096-count encoders (1.5 um of cable at the 10 mm winch);
+        * tension sensors: 0.3 N noise (strain gauge, ~0.1 % of full scale);
+        * force loop: 5 ms time constant; UDP + EtherCAT: 2 ms latency;
+        * Bowden sheaths: mu*phi = 0.15 (about 14 % tension loss when reeling
+          in, e.g. mu = 0.1 over 1.5 rad of total bend);
+        * visual sensor: 0.3 mm noise.
+        """
+        return cls(
+            angle_noise_std=3e-4,
+            angle_bias_std=2e-3,
+            angle_resolution=2 * math.pi / 16384,
+            joint_velocity_noise_std=0.01,
+            tension_noise_std=0.3,
+            length_noise_std=2e-6,
+            motor_resolution=2 * math.pi / 4096,
+            length_velocity_noise_std=1e-4,
+            ee_noise_std=3e-4,
+            force_lag_tau=0.005,
+            friction_mu_phi=0.15,
+            friction_v0=0.002,
+            latency_steps=2,
+        )
+
+    @classmethod
+    def from_mapping(cls, values) -> EffectsConfig:
+        """Build from a mapping of field names (unknown names raise SimError)."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise SimError(f"unknown effects: {', '.join(sorted(unknown))}")
+        return cls(**dict(values))
+
+
+def _quantise(x: np.ndarray, step: float) -> np.ndarray:
+    return np.round(x / step) * step if step > 0 else x
+
+
+class Effects:
+    """The state of the effects (latency queue, lagged tension, noise stream) of one plant.
+
+    Args:
+        config: which effects and how strong.
+        dt: control period (s).
+        seed: seed of the noise generator (re-seeded by :meth:`reset`).
+    """
+
+    def __init__(self, config: EffectsConfig, dt: float, seed: int) -> None:
+        self.config = config
+        self.dt = float(dt)
+        self.seed = int(seed)
+        c = config
+        self._lag_gain = 1.0 - math.exp(-self.dt / c.force_lag_tau) if c.force_lag_tau > 0 else 1.0
+        self._queue = np.empty((c.latency_steps + 1, arm.N_MUSCLES))
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty the latency queue (pretension), settle the lag, re-seed the noise, redraw the biases."""
+        self.rng = np.random.default_rng(self.seed)
+        self._queue[:] = arm.MIN_TENSION
+        self._head = 0
+        self.motor_tension = np.array(arm.MIN_TENSION, dtype=float)
+        c = self.config
+        self.angle_bias = np.zeros(arm.N_JOINTS)
+        if c.angle_bias_std > 0:
+            self.angle_bias = self.rng.normal(0.0, c.angle_bias_std, arm.N_JOINTS)
+
+    # -- command path -------------------------------------------------------------------------
+    def command_to_joint_tension(self, cmd: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """One control period of the command path.
+
+        Args:
+            cmd: commanded tension (N), shape (15,), already clipped.
+            velocity: current muscle lengthening velocities (m/s), shape (15,).
+
+        Returns:
+            The tension applied at the joint end of each cable (N), shape (15,)
+            (a new array). ``self.motor_tension`` holds the motor-side tension.
+        """
+        c = self.config
+        if c.latency_steps:
+            self._queue[self._head] = cmd
+            self._head = (self._head + 1) % self._queue.shape[0]
+            cmd = self._queue[self._head]  # the oldest entry: latency_steps periods ago
+        mt = self.motor_tension
+        mt += self._lag_gain * (cmd - mt)
+        if c.friction_mu_phi > 0:
+            return mt * np.exp(c.friction_mu_phi * np.tanh(velocity / c.friction_v0))
+        return mt.copy()
+
+    # -- sensor path --------------------------------------------------------------------------
+    def _noise(self, std: float, n: int) -> np.ndarray | float:
+        return self.rng.normal(0.0, std, n) if std > 0 else 0.0
+
+    def measure_joints(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Measured joint angles (rad) and velocities (rad/s), shape (7,) each, from the true ones."""
+        c = self.config
+        qm = _quantise(q + self.angle_bias + self._noise(c.angle_noise_std, q.size), c.angle_resolution)
+        return qm, qd + self._noise(c.joint_velocity_noise_std, qd.size)
+
+    def measure_muscles(
+        self, length: np.ndarray, velocity: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Measured muscle length (m), velocity (m/s), tension (N) and motor position (rad), (15,) each."""
+        c = self.config
+        motor = (arm.MUSCLE_LENGTH_AT_ZERO - length) / arm.SPOOL_RADIUS
+        if c.motor_resolution > 0:
+            motor = _quantise(motor, c.motor_resolution)
+            lm = arm.MUSCLE_LENGTH_AT_ZERO - arm.SPOOL_RADIUS * motor
+        else:
+            lm = length.copy()
+        lm += self._noise(c.length_noise_std, length.size)
+        vm = velocity + self._noise(c.length_velocity_noise_std, velocity.size)
+        tm = self.motor_tension + self._noise(c.tension_noise_std, length.size)
+        return lm, vm, tm, motor
+
+    def measure_ee(self, pos: np.ndarray) -> np.ndarray:
+        """Measured end-effector position (m), shape (3,)."""
+        return pos + self._noise(self.config.ee_noise_std, 3)

@@ -1,0 +1,280 @@
+"""The simulated LTDM-Arm behind the hardware's interface: tensions in, measurements out.
+
+:class:`ArmPlant` takes the same command as the hub (15 cable tensions, N,
+once per control period) and returns a :class:`Measurement` with what the
+prototype's sensors report (joint angles, muscle lengths from the motor
+encoders, tensions, end-effector position from the visual sensor). Pure
+Python on MuJoCo; no rclpy.
+
+One control period holds the command constant (zero-order hold) over
+``substeps`` physics steps. It is run as ``mj_step2`` (finishes the step whose
+positions and velocities were computed at the end of the previous period),
+``substeps - 1`` calls of ``mj_step`` in one ``nstep`` call, and ``mj_step1``
+(positions, tendons, sites and velocities at the new state, used for the
+measurement and by the next period). That is exactly ``substeps`` physics
+steps per period with no duplicated forward pass, and the measurement is
+consistent with ``qpos``/``qvel`` at the end of the period.
+
+Hardware-like effects (latency, force-loop lag, sheath friction, sensor
+noise, quantisation) are in :mod:`ltdm_sim.effects`, all off by default.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import SimError
+from .effects import Effects, EffectsConfig
+from .model import EE_SITE, load_model, set_payload_mass
+
+#: Largest payload the plant accepts (kg): twice the rated load.
+MAX_PAYLOAD = 2.0 * arm.RATED_LOAD
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """How the plant runs.
+
+    Attributes:
+        dt: control period (s), the time one :meth:`ArmPlant.step` advances.
+        substeps: physics steps per control period (timestep = dt / substeps).
+        payload: mass at the hand (kg), in [0, MAX_PAYLOAD].
+        seed: seed of the sensor noise (same seed, same run).
+        effects: hardware-like effects (all off by default).
+    """
+
+    dt: float = arm.CONTROL_PERIOD
+    substeps: int = 2
+    payload: float = 0.0
+    seed: int = 0
+    effects: EffectsConfig = field(default_factory=EffectsConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not 1e-5 <= self.dt <= 0.1:
+            raise SimError(f"dt must be a period in [1e-5, 0.1] s, got {self.dt!r}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer)):
+            raise SimError(f"substeps must be an integer, got {self.substeps!r}")
+        if not 1 <= self.substeps <= 100:
+            raise SimError(f"substeps must be in [1, 100], got {self.substeps}")
+        _check_payload(self.payload)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise SimError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.effects, EffectsConfig):
+            raise SimError(f"effects must be an EffectsConfig, got {type(self.effects).__name__}")
+
+
+def _check_payload(mass) -> float:
+    if isinstance(mass, bool) or not isinstance(mass, (int, float, np.floating, np.integer)):
+        raise SimError(f"payload must be a mass in kg, got {mass!r}")
+    m = float(mass)
+    if not (math.isfinite(m) and 0.0 <= m <= MAX_PAYLOAD):
+        raise SimError(f"payload must be within [0, {MAX_PAYLOAD}] kg, got {mass!r}")
+    return m
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the arm's sensors report at the end of one control period (all arrays are copies).
+
+    Attributes:
+        t: time (s) since reset.
+        q: joint angles (rad), shape (7,), arm.JOINT_NAMES order.
+        qd: joint velocities (rad/s), shape (7,).
+        muscle_length: muscle (cable) lengths (m), shape (15,), arm.MUSCLE_NAMES order.
+        muscle_velocity: lengthening velocities (m/s), shape (15,).
+        tension: measured cable tensions (N), shape (15,).
+        ee_pos: end-effector position in the base frame (m), shape (3,).
+        motor_pos: motor positions (rad), shape (15,):
+            ``muscle_length = arm.MUSCLE_LENGTH_AT_ZERO - arm.SPOOL_RADIUS * motor_pos``
+            (before length noise).
+    """
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    muscle_length: np.ndarray
+    muscle_velocity: np.ndarray
+    tension: np.ndarray
+    ee_pos: np.ndarray
+    motor_pos: np.ndarray
+
+
+def _as_vector(x, n: int, what: str) -> np.ndarray:
+    try:
+        v = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise SimError(f"{what} must be {n} numbers, got {x!r}") from None
+    if v.shape != (n,):
+        raise SimError(f"{what} must have shape ({n},), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise SimError(f"{what} must be finite, got {v}")
+    return v
+
+
+class ArmPlant:
+    """The simulated arm.
+
+    Args:
+        config: how it runs (defaults: 1 ms period, 2 physics steps per period,
+            no payload, no effects).
+    """
+
+    def __init__(self, config: PlantConfig | None = None) -> None:
+        self.config = config if config is not None else PlantConfig()
+        c = self.config
+        self._dt = float(c.dt)
+        self._substeps = int(c.substeps)
+        self.model = load_model(timestep=self._dt / self._substeps)
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        self._ee = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
+        self._lower = arm.JOINT_LOWER
+        self._upper = arm.JOINT_UPPER
+        self._max = arm.MAX_TENSION
+        self._payload = 0.0
+        self.effects = Effects(c.effects, self._dt, c.seed)
+        self._applied = np.array(arm.MIN_TENSION, dtype=float)
+        self._steps = 0
+        self._dense_j = np.zeros((self.model.ntendon, self.model.nv))
+        self._set_payload(c.payload)
+        self.reset()
+
+    # -- properties ------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return self._dt
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period."""
+        return self._substeps
+
+    @property
+    def time(self) -> float:
+        """Time since reset (s): steps * dt (no accumulated rounding)."""
+        return self._steps * self._dt
+
+    @property
+    def payload(self) -> float:
+        """Mass at the hand (kg)."""
+        return self._payload
+
+    @property
+    def n_joints(self) -> int:
+        return arm.N_JOINTS
+
+    @property
+    def n_muscles(self) -> int:
+        return arm.N_MUSCLES
+
+    @property
+    def applied_tension(self) -> np.ndarray:
+        """Tensions that reached the joints in the last period (N), shape (15,), a copy."""
+        return self._applied.copy()
+
+    @property
+    def true_q(self) -> np.ndarray:
+        """True joint angles (rad), shape (7,), without sensor effects (a copy)."""
+        return self.data.qpos.copy()
+
+    # -- run ------------------------------------------------------------------------------
+    def set_payload(self, mass_kg: float) -> None:
+        """Change the mass at the hand (kg, in [0, MAX_PAYLOAD]); takes effect at the next step."""
+        self._set_payload(mass_kg)
+        mujoco.mj_step1(self.model, self.data)  # refresh mass matrix for the next mj_step2
+
+    def _set_payload(self, mass_kg: float) -> None:
+        m = _check_payload(mass_kg)
+        set_payload_mass(self.model, m, scratch=self._scratch)
+        self._payload = m
+
+    def reset(self, q0=None) -> Measurement:
+        """Start again at rest at ``q0`` (rad, (7,), default arm.JOINT_MID); re-seeds the noise.
+
+        Raises:
+            SimError: ``q0`` of the wrong shape, not finite or outside the joint ranges.
+        """
+        q = np.array(arm.JOINT_MID) if q0 is None else _as_vector(q0, arm.N_JOINTS, "q0")
+        bad = (q < self._lower - 1e-9) | (q > self._upper + 1e-9)
+        if bad.any():
+            names = [arm.JOINT_NAMES[i] for i in np.flatnonzero(bad)]
+            raise SimError(f"q0 outside the joint ranges at {', '.join(names)}: {q}")
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = q
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = arm.MIN_TENSION
+        self.effects.reset()
+        self._applied[:] = arm.MIN_TENSION
+        self._steps = 0
+        mujoco.mj_step1(self.model, self.data)
+        return self._measure()
+
+    def step(self, tension_cmd) -> Measurement:
+        """Apply ``tension_cmd`` (N, shape (15,)) for one control period and measure.
+
+        Commands are clipped to [0, arm.MAX_TENSION] (a cable cannot push).
+
+        Raises:
+            SimError: wrong shape or non-finite command, or the simulation diverged.
+        """
+        cmd = np.clip(_as_vector(tension_cmd, arm.N_MUSCLES, "tension command"), 0.0, self._max)
+        m, d = self.model, self.data
+        applied = self.effects.command_to_joint_tension(cmd, d.ten_velocity)
+        self._applied[:] = applied
+        d.ctrl[:] = applied
+        mujoco.mj_step2(m, d)
+        if self._substeps > 1:
+            mujoco.mj_step(m, d, nstep=self._substeps - 1)
+        mujoco.mj_step1(m, d)
+        if not np.isfinite(d.qvel).all() or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            raise SimError(f"the simulation diverged at t = {self.time:.4f} s")
+        self._steps += 1
+        return self._measure()
+
+    def _measure(self) -> Measurement:
+        d, fx = self.data, self.effects
+        q, qd = fx.measure_joints(d.qpos.copy(), d.qvel.copy())
+        length, velocity, tension, motor = fx.measure_muscles(d.ten_length.copy(), d.ten_velocity.copy())
+        ee = fx.measure_ee(d.site_xpos[self._ee].copy())
+        return Measurement(self.time, q, qd, length, velocity, tension, ee, motor)
+
+    # -- helpers on a scratch MjData -------------------------------------------------------------
+    def _pose(self, q) -> mujoco.MjData:
+        s = self._scratch
+        s.qpos[:] = _as_vector(q, arm.N_JOINTS, "q")
+        mujoco.mj_kinematics(self.model, s)
+        mujoco.mj_comPos(self.model, s)
+        mujoco.mj_tendon(self.model, s)
+        return s
+
+    def muscle_lengths_at(self, q) -> np.ndarray:
+        """Muscle lengths (m), shape (15,), at joint angles ``q`` (rad, (7,))."""
+        return self._pose(q).ten_length.copy()
+
+    def moment_arms_at(self, q) -> np.ndarray:
+        """dl/dq (m/rad), shape (15, 7), at ``q``; joint torque from tensions f is ``-R.T @ f``."""
+        s = self._pose(q)
+        m = self.model
+        R = np.zeros((m.ntendon, m.nv))
+        mujoco.mju_sparse2dense(R, s.ten_J, m.ten_J_rownnz, m.ten_J_rowadr, m.ten_J_colind)
+        return R
+
+    def ee_pos_at(self, q) -> np.ndarray:
+        """End-effector position (m), shape (3,), at ``q`` (forward kinematics of the model)."""
+        return self._pose(q).site_xpos[self._ee].copy()
+
+    def holding_torque_at(self, q) -> np.ndarray:
+        """Joint torque (N m), shape (7,), the muscles must make to hold ``q`` at rest (gravity + payload)."""
+        s = self._scratch
+        s.qpos[:] = _as_vector(q, arm.N_JOINTS, "q")
+        s.qvel[:] = 0.0
+        mujoco.mj_fwdPosition(self.model, s)
+        mujoco.mj_fwdVelocity(self.model, s)
+        return s.qfrc_bias.copy()
