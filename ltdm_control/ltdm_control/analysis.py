@@ -1,0 +1,230 @@
+"""Replay analysis of experiment logs: per-iteration metrics, convergence tables, run comparison.
+
+Metrics follow the paper (section 5): the error is the Euclidean distance of
+the measured end effector to the desired point; "%" is that error divided by
+``arm.ARM_LENGTH`` (982 mm). Muscle-length errors are ``length - length_desired``
+per muscle. Samples with NaN (a lost marker, a sensor dropout) are left out of
+every statistic, and counted.
+
+Entry point for the ``ltdm analyze`` CLI::
+
+    report = analyze(["run_ddilc.mcap", "run_cmc.mcap"])
+    print(report.table())
+    report.plots("out/")   # -> list of PNG paths
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import ControlError
+from .recording import Log, Trial, read_log
+
+
+@dataclass(frozen=True)
+class IterationMetrics:
+    """Metrics of one trial.
+
+    Attributes:
+        k: iteration index.
+        samples: steps with a valid end-effector error.
+        mean_mm, rms_mm, max_mm: end-effector error statistics (mm).
+        mean_pct, max_pct: mean / max error in % of arm.ARM_LENGTH.
+        mse_mm2: mean squared end-effector error (mm^2).
+        muscle_rms_mm: RMS muscle-length error per muscle (mm), shape (15,) (NaN if not recorded).
+        muscle_max_mm: max |muscle-length error| per muscle (mm), shape (15,).
+        muscle_mse_mm2: mean over muscles and time of the squared muscle-length error (mm^2).
+    """
+
+    k: int
+    samples: int
+    mean_mm: float
+    rms_mm: float
+    max_mm: float
+    mean_pct: float
+    max_pct: float
+    mse_mm2: float
+    muscle_rms_mm: np.ndarray
+    muscle_max_mm: np.ndarray
+    muscle_mse_mm2: float
+
+    def summary(self) -> dict[str, float]:
+        """The /ltdm/iteration summary fields (recording.SUMMARY_FIELDS)."""
+        return {
+            "iteration": self.k,
+            "mean_mm": self.mean_mm,
+            "rms_mm": self.rms_mm,
+            "max_mm": self.max_mm,
+            "mean_pct": self.mean_pct,
+            "samples": self.samples,
+        }
+
+
+def ee_error_mm(ee: np.ndarray, ee_desired: np.ndarray) -> np.ndarray:
+    """End-effector error |ee - ee_desired| (mm), shape (N,) from two (N, 3) arrays in m."""
+    ee, ee_desired = np.asarray(ee, float), np.asarray(ee_desired, float)
+    if ee.shape != ee_desired.shape or ee.ndim != 2 or ee.shape[1] != 3:
+        raise ControlError(f"end-effector arrays must both be (N, 3), got {ee.shape} and {ee_desired.shape}")
+    return 1000.0 * np.linalg.norm(ee - ee_desired, axis=1)
+
+
+def _readonly(a):
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def trial_metrics(trial: Trial) -> IterationMetrics:
+    """Metrics of one trial (NaN samples excluded)."""
+    err = ee_error_mm(trial.ee, trial.ee_desired)
+    ok = np.isfinite(err)
+    e = err[ok]
+    if e.size == 0:
+        raise ControlError(f"iteration {trial.k}: no valid end-effector samples")
+    dl = 1000.0 * (np.asarray(trial.length, float) - np.asarray(trial.length_desired, float))
+    with np.errstate(invalid="ignore"), _quiet():
+        m_rms = np.sqrt(np.nanmean(dl**2, axis=0)) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
+        m_max = np.nanmax(np.abs(dl), axis=0) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
+        m_mse = float(np.nanmean(dl**2)) if np.isfinite(dl).any() else float("nan")
+    L = 1000.0 * arm.ARM_LENGTH
+    return IterationMetrics(
+        k=int(trial.k),
+        samples=int(e.size),
+        mean_mm=float(e.mean()),
+        rms_mm=float(np.sqrt(np.mean(e**2))),
+        max_mm=float(e.max()),
+        mean_pct=float(100.0 * e.mean() / L),
+        max_pct=float(100.0 * e.max() / L),
+        mse_mm2=float(np.mean(e**2)),
+        muscle_rms_mm=_readonly(m_rms),
+        muscle_max_mm=_readonly(m_max),
+        muscle_mse_mm2=m_mse,
+    )
+
+
+class _quiet:
+    """Silence numpy's all-NaN-slice warnings (muscles not recorded)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
+
+
+@dataclass
+class RunAnalysis:
+    """One log analysed.
+
+    Attributes:
+        name: label of the run (controller from the metadata, else the file stem).
+        log: the log read back.
+        metrics: per complete trial.
+    """
+
+    name: str
+    log: Log
+    metrics: list[IterationMetrics]
+
+    def column(self, attr: str) -> np.ndarray:
+        """One metric over iterations, shape (K,)."""
+        return np.array([getattr(m, attr) for m in self.metrics], dtype=float)
+
+    @property
+    def final(self) -> IterationMetrics:
+        """Metrics of the last complete trial."""
+        return self.metrics[-1]
+
+
+def analyze_log(log: Log, name: str | None = None, include_incomplete: bool = False) -> RunAnalysis:
+    """Metrics of every (complete, unless ``include_incomplete``) trial of ``log``."""
+    trials = log.trials if include_incomplete else log.complete_trials()
+    trials = [tr for tr in trials if len(tr)]
+    if not trials:
+        raise ControlError(f"{log.path}: no complete trial to analyse")
+    label = name or log.experiment.get("controller") or log.path.stem
+    return RunAnalysis(label, log, [trial_metrics(tr) for tr in trials])
+
+
+@dataclass
+class Report:
+    """Analysis of one or more runs (what ``ltdm analyze`` prints and plots)."""
+
+    runs: list[RunAnalysis] = field(default_factory=list)
+
+    def table(self) -> str:
+        """Convergence table per run plus, for several runs, a comparison of the last trials."""
+        lines = []
+        for run in self.runs:
+            lines.append(
+                f"== {run.name}  ({run.log.path}, {len(run.metrics)} iterations"
+                f"{', truncated' if run.log.truncated else ''})"
+            )
+            lines.append(
+                f"{'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8} {'MSE mm2':>10}"
+                f" {'muscle rms mm':>14} {'samples':>8}"
+            )
+            for m in run.metrics:
+                mus = float(np.sqrt(m.muscle_mse_mm2)) if np.isfinite(m.muscle_mse_mm2) else float("nan")
+                lines.append(
+                    f"{m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f} {m.mean_pct:>8.3f}"
+                    f" {m.mse_mm2:>10.3f} {mus:>14.4f} {m.samples:>8d}"
+                )
+            if len(run.metrics) > 1:
+                first, last = run.metrics[0].mean_mm, run.final.mean_mm
+                ratio = last / first if first > 0 else float("nan")
+                lines.append(
+                    f"   mean error {first:.3f} -> {last:.3f} mm (x{ratio:.3f} over {len(run.metrics)} trials)"
+                )
+            lines.append("")
+        if len(self.runs) > 1:
+            lines.append("== comparison (last complete iteration)")
+            lines.append(f"{'run':<24} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}")
+            for run in self.runs:
+                m = run.final
+                lines.append(
+                    f"{run.name:<24.24} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
+                    f" {m.mean_pct:>8.3f}"
+                )
+        return "\n".join(lines).rstrip() + "\n"
+
+    def plots(self, outdir: str | os.PathLike) -> list[Path]:
+        """Write the paper-style PNG figures (see :mod:`ltdm_control.plots`); return their paths."""
+        from . import plots
+
+        return plots.write_all(self, Path(outdir))
+
+
+def analyze(
+    paths: Iterable[str | os.PathLike] | str | os.PathLike, names: Sequence[str] | None = None
+) -> Report:
+    """Read and analyse logs (MCAP files, rosbag2 bags); ControlError for unreadable ones."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    paths = list(paths)
+    if not paths:
+        raise ControlError("analyze: no logs given")
+    if names is not None and len(names) != len(paths):
+        raise ControlError("analyze: one name per log")
+    runs = []
+    for i, p in enumerate(paths):
+        runs.append(analyze_log(read_log(p), names[i] if names else None))
+    seen: dict[str, int] = {}
+    for run in runs:  # make labels unique for tables and legends
+        if run.name in seen:
+            seen[run.name] += 1
+            run.name = f"{run.name} ({seen[run.name]})"
+        else:
+            seen[run.name] = 1
+    return Report(runs)

@@ -1,0 +1,116 @@
+"""Replay analysis: metrics against values known by construction, tables, comparison, PNG plots."""
+
+import numpy as np
+import pytest
+from ltdm_control.analysis import analyze, ee_error_mm
+from ltdm_control.recording import Recorder
+
+from ltdm_control import ControlError
+from ltdm_msgs_py import arm
+
+STEPS = 400
+OFFSETS_MM = np.linspace(-3.0, 4.0, arm.N_MUSCLES)  # muscle-length error per muscle in trial 0 (mm)
+U = np.array([2.0, -1.0, 2.0]) / 3.0  # unit direction of the end-effector error
+
+
+def _amplitude(k, scale):
+    return scale * 10.0 / (k + 1)  # mm, falls over iterations
+
+
+def _write(path, scale, iters=4, nan_steps=()):
+    """Trial k: error magnitude a_k (1 + 0.5 sin(2 pi t)) mm along U; muscle error OFFSETS/(k+1)."""
+    t = np.arange(STEPS) * arm.CONTROL_PERIOD
+    with Recorder(path, metadata={"controller": f"ctl{scale}"}) as rec:
+        for k in range(iters):
+            rec.begin_iteration(k, 100.0 * k)
+            d = _amplitude(k, scale) * (1.0 + 0.5 * np.sin(2 * np.pi * t))
+            for i in range(STEPS):
+                desired = np.array([0.3 * np.sin(t[i]), 0.1, -0.5 + 0.15 * np.cos(t[i])])
+                ee = desired + U * d[i] / 1000.0
+                if i in nan_steps:
+                    ee = np.full(3, np.nan)  # a lost marker
+                ld = np.full(15, 0.3) + 0.01 * np.sin(t[i] + np.arange(15))
+                rec.write_step(
+                    100.0 * k + t[i],
+                    q=np.zeros(7),
+                    dq=np.zeros(7),
+                    length=ld + OFFSETS_MM / 1000.0 / (k + 1),
+                    velocity=np.zeros(15),
+                    tension=np.full(15, 5.0),
+                    length_desired=ld,
+                    command=np.full(15, 5.0),
+                    activation=np.full(15, 0.1),
+                    ee=ee,
+                    ee_desired=desired,
+                )
+            rec.end_iteration(k, 100.0 * k + STEPS * arm.CONTROL_PERIOD)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ana")
+    a, b = d / "a.mcap", d / "b.mcap"
+    _write(a, 1.0, nan_steps=(5, 6, 7))
+    _write(b, 2.0)
+    return a, b
+
+
+def test_metrics_match_construction(runs):
+    report = analyze(runs[0])
+    run = report.runs[0]
+    assert run.name == "ctl1.0" and [m.k for m in run.metrics] == [0, 1, 2, 3]
+    t = np.arange(STEPS) * arm.CONTROL_PERIOD
+    keep = np.ones(STEPS, bool)
+    keep[[5, 6, 7]] = False
+    for m in run.metrics:
+        d = (_amplitude(m.k, 1.0) * (1.0 + 0.5 * np.sin(2 * np.pi * t)))[keep]
+        assert m.samples == STEPS - 3
+        assert m.mean_mm == pytest.approx(d.mean(), rel=1e-9)
+        assert m.rms_mm == pytest.approx(np.sqrt(np.mean(d**2)), rel=1e-9)
+        assert m.max_mm == pytest.approx(d.max(), rel=1e-9)
+        assert m.mse_mm2 == pytest.approx(np.mean(d**2), rel=1e-9)
+        assert m.mean_pct == pytest.approx(100 * d.mean() / 982.0, rel=1e-9)
+        np.testing.assert_allclose(m.muscle_rms_mm, np.abs(OFFSETS_MM) / (m.k + 1), rtol=1e-6)
+        np.testing.assert_allclose(m.muscle_max_mm, np.abs(OFFSETS_MM) / (m.k + 1), rtol=1e-6)
+        assert m.muscle_mse_mm2 == pytest.approx(np.mean(OFFSETS_MM**2) / (m.k + 1) ** 2, rel=1e-6)
+        assert not m.muscle_rms_mm.flags.writeable
+
+
+def test_table_and_comparison(runs):
+    report = analyze(list(runs))
+    text = report.table()
+    assert "== ctl1.0" in text and "== ctl2.0" in text and "== comparison" in text
+    last_a, last_b = report.runs[0].final, report.runs[1].final
+    t = np.arange(STEPS) * arm.CONTROL_PERIOD
+    assert last_b.mean_mm == pytest.approx(
+        np.mean(_amplitude(3, 2.0) * (1 + 0.5 * np.sin(2 * np.pi * t))), rel=1e-9
+    )
+    assert last_b.samples == STEPS
+    comp = text.split("== comparison")[1]
+    assert f"{last_a.mean_mm:9.3f}" in comp and f"{last_b.mean_mm:9.3f}" in comp
+    first = report.runs[0].metrics[0].mean_mm
+    assert f"{first:.3f} -> {last_a.mean_mm:.3f} mm" in text
+
+
+def test_plots_are_real_pngs(runs, tmp_path):
+    import matplotlib.image as mpimg
+
+    paths = analyze(list(runs)).plots(tmp_path / "figs")
+    assert sorted(p.name for p in paths) == [
+        "error_iterations.png",
+        "error_time.png",
+        "muscle_errors.png",
+        "path3d.png",
+    ]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        img = mpimg.imread(p)
+        assert img.shape[0] > 200 and img.shape[1] > 300
+        assert img[..., :3].std() > 0.01  # not a blank canvas
+
+
+def test_errors():
+    with pytest.raises(ControlError, match="no logs"):
+        analyze([])
+    with pytest.raises(ControlError, match=r"\(N, 3\)"):
+        ee_error_mm(np.zeros((4, 3)), np.zeros((4, 2)))
