@@ -185,7 +185,8 @@ class Report:
                 first, last = run.metrics[0].mean_mm, run.final.mean_mm
                 ratio = last / first if first > 0 else float("nan")
                 lines.append(
-                    f"   mean error {first:.3f} -> {last:.3f} mm (x{ratio:.3f} over {len(run.metrics)} trials)"
+                    f"   mean error {first:.3f} -> {last:.3f} mm"
+                    f" (x{ratio:.3f} over {len(run.metrics)} trials)"
                 )
             lines.append("")
         if len(self.runs) > 1:
