@@ -3,8 +3,6 @@ on crafted data, learning on a small known nonlinear MIMO plant, state round tri
 
 import numpy as np
 import pytest
-
-from ltdm_control import ControlError
 from ltdm_control.controller import zero_phase_lowpass
 from ltdm_control.ddilc import (
     DdilcController,
@@ -16,6 +14,8 @@ from ltdm_control.ddilc import (
     reset_phi,
     xi_update,
 )
+
+from ltdm_control import ControlError
 
 
 class ToyPlant:

@@ -209,3 +209,47 @@ def gravity_torques(model: Any, q: np.ndarray, data: Any = None) -> np.ndarray:
         mujoco.mj_inverse(model, d)
         out[n] = d.qfrc_inverse[:N_JOINTS]
     return out[0] if single else out
+
+
+class StaticBaseline:
+    """Static co-contraction baseline: activations (N, 15) that hold gravity along a path.
+
+    For samples of the desired joint path (every ``every``-th, linearly
+    interpolated in between), the holding torque (gravity and payload) is
+    distributed onto the cables on top of the pretension ``pretension`` N by
+    :class:`TorqueDistributor`, and the muscle model's static inverse turns
+    the tensions into activations at the desired muscle lengths. The
+    pretension sets the co-contraction level that the muscle-length outputs
+    cannot observe (see ``ltdm_control.ddilc``).
+
+    Args:
+        muscles: has ``activation_for_tension(tension (15,) N, l_mt (15,) m)``.
+        holding_torque: callable q (7,) -> tau (7,) N m (e.g. the plant's
+            ``holding_torque_at``, or ``lambda q: gravity_torques(model, q)``).
+        moment_arms: callable q (7,) -> R (15, 7) m/rad, or None (nominal).
+        pretension: N, scalar or (15,). u_floor: smallest activation.
+        every: sub-sampling of the path.
+    """
+
+    def __init__(self, muscles, holding_torque, moment_arms=None, *, pretension=8.0, u_floor=0.02, every=10):
+        self.muscles = muscles
+        self.holding_torque = holding_torque
+        self.moment_arms = moment_arms
+        self.dist = TorqueDistributor(pretension)
+        self.u_floor = float(u_floor)
+        self.every = max(1, int(every))
+
+    def __call__(self, trajectory: Any) -> np.ndarray:
+        n = check_trajectory(trajectory, ("q", "y"))
+        q = np.asarray(trajectory.q, dtype=float)
+        y = np.asarray(trajectory.y, dtype=float)
+        idx = np.unique(np.r_[np.arange(0, n, self.every), n - 1])
+        us = np.empty((idx.size, N_MUSCLES))
+        for j, i in enumerate(idx):
+            R = _NOMINAL_R if self.moment_arms is None else self.moment_arms(q[i])
+            f = self.dist.tensions(self.holding_torque(q[i]), R)
+            us[j] = self.muscles.activation_for_tension(f, y[i])
+        out = np.empty((n, N_MUSCLES))
+        for c in range(N_MUSCLES):
+            out[:, c] = np.interp(np.arange(n), idx, us[:, c])
+        return np.clip(out, self.u_floor, 1.0)

@@ -53,12 +53,12 @@ DDILC_PARAMS = ParamSet(
             Param(
                 "kp",
                 "double",
-                40.0,
-                "initial feedback gain on the muscle-length error (1/m); Xi's first block starts at -(kp+kd/dt)",
+                150.0,
+                "initial feedback gain on the length error (1/m); Xi_1 starts at -(kp+kd/dt)",
                 0.0,
                 1.0e4,
             ),
-            Param("kd", "double", 1.0, "initial derivative gain (s/m); needs window >= 2", 0.0, 1.0e3),
+            Param("kd", "double", 6.0, "initial derivative gain (s/m); needs window >= 2", 0.0, 1.0e3),
             Param(
                 "xi_ratio",
                 "double",
@@ -134,9 +134,9 @@ PID_PARAMS = ParamSet(
         "pid",
         _COMMON
         + (
-            Param("kp", "double", 400.0, "proportional gain (N m/rad) at the knee of fal()", 0.0, 1.0e5),
-            Param("ki", "double", 400.0, "integral gain (N m/(rad s))", 0.0, 1.0e5),
-            Param("kd", "double", 25.0, "derivative gain (N m s/rad)", 0.0, 1.0e4),
+            Param("kp", "double", 4000.0, "proportional gain (N m/rad) at the knee of fal()", 0.0, 1.0e5),
+            Param("ki", "double", 2000.0, "integral gain (N m/(rad s))", 0.0, 1.0e5),
+            Param("kd", "double", 100.0, "derivative gain (N m s/rad)", 0.0, 1.0e4),
             Param(
                 "alpha", "double", 0.6, "exponent of the nonlinear error term fal(e, alpha, delta)", 0.1, 1.0
             ),
@@ -152,8 +152,8 @@ CMC_PARAMS = ParamSet(
         "cmc",
         _COMMON
         + (
-            Param("kp", "double", 400.0, "PD stiffness on the joint error (1/s^2)", 0.0, 1.0e5),
-            Param("kv", "double", 40.0, "PD damping on the joint velocity error (1/s)", 0.0, 1.0e4),
+            Param("kp", "double", 1600.0, "PD stiffness on the joint error (1/s^2)", 0.0, 1.0e5),
+            Param("kv", "double", 80.0, "PD damping on the joint velocity error (1/s)", 0.0, 1.0e4),
             Param(
                 "lookahead", "double", 0.01, "T: look-ahead window (s); desired state taken at t+T", 0.0, 0.5
             ),

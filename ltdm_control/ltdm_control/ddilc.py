@@ -87,7 +87,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
 from ltdm_msgs_py.params import ParameterError
 
 from . import ControlError

@@ -1,0 +1,101 @@
+"""The closed loop on the arm sim: DDILC learns a short sine trial and beats PID and CMC."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ltdm_msgs_py import arm
+
+pytest.importorskip("mujoco")
+from ltdm_control.baselines import Cmc, NonlinearPid  # noqa: E402
+from ltdm_control.controller import StaticBaseline  # noqa: E402
+from ltdm_control.ddilc import DdilcController  # noqa: E402
+from ltdm_control.loop import return_to_start, run_experiment, run_trial  # noqa: E402
+from ltdm_control.muscle import HillMuscles, params_from_config  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+from ltdm_control import ControlError  # noqa: E402
+
+DT = arm.CONTROL_PERIOD
+
+
+def sine_trajectory(plant, seconds, amp=0.15):
+    """A joint-space sine around mid-range (two periods), desired lengths and hand path from the model."""
+    n = int(round(seconds / DT))
+    t = np.arange(n) * DT
+    span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
+    phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
+    s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / 0.5, 0, 1)))[:, None]  # smooth start from rest
+    q = arm.JOINT_MID + s * span * (np.sin(4 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
+    y = np.array([plant.muscle_lengths_at(qi) for qi in q])
+    p = np.array([plant.ee_pos_at(qi) for qi in q])
+    return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, DT, axis=0), dt=DT)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    plant = ArmPlant(PlantConfig(dt=DT))
+    mp = params_from_config(plant.muscle_lengths_at)
+    return plant, mp, sine_trajectory(plant, 3.0)
+
+
+def test_ddilc_falls_across_iterations_and_beats_pid_and_cmc(setup):
+    plant, mp, traj = setup
+    muscles = HillMuscles(mp, DT)
+    base = StaticBaseline(muscles, plant.holding_torque_at, plant.moment_arms_at)
+    ddilc = DdilcController(baseline=base)
+    res = run_experiment(plant, ddilc, muscles, traj, 5)
+    errs = [r.mean_error_mm for r in res]
+    print("DDILC mean end-effector error per iteration (mm):", [round(e, 2) for e in errs])
+    assert all(b < a for a, b in zip(errs, errs[1:], strict=False)), errs
+    assert errs[-1] < 0.3 * errs[0], errs
+    pid = NonlinearPid(muscles=muscles, moment_arms=plant.moment_arms_at)
+    e_pid = run_experiment(plant, pid, muscles, traj, 1)[0].mean_error_mm
+    cmc = Cmc(muscles=muscles, model=plant.model, moment_arms=plant.moment_arms_at)
+    e_cmc = run_experiment(plant, cmc, muscles, traj, 1)[0].mean_error_mm
+    print(f"PID {e_pid:.2f} mm, CMC {e_cmc:.2f} mm, DDILC after 5 iterations {errs[-1]:.2f} mm")
+    assert errs[-1] < e_pid and errs[-1] < e_cmc
+    # the record is complete and within the cable and excitation limits
+    r = res[-1]
+    assert r.u.shape == (len(traj.t), 15) and r.tension.shape == (len(traj.t), 15)
+    assert r.u.min() >= 0 and r.u.max() <= 1
+    assert np.all(r.tension >= arm.MIN_TENSION) and np.all(r.tension <= arm.MAX_TENSION)
+    assert r.stats["learned"] and np.isfinite(r.ee_error).all()
+
+
+def test_run_trial_calls_on_step_and_cut_short_trial_does_not_learn(setup):
+    plant, mp, traj = setup
+    short = SimpleNamespace(
+        **{k: (v[:300] if isinstance(v, np.ndarray) else v) for k, v in vars(traj).items()}
+    )
+    muscles = HillMuscles(mp, DT)
+    ddilc = DdilcController()
+    seen = []
+    r = run_trial(plant, ddilc, muscles, short, 0, on_step=lambda i, m, u, f: seen.append(i))
+    assert seen == list(range(300)) and ddilc.iteration == 1 and r.k == 0
+
+    def boom(i, m, u, f):
+        if i == 100:
+            raise RuntimeError("operator stop")
+
+    uf = ddilc.state_dict()["u_f"].copy()
+    with pytest.raises(RuntimeError):
+        run_trial(plant, ddilc, muscles, short, 1, on_step=boom)
+    assert ddilc.iteration == 1  # no learning from the partial trial
+    np.testing.assert_array_equal(ddilc.state_dict()["u_f"], uf)
+
+
+def test_return_to_start_gentle_move_and_reset(setup):
+    plant, mp, traj = setup
+    muscles = HillMuscles(mp, DT)
+    q_start = traj.q[0]
+    m = plant.reset(q_start + np.array([0.1, 0.2, -0.1, 0.3, 0.2, 0.2, -0.2]).clip(-0.5, 0.5) * 0.5)
+    m = return_to_start(plant, q_start, mode="move", muscles=muscles, measurement=m, duration=1.0, tol=0.02)
+    assert np.all(np.abs(m.q - q_start) < 0.02)
+    m = return_to_start(plant, q_start, mode="reset")
+    np.testing.assert_allclose(m.q, q_start, atol=1e-9)
+    with pytest.raises(ControlError):
+        return_to_start(plant, q_start, mode="teleport")
+    with pytest.raises(ControlError):
+        return_to_start(plant, q_start, mode="move")
