@@ -131,6 +131,7 @@ class Client:
 @pytest.fixture
 def hub():
     plant = StandInPlant()
+    plant.dt = 0.002
     h = HubEmulator(plant, HubConfig(rate_hz=500.0, command_timeout_s=0.2, seed=7)).start()
     try:
         yield h
@@ -162,6 +163,8 @@ def test_config_and_fault_validation():
         HubFaults(channel_faults=(1, 2))
     with pytest.raises(HubError, match="plant must have"):
         HubEmulator(object())
+    with pytest.raises(HubError, match="period"):
+        HubEmulator(StandInPlant(dt=0.002))
     h = HubEmulator(StandInPlant())
     with pytest.raises(HubError, match="not started"):
         _ = h.address
@@ -323,7 +326,7 @@ def test_fault_injection_is_deterministic_for_a_seed():
         h.set_faults(drop=0.3, corrupt=0.2, duplicate=0.2, reorder=0.2)
         for k in range(300):
             h._emit(k.to_bytes(4, "little") * 4, ("127.0.0.1", 9))
-        return out, h.session
+        return out
 
     a, b, c = run(1), run(1), run(2)
     assert a == b and a != c

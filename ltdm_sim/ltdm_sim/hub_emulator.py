@@ -55,6 +55,8 @@ from ltdm_msgs_py import arm, wire
 
 from . import SimError
 
+_SYSRAND = random.SystemRandom()
+
 
 class HubError(SimError):
     """The hub emulator was misconfigured or misused."""
@@ -195,7 +197,8 @@ class HubEmulator:
     """The emulated hub: a UDP server on loopback in a background thread.
 
     Args:
-        plant: the plant; None builds ``ltdm_sim.plant.ArmPlant(PlantConfig())``.
+        plant: the plant; None builds ``ltdm_sim.plant.ArmPlant(PlantConfig(dt=1/rate_hz))``.
+            Its period (``plant.dt``, if it has one) must equal the hub's.
         config: see :class:`HubConfig`.
 
     Use ``start()`` / ``stop()`` (or a ``with`` block); ``address`` is the
@@ -207,11 +210,16 @@ class HubEmulator:
         if plant is None:
             from .plant import ArmPlant, PlantConfig  # the real MuJoCo plant
 
-            plant = ArmPlant(PlantConfig())
+            plant = ArmPlant(PlantConfig(dt=1.0 / self.config.rate_hz))
         if not (callable(getattr(plant, "step", None)) and callable(getattr(plant, "reset", None))):
             raise HubError("plant must have reset(q0) and step(tension)")
         self.plant = plant
         self.period = 1.0 / self.config.rate_hz
+        dt = getattr(plant, "dt", None)
+        if isinstance(dt, float) and abs(dt - self.period) > 1e-9 * self.period:
+            raise HubError(
+                f"the plant's period {dt} s differs from the hub's {self.period} s (1 step per cycle)"
+            )
         self._rng = random.Random(self.config.seed)
         self._faults = HubFaults()
         self._lock = threading.Lock()
@@ -233,7 +241,12 @@ class HubEmulator:
     # ----- session state -------------------------------------------------------------------------
 
     def _new_session(self) -> None:
-        self.session = self._rng.randrange(1, 2**32)
+        # Session ids are truly random (a restarted process must not reuse one);
+        # only the fault injection follows the seed.
+        old = getattr(self, "session", 0)
+        self.session = old
+        while self.session in (0, old):
+            self.session = _SYSRAND.randrange(1, 2**32)
         self.counters.sessions.append(self.session)
         self._seq = 0
         self._host_session: int | None = None
@@ -479,6 +492,7 @@ class HubEmulator:
 
     def _feedback(self, m, status: int, cmd: wire.Command | None) -> wire.Feedback:
         motor_pos, motor_vel = wire.motor_from_length(m.muscle_length, m.muscle_velocity)
+        motor_pos = getattr(m, "motor_pos", motor_pos)  # the plant's encoder model, if it has one
         cf = self._faults.channel_faults
         return wire.Feedback(
             session=self.session,

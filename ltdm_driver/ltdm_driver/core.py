@@ -1,0 +1,503 @@
+"""DriverCore: the UDP link and the safety layer combined; what the driver node wraps.
+
+One control cycle (:meth:`DriverCore.step`, run at ``rate_hz`` by
+:meth:`DriverCore.start` in a background thread, or called by the owner):
+
+1. read every datagram waiting (:class:`~ltdm_driver.link.UdpLink` filters
+   source, CRC, session and sequence);
+2. handle HELLO_ACK (open the session), hub restarts (FAULT, new HELLO) and
+   fresh feedback: convert it to an :class:`ArmState` and run the guards;
+3. run the watchdogs (feedback, controller command);
+4. send one COMMAND built from the state (see :mod:`ltdm_driver.safety`),
+   or a HELLO while no session is open or the feedback has stopped.
+
+Thread safety: ``submit_command``, ``enable``, ``estop`` and ``reset`` may be
+called from any thread; they take the same lock as ``step``.
+
+Muscle lengths and velocities come from the motor encoders through the arm
+table (``length = MUSCLE_LENGTH_AT_ZERO - SPOOL_RADIUS * motor_pos``); joint
+angles and tensions are the hub's sensors. The hub does not measure the
+end-effector (the paper uses an external visual sensor), so ArmState has none.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ltdm_msgs_py import arm, wire
+
+from . import DriverError
+from .link import UdpLink
+from .safety import SafetyConfig, State, Supervisor, Transition, validate_tensions
+
+
+class DriverConfigError(DriverError):
+    """A driver parameter outside its valid range."""
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """Configuration of the driver core.
+
+    Attributes:
+        hub_host, hub_port: the hub's UDP address.
+        bind_host, bind_port: local address of the driver's socket (0: ephemeral port).
+        rate_hz: command rate (Hz), up to 1000.
+        hello_interval_s: period of HELLO while no session is open (s).
+        late_after_s: a feedback gap longer than this counts as late (s).
+        success_window: commands over which the success rate is computed.
+        safety: limits and watchdogs (:class:`~ltdm_driver.safety.SafetyConfig`).
+    """
+
+    hub_host: str = "127.0.0.1"
+    hub_port: int = 47100
+    bind_host: str = "127.0.0.1"
+    bind_port: int = 0
+    rate_hz: float = arm.CONTROL_RATE
+    hello_interval_s: float = 0.1
+    late_after_s: float = 0.005
+    success_window: int = 1000
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.rate_hz <= 1000.0:
+            raise DriverConfigError(f"rate_hz={self.rate_hz}: must be within [1, 1000] Hz")
+        if not 1e-3 <= self.hello_interval_s <= 10.0:
+            raise DriverConfigError(f"hello_interval_s={self.hello_interval_s}: must be within [0.001, 10] s")
+        if not 1e-4 <= self.late_after_s <= 10.0:
+            raise DriverConfigError(f"late_after_s={self.late_after_s}: must be within [1e-4, 10] s")
+        if not 10 <= self.success_window <= 100_000:
+            raise DriverConfigError(f"success_window={self.success_window}: must be within [10, 100000]")
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One feedback as SI arrays (the driver's Measurement).
+
+    Attributes:
+        t: hub time (s); stamp: host time.monotonic() at arrival (s).
+        q, qd: joint angles (rad) and velocities (rad/s), shape (7,).
+        muscle_length, muscle_velocity: from the motor encoders (m, m/s), shape (15,).
+        tension: measured tensions (N), shape (15,).
+        motor_pos, motor_vel: motor angles (rad) and velocities (rad/s), shape (15,).
+        channel_faults: per-channel fault bits, shape (15,); hub_status: status bits.
+        command_seq: the echoed command sequence number.
+    """
+
+    t: float
+    stamp: float
+    q: np.ndarray
+    qd: np.ndarray
+    muscle_length: np.ndarray
+    muscle_velocity: np.ndarray
+    tension: np.ndarray
+    motor_pos: np.ndarray
+    motor_vel: np.ndarray
+    channel_faults: np.ndarray
+    hub_status: int
+    command_seq: int
+
+    @classmethod
+    def from_feedback(cls, fb: wire.Feedback, stamp: float) -> ArmState:
+        length, vel = wire.length_from_motor(fb.motor_pos, fb.motor_vel)
+        length.setflags(write=False)
+        vel.setflags(write=False)
+        return cls(
+            t=fb.hub_time_ns * 1e-9,
+            stamp=stamp,
+            q=fb.joint_pos,
+            qd=fb.joint_vel,
+            muscle_length=length,
+            muscle_velocity=vel,
+            tension=fb.tension,
+            motor_pos=fb.motor_pos,
+            motor_vel=fb.motor_vel,
+            channel_faults=fb.channel_faults,
+            hub_status=fb.status,
+            command_seq=fb.command_seq,
+        )
+
+
+_PRETENSION = np.array(arm.MIN_TENSION)
+_PRETENSION.setflags(write=False)
+
+
+class DriverCore:
+    """Link + safety. See the module docs for one cycle.
+
+    Args:
+        config: see :class:`DriverConfig`.
+        on_state: called (in the driver thread) with each fresh :class:`ArmState`.
+        on_transition: called with each :class:`~ltdm_driver.safety.Transition`.
+    """
+
+    def __init__(
+        self,
+        config: DriverConfig | None = None,
+        on_state: Callable[[ArmState], None] | None = None,
+        on_transition: Callable[[Transition], None] | None = None,
+    ) -> None:
+        self.config = config or DriverConfig()
+        c = self.config
+        self.link = UdpLink(c.hub_host, c.hub_port, c.bind_host, c.bind_port, c.late_after_s)
+        self.safety = Supervisor(c.safety, on_transition)
+        self.on_state = on_state
+        self.period = 1.0 / c.rate_hz
+        self.session = random.SystemRandom().randrange(1, 2**32)
+        self._seq = 0
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self.latest: ArmState | None = None
+        self.hub_id = ""
+        self._last_feedback = -math.inf
+        self._last_hello = -math.inf
+        self._hello_since = -math.inf
+        self._cmd: np.ndarray | None = None
+        self._cmd_time = -math.inf
+        self._cmd_stale = True
+        self._sent = _PRETENSION
+        self._last_send_time: float | None = None
+        self._reset_from_seq: int | None = None
+        self._success = deque(maxlen=c.success_window)
+        self.counters = {
+            "commands_submitted": 0,
+            "commands_rejected": 0,
+            "commands_slew_limited": 0,
+            "command_timeouts": 0,
+            "hub_restarts": 0,
+            "cycles": 0,
+            "overruns": 0,
+        }
+        self.last_reject_reason = ""
+
+    # ----- lifecycle -------------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the socket (idempotent)."""
+        self.link.open()
+
+    def close(self) -> None:
+        self.stop()
+        self.link.close()
+
+    def start(self) -> DriverCore:
+        """Open the link and run :meth:`step` at ``rate_hz`` in a background thread."""
+        if self._thread is not None:
+            raise DriverError("the driver is already running")
+        self.open()
+        self._running.set()
+        self._thread = threading.Thread(target=self._loop, name="ltdm-driver", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop after a last safe command (pretension, not enabled)."""
+        if self._thread is not None:
+            self._running.clear()
+            self._thread.join(timeout=10.0)
+            self._thread = None
+            with self._lock:
+                if self.safety.state is State.ENABLED:
+                    self.safety.transition(State.CONNECTED, "driver stopped", time.monotonic())
+                if self.link.is_open and self.link.hub_session is not None:
+                    self._send_command(time.monotonic())
+
+    def __enter__(self) -> DriverCore:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _loop(self) -> None:
+        next_t = time.monotonic()
+        while self._running.is_set():
+            now = time.monotonic()
+            if next_t > now:
+                time.sleep(next_t - now)
+                now = time.monotonic()
+            self.step(now)
+            next_t += self.period
+            if now - next_t > 5 * self.period:
+                self.counters["overruns"] += 1
+                next_t = now + self.period
+
+    # ----- the API the node uses ---------------------------------------------------------------------
+
+    @property
+    def state(self) -> State:
+        return self.safety.state
+
+    def submit_command(self, tensions, now: float | None = None) -> np.ndarray:
+        """Set the controller's latest tension command (N, shape (15,)); raises CommandError if invalid.
+
+        The command is used while ENABLED and younger than the command timeout.
+        """
+        try:
+            t = validate_tensions(tensions)
+        except DriverError as exc:
+            with self._lock:
+                self.counters["commands_rejected"] += 1
+                self.last_reject_reason = str(exc)
+            raise
+        with self._lock:
+            self._cmd = t
+            self._cmd_time = time.monotonic() if now is None else now
+            self.counters["commands_submitted"] += 1
+        return t
+
+    def enable(self, on: bool, now: float | None = None) -> tuple[bool, str]:
+        """Enable (CONNECTED -> ENABLED) or disable (ENABLED -> CONNECTED); (success, message)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            st = self.safety.state
+            if not on:
+                if st is State.ENABLED:
+                    self.safety.transition(State.CONNECTED, "disabled on request", now)
+                    return True, "disabled"
+                return True, f"not enabled ({st.value})"
+            if st is State.ENABLED:
+                return True, "already enabled"
+            if st is not State.CONNECTED:
+                return False, f"cannot enable in state {st.value}" + (
+                    f" ({self.safety.fault_reason})" if st in (State.FAULT, State.ESTOP) else ""
+                )
+            if now - self._last_feedback > self.config.safety.feedback_timeout_s:
+                return False, "cannot enable: no fresh feedback from the hub"
+            self._sent = self.latest.tension.copy() if self.latest is not None else _PRETENSION
+            self._sent = np.clip(self._sent, arm.MIN_TENSION, arm.MAX_TENSION)
+            self.safety.transition(State.ENABLED, "enabled on request", now)
+            return True, "enabled"
+
+    def estop(self, reason: str = "e-stop requested", now: float | None = None) -> None:
+        """Latch the e-stop (any state); the hub is told at once."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self._reset_from_seq = None
+            self.safety.transition(State.ESTOP, reason, now)
+            if self.link.is_open and self.link.hub_session is not None:
+                self._send_command(now)
+
+    def reset(self, now: float | None = None) -> tuple[bool, str]:
+        """Clear a latched ESTOP or FAULT once its cause is gone; (accepted, message).
+
+        ESTOP: FLAG_RESET is sent until the hub reports its e-stop clear for a
+        command sent after the request; then CONNECTED. FAULT: CONNECTED at once
+        if the feedback is fresh and the hub reports no fault.
+        """
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            st = self.safety.state
+            if st is State.ESTOP:
+                if self.link.hub_session is None:
+                    return False, "cannot reset the e-stop: no hub session"
+                self._reset_from_seq = self._seq
+                return True, "e-stop reset requested; waiting for the hub to clear its e-stop"
+            if st is State.FAULT:
+                why = self._fault_cause(now)
+                if why:
+                    return False, f"fault persists: {why}"
+                self.safety.transition(State.CONNECTED, "fault reset on request", now)
+                return True, "fault reset"
+            return True, f"nothing to reset ({st.value})"
+
+    def stats(self) -> dict:
+        """Link statistics, counters, success rate and state (plain data)."""
+        with self._lock:
+            s = self.link.summary()
+            s.update(self.counters)
+            s["success_rate"] = self.success_rate()
+            s["state"] = self.safety.state.value
+            s["fault_reason"] = self.safety.fault_reason
+            s["command_stale"] = self._cmd_stale
+            s["hub_session"] = self.link.hub_session or 0
+            s["hub_id"] = self.hub_id
+            return s
+
+    def success_rate(self) -> float:
+        """Fraction of the commands sent over the window that the hub reports as received (nan if none)."""
+        if len(self._success) < 2:
+            return float("nan")
+        (s0, r0), (s1, r1) = self._success[0], self._success[-1]
+        if s1 <= s0:
+            return float("nan")
+        return min(1.0, ((r1 - r0) & 0xFFFFFFFF) / (s1 - s0))
+
+    # ----- one cycle ---------------------------------------------------------------------------------------
+
+    def step(self, now: float | None = None) -> ArmState | None:
+        """Run one control cycle (see module docs); returns the latest ArmState (or None)."""
+        now = time.monotonic() if now is None else now
+        fresh: list[ArmState] = []
+        with self._lock:
+            self.counters["cycles"] += 1
+            associated = self.link.hub_session
+            packets, foreign = self.link.receive(now)
+            sf = self.safety
+            n_fb = 0
+            for pkt in packets:
+                if isinstance(pkt, wire.HelloAck):
+                    self._on_ack(pkt, now)
+                elif isinstance(pkt, wire.Feedback):
+                    n_fb += 1
+                    fresh.append(self._on_feedback(pkt, now))
+            if foreign and associated is not None and self.link.hub_session == associated:
+                self.counters["hub_restarts"] += 1
+                old = associated
+                self.link.dissociate()
+                sf.fault(f"hub restarted (session {old:#x} -> {foreign[-1]:#x})", now)
+                self._hello_since = now
+            if n_fb:
+                if self.link.worst_gap >= sf.config.max_consecutive_lost:
+                    sf.fault(f"{self.link.worst_gap} consecutive feedback packets lost", now)
+                why = sf.note_feedback_timing(self._late_delta(), n_fb)
+                if why:
+                    sf.fault(why, now)
+            self._watchdogs(now)
+            self._transmit(now)
+        if self.on_state is not None:
+            for s in fresh:
+                self.on_state(s)
+        return self.latest
+
+    _late_seen = 0
+
+    def _late_delta(self) -> int:
+        d = self.link.stats.late - self._late_seen
+        self._late_seen = self.link.stats.late
+        return d
+
+    def _on_ack(self, ack: wire.HelloAck, now: float) -> None:
+        if ack.echo_session != self.session or self.link.hub_session is not None:
+            return
+        if ack.version != wire.PROTOCOL_VERSION:
+            ours = wire.PROTOCOL_VERSION
+            self.safety.event(f"hub refused protocol version {ours} (offered {ack.version})", now)
+            return
+        if (ack.n_muscles, ack.n_joints) != (arm.N_MUSCLES, arm.N_JOINTS):
+            self.safety.fault(
+                f"hub {ack.hub_id} serves {ack.n_muscles} muscles / {ack.n_joints} joints, "
+                f"not {arm.N_MUSCLES} / {arm.N_JOINTS}",
+                now,
+            )
+            return
+        self.link.associate(ack.session)
+        self.hub_id = ack.hub_id
+        self._last_feedback = now  # the feedback watchdog starts now
+        self._success.clear()
+        if self.safety.state is State.DISCONNECTED:
+            self.safety.transition(
+                State.CONNECTED, f"session {ack.session:#x} with hub {ack.hub_id!r} ({ack.rate_hz} Hz)", now
+            )
+        else:
+            self.safety.event(f"re-associated with hub session {ack.session:#x}", now)
+
+    def _on_feedback(self, fb: wire.Feedback, now: float) -> ArmState:
+        state = ArmState.from_feedback(fb, now)
+        self.latest = state
+        self._last_feedback = now
+        self._success.append((self.link.stats.tx_commands, fb.commands_received))
+        sf = self.safety
+        if sf.state is State.ESTOP:
+            if (
+                self._reset_from_seq is not None
+                and fb.command_seq != 0xFFFFFFFF
+                and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
+            ):
+                self._reset_from_seq = None
+                if fb.status & wire.STATUS_ESTOP:
+                    sf.event("e-stop reset refused: the hub's e-stop is still active", now)
+                else:
+                    sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
+        elif fb.status & wire.STATUS_ESTOP:
+            self._reset_from_seq = None
+            sf.transition(State.ESTOP, "hub reports e-stop", now)
+        if sf.state in (State.CONNECTED, State.ENABLED):
+            why = self._feedback_cause(fb)
+            if why:
+                sf.fault(why, now)
+        return state
+
+    def _feedback_cause(self, fb: wire.Feedback) -> str:
+        bad = fb.status & wire.STATUS_FAULT_MASK
+        if bad:
+            return "hub status: " + ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
+        if fb.channel_faults.any():
+            i = int(np.flatnonzero(fb.channel_faults)[0])
+            names = wire.flag_names(int(fb.channel_faults[i]), wire.CHANNEL_FAULT_NAMES)
+            return f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}"
+        return self.safety.check_joints(fb.joint_pos) or ""
+
+    def _fault_cause(self, now: float) -> str:
+        if self.link.hub_session is None:
+            return "no hub session"
+        if now - self._last_feedback > self.config.safety.feedback_timeout_s:
+            return "no fresh feedback"
+        if self.latest is not None:
+            fb_status = self.latest.hub_status
+            if fb_status & wire.STATUS_FAULT_MASK or self.latest.channel_faults.any():
+                return "hub still reports a fault"
+            why = self.safety.check_joints(self.latest.q)
+            if why:
+                return why
+        return ""
+
+    def _watchdogs(self, now: float) -> None:
+        sf = self.safety
+        cfg = sf.config
+        silent = now - self._last_feedback
+        if sf.state in (State.CONNECTED, State.ENABLED) and silent > cfg.feedback_timeout_s:
+            sf.fault(f"no valid feedback for {silent * 1e3:.0f} ms", now)
+        stale = now - self._cmd_time > cfg.command_timeout_s
+        if stale and not self._cmd_stale and sf.state is State.ENABLED:
+            self.counters["command_timeouts"] += 1
+            ms = cfg.command_timeout_s * 1e3
+            sf.event(f"no controller command for {ms:.0f} ms: holding pretension", now)
+        self._cmd_stale = stale
+
+    def _transmit(self, now: float) -> None:
+        link = self.link
+        quiet = now - self._last_feedback > self.config.safety.feedback_timeout_s
+        need_hello = link.hub_session is None or quiet
+        if need_hello and now - self._last_hello >= self.config.hello_interval_s:
+            if link.hub_session is not None and self.safety.state is not State.DISCONNECTED:
+                link.dissociate()  # the hub went quiet: it may have restarted and forgotten us
+            self._last_hello = now
+            link.send(wire.Hello(self.session, self._next_seq(), time.monotonic_ns()), now)
+        if link.hub_session is not None:
+            self._send_command(now)
+
+    def _send_command(self, now: float) -> None:
+        st = self.safety.state
+        flags = 0
+        tensions = _PRETENSION
+        if st is State.ENABLED:
+            flags = wire.FLAG_ENABLE
+            if self._cmd is not None and not self._cmd_stale:
+                dt = self.period if self._last_send_time is None else now - self._last_send_time
+                tensions, limited = self.safety.slew(self._cmd, self._sent, dt)
+                if limited:
+                    self.counters["commands_slew_limited"] += 1
+        elif st is State.ESTOP:
+            flags = wire.FLAG_RESET if self._reset_from_seq is not None else wire.FLAG_ESTOP
+        if st is not State.ENABLED or self._cmd_stale:
+            tensions = _PRETENSION
+        # last line of defence: never send anything outside the limits
+        tensions = np.clip(tensions, arm.MIN_TENSION, arm.MAX_TENSION)
+        cmd = wire.Command(self.session, self._next_seq(), time.monotonic_ns(), flags, tensions)
+        if self.link.send(cmd, now):
+            self._sent = cmd.tensions
+            self._last_send_time = now
+
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq = (s + 1) & 0xFFFFFFFF
+        return s

@@ -1,0 +1,215 @@
+"""Safety layer: explicit driver states, logged transitions, command validation, guards.
+
+States (:class:`State`) and what the driver sends in each:
+
+=============  =====================================================================
+DISCONNECTED   no hub session yet: HELLO every ``hello_interval_s``, no commands
+CONNECTED      hub session open, feedback fresh: pretension, FLAG_ENABLE clear
+ENABLED        controller tensions (validated, slew-limited), FLAG_ENABLE; pretension
+               if the controller's last command is older than ``command_timeout_s``
+FAULT          a guard tripped (below): pretension, FLAG_ENABLE clear; latched
+ESTOP          e-stop (topic, service, API or the hub's button): pretension with
+               FLAG_ESTOP; latched until an explicit reset
+=============  =====================================================================
+
+Transitions (each logged with its time and reason, :attr:`Supervisor.log`):
+DISCONNECTED -> CONNECTED on a valid HELLO_ACK; CONNECTED <-> ENABLED by
+``enable(True/False)``; CONNECTED/ENABLED -> FAULT on a guard; any -> ESTOP
+on e-stop; FAULT -> CONNECTED / ESTOP -> CONNECTED only by ``reset()`` once
+the cause is gone (never straight back to ENABLED).
+
+Guards (FAULT): no valid feedback for ``feedback_timeout_s``; a hub fault
+status bit (EtherCAT, overtemp, power, channel) or a channel fault bit; a
+joint outside its range widened by ``joint_margin``; ``max_consecutive_lost``
+feedback packets lost in a row (libfranka stops after 20); more than
+``late_limit`` late feedback packets within the last ``late_window`` (the
+KUKA RSI idea); a hub restart (new session); optionally a command success
+rate below ``min_success_rate``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import DriverError
+
+
+class CommandError(DriverError):
+    """A tension command that is not 15 finite values within [MIN_TENSION, MAX_TENSION]."""
+
+
+class SafetyConfigError(DriverError):
+    """A safety parameter outside its valid range."""
+
+
+class State(enum.Enum):
+    DISCONNECTED = "disconnected"
+    CONNECTED = "connected"
+    ENABLED = "enabled"
+    FAULT = "fault"
+    ESTOP = "estop"
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits and time-outs of the safety layer (s, rad, N/s).
+
+    Attributes:
+        command_timeout_s: controller command older than this -> hold pretension.
+        feedback_timeout_s: no valid feedback for this long -> FAULT.
+        joint_margin: a joint this far outside its range (rad) -> FAULT.
+        max_consecutive_lost: this many feedback packets lost in a row -> FAULT.
+        late_limit: more late feedback packets than this within ``late_window`` -> FAULT.
+        late_window: number of recent feedback packets the late limit looks at.
+        slew_limit: largest tension rate of change (N/s); 0 disables the limiter.
+        min_success_rate: command success rate below this -> FAULT (0 disables).
+    """
+
+    command_timeout_s: float = 0.05
+    feedback_timeout_s: float = 0.1
+    joint_margin: float = 0.1
+    max_consecutive_lost: int = 20
+    late_limit: int = 100
+    late_window: int = 1000
+    slew_limit: float = 0.0
+    min_success_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("command_timeout_s", 1e-3, 10.0),
+            ("feedback_timeout_s", 1e-3, 10.0),
+            ("joint_margin", 0.0, 1.0),
+            ("max_consecutive_lost", 1, 100_000),
+            ("late_limit", 0, 1_000_000),
+            ("late_window", 1, 1_000_000),
+            ("slew_limit", 0.0, 1e6),
+            ("min_success_rate", 0.0, 1.0),
+        )
+        for name, lo, hi in checks:
+            v = getattr(self, name)
+            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not number or not math.isfinite(v) or not lo <= v <= hi:
+                raise SafetyConfigError(f"{name}={v!r}: must be a number within [{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One logged state change: time (monotonic s), from, to, reason."""
+
+    t: float
+    old: State
+    new: State
+    reason: str
+
+
+def validate_tensions(tensions) -> np.ndarray:
+    """Check a controller command: 15 finite tensions (N) within [MIN_TENSION, MAX_TENSION].
+
+    Returns a read-only float64 copy, shape (15,); raises CommandError saying what is wrong.
+    """
+    try:
+        t = np.array(tensions, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise CommandError(f"tension command is not numeric: {exc}") from None
+    if t.shape != (arm.N_MUSCLES,):
+        raise CommandError(f"tension command: expected {arm.N_MUSCLES} values, got shape {t.shape}")
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise CommandError(f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]} is not finite")
+    low = t < arm.MIN_TENSION
+    high = t > arm.MAX_TENSION
+    if low.any() or high.any():
+        i = int(np.flatnonzero(low | high)[0])
+        raise CommandError(
+            f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]:g} N outside "
+            f"[{arm.MIN_TENSION[i]:g}, {arm.MAX_TENSION[i]:g}] N"
+        )
+    t.setflags(write=False)
+    return t
+
+
+class Supervisor:
+    """The state machine and the guards (pure: the caller passes the time in).
+
+    Args:
+        config: see :class:`SafetyConfig`.
+        on_transition: called with each :class:`Transition` (e.g. to log it).
+    """
+
+    def __init__(self, config: SafetyConfig | None = None, on_transition: Callable | None = None) -> None:
+        self.config = config or SafetyConfig()
+        self.state = State.DISCONNECTED
+        self.log: deque[Transition] = deque(maxlen=1000)
+        self.on_transition = on_transition
+        self.fault_reason = ""
+        self._late: deque[int] = deque(maxlen=self.config.late_window)
+        self._n_late = 0
+        self._lo = arm.JOINT_LOWER - self.config.joint_margin
+        self._hi = arm.JOINT_UPPER + self.config.joint_margin
+        self.events: deque[tuple[float, str]] = deque(maxlen=1000)
+
+    def transition(self, new: State, reason: str, now: float) -> bool:
+        """Change state (logged). Returns False if already in ``new``."""
+        if new is self.state:
+            return False
+        tr = Transition(now, self.state, new, reason)
+        self.state = new
+        if new in (State.FAULT, State.ESTOP):
+            self.fault_reason = reason
+        self.log.append(tr)
+        if self.on_transition is not None:
+            self.on_transition(tr)
+        return True
+
+    def event(self, text: str, now: float) -> None:
+        """Log a non-transition safety event (e.g. the command watchdog)."""
+        self.events.append((now, text))
+
+    def fault(self, reason: str, now: float) -> None:
+        """Go to FAULT (unless in ESTOP, which outranks it)."""
+        if self.state is not State.ESTOP:
+            self.transition(State.FAULT, reason, now)
+
+    def check_joints(self, q: np.ndarray) -> str | None:
+        """Reason if a joint angle (rad, shape (7,)) is outside its range plus margin."""
+        out = (q < self._lo) | (q > self._hi)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            return (
+                f"joint {arm.JOINT_NAMES[i]} at {q[i]:.3f} rad outside "
+                f"[{arm.JOINT_LOWER[i]:g}, {arm.JOINT_UPPER[i]:g}] +- {self.config.joint_margin:g} rad"
+            )
+        return None
+
+    def note_feedback_timing(self, late: int, accepted: int) -> str | None:
+        """Account ``accepted`` feedback packets of which ``late`` were late; reason if over the limit."""
+        window = self._late
+        for k in range(accepted):
+            if len(window) == window.maxlen:
+                self._n_late -= window[0]
+            flag = 1 if k < late else 0
+            window.append(flag)
+            self._n_late += flag
+        n_late = self._n_late
+        if n_late > self.config.late_limit:
+            n, lim = len(self._late), self.config.late_limit
+            return f"{n_late} late feedback packets within the last {n} (limit {lim})"
+        return None
+
+    def slew(self, target: np.ndarray, previous: np.ndarray, dt: float) -> tuple[np.ndarray, bool]:
+        """Limit the change from ``previous`` to ``target`` (N, shape (15,)) over ``dt`` s."""
+        rate = self.config.slew_limit
+        if rate <= 0.0:
+            return target, False
+        step = rate * max(dt, 0.0)
+        limited = np.clip(target, previous - step, previous + step)
+        return limited, bool((limited != target).any())
