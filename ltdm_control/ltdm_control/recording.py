@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 from ltdm_msgs_py.convert import FixedLayout
+from ltdm_msgs_py.errors import ConversionError
 from ltdm_msgs_py.msgtypes import plain_types
 
 from ltdm_msgs_py import arm, topics
@@ -180,15 +181,24 @@ class _StepEncoder:
         self.stamp_dst = np.concatenate(stamp_dst)
         self.n_records = len(channels)
         self.n_floats = len(self.float_dst) // 8
+        # One scatter per step: source = the float bytes, then 28 bytes
+        # <seq u32, log_time u64, publish_time u64, sec i32, nsec u32>.
+        nf = 8 * self.n_floats
+        n_stamps = len(self.stamp_dst) // 8
+        src = [np.arange(nf)]
+        src.append(np.tile(nf + np.arange(0, 4), self.n_records))
+        src.append(np.tile(nf + np.arange(4, 20), self.n_records))
+        src.append(np.tile(nf + np.arange(20, 28), n_stamps))
+        self._src = np.concatenate(src)
+        self._dst = np.concatenate([self.float_dst, self.seq_dst, self.time_dst, self.stamp_dst])
 
     def encode(self, seq: int, t_ns: int, floats: np.ndarray) -> bytes:
-        buf = self.template.copy()
-        buf[self.float_dst] = floats.view(np.uint8)
         sec, nsec = divmod(t_ns, 1_000_000_000)
-        small = np.frombuffer(struct.pack("<IQQiI", seq, t_ns, t_ns, sec, nsec), dtype=np.uint8)
-        buf[self.seq_dst] = np.tile(small[0:4], self.n_records)
-        buf[self.time_dst] = np.tile(small[4:20], self.n_records)
-        buf[self.stamp_dst] = np.tile(small[20:28], len(self.stamp_dst) // 8)
+        src = np.frombuffer(
+            floats.tobytes() + struct.pack("<IQQiI", seq, t_ns, t_ns, sec, nsec), dtype=np.uint8
+        )
+        buf = self.template.copy()
+        buf[self._dst] = src[self._src]
         return buf.tobytes()
 
 
@@ -788,9 +798,11 @@ def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
     """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time."""
     ts_all, blocks_all = [], [[] for _ in range(n_blocks)]
     for log_t, rows in ch.rows():
-        if layout is not None and rows.shape[1] == layout.size and layout.matches(rows).all():
-            stamps, blocks = layout.decode(rows)
-        else:
+        try:
+            if layout is None:
+                raise ConversionError("no fixed layout")
+            stamps, blocks = layout.decode(rows)  # checks every constant byte
+        except ConversionError:
             stamps, blocks = _decode_slow(ch, rows, n_blocks)
         ts_all.append(log_t if stamps is None else stamps)
         for i, b in enumerate(blocks):

@@ -419,8 +419,12 @@ class FixedLayout:
         for off, n in self.blocks:
             const[off : off + 8 * n] = False
         const[self.padding] = False
-        self._const_idx = np.flatnonzero(const)
-        self._const_val = np.frombuffer(self.template, dtype=np.uint8)[self._const_idx]
+        # Constant bytes as contiguous ranges: slices compare much faster than fancy indexing.
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], const.astype(np.int8), [0]])))
+        tmpl = np.frombuffer(self.template, dtype=np.uint8)
+        self._const_ranges = [
+            (int(a), int(b), tmpl[a:b]) for a, b in zip(edges[::2], edges[1::2], strict=True)
+        ]
 
     # -- builders
     @classmethod
@@ -490,7 +494,10 @@ class FixedLayout:
         """Which rows (N, size) uint8 have this layout's constant bytes: bool (N,)."""
         if rows.ndim != 2 or rows.shape[1] != self.size:
             return np.zeros(len(rows), dtype=bool)
-        return np.all(rows[:, self._const_idx] == self._const_val, axis=1)
+        ok = np.ones(len(rows), dtype=bool)
+        for a, b, val in self._const_ranges:
+            ok &= np.all(rows[:, a:b] == val, axis=1)
+        return ok
 
     def decode(self, rows: np.ndarray) -> tuple[np.ndarray | None, list[np.ndarray]]:
         """Decode many messages at once.

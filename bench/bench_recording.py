@@ -1,0 +1,104 @@
+"""Benchmark: recorder cost per control step, and log-reading throughput.
+
+Prints ratios to baselines measured in the same run (no absolute claims):
+
+* recorder ``write_step`` vs ``mujoco.mj_step`` of a small model (one 1 ms control step of physics);
+* reading a log back (``read_log``) in messages per second, and the implied time for the
+  issue's worst case (100 iterations x 60 s at 1 kHz, 7 messages per step).
+
+Usage: ``.venv/bin/python -P bench/bench_recording.py [steps]``
+"""
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from ltdm_control.recording import STEP_TOPICS, Recorder, read_log
+
+SMALL_MODEL = """
+<mujoco><option timestep="0.001"/><worldbody>
+  <body><joint type="hinge" axis="0 1 0"/><geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.38"/>
+    <body pos="0 0 -0.38"><joint type="hinge" axis="0 1 0"/>
+      <geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.34"/>
+    </body></body></worldbody></mujoco>
+"""
+
+
+def _best(fn, repeat=3):
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main(steps: int = 20000) -> None:
+    rng = np.random.default_rng(0)
+    data = {
+        "q": rng.random(7),
+        "dq": rng.random(7),
+        "length": rng.random(15),
+        "velocity": rng.random(15),
+        "tension": rng.random(15),
+        "length_desired": rng.random(15),
+        "command": rng.random(15),
+        "activation": rng.random(15),
+        "ee": rng.random(3),
+        "ee_desired": rng.random(3),
+    }
+    try:
+        import mujoco
+
+        model = mujoco.MjModel.from_xml_string(SMALL_MODEL)
+        mjd = mujoco.MjData(model)
+
+        def physics():
+            for _ in range(steps):
+                mujoco.mj_step(model, mjd)
+
+        base = _best(physics) / steps
+        base_name = "mj_step (2-link model)"
+    except ImportError:
+
+        def bare():
+            s = 0.0
+            for i in range(steps):
+                s += i * 1e-3
+
+        base = _best(bare) / steps
+        base_name = "bare Python loop"
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+
+        def record():
+            with Recorder(path, overwrite=True) as rec:
+                rec.begin_iteration(0, 0.0)
+                for i in range(steps):
+                    rec.write_step(i * 1e-3, **data)
+                rec.end_iteration(0, steps * 1e-3)
+
+        rec_t = _best(record) / steps
+        read_t = _best(lambda: read_log(path))
+        n_msgs = steps * len(STEP_TOPICS)
+        size = path.stat().st_size
+
+    print(f"baseline {base_name}: {base * 1e6:.2f} us/step")
+    print(
+        f"recorder write_step ({len(STEP_TOPICS)} messages): {rec_t * 1e6:.2f} us/step "
+        f"= {rec_t / base:.2f} x baseline; {100 * rec_t / 1e-3:.1f} % of a 1 ms control period"
+    )
+    rate = n_msgs / read_t
+    print(f"read_log: {rate:,.0f} messages/s ({size / steps:.0f} bytes/step on disk, zstd)")
+    worst = 100 * 60 * 1000 * len(STEP_TOPICS)
+    print(
+        f"implied read time for 100 x 60 s at 1 kHz ({worst:.1e} messages): {worst / rate:.1f} s "
+        "(memory permitting)"
+    )
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 20000)
