@@ -1,0 +1,374 @@
+"""The sim node: the simulated arm on the same topics as the hardware driver.
+
+Subscribes to ``topics.TENSION_COMMAND`` (Float64MultiArray, 15 tensions, N)
+and publishes ``JOINT_STATES``, ``MUSCLE_STATES`` (position = length m,
+velocity m/s, effort = tension N), ``EE_MEASURED`` and ``DIAGNOSTICS``; in
+lock-step mode also ``CLOCK``.
+
+Modes:
+
+* ``lockstep``: every command received advances the plant by exactly one
+  control period and is answered by exactly one state (and one /clock) whose
+  stamp is the sim time. Until the first command arrives, the initial state
+  is re-published every ``startup_republish`` s (wall time), so a controller
+  that starts later still gets a state to answer; after that, never more
+  than one state per command.
+* ``realtime``: a wall-clock timer steps the plant every period with the
+  latest command; a command older than ``command_timeout`` s falls back to
+  the pretension (the hub's watchdog does the same). Stamps are sim time
+  (which tracks the wall clock, not /clock).
+
+The node is thin: :class:`SimCore` (no rclpy) turns commands into
+measurements and keeps the counters; the node wires parameters, topics and
+timers to it. rclpy is imported only when the node is built, so ``SimCore``
+and :data:`SIM_PARAMS` import without ROS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_msgs_py.params import Param, ParamSet
+
+from ltdm_msgs_py import arm, topics
+
+from . import SimError
+from .effects import EffectsConfig
+from .plant import MAX_PAYLOAD, ArmPlant, Measurement, PlantConfig
+
+_EFFECT_FIELDS = tuple(f for f in dataclasses.fields(EffectsConfig))
+
+
+def _effect_params() -> tuple[Param, ...]:
+    out = [
+        Param(
+            "effects.preset",
+            "string",
+            "none",
+            "hardware-like effects to start from: none (ideal) or prototype (EffectsConfig.prototype)",
+            choices=("none", "prototype"),
+            read_only=True,
+        )
+    ]
+    for f in _EFFECT_FIELDS:
+        kind = "int" if f.name == "latency_steps" else "double"
+        out.append(
+            Param(
+                f"effects.{f.name}",
+                kind,
+                -1 if kind == "int" else -1.0,
+                f"override of EffectsConfig.{f.name} (SI units, see ltdm_sim.effects); -1: preset value",
+                min=-1,
+                read_only=True,
+            )
+        )
+    return tuple(out)
+
+
+#: Parameters of the sim node (also usable by a ROS-free runner).
+SIM_PARAMS = ParamSet(
+    (
+        Param(
+            "period", "double", arm.CONTROL_PERIOD, "control period (s)", min=1e-4, max=0.1, read_only=True
+        ),
+        Param("substeps", "int", 2, "physics steps per control period", min=1, max=100, read_only=True),
+        Param(
+            "mode",
+            "string",
+            "lockstep",
+            "lockstep: one period per command received; realtime: a wall-clock timer",
+            choices=("lockstep", "realtime"),
+            read_only=True,
+        ),
+        Param(
+            "payload",
+            "double",
+            0.0,
+            "mass at the hand (kg); may change at run time",
+            min=0.0,
+            max=MAX_PAYLOAD,
+        ),
+        Param("seed", "int", 0, "seed of the sensor noise", min=0, max=2**31 - 1, read_only=True),
+        Param(
+            "initial_posture",
+            "double_array",
+            [float(x) for x in arm.JOINT_MID],
+            "joint angles at start (rad), arm.JOINT_NAMES order",
+            min=-2.0,
+            max=2.0,
+            length=arm.N_JOINTS,
+            read_only=True,
+        ),
+        Param(
+            "command_timeout",
+            "double",
+            0.05,
+            "realtime mode: a command older than this (s) falls back to the pretension",
+            min=1e-3,
+            max=10.0,
+        ),
+        Param(
+            "diagnostics_period", "double", 1.0, "period of /diagnostics (s, wall time)", min=0.01, max=60.0
+        ),
+        Param(
+            "startup_republish",
+            "double",
+            0.2,
+            "lockstep mode: re-publish the initial state this often (s, wall) until the first command",
+            min=0.01,
+            max=10.0,
+        ),
+    )
+    + _effect_params()
+)
+
+
+def effects_from_params(values: dict[str, Any]) -> EffectsConfig:
+    """EffectsConfig from the ``effects.*`` parameter values (preset, then overrides)."""
+    base = (
+        EffectsConfig.prototype() if values.get("effects.preset", "none") == "prototype" else EffectsConfig()
+    )
+    over = {}
+    for f in _EFFECT_FIELDS:
+        v = values.get(f"effects.{f.name}", -1)
+        if v != -1:
+            if v < 0:
+                raise ParameterError(f"effects.{f.name}: {v} is negative (use -1 for the preset's value)")
+            over[f.name] = int(v) if f.name == "latency_steps" else float(v)
+    try:
+        return dataclasses.replace(base, **over)
+    except SimError as exc:
+        raise ParameterError(str(exc)) from None
+
+
+def plant_config_from_params(values: dict[str, Any]) -> PlantConfig:
+    """PlantConfig from validated sim parameters (raises ParameterError with the reason)."""
+    try:
+        return PlantConfig(
+            dt=float(values["period"]),
+            substeps=int(values["substeps"]),
+            payload=float(values["payload"]),
+            seed=int(values["seed"]),
+            effects=effects_from_params(values),
+        )
+    except SimError as exc:
+        raise ParameterError(str(exc)) from None
+
+
+class SimCore:
+    """Commands in, measurements out, with the counters the diagnostics report (no rclpy).
+
+    Args:
+        values: validated SIM_PARAMS values (defaults filled in).
+    """
+
+    def __init__(self, values: dict[str, Any]) -> None:
+        self.values = dict(values)
+        self.plant = ArmPlant(plant_config_from_params(values))
+        self.commands = 0
+        self.rejected = 0
+        self.timeouts = 0
+        self.last_error = ""
+        self._latest = np.array(arm.MIN_TENSION, dtype=float)
+        self._latest_time = -float("inf")
+        try:
+            self.measurement: Measurement = self.plant.reset(np.asarray(values["initial_posture"], float))
+        except SimError as exc:
+            raise ParameterError(f"initial_posture: {exc}") from None
+
+    def check(self, tension) -> np.ndarray | None:
+        """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``)."""
+        t = np.asarray(tension, dtype=float)
+        if t.shape != (arm.N_MUSCLES,) or not np.isfinite(t).all():
+            self.rejected += 1
+            self.last_error = (
+                f"command rejected: expected {arm.N_MUSCLES} finite tensions, got shape {t.shape}"
+            )
+            return None
+        return t
+
+    def on_command(self, tension) -> Measurement | None:
+        """Lock-step: advance one period with ``tension``; None if the command is invalid."""
+        t = self.check(tension)
+        if t is None:
+            return None
+        self.commands += 1
+        self.measurement = self.plant.step(t)
+        return self.measurement
+
+    def latch(self, tension, now: float) -> bool:
+        """Realtime: remember ``tension`` as the latest command at wall time ``now`` (s)."""
+        t = self.check(tension)
+        if t is None:
+            return False
+        self.commands += 1
+        self._latest, self._latest_time = t, now
+        return True
+
+    def tick(self, now: float) -> Measurement:
+        """Realtime: one period with the latest command, or the pretension if it is stale."""
+        if now - self._latest_time > self.values["command_timeout"]:
+            if self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION):
+                self.timeouts += 1
+            self._latest = np.array(arm.MIN_TENSION, dtype=float)
+        self.measurement = self.plant.step(self._latest)
+        return self.measurement
+
+    def set_payload(self, mass: float) -> None:
+        try:
+            self.plant.set_payload(mass)
+        except SimError as exc:
+            raise ParameterError(f"payload: {exc}") from None
+        self.values["payload"] = float(mass)
+
+    def status(self) -> dict[str, Any]:
+        """One diagnostic status (a dict for ``convert.diagnostic_array_msg``)."""
+        level = "WARN" if self.rejected else "OK"
+        return {
+            "name": "ltdm_sim: plant",
+            "level": level,
+            "message": self.last_error or f"{self.values['mode']} simulation running",
+            "hardware_id": "ltdm_arm_sim",
+            "values": {
+                "mode": self.values["mode"],
+                "sim_time_s": f"{self.plant.time:.6f}",
+                "period_s": self.plant.dt,
+                "substeps": self.plant.substeps,
+                "payload_kg": self.plant.payload,
+                "commands": self.commands,
+                "rejected": self.rejected,
+                "timeouts": self.timeouts,
+            },
+        }
+
+
+def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_sim"):
+    """Build the sim node (imports rclpy here). See the module docstring."""
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import declare_params, qos_profile
+    from rclpy.node import Node
+
+    from ltdm_msgs_py import convert
+
+    class SimNode(Node):
+        def __init__(self) -> None:
+            super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [])
+            self._types = ros_types()
+            values = declare_params(self, SIM_PARAMS, self._on_params)
+            self.core = SimCore(values)
+            T = self._types
+            self._pub_joints = self.create_publisher(
+                T.get(topics.JOINT_STATES.type),
+                topics.JOINT_STATES.name,
+                qos_profile(topics.JOINT_STATES.qos),
+            )
+            self._pub_muscles = self.create_publisher(
+                T.get(topics.MUSCLE_STATES.type),
+                topics.MUSCLE_STATES.name,
+                qos_profile(topics.MUSCLE_STATES.qos),
+            )
+            self._pub_ee = self.create_publisher(
+                T.get(topics.EE_MEASURED.type), topics.EE_MEASURED.name, qos_profile(topics.EE_MEASURED.qos)
+            )
+            self._pub_diag = self.create_publisher(
+                T.get(topics.DIAGNOSTICS.type), topics.DIAGNOSTICS.name, qos_profile(topics.DIAGNOSTICS.qos)
+            )
+            self._lockstep = values["mode"] == "lockstep"
+            self._pub_clock = None
+            if self._lockstep:
+                self._pub_clock = self.create_publisher(
+                    T.get(topics.CLOCK.type), topics.CLOCK.name, qos_profile(topics.CLOCK.qos)
+                )
+            self.create_subscription(
+                T.get(topics.TENSION_COMMAND.type),
+                topics.TENSION_COMMAND.name,
+                self._on_command,
+                qos_profile(topics.TENSION_COMMAND.qos),
+            )
+            self.create_timer(values["diagnostics_period"], self._publish_diagnostics)
+            if self._lockstep:
+                self._startup = self.create_timer(values["startup_republish"], self._republish_initial)
+                self._publish(self.core.measurement)
+            else:
+                self._startup = None
+                self.create_timer(self.core.plant.dt, self._on_tick)
+            self.get_logger().info(f"LTDM-Arm sim up: {values['mode']}, period {self.core.plant.dt} s")
+
+        # -- callbacks ------------------------------------------------------------------------
+        def _on_params(self, changed: dict[str, Any]) -> None:
+            if "payload" in changed:
+                self.core.set_payload(changed["payload"])
+            for name in ("command_timeout",):
+                if name in changed:
+                    self.core.values[name] = changed[name]
+
+        def _on_command(self, msg) -> None:
+            try:
+                tension = convert.msg_to_tension_command(msg)
+            except Exception as exc:  # a malformed message must not kill the sim
+                self.core.rejected += 1
+                self.core.last_error = f"command rejected: {exc}"
+                self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
+                return
+            if self._lockstep:
+                if self._startup is not None:
+                    self._startup.cancel()
+                    self.destroy_timer(self._startup)
+                    self._startup = None
+                m = self.core.on_command(tension)
+                if m is not None:
+                    self._publish(m)
+            else:
+                self.core.latch(tension, time.monotonic())
+
+        def _on_tick(self) -> None:
+            self._publish(self.core.tick(time.monotonic()))
+
+        def _republish_initial(self) -> None:
+            if self.core.commands == 0:
+                self._publish(self.core.measurement)
+
+        def _publish_diagnostics(self) -> None:
+            self._pub_diag.publish(
+                convert.diagnostic_array_msg(self.core.plant.time, [self.core.status()], types=self._types)
+            )
+
+        def _publish(self, m: Measurement) -> None:
+            T = self._types
+            if self._pub_clock is not None:
+                self._pub_clock.publish(convert.clock_msg(m.t, T))
+            self._pub_joints.publish(convert.joint_state_msg(m.t, arm.JOINT_NAMES, m.q, m.qd, types=T))
+            self._pub_muscles.publish(
+                convert.joint_state_msg(
+                    m.t, arm.MUSCLE_NAMES, m.muscle_length, m.muscle_velocity, m.tension, types=T
+                )
+            )
+            self._pub_ee.publish(convert.point_stamped_msg(m.t, m.ee_pos, types=T))
+
+    return SimNode()
+
+
+def main(args=None) -> None:
+    """Console script ``sim_node``."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

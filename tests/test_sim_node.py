@@ -1,0 +1,173 @@
+"""The sim node over real rclpy/DDS: lock-step answers, realtime fallback, parameter checks."""
+
+import numpy as np
+import pytest
+from conftest import spin_until
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_sim.sim_node import SIM_PARAMS, SimCore, effects_from_params
+
+from ltdm_msgs_py import arm, convert, topics
+
+pytestmark = pytest.mark.ros
+
+
+class Controller:
+    """A test controller node: records everything the sim publishes, sends tension commands."""
+
+    def __init__(self, ctx):
+        import rclpy
+        from ltdm_msgs_py.msgtypes import ros_types
+        from ltdm_msgs_py.ros import qos_profile
+        from rclpy.executors import SingleThreadedExecutor
+
+        T = ros_types()
+        self.node = rclpy.create_node("test_controller", context=ctx)
+        self.joints, self.muscles, self.clock, self.ee, self.diag = [], [], [], [], []
+        for topic, sink in (
+            (topics.JOINT_STATES, self.joints),
+            (topics.MUSCLE_STATES, self.muscles),
+            (topics.CLOCK, self.clock),
+            (topics.EE_MEASURED, self.ee),
+            (topics.DIAGNOSTICS, self.diag),
+        ):
+            self.node.create_subscription(T.get(topic.type), topic.name, sink.append, qos_profile(topic.qos))
+        self.pub = self.node.create_publisher(
+            T.get(topics.TENSION_COMMAND.type),
+            topics.TENSION_COMMAND.name,
+            qos_profile(topics.TENSION_COMMAND.qos),
+        )
+        self.types = T
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+
+    def send(self, tension):
+        self.pub.publish(convert.tension_command_msg(tension, types=self.types))
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def _make_sim(ctx, **overrides):
+    from ltdm_sim.sim_node import make_node
+    from rclpy.parameter import Parameter
+
+    params = [Parameter(k, value=v) for k, v in overrides.items()]
+    return make_node(context=ctx, parameter_overrides=params)
+
+
+def test_core_without_ros_answers_commands_and_rejects_bad_ones():
+    core = SimCore(SIM_PARAMS.validate({}))
+    m = core.on_command(np.full(15, 5.0))
+    assert m.t == pytest.approx(arm.CONTROL_PERIOD) and core.commands == 1
+    assert core.on_command(np.full(14, 5.0)) is None and core.rejected == 1
+    assert core.status()["level"] == "WARN"
+    eff = effects_from_params(
+        SIM_PARAMS.validate({"effects.preset": "prototype", "effects.latency_steps": 0})
+    )
+    assert eff.latency_steps == 0 and eff.force_lag_tau > 0
+    with pytest.raises(ParameterError, match="initial_posture"):
+        SimCore(SIM_PARAMS.validate({"initial_posture": [1.5] * 7}))
+
+
+def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
+    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.2)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+    try:
+        # the initial state is re-published until the controller's first command
+        assert spin_until(ctl.executor, lambda: len(ctl.joints) > 0, timeout=30.0), "no initial state"
+        assert convert.time_to_sec(ctl.joints[0].header.stamp) == 0.0
+        assert spin_until(ctl.executor, lambda: sim.count_subscribers(topics.JOINT_STATES.name) > 0)
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+        n_commands = 25
+
+        def stamps(msgs):
+            return [round(convert.time_to_sec(m.header.stamp) / arm.CONTROL_PERIOD) for m in msgs]
+
+        for k in range(1, n_commands + 1):
+            cmd = np.array(arm.MIN_TENSION) + 3.0 * k
+            ctl.send(cmd)
+
+            def answered(k=k):
+                return k in stamps(ctl.joints) and k in stamps(ctl.muscles)
+
+            assert spin_until(ctl.executor, answered, timeout=30.0), f"no answer to command {k}"
+            # one state per command: nothing newer than the k-th period has been published
+            assert max(stamps(ctl.joints)) == k and max(stamps(ctl.muscles)) == k
+        expected = list(range(1, n_commands + 1))
+        assert [s for s in stamps(ctl.joints) if s > 0] == expected
+        assert [s for s in stamps(ctl.muscles) if s > 0] == expected
+        _, length, _, tension = convert.msg_to_muscles(ctl.muscles[-1])
+        np.testing.assert_allclose(tension, cmd)  # ideal plant: measured tension = command
+        assert np.isfinite(length).all()
+        n_states = len(ctl.joints)
+        # /clock follows the state; no extra state appears while no command comes
+        assert spin_until(ctl.executor, lambda: len(ctl.clock) > 0 and len(ctl.diag) >= 2, timeout=30.0)
+        assert len(ctl.joints) == n_states
+        assert convert.clock_to_sec(ctl.clock[-1]) == pytest.approx(n_commands * arm.CONTROL_PERIOD)
+        assert sim.core.commands == n_commands and sim.core.plant.time == pytest.approx(n_commands * 1e-3)
+        # a malformed command is rejected, not answered, and reported
+        before = sim.core.commands
+        ctl.pub.publish(convert.float_array_msg(np.ones(3), "muscles", 3, finite=True, types=ctl.types))
+        assert spin_until(ctl.executor, lambda: sim.core.rejected == 1, timeout=30.0)
+        assert sim.core.commands == before
+        n = len(ctl.diag)
+        assert spin_until(ctl.executor, lambda: len(ctl.diag) > n, timeout=30.0)
+        status = convert.diagnostic_array_to_dicts(ctl.diag[-1])[0]
+        assert status["values"]["rejected"] == "1"
+    finally:
+        ctl.close()
+        sim.destroy_node()
+
+
+def test_parameters_are_checked_and_payload_may_change(ros_context):
+    from rclpy.parameter import Parameter
+
+    sim = _make_sim(ros_context)
+    try:
+        res = sim.set_parameters([Parameter("payload", value=-1.0)])[0]
+        assert not res.successful and "payload" in res.reason
+        res = sim.set_parameters([Parameter("payload", value=0.5)])[0]
+        assert res.successful and sim.core.plant.payload == 0.5
+        res = sim.set_parameters([Parameter("period", value=0.002)])[0]
+        assert not res.successful and sim.core.plant.dt == arm.CONTROL_PERIOD
+        res = sim.set_parameters([Parameter("mode", value="realtime")])[0]
+        assert not res.successful
+    finally:
+        sim.destroy_node()
+    with pytest.raises(ParameterError, match="mode"):
+        _make_sim(ros_context, mode="bogus")
+    with pytest.raises(ParameterError, match="period"):
+        _make_sim(ros_context, period=5.0)
+
+
+def test_realtime_applies_the_latest_command_and_falls_back_to_pretension(ros_context):
+    sim = _make_sim(ros_context, mode="realtime", period=0.01, command_timeout=0.2)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+
+    def last_tension():
+        return convert.msg_to_muscles(ctl.muscles[-1])[3] if ctl.muscles else None
+
+    try:
+        assert spin_until(ctl.executor, lambda: len(ctl.muscles) >= 5, timeout=30.0)
+        np.testing.assert_allclose(last_tension(), arm.MIN_TENSION)
+        assert not ctl.clock  # no /clock in realtime mode
+        cmd = np.array(arm.MIN_TENSION) + 20.0
+
+        def applied():
+            ctl.send(cmd)
+            return np.allclose(last_tension(), cmd)
+
+        assert spin_until(ctl.executor, applied, timeout=30.0), "command never applied"
+        # stop commanding: the watchdog returns to the pretension
+        assert spin_until(ctl.executor, lambda: np.allclose(last_tension(), arm.MIN_TENSION), timeout=30.0), (
+            "no fallback to pretension"
+        )
+        assert sim.core.timeouts >= 1
+        stamps = [convert.time_to_sec(m.header.stamp) for m in ctl.joints]
+        assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    finally:
+        ctl.close()
+        sim.destroy_node()
