@@ -1,0 +1,122 @@
+"""Baselines: nonlinear PID, CMC and P-type ILC, and the shared torque distribution."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ltdm_msgs_py import arm
+
+pytest.importorskip("mujoco")
+from ltdm_control.baselines import Cmc, NonlinearPid, PTypeIlc, fal  # noqa: E402
+from ltdm_control.controller import StaticBaseline, TorqueDistributor, gravity_torques  # noqa: E402
+from ltdm_control.loop import run_experiment  # noqa: E402
+from ltdm_control.muscle import HillMuscles, params_from_config  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+from ltdm_control import ControlError  # noqa: E402
+
+DT = arm.CONTROL_PERIOD
+
+
+@pytest.fixture(scope="module")
+def sim():
+    plant = ArmPlant(PlantConfig(dt=DT))
+    return plant, params_from_config(plant.muscle_lengths_at)
+
+
+def test_fal_matches_hand_values():
+    np.testing.assert_allclose(fal(np.array([0.25, -0.04, 0.01]), 0.5, 0.04), [0.5, -0.2, 0.01 / 0.2])
+    # continuous at the knee
+    np.testing.assert_allclose(fal(0.04 + 1e-12, 0.5, 0.04), fal(0.04, 0.5, 0.04), atol=1e-9)
+
+
+def test_torque_distribution_is_one_sided_and_exact(sim):
+    plant, _ = sim
+    q = arm.JOINT_MID
+    R = plant.moment_arms_at(q)
+    dist = TorqueDistributor(5.0)
+    tau = np.array([3.0, -4.0, 1.0, -2.0, 0.5, -0.3, 0.2])
+    f = dist.tensions(tau, R)
+    np.testing.assert_allclose(-R.T @ f, tau, atol=1e-9)
+    assert np.all(f >= 5.0 - 1e-12)
+    # only muscles pulling the torque's way carry more than the pretension
+    for i, mus in enumerate(arm.MUSCLES):
+        pull = -R[i, mus.joint]
+        if f[i] > 5.0 + 1e-9:
+            assert np.sign(pull) == np.sign(tau[mus.joint] - (-R.T @ np.full(15, 5.0))[mus.joint])
+
+
+def test_gravity_torques_match_the_plants_holding_torque(sim):
+    plant, _ = sim
+    q = arm.JOINT_MID + 0.1
+    np.testing.assert_allclose(gravity_torques(plant.model, q), plant.holding_torque_at(q), atol=1e-6)
+
+
+def _hold_traj(plant, q0, seconds):
+    n = int(seconds / DT)
+    q = np.repeat(q0[None], n, axis=0)
+    y = np.repeat(plant.muscle_lengths_at(q0)[None], n, axis=0)
+    p = np.repeat(plant.ee_pos_at(q0)[None], n, axis=0)
+    return SimpleNamespace(t=np.arange(n) * DT, q=q, y=y, p=p, yd=np.zeros_like(y), dt=DT)
+
+
+def test_pid_and_cmc_hold_a_posture_against_gravity(sim):
+    plant, mp = sim
+    q0 = np.array(arm.JOINT_MID)
+    traj = _hold_traj(plant, q0, 1.0)
+    muscles = HillMuscles(mp, DT)
+    for ctl in (
+        NonlinearPid(muscles=muscles, moment_arms=plant.moment_arms_at),
+        Cmc(muscles=muscles, model=plant.model, moment_arms=plant.moment_arms_at),
+    ):
+        r = run_experiment(plant, ctl, muscles, traj, 1)[0]
+        assert r.ee_error[-200:].mean() < 0.01, (ctl.name, r.mean_error_mm)  # within 10 mm at rest
+    # an open-loop floor activation cannot hold the arm: the posture is lost
+    floor = PTypeIlc({"k_fb": 0.0, "baseline": "constant"})
+    r = run_experiment(plant, floor, muscles, traj, 1)[0]
+    assert r.ee_error[-200:].mean() > 0.02
+
+
+def test_cmc_static_optimisation_makes_the_requested_torque(sim):
+    plant, mp = sim
+    muscles = HillMuscles(mp, DT)
+    cmc = Cmc(muscles=muscles, model=plant.model, moment_arms=plant.moment_arms_at, params={"weight": 0.0})
+    q = arm.JOINT_MID
+    tau = plant.holding_torque_at(q)
+    a = cmc.static_optimisation(tau, q, plant.muscle_lengths_at(q))
+    assert a.min() >= 0.02 - 1e-12 and a.max() <= 1.0
+    assert cmc.residual < 1e-3 * max(1.0, np.abs(tau).max())
+
+
+def test_p_type_ilc_learns_and_round_trips(sim, tmp_path):
+    plant, mp = sim
+    n = 1500
+    t = np.arange(n) * DT
+    s = 0.5 * (1 - np.cos(np.pi * np.clip(t / 0.5, 0, 1)))[:, None]
+    q = arm.JOINT_MID + 0.15 * s * (arm.JOINT_UPPER - arm.JOINT_LOWER) * np.sin(2 * np.pi * t[:, None] / 1.5)
+    traj = SimpleNamespace(
+        t=t,
+        q=q,
+        y=np.array([plant.muscle_lengths_at(x) for x in q]),
+        p=np.array([plant.ee_pos_at(x) for x in q]),
+        dt=DT,
+    )
+    muscles = HillMuscles(mp, DT)
+    ilc = PTypeIlc(baseline=StaticBaseline(muscles, plant.holding_torque_at, plant.moment_arms_at))
+    errs = [r.mean_error_mm for r in run_experiment(plant, ilc, muscles, traj, 3)]
+    assert errs[-1] < 0.8 * errs[0], errs
+    ilc.save(tmp_path / "pilc.npz")
+    other = PTypeIlc()
+    other.load(tmp_path / "pilc.npz")
+    np.testing.assert_array_equal(other.state_dict()["u_f"], ilc.state_dict()["u_f"])
+    assert other.iteration == 3
+
+
+def test_bad_baseline_parameters_raise():
+    with pytest.raises(ControlError, match="pid.alpha"):
+        NonlinearPid({"alpha": 2.0}, muscles=None)
+    with pytest.raises(ControlError, match="pilc.gamma"):
+        PTypeIlc({"pilc.gamma": 1.0})
+    with pytest.raises(ControlError):
+        PTypeIlc().begin_trial(0, SimpleNamespace(t=np.arange(5), dt=DT, y=np.zeros((5, 3))))
