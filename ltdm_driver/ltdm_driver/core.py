@@ -160,7 +160,6 @@ class DriverCore:
         self.hub_id = ""
         self._last_feedback = -math.inf
         self._last_hello = -math.inf
-        self._hello_since = -math.inf
         self._cmd: np.ndarray | None = None
         self._cmd_time = -math.inf
         self._cmd_stale = True
@@ -354,7 +353,7 @@ class DriverCore:
                 old = associated
                 self.link.dissociate()
                 sf.fault(f"hub restarted (session {old:#x} -> {foreign[-1]:#x})", now)
-                self._hello_since = now
+                self._last_hello = -math.inf  # say HELLO at once
             if n_fb:
                 if self.link.worst_gap >= sf.config.max_consecutive_lost:
                     sf.fault(f"{self.link.worst_gap} consecutive feedback packets lost", now)
@@ -376,7 +375,7 @@ class DriverCore:
         return d
 
     def _on_ack(self, ack: wire.HelloAck, now: float) -> None:
-        if ack.echo_session != self.session or self.link.hub_session is not None:
+        if ack.echo_session != self.session:
             return
         if ack.version != wire.PROTOCOL_VERSION:
             ours = wire.PROTOCOL_VERSION
@@ -389,6 +388,13 @@ class DriverCore:
                 now,
             )
             return
+        old = self.link.hub_session
+        if old == ack.session:
+            self.safety.event(f"hub session {ack.session:#x} confirmed", now)
+            return
+        if old is not None:  # a new session while one was open: the hub restarted
+            self.counters["hub_restarts"] += 1
+            self.safety.fault(f"hub restarted (session {old:#x} -> {ack.session:#x})", now)
         self.link.associate(ack.session)
         self.hub_id = ack.hub_id
         self._last_feedback = now  # the feedback watchdog starts now
@@ -398,7 +404,7 @@ class DriverCore:
                 State.CONNECTED, f"session {ack.session:#x} with hub {ack.hub_id!r} ({ack.rate_hz} Hz)", now
             )
         else:
-            self.safety.event(f"re-associated with hub session {ack.session:#x}", now)
+            self.safety.event(f"associated with hub session {ack.session:#x}", now)
 
     def _on_feedback(self, fb: wire.Feedback, now: float) -> ArmState:
         state = ArmState.from_feedback(fb, now)
@@ -427,13 +433,15 @@ class DriverCore:
         return state
 
     def _feedback_cause(self, fb: wire.Feedback) -> str:
+        parts = []
         bad = fb.status & wire.STATUS_FAULT_MASK
         if bad:
-            return "hub status: " + ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
-        if fb.channel_faults.any():
-            i = int(np.flatnonzero(fb.channel_faults)[0])
+            parts.append("hub status: " + ", ".join(wire.flag_names(bad, wire.STATUS_NAMES)))
+        for i in np.flatnonzero(fb.channel_faults):
             names = wire.flag_names(int(fb.channel_faults[i]), wire.CHANNEL_FAULT_NAMES)
-            return f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}"
+            parts.append(f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}")
+        if parts:
+            return "; ".join(parts)
         return self.safety.check_joints(fb.joint_pos) or ""
 
     def _fault_cause(self, now: float) -> str:
@@ -468,8 +476,8 @@ class DriverCore:
         quiet = now - self._last_feedback > self.config.safety.feedback_timeout_s
         need_hello = link.hub_session is None or quiet
         if need_hello and now - self._last_hello >= self.config.hello_interval_s:
-            if link.hub_session is not None and self.safety.state is not State.DISCONNECTED:
-                link.dissociate()  # the hub went quiet: it may have restarted and forgotten us
+            # No session, or the hub went quiet (it may have restarted and forgotten us):
+            # say HELLO, and keep sending safe commands to the session we know meanwhile.
             self._last_hello = now
             link.send(wire.Hello(self.session, self._next_seq(), time.monotonic_ns()), now)
         if link.hub_session is not None:
