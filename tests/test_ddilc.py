@@ -183,13 +183,13 @@ def test_q_filter_is_zero_phase_low_pass():
 
 
 def test_ddilc_learns_a_nonlinear_mimo_plant():
-    core = DdilcCore(3, DT, {"kd": 0.0, "absorb_feedback": False, "u_floor": 0.0})
+    core = DdilcCore(3, DT, {"kp": 40.0, "kd": 0.0, "absorb_feedback": False, "u_floor": 0.0})
     errs = _run(core, ToyPlant(DT), _desired(), 8)
     assert errs[-1] < 0.4 * errs[0], errs
     assert all(b < a for a, b in zip(errs[2:], errs[3:], strict=False)), errs
     # and without the feed-forward (beta = 0) there is no improvement over trials
     flat = _run(
-        DdilcCore(3, DT, {"kd": 0.0, "beta": 0.0, "absorb_feedback": False, "u_floor": 0.0}),
+        DdilcCore(3, DT, {"kp": 40.0, "kd": 0.0, "beta": 0.0, "absorb_feedback": False, "u_floor": 0.0}),
         ToyPlant(DT),
         _desired(),
         3,
@@ -200,6 +200,7 @@ def test_ddilc_learns_a_nonlinear_mimo_plant():
 
 def test_fixed_point_causality_and_paper_form_run_and_learn():
     params = {
+        "kp": 40.0,
         "kd": 0.0,
         "causality": "fixed_point",
         "phi_increment": "feedback",
