@@ -6,6 +6,13 @@ are set at import time of this conftest (pytest imports it first).
 
 import os
 import random
+import sys
+
+# `python -m pytest` puts the current folder first on sys.path; from the repo
+# root the package *folders* (ltdm_control/, ...) would then shadow the
+# installed packages as empty namespace packages. Drop it.
+_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _root]
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(10, 99)))
