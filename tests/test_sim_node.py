@@ -103,19 +103,28 @@ def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
         assert np.isfinite(length).all()
         n_states = len(ctl.joints)
         # /clock follows the state; no extra state appears while no command comes
-        assert spin_until(ctl.executor, lambda: len(ctl.clock) > 0 and len(ctl.diag) >= 2, timeout=30.0)
-        assert len(ctl.joints) == n_states
-        assert convert.clock_to_sec(ctl.clock[-1]) == pytest.approx(n_commands * arm.CONTROL_PERIOD)
+        final = n_commands * arm.CONTROL_PERIOD
+
+        def clock_done():
+            return ctl.clock and convert.clock_to_sec(ctl.clock[-1]) == pytest.approx(final)
+
+        assert spin_until(ctl.executor, clock_done, timeout=30.0), "no /clock for the last period"
+        clocks = [convert.clock_to_sec(c) for c in ctl.clock]
+        assert all(b > a for a, b in zip(clocks, clocks[1:], strict=False))
+        n_diag = len(ctl.diag)
+        assert spin_until(ctl.executor, lambda: len(ctl.diag) >= n_diag + 2, timeout=30.0)
+        assert len(ctl.joints) == n_states  # two diagnostics periods later: no extra state
         assert sim.core.commands == n_commands and sim.core.plant.time == pytest.approx(n_commands * 1e-3)
         # a malformed command is rejected, not answered, and reported
         before = sim.core.commands
         ctl.pub.publish(convert.float_array_msg(np.ones(3), "muscles", 3, finite=True, types=ctl.types))
         assert spin_until(ctl.executor, lambda: sim.core.rejected == 1, timeout=30.0)
         assert sim.core.commands == before
-        n = len(ctl.diag)
-        assert spin_until(ctl.executor, lambda: len(ctl.diag) > n, timeout=30.0)
-        status = convert.diagnostic_array_to_dicts(ctl.diag[-1])[0]
-        assert status["values"]["rejected"] == "1"
+
+        def reported():
+            return any(convert.diagnostic_array_to_dicts(d)[0]["values"]["rejected"] == "1" for d in ctl.diag)
+
+        assert spin_until(ctl.executor, reported, timeout=30.0), "rejection not in /diagnostics"
     finally:
         ctl.close()
         sim.destroy_node()
