@@ -243,15 +243,19 @@ class DriverCore:
         try:
             t = validate_tensions(tensions)
         except DriverError as exc:
-            with self._lock:
-                self.counters["commands_rejected"] += 1
-                self.last_reject_reason = str(exc)
+            self.note_rejected(str(exc))
             raise
         with self._lock:
             self._cmd = t
             self._cmd_time = time.monotonic() if now is None else now
             self.counters["commands_submitted"] += 1
         return t
+
+    def note_rejected(self, reason: str) -> None:
+        """Count a controller command rejected before it reached the core (e.g. a malformed message)."""
+        with self._lock:
+            self.counters["commands_rejected"] += 1
+            self.last_reject_reason = reason
 
     def enable(self, on: bool, now: float | None = None) -> tuple[bool, str]:
         """Enable (CONNECTED -> ENABLED) or disable (ENABLED -> CONNECTED); (success, message)."""
@@ -360,6 +364,11 @@ class DriverCore:
                 why = sf.note_feedback_timing(self._late_delta(), n_fb)
                 if why:
                     sf.fault(why, now)
+                floor = sf.config.min_success_rate
+                if floor > 0 and len(self._success) == self._success.maxlen:
+                    rate = self.success_rate()
+                    if rate < floor:
+                        sf.fault(f"command success rate {rate:.3f} below {floor:g}", now)
             self._watchdogs(now)
             self._transmit(now)
         if self.on_state is not None:

@@ -1,0 +1,204 @@
+"""ROS 2 driver node: wires topics, services and parameters to :class:`~ltdm_driver.core.DriverCore`.
+
+Topics (ltdm_msgs_py.topics, the same as the sim node's):
+
+* publishes JOINT_STATES (7 joints: rad, rad/s), MUSCLE_STATES (15 muscles:
+  position = length m, velocity m/s, effort = tension N), DIAGNOSTICS (link
+  statistics, state, per-channel faults, success rate) and DRIVER_STATE
+  (latched, on every transition);
+* EE_MEASURED is *not* published: the hub has no end-effector sensor (the
+  paper's visual sensor is a separate device); forward kinematics belongs to
+  ltdm_control, and the driver holds no algorithm;
+* subscribes TENSION_COMMAND (Float64MultiArray, 15 N) and ESTOP (Bool: True latches).
+
+Services: SRV_ESTOP (Trigger), SRV_RESET_ESTOP (Trigger: clears an e-stop or
+a fault once its cause is gone), SRV_ENABLE (SetBool).
+
+Why a plain node and not a lifecycle node: the driver's own states
+(DISCONNECTED / CONNECTED / ENABLED / FAULT / ESTOP) already are the
+lifecycle a hardware link needs, with the safe behaviour defined in each; the
+socket opens at start-up and only ``enable`` lets tensions through. A second
+state machine on top would add transitions that must not disagree with
+these. Stopping the node sends a last pretension command without FLAG_ENABLE.
+
+Parameters: :data:`ltdm_driver.params.DRIVER_PARAMS` (validated, with
+descriptions and ranges; invalid values are rejected with the reason).
+Messages are built with ltdm_msgs_py.convert.
+"""
+
+from __future__ import annotations
+
+import rclpy
+from ltdm_msgs_py.errors import LtdmError
+from ltdm_msgs_py.msgtypes import ros_types
+from ltdm_msgs_py.ros import declare_params, qos_profile
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from ltdm_msgs_py import arm, convert, topics, wire
+
+from .core import ArmState, DriverCore
+from .params import DRIVER_PARAMS, config_from_params
+from .safety import State, Transition
+
+
+class DriverNode(Node):
+    """The driver node (see module docs)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("ltdm_driver", **kwargs)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Bool, Float64MultiArray, String
+        from std_srvs.srv import SetBool, Trigger
+
+        self._types = ros_types()
+        values = declare_params(self, DRIVER_PARAMS, self._on_params)
+        self._publish_every = values["publish_every"]
+        self._n_states = 0
+        self.core = DriverCore(
+            config_from_params(values), on_state=self._on_state, on_transition=self._on_transition
+        )
+        sensor = qos_profile(topics.SENSOR)
+        self._pub_joints = self.create_publisher(JointState, topics.JOINT_STATES.name, sensor)
+        self._pub_muscles = self.create_publisher(JointState, topics.MUSCLE_STATES.name, sensor)
+        self._pub_diag = self.create_publisher(
+            DiagnosticArray, topics.DIAGNOSTICS.name, qos_profile(topics.DIAGNOSTICS.qos)
+        )
+        self._pub_state = self.create_publisher(String, topics.DRIVER_STATE.name, qos_profile(topics.LATCHED))
+        self.create_subscription(
+            Float64MultiArray, topics.TENSION_COMMAND.name, self._on_command, qos_profile(topics.COMMAND)
+        )
+        self.create_subscription(Bool, topics.ESTOP.name, self._on_estop_topic, qos_profile(topics.ESTOP.qos))
+        self.create_service(Trigger, topics.SRV_ESTOP[0], self._srv_estop)
+        self.create_service(Trigger, topics.SRV_RESET_ESTOP[0], self._srv_reset)
+        self.create_service(SetBool, topics.SRV_ENABLE[0], self._srv_enable)
+        self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics)
+        self._publish_state_text(self.core.state.value)
+        self.core.start()
+        host, port = self.core.link.local_address
+        self.get_logger().info(
+            f"driver on {host}:{port} -> hub {values['hub_host']}:{values['hub_port']} "
+            f"at {values['rate_hz']:g} Hz"
+        )
+
+    # ----- parameters ---------------------------------------------------------------------------------
+
+    def _on_params(self, values) -> None:
+        if "publish_every" in values:
+            self._publish_every = values["publish_every"]
+
+    # ----- callbacks (driver thread) ----------------------------------------------------------------
+
+    def _on_state(self, s: ArmState) -> None:
+        self._n_states += 1
+        if self._n_states % self._publish_every:
+            return
+        stamp = self.get_clock().now().nanoseconds
+        t = self._types
+        self._pub_joints.publish(convert.joints_msg(stamp, s.q, s.qd, types=t, ns=True))
+        self._pub_muscles.publish(
+            convert.muscles_msg(stamp, s.muscle_length, s.muscle_velocity, s.tension, types=t, ns=True)
+        )
+
+    def _on_transition(self, tr: Transition) -> None:
+        log = self.get_logger()
+        text = f"{tr.old.value} -> {tr.new.value}: {tr.reason}"
+        if tr.new in (State.FAULT, State.ESTOP):
+            log.warn(text)
+        else:
+            log.info(text)
+        self._publish_state_text(tr.new.value)
+
+    def _publish_state_text(self, text: str) -> None:
+        self._pub_state.publish(convert.string_msg(text, self._types))
+
+    # ----- callbacks (executor) ----------------------------------------------------------------------
+
+    def _on_command(self, msg) -> None:
+        try:
+            tensions = convert.msg_to_tension_command(msg)
+        except LtdmError as exc:
+            self.core.note_rejected(str(exc))
+            self.get_logger().warn(f"tension command rejected: {exc}", throttle_duration_sec=1.0)
+            return
+        try:
+            self.core.submit_command(tensions)
+        except LtdmError as exc:
+            self.get_logger().warn(f"tension command rejected: {exc}", throttle_duration_sec=1.0)
+
+    def _on_estop_topic(self, msg) -> None:
+        if msg.data:
+            self.core.estop("e-stop topic")
+
+    def _srv_estop(self, request, response):
+        self.core.estop("e-stop service")
+        response.success, response.message = True, "e-stop latched"
+        return response
+
+    def _srv_reset(self, request, response):
+        response.success, response.message = self.core.reset()
+        return response
+
+    def _srv_enable(self, request, response):
+        response.success, response.message = self.core.enable(bool(request.data))
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        s = self.core.stats()
+        st = self.core.state
+        level = "ERROR" if st in (State.FAULT, State.ESTOP) else "WARN" if st is State.DISCONNECTED else "OK"
+        latest = self.core.latest
+        link_values = {
+            k: (f"{v:.6g}" if isinstance(v, float) else v)
+            for k, v in s.items()
+            if k not in ("last_error",) and not isinstance(v, (list, dict))
+        }
+        link_values["last_error"] = s.get("last_error", "")
+        statuses = [
+            {
+                "name": "ltdm_driver: link",
+                "level": level,
+                "message": st.value + (f": {s['fault_reason']}" if st in (State.FAULT, State.ESTOP) else ""),
+                "hardware_id": s["hub_id"],
+                "values": link_values,
+            }
+        ]
+        if latest is not None:
+            ch = {}
+            for i, name in enumerate(arm.MUSCLE_NAMES):
+                bits = int(latest.channel_faults[i])
+                ch[name] = ",".join(wire.flag_names(bits, wire.CHANNEL_FAULT_NAMES)) or "ok"
+            statuses.append(
+                {
+                    "name": "ltdm_driver: channels",
+                    "level": "ERROR" if latest.channel_faults.any() else "OK",
+                    "message": ",".join(wire.flag_names(latest.hub_status, wire.STATUS_NAMES)) or "ok",
+                    "hardware_id": s["hub_id"],
+                    "values": ch,
+                }
+            )
+        stamp = self.get_clock().now().nanoseconds
+        self._pub_diag.publish(convert.diagnostic_array_msg(stamp, statuses, types=self._types, ns=True))
+
+    def destroy_node(self) -> None:
+        self.core.close()
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = DriverNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,135 @@
+"""The driver node over real rclpy/DDS against the hub emulator (real plant, real UDP)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import spin_until
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+from ltdm_msgs_py import arm, convert, topics, wire
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def hub():
+    h = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    try:
+        yield h
+    finally:
+        h.stop()
+
+
+def test_driver_node_end_to_end(ros_context, hub):
+    from ltdm_driver.driver_node import DriverNode
+    from ltdm_driver.safety import State
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool, Float64MultiArray, String
+    from std_srvs.srv import SetBool, Trigger
+
+    driver = DriverNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("hub_port", value=hub.address[1]),
+            Parameter("feedback_timeout_s", value=0.5),
+            Parameter("command_timeout_s", value=0.2),
+            Parameter("late_limit", value=1000),
+            Parameter("publish_every", value=5),
+        ],
+    )
+    peer = Node("ltdm_driver_test_peer", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(driver)
+    ex.add_node(peer)
+    try:
+        got = {"joints": [], "muscles": [], "state": []}
+        peer.create_subscription(
+            JointState, topics.JOINT_STATES.name, got["joints"].append, qos_profile(topics.SENSOR)
+        )
+        peer.create_subscription(
+            JointState, topics.MUSCLE_STATES.name, got["muscles"].append, qos_profile(topics.SENSOR)
+        )
+        peer.create_subscription(
+            String,
+            topics.DRIVER_STATE.name,
+            lambda m: got["state"].append(m.data),
+            qos_profile(topics.LATCHED),
+        )
+        cmd_qos = qos_profile(topics.COMMAND)
+        pub_cmd = peer.create_publisher(Float64MultiArray, topics.TENSION_COMMAND.name, cmd_qos)
+        pub_estop = peer.create_publisher(Bool, topics.ESTOP.name, qos_profile(topics.ESTOP.qos))
+        enable = peer.create_client(SetBool, topics.SRV_ENABLE[0])
+        estop = peer.create_client(Trigger, topics.SRV_ESTOP[0])
+        reset = peer.create_client(Trigger, topics.SRV_RESET_ESTOP[0])
+
+        def call(client, request):
+            assert spin_until(ex, client.service_is_ready, 30)
+            fut = client.call_async(request)
+            assert spin_until(ex, fut.done, 30)
+            return fut.result()
+
+        assert spin_until(ex, lambda: driver.core.state is State.CONNECTED, 30)
+        assert spin_until(ex, lambda: "connected" in got["state"], 30)
+        res = call(enable, SetBool.Request(data=True))
+        assert res.success, res.message
+
+        target = np.array(arm.MIN_TENSION) + 4.0
+        msg = convert.tension_command_msg(target, types=ros_types())
+
+        def arrived():
+            pub_cmd.publish(msg)
+            r = hub.received[-1] if hub.received else None
+            return (
+                r is not None
+                and r.command.flags & wire.FLAG_ENABLE
+                and np.allclose(r.command.tensions, target)
+                and r.accepted
+            )
+
+        assert spin_until(ex, arrived, 30), driver.core.stats()
+        assert spin_until(ex, lambda: len(got["joints"]) > 3 and len(got["muscles"]) > 3, 30)
+        m = got["muscles"][-1]
+        assert list(m.name) == list(arm.MUSCLE_NAMES) and len(m.effort) == 15
+        assert list(got["joints"][-1].name) == list(arm.JOINT_NAMES)
+
+        # an invalid command is rejected by the node, never sent
+        bad = Float64MultiArray()
+        bad.data = [5.0] * 14
+        pub_cmd.publish(bad)
+        assert spin_until(ex, lambda: driver.core.counters["commands_rejected"] >= 1, 30)
+
+        # e-stop by topic
+        pub_estop.publish(Bool(data=True))
+        assert spin_until(ex, lambda: driver.core.state is State.ESTOP, 30)
+        assert spin_until(ex, lambda: hub.received[-1].command.flags & wire.FLAG_ESTOP, 30)
+        assert spin_until(ex, lambda: "estop" in got["state"], 30)
+        res = call(reset, Trigger.Request())
+        assert res.success, res.message
+        assert spin_until(ex, lambda: driver.core.state is State.CONNECTED, 30)
+
+        # e-stop by service
+        res = call(estop, Trigger.Request())
+        assert res.success
+        assert driver.core.state is State.ESTOP
+        res = call(enable, SetBool.Request(data=True))
+        assert not res.success and "estop" in res.message
+        assert spin_until(ex, lambda: hub.received[-1].command.flags & wire.FLAG_ESTOP, 30)
+    finally:
+        ex.shutdown()
+        driver.destroy_node()
+        peer.destroy_node()
+
+
+def test_driver_node_rejects_invalid_parameters(ros_context):
+    from ltdm_driver.driver_node import DriverNode
+    from rclpy.parameter import Parameter
+
+    with pytest.raises(ParameterError, match="hub_port"):
+        DriverNode(context=ros_context, parameter_overrides=[Parameter("hub_port", value=70000)])
