@@ -1,0 +1,123 @@
+"""Benchmark of the hub link: codec throughput and command -> feedback round trip on loopback.
+
+Usage: python bench/bench_link.py [--seconds 10] [--rates 250,500,1000]
+
+Prints (no absolute pass/fail; ratios are to a baseline measured in the same run):
+* codec: encode+decode per second of COMMAND and FEEDBACK, and the ratio to a
+  bare ``struct.pack``/``unpack`` of the same bytes (the floor any codec pays);
+* round trip (s) p50 / p99 / max at each rate, with the hub emulator on the real
+  ArmPlant, and the highest rate held without loss (no lost feedback and every
+  command arrived).
+
+The 60 s clean-run test: ``LTDM_LONG_RUN=60 pytest tests/test_driver_link.py -k clean``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import struct
+import time
+
+import numpy as np
+
+from ltdm_msgs_py import arm, wire
+
+_CRC = struct.Struct("<I")
+
+
+def _rate(fn, seconds=1.0) -> float:
+    n, t0 = 0, time.perf_counter()
+    while True:
+        for _ in range(500):
+            fn()
+        n += 500
+        dt = time.perf_counter() - t0
+        if dt >= seconds:
+            return n / dt
+
+
+def bench_codec() -> None:
+    cmd = wire.Command(1, 2, 3, wire.FLAG_ENABLE, np.linspace(2, 50, 15))
+    fb = wire.Feedback(
+        1, 2, 3, 4, 5, 6, 7, *[np.linspace(0, 1, n) for n in (15, 15, 15, 7, 7)], np.zeros(15, np.uint16)
+    )
+    for name, pkt in (("command", cmd), ("feedback", fb)):
+        data = pkt.encode()
+        body_fmt = struct.Struct("<4sBBHII" + type(pkt)._PAYLOAD.format[1:])
+        fields = body_fmt.unpack(data[:-4])
+
+        def baseline(fields=fields, body_fmt=body_fmt, data=data):
+            body_fmt.pack(*fields) + _CRC.pack(0)
+            body_fmt.unpack_from(data, 0)
+
+        def codec(pkt=pkt):
+            wire.decode(pkt.encode())
+
+        base = _rate(baseline)
+        ours = _rate(codec)
+        print(
+            f"codec {name:8s}: {ours:10.0f} encode+decode/s, bare struct {base:10.0f}/s, "
+            f"ratio {ours / base:.2f}"
+        )
+
+
+def bench_rtt(rate: float, seconds: float) -> dict:
+    from ltdm_driver.core import DriverConfig, DriverCore
+    from ltdm_driver.safety import SafetyConfig, State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(rate_hz=rate)).start()
+    core = DriverCore(
+        DriverConfig(
+            hub_port=hub.address[1],
+            rate_hz=rate,
+            safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
+        )
+    ).start()
+    try:
+        deadline = time.monotonic() + 10
+        while core.state is not State.CONNECTED and time.monotonic() < deadline:
+            time.sleep(0.01)
+        core.enable(True)
+        start = core.stats()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            core.submit_command(np.array(arm.MIN_TENSION) + 3.0)
+            time.sleep(0.002)
+        s = core.stats()
+    finally:
+        core.close()
+        hub.stop()
+    rtt = core.link.latencies()
+    sent = s["tx_commands"]
+    s["missing_commands"] = max(0, sent - hub.counters.commands_accepted - 2)
+    s["lost_window"] = s["lost"] - start["lost"]
+    s["rtt"] = rtt
+    return s
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=10.0, help="duration of each round-trip run (s)")
+    p.add_argument("--rates", default="250,500,1000", help="command rates to try (Hz, <= 1000)")
+    ns = p.parse_args()
+    bench_codec()
+    best = None
+    for rate in sorted(float(r) for r in ns.rates.split(",")):
+        s = bench_rtt(rate, ns.seconds)
+        rtt = s["rtt"]
+        ok = s["lost"] == 0 and s["missing_commands"] == 0 and s["rx_corrupt"] == 0
+        print(
+            f"rate {rate:6.0f} Hz: rtt p50 {np.percentile(rtt, 50) * 1e3:.3f} ms, "
+            f"p99 {np.percentile(rtt, 99) * 1e3:.3f} ms, max {rtt.max() * 1e3:.3f} ms "
+            f"(last {rtt.size} samples); jitter {s['jitter'] * 1e3:.3f} ms; lost {s['lost']}, "
+            f"late {s['late']}, commands missing {s['missing_commands']}, success {s['success_rate']:.4f}"
+            f" -> {'no loss' if ok else 'LOSS'}"
+        )
+        if ok:
+            best = rate
+    print(f"highest rate held without loss: {best if best else 'none'} Hz")
+
+
+if __name__ == "__main__":
+    main()
