@@ -1,0 +1,168 @@
+"""Build an experiment from one flat dict of parameter values.
+
+One declarative spec, :data:`CONTROL_PARAMS`, lists every parameter of the
+controller side (experiment, trajectory, muscle model, every controller's
+gains). ``controller_node`` declares exactly these as ROS parameters and
+``ltdm run`` validates YAML files and ``--set`` overrides against them, so
+both accept and reject the same values with the same reasons.
+
+The controller's *model* of the arm (gravity, moment arms, muscle lengths,
+forward kinematics) is an ``ltdm_sim`` model with no payload: the
+controller does not know the disturbance load, on the sim or the hardware.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_msgs_py.params import Param, ParamSet
+
+from ltdm_msgs_py import arm
+
+from . import ControlError
+from .controller_params import ALL_PARAMS, section
+from .session import CONTROLLERS, EXPERIMENT_PARAMS, ExperimentSession
+
+TRAJECTORY_PARAMS = ParamSet(
+    (
+        Param(
+            "trajectory.kind",
+            "string",
+            "sine",
+            "desired hand path: the paper's 3-D sine, or a CSV/YAML file of t,x,y,z",
+            choices=("sine", "file"),
+        ),
+        Param("trajectory.file", "string", "", "path file for trajectory.kind = file (CSV t,x,y,z in s, m)"),
+        Param("trajectory.duration", "double", 60.0, "trial duration (s)", 0.5, 3600.0),
+        Param("trajectory.period", "double", 0.2, "spatial period of the sine (m)", 0.01, 1.0),
+        Param("trajectory.amplitude", "double", 0.15, "amplitude of the sine (m)", 0.0, 0.5),
+        Param("trajectory.cycles", "double", 2.0, "number of sine periods along the path", 0.25, 10.0),
+        Param(
+            "trajectory.fraction",
+            "double",
+            1.0,
+            "fraction of the path to run (a prefix), for shortened trials",
+            0.01,
+            1.0,
+        ),
+    )
+)
+
+#: Every controller-side parameter (experiment, trajectory, all controllers' gains).
+CONTROL_PARAMS = EXPERIMENT_PARAMS.merged(TRAJECTORY_PARAMS, ALL_PARAMS)
+
+
+def validate(values: dict[str, Any]) -> dict[str, Any]:
+    """Defaults of :data:`CONTROL_PARAMS` updated with ``values`` (ControlError on a bad one)."""
+    try:
+        return CONTROL_PARAMS.validate(values)
+    except ParameterError as exc:
+        raise ControlError(str(exc)) from exc
+
+
+def control_model(**plant_kwargs: Any) -> Any:
+    """The controller's model of the arm: an ``ltdm_sim`` plant used only for its model queries."""
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+
+    return ArmPlant(PlantConfig(**plant_kwargs))
+
+
+def build_muscles(model: Any, dt: float = arm.CONTROL_PERIOD) -> Any:
+    """The Hill-type muscles, sized to the model's muscle-length range."""
+    from .muscle import HillMuscles, params_from_config
+
+    return HillMuscles(params_from_config(model.muscle_lengths_at), dt)
+
+
+def build_trajectory(values: dict[str, Any], model: Any) -> Any:
+    """The desired path of a trial, converted to joint angles and muscle lengths."""
+    from . import trajectory as tr
+
+    v = validate(values)
+    kind = v["trajectory.kind"]
+    if kind == "file":
+        if not v["trajectory.file"]:
+            raise ControlError("trajectory.kind is 'file' but trajectory.file is empty")
+        path = tr.load_path(v["trajectory.file"])
+    else:
+        path = tr.sine_path(
+            duration=v["trajectory.duration"],
+            period=v["trajectory.period"],
+            amplitude=v["trajectory.amplitude"],
+            cycles=v["trajectory.cycles"],
+        )
+    return tr.build_trajectory(path, model, fraction=v["trajectory.fraction"])
+
+
+def build_controller(name: str, values: dict[str, Any], model: Any, muscles: Any) -> Any:
+    """A controller by name (``ddilc``, ``cmc``, ``pid``, ``pilc``) with its gains from ``values``."""
+    from .baselines import Cmc, NonlinearPid, PTypeIlc
+    from .controller import StaticBaseline
+    from .ddilc import DdilcController
+
+    v = validate(values)
+    if name not in CONTROLLERS:
+        raise ControlError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    gains = section(v, name)
+    if name == "ddilc":
+        base = StaticBaseline(
+            muscles,
+            model.holding_torque_at,
+            model.moment_arms_at,
+            pretension=gains["baseline_tension"],
+            u_floor=gains["u_floor"],
+        )
+        return DdilcController(gains, baseline=base)
+    if name == "pilc":
+        base = StaticBaseline(
+            muscles,
+            model.holding_torque_at,
+            model.moment_arms_at,
+            pretension=gains["baseline_tension"],
+            u_floor=gains["u_floor"],
+        )
+        return PTypeIlc(gains, baseline=base)
+    if name == "pid":
+        return NonlinearPid(gains, muscles=muscles, moment_arms=model.moment_arms_at)
+    return Cmc(gains, muscles=muscles, model=model.model, moment_arms=model.moment_arms_at)
+
+
+def build_session(
+    values: dict[str, Any],
+    *,
+    model: Any = None,
+    trajectory: Any = None,
+    recorder: Any = None,
+    on_event: Any = None,
+    controller: Any = None,
+) -> ExperimentSession:
+    """An :class:`ExperimentSession` from parameter values.
+
+    Args:
+        values: values of :data:`CONTROL_PARAMS` (missing ones take defaults).
+        model: the controller's arm model (default :func:`control_model`).
+        trajectory: a prebuilt trajectory (default from the ``trajectory.*`` values).
+        recorder: optional recorder of every control step.
+        on_event: optional ``on_event(kind, payload)``.
+        controller: a prebuilt controller (default from ``experiment.controller``).
+
+    The learned state in ``experiment.state_file`` is loaded when the file exists.
+    """
+    import os
+
+    from .baselines import NonlinearPid
+
+    v = validate(values)
+    model = model if model is not None else control_model()
+    muscles = build_muscles(model)
+    traj = trajectory if trajectory is not None else build_trajectory(v, model)
+    ctrl = controller or build_controller(v["experiment.controller"], v, model, muscles)
+    state_file = v["experiment.state_file"]
+    if state_file and os.path.exists(state_file):
+        ctrl.load(state_file)
+    hold = NonlinearPid(section(v, "pid"), muscles=muscles, moment_arms=model.moment_arms_at)
+    exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
+    return ExperimentSession(
+        ctrl, muscles, traj, exp, hold_controller=hold, recorder=recorder, on_event=on_event
+    )

@@ -1,0 +1,371 @@
+"""The experiment lifecycle as a step-driven state machine: measurement in, tension command out.
+
+One :class:`ExperimentSession` serves both ways of running an experiment, so
+they cannot drift apart:
+
+* ``ltdm run`` (ROS-free, one process): ``f = session.on_measurement(m)``
+  then ``m = plant.step(f)``, in a loop;
+* ``controller_node``: the same call in the callback of each state message
+  from the sim node or the driver node, publishing ``f``.
+
+Phases (``session.phase``)::
+
+    idle --start()--> returning --(at start posture)--> running (trial k)
+    running --(last sample)--> returning (k+1) ... --> done
+    running/returning --pause()--> paused --resume()--> returning (same k)
+    any --stop()--> stopped
+
+* **returning**: a minimum-jerk joint move from wherever the arm is to the
+  trial's start posture, tracked by the nonlinear PID baseline through the
+  muscle model, then a hold until the arm is at rest within
+  ``experiment.start_tolerance`` (or ``experiment.settle_time`` has passed).
+  With ``experiment.return_mode = "reset"`` the session instead asks its
+  owner to reset the plant (``session.wants_reset``; sim only); the owner
+  calls ``session.reset_done()`` and the next measurement starts the trial.
+* **running**: sample i of trial k: ``u = controller.step(i, m)``, tensions
+  from the Hill model at the measured lengths and velocities, clipped to the
+  cable limits; every sample is recorded. After the last sample the
+  controller's learning update runs (``end_trial``), the iteration summary
+  is emitted and recorded, and the learned state is saved if a state file is
+  configured.
+* **paused / idle / done / stopped**: the arm holds its posture (the PID
+  tracks the posture at the moment of the change). A trial interrupted by a
+  pause is abandoned without a learning update (ILC learns from whole
+  trials only) and repeated after ``resume()``.
+
+Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
+``"iteration"`` with the summary dict, ``"trial_start"`` with k.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from ltdm_msgs_py.params import Param, ParamSet
+
+from ltdm_msgs_py import arm
+
+from . import ControlError
+
+_LO = np.asarray(arm.MIN_TENSION)
+_HI = np.asarray(arm.MAX_TENSION)
+
+CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
+
+#: Experiment-level parameters, shared by ``ltdm run`` and ``controller_node``.
+EXPERIMENT_PARAMS = ParamSet(
+    (
+        Param("experiment.controller", "string", "ddilc", "controller to run", choices=CONTROLLERS),
+        Param("experiment.iterations", "int", 10, "number of trials (iterations k)", 1, 100000),
+        Param(
+            "experiment.return_mode",
+            "string",
+            "move",
+            "between trials: 'move' (gentle joint move, hardware and sim) or 'reset' (sim plant reset)",
+            choices=("move", "reset"),
+        ),
+        Param(
+            "experiment.return_duration", "double", 2.0, "duration of the move back to start (s)", 0.1, 60.0
+        ),
+        Param("experiment.settle_time", "double", 1.5, "longest hold at the start posture (s)", 0.0, 60.0),
+        Param(
+            "experiment.start_tolerance",
+            "double",
+            0.002,
+            "joint error (rad) and speed (x10, rad/s) under which the start posture is reached",
+            1e-4,
+            0.5,
+        ),
+        Param(
+            "experiment.state_file",
+            "string",
+            "",
+            "learned state (npz): saved after every iteration, loaded at start if it exists ('' = none)",
+        ),
+    )
+)
+
+
+class ExperimentSession:
+    """Trials of one controller on one trajectory, driven one measurement at a time.
+
+    Args:
+        controller: a :class:`ltdm_control.controller.Controller`.
+        muscles: ``HillMuscles`` (``reset(l_mt, a0)``, ``step(u, l_mt, v_mt)``).
+        trajectory: desired path (``t``, ``p`` (N, 3) m, ``q`` (N, 7) rad,
+            ``y`` (N, 15) m, ``dt`` s).
+        params: values of :data:`EXPERIMENT_PARAMS` (validated here).
+        hold_controller: the controller that tracks the return move and holds
+            the arm (a ``NonlinearPid``); built by :func:`build_session`.
+        recorder: optional ``ltdm_control.recording.Recorder``.
+        on_event: optional ``on_event(kind, payload)`` callback.
+    """
+
+    def __init__(
+        self,
+        controller: Any,
+        muscles: Any,
+        trajectory: Any,
+        params: dict | None = None,
+        *,
+        hold_controller: Any,
+        recorder: Any = None,
+        on_event: Callable[[str, Any], None] | None = None,
+    ) -> None:
+        self.p = EXPERIMENT_PARAMS.validate(params or {})
+        self.controller = controller
+        self.muscles = muscles
+        self.traj = trajectory
+        self.hold = hold_controller
+        self.recorder = recorder
+        self.on_event = on_event
+        self.dt = float(trajectory.dt)
+        self.n = len(trajectory.t)
+        self.q0 = np.asarray(trajectory.q[0], dtype=float)
+        self._p_d = np.asarray(trajectory.p, dtype=float)
+        self._y_d = np.asarray(trajectory.y, dtype=float)
+        self.iterations = int(self.p["experiment.iterations"])
+        self.k = int(getattr(controller, "iteration", 0))
+        self.phase = "idle"
+        self.wants_reset = False
+        self.summaries: list[dict] = []
+        self._i = 0
+        self._hold_path: np.ndarray | None = None
+        self._hold_i = 0
+        self._hold_here = False
+        self._muscles_started = False
+        self._err = np.empty(self.n)
+        self._return_steps = 0
+        self._t0 = 0.0
+        self._reset_seen = False
+
+    # ----- commands -------------------------------------------------------------------------------
+    def _set_phase(self, phase: str) -> None:
+        if phase != self.phase:
+            self.phase = phase
+            self._emit("phase", phase)
+
+    def _emit(self, kind: str, payload: Any) -> None:
+        if self.on_event is not None:
+            self.on_event(kind, payload)
+
+    @property
+    def finished(self) -> bool:
+        """True once every iteration ran or the session was stopped."""
+        return self.phase in ("done", "stopped")
+
+    def start(self) -> None:
+        """Begin (or continue) the trials: go to the start posture first."""
+        if self.phase in ("running", "returning"):
+            return
+        if self.phase == "stopped":
+            raise ControlError("the experiment was stopped; make a new session")
+        if self.k >= self.iterations:
+            raise ControlError(f"all {self.iterations} iterations done; raise experiment.iterations to go on")
+        self._begin_return()
+
+    def pause(self) -> None:
+        """Hold the arm; an unfinished trial is abandoned without learning."""
+        if self.phase in ("running", "returning"):
+            self._abandon_trial()
+            self._hold_here = True
+            self._set_phase("paused")
+
+    def resume(self) -> None:
+        """Continue after a pause: return to the start posture, then repeat trial k."""
+        if self.phase == "paused":
+            self._begin_return()
+
+    def stop(self) -> None:
+        """End the experiment (the arm keeps holding its posture)."""
+        if not self.finished:
+            self._abandon_trial()
+            self._set_phase("stopped")
+
+    def reset_learning(self) -> None:
+        """Forget everything learned; the next trial is iteration 0 again."""
+        if self.phase == "running":
+            raise ControlError("cannot reset learning during a trial: pause first")
+        self.controller.reset_learning()
+        self.k = 0
+        self.summaries.clear()
+        if self.phase == "done":
+            self._set_phase("idle")
+
+    def set_iterations(self, n: int) -> None:
+        """Change the number of iterations (checked against the spec)."""
+        self.iterations = int(EXPERIMENT_PARAMS["experiment.iterations"].validate(n))
+        if self.phase == "done" and self.k < self.iterations:
+            self._set_phase("idle")
+
+    def set_controller(self, controller: Any) -> None:
+        """Swap the controller between trials (not while one runs)."""
+        if self.phase == "running":
+            raise ControlError("cannot change the controller during a trial: pause first")
+        self.controller = controller
+        self.k = int(getattr(controller, "iteration", 0))
+
+    # ----- internals ------------------------------------------------------------------------------
+    def _abandon_trial(self) -> None:
+        if self.phase == "running":
+            try:
+                self.controller.end_trial(n_steps=self._i)
+            except TypeError:
+                self.controller.end_trial()
+            if self.recorder is not None:
+                self.recorder.end_iteration(self.k, self._t_last, {"k": self.k, "abandoned": 1.0})
+
+    def reset_done(self) -> None:
+        """The owner has reset the plant to the start posture (``return_mode = "reset"``).
+
+        The next measurement (the reset state) starts the trial.
+        """
+        if self.wants_reset:
+            self.wants_reset = False
+            self._reset_seen = True
+
+    def _begin_return(self) -> None:
+        self._hold_path = None
+        self._return_steps = 0
+        if self.p["experiment.return_mode"] == "reset":
+            self.wants_reset = True
+        self._set_phase("returning")
+
+    def _start_hold(self, m: Any, target: np.ndarray, duration: float) -> None:
+        """Plan a min-jerk path from the measured posture to ``target`` for the hold controller."""
+        from types import SimpleNamespace
+
+        from .loop import min_jerk
+
+        q = np.asarray(m.q, dtype=float)
+        path = min_jerk(q, target, duration, self.dt) if duration > 0 else np.repeat(target[None], 2, axis=0)
+        self._hold_path = path
+        self._hold_i = 0
+        traj = SimpleNamespace(t=np.arange(len(path)) * self.dt, q=path, dt=self.dt)
+        self.hold.begin_trial(-1, traj)
+
+    def _hold_step(self, m: Any) -> np.ndarray:
+        i = min(self._hold_i, len(self._hold_path) - 1)
+        self._hold_i += 1
+        return self.hold.step(i, m)
+
+    def _tension(self, u: np.ndarray, m: Any) -> np.ndarray:
+        if not self._muscles_started:
+            self.muscles.reset(m.muscle_length, u)
+            self._muscles_started = True
+        return np.clip(self.muscles.step(u, m.muscle_length, m.muscle_velocity), _LO, _HI)
+
+    def on_measurement(self, m: Any) -> np.ndarray:
+        """Advance one control period: the tension command (15,) N for measurement ``m``.
+
+        ``m`` has ``t`` (s), ``q``, ``qd`` (7,), ``muscle_length``,
+        ``muscle_velocity``, ``tension`` (15,), ``ee_pos`` (3,).
+        """
+        self._t_last = float(m.t)
+        phase = self.phase
+        if phase == "running":
+            return self._run_step(m)
+        if phase == "returning":
+            return self._return_step(m)
+        # idle, paused, done, stopped: hold the posture the arm had when it got here
+        if self._hold_path is None or self._hold_here:
+            self._hold_here = False
+            self._start_hold(m, np.asarray(m.q, dtype=float), 0.0)
+        return self._tension(self._hold_step(m), m)
+
+    def _return_step(self, m: Any) -> np.ndarray:
+        if self.wants_reset:
+            # Waiting for the owner to reset the plant (reset_done()); hold meanwhile.
+            if self._hold_path is None:
+                self._start_hold(m, np.asarray(m.q, dtype=float), 0.0)
+            return self._tension(self._hold_step(m), m)
+        if self._reset_seen:
+            self._reset_seen = False
+            return self._begin_trial(m)
+        if self._hold_path is None:
+            self._start_hold(m, self.q0, float(self.p["experiment.return_duration"]))
+        self._return_steps += 1
+        tol = float(self.p["experiment.start_tolerance"])
+        moved = self._hold_i >= len(self._hold_path)
+        if moved:
+            at_rest = np.all(np.abs(np.asarray(m.q) - self.q0) < tol) and np.all(np.abs(m.qd) < 10 * tol)
+            settle = int(round(float(self.p["experiment.settle_time"]) / self.dt))
+            if at_rest or self._hold_i >= len(self._hold_path) + settle:
+                return self._begin_trial(m)
+        return self._tension(self._hold_step(m), m)
+
+    def _begin_trial(self, m: Any) -> np.ndarray:
+        # The Hill model is the controller's software: every trial starts it in
+        # static equilibrium at the measured lengths with the trial's first
+        # excitation, so that trials start alike (ILC needs repeated conditions).
+        self._muscles_started = False
+        self._i = 0
+        self._t0 = float(m.t)
+        self.controller.begin_trial(self.k, self.traj)
+        if self.recorder is not None:
+            self.recorder.begin_iteration(self.k, self._t0)
+        self._set_phase("running")
+        self._emit("trial_start", self.k)
+        return self._run_step(m)
+
+    def _run_step(self, m: Any) -> np.ndarray:
+        i = self._i
+        u = self.controller.step(i, m)
+        f = self._tension(u, m)
+        e = m.ee_pos
+        d = self._p_d[i] - e
+        self._err[i] = np.sqrt(d @ d)
+        if self.recorder is not None:
+            self.recorder.write_step(
+                m.t,
+                q=m.q,
+                dq=m.qd,
+                length=m.muscle_length,
+                velocity=m.muscle_velocity,
+                tension=m.tension,
+                length_desired=self._y_d[i],
+                command=f,
+                activation=u,
+                ee=e,
+                ee_desired=self._p_d[i],
+            )
+        self._i = i + 1
+        if self._i == self.n:
+            self._end_trial(m)
+        return f
+
+    def _end_trial(self, m: Any) -> None:
+        stats = self.controller.end_trial()
+        err_mm = self._err * 1e3
+        summary = {
+            "k": self.k,
+            "mean_mm": float(err_mm.mean()),
+            "rms_mm": float(np.sqrt(np.mean(err_mm**2))),
+            "max_mm": float(err_mm.max()),
+            "mean_pct": float(err_mm.mean() / (arm.ARM_LENGTH * 1e3) * 100.0),
+            "samples": float(self.n),
+        }
+        if isinstance(stats, dict):
+            summary["stats"] = stats
+        self.summaries.append(summary)
+        if self.recorder is not None:
+            self.recorder.end_iteration(
+                self.k, float(m.t), {k: v for k, v in summary.items() if k != "stats"}
+            )
+        state_file = self.p["experiment.state_file"]
+        if state_file:
+            self.controller.save(state_file)
+        self._emit("iteration", summary)
+        self.k += 1
+        if self.k >= self.iterations:
+            self._hold_here = True
+            self._set_phase("done")
+        else:
+            self._begin_return()
+
+    @property
+    def progress(self) -> float:
+        """Fraction (0..1) of the current trial done."""
+        return self._i / self.n if self.phase == "running" else 0.0

@@ -1,0 +1,134 @@
+"""The step-driven experiment session: lifecycle, learning across trials, pause/resume, reset."""
+
+import numpy as np
+import pytest
+from test_closed_loop import sine_trajectory
+
+from ltdm_msgs_py import arm
+
+pytest.importorskip("mujoco")
+from ltdm_control.build import build_session, control_model, validate  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+from ltdm_control import ControlError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def world():
+    model = control_model()
+    return model, sine_trajectory(model, 1.5)
+
+
+def drive(session, plant, m, max_steps=100000, on_step=None):
+    if session.phase == "idle":
+        session.start()
+    steps = 0
+    while not session.finished and steps < max_steps:
+        f = session.on_measurement(m)
+        assert f.shape == (15,) and np.all(f >= arm.MIN_TENSION) and np.all(f <= arm.MAX_TENSION)
+        if session.wants_reset:
+            m = plant.reset(session.q0)
+            session.reset_done()
+            continue
+        m = plant.step(f)
+        steps += 1
+        if on_step is not None and on_step(steps, session) is False:
+            break
+    return m, steps
+
+
+def test_reset_mode_learns_across_trials_and_reports_each(world):
+    model, traj = world
+    events = []
+    s = build_session(
+        {"experiment.iterations": 3, "experiment.return_mode": "reset"},
+        model=model,
+        trajectory=traj,
+        on_event=lambda k, p: events.append((k, p)),
+    )
+    plant = ArmPlant(PlantConfig())
+    _, steps = drive(s, plant, plant.reset(traj.q[0] + 0.05))
+    errs = [p["mean_mm"] for k, p in events if k == "iteration"]
+    assert len(errs) == 3 and errs[2] < errs[0]
+    # reset mode: no return steps (the last command of trials 0 and 1 gives way to the reset)
+    assert steps == 3 * len(traj.t) - 2
+    assert [p for k, p in events if k == "phase"][-1] == "done" and s.finished
+    assert [p["k"] for p in s.summaries] == [0, 1, 2]
+
+
+def test_move_mode_returns_to_start_before_each_trial(world):
+    model, traj = world
+    starts = []
+    s = build_session(
+        {
+            "experiment.iterations": 2,
+            "experiment.return_mode": "move",
+            "experiment.return_duration": 0.3,
+            "experiment.settle_time": 0.3,
+        },
+        model=model,
+        trajectory=traj,
+        on_event=lambda k, p: starts.append(p) if k == "trial_start" else None,
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0] + 0.08)
+
+    seen = {}
+
+    def watch(steps, sess):
+        if sess.phase == "running" and sess.k not in seen:
+            seen[sess.k] = plant.data.qpos[:7].copy()
+
+    _, steps = drive(s, plant, m, on_step=watch)
+    assert starts == [0, 1] and s.finished
+    assert steps > 2 * len(traj.t)  # the returns took steps
+    for q in seen.values():  # each trial began near the start posture
+        assert np.max(np.abs(q - traj.q[0])) < 0.03
+
+
+def test_pause_abandons_the_trial_without_learning_and_resume_repeats_it(world):
+    model, traj = world
+    s = build_session(
+        {"experiment.iterations": 2, "experiment.return_mode": "reset"}, model=model, trajectory=traj
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+
+    def pause_midway(steps, sess):
+        if sess.phase == "running" and sess.progress > 0.5:
+            sess.pause()
+            return False
+        return None
+
+    m, _ = drive(s, plant, m, on_step=pause_midway)
+    assert s.phase == "paused" and s.k == 0 and s.summaries == []
+    assert s.controller.iteration == 0  # the abandoned trial taught nothing
+    for _ in range(50):  # paused: the arm is held
+        m = plant.step(s.on_measurement(m))
+    assert s.phase == "paused"
+    s.resume()
+    drive(s, plant, m)
+    assert [p["k"] for p in s.summaries] == [0, 1]
+    with pytest.raises(ControlError):
+        s.start()  # all iterations done
+    s.set_iterations(3)
+    assert s.phase == "idle"
+    s.reset_learning()
+    assert s.k == 0 and s.summaries == []
+
+
+def test_stop_and_bad_values(world):
+    model, traj = world
+    s = build_session({"experiment.iterations": 2}, model=model, trajectory=traj)
+    s.start()
+    s.stop()
+    assert s.finished and s.phase == "stopped"
+    with pytest.raises(ControlError):
+        s.start()
+    with pytest.raises(ControlError, match="experiment.iterations"):
+        validate({"experiment.iterations": 0})
+    with pytest.raises(ControlError, match="not one of"):
+        validate({"experiment.controller": "magic"})
+    with pytest.raises(ControlError, match="unknown parameter"):
+        validate({"experiment.nonsense": 1})
