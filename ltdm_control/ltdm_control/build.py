@@ -76,23 +76,33 @@ def build_muscles(model: Any, dt: float = arm.CONTROL_PERIOD) -> Any:
 
 
 def build_trajectory(values: dict[str, Any], model: Any) -> Any:
-    """The desired path of a trial, converted to joint angles and muscle lengths."""
+    """The desired path of a trial, converted to joint angles and muscle lengths.
+
+    The muscle lengths come from the controller's model (``ModelMuscleMap``),
+    so that on the sim they are the lengths the plant will measure.
+    """
     from . import trajectory as tr
+    from .musclemap import ModelMuscleMap
 
     v = validate(values)
-    kind = v["trajectory.kind"]
-    if kind == "file":
+    duration = v["trajectory.duration"]
+    if v["trajectory.kind"] == "file":
         if not v["trajectory.file"]:
             raise ControlError("trajectory.kind is 'file' but trajectory.file is empty")
         path = tr.load_path(v["trajectory.file"])
     else:
-        path = tr.sine_path(
-            duration=v["trajectory.duration"],
-            period=v["trajectory.period"],
+        path = tr.default_sine(
+            wavelength=v["trajectory.period"],
             amplitude=v["trajectory.amplitude"],
             cycles=v["trajectory.cycles"],
         )
-    return tr.build_trajectory(path, model, fraction=v["trajectory.fraction"])
+    return tr.build(
+        path,
+        duration,
+        float(getattr(model, "dt", 1e-3)),
+        t_end=v["trajectory.fraction"] * duration,
+        musclemap=ModelMuscleMap(model),
+    )
 
 
 def build_controller(name: str, values: dict[str, Any], model: Any, muscles: Any) -> Any:

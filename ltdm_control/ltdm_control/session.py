@@ -215,7 +215,7 @@ class ExperimentSession:
             except TypeError:
                 self.controller.end_trial()
             if self.recorder is not None:
-                self.recorder.end_iteration(self.k, self._t_last, {"k": self.k, "abandoned": 1.0})
+                self.recorder.end_iteration(self.k, self._t_last)
 
     def reset_done(self) -> None:
         """The owner has reset the plant to the start posture (``return_mode = "reset"``).
@@ -341,6 +341,7 @@ class ExperimentSession:
         err_mm = self._err * 1e3
         summary = {
             "k": self.k,
+            "iteration": self.k,
             "mean_mm": float(err_mm.mean()),
             "rms_mm": float(np.sqrt(np.mean(err_mm**2))),
             "max_mm": float(err_mm.max()),

@@ -195,8 +195,12 @@ class ArmPlant:
         set_payload_mass(self.model, m, scratch=self._scratch)
         self._payload = m
 
-    def reset(self, q0=None) -> Measurement:
+    def reset(self, q0=None, *, keep_time: bool = False) -> Measurement:
         """Start again at rest at ``q0`` (rad, (7,), default arm.JOINT_MID); re-seeds the noise.
+
+        With ``keep_time`` the clock runs on, the reset taking one control
+        period (sim time stays strictly monotonic across the trials of one
+        experiment, as its log needs); else it restarts at 0.
 
         Raises:
             SimError: ``q0`` of the wrong shape, not finite or outside the joint ranges.
@@ -212,7 +216,7 @@ class ArmPlant:
         self.data.ctrl[:] = arm.MIN_TENSION
         self.effects.reset()
         self._applied[:] = arm.MIN_TENSION
-        self._steps = 0
+        self._steps = self._steps + 1 if keep_time else 0
         mujoco.mj_step1(self.model, self.data)
         return self._measure()
 

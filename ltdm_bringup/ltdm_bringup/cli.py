@@ -1,0 +1,219 @@
+"""The ``ltdm`` command: whole experiments, sweeps, analysis, replay, and the nodes without launch.
+
+    ltdm run      [--config FILE] [--controller C] [--iterations N] [--set key=value ...] [--out FILE]
+    ltdm sweep    compare|load|replay [--config FILE] [--set ...] [--effects] [--out-dir DIR]
+    ltdm analyze  FILE... [--plots DIR]
+    ltdm replay   FILE --iteration K [--payload KG | --load-fraction F] [--out FILE]
+    ltdm up       sim|arm [--set key=value ...]
+    ltdm params   (every parameter: name, type, default, range, description)
+
+Errors (missing or bad files, values out of range, unreachable paths) print
+one line ``ltdm: error: ...`` and exit with status 2; Ctrl-C ends a run
+cleanly (status 130) and says where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ltdm_msgs_py.errors import LtdmError
+
+from . import BringupError
+
+DEFAULT_CONFIG = Path(__file__).with_name("config") / "run.yaml"
+
+
+def _err(msg: str) -> int:
+    print(f"ltdm: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _values(args) -> dict:
+    from .runner import load_yaml, parse_overrides
+
+    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else None)
+    values = load_yaml(path) if path else {}
+    if getattr(args, "controller", None):
+        values["experiment.controller"] = args.controller
+    if getattr(args, "iterations", None) is not None:
+        values["experiment.iterations"] = args.iterations
+    if getattr(args, "effects", False):
+        values["sim.effects.preset"] = "prototype"
+    values.update(parse_overrides(args.set or []))
+    return values
+
+
+def _print_summary(s: dict) -> None:
+    print(
+        f"iteration {s['k']:4d}  mean {s['mean_mm']:8.3f} mm  rms {s['rms_mm']:8.3f} mm  "
+        f"max {s['max_mm']:8.3f} mm  ({s['mean_pct']:.3f} % of the arm)",
+        flush=True,
+    )
+
+
+def _finish(result, analyze_plots: Path | None = None) -> int:
+    from ltdm_control.analysis import analyze
+
+    if result.interrupted:
+        where = f" in {result.where}" if result.where else ""
+        print(f"interrupted{where}; every completed iteration is in {result.log_path}", file=sys.stderr)
+        return 130
+    if result.log_path is not None and result.summaries:
+        report = analyze([result.log_path])
+        print()
+        print(report.table())
+        if analyze_plots is not None:
+            pngs = report.plots(analyze_plots)
+            print(f"plots: {', '.join(str(p) for p in pngs)}")
+        print(f"log: {result.log_path}")
+    print(f"{result.steps} control steps in {result.wall_time:.1f} s wall time")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .runner import Progress, make_config, run
+
+    cfg = make_config(_values(args))
+    c = cfg.control
+    print(
+        f"ltdm run: {c['experiment.controller']}, {c['experiment.iterations']} iterations "
+        f"of {cfg.control['trajectory.duration'] * cfg.control['trajectory.fraction']:.1f} s, "
+        f"payload {cfg.sim['payload']:.3f} kg, effects {cfg.sim['effects.preset']}",
+        flush=True,
+    )
+    result = run(cfg, log_path=args.out, on_iteration=_print_summary, progress=Progress())
+    plots = Path(args.plots) if args.plots else (result.log_path.with_suffix("") if result.log_path else None)
+    return _finish(result, plots)
+
+
+def cmd_analyze(args) -> int:
+    from ltdm_control.analysis import analyze
+
+    report = analyze([Path(p) for p in args.files])
+    print(report.table())
+    if args.plots:
+        for p in report.plots(Path(args.plots)):
+            print(f"plot: {p}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay
+
+    values = _values(args)
+    result = replay(
+        Path(args.file),
+        args.iteration,
+        payload=args.payload,
+        load_fraction=args.load_fraction,
+        out=args.out,
+        overrides=values,
+        on_iteration=_print_summary,
+    )
+    return _finish(result, Path(args.plots) if args.plots else None)
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import sweep
+
+    return sweep(args.study, _values(args), Path(args.out_dir), replay_iteration=args.replay_iteration)
+
+
+def cmd_up(args) -> int:
+    from .up import main_up
+
+    return main_up([args.target, *(["--set", *args.set] if args.set else [])])
+
+
+def cmd_params(args) -> int:
+    from ltdm_control.build import CONTROL_PARAMS
+    from ltdm_sim.sim_node import SIM_PARAMS
+
+    from .runner import RECORD_PARAMS
+
+    groups = (("", CONTROL_PARAMS), ("sim.", SIM_PARAMS), ("", RECORD_PARAMS))
+    for prefix, pset in groups:
+        for p in pset:
+            rng = ""
+            if p.min is not None or p.max is not None:
+                rng = f" [{p.min}, {p.max}]"
+            if p.choices:
+                rng = f" {{{'|'.join(p.choices)}}}"
+            ro = " (read-only)" if p.read_only else ""
+            print(f"{prefix}{p.name} ({p.type}{rng}{ro}) = {p.default!r}: {p.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="ltdm", description="LTDM-Arm experiments: run, sweep, analyze, replay, up."
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    def common(p):
+        p.add_argument("--config", help="YAML config (default: ltdm_bringup/config/run.yaml)")
+        p.add_argument(
+            "--set", nargs="+", metavar="KEY=VALUE", help="override parameters (see `ltdm params`)"
+        )
+
+    p = sub.add_parser("run", help="one experiment on the MuJoCo arm, recorded to MCAP")
+    common(p)
+    p.add_argument("--controller", choices=("ddilc", "cmc", "pid", "pilc"))
+    p.add_argument("--iterations", type=int)
+    p.add_argument("--effects", action="store_true", help="hardware-like effects on (the prototype preset)")
+    p.add_argument("--out", help="log file (default: record.dir/<controller>-<time>.mcap)")
+    p.add_argument("--plots", help="folder for the PNG plots (default: next to the log)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sweep", help="the paper's studies, one command each")
+    common(p)
+    p.add_argument("study", choices=("compare", "load", "replay"))
+    p.add_argument("--iterations", type=int)
+    p.add_argument("--effects", action="store_true")
+    p.add_argument("--replay-iteration", type=int, default=None, help="replay: iteration k to replay")
+    p.add_argument("--out-dir", default="runs/sweep")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("analyze", help="tables and plots from logs (ours, or ros2 bag record MCAP/sqlite3)")
+    p.add_argument("files", nargs="+")
+    p.add_argument("--plots", help="write PNG plots into this folder")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("replay", help="drive the sim open loop with the activations of iteration k")
+    common(p)
+    p.add_argument("file")
+    p.add_argument("--iteration", type=int, required=True)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--payload", type=float, help="mass at the hand (kg)")
+    g.add_argument("--load-fraction", type=float, help="payload as a fraction of the 2.5 kg rated load")
+    p.add_argument("--out", help="log file of the replay")
+    p.add_argument("--plots")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("up", help="start the nodes in one rclpy process (where `launch` is missing)")
+    p.add_argument("target", choices=("sim", "arm"))
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("params", help="list every parameter")
+    p.set_defaults(func=cmd_params)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (LtdmError, BringupError) as exc:
+        return _err(str(exc))
+    except OSError as exc:
+        return _err(f"{exc.filename or ''}: {exc.strerror}" if exc.strerror else str(exc))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,20 @@
+# Default configuration of `ltdm run` (the embedded MuJoCo arm, no ROS).
+# Every name is listed, with its range and unit, by `ltdm params`;
+# override any of them with `--set name=value`.
+experiment:
+  controller: ddilc
+  iterations: 10
+  return_mode: reset     # the sim can reset between trials; the hardware moves back
+trajectory:
+  kind: sine
+  duration: 60.0         # s, the paper's trial
+  period: 0.2            # m
+  amplitude: 0.15        # m
+  cycles: 2.0
+sim:
+  payload: 0.0           # kg
+  effects:
+    preset: none         # none | prototype
+record:
+  enabled: true
+  dir: runs

@@ -1,0 +1,110 @@
+"""Open-loop replay: drive the sim with the activations recorded in iteration k of a log.
+
+The paper's section 5.2 robustness test: the learned activation of one
+iteration is played back with no feedback at all, under a chosen payload.
+The trajectory is rebuilt from the parameters stored in the log's metadata,
+so the replay runs the same path; the replay is recorded like any run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from . import BringupError
+
+
+class OpenLoopReplay:
+    """A controller that returns recorded excitations (N, 15) sample by sample (no feedback)."""
+
+    name = "replay"
+
+    def __init__(self, activation: np.ndarray) -> None:
+        u = np.asarray(activation, dtype=float)
+        if u.ndim != 2 or u.shape[1] != arm.N_MUSCLES or not np.all(np.isfinite(u)):
+            raise BringupError(f"replay: expected finite activations of shape (N, 15), got {u.shape}")
+        self.u = np.clip(u, 0.0, 1.0)
+        self.u.setflags(write=False)
+        self.iteration = 0
+
+    def begin_trial(self, k: int, trajectory: Any) -> None:
+        if len(trajectory.t) != len(self.u):
+            raise BringupError(
+                f"replay: the log's iteration has {len(self.u)} samples, the trajectory {len(trajectory.t)}"
+            )
+
+    def step(self, i: int, measurement: Any) -> np.ndarray:
+        return self.u[i]
+
+    def end_trial(self, n_steps: int | None = None) -> dict:
+        if n_steps is None:
+            self.iteration += 1
+        return {}
+
+    def reset_learning(self) -> None:
+        self.iteration = 0
+
+    def save(self, path) -> None:  # nothing learned
+        pass
+
+
+def replay(
+    log: Path,
+    iteration: int,
+    *,
+    payload: float | None = None,
+    load_fraction: float | None = None,
+    out: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    on_iteration=None,
+):
+    """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult."""
+    from ltdm_control.recording import read_log
+
+    from .runner import Progress, default_log_path, make_config, run
+
+    lg = read_log(log)
+    trials = {t.k: t for t in lg.complete_trials()}
+    if iteration not in trials:
+        have = ", ".join(str(k) for k in sorted(trials)) or "none"
+        raise BringupError(f"{log}: no complete iteration {iteration} (complete: {have})")
+    exp = lg.experiment
+    try:
+        control = json.loads(exp.get("control_params", "{}"))
+        sim = json.loads(exp.get("sim_params", "{}"))
+    except json.JSONDecodeError as exc:
+        raise BringupError(f"{log}: unreadable experiment metadata: {exc}") from None
+    if not control:
+        raise BringupError(f"{log}: no ltdm_experiment metadata; cannot rebuild its trajectory")
+    values = dict(control)
+    values.update({f"sim.{k}": v for k, v in sim.items()})
+    values.update(overrides or {})
+    values["experiment.iterations"] = 1
+    values["experiment.return_mode"] = "reset"
+    values["experiment.state_file"] = ""
+    if load_fraction is not None:
+        if not 0.0 <= load_fraction <= 2.0:
+            raise BringupError(
+                f"--load-fraction {load_fraction}: expected 0..2 (of the {arm.RATED_LOAD} kg rated load)"
+            )
+        payload = load_fraction * arm.RATED_LOAD
+    if payload is not None:
+        values["sim.payload"] = payload
+    cfg = make_config(values)
+    ctrl = OpenLoopReplay(trials[iteration].activation)
+    path = (
+        Path(out) if out else default_log_path(cfg, suffix=f"-replay{iteration}-{cfg.sim['payload']:.3f}kg")
+    )
+    return run(
+        cfg,
+        controller=ctrl,
+        log_path=path,
+        on_iteration=on_iteration,
+        progress=Progress(),
+        extra_metadata={"replay_of": str(log), "replay_iteration": str(iteration), "controller": "replay"},
+    )

@@ -1,0 +1,237 @@
+"""Whole experiments in one process, without ROS: the sim plant, a controller and the recorder.
+
+The loop is the one the nodes run, with the plant called directly::
+
+    f = session.on_measurement(m)     # controller side (ltdm_control.session)
+    m = plant.step(f)                 # the MuJoCo arm (ltdm_sim.plant)
+
+Configuration is one flat dict of dotted names (a YAML file flattened, then
+``--set`` overrides): the controller side's names are those of
+``ltdm_control.build.CONTROL_PARAMS``; the plant's are ``sim.<name>`` of
+``ltdm_sim.sim_node.SIM_PARAMS``; ``record.*`` of :data:`RECORD_PARAMS`.
+All three are validated before anything runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_msgs_py.params import Param, ParamSet, flatten
+
+from . import BringupError
+
+RECORD_PARAMS = ParamSet(
+    (
+        Param("record.enabled", "bool", True, "record every control step to MCAP"),
+        Param("record.dir", "string", "runs", "folder of the logs"),
+        Param("record.name", "string", "", "log file name ('' = <controller>-<date>-<time>.mcap)"),
+        Param("record.overwrite", "bool", False, "replace an existing log of the same name"),
+    )
+)
+
+
+@dataclass
+class RunConfig:
+    """Validated configuration of one run."""
+
+    control: dict[str, Any]
+    sim: dict[str, Any]
+    record: dict[str, Any]
+
+    def as_metadata(self) -> dict[str, Any]:
+        """Everything needed to repeat the run, for the log's metadata."""
+        return {
+            "controller": self.control["experiment.controller"],
+            "control_params": json.dumps(self.control, sort_keys=True),
+            "sim_params": json.dumps(self.sim, sort_keys=True),
+            "model": "ltdm_sim embedded MJCF (generated from ltdm_msgs_py.arm)",
+        }
+
+
+def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
+    """A YAML config file flattened to dotted names (BringupError if unreadable)."""
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise BringupError(f"cannot read config {p}: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise BringupError(f"config {p} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise BringupError(f"config {p}: expected a mapping at the top level")
+    return flatten(data)
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``key=value`` strings to a dict; values are parsed as YAML scalars/lists."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise BringupError(f"--set {item!r}: expected key=value")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            out[key.strip()] = value
+    return out
+
+
+def make_config(values: dict[str, Any]) -> RunConfig:
+    """Split and validate a flat dict into a :class:`RunConfig` (BringupError naming the bad value)."""
+    from ltdm_control.build import CONTROL_PARAMS
+    from ltdm_sim.sim_node import SIM_PARAMS
+
+    control, sim, record = {}, {}, {}
+    for key, value in values.items():
+        if key.startswith("sim."):
+            sim[key[4:]] = value
+        elif key.startswith("record."):
+            record[key] = value
+        else:
+            control[key] = value
+    try:
+        return RunConfig(
+            CONTROL_PARAMS.validate(control),
+            SIM_PARAMS.validate(sim),
+            RECORD_PARAMS.validate(record),
+        )
+    except ParameterError as exc:
+        raise BringupError(f"bad parameter: {exc}") from None
+
+
+@dataclass
+class RunResult:
+    """What a run produced."""
+
+    summaries: list[dict] = field(default_factory=list)
+    log_path: Path | None = None
+    interrupted: bool = False
+    where: str = ""
+    wall_time: float = 0.0
+    steps: int = 0
+
+
+class Progress:
+    """A per-trial progress bar on a terminal (silent when not a TTY)."""
+
+    def __init__(self, stream=None, width: int = 30) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.width = width
+        self._last = -1
+
+    def update(self, label: str, fraction: float) -> None:
+        if not self.tty:
+            return
+        n = int(fraction * self.width)
+        if n == self._last:
+            return
+        self._last = n
+        self.stream.write(f"\r{label} [{'#' * n}{'.' * (self.width - n)}] {fraction * 100:5.1f}%")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self.tty and self._last >= 0:
+            self.stream.write("\r" + " " * (self.width + 40) + "\r")
+            self.stream.flush()
+        self._last = -1
+
+
+def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
+    name = cfg.record["record.name"] or (
+        f"{cfg.control['experiment.controller']}{suffix}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    )
+    return Path(cfg.record["record.dir"]) / name
+
+
+def run(
+    cfg: RunConfig,
+    *,
+    controller: Any = None,
+    log_path: str | os.PathLike | None = None,
+    on_iteration: Callable[[dict], None] | None = None,
+    progress: Progress | None = None,
+    extra_metadata: dict[str, Any] | None = None,
+) -> RunResult:
+    """Run the configured experiment on the sim plant; return summaries and the log's path.
+
+    Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
+    every completed iteration readable, and ``RunResult.interrupted`` is set.
+    """
+    from ltdm_control.build import build_session, control_model
+    from ltdm_control.recording import Recorder
+    from ltdm_sim.plant import ArmPlant
+    from ltdm_sim.sim_node import plant_config_from_params
+
+    try:
+        plant_cfg = plant_config_from_params(cfg.sim)
+    except ParameterError as exc:
+        raise BringupError(f"bad parameter: {exc}") from None
+    plant = ArmPlant(plant_cfg)
+    model = control_model(dt=plant_cfg.dt)
+    result = RunResult()
+    recorder = None
+    if cfg.record["record.enabled"]:
+        path = Path(log_path) if log_path is not None else default_log_path(cfg)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = cfg.as_metadata()
+        meta.update(extra_metadata or {})
+        recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])
+        result.log_path = path
+
+    def on_event(kind: str, payload: Any) -> None:
+        if kind == "iteration":
+            result.summaries.append(payload)
+            if progress is not None:
+                progress.clear()
+            if on_iteration is not None:
+                on_iteration(payload)
+
+    t0 = time.perf_counter()
+    session = None
+    try:
+        session = build_session(
+            cfg.control, model=model, recorder=recorder, on_event=on_event, controller=controller
+        )
+        m = plant.reset(np.asarray(session.q0))
+        session.start()
+        steps = 0
+        label = ""
+        while not session.finished:
+            f = session.on_measurement(m)
+            if session.wants_reset:
+                m = plant.reset(session.q0, keep_time=True)
+                session.reset_done()
+                continue
+            m = plant.step(f)
+            steps += 1
+            if progress is not None and steps % 200 == 0 and session.phase == "running":
+                label = f"iteration {session.k}"
+                progress.update(label, session.progress)
+        result.steps = steps
+    except KeyboardInterrupt:
+        result.interrupted = True
+        if session is not None:
+            result.where = f"iteration {session.k}, {session.phase}, sample {session._i} of {session.n}"
+        if progress is not None:
+            progress.clear()
+    finally:
+        if recorder is not None:
+            recorder.close()
+        result.wall_time = time.perf_counter() - t0
+    return result
