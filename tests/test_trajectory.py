@@ -1,0 +1,150 @@
+"""Desired trajectories (ltdm_control.trajectory): the paper's sine path, files, scaling,
+IK and muscle-space conversion, rejection of bad paths."""
+
+import numpy as np
+import pytest
+import yaml
+from ltdm_control.musclemap import ModelMuscleMap
+
+from ltdm_control import ControlError
+from ltdm_control import kinematics as K
+from ltdm_control import trajectory as T
+from ltdm_msgs_py import arm
+
+RANGE = arm.JOINT_UPPER - arm.JOINT_LOWER
+
+
+@pytest.fixture(scope="module")
+def plant():
+    from ltdm_sim.plant import ArmPlant
+
+    return ArmPlant()
+
+
+@pytest.fixture(scope="module")
+def short(plant):
+    """A shortened 3 s trial of the default path at 1 kHz, mapped with the MuJoCo model."""
+    return T.build(duration=3.0, dt=1e-3, musclemap=ModelMuscleMap(plant))
+
+
+def test_quintic_time_scaling():
+    tau = np.linspace(0, 1, 1001)
+    s = T.quintic(tau)
+    assert s[0] == 0.0 and s[-1] == 1.0 and np.all(np.diff(s) >= 0)
+    r = T.quintic_rate(tau)
+    assert r[0] == 0.0 and r[-1] == 0.0
+    np.testing.assert_allclose(r[1:-1], np.gradient(s, tau)[1:-1], atol=1e-5)
+
+
+def test_default_sine_geometry():
+    path = T.default_sine()
+    s = np.linspace(0, 1, 4001)
+    p = path.positions(s)
+    c, d, lat, nrm = path._basis
+    along = (p - c) @ d
+    swing = (p - c) @ lat
+    assert along.max() - along.min() == pytest.approx(0.4, abs=1e-12)  # two 200 mm cycles
+    assert np.abs(swing).max() == pytest.approx(0.150, abs=1e-6)  # 150 mm amplitude
+    inner = swing[5:-5]
+    inner = inner[np.abs(inner) > 1e-9]
+    assert np.sum(np.diff(np.sign(inner)) != 0) == 3  # two full cycles: 3 inner zero crossings
+    np.testing.assert_allclose((p - c) @ nrm, 0.0, atol=1e-12)  # planar by default
+    assert abs(nrm[2]) > 0.2 and abs(lat[2]) < 0.99  # a tilted plane (3-D), not a base-frame plane
+    bowed = T.default_sine(depth=0.03).positions(s)
+    assert ((bowed - c) @ nrm).max() == pytest.approx(0.03)
+    # centred near the mid-range posture's hand position
+    assert np.linalg.norm(path._basis[0] - K.fk(arm.JOINT_MID)) < 0.15
+    with pytest.raises(T.TrajectoryError, match="parallel"):
+        T.SinePath((0, 0, 0), (1, 0, 0), (2, 0, 0))
+
+
+def test_short_trial_tracks_and_stays_inside(short, plant):
+    tr = short
+    assert len(tr) == 3001 and tr.dt == 1e-3
+    np.testing.assert_allclose(np.diff(tr.t), 1e-3, atol=1e-12)
+    err = np.array([np.linalg.norm(K.fk(q) - p) for q, p in zip(tr.q, tr.p, strict=True)])
+    assert err.max() < 1e-4  # 0.1 mm
+    margin = np.minimum(tr.q - arm.JOINT_LOWER, arm.JOINT_UPPER - tr.q) / RANGE
+    assert margin.min() > 0.1
+    # the hand starts and ends at rest
+    v = np.gradient(tr.p, tr.dt, axis=0)
+    assert np.linalg.norm(v[0]) < 1e-3 and np.linalg.norm(v[-1]) < 1e-3
+    assert np.linalg.norm(v, axis=1).max() > 0.2
+    # joint and muscle velocities are the derivatives of the sampled paths
+    np.testing.assert_allclose(tr.qd[2:-2], np.gradient(tr.q, tr.dt, axis=0)[2:-2], atol=1e-3)
+    np.testing.assert_allclose(tr.yd[2:-2], np.gradient(tr.y, tr.dt, axis=0)[2:-2], atol=1e-5)
+    # y is the model's muscle lengths along q
+    for k in (0, 1000, 2999):
+        np.testing.assert_allclose(tr.y[k], plant.muscle_lengths_at(tr.q[k]), atol=1e-12)
+    for name in ("t", "p", "q", "qd", "y", "yd"):
+        assert not getattr(tr, name).flags.writeable
+
+
+def test_full_default_trial_has_margin():
+    tr = T.build()  # the paper's 60 s trial at 1 kHz with the default (hardware) muscle table
+    assert len(tr) == 60001 and tr.duration == pytest.approx(60.0)
+    margin = np.minimum(tr.q - arm.JOINT_LOWER, arm.JOINT_UPPER - tr.q) / RANGE
+    assert margin.min() > 0.25  # the documented default margin
+    err = np.array([np.linalg.norm(K.fk(q) - p) for q, p in zip(tr.q[::97], tr.p[::97], strict=True)])
+    assert err.max() < 1e-4
+
+
+def test_duration_scaling_and_prefix():
+    fast = T.build(duration=2.0, dt=2e-3)
+    slow = T.build(duration=4.0, dt=2e-3)
+    np.testing.assert_allclose(fast.p, slow.p[::2], atol=1e-12)  # same path, twice as fast
+    np.testing.assert_allclose(fast.p[-1], slow.p[-1], atol=1e-12)
+    assert np.abs(fast.qd).max() > 1.8 * np.abs(slow.qd).max()
+    prefix = T.build(duration=4.0, dt=2e-3, t_end=1.0)
+    assert len(prefix) == 501
+    np.testing.assert_allclose(prefix.p, slow.p[:501], atol=1e-12)
+    np.testing.assert_allclose(prefix.q, slow.q[:501], atol=1e-6)
+
+
+def test_unreachable_path_is_rejected_naming_the_sample():
+    far = T.SinePath((1.5, 0.0, 0.0), (0, 1, 0), (0, 0, 1))
+    with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0 s, point \[1\.5"):
+        T.build(far, duration=2.0, dt=1e-2)
+    wide = T.default_sine(amplitude=0.45)  # starts fine, then swings out of the joint ranges
+    with pytest.raises(T.TrajectoryError, match=r"sample [1-9]\d* \(t = \d+\.\d+ s, point \[") as info:
+        T.build(wide, duration=2.0, dt=1e-2)
+    assert "range of" in str(info.value) or "not reachable" in str(info.value)
+    assert issubclass(T.TrajectoryError, ControlError)
+    with pytest.raises(T.TrajectoryError, match="duration"):
+        T.build(duration=0.0)
+    with pytest.raises(T.TrajectoryError, match="t_end"):
+        T.build(duration=2.0, t_end=3.0)
+
+
+def _write_sine_samples(tmp_path):
+    path = T.default_sine()
+    t = np.linspace(0.0, 10.0, 101)
+    p = path.positions(T.quintic(t / 10.0))
+    csv_file = tmp_path / "path.csv"
+    rows = "\n".join(f"{a:.9f},{x:.9f},{y:.9f},{z:.9f}" for a, (x, y, z) in zip(t, p, strict=True))
+    csv_file.write_text("t,x,y,z\n" + rows + "\n")
+    yaml_file = tmp_path / "path.yaml"
+    yaml_file.write_text(yaml.safe_dump({"t": t.tolist(), "x": p[:, 0].tolist(), "y": p[:, 1].tolist(),
+                                         "z": p[:, 2].tolist()}))  # fmt: skip
+    return t, p, csv_file, yaml_file
+
+
+def test_path_from_files(tmp_path):
+    t, p, csv_file, yaml_file = _write_sine_samples(tmp_path)
+    a = T.build(csv_file, duration=None, dt=0.1, smooth=False)  # the file's own timing
+    assert a.duration == pytest.approx(10.0)
+    np.testing.assert_allclose(a.p, p, atol=1e-8)  # the spline passes through the samples
+    b = T.build(yaml_file, duration=None, dt=0.1, smooth=False)
+    np.testing.assert_allclose(b.p, a.p, atol=1e-12)
+    c = T.build(csv_file, duration=5.0, dt=0.05, smooth=True)  # rescaled, rest-to-rest
+    np.testing.assert_allclose(c.p[[0, -1]], p[[0, -1]], atol=1e-8)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y,z\n0,0.5,0,-0.7\n1,0.5,0,-0.7\n1,0.5,0,-0.7\n")
+    with pytest.raises(T.TrajectoryError, match="row 2"):
+        T.load_path(bad)
+    missing = tmp_path / "missing.csv"
+    missing.write_text("t,x,y\n0,1,2\n1,1,2\n")
+    with pytest.raises(T.TrajectoryError, match="columns"):
+        T.load_path(missing)
+    with pytest.raises(T.TrajectoryError, match="cannot read"):
+        T.load_path(tmp_path / "nope.csv")
