@@ -101,8 +101,11 @@ def cmd_analyze(args) -> int:
 
 def cmd_replay(args) -> int:
     from .replay import replay
+    from .runner import load_yaml, parse_overrides
 
-    values = _values(args)
+    # Only what the user says overrides the log's own parameters (not the default config).
+    values = load_yaml(args.config) if args.config else {}
+    values.update(parse_overrides(args.set or []))
     result = replay(
         Path(args.file),
         args.iteration,

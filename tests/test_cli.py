@@ -1,0 +1,112 @@
+"""The `ltdm` command end to end: a short real run, analysis, replay, and bad input."""
+
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("mujoco")
+from ltdm_bringup.cli import main  # noqa: E402
+
+from ltdm_msgs_py import arm  # noqa: E402
+
+SHORT = ["--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
+
+
+@pytest.fixture(scope="module")
+def run_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "ddilc.mcap"
+    rc = main(["run", "--iterations", "3", "--out", str(out), *SHORT])
+    assert rc == 0
+    return out
+
+
+def test_run_records_every_iteration_and_the_error_falls(run_log, capsys):
+    from ltdm_control.recording import read_log
+
+    log = read_log(run_log)
+    trials = log.complete_trials()
+    assert [t.k for t in trials] == [0, 1, 2]
+    assert all(len(t) == 1001 for t in trials)
+    errs = [t.summary["mean_mm"] for t in trials]
+    assert errs[2] < errs[0]
+    assert log.experiment["controller"] == "ddilc"
+    assert main(["analyze", str(run_log), "--plots", str(run_log.parent / "plots")]) == 0
+    out = capsys.readouterr().out
+    assert "mean error" in out and "error_iterations.png" in out
+
+
+def test_no_recorded_file_is_overwritten_unless_asked(run_log, capsys):
+    size = run_log.stat().st_size
+    assert main(["run", "--iterations", "1", "--out", str(run_log), *SHORT]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert run_log.stat().st_size == size
+
+
+def test_replay_drives_the_sim_open_loop_with_a_recorded_iteration(run_log, tmp_path, capsys):
+    out = tmp_path / "replay.mcap"
+    rc = main(["replay", str(run_log), "--iteration", "2", "--load-fraction", "0.3", "--out", str(out)])
+    assert rc == 0
+    from ltdm_control.recording import read_log
+
+    rep = read_log(out)
+    orig = {t.k: t for t in read_log(run_log).trials}[2]
+    (tr,) = rep.complete_trials()
+    import numpy as np
+
+    np.testing.assert_allclose(tr.activation, np.clip(orig.activation, 0, 1), atol=1e-12)
+    assert rep.experiment["replay_iteration"] == "2"
+    assert float(__import__("json").loads(rep.experiment["sim_params"])["payload"]) == pytest.approx(
+        0.3 * arm.RATED_LOAD
+    )
+    # with 750 g more at the hand and no feedback, the hand sags: larger error than learned
+    assert tr.summary["mean_mm"] > orig.summary["mean_mm"]
+    assert main(["replay", str(run_log), "--iteration", "7", "--out", str(tmp_path / "x.mcap")]) == 2
+    assert "no complete iteration 7" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["run", "--set", "experiment.iterations=0"], "experiment.iterations"),
+        (["run", "--set", "trajectory.amplitude=9"], "trajectory.amplitude"),
+        (["run", "--set", "sim.payload=-1"], "payload"),
+        (["run", "--set", "nonsense.key=1"], "unknown parameter"),
+        (["run", "--config", "/nonexistent/x.yaml"], "cannot read config"),
+        (["analyze", "/nonexistent/log.mcap"], "log.mcap"),
+    ],
+)
+def test_bad_input_gives_one_clear_error_line(argv, needle, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ltdm: error:") and needle in err[0], err
+
+
+def test_foreign_and_truncated_files_are_rejected_clearly(run_log, tmp_path, capsys):
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"this is not an MCAP file at all" * 10)
+    assert main(["analyze", str(foreign)]) == 2
+    assert capsys.readouterr().err.startswith("ltdm: error:")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(run_log.read_bytes()[:200])
+    assert main(["analyze", str(cut)]) == 2
+    assert capsys.readouterr().err.startswith("ltdm: error:")
+
+
+def test_unreachable_path_is_rejected_naming_the_sample(tmp_path, capsys):
+    path = tmp_path / "far.csv"
+    path.write_text("t,x,y,z\n0,0.5,-0.4,-0.7\n1,3.0,0,0\n")
+    rc = main(["run", "--set", "trajectory.kind=file", f"trajectory.file={path}", "record.enabled=false"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ltdm: error:") and "sample" in err
+
+
+def test_console_script_exits_nonzero_without_traceback(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-P", "-m", "ltdm_bringup.cli", "analyze", str(tmp_path / "missing.mcap")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.startswith("ltdm: error:")
