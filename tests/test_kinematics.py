@@ -45,6 +45,7 @@ def _poe_fk(joints, ee, q):
 def test_fk_matches_mujoco_end_effector(plant, postures):
     for q in postures:
         np.testing.assert_allclose(K.fk(q), plant.ee_pos_at(q), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(K.fk_batch(postures), [K.fk(q) for q in postures], atol=1e-13)
     assert K.fk(np.zeros(arm.N_JOINTS)) == pytest.approx([0.0, 0.0, -arm.ARM_LENGTH], abs=1e-12)
 
 
@@ -231,6 +232,13 @@ def test_table_map_against_mujoco(plant, postures):
         e[3] = 1e-6
         fd = (fitted.lengths(q + e) - fitted.lengths(q - e)) / 2e-6
         np.testing.assert_allclose(fitted.moment_arms(q)[:, 3], fd, atol=1e-8)
+    Q = inside[:30]
+    Qd = np.random.default_rng(2).normal(size=Q.shape)
+    y, yd = fitted.path(Q, Qd)  # vectorised path = the per-sample map
+    np.testing.assert_allclose(y, [fitted.lengths(q) for q in Q], atol=1e-14)
+    np.testing.assert_allclose(
+        yd, [fitted.moment_arms(q) @ v for q, v in zip(Q, Qd, strict=True)], atol=1e-14
+    )
     with pytest.raises(MuscleMapError, match="expected"):
         TableMuscleMap(np.zeros((15, 6)))
     with pytest.raises(MuscleMapError, match="unknown"):

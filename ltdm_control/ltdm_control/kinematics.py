@@ -209,6 +209,28 @@ def fk(q, dh: DHTable = DH) -> np.ndarray:
     return link_frames(q, dh)[-1, :3, 3].copy()
 
 
+def fk_batch(Q, dh: DHTable = DH) -> np.ndarray:
+    """End-effector positions (N, 3) m at many postures Q (N, 7) rad (vectorised :func:`fk`)."""
+    Q = np.asarray(Q, dtype=float)
+    if Q.ndim != 2 or Q.shape[1] != arm.N_JOINTS:
+        raise KinematicsError(f"joint angles: expected shape (N, {arm.N_JOINTS}), got {Q.shape}")
+    if not np.all(np.isfinite(Q)):
+        raise KinematicsError("joint angles must be finite")
+    n = Q.shape[0]
+    T = np.broadcast_to(dh.base, (n, 4, 4))
+    for i in range(arm.N_JOINTS):
+        th = dh.theta0[i] + Q[:, i]
+        ct, st = np.cos(th), np.sin(th)
+        ca, sa = math.cos(dh.alpha[i]), math.sin(dh.alpha[i])
+        M = np.zeros((n, 4, 4))
+        M[:, 0, 0], M[:, 0, 1], M[:, 0, 3] = ct, -st, dh.a[i]
+        M[:, 1, 0], M[:, 1, 1], M[:, 1, 2], M[:, 1, 3] = st * ca, ct * ca, -sa, -sa * dh.d[i]
+        M[:, 2, 0], M[:, 2, 1], M[:, 2, 2], M[:, 2, 3] = st * sa, ct * sa, ca, ca * dh.d[i]
+        M[:, 3, 3] = 1.0
+        T = T @ M
+    return (T @ dh.tool)[:, :3, 3]
+
+
 def jacobian(q, dh: DHTable = DH) -> np.ndarray:
     """Geometric position Jacobian dP/dq (m/rad), (3, 7): column i is z_i x (P - o_i)."""
     F = link_frames(q, dh)

@@ -644,7 +644,7 @@ class HillMuscles:
             self.reset(l_mt)
         c = self._c
         dt = self.dt
-        # Activation (eq. 1-2), exact exponential step with tau frozen over the step.
+        # Activation (eq. 1-2): exponential step with tau at the (predicted) midpoint of the step.
         a = activation_step(u, self._a, dt, c.t_act, c.t_deact, c.a_min)
         self._a = a
         lm0 = self._lm

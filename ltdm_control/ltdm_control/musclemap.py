@@ -128,6 +128,19 @@ class TableMuscleMap(MuscleMap):
         P = self._powers(q)
         return np.einsum("ijk,jk->ij", self.coeffs, P[:, :-1])
 
+    def path(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :meth:`MuscleMap.path`."""
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        if q.ndim != 2 or q.shape[1] != arm.N_JOINTS or qd.shape != q.shape:
+            raise MuscleMapError(f"path: expected q and qd of shape (N, 7), got {q.shape}, {qd.shape}")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            raise MuscleMapError("path: joint angles and velocities must be finite")
+        P = (q - self.q_ref)[:, :, None] ** np.arange(self._K + 1)  # (N, 7, K+1)
+        y = self.l_ref + np.einsum("ijk,njk->ni", self._int, P[:, :, 1:])
+        R = np.einsum("ijk,njk->nij", self.coeffs, P[:, :, :-1])
+        return y, np.einsum("nij,nj->ni", R, qd)
+
     @classmethod
     def from_config(cls, cfg: dict) -> TableMuscleMap:
         """From a mapping with optional keys ``coeffs`` (15x7 or 15x7xK lists), ``l_ref``, ``q_ref``."""

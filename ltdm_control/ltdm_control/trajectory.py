@@ -356,18 +356,17 @@ def build(
 
 def _check(t, p, q, ik: K.IKConfig) -> None:
     lo, hi = arm.JOINT_LOWER + ik.margin, arm.JOINT_UPPER - ik.margin
-    outside = np.flatnonzero(np.any((q < lo - 1e-12) | (q > hi + 1e-12), axis=1))
-    first_out = int(outside[0]) if outside.size else len(t)
-    for k in range(len(t)):
-        if k == first_out:
-            j = int(np.flatnonzero((q[k] < lo - 1e-12) | (q[k] > hi + 1e-12))[0])
-            raise TrajectoryError(
-                f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m) leaves the range of "
-                f"{arm.JOINT_NAMES[j]}: {q[k, j]:.4f} rad not in [{lo[j]:.4f}, {hi[j]:.4f}]"
-            )
-        e = float(np.linalg.norm(K.fk(q[k]) - p[k]))
-        if e > ik.tol:
-            raise TrajectoryError(
-                f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m) is not reachable "
-                f"inside the joint ranges: IK error {e * 1e3:.3f} mm"
-            )
+    outside = np.any((q < lo - 1e-12) | (q > hi + 1e-12), axis=1)
+    err = np.linalg.norm(K.fk_batch(q) - p, axis=1)
+    bad = np.flatnonzero(outside | (err > ik.tol))
+    if not bad.size:
+        return
+    k = int(bad[0])
+    where = f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m)"
+    if outside[k]:
+        j = int(np.flatnonzero((q[k] < lo - 1e-12) | (q[k] > hi + 1e-12))[0])
+        raise TrajectoryError(
+            f"{where} leaves the range of {arm.JOINT_NAMES[j]}: "
+            f"{q[k, j]:.4f} rad not in [{lo[j]:.4f}, {hi[j]:.4f}]"
+        )
+    raise TrajectoryError(f"{where} is not reachable inside the joint ranges: IK error {err[k] * 1e3:.3f} mm")
