@@ -1,0 +1,780 @@
+"""The controller node: measurements from the sim or the driver in, tension commands out.
+
+Wiring only; the algorithm lives in :class:`~ltdm_control.session.ExperimentSession`
+and the controllers, built by :func:`ltdm_control.build.build_session` from the
+same :data:`~ltdm_control.build.CONTROL_PARAMS` that ``ltdm run`` uses.
+
+Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the same):
+
+* subscribes JOINT_STATES (7: rad, rad/s), MUSCLE_STATES (15: length m,
+  velocity m/s, tension N) and, with ``ee_source = topic``, EE_MEASURED (m).
+  The driver has no end-effector sensor: with ``ee_source = model`` the hand
+  position is the forward kinematics of the measured joint angles on the
+  controller's model;
+* publishes TENSION_COMMAND (15, N; reliable keep-last-1) exactly once per
+  assembled measurement, ACTIVATION (15 excitations in [0, 1], the ones that
+  produced the command), EE_DESIRED (during trials), ITERATION
+  ([k, mean, rms, max (mm), mean %, samples] after each trial) and
+  EXPERIMENT_STATE (latched String: "idle", "returning k", "running k",
+  "paused k", "done k", "stopped k");
+* experiment control: EXPERIMENT_COMMAND (String: ``start``, ``pause``,
+  ``resume``, ``stop``, ``reset``, ``controller <name>``, ``iterations <n>``)
+  and the std_srvs/Trigger services ``topics.SRV_EXPERIMENT_*``.
+
+One measurement per control period: the three messages carrying the same
+stamp (the sim stamps them with its sim time, the driver with one clock
+reading per feedback packet) are assembled by :class:`MeasurementAssembler`.
+
+Lost messages and stale commands (states are best effort):
+
+* a command is computed only from a measurement whose newest part is fresh;
+  a stamp is answered at most once and never after a newer one, so no old
+  command is ever re-sent;
+* in realtime (driver, realtime sim) a measurement superseded by a newer one
+  is dropped unanswered; no command goes out, and the sim's or the hub's
+  command watchdog falls back to the pretension if the gap lasts;
+* in lock-step the sim waits for a command before it sends the next state,
+  so a lost part would stall the loop: after ``measurement_timeout`` s (wall
+  time) a partial measurement is completed with the last received value of
+  each missing part (counted in ``filled``), a fresh command computed from
+  it. Nothing is sent when no part of a new measurement arrived at all.
+
+Parameters: CONTROL_PARAMS (experiment.*, trajectory.*, every controller's
+gains) and :data:`NODE_PARAMS` (recording, autostart, ee_source, ...). Bad
+values are rejected with the reason. While a trial runs or the arm returns
+to the start, only ``experiment.iterations`` may change; other changes are
+rejected (pause or stop first). Between trials: a new controller
+(``experiment.controller``) or new gains take effect at the next trial (a
+learning controller keeps its learned state across a gain change); a new
+trajectory starts the learning over (the learned signals are per sample).
+
+Recording (``record.enabled``) uses the same :class:`~ltdm_control.recording.Recorder`
+as ``ltdm run``: one MCAP file per experiment (from start to done or stop),
+so ``ltdm analyze`` reads both. The learned state is saved after every
+iteration to ``experiment.state_file`` and loaded when the node starts;
+``reset`` deletes that file (the learned state is forgotten there too).
+
+Time: stamps of the published messages are the measurement's stamp (the sim
+time from /clock in lock-step with ``use_sim_time``, the driver's ROS clock
+otherwise); the lost-message timer runs on the steady (wall) clock because
+sim time stops when the loop stalls.
+
+:class:`ControllerCore` and :class:`MeasurementAssembler` hold no rclpy, so
+they import and test without ROS.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from ltdm_msgs_py.errors import LtdmError, ParameterError
+from ltdm_msgs_py.params import Param, ParamSet
+
+from ltdm_msgs_py import arm, topics
+
+from . import ControlError
+from .build import CONTROL_PARAMS, build_controller, build_session, build_trajectory, control_model
+from .session import CONTROLLERS
+
+#: Node-level parameters of the controller node (besides CONTROL_PARAMS).
+NODE_PARAMS = ParamSet(
+    (
+        Param("record.enabled", "bool", False, "record every trial to an MCAP log", read_only=True),
+        Param(
+            "record.dir",
+            "string",
+            "ltdm_logs",
+            "folder of the MCAP logs (created if missing)",
+            read_only=True,
+        ),
+        Param(
+            "record.name",
+            "string",
+            "",
+            "file name of the first log ('' = <controller>_<date>-<time>.mcap; later ones get a suffix)",
+            read_only=True,
+        ),
+        Param("record.overwrite", "bool", False, "replace an existing log of the same name", read_only=True),
+        Param(
+            "record.payload",
+            "double",
+            0.0,
+            "mass at the hand (kg), written to the log metadata only (the controller does not know it)",
+            0.0,
+            10.0,
+        ),
+        Param("autostart", "bool", False, "start the experiment at the first measurement", read_only=True),
+        Param(
+            "ee_source",
+            "string",
+            "topic",
+            "hand position: 'topic' (EE_MEASURED, e.g. the sim or a visual sensor) or 'model' "
+            "(forward kinematics of the measured joints; the driver publishes no EE_MEASURED)",
+            choices=("topic", "model"),
+            read_only=True,
+        ),
+        Param(
+            "measurement_timeout",
+            "double",
+            0.2,
+            "wall time (s) after which a partial measurement is completed with the last values of "
+            "its missing parts (a lost message in lock-step)",
+            1e-3,
+            10.0,
+        ),
+    )
+)
+
+#: Everything the node declares.
+ALL_NODE_PARAMS = CONTROL_PARAMS.merged(NODE_PARAMS)
+
+_PARTS_TOPIC = ("joints", "muscles", "ee")
+_PARTS_MODEL = ("joints", "muscles")
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One control period's measurement (what the session's ``on_measurement`` takes).
+
+    Attributes:
+        t: stamp (s); q, qd: (7,) rad, rad/s; muscle_length (15,) m;
+        muscle_velocity (15,) m/s; tension (15,) N; ee_pos (3,) m.
+        stamp_ns: the stamp in ns (the key the parts were matched on).
+    """
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    muscle_length: np.ndarray
+    muscle_velocity: np.ndarray
+    tension: np.ndarray
+    ee_pos: np.ndarray
+    stamp_ns: int
+
+
+class MeasurementAssembler:
+    """Matches the parts of one measurement by stamp (no rclpy).
+
+    Parts: ``"joints"`` -> (q, qd), ``"muscles"`` -> (length, velocity,
+    tension), ``"ee"`` -> (3,) position, each with a stamp in ns.
+
+    Args:
+        parts: the parts a measurement needs.
+        ee_of: ``ee_of(q) -> (3,)`` when "ee" is not a part (forward kinematics).
+        max_pending: stamps kept waiting for their other parts (reordering).
+        repeat_after: a stamp already answered that comes again this long (s, wall) after the
+            answer is answered once more: a lock-step sim re-sends its state while it waits
+            for a command (it got none: the answer went out before the sim's subscription
+            matched). Sooner repeats are duplicates and are ignored.
+    """
+
+    def __init__(
+        self,
+        parts=_PARTS_TOPIC,
+        ee_of: Callable[[np.ndarray], np.ndarray] | None = None,
+        *,
+        max_pending: int = 8,
+        repeat_after: float = 0.2,
+    ) -> None:
+        if "ee" not in parts and ee_of is None:
+            raise ControlError("MeasurementAssembler: without an 'ee' part, give ee_of(q)")
+        self.parts = tuple(parts)
+        self.ee_of = ee_of
+        self.max_pending = int(max_pending)
+        self.repeat_after = float(repeat_after)
+        self._done_at = -float("inf")
+        self.repeats = 0
+        self._pending: dict[int, dict[str, Any]] = {}
+        self._first_seen: dict[int, float] = {}
+        self._last: dict[str, Any] = {}
+        self.done_ns = -1
+        self.assembled = 0
+        self.filled = 0
+        self.dropped = 0
+        self.late = 0
+
+    def add(self, part: str, stamp_ns: int, data: Any, now: float) -> Measurement | None:
+        """Add one part at wall time ``now`` (s); the measurement if it is now complete."""
+        if part not in self.parts:
+            raise ControlError(f"unknown measurement part {part!r}")
+        if stamp_ns < self.done_ns or (stamp_ns == self.done_ns and now - self._done_at < self.repeat_after):
+            self.late += 1  # answered (or superseded) already: never answer twice or backwards
+            return None
+        if stamp_ns == self.done_ns and stamp_ns not in self._pending:
+            self.repeats += 1  # the lock-step sim still waits: our answer was lost (not yet matched)
+        self._last[part] = data
+        got = self._pending.setdefault(stamp_ns, {})
+        self._first_seen.setdefault(stamp_ns, now)
+        got[part] = data
+        while len(self._pending) > self.max_pending:
+            oldest = min(self._pending)
+            self._forget(oldest)
+            self.dropped += 1
+        if len(got) == len(self.parts):
+            return self._emit(stamp_ns, got, now)
+        return None
+
+    def poll(self, now: float, timeout: float) -> Measurement | None:
+        """The newest pending measurement, completed from the last values, if it waited > ``timeout`` s."""
+        if not self._pending:
+            return None
+        newest = max(self._pending)
+        if now - self._first_seen[newest] < timeout:
+            return None
+        got = dict(self._pending[newest])
+        for part in self.parts:
+            if part not in got:
+                if part not in self._last:
+                    return None  # never seen this part: nothing to complete it with
+                got[part] = self._last[part]
+        self.filled += 1
+        return self._emit(newest, got, now)
+
+    def _forget(self, stamp_ns: int) -> None:
+        self._pending.pop(stamp_ns, None)
+        self._first_seen.pop(stamp_ns, None)
+
+    def _emit(self, stamp_ns: int, got: dict[str, Any], now: float) -> Measurement:
+        for s in [s for s in self._pending if s <= stamp_ns]:
+            if s < stamp_ns:
+                self.dropped += 1
+            self._forget(s)
+        self.done_ns = stamp_ns
+        self._done_at = now
+        self.assembled += 1
+        q, qd = got["joints"]
+        length, velocity, tension = got["muscles"]
+        ee = got["ee"] if "ee" in self.parts else np.asarray(self.ee_of(q), dtype=float)
+        return Measurement(stamp_ns * 1e-9, q, qd, length, velocity, tension, ee, stamp_ns)
+
+
+class _ExcitationTap:
+    """Wraps the session's muscle model and remembers the excitation of the last ``step``."""
+
+    def __init__(self, muscles: Any) -> None:
+        self.inner = muscles
+        self.last_u = np.zeros(arm.N_MUSCLES)
+
+    def reset(self, *args, **kwargs):
+        return self.inner.reset(*args, **kwargs)
+
+    def step(self, u, *args, **kwargs):
+        self.last_u = np.array(u, dtype=float)
+        return self.inner.step(u, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+@dataclass(frozen=True)
+class Output:
+    """What the node publishes for one measurement.
+
+    Attributes:
+        command: tension command (15,) N.
+        activation: the excitations (15,) in [0, 1] behind it.
+        ee_desired: desired hand position (3,) m during a trial, else None.
+    """
+
+    command: np.ndarray
+    activation: np.ndarray
+    ee_desired: np.ndarray | None
+
+
+_FREE_WHILE_MOVING = ("experiment.iterations",)
+
+
+class ControllerCore:
+    """The node's logic without rclpy: session, recording, commands and parameter changes.
+
+    Args:
+        values: values of :data:`ALL_NODE_PARAMS` (validated here).
+        model: the controller's arm model (default ``control_model()``).
+        trajectory: a prebuilt trajectory (default: from the ``trajectory.*`` values).
+        on_state: ``on_state(text)`` for EXPERIMENT_STATE.
+        on_iteration: ``on_iteration(values (6,))`` for ITERATION.
+        log: ``log(text)`` for information.
+    """
+
+    def __init__(
+        self,
+        values: dict[str, Any],
+        *,
+        model: Any = None,
+        trajectory: Any = None,
+        on_state: Callable[[str], None] | None = None,
+        on_iteration: Callable[[np.ndarray], None] | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        try:
+            self.values = ALL_NODE_PARAMS.validate(values)
+        except ParameterError as exc:
+            raise ControlError(str(exc)) from exc
+        self.model = model if model is not None else control_model()
+        self._fixed_trajectory = trajectory
+        self.on_state = on_state or (lambda text: None)
+        self.on_iteration = on_iteration or (lambda v: None)
+        self.log = log or (lambda text: None)
+        self.recorder = None
+        self.logs: list[Path] = []
+        self._trial_i = -1
+        parts = _PARTS_TOPIC if self.values["ee_source"] == "topic" else _PARTS_MODEL
+        self.assembler = MeasurementAssembler(
+            parts, ee_of=self.model.ee_pos_at, repeat_after=self.values["measurement_timeout"]
+        )
+        self._started_once = False
+        self.session = self._build_session(controller=None)
+        self.state_text = ""
+        self._publish_state()
+
+    # ----- building --------------------------------------------------------------------------------------
+    def _control_values(self) -> dict[str, Any]:
+        return {k: v for k, v in self.values.items() if k in CONTROL_PARAMS.by_name}
+
+    def _build_session(self, controller: Any, trajectory: Any = None):
+        traj = trajectory if trajectory is not None else self._fixed_trajectory
+        s = build_session(
+            self._control_values(),
+            model=self.model,
+            trajectory=traj,
+            controller=controller,
+            on_event=self._on_event,
+        )
+        self._fixed_trajectory = s.traj
+        s.muscles = _ExcitationTap(s.muscles)
+        return s
+
+    # ----- events ---------------------------------------------------------------------------------------
+    def _publish_state(self) -> None:
+        phase = self.session.phase
+        text = phase if phase == "idle" else f"{phase} {self.session.k}"
+        if text != self.state_text:
+            self.state_text = text
+            self.on_state(text)
+
+    def _on_event(self, kind: str, payload: Any) -> None:
+        if kind == "trial_start":
+            self._trial_i = -1
+        elif kind == "iteration":
+            from .recording import SUMMARY_FIELDS
+
+            row = np.array([payload["k"]] + [payload[f] for f in SUMMARY_FIELDS[1:]], dtype=float)
+            self.log(
+                f"iteration {payload['k']}: mean {payload['mean_mm']:.2f} mm, "
+                f"rms {payload['rms_mm']:.2f} mm, max {payload['max_mm']:.2f} mm"
+            )
+            self.on_iteration(row)
+        if kind == "phase" and payload in ("done", "stopped"):
+            self._close_recorder()
+
+    # ----- measurements ---------------------------------------------------------------------------------
+    def add(self, part: str, stamp_ns: int, data: Any, now: float | None = None) -> Output | None:
+        """One message's part (see :class:`MeasurementAssembler`); the output if a measurement completed."""
+        m = self.assembler.add(part, stamp_ns, data, time.monotonic() if now is None else now)
+        return None if m is None else self.step(m)
+
+    def poll(self, now: float | None = None) -> Output | None:
+        """Complete a stalled partial measurement (see the module docs); the output if one was."""
+        now = time.monotonic() if now is None else now
+        m = self.assembler.poll(now, self.values["measurement_timeout"])
+        return None if m is None else self.step(m)
+
+    def step(self, m: Measurement) -> Output:
+        """One control period: the session's command for ``m``."""
+        s = self.session
+        if self.values["autostart"] and not self._started_once and s.phase == "idle":
+            self.command("start")
+        running_before = s.phase == "running"
+        f = np.asarray(s.on_measurement(m), dtype=float)
+        ee_d = None
+        if running_before or s.phase == "running":
+            self._trial_i += 1
+            i = min(self._trial_i, s.n - 1)
+            ee_d = np.asarray(s.traj.p[i], dtype=float)
+        self._publish_state()
+        return Output(f, s.muscles.last_u.copy(), ee_d)
+
+    # ----- experiment commands ------------------------------------------------------------------------
+    def command(self, text: str) -> str:
+        """Run an experiment command; the reply text. ControlError (with the reason) if refused."""
+        words = text.strip().split()
+        if not words:
+            raise ControlError("empty experiment command")
+        verb, args = words[0].lower(), words[1:]
+        nargs = {"controller": 1, "iterations": 1}.get(verb, 0)
+        if len(args) != nargs:
+            raise ControlError(f"{verb!r} takes {nargs} argument(s), got {len(args)}: {text!r}")
+        s = self.session
+        if verb == "start":
+            if s.phase == "stopped":
+                self.session = s = self._build_session(controller=s.controller)
+            s.start()
+            self._open_recorder()
+            self._started_once = True
+            reply = f"started: iteration {s.k} of {s.iterations}"
+        elif verb == "pause":
+            s.pause()
+            reply = f"paused at iteration {s.k}"
+        elif verb == "resume":
+            if s.phase != "paused":
+                raise ControlError(f"nothing to resume (phase {s.phase})")
+            s.resume()
+            reply = f"resumed: iteration {s.k}"
+        elif verb == "stop":
+            s.stop()
+            reply = f"stopped at iteration {s.k}"
+        elif verb == "reset":
+            s.reset_learning()
+            state_file = self.values["experiment.state_file"]
+            if state_file and os.path.exists(state_file):
+                os.remove(state_file)  # forgotten there too: a restart must not bring it back
+            reply = "learning reset: the next trial is iteration 0"
+        elif verb == "controller":
+            self.set_params({"experiment.controller": args[0]})
+            reply = f"controller {args[0]} from iteration {self.session.k}"
+        elif verb == "iterations":
+            try:
+                n = int(args[0])
+            except ValueError:
+                raise ControlError(f"iterations: {args[0]!r} is not an integer") from None
+            self.set_params({"experiment.iterations": n})
+            reply = f"{n} iterations"
+        else:
+            raise ControlError(
+                f"unknown experiment command {verb!r}: start, pause, resume, stop, reset, "
+                "controller <name>, iterations <n>"
+            )
+        self._publish_state()
+        self.log(reply)
+        return reply
+
+    # ----- parameters ---------------------------------------------------------------------------------
+    def set_params(self, changed: dict[str, Any]) -> None:
+        """Apply validated parameter changes, or raise ControlError with the reason (nothing applied)."""
+        try:
+            new = ALL_NODE_PARAMS.validate({**self.values, **changed})
+        except ParameterError as exc:
+            raise ControlError(str(exc)) from exc
+        diff = {k: v for k, v in new.items() if v != self.values[k]}
+        if not diff:
+            return
+        s = self.session
+        moving = s.phase in ("running", "returning")
+        blocked = [k for k in diff if k not in _FREE_WHILE_MOVING and k in CONTROL_PARAMS.by_name]
+        if moving and blocked:
+            raise ControlError(
+                f"cannot change {', '.join(sorted(blocked))} while the experiment is {s.phase} "
+                f"(iteration {s.k}): pause or stop first"
+            )
+        name = new["experiment.controller"]
+        traj_changed = any(k.startswith("trajectory.") for k in diff)
+        ctrl_changed = "experiment.controller" in diff
+        gains_changed = any(k.startswith(f"{name}.") for k in diff)
+        state_file = new["experiment.state_file"]
+        if ctrl_changed and state_file and os.path.exists(state_file):
+            kind = _state_kind(state_file)
+            if kind != name:
+                raise ControlError(
+                    f"experiment.state_file {state_file} holds the learned state of {kind!r}, not {name!r}: "
+                    "set experiment.state_file for the new controller first"
+                )
+        traj = None
+        if traj_changed:
+            try:
+                traj = build_trajectory(
+                    {k: v for k, v in new.items() if k in CONTROL_PARAMS.by_name}, self.model
+                )
+            except ImportError as exc:
+                raise ControlError(f"cannot build the trajectory: {exc}") from exc
+        old_values = self.values
+        self.values = new
+        try:
+            if ctrl_changed or gains_changed or traj_changed:
+                ctrl = build_controller(name, self._control_values(), self.model, s.muscles.inner)
+                if ctrl_changed and not traj_changed and state_file and os.path.exists(state_file):
+                    ctrl.load(state_file)
+                elif not ctrl_changed and not traj_changed and getattr(s.controller, "iteration", 0) > 0:
+                    ctrl.load_state_dict(s.controller.state_dict())  # new gains keep what was learned
+                if traj_changed or s.phase == "stopped":
+                    self._close_recorder()
+                    self.session = self._build_session(controller=ctrl, trajectory=traj)
+                    if traj_changed:  # the learned signals belong to the old path
+                        self.session.controller.reset_learning()
+                        self.session.k = 0
+                else:
+                    if ctrl_changed:
+                        self._close_recorder()  # one controller per log
+                    s.set_controller(ctrl)
+            if "experiment.iterations" in diff:
+                self.session.set_iterations(new["experiment.iterations"])
+            exp = {k: v for k, v in new.items() if k.startswith("experiment.")}
+            self.session.p.update(exp)
+        except LtdmError as exc:
+            self.values = old_values
+            raise ControlError(str(exc)) from exc
+        self._publish_state()
+
+    # ----- recording ----------------------------------------------------------------------------------
+    def _open_recorder(self) -> None:
+        if not self.values["record.enabled"] or self.recorder is not None:
+            return
+        from .recording import Recorder
+
+        folder = Path(os.path.expanduser(self.values["record.dir"]))
+        folder.mkdir(parents=True, exist_ok=True)
+        ctrl = self.values["experiment.controller"]
+        name = self.values["record.name"] if not self.logs else ""
+        if name:
+            path = folder / (name if name.endswith(".mcap") else name + ".mcap")
+        else:
+            stem = f"{ctrl}_{time.strftime('%Y%m%d-%H%M%S')}"
+            path = folder / f"{stem}.mcap"
+            n = 1
+            while path.exists() or path in self.logs:
+                path = folder / f"{stem}_{n}.mcap"
+                n += 1
+        meta = {
+            "controller": ctrl,
+            "source": "controller_node",
+            "payload_kg": self.values["record.payload"],
+            "ee_source": self.values["ee_source"],
+            "parameters": self._control_values(),
+        }
+        self.recorder = Recorder(path, meta, overwrite=self.values["record.overwrite"])
+        self.session.recorder = self.recorder
+        self.logs.append(path)
+        self.log(f"recording to {path}")
+
+    def _close_recorder(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+            self.log(f"log complete: {self.recorder.path}")
+            self.recorder = None
+        self.session.recorder = None
+
+    def close(self) -> None:
+        """Close the log (a trial in progress is ended as abandoned first)."""
+        if self.recorder is not None and self.session.phase == "running":
+            self.session.stop()
+        self._close_recorder()
+
+
+def _state_kind(path: str) -> str:
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return str(f["controller"]) if "controller" in f.files else ""
+    except (OSError, ValueError) as exc:
+        raise ControlError(f"cannot read learned state {path}: {exc}") from exc
+
+
+def make_node(
+    *, context=None, parameter_overrides=None, node_name: str = "ltdm_controller", model=None, trajectory=None
+):
+    """Build the controller node (imports rclpy here).
+
+    Args:
+        context: rclpy context (default: the global one).
+        parameter_overrides: list of ``rclpy.parameter.Parameter`` (launch/YAML values).
+        model, trajectory: optional prebuilt controller model and trajectory (tests, tools);
+            by default from ``control_model()`` and the ``trajectory.*`` parameters.
+
+    Raises:
+        ParameterError: an invalid parameter value, with the reason.
+    """
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import declare_params, qos_profile
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+
+    from ltdm_msgs_py import convert
+
+    class ControllerNode(Node):
+        def __init__(self) -> None:
+            super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [])
+            T = self._types = ros_types()
+            values = declare_params(self, ALL_NODE_PARAMS, self._on_params)
+            self._pub_state = self.create_publisher(
+                T.get(topics.EXPERIMENT_STATE.type),
+                topics.EXPERIMENT_STATE.name,
+                qos_profile(topics.EXPERIMENT_STATE.qos),
+            )
+            self._pub_iter = self.create_publisher(
+                T.get(topics.ITERATION.type), topics.ITERATION.name, qos_profile(topics.ITERATION.qos)
+            )
+            try:
+                self.core = ControllerCore(
+                    values,
+                    model=model,
+                    trajectory=trajectory,
+                    on_state=self._publish_state,
+                    on_iteration=self._publish_iteration,
+                    log=self.get_logger().info,
+                )
+            except ControlError as exc:
+                raise ParameterError(str(exc)) from exc
+            self._pub_cmd = self.create_publisher(
+                T.get(topics.TENSION_COMMAND.type),
+                topics.TENSION_COMMAND.name,
+                qos_profile(topics.TENSION_COMMAND.qos),
+            )
+            self._pub_act = self.create_publisher(
+                T.get(topics.ACTIVATION.type), topics.ACTIVATION.name, qos_profile(topics.ACTIVATION.qos)
+            )
+            self._pub_eed = self.create_publisher(
+                T.get(topics.EE_DESIRED.type), topics.EE_DESIRED.name, qos_profile(topics.EE_DESIRED.qos)
+            )
+            subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
+            if values["ee_source"] == "topic":
+                subs.append((topics.EE_MEASURED, self._on_ee))
+            for topic, cb in subs:
+                self.create_subscription(T.get(topic.type), topic.name, cb, qos_profile(topic.qos))
+            self.create_subscription(
+                T.get(topics.EXPERIMENT_COMMAND.type),
+                topics.EXPERIMENT_COMMAND.name,
+                self._on_command,
+                qos_profile(topics.EXPERIMENT_COMMAND.qos),
+            )
+            from std_srvs.srv import Trigger
+
+            for (name, _type), verb in (
+                (topics.SRV_EXPERIMENT_START, "start"),
+                (topics.SRV_EXPERIMENT_PAUSE, "pause"),
+                (topics.SRV_EXPERIMENT_RESUME, "resume"),
+                (topics.SRV_EXPERIMENT_STOP, "stop"),
+                (topics.SRV_EXPERIMENT_RESET, "reset"),
+            ):
+                self.create_service(Trigger, name, lambda req, resp, verb=verb: self._srv(verb, resp))
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            period = min(0.05, values["measurement_timeout"] / 2)
+            self.create_timer(period, self._on_poll, clock=steady)
+            self.get_logger().info(
+                f"controller up: {values['experiment.controller']}, {values['experiment.iterations']} "
+                f"iterations, {self.core.session.n} samples per trial, ee from {values['ee_source']}"
+            )
+
+        # -- parameters and commands ----------------------------------------------------------------
+        def _on_params(self, changed: dict[str, Any]) -> None:
+            self.core.set_params(changed)  # ControlError rejects the change with its reason
+
+        def _on_command(self, msg) -> None:
+            try:
+                self.core.command(msg.data)
+            except LtdmError as exc:
+                self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
+
+        def _srv(self, verb: str, response):
+            try:
+                response.message = self.core.command(verb)
+                response.success = True
+            except LtdmError as exc:
+                response.success, response.message = False, str(exc)
+            return response
+
+        # -- measurements ------------------------------------------------------------------------------
+        def _listened(self) -> bool:
+            # Answer only once a sim/driver listens: a command sent before its subscription
+            # matched is lost, and the lock-step loop would wait for it.
+            return self._pub_cmd.get_subscription_count() > 0
+
+        def _on_joints(self, msg) -> None:
+            if not self._listened():
+                return
+            try:
+                _, q, qd, _ = convert.msg_to_joints(msg)
+            except LtdmError as exc:
+                self.get_logger().warning(f"joint state ignored: {exc}", throttle_duration_sec=1.0)
+                return
+            self._answer(self.core.add("joints", convert.time_to_ns(msg.header.stamp), (q, qd)))
+
+        def _on_muscles(self, msg) -> None:
+            if not self._listened():
+                return
+            try:
+                _, length, velocity, tension = convert.msg_to_muscles(msg)
+            except LtdmError as exc:
+                self.get_logger().warning(f"muscle state ignored: {exc}", throttle_duration_sec=1.0)
+                return
+            part = (length, velocity, tension)
+            self._answer(self.core.add("muscles", convert.time_to_ns(msg.header.stamp), part))
+
+        def _on_ee(self, msg) -> None:
+            if not self._listened():
+                return
+            _, p = convert.point_stamped_to_numpy(msg)
+            self._answer(self.core.add("ee", convert.time_to_ns(msg.header.stamp), p))
+
+        def _on_poll(self) -> None:
+            out = self.core.poll()
+            if out is not None:
+                self.get_logger().warning(
+                    "measurement completed from old parts after a lost message "
+                    f"({self.core.assembler.filled} so far)",
+                    throttle_duration_sec=1.0,
+                )
+            self._answer(out)
+
+        def _answer(self, out: Output | None) -> None:
+            if out is None:
+                return
+            T = self._types
+            self._pub_cmd.publish(convert.tension_command_msg(out.command, types=T))
+            self._pub_act.publish(convert.activation_msg(out.activation, types=T))
+            if out.ee_desired is not None:
+                stamp = self.core.assembler.done_ns
+                self._pub_eed.publish(convert.point_stamped_msg(stamp, out.ee_desired, types=T, ns=True))
+
+        # -- outputs -------------------------------------------------------------------------------------
+        def _publish_state(self, text: str) -> None:
+            self._pub_state.publish(convert.string_msg(text, self._types))
+
+        def _publish_iteration(self, row: np.ndarray) -> None:
+            self._pub_iter.publish(
+                convert.float_array_msg(row, "iteration", len(row), finite=False, types=self._types)
+            )
+
+        def destroy_node(self) -> None:
+            core = getattr(self, "core", None)
+            if core is not None:
+                core.close()
+            super().destroy_node()
+
+    return ControllerNode()
+
+
+def main(args=None) -> None:
+    """Console script ``controller_node``."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
+
+
+__all__ = [
+    "ALL_NODE_PARAMS",
+    "CONTROLLERS",
+    "ControllerCore",
+    "MeasurementAssembler",
+    "NODE_PARAMS",
+    "Output",
+    "make_node",
+]

@@ -1,0 +1,346 @@
+"""The controller node: measurement assembly, experiment control and a lock-step experiment over rclpy."""
+
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import spin_until
+
+from ltdm_msgs_py import arm, convert, topics
+
+pytest.importorskip("mujoco")
+from ltdm_control.controller_node import ControllerCore, Measurement, MeasurementAssembler  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+from ltdm_control import ControlError  # noqa: E402
+
+DT = arm.CONTROL_PERIOD
+#: A short experiment: 3 trials of 1 s, 0.5 s return, 0.3 s longest settle.
+EXPERIMENT = {
+    "experiment.iterations": 3,
+    "experiment.return_duration": 0.5,
+    "experiment.settle_time": 0.3,
+}
+
+
+def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5):
+    """One joint-space sine period around mid-range from rest, desired lengths and hand path (model)."""
+    n = int(round(seconds / DT))
+    t = np.arange(n) * DT
+    span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
+    phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
+    s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / ramp, 0, 1)))[:, None]
+    q = arm.JOINT_MID + s * span * (np.sin(2 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
+    y = np.array([model.muscle_lengths_at(qi) for qi in q])
+    p = np.array([model.ee_pos_at(qi) for qi in q])
+    return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, DT, axis=0), dt=DT)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ArmPlant(PlantConfig())
+
+
+@pytest.fixture(scope="module")
+def traj(model):
+    return short_trajectory(model)
+
+
+def _meas(m):
+    return Measurement(
+        m.t, m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos, int(round(m.t * 1e9))
+    )
+
+
+# ----------------------------------------------------------------------------- ROS-free parts
+
+
+def _parts(k):
+    q, qd = np.full(7, 0.1 * k), np.zeros(7)
+    return q, qd, (np.full(15, 0.3), np.zeros(15), np.full(15, 5.0 + k)), np.array([k, 0.0, 0.0])
+
+
+def test_assembler_matches_stamps_once_and_in_order():
+    a = MeasurementAssembler(repeat_after=0.5)
+    q, qd, mus, ee = _parts(1)
+    assert a.add("joints", 1000, (q, qd), now=0.0) is None
+    assert a.add("muscles", 1000, mus, now=0.0) is None
+    m = a.add("ee", 1000, ee, now=0.0)
+    assert m.stamp_ns == 1000 and m.t == pytest.approx(1e-6) and np.array_equal(m.ee_pos, ee)
+    # a duplicate of an answered stamp is ignored; so is anything older
+    assert a.add("joints", 1000, (q, qd), now=0.1) is None and a.add("ee", 500, ee, now=0.1) is None
+    assert a.late == 2
+    # parts of two stamps interleaved: the newer one completing drops the older (no answer for it)
+    q2, qd2, mus2, ee2 = _parts(2)
+    q3, qd3, mus3, ee3 = _parts(3)
+    a.add("joints", 2000, (q2, qd2), now=0.2)
+    a.add("joints", 3000, (q3, qd3), now=0.2)
+    a.add("muscles", 3000, mus3, now=0.2)
+    m3 = a.add("ee", 3000, ee3, now=0.2)
+    assert m3.stamp_ns == 3000 and np.array_equal(m3.q, q3) and a.dropped == 1
+    assert a.add("muscles", 2000, mus2, now=0.2) is None  # older than the last answer: never answered
+    # a stalled partial measurement is completed from the last parts after the timeout, once
+    a.add("joints", 4000, (q2, qd2), now=1.0)
+    assert a.poll(1.1, timeout=0.5) is None
+    m4 = a.poll(1.6, timeout=0.5)
+    assert m4.stamp_ns == 4000 and np.array_equal(m4.q, q2) and np.array_equal(m4.tension, mus3[2])
+    assert a.filled == 1 and a.poll(5.0, timeout=0.5) is None
+    # the same stamp re-sent long after its answer (a lock-step sim still waiting) is answered again
+    for part, data in (("joints", (q2, qd2)), ("muscles", mus3), ("ee", ee3)):
+        out = a.add(part, 4000, data, now=3.0)
+    assert out is not None and out.stamp_ns == 4000 and a.repeats == 1
+    with pytest.raises(ControlError, match="unknown measurement part"):
+        a.add("elbow", 5000, None, now=3.0)
+
+
+def test_assembler_with_model_kinematics_needs_no_ee_topic(model):
+    a = MeasurementAssembler(("joints", "muscles"), ee_of=model.ee_pos_at)
+    q, qd, mus, _ = _parts(1)
+    a.add("joints", 7, (q, qd), now=0.0)
+    m = a.add("muscles", 7, mus, now=0.0)
+    np.testing.assert_allclose(m.ee_pos, model.ee_pos_at(q))
+    with pytest.raises(ControlError, match="ee_of"):
+        MeasurementAssembler(("joints", "muscles"))
+
+
+def test_core_commands_and_parameter_changes_are_checked(model, traj):
+    states = []
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj, on_state=states.append)
+    assert states == ["idle"]
+    with pytest.raises(ControlError, match="not one of"):
+        ControllerCore({"experiment.controller": "mpc"}, model=model, trajectory=traj)
+    with pytest.raises(ControlError, match="below the minimum"):
+        core.set_params({"experiment.iterations": 0})
+    with pytest.raises(ControlError, match="unknown experiment command"):
+        core.command("jump")
+    with pytest.raises(ControlError, match="takes 1 argument"):
+        core.command("controller")
+    with pytest.raises(ControlError, match="not an integer"):
+        core.command("iterations many")
+    with pytest.raises(ControlError, match="nothing to resume"):
+        core.command("resume")
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    core.command("start")
+    assert core.session.phase == "returning" and states[-1] == "returning 0"
+    m = plant.step(core.step(_meas(m)).command)
+    # unsafe while moving: gains, trajectory, controller; the iteration count is free
+    gain = next(k for k in core.values if k.startswith("ddilc."))
+    with pytest.raises(ControlError, match="while the experiment is returning"):
+        core.set_params({gain: core.values[gain]} | {"experiment.controller": "pid"})
+    with pytest.raises(ControlError, match="pause or stop first"):
+        core.command("controller cmc")
+    core.command("iterations 5")
+    assert core.session.iterations == 5 and core.values["experiment.iterations"] == 5
+    # between trials (paused) the controller may change; reset works; stop then start makes a new session
+    core.command("pause")
+    assert states[-1] == "paused 0"
+    core.command("controller pid")
+    assert core.session.controller.name == "pid" and core.values["experiment.controller"] == "pid"
+    core.command("reset")
+    core.command("stop")
+    assert states[-1] == "stopped 0"
+    old = core.session
+    core.command("start")
+    assert core.session is not old and core.session.phase == "returning"
+    assert core.session.controller.name == "pid"
+
+
+def run_core(model, traj, values, steps_limit=20000):
+    """The ROS-free reference: ControllerCore on an ArmPlant, the sim node's default configuration."""
+    plant = ArmPlant(PlantConfig())
+    rows = []
+    core = ControllerCore(values, model=model, trajectory=traj, on_iteration=rows.append)
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    for _ in range(steps_limit):
+        if core.session.phase == "done":
+            break
+        m = plant.step(core.step(_meas(m)).command)
+    return np.array(rows)
+
+
+# ----------------------------------------------------------------------------- over rclpy
+
+
+class Operator:
+    """A test node: experiment commands and services; records state, iterations and commands."""
+
+    def __init__(self, ctx):
+        import rclpy
+        from ltdm_msgs_py.msgtypes import ros_types
+        from ltdm_msgs_py.ros import qos_profile
+        from std_srvs.srv import Trigger
+
+        T = ros_types()
+        self.node = rclpy.create_node("test_operator", context=ctx)
+        self.states, self.iterations, self.commands, self.desired = [], [], [], []
+        for topic, sink in (
+            (topics.EXPERIMENT_STATE, self.states),
+            (topics.ITERATION, self.iterations),
+            (topics.TENSION_COMMAND, self.commands),
+            (topics.EE_DESIRED, self.desired),
+        ):
+            self.node.create_subscription(T.get(topic.type), topic.name, sink.append, qos_profile(topic.qos))
+        self.pub = self.node.create_publisher(
+            T.get(topics.EXPERIMENT_COMMAND.type),
+            topics.EXPERIMENT_COMMAND.name,
+            qos_profile(topics.EXPERIMENT_COMMAND.qos),
+        )
+        self.clients = {
+            name: self.node.create_client(Trigger, srv[0])
+            for name, srv in (
+                ("start", topics.SRV_EXPERIMENT_START),
+                ("stop", topics.SRV_EXPERIMENT_STOP),
+                ("reset", topics.SRV_EXPERIMENT_RESET),
+                ("resume", topics.SRV_EXPERIMENT_RESUME),
+            )
+        }
+        self.types = T
+
+    def say(self, text):
+        self.pub.publish(convert.string_msg(text, self.types))
+
+    def call(self, executor, name):
+        from std_srvs.srv import Trigger
+
+        client = self.clients[name]
+        assert client.wait_for_service(timeout_sec=30.0), f"no service {name}"
+        fut = client.call_async(Trigger.Request())
+        assert spin_until(executor, fut.done, timeout=30.0), f"service {name} did not answer"
+        return fut.result()
+
+    def state(self):
+        return self.states[-1].data if self.states else None
+
+
+def _nodes(ctx, model, traj, **params):
+    from ltdm_control.controller_node import make_node
+    from ltdm_sim.sim_node import make_node as make_sim
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
+    ctl = make_node(context=ctx, parameter_overrides=overrides, model=model, trajectory=traj)
+    sim = make_sim(context=ctx, parameter_overrides=[Parameter("startup_republish", value=0.05)])
+    op = Operator(ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in (ctl, sim, op.node):
+        ex.add_node(n)
+    return ctl, sim, op, ex
+
+
+def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_context, model, traj, tmp_path):
+    from ltdm_control.analysis import analyze
+
+    state_file = str(tmp_path / "ddilc_state.npz")
+    params = dict(EXPERIMENT, **{"autostart": True, "record.enabled": True, "record.dir": str(tmp_path)})
+    params["experiment.state_file"] = state_file
+    params["record.payload"] = 0.25
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    try:
+        assert spin_until(ex, lambda: op.state() == "done 3", timeout=240.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: len(op.iterations) == 3, timeout=30.0)
+        rows = np.array([np.asarray(m.data) for m in op.iterations])
+        assert list(rows[:, 0]) == [0, 1, 2] and np.all(rows[:, 5] == len(traj.t))
+        mean = rows[:, 1]
+        print("mean end-effector error per iteration over ROS (mm):", np.round(mean, 2))
+        assert mean[-1] < mean[0] and mean[1] < mean[0], mean
+        assert ctl.core.assembler.filled == 0 and ctl.core.assembler.repeats == 0
+        # one command per measurement: the sim advanced exactly once per assembled measurement
+        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+        assert len(op.desired) > 0
+        # the node is thin: the same run without ROS gives the same numbers (lock-step is deterministic)
+        ref = run_core(
+            model,
+            traj,
+            {k: v for k, v in params.items() if not k.startswith("record.")} | {"experiment.state_file": ""},
+        )
+        np.testing.assert_allclose(rows, ref, rtol=1e-9, atol=1e-9)
+        # the log (closed when the experiment was done) reads back with the analysis tools
+        assert len(ctl.core.logs) == 1 and ctl.core.recorder is None
+        report = analyze(ctl.core.logs[0])
+        run = report.runs[0]
+        assert run.name == "ddilc" and len(run.metrics) == 3
+        np.testing.assert_allclose(run.column("mean_mm"), mean, rtol=1e-6)
+        # stop, reset and start by service; "iterations" by topic
+        assert op.call(ex, "resume").success is False
+        op.say("iterations 4")
+        assert spin_until(ex, lambda: op.state() == "idle", timeout=30.0), op.state()
+        saved = dict(np.load(state_file))
+        assert int(saved["iteration"]) == 3
+        learned_before = ctl.core.session.controller.state_dict()
+    finally:
+        ex.remove_node(ctl)
+        ctl.destroy_node()
+    # the learned state survives a restart of the node
+    from ltdm_control.controller_node import make_node
+    from rclpy.parameter import Parameter
+
+    params2 = dict(EXPERIMENT, **{"experiment.state_file": state_file, "experiment.iterations": 4})
+    ctl2 = make_node(
+        context=ros_context,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params2.items()],
+        model=model,
+        trajectory=traj,
+    )
+    ex.add_node(ctl2)
+    try:
+        assert ctl2.core.session.k == 3
+        learned_after = ctl2.core.session.controller.state_dict()
+        assert learned_before.keys() == learned_after.keys()
+        for key in learned_before:
+            np.testing.assert_array_equal(learned_before[key], learned_after[key], err_msg=key)
+        res = op.call(ex, "reset")
+        assert res.success and ctl2.core.session.k == 0
+        assert int(ctl2.core.session.controller.iteration) == 0
+        assert not os.path.exists(state_file)  # the reset reaches the saved state too
+        res = op.call(ex, "start")
+        assert res.success, res.message
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=60.0), op.state()
+        res = op.call(ex, "stop")
+        assert res.success and spin_until(ex, lambda: op.state() == "stopped 0", timeout=30.0)
+        # commands by topic: a refused one changes nothing, start after stop begins a new session
+        op.say("controller nosuch")
+        op.say("start")
+        assert spin_until(ex, lambda: op.state() == "returning 0", timeout=30.0), op.state()
+        assert ctl2.core.session.controller.name == "ddilc"
+    finally:
+        ex.shutdown()
+        for n in (ctl2, sim, op.node):
+            n.destroy_node()
+
+
+def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
+    from ltdm_control.controller_node import make_node
+    from ltdm_msgs_py.errors import ParameterError
+    from rclpy.parameter import Parameter
+
+    with pytest.raises(ParameterError, match="experiment.controller"):
+        make_node(
+            context=ros_context,
+            parameter_overrides=[Parameter("experiment.controller", value="mpc")],
+            model=model,
+            trajectory=traj,
+        )
+    node = make_node(context=ros_context, model=model, trajectory=traj, node_name="ltdm_controller_p")
+    try:
+        res = node.set_parameters([Parameter("experiment.iterations", value=0)])[0]
+        assert not res.successful and "out of range" in res.reason
+        res = node.set_parameters([Parameter("experiment.controller", value="mpc")])[0]
+        assert not res.successful and "'mpc' is not one of" in res.reason, res.reason
+        res = node.set_parameters([Parameter("ee_source", value="model")])[0]
+        assert not res.successful and "read-only" in res.reason.lower()
+        res = node.set_parameters([Parameter("experiment.iterations", value=7)])[0]
+        assert res.successful and node.core.session.iterations == 7
+        node.core.command("start")  # returning: gains are now locked
+        gain = next(
+            k for k in node.core.values if k.startswith("ddilc.") and isinstance(node.core.values[k], float)
+        )
+        res = node.set_parameters([Parameter(gain, value=node.core.values[gain] * 0.5)])[0]
+        assert not res.successful and "pause or stop first" in res.reason, res.reason
+        node.core.command("pause")
+        res = node.set_parameters([Parameter(gain, value=node.core.values[gain] * 0.5)])[0]
+        assert res.successful, res.reason
+    finally:
+        node.destroy_node()
