@@ -277,7 +277,7 @@ def _drive(params, iters, sim_range, n=800, dt=1e-3):
 def test_default_solve_matches_converged_solve(params, sim_range):
     fast, h = _drive(params, params.curves.newton_iters, sim_range)
     exact, _ = _drive(params.with_curves(solve_tol=1e-12), 30, sim_range)
-    assert np.max(np.abs(fast - exact) / params.f0) < 1e-6
+    assert np.max(np.abs(fast - exact) / params.f0) < 1e-4
     assert h.iterations < 3.5 * len(fast)  # a few iterations per step on average
     assert np.abs(exact).max() > 0.3 * params.f0.min()  # the drive did load the muscles
     # and the 1 ms solution is close to a 0.25 ms one (backward Euler converges with dt)

@@ -55,7 +55,8 @@ strongly curved ``f_v`` exactly (rather than by Newton, which 2-cycles on it) is
 step robust; the remaining nonlinearity is mild. The iteration is warm-started from the last
 fiber velocity, safeguarded by a bisection bracket of the full residual (the linearisation can
 2-cycle at the tendon's slack/toe kinks), and stops when the normalised velocity changes by
-less than ``solve_tol`` (typically 2-3 iterations, at most ``newton_iters`` = 4). Nothing
+less than ``solve_tol`` = 1e-3 (one iteration for smooth inputs, 2-3 after abrupt changes, at
+most ``newton_iters`` = 4; the tension is then within ~1e-5 F0 of the converged solve). Nothing
 divides by ``a f_l``; with beta > 0 the residual is strictly monotone in ``l_m'`` (for dt up to
 about beta / (2.6 v_max), 4 ms here), so the step is well defined for every activation,
 including a ~ 0 and a slack tendon (then the fiber simply shortens; the tension is 0). The fiber is kept
@@ -250,7 +251,7 @@ class CurveConstants:
     damping: float = 0.1  #: fiber damping, force / F0 per (velocity / v_max)
     min_fiber: float = 0.2  #: smallest fiber length / l_opt
     newton_iters: int = 4  #: most iterations of the implicit fiber solve per step
-    solve_tol: float = 1e-5  #: the solve stops when the normalised fiber velocity changes less
+    solve_tol: float = 1e-3  #: the solve stops when the normalised fiber velocity changes less
 
     def __post_init__(self) -> None:
         positive = ("t_act", "t_deact", "gamma", "k_pe", "eps0_m", "af", "vmax", "k_toe", "min_fiber")

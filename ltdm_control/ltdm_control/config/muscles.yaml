@@ -36,4 +36,4 @@ curves:
   damping: 0.1        # fiber damping (Millard 2013), F0 per v_max
   min_fiber: 0.2      # l_opt
   newton_iters: 4
-  solve_tol: 1.0e-5
+  solve_tol: 1.0e-3   # stop when the fiber velocity / v_max changes less (tension error ~1e-5 F0)
