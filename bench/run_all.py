@@ -1,0 +1,302 @@
+"""Every benchmark of the suite in one run, each figure beside the baseline it is divided by.
+
+    .venv/bin/python -P bench/run_all.py [--quick] [--profile]
+
+No absolute pass/fail: every figure is a ratio to a baseline measured in the same process,
+a few seconds apart, so a loaded or slow machine shifts both. Raw microseconds are printed
+for context only. Issue 8's targets are printed beside the ratios they apply to.
+
+Figures (baseline in brackets):
+* per 1 ms control step [``substeps`` bare ``mujoco.mj_step`` of the arm model]: plant step,
+  Hill muscle step, DDILC step, recorder ``write_step``, the whole ``ltdm run`` loop;
+* driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
+* link round trip p50/p99 at 1 kHz, hub emulator on the real plant [bare UDP echo on loopback];
+* ``ltdm analyze`` messages per second [the independent ``mcap`` reader iterating the same log],
+  and the extrapolated time for a 100-iteration x 60 s log.
+
+``--profile`` also prints the top 10 cumulative costs of one ``ltdm run`` loop under cProfile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench_*.py modules
+
+import bench_loop  # noqa: E402
+
+
+def best_per_call(fn, n: int, repeats: int = 3, setup=None) -> float:
+    """Seconds per call of ``fn(i)`` for i in range(n), best of ``repeats`` (``setup()`` before each)."""
+    best = float("inf")
+    for _ in range(repeats):
+        if setup is not None:
+            setup()
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        best = min(best, time.perf_counter() - t0)
+    return best / n
+
+
+class Table:
+    """Rows of (figure, raw value, baseline raw, ratio, target) printed as they come."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[str, str, str, float, str]] = []
+
+    def add(self, name: str, raw: str, base: str, ratio: float, target: str = "") -> None:
+        self.rows.append((name, raw, base, ratio, target))
+        print(f"{name:44s} {raw:>18s}  vs {base:>18s}  ratio {ratio:8.2f}  {target}", flush=True)
+
+
+# -- per control step ---------------------------------------------------------------------------
+
+
+def step_costs(table: Table, n: int, tmp: Path) -> float:
+    """Per-step figures; returns the baseline (s per control period of bare physics)."""
+    from ltdm_control.build import build_controller, build_muscles, build_trajectory, control_model
+    from ltdm_control.recording import Recorder
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+
+    substeps = PlantConfig().substeps
+    base = bench_loop.bare_control_step(substeps, n)
+    bs = f"{base * 1e6:.1f} us"
+    table.add(f"bare mj_step x{substeps} (1 control period)", bs, bs, 1.0, "(baseline)")
+
+    plant = ArmPlant()
+    rng = np.random.default_rng(0)
+    cmds = arm.MIN_TENSION + rng.uniform(0.0, 30.0, (n, arm.N_MUSCLES))
+    t = best_per_call(lambda i: plant.step(cmds[i]), n, setup=plant.reset)
+    table.add("ArmPlant.step", f"{t * 1e6:.1f} us", bs, t / base)
+
+    model = control_model()
+    muscles = build_muscles(model)
+    y0 = model.muscle_lengths_at(arm.JOINT_MID)
+    w = 2 * np.pi * 1.0 * np.arange(n)[:, None] * arm.CONTROL_PERIOD
+    lmt = y0 + 2e-3 * np.sin(w + np.arange(arm.N_MUSCLES))
+    vmt = 2e-3 * 2 * np.pi * np.cos(w + np.arange(arm.N_MUSCLES))
+    u = np.full(arm.N_MUSCLES, 0.2)
+    t = best_per_call(lambda i: muscles.step(u, lmt[i], vmt[i]), n, setup=lambda: muscles.reset(y0, u))
+    table.add("HillMuscles.step", f"{t * 1e6:.1f} us", bs, t / base)
+
+    traj = build_trajectory({"trajectory.duration": max(1.0, n * arm.CONTROL_PERIOD)}, model)
+    ctl = build_controller("ddilc", {}, model, muscles)
+    meas = [
+        type("M", (), {"muscle_length": y + 1e-4 * rng.normal(size=arm.N_MUSCLES)})()
+        for y in traj.y[: len(traj.t)]
+    ]
+    n_d = min(n, len(meas))
+    k = [0]
+
+    def trial():
+        if ctl._trial_open:
+            ctl.end_trial(n_d)
+        ctl.begin_trial(k[0], traj)
+        k[0] += 1
+
+    t = best_per_call(lambda i: ctl.step(i, meas[i]), n_d, setup=trial)
+    table.add("DdilcController.step", f"{t * 1e6:.1f} us", bs, t / base)
+
+    parts = {
+        "q": rng.random(7),
+        "dq": rng.random(7),
+        "length": rng.random(15),
+        "velocity": rng.random(15),
+        "tension": rng.random(15),
+        "length_desired": rng.random(15),
+        "command": rng.random(15),
+        "activation": rng.random(15),
+        "ee": rng.random(3),
+        "ee_desired": rng.random(3),
+    }
+    with Recorder(tmp / "rec.mcap", overwrite=True) as rec:
+        rec.begin_iteration(0, 0.0)
+        t = best_per_call(lambda i: rec.write_step(i * 1e-3, **parts), n)
+        rec.end_iteration(0, n * 1e-3)
+    table.add("Recorder.write_step (incl. chunk flush)", f"{t * 1e6:.1f} us", bs, t / base)
+    return base
+
+
+def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations: int) -> Path:
+    """The whole ``ltdm run`` loop; returns the log it wrote (for the analyze figure)."""
+    bs = f"{base * 1e6:.1f} us"
+    bench_loop.run_loop(tmp / "warm", 1.0, 1)  # imports, caches: not part of the figure
+    per, res = bench_loop.run_loop(tmp, duration, iterations)
+    name = f"ltdm run loop ({res.steps} steps, incl. setup)"
+    table.add(name, f"{per * 1e6:.1f} us", bs, per / base, "target <= 3")
+    # Steady state: the marginal cost of one more trial (setup and trajectory build cancel).
+    per1, res1 = bench_loop.run_loop(tmp / "one", duration, 1)
+    if res.steps > res1.steps:
+        marg = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
+        table.add("ltdm run loop, marginal per step", f"{marg * 1e6:.1f} us", bs, marg / base, "target <= 3")
+    return res.log_path
+
+
+# -- driver link ---------------------------------------------------------------------------------
+
+
+def codec(table: Table, seconds: float) -> None:
+    import struct
+
+    import bench_link
+
+    from ltdm_msgs_py import wire
+
+    crc = struct.Struct("<I")
+    cmd = wire.Command(1, 2, 3, wire.FLAG_ENABLE, np.linspace(2, 50, 15))
+    fb = wire.Feedback(
+        1, 2, 3, 4, 5, 6, 7, *[np.linspace(0, 1, n) for n in (15, 15, 15, 7, 7)], np.zeros(15, np.uint16)
+    )
+    for name, pkt in (("COMMAND", cmd), ("FEEDBACK", fb)):
+        data = pkt.encode()
+        body = struct.Struct("<4sBBHII" + type(pkt)._PAYLOAD.format[1:])
+        fields = body.unpack(data[:-4])
+
+        def bare(fields=fields, body=body, data=data):
+            body.pack(*fields) + crc.pack(0)
+            body.unpack_from(data, 0)
+
+        def ours(pkt=pkt):
+            wire.decode(pkt.encode())
+
+        rb, ro = bench_link._rate(bare, seconds), bench_link._rate(ours, seconds)
+        # ratio as cost: >1 means the codec is that many times slower than bare struct
+        table.add(f"codec {name} encode+decode", f"{ro:,.0f} /s", f"{rb:,.0f} /s", rb / ro, "(cost ratio)")
+
+
+def udp_echo_rtt(n: int, size: int) -> np.ndarray:
+    """Round trips (s) of ``size``-byte datagrams to a bare echo thread on loopback, paced at 1 kHz."""
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cli.settimeout(2.0)
+    srv.settimeout(0.2)
+    stop = threading.Event()
+
+    def echo():
+        while not stop.is_set():
+            try:
+                data, addr = srv.recvfrom(2048)
+            except TimeoutError:
+                continue
+            srv.sendto(data, addr)
+
+    th = threading.Thread(target=echo, daemon=True)
+    th.start()
+    payload = bytes(size)
+    out = []
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            cli.sendto(payload, srv.getsockname())
+            cli.recvfrom(2048)
+            out.append(time.perf_counter() - t0)
+            time.sleep(max(0.0, 1e-3 - (time.perf_counter() - t0)))
+    finally:
+        stop.set()
+        th.join(2.0)
+        cli.close()
+        srv.close()
+    return np.array(out)
+
+
+def link(table: Table, seconds: float) -> None:
+    import bench_link
+
+    from ltdm_msgs_py import wire
+
+    fb_size = len(
+        wire.Feedback(
+            1, 2, 3, 4, 5, 6, 7, *[np.zeros(n) for n in (15, 15, 15, 7, 7)], np.zeros(15, np.uint16)
+        ).encode()
+    )
+    bare = udp_echo_rtt(int(seconds * 1000), fb_size)
+    s = bench_link.bench_rtt(1000.0, seconds)
+    rtt = np.asarray(s["rtt"])
+    for p in (50, 99):
+        ours, b = np.percentile(rtt, p), np.percentile(bare, p)
+        table.add(f"link round trip p{p} @1 kHz", f"{ours * 1e6:.0f} us", f"{b * 1e6:.0f} us", ours / b)
+    print(
+        f"    link @1 kHz: lost {s['lost']}, late {s['late']}, commands missing {s['missing_commands']}, "
+        f"rtt max {rtt.max() * 1e3:.2f} ms over {rtt.size} samples (the hub emulator answers on its own "
+        "1 kHz tick, so about one period is its floor; the bare echo answers at once)",
+        flush=True,
+    )
+
+
+# -- analyze ------------------------------------------------------------------------------------
+
+
+def analyze_rate(table: Table, log: Path) -> None:
+    from ltdm_control.analysis import analyze
+    from ltdm_control.recording import STEP_TOPICS
+    from mcap.reader import make_reader
+
+    def bare():
+        with open(log, "rb") as f:
+            return sum(1 for _ in make_reader(f).iter_messages())
+
+    t_bare, n_bare = float("inf"), 0
+    t_ours, n_ours = float("inf"), 0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        n_bare = bare()
+        t_bare = min(t_bare, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rep = analyze(log)
+        t_ours = min(t_ours, time.perf_counter() - t0)
+        n_ours = rep.runs[0].log.message_count
+    r_ours, r_bare = n_ours / t_ours, n_bare / t_bare
+    table.add(
+        f"ltdm analyze ({n_ours} messages)", f"{r_ours:,.0f} msg/s", f"{r_bare:,.0f} msg/s", r_bare / r_ours,
+        "(cost ratio)",
+    )  # fmt: skip
+    worst = 100 * 60 * 1000 * len(STEP_TOPICS)
+    print(
+        f"    extrapolated: 100 iterations x 60 s at 1 kHz = {worst:.2e} messages -> {worst / r_ours:.1f} s "
+        f"(target <= 60 s; linear extrapolation from a {n_ours}-message log, memory permitting)",
+        flush=True,
+    )
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="fewer steps and shorter runs (about 30 s)")
+    p.add_argument("--profile", action="store_true", help="profile one ltdm run loop (top 10 cumulative)")
+    ns = p.parse_args(argv)
+    n = 1000 if ns.quick else 4000
+    seconds = 0.3 if ns.quick else 1.0
+    link_s = 2.0 if ns.quick else 10.0
+    duration = 1.0 if ns.quick else 2.0
+    print(
+        f"python {sys.version.split()[0]}, numpy {np.__version__}, mujoco {mujoco.__version__}; "
+        f"{'quick' if ns.quick else 'full'} run",
+        flush=True,
+    )
+    table = Table()
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        base = step_costs(table, n, tmp)
+        log = loop_cost(table, base, tmp, duration, 2)
+        codec(table, seconds)
+        link(table, link_s)
+        analyze_rate(table, log)
+        if ns.profile:
+            print(bench_loop.profile_loop(tmp / "prof", 10, duration, 2))
+    print("ROS lock-step (sim_node + controller_node vs bare rclpy ping-pong): not measured by this command")
+
+
+if __name__ == "__main__":
+    main()
