@@ -131,8 +131,13 @@ def step_costs(table: Table, n: int, tmp: Path) -> float:
 
 def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations: int) -> Path:
     """The whole ``ltdm run`` loop; returns the log it wrote (for the analyze figure)."""
-    bs = f"{base * 1e6:.1f} us"
+    from ltdm_sim.plant import PlantConfig
+
     bench_loop.run_loop(tmp / "warm", 1.0, 1)  # imports, caches: not part of the figure
+    # Re-measure the baseline right before the loop, so a load change since the step rows
+    # does not land in the ratio; keep the smaller (quieter) of the two.
+    base = min(base, bench_loop.bare_control_step(PlantConfig().substeps))
+    bs = f"{base * 1e6:.1f} us"
     per, res = bench_loop.run_loop(tmp, duration, iterations)
     name = f"ltdm run loop ({res.steps} steps, incl. setup)"
     table.add(name, f"{per * 1e6:.1f} us", bs, per / base, "target <= 3")
