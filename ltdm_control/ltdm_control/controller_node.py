@@ -66,6 +66,7 @@ they import and test without ROS.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -597,6 +598,10 @@ def make_node(
     class ControllerNode(Node):
         def __init__(self) -> None:
             super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [])
+            # One lock around the core: with a MultiThreadedExecutor (``ltdm up``) callbacks of
+            # other nodes run in parallel, and destroy_node may close the log from another thread.
+            self._lock = threading.RLock()
+            self._closed = False
             T = self._types = ros_types()
             values = declare_params(self, ALL_NODE_PARAMS, self._on_params)
             self._pub_state = self.create_publisher(
@@ -660,17 +665,20 @@ def make_node(
 
         # -- parameters and commands ----------------------------------------------------------------
         def _on_params(self, changed: dict[str, Any]) -> None:
-            self.core.set_params(changed)  # ControlError rejects the change with its reason
+            with self._lock:
+                self.core.set_params(changed)  # ControlError rejects the change with its reason
 
         def _on_command(self, msg) -> None:
             try:
-                self.core.command(msg.data)
+                with self._lock:
+                    self.core.command(msg.data)
             except LtdmError as exc:
                 self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
 
         def _srv(self, verb: str, response):
             try:
-                response.message = self.core.command(verb)
+                with self._lock:
+                    response.message = self.core.command(verb)
                 response.success = True
             except LtdmError as exc:
                 response.success, response.message = False, str(exc)
@@ -680,7 +688,12 @@ def make_node(
         def _listened(self) -> bool:
             # Answer only once a sim/driver listens: a command sent before its subscription
             # matched is lost, and the lock-step loop would wait for it.
-            return self._pub_cmd.get_subscription_count() > 0
+            if self._closed:
+                return False
+            try:
+                return self._pub_cmd.get_subscription_count() > 0
+            except Exception:  # noqa: BLE001 - the context is going down
+                return False
 
         def _on_joints(self, msg) -> None:
             if not self._listened():
@@ -690,7 +703,8 @@ def make_node(
             except LtdmError as exc:
                 self.get_logger().warning(f"joint state ignored: {exc}", throttle_duration_sec=1.0)
                 return
-            self._answer(self.core.add("joints", convert.time_to_ns(msg.header.stamp), (q, qd)))
+            with self._lock:
+                self._answer(self.core.add("joints", convert.time_to_ns(msg.header.stamp), (q, qd)))
 
         def _on_muscles(self, msg) -> None:
             if not self._listened():
@@ -701,23 +715,28 @@ def make_node(
                 self.get_logger().warning(f"muscle state ignored: {exc}", throttle_duration_sec=1.0)
                 return
             part = (length, velocity, tension)
-            self._answer(self.core.add("muscles", convert.time_to_ns(msg.header.stamp), part))
+            with self._lock:
+                self._answer(self.core.add("muscles", convert.time_to_ns(msg.header.stamp), part))
 
         def _on_ee(self, msg) -> None:
             if not self._listened():
                 return
             _, p = convert.point_stamped_to_numpy(msg)
-            self._answer(self.core.add("ee", convert.time_to_ns(msg.header.stamp), p))
+            with self._lock:
+                self._answer(self.core.add("ee", convert.time_to_ns(msg.header.stamp), p))
 
         def _on_poll(self) -> None:
-            out = self.core.poll()
+            if self._closed:
+                return
+            with self._lock:
+                out = self.core.poll()
+                self._answer(out)
             if out is not None:
                 self.get_logger().warning(
                     "measurement completed from old parts after a lost message "
                     f"({self.core.assembler.filled} so far)",
                     throttle_duration_sec=1.0,
                 )
-            self._answer(out)
 
         def _answer(self, out: Output | None) -> None:
             if out is None:
@@ -741,7 +760,9 @@ def make_node(
         def destroy_node(self) -> None:
             core = getattr(self, "core", None)
             if core is not None:
-                core.close()
+                with self._lock:
+                    self._closed = True
+                    core.close()
             super().destroy_node()
 
     return ControllerNode()

@@ -1,0 +1,62 @@
+"""LTDM-Arm hardware experiment: driver node (UDP to the EtherCAT hub) + controller node.
+
+    ros2 launch ltdm_bringup arm.launch.py hub_address:=192.168.10.2:47100 controller:=ddilc log_dir:=logs
+
+Parameters come from ``config/arm.yaml``; the launch arguments override them
+through ``ltdm_bringup.up.launch_overrides`` -- the same mapping ``ltdm up
+arm`` uses without ``launch``. The driver starts disabled: enable it with
+``ros2 service call /ltdm/enable std_srvs/srv/SetBool "{data: true}"``, then
+start the experiment with ``ros2 service call /ltdm/experiment/start std_srvs/srv/Trigger``.
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+MODE = "arm"
+
+
+def _nodes(context):
+    from ltdm_bringup import up
+
+    args = {a.name: LaunchConfiguration(a.name).perform(context) for a in up.LAUNCH_ARGS}
+    over = up.launch_overrides(MODE, args)
+    config = os.path.join(get_package_share_directory("ltdm_bringup"), "config", f"{MODE}.yaml")
+    return [
+        Node(
+            package="ltdm_driver",
+            executable="driver_node",
+            name=up.DRIVER_NODE,
+            parameters=[config, over[up.DRIVER_NODE]],
+            output="screen",
+        ),
+        Node(
+            package="ltdm_control",
+            executable="controller_node",
+            name=up.CONTROLLER_NODE,
+            parameters=[config, over[up.CONTROLLER_NODE]],
+            output="screen",
+        ),
+    ]
+
+
+def generate_launch_description():
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument("controller", default_value="", description="ddilc, cmc, pid or pilc"),
+            DeclareLaunchArgument("iterations", default_value="", description="number of trials"),
+            DeclareLaunchArgument(
+                "payload", default_value="", description="mass at the hand (kg), for the log metadata"
+            ),
+            DeclareLaunchArgument("hub_address", default_value="", description="hub as host[:port]"),
+            DeclareLaunchArgument("log_dir", default_value="", description="folder of the MCAP logs"),
+            DeclareLaunchArgument(
+                "use_sim_time", default_value="false", description="controller on /clock (not on hardware)"
+            ),
+            OpaqueFunction(function=_nodes),
+        ]
+    )

@@ -1,0 +1,59 @@
+"""Simulated LTDM-Arm experiment: sim node (lock-step) + controller node, recording.
+
+    ros2 launch ltdm_bringup sim.launch.py controller:=ddilc iterations:=10 payload:=0.25 log_dir:=logs
+
+Parameters come from ``config/sim.yaml``; the launch arguments override them
+through ``ltdm_bringup.up.launch_overrides`` -- the same mapping ``ltdm up
+sim`` uses on a machine without ``launch``, so both start the same nodes
+with the same parameters. An empty argument keeps the YAML value.
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+MODE = "sim"
+
+
+def _nodes(context):
+    from ltdm_bringup import up
+
+    args = {a.name: LaunchConfiguration(a.name).perform(context) for a in up.LAUNCH_ARGS}
+    over = up.launch_overrides(MODE, args)
+    config = os.path.join(get_package_share_directory("ltdm_bringup"), "config", f"{MODE}.yaml")
+    return [
+        Node(
+            package="ltdm_sim",
+            executable="sim_node",
+            name=up.SIM_NODE,
+            parameters=[config, over[up.SIM_NODE]],
+            output="screen",
+        ),
+        Node(
+            package="ltdm_control",
+            executable="controller_node",
+            name=up.CONTROLLER_NODE,
+            parameters=[config, over[up.CONTROLLER_NODE]],
+            output="screen",
+        ),
+    ]
+
+
+def generate_launch_description():
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument("controller", default_value="", description="ddilc, cmc, pid or pilc"),
+            DeclareLaunchArgument("iterations", default_value="", description="number of trials"),
+            DeclareLaunchArgument("payload", default_value="", description="mass at the hand (kg)"),
+            DeclareLaunchArgument("hub_address", default_value="", description="unused in sim"),
+            DeclareLaunchArgument("log_dir", default_value="", description="folder of the MCAP logs"),
+            DeclareLaunchArgument(
+                "use_sim_time", default_value="true", description="controller on the sim's /clock"
+            ),
+            OpaqueFunction(function=_nodes),
+        ]
+    )

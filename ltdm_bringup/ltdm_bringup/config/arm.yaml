@@ -1,0 +1,25 @@
+# `ltdm up arm` and launch/arm.launch.py: the driver (UDP to the EtherCAT hub) + the controller.
+# ROS params-file format; nested keys are the dotted parameter names.
+ltdm_driver:
+  ros__parameters:
+    hub_host: 127.0.0.1   # launch argument hub_address:=host[:port]
+    hub_port: 47100
+    rate_hz: 1000.0
+
+ltdm_controller:
+  ros__parameters:
+    use_sim_time: false
+    autostart: false      # on the hardware the operator starts: /ltdm/experiment/start
+    ee_source: model      # the hub has no hand sensor: forward kinematics of the joint angles
+    experiment:
+      controller: ddilc
+      iterations: 10
+      return_mode: move   # 'reset' is for the sim only
+      return_duration: 2.0
+      settle_time: 1.0
+    trajectory:
+      kind: sine
+      duration: 60.0
+    record:
+      enabled: true
+      dir: ltdm_logs

@@ -1,0 +1,29 @@
+# `ltdm up sim` and launch/sim.launch.py: the sim node in lock-step + the controller, recording.
+# ROS params-file format; nested keys are the dotted parameter names (experiment.iterations ...).
+# Every value is checked against the node's ParamSet (see `ros2 param describe` or docs/ros.md).
+ltdm_sim:
+  ros__parameters:
+    mode: lockstep        # one control period per command; publishes /clock
+    substeps: 2
+    payload: 0.0          # kg at the hand (launch argument payload:=...)
+    seed: 0
+    effects:
+      preset: none        # or: prototype (noise, quantisation, friction, force-loop lag)
+
+ltdm_controller:
+  ros__parameters:
+    use_sim_time: true    # the lock-step sim's /clock
+    autostart: true       # start the experiment at the first measurement
+    ee_source: topic      # the sim publishes the hand position
+    experiment:
+      controller: ddilc
+      iterations: 10
+      return_mode: move
+      return_duration: 2.0
+      settle_time: 1.0
+    trajectory:
+      kind: sine
+      duration: 60.0
+    record:
+      enabled: true
+      dir: ltdm_logs

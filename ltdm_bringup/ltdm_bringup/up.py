@@ -1,0 +1,465 @@
+"""``ltdm up sim|arm``: the nodes of a launch file, composed in one rclpy process.
+
+Where the ROS ``launch`` package is missing (a pip-only machine), this starts
+the same nodes as ``launch/sim.launch.py`` / ``launch/arm.launch.py`` with the
+same parameters: the same YAML files (``ltdm_bringup/config/<mode>.yaml``,
+ROS params-file format) and the same launch arguments, given as
+``name:=value``. Both paths go through :func:`node_parameters`, so they
+cannot drift apart.
+
+* ``sim``: ``ltdm_sim`` (sim node, lock-step by default: one state and one
+  /clock per command) + ``ltdm_controller`` (experiment, recording).
+* ``arm``: ``ltdm_driver`` (UDP link to the hub) + ``ltdm_controller``
+  (hand position from the model: the hub has no end-effector sensor).
+
+Usage::
+
+    ltdm up sim [name:=value ...] [--set [node:]param=value ...] [--params-file FILE]
+                [--until-done] [--timeout S] [--enable]
+
+Launch arguments (:data:`LAUNCH_ARGS`): ``controller``, ``iterations``,
+``payload``, ``hub_address`` (``host[:port]``), ``log_dir``,
+``use_sim_time``; an empty value keeps the YAML's. ``--set`` sets any node
+parameter: ``--set ltdm_controller:ddilc.beta=-0.5``, or without a node
+name on every node that declares it. Every value is checked against the
+node's ParamSet before any node starts, with the reason on error.
+
+The nodes spin in a :class:`rclpy.executors.MultiThreadedExecutor` (manual
+composition). Ctrl-C (SIGINT) or SIGTERM shuts down cleanly: the controller
+closes its log (a trial in progress is recorded as abandoned), the driver
+sends its last pretension command, then rclpy shuts down. ``--until-done``
+returns when the experiment is done (exit status 0) or stopped (1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from ltdm_msgs_py.errors import LtdmError, ParameterError
+from ltdm_msgs_py.params import ParamSet, flatten
+
+from . import BringupError
+
+MODES = ("sim", "arm")
+SIM_NODE = "ltdm_sim"
+DRIVER_NODE = "ltdm_driver"
+CONTROLLER_NODE = "ltdm_controller"
+NODES = {"sim": (SIM_NODE, CONTROLLER_NODE), "arm": (DRIVER_NODE, CONTROLLER_NODE)}
+DEFAULT_HUB_PORT = 47100
+
+
+@dataclass(frozen=True)
+class LaunchArg:
+    """A launch argument: its name, default per mode ('' = keep the YAML value) and meaning."""
+
+    name: str
+    default: Mapping[str, str]
+    description: str
+
+
+#: The launch arguments of sim.launch.py and arm.launch.py (and of ``ltdm up``), in order.
+LAUNCH_ARGS = (
+    LaunchArg("controller", {"sim": "", "arm": ""}, "controller: ddilc, cmc, pid or pilc"),
+    LaunchArg("iterations", {"sim": "", "arm": ""}, "number of trials"),
+    LaunchArg(
+        "payload",
+        {"sim": "", "arm": ""},
+        "mass at the hand (kg): the sim's payload; on the arm written to the log metadata only",
+    ),
+    LaunchArg("hub_address", {"sim": "", "arm": ""}, "EtherCAT hub as host[:port] (arm only)"),
+    LaunchArg("log_dir", {"sim": "", "arm": ""}, "record the trials to MCAP logs in this folder"),
+    LaunchArg(
+        "use_sim_time",
+        {"sim": "true", "arm": "false"},
+        "controller on /clock (the lock-step sim's time) instead of the wall clock",
+    ),
+)
+ARG_NAMES = tuple(a.name for a in LAUNCH_ARGS)
+
+
+def config_path(mode: str) -> Path:
+    """The YAML parameter file of ``mode`` shipped with the package."""
+    if mode not in MODES:
+        raise BringupError(f"unknown mode {mode!r}: choose sim or arm")
+    return Path(__file__).resolve().parent / "config" / f"{mode}.yaml"
+
+
+def paramsets(mode: str) -> dict[str, ParamSet]:
+    """Node name -> the ParamSet its node declares (ROS-free imports)."""
+    from ltdm_control.controller_node import ALL_NODE_PARAMS
+
+    if mode == "sim":
+        from ltdm_sim.sim_node import SIM_PARAMS
+
+        return {SIM_NODE: SIM_PARAMS, CONTROLLER_NODE: ALL_NODE_PARAMS}
+    if mode == "arm":
+        from ltdm_driver.params import DRIVER_PARAMS
+
+        return {DRIVER_NODE: DRIVER_PARAMS, CONTROLLER_NODE: ALL_NODE_PARAMS}
+    raise BringupError(f"unknown mode {mode!r}: choose sim or arm")
+
+
+def load_params_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """A ROS params file (``<node>: {ros__parameters: {...}}``) -> node -> {dotted name: value}."""
+    try:
+        with open(path) as fh:
+            tree = yaml.safe_load(fh) or {}
+    except OSError as exc:
+        raise BringupError(f"cannot read parameter file {path}: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise BringupError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(tree, dict):
+        raise BringupError(f"{path}: expected a mapping of node names")
+    out = {}
+    for node, body in tree.items():
+        node = str(node).lstrip("/")
+        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
+            raise BringupError(f"{path}: {node} needs a 'ros__parameters' mapping")
+        out[node] = flatten(body.get("ros__parameters") or {})
+    return out
+
+
+def _bool(name: str, text: str) -> bool:
+    if text.lower() in ("true", "1", "yes", "on"):
+        return True
+    if text.lower() in ("false", "0", "no", "off"):
+        return False
+    raise BringupError(f"{name}:={text}: expected true or false")
+
+
+def launch_overrides(mode: str, args: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    """Node parameters set by the launch arguments ``args`` (name -> text; '' = not set).
+
+    Shared by the launch files and ``ltdm up``. Raises BringupError for an
+    unknown argument or a malformed value.
+    """
+    if mode not in MODES:
+        raise BringupError(f"unknown mode {mode!r}: choose sim or arm")
+    unknown = sorted(set(args) - set(ARG_NAMES))
+    if unknown:
+        raise BringupError(f"unknown launch argument(s) {', '.join(unknown)}; known: {', '.join(ARG_NAMES)}")
+    values = {a.name: str(args.get(a.name, a.default[mode])).strip() for a in LAUNCH_ARGS}
+    hw = SIM_NODE if mode == "sim" else DRIVER_NODE
+    out: dict[str, dict[str, Any]] = {hw: {}, CONTROLLER_NODE: {}}
+    ctl = out[CONTROLLER_NODE]
+    if values["controller"]:
+        ctl["experiment.controller"] = values["controller"]
+    if values["iterations"]:
+        ctl["experiment.iterations"] = values["iterations"]
+    if values["payload"]:
+        try:
+            mass = float(values["payload"])
+        except ValueError:
+            raise BringupError(f"payload:={values['payload']}: expected a mass in kg") from None
+        ctl["record.payload"] = mass
+        if mode == "sim":
+            out[SIM_NODE]["payload"] = mass
+    if values["hub_address"] and mode == "arm":
+        host, _, port = (
+            values["hub_address"].rpartition(":")
+            if ":" in values["hub_address"]
+            else (
+                values["hub_address"],
+                "",
+                "",
+            )
+        )
+        if not host:
+            raise BringupError(f"hub_address:={values['hub_address']}: expected host[:port]")
+        out[DRIVER_NODE]["hub_host"] = host
+        if port:
+            try:
+                out[DRIVER_NODE]["hub_port"] = int(port)
+            except ValueError:
+                raise BringupError(
+                    f"hub_address:={values['hub_address']}: port {port!r} is not a number"
+                ) from None
+    if values["log_dir"]:
+        ctl["record.dir"] = values["log_dir"]
+        ctl["record.enabled"] = True
+    if values["use_sim_time"]:
+        ctl["use_sim_time"] = _bool("use_sim_time", values["use_sim_time"])
+    return out
+
+
+def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {n: {} for n in NODES[mode]}
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise BringupError(f"--set {item!r}: expected [node:]param=value")
+        node, colon, name = key.partition(":")
+        if not colon:
+            node, name = "", key
+        try:
+            parsed = yaml.safe_load(value) if value else ""
+        except yaml.YAMLError:
+            parsed = value
+        if node:
+            if node not in out:
+                raise BringupError(f"--set {item!r}: no node {node!r} in '{mode}' ({', '.join(out)})")
+            targets = [node]
+        else:
+            targets = [n for n in out if name in sets_of[n].by_name or name == "use_sim_time"]
+            if not targets:
+                raise BringupError(f"--set {item!r}: no node of '{mode}' has a parameter {name!r}")
+        for n in targets:
+            out[n][name] = parsed
+    return out
+
+
+def node_parameters(
+    mode: str,
+    args: Mapping[str, str] | None = None,
+    sets: Sequence[str] = (),
+    params_file: str | os.PathLike | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Validated parameters of every node of ``mode``: YAML, then launch arguments, then ``--set``.
+
+    Returns node name -> {parameter: value} (values coerced to their declared
+    types; ``use_sim_time`` passes as a bool). Raises BringupError with the
+    reason for an unknown node or parameter or a bad value.
+    """
+    sets_of = paramsets(mode)
+    from_file = load_params_file(params_file or config_path(mode))
+    extra = sorted(set(from_file) - set(sets_of))
+    if extra:
+        raise BringupError(f"parameter file: no node {', '.join(extra)} in '{mode}' ({', '.join(sets_of)})")
+    layers = [from_file, launch_overrides(mode, args or {}), _set_overrides(mode, sets, sets_of)]
+    out = {}
+    for node, spec in sets_of.items():
+        merged: dict[str, Any] = {}
+        for layer in layers:
+            merged.update(layer.get(node, {}))
+        sim_time = merged.pop("use_sim_time", None)
+        try:
+            values = spec.validate(merged, partial=True)
+        except ParameterError as exc:
+            raise BringupError(f"{node}: {exc}") from None
+        if sim_time is not None:
+            if not isinstance(sim_time, bool):
+                sim_time = _bool(f"{node}.use_sim_time", str(sim_time))
+            values["use_sim_time"] = sim_time
+        out[node] = values
+    return out
+
+
+# ----------------------------------------------------------------------------- composition
+
+
+class Composition:
+    """The nodes of one mode in one process, on a MultiThreadedExecutor.
+
+    Args:
+        mode: "sim" or "arm".
+        params: :func:`node_parameters` output.
+        context: rclpy context (default: the global one, initialised by the caller).
+        enable: arm only: enable the driver once it is connected (tensions reach the motors).
+        threads: executor threads (default 4); 1 uses a SingleThreadedExecutor, which is
+            about twice as fast for the lock-step sim (rclpy's multi-threaded executor costs
+            more per callback than the nodes' work).
+        controller_kwargs: extra arguments of the controller's ``make_node`` (tests: model, trajectory).
+    """
+
+    def __init__(
+        self,
+        mode: str,
+        params: Mapping[str, Mapping[str, Any]],
+        *,
+        context=None,
+        enable=False,
+        threads: int | None = None,
+        controller_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        from ltdm_control.controller_node import make_node as make_controller
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.parameter import Parameter
+
+        def overrides(node):
+            return [Parameter(k, value=v) for k, v in params.get(node, {}).items()]
+
+        self.mode = mode
+        self.context = context
+        self.enable = bool(enable)
+        self.nodes = []
+        try:
+            if mode == "sim":
+                from ltdm_sim.sim_node import make_node as make_sim
+
+                self.hardware = make_sim(context=context, parameter_overrides=overrides(SIM_NODE))
+            else:
+                from ltdm_driver.driver_node import DriverNode
+
+                self.hardware = DriverNode(context=context, parameter_overrides=overrides(DRIVER_NODE))
+            self.nodes.append(self.hardware)
+            self.controller = make_controller(
+                context=context, parameter_overrides=overrides(CONTROLLER_NODE), **(controller_kwargs or {})
+            )
+            self.nodes.append(self.controller)
+        except BaseException:
+            self.destroy()
+            raise
+        if threads == 1:
+            from rclpy.executors import SingleThreadedExecutor
+
+            self.executor = SingleThreadedExecutor(context=context)
+        else:
+            self.executor = MultiThreadedExecutor(num_threads=threads or 4, context=context)
+        for n in self.nodes:
+            self.executor.add_node(n)
+
+    @property
+    def phase(self) -> str:
+        """The experiment's phase (``session.phase``)."""
+        return self.controller.core.session.phase
+
+    def _maybe_enable(self) -> None:
+        if self.enable and self.mode == "arm":
+            from ltdm_driver.safety import State
+
+            if self.hardware.core.state is State.CONNECTED:
+                ok, msg = self.hardware.core.enable(True)
+                if ok:
+                    self.enable = False
+                self.hardware.get_logger().info(f"enable: {msg}")
+
+    def spin(self, *, until_done: bool = False, timeout: float | None = None, stop=None) -> int:
+        """Spin until shutdown (or the experiment ends with ``until_done``, or ``timeout`` s wall).
+
+        ``stop``: an optional ``threading.Event`` that ends the spinning (set by the signal handler).
+        Returns 0 (done, or shut down by a signal), 1 (stopped), 3 (time-out).
+        """
+        from rclpy.executors import ExternalShutdownException
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        ok = self.context.ok if self.context is not None else _global_ok
+        try:
+            while ok() and not (stop is not None and stop.is_set()):
+                self.executor.spin_once(timeout_sec=0.1)
+                self._maybe_enable()
+                if until_done and self.phase in ("done", "stopped"):
+                    return 0 if self.phase == "done" else 1
+                if deadline is not None and time.monotonic() > deadline:
+                    return 3
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+
+    def destroy(self) -> None:
+        """Stop the executor, then destroy the nodes (controller first: it closes its log)."""
+        ex = getattr(self, "executor", None)
+        if ex is not None:
+            for n in self.nodes:
+                ex.remove_node(n)
+            ex.shutdown(timeout_sec=5.0)
+            self.executor = None
+        for n in reversed(self.nodes):
+            try:
+                n.destroy_node()
+            except Exception as exc:  # noqa: BLE001 - keep shutting the others down
+                print(f"ltdm up: destroying {n.get_name()}: {exc}", file=sys.stderr)
+        self.nodes = []
+
+
+def _global_ok() -> bool:
+    import rclpy
+
+    return rclpy.ok()
+
+
+def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]:
+    """Split ``argv`` into options and ``name:=value`` launch arguments."""
+    p = argparse.ArgumentParser(
+        prog="ltdm up",
+        description="Start the sim or arm nodes with their parameters in one rclpy process.",
+        epilog="launch arguments (name:=value): "
+        + "; ".join(f"{a.name}: {a.description}" for a in LAUNCH_ARGS),
+    )
+    p.add_argument("mode", choices=MODES)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="[NODE:]PARAM=VALUE",
+        help="set a node parameter (repeatable)",
+    )
+    p.add_argument("--params-file", help="ROS params file instead of the shipped config/<mode>.yaml")
+    p.add_argument("--until-done", action="store_true", help="exit when the experiment is done or stopped")
+    p.add_argument("--timeout", type=float, help="give up after this many seconds (exit status 3)")
+    p.add_argument("--enable", action="store_true", help="arm: enable the driver once the hub is connected")
+    p.add_argument("--threads", type=int, default=4, help="executor threads (1: single-threaded)")
+    p.add_argument("--print-params", action="store_true", help="print the node parameters and exit")
+    launch, rest = {}, []
+    for a in argv:
+        if ":=" in a and not a.startswith("-"):
+            name, _, value = a.partition(":=")
+            launch[name] = value
+        else:
+            rest.append(a)
+    return p.parse_args(rest), launch
+
+
+def main_up(argv: Sequence[str] | None = None) -> int:
+    """``ltdm up sim|arm ...``; returns the exit status (2: bad arguments or parameters)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        opts, launch = parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        params = node_parameters(opts.mode, launch, opts.set, opts.params_file)
+    except LtdmError as exc:
+        print(f"ltdm up: {exc}", file=sys.stderr)
+        return 2
+    if opts.print_params:
+        print(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}, sort_keys=False))
+        return 0
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import signal
+    import threading
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    # Our own handlers: the first SIGINT/SIGTERM only asks the spin loop to end, so no
+    # KeyboardInterrupt can land in the middle of a callback (a log being written); the
+    # nodes are then destroyed in order. A second SIGINT interrupts at once.
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # name:=value are launch arguments here, not ROS remaps: keep them away from rcl
+    rclpy.init(args=[sys.argv[0] if sys.argv else "ltdm"], signal_handler_options=SignalHandlerOptions.NO)
+    comp = None
+    status = 0
+    try:
+        comp = Composition(opts.mode, params, enable=opts.enable, threads=opts.threads)
+        status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
+    except KeyboardInterrupt:
+        status = 0
+    except LtdmError as exc:
+        print(f"ltdm up: {exc}", file=sys.stderr)
+        status = 2
+    finally:
+        if comp is not None:
+            comp.destroy()
+        rclpy.try_shutdown()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main_up())

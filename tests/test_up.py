@@ -1,0 +1,180 @@
+"""`ltdm up sim|arm` and the launch files: same parameters, same arguments, clean start and shutdown."""
+
+import ast
+import os
+import py_compile
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import spin_until
+
+from ltdm_bringup import BringupError, up
+
+pytest.importorskip("mujoco")
+
+LAUNCH = Path(up.__file__).resolve().parents[1] / "launch"
+#: A short experiment for the subprocess runs (0.3 s trials, quick return).
+SHORT = [
+    "--set",
+    "trajectory.duration=1.0",
+    "--set",
+    "trajectory.fraction=0.3",
+    "--set",
+    "experiment.return_duration=0.3",
+    "--set",
+    "experiment.settle_time=0.2",
+]
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def test_yaml_then_launch_arguments_then_set_with_checked_values(tmp_path):
+    p = up.node_parameters(
+        "sim",
+        {"controller": "pid", "iterations": "4", "payload": "0.5", "log_dir": str(tmp_path)},
+        ["ltdm_controller:pid.kp=3.5", "seed=7"],
+    )
+    sim, ctl = p[up.SIM_NODE], p[up.CONTROLLER_NODE]
+    assert sim["mode"] == "lockstep" and sim["payload"] == 0.5 and sim["seed"] == 7  # YAML, arg, --set
+    assert ctl["experiment.controller"] == "pid" and ctl["experiment.iterations"] == 4
+    assert (
+        ctl["record.enabled"] is True and ctl["record.dir"] == str(tmp_path) and ctl["record.payload"] == 0.5
+    )
+    assert ctl["pid.kp"] == 3.5 and ctl["use_sim_time"] is True and ctl["ee_source"] == "topic"
+    assert isinstance(sim["payload"], float)  # coerced to the declared type (rclpy is strict)
+    arm = up.node_parameters("arm", {"hub_address": "10.1.2.3:5000", "use_sim_time": "false"})
+    assert arm[up.DRIVER_NODE]["hub_host"] == "10.1.2.3" and arm[up.DRIVER_NODE]["hub_port"] == 5000
+    assert (
+        arm[up.CONTROLLER_NODE]["ee_source"] == "model" and arm[up.CONTROLLER_NODE]["use_sim_time"] is False
+    )
+    for args, sets, reason in (
+        ({"controller": "mpc"}, [], "'mpc' is not one of"),
+        ({"iterations": "0"}, [], "below the minimum"),
+        ({"bogus": "1"}, [], "unknown launch argument"),
+        ({"payload": "heavy"}, [], "expected a mass"),
+        ({}, ["nosuch=1"], "no node of 'sim' has a parameter 'nosuch'"),
+        ({}, ["ltdm_driver:hub_port=1"], "no node 'ltdm_driver'"),
+        ({}, ["payload"], "expected \\[node:\\]param=value"),
+        ({"use_sim_time": "maybe"}, [], "expected true or false"),
+    ):
+        with pytest.raises(BringupError, match=reason):
+            up.node_parameters("sim", args, sets)
+    with pytest.raises(BringupError, match="port 'x' is not a number"):
+        up.node_parameters("arm", {"hub_address": "h:x"})
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ltdm_sim:\n  ros__parameters:\n    substeps: 0\n")
+    with pytest.raises(BringupError, match="ltdm_sim: substeps: 0 is below the minimum"):
+        up.node_parameters("sim", params_file=bad)
+    assert up.main_up(["sim", "controller:=mpc"]) == 2
+
+
+def test_launch_files_compile_and_declare_the_same_arguments():
+    for mode in up.MODES:
+        path = LAUNCH / f"{mode}.launch.py"
+        py_compile.compile(str(path), doraise=True)
+        tree = ast.parse(path.read_text())
+        declared = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "DeclareLaunchArgument":
+                kw = {k.arg: k.value.value for k in node.keywords if isinstance(k.value, ast.Constant)}
+                declared[node.args[0].value] = kw.get("default_value")
+        assert tuple(declared) == up.ARG_NAMES, (mode, declared)
+        for a in up.LAUNCH_ARGS:
+            assert declared[a.name] == a.default[mode], (mode, a.name)
+        src = path.read_text()
+        assert f'MODE = "{mode}"' in src and "launch_overrides" in src
+        assert up.config_path(mode).exists()
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def _env():
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _up(*args):
+    return [sys.executable, "-m", "ltdm_bringup.up", *args]
+
+
+def test_up_sim_runs_an_experiment_to_a_log_that_analyze_reads(tmp_path):
+    from ltdm_control.analysis import analyze
+
+    logs = tmp_path / "logs"
+    cmd = _up("sim", "iterations:=1", f"log_dir:={logs}", "--until-done", "--timeout", "240", *SHORT)
+    res = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    files = list(logs.glob("*.mcap"))
+    assert len(files) == 1, res.stderr[-2000:]
+    run = analyze(files[0]).runs[0]
+    from ltdm_control.build import build_trajectory, control_model
+
+    n = len(build_trajectory({"trajectory.duration": 1.0, "trajectory.fraction": 0.3}, control_model()).t)
+    assert run.name == "ddilc" and len(run.metrics) == 1 and run.metrics[0].samples == n
+    assert "iteration 0: mean" in res.stderr
+
+
+def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
+    from ltdm_control.recording import read_log
+
+    logs = tmp_path / "logs"
+    cmd = _up("sim", "iterations:=50", f"log_dir:={logs}", *SHORT)
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # wait for the first completed trial
+            line = proc.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if "iteration 0: mean" in line:
+                break
+        assert any("iteration 0: mean" in s for s in seen), "".join(seen)[-2000:]
+        proc.send_signal(signal.SIGINT)
+        rest = proc.communicate(timeout=60)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, rest[-2000:]
+    assert "Traceback" not in rest, rest[-3000:]
+    (path,) = logs.glob("*.mcap")
+    log = read_log(path)
+    assert not log.truncated, rest[-3000:]  # closed with its summary section
+    assert len(log.complete_trials()) >= 1
+
+
+def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path):
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    comp = None
+    try:
+        host, port = hub.address
+        params = up.node_parameters(
+            "arm", {"hub_address": f"{host}:{port}", "iterations": "1"}, ["trajectory.duration=1.0"]
+        )
+        comp = up.Composition("arm", params, context=ros_context, enable=True)
+        ctl = comp.controller.core
+        ex = comp.executor
+        assert spin_until(
+            ex, lambda: (comp._maybe_enable(), comp.hardware.core.state)[1] is State.ENABLED, 30
+        )
+        n0 = ctl.assembler.assembled
+        assert spin_until(ex, lambda: ctl.assembler.assembled > n0 + 50, timeout=30.0)
+        assert comp.phase == "idle" and ctl.values["ee_source"] == "model"
+        # the hub got the controller's tensions (with the driver's enable flag)
+        assert spin_until(ex, lambda: len(hub.received) > 50, timeout=30.0)
+    finally:
+        if comp is not None:
+            comp.destroy()
+        hub.stop()
