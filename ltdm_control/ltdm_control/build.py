@@ -115,7 +115,9 @@ def build_controller(name: str, values: dict[str, Any], model: Any, muscles: Any
     if name not in CONTROLLERS:
         raise ControlError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     gains = section(v, name)
-    if name == "ddilc":
+    if name in ("ddilc", "pilc"):
+        # The learning controllers start their feed-forward from the static
+        # (gravity-holding) solution with the configured co-contraction.
         base = StaticBaseline(
             muscles,
             model.holding_torque_at,
@@ -123,16 +125,7 @@ def build_controller(name: str, values: dict[str, Any], model: Any, muscles: Any
             pretension=gains["baseline_tension"],
             u_floor=gains["u_floor"],
         )
-        return DdilcController(gains, baseline=base)
-    if name == "pilc":
-        base = StaticBaseline(
-            muscles,
-            model.holding_torque_at,
-            model.moment_arms_at,
-            pretension=gains["baseline_tension"],
-            u_floor=gains["u_floor"],
-        )
-        return PTypeIlc(gains, baseline=base)
+        return DdilcController(gains, baseline=base) if name == "ddilc" else PTypeIlc(gains, baseline=base)
     if name == "pid":
         return NonlinearPid(gains, muscles=muscles, moment_arms=model.moment_arms_at)
     return Cmc(gains, muscles=muscles, model=model.model, moment_arms=model.moment_arms_at)
