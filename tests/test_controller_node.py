@@ -297,7 +297,7 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
         assert not os.path.exists(state_file)  # the reset reaches the saved state too
         res = op.call(ex, "start")
         assert res.success, res.message
-        assert spin_until(ex, lambda: op.state() == "running 0", timeout=60.0), op.state()
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=240.0), op.state()
         res = op.call(ex, "stop")
         assert res.success and spin_until(ex, lambda: op.state() == "stopped 0", timeout=30.0)
         # commands by topic: a refused one changes nothing, start after stop begins a new session

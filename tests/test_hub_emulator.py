@@ -272,6 +272,7 @@ def test_forced_status_and_channel_faults(hub, client):
 def test_drop_silent_corrupt_duplicate_spoof(hub, client):
     client.hello()
     hub.set_faults(silent=True)
+    client.collect(1000, timeout=0.2)  # drain what was sent before the hub fell silent
     assert client.collect(3, timeout=0.3) == []
     hub.set_faults(silent=False, corrupt=1.0)
     got = client.collect(20)
