@@ -127,7 +127,7 @@ def cmd_sweep(args) -> int:
 def cmd_up(args) -> int:
     from .up import main_up
 
-    return main_up([args.target, *(["--set", *args.set] if args.set else [])])
+    return main_up([args.target, *args.rest])
 
 
 def cmd_params(args) -> int:
@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("up", help="start the nodes in one rclpy process (where `launch` is missing)")
     p.add_argument("target", choices=("sim", "arm"))
-    p.add_argument("--set", nargs="+", metavar="KEY=VALUE")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="name:=value, --set node:param=value, ... (see -h)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("params", help="list every parameter")

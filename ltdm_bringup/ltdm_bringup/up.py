@@ -422,7 +422,9 @@ def main_up(argv: Sequence[str] | None = None) -> int:
     if opts.print_params:
         print(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}, sort_keys=False))
         return 0
+    # DDS stays on this machine and on the suite's own domain unless the user says otherwise.
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", "42")
     import signal
     import threading
 
