@@ -178,7 +178,7 @@ PILC_PARAMS = ParamSet(
             Param(
                 "gamma",
                 "double",
-                -20.0,
+                -5.0,
                 "Gamma: learning gain on the muscle-length error (1/m), <= 0",
                 -1.0e5,
                 0.0,
