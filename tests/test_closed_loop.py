@@ -99,3 +99,36 @@ def test_return_to_start_gentle_move_and_reset(setup):
         return_to_start(plant, q_start, mode="teleport")
     with pytest.raises(ControlError):
         return_to_start(plant, q_start, mode="move")
+
+
+def test_on_the_papers_sine_path_ddilc_learns_past_pid_and_cmc():
+    """The paper's 3-D sine hand path (shortened to 3 s), through IK and the model's muscle map."""
+    from ltdm_control.build import build_session, build_trajectory, control_model
+
+    model = control_model()
+    traj = build_trajectory({"trajectory.duration": 3.0}, model)
+
+    def run(controller, iterations):
+        s = build_session(
+            {"experiment.controller": controller, "experiment.iterations": iterations,
+             "experiment.return_mode": "reset"},
+            model=model,
+            trajectory=traj,
+        )  # fmt: skip
+        plant = ArmPlant(PlantConfig(dt=DT))
+        m = plant.reset(traj.q[0])
+        s.start()
+        while not s.finished:
+            f = s.on_measurement(m)
+            if s.wants_reset:
+                m = plant.reset(traj.q[0], keep_time=True)
+                s.reset_done()
+                continue
+            m = plant.step(f)
+        return [r["mean_mm"] for r in s.summaries]
+
+    ddilc = run("ddilc", 5)
+    pid, cmc = run("pid", 1)[0], run("cmc", 1)[0]
+    print(f"paper path, 3 s: DDILC {[round(e, 2) for e in ddilc]} mm, PID {pid:.2f} mm, CMC {cmc:.2f} mm")
+    assert all(b < a for a, b in zip(ddilc, ddilc[1:], strict=False)), ddilc
+    assert ddilc[-1] < pid and ddilc[-1] < cmc
