@@ -152,3 +152,19 @@ def test_rated_load_can_be_held_along_a_sine_path_within_tension_limits():
         worst_use = max(worst_use, (sol.x / arm.MAX_TENSION).max())
     assert worst_residual < 1e-6, f"rated load not holdable: torque residual {worst_residual:.3g} N m"
     assert worst_use > 0.2  # the load is really there: the muscles work for it
+
+
+def test_rated_load_can_be_held_in_every_posture_of_the_papers_sine_task():
+    """The same statics along the IK solution of the paper's default 60 s sine hand path."""
+    from ltdm_control.build import build_trajectory, control_model
+
+    model = control_model()
+    traj = build_trajectory({"trajectory.duration": 60.0}, model)
+    plant = ArmPlant(PlantConfig(payload=arm.RATED_LOAD))
+    worst = 0.0
+    for q in traj.q[::500]:
+        tau = plant.holding_torque_at(q)
+        A = -plant.moment_arms_at(q).T
+        sol = lsq_linear(A, tau, bounds=(arm.MIN_TENSION, arm.MAX_TENSION))
+        worst = max(worst, np.abs(A @ sol.x - tau).max())
+    assert worst < 1e-6, f"the rated load cannot be held somewhere on the task: residual {worst:.3g} N m"
