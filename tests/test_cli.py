@@ -110,3 +110,21 @@ def test_console_script_exits_nonzero_without_traceback(tmp_path):
         timeout=120,
     )
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.startswith("ltdm: error:")
+
+
+def test_sweeps_run_every_condition_and_write_their_tables(tmp_path, capsys):
+    tiny = ["--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
+    assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *tiny]) == 0
+    table = (tmp_path / "load.md").read_text()
+    for f in arm.LOAD_FRACTIONS:
+        assert f"ddilc-load{int(round(f * 100)):02d}pct" in table
+    assert len(list((tmp_path / "load").glob("*.mcap"))) == len(arm.LOAD_FRACTIONS)
+    assert main(["sweep", "replay", "--iterations", "2", "--out-dir", str(tmp_path), *tiny]) == 0
+    rows = [r for r in (tmp_path / "replay.md").read_text().splitlines() if r.startswith("| replay1-")]
+    assert len(rows) == len(arm.LOAD_FRACTIONS)
+    # open loop, the error grows with the load
+    means = [float(r.split("|")[3]) for r in rows]
+    assert means[-1] > means[0]
+    # a second sweep into the same folder refuses to overwrite
+    assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *tiny]) == 2
+    assert "exists" in capsys.readouterr().err
