@@ -89,7 +89,7 @@ from typing import Any
 import numpy as np
 from ltdm_msgs_py.params import ParameterError
 
-from . import ControlError
+from . import ControlError, kernels
 from .controller import Controller, check_trajectory, zero_phase_lowpass
 from .controller_params import DDILC_PARAMS, section
 
@@ -243,9 +243,15 @@ class DdilcCore:
         dt: sample period (s).
         params: ``ddilc.*`` values without the prefix (validated against
             DDILC_PARAMS; missing ones take their defaults).
+        backend: ``"auto"`` (the compiled kernel of :mod:`ltdm_control.kernels` when numba is
+            available, else numpy), ``"numba"`` or ``"numpy"`` (the reference, the functions
+            above). Same results to rounding; :attr:`backend` says which one runs. The compiled
+            step updates ``phi`` and ``xi`` in place (the reference assigns new arrays).
     """
 
-    def __init__(self, m: int, dt: float, params: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, m: int, dt: float, params: dict[str, Any] | None = None, *, backend: str = "auto"
+    ) -> None:
         if m < 1 or not dt > 0:
             raise ControlError(f"DdilcCore needs m >= 1 and dt > 0, got m={m}, dt={dt}")
         try:
@@ -263,6 +269,18 @@ class DdilcCore:
         self.iteration = 0
         self.reset_estimates()
         self.yd: np.ndarray | None = None
+        try:
+            compiled = kernels.use_compiled(backend, "DdilcCore")
+        except ValueError as exc:
+            raise ControlError(str(exc)) from None
+        #: The implementation that runs: "numba" (compiled kernel) or "numpy" (reference).
+        self.backend = "numba" if compiled else "numpy"
+        K = kernels
+        prm = np.empty(8)
+        prm[[K.DP_RHO, K.DP_MU, K.DP_C1, K.DP_C2, K.DP_A, K.DP_ETA, K.DP_LAM, K.DP_FLOOR]] = [
+            p[k] for k in ("rho", "mu", "phi_c1", "phi_c2", "phi_a", "eta", "lam", "u_floor")
+        ]
+        self._k_prm = prm
 
     def _initial_xi(self):
         m, le, p, dt = self.m, self.le, self.p, self.dt
@@ -332,9 +350,20 @@ class DdilcCore:
         self._n = n
         self._fixed = self.p["causality"] == "fixed_point"
         self._total = self.p["phi_increment"] == "total"
+        if self.backend == "numba":
+            # The kernel's arrays: float64, C-contiguous, writable (one compilation for all runs).
+            self._k_yd = np.array(yd, dtype=float, order="C")
+            self.u_f = np.require(self.u_f, dtype=float, requirements=("C", "W"))
+            self._k_logs = np.zeros((3, n, m))
+            self.e_log, self.ub_log, self.u_log = self._k_logs
+            self._k_st = np.zeros((6, m))
+            self.phi = np.require(self.phi, dtype=float, requirements=("C", "W"))
+            self.xi = np.require(self.xi, dtype=float, requirements=("C", "W"))
 
     def step(self, i: int, y: np.ndarray) -> np.ndarray:
         """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m)."""
+        if self.backend == "numba":
+            return self._step_kernel(i, y)
         p, m = self.p, self.m
         e = self.yd[i] - y
         if i > 0:
@@ -381,6 +410,31 @@ class DdilcCore:
         self.e_log[i] = e
         self.ub_log[i] = ub
         self.u_log[i] = u
+        return u
+
+    def _step_kernel(self, i: int, y) -> np.ndarray:
+        """:meth:`step` by the compiled kernel (same results to rounding)."""
+        if self.yd is None:
+            raise ControlError("DDILC: step without begin_trial")
+        if not 0 <= i < self._n:
+            raise ControlError(f"DDILC: sample {i} outside the trial's 0..{self._n - 1}")
+        m = self.m
+        if type(y) is not np.ndarray or y.dtype != np.float64 or not y.flags.c_contiguous:
+            y = np.array(y, dtype=float)
+        if y.shape != (m,):
+            raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
+        if not y.flags.writeable:
+            y = y.copy()
+        u = np.empty(m)
+        try:
+            resets, sat = kernels.ddilc_step(
+                i, y, self._k_yd, self.u_f, self.phi, self.phi_init, self.xi, self.xi_lo, self.xi_hi,
+                self._hist, self._reg, self._k_st, self._k_logs, self._k_prm, self._fixed, self._total, u,
+            )  # fmt: skip
+        except np.linalg.LinAlgError as exc:
+            raise ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})") from exc
+        self.phi_resets += resets
+        self.saturated += sat
         return u
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
@@ -466,20 +520,22 @@ class DdilcController(Controller):
         baseline: optional callable ``trajectory -> u0 (N, 15)``, the static
             co-contraction baseline that starts u_f (``ddilc.baseline="static"``);
             see ``controller.StaticBaseline``. Without it the constant floor is used.
+        backend: ``"auto"``, ``"numba"`` or ``"numpy"``, passed to :class:`DdilcCore`.
     """
 
     name = "ddilc"
 
-    def __init__(self, params: dict[str, Any] | None = None, *, baseline=None) -> None:
+    def __init__(self, params: dict[str, Any] | None = None, *, baseline=None, backend: str = "auto") -> None:
         super().__init__()
         self.params = {k.removeprefix("ddilc."): v for k, v in (params or {}).items()}
         self.baseline = baseline
+        self.backend = backend
         self.core: DdilcCore | None = None
         self._pending_state: dict | None = None
 
     def _ensure_core(self, dt: float) -> DdilcCore:
         if self.core is None or abs(self.core.dt - dt) > 1e-12:
-            self.core = DdilcCore(15, dt, self.params)
+            self.core = DdilcCore(15, dt, self.params, backend=self.backend)
             if self._pending_state is not None:
                 self.core.load_state_dict(self._pending_state)
                 self._pending_state = None

@@ -73,7 +73,7 @@ import numpy as np
 
 from ltdm_msgs_py import arm
 
-from . import ControlError
+from . import ControlError, kernels
 
 
 class MuscleError(ControlError):
@@ -503,9 +503,13 @@ class HillMuscles:
     Args:
         params: :class:`MuscleParams`.
         dt: step (s), > 0.
+        backend: ``"auto"`` (default: the compiled kernel of :mod:`ltdm_control.kernels` when
+            numba is available, else numpy), ``"numba"`` (the kernel, or MuscleError) or
+            ``"numpy"`` (the reference implementation). Both give the same results to rounding;
+            :attr:`backend` says which one runs.
     """
 
-    def __init__(self, params: MuscleParams, dt: float = arm.CONTROL_PERIOD):
+    def __init__(self, params: MuscleParams, dt: float = arm.CONTROL_PERIOD, *, backend: str = "auto"):
         if not (isinstance(params, MuscleParams)):
             raise MuscleError(f"HillMuscles: params must be MuscleParams, got {type(params).__name__}")
         if not (math.isfinite(dt) and dt > 0.0):
@@ -541,6 +545,45 @@ class HillMuscles:
         #: Total iterations of the fiber solve so far (diagnostics).
         self.iterations = 0
         self._initialised = False
+        try:
+            compiled = kernels.use_compiled(backend, "HillMuscles")
+        except ValueError as exc:
+            raise MuscleError(str(exc)) from None
+        #: The implementation that runs: "numba" (compiled kernel) or "numpy" (reference).
+        self.backend = "numba" if compiled else "numpy"
+        if compiled:
+            self._setup_kernel()
+
+    def _setup_kernel(self) -> None:
+        """Constant tables and work array of :func:`ltdm_control.kernels.muscle_step`."""
+        c, K = self._c, kernels
+        n = arm.N_MUSCLES
+        table = np.empty((9, n))
+        table[K.MP_LOPT] = self._lopt
+        table[K.MP_LS] = self._ls
+        table[K.MP_EPS_TOE] = self._eps_toe
+        table[K.MP_TOE_K] = self._toe_k
+        table[K.MP_K_LIN] = self._k_lin
+        table[K.MP_H2] = self._h2
+        table[K.MP_LOPT_LS] = self._lopt_over_ls
+        table[K.MP_LM_MIN] = self._lm_min
+        table[K.MP_F0] = self._f0
+        scalars = np.empty(20)
+        for index, value in (
+            (K.MS_DT, self.dt), (K.MS_T_ACT, c.t_act), (K.MS_T_DEACT, c.t_deact), (K.MS_A_MIN, c.a_min),
+            (K.MS_VMAX, c.vmax), (K.MS_GAMMA, c.gamma), (K.MS_TOL, c.solve_tol), (K.MS_PE_G, self._pe_g),
+            (K.MS_PE_E, self._pe_e), (K.MS_DAMP, self._damp), (K.MS_TOE_A, self._toe_a), (K.MS_AF, c.af),
+            (K.MS_FV_C, self._fv_c), (K.MS_FLEN, c.flen), (K.MS_FV_VHI, self._fv_vhi),
+            (K.MS_FV_FHI, self._fv_fhi), (K.MS_FV_DVHI, self._fv_dvhi), (K.MS_FV_DVLO, self._fv_dvlo),
+            (K.MS_ITERS, float(self._iters)), (K.MS_CAP, _EXP_CAP),
+        ):  # fmt: skip
+            scalars[index] = value
+        self._k_table = table
+        self._k_scalars = scalars
+        self._k_work = np.zeros((8, n))
+        # The kernel updates the state in place: own private, writable, contiguous copies.
+        self._vn_prev = np.array(self._vn_prev, dtype=float)
+        self._vscale_prev = np.array(self._vscale_prev, dtype=float)
 
     # -- properties ----------------------------------------------------------------------------
     @property
@@ -632,6 +675,8 @@ class HillMuscles:
         Raises:
             MuscleError: wrong shapes, u outside [0, 1], non-finite or non-positive lengths.
         """
+        if self.backend == "numba" and self._initialised:
+            return self._step_kernel(u, l_mt, v_mt)
         u = self._vec(u, "u")
         l_mt = self._vec(l_mt, "l_mt")
         v_mt = self._vec(v_mt, "v_mt")
@@ -643,6 +688,8 @@ class HillMuscles:
             )
         if not self._initialised:
             self.reset(l_mt)
+        if self.backend == "numba":
+            return self._step_kernel(u, l_mt, v_mt)
         c = self._c
         dt = self.dt
         # Activation (eq. 1-2): exponential step with tau at the (predicted) midpoint of the step.
@@ -710,6 +757,34 @@ class HillMuscles:
         strain = (l_mt - lopt * s) / ls - 1.0
         ex = np.exp(toe_k * np.minimum(np.maximum(strain, 0.0), eps_toe))
         self._tension = self._f0 * (toe_a * (ex - 1.0) + k_lin * np.maximum(strain - eps_toe, 0.0))
+        return self._tension.copy()
+
+    @staticmethod
+    def _kvec(x, name: str) -> np.ndarray:
+        """``x`` as a float64 (15,) array the kernel takes without a new compilation."""
+        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != (arm.N_MUSCLES,):
+            x = HillMuscles._vec(x, name)
+        flags = x.flags
+        if not (flags.c_contiguous and flags.writeable):
+            x = np.array(x, dtype=float)
+        return x
+
+    def _step_kernel(self, u, l_mt, v_mt) -> np.ndarray:
+        """:meth:`step` by the compiled kernel (same checks, same results to rounding)."""
+        kv = self._kvec
+        u, l_mt, v_mt = kv(u, "u"), kv(l_mt, "l_mt"), kv(v_mt, "v_mt")
+        # The state arrays are private and writable (reset() assigns fresh ones): updated in place.
+        n = kernels.muscle_step(
+            u, l_mt, v_mt, self._a, self._lm, self._vn_prev, self._vscale_prev, self._tension,
+            self._k_table, self._k_scalars, self._k_work, self._pennate,
+        )  # fmt: skip
+        if n < 0:
+            if n == -1:
+                raise MuscleError(f"excitation u must be in [0, 1], got {u}")
+            raise MuscleError(
+                f"l_mt must be finite positive lengths (m) and v_mt finite (m/s), got {l_mt}, {v_mt}"
+            )
+        self.iterations += n
         return self._tension.copy()
 
     def _solve_fv(self, A, Kv, F):

@@ -255,7 +255,8 @@ class ExperimentSession:
         if not self._muscles_started:
             self.muscles.reset(m.muscle_length, u)
             self._muscles_started = True
-        return np.clip(self.muscles.step(u, m.muscle_length, m.muscle_velocity), _LO, _HI)
+        # np.minimum/np.maximum: the numbers of np.clip at a third of its call overhead.
+        return np.minimum(np.maximum(self.muscles.step(u, m.muscle_length, m.muscle_velocity), _LO), _HI)
 
     def on_measurement(self, m: Any) -> np.ndarray:
         """Advance one control period: the tension command (15,) N for measurement ``m``.

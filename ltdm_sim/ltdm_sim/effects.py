@@ -156,6 +156,9 @@ class Effects:
         c = config
         self._lag_gain = 1.0 - math.exp(-self.dt / c.force_lag_tau) if c.force_lag_tau > 0 else 1.0
         self._queue = np.empty((c.latency_steps + 1, arm.N_MUSCLES))
+        #: True when every effect is off: the plant then skips this class on its hot path
+        #: (:meth:`plain_command` and plain copies of the sensors give the same numbers).
+        self.plain = all(getattr(c, f.name) == 0 for f in fields(c) if f.name != "friction_v0")
         self.reset()
 
     def reset(self) -> None:
@@ -191,6 +194,15 @@ class Effects:
         if c.friction_mu_phi > 0:
             return mt * np.exp(c.friction_mu_phi * np.tanh(velocity / c.friction_v0))
         return mt.copy()
+
+    def plain_command(self, cmd: np.ndarray) -> np.ndarray:
+        """:meth:`command_to_joint_tension` when every effect is off (``self.plain``), same numbers.
+
+        Returns ``self.motor_tension`` itself (updated in place), not a copy.
+        """
+        mt = self.motor_tension
+        mt += cmd - mt  # the lag with gain 1, rounded exactly as the general path
+        return mt
 
     # -- sensor path --------------------------------------------------------------------------
     def _noise(self, std: float, n: int) -> np.ndarray | float:

@@ -142,6 +142,14 @@ class ArmPlant:
         self._applied = np.array(arm.MIN_TENSION, dtype=float)
         self._steps = 0
         self._dense_j = np.zeros((self.model.ntendon, self.model.nv))
+        # Hot path: views of the MjData buffers (fixed for the life of self.data) and buffers.
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._ten_length, self._ten_velocity = d.ten_length, d.ten_velocity
+        self._ee_pos = d.site_xpos[self._ee]
+        self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        self._cmd = np.empty(arm.N_MUSCLES)
+        self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
         self._set_payload(c.payload)
         self.reset()
 
@@ -228,25 +236,52 @@ class ArmPlant:
         Raises:
             SimError: wrong shape or non-finite command, or the simulation diverged.
         """
-        cmd = np.clip(_as_vector(tension_cmd, arm.N_MUSCLES, "tension command"), 0.0, self._max)
-        m, d = self.model, self.data
-        applied = self.effects.command_to_joint_tension(cmd, d.ten_velocity)
+        x = tension_cmd
+        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != (arm.N_MUSCLES,):
+            x = _as_vector(x, arm.N_MUSCLES, "tension command")
+        elif not math.isfinite(x @ x):  # NaN/inf (or absurd ~1e154 N) commands
+            x = _as_vector(x, arm.N_MUSCLES, "tension command")  # raises on NaN/inf
+        cmd = self._cmd  # the command is not kept past this call: a reused buffer
+        np.minimum(np.maximum(x, 0.0, out=cmd), self._max, out=cmd)
+        m, d, fx = self.model, self.data, self.effects
+        if fx.plain:
+            applied = fx.plain_command(cmd)
+        else:
+            applied = fx.command_to_joint_tension(cmd, self._ten_velocity)
         self._applied[:] = applied
-        d.ctrl[:] = applied
+        self._ctrl[:] = applied
         mujoco.mj_step2(m, d)
         if self._substeps > 1:
             mujoco.mj_step(m, d, nstep=self._substeps - 1)
         mujoco.mj_step1(m, d)
-        if not np.isfinite(d.qvel).all() or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+        qvel = self._qvel
+        # |qvel|^2 finite <=> all finite (the exact test only when it is not, e.g. an overflow).
+        diverged = not math.isfinite(qvel @ qvel) and not np.isfinite(qvel).all()
+        if diverged or d.warning[self._badqacc].number:
             raise SimError(f"the simulation diverged at t = {self.time:.4f} s")
         self._steps += 1
         return self._measure()
 
     def _measure(self) -> Measurement:
-        d, fx = self.data, self.effects
-        q, qd = fx.measure_joints(d.qpos.copy(), d.qvel.copy())
-        length, velocity, tension, motor = fx.measure_muscles(d.ten_length.copy(), d.ten_velocity.copy())
-        ee = fx.measure_ee(d.site_xpos[self._ee].copy())
+        """The sensors at the current state: fresh arrays (callers keep measurements)."""
+        fx = self.effects
+        if fx.plain:
+            length = self._ten_length.copy()
+            return Measurement(
+                self._steps * self._dt,
+                self._qpos.copy(),
+                self._qvel.copy(),
+                length,
+                self._ten_velocity.copy(),
+                fx.motor_tension.copy(),
+                self._ee_pos.copy(),
+                (self._zero_len - length) / arm.SPOOL_RADIUS,
+            )
+        q, qd = fx.measure_joints(self._qpos.copy(), self._qvel.copy())
+        length, velocity, tension, motor = fx.measure_muscles(
+            self._ten_length.copy(), self._ten_velocity.copy()
+        )
+        ee = fx.measure_ee(self._ee_pos.copy())
         return Measurement(self.time, q, qd, length, velocity, tension, ee, motor)
 
     # -- helpers on a scratch MjData -------------------------------------------------------------

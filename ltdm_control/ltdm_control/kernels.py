@@ -1,0 +1,408 @@
+"""Compiled per-step kernels of the control loop's hot path (numba), with a numpy fallback.
+
+Two kernels, one per 1 ms step each:
+
+* :func:`muscle_step` — one step of the 15 Thelen muscles (activation dynamics, eq. 1-2, and the
+  safeguarded implicit fiber solve of :meth:`ltdm_control.muscle.HillMuscles.step`);
+* :func:`ddilc_step` — one step of DDILC (projection update of Phi, eq. 22, its reset rules,
+  the Xi update, eq. 20, the feedback increment, eq. 26/28, saturation with anti-windup, the
+  logs), as :meth:`ltdm_control.ddilc.DdilcCore.step`.
+
+Each kernel is a scalar transcription of the numpy reference (which stays in ``muscle.py`` and
+``ddilc.py`` as ``backend="numpy"``), operation for operation in the same order, so the results
+agree to rounding (``exp`` and the BLAS sums may differ in the last bit); ``tests/test_kernels.py``
+holds them to 1e-10 relative over long sequences. They work in place on state arrays the caller
+preallocates (float64, C-contiguous, writable) and never allocate per call except where noted.
+
+numba is optional: :data:`AVAILABLE` is False when it cannot be imported, or when the environment
+variable ``LTDM_KERNELS=numpy`` forces the reference; the callers then use the numpy code (logged
+once). Compiled code is cached on disk (``cache=True``): the first run on a machine pays a few
+seconds of compilation, later runs load it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import numpy as np
+
+_log = logging.getLogger("ltdm_control.kernels")
+
+#: Why the compiled kernels are not used ("" when they are).
+REASON = ""
+if os.environ.get("LTDM_KERNELS", "").strip().lower() == "numpy":
+    REASON = "LTDM_KERNELS=numpy"
+    AVAILABLE = False
+else:
+    try:
+        import numba as _numba
+
+        AVAILABLE = True
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        REASON = f"numba is not importable ({exc})"
+        AVAILABLE = False
+
+_warned = False
+
+
+def use_compiled(requested: str, who: str) -> bool:
+    """Whether ``who`` runs the compiled kernels for ``backend=requested`` ("auto", "numba", "numpy").
+
+    Raises:
+        ValueError: an unknown backend name, or "numba" when numba is not available
+            (the callers turn it into their own error kind).
+    """
+    global _warned
+    if requested == "numpy":
+        return False
+    if requested not in ("auto", "numba"):
+        raise ValueError(f"{who}: backend must be 'auto', 'numba' or 'numpy', got {requested!r}")
+    if AVAILABLE:
+        return True
+    if requested == "numba":
+        raise ValueError(f"{who}: backend 'numba' requested but {REASON}")
+    if not _warned:
+        _warned = True
+        _log.warning("compiled kernels off (%s): the control loop uses the slower numpy code", REASON)
+    return False
+
+
+def _njit(fn):
+    if not AVAILABLE:
+        return fn
+    return _numba.njit(cache=True, error_model="numpy", fastmath=False)(fn)
+
+
+# ------------------------------------------------------------------------------------------------
+# Muscle step
+# ------------------------------------------------------------------------------------------------
+
+#: Rows of the per-muscle constant table ``P`` (shape (9, n)) of :func:`muscle_step`.
+MP_LOPT, MP_LS, MP_EPS_TOE, MP_TOE_K, MP_K_LIN, MP_H2, MP_LOPT_LS, MP_LM_MIN, MP_F0 = range(9)
+#: Entries of the scalar constant vector ``S`` of :func:`muscle_step`.
+(MS_DT, MS_T_ACT, MS_T_DEACT, MS_A_MIN, MS_VMAX, MS_GAMMA, MS_TOL, MS_PE_G, MS_PE_E, MS_DAMP,
+ MS_TOE_A, MS_AF, MS_FV_C, MS_FLEN, MS_FV_VHI, MS_FV_FHI, MS_FV_DVHI, MS_FV_DVLO, MS_ITERS,
+ MS_CAP) = range(20)  # fmt: skip
+#: Rows of the work array ``W`` (shape (8, n)) of :func:`muscle_step`.
+_W_VSCALE, _W_VN, _W_LM, _W_LO, _W_HI, _W_NEW, _W_LM0 = range(7)
+
+
+@_njit
+def _fv_value(v, af, c, flen, v_hi):
+    """f_v at normalised velocity v (scalar), as ``muscle._fv_kernel``."""
+    vc = min(max(v, -1.0), v_hi)
+    vneg = min(vc, 0.0)
+    vpos = max(vc, 0.0)
+    den_c = 1.0 - vneg / af
+    den_e = 1.0 + c * vpos
+    base = (1.0 + vneg) / den_c + (1.0 + c * flen * vpos) / den_e - 1.0
+    if vc <= 0.0:
+        slope = (1.0 + 1.0 / af) / (den_c * den_c)
+    else:
+        slope = c * (flen - 1.0) / (den_e * den_e)
+    return base + slope * (v - vc)
+
+
+@_njit
+def _solve_fv(A, Kv, F, af, c, flen, v_hi, f_hi, dv_hi, dv_lo):
+    """Root vn of ``A f_v(vn) + Kv vn = F`` (scalar), as ``HillMuscles._solve_fv``."""
+    if F < -Kv:
+        return (F - A / dv_lo) / (A / dv_lo + Kv)
+    if F <= A:
+        b = -(af * (A + Kv) + F)
+        g = -af * (A - F)
+        q = -0.5 * (b - math.sqrt(max(b * b - 4.0 * Kv * g, 0.0)))
+        return min(max(g / q, -1.0), 0.0)
+    if F <= A * f_hi + Kv * v_hi:
+        b = A * c * flen + Kv - F * c
+        g = A - F
+        disc = math.sqrt(max(b * b - 4.0 * Kv * c * g, 0.0))
+        q = -0.5 * (b + (disc if b >= 0.0 else -disc))
+        v_ecc = g / q if q != 0.0 else 0.0
+        return min(max(v_ecc, 0.0), v_hi)
+    return (F - A * f_hi + A * v_hi / dv_hi) / (A / dv_hi + Kv)
+
+
+@_njit
+def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate):
+    """One step of the n Hill muscles, in place.
+
+    Args:
+        u: excitations (n,) in [0, 1]. l_mt: muscle-tendon lengths (n,) m. v_mt: their velocities (n,) m/s.
+        a, lm, vn_prev, vscale_prev, tension: the state (n,) each (activation, fiber length / l_opt,
+            last normalised fiber velocity, its scale, tension N), updated in place.
+        P: per-muscle constants (9, n), rows ``MP_*``. S: scalar constants, entries ``MS_*``.
+        W: work array (8, n). pennate: whether any muscle is pennate (else ``s = lm`` exactly).
+
+    Returns:
+        The number of fiber-solve iterations (>= 1), or -1 when u is outside [0, 1] (or NaN),
+        -2 when l_mt is not finite and positive or v_mt not finite; on an error nothing is changed.
+    """
+    n = a.shape[0]
+    for k in range(n):
+        if not (u[k] >= 0.0 and u[k] <= 1.0):
+            return -1
+    for k in range(n):
+        if not (l_mt[k] > 0.0 and math.isfinite(l_mt[k]) and math.isfinite(v_mt[k])):
+            return -2
+    dt = S[MS_DT]
+    t_act, t_deact, a_min = S[MS_T_ACT], S[MS_T_DEACT], S[MS_A_MIN]
+    gamma, tol, damp, toe_a = S[MS_GAMMA], S[MS_TOL], S[MS_DAMP], S[MS_TOE_A]
+    pe_g, pe_e = S[MS_PE_G], S[MS_PE_E]
+    af, fv_c, flen, v_hi = S[MS_AF], S[MS_FV_C], S[MS_FLEN], S[MS_FV_VHI]
+    f_hi, dv_hi, dv_lo, cap = S[MS_FV_FHI], S[MS_FV_DVHI], S[MS_FV_DVLO], S[MS_CAP]
+    iters = int(S[MS_ITERS])
+    dtv = dt * S[MS_VMAX]
+    pe_ratio = pe_g / pe_e
+    half = -0.5 * dt
+    vscale = W[_W_VSCALE]
+    vn = W[_W_VN]
+    lmi = W[_W_LM]
+    lo_b = W[_W_LO]
+    hi_b = W[_W_HI]
+    vnew = W[_W_NEW]
+    lm0 = W[_W_LM0]
+    for k in range(n):
+        # Activation (eq. 1-2), as muscle.activation_step.
+        uk = min(max(u[k], a_min), 1.0)
+        ak = a[k]
+        rising = uk >= ak
+        scale = 0.5 + 1.5 * ak
+        tau = t_act * scale if rising else t_deact / scale
+        scale = 0.5 + 1.5 * (uk + (ak - uk) * math.exp(half / tau))
+        tau = t_act * scale if rising else t_deact / scale
+        ak = uk + (ak - uk) * math.exp(-dt / tau)
+        a[k] = ak
+        vs = 1.0 / (dtv * (0.25 + 0.75 * ak))
+        vscale[k] = vs
+        lm0[k] = lm[k]
+        v = vn_prev[k] * (vscale_prev[k] / vs)
+        vn[k] = v
+        lmi[k] = max(lm[k] + v / vs, P[MP_LM_MIN, k])
+        lo_b[k] = -np.inf
+        hi_b[k] = np.inf
+    it_done = 0
+    for it in range(iters):
+        change = 0.0
+        for k in range(n):
+            lmk = lmi[k]
+            vs = vscale[k]
+            vk = vn[k]
+            lopt, ls, eps_toe, toe_k, k_lin = (
+                P[MP_LOPT, k], P[MP_LS, k], P[MP_EPS_TOE, k], P[MP_TOE_K, k], P[MP_K_LIN, k]
+            )  # fmt: skip
+            if pennate:
+                h2 = P[MP_H2, k]
+                s = math.sqrt(max(lmk * lmk - h2, 1e-12))
+                inv_cos = lmk / s
+            else:
+                s = lmk
+            strain = (l_mt[k] - lopt * s) / ls - 1.0
+            ex = math.exp(toe_k * min(max(strain, 0.0), eps_toe))
+            ft = toe_a * (ex - 1.0) + k_lin * max(strain - eps_toe, 0.0)
+            if strain > eps_toe:
+                dft = k_lin
+            elif strain > 0.0:
+                dft = (toe_a * toe_k) * ex
+            else:
+                dft = 0.0
+            if pennate:
+                kt = dft * P[MP_LOPT_LS, k] * inv_cos * inv_cos + ft * h2 / (s * s * s)
+                ft = ft * inv_cos
+            else:
+                kt = dft * P[MP_LOPT_LS, k]
+            x = lmk - 1.0
+            A = a[k] * math.exp(-(x * x) / gamma)
+            epe = math.exp(min(pe_g * max(x, 0.0), cap))
+            kp = kt + pe_ratio * epe if x > 0.0 else kt + 0.0
+            Kv = (kp + damp) / vs
+            fpe = (epe - 1.0) / pe_e
+            F = ft - fpe + kp * vk / vs
+            v_new = _solve_fv(A, Kv, F, af, fv_c, flen, v_hi, f_hi, dv_hi, dv_lo)
+            if it:
+                fv = _fv_value(vk, af, fv_c, flen, v_hi)
+                if ft - A * fv - fpe - damp * vk / vs > 0.0:
+                    lo_b[k] = vk
+                else:
+                    hi_b[k] = vk
+                lo, hi = lo_b[k], hi_b[k]
+                if (v_new < lo or v_new > hi) and math.isfinite(lo + hi):
+                    v_new = 0.5 * (lo + hi)
+            vnew[k] = v_new
+            d = abs(v_new - vk)
+            if d > change or d != d:  # a max that keeps a NaN, as ndarray.max
+                change = d
+        for k in range(n):
+            vn[k] = vnew[k]
+            lmi[k] = max(lm0[k] + vnew[k] / vscale[k], P[MP_LM_MIN, k])
+        it_done += 1
+        if change <= tol:
+            break
+    for k in range(n):
+        lmk = lmi[k]
+        vn_prev[k] = (lmk - lm0[k]) * vscale[k]
+        vscale_prev[k] = vscale[k]
+        lm[k] = lmk
+        if pennate:
+            s = math.sqrt(max(lmk * lmk - P[MP_H2, k], 1e-12))
+        else:
+            s = lmk
+        eps_toe = P[MP_EPS_TOE, k]
+        strain = (l_mt[k] - P[MP_LOPT, k] * s) / P[MP_LS, k] - 1.0
+        ex = math.exp(P[MP_TOE_K, k] * min(max(strain, 0.0), eps_toe))
+        tension[k] = P[MP_F0, k] * (toe_a * (ex - 1.0) + P[MP_K_LIN, k] * max(strain - eps_toe, 0.0))
+    return it_done
+
+
+# ------------------------------------------------------------------------------------------------
+# DDILC step
+# ------------------------------------------------------------------------------------------------
+
+#: Entries of the parameter vector of :func:`ddilc_step`.
+DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR = range(8)
+#: Rows of the state array (6, m) of :func:`ddilc_step`.
+DS_E_PREV, DS_Y_PREV, DS_U_PREV, DS_DU, DS_UB, DS_DUB = range(6)
+
+
+@_njit
+def _sign(x):
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    if x == 0.0:
+        return 0.0
+    return np.nan
+
+
+@_njit
+def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u):
+    """One DDILC step at sample ``i``, in place (m outputs, window l_e).
+
+    Args:
+        i: sample index, 0 <= i < N. y: measured outputs (m,) m. yd: desired outputs (N, m) m.
+        u_f: feed-forward (N, m). phi: Phi (m, m), updated. phi_init: its start (m, m).
+        xi: Xi (m, m l_e), updated; xi_lo, xi_hi: its bounds. hist: [de(t), ..., de(t-l_e+1)]
+            (m l_e,), updated. reg: the regressor of the last decision (m l_e,), updated.
+        st: state rows ``DS_*`` (6, m), updated. logs: (3, N, m) e, u_b, u logs, row i written.
+        prm: parameters ``DP_*``. fixed: causality "fixed_point". total: phi_increment "total".
+        u: output, the excitations (m,).
+
+    Returns:
+        (number of Phi entries reset, 1 if u saturated else 0).
+    """
+    m = y.shape[0]
+    le = hist.shape[0] // m
+    n = yd.shape[0]
+    e = np.empty(m)
+    for r in range(m):
+        e[r] = yd[i, r] - y[r]
+    resets = 0
+    ub = np.zeros(m)
+    if i > 0:
+        rho, mu = prm[DP_RHO], prm[DP_MU]
+        c1, c2, pa = prm[DP_C1], prm[DP_C2], prm[DP_A]
+        eta, lam = prm[DP_ETA], prm[DP_LAM]
+        du = st[DS_DU] if total else st[DS_DUB]
+        # Eq. 22: Phi + rho (dy - Phi du) du^T / (mu + |du|^2).
+        dd = 0.0
+        for c in range(m):
+            dd += du[c] * du[c]
+        gain = rho / (mu + dd)
+        resid = np.empty(m)
+        for r in range(m):
+            acc = 0.0
+            for c in range(m):
+                acc += phi[r, c] * du[c]
+            resid[r] = (y[r] - st[DS_Y_PREV, r]) - acc
+        ac2 = pa * c2
+        for r in range(m):
+            for c in range(m):
+                p = phi[r, c] + resid[r] * du[c] * gain
+                p0 = phi_init[r, c]
+                s0 = _sign(p0)
+                mag = abs(p)
+                changed = s0 != 0.0 and _sign(p) != s0
+                if r == c:
+                    bad = mag < c2 or mag > ac2 or changed
+                else:
+                    bad = mag > c1 or changed
+                if bad:
+                    resets += 1
+                    p = p0
+                phi[r, c] = p
+        # History of error increments.
+        for j in range(m * le - 1, m - 1, -1):
+            hist[j] = hist[j - m]
+        for r in range(m):
+            hist[r] = e[r] - st[DS_E_PREV, r]
+        # Eq. 20: Xi + outer(eta Phi^T e - eta lam Xi r, r), clipped to its bounds.
+        rv = hist if fixed else reg
+        ncol = m * le
+        g = np.empty(m)
+        el = eta * lam
+        for r in range(m):
+            pe = 0.0
+            for c in range(m):
+                pe += phi[c, r] * e[c]
+            xr = 0.0
+            for c in range(ncol):
+                xr += xi[r, c] * rv[c]
+            g[r] = eta * pe - el * xr
+        for r in range(m):
+            for c in range(ncol):
+                x = xi[r, c] + g[r] * rv[c]
+                xi[r, c] = min(max(x, xi_lo[r, c]), xi_hi[r, c])
+        # Eq. 26/28: the feedback increment.
+        dub = np.empty(m)
+        if fixed:
+            i1 = min(i + 1, n - 1)
+            mat = np.eye(m)
+            rhs = np.zeros(m)
+            for r in range(m):
+                for c in range(m):
+                    acc = 0.0
+                    for j in range(m):
+                        acc += xi[r, j] * phi[j, c]
+                    mat[r, c] += acc
+                acc = 0.0
+                for j in range(m):
+                    acc += xi[r, j] * (yd[i1, j] - yd[i, j])
+                acc2 = 0.0
+                for j in range(m * (le - 1)):
+                    acc2 += xi[r, m + j] * hist[j]
+                rhs[r] = acc + acc2 if le > 1 else acc
+            dub[:] = np.linalg.solve(mat, rhs)
+        else:
+            for c in range(ncol):
+                reg[c] = hist[c]
+            for r in range(m):
+                acc = 0.0
+                for c in range(ncol):
+                    acc += xi[r, c] * hist[c]
+                dub[r] = acc
+        for r in range(m):
+            ub[r] = st[DS_UB, r] + dub[r]
+    lo = prm[DP_FLOOR]
+    sat = 0
+    for r in range(m):
+        u[r] = ub[r] + u_f[i, r]
+        if u[r] < lo or u[r] > 1.0:
+            sat = 1
+    if sat:
+        for r in range(m):
+            u[r] = min(max(u[r], lo), 1.0)
+            ub[r] = u[r] - u_f[i, r]
+    for r in range(m):
+        st[DS_DUB, r] = ub[r] - st[DS_UB, r]
+        st[DS_DU, r] = u[r] - st[DS_U_PREV, r]
+        st[DS_UB, r] = ub[r]
+        st[DS_U_PREV, r] = u[r]
+        st[DS_E_PREV, r] = e[r]
+        st[DS_Y_PREV, r] = y[r]
+        logs[0, i, r] = e[r]
+        logs[1, i, r] = ub[r]
+        logs[2, i, r] = u[r]
+    return resets, sat
