@@ -30,6 +30,7 @@ setup(
     ],
     install_requires=[
         "numpy>=1.24",
+        "numba>=0.60",
         "scipy>=1.10",
         "pyyaml>=6",
         "matplotlib>=3.7",
