@@ -770,20 +770,9 @@ def make_node(
 
 def main(args=None) -> None:
     """Console script ``controller_node``."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from ltdm_msgs_py.ros import spin_node
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = make_node()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(make_node, args)
 
 
 if __name__ == "__main__":

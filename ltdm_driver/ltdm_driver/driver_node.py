@@ -28,11 +28,9 @@ Messages are built with ltdm_msgs_py.convert.
 
 from __future__ import annotations
 
-import rclpy
 from ltdm_msgs_py.errors import LtdmError
 from ltdm_msgs_py.msgtypes import ros_types
 from ltdm_msgs_py.ros import declare_params, qos_profile
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from ltdm_msgs_py import arm, convert, topics, wire
@@ -187,17 +185,10 @@ class DriverNode(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DriverNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Console script ``driver_node``."""
+    from ltdm_msgs_py.ros import spin_node
+
+    spin_node(DriverNode, args)
 
 
 if __name__ == "__main__":

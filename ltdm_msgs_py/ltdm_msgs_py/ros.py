@@ -145,3 +145,25 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
         values[p.name] = p.validate(value if value is not None else p.default)
     declared.append(True)
     return values
+
+
+def spin_node(factory: Callable[[], Any], args: list[str] | None = None) -> None:
+    """The Jazzy ``main()`` of a node: init, spin ``factory()``'s node, shut down cleanly.
+
+    Ctrl-C and an external shutdown end the spin quietly; the node is always
+    destroyed before ``rclpy.try_shutdown()``.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,53 @@
+"""Each node's console-script main(): starts, appears on the ROS graph, and exits cleanly on Ctrl-C."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+from conftest import spin_until
+
+pytestmark = pytest.mark.ros
+
+NODES = [
+    ("ltdm_sim.sim_node", "/ltdm/joint_states"),
+    ("ltdm_driver.driver_node", "/ltdm/joint_states"),
+    ("ltdm_control.controller_node", "/ltdm/tension_command"),
+]
+
+
+@pytest.mark.parametrize("module, topic", NODES)
+def test_main_starts_publishes_and_stops_on_sigint(module, topic, ros_context):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    env = dict(os.environ)
+    proc = subprocess.Popen(
+        [sys.executable, "-P", "-m", module, "--ros-args", "-p", "record.enabled:=false"]
+        if "controller" in module
+        else [sys.executable, "-P", "-m", module],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    probe = rclpy.create_node("main_probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(probe)
+    try:
+        up = spin_until(
+            ex, lambda: probe.count_publishers(topic) > 0 or proc.poll() is not None, timeout=120.0
+        )
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert up, f"{module} never published {topic}"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err[-2000:]
+        assert "Traceback" not in err, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ex.shutdown()
+        probe.destroy_node()
