@@ -263,9 +263,10 @@ class Composition:
         params: :func:`node_parameters` output.
         context: rclpy context (default: the global one, initialised by the caller).
         enable: arm only: enable the driver once it is connected (tensions reach the motors).
-        threads: executor threads (default 4); 1 uses a SingleThreadedExecutor, which is
-            about twice as fast for the lock-step sim (rclpy's multi-threaded executor costs
-            more per callback than the nodes' work).
+        threads: threads of the ``"multi"`` executor (default 4).
+        executor: ``"events"`` (default: rclpy's EventsExecutor, experimental in Jazzy,
+            several times faster per callback: the lock-step loop then keeps 1 kHz),
+            ``"single"`` (SingleThreadedExecutor) or ``"multi"`` (MultiThreadedExecutor).
         controller_kwargs: extra arguments of the controller's ``make_node`` (tests: model, trajectory).
     """
 
@@ -277,6 +278,7 @@ class Composition:
         context=None,
         enable=False,
         threads: int | None = None,
+        executor: str = "events",
         controller_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         from ltdm_control.controller_node import make_node as make_controller
@@ -307,12 +309,18 @@ class Composition:
         except BaseException:
             self.destroy()
             raise
-        if threads == 1:
+        if executor == "events":
+            from rclpy.experimental import EventsExecutor
+
+            self.executor = EventsExecutor(context=context)
+        elif executor == "single" or threads == 1:
             from rclpy.executors import SingleThreadedExecutor
 
             self.executor = SingleThreadedExecutor(context=context)
-        else:
+        elif executor == "multi":
             self.executor = MultiThreadedExecutor(num_threads=threads or 4, context=context)
+        else:
+            raise ValueError(f"unknown executor {executor!r} (events, single, multi)")
         for n in self.nodes:
             self.executor.add_node(n)
 
@@ -395,7 +403,13 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
     p.add_argument("--until-done", action="store_true", help="exit when the experiment is done or stopped")
     p.add_argument("--timeout", type=float, help="give up after this many seconds (exit status 3)")
     p.add_argument("--enable", action="store_true", help="arm: enable the driver once the hub is connected")
-    p.add_argument("--threads", type=int, default=4, help="executor threads (1: single-threaded)")
+    p.add_argument(
+        "--executor",
+        choices=("events", "single", "multi"),
+        default="events",
+        help="rclpy executor: events (EventsExecutor, fastest), single or multi-threaded",
+    )
+    p.add_argument("--threads", type=int, default=4, help="threads of the multi-threaded executor")
     p.add_argument("--print-params", action="store_true", help="print the node parameters and exit")
     launch, rest = {}, []
     for a in argv:
@@ -447,7 +461,9 @@ def main_up(argv: Sequence[str] | None = None) -> int:
     comp = None
     status = 0
     try:
-        comp = Composition(opts.mode, params, enable=opts.enable, threads=opts.threads)
+        comp = Composition(
+            opts.mode, params, enable=opts.enable, threads=opts.threads, executor=opts.executor
+        )
         status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
     except KeyboardInterrupt:
         status = 0
