@@ -71,7 +71,7 @@ def test_core_without_ros_answers_commands_and_rejects_bad_ones():
 
 
 def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
-    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.2)
+    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.2, stall_republish=0.0)
     ctl = Controller(ros_context)
     ctl.executor.add_node(sim)
     try:
@@ -177,6 +177,30 @@ def test_realtime_applies_the_latest_command_and_falls_back_to_pretension(ros_co
         assert sim.core.timeouts >= 1
         stamps = [convert.time_to_sec(m.header.stamp) for m in ctl.joints]
         assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    finally:
+        ctl.close()
+        sim.destroy_node()
+
+
+def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
+    """A controller that restarts (or a lost message) finds the latest state again, same stamp."""
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.2)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+    try:
+        assert spin_until(ctl.executor, lambda: len(ctl.joints) > 0, timeout=30.0)
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+        ctl.send(np.array(arm.MIN_TENSION) + 5.0)
+        first = arm.CONTROL_PERIOD
+
+        def stamps():
+            return [convert.time_to_sec(m.header.stamp) for m in ctl.joints]
+
+        assert spin_until(ctl.executor, lambda: first in stamps(), timeout=30.0)
+        n = stamps().count(first)
+        # no command now: the same state comes again, and the sim does not advance
+        assert spin_until(ctl.executor, lambda: stamps().count(first) > n, timeout=30.0)
+        assert max(stamps()) == first and sim.core.commands == 1
     finally:
         ctl.close()
         sim.destroy_node()

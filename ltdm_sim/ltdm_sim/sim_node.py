@@ -11,8 +11,10 @@ Modes:
   control period and is answered by exactly one state (and one /clock) whose
   stamp is the sim time. Until the first command arrives, the initial state
   is re-published every ``startup_republish`` s (wall time), so a controller
-  that starts later still gets a state to answer; after that, never more
-  than one state per command.
+  that starts later still gets a state to answer; after that, one state per
+  command, except that a stall (no command for ``stall_republish`` s of wall
+  time: a controller restarted, or a lost message) re-publishes the latest
+  state, so that the loop picks up again instead of waiting forever.
 * ``realtime``: a wall-clock timer steps the plant every period with the
   latest command; a command older than ``command_timeout`` s falls back to
   the pretension (the hub's watchdog does the same). Stamps are sim time
@@ -121,6 +123,14 @@ SIM_PARAMS = ParamSet(
             "lockstep mode: re-publish the initial state this often (s, wall) until the first command",
             min=0.01,
             max=10.0,
+        ),
+        Param(
+            "stall_republish",
+            "double",
+            1.0,
+            "lockstep: re-publish the latest state after this long (s, wall) without a command (0: never)",
+            min=0.0,
+            max=60.0,
         ),
     )
     + _effect_params()
@@ -289,9 +299,17 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self._on_command,
                 qos_profile(topics.TENSION_COMMAND.qos),
             )
+            # Hot path: one preallocated message per topic, updated in place (rclpy serialises at publish).
+            self._out_clock = convert.ClockWriter(T)
+            self._out_joints = convert.JointStateWriter(arm.JOINT_NAMES, 2, types=T)
+            self._out_muscles = convert.JointStateWriter(arm.MUSCLE_NAMES, 3, types=T)
+            self._out_ee = convert.PointStampedWriter(types=T)
             self.create_timer(values["diagnostics_period"], self._publish_diagnostics)
             if self._lockstep:
                 self._startup = self.create_timer(values["startup_republish"], self._republish_initial)
+                self._last_command = time.monotonic()
+                if values["stall_republish"] > 0:
+                    self.create_timer(values["stall_republish"], self._republish_stalled)
                 self._publish(self.core.measurement)
             else:
                 self._startup = None
@@ -315,6 +333,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
                 return
             if self._lockstep:
+                self._last_command = time.monotonic()
                 if self._startup is not None:
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
@@ -332,22 +351,23 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             if self.core.commands == 0:
                 self._publish(self.core.measurement)
 
+        def _republish_stalled(self) -> None:
+            stalled = time.monotonic() - self._last_command >= self.core.values["stall_republish"]
+            if self.core.commands > 0 and stalled:
+                self._publish(self.core.measurement)
+
         def _publish_diagnostics(self) -> None:
             self._pub_diag.publish(
                 convert.diagnostic_array_msg(self.core.plant.time, [self.core.status()], types=self._types)
             )
 
         def _publish(self, m: Measurement) -> None:
-            T = self._types
+            ns = convert.ns_from_sec(m.t)
             if self._pub_clock is not None:
-                self._pub_clock.publish(convert.clock_msg(m.t, T))
-            self._pub_joints.publish(convert.joint_state_msg(m.t, arm.JOINT_NAMES, m.q, m.qd, types=T))
-            self._pub_muscles.publish(
-                convert.joint_state_msg(
-                    m.t, arm.MUSCLE_NAMES, m.muscle_length, m.muscle_velocity, m.tension, types=T
-                )
-            )
-            self._pub_ee.publish(convert.point_stamped_msg(m.t, m.ee_pos, types=T))
+                self._pub_clock.publish(self._out_clock.fill(ns))
+            self._pub_joints.publish(self._out_joints.fill(ns, m.q, m.qd))
+            self._pub_muscles.publish(self._out_muscles.fill(ns, m.muscle_length, m.muscle_velocity, m.tension))
+            self._pub_ee.publish(self._out_ee.fill(ns, m.ee_pos))
 
     return SimNode()
 
