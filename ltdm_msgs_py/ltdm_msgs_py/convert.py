@@ -19,6 +19,13 @@ Validation policy (NaN):
   JointState whose names differ from ``arm.JOINT_NAMES``/``arm.MUSCLE_NAMES``,
   raises :class:`~ltdm_msgs_py.errors.ConversionError` naming the problem.
 
+Reusable messages: :class:`JointStateWriter`, :class:`FloatArrayWriter`,
+:class:`PointStampedWriter` and :class:`ClockWriter` hold one preallocated message
+each and update its stamp and floats in place (the node hot paths: rclpy
+serialises at ``publish``, so reusing the object is safe). The message they return
+equals the one the builder above gives for the same arguments (tested), with the
+same checks (sizes; finiteness of commands).
+
 Fast path: :class:`FixedLayout` precomputes the CDR bytes of the fixed layouts
 recorded at every control step (JointState with fixed names, a labelled
 Float64MultiArray of fixed size, PointStamped) and only packs the stamp and the
@@ -107,7 +114,7 @@ def _vector(values: Any, n: int | None, what: str, *, finite: bool) -> np.ndarra
         raise ConversionError(f"{what}: expected a 1-D array, got shape {arr.shape}")
     if n is not None and arr.shape[0] != n:
         raise ConversionError(f"{what}: expected {n} values, got {arr.shape[0]}")
-    if finite and not np.all(np.isfinite(arr)):
+    if finite and not _is_finite(arr):
         bad = int(np.flatnonzero(~np.isfinite(arr))[0])
         raise ConversionError(f"{what}: value {bad} is {arr[bad]} (commands must be finite)")
     return arr
@@ -115,6 +122,8 @@ def _vector(values: Any, n: int | None, what: str, *, finite: bool) -> np.ndarra
 
 def _check_names(got: Sequence[str], expected: Sequence[str], what: str) -> None:
     got = list(got)
+    if got == list(expected):
+        return
     if len(got) != len(expected):
         raise ConversionError(f"{what}: expected {len(expected)} names, got {len(got)}")
     for i, (g, e) in enumerate(zip(got, expected, strict=True)):
@@ -343,6 +352,160 @@ def diagnostic_array_to_dicts(msg: Any) -> list[dict[str, Any]]:
 def string_msg(text: str, types: TypeProvider | None = None) -> Any:
     """A std_msgs/String."""
     return (types or plain_types()).make("std_msgs/msg/String", data=str(text))
+
+
+# --------------------------------------------------------------------------- reusable messages
+
+
+def _is_finite(arr: np.ndarray) -> bool:
+    """Whether every value of the 1-D float64 ``arr`` is finite.
+
+    The sum of squares is finite when every value is (NaN and inf propagate, quietly);
+    only if it is not (a bad value, or squares beyond 1e308) is the exact check run.
+    """
+    return math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
+
+
+def _float_block(msg: Any, field: str, n: int, types: TypeProvider) -> np.ndarray:
+    """Set ``msg.<field>`` to n zeros and return a writable float64 view (n,) of the message's own storage."""
+    setattr(msg, field, types.float_seq(np.zeros(n)))
+    held = getattr(msg, field)  # the object the message keeps (rclpy keeps the array.array as given)
+    view = held if isinstance(held, np.ndarray) else np.frombuffer(held, dtype=np.float64)
+    if view.shape != (n,) or not view.flags.writeable:
+        raise ConversionError(f"{type(msg).__name__}.{field}: cannot be updated in place")
+    return view
+
+
+def _put(view: np.ndarray, values: Any, what: str, finite: bool) -> None:
+    arr = values if type(values) is np.ndarray and values.dtype == np.float64 else None
+    if arr is None or arr.ndim != 1:
+        arr = _vector(values, view.shape[0], what, finite=finite)
+    elif arr.shape[0] != view.shape[0]:
+        raise ConversionError(f"{what}: expected {view.shape[0]} values, got {arr.shape[0]}")
+    elif finite and not _is_finite(arr):
+        _vector(arr, None, what, finite=True)  # raises with the index and the value
+    view[:] = arr
+
+
+def _set_stamp(stamp: Any, stamp_ns: int) -> None:
+    sec, nsec = divmod(int(stamp_ns), _NS)
+    if not -(2**31) <= sec < 2**31:
+        raise ConversionError(f"time {stamp_ns} ns does not fit builtin_interfaces/Time")
+    stamp.sec = sec
+    stamp.nanosec = nsec
+
+
+class JointStateWriter:
+    """One preallocated JointState with fixed names, updated in place at every step.
+
+    ``fill(...)`` returns the *same* message object each time, with the new stamp and
+    values; publish (rclpy serialises at ``publish``) or serialize it before the next
+    ``fill``. The result equals :func:`joint_state_msg` of the same arguments.
+
+    Args:
+        names: joint or muscle names, length n.
+        fields: 1..3: how many of position, velocity, effort are sent (the others empty).
+        frame_id: header frame.
+        types: provider (default plain).
+    """
+
+    def __init__(
+        self,
+        names: Sequence[str],
+        fields: int = 3,
+        *,
+        frame_id: str = BASE_FRAME,
+        types: TypeProvider | None = None,
+    ) -> None:
+        if fields not in (1, 2, 3):
+            raise ConversionError(f"JointStateWriter: fields must be 1, 2 or 3, got {fields}")
+        types = types or plain_types()
+        self.names = tuple(names)
+        n = len(self.names)
+        self.msg = joint_state_msg(0, self.names, np.zeros(n), frame_id=frame_id, types=types, ns=True)
+        keys = ("position", "velocity", "effort")
+        self._views = tuple(_float_block(self.msg, keys[k], n, types) for k in range(fields))
+        self._what = tuple(f"JointState.{keys[k]}" for k in range(fields))
+        self._stamp = self.msg.header.stamp
+
+    def fill(self, stamp_ns: int, *blocks: Any) -> Any:
+        """The message at ``stamp_ns`` (int ns) with ``blocks`` = position, velocity, effort, each (n,).
+
+        Exactly ``fields`` blocks; NaN allowed (measured data); wrong sizes raise ConversionError.
+        """
+        if len(blocks) != len(self._views):
+            raise ConversionError(f"JointStateWriter: expected {len(self._views)} arrays, got {len(blocks)}")
+        for view, vals, what in zip(self._views, blocks, self._what, strict=True):
+            _put(view, vals, what, False)
+        _set_stamp(self._stamp, stamp_ns)
+        return self.msg
+
+
+class FloatArrayWriter:
+    """One preallocated labelled Float64MultiArray (see :func:`float_array_msg`), updated in place.
+
+    Args:
+        label, size: the one layout dimension (size values).
+        finite: reject NaN/inf (True for commands: nothing is changed then).
+        types: provider (default plain).
+    """
+
+    def __init__(
+        self,
+        label: str = "muscles",
+        size: int = arm.N_MUSCLES,
+        *,
+        finite: bool = True,
+        types: TypeProvider | None = None,
+    ) -> None:
+        types = types or plain_types()
+        self.msg = float_array_msg(np.zeros(size), label, size, finite=False, types=types)
+        self._view = _float_block(self.msg, "data", size, types)
+        self._what = f"Float64MultiArray[{label}]"
+        self.finite = bool(finite)
+
+    def fill(self, values: Any) -> Any:
+        """The message holding ``values`` (size,); the same object every call."""
+        _put(self._view, values, self._what, self.finite)
+        return self.msg
+
+
+def tension_command_writer(types: TypeProvider | None = None) -> FloatArrayWriter:
+    """A :class:`FloatArrayWriter` of the tension command (or activation): 15 finite values."""
+    return FloatArrayWriter("muscles", arm.N_MUSCLES, finite=True, types=types)
+
+
+class PointStampedWriter:
+    """One preallocated PointStamped (see :func:`point_stamped_msg`), updated in place."""
+
+    def __init__(self, frame_id: str = BASE_FRAME, *, types: TypeProvider | None = None) -> None:
+        self.msg = point_stamped_msg(0, np.zeros(3), frame_id=frame_id, types=types, ns=True)
+        self._stamp = self.msg.header.stamp
+        self._point = self.msg.point
+
+    def fill(self, stamp_ns: int, xyz: Any) -> Any:
+        """The message at ``stamp_ns`` (int ns), ``xyz`` (3,) m (NaN allowed)."""
+        fast = type(xyz) is np.ndarray and xyz.dtype == np.float64 and xyz.shape == (3,)
+        x, y, z = (xyz if fast else _vector(xyz, 3, "PointStamped", finite=False)).tolist()
+        _set_stamp(self._stamp, stamp_ns)
+        pt = self._point
+        pt.x = x
+        pt.y = y
+        pt.z = z
+        return self.msg
+
+
+class ClockWriter:
+    """One preallocated rosgraph_msgs/Clock, updated in place."""
+
+    def __init__(self, types: TypeProvider | None = None) -> None:
+        self.msg = clock_msg(0, types, ns=True)
+        self._stamp = self.msg.clock
+
+    def fill(self, stamp_ns: int) -> Any:
+        """The message at ``stamp_ns`` (int ns)."""
+        _set_stamp(self._stamp, stamp_ns)
+        return self.msg
 
 
 # --------------------------------------------------------------------------- fast CDR

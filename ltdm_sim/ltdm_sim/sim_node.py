@@ -366,7 +366,8 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             if self._pub_clock is not None:
                 self._pub_clock.publish(self._out_clock.fill(ns))
             self._pub_joints.publish(self._out_joints.fill(ns, m.q, m.qd))
-            self._pub_muscles.publish(self._out_muscles.fill(ns, m.muscle_length, m.muscle_velocity, m.tension))
+            muscles = self._out_muscles.fill(ns, m.muscle_length, m.muscle_velocity, m.tension)
+            self._pub_muscles.publish(muscles)
             self._pub_ee.publish(self._out_ee.fill(ns, m.ee_pos))
 
     return SimNode()
