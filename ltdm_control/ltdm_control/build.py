@@ -21,6 +21,7 @@ from ltdm_msgs_py.params import Param, ParamSet
 from ltdm_msgs_py import arm
 
 from . import ControlError
+from .compensation import COMPENSATION_PARAMS
 from .controller_params import ALL_PARAMS, section
 from .session import CONTROLLERS, EXPERIMENT_PARAMS, ExperimentSession
 
@@ -49,8 +50,9 @@ TRAJECTORY_PARAMS = ParamSet(
     )
 )
 
-#: Every controller-side parameter (experiment, trajectory, all controllers' gains).
-CONTROL_PARAMS = EXPERIMENT_PARAMS.merged(TRAJECTORY_PARAMS, ALL_PARAMS)
+#: Every controller-side parameter (experiment, trajectory, all controllers' gains,
+#: actuator/latency compensation).
+CONTROL_PARAMS = EXPERIMENT_PARAMS.merged(TRAJECTORY_PARAMS, ALL_PARAMS, COMPENSATION_PARAMS)
 
 
 def validate(values: dict[str, Any]) -> dict[str, Any]:
@@ -73,6 +75,13 @@ def build_muscles(model: Any, dt: float = arm.CONTROL_PERIOD) -> Any:
     from .muscle import HillMuscles, params_from_config
 
     return HillMuscles(params_from_config(model.muscle_lengths_at), dt)
+
+
+def build_compensator(values: dict[str, Any], dt: float = arm.CONTROL_PERIOD) -> Any:
+    """The ``Compensator`` of the ``compensation.*`` values (inactive when all are 0)."""
+    from .compensation import Compensator
+
+    return Compensator.from_params(validate(values), dt)
 
 
 def build_trajectory(values: dict[str, Any], model: Any) -> Any:
@@ -166,6 +175,14 @@ def build_session(
         ctrl.load(state_file)
     hold = NonlinearPid(section(v, "pid"), muscles=muscles, moment_arms=model.moment_arms_at)
     exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
+    comp = build_compensator(v, float(getattr(model, "dt", arm.CONTROL_PERIOD)))
     return ExperimentSession(
-        ctrl, muscles, traj, exp, hold_controller=hold, recorder=recorder, on_event=on_event
+        ctrl,
+        muscles,
+        traj,
+        exp,
+        hold_controller=hold,
+        recorder=recorder,
+        on_event=on_event,
+        compensator=comp,
     )

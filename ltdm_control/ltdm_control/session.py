@@ -88,6 +88,19 @@ EXPERIMENT_PARAMS = ParamSet(
 )
 
 
+class _FilteredMeasurement:
+    """A measurement with its muscle lengths replaced by the compensator's filtered ones."""
+
+    __slots__ = ("_m", "muscle_length")
+
+    def __init__(self, m: Any, muscle_length: np.ndarray) -> None:
+        self._m = m
+        self.muscle_length = muscle_length
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._m, name)
+
+
 class ExperimentSession:
     """Trials of one controller on one trajectory, driven one measurement at a time.
 
@@ -99,6 +112,9 @@ class ExperimentSession:
         params: values of :data:`EXPERIMENT_PARAMS` (validated here).
         hold_controller: the controller that tracks the return move and holds
             the arm (a ``NonlinearPid``); built by :func:`build_session`.
+        compensator: optional ``ltdm_control.compensation.Compensator`` between
+            the Hill model and the cables (length predictor, force-lag inverse);
+            None or an inactive one: the plain path, bit for bit.
         recorder: optional ``ltdm_control.recording.Recorder``.
         on_event: optional ``on_event(kind, payload)`` callback.
     """
@@ -113,12 +129,15 @@ class ExperimentSession:
         hold_controller: Any,
         recorder: Any = None,
         on_event: Callable[[str, Any], None] | None = None,
+        compensator: Any = None,
     ) -> None:
         self.p = EXPERIMENT_PARAMS.validate(params or {})
         self.controller = controller
         self.muscles = muscles
         self.traj = trajectory
         self.hold = hold_controller
+        self.compensator = compensator if compensator is not None and compensator.active else None
+        self._filter = self.compensator is not None and self.compensator.length_filter > 0
         self.recorder = recorder
         self.on_event = on_event
         self.dt = float(trajectory.dt)
@@ -225,6 +244,8 @@ class ExperimentSession:
         if self.wants_reset:
             self.wants_reset = False
             self._reset_seen = True
+            if self._filter:
+                self.compensator.restart_filter()
 
     def _begin_return(self) -> None:
         self._hold_path = None
@@ -252,11 +273,25 @@ class ExperimentSession:
         return self.hold.step(i, m)
 
     def _tension(self, u: np.ndarray, m: Any) -> np.ndarray:
+        if self.compensator is not None:
+            return self._compensated_tension(u, m)
         if not self._muscles_started:
             self.muscles.reset(m.muscle_length, u)
             self._muscles_started = True
         # np.minimum/np.maximum: the numbers of np.clip at a third of its call overhead.
         return np.minimum(np.maximum(self.muscles.step(u, m.muscle_length, m.muscle_velocity), _LO), _HI)
+
+    def _compensated_tension(self, u: np.ndarray, m: Any) -> np.ndarray:
+        # The Hill model at the lengths predicted over the command latency, then
+        # the command that makes the (modelled) motor force loop deliver its tension.
+        comp = self.compensator
+        v = m.muscle_velocity
+        l_mt = comp.lengths(m.muscle_length, v)
+        if not self._muscles_started:
+            self.muscles.reset(l_mt, u)
+            comp.reset(m.tension)
+            self._muscles_started = True
+        return comp.command(np.minimum(np.maximum(self.muscles.step(u, l_mt, v), _LO), _HI))
 
     def on_measurement(self, m: Any) -> np.ndarray:
         """Advance one control period: the tension command (15,) N for measurement ``m``.
@@ -265,6 +300,8 @@ class ExperimentSession:
         ``muscle_velocity``, ``tension`` (15,), ``ee_pos`` (3,).
         """
         self._t_last = float(m.t)
+        if self._filter:
+            m = _FilteredMeasurement(m, self.compensator.filter_lengths(m.muscle_length, m.muscle_velocity))
         phase = self.phase
         if phase == "running":
             return self._run_step(m)
