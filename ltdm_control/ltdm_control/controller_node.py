@@ -13,7 +13,8 @@ Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the sa
   controller's model;
 * publishes TENSION_COMMAND (15, N; reliable keep-last-1) exactly once per
   assembled measurement, ACTIVATION (15 excitations in [0, 1], the ones that
-  produced the command), EE_DESIRED (during trials), ITERATION
+  produced the command), EE_DESIRED (during trials; both at every ``monitor_every``-th
+  command only, default every one), ITERATION
   ([k, mean, rms, max (mm), mean %, samples] after each trial) and
   EXPERIMENT_STATE (latched String: "idle", "returning k", "running k",
   "paused k", "done k", "stopped k");
@@ -118,6 +119,16 @@ NODE_PARAMS = ParamSet(
             "hand position: 'topic' (EE_MEASURED, e.g. the sim or a visual sensor) or 'model' "
             "(forward kinematics of the measured joints; the driver publishes no EE_MEASURED)",
             choices=("topic", "model"),
+            read_only=True,
+        ),
+        Param(
+            "monitor_every",
+            "int",
+            1,
+            "publish ACTIVATION and EE_DESIRED at every n-th command only (1: every command; the "
+            "command itself always goes out, and the MCAP log records every step); a cheaper loop",
+            min=1,
+            max=1000,
             read_only=True,
         ),
         Param(
@@ -634,6 +645,13 @@ def make_node(
             self._pub_eed = self.create_publisher(
                 T.get(topics.EE_DESIRED.type), topics.EE_DESIRED.name, qos_profile(topics.EE_DESIRED.qos)
             )
+            # Hot path: one preallocated message per output topic, updated in place (rclpy
+            # serialises at publish, so reusing the object is safe).
+            self._out_cmd = convert.tension_command_writer(T)
+            self._out_act = convert.tension_command_writer(T)
+            self._out_eed = convert.PointStampedWriter(types=T)
+            self._monitor_every = int(values["monitor_every"])
+            self._answers = 0
             subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
             if values["ee_source"] == "topic":
                 subs.append((topics.EE_MEASURED, self._on_ee))
@@ -741,12 +759,13 @@ def make_node(
         def _answer(self, out: Output | None) -> None:
             if out is None:
                 return
-            T = self._types
-            self._pub_cmd.publish(convert.tension_command_msg(out.command, types=T))
-            self._pub_act.publish(convert.activation_msg(out.activation, types=T))
-            if out.ee_desired is not None:
-                stamp = self.core.assembler.done_ns
-                self._pub_eed.publish(convert.point_stamped_msg(stamp, out.ee_desired, types=T, ns=True))
+            self._pub_cmd.publish(self._out_cmd.fill(out.command))
+            self._answers += 1
+            if self._answers >= self._monitor_every:  # the monitoring topics, decimated
+                self._answers = 0
+                self._pub_act.publish(self._out_act.fill(out.activation))
+                if out.ee_desired is not None:
+                    self._pub_eed.publish(self._out_eed.fill(self.core.assembler.done_ns, out.ee_desired))
 
         # -- outputs -------------------------------------------------------------------------------------
         def _publish_state(self, text: str) -> None:

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -147,23 +148,63 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
     return values
 
 
-def spin_node(factory: Callable[[], Any], args: list[str] | None = None) -> None:
+#: Executors :func:`spin_node` can use (``LTDM_EXECUTOR`` environment variable, or its argument).
+EXECUTORS = ("events", "single", "multi")
+
+
+def make_executor(kind: str, context=None):
+    """An rclpy executor: ``"events"`` (rclpy.experimental.EventsExecutor, several times less
+    overhead per callback), ``"single"`` (SingleThreadedExecutor) or ``"multi"`` (MultiThreadedExecutor).
+
+    Raises:
+        ParameterError: an unknown kind.
+    """
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    if kind == "multi":
+        from rclpy.executors import MultiThreadedExecutor
+
+        return MultiThreadedExecutor(context=context)
+    raise ParameterError(f"executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
+
+
+def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executor: str | None = None) -> None:
     """The Jazzy ``main()`` of a node: init, spin ``factory()``'s node, shut down cleanly.
 
-    Ctrl-C and an external shutdown end the spin quietly; the node is always
-    destroyed before ``rclpy.try_shutdown()``.
+    ``executor``: see :func:`make_executor`; default the ``LTDM_EXECUTOR`` environment
+    variable, else ``"events"``. Ctrl-C and an external shutdown end the spin quietly;
+    the node is always destroyed before ``rclpy.try_shutdown()``.
+
+    Raises:
+        ParameterError: an unknown executor (before rclpy is initialised).
     """
+    kind = executor or os.environ.get("LTDM_EXECUTOR", "") or "events"
+    if kind not in EXECUTORS:
+        raise ParameterError(f"executor {kind!r} (LTDM_EXECUTOR): expected one of {', '.join(EXECUTORS)}")
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=args)
     node = None
+    ex = None
     try:
         node = factory()
-        rclpy.spin(node)
+        ex = make_executor(kind)
+        ex.add_node(node)
+        # spin_once in a loop, not spin(): the EventsExecutor's spin() does not end on SIGINT
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if ex is not None:
+            ex.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -1,0 +1,348 @@
+"""The ROS lock-step loop (sim_node + controller_node) against bare rclpy loops of the same run.
+
+    ROS_DOMAIN_ID=30 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \\
+        .venv/bin/python -P bench/bench_ros.py [--executor events|single|all] [--seconds 3]
+
+Every row runs in its own rclpy context, one process, both nodes on one executor of the
+chosen kind, spun with ``spin_once(timeout_sec=0.1)`` in a loop as ``ltdm up`` does; the rate
+is counted over a window after a warm-up. Rows (per executor):
+
+* **bare ping-pong** (the baseline): two nodes, a ``Float64MultiArray`` of 15 each way,
+  reliable keep-last-1; 2 publishes and 2 takes per round trip;
+* **same-message skeleton**: the lock-step loop's traffic without its computation: the
+  "sim" answers each command with /clock, JointState (7), JointState (15) and PointStamped,
+  the "controller" takes them (and /clock, as ``use_sim_time`` does) and answers the
+  complete set with command, activation and desired hand position: 7 publishes and 5 takes
+  per period, messages built with ``ltdm_msgs_py.convert``'s reusable writers;
+* **lock-step loop**: ``ltdm_bringup.up.Composition("sim", ...)`` with the ``sim.yaml``
+  configuration (DDILC running a trial, MCAP recording on), periods/s = commands the sim
+  received per wall second while the trial runs;
+* **ROS-free compute** (for reading the ratios): the same ``SimCore.on_command`` and
+  ``ControllerCore.add`` calls in a plain loop, no ROS, periods/s.
+
+No pass/fail: the figures are ratios to the bare ping-pong of the same run and executor.
+``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` must be set by the caller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+EXECUTORS = ("events", "single")
+
+
+def _check_env() -> None:
+    if "ROS_DOMAIN_ID" not in os.environ or os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
+        raise SystemExit("set ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST first")
+
+
+def _executor(kind: str, context):
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    if kind == "multi":
+        from rclpy.executors import MultiThreadedExecutor
+
+        return MultiThreadedExecutor(num_threads=2, context=context)
+    raise SystemExit(f"unknown executor {kind!r}")
+
+
+def _spin_window(ex, count, seconds: float, warmup: float = 0.5, timeout: float = 30.0, ready=None) -> float:
+    """Spin until ``ready()`` then count ``count()`` over ``seconds`` after ``warmup``: events per second."""
+    deadline = time.monotonic() + timeout
+    while ready is not None and not ready():
+        if time.monotonic() > deadline:
+            raise RuntimeError("the loop did not start")
+        ex.spin_once(timeout_sec=0.1)
+    t_end = time.monotonic() + warmup
+    while time.monotonic() < t_end:
+        ex.spin_once(timeout_sec=0.1)
+    n0, t0 = count(), time.perf_counter()
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        ex.spin_once(timeout_sec=0.1)
+    n1, t1 = count(), time.perf_counter()
+    if n1 <= n0:
+        raise RuntimeError("the loop stalled")
+    return (n1 - n0) / (t1 - t0)
+
+
+class _Ctx:
+    def __enter__(self):
+        import rclpy
+
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.nodes = []
+        return self
+
+    def node(self, name: str):
+        from rclpy.node import Node
+
+        n = Node(name, context=self.ctx)
+        self.nodes.append(n)
+        return n
+
+    def __exit__(self, *exc):
+        import rclpy
+
+        for n in self.nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def _qos():
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def bare_ping_pong(executor: str, seconds: float) -> float:
+    """Round trips per second of two nodes bouncing a Float64MultiArray of 15 (see the module docs)."""
+    from std_msgs.msg import Float64MultiArray
+
+    with _Ctx() as c:
+        a, b = c.node("bench_ping"), c.node("bench_pong")
+        msg = Float64MultiArray(data=np.arange(15.0).tolist())
+        n = [0]
+        pub_a = a.create_publisher(Float64MultiArray, "bench/ping", _qos())
+        pub_b = b.create_publisher(Float64MultiArray, "bench/pong", _qos())
+        b.create_subscription(Float64MultiArray, "bench/ping", pub_b.publish, _qos())
+
+        def on_pong(m):
+            n[0] += 1
+            pub_a.publish(m)
+
+        a.create_subscription(Float64MultiArray, "bench/pong", on_pong, _qos())
+        ex = _executor(executor, c.ctx)
+        for nd in c.nodes:
+            ex.add_node(nd)
+        kicked = [0.0]
+
+        def ready():  # (re)kick until the first round trip: a message sent before matching is lost
+            if n[0] > 0:
+                return True
+            if pub_a.get_subscription_count() and pub_b.get_subscription_count():
+                if time.monotonic() - kicked[0] > 0.2:
+                    kicked[0] = time.monotonic()
+                    pub_a.publish(msg)
+            return False
+
+        try:
+            return _spin_window(ex, lambda: n[0], seconds, ready=ready)
+        finally:
+            ex.shutdown()
+
+
+def skeleton(executor: str, seconds: float) -> float:
+    """Periods per second of the lock-step traffic without computation (see the module docs)."""
+    from geometry_msgs.msg import PointStamped
+    from ltdm_msgs_py.msgtypes import ros_types
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from ltdm_msgs_py import convert
+
+    T = ros_types()
+    with _Ctx() as c:
+        sim, ctl = c.node("bench_sim"), c.node("bench_controller")
+        q = _qos()
+        p_clock = sim.create_publisher(Clock, "bench/clock", q)
+        p_js = sim.create_publisher(JointState, "bench/joints", q)
+        p_ms = sim.create_publisher(JointState, "bench/muscles", q)
+        p_ee = sim.create_publisher(PointStamped, "bench/ee", q)
+        p_cmd = ctl.create_publisher(Float64MultiArray, "bench/command", q)
+        p_act = ctl.create_publisher(Float64MultiArray, "bench/activation", q)
+        p_eed = ctl.create_publisher(PointStamped, "bench/ee_desired", q)
+        w_clock, w_ee, w_eed = convert.ClockWriter(T), convert.PointStampedWriter(types=T), None
+        w_js = convert.JointStateWriter(arm.JOINT_NAMES, 2, types=T)
+        w_ms = convert.JointStateWriter(arm.MUSCLE_NAMES, 3, types=T)
+        w_cmd, w_act = convert.tension_command_writer(T), convert.tension_command_writer(T)
+        w_eed = convert.PointStampedWriter(types=T)
+        z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
+        state = {"k": 0, "periods": 0, "got": {}}
+
+        def on_command(msg):
+            state["k"] += 1
+            ns = state["k"] * 1_000_000
+            p_clock.publish(w_clock.fill(ns))
+            p_js.publish(w_js.fill(ns, z7, z7))
+            p_ms.publish(w_ms.fill(ns, z15, z15, z15))
+            p_ee.publish(w_ee.fill(ns, z3))
+
+        def part(name):
+            def cb(msg):
+                ns = convert.time_to_ns(msg.header.stamp)
+                got = state["got"].setdefault(ns, set())
+                got.add(name)
+                if len(got) == 3:
+                    del state["got"][ns]
+                    state["periods"] += 1
+                    p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
+                    p_act.publish(w_act.fill(z15))
+                    p_eed.publish(w_eed.fill(ns, z3))
+
+            return cb
+
+        sim.create_subscription(Float64MultiArray, "bench/command", on_command, q)
+        ctl.create_subscription(Clock, "bench/clock", lambda m: None, q)
+        for name, typ in (("joints", JointState), ("muscles", JointState), ("ee", PointStamped)):
+            ctl.create_subscription(typ, f"bench/{name}", part(name), q)
+        ex = _executor(executor, c.ctx)
+        for nd in c.nodes:
+            ex.add_node(nd)
+        kicked = [0.0]
+
+        def ready():
+            if state["periods"] > 0:
+                return True
+            matched = all(p.get_subscription_count() for p in (p_cmd, p_js, p_ms, p_ee, p_clock))
+            if matched and time.monotonic() - kicked[0] > 0.2:
+                kicked[0] = time.monotonic()
+                p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
+            return False
+
+        try:
+            return _spin_window(ex, lambda: state["periods"], seconds, ready=ready)
+        finally:
+            ex.shutdown()
+
+
+def _sim_params(log_dir: str, duration: float, sets=()):
+    from ltdm_bringup import up
+
+    return up.node_parameters(
+        "sim",
+        {"iterations": "1", "log_dir": log_dir},
+        [
+            f"ltdm_controller:trajectory.duration={duration}",
+            "ltdm_controller:experiment.return_duration=0.2",
+            "ltdm_controller:experiment.settle_time=0.0",
+            *sets,
+        ],
+    )
+
+
+def lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
+    """Control periods per second of ``ltdm up sim``'s composition while a DDILC trial runs."""
+    import rclpy
+
+    from ltdm_bringup import up
+
+    # sim time needed: warm-up + window at the expected rate, with a margin (the trial must not end)
+    duration = max(20.0, 2500 * (seconds + 1.5) / 1000)
+    params = _sim_params(log_dir, duration, sets)
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    comp = None
+    try:
+        comp = up.Composition("sim", params, context=ctx, executor=executor)
+        sim = comp.hardware.core
+        rate = _spin_window(
+            comp.executor, lambda: sim.commands, seconds, ready=lambda: comp.phase == "running", timeout=60
+        )
+        if comp.phase != "running":
+            raise RuntimeError(f"the trial ended during the window ({comp.phase}): lengthen it")
+        return rate
+    finally:
+        if comp is not None:
+            comp.destroy()
+        rclpy.try_shutdown(context=ctx)
+
+
+def ros_free(n: int, log_dir: str) -> float:
+    """Periods per second of the same SimCore/ControllerCore calls without ROS (a DDILC trial, recording)."""
+    from ltdm_control.controller_node import ALL_NODE_PARAMS, ControllerCore
+    from ltdm_sim.sim_node import SIM_PARAMS, SimCore
+
+    params = _sim_params(log_dir, max(20.0, 2 * n / 1000))
+    sim = SimCore(SIM_PARAMS.validate(params["ltdm_sim"]))
+    ctl_values = {k: v for k, v in params["ltdm_controller"].items() if k in ALL_NODE_PARAMS.by_name}
+    ctl = ControllerCore(ALL_NODE_PARAMS.validate(ctl_values))
+    m = sim.measurement
+    cmd = arm.MIN_TENSION
+    count, t0 = 0, None
+    try:
+        while count < n:
+            ns = int(round(m.t * 1e9))
+            ctl.add("joints", ns, (m.q, m.qd))
+            ctl.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+            out = ctl.add("ee", ns, m.ee_pos)
+            if out is not None:
+                cmd = out.command
+            m = sim.on_command(cmd)
+            if t0 is None and ctl.session.phase == "running":
+                t0 = time.perf_counter()
+            elif t0 is not None:
+                count += 1
+        return n / (time.perf_counter() - t0)
+    finally:
+        ctl.close()
+
+
+def measure(executor: str, seconds: float, tmp: Path, skeleton_row: bool = True) -> dict[str, float]:
+    """All rows for one executor, periods/s: ping_pong, skeleton, lockstep, ping_pong_after.
+
+    The ping-pong runs before and after the others (a check of load drift).
+    """
+    out = {"ping_pong": bare_ping_pong(executor, seconds)}
+    out["skeleton"] = skeleton(executor, seconds) if skeleton_row else float("nan")
+    out["lockstep"] = lockstep(executor, seconds, str(tmp / f"logs_{executor}"))
+    out["ping_pong_after"] = bare_ping_pong(executor, seconds)
+    return out
+
+
+def report(executor: str, r: dict[str, float], free: float | None = None) -> list[str]:
+    """Printable lines of one executor's figures."""
+    base = max(r["ping_pong"], r["ping_pong_after"])
+    lines = [
+        f"[{executor}] bare ping-pong (2 pub + 2 take)  {r['ping_pong']:9,.0f} /s, after: "
+        f"{r['ping_pong_after']:,.0f} /s (baseline: the larger, {1e6 / base:.0f} us)",
+        f"[{executor}] same-message skeleton (7 + 5)   {r['skeleton']:9,.0f} /s  "
+        f"period {base / r['skeleton']:5.2f}x the ping-pong's",
+        f"[{executor}] lock-step loop (ltdm up sim)     {r['lockstep']:9,.0f} /s  "
+        f"period {base / r['lockstep']:5.2f}x the ping-pong's  (target: >= 1000 /s and <= 2x)",
+    ]
+    if free is not None:
+        ros_us = 1e6 / r["lockstep"] - 1e6 / free
+        lines.append(
+            f"[{executor}] ROS share of a lock-step period: {ros_us:.0f} us = {ros_us * base / 1e6:.2f} "
+            f"ping-pong round trips (period {1e6 / r['lockstep']:.0f} us - ROS-free {1e6 / free:.0f} us)"
+        )
+    return lines
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--executor", default="all", choices=("all", *EXECUTORS, "multi"))
+    p.add_argument("--seconds", type=float, default=3.0, help="counting window of each row (s)")
+    p.add_argument("--no-skeleton", action="store_true", help="skip the same-message skeleton row")
+    ns = p.parse_args(argv)
+    _check_env()
+    kinds = EXECUTORS if ns.executor == "all" else (ns.executor,)
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        free = ros_free(int(2000 * ns.seconds), str(tmp / "free"))
+        print(f"ROS-free compute (SimCore + ControllerCore, DDILC, recording): {free:,.0f} /s", flush=True)
+        for kind in kinds:
+            for line in report(kind, measure(kind, ns.seconds, tmp, not ns.no_skeleton), free):
+                print(line, flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
