@@ -1,0 +1,31 @@
+# `ltdm run --config ltdm_bringup/ltdm_bringup/config/prototype.yaml`: the hardware-like sim
+# (EffectsConfig.prototype(): 2-period command latency, 5 ms force-loop lag, sheath friction,
+# sensor noise, encoder quantisation, angle calibration bias) with the controller's
+# actuator/latency compensation matched to it. See docs/robustness.md for the numbers.
+#
+# On the hardware (arm.yaml's ltdm_controller), use the same `compensation:` block with
+# the measured values: predict_time ~ command round trip + 1-2 ms, force_lag_tau = the
+# motor force loop's time constant, length_filter ~ 20 ms when the lengths come from
+# motor encoders (15 um steps at the 10 mm winch).
+experiment:
+  controller: ddilc
+  iterations: 40         # the paper's prototype figure
+  return_mode: reset     # sim only; the hardware moves back (return_mode: move)
+trajectory:
+  kind: sine
+  duration: 60.0         # s
+  period: 0.2            # m
+  amplitude: 0.15        # m
+  cycles: 2.0
+compensation:
+  predict_time: 0.004    # s: 2 ms latency + 2 ms (the length predictor's phase lead)
+  force_lag_tau: 0.005   # s: the preset's motor force loop, inverted
+  lead_limit: 50.0       # N
+  length_filter: 0.02    # s: complementary filter against the 15 um length quantisation
+sim:
+  payload: 0.0           # kg
+  effects:
+    preset: prototype
+record:
+  enabled: true
+  dir: runs
