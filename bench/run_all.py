@@ -12,7 +12,11 @@ Figures (baseline in brackets):
 * driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
 * link round trip p50/p99 at 1 kHz, hub emulator on the real plant [bare UDP echo on loopback];
 * ``ltdm analyze`` messages per second [the independent ``mcap`` reader iterating the same log],
-  and the extrapolated time for a 100-iteration x 60 s log.
+  and the extrapolated time for a 100-iteration x 60 s log;
+* ROS lock-step loop periods/s, sim_node + controller_node in ``ltdm up sim``'s composition
+  (7 publishes, 5 takes per period) [a bare rclpy ping-pong, 2 publishes and 2 takes per round
+  trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py;
+  needs ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, else skipped).
 
 ``--profile`` also prints the top 10 cumulative costs of one ``ltdm run`` loop under cProfile.
 """
@@ -300,7 +304,31 @@ def main(argv=None) -> None:
         analyze_rate(table, log)
         if ns.profile:
             print(bench_loop.profile_loop(tmp / "prof", 10, duration, 2))
-    print("ROS lock-step (sim_node + controller_node vs bare rclpy ping-pong): not measured by this command")
+        ros_lockstep(table, 1.0 if ns.quick else 3.0, tmp)
+
+
+def ros_lockstep(table: Table, seconds: float, tmp: Path) -> None:
+    """ROS lock-step loop periods/s vs the bare rclpy ping-pong on the same executor (bench_ros.py)."""
+    import os
+
+    if "ROS_DOMAIN_ID" not in os.environ or os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
+        print("ROS lock-step: skipped (set ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)")
+        return
+    import bench_ros
+
+    for kind in ("events", "single"):
+        r = bench_ros.measure(kind, seconds, tmp)
+        base = max(r["ping_pong"], r["ping_pong_after"])
+        bs = f"{base:,.0f} /s"
+        table.add(f"ROS [{kind}] bare ping-pong (2 pub, 2 take)", bs, bs, 1.0, "(baseline)")
+        table.add(
+            f"ROS [{kind}] same-message skeleton (7 pub, 5 take)", f"{r['skeleton']:,.0f} /s", bs,
+            base / r["skeleton"], "(period ratio)",
+        )  # fmt: skip
+        table.add(
+            f"ROS [{kind}] lock-step loop, ltdm up sim (7 pub, 5 take)", f"{r['lockstep']:,.0f} /s", bs,
+            base / r["lockstep"], ">= 1000 /s and <= 2x",
+        )  # fmt: skip
 
 
 if __name__ == "__main__":
