@@ -128,3 +128,22 @@ def test_sweeps_run_every_condition_and_write_their_tables(tmp_path, capsys):
     # a second sweep into the same folder refuses to overwrite
     assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *tiny]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["run.yaml", "demo.yaml", "prototype.yaml"])
+def test_shipped_run_configs_validate(name):
+    from ltdm_bringup.cli import DEFAULT_CONFIG
+    from ltdm_bringup.runner import load_yaml, make_config
+
+    cfg = make_config(load_yaml(DEFAULT_CONFIG.with_name(name)))
+    assert cfg.control["experiment.controller"] == "ddilc"
+    if name == "prototype.yaml":
+        assert cfg.sim["effects.preset"] == "prototype" and cfg.control["compensation.predict_time"] > 0
+
+
+@pytest.mark.parametrize("mode", ["sim", "arm"])
+def test_shipped_node_configs_validate(mode):
+    from ltdm_bringup.up import node_parameters
+
+    params = node_parameters(mode, {}, [], None)
+    assert "ltdm_controller" in params

@@ -23,6 +23,8 @@ from ltdm_msgs_py.errors import LtdmError
 from . import BringupError
 
 DEFAULT_CONFIG = Path(__file__).with_name("config") / "run.yaml"
+#: With --effects and no --config: the prototype's effects and the compensation matched to them.
+PROTOTYPE_CONFIG = Path(__file__).with_name("config") / "prototype.yaml"
 
 
 def _err(msg: str) -> int:
@@ -33,7 +35,8 @@ def _err(msg: str) -> int:
 def _values(args) -> dict:
     from .runner import load_yaml, parse_overrides
 
-    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else None)
+    default = PROTOTYPE_CONFIG if getattr(args, "effects", False) else DEFAULT_CONFIG
+    path = args.config or (default if default.exists() else None)
     values = load_yaml(path) if path else {}
     if getattr(args, "controller", None):
         values["experiment.controller"] = args.controller
@@ -165,7 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.add_argument("--controller", choices=("ddilc", "cmc", "pid", "pilc"))
     p.add_argument("--iterations", type=int)
-    p.add_argument("--effects", action="store_true", help="hardware-like effects on (the prototype preset)")
+    p.add_argument(
+        "--effects",
+        action="store_true",
+        help="hardware-like effects on (the prototype preset, with config/prototype.yaml's compensation)",
+    )
     p.add_argument("--out", help="log file (default: record.dir/<controller>-<time>.mcap)")
     p.add_argument("--plots", help="folder for the PNG plots (default: next to the log)")
     p.set_defaults(func=cmd_run)

@@ -103,7 +103,7 @@ class EffectsConfig:
 
         * joint angle: 14-bit absolute encoders (2*pi/16384 = 0.38 mrad),
           0.3 mrad noise, 2 mrad calibration offsets (assembly tolerance);
-        * motors: 4096-count encoders (1.5 um of cable at the 10 mm winch);
+        * motors: 4096-count encoders (15 um of cable per count at the 10 mm winch);
         * tension sensors: 0.3 N noise (strain gauge, ~0.1 % of full scale);
         * force loop: 5 ms time constant; UDP + EtherCAT: 2 ms latency;
         * Bowden sheaths: mu*phi = 0.15 (about 14 % tension loss when reeling

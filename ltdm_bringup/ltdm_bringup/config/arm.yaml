@@ -20,6 +20,15 @@ ltdm_controller:
     trajectory:
       kind: sine
       duration: 60.0
+    # Actuator/latency compensation between the Hill model and the cables
+    # (docs/robustness.md). These values match the sim's prototype preset (2 ms
+    # latency, 5 ms force loop, 4096-count motor encoders); measure your hub's
+    # round trip and your motors' force-loop time constant and set them here.
+    compensation:
+      predict_time: 0.004
+      force_lag_tau: 0.005
+      lead_limit: 50.0
+      length_filter: 0.02
     record:
       enabled: true
       dir: ltdm_logs
