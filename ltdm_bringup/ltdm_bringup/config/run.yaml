@@ -11,6 +11,11 @@ trajectory:
   period: 0.2            # m
   amplitude: 0.15        # m
   cycles: 2.0
+ddilc:
+  # The Q-filter's cut-off suits the path's speed: on the 60 s trial 1 Hz converges to
+  # ~0.03 mm and stays flat over 40 iterations, where the 3 Hz default (right for the
+  # few-second trials of the tests and the demo) bottoms out at 0.30 mm and creeps up.
+  q_cutoff: 1.0          # Hz
 sim:
   payload: 0.0           # kg
   effects:
