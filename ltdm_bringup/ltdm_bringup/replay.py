@@ -62,13 +62,17 @@ def replay(
     out: str | None = None,
     overrides: dict[str, Any] | None = None,
     on_iteration=None,
+    loaded: Any = None,
 ):
-    """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult."""
+    """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult.
+
+    ``loaded``: the log already read by ``read_log`` (several replays of one log read it once).
+    """
     from ltdm_control.recording import read_log
 
     from .runner import Progress, default_log_path, make_config, run
 
-    lg = read_log(log)
+    lg = loaded if loaded is not None else read_log(log)
     trials = {t.k: t for t in lg.complete_trials()}
     if iteration not in trials:
         have = ", ".join(str(k) for k in sorted(trials)) or "none"

@@ -65,13 +65,16 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     elif study == "replay":
         base = one("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0}))
         k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
+        from ltdm_control.recording import read_log
+
+        learned = read_log(base.log_path)  # once for all the loads
         for label, kg in loads:
             path = folder / f"replay{k}-{label}.mcap"
             if path.exists() and not overwrite:
                 raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
             print(f"== replay of iteration {k}: {label}", flush=True)
             res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
-                         overrides={"record.overwrite": overwrite})  # fmt: skip
+                         overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
             rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
     else:
         raise BringupError(f"unknown study {study!r} (compare, load, replay)")
