@@ -14,14 +14,22 @@ if [ "${1:-run}" = "run" ]; then
   (
     "$ltdm" sweep compare --iterations 100 --out-dir runs/study-ideal
     "$ltdm" sweep load --iterations 20 --out-dir runs/study-ideal
-    "$ltdm" sweep replay --iterations 41 --replay-iteration 40 --out-dir runs/study-ideal
   ) > runs/study-ideal.log 2>&1 &
   (
     "$ltdm" sweep compare --effects --iterations 40 --out-dir runs/study-effects
     "$ltdm" sweep load --effects --iterations 20 --out-dir runs/study-effects
-    "$ltdm" sweep replay --effects --iterations 41 --replay-iteration 40 --out-dir runs/study-effects
   ) > runs/study-effects.log 2>&1 &
   wait
+  # Open-loop replay of the 40th iteration (k = 39) of the comparison's DDILC run under every
+  # load: the same as `ltdm sweep replay`, without learning again.
+  for s in ideal effects; do
+    d=runs/study-$s
+    for f in 0.0 0.05 0.1 0.15 0.2 0.25 0.3; do
+      pct=$(printf '%02d' "$(echo "$f * 100 / 1" | bc)")
+      "$ltdm" replay $d/compare/ddilc.mcap --iteration 39 --load-fraction $f \
+        --out $d/replay/replay39-load${pct}pct.mcap --set record.overwrite=true
+    done >> runs/study-$s.log 2>&1
+  done
 else
   for s in ideal effects; do
     d=runs/study-$s
