@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -10,7 +11,9 @@ from ltdm_bringup.cli import main  # noqa: E402
 
 from ltdm_msgs_py import arm  # noqa: E402
 
-SHORT = ["--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
+# Short trials take the demo's config (run.yaml is tuned for the paper's 60 s trial).
+DEMO = str(Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
+SHORT = ["--config", DEMO, "--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +116,7 @@ def test_console_script_exits_nonzero_without_traceback(tmp_path):
 
 
 def test_sweeps_run_every_condition_and_write_their_tables(tmp_path, capsys):
-    tiny = ["--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
+    tiny = SHORT
     assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *tiny]) == 0
     table = (tmp_path / "load.md").read_text()
     for f in arm.LOAD_FRACTIONS:
