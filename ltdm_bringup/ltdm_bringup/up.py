@@ -293,6 +293,13 @@ class Composition:
         self.enable = bool(enable)
         self.nodes = []
         try:
+            # The controller first: building it (trajectory, IK, compiled kernels) holds the
+            # interpreter for a second or more, which would starve a driver whose link already
+            # streams at 1 kHz, and its feedback watchdog would fault.
+            self.controller = make_controller(
+                context=context, parameter_overrides=overrides(CONTROLLER_NODE), **(controller_kwargs or {})
+            )
+            self.nodes.append(self.controller)
             if mode == "sim":
                 from ltdm_sim.sim_node import make_node as make_sim
 
@@ -301,11 +308,7 @@ class Composition:
                 from ltdm_driver.driver_node import DriverNode
 
                 self.hardware = DriverNode(context=context, parameter_overrides=overrides(DRIVER_NODE))
-            self.nodes.append(self.hardware)
-            self.controller = make_controller(
-                context=context, parameter_overrides=overrides(CONTROLLER_NODE), **(controller_kwargs or {})
-            )
-            self.nodes.append(self.controller)
+            self.nodes.insert(0, self.hardware)
         except BaseException:
             self.destroy()
             raise
