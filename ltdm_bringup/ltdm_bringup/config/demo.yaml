@@ -1,12 +1,12 @@
-# The README's main job: a short real experiment (about a minute here).
-# A shortened sine trial (the whole path, traversed in 4 s) and a few DDILC iterations.
+# The README's main job: a short real experiment (about 20 s here once .venv exists).
+# A shortened sine trial (the whole path, traversed in 20 s) and eight DDILC iterations.
 experiment:
   controller: ddilc
-  iterations: 6
+  iterations: 8
   return_mode: reset
 trajectory:
   kind: sine
-  duration: 4.0
+  duration: 20.0
 sim:
   payload: 0.0
 record:
