@@ -36,11 +36,17 @@ def _rate(fn, seconds=1.0) -> float:
             return n / dt
 
 
-def bench_codec() -> None:
+def codec_rates(seconds: float = 1.0) -> dict[str, tuple[float, float]]:
+    """Encode+decode per second of each packet kind, and of bare struct pack/unpack of the same bytes.
+
+    Returns {"command": (ours, bare), "feedback": (ours, bare)} (1/s); the bare baseline does no
+    CRC or validation.
+    """
     cmd = wire.Command(1, 2, 3, wire.FLAG_ENABLE, np.linspace(2, 50, 15))
     fb = wire.Feedback(
         1, 2, 3, 4, 5, 6, 7, *[np.linspace(0, 1, n) for n in (15, 15, 15, 7, 7)], np.zeros(15, np.uint16)
     )
+    out = {}
     for name, pkt in (("command", cmd), ("feedback", fb)):
         data = pkt.encode()
         body_fmt = struct.Struct("<4sBBHII" + type(pkt)._PAYLOAD.format[1:])
@@ -53,8 +59,12 @@ def bench_codec() -> None:
         def codec(pkt=pkt):
             wire.decode(pkt.encode())
 
-        base = _rate(baseline)
-        ours = _rate(codec)
+        out[name] = (_rate(codec, seconds), _rate(baseline, seconds))
+    return out
+
+
+def bench_codec() -> None:
+    for name, (ours, base) in codec_rates().items():
         print(
             f"codec {name:8s}: {ours:10.0f} encode+decode/s, bare struct {base:10.0f}/s, "
             f"ratio {ours / base:.2f}"

@@ -35,20 +35,16 @@ def _best(fn, repeat=3):
     return best
 
 
+def step_arrays(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Random arrays of one control step, keyed as Recorder.write_step's arguments."""
+    sizes = {"q": 7, "dq": 7, "length": 15, "velocity": 15, "tension": 15, "length_desired": 15,
+             "command": 15, "activation": 15, "ee": 3, "ee_desired": 3}  # fmt: skip
+    return {name: rng.random(n) for name, n in sizes.items()}
+
+
 def main(steps: int = 20000) -> None:
     rng = np.random.default_rng(0)
-    data = {
-        "q": rng.random(7),
-        "dq": rng.random(7),
-        "length": rng.random(15),
-        "velocity": rng.random(15),
-        "tension": rng.random(15),
-        "length_desired": rng.random(15),
-        "command": rng.random(15),
-        "activation": rng.random(15),
-        "ee": rng.random(3),
-        "ee_desired": rng.random(3),
-    }
+    data = step_arrays(rng)
     try:
         import mujoco
 

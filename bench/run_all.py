@@ -113,18 +113,9 @@ def step_costs(table: Table, n: int, tmp: Path) -> float:
     t = best_per_call(lambda i: ctl.step(i, meas[i]), n_d, setup=trial)
     table.add("DdilcController.step", f"{t * 1e6:.1f} us", bs, t / base)
 
-    parts = {
-        "q": rng.random(7),
-        "dq": rng.random(7),
-        "length": rng.random(15),
-        "velocity": rng.random(15),
-        "tension": rng.random(15),
-        "length_desired": rng.random(15),
-        "command": rng.random(15),
-        "activation": rng.random(15),
-        "ee": rng.random(3),
-        "ee_desired": rng.random(3),
-    }
+    import bench_recording
+
+    parts = bench_recording.step_arrays(rng)
     with Recorder(tmp / "rec.mcap", overwrite=True) as rec:
         rec.begin_iteration(0, 0.0)
         t = best_per_call(lambda i: rec.write_step(i * 1e-3, **parts), n)
@@ -157,32 +148,12 @@ def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations:
 
 
 def codec(table: Table, seconds: float) -> None:
-    import struct
-
     import bench_link
 
-    from ltdm_msgs_py import wire
-
-    crc = struct.Struct("<I")
-    cmd = wire.Command(1, 2, 3, wire.FLAG_ENABLE, np.linspace(2, 50, 15))
-    fb = wire.Feedback(
-        1, 2, 3, 4, 5, 6, 7, *[np.linspace(0, 1, n) for n in (15, 15, 15, 7, 7)], np.zeros(15, np.uint16)
-    )
-    for name, pkt in (("COMMAND", cmd), ("FEEDBACK", fb)):
-        data = pkt.encode()
-        body = struct.Struct("<4sBBHII" + type(pkt)._PAYLOAD.format[1:])
-        fields = body.unpack(data[:-4])
-
-        def bare(fields=fields, body=body, data=data):
-            body.pack(*fields) + crc.pack(0)
-            body.unpack_from(data, 0)
-
-        def ours(pkt=pkt):
-            wire.decode(pkt.encode())
-
-        rb, ro = bench_link._rate(bare, seconds), bench_link._rate(ours, seconds)
+    for name, (ro, rb) in bench_link.codec_rates(seconds).items():
         # ratio as cost: >1 means the codec is that many times slower than bare struct
-        table.add(f"codec {name} encode+decode", f"{ro:,.0f} /s", f"{rb:,.0f} /s", rb / ro, "(cost ratio)")
+        label = f"codec {name.upper()} encode+decode"
+        table.add(label, f"{ro:,.0f} /s", f"{rb:,.0f} /s", rb / ro, "(cost ratio)")
 
 
 def udp_echo_rtt(n: int, size: int) -> np.ndarray:
