@@ -600,11 +600,11 @@ def make_node(
         ParameterError: an invalid parameter value, with the reason.
     """
     from ltdm_msgs_py.msgtypes import ros_types
-    from ltdm_msgs_py.ros import declare_params, qos_profile
+    from ltdm_msgs_py.ros import declare_params
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
 
-    from ltdm_msgs_py import convert
+    from ltdm_msgs_py import convert, ros
 
     class ControllerNode(Node):
         def __init__(self) -> None:
@@ -615,14 +615,8 @@ def make_node(
             self._closed = False
             T = self._types = ros_types()
             values = declare_params(self, ALL_NODE_PARAMS, self._on_params)
-            self._pub_state = self.create_publisher(
-                T.get(topics.EXPERIMENT_STATE.type),
-                topics.EXPERIMENT_STATE.name,
-                qos_profile(topics.EXPERIMENT_STATE.qos),
-            )
-            self._pub_iter = self.create_publisher(
-                T.get(topics.ITERATION.type), topics.ITERATION.name, qos_profile(topics.ITERATION.qos)
-            )
+            self._pub_state = ros.publisher(self, topics.EXPERIMENT_STATE, T)
+            self._pub_iter = ros.publisher(self, topics.ITERATION, T)
             try:
                 self.core = ControllerCore(
                     values,
@@ -634,17 +628,9 @@ def make_node(
                 )
             except ControlError as exc:
                 raise ParameterError(str(exc)) from exc
-            self._pub_cmd = self.create_publisher(
-                T.get(topics.TENSION_COMMAND.type),
-                topics.TENSION_COMMAND.name,
-                qos_profile(topics.TENSION_COMMAND.qos),
-            )
-            self._pub_act = self.create_publisher(
-                T.get(topics.ACTIVATION.type), topics.ACTIVATION.name, qos_profile(topics.ACTIVATION.qos)
-            )
-            self._pub_eed = self.create_publisher(
-                T.get(topics.EE_DESIRED.type), topics.EE_DESIRED.name, qos_profile(topics.EE_DESIRED.qos)
-            )
+            self._pub_cmd = ros.publisher(self, topics.TENSION_COMMAND, T)
+            self._pub_act = ros.publisher(self, topics.ACTIVATION, T)
+            self._pub_eed = ros.publisher(self, topics.EE_DESIRED, T)
             # Hot path: one preallocated message per output topic, updated in place (rclpy
             # serialises at publish, so reusing the object is safe).
             self._out_cmd = convert.tension_command_writer(T)
@@ -656,13 +642,8 @@ def make_node(
             if values["ee_source"] == "topic":
                 subs.append((topics.EE_MEASURED, self._on_ee))
             for topic, cb in subs:
-                self.create_subscription(T.get(topic.type), topic.name, cb, qos_profile(topic.qos))
-            self.create_subscription(
-                T.get(topics.EXPERIMENT_COMMAND.type),
-                topics.EXPERIMENT_COMMAND.name,
-                self._on_command,
-                qos_profile(topics.EXPERIMENT_COMMAND.qos),
-            )
+                ros.subscription(self, topic, cb, T)
+            ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
             from std_srvs.srv import Trigger
 
             for (name, _type), verb in (

@@ -208,3 +208,13 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def publisher(node: Any, topic: Any, types: Any) -> Any:
+    """``node``'s publisher on ``topic`` (a ``topics.Topic``): its name, message type and QoS."""
+    return node.create_publisher(types.get(topic.type), topic.name, qos_profile(topic.qos))
+
+
+def subscription(node: Any, topic: Any, callback: Callable[[Any], None], types: Any) -> Any:
+    """``node``'s subscription to ``topic`` (a ``topics.Topic``) with its message type and QoS."""
+    return node.create_subscription(types.get(topic.type), topic.name, callback, qos_profile(topic.qos))

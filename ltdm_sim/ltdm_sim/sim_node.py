@@ -259,10 +259,10 @@ class SimCore:
 def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_sim"):
     """Build the sim node (imports rclpy here). See the module docstring."""
     from ltdm_msgs_py.msgtypes import ros_types
-    from ltdm_msgs_py.ros import declare_params, qos_profile
+    from ltdm_msgs_py.ros import declare_params
     from rclpy.node import Node
 
-    from ltdm_msgs_py import convert
+    from ltdm_msgs_py import convert, ros
 
     class SimNode(Node):
         def __init__(self) -> None:
@@ -271,34 +271,15 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             values = declare_params(self, SIM_PARAMS, self._on_params)
             self.core = SimCore(values)
             T = self._types
-            self._pub_joints = self.create_publisher(
-                T.get(topics.JOINT_STATES.type),
-                topics.JOINT_STATES.name,
-                qos_profile(topics.JOINT_STATES.qos),
-            )
-            self._pub_muscles = self.create_publisher(
-                T.get(topics.MUSCLE_STATES.type),
-                topics.MUSCLE_STATES.name,
-                qos_profile(topics.MUSCLE_STATES.qos),
-            )
-            self._pub_ee = self.create_publisher(
-                T.get(topics.EE_MEASURED.type), topics.EE_MEASURED.name, qos_profile(topics.EE_MEASURED.qos)
-            )
-            self._pub_diag = self.create_publisher(
-                T.get(topics.DIAGNOSTICS.type), topics.DIAGNOSTICS.name, qos_profile(topics.DIAGNOSTICS.qos)
-            )
+            self._pub_joints = ros.publisher(self, topics.JOINT_STATES, T)
+            self._pub_muscles = ros.publisher(self, topics.MUSCLE_STATES, T)
+            self._pub_ee = ros.publisher(self, topics.EE_MEASURED, T)
+            self._pub_diag = ros.publisher(self, topics.DIAGNOSTICS, T)
             self._lockstep = values["mode"] == "lockstep"
             self._pub_clock = None
             if self._lockstep:
-                self._pub_clock = self.create_publisher(
-                    T.get(topics.CLOCK.type), topics.CLOCK.name, qos_profile(topics.CLOCK.qos)
-                )
-            self.create_subscription(
-                T.get(topics.TENSION_COMMAND.type),
-                topics.TENSION_COMMAND.name,
-                self._on_command,
-                qos_profile(topics.TENSION_COMMAND.qos),
-            )
+                self._pub_clock = ros.publisher(self, topics.CLOCK, T)
+            ros.subscription(self, topics.TENSION_COMMAND, self._on_command, T)
             # Hot path: one preallocated message per topic, updated in place (rclpy serialises at publish).
             self._out_clock = convert.ClockWriter(T)
             self._out_joints = convert.JointStateWriter(arm.JOINT_NAMES, 2, types=T)
