@@ -1,4 +1,5 @@
-"""Each node's console-script main(): starts, appears on the ROS graph, and exits cleanly on Ctrl-C."""
+"""Each node's console-script main(): starts, appears on the ROS graph, and exits cleanly on
+Ctrl-C (SIGINT) and on SIGTERM (what launch sends after SIGINT, and what systemd sends)."""
 
 import os
 import signal
@@ -17,8 +18,9 @@ NODES = [
 ]
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 @pytest.mark.parametrize("module, topic", NODES)
-def test_main_starts_publishes_and_stops_on_sigint(module, topic, ros_context):
+def test_main_starts_publishes_and_stops_on_signal(module, topic, sig, ros_context):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -41,7 +43,7 @@ def test_main_starts_publishes_and_stops_on_sigint(module, topic, ros_context):
         )
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert up, f"{module} never published {topic}"
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err[-2000:]
         assert "Traceback" not in err, err[-2000:]

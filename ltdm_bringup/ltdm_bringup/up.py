@@ -442,43 +442,29 @@ def main_up(argv: Sequence[str] | None = None) -> int:
     # DDS stays on this machine and on the suite's own domain unless the user says otherwise.
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", "42")
-    import signal
-    import threading
-
     import rclpy
+    from ltdm_msgs_py.ros import stop_on_signals
     from rclpy.signals import SignalHandlerOptions
 
-    # Our own handlers: the first SIGINT/SIGTERM only asks the spin loop to end, so no
-    # KeyboardInterrupt can land in the middle of a callback (a log being written); the
-    # nodes are then destroyed in order. A second SIGINT interrupts at once.
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        if stop.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        stop.set()
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    # name:=value are launch arguments here, not ROS remaps: keep them away from rcl
-    rclpy.init(args=[sys.argv[0] if sys.argv else "ltdm"], signal_handler_options=SignalHandlerOptions.NO)
-    comp = None
     status = 0
-    try:
-        comp = Composition(
-            opts.mode, params, enable=opts.enable, threads=opts.threads, executor=opts.executor
-        )
-        status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
-    except KeyboardInterrupt:
-        status = 0
-    except LtdmError as exc:
-        print(f"ltdm up: {exc}", file=sys.stderr)
-        status = 2
-    finally:
-        if comp is not None:
-            comp.destroy()
-        rclpy.try_shutdown()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop:
+        # name:=value are launch arguments here, not ROS remaps: keep them away from rcl
+        rclpy.init(args=[sys.argv[0] if sys.argv else "ltdm"], signal_handler_options=SignalHandlerOptions.NO)
+        comp = None
+        try:
+            comp = Composition(
+                opts.mode, params, enable=opts.enable, threads=opts.threads, executor=opts.executor
+            )
+            status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
+        except KeyboardInterrupt:
+            status = 0
+        except LtdmError as exc:
+            print(f"ltdm up: {exc}", file=sys.stderr)
+            status = 2
+        finally:
+            if comp is not None:
+                comp.destroy()
+            rclpy.try_shutdown()
     return status
 
 

@@ -11,8 +11,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from .errors import LtdmError, ParameterError
@@ -174,12 +177,39 @@ def make_executor(kind: str, context=None):
     raise ParameterError(f"executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
 
 
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """Our own SIGINT/SIGTERM handlers for the ``with`` block; yields the event they set.
+
+    The first SIGINT or SIGTERM only sets the event, so no ``KeyboardInterrupt`` can land
+    inside a callback (a log half-written, a command half-sent) and the spin loop ends
+    where it checks the event; a second SIGINT interrupts at once. Use it with
+    ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``: rclpy's own handler
+    shuts the context down from its signal thread, which races the node's clean-up
+    (``rcl_shutdown already called``). The previous handlers come back on exit.
+    """
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executor: str | None = None) -> None:
     """The Jazzy ``main()`` of a node: init, spin ``factory()``'s node, shut down cleanly.
 
     ``executor``: see :func:`make_executor`; default the ``LTDM_EXECUTOR`` environment
-    variable, else ``"events"``. Ctrl-C and an external shutdown end the spin quietly;
-    the node is always destroyed before ``rclpy.try_shutdown()``.
+    variable, else ``"events"``. SIGINT, SIGTERM (see :func:`stop_on_signals`) and an
+    external shutdown end the spin quietly; the node is always destroyed (a driver's
+    safe state sent) before ``rclpy.try_shutdown()``.
 
     Raises:
         ParameterError: an unknown executor (before rclpy is initialised).
@@ -189,25 +219,27 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
         raise ParameterError(f"executor {kind!r} (LTDM_EXECUTOR): expected one of {', '.join(EXECUTORS)}")
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args)
-    node = None
-    ex = None
-    try:
-        node = factory()
-        ex = make_executor(kind)
-        ex.add_node(node)
-        # spin_once in a loop, not spin(): the EventsExecutor's spin() does not end on SIGINT
-        while rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if ex is not None:
-            ex.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    with stop_on_signals() as stop:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = None
+        ex = None
+        try:
+            node = factory()
+            ex = make_executor(kind)
+            ex.add_node(node)
+            # spin_once in a loop, not spin(): the EventsExecutor's spin() does not end on a signal
+            while rclpy.ok() and not stop.is_set():
+                ex.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            if ex is not None:
+                ex.shutdown()
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
 
 
 def publisher(node: Any, topic: Any, types: Any) -> Any:
