@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from ltdm_control.recording import STEP_TOPICS, Recorder, read_log
+from ltdm_control.logread import read_log
+from ltdm_control.recording import STEP_TOPICS, Recorder
 
 SMALL_MODEL = """
 <mujoco><option timestep="0.001"/><worldbody>

@@ -25,7 +25,7 @@ def run_log(tmp_path_factory):
 
 
 def test_run_records_every_iteration_and_the_error_falls(run_log, capsys):
-    from ltdm_control.recording import read_log
+    from ltdm_control.logread import read_log
 
     log = read_log(run_log)
     trials = log.complete_trials()
@@ -50,7 +50,7 @@ def test_replay_drives_the_sim_open_loop_with_a_recorded_iteration(run_log, tmp_
     out = tmp_path / "replay.mcap"
     rc = main(["replay", str(run_log), "--iteration", "2", "--load-fraction", "0.3", "--out", str(out)])
     assert rc == 0
-    from ltdm_control.recording import read_log
+    from ltdm_control.logread import read_log
 
     rep = read_log(out)
     orig = {t.k: t for t in read_log(run_log).trials}[2]

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from ltdm_control.recording import MUSCLE_DESIRED, STEP_TOPICS, Recorder, message_definition, read_log
+from ltdm_control.logread import read_log
+from ltdm_control.recording import MUSCLE_DESIRED, STEP_TOPICS, Recorder, message_definition
 from ltdm_msgs_py.msgtypes import plain_types
 
 from ltdm_control import ControlError

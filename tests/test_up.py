@@ -123,7 +123,7 @@ def test_up_sim_runs_an_experiment_to_a_log_that_analyze_reads(tmp_path):
 
 
 def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
-    from ltdm_control.recording import read_log
+    from ltdm_control.logread import read_log
 
     logs = tmp_path / "logs"
     cmd = _up("sim", "iterations:=50", f"log_dir:={logs}", *SHORT)

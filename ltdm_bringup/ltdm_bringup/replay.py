@@ -66,16 +66,17 @@ def replay(
 ):
     """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult.
 
-    ``loaded``: the log already read by ``read_log`` (several replays of one log read it once).
+    ``loaded``: the log already read by ``read_log`` (several replays of one log read it once),
+    e.g. ``read_log(log, only={iteration})`` to hold just that trial.
     """
-    from ltdm_control.recording import read_log
+    from ltdm_control.logread import read_log
 
     from .runner import Progress, default_log_path, make_config, run
 
-    lg = loaded if loaded is not None else read_log(log)
+    lg = loaded if loaded is not None else read_log(log, only={iteration})
     trials = {t.k: t for t in lg.complete_trials()}
     if iteration not in trials:
-        have = ", ".join(str(k) for k in sorted(trials)) or "none"
+        have = ", ".join(str(k) for k, done in lg.iterations if done) or "none"
         raise BringupError(f"{log}: no complete iteration {iteration} (complete: {have})")
     exp = lg.experiment
     try:

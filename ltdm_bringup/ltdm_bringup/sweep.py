@@ -65,9 +65,9 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     elif study == "replay":
         base = one("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0}))
         k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
-        from ltdm_control.recording import read_log
+        from ltdm_control.logread import read_log
 
-        learned = read_log(base.log_path)  # once for all the loads
+        learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
         for label, kg in loads:
             path = folder / f"replay{k}-{label}.mcap"
             if path.exists() and not overwrite:

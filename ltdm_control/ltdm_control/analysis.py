@@ -25,7 +25,7 @@ import numpy as np
 from ltdm_msgs_py import arm
 
 from . import ControlError
-from .recording import Log, Trial, read_log
+from .logread import Log, LogStream, Trial
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,9 @@ class RunAnalysis:
 
     Attributes:
         name: label of the run (controller from the metadata, else the file stem).
-        log: the log read back.
+        log: the log read back. From :func:`analyze` (streamed), it keeps only the
+            first and the last complete trial (what the plots draw), with the whole
+            log's metadata, message count and ``iterations``.
         metrics: per complete trial.
     """
 
@@ -148,13 +150,45 @@ class RunAnalysis:
 
 
 def analyze_log(log: Log, name: str | None = None, include_incomplete: bool = False) -> RunAnalysis:
-    """Metrics of every (complete, unless ``include_incomplete``) trial of ``log``."""
+    """Metrics of every (complete, unless ``include_incomplete``) trial of ``log`` (in memory)."""
     trials = log.trials if include_incomplete else log.complete_trials()
     trials = [tr for tr in trials if len(tr)]
     if not trials:
         raise ControlError(f"{log.path}: no complete trial to analyse")
     label = name or log.experiment.get("controller") or log.path.stem
     return RunAnalysis(label, log, [trial_metrics(tr) for tr in trials])
+
+
+def analyze_stream(
+    stream: LogStream, name: str | None = None, include_incomplete: bool = False
+) -> RunAnalysis:
+    """:func:`analyze_log` of a log read one trial at a time (any size of log).
+
+    Only the first and last analysed trials are kept (in ``RunAnalysis.log``).
+    """
+    metrics: list[IterationMetrics] = []
+    first = last = None
+    for tr in stream:
+        if not len(tr) or not (tr.complete or include_incomplete):
+            continue
+        metrics.append(trial_metrics(tr))
+        if first is None:
+            first = tr
+        else:
+            last = tr
+    if first is None:
+        raise ControlError(f"{stream.path}: no complete trial to analyse")
+    kept = [first] if last is None else [first, last]
+    log = Log(
+        path=stream.path,
+        trials=kept,
+        metadata=stream.metadata,
+        truncated=stream.truncated,
+        message_count=stream.message_count,
+        iterations=stream.iterations,
+    )
+    label = name or log.experiment.get("controller") or log.path.stem
+    return RunAnalysis(label, log, metrics)
 
 
 @dataclass
@@ -210,7 +244,11 @@ class Report:
 def analyze(
     paths: Iterable[str | os.PathLike] | str | os.PathLike, names: Sequence[str] | None = None
 ) -> Report:
-    """Read and analyse logs (MCAP files, rosbag2 bags); ControlError for unreadable ones."""
+    """Read and analyse logs (MCAP files, rosbag2 bags), each streamed one trial at a time.
+
+    Raises:
+        ControlError: an unreadable log, or one without a complete trial.
+    """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     paths = list(paths)
@@ -220,7 +258,7 @@ def analyze(
         raise ControlError("analyze: one name per log")
     runs = []
     for i, p in enumerate(paths):
-        runs.append(analyze_log(read_log(p), names[i] if names else None))
+        runs.append(analyze_stream(LogStream(p), names[i] if names else None))
     seen: dict[str, int] = {}
     for run in runs:  # make labels unique for tables and legends
         if run.name in seen:

@@ -11,7 +11,8 @@ into a precomputed byte template.
 Crash safety: schemas and channels are written (and flushed) before any chunk;
 :meth:`Recorder.end_iteration` closes the chunk, writes the iteration's
 metadata record and flushes, so a run killed with SIGKILL keeps every
-completed iteration. :func:`read_log` reads files without a summary section.
+completed iteration. The reader (:mod:`ltdm_control.logread`) reads files
+without a summary section.
 
 Recorded topics (``STEP_TOPICS`` every control step, at the control rate):
 
@@ -25,10 +26,9 @@ and per trial ``/ltdm/experiment/state`` ("running k" at the start, "done k"
 at the end) and ``/ltdm/iteration`` (the summary, ``topics.ITERATION`` layout).
 ``log_time`` = ``publish_time`` = the step's time stamp (sim time) in ns.
 
-Reading: :func:`read_log` returns a :class:`Log` of :class:`Trial` arrays from
-(a) our files, (b) bags of ``ros2 bag record`` on the same topics, MCAP or
-sqlite3, single file or bag folder (via rosbags). Fixed layouts are decoded
-with vectorised numpy straight from the CDR bytes.
+Reading: :mod:`ltdm_control.logread` (``LogStream``: one trial at a time;
+``read_log``: all in memory) reads (a) our files, (b) bags of ``ros2 bag
+record`` on the same topics, MCAP or sqlite3, single file or bag folder.
 """
 
 from __future__ import annotations
@@ -39,13 +39,11 @@ import struct
 import subprocess
 import zlib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from ltdm_msgs_py.convert import FixedLayout
-from ltdm_msgs_py.errors import ConversionError
 from ltdm_msgs_py.msgtypes import plain_types
 
 from ltdm_msgs_py import arm, topics
@@ -72,11 +70,12 @@ LOG_TOPICS = (*STEP_TOPICS, topics.ITERATION, topics.EXPERIMENT_STATE)
 #: Fields of the /ltdm/iteration summary (topics.ITERATION), in order.
 SUMMARY_FIELDS = ("iteration", "mean_mm", "rms_mm", "max_mm", "mean_pct", "samples")
 
-_MAGIC = b"\x89MCAP0\r\n"
+MAGIC = b"\x89MCAP0\r\n"
 _INF_DURATION = {"sec": 9223372036, "nsec": 854775807}  # rclpy's "infinite" Duration, as rosbag2 writes it
 
 
-def _layouts() -> dict[str, FixedLayout]:
+def fixed_layouts() -> dict[str, FixedLayout]:
+    """The fixed CDR layout of each recorded topic that has one (topic name -> layout)."""
     return {
         topics.JOINT_STATES.name: FixedLayout.joint_state(arm.JOINT_NAMES, fields=2),
         topics.MUSCLE_STATES.name: FixedLayout.joint_state(arm.MUSCLE_NAMES, fields=3),
@@ -266,8 +265,8 @@ class Recorder:
         self._iteration_start = 0
         self._closed = False
         self._reset_chunk()
-        self._write(_MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
-        self._layouts = _layouts()
+        self._write(MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
+        self._layouts = fixed_layouts()
         for topic in LOG_TOPICS:
             self.channel(topic)
         chans = [self._channels[t.name] for t in STEP_TOPICS]
@@ -526,7 +525,7 @@ class Recorder:
         with open(self.path, "rb") as fh:
             fh.seek(summary_start)
             crc = zlib.crc32(head, zlib.crc32(fh.read(self._pos - summary_start)))
-        self._write(head + struct.pack("<I", crc) + _MAGIC)
+        self._write(head + struct.pack("<I", crc) + MAGIC)
         self._f.close()
         self._closed = True
 
@@ -535,461 +534,3 @@ class Recorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-# ============================================================================= reading
-
-
-@dataclass
-class Trial:
-    """One trial (iteration) of a log. Arrays have N rows, one per control step.
-
-    Attributes:
-        k: iteration index.
-        complete: False if the trial was not ended (e.g. the run was killed).
-        t: time (s), (N,).
-        q, dq: joint angles (rad) / velocities (rad/s), (N, 7).
-        length, velocity, tension: measured muscle lengths (m), velocities (m/s), tensions (N), (N, 15).
-        length_desired: desired muscle lengths (m), (N, 15) (NaN if not recorded).
-        command: tension command (N), (N, 15); activation: (N, 15).
-        ee, ee_desired: measured / desired end-effector position (m), (N, 3).
-        summary: the recorded /ltdm/iteration summary {field: value}, or None.
-    """
-
-    k: int
-    complete: bool
-    t: np.ndarray
-    q: np.ndarray
-    dq: np.ndarray
-    length: np.ndarray
-    velocity: np.ndarray
-    tension: np.ndarray
-    length_desired: np.ndarray
-    command: np.ndarray
-    activation: np.ndarray
-    ee: np.ndarray
-    ee_desired: np.ndarray
-    summary: dict[str, float] | None = None
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-
-@dataclass
-class Log:
-    """A log read back: trials plus the file's metadata.
-
-    Attributes:
-        path: the file or bag folder.
-        trials: the trials in order.
-        metadata: MCAP metadata records, name -> [dict, ...] (empty for sqlite3 bags).
-        truncated: the file ended mid-record or without a summary (a killed run).
-        message_count: messages decoded.
-    """
-
-    path: Path
-    trials: list[Trial]
-    metadata: dict[str, list[dict[str, str]]] = field(default_factory=dict)
-    truncated: bool = False
-    message_count: int = 0
-
-    @property
-    def experiment(self) -> dict[str, str]:
-        """The "ltdm_experiment" metadata record ({} if none)."""
-        recs = self.metadata.get("ltdm_experiment") or [{}]
-        return recs[0]
-
-    def complete_trials(self) -> list[Trial]:
-        """Trials that were ended properly."""
-        return [tr for tr in self.trials if tr.complete]
-
-
-class _Channel:
-    """Messages of one channel gathered while reading: blocks of equal-length raw CDR rows."""
-
-    def __init__(self, topic: str, typename: str):
-        self.topic, self.typename = topic, typename
-        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # (log_time (n,), rows (n, L) uint8)
-        self.singles: list[tuple[int, bytes]] = []
-
-    def rows(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """All messages as (log_times, rows) groups of equal length, singles stacked."""
-        out = list(self.blocks)
-        by_len: dict[int, list[tuple[int, bytes]]] = {}
-        for t, d in self.singles:
-            by_len.setdefault(len(d), []).append((t, d))
-        for length, items in by_len.items():
-            ts = np.array([t for t, _ in items], dtype=np.int64)
-            rows = np.frombuffer(b"".join(d for _, d in items), dtype=np.uint8).reshape(len(items), length)
-            out.append((ts, rows))
-        return out
-
-
-def _read_str(buf, pos):
-    (n,) = struct.unpack_from("<I", buf, pos)
-    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
-
-
-class _McapScan:
-    """Sequential MCAP reader that tolerates a truncated tail, with a periodic fast path."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.schemas: dict[int, str] = {}
-        self.channels: dict[int, _Channel] = {}
-        self.metadata: dict[str, list[dict[str, str]]] = {}
-        self.truncated = False
-        self.profile = ""
-
-    def run(self) -> None:
-        data = self.path.read_bytes()
-        if data[:8] != _MAGIC:
-            raise ControlError(f"{self.path}: not an MCAP file")
-        pos, n, ended = 8, len(data), False
-        while pos < n:
-            if pos + 9 > n:
-                self.truncated = True
-                break
-            op, length = struct.unpack_from("<BQ", data, pos)
-            body = pos + 9
-            if body + length > n:
-                self.truncated = True
-                break
-            if op == 0x06:
-                self._chunk(data, body, length)
-            elif op == 0x0F:
-                ended = True
-                break
-            else:
-                self._record(op, data, body, length)
-            pos = body + length
-        if not ended:
-            self.truncated = True
-
-    def _record(self, op, buf, body, length):
-        if op == 0x01:
-            self.profile, _ = _read_str(buf, body)
-        elif op == 0x03:
-            (sid,) = struct.unpack_from("<H", buf, body)
-            name, _ = _read_str(buf, body + 2)
-            self.schemas[sid] = name
-        elif op == 0x04:
-            cid, sid = struct.unpack_from("<HH", buf, body)
-            topic, p = _read_str(buf, body + 4)
-            enc, _ = _read_str(buf, p)
-            if cid not in self.channels and enc == "cdr":
-                self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
-        elif op == 0x05:
-            cid, _seq, t = struct.unpack_from("<HIQ", buf, body)
-            ch = self.channels.get(cid)
-            if ch is not None:
-                ch.singles.append((t, bytes(buf[body + 22 : body + length])))
-        elif op == 0x0C:
-            name, p = _read_str(buf, body)
-            (mlen,) = struct.unpack_from("<I", buf, p)
-            p, end, d = p + 4, p + 4 + mlen, {}
-            while p < end:
-                k, p = _read_str(buf, p)
-                v, p = _read_str(buf, p)
-                d[k] = v
-            self.metadata.setdefault(name, []).append(d)
-
-    def _chunk(self, data, body, length):
-        _t0, _t1, usize, crc = struct.unpack_from("<QQQI", data, body)
-        comp, p = _read_str(data, body + 28)
-        (csize,) = struct.unpack_from("<Q", data, p)
-        raw = data[p + 8 : p + 8 + csize]
-        try:
-            if comp == "zstd":
-                import zstandard
-
-                raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
-            elif comp == "lz4":
-                import lz4.frame
-
-                raw = lz4.frame.decompress(raw)
-            elif comp != "":
-                raise ControlError(f"{self.path}: unknown chunk compression {comp!r}")
-        except ControlError:
-            raise
-        except Exception as exc:
-            raise ControlError(f"{self.path}: corrupt chunk at byte {body - 9}: {exc}") from None
-        if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
-            raise ControlError(f"{self.path}: chunk at byte {body - 9} fails its size/CRC check")
-        self._records(bytes(raw))
-
-    def _records(self, buf: bytes) -> None:
-        arr = np.frombuffer(buf, dtype=np.uint8)
-        n, pos = len(buf), 0
-        last: dict[tuple[int, int], int] = {}
-        while pos < n:
-            op, length = struct.unpack_from("<BQ", buf, pos)
-            body = pos + 9
-            if op == 0x05:
-                cid = struct.unpack_from("<H", buf, body)[0]
-                key = (cid, length)
-                prev = last.get(key)
-                last[key] = pos
-                if prev is not None:
-                    jumped = self._periodic(buf, arr, prev, pos)
-                    if jumped:
-                        pos += jumped
-                        last.clear()
-                        continue
-            self._record(op, buf, body, length)
-            pos = body + length
-
-    def _periodic(self, buf, arr, start, pos) -> int:
-        """If the records in [start, pos) repeat from pos on, decode all repeats at once; bytes consumed."""
-        period = pos - start
-        n = len(buf)
-        # Structure of one period: (offset, channel, length) of each record.
-        recs, p = [], start
-        while p < pos:
-            op, length = struct.unpack_from("<BQ", buf, p)
-            if op != 0x05:
-                return 0
-            recs.append((p - start, struct.unpack_from("<H", buf, p + 9)[0], length))
-            p += 9 + length
-        struct_cols = np.concatenate([np.arange(o, o + 11) for o, _, _ in recs])
-        reps = (n - pos) // period
-        if reps < 1:
-            return 0
-        proto = arr[start:pos][struct_cols]
-        if not np.array_equal(arr[pos : pos + period][struct_cols], proto):
-            return 0
-        block = arr[pos : pos + reps * period].reshape(reps, period)
-        ok = np.all(block[:, struct_cols] == proto, axis=1)
-        good = reps if ok.all() else int(np.argmin(ok))
-        block = block[:good]  # the first instance [start, pos) was read record by record
-        for off, cid, length in recs:
-            ch = self.channels.get(cid)
-            if ch is None:
-                continue
-            ts = block[:, off + 15 : off + 23].copy().view("<u8")[:, 0].astype(np.int64)
-            ch.blocks.append((ts, block[:, off + 31 : off + 9 + length]))
-        return good * period
-
-
-def _scan_mcap(path: Path) -> tuple[dict[str, _Channel], dict, bool]:
-    scan = _McapScan(path)
-    scan.run()
-    return {ch.topic: ch for ch in scan.channels.values()}, scan.metadata, scan.truncated
-
-
-def _scan_bag(path: Path) -> tuple[dict[str, _Channel], dict, bool]:
-    """Raw messages of a rosbag2 bag (folder, .mcap or .db3) via rosbags."""
-    from rosbags.rosbag2 import Reader
-    from rosbags.rosbag2.errors import ReaderError
-
-    target = path.parent if path.suffix == ".db3" else path
-    try:
-        with Reader(target) as reader:
-            chans = {c.topic: _Channel(c.topic, c.msgtype) for c in reader.connections}
-            wanted = [c for c in reader.connections if c.topic in {t.name for t in LOG_TOPICS}]
-            for conn, t, raw in reader.messages(connections=wanted):
-                chans[conn.topic].singles.append((t, bytes(raw)))
-    except ReaderError as exc:
-        raise ControlError(f"{path}: not a readable rosbag2 bag: {exc}") from None
-    return chans, {}, False
-
-
-def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
-    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time."""
-    ts_all, blocks_all = [], [[] for _ in range(n_blocks)]
-    for log_t, rows in ch.rows():
-        try:
-            if layout is None:
-                raise ConversionError("no fixed layout")
-            stamps, blocks = layout.decode(rows)  # checks every constant byte
-        except ConversionError:
-            stamps, blocks = _decode_slow(ch, rows, n_blocks)
-        ts_all.append(log_t if stamps is None else stamps)
-        for i, b in enumerate(blocks):
-            blocks_all[i].append(b)
-    if not ts_all:
-        return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in range(n_blocks)]
-    ts = np.concatenate(ts_all)
-    order = np.argsort(ts, kind="stable")
-    return ts[order], [np.concatenate(b)[order] for b in blocks_all]
-
-
-def _decode_slow(ch: _Channel, rows: np.ndarray, n_blocks: int):
-    """Per-message decode (other layouts, e.g. foreign frame ids) with full checks."""
-    from ltdm_msgs_py.errors import ConversionError
-
-    from ltdm_msgs_py import convert
-
-    types = plain_types()
-    stamps, cols = [], [[] for _ in range(n_blocks)]
-    try:
-        for row in rows:
-            msg = convert.deserialize(row.tobytes(), ch.typename, types)
-            if ch.typename == "sensor_msgs/msg/JointState":
-                names = arm.JOINT_NAMES if ch.topic == topics.JOINT_STATES.name else arm.MUSCLE_NAMES
-                t, *vals = convert.joint_state_to_arrays(msg, names)
-                stamps.append(convert.time_to_ns(msg.header.stamp))
-            elif ch.typename == "geometry_msgs/msg/PointStamped":
-                _, p = convert.point_stamped_to_numpy(msg)
-                vals = [p]
-                stamps.append(convert.time_to_ns(msg.header.stamp))
-            elif ch.typename == "std_msgs/msg/Float64MultiArray":
-                vals = [np.asarray(msg.data, dtype=float)]
-            else:
-                raise ControlError(f"topic {ch.topic}: unexpected type {ch.typename}")
-            for i in range(n_blocks):
-                cols[i].append(vals[i])
-    except ConversionError as exc:
-        raise ControlError(f"topic {ch.topic}: {exc}") from None
-    st = np.array(stamps, dtype=np.int64) if stamps else None
-    if st is None:
-        raise _NeedLogTime
-    return st, [np.array(c, dtype=float).reshape(len(rows), -1) for c in cols]
-
-
-class _NeedLogTime(Exception):
-    pass
-
-
-def _decode_channel(ch, layout, n_blocks):
-    try:
-        return _decode_rows(ch, layout, n_blocks)
-    except _NeedLogTime:
-        # Float64MultiArray has no header: use log times.
-        from ltdm_msgs_py import convert
-
-        ts, vals = [], []
-        for log_t, rows in ch.rows():
-            for t, row in zip(log_t, rows, strict=True):
-                msg = convert.deserialize(row.tobytes(), ch.typename)
-                ts.append(int(t))
-                vals.append(np.asarray(msg.data, dtype=float))
-        order = np.argsort(ts, kind="stable")
-        return np.asarray(ts, np.int64)[order], [np.array(vals)[order]]
-
-
-def read_log(path: str | os.PathLike, *, require=(topics.EE_MEASURED, topics.EE_DESIRED)) -> Log:
-    """Read an experiment log into trials.
-
-    Args:
-        path: an MCAP file written by :class:`Recorder` or ``ros2 bag record``, a
-            rosbag2 sqlite3 ``.db3`` file, or a rosbag2 bag folder.
-        require: topics that must be present (ControlError if missing).
-
-    The time base of a trial is the measured end-effector stamps; every other
-    topic is aligned to it by zero-order hold on its header stamp (log time for
-    Float64MultiArray), NaN before its first message. Trials are split at the
-    ``running k`` experiment-state messages (ended by the next state message,
-    or the log end: then ``complete=False``); with no state messages the whole
-    log is one trial k=0.
-
-    Raises:
-        ControlError: missing file, not a log (foreign file), corrupt chunk, missing topics.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise ControlError(f"{path}: no such file or bag folder")
-    with open(path, "rb") if path.is_file() else open(os.devnull, "rb") as fh:
-        head = fh.read(8)
-    if path.is_file() and head == _MAGIC:
-        chans, metadata, truncated = _scan_mcap(path)
-    elif path.is_dir() or path.suffix == ".db3":
-        chans, metadata, truncated = _scan_bag(path)
-    else:
-        raise ControlError(f"{path}: neither an MCAP file nor a rosbag2 bag")
-    missing = [
-        t.name for t in require if t.name not in chans or not (chans[t.name].blocks or chans[t.name].singles)
-    ]
-    if missing:
-        raise ControlError(f"{path}: no messages on {', '.join(missing)}")
-    layouts = _layouts()
-    count = 0
-
-    def get(topic, n_blocks, width):
-        nonlocal count
-        ch = chans.get(topic.name)
-        if ch is None or not (ch.blocks or ch.singles):
-            return None
-        ts, vals = _decode_channel(ch, layouts.get(topic.name), n_blocks)
-        count += len(ts)
-        for v in vals:
-            if v.shape[1:] != (width,):
-                raise ControlError(
-                    f"{path}: {topic.name} has {v.shape[1:]} values per message, expected {width}"
-                )
-        return ts, vals
-
-    ee_t, (ee,) = get(topics.EE_MEASURED, 1, 3)
-    series = {"ee": ee}
-
-    def hold(topic, n_blocks, width, names):
-        got = get(topic, n_blocks, width)
-        if got is None:
-            for nm in names:
-                series[nm] = np.full((len(ee_t), width), np.nan)
-            return
-        ts, vals = got
-        idx = np.searchsorted(ts, ee_t, side="right") - 1
-        for nm, v in zip(names, vals, strict=True):
-            out = v[np.clip(idx, 0, None)]
-            out[idx < 0] = np.nan
-            series[nm] = out
-
-    hold(topics.EE_DESIRED, 1, 3, ["ee_desired"])
-    hold(topics.JOINT_STATES, 2, arm.N_JOINTS, ["q", "dq"])
-    hold(topics.MUSCLE_STATES, 3, arm.N_MUSCLES, ["length", "velocity", "tension"])
-    hold(MUSCLE_DESIRED, 1, arm.N_MUSCLES, ["length_desired"])
-    hold(topics.TENSION_COMMAND, 1, arm.N_MUSCLES, ["command"])
-    hold(topics.ACTIVATION, 1, arm.N_MUSCLES, ["activation"])
-
-    summaries: dict[int, dict[str, float]] = {}
-    got = get(topics.ITERATION, 1, len(SUMMARY_FIELDS))
-    if got is not None:
-        for row in got[1][0]:
-            summaries[int(row[0])] = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
-    events = _state_events(chans.get(topics.EXPERIMENT_STATE.name))
-    trials = []
-    spans = _spans(events, int(ee_t[0]) if len(ee_t) else 0, int(ee_t[-1]) + 1 if len(ee_t) else 0)
-    for k, t0, t1, complete in spans:
-        sel = (ee_t >= t0) & (ee_t < t1) if complete else ee_t >= t0
-        trials.append(
-            Trial(
-                k=k,
-                complete=complete,
-                t=ee_t[sel] / 1e9,
-                summary=summaries.get(k),
-                **{nm: v[sel] for nm, v in series.items()},
-            )
-        )
-    return Log(path=path, trials=trials, metadata=metadata, truncated=truncated, message_count=count)
-
-
-def _state_events(ch: _Channel | None) -> list[tuple[int, str]]:
-    if ch is None:
-        return []
-    types = plain_types()
-    out = []
-    for t, rows in ch.rows():
-        for ti, row in zip(t, rows, strict=True):
-            out.append((int(ti), types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
-    out.sort(key=lambda e: e[0])
-    return out
-
-
-def _spans(events, t_first, t_end):
-    """(k, start ns, end ns, complete) per trial from the experiment-state events."""
-    starts = [(i, t, s) for i, (t, s) in enumerate(events) if s.startswith("running ")]
-    if not starts:
-        return [(0, t_first, t_end, True)]
-    spans = []
-    for i, t, s in starts:
-        try:
-            k = int(s.split()[1])
-        except (IndexError, ValueError):
-            raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
-        nxt = events[i + 1] if i + 1 < len(events) else None
-        if nxt is None:
-            spans.append((k, t, t_end, False))
-        else:
-            spans.append((k, t, nxt[0] + 1, True))
-    return spans

@@ -1,0 +1,718 @@
+"""Reading experiment logs back, one trial at a time.
+
+:class:`LogStream` walks a log (our MCAP files, ``ros2 bag record`` bags as MCAP or
+sqlite3, single file or bag folder) once, chunk by chunk, and yields one
+:class:`Trial` at a time: memory holds the trial being assembled plus about
+``HOLD_MARGIN_NS`` of data after it, not the whole log. A 100-iteration x 60 s log
+is ~5 GB on disk and ~15 GB decoded; a trial of it is ~50 MB.
+:func:`read_log` is the all-in-memory form (a :class:`Log` with every trial) for
+short logs and tests.
+
+Fixed layouts (``recording.FIXED_LAYOUTS``) are decoded with vectorised numpy
+straight from the CDR bytes; a run of identical record structures in a chunk (the
+Recorder's control steps) is decoded as one block; anything else falls back to a
+per-message decode with full checks.
+
+Alignment: the time base of a trial is the measured end-effector stamps; every other
+topic is aligned to it by zero-order hold on its header stamp (log time for
+Float64MultiArray), NaN before its first message. Trials are split at the
+``running k`` experiment-state messages (ended by the next state message, or the log
+end: then ``complete=False``); with no state messages the whole log is one trial k=0.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from collections.abc import Callable, Collection, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from ltdm_msgs_py.convert import FixedLayout
+from ltdm_msgs_py.errors import ConversionError
+from ltdm_msgs_py.msgtypes import plain_types
+
+from ltdm_msgs_py import arm, topics
+
+from . import ControlError
+from .recording import LOG_TOPICS, MAGIC, MUSCLE_DESIRED, SUMMARY_FIELDS, fixed_layouts
+
+#: A trial is handed out once the log's time has run this far past its end (ns), so
+#: messages stamped before the end but written a little later (bag recorders) are in.
+HOLD_MARGIN_NS = 1_000_000_000
+
+#: Bags are read in batches of this many messages.
+BAG_BATCH = 50_000
+
+#: (topic, CDR blocks per message, values per block, Trial fields) of the aligned series.
+_SERIES = (
+    (topics.EE_DESIRED, 1, 3, ("ee_desired",)),
+    (topics.JOINT_STATES, 2, arm.N_JOINTS, ("q", "dq")),
+    (topics.MUSCLE_STATES, 3, arm.N_MUSCLES, ("length", "velocity", "tension")),
+    (MUSCLE_DESIRED, 1, arm.N_MUSCLES, ("length_desired",)),
+    (topics.TENSION_COMMAND, 1, arm.N_MUSCLES, ("command",)),
+    (topics.ACTIVATION, 1, arm.N_MUSCLES, ("activation",)),
+)
+
+
+@dataclass
+class Trial:
+    """One trial (iteration) of a log. Arrays have N rows, one per control step.
+
+    Attributes:
+        k: iteration index.
+        complete: False if the trial was not ended (e.g. the run was killed).
+        t: time (s), (N,).
+        q, dq: joint angles (rad) / velocities (rad/s), (N, 7).
+        length, velocity, tension: measured muscle lengths (m), velocities (m/s), tensions (N), (N, 15).
+        length_desired: desired muscle lengths (m), (N, 15) (NaN if not recorded).
+        command: tension command (N), (N, 15); activation: (N, 15).
+        ee, ee_desired: measured / desired end-effector position (m), (N, 3).
+        summary: the recorded /ltdm/iteration summary {field: value}, or None.
+    """
+
+    k: int
+    complete: bool
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    length: np.ndarray
+    velocity: np.ndarray
+    tension: np.ndarray
+    length_desired: np.ndarray
+    command: np.ndarray
+    activation: np.ndarray
+    ee: np.ndarray
+    ee_desired: np.ndarray
+    summary: dict[str, float] | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class Log:
+    """A log read back: trials plus the file's metadata.
+
+    Attributes:
+        path: the file or bag folder.
+        trials: the trials in order (only those asked for, if read with ``only``).
+        metadata: MCAP metadata records, name -> [dict, ...] (empty for sqlite3 bags).
+        truncated: the file ended mid-record or without a summary (a killed run).
+        message_count: messages decoded.
+        iterations: (k, complete) of every trial in the log, also those not kept.
+    """
+
+    path: Path
+    trials: list[Trial]
+    metadata: dict[str, list[dict[str, str]]] = field(default_factory=dict)
+    truncated: bool = False
+    message_count: int = 0
+    iterations: list[tuple[int, bool]] = field(default_factory=list)
+
+    @property
+    def experiment(self) -> dict[str, str]:
+        """The "ltdm_experiment" metadata record ({} if none)."""
+        return _experiment(self.metadata)
+
+    def complete_trials(self) -> list[Trial]:
+        """Trials that were ended properly."""
+        return [tr for tr in self.trials if tr.complete]
+
+
+def _experiment(metadata) -> dict[str, str]:
+    recs = metadata.get("ltdm_experiment") or [{}]
+    return recs[0]
+
+
+# ============================================================================= raw messages
+
+
+class _Channel:
+    """Raw messages of one channel not yet decoded: blocks of equal-length CDR rows."""
+
+    def __init__(self, topic: str, typename: str):
+        self.topic, self.typename = topic, typename
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # (log_time (n,), rows (n, L) uint8)
+        self.singles: list[tuple[int, bytes]] = []
+
+    def __bool__(self) -> bool:
+        return bool(self.blocks or self.singles)
+
+    def rows(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """All messages as (log_times, rows) groups of equal length, singles stacked."""
+        out = list(self.blocks)
+        by_len: dict[int, list[tuple[int, bytes]]] = {}
+        for t, d in self.singles:
+            by_len.setdefault(len(d), []).append((t, d))
+        for length, items in by_len.items():
+            ts = np.array([t for t, _ in items], dtype=np.int64)
+            rows = np.frombuffer(b"".join(d for _, d in items), dtype=np.uint8).reshape(len(items), length)
+            out.append((ts, rows))
+        return out
+
+    def take(self) -> _Channel:
+        """A channel holding the pending messages; this one is left empty."""
+        out = _Channel(self.topic, self.typename)
+        out.blocks, out.singles = self.blocks, self.singles
+        self.blocks, self.singles = [], []
+        return out
+
+
+def _read_str(buf, pos):
+    (n,) = struct.unpack_from("<I", buf, pos)
+    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+
+
+#: One batch of a source: {topic: pending raw messages}, and the latest log time read (ns).
+Batch = tuple[dict[str, _Channel], int]
+
+
+class _McapSource:
+    """Sequential MCAP reader that tolerates a truncated tail.
+
+    Yields one :data:`Batch` per chunk (and per ``BAG_BATCH`` unchunked messages);
+    fills :attr:`metadata` as it passes metadata records.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, _Channel] = {}
+        self.metadata: dict[str, list[dict[str, str]]] = {}
+        self.truncated = False
+        self.profile = ""
+        self._latest = 0
+        self._loose = 0
+
+    def batches(self) -> Iterator[Batch]:
+        # Plain reads, record by record (not mmap): the resident memory stays one chunk.
+        with open(self.path, "rb") as fh:
+            n = os.fstat(fh.fileno()).st_size
+            if fh.read(8) != MAGIC:
+                raise ControlError(f"{self.path}: not an MCAP file")
+            pos, ended = 8, False
+            while pos < n:
+                if pos + 9 > n:
+                    self.truncated = True
+                    break
+                op, length = struct.unpack("<BQ", fh.read(9))
+                if pos + 9 + length > n:
+                    self.truncated = True
+                    break
+                if op == 0x0F:
+                    ended = True
+                    break
+                body = fh.read(length)
+                if op == 0x06:
+                    self._chunk(body, 0, length, pos)
+                    yield self._pending()
+                else:
+                    self._record(op, body, 0, length)
+                    if self._loose >= BAG_BATCH:
+                        yield self._pending()
+                pos += 9 + length
+            if not ended:
+                self.truncated = True
+            yield self._pending()
+
+    def _pending(self) -> Batch:
+        self._loose = 0
+        return {ch.topic: ch.take() for ch in self.channels.values() if ch}, self._latest
+
+    def _record(self, op, buf, body, length):
+        if op == 0x01:
+            self.profile, _ = _read_str(buf, body)
+        elif op == 0x03:
+            (sid,) = struct.unpack_from("<H", buf, body)
+            name, _ = _read_str(buf, body + 2)
+            self.schemas[sid] = name
+        elif op == 0x04:
+            cid, sid = struct.unpack_from("<HH", buf, body)
+            topic, p = _read_str(buf, body + 4)
+            enc, _ = _read_str(buf, p)
+            if cid not in self.channels and enc == "cdr":
+                self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
+        elif op == 0x05:
+            cid, _seq, t = struct.unpack_from("<HIQ", buf, body)
+            self._latest = max(self._latest, t)
+            ch = self.channels.get(cid)
+            if ch is not None:
+                ch.singles.append((t, bytes(buf[body + 22 : body + length])))
+                self._loose += 1
+        elif op == 0x0C:
+            name, p = _read_str(buf, body)
+            (mlen,) = struct.unpack_from("<I", buf, p)
+            p, end, d = p + 4, p + 4 + mlen, {}
+            while p < end:
+                k, p = _read_str(buf, p)
+                v, p = _read_str(buf, p)
+                d[k] = v
+            self.metadata.setdefault(name, []).append(d)
+
+    def _chunk(self, data, body, length, at):
+        """The chunk record whose body starts at ``data[body]`` (the record at file byte ``at``)."""
+        _t0, t1, usize, crc = struct.unpack_from("<QQQI", data, body)
+        comp, p = _read_str(data, body + 28)
+        (csize,) = struct.unpack_from("<Q", data, p)
+        raw = data[p + 8 : p + 8 + csize]
+        try:
+            if comp == "zstd":
+                import zstandard
+
+                raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
+            elif comp == "lz4":
+                import lz4.frame
+
+                raw = lz4.frame.decompress(raw)
+            elif comp != "":
+                raise ControlError(f"{self.path}: unknown chunk compression {comp!r}")
+        except ControlError:
+            raise
+        except Exception as exc:
+            raise ControlError(f"{self.path}: corrupt chunk at byte {at}: {exc}") from None
+        if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
+            raise ControlError(f"{self.path}: chunk at byte {at} fails its size/CRC check")
+        self._records(bytes(raw))
+        self._latest = max(self._latest, t1)
+
+    def _records(self, buf: bytes) -> None:
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        n, pos = len(buf), 0
+        last: dict[tuple[int, int], int] = {}
+        while pos < n:
+            op, length = struct.unpack_from("<BQ", buf, pos)
+            body = pos + 9
+            if op == 0x05:
+                cid = struct.unpack_from("<H", buf, body)[0]
+                key = (cid, length)
+                prev = last.get(key)
+                last[key] = pos
+                if prev is not None:
+                    jumped = self._periodic(buf, arr, prev, pos)
+                    if jumped:
+                        pos += jumped
+                        last.clear()
+                        continue
+            self._record(op, buf, body, length)
+            pos = body + length
+        self._loose = 0
+
+    def _periodic(self, buf, arr, start, pos) -> int:
+        """If the records in [start, pos) repeat from pos on, decode all repeats at once; bytes consumed."""
+        period = pos - start
+        n = len(buf)
+        # Structure of one period: (offset, channel, length) of each record.
+        recs, p = [], start
+        while p < pos:
+            op, length = struct.unpack_from("<BQ", buf, p)
+            if op != 0x05:
+                return 0
+            recs.append((p - start, struct.unpack_from("<H", buf, p + 9)[0], length))
+            p += 9 + length
+        struct_cols = np.concatenate([np.arange(o, o + 11) for o, _, _ in recs])
+        reps = (n - pos) // period
+        if reps < 1:
+            return 0
+        proto = arr[start:pos][struct_cols]
+        if not np.array_equal(arr[pos : pos + period][struct_cols], proto):
+            return 0
+        block = arr[pos : pos + reps * period].reshape(reps, period)
+        ok = np.all(block[:, struct_cols] == proto, axis=1)
+        good = reps if ok.all() else int(np.argmin(ok))
+        block = block[:good]  # the first instance [start, pos) was read record by record
+        for off, cid, length in recs:
+            ch = self.channels.get(cid)
+            if ch is None:
+                continue
+            ts = block[:, off + 15 : off + 23].copy().view("<u8")[:, 0].astype(np.int64)
+            ch.blocks.append((ts, block[:, off + 31 : off + 9 + length]))
+        return good * period
+
+
+class _BagSource:
+    """Raw messages of a rosbag2 bag (folder, .mcap or .db3) via rosbags, in batches."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.metadata: dict[str, list[dict[str, str]]] = {}
+        self.truncated = False
+
+    def batches(self) -> Iterator[Batch]:
+        from rosbags.rosbag2 import Reader
+        from rosbags.rosbag2.errors import ReaderError
+
+        target = self.path.parent if self.path.suffix == ".db3" else self.path
+        try:
+            with Reader(target) as reader:
+                chans = {c.topic: _Channel(c.topic, c.msgtype) for c in reader.connections}
+                wanted = [c for c in reader.connections if c.topic in {t.name for t in LOG_TOPICS}]
+                n, latest = 0, 0
+                for conn, t, raw in reader.messages(connections=wanted):
+                    chans[conn.topic].singles.append((t, bytes(raw)))
+                    latest, n = max(latest, t), n + 1
+                    if n % BAG_BATCH == 0:
+                        yield {k: ch.take() for k, ch in chans.items() if ch}, latest
+                yield {k: ch.take() for k, ch in chans.items() if ch}, latest
+        except ReaderError as exc:
+            raise ControlError(f"{self.path}: not a readable rosbag2 bag: {exc}") from None
+
+
+# ============================================================================= decoding
+
+
+def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
+    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time."""
+    ts_all, blocks_all = [], [[] for _ in range(n_blocks)]
+    for log_t, rows in ch.rows():
+        try:
+            if layout is None:
+                raise ConversionError("no fixed layout")
+            stamps, blocks = layout.decode(rows)  # checks every constant byte
+        except ConversionError:
+            stamps, blocks = _decode_slow(ch, rows, log_t, n_blocks)
+        ts_all.append(log_t if stamps is None else stamps)
+        for i, b in enumerate(blocks):
+            blocks_all[i].append(b)
+    if not ts_all:
+        return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in range(n_blocks)]
+    ts = np.concatenate(ts_all)
+    order = np.argsort(ts, kind="stable")
+    return ts[order], [np.concatenate(b)[order] for b in blocks_all]
+
+
+def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: int):
+    """Per-message decode (other layouts, e.g. foreign frame ids) with full checks.
+
+    Header stamps where the type has a header, else ``log_t`` (Float64MultiArray).
+    """
+    from ltdm_msgs_py import convert
+
+    types = plain_types()
+    stamps, cols = [], [[] for _ in range(n_blocks)]
+    try:
+        for row in rows:
+            msg = convert.deserialize(row.tobytes(), ch.typename, types)
+            if ch.typename == "sensor_msgs/msg/JointState":
+                names = arm.JOINT_NAMES if ch.topic == topics.JOINT_STATES.name else arm.MUSCLE_NAMES
+                _t, *vals = convert.joint_state_to_arrays(msg, names)
+                stamps.append(convert.time_to_ns(msg.header.stamp))
+            elif ch.typename == "geometry_msgs/msg/PointStamped":
+                _, p = convert.point_stamped_to_numpy(msg)
+                vals = [p]
+                stamps.append(convert.time_to_ns(msg.header.stamp))
+            elif ch.typename == "std_msgs/msg/Float64MultiArray":
+                vals = [np.asarray(msg.data, dtype=float)]
+            else:
+                raise ControlError(f"topic {ch.topic}: unexpected type {ch.typename}")
+            for i in range(n_blocks):
+                cols[i].append(vals[i])
+    except ConversionError as exc:
+        raise ControlError(f"topic {ch.topic}: {exc}") from None
+    st = np.array(stamps, dtype=np.int64) if stamps else np.asarray(log_t, np.int64)
+    return st, [np.array(c, dtype=float).reshape(len(rows), -1) for c in cols]
+
+
+class _Series:
+    """Decoded messages of one topic not yet handed out: stamps (M,) ns, values [(M, width)].
+
+    Held as the list of per-batch arrays (each sorted by stamp) until a trial needs them.
+    """
+
+    def __init__(self, n_blocks: int):
+        self.ts: list[np.ndarray] = []
+        self.vals: list[list[np.ndarray]] = [[] for _ in range(n_blocks)]
+        self.seen = False
+        self._ordered = True  # the batches follow each other in time
+
+    def add(self, ts: np.ndarray, vals: list[np.ndarray]) -> None:
+        if len(ts):
+            if self.ts and ts[0] < self.ts[-1][-1]:
+                self._ordered = False
+            self.seen = True
+            self.ts.append(ts)
+            for dst, v in zip(self.vals, vals, strict=True):
+                dst.append(v)
+
+    def arrays(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Everything held, sorted by stamp (stable), as one array per block."""
+        if not self.ts:
+            return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in self.vals]
+        if len(self.ts) == 1:
+            return self.ts[0], [v[0] for v in self.vals]
+        ts = np.concatenate(self.ts)
+        vals = [np.concatenate(v) for v in self.vals]
+        if not self._ordered:
+            order = np.argsort(ts, kind="stable")
+            ts, vals = ts[order], [v[order] for v in vals]
+            self._ordered = True
+        self.ts, self.vals = [ts], [[v] for v in vals]
+        return ts, vals
+
+    def drop_before(self, cut: int, keep_last: bool) -> None:
+        """Forget rows stamped before ``cut`` ns (all but the last of them if ``keep_last``)."""
+        if not self.ts:
+            return
+        if self._ordered:  # cheap exits: nothing (more) to forget
+            first = self.ts[0]
+            if first[0] >= cut:
+                return
+            second = first[1] if len(first) > 1 else self.ts[1][0] if len(self.ts) > 1 else cut
+            if keep_last and second >= cut:  # only the one row to keep is before cut
+                return
+        ts, vals = self.arrays()
+        i = int(np.searchsorted(ts, cut, side="left"))
+        if keep_last and i > 0:
+            i -= 1
+        if i:
+            self.ts, self.vals = [ts[i:].copy()], [[v[i:].copy()] for v in vals]
+
+
+# ============================================================================= streaming
+
+
+class LogStream:
+    """The trials of a log, read in one pass with one trial in memory at a time.
+
+    Iterate to get :class:`Trial` objects in order (each iteration re-reads the
+    file); :attr:`metadata`, :attr:`truncated`, :attr:`message_count` and
+    :attr:`iterations` describe what the last pass has read so far (all of the log
+    once it ends). Our Recorder writes the experiment metadata before any message,
+    so :attr:`experiment` is there when the first trial is.
+
+    Args:
+        path: an MCAP file written by the Recorder or ``ros2 bag record``, a rosbag2
+            sqlite3 ``.db3`` file, or a rosbag2 bag folder.
+        require: topics that must have messages (ControlError before the first trial).
+        only: iteration indices to hand out (None: all). The others are still read
+            (their span is needed) but not assembled; the pass ends after the last
+            wanted one.
+
+    Raises (when iterated):
+        ControlError: missing file, not a log (foreign file), corrupt chunk, missing
+            topics, messages of the wrong size.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        require: Collection[topics.Topic] = (topics.EE_MEASURED, topics.EE_DESIRED),
+        only: Collection[int] | None = None,
+    ):
+        self.path = Path(path)
+        self.require = tuple(require)
+        self.only = None if only is None else {int(k) for k in only}
+        self.metadata: dict[str, list[dict[str, str]]] = {}
+        self.truncated = False
+        self.message_count = 0
+        self.iterations: list[tuple[int, bool]] = []
+
+    @property
+    def experiment(self) -> dict[str, str]:
+        """The "ltdm_experiment" metadata record ({} if none (yet))."""
+        return _experiment(self.metadata)
+
+    def _source(self):
+        path = self.path
+        if not path.exists():
+            raise ControlError(f"{path}: no such file or bag folder")
+        head = b""
+        if path.is_file():
+            with open(path, "rb") as fh:
+                head = fh.read(8)
+        if head == MAGIC:
+            return _McapSource(path)
+        if path.is_dir() or path.suffix == ".db3":
+            return _BagSource(path)
+        raise ControlError(f"{path}: neither an MCAP file nor a rosbag2 bag")
+
+    def __iter__(self) -> Iterator[Trial]:
+        src = self._source()
+        self.metadata = src.metadata
+        self.message_count = 0
+        self.iterations = []
+        self.truncated = False
+        asm = _Assembler(self.path, self.only, self._count)
+        checked = False
+        wanted = None if self.only is None else set(self.only)
+        try:
+            for batch, latest in src.batches():
+                asm.add(batch)
+                for trial in asm.ready(latest):
+                    if not checked:
+                        self._check_required(asm)
+                        checked = True
+                    yield trial
+                    if wanted is not None:
+                        wanted.discard(trial.k)
+                if wanted is not None and not wanted and self.only:
+                    return
+            self.truncated = src.truncated
+            if not checked:
+                self._check_required(asm)
+            yield from asm.ready(None)
+        finally:
+            self.truncated = self.truncated or src.truncated
+            self.iterations = list(asm.iterations)
+
+    def _count(self, n: int) -> None:
+        self.message_count += n
+
+    def _check_required(self, asm: _Assembler) -> None:
+        missing = [t.name for t in self.require if not asm.seen(t.name)]
+        if missing:
+            raise ControlError(f"{self.path}: no messages on {', '.join(missing)}")
+
+
+class _Assembler:
+    """Decoded series and experiment-state events -> trials, as the data arrives."""
+
+    def __init__(self, path: Path, only: set[int] | None, count: Callable[[int], None]):
+        self.path, self.only, self.count = path, only, count
+        self.layouts = fixed_layouts()
+        self.ee = _Series(1)
+        self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
+        self.summaries: dict[int, dict[str, float]] = {}
+        self.events: list[tuple[int, str]] = []
+        self.n_spans_done = 0  # spans (trials) already handed out or skipped
+        self.iterations: list[tuple[int, bool]] = []
+        self.types = plain_types()
+        self.first_ee: int | None = None
+        self.last_ee: int | None = None
+
+    def seen(self, topic: str) -> bool:
+        if topic == topics.EE_MEASURED.name:
+            return self.ee.seen
+        if topic in self.series:
+            return self.series[topic][0].seen
+        return topic == topics.ITERATION.name and bool(self.summaries)
+
+    def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int):
+        ts, vals = _decode_rows(ch, self.layouts.get(topic.name), n_blocks)
+        self.count(len(ts))
+        for v in vals:
+            if len(ts) and v.shape[1:] != (width,):
+                raise ControlError(
+                    f"{self.path}: {topic.name} has {v.shape[1:]} values per message, expected {width}"
+                )
+        return ts, vals
+
+    def add(self, batch: dict[str, _Channel]) -> None:
+        """Decode one batch of raw messages into the series, summaries and events."""
+        ch = batch.get(topics.EE_MEASURED.name)
+        if ch:
+            ts, vals = self._decode(ch, topics.EE_MEASURED, 1, 3)
+            self.ee.add(ts, vals)
+            if len(ts):
+                self.first_ee = int(ts[0]) if self.first_ee is None else min(self.first_ee, int(ts[0]))
+                self.last_ee = int(ts[-1]) if self.last_ee is None else max(self.last_ee, int(ts[-1]))
+        for topic, nb, width, _names in _SERIES:
+            ch = batch.get(topic.name)
+            if ch:
+                self.series[topic.name][0].add(*self._decode(ch, topic, nb, width))
+        ch = batch.get(topics.ITERATION.name)
+        if ch:
+            _, (rows,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
+            for row in rows:
+                self.summaries[int(row[0])] = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
+        ch = batch.get(topics.EXPERIMENT_STATE.name)
+        if ch:
+            new = []
+            for t, rows in ch.rows():
+                for ti, row in zip(t, rows, strict=True):
+                    new.append((int(ti), self.types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
+            self.events.extend(new)
+            self.events.sort(key=lambda e: e[0])
+
+    def _spans(self, final: bool) -> list[tuple[int, int, int, bool]]:
+        """(k, start ns, end ns, complete) of every trial whose end is known (all if ``final``)."""
+        starts = [(i, t, s) for i, (t, s) in enumerate(self.events) if s.startswith("running ")]
+        t_end = self.last_ee + 1 if self.last_ee is not None else 0
+        if not starts:
+            return [(0, self.first_ee or 0, t_end, True)] if final else []
+        spans = []
+        for i, t, s in starts:
+            try:
+                k = int(s.split()[1])
+            except (IndexError, ValueError):
+                raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
+            if i + 1 < len(self.events):
+                spans.append((k, t, self.events[i + 1][0] + 1, True))
+            elif final:
+                spans.append((k, t, t_end, False))
+        return spans
+
+    def ready(self, latest: int | None) -> Iterator[Trial]:
+        """Trials whose data is all in: ended at least HOLD_MARGIN_NS before ``latest`` (None: log end)."""
+        spans = self._spans(final=latest is None)
+        for k, t0, t1, complete in spans[self.n_spans_done :]:
+            if latest is not None and latest < t1 + HOLD_MARGIN_NS:
+                break
+            self.n_spans_done += 1
+            self.iterations.append((k, complete))
+            if self.only is None or k in self.only:
+                yield self._trial(k, t0, t1, complete)
+            if complete:
+                self._forget(t1)
+        if latest is not None:
+            pending = spans[self.n_spans_done :]
+            # data before the next trial's start is never needed again
+            nxt = [t0 for _, t0, _, _ in pending]
+            if not nxt and self.events and self.events[-1][1].startswith("running "):
+                nxt = [self.events[-1][0]]
+            if nxt:
+                self._forget(min(nxt))
+
+    def _forget(self, cut: int) -> None:
+        self.ee.drop_before(cut, keep_last=False)
+        for s, _, _ in self.series.values():
+            s.drop_before(cut, keep_last=True)
+
+    def _trial(self, k: int, t0: int, t1: int, complete: bool) -> Trial:
+        ee_t, (ee,) = self.ee.arrays()
+        if not len(ee_t):
+            ee = np.zeros((0, 3))
+        sel = (ee_t >= t0) & (ee_t < t1) if complete else ee_t >= t0
+        t = ee_t[sel]
+        out = {"ee": ee[sel]}
+        for s, width, names in self.series.values():
+            ts, vals = s.arrays()
+            if not len(ts):
+                for nm in names:
+                    out[nm] = np.full((len(t), width), np.nan)
+                continue
+            idx = np.searchsorted(ts, t, side="right") - 1
+            for nm, v in zip(names, vals, strict=True):
+                col = v[np.clip(idx, 0, None)]
+                col[idx < 0] = np.nan
+                out[nm] = col
+        return Trial(k=k, complete=complete, t=t / 1e9, summary=self.summaries.get(k), **out)
+
+
+def read_log(
+    path: str | os.PathLike,
+    *,
+    require: Collection[topics.Topic] = (topics.EE_MEASURED, topics.EE_DESIRED),
+    only: Collection[int] | None = None,
+) -> Log:
+    """Read a log into memory: every trial (or those in ``only``), see :class:`LogStream`.
+
+    A 100-iteration x 60 s log needs ~15 GB this way; iterate a :class:`LogStream`
+    instead to hold one trial at a time.
+
+    Raises:
+        ControlError: missing file, not a log (foreign file), corrupt chunk, missing topics.
+    """
+    stream = LogStream(path, require=require, only=only)
+    trials = list(stream)
+    return Log(
+        path=stream.path,
+        trials=trials,
+        metadata=stream.metadata,
+        truncated=stream.truncated,
+        message_count=stream.message_count,
+        iterations=stream.iterations,
+    )
