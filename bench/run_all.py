@@ -1,6 +1,6 @@
 """Every benchmark of the suite in one run, each figure beside the baseline it is divided by.
 
-    .venv/bin/python -P bench/run_all.py [--quick] [--profile]
+    .venv/bin/python -P bench/run_all.py [--quick] [--profile] [--big-log LOG]
 
 No absolute pass/fail: every figure is a ratio to a baseline measured in the same process,
 a few seconds apart, so a loaded or slow machine shifts both. Raw microseconds are printed
@@ -12,7 +12,8 @@ Figures (baseline in brackets):
 * driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
 * link round trip p50/p99 at 1 kHz, hub emulator on the real plant [bare UDP echo on loopback];
 * ``ltdm analyze`` messages per second [the independent ``mcap`` reader iterating the same log],
-  and the extrapolated time for a 100-iteration x 60 s log;
+  and the extrapolated time for a 100-iteration x 60 s log; with ``--big-log`` the measured
+  wall time and peak memory of ``analyze`` on a real log of that size [the 60 s target];
 * ROS lock-step loop periods/s, sim_node + controller_node in ``ltdm up sim``'s composition
   (7 publishes, 5 takes per period) [a bare rclpy ping-pong, 2 publishes and 2 takes per round
   trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py;
@@ -251,10 +252,39 @@ def analyze_rate(table: Table, log: Path) -> None:
     )
 
 
+def analyze_big(table: Table, log: Path) -> None:
+    """Wall time and peak memory of ``analyze`` on a real (e.g. 100 x 60 s) log, in a fresh process."""
+    import json
+    import subprocess
+
+    code = (
+        "import json, resource, sys, time\n"
+        "from ltdm_control.analysis import analyze\n"
+        "t0 = time.perf_counter(); rep = analyze(sys.argv[1]); dt = time.perf_counter() - t0\n"
+        "run = rep.runs[0]\n"
+        "print(json.dumps({'s': dt, 'rss': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,\n"
+        "                  'n': run.log.message_count, 'k': len(run.metrics)}))\n"
+    )
+    cmd = [sys.executable, "-P", "-c", code, str(log)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    size = log.stat().st_size
+    table.add(
+        f"ltdm analyze of {log.name}: {r['k']} trials, {r['n']:.2e} messages, {size / 1e9:.1f} GB",
+        f"{r['s']:.1f} s, peak RSS {r['rss'] / 1e6:,.0f} MB", "60 s", r["s"] / 60.0,
+        "<= 1 for 100 x 60 s",
+    )  # fmt: skip
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="fewer steps and shorter runs (about 30 s)")
     p.add_argument("--profile", action="store_true", help="profile one ltdm run loop (top 10 cumulative)")
+    p.add_argument(
+        "--big-log",
+        type=Path,
+        help="also time `ltdm analyze` on this log (e.g. runs/study-ideal/compare/ddilc.mcap, 100 x 60 s)",
+    )
     ns = p.parse_args(argv)
     n = 1000 if ns.quick else 4000
     seconds = 0.3 if ns.quick else 1.0
@@ -273,6 +303,8 @@ def main(argv=None) -> None:
         codec(table, seconds)
         link(table, link_s)
         analyze_rate(table, log)
+        if ns.big_log is not None:
+            analyze_big(table, ns.big_log)
         if ns.profile:
             print(bench_loop.profile_loop(tmp / "prof", 10, duration, 2))
         ros_lockstep(table, 1.0 if ns.quick else 3.0, tmp)

@@ -114,3 +114,22 @@ def test_errors():
         analyze([])
     with pytest.raises(ControlError, match=r"\(N, 3\)"):
         ee_error_mm(np.zeros((4, 3)), np.zeros((4, 2)))
+
+
+def test_streamed_analysis_keeps_first_and_last_trial_and_all_metrics(runs):
+    from ltdm_control.analysis import analyze_log
+    from ltdm_control.logread import read_log
+
+    streamed = analyze(runs[1]).runs[0]
+    in_memory = analyze_log(read_log(runs[1]))
+    assert [tr.k for tr in streamed.log.trials] == [0, 3]
+    assert streamed.log.iterations == [(k, True) for k in range(4)]
+    assert [m.mean_mm for m in streamed.metrics] == [m.mean_mm for m in in_memory.metrics]
+
+
+def test_runs_of_one_controller_are_labelled_by_file(tmp_path):
+    a, b = tmp_path / "load00pct.mcap", tmp_path / "load10pct.mcap"
+    _write(a, 1.0, iters=1)
+    _write(b, 1.0, iters=1)
+    assert [r.name for r in analyze([a, b]).runs] == ["load00pct", "load10pct"]
+    assert [r.name for r in analyze([a, b], names=["x", "x"]).runs] == ["x", "x (2)"]

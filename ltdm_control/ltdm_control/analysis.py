@@ -191,6 +191,25 @@ def analyze_stream(
     return RunAnalysis(label, log, metrics)
 
 
+def _unique_labels(runs: list[RunAnalysis], given: bool) -> None:
+    """Make labels unique for tables and legends: runs that share a label taken from the
+    metadata (the controller, e.g. of a load sweep) take their file names instead; a
+    number is appended to what still clashes."""
+    if not given:
+        labels = [r.name for r in runs]
+        stems = [r.log.path.stem for r in runs]
+        for run, label, stem in zip(runs, labels, stems, strict=True):
+            if labels.count(label) > 1 and stems.count(stem) == 1:
+                run.name = stem
+    seen: dict[str, int] = {}
+    for run in runs:
+        if run.name in seen:
+            seen[run.name] += 1
+            run.name = f"{run.name} ({seen[run.name]})"
+        else:
+            seen[run.name] = 1
+
+
 @dataclass
 class Report:
     """Analysis of one or more runs (what ``ltdm analyze`` prints and plots)."""
@@ -259,11 +278,5 @@ def analyze(
     runs = []
     for i, p in enumerate(paths):
         runs.append(analyze_stream(LogStream(p), names[i] if names else None))
-    seen: dict[str, int] = {}
-    for run in runs:  # make labels unique for tables and legends
-        if run.name in seen:
-            seen[run.name] += 1
-            run.name = f"{run.name} ({seen[run.name]})"
-        else:
-            seen[run.name] = 1
+    _unique_labels(runs, given=names is not None)
     return Report(runs)
