@@ -631,18 +631,21 @@ def make_node(
             self._pub_cmd = ros.publisher(self, topics.TENSION_COMMAND, T)
             self._pub_act = ros.publisher(self, topics.ACTIVATION, T)
             self._pub_eed = ros.publisher(self, topics.EE_DESIRED, T)
-            # Hot path: one preallocated message per output topic, updated in place (rclpy
-            # serialises at publish, so reusing the object is safe).
-            self._out_cmd = convert.tension_command_writer(T)
-            self._out_act = convert.tension_command_writer(T)
-            self._out_eed = convert.PointStampedWriter(types=T)
+            # Hot path: measurements are taken and commands published as CDR bytes (no rclpy
+            # message objects; the same messages on the topics), one preallocated buffer per topic.
+            self._out_cmd = convert.CdrWriter.tension_command()
+            self._out_act = convert.CdrWriter.tension_command()
+            self._out_eed = convert.CdrWriter.point_stamped()
+            self._in_joints = convert.RawDecoder.joints(T)
+            self._in_muscles = convert.RawDecoder.muscles(T)
+            self._in_ee = convert.RawDecoder.point_stamped(T)
             self._monitor_every = int(values["monitor_every"])
             self._answers = 0
             subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
             if values["ee_source"] == "topic":
                 subs.append((topics.EE_MEASURED, self._on_ee))
             for topic, cb in subs:
-                ros.subscription(self, topic, cb, T)
+                ros.subscription(self, topic, cb, T, raw=True)
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
             from std_srvs.srv import Trigger
 
@@ -694,35 +697,39 @@ def make_node(
             except Exception:  # noqa: BLE001 - the context is going down
                 return False
 
-        def _on_joints(self, msg) -> None:
+        def _on_joints(self, data: bytes) -> None:
             if not self._listened():
                 return
             try:
-                _, q, qd, _ = convert.msg_to_joints(msg)
+                stamp_ns, q, qd, _ = self._in_joints.decode(data)
             except LtdmError as exc:
                 self.get_logger().warning(f"joint state ignored: {exc}", throttle_duration_sec=1.0)
                 return
             with self._lock:
-                self._answer(self.core.add("joints", convert.time_to_ns(msg.header.stamp), (q, qd)))
+                self._answer(self.core.add("joints", stamp_ns, (q, qd)))
 
-        def _on_muscles(self, msg) -> None:
+        def _on_muscles(self, data: bytes) -> None:
             if not self._listened():
                 return
             try:
-                _, length, velocity, tension = convert.msg_to_muscles(msg)
+                stamp_ns, length, velocity, tension = self._in_muscles.decode(data)
             except LtdmError as exc:
                 self.get_logger().warning(f"muscle state ignored: {exc}", throttle_duration_sec=1.0)
                 return
             part = (length, velocity, tension)
             with self._lock:
-                self._answer(self.core.add("muscles", convert.time_to_ns(msg.header.stamp), part))
+                self._answer(self.core.add("muscles", stamp_ns, part))
 
-        def _on_ee(self, msg) -> None:
+        def _on_ee(self, data: bytes) -> None:
             if not self._listened():
                 return
-            _, p = convert.point_stamped_to_numpy(msg)
+            try:
+                stamp_ns, p = self._in_ee.decode(data)
+            except LtdmError as exc:  # only bytes that are no PointStamped at all
+                self.get_logger().warning(f"hand position ignored: {exc}", throttle_duration_sec=1.0)
+                return
             with self._lock:
-                self._answer(self.core.add("ee", convert.time_to_ns(msg.header.stamp), p))
+                self._answer(self.core.add("ee", stamp_ns, p))
 
         def _on_poll(self) -> None:
             if self._closed:

@@ -26,6 +26,12 @@ serialises at ``publish``, so reusing the object is safe). The message they retu
 equals the one the builder above gives for the same arguments (tested), with the
 same checks (sizes; finiteness of commands).
 
+Serialized hot paths: :class:`CdrWriter` fills the CDR bytes of one fixed layout in place
+(for rclpy ``publish(bytes)``) with the writers' checks, and :class:`RawDecoder` decodes the
+bytes of a ``raw=True`` subscription, fast when they have the expected layout and through
+the full converter (same results, same errors) otherwise. The nodes use them so that no
+rclpy message object is built per control period; the messages on the topics are the same.
+
 Fast path: :class:`FixedLayout` precomputes the CDR bytes of the fixed layouts
 recorded at every control step (JointState with fixed names, a labelled
 Float64MultiArray of fixed size, PointStamped) and only packs the stamp and the
@@ -625,6 +631,14 @@ class FixedLayout:
         b.string(frame_id)
         return cls("geometry_msgs/msg/PointStamped", b, stamp, [(b.f64_fixed(3), 3)])
 
+    @classmethod
+    def clock(cls) -> FixedLayout:
+        """rosgraph_msgs/Clock (a stamp and nothing else)."""
+        b = _CdrBuilder()
+        stamp = b.u32(0)
+        b.u32(0)
+        return cls("rosgraph_msgs/msg/Clock", b, stamp, [])
+
     # -- encode
     def encode(self, stamp_ns: int, *blocks: Any) -> bytes:
         """CDR bytes of one message.
@@ -687,6 +701,231 @@ class FixedLayout:
             stamps = sec * _NS + nsec
         out = [rows[:, off : off + 8 * n].copy().view("<f8").astype(np.float64) for off, n in self.blocks]
         return stamps, out
+
+
+# --------------------------------------------------------------------------- serialized hot paths
+#
+# The node hot paths publish CDR bytes and take CDR bytes (rclpy ``publish(bytes)`` and
+# ``create_subscription(..., raw=True)``): no rclpy message object is built on either side.
+# The bytes are those of the messages above (same type, same values; only the alignment
+# padding differs, which Fast-CDR leaves uninitialised anyway), so a subscriber cannot tell.
+
+_LITTLE = struct.pack("=d", 1.0) == struct.pack("<d", 1.0)  # CDR_LE floats are native floats
+
+
+class CdrWriter:
+    """One preallocated serialized message of a :class:`FixedLayout`, updated in place.
+
+    ``fill(stamp_ns, *blocks)`` writes the stamp and the float blocks into the CDR buffer
+    and returns its bytes, for ``rclpy`` ``Publisher.publish(bytes)``. The checks are those
+    of the message writers above (:class:`JointStateWriter` ...): sizes always, finiteness if
+    ``finite`` (commands); a rejected fill changes nothing. The bytes equal rosbags'
+    ``serialize_cdr`` of the builder's message, and rclpy's on every non-padding byte.
+
+    Build with :meth:`joint_state`, :meth:`float_array`, :meth:`tension_command`,
+    :meth:`point_stamped` or :meth:`clock`.
+    """
+
+    def __init__(self, layout: FixedLayout, whats: Sequence[str], *, finite: bool = False) -> None:
+        if not _LITTLE:  # pragma: no cover - every ROS 2 tier-1 platform is little-endian
+            raise ConversionError("CdrWriter: needs a little-endian machine")
+        if len(whats) != len(layout.blocks):
+            raise ConversionError("CdrWriter: one name per float block")
+        self.layout = layout
+        self._buf = bytearray(layout.template)
+        self._views = tuple(
+            np.frombuffer(self._buf, dtype=np.float64, count=n, offset=off) for off, n in layout.blocks
+        )
+        self._whats = tuple(whats)
+        self._stamp_offset = layout.stamp_offset
+        self.finite = bool(finite)
+
+    @classmethod
+    def joint_state(cls, names: Sequence[str], fields: int = 3, frame_id: str = BASE_FRAME) -> CdrWriter:
+        """JointState with fixed ``names``: ``fields`` (1..3) of position, velocity, effort."""
+        if fields not in (1, 2, 3):
+            raise ConversionError(f"CdrWriter: fields must be 1, 2 or 3, got {fields}")
+        keys = ("position", "velocity", "effort")
+        whats = [f"JointState.{keys[k]}" for k in range(fields)]
+        return cls(FixedLayout.joint_state(names, frame_id, fields), whats)
+
+    @classmethod
+    def float_array(cls, label: str = "muscles", size: int = arm.N_MUSCLES, *, finite: bool = True):
+        """Labelled Float64MultiArray (see :func:`float_array_msg`)."""
+        return cls(FixedLayout.float_array(label, size), [f"Float64MultiArray[{label}]"], finite=finite)
+
+    @classmethod
+    def tension_command(cls) -> CdrWriter:
+        """The tension command (or activation): 15 finite values, labelled "muscles"."""
+        return cls.float_array("muscles", arm.N_MUSCLES, finite=True)
+
+    @classmethod
+    def point_stamped(cls, frame_id: str = BASE_FRAME) -> CdrWriter:
+        """PointStamped in ``frame_id`` (NaN allowed)."""
+        return cls(FixedLayout.point_stamped(frame_id), ["PointStamped"])
+
+    @classmethod
+    def clock(cls) -> CdrWriter:
+        """rosgraph_msgs/Clock."""
+        return cls(FixedLayout.clock(), [])
+
+    def fill(self, *args: Any) -> bytes:
+        """CDR bytes with ``args`` = (stamp_ns, *blocks) for a stamped layout, else (*blocks,)."""
+        if self._stamp_offset is not None:
+            if not args:
+                raise ConversionError(f"CdrWriter({self.layout.typename}): a stamp first")
+            stamp_ns, blocks = args[0], args[1:]
+        else:
+            stamp_ns, blocks = None, args
+        if len(blocks) != len(self._views):
+            raise ConversionError(
+                f"CdrWriter({self.layout.typename}): expected {len(self._views)} arrays, got {len(blocks)}"
+            )
+        if stamp_ns is not None:
+            sec, nsec = divmod(int(stamp_ns), _NS)
+            if not -(2**31) <= sec < 2**31:
+                raise ConversionError(f"time {stamp_ns} ns does not fit builtin_interfaces/Time")
+        if len(blocks) == 1:
+            _put(self._views[0], blocks[0], self._whats[0], self.finite)
+        elif blocks:  # check every block before writing any: a rejected fill changes nothing
+            arrs = [
+                _checked(v, vals, what, self.finite)
+                for v, vals, what in zip(self._views, blocks, self._whats, strict=True)
+            ]
+            for view, arr in zip(self._views, arrs, strict=True):
+                view[:] = arr
+        if stamp_ns is not None:
+            struct.pack_into("<iI", self._buf, self._stamp_offset, sec, nsec)
+        return bytes(self._buf)
+
+
+def _checked(view: np.ndarray, values: Any, what: str, finite: bool) -> np.ndarray:
+    """``values`` as a float64 array of ``view``'s size, checked as :func:`_put` checks it."""
+    arr = values if type(values) is np.ndarray and values.dtype == np.float64 else None
+    if arr is None or arr.ndim != 1:
+        return _vector(values, view.shape[0], what, finite=finite)
+    if arr.shape[0] != view.shape[0]:
+        raise ConversionError(f"{what}: expected {view.shape[0]} values, got {arr.shape[0]}")
+    if finite and not _is_finite(arr):
+        _vector(arr, None, what, finite=True)  # raises with the index and the value
+    return arr
+
+
+class CdrReader:
+    """Decodes serialized messages of one fixed layout without building a message object.
+
+    :meth:`read` returns ``(stamp_ns or None, [float blocks])`` (fresh float64 arrays) when the
+    bytes have this layout (every byte but the stamp, the floats and the alignment padding
+    equal to the layout's; Fast-CDR may append a few bytes of slack, which are ignored), and
+    None otherwise: the caller then decodes the full message (see :class:`RawDecoder`).
+    """
+
+    def __init__(self, layout: FixedLayout) -> None:
+        self.layout = layout
+        mask = bytearray(b"\xff" * layout.size)
+        if layout.stamp_offset is not None:
+            mask[layout.stamp_offset : layout.stamp_offset + 8] = bytes(8)
+        for off, n in layout.blocks:
+            mask[off : off + 8 * n] = bytes(8 * n)
+        for i in layout.padding.tolist():
+            mask[i] = 0
+        self._size = layout.size
+        self._mask = int.from_bytes(mask, "little")
+        self._const = int.from_bytes(layout.template, "little") & self._mask
+        self._blocks = layout.blocks
+        self._stamp_offset = layout.stamp_offset
+
+    def read(self, data: bytes) -> tuple[int | None, list[np.ndarray]] | None:
+        """(stamp ns, [blocks]) if ``data`` has this layout, else None."""
+        size = self._size
+        if len(data) < size or int.from_bytes(data[:size], "little") & self._mask != self._const:
+            return None
+        stamp = None
+        if self._stamp_offset is not None:
+            sec, nsec = struct.unpack_from("<iI", data, self._stamp_offset)
+            stamp = sec * _NS + nsec
+        return stamp, [np.frombuffer(data, np.float64, n, off).copy() for off, n in self._blocks]
+
+
+class RawDecoder:
+    """Serialized message (bytes of a ``raw=True`` subscription) -> what a converter returns.
+
+    ``decode(data)`` tries the fast layouts first (``fast(stamp_ns, blocks)`` builds the
+    result) and otherwise deserializes the message with ``types`` and returns
+    ``slow(msg)``: the full converter, with its checks and error messages. The two give the
+    same result for the same message (tested), so a sender using another layout (other
+    names, an empty velocity, ...) is decoded, or rejected, exactly as before.
+
+    Build with :meth:`joints`, :meth:`muscles`, :meth:`point_stamped` or :meth:`tension_command`.
+    """
+
+    def __init__(self, typename: str, readers, fast, slow, types: TypeProvider | None = None) -> None:
+        self.typename = typename
+        self._readers = tuple(readers)
+        self._fast = fast
+        self._slow = slow
+        self._types = types
+        self.fast_hits = 0
+        self.slow_hits = 0
+
+    def decode(self, data: bytes) -> Any:
+        """The converter's result for the message in ``data``; ConversionError if it is not valid."""
+        for reader in self._readers:
+            got = reader.read(data)
+            if got is not None:
+                out = self._fast(*got)
+                if out is not None:
+                    self.fast_hits += 1
+                    return out
+        self.slow_hits += 1
+        return self._slow(deserialize(data, self.typename, self._types))
+
+    @classmethod
+    def _joint_state(cls, names: Sequence[str], order: Sequence[int], types) -> RawDecoder:
+        n = len(names)
+
+        def fast(stamp, blocks):
+            while len(blocks) < 3:  # an empty velocity/effort decodes to NaN (joint_state_to_arrays)
+                blocks.append(np.full(n, np.nan))
+            return (stamp, *blocks)
+
+        def slow(msg):
+            _, *arrays = joint_state_to_arrays(msg, names)
+            return (time_to_ns(msg.header.stamp), *arrays)
+
+        readers = [CdrReader(FixedLayout.joint_state(names, BASE_FRAME, k)) for k in order]
+        return cls("sensor_msgs/msg/JointState", readers, fast, slow, types)
+
+    @classmethod
+    def joints(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """JOINT_STATES -> (stamp ns, q (7,), dq (7,), tau (7,)), as :func:`msg_to_joints`."""
+        return cls._joint_state(arm.JOINT_NAMES, (2, 3, 1), types)
+
+    @classmethod
+    def muscles(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """MUSCLE_STATES -> (stamp ns, length, velocity, tension), as :func:`msg_to_muscles`."""
+        return cls._joint_state(arm.MUSCLE_NAMES, (3, 2, 1), types)
+
+    @classmethod
+    def point_stamped(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """PointStamped -> (stamp ns, xyz (3,)), as :func:`point_stamped_to_numpy`."""
+
+        def slow(msg):
+            return time_to_ns(msg.header.stamp), point_stamped_to_numpy(msg)[1]
+
+        readers = [CdrReader(FixedLayout.point_stamped(BASE_FRAME))]
+        return cls("geometry_msgs/msg/PointStamped", readers, lambda stamp, b: (stamp, b[0]), slow, types)
+
+    @classmethod
+    def tension_command(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """TENSION_COMMAND -> tension (15,) N, as :func:`msg_to_tension_command` (NaN rejected)."""
+
+        def fast(stamp, blocks):
+            t = blocks[0]
+            return t if _is_finite(t) else None  # not finite: the full path raises with its message
+
+        readers = [CdrReader(FixedLayout.float_array("muscles", arm.N_MUSCLES))]
+        return cls("std_msgs/msg/Float64MultiArray", readers, fast, msg_to_tension_command, types)
 
 
 def serialize(msg: Any) -> bytes:

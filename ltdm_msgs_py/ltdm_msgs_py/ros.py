@@ -247,6 +247,14 @@ def publisher(node: Any, topic: Any, types: Any) -> Any:
     return node.create_publisher(types.get(topic.type), topic.name, qos_profile(topic.qos))
 
 
-def subscription(node: Any, topic: Any, callback: Callable[[Any], None], types: Any) -> Any:
-    """``node``'s subscription to ``topic`` (a ``topics.Topic``) with its message type and QoS."""
-    return node.create_subscription(types.get(topic.type), topic.name, callback, qos_profile(topic.qos))
+def subscription(
+    node: Any, topic: Any, callback: Callable[[Any], None], types: Any, *, raw: bool = False
+) -> Any:
+    """``node``'s subscription to ``topic`` (a ``topics.Topic``) with its message type and QoS.
+
+    ``raw``: the callback gets the serialized message (CDR bytes) instead of a message object
+    (decode with ``convert.RawDecoder``); what is on the topic is the same.
+    """
+    return node.create_subscription(
+        types.get(topic.type), topic.name, callback, qos_profile(topic.qos), raw=raw
+    )

@@ -279,12 +279,14 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             self._pub_clock = None
             if self._lockstep:
                 self._pub_clock = ros.publisher(self, topics.CLOCK, T)
-            ros.subscription(self, topics.TENSION_COMMAND, self._on_command, T)
-            # Hot path: one preallocated message per topic, updated in place (rclpy serialises at publish).
-            self._out_clock = convert.ClockWriter(T)
-            self._out_joints = convert.JointStateWriter(arm.JOINT_NAMES, 2, types=T)
-            self._out_muscles = convert.JointStateWriter(arm.MUSCLE_NAMES, 3, types=T)
-            self._out_ee = convert.PointStampedWriter(types=T)
+            # Hot path: commands are taken and states published as CDR bytes (no rclpy message
+            # objects; the same messages on the topics), through one preallocated buffer per topic.
+            self._in_command = convert.RawDecoder.tension_command(T)
+            ros.subscription(self, topics.TENSION_COMMAND, self._on_command, T, raw=True)
+            self._out_clock = convert.CdrWriter.clock()
+            self._out_joints = convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2)
+            self._out_muscles = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
+            self._out_ee = convert.CdrWriter.point_stamped()
             self.create_timer(values["diagnostics_period"], self._publish_diagnostics)
             if self._lockstep:
                 self._startup = self.create_timer(values["startup_republish"], self._republish_initial)
@@ -305,9 +307,9 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 if name in changed:
                     self.core.values[name] = changed[name]
 
-        def _on_command(self, msg) -> None:
+        def _on_command(self, data: bytes) -> None:
             try:
-                tension = convert.msg_to_tension_command(msg)
+                tension = self._in_command.decode(data)
             except Exception as exc:  # a malformed message must not kill the sim
                 self.core.rejected += 1
                 self.core.last_error = f"command rejected: {exc}"
