@@ -39,6 +39,15 @@ def test_run_records_every_iteration_and_the_error_falls(run_log, capsys):
     assert "mean error" in out and "error_iterations.png" in out
 
 
+def test_repeated_set_options_all_apply(tmp_path, capsys):
+    """`--set a=1 --set b=2` applies both (argparse's plain nargs="+" kept only the last)."""
+    argv = ["run", "--config", DEMO, "--set", "trajectory.duration=1.0", "--set", "experiment.iterations=1"]
+    assert main([*argv, "--set", "record.enabled=false", "ddilc.kp=120"]) == 0
+    out = capsys.readouterr().out
+    assert "1 iterations of 1.0 s" in out, out
+    assert not list(tmp_path.iterdir())
+
+
 def test_no_recorded_file_is_overwritten_unless_asked(run_log, capsys):
     size = run_log.stat().st_size
     assert main(["run", "--iterations", "1", "--out", str(run_log), *SHORT]) == 2

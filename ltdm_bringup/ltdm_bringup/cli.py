@@ -161,7 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p):
         p.add_argument("--config", help="YAML config (default: ltdm_bringup/config/run.yaml)")
         p.add_argument(
-            "--set", nargs="+", metavar="KEY=VALUE", help="override parameters (see `ltdm params`)"
+            "--set",
+            nargs="+",
+            action="extend",
+            metavar="KEY=VALUE",
+            help="override parameters (see `ltdm params`); repeatable, the last value of a key wins",
         )
 
     p = sub.add_parser("run", help="one experiment on the MuJoCo arm, recorded to MCAP")
