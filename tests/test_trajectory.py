@@ -101,6 +101,16 @@ def test_duration_scaling_and_prefix():
     np.testing.assert_allclose(prefix.q, slow.q[:501], atol=1e-6)
 
 
+def test_fast_traversal_of_a_reachable_path_is_not_called_unreachable():
+    """Reachability is a property of the path, not of its speed: a 0.5 s traversal (where the
+    coarse CLIK grid lags) is solved at every control sample instead of being rejected."""
+    fast = T.build(duration=0.5, dt=1e-3)
+    ik = K.IKConfig()
+    assert np.linalg.norm(K.fk_batch(fast.q) - fast.p, axis=1).max() <= ik.tol
+    assert np.all(fast.q >= arm.JOINT_LOWER + ik.margin - 1e-12)
+    assert np.all(fast.q <= arm.JOINT_UPPER - ik.margin + 1e-12)
+
+
 def test_unreachable_path_is_rejected_naming_the_sample():
     far = T.SinePath((1.5, 0.0, 0.0), (0, 1, 0), (0, 0, 1))
     with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0 s, point \[1\.5"):

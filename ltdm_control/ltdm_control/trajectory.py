@@ -330,26 +330,37 @@ def build(
     s, _ = timing(t)
     p = path.positions(s)
 
-    # CLIK on a coarser grid, then a cubic spline of the joint path at the control period.
-    step = max(1, int(round(ik_dt / dt)))
-    idx = np.arange(0, n, step)
-    if idx[-1] != n - 1:
-        idx = np.append(idx, n - 1)
-    tc = t[idx]
-    sc, sdc = timing(tc)
     if q0 is None:
         try:
             q0 = K.ik_point(p[0], None, ik)
         except K.KinematicsError as exc:
             raise TrajectoryError(f"sample 0 (t = 0 s, point {np.round(p[0], 6).tolist()} m): {exc}") from exc
-    res = K.ik_path(path.positions(sc), float(np.mean(np.diff(tc))) if tc.size > 1 else dt, q0, ik,
-                    pd=path.velocities(sc, sdc))  # fmt: skip
-    if step == 1:
-        q, qd = np.array(res.q), np.array(res.qd)
-    else:
+
+    def solve(step: int) -> tuple[np.ndarray, np.ndarray]:
+        """CLIK every ``step`` control samples, then a cubic spline of the joint path at ``dt``."""
+        idx = np.arange(0, n, step)
+        if idx[-1] != n - 1:
+            idx = np.append(idx, n - 1)
+        tc = t[idx]
+        sc, sdc = timing(tc)
+        res = K.ik_path(path.positions(sc), float(np.mean(np.diff(tc))) if tc.size > 1 else dt, q0, ik,
+                        pd=path.velocities(sc, sdc))  # fmt: skip
+        if step == 1:
+            return np.array(res.q), np.array(res.qd)
         spline = CubicSpline(tc, res.q, axis=0)
-        q, qd = spline(t), spline(t, 1)
-    _check(t, p, q, ik)
+        return spline(t), spline(t, 1)
+
+    step = max(1, int(round(ik_dt / dt)))
+    q, qd = solve(step)
+    try:
+        _check(t, p, q, ik)
+    except TrajectoryError:
+        if step == 1:
+            raise
+        # A fast path: the coarse CLIK lags or the spline between its samples misses by more
+        # than ik.tol. Solve at every control sample before calling the path unreachable.
+        q, qd = solve(1)
+        _check(t, p, q, ik)
     y, yd = mmap.path(q, qd)
     return Trajectory(t=t, p=p, q=q, qd=qd, y=y, yd=yd, dt=float(dt))
 
