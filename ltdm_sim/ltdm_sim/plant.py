@@ -147,8 +147,10 @@ class ArmPlant:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._ten_length, self._ten_velocity = d.ten_length, d.ten_velocity
         self._ee_pos = d.site_xpos[self._ee]
-        self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        # A live view of the bad-acceleration warning counter (d.warning[i] builds a new one per call).
+        self._badqacc = d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
         self._cmd = np.empty(arm.N_MUSCLES)
+        self._no_tension = np.zeros(arm.N_MUSCLES)
         self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
         self._set_payload(c.payload)
         self.reset()
@@ -237,12 +239,18 @@ class ArmPlant:
             SimError: wrong shape or non-finite command, or the simulation diverged.
         """
         x = tension_cmd
-        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != (arm.N_MUSCLES,):
+        # One test for the usual command, a finite float64 (15,) array: |x|^2 finite <=> all
+        # finite. Anything else (or an absurd ~1e154 N that overflows |x|^2) takes the exact
+        # checks, which raise on a wrong shape or NaN/inf.
+        if (
+            type(x) is not np.ndarray
+            or x.dtype != np.float64
+            or x.shape != (arm.N_MUSCLES,)
+            or not math.isfinite(x.dot(x))
+        ):
             x = _as_vector(x, arm.N_MUSCLES, "tension command")
-        elif not math.isfinite(x @ x):  # NaN/inf (or absurd ~1e154 N) commands
-            x = _as_vector(x, arm.N_MUSCLES, "tension command")  # raises on NaN/inf
         cmd = self._cmd  # the command is not kept past this call: a reused buffer
-        np.minimum(np.maximum(x, 0.0, out=cmd), self._max, out=cmd)
+        np.minimum(np.maximum(x, self._no_tension, out=cmd), self._max, out=cmd)
         m, d, fx = self.model, self.data, self.effects
         if fx.plain:
             applied = fx.plain_command(cmd)
@@ -252,12 +260,12 @@ class ArmPlant:
         self._ctrl[:] = applied
         mujoco.mj_step2(m, d)
         if self._substeps > 1:
-            mujoco.mj_step(m, d, nstep=self._substeps - 1)
+            mujoco.mj_step(m, d, self._substeps - 1)  # nstep, positional: a keyword costs ~0.4 us
         mujoco.mj_step1(m, d)
         qvel = self._qvel
         # |qvel|^2 finite <=> all finite (the exact test only when it is not, e.g. an overflow).
-        diverged = not math.isfinite(qvel @ qvel) and not np.isfinite(qvel).all()
-        if diverged or d.warning[self._badqacc].number:
+        diverged = not math.isfinite(qvel.dot(qvel)) and not np.isfinite(qvel).all()
+        if diverged or self._badqacc.number:
             raise SimError(f"the simulation diverged at t = {self.time:.4f} s")
         self._steps += 1
         return self._measure()
