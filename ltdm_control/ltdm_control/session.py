@@ -39,6 +39,7 @@ Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -353,10 +354,13 @@ class ExperimentSession:
         u = self.controller.step(i, m)
         f = self._tension(u, m)
         e = m.ee_pos
-        d = self._p_d[i] - e
-        self._err[i] = np.sqrt(d @ d)
-        if self.recorder is not None:
-            self.recorder.write_step(
+        p_d = self._p_d[i]
+        d = p_d - e
+        # The hand's error (m); d.dot(d) is the BLAS dot of ``d @ d`` at under half its call cost.
+        self._err[i] = math.sqrt(d.dot(d))
+        rec = self.recorder
+        if rec is not None:
+            rec.write_step(
                 m.t,
                 q=m.q,
                 dq=m.qd,
@@ -367,10 +371,11 @@ class ExperimentSession:
                 command=f,
                 activation=u,
                 ee=e,
-                ee_desired=self._p_d[i],
+                ee_desired=p_d,
             )
-        self._i = i + 1
-        if self._i == self.n:
+        i += 1
+        self._i = i
+        if i == self.n:
             self._end_trial(m)
         return f
 
