@@ -93,6 +93,8 @@ from . import ControlError, kernels
 from .controller import Controller, check_trajectory, zero_phase_lowpass
 from .controller_params import DDILC_PARAMS, section
 
+_F8 = np.dtype(np.float64)
+
 # ---------------------------------------------------------------------------
 # The steps of Table 1, each a pure function (testable against a hand computation)
 # ---------------------------------------------------------------------------
@@ -419,12 +421,11 @@ class DdilcCore:
         if not 0 <= i < self._n:
             raise ControlError(f"DDILC: sample {i} outside the trial's 0..{self._n - 1}")
         m = self.m
-        if type(y) is not np.ndarray or y.dtype != np.float64 or not y.flags.c_contiguous:
+        # The kernel's one signature: float64 (m,), C-contiguous, aligned, writable (flags.carray).
+        if type(y) is not np.ndarray or y.dtype is not _F8 or not y.flags.carray:
             y = np.array(y, dtype=float)
         if y.shape != (m,):
             raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
-        if not y.flags.writeable:
-            y = y.copy()
         u = np.empty(m)
         try:
             resets, sat = kernels.ddilc_step(

@@ -75,6 +75,11 @@ from ltdm_msgs_py import arm
 
 from . import ControlError, kernels
 
+#: The inputs the compiled step takes as they are: float64 (15,) arrays, C-contiguous, aligned,
+#: writable (``flags.carray``); anything else is converted first (one compilation for all runs).
+_KERNEL_SHAPE = (arm.N_MUSCLES,)
+_F8 = np.dtype(np.float64)
+
 
 class MuscleError(ControlError):
     """Bad muscle parameters or inputs of the Hill-type model."""
@@ -545,6 +550,7 @@ class HillMuscles:
         #: Total iterations of the fiber solve so far (diagnostics).
         self.iterations = 0
         self._initialised = False
+        self._kernel_ready = False  # compiled backend and initialised: step() goes to the kernel
         try:
             compiled = kernels.use_compiled(backend, "HillMuscles")
         except ValueError as exc:
@@ -665,6 +671,7 @@ class HillMuscles:
         self._vn_prev = np.zeros(arm.N_MUSCLES)
         self._tension = self._f0 * f_t(self._strain(self._lm, l_mt), self._eps0, self._c.k_toe, self._c.f_toe)
         self._initialised = True
+        self._kernel_ready = self.backend == "numba"
         return self.tension
 
     def step(self, u, l_mt, v_mt) -> np.ndarray:
@@ -675,7 +682,7 @@ class HillMuscles:
         Raises:
             MuscleError: wrong shapes, u outside [0, 1], non-finite or non-positive lengths.
         """
-        if self.backend == "numba" and self._initialised:
+        if self._kernel_ready:
             return self._step_kernel(u, l_mt, v_mt)
         u = self._vec(u, "u")
         l_mt = self._vec(l_mt, "l_mt")
@@ -762,17 +769,30 @@ class HillMuscles:
     @staticmethod
     def _kvec(x, name: str) -> np.ndarray:
         """``x`` as a float64 (15,) array the kernel takes without a new compilation."""
-        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != (arm.N_MUSCLES,):
+        if type(x) is not np.ndarray or x.dtype != np.float64 or x.shape != _KERNEL_SHAPE:
             x = HillMuscles._vec(x, name)
-        flags = x.flags
-        if not (flags.c_contiguous and flags.writeable):
+        if not x.flags.carray:
             x = np.array(x, dtype=float)
         return x
 
     def _step_kernel(self, u, l_mt, v_mt) -> np.ndarray:
         """:meth:`step` by the compiled kernel (same checks, same results to rounding)."""
-        kv = self._kvec
-        u, l_mt, v_mt = kv(u, "u"), kv(l_mt, "l_mt"), kv(v_mt, "v_mt")
+        # The usual inputs (the session's: fresh float64 (15,) arrays) pass in one expression;
+        # the kernel checks their values itself.
+        if not (
+            type(u) is np.ndarray
+            and type(l_mt) is np.ndarray
+            and type(v_mt) is np.ndarray
+            and u.shape == l_mt.shape == v_mt.shape == _KERNEL_SHAPE
+            and u.dtype is _F8
+            and l_mt.dtype is _F8
+            and v_mt.dtype is _F8
+            and u.flags.carray
+            and l_mt.flags.carray
+            and v_mt.flags.carray
+        ):
+            kv = self._kvec
+            u, l_mt, v_mt = kv(u, "u"), kv(l_mt, "l_mt"), kv(v_mt, "v_mt")
         # The state arrays are private and writable (reset() assigns fresh ones): updated in place.
         n = kernels.muscle_step(
             u, l_mt, v_mt, self._a, self._lm, self._vn_prev, self._vscale_prev, self._tension,
