@@ -182,6 +182,28 @@ def test_pennation_scales_isometric_force(sim_range):
     np.testing.assert_allclose(F, p.f0 * math.cos(alpha), rtol=1e-8)
 
 
+@pytest.mark.parametrize("pennation", [0.0, 0.35])
+def test_static_solve_stops_early_with_the_numbers_of_all_80_halvings(sim_range, pennation):
+    # The bisection stops once (lo, hi) no longer change; it must give, bit for bit, what the
+    # full 80 halvings give (slack tendons, a ~ 0 and a = 1 included).
+    h = M.HillMuscles(M.params_for_lengths(*sim_range, pennation=np.linspace(0.0, pennation, N)))
+    rng = np.random.default_rng(11)
+    for k in range(40):
+        l_mt = rng.uniform(0.9 * sim_range[0], 1.05 * sim_range[1])
+        if k % 5 == 0:
+            l_mt[:4] *= 0.7  # slack
+        a = rng.uniform(0.0, 1.0, N) if k % 3 else np.full(N, float(k % 2))
+        lo = h._lm_min.copy()
+        hi = np.sqrt((l_mt / h._lopt) ** 2 + h._h2) + 1e-9
+        slack = h._static_residual(lo, a, l_mt) <= 0.0
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            pos = h._static_residual(mid, a, l_mt) > 0.0
+            lo, hi = np.where(pos, mid, lo), np.where(pos, hi, mid)
+        full = np.where(slack, h._lm_min, 0.5 * (lo + hi))
+        assert h._solve_static(a, l_mt).tobytes() == full.tobytes()
+
+
 def test_activation_for_tension_inverts_equilibrium(params, sim_range):
     h = M.HillMuscles(params)
     rng = np.random.default_rng(3)

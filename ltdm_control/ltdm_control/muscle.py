@@ -197,6 +197,11 @@ def f_t(strain, eps0=0.04, k_toe: float = 3.0, f_toe: float = 0.33):
     """Tendon force / F0 at tendon ``strain`` (exponential toe, then linear; 0 when slack)."""
     e = np.asarray(strain, dtype=float)
     eps_toe, k_lin = tendon_constants(eps0, k_toe, f_toe)
+    return _f_t(e, eps_toe, k_lin, k_toe, f_toe)
+
+
+def _f_t(e: np.ndarray, eps_toe, k_lin, k_toe: float, f_toe: float) -> np.ndarray:
+    """:func:`f_t` of the strain array ``e`` with its :func:`tendon_constants` already computed."""
     toe = f_toe / math.expm1(k_toe) * np.expm1(k_toe * np.clip(e, 0.0, eps_toe) / eps_toe)
     return np.where(e > eps_toe, k_lin * (e - eps_toe) + f_toe, toe)
 
@@ -629,18 +634,31 @@ class HillMuscles:
         return l_mt
 
     # -- curve evaluation ----------------------------------------------------------------------
-    def _strain(self, lm, l_mt):
-        return (l_mt - self._lopt * np.sqrt(np.maximum(lm * lm - self._h2, 1e-12))) / self._ls - 1.0
+    def _along(self, lm):
+        """Fiber length projected on the tendon / l_opt at normalised fiber length ``lm`` (>= 1e-6)."""
+        return np.sqrt(np.maximum(lm * lm - self._h2, 1e-12))
+
+    def _strain(self, lm, l_mt, along=None):
+        """Tendon strain at normalised fiber length ``lm`` and muscle-tendon length ``l_mt`` (m).
+
+        ``along``: :meth:`_along` of ``lm`` when the caller has it already.
+        """
+        s = self._along(lm) if along is None else along
+        return (l_mt - self._lopt * s) / self._ls - 1.0
+
+    def _tendon_force(self, strain):
+        """Tendon force / F0 at ``strain`` (:func:`f_t` with this model's constants)."""
+        return _f_t(strain, self._eps_toe, self._k_lin, self._c.k_toe, self._c.f_toe)
 
     def _static_residual(self, lm, a, l_mt):
         """Force balance at v = 0 (tendon force / cos - fiber force), / F0."""
         c = self._c
-        s = np.sqrt(np.maximum(lm * lm - self._h2, 1e-12))
-        ft = f_t(self._strain(lm, l_mt), self._eps0, c.k_toe, c.f_toe)
+        s = self._along(lm)
+        ft = self._tendon_force(self._strain(lm, l_mt, s))
         return ft * lm / s - a * f_l(lm, c.gamma) - f_pe(lm, c.k_pe, c.eps0_m)
 
     def _solve_static(self, a, l_mt) -> np.ndarray:
-        """Normalised fiber length in static equilibrium (vectorised bisection)."""
+        """Normalised fiber length in static equilibrium (vectorised bisection, at most 80 halvings)."""
         lo = self._lm_min.copy()
         hi = np.sqrt((l_mt / self._lopt) ** 2 + self._h2) + 1e-9  # tendon slack there
         r_lo = self._static_residual(lo, a, l_mt)
@@ -649,8 +667,13 @@ class HillMuscles:
             mid = 0.5 * (lo + hi)
             r = self._static_residual(mid, a, l_mt)
             pos = r > 0.0
-            lo = np.where(pos, mid, lo)
-            hi = np.where(pos, hi, mid)
+            lo_next = np.where(pos, mid, lo)
+            hi_next = np.where(pos, hi, mid)
+            # Once the brackets are adjacent floats nothing changes any more (each step depends on
+            # (lo, hi) only): stop there, with the numbers all 80 steps would give (~55 steps).
+            if (lo_next == lo).all() and (hi_next == hi).all():
+                break
+            lo, hi = lo_next, hi_next
         lm = 0.5 * (lo + hi)
         return np.where(slack, self._lm_min, lm)
 
@@ -669,7 +692,7 @@ class HillMuscles:
         self._a = np.clip(a, self._c.a_min, 1.0)
         self._lm = self._solve_static(self._a, l_mt)
         self._vn_prev = np.zeros(arm.N_MUSCLES)
-        self._tension = self._f0 * f_t(self._strain(self._lm, l_mt), self._eps0, self._c.k_toe, self._c.f_toe)
+        self._tension = self._f0 * self._tendon_force(self._strain(self._lm, l_mt))
         self._initialised = True
         self._kernel_ready = self.backend == "numba"
         return self.tension
@@ -848,7 +871,7 @@ class HillMuscles:
         lm0 = lm if lm_prev is None else np.asarray(lm_prev, dtype=float) / self._lopt
         s = np.sqrt(np.maximum(lm * lm - self._h2, 1e-12))
         vscale = 1.0 / (self.dt * c.vmax * (0.25 + 0.75 * self._a))
-        ft = f_t(self._strain(lm, l_mt), self._eps0, c.k_toe, c.f_toe)
+        ft = self._tendon_force(self._strain(lm, l_mt))
         fv = f_v((lm - lm0) * vscale, c.af, c.flen, c.fv_threshold)
         fiber = self._a * f_l(lm, c.gamma) * fv + f_pe(lm, c.k_pe, c.eps0_m) + self._damp * (lm - lm0)
         resid = ft * lm / s - fiber
@@ -865,7 +888,7 @@ class HillMuscles:
         if not np.all(np.isfinite(a)) or a.min() < 0.0 or a.max() > 1.0:
             raise MuscleError(f"activation must be in [0, 1], got {a}")
         lm = self._solve_static(a, l_mt)
-        return self._f0 * f_t(self._strain(lm, l_mt), self._eps0, self._c.k_toe, self._c.f_toe)
+        return self._f0 * self._tendon_force(self._strain(lm, l_mt))
 
     def activation_for_tension(self, tension, l_mt) -> np.ndarray:
         """Static inverse of :meth:`equilibrium_tension`: activation (15,) giving ``tension`` (N) at ``l_mt``.
