@@ -151,6 +151,8 @@ def test_shipped_run_configs_validate(name):
     assert cfg.control["experiment.controller"] == "ddilc"
     if name == "prototype.yaml":
         assert cfg.sim["effects.preset"] == "prototype" and cfg.control["compensation.predict_time"] > 0
+    if cfg.control["trajectory.duration"] == 60.0:  # the paper's trial: its Q-filter, for both ILCs
+        assert cfg.control["ddilc.q_cutoff"] == cfg.control["pilc.q_cutoff"] == 1.0
 
 
 @pytest.mark.parametrize("mode", ["sim", "arm"])

@@ -17,6 +17,12 @@ trajectory:
   period: 0.2            # m
   amplitude: 0.15        # m
   cycles: 2.0
+ddilc:
+  # As in run.yaml: on the 60 s trial the 1 Hz Q-filter learns further (0.49 mm at k = 19
+  # with the effects, against 1.27 mm at the 3 Hz default that suits few-second trials).
+  q_cutoff: 1.0          # Hz
+pilc:
+  q_cutoff: 1.0          # Hz, the same Q-filter for the P-type ILC baseline
 compensation:
   predict_time: 0.004    # s: 2 ms latency + 2 ms (the length predictor's phase lead)
   force_lag_tau: 0.005   # s: the preset's motor force loop, inverted

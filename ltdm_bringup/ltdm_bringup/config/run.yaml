@@ -16,6 +16,8 @@ ddilc:
   # ~0.03 mm and stays flat over 40 iterations, where the 3 Hz default (right for the
   # few-second trials of the tests and the demo) bottoms out at 0.30 mm and creeps up.
   q_cutoff: 1.0          # Hz
+pilc:
+  q_cutoff: 1.0          # Hz, the same Q-filter for the P-type ILC baseline
 sim:
   payload: 0.0           # kg
   effects:
