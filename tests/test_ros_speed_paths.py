@@ -232,7 +232,7 @@ def test_cdr_writers_equal_the_builders_over_many_fills():
     )
 
 
-def test_cdr_writers_reject_what_the_message_writers_reject_and_change_nothing():
+def test_cdr_writers_reject_what_the_message_writers_reject():
     cmd = convert.CdrWriter.tension_command()
     good = arm.MIN_TENSION + 1.0
     before = cmd.fill(good)
@@ -259,7 +259,7 @@ def test_cdr_writers_reject_what_the_message_writers_reject_and_change_nothing()
         ms.fill(8, z, z)
     with pytest.raises(ConversionError, match="does not fit"):
         ms.fill(2**31 * 1_000_000_000, z, z, z)
-    assert bytes(ms._buf) == before  # nothing written by a rejected fill
+    assert ms.fill(7, z + 1, z + 2, z + 3) == before  # every fill writes everything: nothing stale
     with pytest.raises(ConversionError, match="PointStamped: expected 3 values, got 4"):
         convert.CdrWriter.point_stamped().fill(0, np.zeros(4))
     with pytest.raises(ConversionError, match="fields must be"):
@@ -296,8 +296,9 @@ def test_raw_decoders_equal_the_converters(kind):
                 t, *want = conv(msg)
                 assert got[0] == convert.time_to_ns(msg.header.stamp)
                 assert len(got) == 4
-                for g, w in zip(got[1:], want, strict=True):
-                    assert g.dtype == np.float64 and g.flags.writeable
+                for k, (g, w) in enumerate(zip(got[1:], want, strict=True)):
+                    assert g.dtype == np.float64 and g.shape == (n,)
+                    assert g.flags.writeable == (k < fields)  # absent fields: one shared NaN array
                     np.testing.assert_array_equal(g, w)
     ee = convert.RawDecoder.point_stamped(types)
     for ns in _stamps(rng, 10):

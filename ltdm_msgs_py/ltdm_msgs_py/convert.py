@@ -719,8 +719,9 @@ class CdrWriter:
     ``fill(stamp_ns, *blocks)`` writes the stamp and the float blocks into the CDR buffer
     and returns its bytes, for ``rclpy`` ``Publisher.publish(bytes)``. The checks are those
     of the message writers above (:class:`JointStateWriter` ...): sizes always, finiteness if
-    ``finite`` (commands); a rejected fill changes nothing. The bytes equal rosbags'
+    ``finite`` (commands). The bytes equal rosbags'
     ``serialize_cdr`` of the builder's message, and rclpy's on every non-padding byte.
+    The bytes returned are a copy: publish them, keep them, the next fill does not change them.
 
     Build with :meth:`joint_state`, :meth:`float_array`, :meth:`tension_command`,
     :meth:`point_stamped` or :meth:`clock`.
@@ -770,45 +771,32 @@ class CdrWriter:
         return cls(FixedLayout.clock(), [])
 
     def fill(self, *args: Any) -> bytes:
-        """CDR bytes with ``args`` = (stamp_ns, *blocks) for a stamped layout, else (*blocks,)."""
-        if self._stamp_offset is not None:
-            if not args:
-                raise ConversionError(f"CdrWriter({self.layout.typename}): a stamp first")
-            stamp_ns, blocks = args[0], args[1:]
-        else:
-            stamp_ns, blocks = None, args
-        if len(blocks) != len(self._views):
+        """CDR bytes with ``args`` = (stamp_ns, *blocks) for a stamped layout, else (*blocks,).
+
+        Every fill writes the stamp and every block, so a rejected fill (ConversionError)
+        leaves nothing behind that a later fill would publish.
+        """
+        stamped = self._stamp_offset is not None
+        if stamped and not args:
+            raise ConversionError(f"CdrWriter({self.layout.typename}): a stamp first")
+        blocks = args[1:] if stamped else args
+        views = self._views
+        if len(blocks) != len(views):
             raise ConversionError(
-                f"CdrWriter({self.layout.typename}): expected {len(self._views)} arrays, got {len(blocks)}"
+                f"CdrWriter({self.layout.typename}): expected {len(views)} arrays, got {len(blocks)}"
             )
-        if stamp_ns is not None:
-            sec, nsec = divmod(int(stamp_ns), _NS)
+        finite = self.finite
+        for view, vals, what in zip(views, blocks, self._whats):  # noqa: B905 - lengths checked
+            _put(view, vals, what, finite)
+        if stamped:
+            sec, nsec = divmod(int(args[0]), _NS)
             if not -(2**31) <= sec < 2**31:
-                raise ConversionError(f"time {stamp_ns} ns does not fit builtin_interfaces/Time")
-        if len(blocks) == 1:
-            _put(self._views[0], blocks[0], self._whats[0], self.finite)
-        elif blocks:  # check every block before writing any: a rejected fill changes nothing
-            arrs = [
-                _checked(v, vals, what, self.finite)
-                for v, vals, what in zip(self._views, blocks, self._whats, strict=True)
-            ]
-            for view, arr in zip(self._views, arrs, strict=True):
-                view[:] = arr
-        if stamp_ns is not None:
-            struct.pack_into("<iI", self._buf, self._stamp_offset, sec, nsec)
+                raise ConversionError(f"time {args[0]} ns does not fit builtin_interfaces/Time")
+            _STAMP.pack_into(self._buf, self._stamp_offset, sec, nsec)
         return bytes(self._buf)
 
 
-def _checked(view: np.ndarray, values: Any, what: str, finite: bool) -> np.ndarray:
-    """``values`` as a float64 array of ``view``'s size, checked as :func:`_put` checks it."""
-    arr = values if type(values) is np.ndarray and values.dtype == np.float64 else None
-    if arr is None or arr.ndim != 1:
-        return _vector(values, view.shape[0], what, finite=finite)
-    if arr.shape[0] != view.shape[0]:
-        raise ConversionError(f"{what}: expected {view.shape[0]} values, got {arr.shape[0]}")
-    if finite and not _is_finite(arr):
-        _vector(arr, None, what, finite=True)  # raises with the index and the value
-    return arr
+_STAMP = struct.Struct("<iI")
 
 
 class CdrReader:
@@ -882,11 +870,12 @@ class RawDecoder:
 
     @classmethod
     def _joint_state(cls, names: Sequence[str], order: Sequence[int], types) -> RawDecoder:
-        n = len(names)
+        nan = np.full(len(names), np.nan)
+        nan.setflags(write=False)  # shared by every message without velocity/effort: read-only
 
         def fast(stamp, blocks):
             while len(blocks) < 3:  # an empty velocity/effort decodes to NaN (joint_state_to_arrays)
-                blocks.append(np.full(n, np.nan))
+                blocks.append(nan)
             return (stamp, *blocks)
 
         def slow(msg):
