@@ -178,3 +178,42 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
         if comp is not None:
             comp.destroy()
         hub.stop()
+
+
+def test_composition_spin_keeps_its_checks_while_the_lockstep_loop_never_idles(ros_context, tmp_path):
+    """The EventsExecutor runs the lock-step callbacks back to back (it never runs out of work);
+    Composition.spin still honours its time-out and the stop event within a few check periods,
+    and returns with --until-done right at the end of the experiment."""
+    import threading
+
+    params = up.node_parameters(
+        "sim",
+        {"iterations": "1", "log_dir": str(tmp_path)},
+        ["trajectory.duration=8.0", "trajectory.fraction=0.3", "experiment.return_duration=0.2"],
+    )
+    comp = up.Composition("sim", params, context=ros_context)
+    try:
+        sim = comp.hardware.core
+        done_at = []
+        comp.controller.state_listeners.append(
+            lambda text: done_at.append(sim.commands) if text.startswith("done") else None
+        )
+        assert comp.spin(timeout=0.3) == 3  # the time-out, with the loop running
+        n0 = sim.commands
+        t0 = time.monotonic()
+        assert comp.spin(timeout=0.3) == 3
+        took = time.monotonic() - t0
+        assert 0.3 <= took < 0.3 + 10 * comp.CHECK_PERIOD + 0.5, took
+        assert sim.commands > n0 + 50  # it was stepping all along
+        stop = threading.Event()
+        threading.Timer(0.2, stop.set).start()
+        t0 = time.monotonic()
+        assert comp.spin(stop=stop, timeout=30) == 0  # the signal handler's event
+        assert time.monotonic() - t0 < 5.0
+        assert comp.phase in ("returning", "running"), comp.phase  # the 8 s trial is not over yet
+        assert comp.spin(until_done=True, timeout=120) == 0 and comp.phase == "done"
+        assert comp.controller.core.recorder is None  # the log was closed at "done"
+        # --until-done returned from the callback that ended the trial, not a check period later
+        assert done_at == [sim.commands]
+    finally:
+        comp.destroy()

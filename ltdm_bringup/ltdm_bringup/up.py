@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -312,10 +313,13 @@ class Composition:
         except BaseException:
             self.destroy()
             raise
+        self._events = executor == "events"
+        self._wake_future = None
         if executor == "events":
             from rclpy.experimental import EventsExecutor
 
             self.executor = EventsExecutor(context=context)
+            self.controller.state_listeners.append(lambda text: self._wake())
         elif executor == "single" or threads == 1:
             from rclpy.executors import SingleThreadedExecutor
 
@@ -342,19 +346,41 @@ class Composition:
                     self.enable = False
                 self.hardware.get_logger().info(f"enable: {msg}")
 
+    #: Longest time (s, wall) the EventsExecutor runs callbacks before :meth:`spin` checks the
+    #: signal event, the time-out and the driver's enable again (a phase change: at once).
+    CHECK_PERIOD = 0.02
+
     def spin(self, *, until_done: bool = False, timeout: float | None = None, stop=None) -> int:
         """Spin until shutdown (or the experiment ends with ``until_done``, or ``timeout`` s wall).
 
         ``stop``: an optional ``threading.Event`` that ends the spinning (set by the signal handler).
         Returns 0 (done, or shut down by a signal), 1 (stopped), 3 (time-out).
+
+        On the EventsExecutor the callbacks run back to back inside one
+        ``spin_until_future_complete`` (not one ``spin_once`` per callback: a Python round trip
+        per message); a new experiment state (the controller's EXPERIMENT_STATE) ends it at once,
+        a waker thread every :data:`CHECK_PERIOD` s, so the checks below still run.
         """
         from rclpy.executors import ExternalShutdownException
 
         deadline = None if timeout is None else time.monotonic() + timeout
         ok = self.context.ok if self.context is not None else _global_ok
+        waker_done = threading.Event()
+        if self._events:
+            from rclpy.task import Future
+
+            def waker() -> None:
+                while not waker_done.wait(self.CHECK_PERIOD):
+                    self._wake()
+
+            threading.Thread(target=waker, name="ltdm-up-waker", daemon=True).start()
         try:
             while ok() and not (stop is not None and stop.is_set()):
-                self.executor.spin_once(timeout_sec=0.1)
+                if self._events:
+                    self._wake_future = Future()
+                    self.executor.spin_until_future_complete(self._wake_future, timeout_sec=0.1)
+                else:
+                    self.executor.spin_once(timeout_sec=0.1)
                 self._maybe_enable()
                 if until_done and self.phase in ("done", "stopped"):
                     return 0 if self.phase == "done" else 1
@@ -362,7 +388,16 @@ class Composition:
                     return 3
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        finally:
+            waker_done.set()
+            self._wake_future = None
         return 0
+
+    def _wake(self) -> None:
+        """End the current ``spin_until_future_complete`` of :meth:`spin` (any thread)."""
+        fut = self._wake_future
+        if fut is not None and not fut.done():
+            fut.set_result(True)
 
     def destroy(self) -> None:
         """Stop the executor, then destroy the nodes (controller first: it closes its log)."""

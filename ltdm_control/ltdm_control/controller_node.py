@@ -613,6 +613,8 @@ def make_node(
             # other nodes run in parallel, and destroy_node may close the log from another thread.
             self._lock = threading.RLock()
             self._closed = False
+            #: ``fn(text)`` called after every EXPERIMENT_STATE published (``ltdm up`` wakes its spin loop).
+            self.state_listeners: list[Callable[[str], None]] = []
             T = self._types = ros_types()
             values = declare_params(self, ALL_NODE_PARAMS, self._on_params)
             self._pub_state = ros.publisher(self, topics.EXPERIMENT_STATE, T)
@@ -758,6 +760,8 @@ def make_node(
         # -- outputs -------------------------------------------------------------------------------------
         def _publish_state(self, text: str) -> None:
             self._pub_state.publish(convert.string_msg(text, self._types))
+            for listener in self.state_listeners:
+                listener(text)
 
         def _publish_iteration(self, row: np.ndarray) -> None:
             self._pub_iter.publish(
