@@ -4,23 +4,35 @@
         .venv/bin/python -P bench/bench_ros.py [--executor events|single|all] [--seconds 3]
 
 Every row runs in its own rclpy context, one process, both nodes on one executor of the
-chosen kind, spun with ``spin_once(timeout_sec=0.1)`` in a loop as ``ltdm up`` does; the rate
-is counted over a window after a warm-up. Rows (per executor):
+chosen kind, spun as ``ltdm up`` spins (``up.Composition.spin``: on the EventsExecutor the
+callbacks back to back in ``spin_until_future_complete``, on the others ``spin_once`` in a
+loop; the lock-step row calls ``Composition.spin`` itself); the rate is counted over a window
+after a warm-up. Rows (per executor):
 
 * **bare ping-pong** (the baseline): two nodes, a ``Float64MultiArray`` of 15 each way,
   reliable keep-last-1; 2 publishes and 2 takes per round trip;
-* **same-message skeleton**: the lock-step loop's traffic without its computation: the
+* **skeleton** (7 + 5 rclpy messages): the lock-step loop's traffic without its computation: the
   "sim" answers each command with /clock, JointState (7), JointState (15) and PointStamped,
   the "controller" takes them (and /clock, as ``use_sim_time`` does) and answers the
   complete set with command, activation and desired hand position: 7 publishes and 5 takes
-  per period, messages built with ``ltdm_msgs_py.convert``'s reusable writers;
+  per period, as rclpy message objects (``ltdm_msgs_py.convert``'s reusable writers), every
+  topic reliable: how the nodes carried their messages before they took and sent CDR bytes;
+* **same-message ping-pong** (the fair baseline of the lock-step loop): the same 7 publishes
+  and 5 takes, on the loop's message types and QoS (``ltdm_msgs_py.topics``: states and /clock
+  best effort, the command reliable), carried the way the nodes carry them: published as CDR
+  bytes (``convert.CdrWriter``) and taken raw and decoded to arrays (``convert.RawDecoder``),
+  /clock taken as a message (as rclpy's ``use_sim_time`` time source takes it). Everything the
+  loop must do to move its numbers, nothing of its computation; the issue's "within 2x of a
+  ping-pong" is read against this row (the bare ping-pong moves 2 messages, not 12);
 * **lock-step loop**: ``ltdm_bringup.up.Composition("sim", ...)`` with the ``sim.yaml``
   configuration (DDILC running a trial, MCAP recording on), periods/s = commands the sim
   received per wall second while the trial runs;
 * **ROS-free compute** (for reading the ratios): the same ``SimCore.on_command`` and
   ``ControllerCore.add`` calls in a plain loop, no ROS, periods/s.
 
-No pass/fail: the figures are ratios to the bare ping-pong of the same run and executor.
+No pass/fail: the figures are ratios to the bare ping-pong of the same run and executor, and
+the lock-step period also to the same-message ping-pong's. Both ping-pongs run before and after
+the lock-step loop; the larger of each pair is the baseline (the machine is shared).
 ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` must be set by the caller.
 """
 
@@ -30,6 +42,7 @@ import argparse
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +51,14 @@ import numpy as np
 from ltdm_msgs_py import arm
 
 EXECUTORS = ("events", "single")
+
+
+def _py_executors():
+    try:
+        from rclpy.executors import Executor
+    except ImportError:  # pragma: no cover - no ROS: nothing to spin anyway
+        return ()
+    return (Executor,)
 
 
 def _check_env() -> None:
@@ -61,6 +82,29 @@ def _executor(kind: str, context):
     raise SystemExit(f"unknown executor {kind!r}")
 
 
+def _spin_for(ex, seconds: float) -> None:
+    """Spin ``ex`` for ``seconds`` (wall) the way ``ltdm up`` does (``up.Composition.spin``).
+
+    The EventsExecutor runs its callbacks back to back in one ``spin_until_future_complete``
+    (ended by a timer thread; its own time-out only fires when it runs out of work, which a
+    ping-pong never does); the other executors ``spin_once(timeout_sec=0.1)`` in a loop.
+    """
+    if isinstance(ex, _py_executors()):
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        return
+    from rclpy.task import Future
+
+    done = Future()
+    timer = threading.Timer(seconds, done.set_result, (True,))
+    timer.start()
+    try:
+        ex.spin_until_future_complete(done, timeout_sec=seconds + 1.0)
+    finally:
+        timer.cancel()
+
+
 def _spin_window(ex, count, seconds: float, warmup: float = 0.5, timeout: float = 30.0, ready=None) -> float:
     """Spin until ``ready()`` then count ``count()`` over ``seconds`` after ``warmup``: events per second."""
     deadline = time.monotonic() + timeout
@@ -68,13 +112,9 @@ def _spin_window(ex, count, seconds: float, warmup: float = 0.5, timeout: float 
         if time.monotonic() > deadline:
             raise RuntimeError("the loop did not start")
         ex.spin_once(timeout_sec=0.1)
-    t_end = time.monotonic() + warmup
-    while time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.1)
+    _spin_for(ex, warmup)
     n0, t0 = count(), time.perf_counter()
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.1)
+    _spin_for(ex, seconds)
     n1, t1 = count(), time.perf_counter()
     if n1 <= n0:
         raise RuntimeError("the loop stalled")
@@ -223,6 +263,98 @@ def skeleton(executor: str, seconds: float) -> float:
             ex.shutdown()
 
 
+def same_messages(executor: str, seconds: float) -> float:
+    """Periods per second of a ping-pong carrying the lock-step loop's messages (see the module docs)."""
+    from geometry_msgs.msg import PointStamped
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from ltdm_msgs_py import convert, topics
+
+    T = ros_types()
+    with _Ctx() as c:
+        sim, ctl = c.node("bench_same_sim"), c.node("bench_same_controller")
+
+        def pub(node, typ, name, topic):
+            return node.create_publisher(typ, f"bench/same/{name}", qos_profile(topic.qos))
+
+        p_clock = pub(sim, Clock, "clock", topics.CLOCK)
+        p_js = pub(sim, JointState, "joints", topics.JOINT_STATES)
+        p_ms = pub(sim, JointState, "muscles", topics.MUSCLE_STATES)
+        p_ee = pub(sim, PointStamped, "ee", topics.EE_MEASURED)
+        p_cmd = pub(ctl, Float64MultiArray, "command", topics.TENSION_COMMAND)
+        p_act = pub(ctl, Float64MultiArray, "activation", topics.ACTIVATION)
+        p_eed = pub(ctl, PointStamped, "ee_desired", topics.EE_DESIRED)
+        w_clock, w_ee = convert.CdrWriter.clock(), convert.CdrWriter.point_stamped()
+        w_js = convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2)
+        w_ms = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
+        w_cmd, w_act = convert.CdrWriter.tension_command(), convert.CdrWriter.tension_command()
+        w_eed = convert.CdrWriter.point_stamped()
+        d_cmd = convert.RawDecoder.tension_command(T)
+        decoders = {
+            "joints": convert.RawDecoder.joints(T),
+            "muscles": convert.RawDecoder.muscles(T),
+            "ee": convert.RawDecoder.point_stamped(T),
+        }
+        z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
+        state = {"k": 0, "periods": 0, "got": {}}
+
+        def on_command(data):
+            d_cmd.decode(data)
+            state["k"] += 1
+            ns = state["k"] * 1_000_000
+            p_clock.publish(w_clock.fill(ns))
+            p_js.publish(w_js.fill(ns, z7, z7))
+            p_ms.publish(w_ms.fill(ns, z15, z15, z15))
+            p_ee.publish(w_ee.fill(ns, z3))
+
+        def part(name):
+            decode = decoders[name].decode
+
+            def cb(data):
+                ns = decode(data)[0]
+                got = state["got"].setdefault(ns, set())
+                got.add(name)
+                if len(got) == 3:
+                    del state["got"][ns]
+                    state["periods"] += 1
+                    p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
+                    p_act.publish(w_act.fill(z15))
+                    p_eed.publish(w_eed.fill(ns, z3))
+
+            return cb
+
+        def sub(node, typ, name, topic, cb, raw=True):
+            node.create_subscription(typ, f"bench/same/{name}", cb, qos_profile(topic.qos), raw=raw)
+
+        sub(sim, Float64MultiArray, "command", topics.TENSION_COMMAND, on_command)
+        sub(ctl, Clock, "clock", topics.CLOCK, lambda m: None, raw=False)
+        sub(ctl, JointState, "joints", topics.JOINT_STATES, part("joints"))
+        sub(ctl, JointState, "muscles", topics.MUSCLE_STATES, part("muscles"))
+        sub(ctl, PointStamped, "ee", topics.EE_MEASURED, part("ee"))
+        ex = _executor(executor, c.ctx)
+        for nd in c.nodes:
+            ex.add_node(nd)
+        kicked = [0.0]
+
+        def ready():
+            if state["periods"] > 0:
+                return True
+            matched = all(p.get_subscription_count() for p in (p_cmd, p_js, p_ms, p_ee, p_clock))
+            if matched and time.monotonic() - kicked[0] > 0.2:
+                kicked[0] = time.monotonic()
+                p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
+            return False
+
+        try:
+            return _spin_window(ex, lambda: state["periods"], seconds, ready=ready)
+        finally:
+            ex.shutdown()
+
+
 def _sim_params(log_dir: str, duration: float, sets=()):
     from ltdm_bringup import up
 
@@ -245,7 +377,7 @@ def lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
     from ltdm_bringup import up
 
     # sim time needed: warm-up + window at the expected rate, with a margin (the trial must not end)
-    duration = max(20.0, 2500 * (seconds + 1.5) / 1000)
+    duration = max(20.0, 5000 * (seconds + 1.5) / 1000)
     params = _sim_params(log_dir, duration, sets)
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
@@ -253,9 +385,15 @@ def lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
     try:
         comp = up.Composition("sim", params, context=ctx, executor=executor)
         sim = comp.hardware.core
-        rate = _spin_window(
-            comp.executor, lambda: sim.commands, seconds, ready=lambda: comp.phase == "running", timeout=60
-        )
+        deadline = time.monotonic() + 60
+        while comp.phase != "running":  # the arm returns to the start, then the trial starts
+            if time.monotonic() > deadline:
+                raise RuntimeError("the trial did not start")
+            comp.spin(timeout=0.05)
+        comp.spin(timeout=0.5)  # warm-up
+        n0, t0 = sim.commands, time.perf_counter()
+        comp.spin(timeout=seconds)  # exactly ltdm up's loop (Composition.spin)
+        rate = (sim.commands - n0) / (time.perf_counter() - t0)
         if comp.phase != "running":
             raise RuntimeError(f"the trial ended during the window ({comp.phase}): lengthen it")
         return rate
@@ -296,13 +434,17 @@ def ros_free(n: int, log_dir: str) -> float:
 
 
 def measure(executor: str, seconds: float, tmp: Path, skeleton_row: bool = True) -> dict[str, float]:
-    """All rows for one executor, periods/s: ping_pong, skeleton, lockstep, ping_pong_after.
+    """All rows for one executor, periods/s: ping_pong, skeleton, same_messages, lockstep,
+    same_messages_after, ping_pong_after.
 
-    The ping-pong runs before and after the others (a check of load drift).
+    The ping-pongs run before and after the lock-step loop (a check of load drift; the larger
+    of each pair is the baseline).
     """
     out = {"ping_pong": bare_ping_pong(executor, seconds)}
     out["skeleton"] = skeleton(executor, seconds) if skeleton_row else float("nan")
+    out["same_messages"] = same_messages(executor, seconds)
     out["lockstep"] = lockstep(executor, seconds, str(tmp / f"logs_{executor}"))
+    out["same_messages_after"] = same_messages(executor, seconds)
     out["ping_pong_after"] = bare_ping_pong(executor, seconds)
     return out
 
@@ -313,17 +455,37 @@ def report(executor: str, r: dict[str, float], free: float | None = None) -> lis
     lines = [
         f"[{executor}] bare ping-pong (2 pub + 2 take)  {r['ping_pong']:9,.0f} /s, after: "
         f"{r['ping_pong_after']:,.0f} /s (baseline: the larger, {1e6 / base:.0f} us)",
-        f"[{executor}] same-message skeleton (7 + 5)   {r['skeleton']:9,.0f} /s  "
+        f"[{executor}] skeleton (7 + 5 rclpy messages)  {r['skeleton']:9,.0f} /s  "
         f"period {base / r['skeleton']:5.2f}x the ping-pong's",
-        f"[{executor}] lock-step loop (ltdm up sim)     {r['lockstep']:9,.0f} /s  "
-        f"period {base / r['lockstep']:5.2f}x the ping-pong's  (target: >= 1000 /s and <= 2x)",
     ]
+    same = r.get("same_messages")
+    if same is not None:
+        same = max(same, r.get("same_messages_after", same))
+        lines.append(
+            f"[{executor}] same-message ping-pong (7 + 5)  {same:9,.0f} /s  "
+            f"period {base / same:5.2f}x the ping-pong's  (the loop's messages, carried as the nodes do)"
+        )
+    lines.append(
+        f"[{executor}] lock-step loop (ltdm up sim)     {r['lockstep']:9,.0f} /s  "
+        f"period {base / r['lockstep']:5.2f}x the ping-pong's  (target: >= 1000 /s and <= 2x)"
+    )
+    if same is not None:
+        lines.append(
+            f"[{executor}] lock-step period {same / r['lockstep']:5.2f}x the same-message ping-pong's "
+            "(the <= 2x target read against the same messages)"
+        )
     if free is not None:
         ros_us = 1e6 / r["lockstep"] - 1e6 / free
         lines.append(
             f"[{executor}] ROS share of a lock-step period: {ros_us:.0f} us = {ros_us * base / 1e6:.2f} "
             f"ping-pong round trips (period {1e6 / r['lockstep']:.0f} us - ROS-free {1e6 / free:.0f} us)"
         )
+        if same is not None:
+            rest = ros_us - 1e6 / same
+            lines.append(
+                f"[{executor}] not explained by the compute or the same-message ping-pong "
+                f"({1e6 / same:.0f} us): {rest:.0f} us per period"
+            )
     return lines
 
 
