@@ -300,6 +300,10 @@ def test_raw_decoders_equal_the_converters(kind):
                     assert g.dtype == np.float64 and g.shape == (n,)
                     assert g.flags.writeable == (k < fields)  # absent fields: one shared NaN array
                     np.testing.assert_array_equal(g, w)
+                present = got[1 : 1 + fields]
+                for a in range(fields):  # one copy of the floats, blocks that do not overlap
+                    for b in range(a + 1, fields):
+                        assert not np.shares_memory(present[a], present[b])
     ee = convert.RawDecoder.point_stamped(types)
     for ns in _stamps(rng, 10):
         p = rng.normal(size=3)

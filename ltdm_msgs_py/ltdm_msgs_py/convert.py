@@ -820,19 +820,36 @@ class CdrReader:
         self._size = layout.size
         self._mask = int.from_bytes(mask, "little")
         self._const = int.from_bytes(layout.template, "little") & self._mask
-        self._blocks = layout.blocks
         self._stamp_offset = layout.stamp_offset
+        # The float blocks, copied out in one piece: from the first block's first float to the
+        # last block's last (CDR aligns every float64 sequence to 8, so the blocks sit at whole
+        # float64 steps from the first), then one view per block into that fresh copy.
+        blocks = layout.blocks
+        self._span_offset = blocks[0][0] if blocks else 0
+        self._span = (blocks[-1][0] + 8 * blocks[-1][1] - blocks[0][0]) // 8 if blocks else 0
+        self._slices = tuple(
+            slice((off - self._span_offset) // 8, (off - self._span_offset) // 8 + n) for off, n in blocks
+        )
+        if any((off - self._span_offset) % 8 for off, _ in blocks):  # pragma: no cover - not CDR
+            raise ConversionError(f"CdrReader({layout.typename}): float blocks not 8-aligned to each other")
 
     def read(self, data: bytes) -> tuple[int | None, list[np.ndarray]] | None:
-        """(stamp ns, [blocks]) if ``data`` has this layout, else None."""
+        """(stamp ns, [blocks]) if ``data`` has this layout, else None.
+
+        The blocks are writable float64 arrays of their own message (views into one copy of
+        its floats; nothing refers to ``data`` afterwards).
+        """
         size = self._size
         if len(data) < size or int.from_bytes(data[:size], "little") & self._mask != self._const:
             return None
         stamp = None
         if self._stamp_offset is not None:
-            sec, nsec = struct.unpack_from("<iI", data, self._stamp_offset)
+            sec, nsec = _STAMP.unpack_from(data, self._stamp_offset)
             stamp = sec * _NS + nsec
-        return stamp, [np.frombuffer(data, np.float64, n, off).copy() for off, n in self._blocks]
+        if not self._slices:
+            return stamp, []
+        floats = np.frombuffer(data, np.float64, self._span, self._span_offset).copy()
+        return stamp, [floats[s] for s in self._slices]
 
 
 class RawDecoder:
