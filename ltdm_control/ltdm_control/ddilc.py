@@ -358,14 +358,41 @@ class DdilcCore:
             self.u_f = np.require(self.u_f, dtype=float, requirements=("C", "W"))
             self._k_logs = np.zeros((3, n, m))
             self.e_log, self.ub_log, self.u_log = self._k_logs
-            self._k_st = np.zeros((6, m))
+            self._k_st = np.zeros((kernels.DS_ROWS, m))
             self.phi = np.require(self.phi, dtype=float, requirements=("C", "W"))
             self.xi = np.require(self.xi, dtype=float, requirements=("C", "W"))
 
     def step(self, i: int, y: np.ndarray) -> np.ndarray:
-        """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m)."""
-        if self.backend == "numba":
-            return self._step_kernel(i, y)
+        """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m).
+
+        The compiled kernel (``backend="numba"``) or the numpy reference, same results to rounding.
+        """
+        if self.backend != "numba":
+            return self._step_numpy(i, y)
+        if self.yd is None:
+            raise ControlError("DDILC: step without begin_trial")
+        if not 0 <= i < self._n:
+            raise ControlError(f"DDILC: sample {i} outside the trial's 0..{self._n - 1}")
+        m = self.m
+        # The kernel's one signature: float64 (m,), C-contiguous, aligned, writable (flags.carray).
+        if type(y) is not np.ndarray or y.dtype is not _F8 or not y.flags.carray:
+            y = np.array(y, dtype=float)
+        if y.shape != (m,):
+            raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
+        u = np.empty(m)
+        try:
+            resets, sat = kernels.ddilc_step(
+                i, y, self._k_yd, self.u_f, self.phi, self.phi_init, self.xi, self.xi_lo, self.xi_hi,
+                self._hist, self._reg, self._k_st, self._k_logs, self._k_prm, self._fixed, self._total, u,
+            )  # fmt: skip
+        except np.linalg.LinAlgError as exc:
+            raise ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})") from exc
+        self.phi_resets += resets
+        self.saturated += sat
+        return u
+
+    def _step_numpy(self, i: int, y: np.ndarray) -> np.ndarray:
+        """:meth:`step` by the numpy reference (the functions above)."""
         p, m = self.p, self.m
         e = self.yd[i] - y
         if i > 0:
@@ -412,30 +439,6 @@ class DdilcCore:
         self.e_log[i] = e
         self.ub_log[i] = ub
         self.u_log[i] = u
-        return u
-
-    def _step_kernel(self, i: int, y) -> np.ndarray:
-        """:meth:`step` by the compiled kernel (same results to rounding)."""
-        if self.yd is None:
-            raise ControlError("DDILC: step without begin_trial")
-        if not 0 <= i < self._n:
-            raise ControlError(f"DDILC: sample {i} outside the trial's 0..{self._n - 1}")
-        m = self.m
-        # The kernel's one signature: float64 (m,), C-contiguous, aligned, writable (flags.carray).
-        if type(y) is not np.ndarray or y.dtype is not _F8 or not y.flags.carray:
-            y = np.array(y, dtype=float)
-        if y.shape != (m,):
-            raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
-        u = np.empty(m)
-        try:
-            resets, sat = kernels.ddilc_step(
-                i, y, self._k_yd, self.u_f, self.phi, self.phi_init, self.xi, self.xi_lo, self.xi_hi,
-                self._hist, self._reg, self._k_st, self._k_logs, self._k_prm, self._fixed, self._total, u,
-            )  # fmt: skip
-        except np.linalg.LinAlgError as exc:
-            raise ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})") from exc
-        self.phi_resets += resets
-        self.saturated += sat
         return u
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:

@@ -262,8 +262,10 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
 
 #: Entries of the parameter vector of :func:`ddilc_step`.
 DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR = range(8)
-#: Rows of the state array (6, m) of :func:`ddilc_step`.
-DS_E_PREV, DS_Y_PREV, DS_U_PREV, DS_DU, DS_UB, DS_DUB = range(6)
+#: Rows of the state array (DS_ROWS, m) of :func:`ddilc_step`: the state carried from step to
+#: step, then the step's work rows (e, u_b, Phi's residual, Xi's gradient, du_b; no allocations).
+DS_E_PREV, DS_Y_PREV, DS_U_PREV, DS_DU, DS_UB, DS_DUB, _DW_E, _DW_UB, _DW_RESID, _DW_G, _DW_DUB = range(11)
+DS_ROWS = 11
 
 
 @_njit
@@ -286,7 +288,8 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         u_f: feed-forward (N, m). phi: Phi (m, m), updated. phi_init: its start (m, m).
         xi: Xi (m, m l_e), updated; xi_lo, xi_hi: its bounds. hist: [de(t), ..., de(t-l_e+1)]
             (m l_e,), updated. reg: the regressor of the last decision (m l_e,), updated.
-        st: state rows ``DS_*`` (6, m), updated. logs: (3, N, m) e, u_b, u logs, row i written.
+        st: state and work rows ``DS_*`` (DS_ROWS, m), updated. logs: (3, N, m) e, u_b, u logs,
+            row i written.
         prm: parameters ``DP_*``. fixed: causality "fixed_point". total: phi_increment "total".
         u: output, the excitations (m,).
 
@@ -296,12 +299,14 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
     m = y.shape[0]
     le = hist.shape[0] // m
     n = yd.shape[0]
-    e = np.empty(m)
+    e = st[_DW_E]
     for r in range(m):
         e[r] = yd[i, r] - y[r]
     resets = 0
-    ub = np.zeros(m)
-    if i > 0:
+    ub = st[_DW_UB]
+    if i == 0:
+        ub[:] = 0.0
+    else:
         rho, mu = prm[DP_RHO], prm[DP_MU]
         c1, c2, pa = prm[DP_C1], prm[DP_C2], prm[DP_A]
         eta, lam = prm[DP_ETA], prm[DP_LAM]
@@ -311,7 +316,7 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         for c in range(m):
             dd += du[c] * du[c]
         gain = rho / (mu + dd)
-        resid = np.empty(m)
+        resid = st[_DW_RESID]
         for r in range(m):
             acc = 0.0
             for c in range(m):
@@ -341,7 +346,7 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         # Eq. 20: Xi + outer(eta Phi^T e - eta lam Xi r, r), clipped to its bounds.
         rv = hist if fixed else reg
         ncol = m * le
-        g = np.empty(m)
+        g = st[_DW_G]
         el = eta * lam
         for r in range(m):
             pe = 0.0
@@ -356,7 +361,7 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
                 x = xi[r, c] + g[r] * rv[c]
                 xi[r, c] = min(max(x, xi_lo[r, c]), xi_hi[r, c])
         # Eq. 26/28: the feedback increment.
-        dub = np.empty(m)
+        dub = st[_DW_DUB]
         if fixed:
             i1 = min(i + 1, n - 1)
             mat = np.eye(m)
