@@ -105,6 +105,25 @@ def test_muscle_kernel_matches_numpy_reference(params, sequence, pennation):
     assert ref_iters > len(ref) * 1.05, "the solve never needed more than one iteration"
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_muscle_step_limits_are_the_separate_clip(params, sequence, backend):
+    # step(..., limits=(lo, hi)) returns bit for bit np.minimum(np.maximum(step(...), lo), hi),
+    # from lists too, and leaves the model's own tension unclipped.
+    u, l_mt, v_mt = sequence
+    lo, hi = np.full(N, 40.0), np.linspace(60.0, 200.0, N)
+    plain = M.HillMuscles(params, backend=backend)
+    limited = M.HillMuscles(params, backend=backend)
+    clipped = 0
+    for i in range(0, 2400, 3):
+        t = plain.step(u[i], l_mt[i], v_mt[i])
+        lim = (lo, hi) if i % 2 else (list(lo), list(hi))
+        f = limited.step(u[i], l_mt[i], v_mt[i], limits=lim)
+        assert f.tobytes() == np.minimum(np.maximum(t, lo), hi).tobytes()
+        assert limited.tension.tobytes() == t.tobytes()
+        clipped += int(np.sum((t < lo) | (t > hi)))
+    assert clipped > 100, "the sequence never reached the limits"
+
+
 def test_muscle_kernel_first_step_and_bad_inputs(params, sequence):
     u, l_mt, v_mt = sequence
     ref = M.HillMuscles(params, backend="numpy")

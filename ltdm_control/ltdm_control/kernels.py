@@ -126,7 +126,7 @@ def _solve_fv(A, Kv, F, af, c, flen, v_hi, f_hi, dv_hi, dv_lo):
 
 
 @_njit
-def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate):
+def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate, t_lo, t_hi, out):
     """One step of the n Hill muscles, in place.
 
     Args:
@@ -135,6 +135,8 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
             last normalised fiber velocity, its scale, tension N), updated in place.
         P: per-muscle constants (9, n), rows ``MP_*``. S: scalar constants, entries ``MS_*``.
         W: work array (8, n). pennate: whether any muscle is pennate (else ``s = lm`` exactly).
+        t_lo, t_hi: bounds (n,) N of ``out``; out: the new tension clipped to them (n,) N, as
+            ``np.minimum(np.maximum(tension, t_lo), t_hi)`` (a NaN stays NaN).
 
     Returns:
         The number of fiber-solve iterations (>= 1), or -1 when u is outside [0, 1] (or NaN),
@@ -252,7 +254,13 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
         eps_toe = P[MP_EPS_TOE, k]
         strain = (l_mt[k] - P[MP_LOPT, k] * s) / P[MP_LS, k] - 1.0
         ex = math.exp(P[MP_TOE_K, k] * min(max(strain, 0.0), eps_toe))
-        tension[k] = P[MP_F0, k] * (toe_a * (ex - 1.0) + P[MP_K_LIN, k] * max(strain - eps_toe, 0.0))
+        t = P[MP_F0, k] * (toe_a * (ex - 1.0) + P[MP_K_LIN, k] * max(strain - eps_toe, 0.0))
+        tension[k] = t
+        if t < t_lo[k]:
+            t = t_lo[k]
+        if t > t_hi[k]:
+            t = t_hi[k]
+        out[k] = t
     return it_done
 
 

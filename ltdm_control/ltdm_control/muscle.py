@@ -592,6 +592,8 @@ class HillMuscles:
         self._k_table = table
         self._k_scalars = scalars
         self._k_work = np.zeros((8, n))
+        self._k_unbounded = (np.full(n, -np.inf), np.full(n, np.inf))  # the bounds of limits=None
+        self._k_limits: tuple | None = None  # the last limits pair found kernel-ready as it is
         # The kernel updates the state in place: own private, writable, contiguous copies.
         self._vn_prev = np.array(self._vn_prev, dtype=float)
         self._vscale_prev = np.array(self._vscale_prev, dtype=float)
@@ -697,8 +699,13 @@ class HillMuscles:
         self._kernel_ready = self.backend == "numba"
         return self.tension
 
-    def step(self, u, l_mt, v_mt) -> np.ndarray:
+    def step(self, u, l_mt, v_mt, limits=None) -> np.ndarray:
         """Advance one period with excitation ``u`` at the measured ``l_mt`` (m) and ``v_mt`` (m/s).
+
+        Args:
+            limits: optional ``(lo, hi)``, each (15,) N: the returned tension is clipped to them,
+                ``np.minimum(np.maximum(tension, lo), hi)``, in the same call (the command layer's
+                cable limits; the model's own state is not clipped).
 
         Returns:
             Tendon tension (N), (15,) (a new array).
@@ -706,7 +713,7 @@ class HillMuscles:
             MuscleError: wrong shapes, u outside [0, 1], non-finite or non-positive lengths.
         """
         if self._kernel_ready:
-            return self._step_kernel(u, l_mt, v_mt)
+            return self._step_kernel(u, l_mt, v_mt, limits)
         u = self._vec(u, "u")
         l_mt = self._vec(l_mt, "l_mt")
         v_mt = self._vec(v_mt, "v_mt")
@@ -719,7 +726,7 @@ class HillMuscles:
         if not self._initialised:
             self.reset(l_mt)
         if self.backend == "numba":
-            return self._step_kernel(u, l_mt, v_mt)
+            return self._step_kernel(u, l_mt, v_mt, limits)
         c = self._c
         dt = self.dt
         # Activation (eq. 1-2): exponential step with tau at the (predicted) midpoint of the step.
@@ -787,7 +794,10 @@ class HillMuscles:
         strain = (l_mt - lopt * s) / ls - 1.0
         ex = np.exp(toe_k * np.minimum(np.maximum(strain, 0.0), eps_toe))
         self._tension = self._f0 * (toe_a * (ex - 1.0) + k_lin * np.maximum(strain - eps_toe, 0.0))
-        return self._tension.copy()
+        if limits is None:
+            return self._tension.copy()
+        lo, hi = limits
+        return np.minimum(np.maximum(self._tension, lo), hi)
 
     @staticmethod
     def _kvec(x, name: str) -> np.ndarray:
@@ -798,8 +808,27 @@ class HillMuscles:
             x = np.array(x, dtype=float)
         return x
 
-    def _step_kernel(self, u, l_mt, v_mt) -> np.ndarray:
+    def _kernel_limits(self, limits) -> tuple[np.ndarray, np.ndarray]:
+        """``limits`` as the kernel's (lo, hi) arrays.
+
+        A tuple of arrays the kernel takes as they are is remembered, so that passing the same
+        tuple again (the session's constant limits) skips these checks; their values are read at
+        every call all the same.
+        """
+        lo, hi = limits
+        lo, hi = self._kvec(lo, "limits"), self._kvec(hi, "limits")
+        if type(limits) is tuple and lo is limits[0] and hi is limits[1]:
+            self._k_limits = limits
+        return lo, hi
+
+    def _step_kernel(self, u, l_mt, v_mt, limits) -> np.ndarray:
         """:meth:`step` by the compiled kernel (same checks, same results to rounding)."""
+        if limits is None:
+            lo, hi = self._k_unbounded
+        elif limits is self._k_limits:
+            lo, hi = limits
+        else:
+            lo, hi = self._kernel_limits(limits)
         # The usual inputs (the session's: fresh float64 (15,) arrays) pass in one expression;
         # the kernel checks their values itself.
         if not (
@@ -816,10 +845,11 @@ class HillMuscles:
         ):
             kv = self._kvec
             u, l_mt, v_mt = kv(u, "u"), kv(l_mt, "l_mt"), kv(v_mt, "v_mt")
+        out = np.empty(arm.N_MUSCLES)
         # The state arrays are private and writable (reset() assigns fresh ones): updated in place.
         n = kernels.muscle_step(
             u, l_mt, v_mt, self._a, self._lm, self._vn_prev, self._vscale_prev, self._tension,
-            self._k_table, self._k_scalars, self._k_work, self._pennate,
+            self._k_table, self._k_scalars, self._k_work, self._pennate, lo, hi, out,
         )  # fmt: skip
         if n < 0:
             if n == -1:
@@ -828,7 +858,7 @@ class HillMuscles:
                 f"l_mt must be finite positive lengths (m) and v_mt finite (m/s), got {l_mt}, {v_mt}"
             )
         self.iterations += n
-        return self._tension.copy()
+        return out
 
     def _solve_fv(self, A, Kv, F):
         """The root vn of ``A f_v(vn) + Kv vn = F`` (A > 0, Kv > 0: increasing in vn), in closed form.

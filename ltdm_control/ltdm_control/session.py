@@ -50,8 +50,9 @@ from ltdm_msgs_py import arm
 
 from . import ControlError
 
-_LO = np.asarray(arm.MIN_TENSION)
-_HI = np.asarray(arm.MAX_TENSION)
+#: The cable limits (N) of the tension command, (15,) each (float64, writable: the muscle
+#: kernel takes them as they are).
+_LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dtype=float))
 
 CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
 
@@ -107,7 +108,8 @@ class ExperimentSession:
 
     Args:
         controller: a :class:`ltdm_control.controller.Controller`.
-        muscles: ``HillMuscles`` (``reset(l_mt, a0)``, ``step(u, l_mt, v_mt)``).
+        muscles: ``HillMuscles`` (``reset(l_mt, a0)``, ``step(u, l_mt, v_mt, limits=(lo, hi))``,
+            the tensions clipped to the cable limits in the same call).
         trajectory: desired path (``t``, ``p`` (N, 3) m, ``q`` (N, 7) rad,
             ``y`` (N, 15) m, ``dt`` s).
         params: values of :data:`EXPERIMENT_PARAMS` (validated here).
@@ -279,8 +281,7 @@ class ExperimentSession:
         if not self._muscles_started:
             self.muscles.reset(m.muscle_length, u)
             self._muscles_started = True
-        # np.minimum/np.maximum: the numbers of np.clip at a third of its call overhead.
-        return np.minimum(np.maximum(self.muscles.step(u, m.muscle_length, m.muscle_velocity), _LO), _HI)
+        return self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
 
     def _compensated_tension(self, u: np.ndarray, m: Any) -> np.ndarray:
         # The Hill model at the lengths predicted over the command latency, then
@@ -292,7 +293,7 @@ class ExperimentSession:
             self.muscles.reset(l_mt, u)
             comp.reset(m.tension)
             self._muscles_started = True
-        return comp.command(np.minimum(np.maximum(self.muscles.step(u, l_mt, v), _LO), _HI))
+        return comp.command(self.muscles.step(u, l_mt, v, limits=_LIMITS))
 
     def on_measurement(self, m: Any) -> np.ndarray:
         """Advance one control period: the tension command (15,) N for measurement ``m``.
