@@ -24,8 +24,9 @@ parameter: ``--set ltdm_controller:ddilc.beta=-0.5``, or without a node
 name on every node that declares it. Every value is checked against the
 node's ParamSet before any node starts, with the reason on error.
 
-The nodes spin in a :class:`rclpy.executors.MultiThreadedExecutor` (manual
-composition). Ctrl-C (SIGINT) or SIGTERM shuts down cleanly: the controller
+The nodes spin in one executor (manual composition): rclpy's EventsExecutor by
+default (``--executor events``; ``single`` and ``multi`` for the classic ones).
+Ctrl-C (SIGINT) or SIGTERM shuts down cleanly: the controller
 closes its log (a trial in progress is recorded as abandoned), the driver
 sends its last pretension command, then rclpy shuts down. ``--until-done``
 returns when the experiment is done (exit status 0) or stopped (1).
@@ -257,7 +258,7 @@ def node_parameters(
 
 
 class Composition:
-    """The nodes of one mode in one process, on a MultiThreadedExecutor.
+    """The nodes of one mode in one process, on one executor (default: the EventsExecutor).
 
     Args:
         mode: "sim" or "arm".
