@@ -1,6 +1,7 @@
 """The plant: tensions in, measurements out; statics, determinism and each hardware-like effect."""
 
 import dataclasses
+import inspect
 import math
 
 import mujoco
@@ -93,6 +94,22 @@ def test_bad_commands_and_postures_are_rejected(plant):
 
 
 # -- measurements -----------------------------------------------------------------------------
+
+
+def test_measurement_is_a_frozen_dataclass_of_its_fields(plant):
+    # Measurement has its own fast __init__ (init=False): one argument per field, in field order,
+    # and the dataclass behaviour (frozen, eq, repr, replace) of the generated one.
+    names = [f.name for f in dataclasses.fields(Measurement)]
+    params = list(inspect.signature(Measurement.__init__).parameters)[1:]
+    assert params == names
+    m = plant.reset()
+    assert list(vars(m)) == names
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.t = 1.0
+    again = Measurement(**{n: getattr(m, n) for n in names})
+    assert repr(again) == repr(m)
+    later = dataclasses.replace(m, t=2.0)
+    assert later.t == 2.0 and later.q is m.q
 
 
 def test_measurement_is_consistent_with_the_model(plant):

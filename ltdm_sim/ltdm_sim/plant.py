@@ -78,7 +78,7 @@ def _check_payload(mass) -> float:
     return m
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Measurement:
     """What the arm's sensors report at the end of one control period (all arrays are copies).
 
@@ -103,6 +103,19 @@ class Measurement:
     tension: np.ndarray
     ee_pos: np.ndarray
     motor_pos: np.ndarray
+
+    def __init__(self, t, q, qd, muscle_length, muscle_velocity, tension, ee_pos, motor_pos) -> None:
+        # The fields straight into the instance dict: the generated frozen __init__ calls
+        # object.__setattr__ per field, ~3x the cost, and the plant makes one of these per period.
+        d = self.__dict__
+        d["t"] = t
+        d["q"] = q
+        d["qd"] = qd
+        d["muscle_length"] = muscle_length
+        d["muscle_velocity"] = muscle_velocity
+        d["tension"] = tension
+        d["ee_pos"] = ee_pos
+        d["motor_pos"] = motor_pos
 
 
 def _as_vector(x, n: int, what: str) -> np.ndarray:
@@ -152,6 +165,8 @@ class ArmPlant:
         self._cmd = np.empty(arm.N_MUSCLES)
         self._no_tension = np.zeros(arm.N_MUSCLES)
         self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
+        # The spool radius as an array: the same division, without converting a scalar per call.
+        self._spool_radius = np.full(arm.N_MUSCLES, arm.SPOOL_RADIUS)
         self._set_payload(c.payload)
         self.reset()
 
@@ -283,7 +298,7 @@ class ArmPlant:
                 self._ten_velocity.copy(),
                 fx.motor_tension.copy(),
                 self._ee_pos.copy(),
-                (self._zero_len - length) / arm.SPOOL_RADIUS,
+                (self._zero_len - length) / self._spool_radius,
             )
         q, qd = fx.measure_joints(self._qpos.copy(), self._qvel.copy())
         length, velocity, tension, motor = fx.measure_muscles(
