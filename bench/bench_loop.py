@@ -5,7 +5,17 @@ controller, Hill muscles, MCAP recorder), exactly what ``ltdm run`` executes min
 The baseline is ``substeps`` bare ``mujoco.mj_step`` calls of the same arm model (one
 control period of physics), measured in the same process.
 
-    .venv/bin/python -P bench/bench_loop.py [--duration 2.0] [--iterations 2] [--profile N]
+    .venv/bin/python -P bench/bench_loop.py [--duration 2.0] [--iterations 2] [--repeat N] [--profile N]
+
+``--repeat N`` (for a shared, loaded machine) interleaves N rounds of baseline and loop and
+prints each round's ratios and their medians, for two figures of the steady state, both
+without the one-off set-up (model, trajectory, first compilation):
+
+* *marginal*: the wall time of a run of ``iterations`` trials minus that of a run of one
+  trial, per extra control step (the figure of ``run_all.py``);
+* *trial cycle*: the time between the ends of consecutive trials of one run, per control
+  step of a cycle (the trial's steps, its start and end: muscle reset, learning update,
+  recorder flush, plant reset; needs ``iterations`` >= 2).
 
 ``--profile N`` runs the loop once under cProfile and prints the top N cumulative costs.
 """
@@ -16,6 +26,7 @@ import argparse
 import cProfile
 import io
 import pstats
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -60,25 +71,45 @@ def bare_control_step(substeps: int, n: int = 4000, repeats: int = 3) -> float:
     return best / n
 
 
-def run_loop(record_dir: str | Path, duration: float = 2.0, iterations: int = 2, profile=None):
+def run_loop(
+    record_dir: str | Path, duration: float = 2.0, iterations: int = 2, profile=None, trial_ends=None
+):
     """Run the loop once; return ``(seconds per control step, RunResult)``.
 
-    ``profile`` is an optional ``cProfile.Profile`` enabled only around the run.
+    ``profile`` is an optional ``cProfile.Profile`` enabled only around the run;
+    ``trial_ends`` an optional list that gets the ``time.perf_counter()`` of each trial's end.
     """
     from ltdm_bringup.runner import run
 
     cfg = loop_config(record_dir, duration, iterations)
     log = Path(record_dir) / "bench_loop.mcap"
+    on_iteration = None if trial_ends is None else (lambda summary: trial_ends.append(time.perf_counter()))
     if profile is not None:
         profile.enable()
     try:
-        res = run(cfg, log_path=log)
+        res = run(cfg, log_path=log, on_iteration=on_iteration)
     finally:
         if profile is not None:
             profile.disable()
     if res.steps <= 0:
         raise RuntimeError("the loop ran no control steps")
     return res.wall_time / res.steps, res
+
+
+def steady_costs(record_dir: str | Path, duration: float, iterations: int) -> tuple[float, float]:
+    """Seconds per control step of the loop's steady state: ``(marginal, trial cycle)`` (see the docs).
+
+    The trial cycle is the median over the cycles of the ``iterations``-trial run (nan when < 2).
+    """
+    ends: list[float] = []
+    _, res = run_loop(Path(record_dir) / "n", duration, iterations, trial_ends=ends)
+    _, res1 = run_loop(Path(record_dir) / "one", duration, 1)
+    marginal = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
+    # control steps per cycle: those one more trial adds (the plant reset between trials is none)
+    per_cycle = (res.steps - res1.steps) / (iterations - 1) if iterations > 1 else 0
+    cycles = [b - a for a, b in zip(ends, ends[1:], strict=False)]
+    cycle = statistics.median(cycles) / per_cycle if cycles and per_cycle else float("nan")
+    return marginal, cycle
 
 
 def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, iterations: int = 2) -> str:
@@ -90,24 +121,50 @@ def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, i
     return out.getvalue()
 
 
+def repeated(record_dir: str | Path, substeps: int, rounds: int, duration: float, iterations: int) -> None:
+    """Print ``rounds`` interleaved rounds of baseline / steady loop costs and the median ratios."""
+    run_loop(Path(record_dir) / "warm", 1.0, 1)  # imports, caches, compilation: not part of a figure
+    marg_r, cyc_r = [], []
+    for k in range(rounds):
+        base = bare_control_step(substeps)
+        marginal, cycle = steady_costs(record_dir, duration, iterations)
+        base = min(base, bare_control_step(substeps))  # the quieter of the two, as run_all does
+        marg_r.append(marginal / base)
+        cyc_r.append(cycle / base)
+        print(
+            f"round {k}: baseline {base * 1e6:6.1f} us; marginal {marginal * 1e6:6.1f} us = "
+            f"{marginal / base:5.2f} x; trial cycle {cycle * 1e6:6.1f} us = {cycle / base:5.2f} x",
+            flush=True,
+        )
+    print(
+        f"median of {rounds} rounds: marginal {statistics.median(marg_r):.2f} x, "
+        f"trial cycle {statistics.median(cyc_r):.2f} x baseline (target <= 3); "
+        f"best {min(marg_r):.2f} x, {min(cyc_r):.2f} x"
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=2.0, help="trial duration (s of sim time)")
     p.add_argument("--iterations", type=int, default=2, help="number of trials")
+    p.add_argument("--repeat", type=int, default=0, help="interleaved rounds of steady-state figures")
     p.add_argument("--profile", type=int, default=0, help="also print the top N cumulative costs")
     ns = p.parse_args()
     from ltdm_sim.plant import PlantConfig
 
     substeps = PlantConfig().substeps
     with tempfile.TemporaryDirectory() as tmp:
-        base = bare_control_step(substeps)
-        per_step, res = run_loop(tmp, ns.duration, ns.iterations)
-        print(f"baseline: {substeps} bare mj_step (one 1 ms control period): {base * 1e6:8.1f} us")
-        print(
-            f"ltdm run loop: {res.steps} steps in {res.wall_time:.2f} s = {per_step * 1e6:8.1f} us/step "
-            f"= {per_step / base:.2f} x baseline (target <= 3); "
-            f"errors per iteration {[round(float(s.get('mean_mm', np.nan)), 2) for s in res.summaries]}"
-        )
+        if ns.repeat:
+            repeated(tmp, substeps, ns.repeat, ns.duration, max(ns.iterations, 2))
+        else:
+            base = bare_control_step(substeps)
+            per_step, res = run_loop(tmp, ns.duration, ns.iterations)
+            print(f"baseline: {substeps} bare mj_step (one 1 ms control period): {base * 1e6:8.1f} us")
+            print(
+                f"ltdm run loop: {res.steps} steps in {res.wall_time:.2f} s = {per_step * 1e6:8.1f} us/step "
+                f"= {per_step / base:.2f} x baseline (target <= 3); "
+                f"errors per iteration {[round(float(s.get('mean_mm', np.nan)), 2) for s in res.summaries]}"
+            )
         if ns.profile:
             print(profile_loop(tmp, ns.profile, ns.duration, ns.iterations))
 
