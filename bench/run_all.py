@@ -325,12 +325,22 @@ def ros_lockstep(table: Table, seconds: float, tmp: Path) -> None:
         bs = f"{base:,.0f} /s"
         table.add(f"ROS [{kind}] bare ping-pong (2 pub, 2 take)", bs, bs, 1.0, "(baseline)")
         table.add(
-            f"ROS [{kind}] same-message skeleton (7 pub, 5 take)", f"{r['skeleton']:,.0f} /s", bs,
+            f"ROS [{kind}] skeleton, rclpy message objects (7 pub, 5 take)", f"{r['skeleton']:,.0f} /s", bs,
             base / r["skeleton"], "(period ratio)",
+        )  # fmt: skip
+        same = max(r["same_messages"], r["same_messages_after"])
+        ss = f"{same:,.0f} /s"
+        table.add(
+            f"ROS [{kind}] same-message ping-pong, CDR bytes as the nodes (7 pub, 5 take)", ss, bs,
+            base / same, "(period ratio)",
         )  # fmt: skip
         table.add(
             f"ROS [{kind}] lock-step loop, ltdm up sim (7 pub, 5 take)", f"{r['lockstep']:,.0f} /s", bs,
             base / r["lockstep"], ">= 1000 /s and <= 2x",
+        )  # fmt: skip
+        table.add(
+            f"ROS [{kind}] lock-step loop vs the same-message ping-pong", f"{r['lockstep']:,.0f} /s", ss,
+            same / r["lockstep"], "(the fair 2x)",
         )  # fmt: skip
 
 
