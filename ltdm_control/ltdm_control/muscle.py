@@ -508,7 +508,7 @@ class HillMuscles:
     State per muscle: activation ``a`` and fiber length ``l_m`` (m). Inputs each step:
     excitation ``u`` (15,) in [0, 1], measured muscle-tendon length ``l_mt`` (15,) m and
     velocity ``v_mt`` (15,) m/s. Output: tendon tension (15,) N (not clipped to the motors'
-    range: the command layer does that).
+    range: the command layer does that, through ``step(..., limits=(lo, hi))``).
 
     Args:
         params: :class:`MuscleParams`.
