@@ -191,11 +191,19 @@ def test_command_watchdog_holds_pretension(rig):
     assert wait_for(lambda: not core.stats()["command_stale"])
 
 
+def _last(hub):
+    """The hub's latest received command, or None before the first (no IndexError in a wait)."""
+    received = hub.received
+    return received[-1] if received else None
+
+
 def test_estop_latches_and_resets(rig):
     hub, core, cmdr, states = rig
     core.estop("test e-stop")
     assert core.state is State.ESTOP
-    assert wait_for(lambda: hub.measurement is not None and hub.received[-1].command.flags & wire.FLAG_ESTOP)
+    assert wait_for(
+        lambda: hub.measurement is not None and _last(hub) and _last(hub).command.flags & wire.FLAG_ESTOP
+    )
     assert wait_for(lambda: core.latest.hub_status & wire.STATUS_ESTOP)
     assert core.enable(True)[0] is False
     assert core.reset()[0]
@@ -235,7 +243,7 @@ def test_hub_faults_and_restart(rig):
     assert wait_for(lambda: core.link.hub_session not in (None, old))
     assert wait_for(lambda: core.reset()[0])
     assert core.enable(True)[0]
-    assert wait_for(lambda: hub.received[-1].accepted and hub.received[-1].command.session == core.session)
+    assert wait_for(lambda: _last(hub) and _last(hub).accepted and _last(hub).command.session == core.session)
 
 
 def test_consecutive_loss_faults():
