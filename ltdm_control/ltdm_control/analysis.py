@@ -179,14 +179,7 @@ def analyze_stream(
     if first is None:
         raise ControlError(f"{stream.path}: no complete trial to analyse")
     kept = [first] if last is None else [first, last]
-    log = Log(
-        path=stream.path,
-        trials=kept,
-        metadata=stream.metadata,
-        truncated=stream.truncated,
-        message_count=stream.message_count,
-        iterations=stream.iterations,
-    )
+    log = stream.as_log(kept)
     label = name or log.experiment.get("controller") or log.path.stem
     return RunAnalysis(label, log, metrics)
 

@@ -515,6 +515,17 @@ class LogStream:
         """The "ltdm_experiment" metadata record ({} if none (yet))."""
         return _experiment(self.metadata)
 
+    def as_log(self, trials: list[Trial]) -> Log:
+        """A :class:`Log` of ``trials`` (read from this stream) with what the pass has read."""
+        return Log(
+            path=self.path,
+            trials=trials,
+            metadata=self.metadata,
+            truncated=self.truncated,
+            message_count=self.message_count,
+            iterations=self.iterations,
+        )
+
     def _source(self):
         path = self.path
         if not path.exists():
@@ -707,12 +718,4 @@ def read_log(
         ControlError: missing file, not a log (foreign file), corrupt chunk, missing topics.
     """
     stream = LogStream(path, require=require, only=only)
-    trials = list(stream)
-    return Log(
-        path=stream.path,
-        trials=trials,
-        metadata=stream.metadata,
-        truncated=stream.truncated,
-        message_count=stream.message_count,
-        iterations=stream.iterations,
-    )
+    return stream.as_log(list(stream))
