@@ -188,6 +188,31 @@ def bare_ping_pong(executor: str, seconds: float) -> float:
             ex.shutdown()
 
 
+def _spin_periods(executor: str, c, state: dict, seconds: float, pubs, kick) -> float:
+    """Spin ``c``'s nodes and count ``state["periods"]`` per second over ``seconds``.
+
+    Until the first period, ``kick()`` (the first command) is sent every 0.2 s once every
+    publisher in ``pubs`` has its subscriber.
+    """
+    ex = _executor(executor, c.ctx)
+    for nd in c.nodes:
+        ex.add_node(nd)
+    kicked = [0.0]
+
+    def ready():
+        if state["periods"] > 0:
+            return True
+        if all(p.get_subscription_count() for p in pubs) and time.monotonic() - kicked[0] > 0.2:
+            kicked[0] = time.monotonic()
+            kick()
+        return False
+
+    try:
+        return _spin_window(ex, lambda: state["periods"], seconds, ready=ready)
+    finally:
+        ex.shutdown()
+
+
 def skeleton(executor: str, seconds: float) -> float:
     """Periods per second of the lock-step traffic without computation (see the module docs)."""
     from geometry_msgs.msg import PointStamped
@@ -243,24 +268,9 @@ def skeleton(executor: str, seconds: float) -> float:
         ctl.create_subscription(Clock, "bench/clock", lambda m: None, q)
         for name, typ in (("joints", JointState), ("muscles", JointState), ("ee", PointStamped)):
             ctl.create_subscription(typ, f"bench/{name}", part(name), q)
-        ex = _executor(executor, c.ctx)
-        for nd in c.nodes:
-            ex.add_node(nd)
-        kicked = [0.0]
-
-        def ready():
-            if state["periods"] > 0:
-                return True
-            matched = all(p.get_subscription_count() for p in (p_cmd, p_js, p_ms, p_ee, p_clock))
-            if matched and time.monotonic() - kicked[0] > 0.2:
-                kicked[0] = time.monotonic()
-                p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
-            return False
-
-        try:
-            return _spin_window(ex, lambda: state["periods"], seconds, ready=ready)
-        finally:
-            ex.shutdown()
+        pubs = (p_cmd, p_js, p_ms, p_ee, p_clock)
+        kick = lambda: p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))  # noqa: E731
+        return _spin_periods(executor, c, state, seconds, pubs, kick)
 
 
 def same_messages(executor: str, seconds: float) -> float:
@@ -335,24 +345,9 @@ def same_messages(executor: str, seconds: float) -> float:
         sub(ctl, JointState, "joints", topics.JOINT_STATES, part("joints"))
         sub(ctl, JointState, "muscles", topics.MUSCLE_STATES, part("muscles"))
         sub(ctl, PointStamped, "ee", topics.EE_MEASURED, part("ee"))
-        ex = _executor(executor, c.ctx)
-        for nd in c.nodes:
-            ex.add_node(nd)
-        kicked = [0.0]
-
-        def ready():
-            if state["periods"] > 0:
-                return True
-            matched = all(p.get_subscription_count() for p in (p_cmd, p_js, p_ms, p_ee, p_clock))
-            if matched and time.monotonic() - kicked[0] > 0.2:
-                kicked[0] = time.monotonic()
-                p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
-            return False
-
-        try:
-            return _spin_window(ex, lambda: state["periods"], seconds, ready=ready)
-        finally:
-            ex.shutdown()
+        pubs = (p_cmd, p_js, p_ms, p_ee, p_clock)
+        kick = lambda: p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))  # noqa: E731
+        return _spin_periods(executor, c, state, seconds, pubs, kick)
 
 
 def _sim_params(log_dir: str, duration: float, sets=()):
