@@ -188,6 +188,38 @@ def bare_ping_pong(executor: str, seconds: float) -> float:
             ex.shutdown()
 
 
+def _period_handlers(clock, joints, muscles, ee, cmd, act, ee_desired):
+    """The lock-step traffic of one period without computation, for (publisher, writer) pairs.
+
+    Returns ``(state, on_command, on_part)``: ``on_command(msg)`` is the sim's side (publish
+    clock, joints, muscles and hand for the next period); ``on_part(name, stamp_ns)`` is the
+    controller's, counting a period in ``state["periods"]`` once "joints", "muscles" and "ee"
+    of one stamp are in, then publishing command, activation and desired hand.
+    """
+    z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
+    state = {"k": 0, "periods": 0, "got": {}}
+
+    def on_command(msg):
+        state["k"] += 1
+        ns = state["k"] * 1_000_000
+        clock[0].publish(clock[1].fill(ns))
+        joints[0].publish(joints[1].fill(ns, z7, z7))
+        muscles[0].publish(muscles[1].fill(ns, z15, z15, z15))
+        ee[0].publish(ee[1].fill(ns, z3))
+
+    def on_part(name, ns):
+        got = state["got"].setdefault(ns, set())
+        got.add(name)
+        if len(got) == 3:
+            del state["got"][ns]
+            state["periods"] += 1
+            cmd[0].publish(cmd[1].fill(arm.MIN_TENSION))
+            act[0].publish(act[1].fill(z15))
+            ee_desired[0].publish(ee_desired[1].fill(ns, z3))
+
+    return state, on_command, on_part
+
+
 def _spin_periods(executor: str, c, state: dict, seconds: float, pubs, kick) -> float:
     """Spin ``c``'s nodes and count ``state["periods"]`` per second over ``seconds``.
 
@@ -239,30 +271,13 @@ def skeleton(executor: str, seconds: float) -> float:
         w_ms = convert.JointStateWriter(arm.MUSCLE_NAMES, 3, types=T)
         w_cmd, w_act = convert.tension_command_writer(T), convert.tension_command_writer(T)
         w_eed = convert.PointStampedWriter(types=T)
-        z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
-        state = {"k": 0, "periods": 0, "got": {}}
-
-        def on_command(msg):
-            state["k"] += 1
-            ns = state["k"] * 1_000_000
-            p_clock.publish(w_clock.fill(ns))
-            p_js.publish(w_js.fill(ns, z7, z7))
-            p_ms.publish(w_ms.fill(ns, z15, z15, z15))
-            p_ee.publish(w_ee.fill(ns, z3))
+        state, on_command, on_part = _period_handlers(
+            (p_clock, w_clock), (p_js, w_js), (p_ms, w_ms), (p_ee, w_ee), (p_cmd, w_cmd), (p_act, w_act),
+            (p_eed, w_eed),
+        )  # fmt: skip
 
         def part(name):
-            def cb(msg):
-                ns = convert.time_to_ns(msg.header.stamp)
-                got = state["got"].setdefault(ns, set())
-                got.add(name)
-                if len(got) == 3:
-                    del state["got"][ns]
-                    state["periods"] += 1
-                    p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
-                    p_act.publish(w_act.fill(z15))
-                    p_eed.publish(w_eed.fill(ns, z3))
-
-            return cb
+            return lambda msg: on_part(name, convert.time_to_ns(msg.header.stamp))
 
         sim.create_subscription(Float64MultiArray, "bench/command", on_command, q)
         ctl.create_subscription(Clock, "bench/clock", lambda m: None, q)
@@ -309,33 +324,18 @@ def same_messages(executor: str, seconds: float) -> float:
             "muscles": convert.RawDecoder.muscles(T),
             "ee": convert.RawDecoder.point_stamped(T),
         }
-        z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
-        state = {"k": 0, "periods": 0, "got": {}}
+        state, on_sim_command, on_part = _period_handlers(
+            (p_clock, w_clock), (p_js, w_js), (p_ms, w_ms), (p_ee, w_ee), (p_cmd, w_cmd), (p_act, w_act),
+            (p_eed, w_eed),
+        )  # fmt: skip
 
         def on_command(data):
             d_cmd.decode(data)
-            state["k"] += 1
-            ns = state["k"] * 1_000_000
-            p_clock.publish(w_clock.fill(ns))
-            p_js.publish(w_js.fill(ns, z7, z7))
-            p_ms.publish(w_ms.fill(ns, z15, z15, z15))
-            p_ee.publish(w_ee.fill(ns, z3))
+            on_sim_command(data)
 
         def part(name):
             decode = decoders[name].decode
-
-            def cb(data):
-                ns = decode(data)[0]
-                got = state["got"].setdefault(ns, set())
-                got.add(name)
-                if len(got) == 3:
-                    del state["got"][ns]
-                    state["periods"] += 1
-                    p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))
-                    p_act.publish(w_act.fill(z15))
-                    p_eed.publish(w_eed.fill(ns, z3))
-
-            return cb
+            return lambda data: on_part(name, decode(data)[0])
 
         def sub(node, typ, name, topic, cb, raw=True):
             node.create_subscription(typ, f"bench/same/{name}", cb, qos_profile(topic.qos), raw=raw)
