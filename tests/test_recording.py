@@ -139,6 +139,53 @@ def test_mcap_reader_with_ros2_decoder_sees_the_same(log_file):
         assert list(msg.position) == list(s["length_desired"]) and len(msg.velocity) == 0
 
 
+def test_message_indexes_point_at_every_message_and_sequences_count_up(log_file):
+    """Each chunk's message indexes (read with mcap's stream reader, CRCs checked) list every
+    message of the chunk once, by channel, at its offset and log time, in time order; and each
+    step topic's sequence numbers count 0, 1, 2 ... across chunks and trials."""
+    import struct
+
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
+
+    path, expected = log_file
+    n_steps = sum(len(rows) for _, rows in expected)
+    seqs: dict[int, list[int]] = {}
+    chunks = 0
+    raw, found, indexed = b"", {}, set()
+
+    def close_chunk():
+        assert indexed == set(found), "a message of the chunk is in no index, or an index is off"
+
+    for rec in StreamReader(str(path), emit_chunks=True, validate_crcs=True).records:
+        if isinstance(rec, Chunk):
+            if chunks:
+                close_chunk()
+            chunks += 1
+            stream, n = get_chunk_data_stream(rec, validate_crc=True)
+            raw = stream.read(n)
+            found, indexed, pos = {}, set(), 0
+            while pos < len(raw):
+                op, length = struct.unpack_from("<BQ", raw, pos)
+                assert op == 0x05
+                ch, seq, log_time = struct.unpack_from("<HIQ", raw, pos + 9)
+                found[pos] = (ch, log_time)
+                seqs.setdefault(ch, []).append(seq)
+                pos += 9 + length
+        elif isinstance(rec, MessageIndex):
+            times = [t for t, _ in rec.records]
+            assert times == sorted(times)
+            for t, off in rec.records:
+                assert found[off] == (rec.channel_id, t)
+                indexed.add(off)
+    close_chunk()
+    assert chunks > ITERS  # several chunks per trial
+    step_channels = [seq for seq in seqs.values() if len(seq) == n_steps]
+    assert len(step_channels) == len(STEP_TOPICS)
+    for seq in step_channels:
+        assert seq == list(range(n_steps))
+
+
 def test_rosbags_anyreader_sees_the_same(log_file):
     from rosbags.highlevel import AnyReader
 

@@ -5,8 +5,11 @@ Writing: :class:`Recorder` writes one MCAP file per run, profile "ros2",
 ``offered_qos_profiles`` (rosbag2 Jazzy YAML) and ``topic_type_hash`` (RIHS01),
 and MCAP metadata records with the experiment's parameters and code version.
 It is its own small MCAP writer (the format is simple) because the hot path
-matters: a whole control step (7 fixed-layout messages) is one numpy scatter
-into a precomputed byte template.
+matters: :meth:`Recorder.write_step` only copies the step's values into a
+preallocated row; the steps of a chunk are encoded together when it closes
+(7 fixed-layout messages per step, column slices into a repeated byte template)
+and their message indexes are built as arrays. The bytes are the same as
+encoding each step on its own.
 
 Crash safety: schemas and channels are written (and flushed) before any chunk;
 :meth:`Recorder.end_iteration` closes the chunk, writes the iteration's
@@ -154,51 +157,68 @@ def _msg_record(channel: int, seq: int, t_ns: int, data: bytes) -> bytes:
 
 
 class _StepEncoder:
-    """One control step (7 message records) as a byte template and scatter indices."""
+    """The 7 message records of one control step: a byte template and where the values go.
+
+    Steps are encoded in blocks (:meth:`encode_block`): the template repeated once per
+    step, then each contiguous run of value bytes copied in as one column slice over
+    all the block's steps.
+    """
+
+    #: The per-step stamp values besides the floats: sequence number, log and publish
+    #: time (ns), header stamp (sec, nanosec), little-endian as in the records.
+    _META = np.dtype([("seq", "<u4"), ("log", "<u8"), ("pub", "<u8"), ("sec", "<i4"), ("nsec", "<u4")])
 
     def __init__(self, channels: list[int], layouts: list[FixedLayout]):
         parts, self.rec_offsets = [], []
-        float_dst, stamp_dst, seq_dst, time_dst = [], [], [], []
+        # (destination in the step's bytes, source in [float bytes | 28 meta bytes], length)
+        runs: list[tuple[int, int, int]] = []
+        floats = 0
         pos = 0
+        nf_total = sum(n for lay in layouts for _, n in lay.blocks)
+        meta = 8 * nf_total
         for ch, lay in zip(channels, layouts, strict=True):
             rec = _msg_record(ch, 0, 0, lay.template)
             self.rec_offsets.append(pos)
-            seq_dst.append(np.arange(pos + 11, pos + 15))
-            time_dst.append(np.arange(pos + 15, pos + 31))
+            runs.append((pos + 11, meta, 20))  # seq u32, log_time u64, publish_time u64
             base = pos + 31
             if lay.stamp_offset is not None:
-                stamp_dst.append(np.arange(base + lay.stamp_offset, base + lay.stamp_offset + 8))
+                runs.append((base + lay.stamp_offset, meta + 20, 8))  # header stamp sec, nanosec
             for off, n in lay.blocks:
-                float_dst.append(np.arange(base + off, base + off + 8 * n))
+                runs.append((base + off, 8 * floats, 8 * n))
+                floats += n
             parts.append(rec)
             pos += len(rec)
         self.template = np.frombuffer(b"".join(parts), dtype=np.uint8).copy()
         self.size = len(self.template)
-        self.float_dst = np.concatenate(float_dst)
-        self.seq_dst = np.concatenate(seq_dst)
-        self.time_dst = np.concatenate(time_dst)
-        self.stamp_dst = np.concatenate(stamp_dst)
         self.n_records = len(channels)
-        self.n_floats = len(self.float_dst) // 8
-        # One scatter per step: source = the float bytes, then 28 bytes
-        # <seq u32, log_time u64, publish_time u64, sec i32, nsec u32>.
-        nf = 8 * self.n_floats
-        n_stamps = len(self.stamp_dst) // 8
-        src = [np.arange(nf)]
-        src.append(np.tile(nf + np.arange(0, 4), self.n_records))
-        src.append(np.tile(nf + np.arange(4, 20), self.n_records))
-        src.append(np.tile(nf + np.arange(20, 28), n_stamps))
-        self._src = np.concatenate(src)
-        self._dst = np.concatenate([self.float_dst, self.seq_dst, self.time_dst, self.stamp_dst])
+        self.n_floats = floats
+        self._runs = tuple(runs)
 
-    def encode(self, seq: int, t_ns: int, floats: np.ndarray) -> bytes:
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        src = np.frombuffer(
-            floats.tobytes() + struct.pack("<IQQiI", seq, t_ns, t_ns, sec, nsec), dtype=np.uint8
+    def encode_block(self, seq0: int, t_ns: np.ndarray, floats: np.ndarray) -> bytes:
+        """The records of ``len(t_ns)`` consecutive steps, as bytes.
+
+        Args:
+            seq0: sequence number of the first step (the next ones count up).
+            t_ns: log times (ns), shape (B,) int64.
+            floats: the steps' values in recording order, shape (B, n_floats) float64.
+        """
+        b = len(t_ns)
+        meta = np.empty(b, dtype=self._META)
+        meta["seq"] = (seq0 + np.arange(b)) & 0xFFFFFFFF
+        meta["log"] = t_ns
+        meta["pub"] = t_ns
+        meta["sec"], meta["nsec"] = np.divmod(t_ns, 1_000_000_000)
+        src = np.concatenate(
+            (
+                np.ascontiguousarray(floats, dtype="<f8").view(np.uint8).reshape(b, -1),
+                meta.view(np.uint8).reshape(b, self._META.itemsize),
+            ),
+            axis=1,
         )
-        buf = self.template.copy()
-        buf[self._dst] = src[self._src]
-        return buf.tobytes()
+        out = np.tile(self.template, (b, 1))
+        for dst, at, n in self._runs:
+            out[:, dst : dst + n] = src[:, at : at + n]
+        return out.tobytes()
 
 
 class Recorder:
@@ -273,6 +293,12 @@ class Recorder:
         self._step = _StepEncoder(chans, [self._layouts[t.name] for t in STEP_TOPICS])
         self._step_channels = chans
         self._step_seq = 0
+        # Steps not yet encoded (written by _encode_steps, at the latest when the chunk is full):
+        # their values (B, n_floats) and times (B,) s. A chunk never holds more steps than this.
+        cap = self.chunk_size // self._step.size + 2
+        self._pending = np.empty((cap, self._step.n_floats))
+        self._pending_t = np.empty(cap)
+        self._n_pending = 0
         meta = {
             k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
             for k, v in (metadata or {}).items()
@@ -291,7 +317,8 @@ class Recorder:
         self._chunk_len = 0
         self._chunk_t0, self._chunk_t1 = None, None
         self._index: dict[int, list[tuple[int, int]]] = {}
-        self._step_starts: list[tuple[int, int]] = []  # (log_time, offset of the step in the chunk)
+        # Encoded step blocks of this chunk: (log times (B,) ns, offset of the first step in the chunk)
+        self._step_blocks: list[tuple[np.ndarray, int]] = []
 
     def channel(self, topic: topics.Topic) -> int:
         """Register ``topic`` (schema + channel records); return its channel id."""
@@ -329,6 +356,7 @@ class Recorder:
     def write_raw(self, topic: topics.Topic, t_ns: int, data: bytes) -> None:
         """Write one CDR-encoded message on ``topic`` at ``t_ns`` (log and publish time)."""
         self._check_open()
+        self._encode_steps()  # keep the order of writing in the chunk
         cid = self.channel(topic)
         self._index.setdefault(cid, []).append((t_ns, self._chunk_len))
         rec = _msg_record(cid, self._seq[cid], t_ns, data)
@@ -357,11 +385,21 @@ class Recorder:
 
     def flush_chunk(self) -> None:
         """Close the open chunk (with its message indexes) and flush the file."""
+        self._encode_steps()
         if not self._chunk:
             return
-        for t_step, off in self._step_starts:
-            for cid, rel in zip(self._step_channels, self._step.rec_offsets, strict=True):
-                self._index.setdefault(cid, []).append((t_step, off + rel))
+        # Message indexes: per channel, (log time, offset in the chunk) sorted by time, then offset.
+        index: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        size = self._step.size
+        for cid, rel in zip(self._step_channels, self._step.rec_offsets, strict=True):
+            if self._step_blocks:
+                times = [t for t, _ in self._step_blocks]
+                offs = [off + rel + size * np.arange(len(t), dtype=np.int64) for t, off in self._step_blocks]
+                index[cid] = (times, offs)
+        for cid, entries in self._index.items():
+            times, offs = index.setdefault(cid, ([], []))
+            times.append(np.array([t for t, _ in entries], dtype=np.int64))
+            offs.append(np.array([o for _, o in entries], dtype=np.int64))
         raw = b"".join(self._chunk)
         data = self._compress(raw)
         body = (
@@ -374,8 +412,11 @@ class Recorder:
         self._write(rec)
         idx_start = self._pos
         offsets = {}
-        for cid, entries in sorted(self._index.items()):
-            arr = np.array(sorted(entries), dtype="<u8")
+        for cid, (times, offs) in sorted(index.items()):
+            t, o = np.concatenate(times), np.concatenate(offs)
+            order = np.lexsort((o, t))
+            arr = np.empty((len(t), 2), dtype="<u8")
+            arr[:, 0], arr[:, 1] = t[order], o[order]
             offsets[cid] = self._pos
             self._write(_record(0x07, struct.pack("<HI", cid, arr.nbytes) + arr.tobytes()))
         idx_len = self._pos - idx_start
@@ -427,28 +468,39 @@ class Recorder:
             activation: activations u(t) in [0, 1], shape (15,).
             ee, ee_desired: measured and desired end-effector position (m), shape (3,).
         """
-        self._check_open()
+        if self._closed:
+            self._check_open()
+        j = self._n_pending
         parts = (q, dq, length, velocity, tension, length_desired, command, activation, ee, ee_desired)
         try:
-            floats = np.concatenate(parts).astype("<f8", copy=False)
-        except ValueError as exc:
-            raise ControlError(f"write_step: {exc}") from None
-        if floats.shape != (self._step.n_floats,):
-            sizes = [np.size(p) for p in parts]
+            np.concatenate(parts, out=self._pending[j])
+        except (ValueError, TypeError) as exc:
             raise ControlError(
-                f"write_step: array sizes {sizes}, expected [7, 7, 15, 15, 15, 15, 15, 15, 3, 3]"
-            )
-        t_ns = int(round(t * 1e9))
-        self._step_starts.append((t_ns, self._chunk_len))
-        data = self._step.encode(self._step_seq, t_ns, floats)
-        self._step_seq += 1
+                f"write_step: array sizes {[np.size(p) for p in parts]}, "
+                f"expected [7, 7, 15, 15, 15, 15, 15, 15, 3, 3] ({exc})"
+            ) from None
+        self._pending_t[j] = t
+        j += 1
+        self._n_pending = j
+        if self._chunk_len + j * self._step.size >= self.chunk_size:
+            self.flush_chunk()
+
+    def _encode_steps(self) -> None:
+        """Encode the pending steps into the open chunk (before any other record, and at a flush)."""
+        b = self._n_pending
+        if not b:
+            return
+        t_ns = np.rint(self._pending_t[:b] * 1e9).astype(np.int64)
+        data = self._step.encode_block(self._step_seq, t_ns, self._pending[:b])
+        self._step_blocks.append((t_ns, self._chunk_len))
+        self._step_seq += b
         for cid in self._step_channels:
-            self._counts[cid] += 1
+            self._counts[cid] += b
         self._chunk.append(data)
         self._chunk_len += len(data)
-        self._span(t_ns)
-        if self._chunk_len >= self.chunk_size:
-            self.flush_chunk()
+        self._span(int(t_ns.min()))
+        self._span(int(t_ns.max()))
+        self._n_pending = 0
 
     def begin_iteration(self, k: int, t: float) -> None:
         """Mark the start of trial ``k`` at ``t`` s ("running k" on the experiment state topic)."""
