@@ -324,6 +324,79 @@ def test_ros2_bag_folders_and_files(tmp_path, storage):
     _check_trials(read_log(single), expected)
 
 
+def test_writer_thread_and_inline_writes_give_the_same_file(tmp_path, monkeypatch):
+    import ltdm_control.recording as recording
+
+    monkeypatch.setattr(recording, "code_version", lambda: "test")
+    a, b = tmp_path / "thread.mcap", tmp_path / "inline.mcap"
+    _record(a, chunk_size=32 * 1024, background=True)
+    _record(b, chunk_size=32 * 1024, background=False)
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_sync_puts_a_finished_trial_in_the_file_while_recording_goes_on(tmp_path):
+    path = tmp_path / "open.mcap"
+    rng = np.random.default_rng(2)
+    with Recorder(path) as rec:
+        rec.begin_iteration(0, 0.0)
+        for i in range(50):
+            rec.write_step(i * 1e-3, **_step(rng))
+        rec.end_iteration(0, 0.05)
+        rec.sync()
+        log = read_log(path)  # no summary section yet
+        assert [len(tr) for tr in log.complete_trials()] == [50]
+        rec.begin_iteration(1, 1.0)
+        rec.write_step(1.0, **_step(rng))
+    assert [len(tr) for tr in read_log(path).trials] == [50, 1]
+
+
+@pytest.mark.parametrize("background", [True, False])
+@pytest.mark.timeout(120)
+def test_a_failing_disk_is_a_control_error_and_earlier_trials_stay_readable(tmp_path, background):
+    """The file size limit (RLIMIT_FSIZE, as a full disk) hits mid-run: a ControlError naming the
+    file and the OS error, from a later call (the writer thread) or at once (inline)."""
+    path = tmp_path / "full.mcap"
+    child = textwrap.dedent(
+        f"""
+        import resource, signal, sys
+        import numpy as np
+        from ltdm_control import ControlError
+        from ltdm_control.recording import Recorder
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (600_000, 600_000))
+        rng = np.random.default_rng(0)
+        step = lambda: dict(q=rng.random(7), dq=rng.random(7), length=rng.random(15), velocity=rng.random(15),
+                            tension=rng.random(15), length_desired=rng.random(15), command=rng.random(15),
+                            activation=rng.random(15), ee=rng.random(3), ee_desired=rng.random(3))
+        rec = Recorder({str(path)!r}, chunk_size=64 * 1024, background={background})
+        try:
+            for k in range(100):
+                rec.begin_iteration(k, k * 1.0)
+                for i in range(100):
+                    rec.write_step(k * 1.0 + i * 1e-3, **step())
+                rec.end_iteration(k, k * 1.0 + 0.1)
+            rec.close()
+        except ControlError as exc:
+            print("ERROR", exc)
+            try:
+                rec.close()
+            except ControlError as again:
+                print("CLOSE", again)
+            sys.exit(3)
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", child], cwd=tmp_path, capture_output=True, text=True, timeout=100
+    )
+    assert out.returncode == 3, out.stdout + out.stderr
+    assert "writing the log failed" in out.stdout and "File too large" in out.stdout
+    assert str(path) in out.stdout
+    log = read_log(path)
+    assert log.truncated
+    done = log.complete_trials()
+    assert len(done) >= 3 and all(len(tr) == 100 for tr in done)
+
+
 def test_bad_inputs_raise_control_error(tmp_path, log_file):
     with pytest.raises(ControlError, match="no such file"):
         read_log(tmp_path / "nope.mcap")

@@ -38,8 +38,10 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import struct
 import subprocess
+import threading
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -239,6 +241,10 @@ class Recorder:
         overwrite: replace an existing file (else ControlError).
         compression: "zstd" (default), "lz4" or "" (none).
         chunk_size: close a chunk when its uncompressed size exceeds this (bytes).
+        background: compress and write closed chunks (and everything after them) on one
+            writer thread, in order, as rosbag2's writer thread does; the control loop only
+            encodes. False: every write happens in the calling thread before it returns.
+            A write error (disk full ...) is raised as ControlError by the next call.
     """
 
     def __init__(
@@ -249,6 +255,7 @@ class Recorder:
         overwrite: bool = False,
         compression: str = "zstd",
         chunk_size: int = 4 * 1024 * 1024,
+        background: bool = True,
     ):
         self.path = Path(path)
         if compression == "zstd":
@@ -284,8 +291,10 @@ class Recorder:
         self._iteration: int | None = None
         self._iteration_start = 0
         self._closed = False
+        self._jobs: queue.Queue | None = None  # the writer thread's work (None: write inline)
+        self._io_error: BaseException | None = None
         self._reset_chunk()
-        self._write(MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
+        self._io(self._write, MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
         self._layouts = fixed_layouts()
         for topic in LOG_TOPICS:
             self.channel(topic)
@@ -305,12 +314,57 @@ class Recorder:
         }
         self.write_metadata("ltdm_experiment", meta)
         self.write_metadata("ltdm_code", {"version": code_version(), "format": "ltdm-log 1"})
-        self._f.flush()
+        self._io(self._f.flush)
+        # From here on every file write goes through _io: queued to the writer thread, or inline.
+        if background:
+            self._jobs = queue.Queue()
+            self._writer = threading.Thread(target=self._write_jobs, name="ltdm-recorder", daemon=True)
+            self._writer.start()
 
     # ------------------------------------------------------------------ low level
     def _write(self, data: bytes) -> None:
         self._f.write(data)
         self._pos += len(data)
+
+    def _io(self, fn, *args) -> None:
+        """Run the file work ``fn(*args)`` after all earlier file work (see ``background``)."""
+        if self._io_error is not None:
+            raise ControlError(f"{self.path}: writing the log failed: {self._io_error}")
+        jobs = self._jobs
+        if jobs is None:
+            try:
+                fn(*args)
+            except OSError as exc:
+                self._io_error = exc
+                raise ControlError(f"{self.path}: writing the log failed: {exc}") from None
+        else:
+            jobs.put((fn, args))
+
+    def _write_jobs(self) -> None:
+        """The writer thread: file work in order; after an error only the bookkeeping goes on."""
+        jobs = self._jobs
+        while True:
+            job = jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._io_error is None:
+                    fn, args = job
+                    fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - reported to the caller by _io / sync / close
+                self._io_error = exc
+            finally:
+                jobs.task_done()
+
+    def sync(self) -> None:
+        """Wait until everything written so far is in the file (and flushed); raise a write error."""
+        self._check_open()
+        self.flush_chunk()
+        self._io(self._f.flush)
+        if self._jobs is not None:
+            self._jobs.join()
+        if self._io_error is not None:
+            raise ControlError(f"{self.path}: writing the log failed: {self._io_error}")
 
     def _reset_chunk(self) -> None:
         self._chunk: list[bytes] = []
@@ -333,7 +387,7 @@ class Recorder:
             )
             self._schemas[topic.type] = sid
             self._schema_records.append(rec)
-            self._write(rec)
+            self._io(self._write, rec)
         cid = len(self._channels) + 1
         meta = {
             "offered_qos_profiles": qos_yaml(topic.qos),
@@ -344,7 +398,7 @@ class Recorder:
         self._channel_records.append(rec)
         self._seq[cid] = 0
         self._counts[cid] = 0
-        self._write(rec)
+        self._io(self._write, rec)
         return cid
 
     def _span(self, t_ns: int) -> None:
@@ -378,8 +432,11 @@ class Recorder:
         """Write an MCAP metadata record (outside chunks; string values)."""
         self._check_open()
         self.flush_chunk()
-        offset = self._pos
         rec = _record(0x0C, _s(name) + _map({k: str(v) for k, v in values.items()}))
+        self._io(self._write_metadata_record, name, rec)
+
+    def _write_metadata_record(self, name: str, rec: bytes) -> None:
+        offset = self._pos
         self._write(rec)
         self._metadata_indexes.append(_record(0x0D, struct.pack("<QQ", offset, len(rec)) + _s(name)))
 
@@ -400,10 +457,17 @@ class Recorder:
             times, offs = index.setdefault(cid, ([], []))
             times.append(np.array([t for t, _ in entries], dtype=np.int64))
             offs.append(np.array([o for _, o in entries], dtype=np.int64))
-        raw = b"".join(self._chunk)
+        records, t0, t1 = self._chunk, self._chunk_t0, self._chunk_t1
+        self._reset_chunk()
+        self._io(self._write_chunk, records, t0, t1, index)
+
+    def _write_chunk(self, records: list[bytes], t0: int, t1: int, index: dict) -> None:
+        """Compress and write one chunk, its message indexes (``index``: channel -> (times,
+        offsets), lists of int64 arrays) and the file flush; keep its chunk index."""
+        raw = b"".join(records)
         data = self._compress(raw)
         body = (
-            struct.pack("<QQQI", self._chunk_t0, self._chunk_t1, len(raw), zlib.crc32(raw))
+            struct.pack("<QQQI", t0, t1, len(raw), zlib.crc32(raw))
             + _s(self._compression)
             + struct.pack("<Q", len(data))
         )
@@ -424,7 +488,7 @@ class Recorder:
         self._chunk_indexes.append(
             _record(
                 0x08,
-                struct.pack("<QQQQ", self._chunk_t0, self._chunk_t1, chunk_start, len(rec))
+                struct.pack("<QQQQ", t0, t1, chunk_start, len(rec))
                 + struct.pack("<I", len(omap))
                 + omap
                 + struct.pack("<Q", idx_len)
@@ -432,9 +496,8 @@ class Recorder:
                 + struct.pack("<QQ", len(data), len(raw)),
             )
         )
-        self._t_min = self._chunk_t0 if self._t_min is None else min(self._t_min, self._chunk_t0)
-        self._t_max = self._chunk_t1 if self._t_max is None else max(self._t_max, self._chunk_t1)
-        self._reset_chunk()
+        self._t_min = t0 if self._t_min is None else min(self._t_min, t0)
+        self._t_max = t1 if self._t_max is None else max(self._t_max, t1)
         self._f.flush()
 
     def _check_open(self) -> None:
@@ -535,14 +598,37 @@ class Recorder:
         start = self._iteration_start if self._iteration == k else int(round(t * 1e9))
         self.write_metadata("ltdm_iteration", {"k": int(k), "start_ns": start, "end_ns": int(round(t * 1e9))})
         self._iteration = None
-        self._f.flush()
+        self._io(self._f.flush)
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
-        """Flush the last chunk and write the summary section and footer."""
+        """Flush the last chunk, wait for the writer thread, write the summary section and footer.
+
+        Raises:
+            ControlError: a write failed (the file is closed; what reached it stays readable).
+        """
         if self._closed:
             return
-        self.flush_chunk()
+        try:
+            self.flush_chunk()
+        finally:
+            if self._jobs is not None:
+                self._jobs.put(None)
+                self._writer.join()
+                self._jobs = None
+        self._closed = True
+        try:
+            self._io(self._write_summary)
+        finally:
+            try:
+                self._f.close()
+            except OSError as exc:  # the buffered rest could not be written
+                if self._io_error is None:
+                    self._io_error = exc
+                    raise ControlError(f"{self.path}: writing the log failed: {exc}") from None
+
+    def _write_summary(self) -> None:
+        """DataEnd, the summary section (schemas, channels, statistics, indexes) and the footer."""
         self._write(_record(0x0F, struct.pack("<I", 0)))  # DataEnd (no data CRC)
         summary_start = self._pos
         groups = []
@@ -578,8 +664,6 @@ class Recorder:
             fh.seek(summary_start)
             crc = zlib.crc32(head, zlib.crc32(fh.read(self._pos - summary_start)))
         self._write(head + struct.pack("<I", crc) + MAGIC)
-        self._f.close()
-        self._closed = True
 
     def __enter__(self) -> Recorder:
         return self
