@@ -124,6 +124,45 @@ def test_console_script_exits_nonzero_without_traceback(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.startswith("ltdm: error:")
 
 
+def test_a_full_disk_stops_the_run_with_the_reason_and_keeps_the_trials_before(tmp_path):
+    """`ltdm run` with the file size limited (RLIMIT_FSIZE, like a full disk): exit 2, one error
+    line with the reason, and the iterations written before stay readable."""
+    import resource
+    import signal
+
+    from ltdm_control.logread import read_log
+
+    out = tmp_path / "full.mcap"
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000))
+
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-P",
+            "-m",
+            "ltdm_bringup.cli",
+            "run",
+            "--iterations",
+            "8",
+            "--out",
+            str(out),
+            *SHORT,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,
+    )
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    assert "recording failed, experiment stopped" in r.stderr and "File too large" in r.stderr
+    done = read_log(out).complete_trials()
+    assert 1 <= len(done) < 8 and all(len(tr) == len(done[0].t) for tr in done)
+
+
 def test_sweeps_run_every_condition_and_write_their_tables(tmp_path, capsys):
     tiny = SHORT
     assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *tiny]) == 0

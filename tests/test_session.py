@@ -132,3 +132,27 @@ def test_stop_and_bad_values(world):
         validate({"experiment.controller": "magic"})
     with pytest.raises(ControlError, match="unknown parameter"):
         validate({"experiment.nonsense": 1})
+
+
+def test_stop_mid_trial_holds_the_arm_where_it_is(world):
+    """Stopping during a trial holds the posture of that moment, in both return modes (before,
+    the hold tracked the end of the older return path: a jump back to the start posture)."""
+    model, traj = world
+    for mode in ("move", "reset"):
+        s = build_session(
+            {"experiment.iterations": 2, "experiment.return_mode": mode}, model=model, trajectory=traj
+        )
+        plant = ArmPlant(PlantConfig())
+        m = plant.reset(traj.q[0])
+
+        def stop_midway(steps, sess):
+            return False if sess.phase == "running" and sess.progress > 0.6 else None
+
+        m, _ = drive(s, plant, m, on_step=stop_midway)
+        s.stop()
+        q_stop = np.array(m.q)
+        assert np.abs(q_stop - traj.q[0]).max() > 0.05, "the test needs the arm away from the start"
+        for _ in range(800):
+            m = plant.step(s.on_measurement(m))
+        assert s.phase == "stopped" and s.controller.iteration == 0
+        assert np.abs(np.array(m.q) - q_stop).max() < 0.02, mode

@@ -172,11 +172,17 @@ def run(
 
     Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
     every completed iteration readable, and ``RunResult.interrupted`` is set.
+
+    Raises:
+        BringupError: the log could not be written (disk full ...): the session stopped at the
+            first write that failed; the iterations that reached the file stay readable.
     """
     from ltdm_control.build import build_session, control_model
     from ltdm_control.recording import Recorder
     from ltdm_sim.plant import ArmPlant
     from ltdm_sim.sim_node import plant_config_from_params
+
+    from ltdm_control import ControlError
 
     try:
         plant_cfg = plant_config_from_params(cfg.sim)
@@ -231,7 +237,15 @@ def run(
         if progress is not None:
             progress.clear()
     finally:
+        close_error = None
         if recorder is not None:
-            recorder.close()
+            try:
+                recorder.close()
+            except ControlError as exc:
+                close_error = exc
         result.wall_time = time.perf_counter() - t0
+    if session is not None and session.error:
+        raise BringupError(f"{session.error} (after {len(result.summaries)} iterations)")
+    if close_error is not None:
+        raise BringupError(str(close_error))
     return result

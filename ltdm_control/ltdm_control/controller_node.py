@@ -312,6 +312,7 @@ class ControllerCore:
         on_state: ``on_state(text)`` for EXPERIMENT_STATE.
         on_iteration: ``on_iteration(values (6,))`` for ITERATION.
         log: ``log(text)`` for information.
+        log_error: ``log_error(text)`` for failures (a log that cannot be written); default ``log``.
     """
 
     def __init__(
@@ -323,6 +324,7 @@ class ControllerCore:
         on_state: Callable[[str], None] | None = None,
         on_iteration: Callable[[np.ndarray], None] | None = None,
         log: Callable[[str], None] | None = None,
+        log_error: Callable[[str], None] | None = None,
     ) -> None:
         try:
             self.values = ALL_NODE_PARAMS.validate(values)
@@ -333,6 +335,7 @@ class ControllerCore:
         self.on_state = on_state or (lambda text: None)
         self.on_iteration = on_iteration or (lambda v: None)
         self.log = log or (lambda text: None)
+        self.log_error = log_error or self.log
         self.recorder = None
         self.logs: list[Path] = []
         self._trial_i = -1
@@ -382,6 +385,9 @@ class ControllerCore:
                 f"rms {payload['rms_mm']:.2f} mm, max {payload['max_mm']:.2f} mm"
             )
             self.on_iteration(row)
+        elif kind == "error":
+            self.log_error(payload)
+            self.on_state(f"error: {payload}")
         if kind == "phase" and payload in ("done", "stopped"):
             self._close_recorder()
 
@@ -564,11 +570,15 @@ class ControllerCore:
         self.log(f"recording to {path}")
 
     def _close_recorder(self) -> None:
-        if self.recorder is not None:
-            self.recorder.close()
-            self.log(f"log complete: {self.recorder.path}")
-            self.recorder = None
+        rec, self.recorder = self.recorder, None
         self.session.recorder = None
+        if rec is not None:
+            try:
+                rec.close()
+            except ControlError as exc:
+                self.log_error(f"log incomplete: {exc}")
+            else:
+                self.log(f"log complete: {rec.path}")
 
     def close(self) -> None:
         """Close the log (a trial in progress is ended as abandoned first)."""
@@ -627,6 +637,7 @@ def make_node(
                     on_state=self._publish_state,
                     on_iteration=self._publish_iteration,
                     log=self.get_logger().info,
+                    log_error=self.get_logger().error,
                 )
             except ControlError as exc:
                 raise ParameterError(str(exc)) from exc

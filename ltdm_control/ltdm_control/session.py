@@ -34,7 +34,10 @@ Phases (``session.phase``)::
   trials only) and repeated after ``resume()``.
 
 Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
-``"iteration"`` with the summary dict, ``"trial_start"`` with k.
+``"iteration"`` with the summary dict, ``"trial_start"`` with k, ``"error"``
+with the reason when the recorder fails (disk full ...): the session then
+drops the recorder and stops (the arm holds its posture); ``session.error``
+keeps the reason. Nothing is learned from a trial that could not be recorded.
 """
 
 from __future__ import annotations
@@ -162,6 +165,8 @@ class ExperimentSession:
         self._return_steps = 0
         self._t0 = 0.0
         self._reset_seen = False
+        #: Why the session stopped on its own (a recording failure), or None.
+        self.error: str | None = None
 
     # ----- commands -------------------------------------------------------------------------------
     def _set_phase(self, phase: str) -> None:
@@ -204,6 +209,7 @@ class ExperimentSession:
         """End the experiment (the arm keeps holding its posture)."""
         if not self.finished:
             self._abandon_trial()
+            self._hold_here = True  # hold where the arm is now, not at the end of an older path
             self._set_phase("stopped")
 
     def reset_learning(self) -> None:
@@ -232,12 +238,17 @@ class ExperimentSession:
     # ----- internals ------------------------------------------------------------------------------
     def _abandon_trial(self) -> None:
         if self.phase == "running":
+            # Cut short, so no learning update; also at the last sample (its end was not recorded).
+            n_run = min(self._i, self.n - 1)
             try:
-                self.controller.end_trial(n_steps=self._i)
+                self.controller.end_trial(n_steps=n_run)
             except TypeError:
                 self.controller.end_trial()
             if self.recorder is not None:
-                self.recorder.end_iteration(self.k, self._t_last)
+                try:
+                    self.recorder.end_iteration(self.k, self._t_last)
+                except ControlError as exc:
+                    self._recording_failed(exc, stop=False)
 
     def reset_done(self) -> None:
         """The owner has reset the plant to the start posture (``return_mode = "reset"``).
@@ -344,9 +355,9 @@ class ExperimentSession:
         self._i = 0
         self._t0 = float(m.t)
         self.controller.begin_trial(self.k, self.traj)
-        if self.recorder is not None:
-            self.recorder.begin_iteration(self.k, self._t0)
         self._set_phase("running")
+        if self.recorder is not None and not self._record(self.recorder.begin_iteration, self.k, self._t0):
+            return self._tension(self._hold_step(m), m)
         self._emit("trial_start", self.k)
         return self._run_step(m)
 
@@ -361,19 +372,23 @@ class ExperimentSession:
         self._err[i] = math.sqrt(d.dot(d))
         rec = self.recorder
         if rec is not None:
-            rec.write_step(
-                m.t,
-                q=m.q,
-                dq=m.qd,
-                length=m.muscle_length,
-                velocity=m.muscle_velocity,
-                tension=m.tension,
-                length_desired=self._y_d[i],
-                command=f,
-                activation=u,
-                ee=e,
-                ee_desired=p_d,
-            )
+            try:
+                rec.write_step(
+                    m.t,
+                    q=m.q,
+                    dq=m.qd,
+                    length=m.muscle_length,
+                    velocity=m.muscle_velocity,
+                    tension=m.tension,
+                    length_desired=self._y_d[i],
+                    command=f,
+                    activation=u,
+                    ee=e,
+                    ee_desired=p_d,
+                )
+            except ControlError as exc:
+                self._recording_failed(exc)
+                return f
         i += 1
         self._i = i
         if i == self.n:
@@ -381,7 +396,6 @@ class ExperimentSession:
         return f
 
     def _end_trial(self, m: Any) -> None:
-        stats = self.controller.end_trial()
         err_mm = self._err * 1e3
         summary = {
             "k": self.k,
@@ -392,13 +406,16 @@ class ExperimentSession:
             "mean_pct": float(err_mm.mean() / (arm.ARM_LENGTH * 1e3) * 100.0),
             "samples": float(self.n),
         }
+        # The trial's end goes to the log before the learning update: a trial whose end cannot
+        # be recorded is abandoned, not learned from.
+        if self.recorder is not None and not self._record(
+            self.recorder.end_iteration, self.k, float(m.t), dict(summary)
+        ):
+            return
+        stats = self.controller.end_trial()
         if isinstance(stats, dict):
             summary["stats"] = stats
         self.summaries.append(summary)
-        if self.recorder is not None:
-            self.recorder.end_iteration(
-                self.k, float(m.t), {k: v for k, v in summary.items() if k != "stats"}
-            )
         state_file = self.p["experiment.state_file"]
         if state_file:
             self.controller.save(state_file)
@@ -409,6 +426,23 @@ class ExperimentSession:
             self._set_phase("done")
         else:
             self._begin_return()
+
+    def _record(self, write: Callable[..., Any], *args: Any) -> bool:
+        """``write(*args)`` on the recorder; False (and the session stopped) if it failed."""
+        try:
+            write(*args)
+        except ControlError as exc:
+            self._recording_failed(exc)
+            return False
+        return True
+
+    def _recording_failed(self, exc: ControlError, stop: bool = True) -> None:
+        """The log cannot be written: stop here (the arm holds its posture) and say why."""
+        self.error = f"recording failed, experiment stopped: {exc}"
+        self.recorder = None  # its owner closes it
+        self._emit("error", self.error)
+        if stop:
+            self.stop()
 
     @property
     def progress(self) -> float:
