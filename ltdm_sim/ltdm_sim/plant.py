@@ -152,7 +152,6 @@ class ArmPlant:
         self._max = arm.MAX_TENSION
         self._payload = 0.0
         self.effects = Effects(c.effects, self._dt, c.seed)
-        self._applied = np.array(arm.MIN_TENSION, dtype=float)
         self._steps = 0
         self._dense_j = np.zeros((self.model.ntendon, self.model.nv))
         # Hot path: views of the MjData buffers (fixed for the life of self.data) and buffers.
@@ -202,7 +201,7 @@ class ArmPlant:
     @property
     def applied_tension(self) -> np.ndarray:
         """Tensions that reached the joints in the last period (N), shape (15,), a copy."""
-        return self._applied.copy()
+        return self._ctrl.copy()  # the actuators' inputs are exactly these tensions
 
     @property
     def true_q(self) -> np.ndarray:
@@ -240,7 +239,6 @@ class ArmPlant:
         self.data.qvel[:] = 0.0
         self.data.ctrl[:] = arm.MIN_TENSION
         self.effects.reset()
-        self._applied[:] = arm.MIN_TENSION
         self._steps = self._steps + 1 if keep_time else 0
         mujoco.mj_step1(self.model, self.data)
         return self._measure()
@@ -271,7 +269,6 @@ class ArmPlant:
             applied = fx.plain_command(cmd)
         else:
             applied = fx.command_to_joint_tension(cmd, self._ten_velocity)
-        self._applied[:] = applied
         self._ctrl[:] = applied
         mujoco.mj_step2(m, d)
         if self._substeps > 1:
