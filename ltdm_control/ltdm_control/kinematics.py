@@ -233,11 +233,21 @@ def fk_batch(Q, dh: DHTable = DH) -> np.ndarray:
 
 def jacobian(q, dh: DHTable = DH) -> np.ndarray:
     """Geometric position Jacobian dP/dq (m/rad), (3, 7): column i is z_i x (P - o_i)."""
+    return _jacobian_and_fk(q, dh)[0]
+
+
+def _jacobian_and_fk(q, dh: DHTable = DH) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`jacobian` (3, 7) and :func:`fk` (3,) of one posture, from one :func:`link_frames`."""
     F = link_frames(q, dh)
     p = F[-1, :3, 3]
-    z = F[:-1, :3, 2]
-    o = F[:-1, :3, 3]
-    return np.cross(z, p - o).T
+    z = F[:-1, :3, 2].T  # (3, 7) joint axes
+    d = (p - F[:-1, :3, 3]).T  # (3, 7) from each joint origin to the hand
+    # z x d by components: the products and differences of np.cross, without its overhead.
+    J = np.empty((3, arm.N_JOINTS))
+    J[0] = z[1] * d[2] - z[2] * d[1]
+    J[1] = z[2] * d[0] - z[0] * d[2]
+    J[2] = z[0] * d[1] - z[1] * d[0]
+    return J, p.copy()
 
 
 def joint_limit_cost(q) -> float:
@@ -354,12 +364,12 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
             # predict with the CLIK velocity of the previous sample, then correct
             q = q + dt * QD[k - 1]
         for _ in range(cfg.refine):
-            J = jacobian(q)
+            J, x = _jacobian_and_fk(q)
             Jp = dls_inverse(J, cfg.sigma_min, cfg.lam_max)
-            q = q + Jp @ (p[k] - fk(q))
-        J = jacobian(q)
+            q = q + Jp @ (p[k] - x)
+        J, x = _jacobian_and_fk(q)
         Jp = dls_inverse(J, cfg.sigma_min, cfg.lam_max)
-        e = p[k] - fk(q)
+        e = p[k] - x
         qd = Jp @ (pd[k] + cfg.k_p * e) + (eye - Jp @ J) @ (-cfg.k_null * joint_limit_gradient(q))
         Q[k], QD[k], err[k] = q, qd, np.linalg.norm(e)
     return IKResult(_ro(Q), _ro(QD), _ro(err))

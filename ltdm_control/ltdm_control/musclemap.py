@@ -77,9 +77,13 @@ class MuscleMap(ABC):
         y = np.empty((q.shape[0], arm.N_MUSCLES))
         yd = np.empty_like(y)
         for k in range(q.shape[0]):
-            y[k] = self.lengths(q[k])
-            yd[k] = self.moment_arms(q[k]) @ qd[k]
+            y[k], R = self._lengths_and_moment_arms(q[k])
+            yd[k] = R @ qd[k]
         return y, yd
+
+    def _lengths_and_moment_arms(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`lengths` and :meth:`moment_arms` at one posture (subclasses may share work)."""
+        return self.lengths(q), self.moment_arms(q)
 
 
 class TableMuscleMap(MuscleMap):
@@ -241,3 +245,10 @@ class ModelMuscleMap(MuscleMap):
         if self._sign:
             return self._sign * np.asarray(self.model.moment_arms_at(q), dtype=float)
         return self._fd(q)
+
+    def _lengths_and_moment_arms(self, q) -> tuple[np.ndarray, np.ndarray]:
+        both = getattr(self.model, "lengths_and_moment_arms_at", None)
+        if both is None or not self._sign:
+            return super()._lengths_and_moment_arms(q)
+        length, R = both(_q(q))  # one pose of the model for both
+        return np.array(length, dtype=float), self._sign * np.asarray(R, dtype=float)

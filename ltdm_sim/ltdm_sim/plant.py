@@ -319,7 +319,14 @@ class ArmPlant:
 
     def moment_arms_at(self, q) -> np.ndarray:
         """dl/dq (m/rad), shape (15, 7), at ``q``; joint torque from tensions f is ``-R.T @ f``."""
+        return self._moment_arms(self._pose(q))
+
+    def lengths_and_moment_arms_at(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`muscle_lengths_at` and :meth:`moment_arms_at` of one posture, posed once."""
         s = self._pose(q)
+        return s.ten_length.copy(), self._moment_arms(s)
+
+    def _moment_arms(self, s: mujoco.MjData) -> np.ndarray:
         m = self.model
         R = np.zeros((m.ntendon, m.nv))
         mujoco.mju_sparse2dense(R, s.ten_J, m.ten_J_rownnz, m.ten_J_rowadr, m.ten_J_colind)
