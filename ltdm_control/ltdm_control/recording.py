@@ -241,9 +241,10 @@ class Recorder:
         overwrite: replace an existing file (else ControlError).
         compression: "zstd" (default), "lz4" or "" (none).
         chunk_size: close a chunk when its uncompressed size exceeds this (bytes).
-        background: compress and write closed chunks (and everything after them) on one
-            writer thread, in order, as rosbag2's writer thread does; the control loop only
-            encodes. False: every write happens in the calling thread before it returns.
+        background: encode, compress and write closed chunks (and everything after them)
+            on one writer thread, in order, as rosbag2's writer thread does; the control
+            loop only copies each step's values into a row. False: every write happens in
+            the calling thread before it returns.
             A write error (disk full ...) is raised as ControlError by the next call.
     """
 
@@ -367,7 +368,7 @@ class Recorder:
             raise ControlError(f"{self.path}: writing the log failed: {self._io_error}")
 
     def _reset_chunk(self) -> None:
-        self._chunk: list[bytes] = []
+        self._chunk: list = []  # records (bytes) and step blocks (see _encode_steps)
         self._chunk_len = 0
         self._chunk_t0, self._chunk_t1 = None, None
         self._index: dict[int, list[tuple[int, int]]] = {}
@@ -461,10 +462,11 @@ class Recorder:
         self._reset_chunk()
         self._io(self._write_chunk, records, t0, t1, index)
 
-    def _write_chunk(self, records: list[bytes], t0: int, t1: int, index: dict) -> None:
+    def _write_chunk(self, records: list, t0: int, t1: int, index: dict) -> None:
         """Compress and write one chunk, its message indexes (``index``: channel -> (times,
         offsets), lists of int64 arrays) and the file flush; keep its chunk index."""
-        raw = b"".join(records)
+        encode = self._step.encode_block
+        raw = b"".join(r if isinstance(r, bytes) else encode(*r) for r in records)
         data = self._compress(raw)
         body = (
             struct.pack("<QQQI", t0, t1, len(raw), zlib.crc32(raw))
@@ -549,18 +551,22 @@ class Recorder:
             self.flush_chunk()
 
     def _encode_steps(self) -> None:
-        """Encode the pending steps into the open chunk (before any other record, and at a flush)."""
+        """Put the pending steps into the open chunk (before any other record, and at a flush).
+
+        They go in as a block ``(seq0, t_ns, values)`` that :meth:`_write_chunk` encodes (on
+        the writer thread, when there is one); the pending rows start in a fresh buffer.
+        """
         b = self._n_pending
         if not b:
             return
         t_ns = np.rint(self._pending_t[:b] * 1e9).astype(np.int64)
-        data = self._step.encode_block(self._step_seq, t_ns, self._pending[:b])
+        self._chunk.append((self._step_seq, t_ns, self._pending[:b]))
+        self._pending = np.empty_like(self._pending)  # the block keeps the old rows
         self._step_blocks.append((t_ns, self._chunk_len))
         self._step_seq += b
         for cid in self._step_channels:
             self._counts[cid] += b
-        self._chunk.append(data)
-        self._chunk_len += len(data)
+        self._chunk_len += b * self._step.size
         self._span(int(t_ns.min()))
         self._span(int(t_ns.max()))
         self._n_pending = 0
