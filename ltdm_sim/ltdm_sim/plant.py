@@ -118,6 +118,10 @@ class Measurement:
         d["motor_pos"] = motor_pos
 
 
+_F8 = np.dtype(np.float64)
+_CMD_SHAPE = (arm.N_MUSCLES,)
+
+
 def _as_vector(x, n: int, what: str) -> np.ndarray:
     try:
         v = np.asarray(x, dtype=float)
@@ -257,13 +261,13 @@ class ArmPlant:
         # checks, which raise on a wrong shape or NaN/inf.
         if (
             type(x) is not np.ndarray
-            or x.dtype != np.float64
-            or x.shape != (arm.N_MUSCLES,)
+            or x.dtype is not _F8
+            or x.shape != _CMD_SHAPE
             or not math.isfinite(x.dot(x))
         ):
             x = _as_vector(x, arm.N_MUSCLES, "tension command")
         cmd = self._cmd  # the command is not kept past this call: a reused buffer
-        np.minimum(np.maximum(x, self._no_tension, out=cmd), self._max, out=cmd)
+        np.clip(x, self._no_tension, self._max, out=cmd)  # = minimum(maximum(x, 0), max): x is finite
         m, d, fx = self.model, self.data, self.effects
         if fx.plain:
             applied = fx.plain_command(cmd)
