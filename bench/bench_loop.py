@@ -17,6 +17,13 @@ without the one-off set-up (model, trajectory, first compilation):
   step of a cycle (the trial's steps, its start and end: muscle reset, learning update,
   recorder flush, plant reset; needs ``iterations`` >= 2).
 
+Each figure is also printed as a *real-time factor*: simulated time over wall time, the
+1 ms control period over the cost of a step (issue 8: at least 25x).
+
+``--whole N`` also times a whole ``ltdm run`` of the shipped ``run.yaml`` (the paper's 60 s
+trials) with N iterations, set-up included (trajectory, log, first compilation and imports
+of a fresh process are not: the warm-up run has them), and prints its real-time factor.
+
 ``--profile N`` runs the loop once under cProfile and prints the top N cumulative costs.
 """
 
@@ -112,6 +119,27 @@ def steady_costs(record_dir: str | Path, duration: float, iterations: int) -> tu
     return marginal, cycle
 
 
+RUN_YAML = Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config" / "run.yaml"
+
+
+def whole_run(record_dir: str | Path, iterations: int = 3):
+    """A whole ``ltdm run`` of ``run.yaml`` (60 s trials), set-up included; ``(wall s, sim s, RunResult)``."""
+    from ltdm_bringup.runner import load_yaml, make_config, run
+
+    values = load_yaml(RUN_YAML)
+    values.update(
+        {
+            "experiment.iterations": int(iterations),
+            "record.dir": str(record_dir),
+            "record.overwrite": True,
+        }
+    )
+    t0 = time.perf_counter()
+    res = run(make_config(values), log_path=Path(record_dir) / "whole.mcap")
+    wall = time.perf_counter() - t0
+    return wall, res.steps * arm.CONTROL_PERIOD, res
+
+
 def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, iterations: int = 2) -> str:
     """The top ``top`` cumulative costs of one loop run under cProfile, as pstats text."""
     prof = cProfile.Profile()
@@ -124,22 +152,25 @@ def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, i
 def repeated(record_dir: str | Path, substeps: int, rounds: int, duration: float, iterations: int) -> None:
     """Print ``rounds`` interleaved rounds of baseline / steady loop costs and the median ratios."""
     run_loop(Path(record_dir) / "warm", 1.0, 1)  # imports, caches, compilation: not part of a figure
-    marg_r, cyc_r = [], []
+    marg_r, cyc_r, rtf_r = [], [], []
     for k in range(rounds):
         base = bare_control_step(substeps)
         marginal, cycle = steady_costs(record_dir, duration, iterations)
         base = min(base, bare_control_step(substeps))  # the quieter of the two, as run_all does
         marg_r.append(marginal / base)
         cyc_r.append(cycle / base)
+        rtf_r.append(arm.CONTROL_PERIOD / cycle)
         print(
             f"round {k}: baseline {base * 1e6:6.1f} us; marginal {marginal * 1e6:6.1f} us = "
-            f"{marginal / base:5.2f} x; trial cycle {cycle * 1e6:6.1f} us = {cycle / base:5.2f} x",
+            f"{marginal / base:5.2f} x; trial cycle {cycle * 1e6:6.1f} us = {cycle / base:5.2f} x "
+            f"= {rtf_r[-1]:5.1f} x real time",
             flush=True,
         )
     print(
         f"median of {rounds} rounds: marginal {statistics.median(marg_r):.2f} x, "
         f"trial cycle {statistics.median(cyc_r):.2f} x baseline (target <= 3); "
-        f"best {min(marg_r):.2f} x, {min(cyc_r):.2f} x"
+        f"best {min(marg_r):.2f} x, {min(cyc_r):.2f} x; trial cycle {statistics.median(rtf_r):.1f} x "
+        f"real time (target >= 25), best {max(rtf_r):.1f} x"
     )
 
 
@@ -149,6 +180,7 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=2, help="number of trials")
     p.add_argument("--repeat", type=int, default=0, help="interleaved rounds of steady-state figures")
     p.add_argument("--profile", type=int, default=0, help="also print the top N cumulative costs")
+    p.add_argument("--whole", type=int, default=0, help="also a whole run.yaml run of N 60 s trials")
     ns = p.parse_args()
     from ltdm_sim.plant import PlantConfig
 
@@ -164,6 +196,12 @@ def main() -> None:
                 f"ltdm run loop: {res.steps} steps in {res.wall_time:.2f} s = {per_step * 1e6:8.1f} us/step "
                 f"= {per_step / base:.2f} x baseline (target <= 3); "
                 f"errors per iteration {[round(float(s.get('mean_mm', np.nan)), 2) for s in res.summaries]}"
+            )
+        if ns.whole:
+            wall, sim, res = whole_run(tmp, ns.whole)
+            print(
+                f"whole run.yaml run, {ns.whole} x 60 s incl. set-up: {res.steps} steps, {sim:.0f} s sim "
+                f"in {wall:.1f} s = {sim / wall:.1f} x real time (target >= 25)"
             )
         if ns.profile:
             print(profile_loop(tmp, ns.profile, ns.duration, ns.iterations))

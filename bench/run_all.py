@@ -8,7 +8,10 @@ for context only. Issue 8's targets are printed beside the ratios they apply to.
 
 Figures (baseline in brackets):
 * per 1 ms control step [``substeps`` bare ``mujoco.mj_step`` of the arm model]: plant step,
-  Hill muscle step, DDILC step, recorder ``write_step``, the whole ``ltdm run`` loop;
+  Hill muscle step, DDILC step, recorder ``write_step``, the whole ``ltdm run`` loop (with
+  set-up, marginal, trial cycle);
+* real-time factors [the 1 ms control period, and the simulated time]: the loop's trial cycle,
+  and a whole ``ltdm run`` of ``run.yaml`` (60 s trials, set-up included);
 * driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
 * link round trip p50/p99 at 1 kHz, hub emulator on the real plant [bare UDP echo on loopback];
 * ``ltdm analyze`` messages per second [the independent ``mcap`` reader iterating the same log],
@@ -137,12 +140,31 @@ def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations:
     per, res = bench_loop.run_loop(tmp, duration, iterations)
     name = f"ltdm run loop ({res.steps} steps, incl. setup)"
     table.add(name, f"{per * 1e6:.1f} us", bs, per / base, "target <= 3")
-    # Steady state: the marginal cost of one more trial (setup and trajectory build cancel).
-    per1, res1 = bench_loop.run_loop(tmp / "one", duration, 1)
-    if res.steps > res1.steps:
-        marg = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
-        table.add("ltdm run loop, marginal per step", f"{marg * 1e6:.1f} us", bs, marg / base, "target <= 3")
+    # Steady state: one more trial's cost (set-up cancels), and the time between trial ends.
+    marg, cycle = bench_loop.steady_costs(tmp / "steady", duration, max(iterations, 3))
+    table.add("ltdm run loop, marginal per step", f"{marg * 1e6:.1f} us", bs, marg / base, "target <= 3")
+    table.add("ltdm run loop, trial cycle per step", f"{cycle * 1e6:.1f} us", bs, cycle / base, "target <= 3")
+    period = f"{arm.CONTROL_PERIOD * 1e3:.0f} ms"
+    table.add(
+        "ltdm run loop, trial cycle: real-time factor",
+        f"{arm.CONTROL_PERIOD / cycle:.1f} x",
+        period,
+        cycle / arm.CONTROL_PERIOD,
+        "(cost ratio) target >= 25 x",
+    )
     return res.log_path
+
+
+def whole_run(table: Table, tmp: Path, iterations: int) -> None:
+    """A whole ``ltdm run`` of run.yaml (60 s trials, set-up included): its real-time factor."""
+    wall, sim, res = bench_loop.whole_run(tmp / "whole", iterations)
+    table.add(
+        f"ltdm run of run.yaml, {iterations} x 60 s incl. set-up: real-time factor",
+        f"{sim / wall:.1f} x",
+        f"{sim:.0f} s sim",
+        wall / sim,
+        "(cost ratio) target >= 25 x",
+    )
 
 
 # -- driver link ---------------------------------------------------------------------------------
@@ -300,6 +322,7 @@ def main(argv=None) -> None:
         tmp = Path(tmp_s)
         base = step_costs(table, n, tmp)
         log = loop_cost(table, base, tmp, duration, 2)
+        whole_run(table, tmp, 1 if ns.quick else 3)
         codec(table, seconds)
         link(table, link_s)
         analyze_rate(table, log)
