@@ -160,6 +160,40 @@ def run_core(model, traj, values, steps_limit=20000):
     return np.array(rows)
 
 
+def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, tmp_path):
+    """The log's file descriptor closed under the recorder during trial 1 (a real EBADF from
+    the OS on the next write). Trial 1's chunk is written by the writer thread after its end,
+    so the failure surfaces in trial 2's first steps: the core publishes 'error: ...' then
+    'stopped 2', holds the arm, and trial 0 stays in the log."""
+    from ltdm_control.logread import read_log
+
+    states = []
+    values = {**EXPERIMENT, "record.enabled": True, "record.dir": str(tmp_path), "autostart": True}
+    core = ControllerCore(values, model=model, trajectory=traj, on_state=states.append)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    broken = False
+    for _ in range(20000):
+        if core.session.phase == "stopped":
+            break
+        if not broken and core.session.k == 1 and core.session.phase == "running":
+            core.recorder.sync()  # trial 0 is in the file
+            os.close(core.recorder._f.fileno())  # the disk goes away
+            broken = True
+        m = plant.step(core.step(_meas(m)).command)
+    assert broken and core.session.phase == "stopped"
+    errors = [s for s in states if s.startswith("error: ")]
+    assert len(errors) == 1 and "recording failed" in errors[0] and "Bad file descriptor" in errors[0]
+    assert states[-1] == "stopped 2" and core.session.summaries[-1]["k"] == 1  # trial 2 cut short
+    assert core.recorder is None  # closed (with the error logged), not left open
+    q_stop = np.array(m.q)
+    for _ in range(300):  # stopped: the arm is held where it was
+        m = plant.step(core.step(_meas(m)).command)
+    assert np.abs(np.array(m.q) - q_stop).max() < 0.02
+    log = read_log(core.logs[-1])
+    assert [tr.k for tr in log.complete_trials()] == [0]
+
+
 # ----------------------------------------------------------------------------- over rclpy
 
 

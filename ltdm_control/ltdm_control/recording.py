@@ -245,7 +245,10 @@ class Recorder:
             on one writer thread, in order, as rosbag2's writer thread does; the control
             loop only copies each step's values into a row. False: every write happens in
             the calling thread before it returns.
-            A write error (disk full ...) is raised as ControlError by the next call.
+            A write error (disk full ...) is raised as ControlError by the next call
+            (``write_step`` included). With the writer thread a trial's last chunk reaches
+            the file a few ms after ``end_iteration`` returns (:meth:`sync` waits for it), so
+            a failure there surfaces in the next trial's first steps.
     """
 
     def __init__(
@@ -535,6 +538,8 @@ class Recorder:
         """
         if self._closed:
             self._check_open()
+        if self._io_error is not None:  # the writer thread failed: say so at the next step
+            raise ControlError(f"{self.path}: writing the log failed: {self._io_error}")
         j = self._n_pending
         parts = (q, dq, length, velocity, tension, length_desired, command, activation, ee, ee_desired)
         try:
