@@ -249,6 +249,9 @@ def test_sigkill_mid_iteration_keeps_completed_iterations(tmp_path):
                                command=rng.random(15), activation=rng.random(15), ee=rng.random(3),
                                ee_desired=rng.random(3))
                 if k == 2 and i == 3000:
+                    # A chunk of the trial being killed is in the file (the writer thread writes
+                    # closed chunks a few ms later; without this the kill may come first).
+                    rec.sync()
                     pathlib.Path({str(flag)!r}).touch()
             rec.end_iteration(k, k * 10.0 + 0.2)
             k += 1
