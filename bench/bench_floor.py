@@ -40,6 +40,7 @@ def main() -> None:
     ns = p.parse_args()
 
     from ltdm_control.build import build_session, control_model
+    from ltdm_control.session import drive
     from ltdm_sim.plant import ArmPlant, PlantConfig
 
     from ltdm_control import kernels
@@ -48,15 +49,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = bench_loop.loop_config(tmp, 2.0, 3)
     session = build_session(cfg.control, model=control_model(dt=plant.dt), recorder=None)
-    m = plant.reset(np.asarray(session.q0))
     session.start()
-    while session.phase != "running":
-        f = session.on_measurement(m)
-        if session.wants_reset:
-            m = plant.reset(session.q0, keep_time=True)
-            session.reset_done()
-            continue
-        m = plant.step(f)
+    m, _ = drive(session, plant, plant.reset(np.asarray(session.q0)), until=lambda s: s.phase == "running")
     ctl, mus = session.controller.core, session.muscles
     M, D = plant.model, plant.data
     limits = (np.zeros(15), np.array(plant._max, dtype=float))

@@ -12,6 +12,7 @@ from ltdm_msgs_py import arm
 pytest.importorskip("mujoco")
 from ltdm_control.build import build_compensator, build_session, control_model, validate  # noqa: E402
 from ltdm_control.compensation import CompensationError, Compensator  # noqa: E402
+from ltdm_control.session import drive  # noqa: E402
 from ltdm_sim.effects import Effects, EffectsConfig  # noqa: E402
 from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
 
@@ -149,13 +150,7 @@ def _trials(values, effects, iterations=3):
     plant = ArmPlant(PlantConfig(effects=effects))
     m = plant.reset(s.q0)
     s.start()
-    while not s.finished:
-        f = s.on_measurement(m)
-        if s.wants_reset:
-            m = plant.reset(s.q0, keep_time=True)
-            s.reset_done()
-            continue
-        m = plant.step(f)
+    drive(s, plant, m)
     return [r["mean_mm"] for r in s.summaries], s
 
 

@@ -179,6 +179,7 @@ def run(
     """
     from ltdm_control.build import build_session, control_model
     from ltdm_control.recording import Recorder
+    from ltdm_control.session import drive
     from ltdm_sim.plant import ArmPlant
     from ltdm_sim.sim_node import plant_config_from_params
 
@@ -216,20 +217,15 @@ def run(
         )
         m = plant.reset(np.asarray(session.q0))
         session.start()
-        steps = 0
-        label = ""
-        while not session.finished:
-            f = session.on_measurement(m)
-            if session.wants_reset:
-                m = plant.reset(session.q0, keep_time=True)
-                session.reset_done()
-                continue
-            m = plant.step(f)
-            steps += 1
-            if progress is not None and steps % 200 == 0 and session.phase == "running":
-                label = f"iteration {session.k}"
-                progress.update(label, session.progress)
-        result.steps = steps
+
+        show = None
+        if progress is not None:
+
+            def show(steps: int) -> None:
+                if session.phase == "running":
+                    progress.update(f"iteration {session.k}", session.progress)
+
+        _, result.steps = drive(session, plant, m, every=200, on_every=show)
     except KeyboardInterrupt:
         result.interrupted = True
         if session is not None:

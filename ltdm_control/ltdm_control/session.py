@@ -448,3 +448,44 @@ class ExperimentSession:
     def progress(self) -> float:
         """Fraction (0..1) of the current trial done."""
         return self._i / self.n if self.phase == "running" else 0.0
+
+
+def drive(
+    session: ExperimentSession,
+    plant: Any,
+    m: Any,
+    *,
+    until: Callable[[ExperimentSession], bool] | None = None,
+    every: int = 0,
+    on_every: Callable[[int], None] | None = None,
+) -> tuple[Any, int]:
+    """The ROS-free loop: ``session`` on a sim ``plant`` until it finishes (or ``until(session)``).
+
+    ``f = session.on_measurement(m)``, then ``m = plant.step(f)``; when the session asks for a
+    reset (``return_mode = "reset"``), ``plant.reset(session.q0, keep_time=True)`` instead.
+
+    Args:
+        plant: ``step(tension (15,) N) -> measurement`` and ``reset(q0, keep_time=True)``
+            (``ltdm_sim.plant.ArmPlant``).
+        m: the current measurement.
+        until: optional test before each period; True ends the loop there.
+        every, on_every: ``on_every(steps)`` after every ``every`` control steps (progress).
+
+    Returns:
+        (the last measurement, the number of control steps run; resets are not steps).
+    """
+    steps = 0
+    on_measurement, step = session.on_measurement, plant.step
+    while not session.finished:
+        if until is not None and until(session):
+            break
+        f = on_measurement(m)
+        if session.wants_reset:
+            m = plant.reset(session.q0, keep_time=True)
+            session.reset_done()
+            continue
+        m = step(f)
+        steps += 1
+        if on_every is not None and steps % every == 0:
+            on_every(steps)
+    return m, steps
