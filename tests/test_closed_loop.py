@@ -11,11 +11,9 @@ pytest.importorskip("mujoco")
 from ltdm_control.baselines import Cmc, NonlinearPid  # noqa: E402
 from ltdm_control.controller import StaticBaseline  # noqa: E402
 from ltdm_control.ddilc import DdilcController  # noqa: E402
-from ltdm_control.loop import return_to_start, run_experiment, run_trial  # noqa: E402
+from ltdm_control.loop import run_experiment  # noqa: E402
 from ltdm_control.muscle import HillMuscles, params_from_config  # noqa: E402
 from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
-
-from ltdm_control import ControlError  # noqa: E402
 
 DT = arm.CONTROL_PERIOD
 
@@ -64,46 +62,10 @@ def test_ddilc_falls_across_iterations_and_beats_pid_and_cmc(setup):
     assert r.stats["learned"] and np.isfinite(r.ee_error).all()
 
 
-def test_run_trial_calls_on_step_and_cut_short_trial_does_not_learn(setup):
-    plant, mp, traj = setup
-    short = SimpleNamespace(
-        **{k: (v[:300] if isinstance(v, np.ndarray) else v) for k, v in vars(traj).items()}
-    )
-    muscles = HillMuscles(mp, DT)
-    ddilc = DdilcController()
-    seen = []
-    r = run_trial(plant, ddilc, muscles, short, 0, on_step=lambda i, m, u, f: seen.append(i))
-    assert seen == list(range(300)) and ddilc.iteration == 1 and r.k == 0
-
-    def boom(i, m, u, f):
-        if i == 100:
-            raise RuntimeError("operator stop")
-
-    uf = ddilc.state_dict()["u_f"].copy()
-    with pytest.raises(RuntimeError):
-        run_trial(plant, ddilc, muscles, short, 1, on_step=boom)
-    assert ddilc.iteration == 1  # no learning from the partial trial
-    np.testing.assert_array_equal(ddilc.state_dict()["u_f"], uf)
-
-
-def test_return_to_start_gentle_move_and_reset(setup):
-    plant, mp, traj = setup
-    muscles = HillMuscles(mp, DT)
-    q_start = traj.q[0]
-    m = plant.reset(q_start + np.array([0.1, 0.2, -0.1, 0.3, 0.2, 0.2, -0.2]).clip(-0.5, 0.5) * 0.5)
-    m = return_to_start(plant, q_start, mode="move", muscles=muscles, measurement=m, duration=1.0, tol=0.02)
-    assert np.all(np.abs(m.q - q_start) < 0.02)
-    m = return_to_start(plant, q_start, mode="reset")
-    np.testing.assert_allclose(m.q, q_start, atol=1e-9)
-    with pytest.raises(ControlError):
-        return_to_start(plant, q_start, mode="teleport")
-    with pytest.raises(ControlError):
-        return_to_start(plant, q_start, mode="move")
-
-
 def test_on_the_papers_sine_path_ddilc_learns_past_pid_and_cmc():
     """The paper's 3-D sine hand path (shortened to 3 s), through IK and the model's muscle map."""
     from ltdm_control.build import build_session, build_trajectory, control_model
+    from ltdm_control.session import drive
 
     model = control_model()
     traj = build_trajectory({"trajectory.duration": 3.0}, model)
@@ -116,15 +78,8 @@ def test_on_the_papers_sine_path_ddilc_learns_past_pid_and_cmc():
             trajectory=traj,
         )  # fmt: skip
         plant = ArmPlant(PlantConfig(dt=DT))
-        m = plant.reset(traj.q[0])
         s.start()
-        while not s.finished:
-            f = s.on_measurement(m)
-            if s.wants_reset:
-                m = plant.reset(traj.q[0], keep_time=True)
-                s.reset_done()
-                continue
-            m = plant.step(f)
+        drive(s, plant, plant.reset(traj.q[0]))
         return [r["mean_mm"] for r in s.summaries]
 
     ddilc = run("ddilc", 5)

@@ -95,8 +95,11 @@ def test_pause_abandons_the_trial_without_learning_and_resume_repeats_it(world):
     m = plant.reset(traj.q[0])
     s.start()
 
+    u_f = []
+
     def pause_midway(steps, sess):
         if sess.phase == "running" and sess.progress > 0.5:
+            u_f.append(sess.controller.state_dict()["u_f"].copy())  # the trial's feed-forward
             sess.pause()
             return False
         return None
@@ -104,6 +107,7 @@ def test_pause_abandons_the_trial_without_learning_and_resume_repeats_it(world):
     m, _ = drive(s, plant, m, on_step=pause_midway)
     assert s.phase == "paused" and s.k == 0 and s.summaries == []
     assert s.controller.iteration == 0  # the abandoned trial taught nothing
+    np.testing.assert_array_equal(s.controller.state_dict()["u_f"], u_f[0])  # unchanged by the pause
     for _ in range(50):  # paused: the arm is held
         m = plant.step(s.on_measurement(m))
     assert s.phase == "paused"
