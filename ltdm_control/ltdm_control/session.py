@@ -474,6 +474,8 @@ def drive(
     Returns:
         (the last measurement, the number of control steps run; resets are not steps).
     """
+    if on_every is not None and every < 1:
+        raise ControlError(f"drive: every must be >= 1 with on_every, got {every}")
     steps = 0
     on_measurement, step = session.on_measurement, plant.step
     while not session.finished:
