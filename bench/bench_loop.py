@@ -24,6 +24,9 @@ Each figure is also printed as a *real-time factor*: simulated time over wall ti
 trials) with N iterations, set-up included (trajectory, log, first compilation and imports
 of a fresh process are not: the warm-up run has them), and prints its real-time factor.
 
+``--no-record`` runs the ``--repeat`` rounds with ``record.enabled = false`` (the loop without
+its MCAP log, for the recorder's share).
+
 ``--profile N`` runs the loop once under cProfile and prints the top N cumulative costs.
 """
 
@@ -79,7 +82,12 @@ def bare_control_step(substeps: int, n: int = 4000, repeats: int = 3) -> float:
 
 
 def run_loop(
-    record_dir: str | Path, duration: float = 2.0, iterations: int = 2, profile=None, trial_ends=None
+    record_dir: str | Path,
+    duration: float = 2.0,
+    iterations: int = 2,
+    profile=None,
+    trial_ends=None,
+    record: bool = True,
 ):
     """Run the loop once; return ``(seconds per control step, RunResult)``.
 
@@ -88,7 +96,7 @@ def run_loop(
     """
     from ltdm_bringup.runner import run
 
-    cfg = loop_config(record_dir, duration, iterations)
+    cfg = loop_config(record_dir, duration, iterations, **({} if record else {"record.enabled": False}))
     log = Path(record_dir) / "bench_loop.mcap"
     on_iteration = None if trial_ends is None else (lambda summary: trial_ends.append(time.perf_counter()))
     if profile is not None:
@@ -103,14 +111,16 @@ def run_loop(
     return res.wall_time / res.steps, res
 
 
-def steady_costs(record_dir: str | Path, duration: float, iterations: int) -> tuple[float, float]:
+def steady_costs(
+    record_dir: str | Path, duration: float, iterations: int, record: bool = True
+) -> tuple[float, float]:
     """Seconds per control step of the loop's steady state: ``(marginal, trial cycle)`` (see the docs).
 
     The trial cycle is the median over the cycles of the ``iterations``-trial run (nan when < 2).
     """
     ends: list[float] = []
-    _, res = run_loop(Path(record_dir) / "n", duration, iterations, trial_ends=ends)
-    _, res1 = run_loop(Path(record_dir) / "one", duration, 1)
+    _, res = run_loop(Path(record_dir) / "n", duration, iterations, trial_ends=ends, record=record)
+    _, res1 = run_loop(Path(record_dir) / "one", duration, 1, record=record)
     marginal = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
     # control steps per cycle: those one more trial adds (the plant reset between trials is none)
     per_cycle = (res.steps - res1.steps) / (iterations - 1) if iterations > 1 else 0
@@ -149,13 +159,15 @@ def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, i
     return out.getvalue()
 
 
-def repeated(record_dir: str | Path, substeps: int, rounds: int, duration: float, iterations: int) -> None:
+def repeated(
+    record_dir: str | Path, substeps: int, rounds: int, duration: float, iterations: int, record: bool = True
+) -> None:
     """Print ``rounds`` interleaved rounds of baseline / steady loop costs and the median ratios."""
     run_loop(Path(record_dir) / "warm", 1.0, 1)  # imports, caches, compilation: not part of a figure
     marg_r, cyc_r, rtf_r = [], [], []
     for k in range(rounds):
         base = bare_control_step(substeps)
-        marginal, cycle = steady_costs(record_dir, duration, iterations)
+        marginal, cycle = steady_costs(record_dir, duration, iterations, record)
         base = min(base, bare_control_step(substeps))  # the quieter of the two, as run_all does
         marg_r.append(marginal / base)
         cyc_r.append(cycle / base)
@@ -181,13 +193,14 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=0, help="interleaved rounds of steady-state figures")
     p.add_argument("--profile", type=int, default=0, help="also print the top N cumulative costs")
     p.add_argument("--whole", type=int, default=0, help="also a whole run.yaml run of N 60 s trials")
+    p.add_argument("--no-record", action="store_true", help="--repeat rounds without the MCAP recorder")
     ns = p.parse_args()
     from ltdm_sim.plant import PlantConfig
 
     substeps = PlantConfig().substeps
     with tempfile.TemporaryDirectory() as tmp:
         if ns.repeat:
-            repeated(tmp, substeps, ns.repeat, ns.duration, max(ns.iterations, 2))
+            repeated(tmp, substeps, ns.repeat, ns.duration, max(ns.iterations, 2), not ns.no_record)
         else:
             base = bare_control_step(substeps)
             per_step, res = run_loop(tmp, ns.duration, ns.iterations)
