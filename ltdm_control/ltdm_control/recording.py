@@ -14,8 +14,10 @@ encoding each step on its own.
 Crash safety: schemas and channels are written (and flushed) before any chunk;
 :meth:`Recorder.end_iteration` closes the chunk, writes the iteration's
 metadata record and flushes, so a run killed with SIGKILL keeps every
-completed iteration. The reader (:mod:`ltdm_control.logread`) reads files
-without a summary section.
+iteration whose end had reached the file: all completed ones but, with the
+writer thread (``background``, the default), one that ended in the last few
+ms (:meth:`Recorder.sync` waits). The reader (:mod:`ltdm_control.logread`)
+reads files without a summary section.
 
 Recorded topics (``STEP_TOPICS`` every control step, at the control rate):
 
