@@ -37,7 +37,9 @@ Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
 ``"iteration"`` with the summary dict, ``"trial_start"`` with k, ``"error"``
 with the reason when the recorder fails (disk full ...): the session then
 drops the recorder and stops (the arm holds its posture); ``session.error``
-keeps the reason. Nothing is learned from a trial that could not be recorded.
+keeps the reason. A trial is not learned from when its recording fails before its
+end is written (a recorder with a writer thread may report a failure of a trial's
+last chunk only in the next trial: see ``ltdm_control.recording.Recorder``).
 """
 
 from __future__ import annotations
@@ -372,7 +374,7 @@ class ExperimentSession:
         self._err[i] = math.sqrt(d.dot(d))
         rec = self.recorder
         if rec is not None:
-            try:
+            try:  # as _record does, inline: this is the per-step hot path
                 rec.write_step(
                     m.t,
                     q=m.q,
