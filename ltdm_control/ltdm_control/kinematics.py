@@ -310,8 +310,8 @@ def ik_point(p_target, q0=None, cfg: IKConfig | None = None, iterations: int = 2
     q = arm.JOINT_MID.copy() if q0 is None else _check_q(q0).copy()
     lo, hi = arm.JOINT_LOWER + cfg.margin, arm.JOINT_UPPER - cfg.margin
     for _ in range(iterations):
-        e = target - fk(q)
-        J = jacobian(q)
+        J, x = _jacobian_and_fk(q)
+        e = target - x
         Jp = dls_inverse(J, cfg.sigma_min, max(cfg.lam_max, 0.05))
         q = np.clip(q + Jp @ e + 0.1 * _null_step(q, J, Jp, cfg), lo, hi)
         if np.linalg.norm(e) < 1e-12:
