@@ -71,7 +71,11 @@ def _finish(result, analyze_plots: Path | None = None) -> int:
             pngs = report.plots(analyze_plots)
             print(f"plots: {', '.join(str(p) for p in pngs)}")
         print(f"log: {result.log_path}")
-    print(f"{result.steps} control steps in {result.wall_time:.1f} s wall time")
+    rate = f", {result.sim_time / result.wall_time:.1f}x real time" if result.wall_time > 0 else ""
+    print(
+        f"{result.steps} control steps ({result.sim_time:.1f} s simulated) in "
+        f"{result.wall_time:.1f} s wall time{rate}, set-up included"
+    )
     return 0
 
 

@@ -124,6 +124,8 @@ class RunResult:
     where: str = ""
     wall_time: float = 0.0
     steps: int = 0
+    #: Simulated time of those steps (s): steps x the control period.
+    sim_time: float = 0.0
 
 
 class Progress:
@@ -226,6 +228,7 @@ def run(
                     progress.update(f"iteration {session.k}", session.progress)
 
         _, result.steps = drive(session, plant, m, every=200, on_every=show)
+        result.sim_time = result.steps * plant_cfg.dt
     except KeyboardInterrupt:
         result.interrupted = True
         if session is not None:
