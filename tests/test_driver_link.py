@@ -6,6 +6,7 @@ stale command is ever sent. Set LTDM_LONG_RUN=60 for the 60 s clean run.
 
 from __future__ import annotations
 
+import gc
 import os
 import random
 import socket
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
+from ltdm_msgs_py.ros import freeze_startup_heap
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
 from ltdm_msgs_py import arm, wire
@@ -81,6 +83,9 @@ def rig():
     core.on_state = states.append
     core.start()
     cmdr = Commander(core)
+    # As driver_node's main does (ros.spin_node): without it, a full GC of the test process's
+    # heap (~70 ms and more, the GIL held) can outlast the 0.1 s command watchdog.
+    freeze_startup_heap()
     try:
         assert wait_for(lambda: core.state is State.CONNECTED), core.stats()
         ok, msg = core.enable(True)
@@ -90,6 +95,7 @@ def rig():
         cmdr.stop()
         core.close()
         hub.stop()
+        gc.unfreeze()
 
 
 def check_hub_log(hub, core):
@@ -110,7 +116,7 @@ def test_clean_run_at_1khz_without_loss(rig):
     start = core.stats()
     t0 = time.monotonic()
     while time.monotonic() - t0 < LONG_RUN_S:
-        assert core.state is State.ENABLED, core.stats()
+        assert core.state is State.ENABLED, (core.stats().get("fault_reason"), core.stats())
         time.sleep(0.05)
     s = core.stats()
     sent = s["tx_commands"] - start["tx_commands"]

@@ -53,3 +53,20 @@ def test_main_starts_publishes_and_stops_on_signal(module, topic, sig, ros_conte
             proc.communicate()
         ex.shutdown()
         probe.destroy_node()
+
+
+def test_freeze_startup_heap_takes_the_heap_out_of_full_collections():
+    """After it, a full collection has (almost) nothing of the start-up heap left to scan."""
+    import gc
+
+    from ltdm_msgs_py.ros import freeze_startup_heap
+
+    garbage = [[i] for i in range(200_000)]  # a large long-lived heap, as a node's start-up leaves
+    try:
+        assert freeze_startup_heap() >= len(garbage)
+        assert gc.get_freeze_count() >= len(garbage)
+        before = len(gc.get_objects(generation=2))
+        assert before < len(garbage) // 10, before  # frozen objects are in no generation
+    finally:
+        gc.unfreeze()
+        del garbage

@@ -479,7 +479,7 @@ def main_up(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", "42")
     import rclpy
-    from ltdm_msgs_py.ros import stop_on_signals
+    from ltdm_msgs_py.ros import freeze_startup_heap, stop_on_signals
     from rclpy.signals import SignalHandlerOptions
 
     status = 0
@@ -491,6 +491,7 @@ def main_up(argv: Sequence[str] | None = None) -> int:
             comp = Composition(
                 opts.mode, params, enable=opts.enable, threads=opts.threads, executor=opts.executor
             )
+            freeze_startup_heap()  # no full-heap GC pauses while the loop runs
             status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
         except KeyboardInterrupt:
             status = 0

@@ -133,6 +133,11 @@ _PRETENSION.setflags(write=False)
 class DriverCore:
     """Link + safety. See the module docs for one cycle.
 
+    The driver thread shares the GIL with the rest of the process: run it in a process whose
+    start-up heap is frozen (``ltdm_msgs_py.ros.freeze_startup_heap()``, as ``driver_node``'s
+    main does), or a full garbage collection can hold the GIL longer than the command
+    watchdog (the hub and the safety layer then stop the arm, correctly, but needlessly).
+
     Args:
         config: see :class:`DriverConfig`.
         on_state: called (in the driver thread) with each fresh :class:`ArmState`.

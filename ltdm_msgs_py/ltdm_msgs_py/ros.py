@@ -6,12 +6,15 @@
   node with full ParameterDescriptors and returns the values;
 * :func:`param_callback` builds the on-set-parameters callback that validates
   with ``Param.validate``, so every node rejects a bad value with the same
-  reason the ROS-free runner gives.
+  reason the ROS-free runner gives;
+* :func:`freeze_startup_heap` keeps the cyclic garbage collector's full
+  collections from pausing a running node for tens of milliseconds.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import signal
 import threading
@@ -203,6 +206,21 @@ def stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(sig, handler)
 
 
+def freeze_startup_heap() -> int:
+    """Collect once, then move every surviving object out of the garbage collector's reach.
+
+    A node's start-up (rclpy, numpy, MuJoCo, the message types ...) leaves ~10^5 long-lived
+    objects. Python's full (generation 2) collection scans them all and holds the GIL
+    meanwhile: ~70 ms on the 2-core test machine, longer than the driver's command watchdog
+    (0.1 s) and 70 periods of a 1 kHz loop. After ``gc.freeze()`` full collections scan only
+    what the node allocated since (a fraction of a millisecond). Call it once the node is
+    built, before it spins. Returns the number of objects frozen.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executor: str | None = None) -> None:
     """The Jazzy ``main()`` of a node: init, spin ``factory()``'s node, shut down cleanly.
 
@@ -229,6 +247,7 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
             node = factory()
             ex = make_executor(kind)
             ex.add_node(node)
+            freeze_startup_heap()  # no full-heap GC pauses while the node runs
             # spin_once in a loop, not spin(): the EventsExecutor's spin() does not end on a signal
             while rclpy.ok() and not stop.is_set():
                 ex.spin_once(timeout_sec=0.1)
