@@ -157,13 +157,19 @@ def test_lossy_link_never_passes_bad_packets(rig):
 
 def test_hub_silent_faults_within_timeout_then_recovers_on_reset(rig):
     hub, core, cmdr, states = rig
+    fed = []  # when each valid feedback reached the driver's state callback (its watchdog restarts)
+    core.on_state = lambda st: (states.append(st), fed.append(time.monotonic()))
+    assert wait_for(lambda: len(fed) > 10)
     t_silent = time.monotonic()
     hub.set_faults(silent=True)
     assert wait_for(lambda: core.state is State.FAULT)
     tr = core.safety.log[-1]
     assert tr.new is State.FAULT and "no valid feedback" in tr.reason
-    # the last feedback may have left the hub a few ms before the silence began
-    assert FEEDBACK_TIMEOUT - 0.02 <= tr.t - t_silent <= FEEDBACK_TIMEOUT + 1.0
+    # Not before the timeout after the last valid feedback (which, on a loaded machine, may
+    # have come well before the silence began), and promptly after the silence.
+    last_fed = max(t for t in fed if t <= tr.t)
+    assert tr.t - last_fed >= FEEDBACK_TIMEOUT - 0.02, (tr.t - last_fed, tr.t - t_silent)
+    assert tr.t - t_silent <= FEEDBACK_TIMEOUT + 1.0
     # after the fault no enabled command reaches the hub
     n = len(hub.received)
     assert wait_for(lambda: len(hub.received) > n + 50)
