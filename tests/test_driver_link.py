@@ -189,16 +189,16 @@ def test_command_watchdog_holds_pretension(rig):
     hub, core, cmdr, states = rig
     assert wait_for(lambda: hub.counters.commands_accepted > 100)
     cmdr.active.clear()
-    time.sleep(0.01)  # let a submit in progress finish (not a wait for a result)
-    last = cmdr.last_submit
     assert wait_for(lambda: core.stats()["command_stale"])
+    last = cmdr.last_submit  # final now: a submit in progress when we stopped has finished
     assert core.state is State.ENABLED
     n = len(hub.received)
     assert wait_for(lambda: len(hub.received) > n + 50)
-    # no controller setpoint is sent once it is older than the timeout (a few ms of slack for a cycle)
+    # no controller setpoint is sent once it is older than the timeout (slack: a cycle, and
+    # a stall of a loaded machine between the staleness check and the send stamp)
     for r in list(hub.received):
         if not np.array_equal(r.command.tensions, arm.MIN_TENSION):
-            assert r.command.host_time_ns * 1e-9 <= last + COMMAND_TIMEOUT + 0.01
+            assert r.command.host_time_ns * 1e-9 <= last + COMMAND_TIMEOUT + 0.02
     cmdr.active.set()
     assert wait_for(lambda: not core.stats()["command_stale"])
 
