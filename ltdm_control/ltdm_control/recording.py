@@ -194,7 +194,6 @@ class _StepEncoder:
             pos += len(rec)
         self.template = np.frombuffer(b"".join(parts), dtype=np.uint8).copy()
         self.size = len(self.template)
-        self.n_records = len(channels)
         self.n_floats = floats
         self._runs = tuple(runs)
 
