@@ -161,8 +161,8 @@ def run_core(model, traj, values, steps_limit=20000):
 
 
 def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, tmp_path):
-    """The log's file descriptor closed under the recorder during trial 1 (a real EBADF from
-    the OS on the next write). Trial 1's chunk is written by the writer thread after its end,
+    """The log's file descriptor made read-only under the recorder during trial 1 (a real EBADF
+    from the OS on the next write). Trial 1's chunk is written by the writer thread after its end,
     so the failure surfaces in trial 2's first steps: the core publishes 'error: ...' then
     'stopped 2', holds the arm, and trial 0 stays in the log."""
     from ltdm_control.logread import read_log
@@ -178,7 +178,12 @@ def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, 
             break
         if not broken and core.session.k == 1 and core.session.phase == "running":
             core.recorder.sync()  # trial 0 is in the file
-            os.close(core.recorder._f.fileno())  # the disk goes away
+            # The disk goes away: the log's descriptor now refers to a read-only file, so the
+            # next write fails with EBADF. (Not os.close: the number would be reused by the next
+            # open, here read_log's, which the recorder's file object would then close.)
+            ro = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(ro, core.recorder._f.fileno())
+            os.close(ro)
             broken = True
         m = plant.step(core.step(_meas(m)).command)
     assert broken and core.session.phase == "stopped"
