@@ -134,6 +134,54 @@ def _as_vector(x, n: int, what: str) -> np.ndarray:
     return v
 
 
+class PlantKernelView:
+    """The plain plant's period as a compiled loop runs it (:meth:`ArmPlant.kernel_view`).
+
+    One period of :meth:`ArmPlant.step` without effects is: clip the command to
+    ``[0, max_tension]``, ``motor_tension += clipped - motor_tension`` (the lag of gain 1, as
+    ``Effects.plain_command`` rounds it), ``ctrl[:] = motor_tension``, ``mj_step2``,
+    ``substeps - 1`` times ``mj_step``, ``mj_step1``; it diverged if a joint velocity is not
+    finite or ``bad_qacc[0] != 0``. A compiled loop that runs k periods calls
+    :meth:`ArmPlant.advance` with k, and raises :meth:`ArmPlant.diverged_error` at a divergence
+    without counting that period.
+
+    Attributes:
+        functions: int64 (3,): addresses of ``mj_step``, ``mj_step1``, ``mj_step2``.
+        pointers: int64 (2,): addresses of the ``mjModel`` and the ``mjData``.
+        qpos, qvel: (7,) live views (rad, rad/s). ten_length, ten_velocity: (15,) live views
+            (m, m/s). ee_pos: (3,) live view of the hand site (m). ctrl: (15,) the actuators'
+            tensions (N), written by the loop.
+        max_tension: (15,) N, the upper clip (read-only).
+        bad_qacc: int32 (1,) live view of the bad-acceleration warning counter.
+        dt: control period (s). substeps: physics steps per period.
+    """
+
+    def __init__(self, plant: ArmPlant, functions: np.ndarray, bad_qacc: np.ndarray) -> None:
+        d = plant.data
+        self._plant = plant
+        self.functions = functions
+        self.pointers = np.array([plant.model._address, d._address], dtype=np.int64)
+        self.pointers.flags.writeable = False
+        self.qpos, self.qvel, self.ctrl = d.qpos, d.qvel, d.ctrl
+        self.ten_length, self.ten_velocity = d.ten_length, d.ten_velocity
+        self.ee_pos = d.site_xpos[plant._ee]
+        self.max_tension = np.array(plant._max, dtype=float)
+        self.max_tension.flags.writeable = False
+        self.bad_qacc = bad_qacc
+        self.dt = plant.dt
+        self.substeps = plant.substeps
+
+    @property
+    def motor_tension(self) -> np.ndarray:
+        """The motor-side tension state (15,) N, updated in place by the loop (re-read after a reset)."""
+        return self._plant.effects.motor_tension
+
+    @property
+    def steps(self) -> int:
+        """Control periods since the reset (the clock is ``steps * dt``)."""
+        return self._plant._steps
+
+
 class ArmPlant:
     """The simulated arm.
 
@@ -170,6 +218,7 @@ class ArmPlant:
         self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
         # The spool radius as an array: the same division, without converting a scalar per call.
         self._spool_radius = np.full(arm.N_MUSCLES, arm.SPOOL_RADIUS)
+        self._kernel_view: PlantKernelView | None = None
         self._set_payload(c.payload)
         self.reset()
 
@@ -282,8 +331,34 @@ class ArmPlant:
         # |qvel|^2 finite <=> all finite (the exact test only when it is not, e.g. an overflow).
         diverged = not math.isfinite(qvel.dot(qvel)) and not np.isfinite(qvel).all()
         if diverged or self._badqacc.number:
-            raise SimError(f"the simulation diverged at t = {self.time:.4f} s")
+            raise self.diverged_error()
         self._steps += 1
+        return self._measure()
+
+    def diverged_error(self) -> SimError:
+        """The error of :meth:`step` when a period ends with non-finite velocities or bad accelerations."""
+        return SimError(f"the simulation diverged at t = {self.time:.4f} s")
+
+    # -- compiled loops ---------------------------------------------------------------------
+    def kernel_view(self) -> PlantKernelView:
+        """What a compiled loop needs to run :meth:`step`'s period itself (see :class:`PlantKernelView`).
+
+        Raises:
+            SimError: hardware-like effects are on (a compiled loop runs the plain plant only),
+                or MuJoCo's C API cannot be reached as :mod:`ltdm_sim.capi` expects.
+        """
+        if not self.effects.plain:
+            raise SimError("a compiled loop runs the plant without hardware-like effects only")
+        if self._kernel_view is None:
+            from . import capi
+
+            counter = capi.warning_counter(self.data, mujoco.mjtWarning.mjWARN_BADQACC)
+            self._kernel_view = PlantKernelView(self, capi.step_functions(), counter)
+        return self._kernel_view
+
+    def advance(self, periods: int) -> Measurement:
+        """Count ``periods`` control periods that a compiled loop ran on :attr:`data`; the measurement now."""
+        self._steps += int(periods)
         return self._measure()
 
     def _measure(self) -> Measurement:
