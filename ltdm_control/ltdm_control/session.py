@@ -44,7 +44,6 @@ last chunk only in the next trial: see ``ltdm_control.recording.Recorder``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -151,8 +150,8 @@ class ExperimentSession:
         self.dt = float(trajectory.dt)
         self.n = len(trajectory.t)
         self.q0 = np.asarray(trajectory.q[0], dtype=float)
-        self._p_d = np.asarray(trajectory.p, dtype=float)
-        self._y_d = np.asarray(trajectory.y, dtype=float)
+        self._p_d = np.ascontiguousarray(trajectory.p, dtype=float)
+        self._y_d = np.ascontiguousarray(trajectory.y, dtype=float)
         self.iterations = int(self.p["experiment.iterations"])
         self.k = int(getattr(controller, "iteration", 0))
         self.phase = "idle"
@@ -163,7 +162,7 @@ class ExperimentSession:
         self._hold_i = 0
         self._hold_here = False
         self._muscles_started = False
-        self._err = np.empty(self.n)
+        self._ee = np.empty((self.n, 3))  # the measured hand position (m) per sample of the trial
         self._return_steps = 0
         self._t0 = 0.0
         self._reset_seen = False
@@ -369,9 +368,7 @@ class ExperimentSession:
         f = self._tension(u, m)
         e = m.ee_pos
         p_d = self._p_d[i]
-        d = p_d - e
-        # The hand's error (m); d.dot(d) is the BLAS dot of ``d @ d`` at under half its call cost.
-        self._err[i] = math.sqrt(d.dot(d))
+        self._ee[i] = e  # the hand's errors are computed at the trial's end
         rec = self.recorder
         if rec is not None:
             try:  # as _record does, inline: this is the per-step hot path
@@ -398,7 +395,8 @@ class ExperimentSession:
         return f
 
     def _end_trial(self, m: Any) -> None:
-        err_mm = self._err * 1e3
+        d = self._p_d - self._ee
+        err_mm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]) * 1e3
         summary = {
             "k": self.k,
             "iteration": self.k,
