@@ -386,10 +386,31 @@ class DdilcCore:
                 self._hist, self._reg, self._k_st, self._k_logs, self._k_prm, self._fixed, self._total, u,
             )  # fmt: skip
         except np.linalg.LinAlgError as exc:
-            raise ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})") from exc
+            raise self.singular_error(exc) from exc
         self.phi_resets += resets
         self.saturated += sat
         return u
+
+    def kernel_args(self) -> tuple | None:
+        """:func:`~ltdm_control.kernels.ddilc_step`'s arguments after ``y`` and before ``u``.
+
+        The live state arrays, updated in place by the kernel, for a compiled loop that runs
+        the steps itself (it adds the kernel's Phi resets and saturated steps to
+        :attr:`phi_resets` and :attr:`saturated`, and turns ``LinAlgError`` into
+        :meth:`singular_error`). None when :meth:`step` would not use the kernel (numpy
+        backend, or no trial begun).
+        """
+        if self.backend != "numba" or self.yd is None:
+            return None
+        return (
+            self._k_yd, self.u_f, self.phi, self.phi_init, self.xi, self.xi_lo, self.xi_hi,
+            self._hist, self._reg, self._k_st, self._k_logs, self._k_prm, self._fixed, self._total,
+        )  # fmt: skip
+
+    @staticmethod
+    def singular_error(exc: Exception) -> ControlError:
+        """The error of a step whose fixed point has no solution (the kernel's ``LinAlgError``)."""
+        return ControlError(f"DDILC fixed point: I + Xi_1 Phi is singular ({exc})")
 
     def _step_numpy(self, i: int, y: np.ndarray) -> np.ndarray:
         """:meth:`step` by the numpy reference (the functions above)."""

@@ -419,3 +419,145 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         logs[1, i, r] = ub[r]
         logs[2, i, r] = u[r]
     return resets, sat
+
+
+# ------------------------------------------------------------------------------------------------
+# A trial segment: DDILC, the muscles, the log row and the plant's period, step after step
+# ------------------------------------------------------------------------------------------------
+
+#: Entries of the progress vector of :func:`trial_segment` (int64, (SEG_SIZE,)).
+SEG_DONE, SEG_PERIODS, SEG_STATUS, SEG_RESETS, SEG_SAT, SEG_ITERS = range(6)
+SEG_SIZE = 6
+#: :func:`trial_segment`'s status: ran to the end; the muscle kernel's -1 (u outside [0, 1]) and
+#: -2 (bad lengths); a non-finite tension command; the simulation diverged.
+SEG_OK, SEG_BAD_U, SEG_BAD_LENGTHS, SEG_BAD_COMMAND, SEG_DIVERGED = 0, -1, -2, -3, -4
+#: Columns of a log row (the recorder's order): q, dq, length, velocity, tension, length_desired,
+#: command, activation, ee, ee_desired.
+ROW_WIDTHS = (7, 7, 15, 15, 15, 15, 15, 15, 3, 3)
+
+if AVAILABLE:
+    from llvmlite import ir as _ir
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _c_call(typingctx, fn, a, b):
+        """Call ``void fn(void *a, void *b)``; ``fn``, ``a``, ``b`` are addresses (int64)."""
+        if not all(isinstance(x, _types.Integer) for x in (fn, a, b)):
+            return None
+
+        def codegen(context, builder, signature, args):
+            ptr = _ir.IntType(8).as_pointer()
+            fnty = _ir.FunctionType(_ir.VoidType(), [ptr, ptr])
+            f = builder.inttoptr(args[0], fnty.as_pointer())
+            builder.call(f, [builder.inttoptr(args[1], ptr), builder.inttoptr(args[2], ptr)])
+            return context.get_dummy_value()
+
+        return _types.void(fn, a, b), codegen
+
+    _njit_nogil = _numba.njit(cache=True, error_model="numpy", fastmath=False, nogil=True)
+else:  # pragma: no cover - without numba there is no compiled segment
+
+    def _c_call(fn, a, b):
+        raise RuntimeError("compiled segments need numba")
+
+    def _njit_nogil(fn):
+        return fn
+
+
+@_njit
+def _put(row, o, x):
+    for c in range(x.shape[0]):
+        row[o + c] = x[c]
+    return o + x.shape[0]
+
+
+@_njit_nogil
+def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
+    """Steps ``i0 .. i1 - 1`` of a running DDILC trial on the plain plant, without the GIL.
+
+    Each step is what the Python loop does (``ExperimentSession.on_measurement`` then
+    ``ArmPlant.step``), in the same order on the same numbers: :func:`ddilc_step` on the
+    measured lengths, :func:`muscle_step` (clipped to the command limits), the hand position
+    into the trial's error buffer, the log row, then the plant's period
+    (``ltdm_sim.plant.PlantKernelView``).
+
+    Args:
+        i0, i1: the trial's samples to run (0 < i0 <= i1 < N: the trial's first and last
+            steps stay with the Python loop).
+        plant: ``(functions (3,) int64, pointers (2,) int64, qpos (7,), qvel (7,),
+            ten_length (15,), ten_velocity (15,), ee_pos (3,), ctrl (15,), motor_tension (15,),
+            max_tension (15,), bad_qacc (1,) int32, steps (int), dt (s), substeps)``.
+        ctl: :func:`ddilc_step`'s arguments after ``y``, then its ``u`` (15,) (a work buffer).
+        mus: :func:`muscle_step`'s arguments after ``v_mt``, ending with its ``out`` (15,).
+        traj: ``(y_d (N, 15) m, p_d (N, 3) m, ee_log (N, 3) m)``: ee_log row i is written.
+        rec: ``(rows (R, 110), times (R,) s, j0)``: row ``j0 + i - i0`` is step i's log row
+            (:data:`ROW_WIDTHS`); R = 0 records nothing.
+        prog: int64 (SEG_SIZE,), written: steps done (the session's part), plant periods run,
+            status (``SEG_*``), and the Phi resets, saturated steps and muscle iterations summed.
+            A step that stops at the plant (status -3, -4) counts as done, its period not.
+    """
+    fns, ptrs, qpos, qvel, ten_l, ten_v, ee, ctrl, mt, t_max, bad_qacc, steps0, dt, nsub = plant
+    yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u = ctl
+    a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate, t_lo, t_hi, out = mus
+    y_d, p_d, ee_log = traj
+    rows, times, j0 = rec
+    record = rows.shape[0] > 0
+    m_addr, d_addr = ptrs[0], ptrs[1]
+    nm, nj = ten_l.shape[0], qpos.shape[0]
+    for k in range(SEG_SIZE):
+        prog[k] = 0
+    steps = steps0
+    for i in range(i0, i1):
+        resets, sat = ddilc_step(
+            i, ten_l, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u
+        )
+        prog[SEG_RESETS] += resets
+        prog[SEG_SAT] += sat
+        n = muscle_step(
+            u, ten_l, ten_v, a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate, t_lo, t_hi, out
+        )
+        if n < 0:
+            prog[SEG_STATUS] = n
+            return
+        prog[SEG_ITERS] += n
+        for c in range(3):
+            ee_log[i, c] = ee[c]
+        if record:
+            j = j0 + i - i0
+            r = rows[j]
+            o = _put(r, 0, qpos)
+            o = _put(r, o, qvel)
+            o = _put(r, o, ten_l)
+            o = _put(r, o, ten_v)
+            o = _put(r, o, mt)
+            o = _put(r, o, y_d[i])
+            o = _put(r, o, out)
+            o = _put(r, o, u)
+            o = _put(r, o, ee)
+            _put(r, o, p_d[i])
+            times[j] = steps * dt
+        prog[SEG_DONE] += 1
+        # The plant's period (ArmPlant.step without effects).
+        for c in range(nm):
+            x = out[c]
+            if not math.isfinite(x):
+                prog[SEG_STATUS] = SEG_BAD_COMMAND
+                return
+            x = x if x > 0.0 else 0.0  # np.clip(x, 0, max) = minimum(maximum(x, 0), max)
+            x = x if x < t_max[c] else t_max[c]
+            mt[c] += x - mt[c]
+            ctrl[c] = mt[c]
+        _c_call(fns[2], m_addr, d_addr)  # mj_step2
+        for _ in range(nsub - 1):
+            _c_call(fns[0], m_addr, d_addr)  # mj_step
+        _c_call(fns[1], m_addr, d_addr)  # mj_step1
+        diverged = bad_qacc[0] != 0
+        for c in range(nj):
+            if not math.isfinite(qvel[c]):
+                diverged = True
+        if diverged:
+            prog[SEG_STATUS] = SEG_DIVERGED
+            return
+        steps += 1
+        prog[SEG_PERIODS] += 1

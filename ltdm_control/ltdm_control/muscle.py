@@ -852,13 +852,34 @@ class HillMuscles:
             self._k_table, self._k_scalars, self._k_work, self._pennate, lo, hi, out,
         )  # fmt: skip
         if n < 0:
-            if n == -1:
-                raise MuscleError(f"excitation u must be in [0, 1], got {u}")
-            raise MuscleError(
-                f"l_mt must be finite positive lengths (m) and v_mt finite (m/s), got {l_mt}, {v_mt}"
-            )
+            raise self.kernel_error(n, u, l_mt, v_mt)
         self.iterations += n
         return out
+
+    @staticmethod
+    def kernel_error(n: int, u, l_mt, v_mt) -> MuscleError:
+        """The error for the kernel's refusal ``n`` (-1: u outside [0, 1]; -2: bad lengths)."""
+        if n == -1:
+            return MuscleError(f"excitation u must be in [0, 1], got {u}")
+        return MuscleError(
+            f"l_mt must be finite positive lengths (m) and v_mt finite (m/s), got {l_mt}, {v_mt}"
+        )
+
+    def kernel_args(self, limits) -> tuple | None:
+        """:func:`~ltdm_control.kernels.muscle_step`'s arguments after ``v_mt`` and before ``out``.
+
+        The live state arrays (updated in place by the kernel) and the bounds of ``limits``
+        (``(lo, hi)``, each (15,) N), for a compiled loop that steps the muscles itself; it adds
+        the kernel's iterations to :attr:`iterations`. None when :meth:`step` would not use the
+        kernel (numpy backend, or not yet reset).
+        """
+        if not self._kernel_ready:
+            return None
+        lo, hi = limits if limits is self._k_limits else self._kernel_limits(limits)
+        return (
+            self._a, self._lm, self._vn_prev, self._vscale_prev, self._tension, self._k_table,
+            self._k_scalars, self._k_work, self._pennate, lo, hi,
+        )  # fmt: skip
 
     def _solve_fv(self, A, Kv, F):
         """The root vn of ``A f_v(vn) + Kv vn = F`` (A > 0, Kv > 0: increasing in vn), in closed form.

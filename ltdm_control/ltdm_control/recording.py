@@ -556,6 +556,29 @@ class Recorder:
         if self._chunk_len + j * self._step.size >= self.chunk_size:
             self.flush_chunk()
 
+    def step_rows(self) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+        """Where a compiled loop writes steps itself: ``(rows, times, j, free)``, or None.
+
+        ``rows`` (R, 110) and ``times`` (R,) s are the pending steps; a loop writes step number
+        ``j + s`` (s < ``free``) as :meth:`write_step` would (the columns in its argument order),
+        then calls :meth:`steps_written`. ``free`` (>= 1) is how many steps fit before the
+        chunk closes. None when steps cannot be taken now (closed, or the writer thread failed):
+        :meth:`write_step` says why.
+        """
+        if self._closed or self._io_error is not None:
+            return None
+        j = self._n_pending
+        # write_step closes the chunk after the step that makes _chunk_len + j * size >= chunk_size.
+        last = -(-(self.chunk_size - self._chunk_len) // self._step.size)
+        return self._pending, self._pending_t, j, max(last - j, 1)
+
+    def steps_written(self, k: int) -> None:
+        """``k`` steps put into :meth:`step_rows`'s rows: the same as that many :meth:`write_step` calls."""
+        j = self._n_pending + int(k)
+        self._n_pending = j
+        if self._chunk_len + j * self._step.size >= self.chunk_size:
+            self.flush_chunk()
+
     def _encode_steps(self) -> None:
         """Put the pending steps into the open chunk (before any other record, and at a flush).
 

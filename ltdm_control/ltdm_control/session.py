@@ -458,11 +458,17 @@ def drive(
     until: Callable[[ExperimentSession], bool] | None = None,
     every: int = 0,
     on_every: Callable[[int], None] | None = None,
+    compiled: bool = True,
 ) -> tuple[Any, int]:
     """The ROS-free loop: ``session`` on a sim ``plant`` until it finishes (or ``until(session)``).
 
     ``f = session.on_measurement(m)``, then ``m = plant.step(f)``; when the session asks for a
     reset (``return_mode = "reset"``), ``plant.reset(session.q0, keep_time=True)`` instead.
+
+    With ``compiled`` (and no ``until``), the running steps of DDILC trials on the plain sim
+    go in segments through :class:`ltdm_control.compiled_loop.CompiledLoop`: the same numbers,
+    the same log and the same errors, several times faster; everything else, and every
+    other case, takes the step-by-step way.
 
     Args:
         plant: ``step(tension (15,) N) -> measurement`` and ``reset(q0, keep_time=True)``
@@ -470,6 +476,7 @@ def drive(
         m: the current measurement.
         until: optional test before each period; True ends the loop there.
         every, on_every: ``on_every(steps)`` after every ``every`` control steps (progress).
+        compiled: whether running DDILC steps may go in compiled segments.
 
     Returns:
         (the last measurement, the number of control steps run; resets are not steps).
@@ -478,9 +485,23 @@ def drive(
         raise ControlError(f"drive: every must be >= 1 with on_every, got {every}")
     steps = 0
     on_measurement, step = session.on_measurement, plant.step
+    loop = None
+    if compiled and until is None:
+        from .compiled_loop import MAX_SEGMENT, CompiledLoop
+
+        loop = CompiledLoop.for_plant(plant)
     while not session.finished:
         if until is not None and until(session):
             break
+        if loop is not None and session.phase == "running":
+            limit = every - steps % every if on_every is not None else MAX_SEGMENT
+            k, m_next = loop.run(session, _LIMITS, limit)
+            if k:
+                m = m_next
+                steps += k
+                if on_every is not None and steps % every == 0:
+                    on_every(steps)
+                continue
         f = on_measurement(m)
         if session.wants_reset:
             m = plant.reset(session.q0, keep_time=True)
