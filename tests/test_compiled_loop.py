@@ -102,6 +102,7 @@ def test_compiled_segments_give_the_step_by_step_run_bit_for_bit(world, tmp_path
 
 def test_a_divergence_inside_a_segment_is_raised_at_the_same_step(world, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working folder
+
     def destabilise(s, plant):
         plant.model.opt.timestep = 0.05  # 100 times too long: unstable, it blows up in a few periods
 
