@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("mujoco")
@@ -37,6 +38,21 @@ def test_run_records_every_iteration_and_the_error_falls(run_log, capsys):
     assert main(["analyze", str(run_log), "--plots", str(run_log.parent / "plots")]) == 0
     out = capsys.readouterr().out
     assert "mean error" in out and "error_iterations.png" in out
+
+
+def test_step_by_step_records_the_same_run(run_log, tmp_path):
+    """`ltdm run --step-by-step` (no compiled segments) records the same numbers, bit for bit."""
+    from ltdm_control.logread import read_log
+
+    out = tmp_path / "slow.mcap"
+    assert main(["run", "--iterations", "3", "--out", str(out), "--step-by-step", *SHORT]) == 0
+    fast, slow = read_log(run_log).complete_trials(), read_log(out).complete_trials()
+    assert [t.k for t in slow] == [t.k for t in fast] == [0, 1, 2]
+    fields = ("t", "q", "dq", "length", "velocity", "tension", "length_desired", "command", "activation")
+    for a, b in zip(fast, slow, strict=True):
+        for name in (*fields, "ee", "ee_desired"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.summary == b.summary
 
 
 def test_repeated_set_options_all_apply(tmp_path, capsys):

@@ -90,7 +90,13 @@ def cmd_run(args) -> int:
         f"payload {cfg.sim['payload']:.3f} kg, effects {cfg.sim['effects.preset']}",
         flush=True,
     )
-    result = run(cfg, log_path=args.out, on_iteration=_print_summary, progress=Progress())
+    result = run(
+        cfg,
+        log_path=args.out,
+        on_iteration=_print_summary,
+        progress=Progress(),
+        compiled=not args.step_by_step,
+    )
     plots = Path(args.plots) if args.plots else (result.log_path.with_suffix("") if result.log_path else None)
     return _finish(result, plots)
 
@@ -183,6 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="log file (default: record.dir/<controller>-<time>.mcap)")
     p.add_argument("--plots", help="folder for the PNG plots (default: next to the log)")
+    p.add_argument(
+        "--step-by-step",
+        action="store_true",
+        help="every control step through the Python session and plant, no compiled segments "
+        "(the same results, about half the speed; for debugging and comparison)",
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="the paper's studies, one command each")

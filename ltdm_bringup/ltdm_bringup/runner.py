@@ -169,8 +169,12 @@ def run(
     on_iteration: Callable[[dict], None] | None = None,
     progress: Progress | None = None,
     extra_metadata: dict[str, Any] | None = None,
+    compiled: bool = True,
 ) -> RunResult:
     """Run the configured experiment on the sim plant; return summaries and the log's path.
+
+    ``compiled=False`` runs every step through the Python session and plant (the compiled
+    segments of ``ltdm_control.session.drive`` off): the same results, slower.
 
     Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
     every completed iteration readable, and ``RunResult.interrupted`` is set.
@@ -227,7 +231,7 @@ def run(
                 if session.phase == "running":
                     progress.update(f"iteration {session.k}", session.progress)
 
-        _, result.steps = drive(session, plant, m, every=200, on_every=show)
+        _, result.steps = drive(session, plant, m, every=200, on_every=show, compiled=compiled)
         result.sim_time = result.steps * plant_cfg.dt
     except KeyboardInterrupt:
         result.interrupted = True
