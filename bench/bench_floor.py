@@ -10,7 +10,9 @@ same state, each the best of ``--repeat`` runs of ``--steps`` steps:
   the step's values (what the recorder does), with no checks and no session;
 * the floor with, in turn, ``ArmPlant.step``, ``DdilcController.step`` and ``HillMuscles.step``
   in place of the raw calls, and all three;
-* the session and plant as ``ltdm run`` drives them (no recorder).
+* the session and plant step by step (``ltdm run --step-by-step``, no recorder);
+* the compiled segment (``ltdm_control.compiled_loop``, what ``ltdm run`` runs; no recorder),
+  on a second session brought to the same state.
 
 Printed beside the bare ``mj_step`` baseline. The floor reaches into private attributes of
 the controller and the muscles (the kernels' arguments): it measures, it does not control,
@@ -40,17 +42,28 @@ def main() -> None:
     ns = p.parse_args()
 
     from ltdm_control.build import build_session, control_model
+    from ltdm_control.compiled_loop import CompiledLoop
+    from ltdm_control.session import _LIMITS as LIMITS
     from ltdm_control.session import drive
     from ltdm_sim.plant import ArmPlant, PlantConfig
 
     from ltdm_control import kernels
 
-    plant = ArmPlant(PlantConfig())
     with tempfile.TemporaryDirectory() as tmp:
         cfg = bench_loop.loop_config(tmp, 2.0, 3)
-    session = build_session(cfg.control, model=control_model(dt=plant.dt), recorder=None)
-    session.start()
-    m, _ = drive(session, plant, plant.reset(np.asarray(session.q0)), until=lambda s: s.phase == "running")
+    model = control_model()
+
+    def running():
+        plant = ArmPlant(PlantConfig())
+        session = build_session(cfg.control, model=model, recorder=None)
+        session.start()
+        m, _ = drive(
+            session, plant, plant.reset(np.asarray(session.q0)), until=lambda s: s.phase == "running"
+        )
+        return session, plant, session.on_measurement(m)
+
+    session, plant, f = running()
+    m = plant.step(f)  # sample 0 (the muscles' start) done: the session runs sample 1 next
     ctl, mus = session.controller.core, session.muscles
     M, D = plant.model, plant.data
     limits = (np.zeros(15), np.array(plant._max, dtype=float))
@@ -101,6 +114,14 @@ def main() -> None:
             k += 1
         return (time.perf_counter() - t0) / max(k, 1)
 
+    def segment() -> float:
+        s2, p2, f2 = running()
+        p2.step(f2)
+        loop = CompiledLoop.for_plant(p2)
+        t0 = time.perf_counter()
+        k, _ = loop.run(s2, LIMITS, n - 1)
+        return (time.perf_counter() - t0) / k
+
     base = bench_loop.bare_control_step(plant.substeps)
     print(f"baseline: {plant.substeps} bare mj_step (one 1 ms control period): {base * 1e6:.1f} us")
     rows = [
@@ -114,7 +135,11 @@ def main() -> None:
         t = min(variant(*flags) for _ in range(ns.repeat))
         print(f"{label:64s} {t * 1e6:6.1f} us = {t / base:4.2f} x = {1e-3 / t:5.1f} x real time")
     t = session_loop()
-    label = "session + plant as ltdm run drives them (no recorder)"
+    label = "session + plant step by step (--step-by-step, no recorder)"
+    print(f"{label:64s} {t * 1e6:6.1f} us = {t / base:4.2f} x = {1e-3 / t:5.1f} x real time")
+    segment()  # compilation, if the cache is cold
+    t = min(segment() for _ in range(ns.repeat))
+    label = "compiled segment, as ltdm run runs it (no recorder)"
     print(f"{label:64s} {t * 1e6:6.1f} us = {t / base:4.2f} x = {1e-3 / t:5.1f} x real time")
 
 

@@ -27,6 +27,9 @@ of a fresh process are not: the warm-up run has them), and prints its real-time 
 ``--no-record`` runs the ``--repeat`` rounds with ``record.enabled = false`` (the loop without
 its MCAP log, for the recorder's share).
 
+``--step-by-step`` runs the loop without its compiled segments (``ltdm run --step-by-step``:
+every step through the Python session and plant), for what the segments buy.
+
 ``--profile N`` runs the loop once under cProfile and prints the top N cumulative costs.
 """
 
@@ -88,8 +91,11 @@ def run_loop(
     profile=None,
     trial_ends=None,
     record: bool = True,
+    compiled: bool = True,
 ):
     """Run the loop once; return ``(seconds per control step, RunResult)``.
+
+    ``compiled=False``: every step the Python way (``ltdm run --step-by-step``).
 
     ``profile`` is an optional ``cProfile.Profile`` enabled only around the run;
     ``trial_ends`` an optional list that gets the ``time.perf_counter()`` of each trial's end.
@@ -102,7 +108,7 @@ def run_loop(
     if profile is not None:
         profile.enable()
     try:
-        res = run(cfg, log_path=log, on_iteration=on_iteration)
+        res = run(cfg, log_path=log, on_iteration=on_iteration, compiled=compiled)
     finally:
         if profile is not None:
             profile.disable()
@@ -112,15 +118,17 @@ def run_loop(
 
 
 def steady_costs(
-    record_dir: str | Path, duration: float, iterations: int, record: bool = True
+    record_dir: str | Path, duration: float, iterations: int, record: bool = True, compiled: bool = True
 ) -> tuple[float, float]:
     """Seconds per control step of the loop's steady state: ``(marginal, trial cycle)`` (see the docs).
 
     The trial cycle is the median over the cycles of the ``iterations``-trial run (nan when < 2).
     """
     ends: list[float] = []
-    _, res = run_loop(Path(record_dir) / "n", duration, iterations, trial_ends=ends, record=record)
-    _, res1 = run_loop(Path(record_dir) / "one", duration, 1, record=record)
+    _, res = run_loop(
+        Path(record_dir) / "n", duration, iterations, trial_ends=ends, record=record, compiled=compiled
+    )
+    _, res1 = run_loop(Path(record_dir) / "one", duration, 1, record=record, compiled=compiled)
     marginal = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
     # control steps per cycle: those one more trial adds (the plant reset between trials is none)
     per_cycle = (res.steps - res1.steps) / (iterations - 1) if iterations > 1 else 0
@@ -160,14 +168,20 @@ def profile_loop(record_dir: str | Path, top: int = 10, duration: float = 2.0, i
 
 
 def repeated(
-    record_dir: str | Path, substeps: int, rounds: int, duration: float, iterations: int, record: bool = True
+    record_dir: str | Path,
+    substeps: int,
+    rounds: int,
+    duration: float,
+    iterations: int,
+    record: bool = True,
+    compiled: bool = True,
 ) -> None:
     """Print ``rounds`` interleaved rounds of baseline / steady loop costs and the median ratios."""
     run_loop(Path(record_dir) / "warm", 1.0, 1)  # imports, caches, compilation: not part of a figure
     marg_r, cyc_r, rtf_r = [], [], []
     for k in range(rounds):
         base = bare_control_step(substeps)
-        marginal, cycle = steady_costs(record_dir, duration, iterations, record)
+        marginal, cycle = steady_costs(record_dir, duration, iterations, record, compiled)
         base = min(base, bare_control_step(substeps))  # the quieter of the two, as run_all does
         marg_r.append(marginal / base)
         cyc_r.append(cycle / base)
@@ -194,16 +208,29 @@ def main() -> None:
     p.add_argument("--profile", type=int, default=0, help="also print the top N cumulative costs")
     p.add_argument("--whole", type=int, default=0, help="also a whole run.yaml run of N 60 s trials")
     p.add_argument("--no-record", action="store_true", help="--repeat rounds without the MCAP recorder")
+    p.add_argument(
+        "--step-by-step",
+        action="store_true",
+        help="the loop without compiled segments (ltdm run --step-by-step)",
+    )
     ns = p.parse_args()
     from ltdm_sim.plant import PlantConfig
 
     substeps = PlantConfig().substeps
     with tempfile.TemporaryDirectory() as tmp:
         if ns.repeat:
-            repeated(tmp, substeps, ns.repeat, ns.duration, max(ns.iterations, 2), not ns.no_record)
+            repeated(
+                tmp,
+                substeps,
+                ns.repeat,
+                ns.duration,
+                max(ns.iterations, 2),
+                not ns.no_record,
+                not ns.step_by_step,
+            )
         else:
             base = bare_control_step(substeps)
-            per_step, res = run_loop(tmp, ns.duration, ns.iterations)
+            per_step, res = run_loop(tmp, ns.duration, ns.iterations, compiled=not ns.step_by_step)
             print(f"baseline: {substeps} bare mj_step (one 1 ms control period): {base * 1e6:8.1f} us")
             print(
                 f"ltdm run loop: {res.steps} steps in {res.wall_time:.2f} s = {per_step * 1e6:8.1f} us/step "

@@ -9,7 +9,8 @@ for context only. Issue 8's targets are printed beside the ratios they apply to.
 Figures (baseline in brackets):
 * per 1 ms control step [``substeps`` bare ``mujoco.mj_step`` of the arm model]: plant step,
   Hill muscle step, DDILC step, recorder ``write_step``, the whole ``ltdm run`` loop (with
-  set-up, marginal, trial cycle);
+  set-up, marginal, trial cycle), and its trial cycle without compiled segments
+  (``--step-by-step``);
 * real-time factors [the 1 ms control period, and the simulated time]: the loop's trial cycle,
   and a whole ``ltdm run`` of ``run.yaml`` (60 s trials, set-up included);
 * driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
@@ -152,6 +153,9 @@ def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations:
         cycle / arm.CONTROL_PERIOD,
         "(cost ratio) target >= 25 x",
     )
+    # The same loop without its compiled segments: every step the Python way.
+    _, slow = bench_loop.steady_costs(tmp / "slow", duration, max(iterations, 3), compiled=False)
+    table.add("ltdm run --step-by-step, trial cycle per step", f"{slow * 1e6:.1f} us", bs, slow / base)
     return res.log_path
 
 
