@@ -35,11 +35,11 @@ def world():
     return model, sine_trajectory(model, 0.6)
 
 
-def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size=60_000):
+def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size=60_000, background=True):
     """One experiment of 3 trials; ``tamper(session, plant)`` at sample 20 of trial 1."""
     model, traj = world
     values = {"experiment.iterations": 3, "experiment.return_mode": "reset", **(params or {})}
-    rec = Recorder(path, metadata={"test": "compiled loop"}, chunk_size=chunk_size)
+    rec = Recorder(path, metadata={"test": "compiled loop"}, chunk_size=chunk_size, background=background)
     s = build_session(values, model=model, trajectory=traj, recorder=rec)
     calls = []
     python_step = s.on_measurement
@@ -55,9 +55,12 @@ def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size
         m, more = drive(s, plant, m, compiled=compiled, every=every, on_every=shown.append if every else None)
         steps += more
     except (ControlError, SimError) as exc:
-        error = (type(exc).__name__, str(exc))
+        error = (type(exc).__name__, str(exc).replace(str(path), "<log>"))
     finally:
-        rec.close()
+        try:
+            rec.close()
+        except ControlError as exc:  # a log made unwritable by the test
+            error = error or ("close", str(exc).replace(str(path), "<log>"))
     core = getattr(s.controller, "core", None) or s.controller
     return {
         "log": hashlib.sha256(path.read_bytes()).hexdigest(),
@@ -70,7 +73,7 @@ def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size
             plant.data.qvel.tobytes(),
             plant.data.ctrl.tobytes(),
         ),
-        "where": (s.k, s.phase, s._i, steps),
+        "where": (s.k, s.phase, s._i, steps, s._t_last, s.error and s.error.replace(str(path), "<log>")),
         "error": error,
         "shown": shown,
         "python_steps": len(calls),
@@ -96,8 +99,10 @@ def test_compiled_segments_give_the_step_by_step_run_bit_for_bit(world, tmp_path
     # The compiled way did run: a trial's first and last steps (and the returns) go the Python way.
     # (With resets, the Python way also sees the measurements whose command gives way to a reset.)
     assert slow["python_steps"] >= slow["where"][3]
-    # Samples 1 .. N-2 of each of the 3 trials went the compiled way.
-    assert slow["python_steps"] - fast["python_steps"] == 3 * (len(world[1].t) - 2)
+    # Samples 1 .. N-2 of each of the 3 trials went the compiled way, but for the step after each
+    # progress callback (the callback may touch the plant: the Python way takes that step).
+    saved = slow["python_steps"] - fast["python_steps"]
+    assert 3 * (len(world[1].t) - 2) - len(slow["shown"]) <= saved <= 3 * (len(world[1].t) - 2)
 
 
 def test_a_divergence_inside_a_segment_is_raised_at_the_same_step(world, tmp_path, monkeypatch):
@@ -152,3 +157,50 @@ def test_the_warning_counter_view_follows_mujoco():
     assert view.bad_qacc[0] == 0 and not view.bad_qacc.flags.writeable
     assert capi.step_functions().shape == (3,) and np.all(capi.step_functions() != 0)
     assert plant.kernel_view() is view  # one view per plant
+
+
+def test_a_non_finite_command_inside_a_segment_leaves_the_plant_as_the_python_way_does(world, tmp_path):
+    def poison(s, plant):
+        s.muscles._a[5] = np.nan  # one muscle's activation: its tension, hence the command, is NaN
+
+    slow = _run(world, tmp_path / "slow.mcap", False, tamper=poison)
+    fast = _run(world, tmp_path / "fast.mcap", True, tamper=poison)
+    _same(slow, fast)  # the plant's ctrl and clock included: nothing of the bad command applied
+    assert slow["error"][0] == "SimError" and "tension command must be finite" in slow["error"][1]
+
+
+def test_a_payload_changed_between_drive_calls_is_seen_as_the_python_way_sees_it(world, tmp_path):
+    def load(s, plant):
+        plant.set_payload(0.5)  # recomputes the plant's state (mj_step1) after the last measurement
+
+    slow = _run(world, tmp_path / "slow.mcap", False, tamper=load)
+    fast = _run(world, tmp_path / "fast.mcap", True, tamper=load)
+    _same(slow, fast)
+    assert slow["error"] is None and slow["where"][1] == "done"
+
+
+def test_a_log_write_failure_inside_a_segment_stops_as_the_python_way_does(world, tmp_path):
+    # Written inline (background=False): the write that fails is a known step. (With the writer
+    # thread the failure is seen at a step that depends on the thread's timing, either way.)
+    import os
+
+    def fill_the_disk(s, plant):
+        full = os.open("/dev/full", os.O_WRONLY)  # every write: ENOSPC
+        os.dup2(full, s.recorder._f.fileno())
+        os.close(full)
+
+    kw = {"tamper": fill_the_disk, "background": False, "chunk_size": 20_000}
+    slow = _run(world, tmp_path / "slow.mcap", False, **kw)
+    fast = _run(world, tmp_path / "fast.mcap", True, **kw)
+    _same(slow, fast)
+    k, phase, _, _, _, error = slow["where"]
+    assert (k, phase) == (1, "stopped") and "recording failed" in error
+
+
+def test_subclasses_of_the_plant_get_no_segments():
+    class Pushing(ArmPlant):
+        def step(self, tension_cmd):
+            return super().step(np.asarray(tension_cmd) + 5.0)
+
+    assert CompiledLoop.for_plant(Pushing(PlantConfig())) is None
+    assert CompiledLoop.for_plant(ArmPlant(PlantConfig())) is not None

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from . import kernels
+from . import ControlError, kernels
 
 #: Longest segment (control steps) between returns to Python (signals, progress callbacks).
 MAX_SEGMENT = 1000
@@ -49,16 +49,22 @@ class CompiledLoop:
     def for_plant(cls, plant: Any) -> CompiledLoop | None:
         """A loop for ``plant`` (an ``ltdm_sim.plant.ArmPlant``), or None when it cannot have one.
 
-        None without numba, for plants without ``kernel_view`` or whose view is refused
-        (effects on, an unknown MuJoCo layout).
+        None without numba, for anything but an ``ArmPlant`` itself (a subclass may step or
+        measure otherwise), and when its view is refused (effects on, an unknown MuJoCo layout).
         """
-        if not kernels.AVAILABLE or not hasattr(plant, "kernel_view"):
+        if not kernels.AVAILABLE:
             return None
-        from ltdm_sim import SimError
+        try:
+            from ltdm_sim.plant import ArmPlant
 
+            from ltdm_sim import SimError
+        except ImportError:
+            return None
+        if type(plant) is not ArmPlant:  # a subclass may step or measure otherwise
+            return None
         try:
             return cls(plant, plant.kernel_view())
-        except SimError:
+        except (SimError, OSError, AttributeError):  # effects on; MuJoCo's C API not as expected
             return None
 
     def run(self, session: Any, limits: tuple, limit: int = MAX_SEGMENT) -> tuple[int, Any]:
@@ -79,11 +85,13 @@ class CompiledLoop:
         """
         from .ddilc import DdilcController
         from .muscle import HillMuscles
+        from .session import ExperimentSession
 
         ctl, mus, rec = session.controller, session.muscles, session.recorder
         i0 = session._i
         if (
-            session.phase != "running"
+            type(session) is not ExperimentSession
+            or session.phase != "running"
             or not session._muscles_started
             or session.compensator is not None
             or type(ctl) is not DdilcController
@@ -117,13 +125,19 @@ class CompiledLoop:
             rows,
         )  # fmt: skip
         prog = self._prog
+        prog[:] = 0
+        singular = None
         try:
             kernels.trial_segment(i0, i1, *args, prog)
         except np.linalg.LinAlgError as exc:
-            self._account(session, core, mus, rec, steps0)
-            raise core.singular_error(exc) from exc
-        m = self._account(session, core, mus, rec, steps0)
-        status = int(prog[kernels.SEG_STATUS])
+            singular = exc
+        finally:
+            # Also on KeyboardInterrupt, which lands right after the call: what ran is counted.
+            status = int(prog[kernels.SEG_STATUS])
+            inside = singular is not None or status in (kernels.SEG_BAD_U, kernels.SEG_BAD_LENGTHS)
+            m = self._account(session, core, mus, rec, steps0, inside)
+        if singular is not None:
+            raise core.singular_error(singular) from singular
         if status in (kernels.SEG_BAD_U, kernels.SEG_BAD_LENGTHS):
             raise mus.kernel_error(status, self._u.copy(), v.ten_length.copy(), v.ten_velocity.copy())
         if status == kernels.SEG_BAD_COMMAND:
@@ -132,16 +146,28 @@ class CompiledLoop:
             raise plant.diverged_error()
         return int(prog[kernels.SEG_DONE]), m
 
-    def _account(self, session: Any, core: Any, mus: Any, rec: Any, steps0: int) -> Any:
-        """Count what a segment did where the Python loop counts it; the measurement now."""
+    def _account(self, session: Any, core: Any, mus: Any, rec: Any, steps0: int, inside: bool) -> Any:
+        """Count what a segment did where the Python loop counts it; the measurement now.
+
+        ``inside``: the segment stopped inside a step's controller or muscles (the Python loop
+        had taken that step's measurement, ``session._t_last``, but counted nothing else).
+        """
         prog = self._prog
         done = int(prog[kernels.SEG_DONE])
         core.phi_resets += int(prog[kernels.SEG_RESETS])
         core.saturated += int(prog[kernels.SEG_SAT])
         mus.iterations += int(prog[kernels.SEG_ITERS])
+        m = self.plant.advance(int(prog[kernels.SEG_PERIODS]))
+        if done or inside:
+            session._t_last = (steps0 + done - (0 if inside else 1)) * self.view.dt
         if done:
             session._i += done
-            session._t_last = (steps0 + done - 1) * self.view.dt
             if rec is not None:
-                rec.steps_written(done)
-        return self.plant.advance(int(prog[kernels.SEG_PERIODS]))
+                try:
+                    rec.steps_written(done)
+                except ControlError as exc:
+                    # write_step failed at the segment's last step: as _run_step handles it, that
+                    # step is not counted as the trial's, the session stops and holds.
+                    session._i -= 1
+                    session._recording_failed(exc)
+        return m

@@ -538,12 +538,13 @@ def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
             _put(r, o, p_d[i])
             times[j] = steps * dt
         prog[SEG_DONE] += 1
-        # The plant's period (ArmPlant.step without effects).
+        # The plant's period (ArmPlant.step without effects): the whole command checked first.
         for c in range(nm):
-            x = out[c]
-            if not math.isfinite(x):
+            if not math.isfinite(out[c]):
                 prog[SEG_STATUS] = SEG_BAD_COMMAND
                 return
+        for c in range(nm):
+            x = out[c]
             x = x if x > 0.0 else 0.0  # np.clip(x, 0, max) = minimum(maximum(x, 0), max)
             x = x if x < t_max[c] else t_max[c]
             mt[c] += x - mt[c]

@@ -570,7 +570,7 @@ class Recorder:
         j = self._n_pending
         # write_step closes the chunk after the step that makes _chunk_len + j * size >= chunk_size.
         last = -(-(self.chunk_size - self._chunk_len) // self._step.size)
-        return self._pending, self._pending_t, j, max(last - j, 1)
+        return self._pending, self._pending_t, j, max(min(last, len(self._pending)) - j, 1)
 
     def steps_written(self, k: int) -> None:
         """``k`` steps put into :meth:`step_rows`'s rows: the same as that many :meth:`write_step` calls."""

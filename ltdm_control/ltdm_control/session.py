@@ -467,8 +467,11 @@ def drive(
 
     With ``compiled`` (and no ``until``), the running steps of DDILC trials on the plain sim
     go in segments through :class:`ltdm_control.compiled_loop.CompiledLoop`: the same numbers,
-    the same log and the same errors, several times faster; everything else, and every
-    other case, takes the step-by-step way.
+    the same log and the same errors, about twice as fast; everything else, and every
+    other case, takes the step-by-step way. A segment (up to 1000 steps, ~25 ms) runs
+    without the GIL and does not see methods patched on instances: other threads must not
+    change the session, controller or plant meanwhile (nothing in this suite does), and a
+    signal's Python handler runs after the segment.
 
     Args:
         plant: ``step(tension (15,) N) -> measurement`` and ``reset(q0, keep_time=True)``
@@ -490,10 +493,13 @@ def drive(
         from .compiled_loop import MAX_SEGMENT, CompiledLoop
 
         loop = CompiledLoop.for_plant(plant)
+    # A segment reads the plant's state itself: only while ``m`` is the plant's latest
+    # measurement (not for the ``m`` passed in, nor after a callback that may touch the plant).
+    fresh = False
     while not session.finished:
         if until is not None and until(session):
             break
-        if loop is not None and session.phase == "running":
+        if fresh and loop is not None and session.phase == "running":
             limit = every - steps % every if on_every is not None else MAX_SEGMENT
             k, m_next = loop.run(session, _LIMITS, limit)
             if k:
@@ -501,14 +507,18 @@ def drive(
                 steps += k
                 if on_every is not None and steps % every == 0:
                     on_every(steps)
+                    fresh = False
                 continue
         f = on_measurement(m)
         if session.wants_reset:
             m = plant.reset(session.q0, keep_time=True)
             session.reset_done()
+            fresh = True
             continue
         m = step(f)
         steps += 1
+        fresh = True
         if on_every is not None and steps % every == 0:
             on_every(steps)
+            fresh = False
     return m, steps

@@ -40,7 +40,10 @@ def _library() -> ctypes.CDLL:
     found = found or sorted(glob.glob(os.path.join(here, "libmujoco.so*")))
     if not found:
         raise SimError(f"MuJoCo's C library is not in {here}")
-    return ctypes.CDLL(found[0])
+    try:  # RTLD_NOLOAD: only the copy the bindings loaded, never a second one
+        return ctypes.CDLL(found[0], mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
+    except OSError as exc:
+        raise SimError(f"MuJoCo's C library {found[0]} is not the one the bindings loaded ({exc})") from None
 
 
 def step_functions() -> np.ndarray:
