@@ -17,6 +17,12 @@ everything before that step recorded and counted.
 
 This module reaches into the session's private state: it is the session's other half, kept
 apart so that ``session.py`` stays the one readable statement of the lifecycle.
+
+One difference remains, on a path that the arm's model does not take: a MuJoCo *fatal* error
+(``mju_error``, e.g. an arena too small for the model) inside a segment goes to MuJoCo's
+default handler, which ends the process, where the bindings would raise ``mujoco.FatalError``.
+The arm has no contacts: its constraints are at most its joint and tendon limits, far
+within the arena MuJoCo sizes for the model.
 """
 
 from __future__ import annotations
