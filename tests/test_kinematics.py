@@ -243,3 +243,30 @@ def test_table_map_against_mujoco(plant, postures):
         TableMuscleMap(np.zeros((15, 6)))
     with pytest.raises(MuscleMapError, match="unknown"):
         TableMuscleMap.from_config({"coef": []})
+
+
+def test_the_fast_paths_of_the_trajectory_build_are_the_plain_code_bit_for_bit():
+    """The D-H chain with reused buffers, the direct linalg calls of dls_inverse and the chunked
+    muscle path give exactly the plain code's numbers (the plain code: a D-H table that is not
+    ``K.DH`` itself, ``K._dls_inverse``, ``MuscleMap.path``)."""
+    import dataclasses
+
+    from ltdm_control.musclemap import MuscleMap
+    from ltdm_sim.plant import ArmPlant
+
+    plain_dh = dataclasses.replace(K.DH)  # equal values, another object: the plain loop
+    rng = np.random.default_rng(7)
+    Q = rng.uniform(arm.JOINT_LOWER, arm.JOINT_UPPER, (300, arm.N_JOINTS))
+    for q in Q:
+        assert np.array_equal(K.link_frames(q), K.link_frames(q, plain_dh))
+        J, p = K._jacobian_and_fk(q)
+        Jp, pp = K._jacobian_and_fk(q, plain_dh)
+        assert np.array_equal(J, Jp) and np.array_equal(p, pp)
+        for sigma_min in (0.02, 10.0):  # undamped and damped
+            assert np.array_equal(K.dls_inverse(J, sigma_min, 0.05), K._dls_inverse(J, sigma_min, 0.05))
+    mm = ModelMuscleMap(ArmPlant())
+    mm.PATH_CHUNK = 64  # several chunks and a short last one
+    QD = rng.normal(0.0, 0.5, Q.shape)
+    y, yd = mm.path(Q, QD)
+    y0, yd0 = MuscleMap.path(mm, Q, QD)
+    assert np.array_equal(y, y0) and np.array_equal(yd, yd0)

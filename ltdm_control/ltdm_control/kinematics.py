@@ -187,9 +187,95 @@ def _check_q(q) -> np.ndarray:
     return q
 
 
+class _Chain:
+    """Precomputed constants and reused buffers of :func:`link_frames` for one D-H table.
+
+    The same scalar arithmetic as :func:`_dh_matrix` and the same BLAS products of (4, 4)
+    C-contiguous operands as the plain loop (bit-identical results), with the joint-independent
+    entries of the D-H matrices filled once and the frames written into one buffer. The buffers
+    belong to one caller (no sharing between threads): :func:`ik_path` and :func:`ik_point` use
+    one :meth:`clone` for their whole loop, the public functions a new clone per call.
+    """
+
+    #: flat offsets in a (4, 4) D-H matrix of its q-dependent entries, in the order of :meth:`frames`
+    _VARYING = (0, 1, 4, 5, 8, 9)
+
+    def __init__(self, dh: DHTable) -> None:
+        n = arm.N_JOINTS
+        self.base, self.tool = dh.base, dh.tool
+        self.theta0 = [float(t) for t in dh.theta0]
+        self.ca = [math.cos(a) for a in dh.alpha]
+        self.sa = [math.sin(a) for a in dh.alpha]
+        self._idx = np.array([16 * i + o for i in range(n) for o in self._VARYING])
+        self._buffers(np.stack([_dh_matrix(dh.alpha[i], dh.a[i], dh.theta0[i], dh.d[i]) for i in range(n)]))
+        # Gather of the Jacobian's inputs from the frames, (3, 2, 3, 7) (component rows r = 0..2,
+        # joint columns i = 0..6): [0] the joint axes z_i at components (r+1, r+2) % 3, [1] the
+        # origins o_i and [2] the hand p at components (r+2, r+1) % 3.
+        r1 = (np.arange(3) + 1) % 3
+        r2 = (np.arange(3) + 2) % 3
+        i = np.arange(n)[None, None, :]
+        col = np.stack([r1, r2])[:, :, None]  # (2, 3, 1)
+        row = np.stack([r2, r1])[:, :, None]
+        self._gather = np.stack(
+            [
+                16 * i + 4 * col + 2,
+                16 * i + 4 * row + 3,
+                np.broadcast_to(16 * n + 4 * row + 3, (2, 3, n)),
+            ]
+        )
+
+    def _buffers(self, M: np.ndarray) -> None:
+        self.M = M  # (7, 4, 4) D-H matrices, their q-dependent entries rewritten per call
+        self._M_flat = M.reshape(-1)
+        self._Ms = list(M)
+        self.F = np.empty((arm.N_JOINTS + 1, 4, 4))
+        *self._Fs_links, self._F_tool = self.F
+        self._F_flat = self.F.reshape(-1)
+
+    def clone(self) -> _Chain:
+        """A chain of the same table with buffers of its own."""
+        new = object.__new__(_Chain)
+        new.__dict__.update(self.__dict__)
+        new._buffers(self.M.copy())
+        return new
+
+    def frames(self, q: np.ndarray) -> np.ndarray:
+        """The frames of finite q (7,) into :attr:`F` (the buffer, overwritten by the next call)."""
+        vals: list[float] = []
+        for t0, ca, sa, qi in zip(self.theta0, self.ca, self.sa, q.tolist(), strict=True):
+            th = t0 + qi
+            ct, st = math.cos(th), math.sin(th)
+            vals += (ct, -st, st * ca, ct * ca, st * sa, ct * sa)
+        self._M_flat[self._idx] = vals
+        # ndarray.dot of two C-contiguous (4, 4) float64 arrays makes the cblas_dgemm call of
+        # `@` (row-major, no transposes, the same dimensions and leading dimensions), for less.
+        T = self.base
+        for Mi, Fi in zip(self._Ms, self._Fs_links, strict=True):
+            T = T.dot(Mi, Fi)
+        T.dot(self.tool, self._F_tool)
+        return self.F
+
+    def jacobian_and_fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_jacobian_and_fk` of q (7,) float; raises KinematicsError if q is not finite."""
+        if not math.isfinite(q.dot(q)):  # |q|^2 finite <=> all finite (else the exact check)
+            _check_q(q)
+        F = self.frames(q)
+        G = self._F_flat[self._gather]
+        # z x (p - o_i) by components: the differences, products and differences of the plain loop
+        # (J[r] = z[r+1] d[r+2] - z[r+2] d[r+1]), each as one array operation
+        zd = G[0] * (G[2] - G[1])
+        return zd[0] - zd[1], F[-1, :3, 3].copy()
+
+
+#: The chain of :data:`DH`: a template only, each user works on a :meth:`_Chain.clone`.
+_DH_CHAIN = _Chain(DH)
+
+
 def link_frames(q, dh: DHTable = DH) -> np.ndarray:
     """World poses (4x4) of the 7 link frames and the end effector, shape (8, 4, 4)."""
     q = _check_q(q)
+    if dh is DH:
+        return _DH_CHAIN.clone().frames(q)
     out = np.empty((arm.N_JOINTS + 1, 4, 4))
     T = dh.base
     for i in range(arm.N_JOINTS):
@@ -238,6 +324,8 @@ def jacobian(q, dh: DHTable = DH) -> np.ndarray:
 
 def _jacobian_and_fk(q, dh: DHTable = DH) -> tuple[np.ndarray, np.ndarray]:
     """:func:`jacobian` (3, 7) and :func:`fk` (3,) of one posture, from one :func:`link_frames`."""
+    if dh is DH:
+        return _DH_CHAIN.clone().jacobian_and_fk(_check_q(q))
     F = link_frames(q, dh)
     p = F[-1, :3, 3]
     z = F[:-1, :3, 2].T  # (3, 7) joint axes
@@ -256,6 +344,9 @@ def joint_limit_cost(q) -> float:
     return float(0.5 * np.mean(r * r))
 
 
+_JOINT_RANGE = _ro(arm.JOINT_UPPER - arm.JOINT_LOWER)
+
+
 def joint_limit_gradient(q) -> np.ndarray:
     """Gradient of :func:`joint_limit_cost` (1/rad), (7,)."""
     rng = arm.JOINT_UPPER - arm.JOINT_LOWER
@@ -267,9 +358,82 @@ def dls_inverse(J: np.ndarray, sigma_min: float = 0.02, lam_max: float = 0.02) -
 
     lambda^2 = lam_max^2 (1 - (s / sigma_min)^2) when the smallest singular value s < sigma_min, else 0.
     """
+    if (
+        _FAST_LINALG
+        and type(J) is np.ndarray
+        and J.dtype == _F8
+        and J.shape == (3, arm.N_JOINTS)
+        and J.flags.c_contiguous
+    ):
+        return _dls(J, sigma_min, lam_max)
+    return _dls_inverse(J, sigma_min, lam_max)
+
+
+def _dls_inverse(J: np.ndarray, sigma_min: float, lam_max: float) -> np.ndarray:
     s = np.linalg.svd(J, compute_uv=False)[-1]
     lam2 = lam_max * lam_max * (1.0 - (s / sigma_min) ** 2) if s < sigma_min else 0.0
     return J.T @ np.linalg.inv(J @ J.T + lam2 * np.eye(J.shape[0]))
+
+
+class _LinalgFlag(ArithmeticError):
+    """A floating-point flag raised in :func:`_dls_inverse_fast` (the plain code then decides)."""
+
+
+def _raise_flag(err, flag):
+    raise _LinalgFlag(err)
+
+
+# np.linalg.svd(J, compute_uv=False) and np.linalg.inv(A) of float64 arrays are these gufuncs run
+# under an errstate that turns their "invalid" flag into LinAlgError and ignores the others; the
+# fast path calls them directly, both under one errstate, and leaves anything flagged to the plain
+# code (same numbers, numpy's own error). Checked at import; without them everything runs plain.
+_F8 = np.dtype(np.float64)
+_ERRSTATE = dict(call=_raise_flag, invalid="call", over="ignore", divide="ignore", under="ignore")
+_EYE3 = _ro(np.eye(3))
+try:
+    from numpy.linalg import _umath_linalg
+
+    _svd_values = _umath_linalg.svd
+    _inv = _umath_linalg.inv
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _FAST_LINALG = False
+else:
+    _FAST_LINALG = True
+
+
+def _dls_inverse_fast(J: np.ndarray, sigma_min: float, lam_max: float) -> np.ndarray:
+    """:func:`_dls_inverse` of a float64 (3, 7) J, bit for bit (raises _LinalgFlag on any FP flag)."""
+    with np.errstate(**_ERRSTATE):
+        s = _svd_values(J, signature="d->d")[-1]
+        lam2 = lam_max * lam_max * (1.0 - (s / sigma_min) ** 2) if s < sigma_min else 0.0
+        A = J.dot(J.T)  # the cblas_dsyrk call of matmul (a matrix times its transpose)
+        A += lam2 * _EYE3 if lam2 else 0.0  # + 0 I: the same sums (and zero signs) as the plain code
+        return J.T.dot(_inv(A, signature="d->d"))  # cblas_dgemm, J.T transposed, as matmul
+
+
+def _dls(J: np.ndarray, sigma_min: float, lam_max: float) -> np.ndarray:
+    """:func:`dls_inverse` of a float64 (3, 7) J."""
+    try:
+        return _dls_inverse_fast(J, sigma_min, lam_max)
+    except _LinalgFlag:  # the plain code gives the same result or raises numpy's error
+        return _dls_inverse(J, sigma_min, lam_max)
+
+
+def _check_fast_linalg() -> bool:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        J = rng.standard_normal((3, arm.N_JOINTS))
+        for sigma_min in (0.02, 10.0):
+            try:
+                same = np.array_equal(_dls_inverse_fast(J, sigma_min, 0.5), _dls_inverse(J, sigma_min, 0.5))
+            except Exception:  # any failure: run plain
+                return False
+            if not same:
+                return False
+    return True
+
+
+_FAST_LINALG = _FAST_LINALG and _check_fast_linalg()
 
 
 @dataclass(frozen=True)
@@ -309,8 +473,9 @@ def ik_point(p_target, q0=None, cfg: IKConfig | None = None, iterations: int = 2
         raise KinematicsError(f"IK target must be a finite (3,) point, got {p_target}")
     q = arm.JOINT_MID.copy() if q0 is None else _check_q(q0).copy()
     lo, hi = arm.JOINT_LOWER + cfg.margin, arm.JOINT_UPPER - cfg.margin
+    jacobian_and_fk = _DH_CHAIN.clone().jacobian_and_fk
     for _ in range(iterations):
-        J, x = _jacobian_and_fk(q)
+        J, x = jacobian_and_fk(q)
         e = target - x
         Jp = dls_inverse(J, cfg.sigma_min, max(cfg.lam_max, 0.05))
         q = np.clip(q + Jp @ e + 0.1 * _null_step(q, J, Jp, cfg), lo, hi)
@@ -359,17 +524,28 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
     QD = np.empty((n, arm.N_JOINTS))
     err = np.empty(n)
     eye = np.eye(arm.N_JOINTS)
+    # The plain loop with its per-call overhead taken out, bit for bit: one chain's buffers for
+    # every Jacobian, dls_inverse without its checks, ndarray.dot for `@` (the same cblas calls
+    # for these C-contiguous float64 operands), joint_limit_gradient's constants hoisted, and
+    # |e| as sqrt(e . e), which is what np.linalg.norm computes for a vector.
+    jacobian_and_fk = _DH_CHAIN.clone().jacobian_and_fk
+    refine, sigma_min, lam_max, k_p, neg_k_null = cfg.refine, cfg.sigma_min, cfg.lam_max, cfg.k_p, -cfg.k_null
+    rng2 = _JOINT_RANGE * _JOINT_RANGE
+    mid, n_joints = arm.JOINT_MID, arm.N_JOINTS
+    dls = _dls if _FAST_LINALG else _dls_inverse
     for k in range(n):
         if k:
             # predict with the CLIK velocity of the previous sample, then correct
             q = q + dt * QD[k - 1]
-        for _ in range(cfg.refine):
-            J, x = _jacobian_and_fk(q)
-            Jp = dls_inverse(J, cfg.sigma_min, cfg.lam_max)
-            q = q + Jp @ (p[k] - x)
-        J, x = _jacobian_and_fk(q)
-        Jp = dls_inverse(J, cfg.sigma_min, cfg.lam_max)
-        e = p[k] - x
-        qd = Jp @ (pd[k] + cfg.k_p * e) + (eye - Jp @ J) @ (-cfg.k_null * joint_limit_gradient(q))
-        Q[k], QD[k], err[k] = q, qd, np.linalg.norm(e)
+        pk = p[k]
+        for _ in range(refine):
+            J, x = jacobian_and_fk(q)
+            Jp = dls(J, sigma_min, lam_max)
+            q = q + Jp.dot(pk - x)
+        J, x = jacobian_and_fk(q)
+        Jp = dls(J, sigma_min, lam_max)
+        e = pk - x
+        grad = (q - mid) / rng2 / n_joints  # joint_limit_gradient(q)
+        qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot(neg_k_null * grad)
+        Q[k], QD[k], err[k] = q, qd, math.sqrt(e.dot(e))
     return IKResult(_ro(Q), _ro(QD), _ro(err))

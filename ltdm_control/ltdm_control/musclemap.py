@@ -246,6 +246,40 @@ class ModelMuscleMap(MuscleMap):
             return self._sign * np.asarray(self.model.moment_arms_at(q), dtype=float)
         return self._fd(q)
 
+    #: rows per call of the model's ``lengths_and_moment_arms_path`` in :meth:`path`
+    PATH_CHUNK = 2048
+
+    def path(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`MuscleMap.path`, posing the model a chunk of rows per call when it can.
+
+        With a model's ``lengths_and_moment_arms_path(Q, lengths, moment_arms)`` (e.g.
+        ``ArmPlant``) the same poses are made in a loop of the model's and ``yd`` is one batched
+        ``matmul`` per chunk: the same matrix-vector products as the plain loop, bit for bit.
+        """
+        bulk = getattr(self.model, "lengths_and_moment_arms_path", None)
+        if bulk is None or not self._sign:
+            return super().path(q, qd)
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        if q.ndim != 2 or q.shape[1] != arm.N_JOINTS or qd.shape != q.shape:
+            raise MuscleMapError(
+                f"path: expected q and qd of shape (N, {arm.N_JOINTS}), got {q.shape}, {qd.shape}"
+            )
+        finite = np.isfinite(q)
+        if not finite.all():
+            _q(q[np.flatnonzero(~finite.all(axis=1))[0]])  # the plain loop's error at that row
+        n = q.shape[0]
+        y = np.empty((n, arm.N_MUSCLES))
+        yd = np.empty_like(y)
+        R = np.empty((min(n, self.PATH_CHUNK), arm.N_MUSCLES, arm.N_JOINTS))
+        for a in range(0, n, self.PATH_CHUNK):
+            b = min(n, a + self.PATH_CHUNK)
+            Rc = R[: b - a]
+            bulk(q[a:b], y[a:b], Rc)
+            np.multiply(Rc, self._sign, out=Rc)  # self._sign * R of each row
+            np.matmul(Rc, qd[a:b, :, None], out=yd[a:b, :, None])  # R @ qd[k] of each row
+        return y, yd
+
     def _lengths_and_moment_arms(self, q) -> tuple[np.ndarray, np.ndarray]:
         both = getattr(self.model, "lengths_and_moment_arms_at", None)
         if both is None or not self._sign:

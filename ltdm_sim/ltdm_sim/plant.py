@@ -405,6 +405,44 @@ class ArmPlant:
         s = self._pose(q)
         return s.ten_length.copy(), self._moment_arms(s)
 
+    def lengths_and_moment_arms_path(self, Q, lengths=None, moment_arms=None) -> tuple[np.ndarray, ...]:
+        """:meth:`lengths_and_moment_arms_at` of every posture of ``Q`` (rad, (N, 7)), in order.
+
+        The same MuJoCo calls on the same scratch data, one pose per row, written into
+        ``lengths`` (N, 15) and ``moment_arms`` (N, 15, 7) (C-contiguous float64; new arrays
+        when None). Returns them.
+
+        Raises:
+            SimError: ``Q`` not of shape (N, 7), or a row not finite (before any pose).
+        """
+        m = self.model
+        Q = np.asarray(Q, dtype=float)
+        if Q.ndim != 2 or Q.shape[1] != arm.N_JOINTS:
+            raise SimError(f"q must have shape (N, {arm.N_JOINTS}), got {Q.shape}")
+        if not np.isfinite(Q).all():
+            _as_vector(Q[np.flatnonzero(~np.isfinite(Q).all(axis=1))[0]], arm.N_JOINTS, "q")
+        n = Q.shape[0]
+        Y = np.empty((n, m.ntendon)) if lengths is None else lengths
+        R = np.empty((n, m.ntendon, m.nv)) if moment_arms is None else moment_arms
+        for out, shape in ((Y, (n, m.ntendon)), (R, (n, m.ntendon, m.nv))):
+            if type(out) is not np.ndarray or out.dtype != _F8 or out.shape != shape:
+                raise SimError(f"outputs must be float64 arrays of shape {shape}")
+            if not out.flags.c_contiguous:
+                raise SimError("outputs must be C-contiguous")
+        s = self._scratch
+        qpos, ten_length, ten_J = s.qpos, s.ten_length, s.ten_J
+        rownnz, rowadr, colind = m.ten_J_rownnz, m.ten_J_rowadr, m.ten_J_colind
+        kinematics, com_pos, tendon = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_tendon
+        sparse2dense = mujoco.mju_sparse2dense
+        for q, y, r in zip(Q, Y, R, strict=True):  # _pose, _moment_arms per row (sparse2dense zeroes r)
+            qpos[:] = q
+            kinematics(m, s)
+            com_pos(m, s)
+            tendon(m, s)
+            y[:] = ten_length
+            sparse2dense(r, ten_J, rownnz, rowadr, colind)
+        return Y, R
+
     def _moment_arms(self, s: mujoco.MjData) -> np.ndarray:
         m = self.model
         R = np.zeros((m.ntendon, m.nv))
