@@ -326,7 +326,7 @@ def main(argv=None) -> None:
         tmp = Path(tmp_s)
         base = step_costs(table, n, tmp)
         log = loop_cost(table, base, tmp, duration, 2)
-        whole_run(table, tmp, 1 if ns.quick else 3)
+        whole_run(table, tmp, 3)  # set-up (trajectory, static baseline) ~1.5 s of ~6 s
         codec(table, seconds)
         link(table, link_s)
         analyze_rate(table, log)
