@@ -35,12 +35,23 @@ def world():
     return model, sine_trajectory(model, 0.6)
 
 
-def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size=60_000, background=True):
+def _run(
+    world,
+    path,
+    compiled,
+    *,
+    params=None,
+    tamper=None,
+    every=0,
+    chunk_size=60_000,
+    background=True,
+    on_event=None,
+):
     """One experiment of 3 trials; ``tamper(session, plant)`` at sample 20 of trial 1."""
     model, traj = world
     values = {"experiment.iterations": 3, "experiment.return_mode": "reset", **(params or {})}
     rec = Recorder(path, metadata={"test": "compiled loop"}, chunk_size=chunk_size, background=background)
-    s = build_session(values, model=model, trajectory=traj, recorder=rec)
+    s = build_session(values, model=model, trajectory=traj, recorder=rec, on_event=on_event)
     calls = []
     python_step = s.on_measurement
     s.on_measurement = lambda m: calls.append(1) or python_step(m)  # counts the Python way's steps
@@ -54,7 +65,7 @@ def _run(world, path, compiled, *, params=None, tamper=None, every=0, chunk_size
             tamper(s, plant)
         m, more = drive(s, plant, m, compiled=compiled, every=every, on_every=shown.append if every else None)
         steps += more
-    except (ControlError, SimError) as exc:
+    except (ControlError, SimError, RuntimeError) as exc:
         error = (type(exc).__name__, str(exc).replace(str(path), "<log>"))
     finally:
         try:
@@ -100,9 +111,10 @@ def test_compiled_segments_give_the_step_by_step_run_bit_for_bit(world, tmp_path
     # (With resets, the Python way also sees the measurements whose command gives way to a reset.)
     assert slow["python_steps"] >= slow["where"][3]
     # Samples 1 .. N-2 of each of the 3 trials went the compiled way, but for the step after each
-    # progress callback (the callback may touch the plant: the Python way takes that step).
-    saved = slow["python_steps"] - fast["python_steps"]
-    assert 3 * (len(world[1].t) - 2) - len(slow["shown"]) <= saved <= 3 * (len(world[1].t) - 2)
+    # progress callback (the callback may touch the plant) and each step that closes one of the
+    # ~26-step log chunks (it writes the file): those take the Python way.
+    saved, middle = slow["python_steps"] - fast["python_steps"], 3 * (len(world[1].t) - 2)
+    assert 0.85 * middle <= saved < middle
 
 
 def test_a_divergence_inside_a_segment_is_raised_at_the_same_step(world, tmp_path, monkeypatch):
@@ -196,6 +208,18 @@ def test_a_log_write_failure_inside_a_segment_stops_as_the_python_way_does(world
     k, phase, _, _, _, error = slow["where"]
     assert (k, phase) == (1, "stopped") and "recording failed" in error
 
+    # An error handler that raises in turn: the plant is where the Python way leaves it (the
+    # step that writes the file is never inside a segment).
+    def raising(kind, payload):
+        if kind == "error":
+            raise RuntimeError(f"operator's handler: {payload}")
+
+    kw["on_event"] = raising
+    slow = _run(world, tmp_path / "slow2.mcap", False, **kw)
+    fast = _run(world, tmp_path / "fast2.mcap", True, **kw)
+    _same(slow, fast)
+    assert slow["error"][0] == "RuntimeError" and "recording failed" in slow["error"][1]
+
 
 def test_subclasses_of_the_plant_get_no_segments():
     class Pushing(ArmPlant):
@@ -204,3 +228,22 @@ def test_subclasses_of_the_plant_get_no_segments():
 
     assert CompiledLoop.for_plant(Pushing(PlantConfig())) is None
     assert CompiledLoop.for_plant(ArmPlant(PlantConfig())) is not None
+
+
+def test_segments_stay_short_and_the_chunk_size_is_fixed(world, tmp_path, monkeypatch):
+    from ltdm_control import compiled_loop
+
+    limits = []
+    run = compiled_loop.CompiledLoop.run
+
+    def spy(self, session, lim, limit=compiled_loop.MAX_SEGMENT):
+        limits.append(limit)
+        return run(self, session, lim, limit)
+
+    monkeypatch.setattr(compiled_loop.CompiledLoop, "run", spy)  # a spy: records, then runs it
+    out = _run(world, tmp_path / "long.mcap", True, every=10**6, chunk_size=10**7)
+    assert out["error"] is None and limits and max(limits) <= compiled_loop.MAX_SEGMENT
+    rec = Recorder(tmp_path / "fixed.mcap", chunk_size=50_000)
+    with pytest.raises(AttributeError):
+        rec.chunk_size = 10**7  # the step buffer is sized by it
+    rec.close()

@@ -11,7 +11,8 @@ order: the logs, the learned state and the trajectories are the same bit for bit
 
 What stays with the Python loop: the trial's first step (the muscles' static start) and its
 last (the learning update), returns, holds, the other controllers, the compensator, the
-effects, and any step whose recorder cannot take it (closed, or its writer thread failed).
+effects, and any step whose recorder cannot take it (closed, its writer thread failed, or the
+step that closes a log chunk: that one writes the file, and may fail, inside ``write_step``).
 Errors are the Python loop's too, raised at the same step with the same message and with
 everything before that step recorded and counted.
 
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from . import ControlError, kernels
+from . import kernels
 
 #: Longest segment (control steps) between returns to Python (signals, progress callbacks).
 MAX_SEGMENT = 1000
@@ -116,7 +117,7 @@ class CompiledLoop:
             from .recording import Recorder
 
             free = rec.step_rows() if type(rec) is Recorder else None
-            if free is None:
+            if free is None or free[3] < 1:  # the step that closes the chunk goes through write_step
                 return 0, None
             rows = free[:3]
             i1 = min(i1, i0 + free[3])
@@ -169,11 +170,5 @@ class CompiledLoop:
         if done:
             session._i += done
             if rec is not None:
-                try:
-                    rec.steps_written(done)
-                except ControlError as exc:
-                    # write_step failed at the segment's last step: as _run_step handles it, that
-                    # step is not counted as the trial's, the session stops and holds.
-                    session._i -= 1
-                    session._recording_failed(exc)
+                rec.steps_written(done)  # never the step that closes a chunk: no file write here
         return m

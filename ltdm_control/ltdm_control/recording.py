@@ -276,7 +276,7 @@ class Recorder:
         else:
             raise ControlError(f"unknown MCAP compression {compression!r} (zstd, lz4 or '')")
         self._compression = compression
-        self.chunk_size = int(chunk_size)
+        self._chunk_size = int(chunk_size)
         try:
             self._f = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
         except FileExistsError:
@@ -309,7 +309,7 @@ class Recorder:
         self._step_seq = 0
         # Steps not yet encoded (written by _encode_steps, at the latest when the chunk is full):
         # their values (B, n_floats) and times (B,) s. A chunk never holds more steps than this.
-        cap = self.chunk_size // self._step.size + 2
+        cap = self._chunk_size // self._step.size + 2
         self._pending = np.empty((cap, self._step.n_floats))
         self._pending_t = np.empty(cap)
         self._n_pending = 0
@@ -424,7 +424,7 @@ class Recorder:
         self._chunk.append(rec)
         self._chunk_len += len(rec)
         self._span(t_ns)
-        if self._chunk_len >= self.chunk_size:
+        if self._chunk_len >= self._chunk_size:
             self.flush_chunk()
 
     def write_message(self, topic: topics.Topic, t: float, msg: Any) -> None:
@@ -506,6 +506,11 @@ class Recorder:
         self._t_max = t1 if self._t_max is None else max(self._t_max, t1)
         self._f.flush()
 
+    @property
+    def chunk_size(self) -> int:
+        """Uncompressed bytes after which a chunk closes (fixed: the step buffer is sized by it)."""
+        return self._chunk_size
+
     def _check_open(self) -> None:
         if self._closed:
             raise ControlError(f"{self.path}: recorder is closed")
@@ -553,7 +558,7 @@ class Recorder:
         self._pending_t[j] = t
         j += 1
         self._n_pending = j
-        if self._chunk_len + j * self._step.size >= self.chunk_size:
+        if self._chunk_len + j * self._step.size >= self._chunk_size:
             self.flush_chunk()
 
     def step_rows(self) -> tuple[np.ndarray, np.ndarray, int, int] | None:
@@ -561,22 +566,23 @@ class Recorder:
 
         ``rows`` (R, 110) and ``times`` (R,) s are the pending steps; a loop writes step number
         ``j + s`` (s < ``free``) as :meth:`write_step` would (the columns in its argument order),
-        then calls :meth:`steps_written`. ``free`` (>= 1) is how many steps fit before the
-        chunk closes. None when steps cannot be taken now (closed, or the writer thread failed):
-        :meth:`write_step` says why.
+        then calls :meth:`steps_written`. ``free`` (>= 0) is how many steps fit *before* the one
+        that closes the chunk: that step, which writes the file and may fail, is left to
+        :meth:`write_step`. None when steps cannot be taken now (closed, or the writer thread
+        failed): :meth:`write_step` says why.
         """
         if self._closed or self._io_error is not None:
             return None
         j = self._n_pending
         # write_step closes the chunk after the step that makes _chunk_len + j * size >= chunk_size.
-        last = -(-(self.chunk_size - self._chunk_len) // self._step.size)
-        return self._pending, self._pending_t, j, max(min(last, len(self._pending)) - j, 1)
+        last = -(-(self._chunk_size - self._chunk_len) // self._step.size)
+        return self._pending, self._pending_t, j, max(min(last - 1, len(self._pending)) - j, 0)
 
     def steps_written(self, k: int) -> None:
         """``k`` steps put into :meth:`step_rows`'s rows: the same as that many :meth:`write_step` calls."""
         j = self._n_pending + int(k)
         self._n_pending = j
-        if self._chunk_len + j * self._step.size >= self.chunk_size:
+        if self._chunk_len + j * self._step.size >= self._chunk_size:
             self.flush_chunk()
 
     def _encode_steps(self) -> None:

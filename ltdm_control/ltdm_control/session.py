@@ -500,7 +500,7 @@ def drive(
         if until is not None and until(session):
             break
         if fresh and loop is not None and session.phase == "running":
-            limit = every - steps % every if on_every is not None else MAX_SEGMENT
+            limit = min(MAX_SEGMENT, every - steps % every) if on_every is not None else MAX_SEGMENT
             k, m_next = loop.run(session, _LIMITS, limit)
             if k:
                 m = m_next
