@@ -269,3 +269,26 @@ def test_state_round_trip_through_npz(tmp_path):
         PTypeIlc().load(path)
     d.reset_learning()
     assert d.iteration == 0 and d.core.u_f is None
+
+
+def test_absorb_gain_absorbs_that_fraction_of_the_feedback():
+    """u_f after a trial = feedforward_update(..., u_b = gain * u_b); gain 1 is the plain absorption."""
+    params = {"kp": 40.0, "kd": 0.0, "u_floor": 0.0, "q_cutoff": 0.0}
+    after = {}
+    for gain in (1.0, 0.3):
+        core = DdilcCore(3, DT, {**params, "absorb_gain": gain})
+        plant, yd = ToyPlant(DT), _desired()
+        y = plant.reset()
+        core.begin_trial(yd)
+        u_f0 = core.u_f.copy()
+        for i in range(N):
+            y = plant.step(core.step(i, y))
+        e, u_b = core.e_log.copy(), core.ub_log.copy()
+        core.end_trial()
+        p = core.p
+        expected = feedforward_update(u_f0, e, p["beta"], p["lead"], u_b=gain * u_b, lower=0.0, upper=1.0)
+        assert np.array_equal(core.u_f, expected), gain
+        after[gain] = core.u_f
+    assert not np.allclose(after[0.3], after[1.0])  # the first trials are alike; the updates differ
+    with pytest.raises(ControlError, match="absorb_gain"):
+        DdilcCore(3, DT, {**params, "absorb_gain": 1.5})

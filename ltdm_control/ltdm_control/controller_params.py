@@ -118,6 +118,15 @@ DDILC_PARAMS = ParamSet(
                 "add the last trial's feedback u_b into u_f (feedback as a learning signal)",
             ),
             Param(
+                "absorb_gain",
+                "double",
+                1.0,
+                "fraction of u_b absorbed (with absorb_feedback); < 1 bounds the co-contraction "
+                "that absorbing builds under a sustained load (docs/results.md, 3b)",
+                0.0,
+                1.0,
+            ),
+            Param(
                 "baseline",
                 "string",
                 "static",

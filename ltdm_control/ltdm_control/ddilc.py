@@ -61,6 +61,10 @@ How this module reads the points where the paper's notation slips
   ``absorb_feedback`` adds the last trial's feedback action into u_f (the
   feedback as a learning signal, "current-iteration ILC"): the feed-forward
   then takes over what the feedback had to do, and u_b starts each trial at 0.
+  ``absorb_gain`` (0..1, default 1) absorbs only that fraction of u_b. Under a
+  sustained load u_b keeps a positive mean in nearly every muscle, and
+  absorbing all of it raises the co-contraction trial after trial until
+  learning diverges (30 % load, ideal sim); 0.3 bounds it (docs/results.md, 3b).
 * Sign. More excitation shortens a muscle: dy/du < 0 on the diagonal. So
   beta < 0, Phi0 < 0 and the diagonal of Xi_1 < 0.
 * Saturation and anti-windup (Table 1, sat(u)): u is clipped to
@@ -485,12 +489,16 @@ class DdilcCore:
         }
         if n == self._n:
             p = self.p
+            u_b = None
+            if p["absorb_feedback"]:
+                gain = p["absorb_gain"]
+                u_b = self.ub_log if gain == 1.0 else gain * self.ub_log
             self.u_f = feedforward_update(
                 self.u_f,
                 self.e_log,
                 p["beta"],
                 p["lead"],
-                u_b=self.ub_log if p["absorb_feedback"] else None,
+                u_b=u_b,
                 q_cutoff=p["q_cutoff"],
                 q_order=p["q_order"],
                 dt=self.dt,
