@@ -51,6 +51,17 @@ def _q(q) -> np.ndarray:
     return arr
 
 
+def _path(q, qd) -> tuple[np.ndarray, np.ndarray]:
+    """A joint path q, qd as float arrays of shape (N, 7) (MuscleMapError otherwise)."""
+    q = np.asarray(q, dtype=float)
+    qd = np.asarray(qd, dtype=float)
+    if q.ndim != 2 or q.shape[1] != arm.N_JOINTS or qd.shape != q.shape:
+        raise MuscleMapError(
+            f"path: expected q and qd of shape (N, {arm.N_JOINTS}), got {q.shape}, {qd.shape}"
+        )
+    return q, qd
+
+
 class MuscleMap(ABC):
     """Muscle lengths ``l(q)`` (15,) m and moment-arm matrix ``R(q) = dl/dq`` (15, 7) m/rad."""
 
@@ -68,12 +79,7 @@ class MuscleMap(ABC):
 
     def path(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
         """Muscle lengths y (N, 15) m and velocities yd (N, 15) m/s along a joint path q, qd (N, 7)."""
-        q = np.asarray(q, dtype=float)
-        qd = np.asarray(qd, dtype=float)
-        if q.ndim != 2 or q.shape[1] != arm.N_JOINTS or qd.shape != q.shape:
-            raise MuscleMapError(
-                f"path: expected q and qd of shape (N, {arm.N_JOINTS}), got {q.shape}, {qd.shape}"
-            )
+        q, qd = _path(q, qd)
         y = np.empty((q.shape[0], arm.N_MUSCLES))
         yd = np.empty_like(y)
         for k in range(q.shape[0]):
@@ -259,12 +265,7 @@ class ModelMuscleMap(MuscleMap):
         bulk = getattr(self.model, "lengths_and_moment_arms_path", None)
         if bulk is None or not self._sign:
             return super().path(q, qd)
-        q = np.asarray(q, dtype=float)
-        qd = np.asarray(qd, dtype=float)
-        if q.ndim != 2 or q.shape[1] != arm.N_JOINTS or qd.shape != q.shape:
-            raise MuscleMapError(
-                f"path: expected q and qd of shape (N, {arm.N_JOINTS}), got {q.shape}, {qd.shape}"
-            )
+        q, qd = _path(q, qd)
         finite = np.isfinite(q)
         if not finite.all():
             _q(q[np.flatnonzero(~finite.all(axis=1))[0]])  # the plain loop's error at that row
