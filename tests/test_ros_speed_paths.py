@@ -157,6 +157,58 @@ def test_spin_node_rejects_an_unknown_executor_before_init(monkeypatch):
         ros.make_executor("bogus")
 
 
+@pytest.mark.parametrize("kind", ["events", "single"])
+def test_spinner_runs_a_never_idle_loop_in_chunks_that_end_on_wake_and_check_period(ros_context, kind):
+    """A ping-pong never runs out of work: the EventsExecutor's own time-out would never end a
+    chunk. The Spinner's waker thread does (every check period), and wake() ends one at once."""
+    import threading
+    import time
+
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    rclpy = __import__("rclpy")
+    node = rclpy.create_node("spinner_probe", context=ros_context)
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Float64MultiArray, "spinner/ping", qos)
+    count = [0]
+
+    def bounce(msg):
+        count[0] += 1
+        pub.publish(msg)
+
+    node.create_subscription(Float64MultiArray, "spinner/ping", bounce, qos)
+    ex = ros.make_executor(kind, context=ros_context)
+    ex.add_node(node)
+    try:
+        with pytest.raises(ParameterError, match="check_period"):
+            ros.Spinner(ex, check_period=0.0)
+        with ros.Spinner(ex, check_period=0.05) as spinner:
+            assert spinner.events == (kind == "events")
+            deadline = time.monotonic() + 60
+            while count[0] == 0:  # kick until the subscription matched and the loop runs
+                assert time.monotonic() < deadline, "the ping-pong never started"
+                pub.publish(Float64MultiArray(data=[1.0]))
+                spinner.spin()
+            chunks, n0 = 0, count[0]
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:  # each chunk returns: the waker (or spin_once) ends it
+                spinner.spin()
+                chunks += 1
+            assert count[0] > n0 and chunks >= 2, (chunks, count[0] - n0)
+            if kind == "events":
+                assert count[0] - n0 > chunks  # many callbacks per chunk, not one per call
+                woken = []
+                with ros.Spinner(ex, check_period=600.0) as slow:  # only wake() can end a chunk
+                    threading.Timer(0.2, lambda: (woken.append(count[0]), slow.wake())).start()
+                    slow.spin()
+                    assert woken and count[0] >= woken[0]
+        assert spinner._thread is None  # the waker ends with the block
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+
+
 # ----------------------------------------------------------------------------- serialized hot paths
 # The nodes publish CdrWriter bytes and take raw bytes through RawDecoder: same messages on the
 # topics, no rclpy message objects. These pin both to the builders and converters above.

@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -314,8 +313,7 @@ class Composition:
         except BaseException:
             self.destroy()
             raise
-        self._events = executor == "events"
-        self._wake_future = None
+        self._spinner = None
         if executor == "events":
             from rclpy.experimental import EventsExecutor
 
@@ -362,43 +360,31 @@ class Composition:
         per message); a new experiment state (the controller's EXPERIMENT_STATE) ends it at once,
         a waker thread every :data:`CHECK_PERIOD` s, so the checks below still run.
         """
+        from ltdm_msgs_py.ros import Spinner
         from rclpy.executors import ExternalShutdownException
 
         deadline = None if timeout is None else time.monotonic() + timeout
         ok = self.context.ok if self.context is not None else _global_ok
-        waker_done = threading.Event()
-        if self._events:
-            from rclpy.task import Future
-
-            def waker() -> None:
-                while not waker_done.wait(self.CHECK_PERIOD):
-                    self._wake()
-
-            threading.Thread(target=waker, name="ltdm-up-waker", daemon=True).start()
         try:
-            while ok() and not (stop is not None and stop.is_set()):
-                if self._events:
-                    self._wake_future = Future()
-                    self.executor.spin_until_future_complete(self._wake_future, timeout_sec=0.1)
-                else:
-                    self.executor.spin_once(timeout_sec=0.1)
-                self._maybe_enable()
-                if until_done and self.phase in ("done", "stopped"):
-                    return 0 if self.phase == "done" else 1
-                if deadline is not None and time.monotonic() > deadline:
-                    return 3
+            with Spinner(self.executor, check_period=self.CHECK_PERIOD) as self._spinner:
+                while ok() and not (stop is not None and stop.is_set()):
+                    self._spinner.spin()
+                    self._maybe_enable()
+                    if until_done and self.phase in ("done", "stopped"):
+                        return 0 if self.phase == "done" else 1
+                    if deadline is not None and time.monotonic() > deadline:
+                        return 3
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
-            waker_done.set()
-            self._wake_future = None
+            self._spinner = None
         return 0
 
     def _wake(self) -> None:
-        """End the current ``spin_until_future_complete`` of :meth:`spin` (any thread)."""
-        fut = self._wake_future
-        if fut is not None and not fut.done():
-            fut.set_result(True)
+        """End the current chunk of :meth:`spin` (any thread)."""
+        spinner = self._spinner
+        if spinner is not None:
+            spinner.wake()
 
     def destroy(self) -> None:
         """Stop the executor, then destroy the nodes (controller first: it closes its log)."""

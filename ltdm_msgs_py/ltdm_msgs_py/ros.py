@@ -154,6 +154,9 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
     return values
 
 
+#: Longest time (s, wall) :func:`spin_node` runs callbacks before it checks for a signal.
+SPIN_CHECK_PERIOD = 0.05
+
 #: Executors :func:`spin_node` can use (``LTDM_EXECUTOR`` environment variable, or its argument).
 EXECUTORS = ("events", "single", "multi")
 
@@ -178,6 +181,74 @@ def make_executor(kind: str, context=None):
 
         return MultiThreadedExecutor(context=context)
     raise ParameterError(f"executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
+
+
+class Spinner:
+    """Spins an executor in short chunks, so that the caller's checks run between them.
+
+    On the EventsExecutor a chunk is one ``spin_until_future_complete``: the callbacks run
+    back to back in C++, without a Python round trip per message (``spin_once`` costs one per
+    callback). A lock-step loop never runs out of work, so that call's own time-out would
+    never fire; a waker thread ends the chunk every ``check_period`` s (wall), and
+    :meth:`wake` ends it at once, from any thread or callback. On the other executors a chunk
+    is one ``spin_once(timeout_sec=0.1)``. Use it as a context manager: the waker thread runs
+    inside the ``with`` block only.
+
+    Args:
+        executor: an rclpy executor with its nodes added.
+        check_period: longest chunk on the EventsExecutor (s, wall), > 0.
+    """
+
+    def __init__(self, executor: Any, check_period: float = 0.02) -> None:
+        if not check_period > 0:
+            raise ParameterError(f"Spinner: check_period {check_period} s, expected > 0")
+        self.executor = executor
+        self.check_period = float(check_period)
+        self.events = _is_events_executor(executor)
+        self._future = None
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> Spinner:
+        if self.events:
+            self._done.clear()
+            self._thread = threading.Thread(target=self._waker, name="ltdm-spinner-waker", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        self._future = None
+
+    def _waker(self) -> None:
+        while not self._done.wait(self.check_period):
+            self.wake()
+
+    def spin(self) -> None:
+        """One chunk: callbacks until woken (EventsExecutor), or one ``spin_once(0.1)``."""
+        if not self.events:
+            self.executor.spin_once(timeout_sec=0.1)
+            return
+        from rclpy.task import Future
+
+        self._future = Future()
+        self.executor.spin_until_future_complete(self._future, timeout_sec=0.1)
+
+    def wake(self) -> None:
+        """End the current chunk of :meth:`spin` (any thread; a no-op between chunks)."""
+        fut = self._future
+        if fut is not None and not fut.done():
+            fut.set_result(True)
+
+
+def _is_events_executor(executor: Any) -> bool:
+    # rclpy.experimental.EventsExecutor is a factory of a C++ class, not an Executor subclass
+    from rclpy.executors import Executor
+
+    return not isinstance(executor, Executor)
 
 
 @contextlib.contextmanager
@@ -248,9 +319,10 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
             ex = make_executor(kind)
             ex.add_node(node)
             freeze_startup_heap()  # no full-heap GC pauses while the node runs
-            # spin_once in a loop, not spin(): the EventsExecutor's spin() does not end on a signal
-            while rclpy.ok() and not stop.is_set():
-                ex.spin_once(timeout_sec=0.1)
+            # in chunks, not spin(): the EventsExecutor's spin() does not end on a signal
+            with Spinner(ex, check_period=SPIN_CHECK_PERIOD) as spinner:
+                while rclpy.ok() and not stop.is_set():
+                    spinner.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
