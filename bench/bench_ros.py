@@ -45,6 +45,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -428,6 +429,197 @@ def ros_free(n: int, log_dir: str) -> float:
         ctl.close()
 
 
+# ------------------------------------------------------------------------------------ two processes
+# The launch files start sim_node and controller_node as two processes; these rows measure that
+# deployment against a ping-pong between two processes, both sides spun as the node mains spin.
+
+
+def _serve_pong(executor: str) -> None:
+    """``bench_ros.py --serve-pong KIND``: the pong node of :func:`two_process_ping_pong`, spun by
+    ``ltdm_msgs_py.ros.spin_node`` (the node mains' spin); ends on SIGINT."""
+    from ltdm_msgs_py.ros import spin_node
+    from std_msgs.msg import Float64MultiArray
+
+    def factory():
+        from rclpy.node import Node
+
+        node = Node("bench_pong_process")
+        pub = node.create_publisher(Float64MultiArray, "bench/two/pong", _qos())
+        node.create_subscription(Float64MultiArray, "bench/two/ping", pub.publish, _qos())
+        return node
+
+    spin_node(factory, [], executor=executor)
+
+
+def _stop(procs) -> list[str]:
+    """SIGINT every process, wait, kill the stragglers; their stderr tails of failures."""
+    import signal
+
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    errors = []
+    for proc in procs:
+        try:
+            _, err = proc.communicate(timeout=30)
+        except Exception:  # noqa: BLE001 - a process that does not stop is killed
+            proc.kill()
+            _, err = proc.communicate()
+        if proc.returncode not in (0, -2):
+            errors.append(f"{proc.args[3]}: status {proc.returncode}: {(err or '')[-1500:]}")
+    return errors
+
+
+def _popen(args, env=None):
+    import subprocess
+
+    return subprocess.Popen(
+        [sys.executable, "-P", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+
+
+def two_process_ping_pong(executor: str, seconds: float) -> float:
+    """Round trips per second between this process and a pong process (see :func:`_serve_pong`)."""
+    from std_msgs.msg import Float64MultiArray
+
+    server = _popen([str(Path(__file__).resolve()), "--serve-pong", executor])
+    try:
+        with _Ctx() as c:
+            a = c.node("bench_ping_process")
+            n = [0]
+            pub = a.create_publisher(Float64MultiArray, "bench/two/ping", _qos())
+
+            def on_pong(m):
+                n[0] += 1
+                pub.publish(m)
+
+            a.create_subscription(Float64MultiArray, "bench/two/pong", on_pong, _qos())
+            msg = Float64MultiArray(data=np.arange(15.0).tolist())
+            ex = _executor(executor, c.ctx)
+            ex.add_node(a)
+            kicked = [0.0]
+
+            def ready():
+                if server.poll() is not None:
+                    raise RuntimeError(f"the pong process ended: {server.communicate()[1][-1500:]}")
+                if n[0] > 0:
+                    return True
+                matched = pub.get_subscription_count() and a.count_publishers("bench/two/pong")
+                if matched and time.monotonic() - kicked[0] > 0.2:
+                    kicked[0] = time.monotonic()
+                    pub.publish(msg)
+                return False
+
+            try:
+                return _spin_window(ex, lambda: n[0], seconds, ready=ready, timeout=120.0)
+            finally:
+                ex.shutdown()
+    finally:
+        _stop([server])
+
+
+def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
+    """Control periods per second of sim_node and controller_node as two processes (as
+    ``sim.launch.py`` starts them: the node mains, one params file), a DDILC trial running.
+
+    Counted from the sim's own command counter, which its /diagnostics report every 0.25 s:
+    (last - first count) / (wall time between their arrivals) over the window.
+    """
+    import yaml
+    from diagnostic_msgs.msg import DiagnosticArray
+    from ltdm_msgs_py.ros import qos_profile
+    from std_msgs.msg import String
+
+    from ltdm_msgs_py import topics
+
+    duration = max(20.0, 5000 * (seconds + 1.5) / 1000)
+    params = _sim_params(log_dir, duration, ["ltdm_sim:diagnostics_period=0.25"])
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    params_file = Path(log_dir) / "params.yaml"
+    params_file.write_text(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}))
+    env = dict(os.environ, LTDM_EXECUTOR=executor)
+    procs = [
+        _popen(["-m", module, "--ros-args", "--params-file", str(params_file)], env)
+        for module in ("ltdm_sim.sim_node", "ltdm_control.controller_node")
+    ]
+    try:
+        with _Ctx() as c:
+            probe = c.node("bench_lockstep_probe")
+            counts: list[tuple[float, int]] = []
+            phase = [""]
+
+            def on_diag(msg):
+                for st in msg.status:
+                    for kv in st.values:
+                        if kv.key == "commands":
+                            counts.append((time.perf_counter(), int(kv.value)))
+
+            probe.create_subscription(DiagnosticArray, topics.DIAGNOSTICS.name, on_diag, 10)
+            probe.create_subscription(
+                String, topics.EXPERIMENT_STATE.name, lambda m: phase.__setitem__(0, m.data),
+                qos_profile(topics.EXPERIMENT_STATE.qos),
+            )  # fmt: skip
+            ex = _executor("single", c.ctx)
+            ex.add_node(probe)
+            try:
+
+                def spin_until(pred, timeout):
+                    deadline = time.monotonic() + timeout
+                    while not pred():
+                        for proc in procs:
+                            if proc.poll() is not None:
+                                raise RuntimeError("; ".join(_stop(procs)) or f"{proc.args[3]} ended")
+                        if time.monotonic() > deadline:
+                            raise RuntimeError(f"time-out, experiment state {phase[0]!r}")
+                        ex.spin_once(timeout_sec=0.05)
+
+                spin_until(lambda: phase[0].startswith("running"), 120.0)
+                t_warm = time.monotonic() + 0.5
+                spin_until(lambda: time.monotonic() > t_warm, 10.0)
+                i0 = len(counts)
+                t_end = time.monotonic() + seconds
+                spin_until(lambda: time.monotonic() > t_end and len(counts) >= i0 + 2, 30.0 + seconds)
+                if not phase[0].startswith("running"):
+                    raise RuntimeError(f"the trial ended during the window ({phase[0]}): lengthen it")
+                (t0, n0), (t1, n1) = counts[i0], counts[-1]
+                return (n1 - n0) / (t1 - t0)
+            finally:
+                ex.shutdown()
+    finally:
+        errors = _stop(procs)
+        if errors:
+            print("\n".join(errors), file=sys.stderr)
+
+
+def measure_processes(executor: str, seconds: float, tmp: Path, repeat: int = 1) -> dict[str, Any]:
+    """The two-process rows, interleaved: ping-pong, lock-step, ping-pong, lock-step, ..., ping-pong.
+
+    Returns ``ping_pong`` (list of repeat + 1 rates), ``lockstep`` (list of repeat rates), periods/s,
+    and ``ratios``: each lock-step period over the faster of the ping-pongs just before and after it.
+    """
+    pings = [two_process_ping_pong(executor, seconds)]
+    locks = []
+    for r in range(repeat):
+        locks.append(two_process_lockstep(executor, seconds, str(tmp / f"logs_two_{executor}_{r}")))
+        pings.append(two_process_ping_pong(executor, seconds))
+    ratios = [max(pings[r], pings[r + 1]) / locks[r] for r in range(repeat)]
+    return {"ping_pong": pings, "lockstep": locks, "ratios": ratios}
+
+
+def report_processes(executor: str, r: dict[str, Any]) -> list[str]:
+    """Printable lines of the two-process rows (the median ratio, and every round's)."""
+    tag = f"[{executor}, 2 processes]"
+    pings, locks, ratios = r["ping_pong"], r["lockstep"], r["ratios"]
+    lines = [
+        f"{tag} bare ping-pong (2 pub + 2 take): " + ", ".join(f"{x:,.0f}" for x in pings) + " /s",
+        f"{tag} lock-step loop (two nodes): " + ", ".join(f"{x:,.0f}" for x in locks) + " /s",
+        f"{tag} lock-step period over the ping-pong's: " + ", ".join(f"{x:.2f}x" for x in ratios),
+        f"{tag} median: lock-step {float(np.median(locks)):,.0f} /s, period {float(np.median(ratios)):.2f}x "
+        "the ping-pong's (target: >= 1000 /s and <= 2x)",
+    ]
+    return lines
+
+
 def measure(executor: str, seconds: float, tmp: Path, skeleton_row: bool = True) -> dict[str, float]:
     """All rows for one executor, periods/s: ping_pong, skeleton, same_messages, lockstep,
     same_messages_after, ping_pong_after.
@@ -489,11 +681,25 @@ def main(argv=None) -> None:
     p.add_argument("--executor", default="all", choices=("all", *EXECUTORS, "multi"))
     p.add_argument("--seconds", type=float, default=3.0, help="counting window of each row (s)")
     p.add_argument("--no-skeleton", action="store_true", help="skip the same-message skeleton row")
+    p.add_argument(
+        "--processes", action="store_true", help="also the two-process rows (the launch files' deployment)"
+    )
+    p.add_argument("--only-processes", action="store_true", help="only the two-process rows")
+    p.add_argument("--repeat", type=int, default=1, help="two-process rows: rounds (median)")
+    p.add_argument("--serve-pong", choices=(*EXECUTORS, "multi"), help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
     _check_env()
+    if ns.serve_pong:
+        return _serve_pong(ns.serve_pong)
     kinds = EXECUTORS if ns.executor == "all" else (ns.executor,)
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
+        if ns.processes or ns.only_processes:
+            for kind in kinds:
+                for line in report_processes(kind, measure_processes(kind, ns.seconds, tmp, ns.repeat)):
+                    print(line, flush=True)
+        if ns.only_processes:
+            return
         free = ros_free(int(2000 * ns.seconds), str(tmp / "free"))
         print(f"ROS-free compute (SimCore + ControllerCore, DDILC, recording): {free:,.0f} /s", flush=True)
         for kind in kinds:

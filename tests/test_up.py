@@ -122,6 +122,75 @@ def test_up_sim_runs_an_experiment_to_a_log_that_analyze_reads(tmp_path):
     assert "iteration 0: mean" in res.stderr
 
 
+def test_node_mains_as_two_processes_from_one_params_file_run_an_experiment(ros_context, tmp_path):
+    """The launch files' deployment without ``launch``: sim_node and controller_node as two
+    processes, on the params file ``ltdm up --print-params`` writes. The lock-step loop runs across
+    processes (use_sim_time on the sim's /clock), every period of both trials is answered and
+    logged, and both nodes stop cleanly on SIGINT."""
+    from ltdm_control.analysis import analyze
+    from ltdm_control.build import build_trajectory, control_model
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import String
+
+    from ltdm_msgs_py import topics
+
+    logs = tmp_path / "logs"
+    printed = subprocess.run(
+        _up("sim", "iterations:=2", f"log_dir:={logs}", "--print-params", *SHORT),
+        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert printed.returncode == 0, printed.stderr[-2000:]
+    params = tmp_path / "params.yaml"
+    params.write_text(printed.stdout)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-P", "-m", module, "--ros-args", "--params-file", str(params)],
+            cwd=tmp_path,
+            env=_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for module in ("ltdm_sim.sim_node", "ltdm_control.controller_node")
+    ]
+    probe = __import__("rclpy").create_node("two_process_probe", context=ros_context)
+    states = []
+    probe.create_subscription(
+        String, topics.EXPERIMENT_STATE.name, lambda m: states.append(m.data),
+        qos_profile(topics.EXPERIMENT_STATE.qos),
+    )  # fmt: skip
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(probe)
+    errs = []
+    try:
+        done = spin_until(
+            ex,
+            lambda: any(s.startswith("done") for s in states) or any(p.poll() is not None for p in procs),
+            timeout=240.0,
+        )
+        assert all(p.poll() is None for p in procs), [p.communicate()[1][-2000:] for p in procs]
+        assert done, states
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        errs = [p.communicate(timeout=60)[1] for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        ex.shutdown()
+        probe.destroy_node()
+    for p, err in zip(procs, errs, strict=True):
+        assert p.returncode == 0, err[-2000:]
+        assert "Traceback" not in err, err[-3000:]
+    assert "running 0" in states and "running 1" in states, states
+    (path,) = logs.glob("*.mcap")
+    run = analyze(path).runs[0]
+    n = len(build_trajectory({"trajectory.duration": 1.0, "trajectory.fraction": 0.3}, control_model()).t)
+    assert run.name == "ddilc" and [m.samples for m in run.metrics] == [n, n]
+
+
 def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
     from ltdm_control.logread import read_log
 
