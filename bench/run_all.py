@@ -21,7 +21,9 @@ Figures (baseline in brackets):
 * ROS lock-step loop periods/s, sim_node + controller_node in ``ltdm up sim``'s composition
   (7 publishes, 5 takes per period) [a bare rclpy ping-pong, 2 publishes and 2 takes per round
   trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py;
-  needs ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, else skipped).
+  needs ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, else skipped); and the same
+  two nodes as two processes, as the launch files start them [a bare ping-pong between two
+  processes, the faster of the rounds before and after].
 
 ``--profile`` also prints the top 10 cumulative costs of one ``ltdm run`` loop under cProfile.
 """
@@ -347,6 +349,14 @@ def ros_lockstep(table: Table, seconds: float, tmp: Path) -> None:
     import bench_ros
 
     for kind in ("events", "single"):
+        r2 = bench_ros.measure_processes(kind, seconds, tmp)
+        base2 = max(r2["ping_pong"])
+        bs2 = f"{base2:,.0f} /s"
+        table.add(f"ROS [{kind}] 2 processes: bare ping-pong (2 pub, 2 take)", bs2, bs2, 1.0, "(baseline)")
+        table.add(
+            f"ROS [{kind}] 2 processes: lock-step loop, sim_node + controller_node (as launched)",
+            f"{r2['lockstep'][0]:,.0f} /s", bs2, r2["ratios"][0], ">= 1000 /s and <= 2x",
+        )  # fmt: skip
         r = bench_ros.measure(kind, seconds, tmp)
         base = max(r["ping_pong"], r["ping_pong_after"])
         bs = f"{base:,.0f} /s"
