@@ -87,7 +87,8 @@ def rig():
     # heap (~70 ms and more, the GIL held) can outlast the 0.1 s command watchdog.
     freeze_startup_heap()
     try:
-        assert wait_for(lambda: core.state is State.CONNECTED), core.stats()
+        # CONNECTED, and the first feedback in: enable() refuses before it (nothing measured yet)
+        assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
         ok, msg = core.enable(True)
         assert ok, msg
         yield hub, core, cmdr, states

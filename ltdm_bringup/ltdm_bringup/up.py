@@ -339,8 +339,9 @@ class Composition:
         if self.enable and self.mode == "arm":
             from ltdm_driver.safety import State
 
-            if self.hardware.core.state is State.CONNECTED:
-                ok, msg = self.hardware.core.enable(True)
+            core = self.hardware.core
+            if core.state is State.CONNECTED and core.latest is not None:  # the hub's first feedback is in
+                ok, msg = core.enable(True)
                 if ok:
                     self.enable = False
                 self.hardware.get_logger().info(f"enable: {msg}")

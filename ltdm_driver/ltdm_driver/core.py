@@ -163,7 +163,8 @@ class DriverCore:
         self._running = threading.Event()
         self.latest: ArmState | None = None
         self.hub_id = ""
-        self._last_feedback = -math.inf
+        self._last_feedback = -math.inf  # arrival of the current session's latest feedback
+        self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._last_hello = -math.inf
         self._cmd: np.ndarray | None = None
         self._cmd_time = -math.inf
@@ -171,6 +172,10 @@ class DriverCore:
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
         self._reset_from_seq: int | None = None
+        self._enable_seq: int | None = None  # first command sent with FLAG_ENABLE since the enable
+        self._enabled_at = -math.inf
+        self._enable_confirmed = False  # the hub reported itself enabled on such a command
+        self._send_errors = 0  # command sends refused by the OS in a row
         self._success = deque(maxlen=c.success_window)
         self.counters = {
             "commands_submitted": 0,
@@ -180,6 +185,8 @@ class DriverCore:
             "hub_restarts": 0,
             "cycles": 0,
             "overruns": 0,
+            "callback_errors": 0,
+            "cycle_errors": 0,
         }
         self.last_reject_reason = ""
 
@@ -204,11 +211,19 @@ class DriverCore:
         return self
 
     def stop(self) -> None:
-        """Stop the loop after a last safe command (pretension, not enabled)."""
-        if self._thread is not None:
-            self._running.clear()
-            self._thread.join(timeout=10.0)
-            self._thread = None
+        """Stop the loop (if one runs), then send a last safe command (pretension, not enabled).
+
+        The safe command goes out whether the loop ran in a thread or the owner called
+        :meth:`step` itself, and also when the wait for the thread is interrupted (a second
+        Ctrl-C): the state leaves ENABLED under the lock first, so the thread, if it is still
+        running, sends nothing but pretension either.
+        """
+        try:
+            if self._thread is not None:
+                self._running.clear()
+                self._thread.join(timeout=10.0)
+                self._thread = None
+        finally:
             with self._lock:
                 if self.safety.state is State.ENABLED:
                     self.safety.transition(State.CONNECTED, "driver stopped", time.monotonic())
@@ -228,11 +243,31 @@ class DriverCore:
             if next_t > now:
                 time.sleep(next_t - now)
                 now = time.monotonic()
-            self.step(now)
+            try:
+                self.step(now)
+            except Exception as exc:  # noqa: BLE001 - the loop must outlive a failed cycle, safely
+                self._cycle_failed(exc, now)
             next_t += self.period
             if now - next_t > 5 * self.period:
                 self.counters["overruns"] += 1
                 next_t = now + self.period
+
+    def _cycle_failed(self, exc: Exception, now: float) -> None:
+        """A cycle raised: FAULT with the reason, and a safe command (pretension) at once."""
+        with self._lock:
+            self.counters["cycle_errors"] += 1
+            self.safety.fault(f"driver cycle failed: {type(exc).__name__}: {exc}", now)
+            try:
+                if self.link.is_open and self.link.hub_session is not None:
+                    self._send_command(now)
+            except Exception as exc2:  # noqa: BLE001 - nothing more to do; the hub's watchdog remains
+                self.safety.event(f"safe command after a failed cycle not sent: {exc2}", now)
+
+    def _callback_failed(self, what: str, exc: Exception, now: float) -> None:
+        """A callback of the owner raised: the owner is blind or deaf now, so FAULT with the reason."""
+        with self._lock:
+            self.counters["callback_errors"] += 1
+            self.safety.fault(f"{what} callback failed: {type(exc).__name__}: {exc}", now)
 
     # ----- the API the node uses ---------------------------------------------------------------------
 
@@ -278,10 +313,12 @@ class DriverCore:
                 return False, f"cannot enable in state {st.value}" + (
                     f" ({self.safety.fault_reason})" if st in (State.FAULT, State.ESTOP) else ""
                 )
-            if now - self._last_feedback > self.config.safety.feedback_timeout_s:
-                return False, "cannot enable: no fresh feedback from the hub"
-            self._sent = self.latest.tension.copy() if self.latest is not None else _PRETENSION
-            self._sent = np.clip(self._sent, arm.MIN_TENSION, arm.MAX_TENSION)
+            if self.latest is None or now - self._last_feedback > self.config.safety.feedback_timeout_s:
+                return False, "cannot enable: no fresh feedback from the hub's current session"
+            self._sent = np.clip(self.latest.tension, arm.MIN_TENSION, arm.MAX_TENSION)
+            self._enable_seq = self._seq  # the next command, the first with FLAG_ENABLE
+            self._enabled_at = now
+            self._enable_confirmed = False
             self.safety.transition(State.ENABLED, "enabled on request", now)
             return True, "enabled"
 
@@ -313,6 +350,9 @@ class DriverCore:
                 why = self._fault_cause(now)
                 if why:
                     return False, f"fault persists: {why}"
+                # the windows that tripped start afresh, or the old samples would fault again
+                self.safety.clear_timing()
+                self._success.clear()
                 self.safety.transition(State.CONNECTED, "fault reset on request", now)
                 return True, "fault reset"
             return True, f"nothing to reset ({st.value})"
@@ -378,7 +418,11 @@ class DriverCore:
             self._transmit(now)
         if self.on_state is not None:
             for s in fresh:
-                self.on_state(s)
+                try:
+                    self.on_state(s)
+                except Exception as exc:  # noqa: BLE001 - see _callback_failed
+                    self._callback_failed("state", exc, now)
+                    break
         return self.latest
 
     _late_seen = 0
@@ -411,7 +455,11 @@ class DriverCore:
             self.safety.fault(f"hub restarted (session {old:#x} -> {ack.session:#x})", now)
         self.link.associate(ack.session)
         self.hub_id = ack.hub_id
-        self._last_feedback = now  # the feedback watchdog starts now
+        # Nothing the previous session reported holds for this one: enable() and reset() wait
+        # for its own first feedback, and the feedback watchdog starts now.
+        self.latest = None
+        self._last_feedback = -math.inf
+        self._watch_from = now
         self._success.clear()
         if self.safety.state is State.DISCONNECTED:
             self.safety.transition(
@@ -444,7 +492,30 @@ class DriverCore:
             why = self._feedback_cause(fb)
             if why:
                 sf.fault(why, now)
+        if sf.state is State.ENABLED:
+            why = self._not_applying_cause(fb)
+            if why:
+                sf.fault(why, now)
         return state
+
+    def _not_applying_cause(self, fb: wire.Feedback) -> str:
+        """While ENABLED: the reason if the hub does not apply the commands sent since the enable.
+
+        A feedback echoes the last command the hub accepted. Once that is one of the enabled
+        commands, the hub must report itself enabled, with no command time-out (it holds
+        pretension when commands stop arriving) and no rejected command.
+        """
+        echoed = fb.command_seq
+        if self._enable_seq is None or echoed == 0xFFFFFFFF or wire.seq_newer(self._enable_seq, echoed):
+            return ""  # not yet a feedback on an enabled command (see _watchdogs for how long)
+        bad = fb.status & (wire.STATUS_COMMAND_TIMEOUT | wire.STATUS_COMMAND_REJECTED)
+        if bad:
+            names = ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
+            return f"the hub does not apply the driver's commands ({names})"
+        if not fb.status & wire.STATUS_ENABLED:
+            return f"the hub does not report itself enabled for command #{echoed}"
+        self._enable_confirmed = True
+        return ""
 
     def _feedback_cause(self, fb: wire.Feedback) -> str:
         parts = []
@@ -456,28 +527,34 @@ class DriverCore:
             parts.append(f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}")
         if parts:
             return "; ".join(parts)
-        return self.safety.check_joints(fb.joint_pos) or ""
+        return self.safety.check_joints(fb.joint_pos) or self.safety.check_tensions(fb.tension) or ""
 
     def _fault_cause(self, now: float) -> str:
         if self.link.hub_session is None:
             return "no hub session"
-        if now - self._last_feedback > self.config.safety.feedback_timeout_s:
-            return "no fresh feedback"
-        if self.latest is not None:
-            fb_status = self.latest.hub_status
-            if fb_status & wire.STATUS_FAULT_MASK or self.latest.channel_faults.any():
-                return "hub still reports a fault"
-            why = self.safety.check_joints(self.latest.q)
-            if why:
-                return why
-        return ""
+        if self.latest is None or now - self._last_feedback > self.config.safety.feedback_timeout_s:
+            return "no fresh feedback from the hub's current session"
+        latest = self.latest
+        if latest.hub_status & wire.STATUS_FAULT_MASK or latest.channel_faults.any():
+            return "hub still reports a fault"
+        return self.safety.check_joints(latest.q) or self.safety.check_tensions(latest.tension) or ""
+
+    def _silence(self, now: float) -> float:
+        """Time (s) since the latest feedback of this session, or since the session opened."""
+        return now - max(self._last_feedback, self._watch_from)
 
     def _watchdogs(self, now: float) -> None:
         sf = self.safety
         cfg = sf.config
-        silent = now - self._last_feedback
+        silent = self._silence(now)
         if sf.state in (State.CONNECTED, State.ENABLED) and silent > cfg.feedback_timeout_s:
             sf.fault(f"no valid feedback for {silent * 1e3:.0f} ms", now)
+        confirm_within = cfg.command_timeout_s + cfg.feedback_timeout_s
+        unconfirmed = sf.state is State.ENABLED and not self._enable_confirmed
+        if unconfirmed and now - self._enabled_at > confirm_within:
+            sf.fault(
+                f"the hub applied none of the enabled commands within {confirm_within * 1e3:.0f} ms", now
+            )
         stale = now - self._cmd_time > cfg.command_timeout_s
         if stale and not self._cmd_stale and sf.state is State.ENABLED:
             self.counters["command_timeouts"] += 1
@@ -487,7 +564,7 @@ class DriverCore:
 
     def _transmit(self, now: float) -> None:
         link = self.link
-        quiet = now - self._last_feedback > self.config.safety.feedback_timeout_s
+        quiet = self._silence(now) > self.config.safety.feedback_timeout_s
         need_hello = link.hub_session is None or quiet
         if need_hello and now - self._last_hello >= self.config.hello_interval_s:
             # No session, or the hub went quiet (it may have restarted and forgotten us):
@@ -518,6 +595,13 @@ class DriverCore:
         if self.link.send(cmd, now):
             self._sent = cmd.tensions
             self._last_send_time = now
+            self._send_errors = 0
+            return
+        self._send_errors += 1
+        limit = self.safety.config.max_send_errors
+        if self._send_errors >= limit and self.safety.state in (State.CONNECTED, State.ENABLED):
+            why = self.link.stats.last_error
+            self.safety.fault(f"{self._send_errors} command sends in a row failed ({why})", now)
 
     def _next_seq(self) -> int:
         s = self._seq

@@ -31,6 +31,9 @@ class LinkError(DriverError):
 
 
 _RING = 4096  # samples kept for latency/jitter statistics
+#: Datagrams one :meth:`UdpLink.receive` reads at most: a flood (from anywhere) cannot hold a
+#: control cycle, and its watchdogs, for longer than this many reads; the rest wait their turn.
+MAX_DATAGRAMS_PER_RECEIVE = 256
 
 
 @dataclass
@@ -167,7 +170,7 @@ class UdpLink:
     # ----- receive ---------------------------------------------------------------------------------------
 
     def receive(self, now: float) -> tuple[list, list[int]]:
-        """Read every waiting datagram.
+        """Read the waiting datagrams (at most :data:`MAX_DATAGRAMS_PER_RECEIVE`).
 
         Returns:
             (packets, foreign_sessions): the accepted packets in arrival order
@@ -182,7 +185,7 @@ class UdpLink:
         foreign: list[int] = []
         self.worst_gap = 0
         st = self.stats
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_RECEIVE):
             try:
                 data, addr = self._sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):

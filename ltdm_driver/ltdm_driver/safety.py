@@ -24,7 +24,12 @@ joint outside its range widened by ``joint_margin``; ``max_consecutive_lost``
 feedback packets lost in a row (libfranka stops after 20); more than
 ``late_limit`` late feedback packets within the last ``late_window`` (the
 KUKA RSI idea); a hub restart (new session); optionally a command success
-rate below ``min_success_rate``.
+rate below ``min_success_rate``; a measured tension outside
+[-``tension_margin``, MAX_TENSION + ``tension_margin``]; while ENABLED, a hub that does not
+apply the enabled commands (it reports a command time-out or a rejected command, or does
+not report itself enabled, for a command sent since the enable; or confirms none within
+``command_timeout_s + feedback_timeout_s``); ``max_send_errors`` command sends in a row
+refused by the OS; an exception inside the driver's cycle.
 """
 
 from __future__ import annotations
@@ -71,6 +76,9 @@ class SafetyConfig:
         late_window: number of recent feedback packets the late limit looks at.
         slew_limit: largest tension rate of change (N/s); 0 disables the limiter.
         min_success_rate: command success rate below this -> FAULT (0 disables).
+        tension_margin: a measured tension below -tension_margin or above its channel's
+            MAX_TENSION + tension_margin (N) -> FAULT (a sensor or drive fault).
+        max_send_errors: this many command sends in a row refused by the OS -> FAULT.
     """
 
     command_timeout_s: float = 0.05
@@ -81,6 +89,8 @@ class SafetyConfig:
     late_window: int = 1000
     slew_limit: float = 0.0
     min_success_rate: float = 0.0
+    tension_margin: float = 50.0
+    max_send_errors: int = 20
 
     def __post_init__(self) -> None:
         checks = (
@@ -92,6 +102,8 @@ class SafetyConfig:
             ("late_window", 1, 1_000_000),
             ("slew_limit", 0.0, 1e6),
             ("min_success_rate", 0.0, 1.0),
+            ("tension_margin", 0.0, 1e4),
+            ("max_send_errors", 1, 100_000),
         )
         for name, lo, hi in checks:
             v = getattr(self, name)
@@ -156,6 +168,7 @@ class Supervisor:
         self._lo = arm.JOINT_LOWER - self.config.joint_margin
         self._hi = arm.JOINT_UPPER + self.config.joint_margin
         self.events: deque[tuple[float, str]] = deque(maxlen=1000)
+        self.callback_errors = 0
 
     def transition(self, new: State, reason: str, now: float) -> bool:
         """Change state (logged). Returns False if already in ``new``."""
@@ -167,7 +180,11 @@ class Supervisor:
             self.fault_reason = reason
         self.log.append(tr)
         if self.on_transition is not None:
-            self.on_transition(tr)
+            try:
+                self.on_transition(tr)
+            except Exception as exc:  # noqa: BLE001 - a failing listener must not stop the state machine
+                self.callback_errors += 1
+                self.event(f"transition callback failed: {type(exc).__name__}: {exc}", now)
         return True
 
     def event(self, text: str, now: float) -> None:
@@ -189,6 +206,23 @@ class Supervisor:
                 f"[{arm.JOINT_LOWER[i]:g}, {arm.JOINT_UPPER[i]:g}] +- {self.config.joint_margin:g} rad"
             )
         return None
+
+    def check_tensions(self, tension: np.ndarray) -> str | None:
+        """Reason if a measured tension (N, shape (15,)) is outside [-margin, MAX_TENSION + margin]."""
+        m = self.config.tension_margin
+        out = (tension < -m) | (tension > arm.MAX_TENSION + m)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            return (
+                f"measured tension of {arm.MUSCLE_NAMES[i]} is {tension[i]:g} N, outside "
+                f"[{-m:g}, {arm.MAX_TENSION[i] + m:g}] N"
+            )
+        return None
+
+    def clear_timing(self) -> None:
+        """Forget the late-feedback window (a fault reset starts it afresh)."""
+        self._late.clear()
+        self._n_late = 0
 
     def note_feedback_timing(self, late: int, accepted: int) -> str | None:
         """Account ``accepted`` feedback packets of which ``late`` were late; reason if over the limit."""

@@ -1,0 +1,435 @@
+"""Driver faults found in review, each against a fake hub over real UDP on loopback.
+
+``RawHub`` is a hand-driven hub: one socket, packets sent by the test, so that each case
+can make the hub say exactly what a faulty hub would (no feedback yet, a new session, an
+absurd tension, "command time-out"). The driver's clock is passed in (``now``), so the
+timing guards are exact; the sockets are waited on with time-outs, never fixed sleeps.
+"""
+
+from __future__ import annotations
+
+import errno
+import select
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from ltdm_driver.core import DriverConfig, DriverCore
+from ltdm_driver.safety import SafetyConfig, State, Supervisor
+from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+from ltdm_msgs_py import arm, wire
+
+NO_ECHO = 0xFFFFFFFF
+
+
+class RawHub:
+    """A fake hub on 127.0.0.1: the test sends its HELLO_ACKs and FEEDBACKs by hand."""
+
+    def __init__(self, session: int = 0xABC0001) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.session = session
+        self.peer = None
+        self._seq = 0
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def receive(self, timeout: float = 10.0, until=None) -> list:
+        """Every packet from the driver, waiting up to ``timeout`` s for the first (or for ``until``)."""
+        got: list = []
+        deadline = time.monotonic() + timeout
+        while True:
+            wait = 0.0 if got and until is None else max(0.0, deadline - time.monotonic())
+            if not select.select([self.sock], [], [], wait)[0]:
+                if until is None or until(got) or time.monotonic() >= deadline:
+                    return got
+                continue
+            data, self.peer = self.sock.recvfrom(4096)
+            got.append(wire.decode(data))
+            if until is not None and until(got):
+                return got
+
+    def _seqno(self) -> int:
+        s = self._seq
+        self._seq = (s + 1) & 0xFFFFFFFF
+        return s
+
+    def ack(self, host_session: int, session: int | None = None) -> None:
+        s = self.session if session is None else session
+        self.sock.sendto(wire.HelloAck(s, self._seqno(), 0, 1, host_session, "raw hub").encode(), self.peer)
+
+    def feedback(self, *, tension=None, status: int = 0, command_seq: int = NO_ECHO) -> None:
+        fb = wire.Feedback(
+            self.session, self._seqno(), command_seq, status, 0, 0, 0,
+            np.array(arm.MIN_TENSION) if tension is None else np.asarray(tension, float),
+            np.zeros(15), np.zeros(15), np.array(arm.JOINT_MID), np.zeros(7), [0] * 15,
+        )  # fmt: skip
+        self.sock.sendto(fb.encode(), self.peer)
+
+
+def deliver(core: DriverCore, send, now: float, timeout: float = 10.0) -> None:
+    """``send()`` one datagram to the driver, wait until it is there, then one step at ``now``."""
+    send()
+    assert select.select([core.link.fileno()], [], [], timeout)[0], "the datagram never arrived"
+    core.step(now)
+
+
+def step_until(core: DriverCore, pred, now: float, timeout: float = 10.0, dt: float = 0.001) -> float:
+    """Step ``core`` with a synthetic clock from ``now`` (dt per step) until ``pred()``; the clock."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, core.stats()
+        now += dt
+        core.step(now)
+        if not pred():
+            select.select([core.link.fileno()], [], [], 0.01)
+    return now
+
+
+@pytest.fixture
+def raw():
+    hub = RawHub()
+    core = DriverCore(DriverConfig(hub_port=hub.port, late_after_s=0.005))
+    core.open()
+    now = 100.0
+    core.step(now)  # HELLO
+    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
+    hub.ack(hello.session)
+    now = step_until(core, lambda: core.state is State.CONNECTED, now)
+    try:
+        yield hub, core, now
+    finally:
+        core.close()
+        hub.close()
+
+
+def commands(packets) -> list:
+    return [p for p in packets if isinstance(p, wire.Command)]
+
+
+def test_enable_needs_a_feedback_of_the_current_session(raw):
+    """A HELLO_ACK opens the session but measures nothing: no enable before the first feedback."""
+    hub, core, now = raw
+    assert core.latest is None
+    ok, msg = core.enable(True, now)
+    assert not ok and "no fresh feedback" in msg and core.state is State.CONNECTED
+    core.step(now + 0.001)
+    assert not any(c.flags & wire.FLAG_ENABLE for c in commands(hub.receive()))
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now) == (True, "enabled")
+
+
+def test_a_restarted_hub_needs_its_own_feedback_before_a_reset(raw):
+    """The old session's feedback says nothing about the new one: reset() waits for the new one's."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now)[0]
+    hub.session = 0xBBB0002  # the hub restarted: a new session
+    hub.ack(core.session)
+    now = step_until(core, lambda: core.state is State.FAULT, now)
+    assert "hub restarted" in core.safety.fault_reason and core.latest is None
+    ok, msg = core.reset(now)
+    assert not ok and "no fresh feedback from the hub's current session" in msg
+    hub.receive()
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.reset(now) == (True, "fault reset") and core.state is State.CONNECTED
+
+
+def test_no_feedback_after_the_session_opened_faults_within_the_timeout(raw):
+    hub, core, now = raw
+    timeout = core.config.safety.feedback_timeout_s
+    core.step(now + 0.5 * timeout)
+    assert core.state is State.CONNECTED
+    core.step(now + 1.5 * timeout)
+    assert core.state is State.FAULT and "no valid feedback" in core.safety.fault_reason
+
+
+@pytest.mark.parametrize("bad", [1e6, -80.0, 4.0])  # x MAX_TENSION for the last
+def test_an_absurd_measured_tension_faults_and_names_the_channel(raw, bad):
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now)[0]
+    tension = np.array(arm.MIN_TENSION)
+    tension[3] = bad * arm.MAX_TENSION[3] if bad == 4.0 else bad
+    hub.feedback(tension=tension)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT
+    assert arm.MUSCLE_NAMES[3] in core.safety.fault_reason and "measured tension" in core.safety.fault_reason
+    assert not core.reset(now)[0]  # the cause is still there
+    cmds = commands(hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got)))
+    assert not cmds[-1].flags & wire.FLAG_ENABLE
+
+
+def _enable_and_first_command(hub, core, now):
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    assert core.enable(True, now)[0]
+    core.submit_command(np.array(arm.MIN_TENSION) + 5.0, now)
+    now += 0.001
+    core.step(now)
+    (cmd,) = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ENABLE]
+    return cmd, now
+
+
+@pytest.mark.parametrize(
+    ("status", "why"),
+    [
+        (wire.STATUS_COMMAND_TIMEOUT, "command_timeout"),
+        (wire.STATUS_ENABLED | wire.STATUS_COMMAND_REJECTED, "command_rejected"),
+        (0, "does not report itself enabled"),
+    ],
+)
+def test_a_hub_that_does_not_apply_the_enabled_commands_faults(raw, status, why):
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=status, command_seq=cmd.seq)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT and why in core.safety.fault_reason, core.safety.fault_reason
+
+
+def test_feedback_on_commands_from_before_the_enable_is_no_fault(raw):
+    """The hub answers the pre-enable commands unenabled: that is right, not a fault."""
+    hub, core, now = raw
+    hub.feedback(status=wire.STATUS_COMMAND_TIMEOUT)  # before any command: the hub waits
+    now = step_until(core, lambda: core.latest is not None, now)
+    old = commands(hub.receive())[-1]
+    assert core.enable(True, now)[0]
+    hub.feedback(status=0, command_seq=old.seq)
+    now = step_until(core, lambda: core.latest.command_seq == old.seq, now)
+    assert core.state is State.ENABLED
+    cmd = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ENABLE][0]
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core.latest.command_seq == cmd.seq, now)
+    assert core.state is State.ENABLED and core._enable_confirmed
+    # ... and once confirmed, the confirmation has no time-out
+    limit = core.config.safety.command_timeout_s + core.config.safety.feedback_timeout_s
+    fb = lambda: hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)  # noqa: E731
+    deliver(core, fb, core._enabled_at + 0.8 * core.config.safety.feedback_timeout_s)
+    deliver(core, fb, core._enabled_at + 1.5 * core.config.safety.feedback_timeout_s)
+    deliver(core, fb, core._enabled_at + 2 * limit)
+    assert core.state is State.ENABLED, core.safety.fault_reason
+
+
+def test_a_hub_that_never_confirms_the_enable_faults_after_the_timeouts(raw):
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    cfg = core.config.safety
+    limit = cfg.command_timeout_s + cfg.feedback_timeout_s
+    old = lambda: hub.feedback(command_seq=(cmd.seq - 1) & 0xFFFFFFFF)  # noqa: E731 - on no enabled command
+    t0 = core._enabled_at
+    for t in (0.3, 0.6, 0.9):  # feedback keeps coming (no feedback time-out), unconfirmed
+        deliver(core, old, t0 + t * limit)
+        assert core.state is State.ENABLED, core.safety.fault_reason
+    deliver(core, old, t0 + 1.1 * limit)
+    assert core.state is State.FAULT and "applied none of the enabled commands" in core.safety.fault_reason
+
+
+def test_a_reset_after_a_late_feedback_fault_starts_the_window_afresh():
+    hub = RawHub()
+    core = DriverCore(
+        DriverConfig(
+            hub_port=hub.port, late_after_s=0.005, safety=SafetyConfig(late_limit=2, late_window=1000)
+        )
+    )
+    core.open()
+    try:
+        now = 10.0
+        core.step(now)
+        (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
+        hub.ack(hello.session)
+        now = step_until(core, lambda: core.state is State.CONNECTED, now)
+        for _ in range(4):  # 20 ms apart: 3 late > limit 2
+            hub.feedback()
+            now = step_until(
+                core, lambda n=core.link.stats.rx_valid: core.link.stats.rx_valid > n, now, dt=0.02
+            )
+        assert core.state is State.FAULT and "late feedback" in core.safety.fault_reason
+        assert core.reset(now) == (True, "fault reset")
+        for _ in range(5):  # on time now: no fault from the old samples
+            hub.feedback()
+            now = step_until(core, lambda n=core.link.stats.rx_valid: core.link.stats.rx_valid > n, now)
+        assert core.state is State.CONNECTED, core.safety.fault_reason
+    finally:
+        core.close()
+        hub.close()
+
+
+def test_close_sends_a_safe_command_when_the_owner_drove_step(raw):
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now)[0]
+    core.submit_command(np.array(arm.MIN_TENSION) + 50.0, now)
+    core.step(now + 0.001)
+    assert commands(hub.receive())[-1].flags & wire.FLAG_ENABLE
+    core.close()
+    last = commands(hub.receive())[-1]
+    assert not last.flags & wire.FLAG_ENABLE and np.array_equal(last.tensions, arm.MIN_TENSION)
+    assert core.state is State.CONNECTED
+
+
+# ------------------------------------------------------------------ against the hub emulator
+
+
+def _wait(pred, timeout=15.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+@pytest.fixture
+def emulated():
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.05, seed=3)).start()
+    core = DriverCore(
+        DriverConfig(hub_port=hub.address[1], late_after_s=0.05, safety=SafetyConfig(late_limit=1000))
+    )
+    stop = threading.Event()
+
+    def controller():
+        while not stop.is_set():
+            core.submit_command(np.array(arm.MIN_TENSION) + 20.0)
+            stop.wait(0.002)
+
+    try:
+        core.start()
+        threading.Thread(target=controller, daemon=True).start()
+        assert _wait(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
+        assert core.enable(True)[0]
+        assert _wait(lambda: core._enable_confirmed), core.stats()
+        yield hub, core
+    finally:
+        stop.set()
+        core.close()
+        hub.stop()
+
+
+def _enabled_after(hub, t0: float) -> list:
+    return [r for r in list(hub.received) if r.t > t0 and r.command.flags & wire.FLAG_ENABLE]
+
+
+def test_commands_that_stop_reaching_the_hub_fault_the_driver(emulated):
+    """The hub holds pretension and says so (command time-out): the driver faults, and when the
+    link heals the hub gets no enabled command again (no jump past the slew limit)."""
+    hub, core = emulated
+    hub.set_faults(drop_rx=1.0)
+    assert _wait(lambda: core.state is State.FAULT), core.stats()
+    assert "command_timeout" in core.safety.fault_reason
+    t_fault = time.monotonic()
+    hub.clear_faults()
+    assert _wait(lambda: any(r.t > t_fault for r in list(hub.received)))
+    assert not _enabled_after(hub, t_fault)
+
+
+def test_failing_sends_fault_the_driver_with_the_os_error(emulated):
+    hub, core = emulated
+    real = core.link._sock
+
+    class Refusing:  # the OS refuses every datagram (as a full send buffer does)
+        def sendto(self, data, addr):
+            raise OSError(errno.ENOBUFS, "No buffer space available")
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    core.link._sock = Refusing()
+    try:
+        assert _wait(lambda: core.state is State.FAULT), core.stats()
+        assert "command sends in a row failed" in core.safety.fault_reason
+        assert "No buffer space" in core.safety.fault_reason
+    finally:
+        core.link._sock = real
+
+
+def test_a_failing_state_callback_faults_and_the_loop_keeps_the_arm_safe(emulated):
+    hub, core = emulated
+
+    def broken(state):
+        raise RuntimeError("publisher gone")
+
+    core.on_state = broken
+    assert _wait(lambda: core.state is State.FAULT), core.stats()
+    assert "state callback failed: RuntimeError: publisher gone" in core.safety.fault_reason
+    t_fault = time.monotonic()
+    n = len(hub.received)
+    assert _wait(lambda: len(hub.received) > n + 20)  # the loop lives: commands keep coming
+    assert core._thread.is_alive() and core.counters["callback_errors"] >= 1
+    assert not _enabled_after(hub, t_fault + 0.01)
+
+
+def test_a_failing_cycle_faults_and_the_loop_sends_pretension(emulated):
+    hub, core = emulated
+    real = core.link.receive
+    calls = []
+
+    def once_broken(now):
+        if not calls:
+            calls.append(now)
+            raise ValueError("injected")
+        return real(now)
+
+    core.link.receive = once_broken
+    assert _wait(lambda: core.state is State.FAULT), core.stats()
+    assert core.safety.fault_reason == "driver cycle failed: ValueError: injected"
+    t_fault = time.monotonic()
+    n = len(hub.received)
+    assert _wait(lambda: len(hub.received) > n + 20)
+    assert core._thread.is_alive() and core.counters["cycle_errors"] == 1
+    assert not _enabled_after(hub, t_fault + 0.01)
+
+
+def test_a_failing_transition_listener_does_not_stop_the_state_machine():
+    def listener(tr):
+        raise RuntimeError("log gone")
+
+    sup = Supervisor(SafetyConfig(), listener)
+    assert sup.transition(State.CONNECTED, "up", 1.0)
+    sup.fault("a guard", 2.0)
+    assert sup.state is State.FAULT and sup.fault_reason == "a guard" and sup.callback_errors == 2
+    assert "transition callback failed: RuntimeError: log gone" in sup.events[-1][1]
+
+
+def test_every_safety_limit_is_a_driver_parameter_with_the_same_default():
+    import dataclasses
+
+    from ltdm_driver.params import DRIVER_PARAMS, config_from_params
+
+    names = {f.name for f in dataclasses.fields(SafetyConfig)}
+    assert names <= set(DRIVER_PARAMS.by_name), names - set(DRIVER_PARAMS.by_name)
+    assert config_from_params({}).safety == SafetyConfig()
+    over = config_from_params({"tension_margin": 5.0, "max_send_errors": 3}).safety
+    assert (over.tension_margin, over.max_send_errors) == (5.0, 3)
+
+
+def test_a_flood_of_datagrams_cannot_hold_a_cycle(raw):
+    """A cycle reads a bounded number of datagrams; the watchdogs run after each."""
+    from ltdm_driver.link import MAX_DATAGRAMS_PER_RECEIVE
+
+    hub, core, now = raw
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        target = ("127.0.0.1", core.link.local_address[1])
+        n = 3 * MAX_DATAGRAMS_PER_RECEIVE
+        for _ in range(n):
+            stranger.sendto(b"\x00" * 64, target)
+        deadline = time.monotonic() + 10
+        before = core.link.stats.rx_datagrams
+        core.step(now + 0.001)
+        assert core.link.stats.rx_datagrams - before <= MAX_DATAGRAMS_PER_RECEIVE
+        while core.link.stats.rx_foreign_source < n and time.monotonic() < deadline:
+            core.step(now + 0.001)  # the rest are read in the next cycles
+        assert core.link.stats.rx_foreign_source == n
+    finally:
+        stranger.close()
