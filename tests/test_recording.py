@@ -428,3 +428,196 @@ def test_bad_inputs_raise_control_error(tmp_path, log_file):
         read_log(empty)
     with pytest.raises(ControlError, match="array sizes"), Recorder(tmp_path / "x.mcap") as rec:
         rec.write_step(0.0, **{**_step(np.random.default_rng(0)), "command": np.zeros(14)})
+
+
+# ------------------------------------------------------------------ trials cut short, and odd logs
+
+
+def test_a_paused_trial_reads_back_incomplete_and_apart_from_its_repeat(tmp_path):
+    """A trial paused half-way and repeated after resume(): the partial run is its own
+    incomplete trial without a summary; the repeat of the same k is the complete one."""
+    from ltdm_bringup.runner import make_config
+    from ltdm_control.analysis import analyze
+    from ltdm_control.build import build_session, control_model
+    from ltdm_control.session import drive
+    from ltdm_sim.plant import ArmPlant
+    from ltdm_sim.sim_node import plant_config_from_params
+
+    cfg = make_config(
+        {"experiment.iterations": 2, "trajectory.duration": 0.6, "experiment.return_mode": "reset"}
+    )
+    pc = plant_config_from_params(cfg.sim)
+    plant = ArmPlant(pc)
+    path = tmp_path / "paused.mcap"
+    with Recorder(path) as rec:
+        s = build_session(cfg.control, model=control_model(dt=pc.dt), recorder=rec)
+        m = plant.reset(np.asarray(s.q0))
+        s.start()
+        m, _ = drive(s, plant, m, until=lambda s: s.k == 1 and s.phase == "running" and s._i == 150)
+        s.pause()
+        s.resume()
+        m, _ = drive(s, plant, m)
+        assert s.phase == "done" and s.k == 2
+    log = read_log(path)
+    assert log.iterations == [(0, True), (1, False), (1, True)]
+    t0, t_cut, t1 = log.trials
+    assert len(t_cut) == 150 and t_cut.summary is None and not t_cut.complete
+    assert len(t0) == len(t1) == s.n and t1.summary is not None and t1.summary["iteration"] == 1
+    assert t_cut.t[-1] < t1.t[0]
+    (run,) = analyze([path]).runs
+    assert [m.k for m in run.metrics] == [0, 1] and [m.samples for m in run.metrics] == [s.n, s.n]
+
+
+@pytest.mark.parametrize(
+    ("after", "complete"),
+    [("returning 5", True), ("done 5", True), ("paused 4", False), ("stopped 4", False), ("idle", False)],
+)
+def test_bag_experiment_states_tell_a_complete_trial_from_a_cut_one(tmp_path, after, complete):
+    """In a bag the controller's own EXPERIMENT_STATE topic ends a trial: "returning k+1" or
+    "done k+1" after a complete one; "paused k", "stopped k" or "idle" after one cut short."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    types = plain_types()
+    path = tmp_path / "bag"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        state = w.add_connection(
+            topics.EXPERIMENT_STATE.name, topics.EXPERIMENT_STATE.type, typestore=types.store
+        )
+        ee = w.add_connection(topics.EE_MEASURED.name, topics.EE_MEASURED.type, typestore=types.store)
+        eed = w.add_connection(topics.EE_DESIRED.name, topics.EE_DESIRED.type, typestore=types.store)
+        w.write(state, 0, types.serialize(convert.string_msg("running 4")))
+        for i in range(20):
+            t = 1_000_000 * (i + 1)
+            w.write(ee, t, types.serialize(convert.point_stamped_msg(t, np.zeros(3), ns=True)))
+            w.write(eed, t, types.serialize(convert.point_stamped_msg(t, np.ones(3) * 1e-3, ns=True)))
+        w.write(state, 25_000_000, types.serialize(convert.string_msg(after)))
+    log = read_log(path)
+    assert log.iterations == [(4, complete)] and len(log.trials[0]) == 20
+
+
+def test_trials_without_steps_between_trials_with_steps_are_no_crash(tmp_path):
+    """Trials begun and ended without a step (stopped at once) leave no empty arrays behind
+    that a later trial trips over."""
+    from ltdm_control.analysis import analyze
+
+    path = tmp_path / "empty.mcap"
+    rng = np.random.default_rng(4)
+    with Recorder(path) as rec:
+        for k, steps in enumerate((100, 0, 0, 50)):
+            t0 = 1.0 * k
+            rec.begin_iteration(k, t0)
+            for i in range(steps):
+                rec.write_step(t0 + i * 1e-3, **_step(rng))
+            rec.end_iteration(k, t0 + 0.2)
+    log = read_log(path)
+    assert [len(tr) for tr in log.trials] == [100, 0, 0, 50]
+    (run,) = analyze([path]).runs
+    assert [m.k for m in run.metrics] == [0, 3]
+
+
+def test_a_trial_without_valid_hand_samples_is_reported_and_the_others_analysed(tmp_path):
+    from ltdm_control.analysis import analyze
+
+    path = tmp_path / "lost_marker.mcap"
+    rng = np.random.default_rng(6)
+    with Recorder(path) as rec:
+        for k in range(3):
+            rec.begin_iteration(k, 1.0 * k)
+            for i in range(40):
+                step = _step(rng)
+                if k == 1:
+                    step["ee"] = np.full(3, np.nan)  # the hand's sensor lost for the whole trial
+                rec.write_step(1.0 * k + i * 1e-3, **step)
+            rec.end_iteration(k, 1.0 * k + 0.05)
+    (run,) = analyze([path]).runs
+    assert [m.samples for m in run.metrics] == [40, 0, 40]
+    assert np.isnan(run.metrics[1].mean_mm) and np.isfinite(run.metrics[2].mean_mm)
+
+
+def test_close_after_a_failed_write_closes_the_file(tmp_path):
+    """A write error (the disk full) is raised by close() too, and the file is closed all the same."""
+    path = tmp_path / "full.mcap"
+    rng = np.random.default_rng(8)
+    rec = Recorder(path, chunk_size=16 * 1024)
+    fd = rec._f.fileno()
+    full = os.open("/dev/full", os.O_WRONLY)  # every write: ENOSPC
+    try:
+        os.dup2(full, fd)
+    finally:
+        os.close(full)
+    rec.begin_iteration(0, 0.0)
+    with pytest.raises(ControlError, match="writing the log failed"):
+        for i in range(5000):
+            rec.write_step(i * 1e-3, **_step(rng))
+        rec.sync()
+    with pytest.raises(ControlError, match="writing the log failed"):
+        rec.close()
+    assert rec._f.closed
+    with pytest.raises(OSError):
+        os.fstat(fd)  # the descriptor is gone, not left open
+    rec.close()  # a second close is a no-op
+
+
+def test_a_log_without_its_summary_section_reads_as_truncated(tmp_path, log_file):
+    """DataEnd reached the file, the summary and the footer did not: the trials are all there,
+    and the log says it was cut."""
+    whole, expected = log_file
+    data = whole.read_bytes()
+    data_end = data.rindex(bytes([0x0F]) + (4).to_bytes(8, "little") + bytes(4))
+    for cut in (data_end + 13, data_end + 13 + 50, len(data) - 1):
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(data[:cut])
+        log = read_log(part)
+        assert log.truncated, cut
+        _check_trials(log, expected)
+    assert not read_log(whole).truncated
+
+
+@pytest.mark.parametrize("wall_clock", [False, True], ids=["sim-time bag", "wall-clock bag"])
+def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_right(tmp_path, wall_clock):
+    """`ros2 bag record` logs receive times: on the wall clock (without --use-sim-time), while the
+    lock-step sim stamps its messages with sim time running 4x faster; with --use-sim-time, later
+    than the stamp by the delivery latency. The experiment states and the headerless command
+    land on the stamp axis at the sample they were sent for."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    types = plain_types()
+    wall0 = 1_765_000_000 * 10**9 if wall_clock else 0
+    rate = 0.25 if wall_clock else 1.0  # wall s per sim s
+
+    def log_time(stamp, extra_us):
+        return int(wall0 + stamp * rate + 300_000 + extra_us * 1000)  # + 0.3 ms latency
+
+    path = tmp_path / "bag"
+    n, expected = 200, {}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = {
+            tp.name: w.add_connection(tp.name, tp.type, typestore=types.store)
+            for tp in (topics.EE_MEASURED, topics.EE_DESIRED, topics.TENSION_COMMAND, topics.EXPERIMENT_STATE)
+        }
+
+        def put(topic, stamp, extra_us, msg):
+            w.write(c[topic.name], log_time(stamp, extra_us), types.serialize(msg))
+
+        t = 0
+        for k in range(2):
+            for i in range(2 * n):  # the return phase, then the trial
+                t += 1_000_000
+                put(topics.EE_MEASURED, t, 0, convert.point_stamped_msg(t, np.full(3, t * 1e-12), ns=True))
+                put(topics.EE_DESIRED, t, 1, convert.point_stamped_msg(t, np.zeros(3), ns=True))
+                # the controller's state, while it answers the sample t, before the command
+                if i == n:
+                    put(topics.EXPERIMENT_STATE, t, 20, convert.string_msg(f"running {k}"))
+                if i == 2 * n - 1:
+                    put(topics.EXPERIMENT_STATE, t, 20, convert.string_msg(f"returning {k + 1}"))
+                cmd = np.full(15, 3.0 + (t // 1_000_000) % 100)
+                put(topics.TENSION_COMMAND, t, 40, convert.tension_command_msg(cmd))
+                if i >= n:
+                    expected.setdefault(k, []).append((t, cmd))
+    log = read_log(path)
+    assert log.iterations == [(0, True), (1, True)]
+    for tr in log.trials:
+        rows = expected[tr.k]
+        assert len(tr) == n, (tr.k, len(tr))
+        np.testing.assert_allclose(tr.t, [t * 1e-9 for t, _ in rows], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(tr.command, np.array([cmd for _, cmd in rows]))

@@ -160,3 +160,46 @@ def test_stop_mid_trial_holds_the_arm_where_it_is(world):
             m = plant.step(s.on_measurement(m))
         assert s.phase == "stopped" and s.controller.iteration == 0
         assert np.abs(np.array(m.q) - q_stop).max() < 0.02, mode
+
+
+def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp_path):
+    """With the recorder's writer thread, a trial's last chunk is written after end_iteration
+    returns; the session waits for it (sync) before it learns. Here that write fails (the disk
+    full): the session stops, and the controller has not learned from the trial."""
+    import os
+
+    from ltdm_control.logread import read_log
+    from ltdm_control.recording import Recorder
+
+    model, traj = world
+    path = tmp_path / "full.mcap"
+    rec = Recorder(path, background=True)
+    s = build_session(
+        {"experiment.iterations": 2, "experiment.return_mode": "reset"},
+        model=model, trajectory=traj, recorder=rec,
+    )  # fmt: skip
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+    u_f = []
+
+    def fill_the_disk_at_the_last_sample(steps, sess):
+        if sess.phase == "running" and sess._i == sess.n - 1:
+            rec.sync()  # the trial so far is in the file
+            u_f.append(sess.controller.state_dict()["u_f"].copy())
+            full = os.open("/dev/full", os.O_WRONLY)  # every later write: ENOSPC
+            os.dup2(full, rec._f.fileno())
+            os.close(full)
+            return False
+        return None
+
+    m, _ = drive(s, plant, m, on_step=fill_the_disk_at_the_last_sample)
+    assert u_f, "the trial never reached its last sample"
+    s.on_measurement(m)  # the last sample: the trial ends, its end cannot be written
+    assert s.phase == "stopped" and s.k == 0 and s.summaries == []
+    assert s.controller.iteration == 0
+    np.testing.assert_array_equal(s.controller.state_dict()["u_f"], u_f[0])  # nothing learned
+    with pytest.raises(ControlError):
+        rec.close()
+    log = read_log(path)
+    assert log.iterations == [(0, False)]

@@ -82,12 +82,17 @@ def _readonly(a):
 
 
 def trial_metrics(trial: Trial) -> IterationMetrics:
-    """Metrics of one trial (NaN samples excluded)."""
+    """Metrics of one trial (NaN samples excluded).
+
+    A trial without one valid end-effector sample (the hand's sensor lost throughout) has
+    ``samples == 0`` and NaN hand metrics: it stays in the table, and the other trials of the
+    log are still analysed.
+    """
     err = ee_error_mm(trial.ee, trial.ee_desired)
     ok = np.isfinite(err)
     e = err[ok]
     if e.size == 0:
-        raise ControlError(f"iteration {trial.k}: no valid end-effector samples")
+        e = np.full(1, np.nan)
     dl = 1000.0 * (np.asarray(trial.length, float) - np.asarray(trial.length_desired, float))
     with np.errstate(invalid="ignore"), _quiet():
         m_rms = np.sqrt(np.nanmean(dl**2, axis=0)) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
@@ -96,7 +101,7 @@ def trial_metrics(trial: Trial) -> IterationMetrics:
     L = 1000.0 * arm.ARM_LENGTH
     return IterationMetrics(
         k=int(trial.k),
-        samples=int(e.size),
+        samples=int(ok.sum()),
         mean_mm=float(e.mean()),
         rms_mm=float(np.sqrt(np.mean(e**2))),
         max_mm=float(e.max()),

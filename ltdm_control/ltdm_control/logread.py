@@ -170,6 +170,38 @@ def _read_str(buf, pos):
 Batch = tuple[dict[str, _Channel], int]
 
 
+def _has_footer(fh, size: int) -> bool:
+    """Whether the file ends with a footer record and the closing magic."""
+    tail = 9 + 20 + len(MAGIC)  # footer: opcode, length, summary start, offset start, CRC
+    if size < tail + len(MAGIC):
+        return False
+    here = fh.tell()
+    try:
+        fh.seek(size - tail)
+        data = fh.read(tail)
+    finally:
+        fh.seek(here)
+    op, length = struct.unpack_from("<BQ", data, 0)
+    return op == 0x02 and length == 20 and data[-len(MAGIC) :] == MAGIC
+
+
+def _ends_trial(k: int, state: str) -> bool:
+    """Whether experiment state ``state``, right after "running k", says trial k ran to its end.
+
+    Our logs: "done k" (cut short: "abandoned k"). The controller's EXPERIMENT_STATE topic in a
+    bag: the phase and the next iteration, "returning k+1" or "done k+1" after a complete
+    trial; "paused k", "stopped k" or "idle" after one cut short.
+    """
+    word, _, num = state.partition(" ")
+    try:
+        n = int(num)
+    except ValueError:
+        return False
+    if word == "done":
+        return n in (k, k + 1)
+    return word in ("returning", "running") and n > k
+
+
 class _McapSource:
     """Sequential MCAP reader that tolerates a truncated tail.
 
@@ -203,7 +235,9 @@ class _McapSource:
                     self.truncated = True
                     break
                 if op == 0x0F:
-                    ended = True
+                    # DataEnd: the summary section and the footer must follow, else the
+                    # writer did not finish (what came before it is complete, though)
+                    ended = _has_footer(fh, n)
                     break
                 body = fh.read(length)
                 if op == 0x06:
@@ -363,10 +397,14 @@ class _BagSource:
 # ============================================================================= decoding
 
 
-def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
-    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time."""
-    ts_all, blocks_all = [], [[] for _ in range(n_blocks)]
+def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int, log_times: list | None = None):
+    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time.
+
+    ``log_times``: a list that receives the log times (M,) in the same order.
+    """
+    ts_all, blocks_all, logs_all = [], [[] for _ in range(n_blocks)], []
     for log_t, rows in ch.rows():
+        logs_all.append(log_t)
         try:
             if layout is None:
                 raise ConversionError("no fixed layout")
@@ -377,9 +415,13 @@ def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int):
         for i, b in enumerate(blocks):
             blocks_all[i].append(b)
     if not ts_all:
+        if log_times is not None:
+            log_times.append(np.zeros(0, np.int64))
         return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in range(n_blocks)]
     ts = np.concatenate(ts_all)
     order = np.argsort(ts, kind="stable")
+    if log_times is not None:
+        log_times.append(np.concatenate(logs_all)[order])
     return ts[order], [np.concatenate(b)[order] for b in blocks_all]
 
 
@@ -466,7 +508,9 @@ class _Series:
         i = int(np.searchsorted(ts, cut, side="left"))
         if keep_last and i > 0:
             i -= 1
-        if i:
+        if i >= len(ts):  # everything goes: hold no empty arrays (the cheap exits read [0])
+            self.ts, self.vals = [], [[] for _ in self.vals]
+        elif i:
             self.ts, self.vals = [ts[i:].copy()], [[v[i:].copy()] for v in vals]
 
 
@@ -552,7 +596,7 @@ class LogStream:
         try:
             for batch, latest in src.batches():
                 asm.add(batch)
-                for trial in asm.ready(latest):
+                for trial in asm.ready(asm.latest_stamp(latest)):
                     if not checked:
                         self._check_required(asm)
                         checked = True
@@ -593,6 +637,14 @@ class _Assembler:
         self.types = plain_types()
         self.first_ee: int | None = None
         self.last_ee: int | None = None
+        # Bags: log times are the recorder's receive times, on its own clock (the wall clock,
+        # unless `ros2 bag record --use-sim-time`), while the samples are placed by their header
+        # stamps (the sim's clock). Once a hand message's log time differs from its stamp, the
+        # log times of the experiment states and of the headerless topics (command, activation)
+        # are put on the stamp axis: the stamp of the latest hand message received before.
+        self.map_log_times = False
+        self._ee_log = np.zeros(0, np.int64)  # this batch's hand messages by log time (+ the last before)
+        self._ee_stamp = np.zeros(0, np.int64)
 
     def seen(self, topic: str) -> bool:
         if topic == topics.EE_MEASURED.name:
@@ -601,8 +653,18 @@ class _Assembler:
             return self.series[topic][0].seen
         return topic == topics.ITERATION.name and bool(self.summaries)
 
-    def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int):
-        ts, vals = _decode_rows(ch, self.layouts.get(topic.name), n_blocks)
+    def _to_stamps(self, log_t: np.ndarray) -> np.ndarray:
+        """Log times (M,) ns -> the stamp of the latest hand message logged at or before each.
+
+        Before the first hand message: the first one's stamp (none at all: unchanged).
+        """
+        if not self.map_log_times or not len(self._ee_log):
+            return log_t
+        i = np.searchsorted(self._ee_log, log_t, side="right") - 1
+        return self._ee_stamp[np.clip(i, 0, None)]
+
+    def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int, log_times=None):
+        ts, vals = _decode_rows(ch, self.layouts.get(topic.name), n_blocks, log_times)
         self.count(len(ts))
         for v in vals:
             if len(ts) and v.shape[1:] != (width,):
@@ -615,7 +677,9 @@ class _Assembler:
         """Decode one batch of raw messages into the series, summaries and events."""
         ch = batch.get(topics.EE_MEASURED.name)
         if ch:
-            ts, vals = self._decode(ch, topics.EE_MEASURED, 1, 3)
+            logs: list = []
+            ts, vals = self._decode(ch, topics.EE_MEASURED, 1, 3, logs)
+            self._note_ee_clock(ts, logs[0])
             self.ee.add(ts, vals)
             if len(ts):
                 self.first_ee = int(ts[0]) if self.first_ee is None else min(self.first_ee, int(ts[0]))
@@ -623,7 +687,10 @@ class _Assembler:
         for topic, nb, width, _names in _SERIES:
             ch = batch.get(topic.name)
             if ch:
-                self.series[topic.name][0].add(*self._decode(ch, topic, nb, width))
+                ts, vals = self._decode(ch, topic, nb, width)
+                if topic.type == "std_msgs/msg/Float64MultiArray" and self.map_log_times:
+                    ts = self._to_stamps(ts)  # headerless: placed by log time, now on the stamp axis
+                self.series[topic.name][0].add(ts, vals)
         ch = batch.get(topics.ITERATION.name)
         if ch:
             _, (rows,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
@@ -633,12 +700,33 @@ class _Assembler:
         if ch:
             new = []
             for t, rows in ch.rows():
-                for ti, row in zip(t, rows, strict=True):
+                for ti, row in zip(self._to_stamps(t), rows, strict=True):
                     new.append((int(ti), self.types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
             self.events.extend(new)
             self.events.sort(key=lambda e: e[0])
 
+    def _note_ee_clock(self, stamps: np.ndarray, log_t: np.ndarray) -> None:
+        """Keep this batch's hand messages by log time (see ``map_log_times``)."""
+        if not len(stamps):
+            return
+        if not self.map_log_times:
+            if not (log_t != stamps).any():  # our own logs: log time = stamp, nothing to map
+                return
+            self.map_log_times = True
+        order = np.argsort(log_t, kind="stable")
+        keep = slice(-1, None) if len(self._ee_log) else slice(0, 0)  # the last one before this batch
+        self._ee_log = np.concatenate([self._ee_log[keep], log_t[order]])
+        self._ee_stamp = np.concatenate([self._ee_stamp[keep], stamps[order]])
+
+    def latest_stamp(self, latest: int | None) -> int | None:
+        """The latest log time read (ns), on the axis the trials are cut on."""
+        if latest is None or not self.map_log_times:
+            return latest
+        return int(self._to_stamps(np.array([latest], np.int64))[0])
+
     def _spans(self, final: bool) -> list[tuple[int, int, int, bool]]:
+        # A trial ends at the next experiment state; it is complete only if that state says it
+        # ran to its end (see _ends_trial), not if it was paused, stopped or abandoned.
         """(k, start ns, end ns, complete) of every trial whose end is known (all if ``final``)."""
         starts = [(i, t, s) for i, (t, s) in enumerate(self.events) if s.startswith("running ")]
         t_end = self.last_ee + 1 if self.last_ee is not None else 0
@@ -651,7 +739,8 @@ class _Assembler:
             except (IndexError, ValueError):
                 raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
             if i + 1 < len(self.events):
-                spans.append((k, t, self.events[i + 1][0] + 1, True))
+                t_next, s_next = self.events[i + 1]
+                spans.append((k, t, t_next + 1, _ends_trial(k, s_next)))
             elif final:
                 spans.append((k, t, t_end, False))
         return spans
@@ -666,8 +755,7 @@ class _Assembler:
             self.iterations.append((k, complete))
             if self.only is None or k in self.only:
                 yield self._trial(k, t0, t1, complete)
-            if complete:
-                self._forget(t1)
+            self._forget(t1)
         if latest is not None:
             pending = spans[self.n_spans_done :]
             # data before the next trial's start is never needed again
@@ -686,7 +774,7 @@ class _Assembler:
         ee_t, (ee,) = self.ee.arrays()
         if not len(ee_t):
             ee = np.zeros((0, 3))
-        sel = (ee_t >= t0) & (ee_t < t1) if complete else ee_t >= t0
+        sel = (ee_t >= t0) & (ee_t < t1)  # a cut-off last trial's t1 is past the log's last sample
         t = ee_t[sel]
         out = {"ee": ee[sel]}
         for s, width, names in self.series.values():
@@ -700,7 +788,9 @@ class _Assembler:
                 col = v[np.clip(idx, 0, None)]
                 col[idx < 0] = np.nan
                 out[nm] = col
-        return Trial(k=k, complete=complete, t=t / 1e9, summary=self.summaries.get(k), **out)
+        # the summary of k belongs to the run of k that completed (a cut-short run has none)
+        summary = self.summaries.get(k) if complete else None
+        return Trial(k=k, complete=complete, t=t / 1e9, summary=summary, **out)
 
 
 def read_log(

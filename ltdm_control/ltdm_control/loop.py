@@ -91,10 +91,13 @@ class _MemoryRecorder:
         for f in self._FIELDS:
             rows[f].append(values[f])
 
-    def end_iteration(self, k: int, t: float, summary: Any = None) -> None:
-        if summary is not None:  # a completed trial (an abandoned one has no summary)
+    def end_iteration(self, k: int, t: float, summary: Any = None, *, complete: bool = True) -> None:
+        if complete and summary is not None:  # a completed trial (an abandoned one has no summary)
             self.trials.append({f: np.array(v) for f, v in self._rows.items()})
         self._rows = None
+
+    def sync(self) -> None:
+        """Nothing to wait for: the rows are in memory."""
 
 
 def run_experiment(

@@ -248,8 +248,8 @@ class Recorder:
             the calling thread before it returns.
             A write error (disk full ...) is raised as ControlError by the next call
             (``write_step`` included). With the writer thread a trial's last chunk reaches
-            the file a few ms after ``end_iteration`` returns (:meth:`sync` waits for it), so
-            a failure there surfaces in the next trial's first steps.
+            the file a few ms after ``end_iteration`` returns; :meth:`sync` waits for it (the
+            session does, once per trial, before it learns from the trial).
     """
 
     def __init__(
@@ -629,15 +629,25 @@ class Recorder:
             topics.ITERATION, t_ns, self._layouts[topics.ITERATION.name].encode(0, np.asarray(values, "<f8"))
         )
 
-    def end_iteration(self, k: int, t: float, summary: Mapping[str, float] | None = None) -> None:
-        """End trial ``k`` at ``t`` s: summary (optional), "done k", close the chunk, metadata, flush."""
+    def end_iteration(
+        self, k: int, t: float, summary: Mapping[str, float] | None = None, *, complete: bool = True
+    ) -> None:
+        """End trial ``k`` at ``t`` s: summary (optional), the end state, close the chunk, metadata, flush.
+
+        The end state is "done k" for a trial that ran to its end, "abandoned k" for one cut
+        short (``complete=False``: paused, stopped, shut down), which the reader keeps apart
+        from the repeat of the same k.
+        """
         from ltdm_msgs_py.convert import string_msg
 
         if summary is not None:
             self.write_iteration(t, summary)
-        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"done {k}"))
+        word = "done" if complete else "abandoned"
+        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"{word} {k}"))
         start = self._iteration_start if self._iteration == k else int(round(t * 1e9))
-        self.write_metadata("ltdm_iteration", {"k": int(k), "start_ns": start, "end_ns": int(round(t * 1e9))})
+        end = int(round(t * 1e9))
+        meta = {"k": int(k), "start_ns": start, "end_ns": end, "complete": str(bool(complete))}
+        self.write_metadata("ltdm_iteration", meta)
         self._iteration = None
         self._io(self._f.flush)
 
@@ -651,16 +661,16 @@ class Recorder:
         if self._closed:
             return
         try:
-            self.flush_chunk()
-        finally:
-            if self._jobs is not None:
-                self._jobs.put(None)
-                self._writer.join()
-                self._jobs = None
-        self._closed = True
-        try:
+            try:
+                self.flush_chunk()
+            finally:
+                if self._jobs is not None:
+                    self._jobs.put(None)
+                    self._writer.join()
+                    self._jobs = None
             self._io(self._write_summary)
-        finally:
+        finally:  # whatever failed above, the file is closed (no descriptor left behind)
+            self._closed = True
             try:
                 self._f.close()
             except OSError as exc:  # the buffered rest could not be written

@@ -247,7 +247,7 @@ class ExperimentSession:
                 self.controller.end_trial()
             if self.recorder is not None:
                 try:
-                    self.recorder.end_iteration(self.k, self._t_last)
+                    self.recorder.end_iteration(self.k, self._t_last, complete=False)
                 except ControlError as exc:
                     self._recording_failed(exc, stop=False)
 
@@ -408,8 +408,9 @@ class ExperimentSession:
         }
         # The trial's end goes to the log before the learning update: a trial whose end cannot
         # be recorded is abandoned, not learned from.
-        if self.recorder is not None and not self._record(
-            self.recorder.end_iteration, self.k, float(m.t), dict(summary)
+        rec = self.recorder
+        if rec is not None and not (
+            self._record(rec.end_iteration, self.k, float(m.t), dict(summary)) and self._record(rec.sync)
         ):
             return
         stats = self.controller.end_trial()
