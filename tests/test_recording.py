@@ -621,3 +621,13 @@ def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_rig
         assert len(tr) == n, (tr.k, len(tr))
         np.testing.assert_allclose(tr.t, [t * 1e-9 for t, _ in rows], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(tr.command, np.array([cmd for _, cmd in rows]))
+
+
+def test_a_log_cut_before_its_first_chunk_says_so(tmp_path, log_file):
+    whole, _ = log_file
+    data = whole.read_bytes()
+    first_chunk = data.index(bytes([0x06]), 8)
+    part = tmp_path / "head.mcap"
+    part.write_bytes(data[: first_chunk + 20])
+    with pytest.raises(ControlError, match=r"no messages on .* \(the file is truncated"):
+        read_log(part)

@@ -619,7 +619,8 @@ class LogStream:
     def _check_required(self, asm: _Assembler) -> None:
         missing = [t.name for t in self.require if not asm.seen(t.name)]
         if missing:
-            raise ControlError(f"{self.path}: no messages on {', '.join(missing)}")
+            cut = " (the file is truncated: cut before any of them reached it)" if self.truncated else ""
+            raise ControlError(f"{self.path}: no messages on {', '.join(missing)}{cut}")
 
 
 class _Assembler:
