@@ -104,7 +104,7 @@ def test_tendons_and_actuators_follow_the_table(model):
         assert model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_TENDON
         assert model.actuator_trnid[i, 0] == i
         assert model.actuator_gear[i, 0] == -1.0
-        np.testing.assert_allclose(model.actuator_ctrlrange[i], [0.0, m.max_tension])
+        np.testing.assert_allclose(model.actuator_ctrlrange[i], [0.0, m.max_tension * mdl.CTRL_HEADROOM])
 
 
 def test_moment_arms_have_the_tables_sign_and_size_over_the_whole_range(plant):

@@ -295,6 +295,29 @@ def test_sheath_friction_loses_tension_when_reeling_in_and_adds_when_paid_out():
     assert applied[ant] > m.tension[ant] * math.exp(0.9 * mu_phi)  # gain when lengthening
 
 
+def test_sheath_friction_may_raise_a_paid_out_cable_above_its_motor_limit_at_the_joint():
+    """The motor's command is clipped to max_tension; the capstan gain of a paid-out cable comes
+    on top of it at the joint, and MuJoCo's ctrlrange must not cut that off."""
+    mu_phi, v0 = 0.5, 0.002
+    p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi, friction_v0=v0)))
+    p.reset()
+    i = arm.MUSCLES.index(next(m for m in arm.MUSCLES if m.name == "elbow_flexor"))
+    ant = arm.antagonists(i)[0]
+    cmd = holding_tensions(p, arm.JOINT_MID)
+    cmd[i] = arm.MAX_TENSION[i]  # the flexor pulls hard: the extensor is paid out...
+    cmd[ant] = arm.MAX_TENSION[ant]  # ... at its motor's limit
+    run(p, cmd * 0.9, 5)
+    v = p.step(cmd).muscle_velocity
+    m = p.step(cmd)
+    assert v[ant] > 5 * v0, v[ant]
+    applied = p.applied_tension
+    assert applied[ant] > 1.2 * arm.MAX_TENSION[ant]
+    np.testing.assert_allclose(
+        applied[ant], m.tension[ant] * np.exp(mu_phi * np.tanh(v[ant] / v0)), rtol=1e-9
+    )
+    np.testing.assert_array_equal(applied, p.data.actuator_force)
+
+
 def test_sensor_noise_has_the_configured_spread_and_the_bias_is_fixed():
     cfg = EffectsConfig(
         angle_noise_std=1e-3,

@@ -41,6 +41,10 @@ from ltdm_msgs_py import arm
 
 from . import SimError
 
+#: Largest capstan exponent mu*phi of the cable sheaths that EffectsConfig accepts: a paid-out
+#: cable's joint-side tension is at most exp(MAX_FRICTION_MU_PHI) times the motor's.
+MAX_FRICTION_MU_PHI = 2.0
+
 
 @dataclass(frozen=True)
 class EffectsConfig:
@@ -89,8 +93,9 @@ class EffectsConfig:
                 raise SimError(f"effects.{f.name} must be a finite number >= 0, got {v!r}")
         if self.friction_v0 <= 0:
             raise SimError(f"effects.friction_v0 must be > 0 m/s, got {self.friction_v0!r}")
-        if self.friction_mu_phi > 2.0:
-            raise SimError(f"effects.friction_mu_phi {self.friction_mu_phi} is implausibly large (> 2)")
+        if self.friction_mu_phi > MAX_FRICTION_MU_PHI:
+            mu_phi, top = self.friction_mu_phi, MAX_FRICTION_MU_PHI
+            raise SimError(f"effects.friction_mu_phi {mu_phi} is implausibly large (> {top:g})")
 
     @classmethod
     def prototype(cls) -> EffectsConfig:

@@ -11,10 +11,12 @@ Bodies and masses (kg). The prototype is a light 3-D-printed nylon arm whose
 motors sit in the base (centralised MAMS), so the moving segments carry only
 printed bone, bearings and cable guides:
 
-* upper arm 0.60 kg: a 0.38 m nylon tube (PA12, ~1.0 g/cm^3, 60 mm outer
-  diameter, ~2.5 mm wall is ~0.45 kg) plus the elbow bearing block;
-* forearm 0.45 kg: a 0.34 m, 50 mm tube (~0.32 kg) plus the wrist gimbal;
-* hand 0.25 kg: a 0.262 m printed palm/finger block.
+* upper arm 0.60 kg, forearm 0.45 kg, hand 0.25 kg (1.30 kg, 1.42 kg with the
+  rings below). These are assumptions: the paper gives no masses. A 0.38 m PA12
+  tube (~1.0 g/cm^3) of 60 mm diameter and 2.5 mm wall is only ~0.17 kg, and the
+  forearm's 0.34 m, 50 mm tube ~0.13 kg; the rest is taken to be bearing blocks,
+  the wrist gimbal, cable guides and fasteners. The hand is a 0.262 m printed
+  palm/finger block.
 
 Each is a capsule geom whose mass is given (MuJoCo derives the inertia from
 the shape). The shoulder, elbow and wrist gimbal rings between the hinges of
@@ -31,8 +33,9 @@ pulley and tension sensor, which also keeps the low-inertia roll joints of
 the segments well conditioned). The joint-limit constraint is stiffened
 (``solreflimit`` 1 ms, MuJoCo raises it to two physics steps; ``solimplimit``
 0.99-0.999): a muscle at full tension holds a joint within ~1 mrad of its
-stop; slamming into a stop at speed overshoots transiently by up to ~0.04 rad
-(compliant printed stops do much the same).
+stop; slamming into a stop at speed overshoots transiently, by up to ~0.08 rad
+at the wrist under bang-bang full tensions (compliant printed stops do much the
+same).
 
 Muscles: each of the 15 spatial tendons (names ``arm.MUSCLE_NAMES``) starts at
 an anchor site on the parent body of its joint, wraps around a pulley
@@ -46,12 +49,20 @@ A pulley that is exactly coaxial would give a constant moment arm; the
 pulleys are eccentric by 15 % of their radius (a cam), so the moment arm
 varies by about +-15 % over the range, equals ``moment_arm`` near the middle
 of the range and never changes sign (the tendon stays wrapped over the whole
-range). The wrap direction is chosen from ``Muscle.side`` so that
+range). Past the stops the quarter turn of cable on the pulley leaves little:
+the wrist tendons wrap the other way ~0.07 rad beyond their stops (the elbow's
+~0.26 rad). There the length jumps by ~7 cm and the moment arm flips sign. Only
+an overshoot under bang-bang full tensions reaches that at the wrist. A longer
+wrap would shift every muscle length by a constant, and with it the Hill
+model's tendon slack lengths and every result so far, so it is left as is. The wrap direction is chosen from ``Muscle.side`` so that
 dl/dq has the sign ``-side``.
 
-Actuation: one ``<general>`` actuator per tendon with ``gear="-1"`` and
-``ctrlrange="0 max_tension"``: ctrl is the cable tension (N) and a positive
-ctrl shortens the tendon (joint torque ``-R(q)^T f``, with R = dl/dq).
+Actuation: one ``<general>`` actuator per tendon with ``gear="-1"``: ctrl is
+the cable tension at the joint (N) and a positive ctrl shortens the tendon
+(joint torque ``-R(q)^T f``, with R = dl/dq). ``ctrlrange`` is ``0`` to
+``max_tension * exp(MAX_FRICTION_MU_PHI)``: the plant clips the motor's command
+to ``max_tension`` itself, and sheath friction (``ltdm_sim.effects``) may raise
+a paid-out cable's joint-side tension above it, which MuJoCo must not cut off.
 
 Contacts are disabled (the arm moves in free space; limits are joint limits).
 Constraint islands are disabled too: the arm is one kinematic tree, so there is
@@ -72,6 +83,10 @@ import numpy as np
 from ltdm_msgs_py import arm
 
 from . import SimError
+from .effects import MAX_FRICTION_MU_PHI
+
+#: ctrlrange over max_tension: room for the largest sheath-friction gain (see Actuation above).
+CTRL_HEADROOM = math.exp(MAX_FRICTION_MU_PHI)
 
 #: Name of the end-effector site (in the hand body).
 EE_SITE = "end_effector"
@@ -309,7 +324,8 @@ def build_mjcf(timestep: float = DEFAULT_TIMESTEP) -> str:
     lines.append("  <actuator>")
     for m in arm.MUSCLES:
         lines.append(
-            f'    <general name="{m.name}" tendon="{m.name}" gear="-1" ctrlrange="0 {m.max_tension:.9g}"/>'
+            f'    <general name="{m.name}" tendon="{m.name}" gear="-1" '
+            f'ctrlrange="0 {m.max_tension * CTRL_HEADROOM:.9g}"/>'
         )
     lines.append("  </actuator>")
     lines.append("  <sensor>")

@@ -253,8 +253,12 @@ class ArmPlant:
 
     @property
     def applied_tension(self) -> np.ndarray:
-        """Tensions that reached the joints in the last period (N), shape (15,), a copy."""
-        return self._ctrl.copy()  # the actuators' inputs are exactly these tensions
+        """Tensions that reached the joints in the last period (N), shape (15,), a copy.
+
+        The actuator forces MuJoCo applied (``actuator_force``, after its ``ctrlrange``),
+        so what the joints got, not only what was asked.
+        """
+        return self.data.actuator_force.copy()
 
     @property
     def true_q(self) -> np.ndarray:

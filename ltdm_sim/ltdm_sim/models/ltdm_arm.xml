@@ -189,21 +189,21 @@
     </spatial>
   </tendon>
   <actuator>
-    <general name="shoulder_flexor" tendon="shoulder_flexor" gear="-1" ctrlrange="0 600"/>
-    <general name="shoulder_extensor" tendon="shoulder_extensor" gear="-1" ctrlrange="0 600"/>
-    <general name="shoulder_abductor" tendon="shoulder_abductor" gear="-1" ctrlrange="0 600"/>
-    <general name="shoulder_abductor_2" tendon="shoulder_abductor_2" gear="-1" ctrlrange="0 600"/>
-    <general name="shoulder_adductor" tendon="shoulder_adductor" gear="-1" ctrlrange="0 600"/>
-    <general name="shoulder_internal_rotator" tendon="shoulder_internal_rotator" gear="-1" ctrlrange="0 500"/>
-    <general name="shoulder_external_rotator" tendon="shoulder_external_rotator" gear="-1" ctrlrange="0 500"/>
-    <general name="elbow_flexor" tendon="elbow_flexor" gear="-1" ctrlrange="0 600"/>
-    <general name="elbow_extensor" tendon="elbow_extensor" gear="-1" ctrlrange="0 600"/>
-    <general name="forearm_pronator" tendon="forearm_pronator" gear="-1" ctrlrange="0 200"/>
-    <general name="forearm_supinator" tendon="forearm_supinator" gear="-1" ctrlrange="0 200"/>
-    <general name="wrist_flexor" tendon="wrist_flexor" gear="-1" ctrlrange="0 400"/>
-    <general name="wrist_extensor" tendon="wrist_extensor" gear="-1" ctrlrange="0 400"/>
-    <general name="wrist_radial_deviator" tendon="wrist_radial_deviator" gear="-1" ctrlrange="0 400"/>
-    <general name="wrist_ulnar_deviator" tendon="wrist_ulnar_deviator" gear="-1" ctrlrange="0 400"/>
+    <general name="shoulder_flexor" tendon="shoulder_flexor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="shoulder_extensor" tendon="shoulder_extensor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="shoulder_abductor" tendon="shoulder_abductor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="shoulder_abductor_2" tendon="shoulder_abductor_2" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="shoulder_adductor" tendon="shoulder_adductor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="shoulder_internal_rotator" tendon="shoulder_internal_rotator" gear="-1" ctrlrange="0 3694.52805"/>
+    <general name="shoulder_external_rotator" tendon="shoulder_external_rotator" gear="-1" ctrlrange="0 3694.52805"/>
+    <general name="elbow_flexor" tendon="elbow_flexor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="elbow_extensor" tendon="elbow_extensor" gear="-1" ctrlrange="0 4433.43366"/>
+    <general name="forearm_pronator" tendon="forearm_pronator" gear="-1" ctrlrange="0 1477.81122"/>
+    <general name="forearm_supinator" tendon="forearm_supinator" gear="-1" ctrlrange="0 1477.81122"/>
+    <general name="wrist_flexor" tendon="wrist_flexor" gear="-1" ctrlrange="0 2955.62244"/>
+    <general name="wrist_extensor" tendon="wrist_extensor" gear="-1" ctrlrange="0 2955.62244"/>
+    <general name="wrist_radial_deviator" tendon="wrist_radial_deviator" gear="-1" ctrlrange="0 2955.62244"/>
+    <general name="wrist_ulnar_deviator" tendon="wrist_ulnar_deviator" gear="-1" ctrlrange="0 2955.62244"/>
   </actuator>
   <sensor>
     <framepos name="ee_pos" objtype="site" objname="end_effector"/>
