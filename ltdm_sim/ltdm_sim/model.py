@@ -54,8 +54,9 @@ the wrist tendons wrap the other way ~0.07 rad beyond their stops (the elbow's
 ~0.26 rad). There the length jumps by ~7 cm and the moment arm flips sign. Only
 an overshoot under bang-bang full tensions reaches that at the wrist. A longer
 wrap would shift every muscle length by a constant, and with it the Hill
-model's tendon slack lengths and every result so far, so it is left as is. The wrap direction is chosen from ``Muscle.side`` so that
-dl/dq has the sign ``-side``.
+model's tendon slack lengths and every result so far, so it is left as is.
+The wrap direction is chosen from ``Muscle.side`` so that dl/dq has the sign
+``-side``.
 
 Actuation: one ``<general>`` actuator per tendon with ``gear="-1"``: ctrl is
 the cable tension at the joint (N) and a positive ctrl shortens the tendon
