@@ -147,6 +147,192 @@ def test_core_commands_and_parameter_changes_are_checked(model, traj):
     assert core.session.controller.name == "pid"
 
 
+# ----------------------------------------------------------------------------- faults found in review
+
+
+def _drive(core, plant, m, until, limit=20000):
+    """Step ``core`` on ``plant`` until ``until(core)``; the last measurement."""
+    for _ in range(limit):
+        if until(core):
+            return m
+        m = plant.step(core.step(_meas(m)).command)
+    raise AssertionError(f"never reached: phase {core.session.phase}, k {core.session.k}")
+
+
+def _running_core(model, traj, **values):
+    errors, states = [], []
+    values = {**EXPERIMENT, **values}
+    core = ControllerCore(
+        values, model=model, trajectory=traj, on_state=states.append, log_error=errors.append
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    core.command("start")
+    m = _drive(core, plant, m, lambda c: c.session.phase == "running" and c.session._i > 100)
+    return core, plant, m, errors, states
+
+
+def _add(core, m):
+    """``m`` as the three messages the node takes; the output, if the measurement completed."""
+    ns = int(round(m.t * 1e9))
+    core.add("joints", ns, (m.q, m.qd))
+    core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    return core.add("ee", ns, m.ee_pos)
+
+
+@pytest.mark.parametrize("field", ["muscle_length", "muscle_velocity", "tension", "q", "ee_pos"])
+def test_a_non_finite_measurement_stops_the_trial_answers_pretension_and_poisons_nothing(model, traj, field):
+    core, plant, m, errors, states = _running_core(model, traj)
+    bad = _meas(m)
+    value = getattr(bad, field).copy()
+    value[0] = np.nan
+    out = core.step(Measurement(**{**bad.__dict__, field: value}))
+    np.testing.assert_array_equal(out.command, arm.MIN_TENSION)
+    assert core.session.phase == "stopped" and states[-1] == "stopped 0"
+    assert len(errors) == 1 and f"{field} not finite" in errors[0] and "experiment stopped" in errors[0]
+    for _ in range(200):  # valid measurements again: the arm is held, with finite commands
+        out = core.step(_meas(m))
+        assert np.isfinite(out.command).all()
+        m = plant.step(out.command)
+    assert core.refused == 1
+    assert all(
+        np.isfinite(v).all() for v in core.session.controller.state_dict().values() if v.dtype.kind == "f"
+    )
+
+
+def test_measurements_without_velocities_are_refused_with_one_error_per_second(model, traj):
+    errors = []
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj, log_error=errors.append)
+    m = _meas(ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID)))
+    no_velocity = Measurement(**{**m.__dict__, "muscle_velocity": np.full(15, np.nan)})
+    for _ in range(50):  # a driver that sends no velocity field (decoded as NaN), while idle
+        np.testing.assert_array_equal(core.step(no_velocity).command, arm.MIN_TENSION)
+    assert core.refused == 50 and len(errors) == 1 and "muscle_velocity not finite" in errors[0]
+
+
+def test_a_restarted_sim_is_answered_and_the_trial_stopped(model, traj):
+    core, plant, m, errors, states = _running_core(model, traj)
+    for _ in range(100):  # through the assembler, as the node feeds it
+        m = plant.step(_add(core, m).command)
+    assert core.session.phase == "running"
+    m0 = plant.reset(np.asarray(arm.JOINT_MID))  # the sim restarted: stamps from 0 again
+    assert m0.t < m.t - 0.05
+    out = _add(core, m0)
+    assert out is not None and np.isfinite(out.command).all()  # answered: the loop goes on
+    assert core.assembler.restarts == 1 and core.session.phase == "stopped"
+    assert any("restarted" in e and "experiment stopped" in e for e in errors)
+    assert _add(core, plant.step(out.command)) is not None  # and the next period too
+
+
+def test_a_single_late_message_is_no_restart():
+    a = MeasurementAssembler(restart_after_ns=50)
+    q, qd, mus, ee = _parts(1)
+    for part, data in (("joints", (q, qd)), ("muscles", mus), ("ee", ee)):
+        a.add(part, 1000, data, now=0.0)
+    assert a.add("joints", 100, (q, qd), now=0.1) is None  # one part from long ago: late
+    assert a.restarts == 0 and a.late == 1 and a.done_ns == 1000
+
+
+def test_a_controller_swap_while_paused_keeps_recording_after_resume(model, traj, tmp_path):
+    from ltdm_control.logread import read_log
+
+    core, plant, m, errors, _ = _running_core(
+        model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    core.command("pause")
+    core.command("controller pid")  # one controller per log: the ddilc log is closed
+    assert core.recorder is None
+    core.command("resume")
+    assert core.recorder is not None
+    _drive(core, plant, m, lambda c: c.session.summaries and c.session.phase == "returning")
+    core.close()
+    assert len(core.logs) == 2 and not errors
+    log = read_log(core.logs[-1])
+    assert log.experiment["controller"] == "pid" and [k for k, ok in log.iterations if ok] == [0]
+
+
+def test_a_state_file_that_cannot_be_written_stops_with_the_reason_and_the_log_closes(model, traj, tmp_path):
+    from ltdm_control.logread import read_log
+
+    state = tmp_path / "no such folder" / "state.npz"
+    core, plant, m, errors, states = _running_core(
+        model,
+        traj,
+        **{"record.enabled": True, "record.dir": str(tmp_path), "experiment.state_file": str(state)},
+    )
+    _drive(core, plant, m, lambda c: c.session.phase == "stopped")
+    assert core.session.k == 1 and core.session.summaries[-1]["k"] == 0  # trial 0 learned and counted
+    assert any("cannot save the learned state" in e for e in errors), errors
+    core.close()
+    log = read_log(core.logs[-1])
+    assert not log.truncated and log.iterations == [(0, True)]
+
+
+def test_a_state_file_is_written_and_read_at_exactly_its_path(model, traj, tmp_path):
+    state = tmp_path / "learned"  # no .npz: numpy would have written learned.npz
+    core, plant, m, _, _ = _running_core(model, traj, **{"experiment.state_file": str(state)})
+    _drive(core, plant, m, lambda c: c.session.k == 1)
+    assert state.exists() and not (tmp_path / "learned.npz").exists()
+    again = ControllerCore({**EXPERIMENT, "experiment.state_file": str(state)}, model=model, trajectory=traj)
+    assert again.session.k == 1  # a restarted node goes on from the saved state
+    again.command("reset")
+    assert not state.exists()
+
+
+def test_what_the_node_cannot_do_is_refused(model, traj):
+    with pytest.raises(ControlError, match="return_mode=reset"):
+        ControllerCore({"experiment.return_mode": "reset"}, model=model, trajectory=traj)
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    with pytest.raises(ControlError, match="return_mode=reset"):
+        core.set_params({"experiment.return_mode": "reset"})
+    for verb in ("pause", "stop"):
+        if verb == "stop":
+            core.command("start")
+            core.command("stop")
+        with pytest.raises(ControlError, match=f"nothing to {verb}"):
+            core.command(verb)
+    core2, *_ = _running_core(model, traj)
+    with pytest.raises(ControlError, match="already running"):
+        core2.command("start")
+
+
+def test_hold_gains_and_compensation_apply_between_experiments_and_are_refused_while_paused(model, traj):
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    assert core.session.compensator is None
+    core.set_params({"compensation.predict_time": 0.004})
+    assert core.session.compensator is not None  # applied: a session built with it
+    kp = "pid.kp"
+    core.set_params({kp: core.values[kp] * 0.5})
+    assert core.session.hold is not None
+    core2, *_ = _running_core(model, traj)
+    core2.command("pause")
+    with pytest.raises(ControlError, match="while paused"):
+        core2.set_params({kp: core2.values[kp] * 0.5})
+
+
+def test_resume_after_lowering_the_iterations_ends_the_experiment(model, traj):
+    core, plant, m, _, states = _running_core(model, traj)
+    m = _drive(core, plant, m, lambda c: c.session.k == 1 and c.session.phase == "running")
+    core.command("pause")
+    core.command("iterations 1")
+    reply = core.command("resume")
+    assert "done" in reply and core.session.phase == "done" and states[-1] == "done 1"
+
+
+def test_reset_starts_a_new_log_and_close_says_the_final_state(model, traj, tmp_path):
+    core, plant, m, _, states = _running_core(
+        model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    core.command("pause")
+    core.command("reset")
+    assert core.recorder is None
+    core.command("resume")
+    assert core.recorder is not None and len(core.logs) == 2
+    _drive(core, plant, m, lambda c: c.session.phase == "running")
+    core.close()
+    assert states[-1] == "stopped 0" and core.recorder is None
+
+
 def run_core(model, traj, values, steps_limit=20000):
     """The ROS-free reference: ControllerCore on an ArmPlant, the sim node's default configuration."""
     plant = ArmPlant(PlantConfig())
@@ -381,5 +567,14 @@ def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
         node.core.command("pause")
         res = node.set_parameters([Parameter(gain, value=node.core.values[gain] * 0.5)])[0]
         assert res.successful, res.reason
+        # experiment commands that change parameters change the ROS parameters too
+        node.core.command("iterations 4")
+        node.core.command("controller pid")
+        assert node.get_parameter("experiment.iterations").value == 4
+        assert node.get_parameter("experiment.controller").value == "pid"
+        assert node.core.session.controller.name == "pid" and node.core.session.iterations == 4
+        with pytest.raises(ControlError, match="below the minimum|out of range"):
+            node.core.command("iterations 0")  # refused with rclpy's checks, nothing changed
+        assert node.get_parameter("experiment.iterations").value == 4
     finally:
         node.destroy_node()

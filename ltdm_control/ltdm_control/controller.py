@@ -78,10 +78,18 @@ class Controller(abc.ABC):
         self.iteration = 0
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write :meth:`state_dict` to ``path`` (numpy ``.npz``)."""
+        """Write :meth:`state_dict` to ``path`` (numpy ``.npz`` format, at exactly that path).
+
+        Written to a temporary file next to it, then renamed over it: a crash mid-write leaves
+        the previous state, never half a file.
+        """
         state = self.state_dict()
         state["controller"] = np.array(self.name)
-        np.savez(path, **state)
+        path = os.fspath(path)
+        tmp = f"{path}.tmp"
+        with open(tmp, "wb") as fh:  # a file object: numpy would append ".npz" to a bare name
+            np.savez(fh, **state)
+        os.replace(tmp, path)
 
     def load(self, path: str | os.PathLike) -> None:
         """Read a state written by :meth:`save` (checks the controller kind)."""

@@ -184,6 +184,11 @@ class MeasurementAssembler:
             answer is answered once more: a lock-step sim re-sends its state while it waits
             for a command (it got none: the answer went out before the sim's subscription
             matched). Sooner repeats are duplicates and are ignored.
+        restart_after_ns: a complete measurement stamped this much (ns) or more before the
+            last one answered is a restart of the sim or driver (or its clock stepped back):
+            the assembler starts afresh with it and counts it in :attr:`restarts`. Single late
+            parts that old are still dropped (a delayed message is one part, a restarted
+            source sends them all).
     """
 
     def __init__(
@@ -193,6 +198,7 @@ class MeasurementAssembler:
         *,
         max_pending: int = 8,
         repeat_after: float = 0.2,
+        restart_after_ns: int = 50_000_000,
     ) -> None:
         if "ee" not in parts and ee_of is None:
             raise ControlError("MeasurementAssembler: without an 'ee' part, give ee_of(q)")
@@ -200,6 +206,9 @@ class MeasurementAssembler:
         self.ee_of = ee_of
         self.max_pending = int(max_pending)
         self.repeat_after = float(repeat_after)
+        self.restart_after_ns = int(restart_after_ns)
+        self.restarts = 0
+        self._old: dict[int, dict[str, Any]] = {}  # parts stamped far before done_ns (a restart?)
         self._done_at = -float("inf")
         self.repeats = 0
         self._pending: dict[int, dict[str, Any]] = {}
@@ -215,6 +224,8 @@ class MeasurementAssembler:
         """Add one part at wall time ``now`` (s); the measurement if it is now complete."""
         if part not in self.parts:
             raise ControlError(f"unknown measurement part {part!r}")
+        if stamp_ns <= self.done_ns - self.restart_after_ns:
+            return self._old_part(part, stamp_ns, data, now)
         if stamp_ns < self.done_ns or (stamp_ns == self.done_ns and now - self._done_at < self.repeat_after):
             self.late += 1  # answered (or superseded) already: never answer twice or backwards
             return None
@@ -231,6 +242,23 @@ class MeasurementAssembler:
         if len(got) == len(self.parts):
             return self._emit(stamp_ns, got, now)
         return None
+
+    def _old_part(self, part: str, stamp_ns: int, data: Any, now: float) -> Measurement | None:
+        """A part stamped long before the last answer: late, unless its measurement completes."""
+        got = self._old.setdefault(stamp_ns, {})
+        got[part] = data
+        while len(self._old) > self.max_pending:
+            self._old.pop(min(self._old))
+        if len(got) < len(self.parts):
+            self.late += 1
+            return None
+        self.restarts += 1  # a whole measurement from the past: the source restarted
+        self._old.clear()
+        self._pending.clear()
+        self._first_seen.clear()
+        self.done_ns = -1
+        self._last = dict(got)
+        return self._emit(stamp_ns, got, now)
 
     def poll(self, now: float, timeout: float) -> Measurement | None:
         """The newest pending measurement, completed from the last values, if it waited > ``timeout`` s."""
@@ -313,6 +341,9 @@ class ControllerCore:
         on_iteration: ``on_iteration(values (6,))`` for ITERATION.
         log: ``log(text)`` for information.
         log_error: ``log_error(text)`` for failures (a log that cannot be written); default ``log``.
+        set_params: how the ``controller`` and ``iterations`` commands change their parameters
+            (default :meth:`set_params`; the node passes its own ``set_parameters``, so that the
+            ROS parameters say what runs).
     """
 
     def __init__(
@@ -325,11 +356,16 @@ class ControllerCore:
         on_iteration: Callable[[np.ndarray], None] | None = None,
         log: Callable[[str], None] | None = None,
         log_error: Callable[[str], None] | None = None,
+        set_params: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         try:
             self.values = ALL_NODE_PARAMS.validate(values)
         except ParameterError as exc:
             raise ControlError(str(exc)) from exc
+        _check_node_values(self.values)
+        self._set_params = set_params or self.set_params
+        self.refused = 0  # measurements not controlled (non-finite, or the step failed)
+        self._refusal = ("", -float("inf"))  # the last reason logged, and when (s, monotonic)
         self.model = model if model is not None else control_model()
         self._fixed_trajectory = trajectory
         self.on_state = on_state or (lambda text: None)
@@ -340,8 +376,12 @@ class ControllerCore:
         self.logs: list[Path] = []
         self._trial_i = -1
         parts = _PARTS_TOPIC if self.values["ee_source"] == "topic" else _PARTS_MODEL
+        dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
         self.assembler = MeasurementAssembler(
-            parts, ee_of=self.model.ee_pos_at, repeat_after=self.values["measurement_timeout"]
+            parts,
+            ee_of=self.model.ee_pos_at,
+            repeat_after=self.values["measurement_timeout"],
+            restart_after_ns=int(round(50 * dt * 1e9)),
         )
         self._started_once = False
         self.session = self._build_session(controller=None)
@@ -394,8 +434,27 @@ class ControllerCore:
     # ----- measurements ---------------------------------------------------------------------------------
     def add(self, part: str, stamp_ns: int, data: Any, now: float | None = None) -> Output | None:
         """One message's part (see :class:`MeasurementAssembler`); the output if a measurement completed."""
-        m = self.assembler.add(part, stamp_ns, data, time.monotonic() if now is None else now)
-        return None if m is None else self.step(m)
+        asm = self.assembler
+        restarts = asm.restarts
+        m = asm.add(part, stamp_ns, data, time.monotonic() if now is None else now)
+        if m is None:
+            return None
+        if asm.restarts != restarts:
+            self._source_restarted(m)
+        return self.step(m)
+
+    def _source_restarted(self, m: Measurement) -> None:
+        """The measurements' clock went back: a restarted sim or driver. A trial cannot go on."""
+        why = (
+            f"the measurements restarted at t = {m.t:.3f} s "
+            "(the sim or driver restarted, or its clock stepped back)"
+        )
+        s = self.session
+        if s.phase in ("running", "returning"):
+            s.stop()
+            why += f": experiment stopped at iteration {s.k}"
+        self.log_error(why)
+        self._publish_state()
 
     def poll(self, now: float | None = None) -> Output | None:
         """Complete a stalled partial measurement (see the module docs); the output if one was."""
@@ -404,12 +463,45 @@ class ControllerCore:
         return None if m is None else self.step(m)
 
     def step(self, m: Measurement) -> Output:
-        """One control period: the session's command for ``m``."""
+        """One control period: the session's command for ``m``.
+
+        A measurement with a non-finite value, or a step that fails (a controller or muscle
+        error, a non-finite command), is not controlled: the answer is the pretension (the
+        driver's safe command), a trial in progress is stopped, and the reason is logged
+        (at most once a second while it persists). Nothing non-finite reaches the controller.
+        """
+        bad = _non_finite(m)
+        if bad:
+            return self._refuse(f"measurement at t = {m.t:.3f} s: {bad} not finite")
+        try:
+            return self._step(m)
+        except LtdmError as exc:
+            return self._refuse(f"control step at t = {m.t:.3f} s failed: {exc}")
+
+    def _refuse(self, why: str) -> Output:
+        self.refused += 1
+        s = self.session
+        if s.phase in ("running", "returning"):
+            s.stop()
+            why += f": experiment stopped at iteration {s.k}"
+            self._refusal = ("", -float("inf"))  # always said
+        last, at = self._refusal
+        now = time.monotonic()
+        kind = why.split(":")[0].split(" at t =")[0]
+        if kind != last or now - at >= 1.0:
+            self._refusal = (kind, now)
+            self.log_error(why + (f" ({self.refused} so far)" if self.refused > 1 else ""))
+        self._publish_state()
+        return Output(np.array(arm.MIN_TENSION), np.zeros(arm.N_MUSCLES), None)
+
+    def _step(self, m: Measurement) -> Output:
         s = self.session
         if self.values["autostart"] and not self._started_once and s.phase == "idle":
             self.command("start")
         running_before = s.phase == "running"
         f = np.asarray(s.on_measurement(m), dtype=float)
+        if f.shape != (arm.N_MUSCLES,) or not np.isfinite(f).all():
+            raise ControlError(f"the command is not {arm.N_MUSCLES} finite tensions: {f}")
         ee_d = None
         if running_before or s.phase == "running":
             self._trial_i += 1
@@ -430,6 +522,10 @@ class ControllerCore:
             raise ControlError(f"{verb!r} takes {nargs} argument(s), got {len(args)}: {text!r}")
         s = self.session
         if verb == "start":
+            if s.phase in ("running", "returning"):
+                raise ControlError(f"already {s.phase} (iteration {s.k})")
+            if s.phase == "paused":
+                raise ControlError(f"paused at iteration {s.k}: resume, or stop first")
             if s.phase == "stopped":
                 self.session = s = self._build_session(controller=s.controller)
             s.start()
@@ -437,31 +533,40 @@ class ControllerCore:
             self._started_once = True
             reply = f"started: iteration {s.k} of {s.iterations}"
         elif verb == "pause":
+            if s.phase not in ("running", "returning"):
+                raise ControlError(f"nothing to pause (phase {s.phase})")
             s.pause()
             reply = f"paused at iteration {s.k}"
         elif verb == "resume":
             if s.phase != "paused":
                 raise ControlError(f"nothing to resume (phase {s.phase})")
             s.resume()
-            reply = f"resumed: iteration {s.k}"
+            if s.phase == "done":
+                reply = f"done: all {s.iterations} iterations (lowered while paused)"
+            else:
+                self._open_recorder()  # closed by a controller change while paused
+                reply = f"resumed: iteration {s.k}"
         elif verb == "stop":
+            if s.finished:
+                raise ControlError(f"nothing to stop (phase {s.phase})")
             s.stop()
             reply = f"stopped at iteration {s.k}"
         elif verb == "reset":
             s.reset_learning()
+            self._close_recorder()  # one learning run per log: the next trial 0 starts a new one
             state_file = self.values["experiment.state_file"]
             if state_file and os.path.exists(state_file):
                 os.remove(state_file)  # forgotten there too: a restart must not bring it back
             reply = "learning reset: the next trial is iteration 0"
         elif verb == "controller":
-            self.set_params({"experiment.controller": args[0]})
+            self._set_params({"experiment.controller": args[0]})
             reply = f"controller {args[0]} from iteration {self.session.k}"
         elif verb == "iterations":
             try:
                 n = int(args[0])
             except ValueError:
                 raise ControlError(f"iterations: {args[0]!r} is not an integer") from None
-            self.set_params({"experiment.iterations": n})
+            self._set_params({"experiment.iterations": n})
             reply = f"{n} iterations"
         else:
             raise ControlError(
@@ -482,7 +587,15 @@ class ControllerCore:
         diff = {k: v for k, v in new.items() if v != self.values[k]}
         if not diff:
             return
+        _check_node_values(new)
         s = self.session
+        # the hold controller (pid.*) and the compensator live in the session: a new session
+        rebuild = [k for k in diff if k.startswith(("compensation.", "pid."))]
+        if rebuild and s.phase == "paused":
+            raise ControlError(
+                f"cannot change {', '.join(sorted(rebuild))} while paused (the arm is held with them): "
+                "stop first, or change them before the experiment"
+            )
         moving = s.phase in ("running", "returning")
         blocked = [k for k in diff if k not in _FREE_WHILE_MOVING and k in CONTROL_PARAMS.by_name]
         if moving and blocked:
@@ -519,7 +632,8 @@ class ControllerCore:
                     ctrl.load(state_file)
                 elif not ctrl_changed and not traj_changed and getattr(s.controller, "iteration", 0) > 0:
                     ctrl.load_state_dict(s.controller.state_dict())  # new gains keep what was learned
-                if traj_changed or s.phase == "stopped":
+                # (pid.* / compensation.* change only between experiments: refused above otherwise)
+                if traj_changed or s.phase == "stopped" or rebuild:
                     self._close_recorder()
                     self.session = self._build_session(controller=ctrl, trajectory=traj)
                     if traj_changed:  # the learned signals belong to the old path
@@ -529,6 +643,9 @@ class ControllerCore:
                     if ctrl_changed:
                         self._close_recorder()  # one controller per log
                     s.set_controller(ctrl)
+            elif rebuild:  # the same controller, learned state and all, in a session built anew
+                self._close_recorder()
+                self.session = self._build_session(controller=s.controller)
             if "experiment.iterations" in diff:
                 self.session.set_iterations(new["experiment.iterations"])
             exp = {k: v for k, v in new.items() if k.startswith("experiment.")}
@@ -581,10 +698,30 @@ class ControllerCore:
                 self.log(f"log complete: {rec.path}")
 
     def close(self) -> None:
-        """Close the log (a trial in progress is ended as abandoned first)."""
-        if self.recorder is not None and self.session.phase == "running":
-            self.session.stop()
-        self._close_recorder()
+        """Close the log (a trial in progress is ended as abandoned first) and say the final state."""
+        try:
+            if self.session.phase in ("running", "returning"):
+                self.session.stop()
+        finally:
+            self._close_recorder()
+            self._publish_state()
+
+
+def _check_node_values(values: dict[str, Any]) -> None:
+    """What the node cannot do, though the shared parameter spec allows it (ControlError)."""
+    if values["experiment.return_mode"] == "reset":
+        raise ControlError(
+            "experiment.return_mode=reset: the node cannot reset the sim or the arm (only `ltdm run`, "
+            "which owns its plant, can); use 'move'"
+        )
+
+
+_MEASURED = ("q", "qd", "muscle_length", "muscle_velocity", "tension", "ee_pos")
+
+
+def _non_finite(m: Measurement) -> str:
+    """The measured quantities of ``m`` with a non-finite value ('' if none)."""
+    return ", ".join(f for f in _MEASURED if not np.isfinite(getattr(m, f)).all())
 
 
 def _state_kind(path: str) -> str:
@@ -638,6 +775,7 @@ def make_node(
                     on_iteration=self._publish_iteration,
                     log=self.get_logger().info,
                     log_error=self.get_logger().error,
+                    set_params=self._set_via_ros,
                 )
             except ControlError as exc:
                 raise ParameterError(str(exc)) from exc
@@ -682,6 +820,16 @@ def make_node(
         def _on_params(self, changed: dict[str, Any]) -> None:
             with self._lock:
                 self.core.set_params(changed)  # ControlError rejects the change with its reason
+
+        def _set_via_ros(self, changed: dict[str, Any]) -> None:
+            # A command's parameter change goes through rclpy: the same checks (_on_params), and
+            # the ROS parameters (ros2 param get) say what runs.
+            from rclpy.parameter import Parameter
+
+            results = self.set_parameters([Parameter(k, value=v) for k, v in changed.items()])
+            for r in results:
+                if not r.successful:
+                    raise ControlError(r.reason)
 
         def _on_command(self, msg) -> None:
             try:

@@ -48,6 +48,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from ltdm_msgs_py.errors import LtdmError
 from ltdm_msgs_py.params import Param, ParamSet
 
 from ltdm_msgs_py import arm
@@ -202,8 +203,15 @@ class ExperimentSession:
             self._set_phase("paused")
 
     def resume(self) -> None:
-        """Continue after a pause: return to the start posture, then repeat trial k."""
+        """Continue after a pause: return to the start posture, then repeat trial k.
+
+        If the iterations were lowered meanwhile to k or fewer, the experiment is done instead.
+        """
         if self.phase == "paused":
+            if self.k >= self.iterations:
+                self._hold_here = True
+                self._set_phase("done")
+                return
             self._begin_return()
 
     def stop(self) -> None:
@@ -419,7 +427,19 @@ class ExperimentSession:
         self.summaries.append(summary)
         state_file = self.p["experiment.state_file"]
         if state_file:
-            self.controller.save(state_file)
+            try:
+                self.controller.save(state_file)
+            except (OSError, LtdmError) as exc:
+                # Learned (and logged), but the state a restart would resume from is not on
+                # disk: count the trial, then stop and say why (the trial is over: no abandon).
+                self.summaries.append(summary)
+                self._emit("iteration", summary)
+                self.k += 1
+                self.error = f"cannot save the learned state to {state_file}, experiment stopped: {exc}"
+                self._emit("error", self.error)
+                self._hold_here = True
+                self._set_phase("stopped")
+                return
         self._emit("iteration", summary)
         self.k += 1
         if self.k >= self.iterations:
