@@ -180,7 +180,7 @@ def _add(core, m):
     return core.add("ee", ns, m.ee_pos)
 
 
-@pytest.mark.parametrize("field", ["muscle_length", "muscle_velocity", "tension", "q", "ee_pos"])
+@pytest.mark.parametrize("field", ["muscle_length", "muscle_velocity", "tension", "q", "qd"])
 def test_a_non_finite_measurement_stops_the_trial_answers_pretension_and_poisons_nothing(model, traj, field):
     core, plant, m, errors, states = _running_core(model, traj)
     bad = _meas(m)
@@ -198,6 +198,38 @@ def test_a_non_finite_measurement_stops_the_trial_answers_pretension_and_poisons
     assert all(
         np.isfinite(v).all() for v in core.session.controller.state_dict().values() if v.dtype.kind == "f"
     )
+
+
+def test_a_lost_hand_position_is_recorded_not_refused_and_left_out_of_the_scores(model, traj):
+    """The hand position is no control input: a sensor that lost the marker (NaN) is data."""
+    core, plant, m, errors, _ = _running_core(model, traj)
+    n_lost = 0
+    while core.session.phase == "running":
+        meas = _meas(m)
+        if core.session._i % 10 == 0:
+            meas = Measurement(**{**meas.__dict__, "ee_pos": np.full(3, np.nan)})
+            n_lost += 1
+        out = core.step(meas)
+        assert np.isfinite(out.command).all()
+        m = plant.step(out.command)
+    assert not errors and core.refused == 0
+    (summary,) = core.session.summaries
+    assert np.isfinite(summary["mean_mm"]) and summary["samples"] == core.session.n - n_lost
+
+
+def test_a_separate_hand_sensor_gives_each_measurement_its_latest_fresh_position(model, traj):
+    core = ControllerCore({**EXPERIMENT, "ee_source": "sensor"}, model=model, trajectory=traj)
+    assert core.assembler.parts == ("joints", "muscles")
+    m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
+    ns = int(round(m.t * 1e9))
+    core.add("joints", ns, (m.q, m.qd))
+    out = core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    assert np.isfinite(out.command).all() and core.refused == 0  # no hand position yet: no matter
+    p = np.array([0.1, 0.2, 0.3])
+    core.sensor_ee(p)  # just now
+    assert np.array_equal(core.assembler.ee_of(m.q), p)
+    core.sensor_ee(p, now=0.0)  # received long ago: the sensor lost the hand
+    assert np.isnan(core.assembler.ee_of(m.q)).all()
 
 
 def test_measurements_without_velocities_are_refused_with_one_error_per_second(model, traj):

@@ -7,10 +7,15 @@ same :data:`~ltdm_control.build.CONTROL_PARAMS` that ``ltdm run`` uses.
 Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the same):
 
 * subscribes JOINT_STATES (7: rad, rad/s), MUSCLE_STATES (15: length m,
-  velocity m/s, tension N) and, with ``ee_source = topic``, EE_MEASURED (m).
-  The driver has no end-effector sensor: with ``ee_source = model`` the hand
-  position is the forward kinematics of the measured joint angles on the
-  controller's model;
+  velocity m/s, tension N) and, with ``ee_source = topic`` or ``sensor``,
+  EE_MEASURED (m). ``topic``: part of the measurement, matched by stamp (the sim
+  stamps it like the joint states). ``sensor``: a separate hand sensor (a camera,
+  motion capture) on its own rate and clock; each measurement takes its latest
+  position received within ``measurement_timeout`` s (wall), else NaN (a lost
+  marker: recorded, and left out of the error metrics). The driver has no
+  end-effector sensor: with ``ee_source = model`` the hand position is the forward
+  kinematics of the measured joint angles on the controller's model. The hand
+  position is recorded and scored, never a control input;
 * publishes TENSION_COMMAND (15, N; reliable keep-last-1) exactly once per
   assembled measurement, ACTIVATION (15 excitations in [0, 1], the ones that
   produced the command), EE_DESIRED (during trials; both at every ``monitor_every``-th
@@ -116,9 +121,10 @@ NODE_PARAMS = ParamSet(
             "ee_source",
             "string",
             "topic",
-            "hand position: 'topic' (EE_MEASURED, e.g. the sim or a visual sensor) or 'model' "
-            "(forward kinematics of the measured joints; the driver publishes no EE_MEASURED)",
-            choices=("topic", "model"),
+            "hand position: 'topic' (EE_MEASURED stamped like the joint states, as the sim does), "
+            "'sensor' (EE_MEASURED from a separate sensor: the latest one, if received within "
+            "measurement_timeout s) or 'model' (forward kinematics of the measured joints)",
+            choices=("topic", "sensor", "model"),
             read_only=True,
         ),
         Param(
@@ -375,11 +381,13 @@ class ControllerCore:
         self.recorder = None
         self.logs: list[Path] = []
         self._trial_i = -1
-        parts = _PARTS_TOPIC if self.values["ee_source"] == "topic" else _PARTS_MODEL
+        source = self.values["ee_source"]
+        parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
+        self._sensor_ee = (np.full(3, np.nan), -float("inf"))  # latest sensor position, wall time
         self.assembler = MeasurementAssembler(
             parts,
-            ee_of=self.model.ee_pos_at,
+            ee_of=self._latest_sensor_ee if source == "sensor" else self.model.ee_pos_at,
             repeat_after=self.values["measurement_timeout"],
             restart_after_ns=int(round(50 * dt * 1e9)),
         )
@@ -455,6 +463,16 @@ class ControllerCore:
             why += f": experiment stopped at iteration {s.k}"
         self.log_error(why)
         self._publish_state()
+
+    def sensor_ee(self, p: np.ndarray, now: float | None = None) -> None:
+        """``ee_source = sensor``: the hand sensor's latest position (3,) m, received at ``now`` (s, wall)."""
+        self._sensor_ee = (np.array(p, dtype=float), time.monotonic() if now is None else now)
+
+    def _latest_sensor_ee(self, q: np.ndarray) -> np.ndarray:
+        p, at = self._sensor_ee
+        if time.monotonic() - at > self.values["measurement_timeout"]:
+            return np.full(3, np.nan)  # the sensor has lost the hand (or is gone)
+        return p.copy()
 
     def poll(self, now: float | None = None) -> Output | None:
         """Complete a stalled partial measurement (see the module docs); the output if one was."""
@@ -716,11 +734,13 @@ def _check_node_values(values: dict[str, Any]) -> None:
         )
 
 
-_MEASURED = ("q", "qd", "muscle_length", "muscle_velocity", "tension", "ee_pos")
+#: What the controllers take; the hand position (ee_pos) is only recorded and scored, and a
+#: sensor that lost the hand legitimately reports NaN.
+_MEASURED = ("q", "qd", "muscle_length", "muscle_velocity", "tension")
 
 
 def _non_finite(m: Measurement) -> str:
-    """The measured quantities of ``m`` with a non-finite value ('' if none)."""
+    """The control inputs of ``m`` with a non-finite value ('' if none)."""
     return ", ".join(f for f in _MEASURED if not np.isfinite(getattr(m, f)).all())
 
 
@@ -795,6 +815,8 @@ def make_node(
             subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
             if values["ee_source"] == "topic":
                 subs.append((topics.EE_MEASURED, self._on_ee))
+            elif values["ee_source"] == "sensor":
+                subs.append((topics.EE_MEASURED, self._on_sensor_ee))
             for topic, cb in subs:
                 ros.subscription(self, topic, cb, T, raw=True)
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
@@ -891,6 +913,15 @@ def make_node(
                 return
             with self._lock:
                 self._answer(self.core.add("ee", stamp_ns, p))
+
+        def _on_sensor_ee(self, data: bytes) -> None:
+            try:
+                _, p = self._in_ee.decode(data)
+            except LtdmError as exc:
+                self.get_logger().warning(f"hand position ignored: {exc}", throttle_duration_sec=1.0)
+                return
+            with self._lock:
+                self.core.sensor_ee(p)
 
         def _on_poll(self) -> None:
             if self._closed:

@@ -405,6 +405,9 @@ class ExperimentSession:
     def _end_trial(self, m: Any) -> None:
         d = self._p_d - self._ee
         err_mm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]) * 1e3
+        ok = np.isfinite(err_mm)
+        if not ok.all():  # hand samples a sensor lost: left out, as `ltdm analyze` does
+            err_mm = err_mm[ok] if ok.any() else np.full(1, np.nan)
         summary = {
             "k": self.k,
             "iteration": self.k,
@@ -412,7 +415,7 @@ class ExperimentSession:
             "rms_mm": float(np.sqrt(np.mean(err_mm**2))),
             "max_mm": float(err_mm.max()),
             "mean_pct": float(err_mm.mean() / (arm.ARM_LENGTH * 1e3) * 100.0),
-            "samples": float(self.n),
+            "samples": float(ok.sum()),
         }
         # The trial's end goes to the log before the learning update: a trial whose end cannot
         # be recorded is abandoned, not learned from.
