@@ -342,6 +342,12 @@ def test_hold_gains_and_compensation_apply_between_experiments_and_are_refused_w
         core2.set_params({kp: core2.values[kp] * 0.5})
 
 
+def test_a_new_measurement_timeout_applies_to_the_assembler_at_once(model, traj):
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    core.set_params({"measurement_timeout": 0.05})
+    assert core.assembler.repeat_after == 0.05
+
+
 def test_resume_after_lowering_the_iterations_ends_the_experiment(model, traj):
     core, plant, m, _, states = _running_core(model, traj)
     m = _drive(core, plant, m, lambda c: c.session.k == 1 and c.session.phase == "running")

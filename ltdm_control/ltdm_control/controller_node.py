@@ -668,6 +668,7 @@ class ControllerCore:
                 self.session.set_iterations(new["experiment.iterations"])
             exp = {k: v for k, v in new.items() if k.startswith("experiment.")}
             self.session.p.update(exp)
+            self.assembler.repeat_after = float(new["measurement_timeout"])
         except LtdmError as exc:
             self.values = old_values
             raise ControlError(str(exc)) from exc
