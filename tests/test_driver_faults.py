@@ -433,3 +433,33 @@ def test_a_flood_of_datagrams_cannot_hold_a_cycle(raw):
         assert core.link.stats.rx_foreign_source == n
     finally:
         stranger.close()
+
+
+def test_states_published_too_rarely_for_the_command_timeout_are_refused():
+    from ltdm_driver.params import check_publish_every, config_from_params
+    from ltdm_msgs_py.errors import ParameterError
+
+    config_from_params({"publish_every": 49})  # 49 ms < 50 ms at 1 kHz
+    with pytest.raises(ParameterError, match="publish_every=50: a state every 50 ms"):
+        config_from_params({"publish_every": 50})
+    with pytest.raises(ParameterError, match="command time-out"):
+        check_publish_every(10, 100.0, 0.05)
+
+
+def test_safety_events_reach_the_owner_and_the_stats(raw):
+    hub, core, now = raw
+    seen = []
+    core.safety.on_event = lambda t, text: seen.append(text)
+    core.estop("test", now)
+    hub.feedback(status=wire.STATUS_ESTOP)
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    assert core.reset(now)[0]  # requested; the hub's e-stop is still active: refused, and said
+    now += 0.001
+    core.step(now)  # a command with FLAG_RESET
+    got = commands(hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got)))
+    (cmd,) = [c for c in got if c.flags & wire.FLAG_RESET][-1:]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=cmd.seq)
+    step_until(core, lambda: bool(seen), now)
+    assert "e-stop reset refused" in seen[-1] and core.stats()["last_event"] == seen[-1]
+    assert core.state is State.ESTOP

@@ -77,6 +77,7 @@ def test_driver_node_end_to_end(ros_context, hub):
 
         assert spin_until(ex, lambda: driver.core.state is State.CONNECTED, 30)
         assert spin_until(ex, lambda: "connected" in got["state"], 30)
+        assert spin_until(ex, lambda: driver.core.latest is not None, 30)  # enable needs a feedback
         res = call(enable, SetBool.Request(data=True))
         assert res.success, res.message
 
@@ -99,11 +100,16 @@ def test_driver_node_end_to_end(ros_context, hub):
         assert list(m.name) == list(arm.MUSCLE_NAMES) and len(m.effort) == 15
         assert list(got["joints"][-1].name) == list(arm.JOINT_NAMES)
 
-        # an invalid command is rejected by the node, never sent
-        bad = Float64MultiArray()
-        bad.data = [5.0] * 14
-        pub_cmd.publish(bad)
-        assert spin_until(ex, lambda: driver.core.counters["commands_rejected"] >= 1, 30)
+        # invalid commands (with the right layout otherwise) are rejected by the node, never sent,
+        # and the reason is in the diagnostics' values
+        for data, why in (([5.0] * 14, "15"), ([float("nan")] + [5.0] * 14, "finite")):
+            bad = convert.tension_command_msg(target, types=ros_types())
+            bad.data = data
+            n = driver.core.counters["commands_rejected"]
+            pub_cmd.publish(bad)
+            assert spin_until(ex, lambda n=n: driver.core.counters["commands_rejected"] > n, 30)
+            assert why in driver.core.stats()["last_reject_reason"]
+        assert all(np.isfinite(r.command.tensions).all() for r in list(hub.received))
 
         # e-stop by topic
         pub_estop.publish(Bool(data=True))

@@ -13,6 +13,7 @@ import pytest
 from conftest import spin_until
 
 from ltdm_bringup import BringupError, up
+from ltdm_msgs_py import arm, wire
 
 pytest.importorskip("mujoco")
 
@@ -241,8 +242,45 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
         n0 = ctl.assembler.assembled
         assert spin_until(ex, lambda: ctl.assembler.assembled > n0 + 50, timeout=30.0)
         assert comp.phase == "idle" and ctl.values["ee_source"] == "model"
-        # the hub got the controller's tensions (with the driver's enable flag)
-        assert spin_until(ex, lambda: len(hub.received) > 50, timeout=30.0)
+
+        # the hub got the controller's tensions (with the driver's enable flag), not only pretension
+        def enabled_holding():
+            return any(
+                r.command.flags & wire.FLAG_ENABLE and (r.command.tensions > arm.MIN_TENSION + 1e-6).any()
+                for r in list(hub.received)
+            )
+
+        assert spin_until(ex, enabled_holding, timeout=30.0)
+    finally:
+        if comp is not None:
+            comp.destroy()
+        hub.stop()
+
+
+def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ros_context):
+    """--enable enables once, at the first feedback; after an e-stop that came first, the
+    operator's reset leads back to CONNECTED, never straight to ENABLED."""
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2))
+    hub.press_estop()  # the hub's button is down before the driver connects
+    hub.start()
+    comp = None
+    try:
+        host, port = hub.address
+        params = up.node_parameters("arm", {"hub_address": f"{host}:{port}"}, ["trajectory.duration=1.0"])
+        comp = up.Composition("arm", params, context=ros_context, enable=True)
+        core, ex = comp.hardware.core, comp.executor
+        assert spin_until(ex, lambda: (comp._maybe_enable(), core.state)[1] is State.ESTOP, 30)
+        comp._maybe_enable()
+        assert not comp.enable  # dropped, with a warning
+        hub.release_estop()
+        assert core.reset()[0]
+        assert spin_until(ex, lambda: (comp._maybe_enable(), core.state)[1] is State.CONNECTED, 30)
+        n = len(hub.received)
+        assert spin_until(ex, lambda: (comp._maybe_enable(), len(hub.received) > n + 200)[1], 30)
+        assert core.state is State.CONNECTED  # not enabled behind the operator's back
     finally:
         if comp is not None:
             comp.destroy()

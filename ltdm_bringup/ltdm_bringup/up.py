@@ -336,15 +336,28 @@ class Composition:
         return self.controller.core.session.phase
 
     def _maybe_enable(self) -> None:
-        if self.enable and self.mode == "arm":
-            from ltdm_driver.safety import State
+        """``--enable``: one enable, at the first CONNECTED with the hub's first feedback.
 
-            core = self.hardware.core
-            if core.state is State.CONNECTED and core.latest is not None:  # the hub's first feedback is in
-                ok, msg = core.enable(True)
-                if ok:
-                    self.enable = False
-                self.hardware.get_logger().info(f"enable: {msg}")
+        Never after an e-stop or a fault: a reset must not lead straight back to ENABLED
+        (the driver's rule), so if the driver went there first, ``--enable`` is dropped and
+        the operator enables on purpose (``/ltdm/enable``) once the cause is gone.
+        """
+        if not (self.enable and self.mode == "arm"):
+            return
+        from ltdm_driver.safety import State
+
+        core = self.hardware.core
+        log = self.hardware.get_logger()
+        if core.state in (State.ESTOP, State.FAULT):
+            self.enable = False
+            log.warn(
+                f"--enable dropped: the driver went to {core.state.value} before its first enable "
+                f"({core.safety.fault_reason}); enable it with /ltdm/enable once that is cleared"
+            )
+        elif core.state is State.CONNECTED and core.latest is not None:  # the hub's first feedback is in
+            self.enable = False
+            ok, msg = core.enable(True)
+            (log.info if ok else log.warn)(f"enable: {msg}")
 
     #: Longest time (s, wall) the EventsExecutor runs callbacks before :meth:`spin` checks the
     #: signal event, the time-out and the driver's enable again (a phase change: at once).

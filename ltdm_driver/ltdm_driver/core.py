@@ -142,6 +142,8 @@ class DriverCore:
         config: see :class:`DriverConfig`.
         on_state: called (in the driver thread) with each fresh :class:`ArmState`.
         on_transition: called with each :class:`~ltdm_driver.safety.Transition`.
+        on_event: called with ``(time, text)`` of each safety event that is no transition
+            (an e-stop reset the hub refused, the command watchdog, a refused protocol ...).
     """
 
     def __init__(
@@ -149,11 +151,12 @@ class DriverCore:
         config: DriverConfig | None = None,
         on_state: Callable[[ArmState], None] | None = None,
         on_transition: Callable[[Transition], None] | None = None,
+        on_event: Callable[[float, str], None] | None = None,
     ) -> None:
         self.config = config or DriverConfig()
         c = self.config
         self.link = UdpLink(c.hub_host, c.hub_port, c.bind_host, c.bind_port, c.late_after_s)
-        self.safety = Supervisor(c.safety, on_transition)
+        self.safety = Supervisor(c.safety, on_transition, on_event)
         self.on_state = on_state
         self.period = 1.0 / c.rate_hz
         self.session = random.SystemRandom().randrange(1, 2**32)
@@ -368,6 +371,8 @@ class DriverCore:
             s["command_stale"] = self._cmd_stale
             s["hub_session"] = self.link.hub_session or 0
             s["hub_id"] = self.hub_id
+            s["last_reject_reason"] = self.last_reject_reason
+            s["last_event"] = self.safety.events[-1][1] if self.safety.events else ""
             return s
 
     def success_rate(self) -> float:

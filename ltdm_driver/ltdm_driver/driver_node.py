@@ -36,7 +36,7 @@ from rclpy.node import Node
 from ltdm_msgs_py import arm, convert, topics, wire
 
 from .core import ArmState, DriverCore
-from .params import DRIVER_PARAMS, config_from_params
+from .params import DRIVER_PARAMS, check_publish_every, config_from_params
 from .safety import State, Transition
 
 
@@ -55,7 +55,10 @@ class DriverNode(Node):
         self._publish_every = values["publish_every"]
         self._n_states = 0
         self.core = DriverCore(
-            config_from_params(values), on_state=self._on_state, on_transition=self._on_transition
+            config_from_params(values),
+            on_state=self._on_state,
+            on_transition=self._on_transition,
+            on_event=self._on_event,
         )
         sensor = qos_profile(topics.SENSOR)
         self._pub_joints = self.create_publisher(JointState, topics.JOINT_STATES.name, sensor)
@@ -84,6 +87,8 @@ class DriverNode(Node):
 
     def _on_params(self, values) -> None:
         if "publish_every" in values:
+            c = self.core.config
+            check_publish_every(values["publish_every"], c.rate_hz, c.safety.command_timeout_s)
             self._publish_every = values["publish_every"]
 
     # ----- callbacks (driver thread) ----------------------------------------------------------------
@@ -107,6 +112,9 @@ class DriverNode(Node):
         else:
             log.info(text)
         self._publish_state_text(tr.new.value)
+
+    def _on_event(self, now: float, text: str) -> None:
+        self.get_logger().warn(f"safety: {text}")
 
     def _publish_state_text(self, text: str) -> None:
         self._pub_state.publish(convert.string_msg(text, self._types))
@@ -170,7 +178,11 @@ class DriverNode(Node):
             statuses.append(
                 {
                     "name": "ltdm_driver: channels",
-                    "level": "ERROR" if latest.channel_faults.any() else "OK",
+                    "level": (
+                        "ERROR"
+                        if latest.channel_faults.any() or latest.hub_status & wire.STATUS_FAULT_MASK
+                        else "OK"
+                    ),
                     "message": ",".join(wire.flag_names(latest.hub_status, wire.STATUS_NAMES)) or "ok",
                     "hardware_id": s["hub_id"],
                     "values": ch,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from ltdm_msgs_py.errors import ParameterError
 from ltdm_msgs_py.params import Param, ParamSet
 
 from ltdm_msgs_py import arm
@@ -51,9 +52,29 @@ DRIVER_PARAMS = ParamSet(
 )  # fmt: skip
 
 
+def check_publish_every(publish_every: int, rate_hz: float, command_timeout_s: float) -> None:
+    """ParameterError unless the states come often enough for the controller's answers.
+
+    The controller answers each published state; with ``publish_every / rate_hz`` at or past
+    the command time-out, the driver would fall back to the pretension between two answers.
+    """
+    gap = publish_every / rate_hz
+    if gap >= command_timeout_s:
+        raise ParameterError(
+            f"publish_every={publish_every}: a state every {gap * 1e3:.0f} ms at {rate_hz:g} Hz, "
+            f"not within the command time-out ({command_timeout_s * 1e3:.0f} ms): the arm would fall "
+            "back to the pretension between the controller's answers"
+        )
+
+
 def config_from_params(values: dict[str, Any]) -> DriverConfig:
-    """A DriverConfig from validated parameter values (DRIVER_PARAMS.validate(...))."""
+    """A DriverConfig from validated parameter values (DRIVER_PARAMS.validate(...)).
+
+    Raises:
+        ParameterError: a value out of its range, or values that do not go together.
+    """
     v = DRIVER_PARAMS.validate(values)
+    check_publish_every(v["publish_every"], v["rate_hz"], v["command_timeout_s"])
     return DriverConfig(
         hub_host=v["hub_host"],
         hub_port=v["hub_port"],

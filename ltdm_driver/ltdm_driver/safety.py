@@ -155,13 +155,20 @@ class Supervisor:
     Args:
         config: see :class:`SafetyConfig`.
         on_transition: called with each :class:`Transition` (e.g. to log it).
+        on_event: called with ``(time, text)`` of each :meth:`event` (e.g. to log it as a warning).
     """
 
-    def __init__(self, config: SafetyConfig | None = None, on_transition: Callable | None = None) -> None:
+    def __init__(
+        self,
+        config: SafetyConfig | None = None,
+        on_transition: Callable | None = None,
+        on_event: Callable[[float, str], None] | None = None,
+    ) -> None:
         self.config = config or SafetyConfig()
         self.state = State.DISCONNECTED
         self.log: deque[Transition] = deque(maxlen=1000)
         self.on_transition = on_transition
+        self.on_event = on_event
         self.fault_reason = ""
         self._late: deque[int] = deque(maxlen=self.config.late_window)
         self._n_late = 0
@@ -188,8 +195,13 @@ class Supervisor:
         return True
 
     def event(self, text: str, now: float) -> None:
-        """Log a non-transition safety event (e.g. the command watchdog)."""
+        """Log a non-transition safety event (e.g. the command watchdog), and tell ``on_event``."""
         self.events.append((now, text))
+        if self.on_event is not None:
+            try:
+                self.on_event(now, text)
+            except Exception:  # noqa: BLE001 - a failing listener must not stop the state machine
+                self.callback_errors += 1
 
     def fault(self, reason: str, now: float) -> None:
         """Go to FAULT (unless in ESTOP, which outranks it)."""
