@@ -293,7 +293,7 @@ def test_a_state_file_that_cannot_be_written_stops_with_the_reason_and_the_log_c
         **{"record.enabled": True, "record.dir": str(tmp_path), "experiment.state_file": str(state)},
     )
     _drive(core, plant, m, lambda c: c.session.phase == "stopped")
-    assert core.session.k == 1 and core.session.summaries[-1]["k"] == 0  # trial 0 learned and counted
+    assert core.session.k == 1 and [x["k"] for x in core.session.summaries] == [0]  # learned, counted once
     assert any("cannot save the learned state" in e for e in errors), errors
     core.close()
     log = read_log(core.logs[-1])

@@ -435,7 +435,6 @@ class ExperimentSession:
             except (OSError, LtdmError) as exc:
                 # Learned (and logged), but the state a restart would resume from is not on
                 # disk: count the trial, then stop and say why (the trial is over: no abandon).
-                self.summaries.append(summary)
                 self._emit("iteration", summary)
                 self.k += 1
                 self.error = f"cannot save the learned state to {state_file}, experiment stopped: {exc}"
