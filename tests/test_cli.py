@@ -55,8 +55,9 @@ def test_step_by_step_records_the_same_run(run_log, tmp_path):
         assert a.summary == b.summary
 
 
-def test_repeated_set_options_all_apply(tmp_path, capsys):
+def test_repeated_set_options_all_apply(tmp_path, capsys, monkeypatch):
     """`--set a=1 --set b=2` applies both (argparse's plain nargs="+" kept only the last)."""
+    monkeypatch.chdir(tmp_path)  # a log, had record.enabled=false been lost, would land here
     argv = ["run", "--config", DEMO, "--set", "trajectory.duration=1.0", "--set", "experiment.iterations=1"]
     assert main([*argv, "--set", "record.enabled=false", "ddilc.kp=120"]) == 0
     out = capsys.readouterr().out
@@ -217,3 +218,119 @@ def test_shipped_node_configs_validate(mode):
 
     params = node_parameters(mode, {}, [], None)
     assert "ltdm_controller" in params
+
+
+# ----------------------------------------------------------------------------- found in review
+
+
+def _far_path(tmp_path):
+    path = tmp_path / "far.csv"
+    path.write_text("t,x,y,z\n0,0.5,-0.4,-0.7\n1,3.0,0,0\n")
+    return path
+
+
+def test_a_refused_run_leaves_no_file_and_replaces_none(tmp_path, capsys):
+    far = _far_path(tmp_path)
+    keep = tmp_path / "keep.mcap"
+    keep.write_bytes(b"precious")
+    bad = ["--set", "trajectory.kind=file", f"trajectory.file={far}", f"record.dir={tmp_path}"]
+    assert main(["run", *bad, "record.name=keep.mcap", "record.overwrite=true"]) == 2
+    assert keep.read_bytes() == b"precious"  # refused before the log was created
+    before = set(tmp_path.iterdir())
+    assert main(["run", *bad]) == 2
+    assert set(tmp_path.iterdir()) == before  # no stub left behind
+    assert capsys.readouterr().err.startswith("ltdm: error:")
+
+
+def test_replay_refuses_a_path_file_that_changed_since_the_run(tmp_path, capsys):
+    path = tmp_path / "line.csv"
+    path.write_text("t,x,y,z\n0,0.40,-0.10,-0.55\n1,0.40,0.00,-0.55\n2,0.40,0.10,-0.55\n")
+    log = tmp_path / "line.mcap"
+    args = ["--set", "trajectory.kind=file", f"trajectory.file={path}", "trajectory.duration=1.0"]
+    assert main(["run", "--iterations", "1", "--out", str(log), "--config", DEMO, *args]) == 0
+    assert main(["replay", str(log), "--iteration", "0", "--out", str(tmp_path / "r0.mcap")]) == 0
+    path.write_text("t,x,y,z\n0,0.40,-0.10,-0.55\n1,0.40,0.02,-0.55\n2,0.40,0.10,-0.55\n")
+    capsys.readouterr()
+    assert main(["replay", str(log), "--iteration", "0", "--out", str(tmp_path / "r1.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ltdm: error:") and "path file changed" in err, err
+    assert not (tmp_path / "r1.mcap").exists()
+
+
+def test_a_path_files_own_times_count_with_linear_timing(tmp_path):
+    from ltdm_control.build import build_trajectory, control_model
+
+    path = tmp_path / "uneven.csv"  # slow first half, fast second half
+    path.write_text("t,x,y,z\n0,0.40,-0.10,-0.55\n3,0.40,0.00,-0.55\n4,0.40,0.10,-0.55\n")
+    model = control_model()
+    base = {"trajectory.kind": "file", "trajectory.file": str(path), "trajectory.duration": 4.0}
+    lin = build_trajectory({**base, "trajectory.timing": "linear"}, model)
+    smooth = build_trajectory(base, model)
+    i3 = int(round(3.0 / lin.dt))
+    np.testing.assert_allclose(lin.p[i3], [0.40, 0.00, -0.55], atol=1e-6)  # at t = 3 s, as the file says
+    assert abs(smooth.p[i3][1] - 0.0) > 1e-3  # smooth timing only keeps the order of the points
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "needle"),
+    [
+        ("bad.yaml", "t: [0, 1\nx: [", "not valid YAML"),
+        ("bin.csv", b"\x89PNG\r\n\x1a\n\x00\xff", "not a text"),
+        (
+            "ragged.yaml",
+            "t: [0, 1, 2]\nx: [0.4, 0.4]\ny: [0, 0, 0]\nz: [-0.5, -0.5, -0.5]\n",
+            "different lengths",
+        ),
+    ],
+)
+def test_bad_path_files_give_one_error_line(tmp_path, capsys, name, text, needle):
+    path = tmp_path / name
+    path.write_bytes(text) if isinstance(text, bytes) else path.write_text(text)
+    assert (
+        main(["run", "--set", "trajectory.kind=file", f"trajectory.file={path}", "record.enabled=false"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.startswith("ltdm: error:") and needle in err and "Traceback" not in err, err
+
+
+def test_more_bad_inputs_give_one_error_line(tmp_path, run_log, capsys):
+    from ltdm_bringup.up import main_up
+
+    cases = [
+        (["run", "--config", str(run_log)], "not a text"),
+        (
+            ["run", "--set", f"trajectory.file={tmp_path / 'p.csv'}", "record.enabled=false"],
+            "trajectory.kind",
+        ),
+        (
+            ["run", "--set", "record.enabled=false", "--out", str(tmp_path / "x.mcap")],
+            "nothing would be written",
+        ),
+        (
+            ["sweep", "replay", "--set", "record.enabled=false", "--out-dir", str(tmp_path)],
+            "record.enabled=false",
+        ),
+        (
+            ["sweep", "replay", "--iterations", "1", "--replay-iteration", "5", "--out-dir", str(tmp_path)],
+            "0..0",
+        ),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("ltdm: error:") and needle in err, (argv, err)
+    assert not list(tmp_path.glob("replay/*.mcap"))  # refused before any run
+    assert main_up(["sim", "--params-file", str(run_log), "--print-params"]) == 2
+    assert "not a text" in capsys.readouterr().err
+
+
+def test_log_names_get_their_suffix_and_never_collide(tmp_path):
+    from ltdm_bringup.runner import default_log_path, make_config
+
+    cfg = make_config({"record.dir": str(tmp_path), "record.name": "noext"})
+    assert default_log_path(cfg) == tmp_path / "noext.mcap"
+    cfg = make_config({"record.dir": str(tmp_path)})
+    first = default_log_path(cfg)
+    first.write_bytes(b"")
+    second = default_log_path(cfg)  # the same second
+    assert second != first and second.name.startswith(first.stem)

@@ -84,6 +84,10 @@ def cmd_run(args) -> int:
 
     cfg = make_config(_values(args))
     c = cfg.control
+    if args.out and not cfg.record["record.enabled"]:
+        raise BringupError(f"--out {args.out} with record.enabled=false: nothing would be written there")
+    if args.plots:
+        _make_folder(Path(args.plots))  # before the run, not after it
     print(
         f"ltdm run: {c['experiment.controller']}, {c['experiment.iterations']} iterations "
         f"of {cfg.control['trajectory.duration'] * cfg.control['trajectory.fraction']:.1f} s, "
@@ -97,8 +101,19 @@ def cmd_run(args) -> int:
         progress=Progress(),
         compiled=not args.step_by_step,
     )
-    plots = Path(args.plots) if args.plots else (result.log_path.with_suffix("") if result.log_path else None)
+    plots = Path(args.plots) if args.plots else None
+    if plots is None and result.log_path is not None:
+        plots = result.log_path.with_suffix("")
+        if plots == result.log_path:  # a log name without .mcap: the folder cannot have its name
+            plots = result.log_path.with_name(result.log_path.name + "_plots")
     return _finish(result, plots)
+
+
+def _make_folder(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BringupError(f"cannot create the plots folder {path}: {exc.strerror or exc}") from None
 
 
 def cmd_analyze(args) -> int:

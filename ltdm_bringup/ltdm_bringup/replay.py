@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from ltdm_msgs_py.errors import ParameterError
 
 from ltdm_msgs_py import arm
 
@@ -101,6 +102,7 @@ def replay(
     if payload is not None:
         values["sim.payload"] = payload
     cfg = make_config(values)
+    traj = _checked_trajectory(log, cfg, trials[iteration])
     ctrl = OpenLoopReplay(trials[iteration].activation)
     path = (
         Path(out) if out else default_log_path(cfg, suffix=f"-replay{iteration}-{cfg.sim['payload']:.3f}kg")
@@ -112,4 +114,39 @@ def replay(
         on_iteration=on_iteration,
         progress=Progress(),
         extra_metadata={"replay_of": str(log), "replay_iteration": str(iteration), "controller": "replay"},
+        trajectory=traj,
     )
+
+
+def _checked_trajectory(log, cfg, trial):
+    """The trajectory of the log's parameters, if it is the one the trial recorded.
+
+    It is rebuilt from the parameters (a path file is read again, relative to the current
+    folder): a path file changed or moved since the run would give another desired path, and
+    the replay's errors would be measured against it. BringupError then.
+    """
+    from ltdm_control.build import build_trajectory, control_model
+    from ltdm_sim.sim_node import plant_config_from_params
+
+    from ltdm_control import ControlError
+
+    try:
+        model = control_model(dt=plant_config_from_params(cfg.sim).dt)
+        traj = build_trajectory(cfg.control, model)
+    except (ControlError, ParameterError) as exc:
+        raise BringupError(f"{log}: cannot rebuild its trajectory: {exc}") from None
+    recorded = np.asarray(trial.ee_desired, dtype=float)
+    p = np.asarray(traj.p, dtype=float)
+    ok = np.isfinite(recorded).all(axis=1)
+    if recorded.shape != p.shape or not np.allclose(recorded[ok], p[ok], rtol=0.0, atol=1e-9):
+        detail = (
+            f"{len(p)} samples against {len(recorded)} recorded"
+            if recorded.shape != p.shape
+            else f"up to {np.abs(recorded[ok] - p[ok]).max() * 1e3:.3f} mm off"
+        )
+        name = cfg.control.get("trajectory.file") or "the sine's parameters"
+        raise BringupError(
+            f"{log}: the desired path rebuilt from {name} is not the one iteration {trial.k} "
+            f"recorded ({detail}): has the path file changed or moved since the run?"
+        )
+    return traj

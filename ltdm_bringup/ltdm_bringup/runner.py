@@ -66,10 +66,15 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
         text = p.read_text()
     except OSError as exc:
         raise BringupError(f"cannot read config {p}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise BringupError(f"config {p} is not a text (YAML) file") from None
     try:
         data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
-        raise BringupError(f"config {p} is not valid YAML: {exc}") from None
+        where = getattr(exc, "problem_mark", None)
+        at = f" at line {where.line + 1}, column {where.column + 1}" if where is not None else ""
+        why = getattr(exc, "problem", None) or "syntax error"
+        raise BringupError(f"config {p} is not valid YAML{at}: {why}") from None
     if not isinstance(data, dict):
         raise BringupError(f"config {p}: expected a mapping at the top level")
     return flatten(data)
@@ -155,10 +160,19 @@ class Progress:
 
 
 def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
-    name = cfg.record["record.name"] or (
-        f"{cfg.control['experiment.controller']}{suffix}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-    )
-    return Path(cfg.record["record.dir"]) / name
+    """``record.dir``/``record.name`` (".mcap" added if missing), or a new dated name.
+
+    A dated name that is taken (two runs in the same second) gets ``_1``, ``_2`` ...
+    """
+    folder = Path(cfg.record["record.dir"])
+    name = cfg.record["record.name"]
+    if name:
+        return folder / (name if name.endswith(".mcap") else f"{name}.mcap")
+    stem = f"{cfg.control['experiment.controller']}{suffix}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path, n = folder / f"{stem}.mcap", 1
+    while path.exists():
+        path, n = folder / f"{stem}_{n}.mcap", n + 1
+    return path
 
 
 def run(
@@ -170,11 +184,13 @@ def run(
     progress: Progress | None = None,
     extra_metadata: dict[str, Any] | None = None,
     compiled: bool = True,
+    trajectory: Any = None,
 ) -> RunResult:
     """Run the configured experiment on the sim plant; return summaries and the log's path.
 
     ``compiled=False`` runs every step through the Python session and plant (the compiled
     segments of ``ltdm_control.session.drive`` off): the same results, slower.
+    ``trajectory``: a prebuilt trajectory of these parameters (default: built here).
 
     Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
     every completed iteration readable, and ``RunResult.interrupted`` is set.
@@ -199,13 +215,6 @@ def run(
     model = control_model(dt=plant_cfg.dt)
     result = RunResult()
     recorder = None
-    if cfg.record["record.enabled"]:
-        path = Path(log_path) if log_path is not None else default_log_path(cfg)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        meta = cfg.as_metadata()
-        meta.update(extra_metadata or {})
-        recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])
-        result.log_path = path
 
     def on_event(kind: str, payload: Any) -> None:
         if kind == "iteration":
@@ -216,11 +225,23 @@ def run(
                 on_iteration(payload)
 
     t0 = time.perf_counter()
-    session = None
+    # Everything that can be refused (the trajectory, the controller) is built before the log
+    # file is created: a refused run leaves no file behind and replaces none.
+    session = build_session(
+        cfg.control, model=model, on_event=on_event, controller=controller, trajectory=trajectory
+    )
+    if cfg.record["record.enabled"]:
+        path = Path(log_path) if log_path is not None else default_log_path(cfg)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BringupError(f"cannot create the log folder {path.parent}: {exc.strerror}") from None
+        meta = cfg.as_metadata()
+        meta.update(extra_metadata or {})
+        recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])
+        session.recorder = recorder
+        result.log_path = path
     try:
-        session = build_session(
-            cfg.control, model=model, recorder=recorder, on_event=on_event, controller=controller
-        )
         m = plant.reset(np.asarray(session.q0))
         session.start()
 

@@ -34,8 +34,22 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     from .replay import replay
     from .runner import Progress, make_config, run
 
+    if study not in ("compare", "load", "replay"):
+        raise BringupError(f"unknown study {study!r} (compare, load, replay)")
+    if not make_config(values).record["record.enabled"]:
+        raise BringupError("ltdm sweep writes a log per run: record.enabled=false is not possible here")
+    if study == "replay" and replay_iteration is not None:
+        n = make_config(values).control["experiment.iterations"]
+        if not 0 <= replay_iteration < n:
+            raise BringupError(
+                f"--replay-iteration {replay_iteration}: the learning run has iterations 0..{n - 1} "
+                f"(experiment.iterations = {n})"
+            )
     folder = out_dir / study
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BringupError(f"cannot create {folder}: {exc.strerror}") from None
     rows: list[str] = []
     overwrite = bool(values.get("record.overwrite", False))
 
@@ -76,8 +90,6 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
                          overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
             rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
-    else:
-        raise BringupError(f"unknown study {study!r} (compare, load, replay)")
     table = "\n".join(
         [
             f"# ltdm sweep {study}",

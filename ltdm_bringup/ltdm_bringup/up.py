@@ -115,8 +115,11 @@ def load_params_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
             tree = yaml.safe_load(fh) or {}
     except OSError as exc:
         raise BringupError(f"cannot read parameter file {path}: {exc}") from None
+    except UnicodeDecodeError:
+        raise BringupError(f"parameter file {path} is not a text (YAML) file") from None
     except yaml.YAMLError as exc:
-        raise BringupError(f"{path}: not valid YAML: {exc}") from None
+        why = getattr(exc, "problem", None) or "syntax error"
+        raise BringupError(f"{path}: not valid YAML: {why}") from None
     if not isinstance(tree, dict):
         raise BringupError(f"{path}: expected a mapping of node names")
     out = {}

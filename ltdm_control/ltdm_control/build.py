@@ -34,7 +34,22 @@ TRAJECTORY_PARAMS = ParamSet(
             "desired hand path: the paper's 3-D sine, or a CSV/YAML file of t,x,y,z",
             choices=("sine", "file"),
         ),
-        Param("trajectory.file", "string", "", "path file for trajectory.kind = file (CSV t,x,y,z in s, m)"),
+        Param(
+            "trajectory.file",
+            "string",
+            "",
+            "path file for trajectory.kind = file (CSV t,x,y,z in s, m; its times count with "
+            "trajectory.timing = linear)",
+        ),
+        Param(
+            "trajectory.timing",
+            "string",
+            "smooth",
+            "smooth: rest-to-rest (quintic) over trajectory.duration, a file's times only space "
+            "its points; linear: the path's own timing (a file's t column) stretched linearly to "
+            "trajectory.duration (the file's time span keeps its times exactly), no ramps",
+            choices=("smooth", "linear"),
+        ),
         Param("trajectory.duration", "double", 60.0, "trial duration (s)", 0.5, 3600.0),
         Param("trajectory.period", "double", 0.2, "spatial period of the sine (m)", 0.01, 1.0),
         Param("trajectory.amplitude", "double", 0.15, "amplitude of the sine (m)", 0.0, 0.5),
@@ -100,6 +115,11 @@ def build_trajectory(values: dict[str, Any], model: Any) -> Any:
             raise ControlError("trajectory.kind is 'file' but trajectory.file is empty")
         path = tr.load_path(v["trajectory.file"])
     else:
+        if v["trajectory.file"]:
+            raise ControlError(
+                f"trajectory.file is {v['trajectory.file']!r} but trajectory.kind is 'sine': "
+                "set trajectory.kind=file to follow it (or clear trajectory.file)"
+            )
         path = tr.default_sine(
             wavelength=v["trajectory.period"],
             amplitude=v["trajectory.amplitude"],
@@ -110,6 +130,7 @@ def build_trajectory(values: dict[str, Any], model: Any) -> Any:
         duration,
         float(getattr(model, "dt", 1e-3)),
         t_end=v["trajectory.fraction"] * duration,
+        smooth=v["trajectory.timing"] == "smooth",
         musclemap=ModelMuscleMap(model),
     )
 

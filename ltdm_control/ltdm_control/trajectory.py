@@ -240,12 +240,18 @@ def load_path(path: str | Path) -> SampledPath:
         text = path.read_text()
     except OSError as exc:
         raise TrajectoryError(f"cannot read path file {path}: {exc}") from exc
+    except UnicodeDecodeError:
+        raise TrajectoryError(f"path file {path} is not a text (CSV or YAML) file") from None
     cols: dict[str, list[float]] = {}
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
-            data = yaml.safe_load(text)
+            try:
+                data = yaml.safe_load(text)
+            except yaml.YAMLError as exc:
+                why = getattr(exc, "problem", None) or "syntax error"
+                raise TrajectoryError(f"path file {path} is not valid YAML: {why}") from None
             if isinstance(data, list):
                 cols = {k: [float(row[k]) for row in data] for k in "txyz"}
             elif isinstance(data, dict):
@@ -257,6 +263,9 @@ def load_path(path: str | Path) -> SampledPath:
             cols = {k: [float(r[k]) for r in rows] for k in "txyz"}
     except (KeyError, TypeError, ValueError) as exc:
         raise TrajectoryError(f"path file {path}: needs numeric columns t, x, y, z ({exc})") from exc
+    lengths = {k: len(v) for k, v in cols.items()}
+    if len(set(lengths.values())) != 1:
+        raise TrajectoryError(f"path file {path}: columns of different lengths {lengths}")
     return SampledPath(np.array(cols["t"]), np.stack([cols["x"], cols["y"], cols["z"]], axis=1))
 
 
