@@ -199,6 +199,32 @@ def test_sweeps_run_every_condition_and_write_their_tables(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
 
 
+def test_ctrl_c_in_a_sweep_writes_the_table_of_the_finished_conditions(tmp_path):
+    import signal
+
+    env = {**__import__("os").environ, "PYTHONUNBUFFERED": "1"}
+    argv = ["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *SHORT]
+    proc = subprocess.Popen(
+        [sys.executable, "-P", "-m", "ltdm_bringup.cli", *argv],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        seen = []
+        for line in proc.stdout:  # the second condition has started: the first is finished
+            seen.append(line)
+            if line.startswith("== load: ddilc-load05pct"):
+                proc.send_signal(signal.SIGINT)
+                break
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, "".join(seen) + err
+    table = (tmp_path / "load.md").read_text()
+    assert "| ddilc-load00pct |" in table and "(interrupted after 1 condition(s)" in table
+    assert "Traceback" not in err and "interrupted" in err
+
+
 @pytest.mark.parametrize("name", ["run.yaml", "demo.yaml", "prototype.yaml"])
 def test_shipped_run_configs_validate(name):
     from ltdm_bringup.cli import DEFAULT_CONFIG

@@ -15,6 +15,7 @@ hardware-like effects.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -66,30 +67,41 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         rows.append(_row(label, res.summaries[-1]))
         return res
 
-    loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
-    if study == "compare":
-        for ctrl in ("ddilc", "pilc", "cmc", "pid"):
-            vals = dict(values, **{"experiment.controller": ctrl})
-            if ctrl in ("cmc", "pid"):
-                vals["experiment.iterations"] = 1
-            one(ctrl, vals)
-    elif study == "load":
-        for label, kg in loads:
-            one(f"ddilc-{label}", dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg}))
-    elif study == "replay":
-        base = one("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0}))
-        k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
-        from ltdm_control.logread import read_log
+    def studies() -> None:
+        loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
+        if study == "compare":
+            for ctrl in ("ddilc", "pilc", "cmc", "pid"):
+                vals = dict(values, **{"experiment.controller": ctrl})
+                if ctrl in ("cmc", "pid"):
+                    vals["experiment.iterations"] = 1
+                one(ctrl, vals)
+        elif study == "load":
+            for label, kg in loads:
+                one(f"ddilc-{label}", dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg}))
+        elif study == "replay":
+            base = one("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0}))
+            k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
+            from ltdm_control.logread import read_log
 
-        learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
-        for label, kg in loads:
-            path = folder / f"replay{k}-{label}.mcap"
-            if path.exists() and not overwrite:
-                raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
-            print(f"== replay of iteration {k}: {label}", flush=True)
-            res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
-                         overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
-            rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
+            learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
+            for label, kg in loads:
+                path = folder / f"replay{k}-{label}.mcap"
+                if path.exists() and not overwrite:
+                    raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
+                print(f"== replay of iteration {k}: {label}", flush=True)
+                res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
+                             overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
+                if res.interrupted:
+                    raise KeyboardInterrupt
+                rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
+
+    interrupted = ""
+    try:
+        studies()
+    except KeyboardInterrupt:
+        # The finished conditions still get their table; the cut one keeps its log (every
+        # completed iteration readable), which a rerun will not overwrite unasked.
+        interrupted = f"interrupted after {len(rows)} condition(s); the one running then kept its log"
     table = "\n".join(
         [
             f"# ltdm sweep {study}",
@@ -98,10 +110,14 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             "|---|---|---|---|---|---|",
             *rows,
             "",
+            *([f"({interrupted})", ""] if interrupted else []),
         ]
     )
     (out_dir / f"{study}.md").write_text(table)
     print()
     print(table)
     print(f"logs in {folder}, table in {out_dir / f'{study}.md'}")
+    if interrupted:
+        print(f"ltdm sweep {study}: {interrupted}", file=sys.stderr)
+        return 130
     return 0
