@@ -360,3 +360,17 @@ def test_log_names_get_their_suffix_and_never_collide(tmp_path):
     first.write_bytes(b"")
     second = default_log_path(cfg)  # the same second
     assert second != first and second.name.startswith(first.stem)
+
+
+def test_set_values_that_yaml_reads_as_dates_stay_names():
+    from ltdm_bringup.runner import make_config, parse_overrides
+
+    cfg = make_config(parse_overrides(["record.name=2024-01-01", "experiment.iterations=3"]))
+    assert cfg.record["record.name"] == "2024-01-01" and cfg.control["experiment.iterations"] == 3
+
+
+def test_up_errors_have_the_one_line_prefix(capsys):
+    from ltdm_bringup.up import main_up
+
+    assert main_up(["sim", "--set", "ltdm_sim:substeps=0", "--print-params"]) == 2
+    assert capsys.readouterr().err.startswith("ltdm: error:")

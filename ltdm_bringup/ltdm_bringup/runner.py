@@ -14,6 +14,7 @@ All three are validated before anything runs.
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import sys
@@ -90,9 +91,12 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
             raise BringupError(f"--set {item!r}: expected key=value")
         key, value = item.split("=", 1)
         try:
-            out[key.strip()] = yaml.safe_load(value)
+            parsed = yaml.safe_load(value)
         except yaml.YAMLError:
-            out[key.strip()] = value
+            parsed = value
+        if isinstance(parsed, datetime.date):  # YAML reads 2024-01-01 as a date: a name here
+            parsed = value
+        out[key.strip()] = parsed
     return out
 
 

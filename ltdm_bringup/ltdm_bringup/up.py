@@ -473,7 +473,7 @@ def main_up(argv: Sequence[str] | None = None) -> int:
     try:
         params = node_parameters(opts.mode, launch, opts.set, opts.params_file)
     except LtdmError as exc:
-        print(f"ltdm up: {exc}", file=sys.stderr)
+        print(f"ltdm: error: {exc}", file=sys.stderr)
         return 2
     if opts.print_params:
         print(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}, sort_keys=False))
@@ -499,7 +499,7 @@ def main_up(argv: Sequence[str] | None = None) -> int:
         except KeyboardInterrupt:
             status = 0
         except LtdmError as exc:
-            print(f"ltdm up: {exc}", file=sys.stderr)
+            print(f"ltdm: error: {exc}", file=sys.stderr)
             status = 2
         finally:
             if comp is not None:
