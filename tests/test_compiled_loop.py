@@ -130,6 +130,22 @@ def test_a_divergence_inside_a_segment_is_raised_at_the_same_step(world, tmp_pat
     assert slow["where"][:2] == (1, "running") and slow["where"][2] > 22  # not the segment's first step
 
 
+def test_a_state_mujoco_resets_by_itself_is_a_divergence_both_ways(world, tmp_path, monkeypatch):
+    """A joint velocity past MuJoCo's limit (1e10): mj_step resets the state to qpos0 with a
+    bad-velocity warning, and carries on. Both ways raise at that step instead of going on
+    from the reset state."""
+    monkeypatch.chdir(tmp_path)
+
+    def kick(s, plant):
+        plant.data.qvel[2] = 5e10
+
+    slow = _run(world, tmp_path / "slow.mcap", False, tamper=kick)
+    fast = _run(world, tmp_path / "fast.mcap", True, tamper=kick)
+    _same(slow, fast)
+    assert slow["error"][0] == "SimError" and "diverged" in slow["error"][1]
+    assert slow["where"][:2] == (1, "running")
+
+
 def test_a_muscle_refusal_inside_a_segment_is_raised_at_the_same_step(world, tmp_path):
     def poison(s, plant):
         s.controller.core.u_f[200:] = np.nan  # a NaN excitation at sample 200: the muscles refuse it
@@ -161,12 +177,16 @@ def test_the_warning_counter_view_follows_mujoco():
 
     plant = ArmPlant(PlantConfig())
     view = plant.kernel_view()
-    which = int(mujoco.mjtWarning.mjWARN_BADQACC)
-    assert view.bad_qacc[0] == 0
-    plant.data.warning[which].number = 3
-    assert view.bad_qacc[0] == 3
-    plant.data.warning[which].number = 0
-    assert view.bad_qacc[0] == 0 and not view.bad_qacc.flags.writeable
+    assert not view.bad_state.flags.writeable
+    for i, w in enumerate(capi.DIVERGENCE_WARNINGS):  # bad qpos, bad qvel, bad qacc
+        assert view.bad_state.tolist() == [0, 0, 0]
+        plant.data.warning[int(w)].number = 3
+        assert view.bad_state[i] == 3 and view.bad_state.sum() == 3
+        plant.data.warning[int(w)].number = 0
+    assert view.bad_state.tolist() == [0, 0, 0]
+    with pytest.raises(SimError, match="consecutive"):
+        gap = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQACC)
+        capi.warning_counters(plant.data, gap)
     assert capi.step_functions().shape == (3,) and np.all(capi.step_functions() != 0)
     assert plant.kernel_view() is view  # one view per plant
 

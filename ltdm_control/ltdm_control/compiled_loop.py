@@ -125,7 +125,7 @@ class CompiledLoop:
         steps0 = v.steps
         args = (
             (v.functions, v.pointers, v.qpos, v.qvel, v.ten_length, v.ten_velocity, v.ee_pos, v.ctrl,
-             v.motor_tension, v.max_tension, v.bad_qacc, steps0, v.dt, v.substeps),
+             v.motor_tension, v.max_tension, v.bad_state, steps0, v.dt, v.substeps),
             ctl_args + (self._u,),
             mus_args + (self._out,),
             (session._y_d, session._p_d, session._ee),

@@ -487,7 +487,7 @@ def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
             steps stay with the Python loop).
         plant: ``(functions (3,) int64, pointers (2,) int64, qpos (7,), qvel (7,),
             ten_length (15,), ten_velocity (15,), ee_pos (3,), ctrl (15,), motor_tension (15,),
-            max_tension (15,), bad_qacc (1,) int32, steps (int), dt (s), substeps)``.
+            max_tension (15,), bad_state (3,) int32, steps (int), dt (s), substeps)``.
         ctl: :func:`ddilc_step`'s arguments after ``y``, then its ``u`` (15,) (a work buffer).
         mus: :func:`muscle_step`'s arguments after ``v_mt``, ending with its ``out`` (15,).
         traj: ``(y_d (N, 15) m, p_d (N, 3) m, ee_log (N, 3) m)``: ee_log row i is written.
@@ -497,7 +497,7 @@ def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
             status (``SEG_*``), and the Phi resets, saturated steps and muscle iterations summed.
             A step that stops at the plant (status -3, -4) counts as done, its period not.
     """
-    fns, ptrs, qpos, qvel, ten_l, ten_v, ee, ctrl, mt, t_max, bad_qacc, steps0, dt, nsub = plant
+    fns, ptrs, qpos, qvel, ten_l, ten_v, ee, ctrl, mt, t_max, bad_state, steps0, dt, nsub = plant
     yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u = ctl
     a, lm, vn_prev, vscale_prev, tension, P, S, W, pennate, t_lo, t_hi, out = mus
     y_d, p_d, ee_log = traj
@@ -553,7 +553,7 @@ def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
         for _ in range(nsub - 1):
             _c_call(fns[0], m_addr, d_addr)  # mj_step
         _c_call(fns[1], m_addr, d_addr)  # mj_step1
-        diverged = bad_qacc[0] != 0
+        diverged = bad_state[0] != 0 or bad_state[1] != 0 or bad_state[2] != 0
         for c in range(nj):
             if not math.isfinite(qvel[c]):
                 diverged = True

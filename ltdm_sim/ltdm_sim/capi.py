@@ -96,28 +96,49 @@ class _DataHead(ctypes.Structure):
     ]
 
 
-def warning_counter(data: mujoco.MjData, which: mujoco.mjtWarning) -> np.ndarray:
-    """A live int32 view (1,) of ``data.warning[which].number``.
+#: The warnings after which MuJoCo has reset the state (bad position, bad velocity) or found
+#: a bad acceleration: a diverged simulation, whichever of them fired.
+DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 
-    The view points into ``data``: keep ``data`` alive as long as the view is used.
+
+def warning_counter(data: mujoco.MjData, which: mujoco.mjtWarning) -> np.ndarray:
+    """A live int32 view (1,) of ``data.warning[which].number`` (see :func:`warning_counters`)."""
+    return warning_counters(data, (which,))
+
+
+def warning_counters(data: mujoco.MjData, which) -> np.ndarray:
+    """A live int32 view (n,) of ``data.warning[w].number`` for the consecutive warnings ``which``.
+
+    The view points into ``data`` (strided: one counter per ``mjWarningStat``): keep ``data``
+    alive as long as the view is used.
 
     Raises:
-        SimError: the computed offset does not hold the counter (checked with a probe value).
+        SimError: ``which`` is not consecutive, or the computed offsets do not hold the counters
+            (each checked with a probe value).
     """
-    w = int(which)
-    offset = _DataHead.warning.offset + w * ctypes.sizeof(_WarningStat) + _WarningStat.number.offset
-    view = np.frombuffer((ctypes.c_int * 1).from_address(data._address + offset), dtype=np.int32)
-    stat = data.warning[w]
-    saved = stat.number
-    try:
-        for probe in (0x5EED, -0x5EED):
-            stat.number = probe
-            if int(view[0]) != probe:
-                raise SimError(
-                    f"mjData's layout in MuJoCo {mujoco.__version__} is not the one expected "
-                    "(warning counter not found at its computed offset)"
-                )
-    finally:
-        stat.number = saved
+    ws = [int(w) for w in which]
+    if not ws or ws != list(range(ws[0], ws[0] + len(ws))):
+        raise SimError(f"warning_counters: {ws} are not consecutive warnings")
+    step = ctypes.sizeof(_WarningStat)
+    offset = _DataHead.warning.offset + ws[0] * step + _WarningStat.number.offset
+    span = (ctypes.c_char * (step * (len(ws) - 1) + 4)).from_address(data._address + offset)
+    view = np.ndarray((len(ws),), dtype=np.int32, buffer=span, strides=(step,))
+    for i, w in enumerate(ws):
+        stat = data.warning[w]
+        saved = stat.number
+        try:
+            for probe in (0x5EED, -0x5EED):
+                stat.number = probe
+                if int(view[i]) != probe:
+                    raise SimError(
+                        f"mjData's layout in MuJoCo {mujoco.__version__} is not the one expected "
+                        "(warning counter not found at its computed offset)"
+                    )
+        finally:
+            stat.number = saved
     view.flags.writeable = False
     return view

@@ -141,7 +141,7 @@ class PlantKernelView:
     ``[0, max_tension]``, ``motor_tension += clipped - motor_tension`` (the lag of gain 1, as
     ``Effects.plain_command`` rounds it), ``ctrl[:] = motor_tension``, ``mj_step2``,
     ``substeps - 1`` times ``mj_step``, ``mj_step1``; it diverged if a joint velocity is not
-    finite or ``bad_qacc[0] != 0``. A compiled loop that runs k periods calls
+    finite or a counter of ``bad_state`` is not 0. A compiled loop that runs k periods calls
     :meth:`ArmPlant.advance` with k, and raises :meth:`ArmPlant.diverged_error` at a divergence
     without counting that period.
 
@@ -152,11 +152,13 @@ class PlantKernelView:
             (m, m/s). ee_pos: (3,) live view of the hand site (m). ctrl: (15,) the actuators'
             tensions (N), written by the loop.
         max_tension: (15,) N, the upper clip (read-only).
-        bad_qacc: int32 (1,) live view of the bad-acceleration warning counter.
+        bad_state: int32 (3,) live view of MuJoCo's bad-position, bad-velocity and
+            bad-acceleration warning counters (``capi.DIVERGENCE_WARNINGS``): after the first
+            two MuJoCo has reset the state by itself.
         dt: control period (s). substeps: physics steps per period.
     """
 
-    def __init__(self, plant: ArmPlant, functions: np.ndarray, bad_qacc: np.ndarray) -> None:
+    def __init__(self, plant: ArmPlant, functions: np.ndarray, bad_state: np.ndarray) -> None:
         d = plant.data
         self._plant = plant
         self.functions = functions
@@ -167,7 +169,7 @@ class PlantKernelView:
         self.ee_pos = d.site_xpos[plant._ee]
         self.max_tension = np.array(plant._max, dtype=float)
         self.max_tension.flags.writeable = False
-        self.bad_qacc = bad_qacc
+        self.bad_state = bad_state
         self.dt = plant.dt
         self.substeps = plant.substeps
 
@@ -211,8 +213,12 @@ class ArmPlant:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._ten_length, self._ten_velocity = d.ten_length, d.ten_velocity
         self._ee_pos = d.site_xpos[self._ee]
-        # A live view of the bad-acceleration warning counter (d.warning[i] builds a new one per call).
+        # Live views of the warning counters of a diverged state: bad accelerations, and bad
+        # positions or velocities, after which MuJoCo resets the state by itself (d.warning[i]
+        # builds a new view per call).
         self._badqacc = d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
+        self._badqpos = d.warning[int(mujoco.mjtWarning.mjWARN_BADQPOS)]
+        self._badqvel = d.warning[int(mujoco.mjtWarning.mjWARN_BADQVEL)]
         self._cmd = np.empty(arm.N_MUSCLES)
         self._no_tension = np.zeros(arm.N_MUSCLES)
         self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
@@ -334,7 +340,7 @@ class ArmPlant:
         qvel = self._qvel
         # |qvel|^2 finite <=> all finite (the exact test only when it is not, e.g. an overflow).
         diverged = not math.isfinite(qvel.dot(qvel)) and not np.isfinite(qvel).all()
-        if diverged or self._badqacc.number:
+        if diverged or self._badqacc.number or self._badqpos.number or self._badqvel.number:
             raise self.diverged_error()
         self._steps += 1
         return self._measure()
@@ -356,7 +362,7 @@ class ArmPlant:
         if self._kernel_view is None:
             from . import capi
 
-            counter = capi.warning_counter(self.data, mujoco.mjtWarning.mjWARN_BADQACC)
+            counter = capi.warning_counters(self.data, capi.DIVERGENCE_WARNINGS)
             self._kernel_view = PlantKernelView(self, capi.step_functions(), counter)
         return self._kernel_view
 
