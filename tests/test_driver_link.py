@@ -88,7 +88,9 @@ def rig():
     freeze_startup_heap()
     try:
         # CONNECTED, and the first feedback in: enable() refuses before it (nothing measured yet)
-        assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
+        ready = lambda: core.state is State.CONNECTED and core.latest is not None  # noqa: E731
+        state = lambda: (core.state, core.safety.fault_reason, list(core.safety.events)[-3:])  # noqa: E731
+        assert wait_for(ready, timeout=30.0), (state(), core.latest is None, core.stats())
         ok, msg = core.enable(True)
         assert ok, msg
         yield hub, core, cmdr, states
