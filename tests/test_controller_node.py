@@ -386,9 +386,9 @@ def run_core(model, traj, values, steps_limit=20000):
 
 def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, tmp_path):
     """The log's file descriptor made read-only under the recorder during trial 1 (a real EBADF
-    from the OS on the next write). Trial 1's chunk is written by the writer thread; the session
-    waits for it at the trial's end, before it learns: the core publishes 'error: ...' then
-    'stopped 1' (trial 1 not learned from), holds the arm, and trial 0 stays in the log."""
+    from the OS on the next write). Trial 1's chunk is written by the writer thread after its end,
+    so the failure surfaces in trial 2's first steps: the core publishes 'error: ...' then
+    'stopped 2', holds the arm, and trial 0 stays in the log."""
     from ltdm_control.logread import read_log
 
     states = []
@@ -413,7 +413,7 @@ def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, 
     assert broken and core.session.phase == "stopped"
     errors = [s for s in states if s.startswith("error: ")]
     assert len(errors) == 1 and "recording failed" in errors[0] and "Bad file descriptor" in errors[0]
-    assert states[-1] == "stopped 1" and core.session.summaries[-1]["k"] == 0  # trial 1 not learned
+    assert states[-1] == "stopped 2" and core.session.summaries[-1]["k"] == 1  # trial 2 cut short
     assert core.recorder is None  # closed (with the error logged), not left open
     q_stop = np.array(m.q)
     for _ in range(300):  # stopped: the arm is held where it was

@@ -162,10 +162,12 @@ def test_stop_mid_trial_holds_the_arm_where_it_is(world):
         assert np.abs(np.array(m.q) - q_stop).max() < 0.02, mode
 
 
-def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp_path):
+@pytest.mark.parametrize("state_file", [True, False], ids=["state file", "last trial"])
+def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp_path, state_file):
     """With the recorder's writer thread, a trial's last chunk is written after end_iteration
-    returns; the session waits for it (sync) before it learns. Here that write fails (the disk
-    full): the session stops, and the controller has not learned from the trial."""
+    returns; the session waits for it (sync) before it saves a learned state to a file, and after
+    the last trial. Here that write fails (the disk full): the session stops, and the controller
+    has not learned from the trial (nor saved it)."""
     import os
 
     from ltdm_control.logread import read_log
@@ -174,10 +176,11 @@ def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp
     model, traj = world
     path = tmp_path / "full.mcap"
     rec = Recorder(path, background=True)
-    s = build_session(
-        {"experiment.iterations": 2, "experiment.return_mode": "reset"},
-        model=model, trajectory=traj, recorder=rec,
-    )  # fmt: skip
+    values = {"experiment.iterations": 2 if state_file else 1, "experiment.return_mode": "reset"}
+    saved = tmp_path / "learned.npz"
+    if state_file:
+        values["experiment.state_file"] = str(saved)
+    s = build_session(values, model=model, trajectory=traj, recorder=rec)
     plant = ArmPlant(PlantConfig())
     m = plant.reset(traj.q[0])
     s.start()
@@ -202,4 +205,4 @@ def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp
     with pytest.raises(ControlError):
         rec.close()
     log = read_log(path)
-    assert log.iterations == [(0, False)]
+    assert log.iterations == [(0, False)] and not saved.exists()

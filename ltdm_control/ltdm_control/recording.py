@@ -249,7 +249,7 @@ class Recorder:
             A write error (disk full ...) is raised as ControlError by the next call
             (``write_step`` included). With the writer thread a trial's last chunk reaches
             the file a few ms after ``end_iteration`` returns; :meth:`sync` waits for it (the
-            session does, once per trial, before it learns from the trial).
+            session does before it saves a learned state to a file, and after the last trial).
     """
 
     def __init__(

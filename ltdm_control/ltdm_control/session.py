@@ -418,12 +418,19 @@ class ExperimentSession:
             "samples": float(ok.sum()),
         }
         # The trial's end goes to the log before the learning update: a trial whose end cannot
-        # be recorded is abandoned, not learned from.
+        # be recorded is abandoned, not learned from. With the recorder's writer thread the end
+        # reaches the file a few ms later; waiting for it (sync) stalls the loop, so it is done
+        # where the learned state outlives the run or the run ends: before a state file is
+        # written, and after the last trial. Otherwise a failed write surfaces in the next
+        # trial's first steps and stops the session there (the learned state, in memory only,
+        # is then one trial ahead of the log).
         rec = self.recorder
-        if rec is not None and not (
-            self._record(rec.end_iteration, self.k, float(m.t), dict(summary)) and self._record(rec.sync)
-        ):
-            return
+        if rec is not None:
+            if not self._record(rec.end_iteration, self.k, float(m.t), dict(summary)):
+                return
+            last = self.k + 1 >= self.iterations
+            if (self.p["experiment.state_file"] or last) and not self._record(rec.sync):
+                return
         stats = self.controller.end_trial()
         if isinstance(stats, dict):
             summary["stats"] = stats
