@@ -71,6 +71,7 @@ they import and test without ROS.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -518,7 +519,7 @@ class ControllerCore:
             self.command("start")
         running_before = s.phase == "running"
         f = np.asarray(s.on_measurement(m), dtype=float)
-        if f.shape != (arm.N_MUSCLES,) or not np.isfinite(f).all():
+        if f.shape != (arm.N_MUSCLES,) or not (math.isfinite(f.dot(f)) or np.isfinite(f).all()):
             raise ControlError(f"the command is not {arm.N_MUSCLES} finite tensions: {f}")
         ee_d = None
         if running_before or s.phase == "running":
@@ -741,8 +742,17 @@ _MEASURED = ("q", "qd", "muscle_length", "muscle_velocity", "tension")
 
 
 def _non_finite(m: Measurement) -> str:
-    """The control inputs of ``m`` with a non-finite value ('' if none)."""
-    return ", ".join(f for f in _MEASURED if not np.isfinite(getattr(m, f)).all())
+    """The control inputs of ``m`` with a non-finite value ('' if none).
+
+    Per-period hot path: x.x is finite exactly when every x is (an overflow of huge finite
+    values takes the exact test).
+    """
+    bad = ""
+    for f in _MEASURED:
+        x = np.asarray(getattr(m, f), dtype=float)
+        if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():
+            bad = f if not bad else f"{bad}, {f}"
+    return bad
 
 
 def _state_kind(path: str) -> str:
