@@ -277,13 +277,17 @@ def test_force_lag_is_first_order_with_its_time_constant():
     np.testing.assert_allclose(p.applied_tension, m.tension)  # no friction: all of it reaches the joint
 
 
-def test_sheath_friction_loses_tension_when_reeling_in_and_adds_when_paid_out():
-    mu_phi, v0 = 0.2, 0.002
+def _friction_plant(mu_phi, v0):
+    """A plant with sheath friction at mid-range; the elbow flexor, its antagonist, holding tensions."""
     p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi, friction_v0=v0)))
     p.reset()
     i = arm.MUSCLES.index(next(m for m in arm.MUSCLES if m.name == "elbow_flexor"))
-    ant = arm.antagonists(i)[0]
-    cmd = holding_tensions(p, arm.JOINT_MID)
+    return p, i, arm.antagonists(i)[0], holding_tensions(p, arm.JOINT_MID)
+
+
+def test_sheath_friction_loses_tension_when_reeling_in_and_adds_when_paid_out():
+    mu_phi, v0 = 0.2, 0.002
+    p, i, ant, cmd = _friction_plant(mu_phi, v0)
     cmd[i] += 100.0
     m = run(p, cmd, 20)  # the flexor reels in, the extensor is paid out
     v_before = m.muscle_velocity
@@ -299,11 +303,7 @@ def test_sheath_friction_may_raise_a_paid_out_cable_above_its_motor_limit_at_the
     """The motor's command is clipped to max_tension; the capstan gain of a paid-out cable comes
     on top of it at the joint, and MuJoCo's ctrlrange must not cut that off."""
     mu_phi, v0 = 0.5, 0.002
-    p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi, friction_v0=v0)))
-    p.reset()
-    i = arm.MUSCLES.index(next(m for m in arm.MUSCLES if m.name == "elbow_flexor"))
-    ant = arm.antagonists(i)[0]
-    cmd = holding_tensions(p, arm.JOINT_MID)
+    p, i, ant, cmd = _friction_plant(mu_phi, v0)
     cmd[i] = arm.MAX_TENSION[i]  # the flexor pulls hard: the extensor is paid out...
     cmd[ant] = arm.MAX_TENSION[ant]  # ... at its motor's limit
     run(p, cmd * 0.9, 5)

@@ -149,6 +149,12 @@ def validate_tensions(tensions) -> np.ndarray:
     return t
 
 
+def _first_outside(x: np.ndarray, lo, hi) -> int | None:
+    """Index of the first element of ``x`` below ``lo`` or above ``hi`` (None if none)."""
+    out = (x < lo) | (x > hi)
+    return int(np.flatnonzero(out)[0]) if out.any() else None
+
+
 class Supervisor:
     """The state machine and the guards (pure: the caller passes the time in).
 
@@ -210,26 +216,24 @@ class Supervisor:
 
     def check_joints(self, q: np.ndarray) -> str | None:
         """Reason if a joint angle (rad, shape (7,)) is outside its range plus margin."""
-        out = (q < self._lo) | (q > self._hi)
-        if out.any():
-            i = int(np.flatnonzero(out)[0])
-            return (
-                f"joint {arm.JOINT_NAMES[i]} at {q[i]:.3f} rad outside "
-                f"[{arm.JOINT_LOWER[i]:g}, {arm.JOINT_UPPER[i]:g}] +- {self.config.joint_margin:g} rad"
-            )
-        return None
+        i = _first_outside(q, self._lo, self._hi)
+        if i is None:
+            return None
+        return (
+            f"joint {arm.JOINT_NAMES[i]} at {q[i]:.3f} rad outside "
+            f"[{arm.JOINT_LOWER[i]:g}, {arm.JOINT_UPPER[i]:g}] +- {self.config.joint_margin:g} rad"
+        )
 
     def check_tensions(self, tension: np.ndarray) -> str | None:
         """Reason if a measured tension (N, shape (15,)) is outside [-margin, MAX_TENSION + margin]."""
         m = self.config.tension_margin
-        out = (tension < -m) | (tension > arm.MAX_TENSION + m)
-        if out.any():
-            i = int(np.flatnonzero(out)[0])
-            return (
-                f"measured tension of {arm.MUSCLE_NAMES[i]} is {tension[i]:g} N, outside "
-                f"[{-m:g}, {arm.MAX_TENSION[i] + m:g}] N"
-            )
-        return None
+        i = _first_outside(tension, -m, arm.MAX_TENSION + m)
+        if i is None:
+            return None
+        return (
+            f"measured tension of {arm.MUSCLE_NAMES[i]} is {tension[i]:g} N, outside "
+            f"[{-m:g}, {arm.MAX_TENSION[i] + m:g}] N"
+        )
 
     def clear_timing(self) -> None:
         """Forget the late-feedback window (a fault reset starts it afresh)."""
