@@ -152,7 +152,7 @@ def test_parameters_are_checked_and_payload_may_change(ros_context):
 
 
 def test_realtime_applies_the_latest_command_and_falls_back_to_pretension(ros_context):
-    sim = _make_sim(ros_context, mode="realtime", period=0.01, command_timeout=0.2)
+    sim = _make_sim(ros_context, mode="realtime", period=0.01, substeps=20, command_timeout=0.2)
     ctl = Controller(ros_context)
     ctl.executor.add_node(sim)
 

@@ -362,3 +362,21 @@ def test_encoders_quantise_angles_and_motor_positions():
         err = np.abs(m.muscle_length - p.muscle_lengths_at(p.true_q))
         assert err.max() <= arm.SPOOL_RADIUS * step_m / 2 + 1e-12
     assert np.abs(m.q - p.true_q).max() > 0  # it really quantised
+
+
+def test_a_physics_step_longer_than_the_model_is_trusted_at_is_refused_with_the_substeps_to_use():
+    from ltdm_sim.plant import MAX_PHYSICS_STEP
+
+    assert PlantConfig(dt=0.01, substeps=20).dt == 0.01  # 0.5 ms: fine
+    assert PlantConfig(dt=0.002, substeps=2).substeps == 2  # 1 ms: the limit
+    with pytest.raises(SimError, match=r"5 ms .* use substeps >= 10 \(20 for the default 0.5 ms\)"):
+        PlantConfig(dt=0.01, substeps=2)
+    assert MAX_PHYSICS_STEP == 1e-3
+
+
+def test_the_hub_emulators_own_plant_steps_its_physics_at_half_a_millisecond():
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    for rate, substeps in ((1000.0, 2), (100.0, 20)):
+        hub = HubEmulator(None, HubConfig(rate_hz=rate))
+        assert hub.plant.substeps == substeps and hub.plant.dt == pytest.approx(1.0 / rate)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import math
 import random
 import select
 import socket
@@ -197,7 +198,8 @@ class HubEmulator:
     """The emulated hub: a UDP server on loopback in a background thread.
 
     Args:
-        plant: the plant; None builds ``ltdm_sim.plant.ArmPlant(PlantConfig(dt=1/rate_hz))``.
+        plant: the plant; None builds ``ltdm_sim.plant.ArmPlant`` at the hub's period, with
+            enough substeps for a 0.5 ms physics step (as the default 1 kHz plant).
             Its period (``plant.dt``, if it has one) must equal the hub's.
         config: see :class:`HubConfig`.
 
@@ -210,7 +212,8 @@ class HubEmulator:
         if plant is None:
             from .plant import ArmPlant, PlantConfig  # the real MuJoCo plant
 
-            plant = ArmPlant(PlantConfig(dt=1.0 / self.config.rate_hz))
+            dt = 1.0 / self.config.rate_hz  # physics at 0.5 ms, as the default 1 kHz plant
+            plant = ArmPlant(PlantConfig(dt=dt, substeps=max(2, min(100, math.ceil(dt / 5e-4 - 1e-9)))))
         if not (callable(getattr(plant, "step", None)) and callable(getattr(plant, "reset", None))):
             raise HubError("plant must have reset(q0) and step(tension)")
         self.plant = plant

@@ -37,6 +37,13 @@ from .model import EE_SITE, load_model, set_payload_mass
 MAX_PAYLOAD = 2.0 * arm.RATED_LOAD
 
 
+#: Longest physics step (s) the model is trusted at. Under bang-bang full tensions the joint
+#: stops overshoot by ~0.06 rad at 0.5 ms (the default: 1 ms period, 2 substeps), 0.16 rad at
+#: 1 ms and 0.3-1.6 rad at 2-5 ms; the wrist tendons wrap the wrong way ~0.07 rad past a stop
+#: (ltdm_sim.model), and at 10 ms the arm diverges.
+MAX_PHYSICS_STEP = 1e-3
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """How the plant runs.
@@ -62,6 +69,15 @@ class PlantConfig:
             raise SimError(f"substeps must be an integer, got {self.substeps!r}")
         if not 1 <= self.substeps <= 100:
             raise SimError(f"substeps must be in [1, 100], got {self.substeps}")
+        step = self.dt / self.substeps
+        if step > MAX_PHYSICS_STEP * (1 + 1e-9):
+            need = math.ceil(self.dt / (MAX_PHYSICS_STEP / 2) - 1e-9)
+            raise SimError(
+                f"a physics step of {step * 1e3:g} ms (period {self.dt:g} s / {self.substeps} substeps) "
+                f"is too long for the arm's joint stops (at most {MAX_PHYSICS_STEP * 1e3:g} ms): "
+                f"use substeps >= {math.ceil(self.dt / MAX_PHYSICS_STEP - 1e-9)} "
+                f"({need} for the default 0.5 ms)"
+            )
         _check_payload(self.payload)
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise SimError(f"seed must be an integer >= 0, got {self.seed!r}")
