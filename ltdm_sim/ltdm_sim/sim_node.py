@@ -99,7 +99,8 @@ SIM_PARAMS = ParamSet(
             "initial_posture",
             "double_array",
             [float(x) for x in arm.JOINT_MID],
-            "joint angles at start (rad), arm.JOINT_NAMES order",
+            "joint angles at start (rad), arm.JOINT_NAMES order, within the joint ranges "
+            "(the sim node; `ltdm run` starts every experiment at its path's start)",
             min=-2.0,
             max=2.0,
             length=arm.N_JOINTS,
