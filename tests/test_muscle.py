@@ -362,3 +362,33 @@ def test_bad_inputs_raise(params, sim_range):
     with pytest.raises(M.MuscleError, match="a0"):
         h.reset(l_mt, 2.0)
     assert not h.activation.flags.writeable and not h.fiber_length.flags.writeable
+
+
+def test_the_closed_form_force_velocity_root_is_the_root_on_every_branch():
+    """A f_v(v) + Kv v = F solved in closed form, both backends, against bisection, over a grid
+    that covers the eccentric branch with a negative linear coefficient (found in review: the
+    negative root was taken there and clamped to 0)."""
+    from ltdm_control import kernels as K
+    from ltdm_control import muscle as M
+
+    p = M.MuscleParams(f0=100.0, l_opt=0.1, l_slack=0.2)
+    h = M.HillMuscles(p, dt=1e-3, backend="numpy")
+    c = p.curves
+    cc, fhi, vhi, dvhi, dvlo = M._fv_consts(c.af, c.flen, c.fv_threshold)
+
+    def lhs(A, Kv, v):
+        return A * M.f_v(np.array([v]), c.af, c.flen, c.fv_threshold)[0] + Kv * v
+
+    worst = 0.0
+    for A in (1e-3, 0.01, 0.3, 1.0):
+        for Kv in (0.05, 0.5, 2.0):
+            Fs = np.linspace(-1.5 * Kv, A * fhi + Kv * vhi + 0.5, 15)
+            v_np = h._solve_fv(np.full(15, A), np.full(15, Kv), Fs)
+            for F, vn in zip(Fs, v_np, strict=True):
+                lo, hi = -50.0, 50.0
+                for _ in range(200):  # the left side increases in v: bisection
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (lo, mid) if lhs(A, Kv, mid) > F else (mid, hi)
+                vk = K._solve_fv(A, Kv, F, c.af, cc, c.flen, vhi, fhi, dvhi, dvlo)
+                worst = max(worst, abs(vn - lo), abs(vk - lo))
+    assert worst < 1e-9, worst

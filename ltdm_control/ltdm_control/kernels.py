@@ -120,7 +120,10 @@ def _solve_fv(A, Kv, F, af, c, flen, v_hi, f_hi, dv_hi, dv_lo):
         g = A - F
         disc = math.sqrt(max(b * b - 4.0 * Kv * c * g, 0.0))
         q = -0.5 * (b + (disc if b >= 0.0 else -disc))
-        v_ecc = g / q if q != 0.0 else 0.0
+        if b >= 0.0:  # g < 0: the positive root, as HillMuscles._solve_fv
+            v_ecc = g / q if q != 0.0 else 0.0
+        else:
+            v_ecc = q / (Kv * c)
         return min(max(v_ecc, 0.0), v_hi)
     return (F - A * f_hi + A * v_hi / dv_hi) / (A / dv_hi + Kv)
 

@@ -899,7 +899,10 @@ class HillMuscles:
         g = A - F
         disc = np.sqrt(np.maximum(b * b - 4.0 * Kv * c * g, 0.0))
         q = -0.5 * (b + np.where(b >= 0.0, disc, -disc))
-        v_ecc = np.where(q != 0.0, g / np.where(q != 0.0, q, 1.0), 0.0)
+        # g = A - F < 0 here: one root of each sign. The positive one is g / q when b >= 0
+        # (q < 0) and q / (Kv c) when b < 0 (q > 0), each without cancellation.
+        safe_q = np.where(q != 0.0, q, 1.0)
+        v_ecc = np.where(b >= 0.0, np.where(q != 0.0, g / safe_q, 0.0), q / (Kv * c))
         # linear continuations
         v_low = (F - A / dv_lo) / (A / dv_lo + Kv)
         v_high = (F - A * f_hi + A * v_hi / dv_hi) / (A / dv_hi + Kv)
