@@ -37,10 +37,11 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
 
     if study not in ("compare", "load", "replay"):
         raise BringupError(f"unknown study {study!r} (compare, load, replay)")
-    if not make_config(values).record["record.enabled"]:
+    checked = make_config(values)
+    if not checked.record["record.enabled"]:
         raise BringupError("ltdm sweep writes a log per run: record.enabled=false is not possible here")
     if study == "replay" and replay_iteration is not None:
-        n = make_config(values).control["experiment.iterations"]
+        n = checked.control["experiment.iterations"]
         if not 0 <= replay_iteration < n:
             raise BringupError(
                 f"--replay-iteration {replay_iteration}: the learning run has iterations 0..{n - 1} "

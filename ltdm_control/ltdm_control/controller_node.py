@@ -491,13 +491,14 @@ class ControllerCore:
         """
         bad = _non_finite(m)
         if bad:
-            return self._refuse(f"measurement at t = {m.t:.3f} s: {bad} not finite")
+            return self._refuse("measurement", f"measurement at t = {m.t:.3f} s: {bad} not finite")
         try:
             return self._step(m)
         except LtdmError as exc:
-            return self._refuse(f"control step at t = {m.t:.3f} s failed: {exc}")
+            return self._refuse("step", f"control step at t = {m.t:.3f} s failed: {exc}")
 
-    def _refuse(self, why: str) -> Output:
+    def _refuse(self, kind: str, why: str) -> Output:
+        """Answer with the pretension; log ``why`` unless the same ``kind`` was said < 1 s ago."""
         self.refused += 1
         s = self.session
         if s.phase in ("running", "returning"):
@@ -506,7 +507,6 @@ class ControllerCore:
             self._refusal = ("", -float("inf"))  # always said
         last, at = self._refusal
         now = time.monotonic()
-        kind = why.split(":")[0].split(" at t =")[0]
         if kind != last or now - at >= 1.0:
             self._refusal = (kind, now)
             self.log_error(why + (f" ({self.refused} so far)" if self.refused > 1 else ""))
