@@ -212,6 +212,30 @@ def test_fixed_point_causality_and_paper_form_run_and_learn():
     assert errs[-1] < 0.6 * errs[0], errs
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_first_phi_update_of_a_trial_sees_no_input_increment(backend):
+    """u(-1) is unknown at a trial's start: the update at t = 1 must not take u(0) - 0 as du.
+
+    With ``phi_increment="total"`` the old code took the whole excitation level u(0) (here the
+    0.3 feed-forward) as the increment, and Phi moved at the first step of every trial.
+    """
+    if backend == "numba":
+        pytest.importorskip("numba")
+    params = {"kp": 40.0, "kd": 0.0, "u_floor": 0.3, "absorb_feedback": False}
+    core = DdilcCore(3, DT, params, backend=backend)
+    assert core.p["phi_increment"] == "total"
+    plant = ToyPlant(DT)
+    y = plant.reset()
+    core.begin_trial(_desired())
+    y = plant.step(core.step(0, y))
+    y = plant.step(core.step(1, y))  # the update with du(0): none
+    np.testing.assert_array_equal(core.phi, core.phi_init)
+    assert core.phi_resets == 0
+    for i in range(2, 40):  # later increments are the law's own: Phi learns from them
+        y = plant.step(core.step(i, y))
+    assert not np.array_equal(core.phi, core.phi_init)
+
+
 def test_reset_rule_counter_and_saturation_in_a_trial():
     core = DdilcCore(3, DT, {"phi_c2": 1e-3, "phi_a": 1.5})  # a narrow band: the rules must fire
     plant = ToyPlant(DT)

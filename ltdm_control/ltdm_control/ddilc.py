@@ -456,7 +456,9 @@ class DdilcCore:
             u = np.clip(u, lo, 1.0)
             ub = u - uf  # anti-windup: back-calculate the feedback state
         self._dub = ub - self._ub
-        self._du = u - self._u_prev
+        # The whole input increment du(t) = u(t) - u(t-1); at t = 0, u(-1) is unknown (what ran
+        # before the trial is not this law's), so none: the first Phi update changes nothing.
+        self._du = u - self._u_prev if i > 0 else np.zeros(m)
         self._ub = ub
         self._u_prev = u
         self._e_prev = e

@@ -413,7 +413,8 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
             ub[r] = u[r] - u_f[i, r]
     for r in range(m):
         st[DS_DUB, r] = ub[r] - st[DS_UB, r]
-        st[DS_DU, r] = u[r] - st[DS_U_PREV, r]
+        # u(-1) is unknown (the trial's first sample): no increment, so Phi's first update is none.
+        st[DS_DU, r] = u[r] - st[DS_U_PREV, r] if i > 0 else 0.0
         st[DS_UB, r] = ub[r]
         st[DS_U_PREV, r] = u[r]
         st[DS_E_PREV, r] = e[r]
