@@ -91,8 +91,22 @@ def test_replay_drives_the_sim_open_loop_with_a_recorded_iteration(run_log, tmp_
     )
     # with 750 g more at the hand and no feedback, the hand sags: larger error than learned
     assert tr.summary["mean_mm"] > orig.summary["mean_mm"]
-    assert main(["replay", str(run_log), "--iteration", "7", "--out", str(tmp_path / "x.mcap")]) == 2
+    # FILE right after --set's values is the log, not one more value (argparse's nargs="+" ate it)
+    argv = ["replay", "--set", "record.overwrite=true", str(run_log), "--iteration", "7"]
+    assert main([*argv, "--out", str(tmp_path / "x.mcap")]) == 2
     assert "no complete iteration 7" in capsys.readouterr().err
+
+
+def test_set_takes_the_words_with_an_equals_sign_and_leaves_the_rest():
+    from ltdm_bringup.cli import build_parser, split_set_values
+
+    argv = ["replay", "--set", "a=1", "b=x=y", "log.mcap", "--iteration", "3", "--set=c=2", "--set", "d=4"]
+    args = build_parser().parse_args(split_set_values(argv))
+    assert args.file == "log.mcap" and args.iteration == 3
+    assert args.set == ["a=1", "b=x=y", "c=2", "d=4"]
+    assert split_set_values(["up", "sim", "--set", "a=1", "x:=2"]) == ["up", "sim", "--set", "a=1", "x:=2"]
+    with pytest.raises(SystemExit):  # --set without a value: argparse's own error
+        build_parser().parse_args(split_set_values(["run", "--set"]))
 
 
 @pytest.mark.parametrize(

@@ -187,10 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", help="YAML config (default: ltdm_bringup/config/run.yaml)")
         p.add_argument(
             "--set",
-            nargs="+",
-            action="extend",
+            action="append",
             metavar="KEY=VALUE",
-            help="override parameters (see `ltdm params`); repeatable, the last value of a key wins",
+            help="override parameters (see `ltdm params`): the words with '=' after it, up to the "
+            "first without (`--set a=1 b=2 FILE`); repeatable, the last value of a key wins",
         )
 
     p = sub.add_parser("run", help="one experiment on the MuJoCo arm, recorded to MCAP")
@@ -247,8 +247,36 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def split_set_values(argv: list[str]) -> list[str]:
+    """``--set a=1 b=2 FILE`` as ``--set=a=1 --set=b=2 FILE``: the words after ``--set`` that hold
+    a ``=`` (and are no option) are its values; the first one without is the next argument.
+
+    argparse's ``nargs="+"`` took every word up to the next option, so ``ltdm replay --set k=v
+    FILE`` lost its FILE to ``--set``. ``--set`` with no such word is left to argparse (its error,
+    or a value without ``=`` that the overrides then refuse). ``ltdm up`` parses its own words.
+    """
+    if argv[:1] == ["up"]:
+        return list(argv)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        word = argv[i]
+        i += 1
+        if word != "--set":
+            out.append(word)
+            continue
+        start = i
+        while i < len(argv) and "=" in argv[i] and not argv[i].startswith("-"):
+            out.append(f"--set={argv[i]}")
+            i += 1
+        if i == start:
+            out.append(word)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(split_set_values(argv))
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
