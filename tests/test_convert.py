@@ -351,3 +351,51 @@ def test_declare_params_rejects_bad_override(ros_context):
             declare_params(node, PSET)
     finally:
         node.destroy_node()
+
+
+@pytest.mark.ros
+def test_declare_params_coerces_a_parameter_file_as_the_runner_does(ros_context, tmp_path):
+    """A YAML parameter file (as a launch file passes it) with ints for doubles and floats for ints."""
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    f = tmp_path / "p.yaml"
+    f.write_text(
+        "convert_params_file:\n  ros__parameters:\n    gain: 1\n    iterations: 3.0\n    weights: [1, 2, 3]\n"
+    )
+    node = rclpy.create_node(
+        "convert_params_file", context=ros_context, cli_args=["--ros-args", "--params-file", str(f)]
+    )
+    try:
+        values = declare_params(node, PSET)
+        expected = PSET.validate({"gain": 1, "iterations": 3.0, "weights": [1, 2, 3]}, partial=True)
+        assert (
+            {k: values[k] for k in expected}
+            == expected
+            == {"gain": 1.0, "iterations": 3, "weights": [1.0, 2.0, 3.0]}
+        )
+        assert (
+            node.get_parameter("gain").type_ is Parameter.Type.DOUBLE
+            and node.get_parameter("gain").value == 1.0
+        )
+        assert node.get_parameter("iterations").type_ is Parameter.Type.INTEGER
+        assert list(node.get_parameter("weights").value) == [1.0, 2.0, 3.0]
+    finally:
+        node.destroy_node()
+    f.write_text("convert_params_bad:\n  ros__parameters:\n    iterations: 2.5\n")
+    node = rclpy.create_node(
+        "convert_params_bad", context=ros_context, cli_args=["--ros-args", "--params-file", str(f)]
+    )
+    try:  # the spec's reason, the one `ltdm run` gives
+        with pytest.raises(ParameterError, match="iterations: expected an integer, got 2.5"):
+            declare_params(node, PSET)
+    finally:
+        node.destroy_node()
+
+
+def test_a_number_too_large_for_a_double_is_a_parameter_error():
+    with pytest.raises(ParameterError, match="gain: expected a number"):
+        PSET["gain"].validate(10**400)
+    with pytest.raises(ParameterError, match="weights: expected a list of numbers"):
+        PSET["weights"].validate([1, 10**400, 1])

@@ -79,7 +79,7 @@ class Param:
                 raise ParameterError(f"{self.name}: expected a number, got {value!r}")
             try:
                 return float(value)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ParameterError(f"{self.name}: expected a number, got {value!r}") from None
         if t == "string":
             if not isinstance(value, str):
@@ -91,7 +91,7 @@ class Param:
         if t == "double_array":
             try:
                 return [float(v) for v in items]
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ParameterError(f"{self.name}: expected a list of numbers, got {value!r}") from None
         if not all(isinstance(v, str) for v in items):
             raise ParameterError(f"{self.name}: expected a list of strings, got {value!r}")

@@ -126,12 +126,29 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
     registered *before* declaring, so launch-file overrides are checked too;
     ``on_change(values)`` is called for later changes only.
 
+    An override of another type than the parameter's (``10`` for a double, ``2.0`` for an int,
+    ``"true"`` for a bool) is coerced as :meth:`ParamSet.validate` coerces it for the runner,
+    so a parameter file means the same to a node and to ``ltdm run``.
+
     Raises:
         ParameterError: if an override (launch file, YAML) is invalid, with the reason.
     """
-    from rclpy.exceptions import InvalidParameterValueException
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.parameter import Parameter
 
+    ros_type = {
+        "bool": Parameter.Type.BOOL,
+        "int": Parameter.Type.INTEGER,
+        "double": Parameter.Type.DOUBLE,
+        "string": Parameter.Type.STRING,
+        "double_array": Parameter.Type.DOUBLE_ARRAY,
+        "string_array": Parameter.Type.STRING_ARRAY,
+    }
+    # The overrides rclpy read from the command line and parameter files (launch files, YAML).
+    # A YAML ``duration: 10`` is an INTEGER that rclpy refuses for a DOUBLE parameter; the runner
+    # (``ParamSet.validate``) coerces it. The node does the same: an override of another type is
+    # validated by the spec, and declared as its coerced value, or refused with the spec's reason.
+    overrides = getattr(node, "_parameter_overrides", None) or {}
     declared = []  # on_change only sees changes after the declaration (not the initial values)
 
     def changed(values):
@@ -144,9 +161,14 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
         default = p.default
         if p.type.endswith("_array") and len(default) == 0:
             default = Parameter.Type.DOUBLE_ARRAY if p.type == "double_array" else Parameter.Type.STRING_ARRAY
+        ignore_override = False
+        override = overrides.get(p.name)
+        if override is not None and override.type_ not in (ros_type[p.type], Parameter.Type.NOT_SET):
+            default = p.validate(override.value)  # ParameterError: the spec's reason, as the runner says it
+            ignore_override = True
         try:
-            got = node.declare_parameter(p.name, default, _descriptor(p))
-        except InvalidParameterValueException as exc:
+            got = node.declare_parameter(p.name, default, _descriptor(p), ignore_override=ignore_override)
+        except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
             raise ParameterError(f"{p.name}: {exc}") from None
         value = got.value
         values[p.name] = p.validate(value if value is not None else p.default)
