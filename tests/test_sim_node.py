@@ -143,10 +143,33 @@ def test_parameters_are_checked_and_payload_may_change(ros_context):
         assert not res.successful and sim.core.plant.dt == arm.CONTROL_PERIOD
         res = sim.set_parameters([Parameter("mode", value="realtime")])[0]
         assert not res.successful
+        # the timers' periods are set at start: a change would be accepted and do nothing
+        for name in ("diagnostics_period", "startup_republish", "stall_republish"):
+            res = sim.set_parameters([Parameter(name, value=5.0)])[0]
+            assert not res.successful and "read-only" in res.reason, (name, res.reason)
+        res = sim.set_parameters([Parameter("command_timeout", value=0.2)])[0]
+        assert res.successful and sim.core.values["command_timeout"] == 0.2
     finally:
         sim.destroy_node()
     with pytest.raises(ParameterError, match="mode"):
         _make_sim(ros_context, mode="bogus")
+    with pytest.raises(ParameterError, match="payload: expected a number"):
+        _make_sim(ros_context, payload="heavy")
+
+
+def test_integer_overrides_of_double_parameters_start_the_sim(ros_context):
+    """A parameter file's ``payload: 1`` (an INTEGER to rclpy) means 1.0 kg, as it does to ``ltdm run``."""
+    from rclpy.parameter import Parameter
+
+    sim = _make_sim(ros_context, payload=1, substeps=2.0, command_timeout=1)
+    try:
+        assert sim.core.plant.payload == 1.0
+        assert sim.get_parameter("payload").type_ is Parameter.Type.DOUBLE
+        assert sim.get_parameter("substeps").value == 2
+        assert sim.get_parameter("substeps").type_ is Parameter.Type.INTEGER
+        assert sim.core.values["command_timeout"] == 1.0
+    finally:
+        sim.destroy_node()
     with pytest.raises(ParameterError, match="period"):
         _make_sim(ros_context, period=5.0)
 

@@ -115,7 +115,13 @@ SIM_PARAMS = ParamSet(
             max=10.0,
         ),
         Param(
-            "diagnostics_period", "double", 1.0, "period of /diagnostics (s, wall time)", min=0.01, max=60.0
+            "diagnostics_period",
+            "double",
+            1.0,
+            "period of /diagnostics (s, wall time)",
+            min=0.01,
+            max=60.0,
+            read_only=True,
         ),
         Param(
             "startup_republish",
@@ -124,6 +130,7 @@ SIM_PARAMS = ParamSet(
             "lockstep mode: re-publish the initial state this often (s, wall) until the first command",
             min=0.01,
             max=10.0,
+            read_only=True,
         ),
         Param(
             "stall_republish",
@@ -132,6 +139,7 @@ SIM_PARAMS = ParamSet(
             "lockstep: re-publish the latest state after this long (s, wall) without a command (0: never)",
             min=0.0,
             max=60.0,
+            read_only=True,
         ),
     )
     + _effect_params()
