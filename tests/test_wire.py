@@ -15,6 +15,7 @@ from ltdm_msgs_py.errors import WireError
 from ltdm_msgs_py import wire
 
 U32 = st.integers(0, 2**32 - 1)
+SESSION = st.integers(1, 2**32 - 1)  # session ids are non-zero
 U64 = st.integers(0, 2**64 - 1)
 FIN = st.floats(allow_nan=False, allow_infinity=False, width=64)
 
@@ -24,11 +25,11 @@ def floats(n):
 
 
 commands = st.builds(
-    wire.Command, U32, U32, U64, st.sampled_from([0, 1, 2, 3, 4, 5, 7]), floats(wire.N_MUSCLES)
+    wire.Command, SESSION, U32, U64, st.sampled_from([0, 1, 2, 3, 4, 5, 7]), floats(wire.N_MUSCLES)
 )
 feedbacks = st.builds(
     wire.Feedback,
-    U32,
+    SESSION,
     U32,
     U32,
     U32,
@@ -42,10 +43,10 @@ feedbacks = st.builds(
     floats(7),
     st.lists(st.integers(0, 0xFFFF), min_size=15, max_size=15),
 )
-hellos = st.builds(wire.Hello, U32, U32, U64, st.just(1), st.integers(1, 255))
+hellos = st.builds(wire.Hello, SESSION, U32, U64, st.just(1), st.integers(1, 255))
 acks = st.builds(
     wire.HelloAck,
-    U32,
+    SESSION,
     U32,
     U64,
     st.integers(0, 255),
@@ -56,7 +57,7 @@ acks = st.builds(
     st.integers(0, 255),
     st.integers(0, 65535),
 )
-heartbeats = st.builds(wire.Heartbeat, U32, U32, U64, U32, U32)
+heartbeats = st.builds(wire.Heartbeat, SESSION, U32, U64, U32, U32)
 packets = st.one_of(commands, feedbacks, hellos, acks, heartbeats)
 
 
@@ -144,6 +145,15 @@ def test_layout_matches_the_spec():
         (lambda d: recrc(d[:32] + struct.pack("<d", float("nan")) + d[40:]), "not finite"),
         (lambda d: recrc(d[:48] + struct.pack("<d", float("inf")) + d[56:]), "not finite"),
         (lambda d: recrc(d[:24] + struct.pack("<I", 1 << 9) + d[28:]), "unknown flag bits"),
+        (lambda d: recrc(d[:8] + bytes(4) + d[12:]), "session id 0"),
+        # the documented order: reserved bytes, then finite floats, then flags
+        (lambda d: recrc(d[:24] + struct.pack("<II", 1 << 9, 1) + d[32:]), "reserved bytes"),
+        (
+            lambda d: recrc(
+                d[:24] + struct.pack("<I", 1 << 9) + d[28:32] + struct.pack("<d", float("nan")) + d[40:]
+            ),
+            "not finite",
+        ),
     ],
 )
 def test_command_rejections(mutate, message):
@@ -187,6 +197,7 @@ def test_other_rejections():
         ({"seq": 2**32}, "does not fit in uint32"),
         ({"seq": 1.0}, "must be an integer"),
         ({"session": True}, "must be an integer"),
+        ({"session": 0}, "session ids are non-zero"),
         ({"host_time_ns": 2**64}, "uint64"),
         ({"flags": 1 << 8}, "unknown bits"),
     ],

@@ -154,6 +154,13 @@ def _check_uint(name: str, value, bits: int) -> int:
     return v
 
 
+def _check_session(value) -> int:
+    v = _check_uint("session", value, 32)
+    if v == 0:
+        raise WireError("session id 0: session ids are non-zero")
+    return v
+
+
 def _check_array(name: str, value, n: int, dtype) -> np.ndarray:
     try:
         arr = np.array(value, dtype=dtype)
@@ -222,7 +229,7 @@ class Hello(_Packet):
     version_max: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
-        _check_uint("session", self.session, 32)
+        _check_session(self.session)
         _check_uint("seq", self.seq, 32)
         _check_uint("host_time_ns", self.host_time_ns, 64)
         _check_uint("version_min", self.version_min, 8)
@@ -262,7 +269,7 @@ class HelloAck(_Packet):
     rate_hz: int = int(arm.CONTROL_RATE)
 
     def __post_init__(self) -> None:
-        _check_uint("session", self.session, 32)
+        _check_session(self.session)
         _check_uint("seq", self.seq, 32)
         _check_uint("hub_time_ns", self.hub_time_ns, 64)
         _check_uint("version", self.version, 8)
@@ -302,7 +309,7 @@ class Heartbeat(_Packet):
     echo_seq: int = 0
 
     def __post_init__(self) -> None:
-        _check_uint("session", self.session, 32)
+        _check_session(self.session)
         _check_uint("seq", self.seq, 32)
         _check_uint("time_ns", self.time_ns, 64)
         _check_uint("status", self.status, 32)
@@ -332,7 +339,7 @@ class Command(_Packet):
     tensions: np.ndarray
 
     def __post_init__(self) -> None:
-        _check_uint("session", self.session, 32)
+        _check_session(self.session)
         _check_uint("seq", self.seq, 32)
         _check_uint("host_time_ns", self.host_time_ns, 64)
         _check_uint("flags", self.flags, 32)
@@ -382,7 +389,8 @@ class Feedback(_Packet):
     channel_faults: np.ndarray
 
     def __post_init__(self) -> None:
-        for name in ("session", "seq", "command_seq", "status", "commands_received", "rx_errors"):
+        _check_session(self.session)
+        for name in ("seq", "command_seq", "status", "commands_received", "rx_errors"):
             _check_uint(name, getattr(self, name), 32)
         _check_uint("hub_time_ns", self.hub_time_ns, 64)
         for name, n in (
@@ -524,8 +532,8 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
     """Decode one datagram into a packet, or raise WireError saying what is wrong.
 
     Checks, in order: header size, magic, version, type, payload length in the
-    header, datagram length, CRC-32, then the fields (finite floats, known
-    flags, valid identity).
+    header, datagram length, CRC-32, a non-zero session id, then reserved bytes
+    and the fields (finite floats, known flags, valid identity).
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError(f"expected bytes, got {type(data).__name__}")
@@ -542,6 +550,8 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
     actual = zlib.crc32(memoryview(data)[: total - CRC_SIZE])
     if crc != actual:
         raise WireError(f"CRC mismatch: packet says 0x{crc:08x}, computed 0x{actual:08x}")
+    if session == 0:
+        raise WireError(f"{PACKET_TYPES[ptype].__name__}: session id 0 (session ids are non-zero)")
     if ptype == FEEDBACK:
         cseq, status, t_ns, n_rx, n_err = _FB_HEAD.unpack_from(data, HEADER_SIZE)
         if data[total - CRC_SIZE - 2 : total - CRC_SIZE] != b"\0\0":
@@ -570,11 +580,11 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
         )
     if ptype == COMMAND:
         t_ns, flags = _CMD_HEAD.unpack_from(data, HEADER_SIZE)
-        if flags & ~COMMAND_FLAGS_MASK:
-            raise WireError(f"Command: unknown flag bits 0x{flags & ~COMMAND_FLAGS_MASK:x}")
         if data[_CMD_FLOAT_OFF - 4 : _CMD_FLOAT_OFF] != b"\0\0\0\0":
             raise WireError("Command: reserved bytes are not zero")
         tensions = _floats(data, _CMD_FLOAT_OFF, N_MUSCLES, "command tensions")
+        if flags & ~COMMAND_FLAGS_MASK:
+            raise WireError(f"Command: unknown flag bits 0x{flags & ~COMMAND_FLAGS_MASK:x}")
         return _new(Command, session=session, seq=seq, host_time_ns=t_ns, flags=flags, tensions=tensions)
     cls = PACKET_TYPES[ptype]
     values = cls._PAYLOAD.unpack_from(data, HEADER_SIZE)
