@@ -1,5 +1,7 @@
 """Conversions between numpy and the LTDM messages, on both type providers, through real CDR."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 from ltdm_msgs_py.errors import ConversionError, ParameterError
@@ -399,3 +401,48 @@ def test_a_number_too_large_for_a_double_is_a_parameter_error():
         PSET["gain"].validate(10**400)
     with pytest.raises(ParameterError, match="weights: expected a list of numbers"):
         PSET["weights"].validate([1, 10**400, 1])
+
+
+# ---------------------------------------------------------------- odd inputs
+
+
+@pytest.mark.parametrize("kind", PROVIDERS)
+def test_odd_messages_give_conversion_errors(kind):
+    types = _types(kind)
+    f = np.linspace(2, 100, 15)
+    strided = convert.tension_command_msg(f, types=types)
+    strided.layout.dim[0].stride = 99
+    with pytest.raises(ConversionError, match="stride 99 is not the size 15"):
+        convert.msg_to_tension_command(strided)
+    strided.layout.dim[0].stride = 0  # left unset by a hand-written publisher: still a 1-D array
+    np.testing.assert_array_equal(convert.msg_to_tension_command(strided), f)
+    for level in (1.0, True, "1"):
+        with pytest.raises(ConversionError, match="level"):
+            convert.diagnostic_array_msg(0.0, [{"name": "x", "level": level}], types=types)
+    assert (
+        convert.diagnostic_array_to_dicts(
+            convert.diagnostic_array_msg(0.0, [{"name": "x", "level": np.int64(1)}], types=types)
+        )[0]["level"]
+        == "WARN"
+    )
+    with pytest.raises(ConversionError, match="NUL character at 1"):
+        convert.string_msg("a\0b", types=types)
+    with pytest.raises(ConversionError, match="at least one name"):
+        convert.CdrWriter.joint_state([])
+
+
+def test_raw_decoder_fast_path_refuses_trailing_bytes_as_the_full_decoder_does():
+    dec = convert.RawDecoder.tension_command(plain_types())
+    f = np.linspace(2, 100, 15)
+    data = convert.CdrWriter.tension_command().fill(f)
+    np.testing.assert_array_equal(dec.decode(data), f)
+    with pytest.raises(ConversionError, match="size mismatch"):  # rosbags' own words, from the full decoder
+        dec.decode(data + bytes(100))
+    if (
+        importlib.util.find_spec("rclpy") is not None
+    ):  # rclpy's bytes (alignment slack at the end) take the fast path
+        from rclpy.serialization import serialize_message
+
+        rt = ros_types()
+        raw = serialize_message(convert.tension_command_msg(f, types=rt))
+        np.testing.assert_array_equal(convert.RawDecoder.tension_command(rt).decode(raw), f)

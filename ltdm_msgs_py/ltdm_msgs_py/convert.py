@@ -249,6 +249,8 @@ def float_array_to_numpy(
         raise ConversionError(f"{what}: data_offset {msg.layout.data_offset} is not 0")
     if dim.size != data.size:
         raise ConversionError(f"{what}: layout size {dim.size} but {data.size} values")
+    if dim.stride not in (0, dim.size):  # 1-D: the stride is the size (0: left unset)
+        raise ConversionError(f"{what}: layout stride {dim.stride} is not the size {dim.size}")
     return _vector(data, size, what, finite=finite)
 
 
@@ -317,7 +319,7 @@ def diagnostic_array_msg(
             if level.upper() not in _LEVELS:
                 raise ConversionError(f"diagnostic status {s['name']!r}: unknown level {level!r}")
             level = _LEVELS[level.upper()]
-        if level not in _LEVEL_NAMES:
+        if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or level not in _LEVEL_NAMES:
             raise ConversionError(f"diagnostic status {s['name']!r}: level {level!r} is not 0..3")
         values = [
             types.make("diagnostic_msgs/msg/KeyValue", key=str(k), value=str(v))
@@ -356,8 +358,11 @@ def diagnostic_array_to_dicts(msg: Any) -> list[dict[str, Any]]:
 
 
 def string_msg(text: str, types: TypeProvider | None = None) -> Any:
-    """A std_msgs/String."""
-    return (types or plain_types()).make("std_msgs/msg/String", data=str(text))
+    """A std_msgs/String (no NUL characters: rclpy would cut the text at the first)."""
+    text = str(text)
+    if "\0" in text:
+        raise ConversionError(f"String: NUL character at {text.index(chr(0))} in {text!r}")
+    return (types or plain_types()).make("std_msgs/msg/String", data=text)
 
 
 # --------------------------------------------------------------------------- reusable messages
@@ -746,6 +751,8 @@ class CdrWriter:
         """JointState with fixed ``names``: ``fields`` (1..3) of position, velocity, effort."""
         if fields not in (1, 2, 3):
             raise ConversionError(f"CdrWriter: fields must be 1, 2 or 3, got {fields}")
+        if len(names) == 0:
+            raise ConversionError("CdrWriter.joint_state: needs at least one name (a fixed-size state)")
         keys = ("position", "velocity", "effort")
         whats = [f"JointState.{keys[k]}" for k in range(fields)]
         return cls(FixedLayout.joint_state(names, frame_id, fields), whats)
@@ -799,6 +806,10 @@ class CdrWriter:
 _STAMP = struct.Struct("<iI")
 
 
+#: Trailing bytes a serialized message may carry beyond its layout's size, exclusive.
+_MAX_SLACK = 16
+
+
 class CdrReader:
     """Decodes serialized messages of one fixed layout without building a message object.
 
@@ -840,7 +851,13 @@ class CdrReader:
         its floats; nothing refers to ``data`` afterwards).
         """
         size = self._size
-        if len(data) < size or int.from_bytes(data[:size], "little") & self._mask != self._const:
+        # rclpy's serialized messages end with alignment slack (8 bytes for a JointState with
+        # an empty effort, padding of the DDS payload to 4 on top); 16 bytes or more of it is
+        # not this layout (the full decoder then says what is wrong)
+        if (
+            not size <= len(data) < size + _MAX_SLACK
+            or int.from_bytes(data[:size], "little") & self._mask != self._const
+        ):
             return None
         stamp = None
         if self._stamp_offset is not None:
