@@ -157,7 +157,34 @@ def test_ik_errors():
         K.jacobian(np.full(7, np.nan))
     with pytest.raises(K.KinematicsError):
         K.ik_path(np.zeros((1, 3)), 1e-3)
+    p = K.fk_batch(np.tile(arm.JOINT_MID, (4, 1)))
+    with pytest.raises(K.KinematicsError, match="path velocities"):
+        K.ik_path(p, 1e-3, pd=np.zeros((3, 3)))
+    with pytest.raises(K.KinematicsError, match="path velocities"):
+        K.ik_path(p, 1e-3, pd=np.full((4, 3), np.nan))
+    for bad in ({"margin": -0.1}, {"margin": np.nan}, {"k_p": np.nan}, {"tol": np.inf}, {"margin": 2.0}):
+        with pytest.raises(K.KinematicsError, match="IK"):
+            K.IKConfig(**bad)
     assert issubclass(K.KinematicsError, ControlError)
+
+
+def test_ik_reaches_the_hand_position_of_any_posture_inside_the_ranges():
+    """A point reachable inside the ranges is never called unreachable.
+
+    The first posture got within tolerance at the 4th step, then the null-space term pushed
+    wrist_deviation onto its stop and the clipped result was 1.3 mm off; the last is a target
+    where the start from mid-range ends in a local minimum 0.74 m away.
+    """
+    known = [[0.04, 0.8, 0.12, 1.37, 0.65, 0.56, -0.89], [0.032, 1.082, 0.979, 0.567, 0.739, -0.591, 0.973]]
+    rng = np.random.default_rng(2)
+    postures = np.vstack([known, rng.uniform(arm.JOINT_LOWER, arm.JOINT_UPPER, (150, 7))])
+    for q_true in postures:
+        target = K.fk(q_true)
+        q = K.ik_point(target)
+        assert np.linalg.norm(K.fk(q) - target) <= K.IKConfig().tol, q_true
+        assert np.all(q >= arm.JOINT_LOWER) and np.all(q <= arm.JOINT_UPPER)
+    with pytest.raises(K.KinematicsError, match="from 9 start postures"):
+        K.ik_point([0.0, 0.0, -1.2])  # 1.2 m below the shoulder: past the 0.98 m arm
 
 
 # --- joint-to-muscle map ------------------------------------------------------------------------

@@ -449,23 +449,40 @@ class IKConfig:
     margin: float = 0.0  #: joints must stay this far inside their ranges (rad)
 
     def __post_init__(self) -> None:
-        if self.k_p < 0 or self.k_null < 0 or self.sigma_min <= 0 or self.lam_max < 0 or self.refine < 0:
-            raise KinematicsError(f"bad IK settings {self}")
-        if not self.tol > 0:
-            raise KinematicsError("IK tol must be > 0")
+        for name in ("k_p", "k_null", "lam_max", "margin"):  # `not >= 0`: NaN is refused too
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise KinematicsError(f"IK setting {name} must be finite and >= 0, got {getattr(self, name)}")
+        if not (math.isfinite(self.sigma_min) and self.sigma_min > 0):
+            raise KinematicsError(f"IK setting sigma_min must be finite and > 0, got {self.sigma_min}")
+        if isinstance(self.refine, bool) or not isinstance(self.refine, int) or self.refine < 0:
+            raise KinematicsError(f"IK setting refine must be an integer >= 0, got {self.refine!r}")
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise KinematicsError(f"IK tol must be finite and > 0, got {self.tol}")
+        if not np.all(arm.JOINT_LOWER + self.margin < arm.JOINT_UPPER - self.margin):
+            raise KinematicsError(f"IK margin {self.margin} rad leaves no room in some joint range")
 
 
 def _null_step(q, J, Jp, cfg: IKConfig) -> np.ndarray:
     return (np.eye(arm.N_JOINTS) - Jp @ J) @ (-cfg.k_null * joint_limit_gradient(q))
 
 
+#: Further start postures :func:`ik_point` tries when the first start fails (fixed seed).
+IK_RESTARTS = 8
+
+
 def ik_point(p_target, q0=None, cfg: IKConfig | None = None, iterations: int = 200) -> np.ndarray:
     """Joint angles (7,) reaching ``p_target`` (3,) m from ``q0`` (default mid-range).
 
-    Damped Newton steps with the joint-limit null-space term; clipped to the joint ranges.
+    Damped Newton steps with the joint-limit null-space term, clipped to the joint ranges
+    (``cfg.margin`` inside them). Clipping can hold a joint on its stop while the null-space term
+    keeps pushing it there, and leave the point off; then the closest iterate is refined by
+    Newton steps on the joints that are free to move (a joint on a stop that the step would push
+    further is held), without the null-space term. If that start still ends in a local minimum,
+    :data:`IK_RESTARTS` start postures drawn uniformly in the ranges (a fixed seed: the same
+    answer every call) are tried in turn; the first that reaches the point is returned.
 
     Raises:
-        KinematicsError: if the target is not reached within ``cfg.tol``.
+        KinematicsError: if no start reaches the target within ``cfg.tol`` (m) inside the ranges.
     """
     cfg = cfg or IKConfig()
     target = np.asarray(p_target, dtype=float)
@@ -473,19 +490,70 @@ def ik_point(p_target, q0=None, cfg: IKConfig | None = None, iterations: int = 2
         raise KinematicsError(f"IK target must be a finite (3,) point, got {p_target}")
     q = arm.JOINT_MID.copy() if q0 is None else _check_q(q0).copy()
     lo, hi = arm.JOINT_LOWER + cfg.margin, arm.JOINT_UPPER - cfg.margin
+    q, err = _ik_from(target, np.clip(q, lo, hi), lo, hi, cfg, iterations)
+    best = err
+    if err > cfg.tol:
+        starts = np.random.default_rng(0).uniform(lo, hi, (IK_RESTARTS, arm.N_JOINTS))
+        for start in starts:
+            q, err = _ik_from(target, start, lo, hi, cfg, iterations)
+            best = min(best, err)
+            if err <= cfg.tol:
+                break
+    if err > cfg.tol:
+        raise KinematicsError(
+            f"IK: point {target.tolist()} is not reachable inside the joint ranges "
+            f"(error {best:.4g} m at best, from {1 + IK_RESTARTS} start postures)"
+        )
+    return q
+
+
+def _ik_from(target, q, lo, hi, cfg: IKConfig, iterations: int) -> tuple[np.ndarray, float]:
+    """One start of :func:`ik_point`: (q (7,) rad, position error m)."""
+    jacobian_and_fk = _DH_CHAIN.clone().jacobian_and_fk
+    best_q, best_err = q, math.inf
+    for _ in range(iterations):
+        J, x = jacobian_and_fk(q)
+        e = target - x
+        norm_e = float(np.linalg.norm(e))
+        if norm_e < best_err:
+            best_q, best_err = q, norm_e
+        Jp = dls_inverse(J, cfg.sigma_min, max(cfg.lam_max, 0.05))
+        q = np.clip(q + Jp @ e + 0.1 * _null_step(q, J, Jp, cfg), lo, hi)
+        if norm_e < 1e-12:
+            break
+    err = float(np.linalg.norm(target - fk(q)))
+    if err > cfg.tol:
+        q = _clamped_newton(target, best_q, lo, hi, iterations)
+        err = float(np.linalg.norm(target - fk(q)))
+    return q, err
+
+
+def _clamped_newton(
+    target: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, iterations: int
+) -> np.ndarray:
+    """Least-squares Newton steps towards ``target`` (3,) m from ``q`` (7,) within [lo, hi] rad.
+
+    A joint on a bound whose step points out of the range is held and the step is solved again
+    on the others (an active set, up to 7 passes per step).
+    """
     jacobian_and_fk = _DH_CHAIN.clone().jacobian_and_fk
     for _ in range(iterations):
         J, x = jacobian_and_fk(q)
         e = target - x
-        Jp = dls_inverse(J, cfg.sigma_min, max(cfg.lam_max, 0.05))
-        q = np.clip(q + Jp @ e + 0.1 * _null_step(q, J, Jp, cfg), lo, hi)
-        if np.linalg.norm(e) < 1e-12:
+        if float(np.linalg.norm(e)) < 1e-12:
             break
-    err = float(np.linalg.norm(target - fk(q)))
-    if err > cfg.tol:
-        raise KinematicsError(
-            f"IK: point {target.tolist()} is not reachable inside the joint ranges (error {err:.4g} m)"
-        )
+        free = np.ones(arm.N_JOINTS, dtype=bool)
+        step = np.zeros(arm.N_JOINTS)
+        for _pass in range(arm.N_JOINTS):
+            step[:] = 0.0
+            step[free] = np.linalg.lstsq(J[:, free], e, rcond=None)[0]
+            held = free & (((q <= lo) & (step < 0)) | ((q >= hi) & (step > 0)))
+            if not held.any():
+                break
+            free &= ~held
+            if not free.any():
+                return q
+        q = np.clip(q + step, lo, hi)
     return q
 
 
@@ -507,7 +575,7 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
         cfg: :class:`IKConfig`.
         pd: desired velocities (N, 3) m/s; default: central differences of ``p``.
     Returns:
-        :class:`IKResult`. It does not check the result: see :func:`check_path`.
+        :class:`IKResult`. It does not check the result (``trajectory.build`` does: ranges and ``cfg.tol``).
     """
     cfg = cfg or IKConfig()
     p = np.asarray(p, dtype=float)
@@ -518,6 +586,10 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
     if not dt > 0:
         raise KinematicsError(f"dt must be > 0 s, got {dt}")
     pd = np.gradient(p, dt, axis=0) if pd is None else np.asarray(pd, dtype=float)
+    if pd.shape != p.shape or not np.all(np.isfinite(pd)):
+        raise KinematicsError(
+            f"path velocities: expected finite (N, 3) = {p.shape} m/s, got shape {pd.shape}"
+        )
     q = ik_point(p[0], q0, cfg) if q0 is None else _check_q(q0).copy()
     n = p.shape[0]
     Q = np.empty((n, arm.N_JOINTS))
