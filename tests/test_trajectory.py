@@ -139,6 +139,24 @@ def _write_sine_samples(tmp_path):
     return t, p, csv_file, yaml_file
 
 
+def test_a_sampled_path_keeps_its_own_timing_and_shape():
+    """A straight line at 0.05 m/s, 5 samples, smooth=False: the same line at the same speed."""
+    p0 = K.fk(T.DEFAULT_CENTER_Q)
+    t = np.linspace(0.0, 1.0, 5)
+    v = np.array([0.0, 0.05, 0.0])
+    path = T.SampledPath(t, p0 + t[:, None] * v)
+    tr = T.build(path, duration=None, dt=0.01, smooth=False)
+    np.testing.assert_allclose(tr.p, p0 + tr.t[:, None] * v, atol=1e-12)
+    hand_speed = np.array([np.linalg.norm(K.jacobian(q) @ qd) for q, qd in zip(tr.q, tr.qd, strict=True)])
+    np.testing.assert_allclose(hand_speed, 0.05, rtol=0.02)  # the CLIK's velocity, no stops at the ends
+
+
+def test_build_refuses_bad_timing_with_trajectory_errors():
+    for kw in ({"t_end": 1e-4}, {"ik_dt": np.nan}, {"ik_dt": -0.01}):
+        with pytest.raises(T.TrajectoryError, match="t_end|ik_dt"):
+            T.build(duration=1.0, **kw)
+
+
 def test_path_from_files(tmp_path):
     t, p, csv_file, yaml_file = _write_sine_samples(tmp_path)
     a = T.build(csv_file, duration=None, dt=0.1, smooth=False)  # the file's own timing

@@ -10,7 +10,7 @@ is added along the plane's normal (default 0).
 
 Default placement (:func:`default_sine`): centred at ``fk(q_c)`` with
 ``q_c = [0.144, 0.605, 0.566, 0.742, 0.848, 0.314, -0.283]`` (near ``arm.JOINT_MID``; the hand
-about 0.55 m in front of and 0.75 m below the shoulder), travel along the base y axis (across
+about 0.50 m in front of and 0.69 m below the shoulder), travel along the base y axis (across
 the body) and swing along ``(0.46, 0, 0.89)`` normalised: a plane through y tilted 27 deg from
 vertical. It was chosen by a random search over centre postures and orientations for the largest
 joint-range margin of the IK: every joint stays more than 25 % of its range inside its limits
@@ -219,7 +219,9 @@ class SampledPath:
     def _spline(self):
         from scipy.interpolate import CubicSpline
 
-        return CubicSpline(self.t, self.p, axis=0, bc_type="clamped" if self.t.size > 3 else "not-a-knot")
+        # not-a-knot: no end condition of its own (a "clamped" spline would stop the path at
+        # both ends, which smooth=False promises not to do; smooth=True's time-scaling does it)
+        return CubicSpline(self.t, self.p, axis=0, bc_type="not-a-knot")
 
     def positions(self, s) -> np.ndarray:
         """Positions (N, 3) at parameters s in [0, 1] (s = 0 is the first, s = 1 the last sample)."""
@@ -323,8 +325,10 @@ def build(
     if not (math.isfinite(dt) and 0 < dt <= duration / 2):
         raise TrajectoryError(f"dt must be in (0, duration/2] s, got {dt}")
     t_end = duration if t_end is None else float(t_end)
-    if not 0 < t_end <= duration + 1e-12:
-        raise TrajectoryError(f"t_end must be in (0, duration], got {t_end}")
+    if not dt <= t_end <= duration + 1e-12:
+        raise TrajectoryError(f"t_end must be in [dt, duration] = [{dt}, {duration}] s, got {t_end}")
+    if not (math.isfinite(ik_dt) and ik_dt > 0):
+        raise TrajectoryError(f"ik_dt must be a finite step > 0 s, got {ik_dt}")
     ik = ik or K.IKConfig()
     mmap = musclemap or _default_map()
 
