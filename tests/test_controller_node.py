@@ -333,9 +333,9 @@ def test_hold_gains_and_compensation_apply_between_experiments_and_are_refused_w
     assert core.session.compensator is None
     core.set_params({"compensation.predict_time": 0.004})
     assert core.session.compensator is not None  # applied: a session built with it
-    kp = "pid.kp"
+    kp = "hold.kp"
     core.set_params({kp: core.values[kp] * 0.5})
-    assert core.session.hold is not None
+    assert core.session.hold.p["kp"] == core.values[kp] == 75.0  # a session with the new hold
     core2, *_ = _running_core(model, traj)
     core2.command("pause")
     with pytest.raises(ControlError, match="while paused"):

@@ -63,8 +63,8 @@ def test_move_mode_returns_to_start_before_each_trial(world):
         {
             "experiment.iterations": 2,
             "experiment.return_mode": "move",
-            "experiment.return_duration": 0.3,
-            "experiment.settle_time": 0.3,
+            "experiment.return_duration": 1.0,
+            "experiment.settle_time": 5.0,
         },
         model=model,
         trajectory=traj,
@@ -77,13 +77,34 @@ def test_move_mode_returns_to_start_before_each_trial(world):
 
     def watch(steps, sess):
         if sess.phase == "running" and sess.k not in seen:
-            seen[sess.k] = plant.data.qpos[:7].copy()
+            seen[sess.k] = (plant.data.qpos[:7].copy(), plant.data.qvel[:7].copy())
 
     _, steps = drive(s, plant, m, on_step=watch)
     assert starts == [0, 1] and s.finished
     assert steps > 2 * len(traj.t)  # the returns took steps
-    for q in seen.values():  # each trial began near the start posture
-        assert np.max(np.abs(q - traj.q[0])) < 0.03
+    # each trial began at the start posture (within experiment.start_tolerance, 0.5 mrad, when
+    # the session checked; this is one step later), still: ILC's Assumption 1. The nonlinear PID
+    # that held before chattered at ~84 Hz: 1-3 rad/s at every start.
+    for q, qd in seen.values():
+        assert np.max(np.abs(q - traj.q[0])) < 1e-3, q - traj.q[0]
+        assert np.max(np.abs(qd)) < 0.05, qd
+
+
+def test_the_hold_keeps_the_arm_still_and_on_its_posture(world):
+    """Idle, the session holds the posture it was given: no chatter, within a fraction of a mrad."""
+    model, traj = world
+    s = build_session({"experiment.return_mode": "move"}, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    q_hold = np.array(traj.q[0])
+    m = plant.reset(q_hold)
+    speeds, errors = [], []
+    for step in range(3000):  # 3 s idle: the arm holds where it was
+        m = plant.step(s.on_measurement(m))
+        if step >= 2000:
+            speeds.append(np.max(np.abs(m.qd)))
+            errors.append(np.max(np.abs(m.q - q_hold)))
+    assert s.phase == "idle"
+    assert max(speeds) < 0.01 and max(errors) < 1e-3, (max(speeds), max(errors))
 
 
 def test_pause_abandons_the_trial_without_learning_and_resume_repeats_it(world):

@@ -184,7 +184,7 @@ def build_session(
     """
     import os
 
-    from .baselines import NonlinearPid
+    from .hold import PostureHold
 
     v = validate(values)
     model = model if model is not None else control_model()
@@ -194,7 +194,7 @@ def build_session(
     state_file = v["experiment.state_file"]
     if state_file and os.path.exists(state_file):
         ctrl.load(state_file)
-    hold = NonlinearPid(section(v, "pid"), muscles=muscles, moment_arms=model.moment_arms_at)
+    hold = PostureHold(section(v, "hold"), muscles=muscles, model=model)
     exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
     comp = build_compensator(v, float(getattr(model, "dt", arm.CONTROL_PERIOD)))
     return ExperimentSession(

@@ -608,8 +608,8 @@ class ControllerCore:
             return
         _check_node_values(new)
         s = self.session
-        # the hold controller (pid.*) and the compensator live in the session: a new session
-        rebuild = [k for k in diff if k.startswith(("compensation.", "pid."))]
+        # the hold controller (hold.*) and the compensator live in the session: a new session
+        rebuild = [k for k in diff if k.startswith(("compensation.", "hold."))]
         if rebuild and s.phase == "paused":
             raise ControlError(
                 f"cannot change {', '.join(sorted(rebuild))} while paused (the arm is held with them): "
@@ -651,7 +651,7 @@ class ControllerCore:
                     ctrl.load(state_file)
                 elif not ctrl_changed and not traj_changed and getattr(s.controller, "iteration", 0) > 0:
                     ctrl.load_state_dict(s.controller.state_dict())  # new gains keep what was learned
-                # (pid.* / compensation.* change only between experiments: refused above otherwise)
+                # (hold.* / compensation.* change only between experiments: refused above otherwise)
                 if traj_changed or s.phase == "stopped" or rebuild:
                     self._close_recorder()
                     self.session = self._build_session(controller=ctrl, trajectory=traj)

@@ -1,6 +1,7 @@
 """ParamSets of every controller (declarative; shared by the node and the runner).
 
-Names are dotted by controller (``ddilc.*``, ``pid.*``, ``cmc.*``, ``pilc.*``)
+Names are dotted by controller (``ddilc.*``, ``pid.*``, ``cmc.*``, ``pilc.*``, and ``hold.*``
+for the controller of the moves and holds between trials)
 so one YAML file can carry all of them. Units are in each description.
 Sign convention: more excitation SHORTENS a muscle (dy/du < 0 on the
 diagonal), so the learning gain ``ddilc.beta``/``pilc.gamma`` and the initial
@@ -214,7 +215,22 @@ PILC_PARAMS = ParamSet(
     )
 )
 
-ALL_PARAMS = DDILC_PARAMS.merged(PID_PARAMS, CMC_PARAMS, PILC_PARAMS)
+#: The controller of the moves back to the start posture and of the holds between trials
+#: (``ltdm_control.hold.PostureHold``): muscle-length feedback on the static baseline.
+HOLD_PARAMS = ParamSet(
+    _prefixed(
+        "hold",
+        _COMMON
+        + (
+            Param("kp", "double", 150.0, "feedback gain on the muscle-length error (1/m)", 0.0, 1.0e4),
+            Param("kd", "double", 6.0, "feedback gain on the muscle-velocity error (s/m)", 0.0, 1.0e3),
+            Param("ki", "double", 300.0, "integral gain on the muscle-length error (1/(m s))", 0.0, 1.0e5),
+            Param("i_limit", "double", 0.3, "clamp of the integral term (excitation, 1)", 0.0, 1.0),
+        ),
+    )
+)
+
+ALL_PARAMS = DDILC_PARAMS.merged(PID_PARAMS, CMC_PARAMS, PILC_PARAMS, HOLD_PARAMS)
 
 
 def section(values: dict, prefix: str) -> dict:

@@ -122,19 +122,19 @@ def run_experiment(
         return_mode: between trials, ``"reset"`` (the sim resets) or ``"move"`` (a gentle
             move back, tracked by ``hold_controller``).
         on_trial: ``on_trial(result)`` after each trial.
-        hold_controller: the controller of the return moves and holds (default: the nonlinear
-            PID baseline on ``plant``'s moment arms).
+        hold_controller: the controller of the return moves and holds (default:
+            :class:`~ltdm_control.hold.PostureHold` on ``plant``'s muscle lengths and moment arms).
         params: further ``experiment.*`` values (``ltdm_control.session.EXPERIMENT_PARAMS``).
 
     Returns:
         One :class:`TrialResult` per iteration.
     """
-    from .baselines import NonlinearPid
+    from .hold import PostureHold
     from .session import ExperimentSession, drive
 
     if iterations < 1:
         raise ControlError(f"iterations must be >= 1, got {iterations}")
-    hold = hold_controller or NonlinearPid(muscles=muscles, moment_arms=plant.moment_arms_at)
+    hold = hold_controller or PostureHold(muscles=muscles, model=plant)
     rec = _MemoryRecorder()
     results: list[TrialResult] = []
     p_d = np.asarray(trajectory.p, dtype=float)

@@ -16,9 +16,12 @@ Phases (``session.phase``)::
     any --stop()--> stopped
 
 * **returning**: a minimum-jerk joint move from wherever the arm is to the
-  trial's start posture, tracked by the nonlinear PID baseline through the
-  muscle model, then a hold until the arm is at rest within
-  ``experiment.start_tolerance`` (or ``experiment.settle_time`` has passed).
+  trial's start posture, tracked by :class:`~ltdm_control.hold.PostureHold` (muscle-length
+  feedback on the static baseline), then a hold until the arm
+  is at rest within ``experiment.start_tolerance`` (or ``experiment.settle_time``
+  has passed). ILC needs trials that start alike: on the sim's default path, 10
+  DDILC trials in move mode end at 0.35 mm, as in reset mode (0.44 mm); with the
+  nonlinear PID as the hold (it chattered) they went 19, 16, 11, 21, 8 mm.
   With ``experiment.return_mode = "reset"`` the session instead asks its
   owner to reset the plant (``session.wants_reset``; sim only); the owner
   calls ``session.reset_done()`` and the next measurement starts the trial.
@@ -28,7 +31,7 @@ Phases (``session.phase``)::
   controller's learning update runs (``end_trial``), the iteration summary
   is emitted and recorded, and the learned state is saved if a state file is
   configured.
-* **paused / idle / done / stopped**: the arm holds its posture (the PID
+* **paused / idle / done / stopped**: the arm holds its posture (the hold controller
   tracks the posture at the moment of the change). A trial interrupted by a
   pause is abandoned without a learning update (ILC learns from whole
   trials only) and repeated after ``resume()``.
@@ -76,11 +79,11 @@ EXPERIMENT_PARAMS = ParamSet(
         Param(
             "experiment.return_duration", "double", 2.0, "duration of the move back to start (s)", 0.1, 60.0
         ),
-        Param("experiment.settle_time", "double", 1.5, "longest hold at the start posture (s)", 0.0, 60.0),
+        Param("experiment.settle_time", "double", 6.0, "longest hold at the start posture (s)", 0.0, 60.0),
         Param(
             "experiment.start_tolerance",
             "double",
-            0.002,
+            0.0005,
             "joint error (rad) and speed (x10, rad/s) under which the start posture is reached",
             1e-4,
             0.5,
@@ -119,7 +122,7 @@ class ExperimentSession:
             ``y`` (N, 15) m, ``dt`` s).
         params: values of :data:`EXPERIMENT_PARAMS` (validated here).
         hold_controller: the controller that tracks the return move and holds
-            the arm (a ``NonlinearPid``); built by :func:`build_session`.
+            the arm (a :class:`~ltdm_control.hold.PostureHold`); built by :func:`build_session`.
         compensator: optional ``ltdm_control.compensation.Compensator`` between
             the Hill model and the cables (length predictor, force-lag inverse);
             None or an inactive one: the plain path, bit for bit.

@@ -20,7 +20,10 @@ ltdm_controller:
       iterations: 10
       return_mode: move
       return_duration: 2.0
-      settle_time: 1.0
+      # the hold after the move ends when the arm is within start_tolerance (rad) and still,
+      # at the latest after settle_time (s): ILC learns from trials that start alike
+      settle_time: 6.0
+      start_tolerance: 0.0005
     trajectory:
       kind: sine
       duration: 60.0

@@ -1,0 +1,95 @@
+"""The controller of the moves back to the start posture and of the holds between trials.
+
+Between trials on the hardware (``experiment.return_mode = "move"``), and whenever the
+experiment is idle, paused or done, the arm must go to a posture and stay there, still: ILC
+assumes every trial starts alike (paper, Assumption 1), and a hold that wanders or oscillates
+starts every trial from another state. :class:`PostureHold` holds in muscle space, as the
+paper's controller works:
+
+    u = u_static(q_ref) + kp (l - l_ref) + kd (l_dot - l_dot_ref) + clamp(ki int(l - l_ref) dt)
+
+(15,) excitations, clipped to [u_floor, 1]. ``l_ref``, ``l_dot_ref`` are the muscle lengths (m)
+and velocities (m/s) of the joint path ``q_ref`` (the controller's muscle map), ``u_static`` the
+static co-contraction baseline that holds gravity there
+(:class:`~ltdm_control.controller.StaticBaseline`, the one DDILC starts from), ``l``, ``l_dot``
+the measured lengths and velocities. More excitation shortens a muscle, so a muscle longer than
+its reference gets more. The gains default to DDILC's initial feedback (``ddilc.kp`` 150 1/m,
+``ddilc.kd`` 6 s/m), which these muscles are known to be stable with; the integrator takes out
+what the static model misses (friction, the fiber's dynamics, model error). 15 lengths fix the
+7 joint angles, so a hold on the lengths is a hold on the posture.
+
+Why not the nonlinear PID baseline (what the session used before): its gains are joint torques,
+the same for every joint (``pid.kp`` 4000 N m/rad at the knee of ``fal``). On the light wrist and
+forearm roll joints that is a natural frequency of ~100 Hz and more, far above what the muscles'
+activation and fiber dynamics follow at 1 kHz: the hold chattered at ~84 Hz with the wrist cables
+swinging +-25 N around 250 N, and every trial started with joints moving at 1-3 rad/s. A
+computed-torque joint PD (the same bandwidth for every joint) was tried too: stable only up to
+~4 Hz, where joint friction leaves the light joints hunting by mrad. From 0.08 rad away on
+every joint, after a 1 s move, this hold is within 0.3 mrad at 3 s and within 0.03 mrad and
+still (3e-5 rad/s) at 5 s.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from ltdm_msgs_py import arm
+
+from .baselines import _validated
+from .controller import Controller, StaticBaseline, check_trajectory
+from .controller_params import HOLD_PARAMS
+from .musclemap import ModelMuscleMap
+
+
+class PostureHold(Controller):
+    """Muscle-space hold and tracking of a joint path (module docs).
+
+    Args:
+        params: ``hold.*`` values (:data:`~ltdm_control.controller_params.HOLD_PARAMS`).
+        muscles: the muscle model (``activation_for_tension(tension (15,) N, l_mt (15,) m)``).
+        model: the controller's arm model: ``muscle_lengths_at(q)`` (15,) m, ``moment_arms_at(q)``
+            (15, 7) m/rad and ``holding_torque_at(q)`` (7,) N m (``ltdm_control.build.control_model``).
+    """
+
+    name = "hold"
+
+    def __init__(self, params: dict | None = None, *, muscles: Any, model: Any) -> None:
+        super().__init__()
+        self.p = _validated(HOLD_PARAMS, "hold", params)
+        self.map = ModelMuscleMap(model)
+        self.static = StaticBaseline(
+            muscles,
+            model.holding_torque_at,
+            model.moment_arms_at,
+            pretension=self.p["baseline_tension"],
+            u_floor=self.p["u_floor"],
+        )
+        self.integ = np.zeros(arm.N_MUSCLES)  # ki * int(l - l_ref) dt, excitation (1)
+
+    def begin_trial(self, k: int, trajectory: Any) -> None:
+        """Start tracking ``trajectory.q`` (N, 7) rad at ``trajectory.dt`` s; the integrator restarts."""
+        check_trajectory(trajectory, ("q",))
+        self.dt = float(trajectory.dt)
+        q = np.asarray(trajectory.q, dtype=float)
+        qd = np.gradient(q, self.dt, axis=0) if len(q) > 1 else np.zeros_like(q)
+        self.l_ref, self.v_ref = self.map.path(q, qd)
+        self.u_static = self.static(SimpleNamespace(t=trajectory.t, dt=self.dt, q=q, y=self.l_ref))
+        self.integ = np.zeros(arm.N_MUSCLES)
+        self.k = k
+
+    def step(self, i: int, measurement: Any) -> np.ndarray:
+        """Excitations (15,) in [u_floor, 1] at sample i of the path (the last one after its end)."""
+        p = self.p
+        i = min(i, len(self.l_ref) - 1)
+        e = np.asarray(measurement.muscle_length, dtype=float) - self.l_ref[i]
+        lim = p["i_limit"]
+        self.integ = np.clip(self.integ + p["ki"] * self.dt * e, -lim, lim)
+        e_dot = np.asarray(measurement.muscle_velocity, dtype=float) - self.v_ref[i]
+        u = self.u_static[i] + p["kp"] * e + p["kd"] * e_dot + self.integ
+        return np.clip(u, p["u_floor"], 1.0)
+
+    def end_trial(self) -> dict[str, Any]:
+        return {"integrator_norm": float(np.linalg.norm(self.integ))}
