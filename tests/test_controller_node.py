@@ -206,7 +206,7 @@ def test_a_lost_hand_position_is_recorded_not_refused_and_left_out_of_the_scores
     n_lost = 0
     while core.session.phase == "running":
         meas = _meas(m)
-        if core.session._i % 10 == 0:
+        if core.session._i % 10 == 0 and core.session._i < core.session.n:  # (after: the update's pieces)
             meas = Measurement(**{**meas.__dict__, "ee_pos": np.full(3, np.nan)})
             n_lost += 1
         out = core.step(meas)

@@ -8,6 +8,7 @@ from ltdm_control.ddilc import (
     DdilcController,
     DdilcCore,
     feedforward_update,
+    feedforward_update_steps,
     fixed_point_increment,
     predicted_error,
     projection_update,
@@ -316,3 +317,39 @@ def test_absorb_gain_absorbs_that_fraction_of_the_feedback():
     assert not np.allclose(after[0.3], after[1.0])  # the first trials are alike; the updates differ
     with pytest.raises(ControlError, match="absorb_gain"):
         DdilcCore(3, DT, {**params, "absorb_gain": 1.5})
+
+
+def _drain(pieces):
+    n = 0
+    while True:
+        try:
+            next(pieces)
+            n += 1
+        except StopIteration as done:
+            return done.value, n
+
+
+def test_the_update_in_pieces_is_the_update_bit_for_bit():
+    """The controller node runs the learning update one muscle per control period."""
+    rng = np.random.default_rng(3)
+    u = rng.uniform(0, 1, (3000, 15))
+    e = rng.normal(0, 1e-3, (3000, 15))
+    ub = rng.normal(0, 0.01, (3000, 15))
+    beta = rng.uniform(-6, -4, 15)
+    kw = dict(u_b=ub, q_cutoff=3.0, dt=1e-3, lower=0.02)
+    whole = feedforward_update(u, e, beta, 60, **kw)
+    pieces, n = _drain(feedforward_update_steps(u, e, beta, 60, **kw))
+    assert n == 15 and np.array_equal(pieces, whole)
+    # a whole DDILC trial: end_trial and its pieces leave the same learned state
+    a, b = (DdilcCore(3, DT, {"kp": 40.0, "kd": 0.0, "u_floor": 0.0}) for _ in range(2))
+    yd = _desired()
+    for core in (a, b):
+        plant = ToyPlant(DT)
+        y = plant.reset()
+        core.begin_trial(yd)
+        for i in range(N):
+            y = plant.step(core.step(i, y))
+    stats_a = a.end_trial()
+    stats_b, n = _drain(b.end_trial_steps())
+    assert n == 1 + 3 and stats_a == stats_b  # the statistics, then one piece per output
+    assert np.array_equal(a.u_f, b.u_f) and a.iteration == b.iteration == 1

@@ -227,3 +227,44 @@ def test_a_trial_whose_end_does_not_reach_the_log_is_not_learned_from(world, tmp
         rec.close()
     log = read_log(path)
     assert log.iterations == [(0, False)] and not saved.exists()
+
+
+def test_a_spread_learning_update_holds_the_arm_and_learns_the_same(world):
+    """The controller node's session: the update in pieces, one per period, the arm held meanwhile."""
+    model, traj = world
+    values = {"experiment.iterations": 2, "experiment.return_mode": "move", "experiment.settle_time": 0.5}
+    plain = build_session(values, model=model, trajectory=traj)
+    spread = build_session(values, model=model, trajectory=traj, spread_learning=True)
+    learned, during = [], []
+    for s in (plain, spread):
+        plant = ArmPlant(PlantConfig())
+        m = plant.reset(traj.q[0])
+        s.start()
+        while not (s.phase == "running" and s._i == s.n - 1):  # to the last sample of trial 0
+            m = plant.step(s.on_measurement(m))
+        steps = 0
+        while s.k == 0:  # the update (at once, or a piece per period)
+            f = s.on_measurement(m)
+            during.append(f)
+            m = plant.step(f)
+            steps += 1
+        learned.append((steps, s.phase, s.controller.state_dict()))
+    (steps_p, phase_p, state_p), (steps_s, phase_s, state_s) = learned
+    # the last sample, then: the statistics, 15 muscles, and the piece that finds the update done
+    assert steps_p == 1 and steps_s == 1 + 1 + 15 + 1
+    assert phase_p == phase_s == "returning"
+    for key in state_p:
+        assert np.array_equal(state_p[key], state_s[key]), key
+    assert all(np.all(np.isfinite(f)) and np.all(f >= arm.MIN_TENSION) for f in during)
+    # a pause in the middle of the pieces finishes the update at once: the trial counts, learned
+    s = build_session(values, model=model, trajectory=traj, spread_learning=True)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+    while not (s.phase == "running" and s._i == s.n - 1):
+        m = plant.step(s.on_measurement(m))
+    for _ in range(6):  # the last sample and 5 pieces
+        m = plant.step(s.on_measurement(m))
+    s.pause()
+    assert s.k == 1 and len(s.summaries) == 1 and s.phase == "paused"
+    assert np.array_equal(s.controller.state_dict()["u_f"], state_p["u_f"])

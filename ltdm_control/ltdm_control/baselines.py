@@ -25,6 +25,7 @@ R (15, 7) (e.g. the plant's ``moment_arms_at``); default the nominal table.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,7 @@ from ltdm_msgs_py import arm
 from . import ControlError
 from .controller import Controller, TorqueDistributor, check_trajectory
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
-from .ddilc import feedforward_update
+from .ddilc import feedforward_update_steps
 
 _NOMINAL_R = arm.nominal_moment_arm_matrix()
 
@@ -234,6 +235,15 @@ class PTypeIlc(Controller):
         return np.clip(self.u_ff[i] - self.p["k_fb"] * e, self.p["u_floor"], 1.0)
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
+        pieces = self.end_trial_steps(n_steps)
+        while True:
+            try:
+                next(pieces)
+            except StopIteration as done:
+                return done.value
+
+    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
+        """:meth:`end_trial` in pieces (one per muscle), for a session that holds the arm meanwhile."""
         n = self.n if n_steps is None else int(n_steps)
         err = np.abs(self.e_log[:n])
         stats = {
@@ -242,7 +252,7 @@ class PTypeIlc(Controller):
         }
         if n == self.n:
             p = self.p
-            self.u_ff = feedforward_update(
+            self.u_ff = yield from feedforward_update_steps(
                 self.u_ff,
                 self.e_log,
                 p["gamma"],

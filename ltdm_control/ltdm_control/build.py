@@ -169,6 +169,7 @@ def build_session(
     recorder: Any = None,
     on_event: Any = None,
     controller: Any = None,
+    spread_learning: bool = False,
 ) -> ExperimentSession:
     """An :class:`ExperimentSession` from parameter values.
 
@@ -179,6 +180,10 @@ def build_session(
         recorder: optional recorder of every control step.
         on_event: optional ``on_event(kind, payload)``.
         controller: a prebuilt controller (default from ``experiment.controller``).
+        spread_learning: see :class:`ExperimentSession` (the controller node's real-time mode).
+
+    The work a trial's start would otherwise do in its first control period (the learning
+    controllers' static start, the Q-filter's import) is done here, once.
 
     The learned state in ``experiment.state_file`` is loaded when the file exists.
     """
@@ -195,6 +200,9 @@ def build_session(
     if state_file and os.path.exists(state_file):
         ctrl.load(state_file)
     hold = PostureHold(section(v, "hold"), muscles=muscles, model=model)
+    prepare = getattr(ctrl, "prepare", None)
+    if prepare is not None:
+        prepare(traj)
     exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
     comp = build_compensator(v, float(getattr(model, "dt", arm.CONTROL_PERIOD)))
     return ExperimentSession(
@@ -206,4 +214,5 @@ def build_session(
         recorder=recorder,
         on_event=on_event,
         compensator=comp,
+        spread_learning=spread_learning,
     )

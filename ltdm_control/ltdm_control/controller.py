@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import abc
 import os
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,18 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def end_trial(self) -> dict[str, Any]:
         """Close the trial: learning update and per-trial statistics."""
+
+    def end_trial_steps(self) -> Iterator[None]:
+        """:meth:`end_trial` in pieces: a generator whose ``return`` value is its statistics.
+
+        A learning controller's update of a 60 s trial takes tens of ms, longer than a
+        hardware driver waits for the next command (``command_timeout_s``). The controller
+        node's session runs one piece per control period while it holds the arm
+        (``ExperimentSession(spread_learning=True)``); drained at once it is exactly
+        :meth:`end_trial`. This default does the whole update in one piece.
+        """
+        return self.end_trial()
+        yield  # pragma: no cover - makes this a generator
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The learned state as named arrays (copies)."""

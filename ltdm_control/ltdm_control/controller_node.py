@@ -88,6 +88,7 @@ from ltdm_msgs_py import arm, topics
 
 from . import ControlError
 from .build import CONTROL_PARAMS, build_controller, build_session, build_trajectory, control_model
+from .recording import SUMMARY_FIELDS  # here, not in the first trial's end: an import costs ~25 ms
 from .session import CONTROLLERS
 
 #: Node-level parameters of the controller node (besides CONTROL_PARAMS).
@@ -409,6 +410,7 @@ class ControllerCore:
             trajectory=traj,
             controller=controller,
             on_event=self._on_event,
+            spread_learning=True,  # a real-time callback: no tens-of-ms update in one period
         )
         self._fixed_trajectory = s.traj
         s.muscles = _ExcitationTap(s.muscles)
@@ -426,8 +428,6 @@ class ControllerCore:
         if kind == "trial_start":
             self._trial_i = -1
         elif kind == "iteration":
-            from .recording import SUMMARY_FIELDS
-
             row = np.array([payload["k"]] + [payload[f] for f in SUMMARY_FIELDS[1:]], dtype=float)
             self.log(
                 f"iteration {payload['k']}: mean {payload['mean_mm']:.2f} mm, "

@@ -88,6 +88,7 @@ Iteration count: a parameter of the experiment, not of this module.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -234,6 +235,26 @@ def feedforward_update(
         new = new + u_b
     new = zero_phase_lowpass(new, q_cutoff, dt, q_order)
     return np.clip(new, lower, upper)
+
+
+def feedforward_update_steps(
+    u_f: np.ndarray, e: np.ndarray, beta: float | np.ndarray, lead: int, *, u_b=None, **kw: Any
+) -> Iterator[None]:
+    """:func:`feedforward_update`, one muscle (column) per piece: yields after each; returns the result.
+
+    Every column is filtered on its own (the filter runs along axis 0 only), so the result
+    is bit for bit that of :func:`feedforward_update` (a test keeps it so).
+    """
+    if u_f.shape != e.shape or u_f.ndim != 2:
+        raise ControlError(f"feedforward_update: u_f {u_f.shape} and e {e.shape} differ or are not (N, m)")
+    m = u_f.shape[1]
+    beta = np.broadcast_to(np.asarray(beta, dtype=float), (m,))
+    out = np.empty_like(u_f, dtype=float)
+    for j in range(m):
+        ub = None if u_b is None else u_b[:, j : j + 1]
+        out[:, j] = feedforward_update(u_f[:, j : j + 1], e[:, j : j + 1], beta[j], lead, u_b=ub, **kw)[:, 0]
+        yield
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -474,6 +495,15 @@ class DdilcCore:
         ``n_steps``: samples actually run (default all); a trial cut short
         does not update u_f.
         """
+        pieces = self.end_trial_steps(n_steps)
+        while True:
+            try:
+                next(pieces)
+            except StopIteration as done:
+                return done.value
+
+    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
+        """:meth:`end_trial` in pieces (a generator returning the statistics): one per muscle."""
         if self.yd is None:
             raise ControlError("DDILC: end_trial without begin_trial")
         n = self._n if n_steps is None else int(n_steps)
@@ -490,12 +520,14 @@ class DdilcCore:
             "learned": n == self._n,
         }
         if n == self._n:
+            yield  # the statistics (~10 ms for a 60 s trial) are a piece of their own
             p = self.p
             u_b = None
             if p["absorb_feedback"]:
                 gain = p["absorb_gain"]
                 u_b = self.ub_log if gain == 1.0 else gain * self.ub_log
-            self.u_f = feedforward_update(
+            self.yd = None  # the trial is closed from here on; the update finishes it
+            self.u_f = yield from feedforward_update_steps(
                 self.u_f,
                 self.e_log,
                 p["beta"],
@@ -567,6 +599,7 @@ class DdilcController(Controller):
         self.backend = backend
         self.core: DdilcCore | None = None
         self._pending_state: dict | None = None
+        self._prepared: tuple[Any, np.ndarray] | None = None  # (trajectory, its static start)
 
     def _ensure_core(self, dt: float) -> DdilcCore:
         if self.core is None or abs(self.core.dt - dt) > 1e-12:
@@ -576,13 +609,35 @@ class DdilcController(Controller):
                 self._pending_state = None
         return self.core
 
+    def prepare(self, trajectory: Any) -> None:
+        """Do now what the first :meth:`begin_trial` on ``trajectory`` would: the static start
+        (hundreds of ms for a 60 s path) and the Q-filter's import. Nothing changes otherwise."""
+        import scipy.signal  # noqa: F401 - the learning update's filter; ~0.8 s on first import
+
+        check_trajectory(trajectory, ("y",))
+        core = self._ensure_core(float(trajectory.dt))
+        needs_start = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
+        if needs_start and core.p["baseline"] == "static" and self.baseline is not None:
+            self._prepared = (trajectory, self.baseline(trajectory))
+        if core.backend == "numba":  # load the compiled kernel (~30 ms) on a throwaway core
+            y = np.asarray(trajectory.y, dtype=float)[:2]
+            scratch = DdilcCore(core.m, core.dt, self.params, backend="numba")
+            scratch.begin_trial(y)
+            scratch.step(0, y[0])
+
     def begin_trial(self, k: int, trajectory: Any) -> None:
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
         u0 = None
         needs_start = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
         if needs_start and core.p["baseline"] == "static" and self.baseline is not None:
-            u0 = self.baseline(trajectory)
+            prepared = self._prepared
+            u0 = (
+                prepared[1]
+                if prepared is not None and prepared[0] is trajectory
+                else self.baseline(trajectory)
+            )
+        self._prepared = None
         core.begin_trial(np.asarray(trajectory.y, dtype=float), u0)
         self.k = k
         self._trial_open = True
@@ -595,6 +650,15 @@ class DdilcController(Controller):
             raise ControlError("ddilc: end_trial without begin_trial")
         self._trial_open = False
         stats = self.core.end_trial(n_steps)
+        self.iteration = self.core.iteration
+        return stats
+
+    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
+        """:meth:`end_trial` in pieces (one per muscle), for a session that holds the arm meanwhile."""
+        if not self._trial_open:
+            raise ControlError("ddilc: end_trial without begin_trial")
+        self._trial_open = False
+        stats = yield from self.core.end_trial_steps(n_steps)
         self.iteration = self.core.iteration
         return stats
 

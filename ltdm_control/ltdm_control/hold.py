@@ -10,8 +10,8 @@ paper's controller works:
 
 (15,) excitations, clipped to [u_floor, 1]. ``l_ref``, ``l_dot_ref`` are the muscle lengths (m)
 and velocities (m/s) of the joint path ``q_ref`` (the controller's muscle map), ``u_static`` the
-static co-contraction baseline that holds gravity there
-(:class:`~ltdm_control.controller.StaticBaseline`, the one DDILC starts from), ``l``, ``l_dot``
+static co-contraction baseline that holds gravity there (as
+:class:`~ltdm_control.controller.StaticBaseline` solves it for DDILC's start), ``l``, ``l_dot``
 the measured lengths and velocities. More excitation shortens a muscle, so a muscle longer than
 its reference gets more. The gains default to DDILC's initial feedback (``ddilc.kp`` 150 1/m,
 ``ddilc.kd`` 6 s/m), which these muscles are known to be stable with; the integrator takes out
@@ -31,7 +31,6 @@ still (3e-5 rad/s) at 5 s.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -39,13 +38,21 @@ import numpy as np
 from ltdm_msgs_py import arm
 
 from .baselines import _validated
-from .controller import Controller, StaticBaseline, check_trajectory
+from .controller import Controller, TorqueDistributor, check_trajectory
 from .controller_params import HOLD_PARAMS
 from .musclemap import ModelMuscleMap
+
+#: Samples between the postures where :class:`PostureHold` solves the static baseline
+#: (linear in between); each solve is made the first time a step needs it.
+STATIC_EVERY = 50
 
 
 class PostureHold(Controller):
     """Muscle-space hold and tracking of a joint path (module docs).
+
+    Cheap to start and to step, for a 1 kHz callback: :meth:`begin_trial` only differentiates
+    the path; each step maps its sample to muscle space (one model call) and the static
+    baseline is solved every :data:`STATIC_EVERY` samples, when first needed.
 
     Args:
         params: ``hold.*`` values (:data:`~ltdm_control.controller_params.HOLD_PARAMS`).
@@ -60,35 +67,52 @@ class PostureHold(Controller):
         super().__init__()
         self.p = _validated(HOLD_PARAMS, "hold", params)
         self.map = ModelMuscleMap(model)
-        self.static = StaticBaseline(
-            muscles,
-            model.holding_torque_at,
-            model.moment_arms_at,
-            pretension=self.p["baseline_tension"],
-            u_floor=self.p["u_floor"],
-        )
+        self.muscles = muscles
+        self.holding_torque = model.holding_torque_at
+        self.dist = TorqueDistributor(self.p["baseline_tension"])
         self.integ = np.zeros(arm.N_MUSCLES)  # ki * int(l - l_ref) dt, excitation (1)
 
     def begin_trial(self, k: int, trajectory: Any) -> None:
         """Start tracking ``trajectory.q`` (N, 7) rad at ``trajectory.dt`` s; the integrator restarts."""
         check_trajectory(trajectory, ("q",))
         self.dt = float(trajectory.dt)
-        q = np.asarray(trajectory.q, dtype=float)
-        qd = np.gradient(q, self.dt, axis=0) if len(q) > 1 else np.zeros_like(q)
-        self.l_ref, self.v_ref = self.map.path(q, qd)
-        self.u_static = self.static(SimpleNamespace(t=trajectory.t, dt=self.dt, q=q, y=self.l_ref))
+        self.q_ref = np.asarray(trajectory.q, dtype=float)
+        n = len(self.q_ref)
+        self.qd_ref = np.gradient(self.q_ref, self.dt, axis=0) if n > 1 else np.zeros_like(self.q_ref)
+        self._static: dict[int, np.ndarray] = {}
         self.integ = np.zeros(arm.N_MUSCLES)
         self.k = k
+
+    def _static_at(self, i: int) -> np.ndarray:
+        """The static baseline (15,) at knot sample i (solved once)."""
+        u = self._static.get(i)
+        if u is None:
+            q = self.q_ref[i]
+            f = self.dist.tensions(self.holding_torque(q), self.map.moment_arms(q))
+            u = self._static[i] = self.muscles.activation_for_tension(f, self.map.lengths(q))
+        return u
+
+    def static_baseline(self, i: int) -> np.ndarray:
+        """u_static (15,) at sample i: linear between the knots every STATIC_EVERY samples."""
+        last = len(self.q_ref) - 1
+        i0 = min((i // STATIC_EVERY) * STATIC_EVERY, last)
+        i1 = min(i0 + STATIC_EVERY, last)
+        u0 = self._static_at(i0)
+        if i1 == i0 or i == i0:
+            return u0
+        w = (i - i0) / (i1 - i0)
+        return (1.0 - w) * u0 + w * self._static_at(i1)
 
     def step(self, i: int, measurement: Any) -> np.ndarray:
         """Excitations (15,) in [u_floor, 1] at sample i of the path (the last one after its end)."""
         p = self.p
-        i = min(i, len(self.l_ref) - 1)
-        e = np.asarray(measurement.muscle_length, dtype=float) - self.l_ref[i]
+        i = min(i, len(self.q_ref) - 1)
+        l_ref, R = self.map.lengths_and_moment_arms(self.q_ref[i])
+        e = np.asarray(measurement.muscle_length, dtype=float) - l_ref
         lim = p["i_limit"]
         self.integ = np.clip(self.integ + p["ki"] * self.dt * e, -lim, lim)
-        e_dot = np.asarray(measurement.muscle_velocity, dtype=float) - self.v_ref[i]
-        u = self.u_static[i] + p["kp"] * e + p["kd"] * e_dot + self.integ
+        e_dot = np.asarray(measurement.muscle_velocity, dtype=float) - R @ self.qd_ref[i]
+        u = np.clip(self.static_baseline(i), p["u_floor"], 1.0) + p["kp"] * e + p["kd"] * e_dot + self.integ
         return np.clip(u, p["u_floor"], 1.0)
 
     def end_trial(self) -> dict[str, Any]:

@@ -87,6 +87,10 @@ class MuscleMap(ABC):
             yd[k] = R @ qd[k]
         return y, yd
 
+    def lengths_and_moment_arms(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`lengths` (15,) m, :meth:`moment_arms` (15, 7) m/rad) at joint angles q (7,) rad."""
+        return self._lengths_and_moment_arms(q)
+
     def _lengths_and_moment_arms(self, q) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`lengths` and :meth:`moment_arms` at one posture (subclasses may share work)."""
         return self.lengths(q), self.moment_arms(q)

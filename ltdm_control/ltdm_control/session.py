@@ -126,6 +126,12 @@ class ExperimentSession:
         compensator: optional ``ltdm_control.compensation.Compensator`` between
             the Hill model and the cables (length predictor, force-lag inverse);
             None or an inactive one: the plain path, bit for bit.
+        spread_learning: run the learning update after a trial in pieces, one per control
+            period (``Controller.end_trial_steps``), while the hold controller holds the arm
+            where the trial ended; the phase stays "running" until it is done. For a
+            real-time caller (the controller node): a 60 s trial's update takes tens of ms in
+            one piece, longer than the driver waits for a command. The result is the same bit
+            for bit; only the time the next trial starts moves (by ~15 periods).
         recorder: optional ``ltdm_control.recording.Recorder``.
         on_event: optional ``on_event(kind, payload)`` callback.
     """
@@ -141,8 +147,12 @@ class ExperimentSession:
         recorder: Any = None,
         on_event: Callable[[str, Any], None] | None = None,
         compensator: Any = None,
+        spread_learning: bool = False,
     ) -> None:
         self.p = EXPERIMENT_PARAMS.validate(params or {})
+        self.spread_learning = bool(spread_learning)
+        #: (update pieces, the trial's summary) while a spread learning update runs, else None
+        self._learning: tuple[Any, dict] | None = None
         self.controller = controller
         self.muscles = muscles
         self.traj = trajectory
@@ -200,6 +210,7 @@ class ExperimentSession:
 
     def pause(self) -> None:
         """Hold the arm; an unfinished trial is abandoned without learning."""
+        self._finish_learning()
         if self.phase in ("running", "returning"):
             self._abandon_trial()
             self._hold_here = True
@@ -219,6 +230,7 @@ class ExperimentSession:
 
     def stop(self) -> None:
         """End the experiment (the arm keeps holding its posture)."""
+        self._finish_learning()
         if not self.finished:
             self._abandon_trial()
             self._hold_here = True  # hold where the arm is now, not at the end of an older path
@@ -226,6 +238,7 @@ class ExperimentSession:
 
     def reset_learning(self) -> None:
         """Forget everything learned; the next trial is iteration 0 again."""
+        self._finish_learning()
         if self.phase == "running":
             raise ControlError("cannot reset learning during a trial: pause first")
         self.controller.reset_learning()
@@ -236,12 +249,14 @@ class ExperimentSession:
 
     def set_iterations(self, n: int) -> None:
         """Change the number of iterations (checked against the spec)."""
+        self._finish_learning()
         self.iterations = int(EXPERIMENT_PARAMS["experiment.iterations"].validate(n))
         if self.phase == "done" and self.k < self.iterations:
             self._set_phase("idle")
 
     def set_controller(self, controller: Any) -> None:
         """Swap the controller between trials (not while one runs)."""
+        self._finish_learning()
         if self.phase == "running":
             raise ControlError("cannot change the controller during a trial: pause first")
         self.controller = controller
@@ -327,6 +342,8 @@ class ExperimentSession:
         self._t_last = float(m.t)
         if self._filter:
             m = _FilteredMeasurement(m, self.compensator.filter_lengths(m.muscle_length, m.muscle_velocity))
+        if self._learning is not None:
+            return self._learn_step(m)
         phase = self.phase
         if phase == "running":
             return self._run_step(m)
@@ -434,7 +451,38 @@ class ExperimentSession:
             last = self.k + 1 >= self.iterations
             if (self.p["experiment.state_file"] or last) and not self._record(rec.sync):
                 return
-        stats = self.controller.end_trial()
+        if self.spread_learning:
+            self._learning = (self.controller.end_trial_steps(), summary)
+            self._start_hold(m, np.asarray(m.q, dtype=float), 0.0)  # hold where the trial ended
+            return
+        self._trial_learned(summary, self.controller.end_trial())
+
+    def _learn_step(self, m: Any) -> np.ndarray:
+        """One piece of a spread learning update; the arm holds meanwhile."""
+        f = self._tension(self._hold_step(m), m)
+        pieces, summary = self._learning
+        try:
+            next(pieces)
+        except StopIteration as done:
+            self._learning = None
+            self._trial_learned(summary, done.value)
+        return f
+
+    def _finish_learning(self) -> None:
+        """Finish a spread learning update at once (before a command changes the session)."""
+        if self._learning is None:
+            return
+        pieces, summary = self._learning
+        self._learning = None
+        while True:
+            try:
+                next(pieces)
+            except StopIteration as done:
+                self._trial_learned(summary, done.value)
+                return
+
+    def _trial_learned(self, summary: dict, stats: Any) -> None:
+        """After the learning update of a complete trial: count it, save, and go on."""
         if isinstance(stats, dict):
             summary["stats"] = stats
         self.summaries.append(summary)
