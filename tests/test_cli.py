@@ -69,7 +69,8 @@ def test_repeated_set_options_all_apply(tmp_path, capsys, monkeypatch):
 def test_no_recorded_file_is_overwritten_unless_asked(run_log, capsys):
     size = run_log.stat().st_size
     assert main(["run", "--iterations", "1", "--out", str(run_log), *SHORT]) == 2
-    assert "exists" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "exists" in err and "--set record.overwrite=true" in err  # the option that exists
     assert run_log.stat().st_size == size
 
 
@@ -135,6 +136,27 @@ def test_foreign_and_truncated_files_are_rejected_clearly(run_log, tmp_path, cap
     cut.write_bytes(run_log.read_bytes()[:200])
     assert main(["analyze", str(cut)]) == 2
     assert capsys.readouterr().err.startswith("ltdm: error:")
+    folder = tmp_path / "not_a_bag"
+    folder.mkdir()
+    assert main(["analyze", str(folder)]) == 2
+    assert f"ltdm: error: {folder}: not a rosbag2 bag" in capsys.readouterr().err
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    """`ltdm params | head -n 1`: no 'Broken pipe' error, the status of a SIGPIPE'd command.
+
+    Deterministic: stdout is a pipe whose reader has already gone (as `head` after its line).
+    """
+    code = (
+        "import os, sys\n"
+        "r, w = os.pipe(); os.close(r); os.dup2(w, 1)\n"
+        "from ltdm_bringup.cli import main\n"
+        "rc = main(['params'])\n"
+        "os.write(2, f'status {rc}'.encode())\n"
+        "sys.exit(rc)\n"
+    )
+    r = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 141 and r.stderr == "status 141", r.stderr
 
 
 def test_unreachable_path_is_rejected_naming_the_sample(tmp_path, capsys):

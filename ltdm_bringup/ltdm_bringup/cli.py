@@ -15,6 +15,7 @@ cleanly (status 130) and says where it stopped.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -282,6 +283,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`ltdm params | head`): as a command killed by SIGPIPE does, stop
+        # quietly; stdout goes to /dev/null so that the interpreter's last flush cannot fail.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
     except (LtdmError, BringupError) as exc:
         return _err(str(exc))
     except OSError as exc:

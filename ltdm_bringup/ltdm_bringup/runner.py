@@ -240,6 +240,8 @@ def run(
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise BringupError(f"cannot create the log folder {path.parent}: {exc.strerror}") from None
+        if path.exists() and not cfg.record["record.overwrite"]:
+            raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
         meta = cfg.as_metadata()
         meta.update(extra_metadata or {})
         recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])

@@ -496,6 +496,11 @@ def main_up(argv: Sequence[str] | None = None) -> int:
             )
             freeze_startup_heap()  # no full-heap GC pauses while the loop runs
             status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)
+            where = f"{comp.phase}, iteration {comp.controller.core.session.k}"
+            if status == 3:
+                print(f"ltdm up: gave up after --timeout {opts.timeout:g} s ({where})", file=sys.stderr)
+            elif stop is not None and stop.is_set() and comp.phase not in ("done", "stopped", "idle"):
+                print(f"ltdm up: interrupted ({where})", file=sys.stderr)
         except KeyboardInterrupt:
             status = 0
         except LtdmError as exc:

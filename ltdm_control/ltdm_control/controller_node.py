@@ -428,6 +428,8 @@ class ControllerCore:
         if kind == "trial_start":
             self._trial_i = -1
         elif kind == "iteration":
+            if self.recorder is not None:
+                self._log_trials = getattr(self, "_log_trials", 0) + 1
             row = np.array([payload["k"]] + [payload[f] for f in SUMMARY_FIELDS[1:]], dtype=float)
             self.log(
                 f"iteration {payload['k']}: mean {payload['mean_mm']:.2f} mm, "
@@ -703,6 +705,7 @@ class ControllerCore:
         }
         self.recorder = Recorder(path, meta, overwrite=self.values["record.overwrite"])
         self.session.recorder = self.recorder
+        self._log_trials = 0  # complete trials in this log
         self.logs.append(path)
         self.log(f"recording to {path}")
 
@@ -715,7 +718,8 @@ class ControllerCore:
             except ControlError as exc:
                 self.log_error(f"log incomplete: {exc}")
             else:
-                self.log(f"log complete: {rec.path}")
+                n = getattr(self, "_log_trials", 0)
+                self.log(f"log closed: {rec.path} ({n} complete trial{'' if n == 1 else 's'})")
 
     def close(self) -> None:
         """Close the log (a trial in progress is ended as abandoned first) and say the final state."""

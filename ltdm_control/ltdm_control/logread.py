@@ -392,6 +392,10 @@ class _BagSource:
                 yield {k: ch.take() for k, ch in chans.items() if ch}, latest
         except ReaderError as exc:
             raise ControlError(f"{self.path}: not a readable rosbag2 bag: {exc}") from None
+        except FileNotFoundError as exc:  # a folder without metadata.yaml: rosbags' own words
+            raise ControlError(
+                f"{self.path}: not a rosbag2 bag (a folder with metadata.yaml) nor an MCAP file: {exc}"
+            ) from None
 
 
 # ============================================================================= decoding
