@@ -36,7 +36,7 @@ from ltdm_msgs_py import arm
 from . import ControlError
 from .controller import Controller, TorqueDistributor, check_trajectory
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
-from .ddilc import feedforward_update_steps
+from .ddilc import _drain, feedforward_update, feedforward_update_steps
 
 _NOMINAL_R = arm.nominal_moment_arm_matrix()
 
@@ -235,15 +235,10 @@ class PTypeIlc(Controller):
         return np.clip(self.u_ff[i] - self.p["k_fb"] * e, self.p["u_floor"], 1.0)
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
-        pieces = self.end_trial_steps(n_steps)
-        while True:
-            try:
-                next(pieces)
-            except StopIteration as done:
-                return done.value
+        return _drain(self.end_trial_steps(n_steps, pieces=False))
 
-    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
-        """:meth:`end_trial` in pieces (one per muscle), for a session that holds the arm meanwhile."""
+    def end_trial_steps(self, n_steps: int | None = None, *, pieces: bool = True) -> Iterator[None]:
+        """:meth:`end_trial` as a generator: with ``pieces``, one piece per muscle (the same numbers)."""
         n = self.n if n_steps is None else int(n_steps)
         err = np.abs(self.e_log[:n])
         stats = {
@@ -252,16 +247,12 @@ class PTypeIlc(Controller):
         }
         if n == self.n:
             p = self.p
-            self.u_ff = yield from feedforward_update_steps(
-                self.u_ff,
-                self.e_log,
-                p["gamma"],
-                p["lead"],
-                q_cutoff=p["q_cutoff"],
-                q_order=p["q_order"],
-                dt=self.dt,
-                lower=p["u_floor"],
-            )
+            args = (self.u_ff, self.e_log, p["gamma"], p["lead"])
+            kw = dict(q_cutoff=p["q_cutoff"], q_order=p["q_order"], dt=self.dt, lower=p["u_floor"])
+            if pieces:
+                self.u_ff = yield from feedforward_update_steps(*args, **kw)
+            else:
+                self.u_ff = feedforward_update(*args, **kw)
             self.iteration += 1
         return stats
 

@@ -24,6 +24,7 @@ activation baseline along a joint path, and a zero-phase low-pass filter.
 from __future__ import annotations
 
 import abc
+import functools
 import os
 from collections.abc import Iterator
 from typing import Any
@@ -136,6 +137,16 @@ def check_trajectory(trajectory: Any, need: tuple[str, ...] = ("y",)) -> int:
     return n
 
 
+@functools.lru_cache(maxsize=32)
+def _butter_sos(order: int, wn: float) -> np.ndarray:
+    """Butterworth low-pass of ``order`` at ``wn`` (of Nyquist), as second-order sections (read-only)."""
+    from scipy.signal import butter
+
+    sos = butter(order, wn, output="sos")
+    sos.setflags(write=False)
+    return sos
+
+
 def zero_phase_lowpass(x: np.ndarray, cutoff: float, dt: float, order: int = 2) -> np.ndarray:
     """Zero-phase Butterworth low-pass along axis 0 (the Q-filter of ILC).
 
@@ -149,7 +160,7 @@ def zero_phase_lowpass(x: np.ndarray, cutoff: float, dt: float, order: int = 2) 
         The filtered signal, same shape (forward-backward, so no phase lag;
         edges padded by reflection).
     """
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import sosfiltfilt
 
     x = np.asarray(x, dtype=float)
     if cutoff <= 0:
@@ -157,7 +168,7 @@ def zero_phase_lowpass(x: np.ndarray, cutoff: float, dt: float, order: int = 2) 
     nyq = 0.5 / dt
     if cutoff >= nyq:
         raise ControlError(f"Q-filter cut-off {cutoff} Hz is not below the Nyquist frequency {nyq} Hz")
-    sos = butter(order, cutoff / nyq, output="sos")
+    sos = _butter_sos(int(order), float(cutoff / nyq)).copy()  # scipy wants it writable
     padlen = min(x.shape[0] - 1, 3 * (2 * order + 1) * 10)
     return sosfiltfilt(sos, x, axis=0, padlen=padlen)
 

@@ -237,6 +237,15 @@ def feedforward_update(
     return np.clip(new, lower, upper)
 
 
+def _drain(pieces: Iterator[None]) -> Any:
+    """Run a generator of pieces to its end; its return value."""
+    while True:
+        try:
+            next(pieces)
+        except StopIteration as done:
+            return done.value
+
+
 def feedforward_update_steps(
     u_f: np.ndarray, e: np.ndarray, beta: float | np.ndarray, lead: int, *, u_b=None, **kw: Any
 ) -> Iterator[None]:
@@ -495,15 +504,11 @@ class DdilcCore:
         ``n_steps``: samples actually run (default all); a trial cut short
         does not update u_f.
         """
-        pieces = self.end_trial_steps(n_steps)
-        while True:
-            try:
-                next(pieces)
-            except StopIteration as done:
-                return done.value
+        return _drain(self.end_trial_steps(n_steps, pieces=False))
 
-    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
-        """:meth:`end_trial` in pieces (a generator returning the statistics): one per muscle."""
+    def end_trial_steps(self, n_steps: int | None = None, *, pieces: bool = True) -> Iterator[None]:
+        """:meth:`end_trial` as a generator returning the statistics: with ``pieces``, a piece for
+        them and one per muscle (the same numbers; the whole update in one call is faster)."""
         if self.yd is None:
             raise ControlError("DDILC: end_trial without begin_trial")
         n = self._n if n_steps is None else int(n_steps)
@@ -520,25 +525,20 @@ class DdilcCore:
             "learned": n == self._n,
         }
         if n == self._n:
-            yield  # the statistics (~10 ms for a 60 s trial) are a piece of their own
+            if pieces:
+                yield  # the statistics (~10 ms for a 60 s trial) are a piece of their own
             p = self.p
             u_b = None
             if p["absorb_feedback"]:
                 gain = p["absorb_gain"]
                 u_b = self.ub_log if gain == 1.0 else gain * self.ub_log
             self.yd = None  # the trial is closed from here on; the update finishes it
-            self.u_f = yield from feedforward_update_steps(
-                self.u_f,
-                self.e_log,
-                p["beta"],
-                p["lead"],
-                u_b=u_b,
-                q_cutoff=p["q_cutoff"],
-                q_order=p["q_order"],
-                dt=self.dt,
-                lower=p["u_floor"],
-                upper=1.0,
-            )
+            args = (self.u_f, self.e_log, p["beta"], p["lead"])
+            kw = dict(u_b=u_b, q_cutoff=p["q_cutoff"], q_order=p["q_order"], dt=self.dt, lower=p["u_floor"])
+            if pieces:
+                self.u_f = yield from feedforward_update_steps(*args, upper=1.0, **kw)
+            else:
+                self.u_f = feedforward_update(*args, upper=1.0, **kw)
             self.iteration += 1
         self.yd = None
         return stats
