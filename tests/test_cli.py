@@ -213,6 +213,7 @@ def test_a_full_disk_stops_the_run_with_the_reason_and_keeps_the_trials_before(t
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     assert "recording failed, experiment stopped" in r.stderr and "File too large" in r.stderr
+    assert "the log keeps those whose end reached the file" in r.stderr  # not a count it may not hold
     done = read_log(out).complete_trials()
     assert 1 <= len(done) < 8 and all(len(tr) == len(done[0].t) for tr in done)
 
@@ -410,3 +411,9 @@ def test_up_errors_have_the_one_line_prefix(capsys):
 
     assert main_up(["sim", "--set", "ltdm_sim:substeps=0", "--print-params"]) == 2
     assert capsys.readouterr().err.startswith("ltdm: error:")
+
+
+def test_up_help_lists_the_options_of_up(capsys):
+    assert main(["up", "-h"]) == 0
+    out = capsys.readouterr().out
+    assert "--until-done" in out and "--print-params" in out and "hub_address" in out

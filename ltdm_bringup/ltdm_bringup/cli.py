@@ -277,6 +277,10 @@ def split_set_values(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["up"] and any(a in ("-h", "--help") for a in argv[1:]):
+        from .up import main_up  # its own parser: `ltdm up -h` lists its options
+
+        return main_up(argv[1:])
     args = build_parser().parse_args(split_set_values(argv))
     try:
         return int(args.func(args) or 0)

@@ -275,7 +275,11 @@ def run(
                 close_error = exc
         result.wall_time = time.perf_counter() - t0
     if session is not None and session.error:
-        raise BringupError(f"{session.error} (after {len(result.summaries)} iterations)")
+        n = len(result.summaries)
+        raise BringupError(
+            f"{session.error} (after {n} iteration{'' if n == 1 else 's'}; the log keeps those whose "
+            "end reached the file before the failure: `ltdm analyze` lists them)"
+        )
     if close_error is not None:
         raise BringupError(str(close_error))
     return result

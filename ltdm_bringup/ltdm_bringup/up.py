@@ -68,7 +68,7 @@ class LaunchArg:
 
 #: The launch arguments of sim.launch.py and arm.launch.py (and of ``ltdm up``), in order.
 LAUNCH_ARGS = (
-    LaunchArg("controller", {"sim": "", "arm": ""}, "controller: ddilc, cmc, pid or pilc"),
+    LaunchArg("controller", {"sim": "", "arm": ""}, "ddilc, cmc, pid or pilc"),
     LaunchArg("iterations", {"sim": "", "arm": ""}, "number of trials"),
     LaunchArg(
         "payload",
