@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from ltdm_msgs_py.errors import WireError
-from ltdm_sim.hub_emulator import HubConfig, HubEmulator, HubError, HubFaults
+from ltdm_sim.hub_emulator import HubConfig, HubEmulator, HubError, HubFaults, emulator_plant
 
 from ltdm_msgs_py import arm, wire
 
@@ -170,6 +170,19 @@ def test_config_and_fault_validation():
         _ = h.address
     with pytest.raises(HubError, match="unknown fault"):
         h.set_faults(nonsense=1)
+
+
+def test_the_emulator_plant_can_carry_the_prototype_effects():
+    """`hub_emulator --effects prototype`: the plant that arm.yaml's compensation is set for."""
+    pytest.importorskip("mujoco")
+    from ltdm_sim.effects import EffectsConfig
+
+    ideal = emulator_plant(1000.0)
+    proto = emulator_plant(1000.0, "prototype", seed=3)
+    assert ideal.config.effects == EffectsConfig() and proto.config.effects == EffectsConfig.prototype()
+    assert proto.dt == ideal.dt == 1e-3 and proto.config.seed == 3
+    with pytest.raises(HubError, match="effects 'bogus'"):
+        emulator_plant(1000.0, "bogus")
 
 
 def test_handshake_and_feedback_stream(hub, client):

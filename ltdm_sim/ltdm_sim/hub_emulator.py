@@ -210,10 +210,7 @@ class HubEmulator:
     def __init__(self, plant: Any = None, config: HubConfig | None = None) -> None:
         self.config = config or HubConfig()
         if plant is None:
-            from .plant import ArmPlant, PlantConfig  # the real MuJoCo plant
-
-            dt = 1.0 / self.config.rate_hz  # physics at 0.5 ms, as the default 1 kHz plant
-            plant = ArmPlant(PlantConfig(dt=dt, substeps=max(2, min(100, math.ceil(dt / 5e-4 - 1e-9)))))
+            plant = emulator_plant(self.config.rate_hz)
         if not (callable(getattr(plant, "step", None)) and callable(getattr(plant, "reset", None))):
             raise HubError("plant must have reset(q0) and step(tension)")
         self.plant = plant
@@ -574,6 +571,24 @@ class HubEmulator:
             pass  # a full buffer or a closed peer: a lost datagram, as on a real link
 
 
+def emulator_plant(rate_hz: float, effects: str = "none", seed: int = 0) -> Any:
+    """The real MuJoCo plant of a hub at ``rate_hz`` (one step per cycle, physics at <= 0.5 ms).
+
+    Args:
+        effects: ``"none"`` (ideal) or ``"prototype"`` (``EffectsConfig.prototype()``).
+        seed: seed of the effects' sensor noise.
+    """
+    from .effects import EffectsConfig
+    from .plant import ArmPlant, PlantConfig
+
+    if effects not in ("none", "prototype"):
+        raise HubError(f"effects {effects!r}: expected none or prototype")
+    dt = 1.0 / rate_hz
+    fx = EffectsConfig.prototype() if effects == "prototype" else EffectsConfig()
+    substeps = max(2, min(100, math.ceil(dt / 5e-4 - 1e-9)))
+    return ArmPlant(PlantConfig(dt=dt, substeps=substeps, seed=seed, effects=fx))
+
+
 def main(args: list[str] | None = None) -> None:
     """Console script: run the emulated hub on the real plant until Ctrl-C."""
     p = argparse.ArgumentParser(description="LTDM-Arm hub emulator (UDP, wire format v1)")
@@ -583,11 +598,18 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--command-timeout", type=float, default=0.05, help="command timeout (s)")
     p.add_argument("--seed", type=int, default=0, help="seed of fault injection")
     p.add_argument("--drop", type=float, default=0.0, help="probability of dropping a feedback datagram")
+    p.add_argument(
+        "--effects",
+        choices=("none", "prototype"),
+        default="none",
+        help="the plant's hardware-like effects: none (ideal) or prototype (EffectsConfig.prototype: "
+        "latency, force loop, friction, noise, quantisation; what arm.yaml's compensation is set for)",
+    )
     ns = p.parse_args(args)
     cfg = HubConfig(
         host=ns.host, port=ns.port, rate_hz=ns.rate, command_timeout_s=ns.command_timeout, seed=ns.seed
     )
-    hub = HubEmulator(None, cfg)
+    hub = HubEmulator(emulator_plant(cfg.rate_hz, ns.effects, ns.seed), cfg)
     if ns.drop:
         hub.set_faults(drop=ns.drop)
     hub.start()
