@@ -169,8 +169,12 @@ class DriverCore:
         self._last_feedback = -math.inf  # arrival of the current session's latest feedback
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._last_hello = -math.inf
+        #: The controller's latest command and when it came: (tensions (15,) N or None, s). One
+        #: tuple, replaced whole under ``_cmd_lock`` (not the cycle's lock: a submit never waits
+        #: for a cycle); the cycle takes its snapshot ``_cmd`` once, in ``_watchdogs``.
+        self._command: tuple[np.ndarray | None, float] = (None, -math.inf)
+        self._cmd_lock = threading.Lock()
         self._cmd: np.ndarray | None = None
-        self._cmd_time = -math.inf
         self._cmd_stale = True
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
@@ -288,9 +292,9 @@ class DriverCore:
         except DriverError as exc:
             self.note_rejected(str(exc))
             raise
-        with self._lock:
-            self._cmd = t
-            self._cmd_time = time.monotonic() if now is None else now
+        stamp = time.monotonic() if now is None else now
+        with self._cmd_lock:
+            self._command = (t, stamp)
             self.counters["commands_submitted"] += 1
         return t
 
@@ -560,7 +564,9 @@ class DriverCore:
             sf.fault(
                 f"the hub applied none of the enabled commands within {confirm_within * 1e3:.0f} ms", now
             )
-        stale = now - self._cmd_time > cfg.command_timeout_s
+        with self._cmd_lock:
+            self._cmd, cmd_time = self._command  # this cycle's command
+        stale = now - cmd_time > cfg.command_timeout_s
         if stale and not self._cmd_stale and sf.state is State.ENABLED:
             self.counters["command_timeouts"] += 1
             ms = cfg.command_timeout_s * 1e3
