@@ -34,9 +34,9 @@ from ltdm_msgs_py.params import ParameterError
 from ltdm_msgs_py import arm
 
 from . import ControlError
-from .controller import Controller, TorqueDistributor, check_trajectory
+from .controller import Controller, TorqueDistributor, check_trajectory, drain
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
-from .ddilc import _drain, feedforward_update, feedforward_update_steps
+from .ddilc import feedforward_update, feedforward_update_steps
 
 _NOMINAL_R = arm.nominal_moment_arm_matrix()
 
@@ -235,7 +235,7 @@ class PTypeIlc(Controller):
         return np.clip(self.u_ff[i] - self.p["k_fb"] * e, self.p["u_floor"], 1.0)
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
-        return _drain(self.end_trial_steps(n_steps, pieces=False))
+        return drain(self.end_trial_steps(n_steps, pieces=False))
 
     def end_trial_steps(self, n_steps: int | None = None, *, pieces: bool = True) -> Iterator[None]:
         """:meth:`end_trial` as a generator: with ``pieces``, one piece per muscle (the same numbers)."""

@@ -137,6 +137,15 @@ def check_trajectory(trajectory: Any, need: tuple[str, ...] = ("y",)) -> int:
     return n
 
 
+def drain(pieces: Iterator[None]) -> Any:
+    """Run a generator of pieces (``Controller.end_trial_steps``) to its end; its return value."""
+    while True:
+        try:
+            next(pieces)
+        except StopIteration as done:
+            return done.value
+
+
 @functools.lru_cache(maxsize=32)
 def _butter_sos(order: int, wn: float) -> np.ndarray:
     """Butterworth low-pass of ``order`` at ``wn`` (of Nyquist), as second-order sections (read-only)."""

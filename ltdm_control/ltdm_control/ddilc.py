@@ -95,7 +95,7 @@ import numpy as np
 from ltdm_msgs_py.params import ParameterError
 
 from . import ControlError, kernels
-from .controller import Controller, check_trajectory, zero_phase_lowpass
+from .controller import Controller, check_trajectory, drain, zero_phase_lowpass
 from .controller_params import DDILC_PARAMS, section
 
 _F8 = np.dtype(np.float64)
@@ -235,15 +235,6 @@ def feedforward_update(
         new = new + u_b
     new = zero_phase_lowpass(new, q_cutoff, dt, q_order)
     return np.clip(new, lower, upper)
-
-
-def _drain(pieces: Iterator[None]) -> Any:
-    """Run a generator of pieces to its end; its return value."""
-    while True:
-        try:
-            next(pieces)
-        except StopIteration as done:
-            return done.value
 
 
 def feedforward_update_steps(
@@ -504,7 +495,7 @@ class DdilcCore:
         ``n_steps``: samples actually run (default all); a trial cut short
         does not update u_f.
         """
-        return _drain(self.end_trial_steps(n_steps, pieces=False))
+        return drain(self.end_trial_steps(n_steps, pieces=False))
 
     def end_trial_steps(self, n_steps: int | None = None, *, pieces: bool = True) -> Iterator[None]:
         """:meth:`end_trial` as a generator returning the statistics: with ``pieces``, a piece for
@@ -524,6 +515,7 @@ class DdilcCore:
             "xi_diag_mean": float(np.mean(np.diag(self.xi[:, : self.m]))),
             "learned": n == self._n,
         }
+        self.yd = None  # the trial is closed from here on; the update (if any) finishes it
         if n == self._n:
             if pieces:
                 yield  # the statistics (~10 ms for a 60 s trial) are a piece of their own
@@ -532,7 +524,6 @@ class DdilcCore:
             if p["absorb_feedback"]:
                 gain = p["absorb_gain"]
                 u_b = self.ub_log if gain == 1.0 else gain * self.ub_log
-            self.yd = None  # the trial is closed from here on; the update finishes it
             args = (self.u_f, self.e_log, p["beta"], p["lead"])
             kw = dict(u_b=u_b, q_cutoff=p["q_cutoff"], q_order=p["q_order"], dt=self.dt, lower=p["u_floor"])
             if pieces:
@@ -540,7 +531,6 @@ class DdilcCore:
             else:
                 self.u_f = feedforward_update(*args, upper=1.0, **kw)
             self.iteration += 1
-        self.yd = None
         return stats
 
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -609,6 +599,11 @@ class DdilcController(Controller):
                 self._pending_state = None
         return self.core
 
+    def _needs_static_start(self, core: DdilcCore, trajectory: Any) -> bool:
+        """No u_f learned for this trajectory's length, and a static baseline to start from."""
+        fresh = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
+        return fresh and core.p["baseline"] == "static" and self.baseline is not None
+
     def prepare(self, trajectory: Any) -> None:
         """Do now what the first :meth:`begin_trial` on ``trajectory`` would: the static start
         (hundreds of ms for a 60 s path) and the Q-filter's import. Nothing changes otherwise."""
@@ -616,8 +611,7 @@ class DdilcController(Controller):
 
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
-        needs_start = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
-        if needs_start and core.p["baseline"] == "static" and self.baseline is not None:
+        if self._needs_static_start(core, trajectory):
             self._prepared = (trajectory, self.baseline(trajectory))
         if core.backend == "numba":  # load the compiled kernel (~30 ms) on a throwaway core
             y = np.asarray(trajectory.y, dtype=float)[:2]
@@ -629,8 +623,7 @@ class DdilcController(Controller):
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
         u0 = None
-        needs_start = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
-        if needs_start and core.p["baseline"] == "static" and self.baseline is not None:
+        if self._needs_static_start(core, trajectory):
             prepared = self._prepared
             u0 = (
                 prepared[1]
@@ -646,19 +639,14 @@ class DdilcController(Controller):
         return self.core.step(i, measurement.muscle_length)
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
-        if not self._trial_open:
-            raise ControlError("ddilc: end_trial without begin_trial")
-        self._trial_open = False
-        stats = self.core.end_trial(n_steps)
-        self.iteration = self.core.iteration
-        return stats
+        return drain(self.end_trial_steps(n_steps, pieces=False))
 
-    def end_trial_steps(self, n_steps: int | None = None) -> Iterator[None]:
+    def end_trial_steps(self, n_steps: int | None = None, *, pieces: bool = True) -> Iterator[None]:
         """:meth:`end_trial` in pieces (one per muscle), for a session that holds the arm meanwhile."""
         if not self._trial_open:
             raise ControlError("ddilc: end_trial without begin_trial")
         self._trial_open = False
-        stats = yield from self.core.end_trial_steps(n_steps)
+        stats = yield from self.core.end_trial_steps(n_steps, pieces=pieces)
         self.iteration = self.core.iteration
         return stats
 

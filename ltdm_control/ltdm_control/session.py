@@ -57,6 +57,7 @@ from ltdm_msgs_py.params import Param, ParamSet
 from ltdm_msgs_py import arm
 
 from . import ControlError
+from .controller import drain
 
 #: The cable limits (N) of the tension command, (15,) each (float64, writable: the muscle
 #: kernel takes them as they are).
@@ -474,12 +475,7 @@ class ExperimentSession:
             return
         pieces, summary = self._learning
         self._learning = None
-        while True:
-            try:
-                next(pieces)
-            except StopIteration as done:
-                self._trial_learned(summary, done.value)
-                return
+        self._trial_learned(summary, drain(pieces))
 
     def _trial_learned(self, summary: dict, stats: Any) -> None:
         """After the learning update of a complete trial: count it, save, and go on."""
