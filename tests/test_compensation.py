@@ -78,6 +78,34 @@ def test_lead_is_bounded_clipped_to_the_cable_limits_and_does_not_wind_up():
     np.testing.assert_array_equal(hi, arm.MAX_TENSION)
 
 
+def test_late_periods_advance_the_force_loop_model_and_the_filter_by_the_time_passed():
+    """After late periods the force-loop model has seen the last command held; the length
+    filter integrates the velocity over all of them."""
+    rng = np.random.default_rng(4)
+    held, stepped = Compensator(force_lag_tau=0.005), Compensator(force_lag_tau=0.005)
+    t0 = np.full(N, 60.0)
+    for c in (held, stepped):
+        c.reset(t0)
+    want = t0 + 40.0 * rng.random(N)
+    c_sent = held.command(want)
+    stepped.command(want)
+    held.hold(4)  # the hub kept c_sent 4 periods more
+    for _ in range(4):  # the model stepped by hand with the same command
+        stepped.motor_tension += stepped.gain * (c_sent - stepped.motor_tension)
+    np.testing.assert_allclose(held.motor_tension, stepped.motor_tension, rtol=1e-12)
+    assert np.all(np.abs(held.motor_tension - c_sent) < np.abs(t0 - c_sent))
+    held.hold(0)  # nothing
+    np.testing.assert_allclose(held.motor_tension, stepped.motor_tension, rtol=1e-12)
+    # the filter: a length moving at constant speed is followed exactly across a gap of 5
+    f = Compensator(length_filter=0.02)
+    v = 0.03 * rng.standard_normal(N)
+    l0 = 0.3 + 0.01 * rng.random(N)
+    f.filter_lengths(l0, v)
+    f.filter_lengths(l0 + v * DT, v)
+    out = f.filter_lengths(l0 + 6 * v * DT, v, periods=5)
+    np.testing.assert_allclose(out, l0 + 6 * v * DT, rtol=0, atol=1e-12)
+
+
 def test_length_filter_removes_quantisation_without_lag():
     comp = Compensator(length_filter=0.02)
     t = np.arange(2000) * DT

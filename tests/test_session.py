@@ -1,5 +1,7 @@
 """The step-driven experiment session: lifecycle, learning across trials, pause/resume, reset."""
 
+import copy
+
 import numpy as np
 import pytest
 from test_closed_loop import sine_trajectory
@@ -268,3 +270,77 @@ def test_a_spread_learning_update_holds_the_arm_and_learns_the_same(world):
     s.pause()
     assert s.k == 1 and len(s.summaries) == 1 and s.phase == "paused"
     assert np.array_equal(s.controller.state_dict()["u_f"], state_p["u_f"])
+
+
+def _late_run(model, traj, *, gap_every=None, seed=3, iterations=2):
+    """Trials where some control periods are late: the plant keeps the last command for 3
+    periods (as a hub does when no new command comes), with probability 0.1 per running step."""
+    s = build_session(
+        {"experiment.iterations": iterations, "experiment.return_mode": "reset"}, model=model, trajectory=traj
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+    rng = np.random.default_rng(seed)
+    answered = []  # (stamp index in the trial, the session's sample) per running answer
+    while not s.finished:
+        f = s.on_measurement(m)
+        if s.wants_reset:
+            m = plant.reset(s.q0, keep_time=True)
+            s.reset_done()
+            continue
+        if s.phase == "running" and s.k == 0:
+            answered.append((int(round((m.t - s._t0) / s.dt)), s.sample))
+        late = gap_every is not None and s.phase == "running" and rng.random() < gap_every
+        for _ in range(3 if late else 1):
+            m = plant.step(f)
+    return s, answered
+
+
+def test_late_periods_skip_samples_by_the_stamp_and_the_trial_stays_on_time(world):
+    """A late measurement takes the sample of its stamp: the trajectory is not slowed down."""
+    model, traj = world
+    exact, _ = _late_run(model, traj)
+    late, answered = _late_run(model, traj, gap_every=0.1)
+    # every answer is the sample of the measurement's stamp, and the trial ends on time
+    assert answered and all(a == b for a, b in answered[:-1])
+    n = len(traj.t)
+    for summary in late.summaries:
+        assert summary["skipped"] > 100 and summary["samples"] == n - summary["skipped"]
+    assert all(s["skipped"] == 0 and s["samples"] == n for s in exact.summaries)
+    # bounded, and still learning (a counted session ran the path slow and diverged: docs/ros.md)
+    e_exact = [s["mean_mm"] for s in exact.summaries]
+    e_late = [s["mean_mm"] for s in late.summaries]
+    assert e_late[0] < 1.5 * e_exact[0] and e_late[1] < 0.8 * e_late[0], (e_exact, e_late)
+
+
+def test_a_step_across_a_gap_fills_the_records_and_keeps_the_estimates():
+    from ltdm_control.ddilc import DdilcCore
+
+    m, n = 3, 40
+    rng = np.random.default_rng(0)
+    yd = np.cumsum(rng.normal(0, 1e-4, (n, m)), axis=0) + 0.2
+    cores = []
+    for backend in ("numpy", "numba"):
+        try:
+            core = DdilcCore(m, 1e-3, {}, backend=backend)
+        except ControlError:
+            continue  # numba absent: the numpy reference alone
+        core.begin_trial(yd)
+        for i in range(10):
+            core.step(i, yd[i] + 1e-4)
+        phi, xi = core.phi.copy(), core.xi.copy()
+        y = yd[14] - 2e-4
+        u = core.step_across(9, 14, y)
+        assert u.shape == (m,) and np.all(np.isfinite(u))
+        assert np.array_equal(core.phi, phi) and np.array_equal(core.xi, xi)  # no estimation across it
+        # the outputs behind the errors across the gap: linear between the two measured samples
+        y9, y14 = yd[9] - core.e_log[9], yd[14] - core.e_log[14]
+        for s in range(10, 14):
+            np.testing.assert_allclose(yd[s] - core.e_log[s], y9 + (s - 9) / 5 * (y14 - y9), atol=1e-15)
+        assert np.all(core.u_log[10:15] > 0) and np.array_equal(core.e_log[14], yd[14] - y)
+        # no gap: exactly step()
+        twin = copy.deepcopy(core)
+        assert np.array_equal(core.step_across(14, 15, yd[15]), twin.step(15, yd[15]))
+        cores.append(core)
+    assert cores

@@ -34,7 +34,7 @@ from ltdm_msgs_py.params import ParameterError
 from ltdm_msgs_py import arm
 
 from . import ControlError
-from .controller import Controller, TorqueDistributor, check_trajectory, drain
+from .controller import Controller, TorqueDistributor, check_trajectory, drain, fill_gap
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
 from .ddilc import feedforward_update, feedforward_update_steps
 
@@ -233,6 +233,12 @@ class PTypeIlc(Controller):
         e = self.yd[i] - np.asarray(measurement.muscle_length)
         self.e_log[i] = e
         return np.clip(self.u_ff[i] - self.p["k_fb"] * e, self.p["u_floor"], 1.0)
+
+    def step_across(self, i0: int, i: int, measurement: Any) -> np.ndarray:
+        """:meth:`step`; the error record across the samples without a measurement linear."""
+        u = self.step(i, measurement)
+        fill_gap((self.e_log,), i0, i)
+        return u
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
         return drain(self.end_trial_steps(n_steps, pieces=False))

@@ -159,6 +159,7 @@ class Compensator:
         self.blend = 1.0 - math.exp(-self.dt / self.length_filter) if self.length_filter > 0 else 1.0
         self.active = self.predict_time > 0 or self.force_lag_tau > 0 or self.length_filter > 0
         self.motor_tension: np.ndarray | None = None
+        self._last_command: np.ndarray | None = None
         self.length: np.ndarray | None = None
         self._v_prev: np.ndarray | None = None
 
@@ -189,22 +190,27 @@ class Compensator:
         """Start the force-loop model at the motor-side tension ``motor_tension`` (N), (n,)."""
         t = self._check(motor_tension, "motor_tension")
         self.motor_tension = np.minimum(np.maximum(t, self.lower), self.upper)
+        self._last_command = None
 
-    def filter_lengths(self, l_mt: np.ndarray, v_mt: np.ndarray) -> np.ndarray:
+    def filter_lengths(self, l_mt: np.ndarray, v_mt: np.ndarray, periods: int = 1) -> np.ndarray:
         """The complementary filter's lengths ``l_hat`` (m), (n,), from measured ``l_mt`` (m), ``v_mt`` (m/s).
 
-        ``l_mt`` itself when the filter is off. Advances the filter: call once
-        per control period (:meth:`reset` or a first call starts it at ``l_mt``).
-        Returns the filter's state array (do not modify it).
+        ``l_mt`` itself when the filter is off. Advances the filter by ``periods``
+        control periods (more than 1 after late periods: the time since the previous
+        measurement): call once per measurement (:meth:`reset` or a first call starts it
+        at ``l_mt``). Returns the filter's state array (do not modify it).
         """
         if self.length_filter <= 0:
             return l_mt
         lh = self.length
         if lh is None or self._v_prev is None:
             lh = self.length = np.array(l_mt, dtype=float)
-        else:
+        elif periods == 1:
             lh += (0.5 * self.dt) * (v_mt + self._v_prev)
             lh += self.blend * (l_mt - lh)
+        else:
+            lh += (0.5 * self.dt * periods) * (v_mt + self._v_prev)
+            lh += (1.0 - (1.0 - self.blend) ** periods) * (l_mt - lh)
         self._v_prev = np.array(v_mt, dtype=float)
         return lh
 
@@ -235,4 +241,17 @@ class Compensator:
         c = wanted + np.minimum(np.maximum(lead, -lim), lim)
         c = np.minimum(np.maximum(c, self.lower), self.upper)
         t_hat += self.gain * (c - t_hat)
+        self._last_command = c
         return c
+
+    def hold(self, periods: int) -> None:
+        """The last command stayed on the cables ``periods`` (>= 0) periods more than modelled.
+
+        After late control periods (no command sent meanwhile, the hub kept the last one): the
+        force-loop model moves on toward it, ``T <- T + (1 - (1 - g)^periods) (c - T)``.
+        """
+        if periods <= 0 or self.force_lag_tau <= 0 or self.motor_tension is None:
+            return
+        c = self._last_command
+        if c is not None:
+            self.motor_tension += (1.0 - (1.0 - self.gain) ** periods) * (c - self.motor_tension)

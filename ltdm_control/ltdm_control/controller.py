@@ -10,6 +10,10 @@ shape (15,). The experiment lifecycle is the same for all of them:
 * ``step(i, measurement) -> u``: sample ``i`` (0..N-1); ``measurement`` is
   duck-typed with ``q``, ``qd`` (7,), ``muscle_length``, ``muscle_velocity``,
   ``tension`` (15,), ``ee_pos`` (3,). Called at the control rate; cheap.
+* ``step_across(i0, i, measurement) -> u``: sample ``i`` when the samples
+  strictly between ``i0`` (the previous step) and ``i`` had no measurement
+  (late control periods of a real-time caller). By default just ``step(i, m)``;
+  controllers with per-sample records or increments override it.
 * ``end_trial() -> dict``: per-trial statistics; learning controllers update
   their learned state here (the iteration-axis update of ILC).
 * ``state_dict()`` / ``load_state_dict()`` and ``save(path)`` / ``load(path)``
@@ -60,6 +64,10 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def step(self, i: int, measurement: Any) -> np.ndarray:
         """Excitations (15,) in [0, 1] for sample ``i``."""
+
+    def step_across(self, i0: int, i: int, measurement: Any) -> np.ndarray:
+        """:meth:`step` at sample ``i`` after samples ``i0 < s < i`` had no measurement."""
+        return self.step(i, measurement)
 
     @abc.abstractmethod
     def end_trial(self) -> dict[str, Any]:
@@ -135,6 +143,18 @@ def check_trajectory(trajectory: Any, need: tuple[str, ...] = ("y",)) -> int:
         if not np.all(np.isfinite(a)):
             raise ControlError(f"trajectory.{name} holds non-finite values")
     return n
+
+
+def fill_gap(records: tuple[np.ndarray, ...], i0: int, i1: int) -> None:
+    """Rows ``i0 < i < i1`` of each record (N, m), in place: linear between rows ``i0`` and ``i1``.
+
+    For per-sample logs across samples that had no measurement (``Controller.step_across``).
+    """
+    if i1 - i0 < 2 or i0 < 0:
+        return
+    w = (np.arange(1, i1 - i0) / (i1 - i0))[:, None]
+    for r in records:
+        r[i0 + 1 : i1] = (1.0 - w) * r[i0] + w * r[i1]
 
 
 def drain(pieces: Iterator[None]) -> Any:

@@ -382,7 +382,6 @@ class ControllerCore:
         self.log_error = log_error or self.log
         self.recorder = None
         self.logs: list[Path] = []
-        self._trial_i = -1
         source = self.values["ee_source"]
         parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
@@ -425,9 +424,7 @@ class ControllerCore:
             self.on_state(text)
 
     def _on_event(self, kind: str, payload: Any) -> None:
-        if kind == "trial_start":
-            self._trial_i = -1
-        elif kind == "iteration":
+        if kind == "iteration":
             if self.recorder is not None:
                 self._log_trials = getattr(self, "_log_trials", 0) + 1
             row = np.array([payload["k"]] + [payload[f] for f in SUMMARY_FIELDS[1:]], dtype=float)
@@ -524,10 +521,8 @@ class ControllerCore:
         if f.shape != (arm.N_MUSCLES,) or not (math.isfinite(f.dot(f)) or np.isfinite(f).all()):
             raise ControlError(f"the command is not {arm.N_MUSCLES} finite tensions: {f}")
         ee_d = None
-        if running_before or s.phase == "running":
-            self._trial_i += 1
-            i = min(self._trial_i, s.n - 1)
-            ee_d = np.asarray(s.traj.p[i], dtype=float)
+        if (running_before or s.phase == "running") and s.sample >= 0:
+            ee_d = np.asarray(s.traj.p[s.sample], dtype=float)
         self._publish_state()
         return Output(f, s.muscles.last_u.copy(), ee_d)
 

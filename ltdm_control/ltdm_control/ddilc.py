@@ -489,6 +489,33 @@ class DdilcCore:
         self.u_log[i] = u
         return u
 
+    def step_across(self, i0: int, i: int, y: np.ndarray) -> np.ndarray:
+        """u(i) (m,) after the samples ``i0 < s < i`` went without a measurement (late periods).
+
+        The feedback law runs through the missing samples on outputs interpolated linearly
+        between y(i0) and ``y`` (m,) (m), so that its increments stay per-sample and its
+        records (the learning update's data) are filled; Phi and Xi are kept as they were
+        before the gap: the plant held u(i0) meanwhile, and the increments seen across the
+        gap are no input-output data of this law.
+        """
+        g = i - i0
+        if g <= 1 or i0 < 0:
+            return self.step(i, y)
+        y = np.asarray(y, dtype=float)
+        if self.yd is None:
+            raise ControlError("DDILC: step without begin_trial")
+        y0 = self.yd[i0] - self.e_log[i0]
+        phi, xi, resets = self.phi.copy(), self.xi.copy(), self.phi_resets
+        try:
+            for s in range(1, g):
+                self.step(i0 + s, y0 + (s / g) * (y - y0))
+            u = self.step(i, y)
+        finally:
+            self.phi[...] = phi
+            self.xi[...] = xi
+            self.phi_resets = resets
+        return u
+
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
         """Learning update of u_f (eq. 25 on the iteration axis) and the trial's statistics.
 
@@ -637,6 +664,9 @@ class DdilcController(Controller):
 
     def step(self, i: int, measurement: Any) -> np.ndarray:
         return self.core.step(i, measurement.muscle_length)
+
+    def step_across(self, i0: int, i: int, measurement: Any) -> np.ndarray:
+        return self.core.step_across(i0, i, measurement.muscle_length)
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
         return drain(self.end_trial_steps(n_steps, pieces=False))

@@ -27,7 +27,10 @@ Phases (``session.phase``)::
   calls ``session.reset_done()`` and the next measurement starts the trial.
 * **running**: sample i of trial k: ``u = controller.step(i, m)``, tensions
   from the Hill model at the measured lengths and velocities, clipped to the
-  cable limits; every sample is recorded. After the last sample the
+  cable limits; every sample is recorded. The sample is the measurement's stamp,
+  ``i = round((m.t - t_start) / dt)``, not a count: when control periods are late
+  (a real-time caller on a busy machine), the samples without a measurement are
+  skipped, not the trajectory slowed down (see "Late periods" below). After the last sample the
   controller's learning update runs (``end_trial``), the iteration summary
   is emitted and recorded, and the learned state is saved if a state file is
   configured.
@@ -35,6 +38,19 @@ Phases (``session.phase``)::
   tracks the posture at the moment of the change). A trial interrupted by a
   pause is abandoned without a learning update (ILC learns from whole
   trials only) and repeated after ``resume()``.
+
+Late periods: a measurement stamped ``g`` > 1 periods after the previous one (with a
+quarter period of slack for a jittery clock) stands for ``g`` periods. The trial's
+sample jumps ahead; the Hill model advances ``g`` steps (at most :data:`MAX_CATCH_UP`) and
+the compensator's models as many periods, so that the software muscles and the force-loop
+model keep the arm's time; the hold's path (between trials) is indexed by time too. The
+skipped samples have no measurement: the controller is told (``controller.skipped(i0, i1)``,
+DDILC interpolates its records across the gap for its learning update); their hand error is
+left out of the trial's summary (``samples`` counts the measured ones) and they are not in
+the log. A caller with exact stamps (``ltdm run``, the lock-step sim) never skips, and its
+results are the same as with counted samples. A measurement stamped less than 0.75 periods
+after the previous one still takes the next sample (so a repeated stamp is a new period,
+as before).
 
 Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
 ``"iteration"`` with the summary dict, ``"trial_start"`` with k, ``"error"``
@@ -64,6 +80,10 @@ from .controller import drain
 _LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dtype=float))
 
 CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
+
+#: Most control periods (1) one late measurement advances the Hill model and the compensator
+#: by: a longer gap (the driver has long since held its pretension) counts as this many.
+MAX_CATCH_UP = 50
 
 #: Experiment-level parameters, shared by ``ltdm run`` and ``controller_node``.
 EXPERIMENT_PARAMS = ParamSet(
@@ -175,11 +195,20 @@ class ExperimentSession:
         self._i = 0
         self._hold_path: np.ndarray | None = None
         self._hold_i = 0
+        self._hold_t0 = 0.0  # the stamp (s) of the hold path's first sample
         self._hold_here = False
         self._muscles_started = False
         self._ee = np.empty((self.n, 3))  # the measured hand position (m) per sample of the trial
         self._return_steps = 0
         self._t0 = 0.0
+        self._inv_dt = 1.0 / self.dt
+        self._t_last: float | None = None  # the stamp (s) of the previous measurement
+        #: Control periods (1) the current measurement stands for (> 1 after late periods).
+        self._periods = 1
+        #: The trial's sample of the last measurement answered while running (-1 before any).
+        self.sample = -1
+        #: Samples of the current (or last) trial that had no measurement (late periods).
+        self.skipped = 0
         self._reset_seen = False
         #: Why the session stopped on its own (a recording failure), or None.
         self.error: str | None = None
@@ -308,21 +337,30 @@ class ExperimentSession:
         self._hold_i = 0
         traj = SimpleNamespace(t=np.arange(len(path)) * self.dt, q=path, dt=self.dt)
         self.hold.begin_trial(-1, traj)
+        self._hold_t0 = float(m.t)
 
     def _hold_step(self, m: Any) -> np.ndarray:
-        i = min(self._hold_i, len(self._hold_path) - 1)
-        self._hold_i += 1
-        return self.hold.step(i, m)
+        # The path's sample by the stamp: late periods skip samples, they do not slow the move.
+        i = self._hold_i
+        j = int((float(m.t) - self._hold_t0) * self._inv_dt + 0.25)
+        if j > i:
+            i = j
+        self._hold_i = i + 1
+        return self.hold.step(min(i, len(self._hold_path) - 1), m)
 
-    def _tension(self, u: np.ndarray, m: Any) -> np.ndarray:
+    def _tension(self, u: np.ndarray, m: Any, periods: int = 1) -> np.ndarray:
+        """The Hill model's tensions (15,) N for excitations ``u`` over ``periods`` control periods."""
         if self.compensator is not None:
-            return self._compensated_tension(u, m)
+            return self._compensated_tension(u, m, periods)
         if not self._muscles_started:
             self.muscles.reset(m.muscle_length, u)
             self._muscles_started = True
+        elif periods > 1:  # late: the software muscles catch up with the arm's time first
+            for _ in range(min(periods, MAX_CATCH_UP) - 1):
+                self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
         return self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
 
-    def _compensated_tension(self, u: np.ndarray, m: Any) -> np.ndarray:
+    def _compensated_tension(self, u: np.ndarray, m: Any, periods: int = 1) -> np.ndarray:
         # The Hill model at the lengths predicted over the command latency, then
         # the command that makes the (modelled) motor force loop deliver its tension.
         comp = self.compensator
@@ -332,6 +370,11 @@ class ExperimentSession:
             self.muscles.reset(l_mt, u)
             comp.reset(m.tension)
             self._muscles_started = True
+        elif periods > 1:  # late: the muscles and the force-loop model catch up first
+            extra = min(periods, MAX_CATCH_UP) - 1
+            for _ in range(extra):
+                self.muscles.step(u, l_mt, v, limits=_LIMITS)
+            comp.hold(extra)
         return comp.command(self.muscles.step(u, l_mt, v, limits=_LIMITS))
 
     def on_measurement(self, m: Any) -> np.ndarray:
@@ -340,9 +383,19 @@ class ExperimentSession:
         ``m`` has ``t`` (s), ``q``, ``qd`` (7,), ``muscle_length``,
         ``muscle_velocity``, ``tension`` (15,), ``ee_pos`` (3,).
         """
-        self._t_last = float(m.t)
+        t = float(m.t)
+        prev = self._t_last
+        self._t_last = t
+        periods = 1
+        if prev is not None:
+            g = (t - prev) * self._inv_dt
+            if g >= 1.75:  # late periods (a quarter period of slack for a jittery clock)
+                periods = min(int(g + 0.25), MAX_CATCH_UP)
+        self._periods = periods
         if self._filter:
-            m = _FilteredMeasurement(m, self.compensator.filter_lengths(m.muscle_length, m.muscle_velocity))
+            m = _FilteredMeasurement(
+                m, self.compensator.filter_lengths(m.muscle_length, m.muscle_velocity, periods)
+            )
         if self._learning is not None:
             return self._learn_step(m)
         phase = self.phase
@@ -354,14 +407,14 @@ class ExperimentSession:
         if self._hold_path is None or self._hold_here:
             self._hold_here = False
             self._start_hold(m, np.asarray(m.q, dtype=float), 0.0)
-        return self._tension(self._hold_step(m), m)
+        return self._tension(self._hold_step(m), m, periods)
 
     def _return_step(self, m: Any) -> np.ndarray:
         if self.wants_reset:
             # Waiting for the owner to reset the plant (reset_done()); hold meanwhile.
             if self._hold_path is None:
                 self._start_hold(m, np.asarray(m.q, dtype=float), 0.0)
-            return self._tension(self._hold_step(m), m)
+            return self._tension(self._hold_step(m), m, self._periods)
         if self._reset_seen:
             self._reset_seen = False
             return self._begin_trial(m)
@@ -375,7 +428,7 @@ class ExperimentSession:
             settle = int(round(float(self.p["experiment.settle_time"]) / self.dt))
             if at_rest or self._hold_i >= len(self._hold_path) + settle:
                 return self._begin_trial(m)
-        return self._tension(self._hold_step(m), m)
+        return self._tension(self._hold_step(m), m, self._periods)
 
     def _begin_trial(self, m: Any) -> np.ndarray:
         # The Hill model is the controller's software: every trial starts it in
@@ -383,6 +436,8 @@ class ExperimentSession:
         # excitation, so that trials start alike (ILC needs repeated conditions).
         self._muscles_started = False
         self._i = 0
+        self.sample = 0
+        self.skipped = 0
         self._t0 = float(m.t)
         self.controller.begin_trial(self.k, self.traj)
         self._set_phase("running")
@@ -393,8 +448,29 @@ class ExperimentSession:
 
     def _run_step(self, m: Any) -> np.ndarray:
         i = self._i
+        # The sample by the stamp (module docs, "Late periods"); the next one at the earliest.
+        j = int((float(m.t) - self._t0) * self._inv_dt + 0.25)
+        if j > i and i > 0:
+            j = min(j, self.n - 1)
+            if j > i:
+                return self._late_run_step(m, j)
+        self.sample = i
         u = self.controller.step(i, m)
         f = self._tension(u, m)
+        return self._record_sample(i, m, u, f)
+
+    def _late_run_step(self, m: Any, j: int) -> np.ndarray:
+        """Sample ``j`` after the samples ``_i .. j - 1`` went without a measurement."""
+        i = self._i
+        self._ee[i:j] = np.nan  # no hand position measured: out of the summary
+        self.skipped += j - i
+        self.sample = j
+        u = self.controller.step_across(i - 1, j, m)
+        f = self._tension(u, m, j - i + 1)
+        return self._record_sample(j, m, u, f)
+
+    def _record_sample(self, i: int, m: Any, u: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Record sample ``i`` (its hand position, the log's step) and move on; ``f`` back."""
         e = m.ee_pos
         p_d = self._p_d[i]
         self._ee[i] = e  # the hand's errors are computed at the trial's end
@@ -437,6 +513,7 @@ class ExperimentSession:
             "max_mm": float(err_mm.max()),
             "mean_pct": float(err_mm.mean() / (arm.ARM_LENGTH * 1e3) * 100.0),
             "samples": float(ok.sum()),
+            "skipped": self.skipped,
         }
         # The trial's end goes to the log before the learning update: a trial whose end cannot
         # be recorded is abandoned, not learned from. With the recorder's writer thread the end
