@@ -84,7 +84,7 @@ import numpy as np
 from ltdm_msgs_py.errors import LtdmError, ParameterError
 from ltdm_msgs_py.params import Param, ParamSet
 
-from ltdm_msgs_py import arm, topics
+from ltdm_msgs_py import arm, command, topics
 
 from . import ControlError
 from .build import CONTROL_PARAMS, build_controller, build_session, build_trajectory, control_model
@@ -137,6 +137,15 @@ NODE_PARAMS = ParamSet(
             "command itself always goes out, and the MCAP log records every step); a cheaper loop",
             min=1,
             max=1000,
+            read_only=True,
+        ),
+        Param(
+            "command_stiffness",
+            "bool",
+            True,
+            "send the Hill model's tendon stiffness and the lengths each command was computed at "
+            "with it, so that the driver (or sim) corrects the tensions for the lengths it measures "
+            "until the next command comes (ltdm_msgs_py.command); false: bare tensions",
             read_only=True,
         ),
         Param(
@@ -302,19 +311,33 @@ class MeasurementAssembler:
         return Measurement(stamp_ns * 1e-9, q, qd, length, velocity, tension, ee, stamp_ns)
 
 
+_LOW_EDGE = np.array(arm.MIN_TENSION) + 1e-9  # commands at or past these sit on a cable limit
+_HIGH_EDGE = np.array(arm.MAX_TENSION) - 1e-9
+
+
 class _ExcitationTap:
-    """Wraps the session's muscle model and remembers the excitation of the last ``step``."""
+    """Wraps the session's muscle model and remembers the excitation and the lengths (m) of the
+    last ``step(u, l_mt, v_mt, ...)``."""
 
     def __init__(self, muscles: Any) -> None:
         self.inner = muscles
         self.last_u = np.zeros(arm.N_MUSCLES)
+        self.last_l_mt: np.ndarray | None = None
 
     def reset(self, *args, **kwargs):
         return self.inner.reset(*args, **kwargs)
 
-    def step(self, u, *args, **kwargs):
+    def step(self, u, l_mt, *args, **kwargs):
         self.last_u = np.array(u, dtype=float)
-        return self.inner.step(u, *args, **kwargs)
+        self.last_l_mt = l_mt
+        return self.inner.step(u, l_mt, *args, **kwargs)
+
+    def stiffness_for(self, f: np.ndarray) -> np.ndarray:
+        """The local term's stiffness (15,) N/m for the command ``f`` (15,) N just computed: the
+        tendons' at the last step, 0 where ``f`` sits on a cable limit (it cannot follow there)."""
+        k = self.inner.stiffness(self.last_l_mt)
+        k[(f <= _LOW_EDGE) | (f >= _HIGH_EDGE)] = 0.0
+        return np.minimum(k, command.MAX_STIFFNESS, out=k)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
@@ -328,11 +351,16 @@ class Output:
         command: tension command (15,) N.
         activation: the excitations (15,) in [0, 1] behind it.
         ee_desired: desired hand position (3,) m during a trial, else None.
+        stiffness: the command's local term (``ltdm_msgs_py.command``): stiffness (15,) N/m, or
+            None for a bare tension command.
+        length: the measured lengths (15,) m the command was computed at (with ``stiffness``).
     """
 
     command: np.ndarray
     activation: np.ndarray
     ee_desired: np.ndarray | None
+    stiffness: np.ndarray | None = None
+    length: np.ndarray | None = None
 
 
 _FREE_WHILE_MOVING = ("experiment.iterations",)
@@ -524,7 +552,10 @@ class ControllerCore:
         if (running_before or s.phase == "running") and s.sample >= 0:
             ee_d = np.asarray(s.traj.p[s.sample], dtype=float)
         self._publish_state()
-        return Output(f, s.muscles.last_u.copy(), ee_d)
+        if not self.values["command_stiffness"]:
+            return Output(f, s.muscles.last_u.copy(), ee_d)
+        k = s.muscles.stiffness_for(f)
+        return Output(f, s.muscles.last_u.copy(), ee_d, k, np.asarray(m.muscle_length, dtype=float))
 
     # ----- experiment commands ------------------------------------------------------------------------
     def command(self, text: str) -> str:
@@ -814,7 +845,12 @@ def make_node(
             self._pub_eed = ros.publisher(self, topics.EE_DESIRED, T)
             # Hot path: measurements are taken and commands published as CDR bytes (no rclpy
             # message objects; the same messages on the topics), one preallocated buffer per topic.
-            self._out_cmd = convert.CdrWriter.tension_command()
+            self._out_cmd = (
+                convert.CdrWriter.impedance_command()
+                if values["command_stiffness"]
+                else convert.CdrWriter.tension_command()
+            )
+            self._out_plain = convert.CdrWriter.tension_command()
             self._out_act = convert.CdrWriter.tension_command()
             self._out_eed = convert.CdrWriter.point_stamped()
             self._in_joints = convert.RawDecoder.joints(T)
@@ -949,7 +985,10 @@ def make_node(
         def _answer(self, out: Output | None) -> None:
             if out is None:
                 return
-            self._pub_cmd.publish(self._out_cmd.fill(out.command))
+            if out.stiffness is not None:
+                self._pub_cmd.publish(self._out_cmd.fill(out.command, out.stiffness, out.length))
+            else:  # a refused measurement: the bare pretension
+                self._pub_cmd.publish(self._out_plain.fill(out.command))
             self._answers += 1
             if self._answers >= self._monitor_every:  # the monitoring topics, decimated
                 self._answers = 0

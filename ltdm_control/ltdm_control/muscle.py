@@ -913,6 +913,15 @@ class HillMuscles:
                      np.where(F <= A * f_hi + Kv * v_hi, np.minimum(np.maximum(v_ecc, 0.0), v_hi), v_high)),
         )  # fmt: skip
 
+    def stiffness(self, l_mt) -> np.ndarray:
+        """The tendon's stiffness dF/dl_mt (15,) N/m at ``l_mt`` (15,) m and the fiber length of
+        the last step: the model's tension change per metre over times too short for the fiber
+        to move (the local term of ``ltdm_msgs_py.command``). 0 for a slack tendon."""
+        l_mt = self._check_lmt(l_mt)
+        c = self._c
+        strain = self._strain(self._lm, l_mt)
+        return np.maximum(self._f0 * df_t(strain, self._eps0, c.k_toe, c.f_toe) / self._ls, 0.0)
+
     def force_balance_residual(self, l_mt, lm_prev=None) -> np.ndarray:
         """Residual of the implicit step's force balance at the current state (/ F0), (15,).
 

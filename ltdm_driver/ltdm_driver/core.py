@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ltdm_msgs_py import arm, wire
+from ltdm_msgs_py import arm, command, wire
 
 from . import DriverError
 from .link import UdpLink
-from .safety import SafetyConfig, State, Supervisor, Transition, validate_tensions
+from .safety import CommandError, SafetyConfig, State, Supervisor, Transition, validate_tensions
 
 
 class DriverConfigError(DriverError):
@@ -169,12 +169,14 @@ class DriverCore:
         self._last_feedback = -math.inf  # arrival of the current session's latest feedback
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._last_hello = -math.inf
-        #: The controller's latest command and when it came: (tensions (15,) N or None, s). One
-        #: tuple, replaced whole under ``_cmd_lock`` (not the cycle's lock: a submit never waits
-        #: for a cycle); the cycle takes its snapshot ``_cmd`` once, in ``_watchdogs``.
-        self._command: tuple[np.ndarray | None, float] = (None, -math.inf)
+        #: The controller's latest command and when it came: (tensions (15,) N or None, its local
+        #: term (stiffness (15,) N/m, length (15,) m) or None, s). One tuple, replaced whole
+        #: under ``_cmd_lock`` (not the cycle's lock: a submit never waits for a cycle); the
+        #: cycle takes its snapshot ``_cmd``/``_cmd_local`` once, in ``_watchdogs``.
+        self._command: tuple[np.ndarray | None, tuple | None, float] = (None, None, -math.inf)
         self._cmd_lock = threading.Lock()
         self._cmd: np.ndarray | None = None
+        self._cmd_local: tuple[np.ndarray, np.ndarray] | None = None
         self._cmd_stale = True
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
@@ -282,19 +284,31 @@ class DriverCore:
     def state(self) -> State:
         return self.safety.state
 
-    def submit_command(self, tensions, now: float | None = None) -> np.ndarray:
+    def submit_command(
+        self, tensions, now: float | None = None, *, stiffness=None, length=None
+    ) -> np.ndarray:
         """Set the controller's latest tension command (N, shape (15,)); raises CommandError if invalid.
 
-        The command is used while ENABLED and younger than the command timeout.
+        The command is used while ENABLED and younger than the command timeout. With a local
+        term (``stiffness`` (15,) N/m and the ``length`` (15,) m it was computed at, both or
+        neither), every cycle sends ``ltdm_msgs_py.command.local_tension`` of it at the hub's
+        latest measured lengths, not the bare tensions.
         """
         try:
             t = validate_tensions(tensions)
+            local = None
+            if stiffness is not None or length is not None:
+                why = None if stiffness is not None and length is not None else "local term: give both"
+                why = why or command.local_term_problem(stiffness, length)
+                if why:
+                    raise CommandError(f"tension command: {why}")
+                local = (np.array(stiffness, dtype=float), np.array(length, dtype=float))
         except DriverError as exc:
             self.note_rejected(str(exc))
             raise
         stamp = time.monotonic() if now is None else now
         with self._cmd_lock:
-            self._command = (t, stamp)
+            self._command = (t, local, stamp)
             self.counters["commands_submitted"] += 1
         return t
 
@@ -565,7 +579,7 @@ class DriverCore:
                 f"the hub applied none of the enabled commands within {confirm_within * 1e3:.0f} ms", now
             )
         with self._cmd_lock:
-            self._cmd, cmd_time = self._command  # this cycle's command
+            self._cmd, self._cmd_local, cmd_time = self._command  # this cycle's command
         stale = now - cmd_time > cfg.command_timeout_s
         if stale and not self._cmd_stale and sf.state is State.ENABLED:
             self.counters["command_timeouts"] += 1
@@ -593,7 +607,11 @@ class DriverCore:
             flags = wire.FLAG_ENABLE
             if self._cmd is not None and not self._cmd_stale:
                 dt = self.period if self._last_send_time is None else now - self._last_send_time
-                tensions, limited = self.safety.slew(self._cmd, self._sent, dt)
+                target = self._cmd
+                local, latest = self._cmd_local, self.latest
+                if local is not None and latest is not None:
+                    target = command.local_tension(target, local[0], local[1], latest.muscle_length)
+                tensions, limited = self.safety.slew(target, self._sent, dt)
                 if limited:
                     self.counters["commands_slew_limited"] += 1
         elif st is State.ESTOP:

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from . import arm
+from . import arm, command
 from .errors import ConversionError
 from .msgtypes import TypeProvider, plain_types, provider_of, typename_of
 from .topics import BASE_FRAME
@@ -266,6 +266,60 @@ def msg_to_tension_command(msg: Any) -> np.ndarray:
 
 activation_msg = tension_command_msg
 msg_to_activation = msg_to_tension_command
+
+
+def impedance_command_msg(tension: Any, stiffness: Any, length: Any, *, types: TypeProvider | None = None):
+    """Tension command with its local stiffness term (``ltdm_msgs_py.command``) -> Float64MultiArray.
+
+    ``tension`` (15,) N, ``stiffness`` (15,) N/m, ``length`` (15,) m: 45 values, dims
+    ("field", 3, 45) and ("muscles", 15, 15), rows as ``command.FIELDS``.
+    """
+    types = types or plain_types()
+    n = arm.N_MUSCLES
+    t = _vector(tension, n, "tension command", finite=True)
+    why = command.local_term_problem(stiffness, length)
+    if why:
+        raise ConversionError(why)
+    data = np.concatenate([t, np.asarray(stiffness, dtype=float), np.asarray(length, dtype=float)])
+    rows = len(command.FIELDS)
+    dims = [
+        types.make("std_msgs/msg/MultiArrayDimension", label=command.FIELD_LABEL, size=rows, stride=rows * n),
+        types.make("std_msgs/msg/MultiArrayDimension", label="muscles", size=n, stride=n),
+    ]
+    layout = types.make("std_msgs/msg/MultiArrayLayout", dim=dims, data_offset=0)
+    return types.make("std_msgs/msg/Float64MultiArray", layout=layout, data=types.float_seq(data))
+
+
+def msg_to_command(msg: Any) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """TENSION_COMMAND -> (tension (15,) N, stiffness (15,) N/m or None, length (15,) m or None).
+
+    A plain command (one "muscles" dim of 15) has no local term (None, None); a command of
+    :func:`impedance_command_msg`'s layout has one. Anything else, NaN, a negative or huge
+    stiffness, a length that is no cable's: ConversionError saying what.
+    """
+    dims = list(msg.layout.dim)
+    if len(dims) != 2:
+        return msg_to_tension_command(msg), None, None
+    what = "tension command with a local term"
+    n, rows = arm.N_MUSCLES, len(command.FIELDS)
+    want = ((command.FIELD_LABEL, rows, rows * n), ("muscles", n, n))
+    got = tuple((d.label, d.size, d.stride) for d in dims)
+    if got != want:
+        raise ConversionError(f"{what}: layout {got} is not {want}")
+    if msg.layout.data_offset != 0:
+        raise ConversionError(f"{what}: data_offset {msg.layout.data_offset} is not 0")
+    data = np.array(msg.data, dtype=np.float64)
+    if data.size != rows * n:
+        raise ConversionError(f"{what}: expected {rows * n} values, got {data.size}")
+    return _command_parts(data[:n], data[n : 2 * n], data[2 * n :])
+
+
+def _command_parts(t: np.ndarray, k: np.ndarray, l0: np.ndarray):
+    t = _vector(t, arm.N_MUSCLES, "tension command", finite=True)
+    why = command.local_term_problem(k, l0)
+    if why:
+        raise ConversionError(why)
+    return t, k, l0
 
 
 def point_stamped_msg(
@@ -628,6 +682,23 @@ class FixedLayout:
         return cls("std_msgs/msg/Float64MultiArray", b, None, [(b.f64s(size), size)])
 
     @classmethod
+    def impedance_command(cls) -> FixedLayout:
+        """:func:`impedance_command_msg`'s layout: dims ("field", 3, 45), ("muscles", 15, 15);
+        one float block per row of ``command.FIELDS``."""
+        n, rows = arm.N_MUSCLES, len(command.FIELDS)
+        b = _CdrBuilder()
+        b.u32(2)
+        b.string(command.FIELD_LABEL)
+        b.u32(rows)
+        b.u32(rows * n)
+        b.string("muscles")
+        b.u32(n)
+        b.u32(n)
+        b.u32(0)
+        first = b.f64s(rows * n)
+        return cls("std_msgs/msg/Float64MultiArray", b, None, [(first + 8 * n * r, n) for r in range(rows)])
+
+    @classmethod
     def point_stamped(cls, frame_id: str = BASE_FRAME) -> FixedLayout:
         """PointStamped in ``frame_id``."""
         b = _CdrBuilder()
@@ -766,6 +837,13 @@ class CdrWriter:
     def tension_command(cls) -> CdrWriter:
         """The tension command (or activation): 15 finite values, labelled "muscles"."""
         return cls.float_array("muscles", arm.N_MUSCLES, finite=True)
+
+    @classmethod
+    def impedance_command(cls) -> CdrWriter:
+        """The tension command with its local term: ``fill(tension, stiffness, length)``, each
+        (15,), finite (:func:`impedance_command_msg`; the term's ranges are the caller's to keep)."""
+        whats = [f"tension command {f}" for f in command.FIELDS]
+        return cls(FixedLayout.impedance_command(), whats, finite=True)
 
     @classmethod
     def point_stamped(cls, frame_id: str = BASE_FRAME) -> CdrWriter:
@@ -949,6 +1027,25 @@ class RawDecoder:
 
         readers = [CdrReader(FixedLayout.float_array("muscles", arm.N_MUSCLES))]
         return cls("std_msgs/msg/Float64MultiArray", readers, fast, msg_to_tension_command, types)
+
+    @classmethod
+    def command(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """TENSION_COMMAND, plain or with a local term -> as :func:`msg_to_command`."""
+
+        def fast(stamp, blocks):
+            if len(blocks) == 1:
+                t = blocks[0]
+                return (t, None, None) if _is_finite(t) else None
+            t, k, l0 = blocks
+            if not (_is_finite(t) and command.local_term_problem(k, l0) is None):
+                return None  # the full path raises with its message
+            return t, k, l0
+
+        readers = [
+            CdrReader(FixedLayout.float_array("muscles", arm.N_MUSCLES)),
+            CdrReader(FixedLayout.impedance_command()),
+        ]
+        return cls("std_msgs/msg/Float64MultiArray", readers, fast, msg_to_command, types)
 
 
 def serialize(msg: Any) -> bytes:

@@ -36,7 +36,7 @@ import numpy as np
 from ltdm_msgs_py.errors import ParameterError
 from ltdm_msgs_py.params import Param, ParamSet
 
-from ltdm_msgs_py import arm, topics
+from ltdm_msgs_py import arm, command, topics
 
 from . import SimError
 from .effects import EffectsConfig
@@ -193,14 +193,18 @@ class SimCore:
         self.timeouts = 0
         self.last_error = ""
         self._latest = np.array(arm.MIN_TENSION, dtype=float)
+        self._latest_local = None
         self._latest_time = -float("inf")
         try:
             self.measurement: Measurement = self.plant.reset(np.asarray(values["initial_posture"], float))
         except SimError as exc:
             raise ParameterError(f"initial_posture: {exc}") from None
 
-    def check(self, tension) -> np.ndarray | None:
-        """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``)."""
+    def check(self, tension, local=None) -> np.ndarray | None:
+        """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``).
+
+        ``local``: the command's local term (stiffness (15,) N/m, length (15,) m) or None.
+        """
         t = np.asarray(tension, dtype=float)
         if t.shape != (arm.N_MUSCLES,) or not np.isfinite(t).all():
             self.rejected += 1
@@ -208,33 +212,46 @@ class SimCore:
                 f"command rejected: expected {arm.N_MUSCLES} finite tensions, got shape {t.shape}"
             )
             return None
+        why = None if local is None else command.local_term_problem(*local)
+        if why:
+            self.rejected += 1
+            self.last_error = f"command rejected: {why}"
+            return None
         return t
 
-    def on_command(self, tension) -> Measurement | None:
-        """Lock-step: advance one period with ``tension``; None if the command is invalid."""
-        t = self.check(tension)
+    def _applied(self, t: np.ndarray, local) -> np.ndarray:
+        """The tensions to step with: the local term at the plant's latest measured lengths."""
+        if local is None:
+            return t
+        return command.local_tension(t, local[0], local[1], self.measurement.muscle_length)
+
+    def on_command(self, tension, local=None) -> Measurement | None:
+        """Lock-step: advance one period with ``tension`` (and its local term); None if invalid."""
+        t = self.check(tension, local)
         if t is None:
             return None
         self.commands += 1
-        self.measurement = self.plant.step(t)
+        self.measurement = self.plant.step(self._applied(t, local))
         return self.measurement
 
-    def latch(self, tension, now: float) -> bool:
-        """Realtime: remember ``tension`` as the latest command at wall time ``now`` (s)."""
-        t = self.check(tension)
+    def latch(self, tension, now: float, local=None) -> bool:
+        """Realtime: remember ``tension`` (and its local term) as the latest command at ``now`` (s, wall)."""
+        t = self.check(tension, local)
         if t is None:
             return False
         self.commands += 1
-        self._latest, self._latest_time = t, now
+        self._latest, self._latest_local, self._latest_time = t, local, now
         return True
 
     def tick(self, now: float) -> Measurement:
-        """Realtime: one period with the latest command, or the pretension if it is stale."""
+        """Realtime: one period with the latest command (its local term at the latest lengths),
+        or the pretension if it is stale."""
         if now - self._latest_time > self.values["command_timeout"]:
             if self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION):
                 self.timeouts += 1
             self._latest = np.array(arm.MIN_TENSION, dtype=float)
-        self.measurement = self.plant.step(self._latest)
+            self._latest_local = None
+        self.measurement = self.plant.step(self._applied(self._latest, self._latest_local))
         return self.measurement
 
     def set_payload(self, mass: float) -> None:
@@ -290,7 +307,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self._pub_clock = ros.publisher(self, topics.CLOCK, T)
             # Hot path: commands are taken and states published as CDR bytes (no rclpy message
             # objects; the same messages on the topics), through one preallocated buffer per topic.
-            self._in_command = convert.RawDecoder.tension_command(T)
+            self._in_command = convert.RawDecoder.command(T)
             ros.subscription(self, topics.TENSION_COMMAND, self._on_command, T, raw=True)
             self._out_clock = convert.CdrWriter.clock()
             self._out_joints = convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2)
@@ -318,7 +335,8 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
 
         def _on_command(self, data: bytes) -> None:
             try:
-                tension = self._in_command.decode(data)
+                tension, stiffness, length = self._in_command.decode(data)
+                local = None if stiffness is None else (stiffness, length)
             except Exception as exc:  # a malformed message must not kill the sim
                 self.core.rejected += 1
                 self.core.last_error = f"command rejected: {exc}"
@@ -330,11 +348,11 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
                     self._startup = None
-                m = self.core.on_command(tension)
+                m = self.core.on_command(tension, local)
                 if m is not None:
                     self._publish(m)
             else:
-                self.core.latch(tension, time.monotonic())
+                self.core.latch(tension, time.monotonic(), local)
 
         def _on_tick(self) -> None:
             self._publish(self.core.tick(time.monotonic()))
