@@ -272,6 +272,9 @@ class Composition:
             several times faster per callback: the lock-step loop then keeps 1 kHz),
             ``"single"`` (SingleThreadedExecutor) or ``"multi"`` (MultiThreadedExecutor).
         controller_kwargs: extra arguments of the controller's ``make_node`` (tests: model, trajectory).
+        direct: arm only: the controller commands the driver from the driver's own cycle
+            (``direct_driver``: the newest state in, the command out in the same cycle, no DDS
+            inside the loop; docs/ros.md). False: over the topics, as separate processes would.
     """
 
     def __init__(
@@ -284,10 +287,15 @@ class Composition:
         threads: int | None = None,
         executor: str = "events",
         controller_kwargs: Mapping[str, Any] | None = None,
+        direct: bool = True,
     ) -> None:
         from ltdm_control.controller_node import make_node as make_controller
         from rclpy.executors import MultiThreadedExecutor
         from rclpy.parameter import Parameter
+
+        self.direct = bool(direct) and mode == "arm"
+        if self.direct:
+            params = {**params, CONTROLLER_NODE: {**params.get(CONTROLLER_NODE, {}), "direct_driver": True}}
 
         def overrides(node):
             return [Parameter(k, value=v) for k, v in params.get(node, {}).items()]
@@ -295,6 +303,7 @@ class Composition:
         self.mode = mode
         self.context = context
         self.enable = bool(enable)
+        self._enable_refusals = 0
         self.nodes = []
         try:
             # The controller first: building it (trajectory, IK, compiled kernels) holds the
@@ -312,6 +321,8 @@ class Composition:
                 from ltdm_driver.driver_node import DriverNode
 
                 self.hardware = DriverNode(context=context, parameter_overrides=overrides(DRIVER_NODE))
+                if self.direct:
+                    self.controller.attach_driver(self.hardware.core)
             self.nodes.insert(0, self.hardware)
         except BaseException:
             self.destroy()
@@ -339,7 +350,8 @@ class Composition:
         return self.controller.core.session.phase
 
     def _maybe_enable(self) -> None:
-        """``--enable``: one enable, at the first CONNECTED with the hub's first feedback.
+        """``--enable``: one enable, at the first CONNECTED with the hub's first feedback (tried
+        again at every check while the driver refuses it, e.g. for feedback a moment old).
 
         Never after an e-stop or a fault: a reset must not lead straight back to ENABLED
         (the driver's rule), so if the driver went there first, ``--enable`` is dropped and
@@ -358,9 +370,14 @@ class Composition:
                 f"({core.safety.fault_reason}); enable it with /ltdm/enable once that is cleared"
             )
         elif core.state is State.CONNECTED and core.latest is not None:  # the hub's first feedback is in
-            self.enable = False
             ok, msg = core.enable(True)
-            (log.info if ok else log.warn)(f"enable: {msg}")
+            if ok:
+                self.enable = False
+                log.info(f"enable: {msg}")
+            else:  # not yet (the feedback paused a moment): tried again at the next check
+                self._enable_refusals += 1
+                if self._enable_refusals == 1 or self._enable_refusals % 50 == 0:
+                    log.warn(f"enable: {msg} (trying again)")
 
     #: Longest time (s, wall) the EventsExecutor runs callbacks before :meth:`spin` checks the
     #: signal event, the time-out and the driver's enable again (a phase change: at once).
@@ -452,6 +469,12 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
         help="rclpy executor: events (EventsExecutor, fastest), single or multi-threaded",
     )
     p.add_argument("--threads", type=int, default=4, help="threads of the multi-threaded executor")
+    p.add_argument(
+        "--via-topics",
+        action="store_true",
+        help="arm: the controller answers the driver's state topics (DDS in the loop) instead of "
+        "commanding it from the driver's own cycle",
+    )
     p.add_argument("--print-params", action="store_true", help="print the node parameters and exit")
     launch, rest = {}, []
     for a in argv:
@@ -492,7 +515,12 @@ def main_up(argv: Sequence[str] | None = None) -> int:
         comp = None
         try:
             comp = Composition(
-                opts.mode, params, enable=opts.enable, threads=opts.threads, executor=opts.executor
+                opts.mode,
+                params,
+                enable=opts.enable,
+                threads=opts.threads,
+                executor=opts.executor,
+                direct=not opts.via_topics,
             )
             freeze_startup_heap()  # no full-heap GC pauses while the loop runs
             status = comp.spin(until_done=opts.until_done, timeout=opts.timeout, stop=stop)

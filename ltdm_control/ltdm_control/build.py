@@ -203,6 +203,11 @@ def build_session(
     prepare = getattr(ctrl, "prepare", None)
     if prepare is not None:
         prepare(traj)
+    warm_up = getattr(muscles, "warm_up", None)
+    if warm_up is not None:
+        warm_up()  # the first control period would load the muscle kernel otherwise (~15 ms)
+    from . import loop  # noqa: F401 - the hold's path planner, imported by the first hold
+
     exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
     comp = build_compensator(v, float(getattr(model, "dt", arm.CONTROL_PERIOD)))
     return ExperimentSession(

@@ -140,6 +140,15 @@ NODE_PARAMS = ParamSet(
             read_only=True,
         ),
         Param(
+            "direct_driver",
+            "bool",
+            False,
+            "take the arm's state from a driver node in this process (ltdm up arm) at every "
+            "cycle of the driver and give the command back in the same cycle: no DDS inside the "
+            "control loop (TENSION_COMMAND is then not published); false: the state topics",
+            read_only=True,
+        ),
+        Param(
             "command_stiffness",
             "bool",
             True,
@@ -411,6 +420,13 @@ class ControllerCore:
         self.recorder = None
         self.logs: list[Path] = []
         source = self.values["ee_source"]
+        if self.values["direct_driver"] and source == "topic":
+            raise ControlError(
+                "direct_driver: the driver has no hand position; set ee_source to 'model' or 'sensor'"
+            )
+        self._direct_t: float | None = None  # hub time (s) of the last direct state
+        self._direct_offset = 0.0
+        self._direct_restarted = False
         parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
         self._sensor_ee = (np.full(3, np.nan), -float("inf"))  # latest sensor position, wall time
@@ -421,6 +437,13 @@ class ControllerCore:
             restart_after_ns=int(round(50 * dt * 1e9)),
         )
         self._started_once = False
+        if self.values["record.enabled"]:
+            # The log's message definitions need rosbags' type store: imported now (~0.2 s),
+            # not in the callback of the start command, where the import held the interpreter
+            # long enough for a driver in this process to miss its cycles (the hub faulted).
+            from ltdm_msgs_py.msgtypes import plain_types
+
+            plain_types()
         self.session = self._build_session(controller=None)
         self.state_text = ""
         self._publish_state()
@@ -501,6 +524,37 @@ class ControllerCore:
         if time.monotonic() - at > self.values["measurement_timeout"]:
             return np.full(3, np.nan)  # the sensor has lost the hand (or is gone)
         return p.copy()
+
+    def direct(self, state: Any) -> Output | None:
+        """One control period on a driver's state in this process (``direct_driver``).
+
+        ``state``: ``ltdm_driver.core.ArmState`` (hub time ``t`` s, ``q``, ``qd`` (7,),
+        ``muscle_length``, ``muscle_velocity``, ``tension`` (15,)). The measurement is stamped
+        with the hub's clock shifted once onto the wall clock (regular stamps, close to the
+        topics' ROS time); a hub clock that goes back is a restarted hub.
+        """
+        t_hub = float(state.t)
+        last = self._direct_t
+        if last is None or t_hub <= last - 0.05:  # first state, or the hub restarted
+            self._direct_offset = time.time() - t_hub
+            if last is not None:
+                self._direct_restarted = True
+        elif t_hub <= last:
+            return None  # the same state again (or a reordered one): answered already
+        self._direct_t = t_hub
+        t = t_hub + self._direct_offset
+        q = state.q
+        ee = self.assembler.ee_of(q)
+        stamp_ns = int(round(t * 1e9))
+        m = Measurement(
+            t, q, state.qd, state.muscle_length, state.muscle_velocity, state.tension,
+            np.asarray(ee, dtype=float), stamp_ns,
+        )  # fmt: skip
+        if self._direct_restarted:
+            self._direct_restarted = False
+            self._source_restarted(m)
+        self.assembler.done_ns = stamp_ns
+        return self.step(m)
 
     def poll(self, now: float | None = None) -> Output | None:
         """Complete a stalled partial measurement (see the module docs); the output if one was."""
@@ -858,7 +912,13 @@ def make_node(
             self._in_ee = convert.RawDecoder.point_stamped(T)
             self._monitor_every = int(values["monitor_every"])
             self._answers = 0
-            subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
+            self._direct = bool(values["direct_driver"])
+            self.direct_busy = 0  # driver cycles that found the core busy (direct_driver)
+            subs = (
+                []
+                if self._direct
+                else [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
+            )
             if values["ee_source"] == "topic":
                 subs.append((topics.EE_MEASURED, self._on_ee))
             elif values["ee_source"] == "sensor":
@@ -982,6 +1042,32 @@ def make_node(
                     throttle_duration_sec=1.0,
                 )
 
+        def attach_driver(self, driver_core: Any) -> None:
+            """``direct_driver``: command ``driver_core`` (``ltdm_driver.core.DriverCore``, this
+            process) from its own cycle: its newest state in, this cycle's command out."""
+            if not self._direct:
+                raise ControlError("attach_driver: set direct_driver to true first")
+            driver_core.controller = self._direct_cycle
+            self._driver_core = driver_core
+
+        def _direct_cycle(self, state: Any):
+            # In the driver's cycle thread, under the core's lock like every other callback, but
+            # never waiting for it: a command or parameter change holding it must not stall the
+            # driver's cycle (it keeps its last command; its watchdog counts the age).
+            if not self._lock.acquire(blocking=False):
+                self.direct_busy += 1
+                return None
+            try:
+                if self._closed:
+                    return None
+                out = self.core.direct(state)
+                if out is None:
+                    return None
+                self._monitor(out)
+            finally:
+                self._lock.release()
+            return out.command, out.stiffness, out.length
+
         def _answer(self, out: Output | None) -> None:
             if out is None:
                 return
@@ -989,6 +1075,9 @@ def make_node(
                 self._pub_cmd.publish(self._out_cmd.fill(out.command, out.stiffness, out.length))
             else:  # a refused measurement: the bare pretension
                 self._pub_cmd.publish(self._out_plain.fill(out.command))
+            self._monitor(out)
+
+        def _monitor(self, out: Output) -> None:
             self._answers += 1
             if self._answers >= self._monitor_every:  # the monitoring topics, decimated
                 self._answers = 0
@@ -1008,6 +1097,9 @@ def make_node(
             )
 
         def destroy_node(self) -> None:
+            driver = getattr(self, "_driver_core", None)
+            if driver is not None and driver.controller == self._direct_cycle:
+                driver.controller = None  # its watchdog holds the pretension from here on
             core = getattr(self, "core", None)
             if core is not None:
                 with self._lock:

@@ -502,6 +502,9 @@ def params_from_config(lengths_at=None, config: dict | str | Path | None = None)
 # --------------------------------------------------------------------------------------------
 
 
+_WARM_LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dtype=float))
+
+
 class HillMuscles:
     """The 15 Thelen muscles, stepped at a fixed period.
 
@@ -913,14 +916,26 @@ class HillMuscles:
                      np.where(F <= A * f_hi + Kv * v_hi, np.minimum(np.maximum(v_ecc, 0.0), v_hi), v_high)),
         )  # fmt: skip
 
+    def warm_up(self) -> None:
+        """Load the compiled kernel now (~15 ms from numba's cache), on a scratch copy: the state
+        is not touched. For a real-time caller, whose first step would otherwise pay it."""
+        if self.backend != "numba":
+            return
+        scratch = HillMuscles(self.params, self.dt, backend="numba")
+        l_mt = self._ls + self._lopt
+        scratch.reset(l_mt, 0.1)
+        scratch.step(np.full(arm.N_MUSCLES, 0.1), l_mt, np.zeros(arm.N_MUSCLES), limits=_WARM_LIMITS)
+
     def stiffness(self, l_mt) -> np.ndarray:
         """The tendon's stiffness dF/dl_mt (15,) N/m at ``l_mt`` (15,) m and the fiber length of
         the last step: the model's tension change per metre over times too short for the fiber
         to move (the local term of ``ltdm_msgs_py.command``). 0 for a slack tendon."""
         l_mt = self._check_lmt(l_mt)
-        c = self._c
-        strain = self._strain(self._lm, l_mt)
-        return np.maximum(self._f0 * df_t(strain, self._eps0, c.k_toe, c.f_toe) / self._ls, 0.0)
+        e = self._strain(self._lm, l_mt)
+        # df_t with this model's constants: the toe's a k exp(k e), then the linear slope
+        toe = (self._toe_a * self._toe_k) * np.exp(self._toe_k * np.clip(e, 0.0, self._eps_toe))
+        df = np.where(e > self._eps_toe, self._k_lin, np.where(e > 0.0, toe, 0.0))
+        return df * (self._f0 / self._ls)
 
     def force_balance_residual(self, l_mt, lm_prev=None) -> np.ndarray:
         """Residual of the implicit step's force balance at the current state (/ F0), (15,).

@@ -7,8 +7,10 @@ One control cycle (:meth:`DriverCore.step`, run at ``rate_hz`` by
    source, CRC, session and sequence);
 2. handle HELLO_ACK (open the session), hub restarts (FAULT, new HELLO) and
    fresh feedback: convert it to an :class:`ArmState` and run the guards;
-3. run the watchdogs (feedback, controller command);
-4. send one COMMAND built from the state (see :mod:`ltdm_driver.safety`),
+3. with an in-process controller (:attr:`DriverCore.controller`), ask it for the
+   command of the newest state, now (no DDS between measurement and command);
+4. run the watchdogs (feedback, controller command);
+5. send one COMMAND built from the state (see :mod:`ltdm_driver.safety`),
    or a HELLO while no session is open or the feedback has stopped.
 
 Thread safety: ``submit_command``, ``enable``, ``estop`` and ``reset`` may be
@@ -29,6 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -158,6 +161,12 @@ class DriverCore:
         self.link = UdpLink(c.hub_host, c.hub_port, c.bind_host, c.bind_port, c.late_after_s)
         self.safety = Supervisor(c.safety, on_transition, on_event)
         self.on_state = on_state
+        #: An in-process controller, or None: ``controller(state) -> (tensions (15,) N,
+        #: stiffness (15,) N/m or None, length (15,) m or None)`` or None (no new command),
+        #: called in the cycle with its newest fresh :class:`ArmState`, its command validated
+        #: and sent in the same cycle. Commands submitted from elsewhere (the topic) are
+        #: refused while it is set. If it raises, the driver FAULTs with the reason.
+        self.controller: Callable[[ArmState], Any] | None = None
         self.period = 1.0 / c.rate_hz
         self.session = random.SystemRandom().randrange(1, 2**32)
         self._seq = 0
@@ -272,6 +281,21 @@ class DriverCore:
             except Exception as exc2:  # noqa: BLE001 - nothing more to do; the hub's watchdog remains
                 self.safety.event(f"safe command after a failed cycle not sent: {exc2}", now)
 
+    def _ask_controller(self, state: ArmState, now: float) -> None:
+        """This cycle's command from the in-process controller (see :attr:`controller`)."""
+        try:
+            out = self.controller(state)
+        except Exception as exc:  # noqa: BLE001 - the controller is blind or broken: stop the arm
+            self._callback_failed("in-process controller", exc, now)
+            return
+        if out is None:
+            return
+        tensions, stiffness, length = out
+        try:
+            self._submit(tensions, now, stiffness, length)
+        except DriverError as exc:
+            self.safety.event(f"in-process controller's command refused: {exc}", now)
+
     def _callback_failed(self, what: str, exc: Exception, now: float) -> None:
         """A callback of the owner raised: the owner is blind or deaf now, so FAULT with the reason."""
         with self._lock:
@@ -293,7 +317,16 @@ class DriverCore:
         term (``stiffness`` (15,) N/m and the ``length`` (15,) m it was computed at, both or
         neither), every cycle sends ``ltdm_msgs_py.command.local_tension`` of it at the hub's
         latest measured lengths, not the bare tensions.
+
+        Raises CommandError also while an in-process :attr:`controller` is set (it commands).
         """
+        if self.controller is not None:
+            why = "tension command refused: an in-process controller commands this driver"
+            self.note_rejected(why)
+            raise CommandError(why)
+        return self._submit(tensions, now, stiffness, length)
+
+    def _submit(self, tensions, now, stiffness, length) -> np.ndarray:
         try:
             t = validate_tensions(tensions)
             local = None
@@ -437,6 +470,8 @@ class DriverCore:
                     rate = self.success_rate()
                     if rate < floor:
                         sf.fault(f"command success rate {rate:.3f} below {floor:g}", now)
+            if fresh and self.controller is not None:
+                self._ask_controller(fresh[-1], now)
             self._watchdogs(now)
             self._transmit(now)
         if self.on_state is not None:

@@ -45,6 +45,9 @@ def local_term_problem(stiffness, length) -> str | None:
     n = arm.N_MUSCLES
     k = np.asarray(stiffness, dtype=float)
     l0 = np.asarray(length, dtype=float)
+    if k.shape == l0.shape == (n,) and 0.0 <= k.min() and k.max() <= MAX_STIFFNESS:
+        if 0.0 < l0.min() and l0.max() <= MAX_LENGTH:  # NaN fails every comparison
+            return None
     if k.shape != (n,) or l0.shape != (n,):
         return f"local term: stiffness and length must have {n} values each, got {k.shape} and {l0.shape}"
     bad = ~np.isfinite(k) | (k < 0) | (k > MAX_STIFFNESS)
