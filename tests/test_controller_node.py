@@ -513,6 +513,12 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
         # one command per measurement: the sim advanced exactly once per assembled measurement
         assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
         assert len(op.desired) > 0
+        # every command carries its local term (command_stiffness): the tendons' stiffness (0 only
+        # on a cable limit) and lengths; the lock-step sim applied it at the same lengths, so the
+        # numbers below equal the ROS-free run's to rounding
+        tension, local = convert.msg_to_command(op.commands[-1])
+        assert local is not None and np.all(local.stiffness >= 0) and local.stiffness.max() > 1e3
+        assert np.all((tension > arm.MIN_TENSION + 1e-9) <= (local.stiffness > 0))
         # the node is thin: the same run without ROS gives the same numbers (lock-step is deterministic)
         ref = run_core(
             model,

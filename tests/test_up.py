@@ -222,7 +222,10 @@ def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
     assert len(log.complete_trials()) >= 1
 
 
-def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path):
+@pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
+def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path, direct):
+    """``ltdm up arm``: by default the controller commands the driver from the driver's cycle
+    (no DDS in the loop); ``--via-topics`` over the state and command topics."""
     from ltdm_driver.safety import State
     from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
@@ -233,15 +236,22 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
         params = up.node_parameters(
             "arm", {"hub_address": f"{host}:{port}", "iterations": "1"}, ["trajectory.duration=1.0"]
         )
-        comp = up.Composition("arm", params, context=ros_context, enable=True)
+        comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
         ctl = comp.controller.core
         ex = comp.executor
+        assert ctl.values["direct_driver"] is direct
+        assert (comp.hardware.core.controller is not None) is direct
         assert spin_until(
             ex, lambda: (comp._maybe_enable(), comp.hardware.core.state)[1] is State.ENABLED, 30
         )
-        n0 = ctl.assembler.assembled
-        assert spin_until(ex, lambda: ctl.assembler.assembled > n0 + 50, timeout=30.0)
+        n0 = ctl.steps
+        assert spin_until(ex, lambda: ctl.steps > n0 + 50, timeout=30.0)
+        assert (ctl.assembler.assembled > 0) is not direct  # the topics' states: only via topics
         assert comp.phase == "idle" and ctl.values["ee_source"] == "model"
+        if not direct:  # the commands on the topic carry the local term: the driver applied them
+            counters = comp.hardware.core.counters
+            assert spin_until(ex, lambda: counters["commands_submitted"] > 50, timeout=30.0)
+            assert counters["commands_rejected"] == 0
 
         # the hub got the controller's tensions (with the driver's enable flag), not only pretension
         def enabled_holding():

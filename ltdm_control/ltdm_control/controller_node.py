@@ -360,16 +360,15 @@ class Output:
         command: tension command (15,) N.
         activation: the excitations (15,) in [0, 1] behind it.
         ee_desired: desired hand position (3,) m during a trial, else None.
-        stiffness: the command's local term (``ltdm_msgs_py.command``): stiffness (15,) N/m, or
+        local: the command's local term (``ltdm_msgs_py.command.LocalTerm``: the tendons'
+            stiffness, the measured lengths it was computed at, the sustained tension), or
             None for a bare tension command.
-        length: the measured lengths (15,) m the command was computed at (with ``stiffness``).
     """
 
     command: np.ndarray
     activation: np.ndarray
     ee_desired: np.ndarray | None
-    stiffness: np.ndarray | None = None
-    length: np.ndarray | None = None
+    local: command.LocalTerm | None = None
 
 
 _FREE_WHILE_MOVING = ("experiment.iterations",)
@@ -424,6 +423,8 @@ class ControllerCore:
             raise ControlError(
                 "direct_driver: the driver has no hand position; set ee_source to 'model' or 'sensor'"
             )
+        #: Measurements answered (by :meth:`step`, from the topics or ``direct``).
+        self.steps = 0
         self._direct_t: float | None = None  # hub time (s) of the last direct state
         self._direct_offset = 0.0
         self._direct_restarted = False
@@ -570,6 +571,7 @@ class ControllerCore:
         driver's safe command), a trial in progress is stopped, and the reason is logged
         (at most once a second while it persists). Nothing non-finite reaches the controller.
         """
+        self.steps += 1
         bad = _non_finite(m)
         if bad:
             return self._refuse("measurement", f"measurement at t = {m.t:.3f} s: {bad} not finite")
@@ -609,7 +611,8 @@ class ControllerCore:
         if not self.values["command_stiffness"]:
             return Output(f, s.muscles.last_u.copy(), ee_d)
         k = s.muscles.stiffness_for(f)
-        return Output(f, s.muscles.last_u.copy(), ee_d, k, np.asarray(m.muscle_length, dtype=float))
+        local = command.LocalTerm(k, np.asarray(m.muscle_length, dtype=float), np.array(s.sustained))
+        return Output(f, s.muscles.last_u.copy(), ee_d, local)
 
     # ----- experiment commands ------------------------------------------------------------------------
     def command(self, text: str) -> str:
@@ -1066,13 +1069,13 @@ def make_node(
                 self._monitor(out)
             finally:
                 self._lock.release()
-            return out.command, out.stiffness, out.length
+            return out.command, out.local
 
         def _answer(self, out: Output | None) -> None:
             if out is None:
                 return
-            if out.stiffness is not None:
-                self._pub_cmd.publish(self._out_cmd.fill(out.command, out.stiffness, out.length))
+            if out.local is not None:
+                self._pub_cmd.publish(self._out_cmd.fill(out.command, *out.local))
             else:  # a refused measurement: the bare pretension
                 self._pub_cmd.publish(self._out_plain.fill(out.command))
             self._monitor(out)

@@ -209,6 +209,9 @@ class ExperimentSession:
         self.sample = -1
         #: Samples of the current (or last) trial that had no measurement (late periods).
         self.skipped = 0
+        #: The last command's tension (15,) N without the compensator's one-period lead (the
+        #: force-lag inverse): what to keep applying if no new command comes in time.
+        self.sustained = np.array(arm.MIN_TENSION, dtype=float)
         self._reset_seen = False
         #: Why the session stopped on its own (a recording failure), or None.
         self.error: str | None = None
@@ -358,7 +361,8 @@ class ExperimentSession:
         elif periods > 1:  # late: the software muscles catch up with the arm's time first
             for _ in range(min(periods, MAX_CATCH_UP) - 1):
                 self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
-        return self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
+        f = self.sustained = self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
+        return f
 
     def _compensated_tension(self, u: np.ndarray, m: Any, periods: int = 1) -> np.ndarray:
         # The Hill model at the lengths predicted over the command latency, then
@@ -375,7 +379,8 @@ class ExperimentSession:
             for _ in range(extra):
                 self.muscles.step(u, l_mt, v, limits=_LIMITS)
             comp.hold(extra)
-        return comp.command(self.muscles.step(u, l_mt, v, limits=_LIMITS))
+        wanted = self.sustained = self.muscles.step(u, l_mt, v, limits=_LIMITS)
+        return comp.command(wanted)
 
     def on_measurement(self, m: Any) -> np.ndarray:
         """Advance one control period: the tension command (15,) N for measurement ``m``.

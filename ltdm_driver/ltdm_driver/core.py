@@ -178,14 +178,16 @@ class DriverCore:
         self._last_feedback = -math.inf  # arrival of the current session's latest feedback
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._last_hello = -math.inf
-        #: The controller's latest command and when it came: (tensions (15,) N or None, its local
-        #: term (stiffness (15,) N/m, length (15,) m) or None, s). One tuple, replaced whole
-        #: under ``_cmd_lock`` (not the cycle's lock: a submit never waits for a cycle); the
-        #: cycle takes its snapshot ``_cmd``/``_cmd_local`` once, in ``_watchdogs``.
-        self._command: tuple[np.ndarray | None, tuple | None, float] = (None, None, -math.inf)
+        #: The controller's latest command and when it came: (tensions (15,) N or None, its
+        #: ``command.LocalTerm`` or None, s). One tuple, replaced whole under ``_cmd_lock`` (not
+        #: the cycle's lock: a submit never waits for a cycle); the cycle takes its snapshot
+        #: ``_cmd``/``_cmd_local`` once, in ``_watchdogs``, and whether it is new (``_cmd_first``).
+        self._command: tuple[np.ndarray | None, command.LocalTerm | None, float] = (None, None, -math.inf)
         self._cmd_lock = threading.Lock()
         self._cmd: np.ndarray | None = None
-        self._cmd_local: tuple[np.ndarray, np.ndarray] | None = None
+        self._cmd_local: command.LocalTerm | None = None
+        self._cmd_seen: tuple | None = None  # the command tuple of the previous cycle
+        self._cmd_first = False
         self._cmd_stale = True
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
@@ -290,9 +292,9 @@ class DriverCore:
             return
         if out is None:
             return
-        tensions, stiffness, length = out
+        tensions, local = out
         try:
-            self._submit(tensions, now, stiffness, length)
+            self._submit(tensions, now, local)
         except DriverError as exc:
             self.safety.event(f"in-process controller's command refused: {exc}", now)
 
@@ -308,15 +310,14 @@ class DriverCore:
     def state(self) -> State:
         return self.safety.state
 
-    def submit_command(
-        self, tensions, now: float | None = None, *, stiffness=None, length=None
-    ) -> np.ndarray:
+    def submit_command(self, tensions, now: float | None = None, *, local=None) -> np.ndarray:
         """Set the controller's latest tension command (N, shape (15,)); raises CommandError if invalid.
 
         The command is used while ENABLED and younger than the command timeout. With a local
-        term (``stiffness`` (15,) N/m and the ``length`` (15,) m it was computed at, both or
-        neither), every cycle sends ``ltdm_msgs_py.command.local_tension`` of it at the hub's
-        latest measured lengths, not the bare tensions.
+        term (``ltdm_msgs_py.command.LocalTerm``: stiffness (15,) N/m, the lengths (15,) m it
+        was computed at, the sustained tension (15,) N), every cycle sends
+        ``ltdm_msgs_py.command.apply`` of it at the hub's latest measured lengths: the
+        tensions in the first cycle, the sustained ones after, corrected by the stiffness.
 
         Raises CommandError also while an in-process :attr:`controller` is set (it commands).
         """
@@ -324,18 +325,16 @@ class DriverCore:
             why = "tension command refused: an in-process controller commands this driver"
             self.note_rejected(why)
             raise CommandError(why)
-        return self._submit(tensions, now, stiffness, length)
+        return self._submit(tensions, now, local)
 
-    def _submit(self, tensions, now, stiffness, length) -> np.ndarray:
+    def _submit(self, tensions, now, local) -> np.ndarray:
         try:
             t = validate_tensions(tensions)
-            local = None
-            if stiffness is not None or length is not None:
-                why = None if stiffness is not None and length is not None else "local term: give both"
-                why = why or command.local_term_problem(stiffness, length)
+            if local is not None:
+                why = command.local_term_problem(*local)
                 if why:
                     raise CommandError(f"tension command: {why}")
-                local = (np.array(stiffness, dtype=float), np.array(length, dtype=float))
+                local = command.LocalTerm(*(np.array(x, dtype=float) for x in local))
         except DriverError as exc:
             self.note_rejected(str(exc))
             raise
@@ -614,7 +613,10 @@ class DriverCore:
                 f"the hub applied none of the enabled commands within {confirm_within * 1e3:.0f} ms", now
             )
         with self._cmd_lock:
-            self._cmd, self._cmd_local, cmd_time = self._command  # this cycle's command
+            current = self._command
+        self._cmd, self._cmd_local, cmd_time = current  # this cycle's command
+        self._cmd_first = current is not self._cmd_seen
+        self._cmd_seen = current
         stale = now - cmd_time > cfg.command_timeout_s
         if stale and not self._cmd_stale and sf.state is State.ENABLED:
             self.counters["command_timeouts"] += 1
@@ -642,10 +644,9 @@ class DriverCore:
             flags = wire.FLAG_ENABLE
             if self._cmd is not None and not self._cmd_stale:
                 dt = self.period if self._last_send_time is None else now - self._last_send_time
-                target = self._cmd
-                local, latest = self._cmd_local, self.latest
-                if local is not None and latest is not None:
-                    target = command.local_tension(target, local[0], local[1], latest.muscle_length)
+                latest = self.latest
+                now_l = latest.muscle_length if latest is not None else None
+                target = command.apply(self._cmd, self._cmd_local, self._cmd_first, now_l)
                 tensions, limited = self.safety.slew(target, self._sent, dt)
                 if limited:
                     self.counters["commands_slew_limited"] += 1

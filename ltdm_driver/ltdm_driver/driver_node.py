@@ -123,13 +123,13 @@ class DriverNode(Node):
 
     def _on_command(self, msg) -> None:
         try:
-            tensions, stiffness, length = convert.msg_to_command(msg)
+            tensions, local = convert.msg_to_command(msg)
         except LtdmError as exc:
             self.core.note_rejected(str(exc))
             self.get_logger().warn(f"tension command rejected: {exc}", throttle_duration_sec=1.0)
             return
         try:
-            self.core.submit_command(tensions, stiffness=stiffness, length=length)
+            self.core.submit_command(tensions, local=local)
         except LtdmError as exc:
             self.get_logger().warn(f"tension command rejected: {exc}", throttle_duration_sec=1.0)
 

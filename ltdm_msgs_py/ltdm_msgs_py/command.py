@@ -13,22 +13,30 @@ applies it at the actuator's rate, with the newest measured lengths ``l``, appli
     ``T = clip(T0 + clip(K (l - l0), -LOCAL_LIMIT, LOCAL_LIMIT), MIN_TENSION, MAX_TENSION)``
 
 (:func:`local_tension`): the driver at every cycle with the hub's latest feedback, the sim
-at every step. While the command is fresh, ``l == l0`` and ``T == T0`` exactly. A command
-without the term (``K = None``) is a plain tension command.
+at every step. ``T0`` is the command's ``tension`` in the first cycle that sends it and its
+``sustained`` tension in every later one (:func:`base_tension`): a command may hold a lead
+meant for one cycle (``ltdm_control.compensation``'s force-lag inverse pushes the motor's
+force loop for one period), and held for several it overshoots (offline, DDILC on the
+prototype preset with 10 % late periods: 25, 7, 44, 37, 27, 89 mm with the lead held, 28,
+9, 6, 3, 3 mm without). While the command is fresh, ``l == l0`` and ``T == tension``
+exactly. A command without the term is a plain tension command, held as it is.
 
 On the topic (std_msgs/Float64MultiArray): a plain command is 15 values, one dim
-("muscles", 15, 15); a command with the term is 45 values, two dims ("field", 3, 45) and
+("muscles", 15, 15); a command with the term is 60 values, two dims ("field", 4, 60) and
 ("muscles", 15, 15), rows in the order of :data:`FIELDS` (``ltdm_msgs_py.convert``).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from . import arm
 
-#: The rows of a command with the local term: tension (N), stiffness (N/m), length (m).
-FIELDS = ("tension", "stiffness", "length")
+#: The rows of a command with the local term: tension (N), stiffness (N/m), length (m) and
+#: the sustained tension (N, from the second cycle on).
+FIELDS = ("tension", "stiffness", "length", "sustained")
 #: The dims' labels of such a command (``MultiArrayLayout``): rows, then muscles.
 FIELD_LABEL = "field"
 #: Largest stiffness (N/m) a command may carry: above a tendon's (the Hill model's ~10^5).
@@ -40,16 +48,30 @@ LOCAL_LIMIT = 100.0
 MAX_LENGTH = 5.0
 
 
-def local_term_problem(stiffness, length) -> str | None:
-    """Why ``stiffness`` (15,) N/m and ``length`` (15,) m are no valid local term, or None."""
+class LocalTerm(NamedTuple):
+    """A command's local term: ``stiffness`` (15,) N/m, ``length`` (15,) m, ``sustained`` (15,) N."""
+
+    stiffness: np.ndarray
+    length: np.ndarray
+    sustained: np.ndarray
+
+
+def local_term_problem(stiffness, length, sustained) -> str | None:
+    """Why ``stiffness`` (15,) N/m, ``length`` (15,) m and ``sustained`` (15,) N are no valid
+    local term (the sustained tension within the cable limits), or None."""
     n = arm.N_MUSCLES
     k = np.asarray(stiffness, dtype=float)
     l0 = np.asarray(length, dtype=float)
-    if k.shape == l0.shape == (n,) and 0.0 <= k.min() and k.max() <= MAX_STIFFNESS:
+    t1 = np.asarray(sustained, dtype=float)
+    if k.shape == l0.shape == t1.shape == (n,) and 0.0 <= k.min() and k.max() <= MAX_STIFFNESS:
         if 0.0 < l0.min() and l0.max() <= MAX_LENGTH:  # NaN fails every comparison
-            return None
-    if k.shape != (n,) or l0.shape != (n,):
-        return f"local term: stiffness and length must have {n} values each, got {k.shape} and {l0.shape}"
+            if np.all(t1 >= arm.MIN_TENSION) and np.all(t1 <= arm.MAX_TENSION):
+                return None
+    if k.shape != (n,) or l0.shape != (n,) or t1.shape != (n,):
+        return (
+            f"local term: stiffness, length and sustained tension must have {n} values each, "
+            f"got {k.shape}, {l0.shape} and {t1.shape}"
+        )
     bad = ~np.isfinite(k) | (k < 0) | (k > MAX_STIFFNESS)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
@@ -58,7 +80,30 @@ def local_term_problem(stiffness, length) -> str | None:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         return f"local term: length of {arm.MUSCLE_NAMES[i]} = {l0[i]} is not in (0, {MAX_LENGTH:g}] m"
+    bad = ~np.isfinite(t1) | (t1 < arm.MIN_TENSION) | (t1 > arm.MAX_TENSION)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        lo, hi = arm.MIN_TENSION[i], arm.MAX_TENSION[i]
+        name = arm.MUSCLE_NAMES[i]
+        return f"local term: sustained tension of {name} = {t1[i]} is not in [{lo:g}, {hi:g}] N"
     return None
+
+
+def base_tension(tension: np.ndarray, local: LocalTerm | None, first: bool) -> np.ndarray:
+    """``T0`` of :func:`local_tension`: the command's ``tension`` in its ``first`` cycle, its
+    ``sustained`` tension after (the plain ``tension`` without a local term)."""
+    return tension if first or local is None else local.sustained
+
+
+def apply(tension: np.ndarray, local: LocalTerm | None, first: bool, now: np.ndarray | None) -> np.ndarray:
+    """The tensions (15,) N to send: :func:`local_tension` of the command at the measured lengths
+    ``now`` (15,) m (None: none measured yet, no correction), or the plain ``tension``."""
+    if local is None:
+        return tension
+    t0 = base_tension(tension, local, first)
+    if now is None:
+        return t0
+    return local_tension(t0, local.stiffness, local.length, now)
 
 
 def local_tension(
@@ -79,6 +124,9 @@ def local_tension(
 
 __all__ = [
     "FIELDS",
+    "LocalTerm",
+    "apply",
+    "base_tension",
     "FIELD_LABEL",
     "LOCAL_LIMIT",
     "MAX_LENGTH",

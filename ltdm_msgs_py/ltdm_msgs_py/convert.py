@@ -268,19 +268,21 @@ activation_msg = tension_command_msg
 msg_to_activation = msg_to_tension_command
 
 
-def impedance_command_msg(tension: Any, stiffness: Any, length: Any, *, types: TypeProvider | None = None):
-    """Tension command with its local stiffness term (``ltdm_msgs_py.command``) -> Float64MultiArray.
+def impedance_command_msg(
+    tension: Any, stiffness: Any, length: Any, sustained: Any, *, types: TypeProvider | None = None
+) -> Any:
+    """Tension command with its local term (``ltdm_msgs_py.command``) -> Float64MultiArray.
 
-    ``tension`` (15,) N, ``stiffness`` (15,) N/m, ``length`` (15,) m: 45 values, dims
-    ("field", 3, 45) and ("muscles", 15, 15), rows as ``command.FIELDS``.
+    ``tension`` (15,) N, ``stiffness`` (15,) N/m, ``length`` (15,) m, ``sustained`` (15,) N:
+    60 values, dims ("field", 4, 60) and ("muscles", 15, 15), rows as ``command.FIELDS``.
     """
     types = types or plain_types()
     n = arm.N_MUSCLES
     t = _vector(tension, n, "tension command", finite=True)
-    why = command.local_term_problem(stiffness, length)
+    why = command.local_term_problem(stiffness, length, sustained)
     if why:
         raise ConversionError(why)
-    data = np.concatenate([t, np.asarray(stiffness, dtype=float), np.asarray(length, dtype=float)])
+    data = np.concatenate([t] + [np.asarray(x, dtype=float) for x in (stiffness, length, sustained)])
     rows = len(command.FIELDS)
     dims = [
         types.make("std_msgs/msg/MultiArrayDimension", label=command.FIELD_LABEL, size=rows, stride=rows * n),
@@ -290,16 +292,17 @@ def impedance_command_msg(tension: Any, stiffness: Any, length: Any, *, types: T
     return types.make("std_msgs/msg/Float64MultiArray", layout=layout, data=types.float_seq(data))
 
 
-def msg_to_command(msg: Any) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """TENSION_COMMAND -> (tension (15,) N, stiffness (15,) N/m or None, length (15,) m or None).
+def msg_to_command(msg: Any) -> tuple[np.ndarray, command.LocalTerm | None]:
+    """TENSION_COMMAND -> (tension (15,) N, its ``command.LocalTerm`` or None).
 
-    A plain command (one "muscles" dim of 15) has no local term (None, None); a command of
+    A plain command (one "muscles" dim of 15) has no local term; a command of
     :func:`impedance_command_msg`'s layout has one. Anything else, NaN, a negative or huge
-    stiffness, a length that is no cable's: ConversionError saying what.
+    stiffness, a length that is no cable's, a sustained tension outside the cable limits:
+    ConversionError saying what.
     """
     dims = list(msg.layout.dim)
     if len(dims) != 2:
-        return msg_to_tension_command(msg), None, None
+        return msg_to_tension_command(msg), None
     what = "tension command with a local term"
     n, rows = arm.N_MUSCLES, len(command.FIELDS)
     want = ((command.FIELD_LABEL, rows, rows * n), ("muscles", n, n))
@@ -311,15 +314,12 @@ def msg_to_command(msg: Any) -> tuple[np.ndarray, np.ndarray | None, np.ndarray 
     data = np.array(msg.data, dtype=np.float64)
     if data.size != rows * n:
         raise ConversionError(f"{what}: expected {rows * n} values, got {data.size}")
-    return _command_parts(data[:n], data[n : 2 * n], data[2 * n :])
-
-
-def _command_parts(t: np.ndarray, k: np.ndarray, l0: np.ndarray):
-    t = _vector(t, arm.N_MUSCLES, "tension command", finite=True)
-    why = command.local_term_problem(k, l0)
+    t = _vector(data[:n], n, "tension command", finite=True)
+    local = command.LocalTerm(data[n : 2 * n], data[2 * n : 3 * n], data[3 * n :])
+    why = command.local_term_problem(*local)
     if why:
         raise ConversionError(why)
-    return t, k, l0
+    return t, local
 
 
 def point_stamped_msg(
@@ -683,7 +683,7 @@ class FixedLayout:
 
     @classmethod
     def impedance_command(cls) -> FixedLayout:
-        """:func:`impedance_command_msg`'s layout: dims ("field", 3, 45), ("muscles", 15, 15);
+        """:func:`impedance_command_msg`'s layout: dims ("field", 4, 60), ("muscles", 15, 15);
         one float block per row of ``command.FIELDS``."""
         n, rows = arm.N_MUSCLES, len(command.FIELDS)
         b = _CdrBuilder()
@@ -840,8 +840,8 @@ class CdrWriter:
 
     @classmethod
     def impedance_command(cls) -> CdrWriter:
-        """The tension command with its local term: ``fill(tension, stiffness, length)``, each
-        (15,), finite (:func:`impedance_command_msg`; the term's ranges are the caller's to keep)."""
+        """The tension command with its local term: ``fill(tension, stiffness, length, sustained)``,
+        each (15,), finite (:func:`impedance_command_msg`; the term's ranges are the caller's)."""
         whats = [f"tension command {f}" for f in command.FIELDS]
         return cls(FixedLayout.impedance_command(), whats, finite=True)
 
@@ -1035,11 +1035,12 @@ class RawDecoder:
         def fast(stamp, blocks):
             if len(blocks) == 1:
                 t = blocks[0]
-                return (t, None, None) if _is_finite(t) else None
-            t, k, l0 = blocks
-            if not (_is_finite(t) and command.local_term_problem(k, l0) is None):
+                return (t, None) if _is_finite(t) else None
+            t, *rest = blocks
+            local = command.LocalTerm(*rest)
+            if not (_is_finite(t) and command.local_term_problem(*local) is None):
                 return None  # the full path raises with its message
-            return t, k, l0
+            return t, local
 
         readers = [
             CdrReader(FixedLayout.float_array("muscles", arm.N_MUSCLES)),

@@ -194,6 +194,7 @@ class SimCore:
         self.last_error = ""
         self._latest = np.array(arm.MIN_TENSION, dtype=float)
         self._latest_local = None
+        self._latest_first = True
         self._latest_time = -float("inf")
         try:
             self.measurement: Measurement = self.plant.reset(np.asarray(values["initial_posture"], float))
@@ -203,7 +204,7 @@ class SimCore:
     def check(self, tension, local=None) -> np.ndarray | None:
         """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``).
 
-        ``local``: the command's local term (stiffness (15,) N/m, length (15,) m) or None.
+        ``local``: the command's ``ltdm_msgs_py.command.LocalTerm`` or None.
         """
         t = np.asarray(tension, dtype=float)
         if t.shape != (arm.N_MUSCLES,) or not np.isfinite(t).all():
@@ -219,11 +220,9 @@ class SimCore:
             return None
         return t
 
-    def _applied(self, t: np.ndarray, local) -> np.ndarray:
-        """The tensions to step with: the local term at the plant's latest measured lengths."""
-        if local is None:
-            return t
-        return command.local_tension(t, local[0], local[1], self.measurement.muscle_length)
+    def _applied(self, t: np.ndarray, local, first: bool = True) -> np.ndarray:
+        """The tensions to step with: ``command.apply`` at the plant's latest measured lengths."""
+        return command.apply(t, local, first, self.measurement.muscle_length)
 
     def on_command(self, tension, local=None) -> Measurement | None:
         """Lock-step: advance one period with ``tension`` (and its local term); None if invalid."""
@@ -241,6 +240,7 @@ class SimCore:
             return False
         self.commands += 1
         self._latest, self._latest_local, self._latest_time = t, local, now
+        self._latest_first = True
         return True
 
     def tick(self, now: float) -> Measurement:
@@ -251,7 +251,8 @@ class SimCore:
                 self.timeouts += 1
             self._latest = np.array(arm.MIN_TENSION, dtype=float)
             self._latest_local = None
-        self.measurement = self.plant.step(self._applied(self._latest, self._latest_local))
+        first, self._latest_first = self._latest_first, False
+        self.measurement = self.plant.step(self._applied(self._latest, self._latest_local, first))
         return self.measurement
 
     def set_payload(self, mass: float) -> None:
@@ -335,8 +336,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
 
         def _on_command(self, data: bytes) -> None:
             try:
-                tension, stiffness, length = self._in_command.decode(data)
-                local = None if stiffness is None else (stiffness, length)
+                tension, local = self._in_command.decode(data)
             except Exception as exc:  # a malformed message must not kill the sim
                 self.core.rejected += 1
                 self.core.last_error = f"command rejected: {exc}"
