@@ -294,6 +294,9 @@ class DdilcCore:
         self.xi_init, self.xi_lo, self.xi_hi = self._initial_xi()
         self.u_f: np.ndarray | None = None
         self.iteration = 0
+        self._k_logs_pool: np.ndarray | None = None  # the trial logs, reused (_trial_logs)
+        self._yd_src: Any = None  # the desired outputs the kernel's copy _k_yd was made from
+        self._k_yd = np.zeros((0, m))
         self.reset_estimates()
         self.yd: np.ndarray | None = None
         try:
@@ -338,13 +341,15 @@ class DdilcCore:
         self.u_f = None
         self.iteration = 0
 
-    def begin_trial(self, yd: np.ndarray, u_f0: np.ndarray | None = None) -> None:
+    def begin_trial(self, yd: np.ndarray, u_f0: np.ndarray | None = None, *, clipped: bool = False) -> None:
         """Start a trial on desired outputs ``yd`` (N, m) (m).
 
         ``u_f0`` (N, m) is the feed-forward to start from when none has been
         learned yet for this length (e.g. a static co-contraction baseline);
-        default: the constant u_floor.
+        default: the constant u_floor. ``clipped``: ``u_f0`` is within [u_floor, 1] already
+        (:meth:`DdilcController.prepare` clipped it) and is taken as it is.
         """
+        yd_in = yd
         yd = np.asarray(yd, dtype=float)
         if yd.ndim != 2 or yd.shape[1] != self.m or yd.shape[0] < 2:
             raise ControlError(f"DDILC: desired outputs must be (N >= 2, {self.m}), got {yd.shape}")
@@ -357,13 +362,14 @@ class DdilcCore:
                 u_f0 = np.asarray(u_f0, dtype=float)
                 if u_f0.shape != yd.shape:
                     raise ControlError(f"DDILC: u_f0 must be {yd.shape}, got {u_f0.shape}")
-                self.u_f = np.clip(u_f0, self.p["u_floor"], 1.0)
+                self.u_f = u_f0 if clipped else np.clip(u_f0, self.p["u_floor"], 1.0)
         if self.p["memory"] == "restart":
             self.reset_estimates()
         m, le = self.m, self.le
-        self.e_log = np.zeros((n, m))
-        self.ub_log = np.zeros((n, m))
-        self.u_log = np.zeros((n, m))
+        if self.backend != "numba":
+            self.e_log = np.zeros((n, m))
+            self.ub_log = np.zeros((n, m))
+            self.u_log = np.zeros((n, m))
         self._hist = np.zeros(m * le)
         self._reg = np.zeros(m * le)
         self._e_prev = np.zeros(m)
@@ -379,13 +385,33 @@ class DdilcCore:
         self._total = self.p["phi_increment"] == "total"
         if self.backend == "numba":
             # The kernel's arrays: float64, C-contiguous, writable (one compilation for all runs).
-            self._k_yd = np.array(yd, dtype=float, order="C")
+            # A 60 s trial's logs are 22 MB: the previous trial's are reused (every sample a trial
+            # reaches is written before it is read; the rest is never read), and the desired
+            # outputs are copied only when they are new: this runs in a control period.
+            if self._yd_src is not yd_in or self._k_yd.shape != yd.shape:
+                self._k_yd = np.array(yd, dtype=float, order="C")
+                self._yd_src = yd_in
             self.u_f = np.require(self.u_f, dtype=float, requirements=("C", "W"))
-            self._k_logs = np.zeros((3, n, m))
+            self._k_logs = self._trial_logs(n)
             self.e_log, self.ub_log, self.u_log = self._k_logs
             self._k_st = np.zeros((kernels.DS_ROWS, m))
             self.phi = np.require(self.phi, dtype=float, requirements=("C", "W"))
             self.xi = np.require(self.xi, dtype=float, requirements=("C", "W"))
+
+    def _trial_logs(self, n: int) -> np.ndarray:
+        """The kernel's (3, n, m) trial logs: the last ones again if their shape fits, else new."""
+        logs = self._k_logs_pool
+        if logs is None or logs.shape != (3, n, self.m):
+            logs = self._k_logs_pool = np.zeros((3, n, self.m))
+        return logs
+
+    def reserve(self, yd: np.ndarray) -> None:
+        """For a trial on ``yd`` (N, m) (m): allocate (and touch) its logs and copy ``yd`` for
+        the kernel now, not in the trial's first control period."""
+        if self.backend == "numba":
+            self._trial_logs(len(yd)).fill(0.0)
+            self._k_yd = np.array(yd, dtype=float, order="C")
+            self._yd_src = yd
 
     def step(self, i: int, y: np.ndarray) -> np.ndarray:
         """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m).
@@ -639,7 +665,9 @@ class DdilcController(Controller):
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
         if self._needs_static_start(core, trajectory):
-            self._prepared = (trajectory, self.baseline(trajectory))
+            u0 = np.clip(np.asarray(self.baseline(trajectory), dtype=float), core.p["u_floor"], 1.0)
+            self._prepared = (trajectory, u0)
+        core.reserve(trajectory.y)  # the trial's logs (22 MB for 60 s) and desired outputs, now
         if core.backend == "numba":  # load the compiled kernel (~30 ms) on a throwaway core
             y = np.asarray(trajectory.y, dtype=float)[:2]
             scratch = DdilcCore(core.m, core.dt, self.params, backend="numba")
@@ -649,16 +677,13 @@ class DdilcController(Controller):
     def begin_trial(self, k: int, trajectory: Any) -> None:
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
-        u0 = None
+        u0, clipped = None, False
         if self._needs_static_start(core, trajectory):
             prepared = self._prepared
-            u0 = (
-                prepared[1]
-                if prepared is not None and prepared[0] is trajectory
-                else self.baseline(trajectory)
-            )
+            clipped = prepared is not None and prepared[0] is trajectory
+            u0 = prepared[1] if clipped else self.baseline(trajectory)
         self._prepared = None
-        core.begin_trial(np.asarray(trajectory.y, dtype=float), u0)
+        core.begin_trial(trajectory.y, u0, clipped=clipped)
         self.k = k
         self._trial_open = True
 

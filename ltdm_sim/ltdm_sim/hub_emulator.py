@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 from ltdm_msgs_py.errors import WireError
+from ltdm_msgs_py.ros import freeze_startup_heap
 
 from ltdm_msgs_py import arm, wire
 
@@ -605,13 +606,31 @@ def main(args: list[str] | None = None) -> None:
         help="the plant's hardware-like effects: none (ideal) or prototype (EffectsConfig.prototype: "
         "latency, force loop, friction, noise, quantisation; what arm.yaml's compensation is set for)",
     )
+    p.add_argument(
+        "--log-size",
+        type=int,
+        default=1000,
+        help="received commands kept for inspection (default 1000; a long log is a big heap, and "
+        "the garbage collector's full passes over it held the hub silent for up to 0.1 s)",
+    )
     ns = p.parse_args(args)
+    if ns.log_size < 1:
+        p.error(f"--log-size must be >= 1, got {ns.log_size}")
     cfg = HubConfig(
-        host=ns.host, port=ns.port, rate_hz=ns.rate, command_timeout_s=ns.command_timeout, seed=ns.seed
+        host=ns.host,
+        port=ns.port,
+        rate_hz=ns.rate,
+        command_timeout_s=ns.command_timeout,
+        seed=ns.seed,
+        log_size=ns.log_size,
     )
     hub = HubEmulator(emulator_plant(cfg.rate_hz, ns.effects, ns.seed), cfg)
     if ns.drop:
         hub.set_faults(drop=ns.drop)
+    # As the nodes do (ltdm_msgs_py.ros.freeze_startup_heap): a full collection of the start-up
+    # heap (MuJoCo, numpy) held the GIL ~70 ms, and the hub fell silent for as long (the driver
+    # faults after 100 ms without feedback).
+    freeze_startup_heap()
     hub.start()
     host, port = hub.address
     print(f"hub emulator listening on {host}:{port} at {cfg.rate_hz:g} Hz", flush=True)
