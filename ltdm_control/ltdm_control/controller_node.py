@@ -320,8 +320,7 @@ class MeasurementAssembler:
         return Measurement(stamp_ns * 1e-9, q, qd, length, velocity, tension, ee, stamp_ns)
 
 
-_LOW_EDGE = np.array(arm.MIN_TENSION) + 1e-9  # commands at or past these sit on a cable limit
-_HIGH_EDGE = np.array(arm.MAX_TENSION) - 1e-9
+_CABLE_LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dtype=float))
 
 
 class _ExcitationTap:
@@ -344,8 +343,7 @@ class _ExcitationTap:
     def stiffness_for(self, f: np.ndarray) -> np.ndarray:
         """The local term's stiffness (15,) N/m for the command ``f`` (15,) N just computed: the
         tendons' at the last step, 0 where ``f`` sits on a cable limit (it cannot follow there)."""
-        k = self.inner.stiffness(self.last_l_mt)
-        k[(f <= _LOW_EDGE) | (f >= _HIGH_EDGE)] = 0.0
+        k = self.inner.stiffness(self.last_l_mt, f, _CABLE_LIMITS)
         return np.minimum(k, command.MAX_STIFFNESS, out=k)
 
     def __getattr__(self, name: str) -> Any:

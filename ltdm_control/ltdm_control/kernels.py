@@ -90,6 +90,29 @@ _W_VSCALE, _W_VN, _W_LM, _W_LO, _W_HI, _W_NEW, _W_LM0 = range(7)
 
 
 @_njit
+def tendon_stiffness(lm, l_mt, P, S, f, t_lo, t_hi, out):
+    """The tendons' stiffness dF/dl_mt (N/m) into ``out`` (n,), as ``HillMuscles.stiffness``:
+    normalised fiber lengths ``lm`` (n,), muscle-tendon lengths ``l_mt`` (n,) m, the tables of
+    :func:`muscle_step`; 0 where the command ``f`` (n,) N is within 1e-9 N of ``t_lo`` or
+    ``t_hi`` (n,) (pass an empty ``f`` for no such test)."""
+    toe_a = S[MS_TOE_A]
+    test = f.shape[0] == lm.shape[0]
+    for j in range(lm.shape[0]):
+        if test and (f[j] <= t_lo[j] + 1e-9 or f[j] >= t_hi[j] - 1e-9):
+            out[j] = 0.0
+            continue
+        s = math.sqrt(max(lm[j] * lm[j] - P[MP_H2, j], 1e-12))
+        e = (l_mt[j] - P[MP_LOPT, j] * s) / P[MP_LS, j] - 1.0
+        if e > P[MP_EPS_TOE, j]:
+            df = P[MP_K_LIN, j]
+        elif e > 0.0:
+            df = toe_a * P[MP_TOE_K, j] * math.exp(P[MP_TOE_K, j] * e)
+        else:
+            df = 0.0
+        out[j] = df * (P[MP_F0, j] / P[MP_LS, j])
+
+
+@_njit
 def _fv_value(v, af, c, flen, v_hi):
     """f_v at normalised velocity v (scalar), as ``muscle._fv_kernel``."""
     vc = min(max(v, -1.0), v_hi)

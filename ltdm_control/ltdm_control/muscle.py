@@ -503,6 +503,7 @@ def params_from_config(lengths_at=None, config: dict | str | Path | None = None)
 
 
 _WARM_LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dtype=float))
+_NO_COMMAND = np.zeros(0)  # HillMuscles.stiffness without a command: the kernel's "no test"
 
 
 class HillMuscles:
@@ -925,17 +926,33 @@ class HillMuscles:
         l_mt = self._ls + self._lopt
         scratch.reset(l_mt, 0.1)
         scratch.step(np.full(arm.N_MUSCLES, 0.1), l_mt, np.zeros(arm.N_MUSCLES), limits=_WARM_LIMITS)
+        scratch.stiffness(l_mt)  # its kernel too
 
-    def stiffness(self, l_mt) -> np.ndarray:
+    def stiffness(self, l_mt, command=None, limits=None) -> np.ndarray:
         """The tendon's stiffness dF/dl_mt (15,) N/m at ``l_mt`` (15,) m and the fiber length of
         the last step: the model's tension change per metre over times too short for the fiber
-        to move (the local term of ``ltdm_msgs_py.command``). 0 for a slack tendon."""
+        to move (the local term of ``ltdm_msgs_py.command``). 0 for a slack tendon, and, given
+        the ``command`` (15,) N sent and its ``limits`` (lo, hi) (15,) N each, 0 where it sits on
+        a limit (it cannot follow there)."""
         l_mt = self._check_lmt(l_mt)
+        if self._kernel_ready:
+            out = np.empty(arm.N_MUSCLES)
+            if command is None:
+                f, lo, hi = _NO_COMMAND, _NO_COMMAND, _NO_COMMAND
+            else:
+                f = np.ascontiguousarray(command, dtype=float)
+                lo, hi = (np.ascontiguousarray(x, dtype=float) for x in limits)
+            kernels.tendon_stiffness(self._lm, l_mt, self._k_table, self._k_scalars, f, lo, hi, out)
+            return out
         e = self._strain(self._lm, l_mt)
         # df_t with this model's constants: the toe's a k exp(k e), then the linear slope
         toe = (self._toe_a * self._toe_k) * np.exp(self._toe_k * np.clip(e, 0.0, self._eps_toe))
         df = np.where(e > self._eps_toe, self._k_lin, np.where(e > 0.0, toe, 0.0))
-        return df * (self._f0 / self._ls)
+        k = df * (self._f0 / self._ls)
+        if command is not None:
+            f = np.asarray(command, dtype=float)
+            k[(f <= limits[0] + 1e-9) | (f >= limits[1] - 1e-9)] = 0.0
+        return k
 
     def force_balance_residual(self, l_mt, lm_prev=None) -> np.ndarray:
         """Residual of the implicit step's force balance at the current state (/ F0), (15,).

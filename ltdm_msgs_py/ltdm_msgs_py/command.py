@@ -28,6 +28,7 @@ On the topic (std_msgs/Float64MultiArray): a plain command is 15 values, one dim
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -115,11 +116,15 @@ def local_tension(
     The correction is bounded by :data:`LOCAL_LIMIT`, the result by the cable limits. A
     non-finite measured length makes no correction for that muscle.
     """
-    d = stiffness * (now - length)
-    d = np.where(np.isfinite(d), d, 0.0)
-    np.clip(d, -LOCAL_LIMIT, LOCAL_LIMIT, out=d)
+    d = np.subtract(now, length)
+    d *= stiffness
+    if not math.isfinite(d.sum()):  # rare: a length not measured (or inf - inf)
+        d[~np.isfinite(d)] = 0.0
+    np.minimum(d, LOCAL_LIMIT, out=d)
+    np.maximum(d, -LOCAL_LIMIT, out=d)
     d += tension
-    return np.clip(d, arm.MIN_TENSION, arm.MAX_TENSION, out=d)
+    np.minimum(d, arm.MAX_TENSION, out=d)
+    return np.maximum(d, arm.MIN_TENSION, out=d)
 
 
 __all__ = [

@@ -15,6 +15,11 @@ ltdm_controller:
     use_sim_time: true    # the lock-step sim's /clock
     autostart: true       # start the experiment at the first measurement
     ee_source: topic      # the sim publishes the hand position
+    # The command's local term (ltdm_msgs_py.command) matters when commands come late; in
+    # lock-step each one is applied at the lengths it was computed at and the term changes
+    # nothing (the same numbers to the bit), so it is off here: ~40 us less per period.
+    # Set it true for the sim's realtime mode.
+    command_stiffness: false
     experiment:
       controller: ddilc
       iterations: 10
