@@ -226,6 +226,20 @@ def test_the_hill_models_stiffness_is_its_tendons_slope_at_the_fiber_length_of_t
     np.testing.assert_allclose(k, numeric, rtol=1e-5)
     assert np.all(k > 1e3) and np.all(k < command.MAX_STIFFNESS)
     assert np.all(mus.stiffness(l_mt - 0.05) == 0.0)  # slack tendons: no stiffness
+    # a command on a cable limit cannot follow: 0 there; the numpy reference says the same
+    f = LO + 5.0
+    f[3], f[5] = LO[3], HI[5]
+    on_limits = mus.stiffness(l_mt, f, (LO, HI))
+    assert on_limits[3] == on_limits[5] == 0.0 and np.array_equal(
+        np.delete(on_limits, [3, 5]), np.delete(k, [3, 5])
+    )
+    if mus.backend == "numba":
+        mus._kernel_ready = False  # the numpy path of the same model
+        try:
+            np.testing.assert_allclose(mus.stiffness(l_mt, f, (LO, HI)), on_limits, rtol=1e-13)
+            np.testing.assert_allclose(mus.stiffness(l_mt), k, rtol=1e-13)
+        finally:
+            mus._kernel_ready = True
 
 
 def test_the_sessions_sustained_tension_is_the_command_without_the_one_period_lead():
