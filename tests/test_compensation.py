@@ -96,6 +96,17 @@ def test_late_periods_advance_the_force_loop_model_and_the_filter_by_the_time_pa
     assert np.all(np.abs(held.motor_tension - c_sent) < np.abs(t0 - c_sent))
     held.hold(0)  # nothing
     np.testing.assert_allclose(held.motor_tension, stepped.motor_tension, rtol=1e-12)
+    # a receiver that sustains the command without its lead (the local term): toward the wanted
+    sus = Compensator(force_lag_tau=0.005)
+    sus.sustains = True
+    sus.reset(t0)
+    c_sent = sus.command(want)
+    before = sus.motor_tension.copy()
+    sus.hold(3)
+    np.testing.assert_allclose(
+        sus.motor_tension, before + (1 - (1 - sus.gain) ** 3) * (want - before), rtol=1e-12
+    )
+    assert not np.allclose(c_sent, want)  # (there was a lead to leave out)
     # the filter: a length moving at constant speed is followed exactly across a gap of 5
     f = Compensator(length_filter=0.02)
     v = 0.03 * rng.standard_normal(N)
@@ -104,6 +115,12 @@ def test_late_periods_advance_the_force_loop_model_and_the_filter_by_the_time_pa
     f.filter_lengths(l0 + v * DT, v)
     out = f.filter_lengths(l0 + 6 * v * DT, v, periods=5)
     np.testing.assert_allclose(out, l0 + 6 * v * DT, rtol=0, atol=1e-12)
+    # and a measured length off the integrated one is blended in as over 5 single periods
+    prev = out.copy()
+    off = l0 + 11 * v * DT + 1e-5
+    got = f.filter_lengths(off, v, periods=5)
+    integrated = prev + 0.5 * DT * 5 * (v + v)
+    np.testing.assert_allclose(got, integrated + (1 - (1 - f.blend) ** 5) * (off - integrated), rtol=1e-12)
 
 
 def test_length_filter_removes_quantisation_without_lag():

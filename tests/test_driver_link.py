@@ -134,8 +134,10 @@ def test_clean_run_at_1khz_without_loss(rig):
     s = core.stats()
     sent = s["tx_commands"] - start["tx_commands"]
     assert sent >= 0.8 * LONG_RUN_S * 1000, s  # the command stream held about 1 kHz
-    assert s["lost"] == 0 and s["rx_corrupt"] == 0 and s["rx_duplicate"] == 0 and s["rx_out_of_order"] == 0, s
-    assert s["rx_foreign_source"] == 0 and s["hub_restarts"] == 0
+    # counted from the start of the run: the rig's set-up (its one full garbage collection, with
+    # the link already streaming) is not under test, and a full suite's heap makes it long
+    for key in ("lost", "rx_corrupt", "rx_duplicate", "rx_out_of_order", "rx_foreign_source", "hub_restarts"):
+        assert s[key] - start[key] == 0, (key, s)
     assert s["success_rate"] > 0.99, s
     assert s["rtt_samples"] > 1000 and 0 < s["rtt_p50"] <= s["rtt_p99"] <= s["rtt_max"]
     got = check_hub_log(hub, core)

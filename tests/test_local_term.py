@@ -117,7 +117,10 @@ def test_the_sim_applies_the_term_at_its_lengths_exactly_when_in_time():
     np.testing.assert_allclose(m.tension, t, atol=1e-9)  # the motors' tension (no effects)
     # realtime: the first tick the tension, later ticks the sustained one plus the stiffness
     core.latch(t, time.monotonic(), local)
+    l1 = np.array(core.measurement.muscle_length)
     first = core.tick(time.monotonic())
+    corr1 = np.clip(5e4 * (l1 - l0), -command.LOCAL_LIMIT, command.LOCAL_LIMIT)
+    np.testing.assert_allclose(first.tension, np.clip(t + corr1, LO, HI), atol=1e-9)  # its tension
     later = core.tick(time.monotonic())
     corr = np.clip(5e4 * (np.asarray(first.muscle_length) - l0), -command.LOCAL_LIMIT, command.LOCAL_LIMIT)
     np.testing.assert_allclose(later.tension, np.clip(LO + 2.0 + corr, LO, HI), atol=1e-9)

@@ -344,3 +344,46 @@ def test_a_step_across_a_gap_fills_the_records_and_keeps_the_estimates():
         assert np.array_equal(core.step_across(14, 15, yd[15]), twin.step(15, yd[15]))
         cores.append(core)
     assert cores
+
+
+def test_a_trial_whose_measurements_stop_is_lost_and_repeated_not_learned_from(world):
+    """A gap of more than MAX_CATCH_UP periods mid-trial: abandoned (no update), said, repeated."""
+    from ltdm_control.session import MAX_CATCH_UP
+
+    model, traj = world
+    events = []
+    s = build_session(
+        {"experiment.iterations": 1, "experiment.return_mode": "reset"},
+        model=model,
+        trajectory=traj,
+        on_event=lambda k, p: events.append((k, p)),
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+    s.on_measurement(m)
+    m = plant.reset(s.q0, keep_time=True)
+    s.reset_done()
+    for _ in range(200):
+        m = plant.step(s.on_measurement(m))
+    assert s.phase == "running" and s.k == 0
+    u_f = s.controller.state_dict()["u_f"].copy()
+    f = s.on_measurement(m)
+    for _ in range(MAX_CATCH_UP + 2):  # the measurements stop; the plant holds the last command
+        m = plant.step(f)
+    s.on_measurement(m)
+    assert s.lost == 1 and s.k == 0 and not s.summaries  # not counted, not learned from
+    assert s.phase == "returning" and s.wants_reset  # back to the start, to repeat trial 0
+    warnings = [p for k, p in events if k == "warning"]
+    assert len(warnings) == 1 and "trial 0 abandoned" in warnings[0] and "repeated" in warnings[0]
+    assert np.array_equal(s.controller.state_dict()["u_f"], u_f)
+    # a gap of MAX_CATCH_UP samples or fewer is stepped across instead
+    m = plant.reset(s.q0, keep_time=True)
+    s.reset_done()
+    for _ in range(100):
+        m = plant.step(s.on_measurement(m))
+    f = s.on_measurement(m)
+    for _ in range(MAX_CATCH_UP):
+        m = plant.step(f)
+    s.on_measurement(m)
+    assert s.lost == 1 and s.phase == "running" and s.skipped == MAX_CATCH_UP - 1

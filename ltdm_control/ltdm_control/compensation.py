@@ -160,6 +160,10 @@ class Compensator:
         self.active = self.predict_time > 0 or self.force_lag_tau > 0 or self.length_filter > 0
         self.motor_tension: np.ndarray | None = None
         self._last_command: np.ndarray | None = None
+        self._last_wanted: np.ndarray | None = None
+        #: True when the receiver sustains a command without its lead after its first period
+        #: (the local term of ``ltdm_msgs_py.command``): :meth:`hold` then models that.
+        self.sustains = False
         self.length: np.ndarray | None = None
         self._v_prev: np.ndarray | None = None
 
@@ -191,6 +195,7 @@ class Compensator:
         t = self._check(motor_tension, "motor_tension")
         self.motor_tension = np.minimum(np.maximum(t, self.lower), self.upper)
         self._last_command = None
+        self._last_wanted = None
 
     def filter_lengths(self, l_mt: np.ndarray, v_mt: np.ndarray, periods: int = 1) -> np.ndarray:
         """The complementary filter's lengths ``l_hat`` (m), (n,), from measured ``l_mt`` (m), ``v_mt`` (m/s).
@@ -242,16 +247,19 @@ class Compensator:
         c = np.minimum(np.maximum(c, self.lower), self.upper)
         t_hat += self.gain * (c - t_hat)
         self._last_command = c
+        self._last_wanted = wanted
         return c
 
     def hold(self, periods: int) -> None:
         """The last command stayed on the cables ``periods`` (>= 0) periods more than modelled.
 
         After late control periods (no command sent meanwhile, the hub kept the last one): the
-        force-loop model moves on toward it, ``T <- T + (1 - (1 - g)^periods) (c - T)``.
+        force-loop model moves on toward it, ``T <- T + (1 - (1 - g)^periods) (c - T)``; with
+        :attr:`sustains`, toward the wanted tension (what the receiver applied after the
+        command's first period).
         """
         if periods <= 0 or self.force_lag_tau <= 0 or self.motor_tension is None:
             return
-        c = self._last_command
+        c = self._last_wanted if self.sustains else self._last_command
         if c is not None:
             self.motor_tension += (1.0 - (1.0 - self.gain) ** periods) * (c - self.motor_tension)

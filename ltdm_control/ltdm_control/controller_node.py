@@ -463,6 +463,8 @@ class ControllerCore:
         )
         self._fixed_trajectory = s.traj
         s.muscles = _ExcitationTap(s.muscles)
+        if s.compensator is not None:  # the receiver sustains each command without its lead
+            s.compensator.sustains = bool(self.values["command_stiffness"])
         return s
 
     # ----- events ---------------------------------------------------------------------------------------
@@ -486,6 +488,8 @@ class ControllerCore:
         elif kind == "error":
             self.log_error(payload)
             self.on_state(f"error: {payload}")
+        elif kind == "warning":
+            self.log_error(payload)
         if kind == "phase" and payload in ("done", "stopped"):
             self._close_recorder()
 

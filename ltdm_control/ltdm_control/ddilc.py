@@ -520,9 +520,10 @@ class DdilcCore:
 
         The feedback law runs through the missing samples on outputs interpolated linearly
         between y(i0) and ``y`` (m,) (m), so that its increments stay per-sample and its
-        records (the learning update's data) are filled; Phi and Xi are kept as they were
-        before the gap: the plant held u(i0) meanwhile, and the increments seen across the
-        gap are no input-output data of this law.
+        records (the learning update's data) are filled; Phi and Xi are updated along the way
+        (the law's steps use them) and then restored to what they were before the gap: the
+        plant held u(i0) meanwhile, and the increments seen across the gap are no
+        input-output data of this law.
         """
         g = i - i0
         if g <= 1 or i0 < 0:

@@ -44,13 +44,19 @@ quarter period of slack for a jittery clock) stands for ``g`` periods. The trial
 sample jumps ahead; the Hill model advances ``g`` steps (at most :data:`MAX_CATCH_UP`) and
 the compensator's models as many periods, so that the software muscles and the force-loop
 model keep the arm's time; the hold's path (between trials) is indexed by time too. The
-skipped samples have no measurement: the controller is told (``controller.skipped(i0, i1)``,
-DDILC interpolates its records across the gap for its learning update); their hand error is
+skipped samples have no measurement: the controller steps across them
+(``controller.step_across(i0, i, m)``; DDILC runs its feedback law through them on
+interpolated outputs, which also fills its records for the learning update); their hand error is
 left out of the trial's summary (``samples`` counts the measured ones) and they are not in
 the log. A caller with exact stamps (``ltdm run``, the lock-step sim) never skips, and its
 results are the same as with counted samples. A measurement stamped less than 0.75 periods
 after the previous one still takes the next sample (so a repeated stamp is a new period,
 as before).
+
+A gap of more than :data:`MAX_CATCH_UP` periods inside a trial (the measurements stopped: a
+stalled machine, a hub that fell silent) loses the trial: it is abandoned without a learning
+update (its records would be mostly interpolated), a ``"warning"`` event says why, and the
+arm returns to the start to repeat it.
 
 Events (``on_event(kind, payload)``): ``"phase"`` with the new phase name,
 ``"iteration"`` with the summary dict, ``"trial_start"`` with k, ``"error"``
@@ -82,7 +88,8 @@ _LIMITS = (np.array(arm.MIN_TENSION, dtype=float), np.array(arm.MAX_TENSION, dty
 CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
 
 #: Most control periods (1) one late measurement advances the Hill model and the compensator
-#: by: a longer gap (the driver has long since held its pretension) counts as this many.
+#: by: a longer gap (the driver has long since held its pretension) counts as this many. A
+#: trial whose measurements stop for longer is abandoned (no learning update) and repeated.
 MAX_CATCH_UP = 50
 
 #: Experiment-level parameters, shared by ``ltdm run`` and ``controller_node``.
@@ -209,6 +216,8 @@ class ExperimentSession:
         self.sample = -1
         #: Samples of the current (or last) trial that had no measurement (late periods).
         self.skipped = 0
+        #: Trials abandoned because their measurements stopped for over MAX_CATCH_UP periods.
+        self.lost = 0
         #: The last command's tension (15,) N without the compensator's one-period lead (the
         #: force-lag inverse): what to keep applying if no new command comes in time.
         self.sustained = np.array(arm.MIN_TENSION, dtype=float)
@@ -447,7 +456,7 @@ class ExperimentSession:
         self.controller.begin_trial(self.k, self.traj)
         self._set_phase("running")
         if self.recorder is not None and not self._record(self.recorder.begin_iteration, self.k, self._t0):
-            return self._tension(self._hold_step(m), m)
+            return self._tension(self._hold_step(m), m, self._periods)
         self._emit("trial_start", self.k)
         return self._run_step(m)
 
@@ -456,6 +465,8 @@ class ExperimentSession:
         # The sample by the stamp (module docs, "Late periods"); the next one at the earliest.
         j = int((float(m.t) - self._t0) * self._inv_dt + 0.25)
         if j > i and i > 0:
+            if j - i > MAX_CATCH_UP:
+                return self._lose_trial(m, j - i)
             j = min(j, self.n - 1)
             if j > i:
                 return self._late_run_step(m, j)
@@ -463,6 +474,18 @@ class ExperimentSession:
         u = self.controller.step(i, m)
         f = self._tension(u, m)
         return self._record_sample(i, m, u, f)
+
+    def _lose_trial(self, m: Any, gap: int) -> np.ndarray:
+        """The measurements stopped for ``gap`` samples mid-trial: abandon it, go back, repeat it."""
+        why = (
+            f"trial {self.k} abandoned at sample {self._i}: no measurement for {gap} samples "
+            f"({gap * self.dt * 1e3:.0f} ms); it is repeated, not learned from"
+        )
+        self._abandon_trial()
+        self.lost += 1
+        self._emit("warning", why)
+        self._begin_return()
+        return self._return_step(m)
 
     def _late_run_step(self, m: Any, j: int) -> np.ndarray:
         """Sample ``j`` after the samples ``_i .. j - 1`` went without a measurement."""
@@ -542,7 +565,7 @@ class ExperimentSession:
 
     def _learn_step(self, m: Any) -> np.ndarray:
         """One piece of a spread learning update; the arm holds meanwhile."""
-        f = self._tension(self._hold_step(m), m)
+        f = self._tension(self._hold_step(m), m, self._periods)
         pieces, summary = self._learning
         try:
             next(pieces)

@@ -162,7 +162,7 @@ class DriverCore:
         self.safety = Supervisor(c.safety, on_transition, on_event)
         self.on_state = on_state
         #: An in-process controller, or None: ``controller(state) -> (tensions (15,) N,
-        #: stiffness (15,) N/m or None, length (15,) m or None)`` or None (no new command),
+        #: ``ltdm_msgs_py.command.LocalTerm`` or None)`` or None (no new command),
         #: called in the cycle with its newest fresh :class:`ArmState`, its command validated
         #: and sent in the same cycle. Commands submitted from elsewhere (the topic) are
         #: refused while it is set. If it raises, the driver FAULTs with the reason.
@@ -283,20 +283,18 @@ class DriverCore:
             except Exception as exc2:  # noqa: BLE001 - nothing more to do; the hub's watchdog remains
                 self.safety.event(f"safe command after a failed cycle not sent: {exc2}", now)
 
-    def _ask_controller(self, state: ArmState, now: float) -> None:
-        """This cycle's command from the in-process controller (see :attr:`controller`)."""
+    def _ask_controller(self, controller: Callable[[ArmState], Any], state: ArmState, now: float) -> None:
+        """This cycle's command from the in-process ``controller`` (see :attr:`controller`)."""
         try:
-            out = self.controller(state)
+            out = controller(state)
+            if out is None:
+                return
+            tensions, local = out
+            self._submit(tensions, now, local)
+        except DriverError as exc:  # a refused command: counted; the last valid one stays
+            self.safety.event(f"in-process controller's command refused: {exc}", now)
         except Exception as exc:  # noqa: BLE001 - the controller is blind or broken: stop the arm
             self._callback_failed("in-process controller", exc, now)
-            return
-        if out is None:
-            return
-        tensions, local = out
-        try:
-            self._submit(tensions, now, local)
-        except DriverError as exc:
-            self.safety.event(f"in-process controller's command refused: {exc}", now)
 
     def _callback_failed(self, what: str, exc: Exception, now: float) -> None:
         """A callback of the owner raised: the owner is blind or deaf now, so FAULT with the reason."""
@@ -469,8 +467,9 @@ class DriverCore:
                     rate = self.success_rate()
                     if rate < floor:
                         sf.fault(f"command success rate {rate:.3f} below {floor:g}", now)
-            if fresh and self.controller is not None:
-                self._ask_controller(fresh[-1], now)
+            controller = self.controller  # read once: another thread may detach it meanwhile
+            if fresh and controller is not None:
+                self._ask_controller(controller, fresh[-1], now)
             self._watchdogs(now)
             self._transmit(now)
         if self.on_state is not None:

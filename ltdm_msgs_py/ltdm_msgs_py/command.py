@@ -18,8 +18,10 @@ at every step. ``T0`` is the command's ``tension`` in the first cycle that sends
 meant for one cycle (``ltdm_control.compensation``'s force-lag inverse pushes the motor's
 force loop for one period), and held for several it overshoots (offline, DDILC on the
 prototype preset with 10 % late periods: 25, 7, 44, 37, 27, 89 mm with the lead held, 28,
-9, 6, 3, 3 mm without). While the command is fresh, ``l == l0`` and ``T == tension``
-exactly. A command without the term is a plain tension command, held as it is.
+9, 6, 3, 3 mm without). Applied in the cycle it was computed for (the lock-step sim, the
+driver's in-process controller), ``l == l0`` and ``T == tension`` exactly; over the topics the
+first cycle already corrects for what moved since the measurement. A command without the term
+is a plain tension command, held as it is.
 
 On the topic (std_msgs/Float64MultiArray): a plain command is 15 values, one dim
 ("muscles", 15, 15); a command with the term is 60 values, two dims ("field", 4, 60) and
