@@ -1,7 +1,8 @@
 """DriverCore: the UDP link and the safety layer combined; what the driver node wraps.
 
-One control cycle (:meth:`DriverCore.step`, run at ``rate_hz`` by
-:meth:`DriverCore.start` in a background thread, or called by the owner):
+One control cycle (:meth:`DriverCore.step`, run by :meth:`DriverCore.start` in a background
+thread as each of the hub's datagrams arrives, at most every half period, and one period after
+the last cycle while the hub is silent; or called by the owner):
 
 1. read every datagram waiting (:class:`~ltdm_driver.link.UdpLink` filters
    source, CRC, session and sequence);
@@ -257,20 +258,31 @@ class DriverCore:
         self.close()
 
     def _loop(self) -> None:
+        # A cycle runs as soon as the hub's datagram arrives (at most once per half period),
+        # or one period after the previous cycle if none came: locked to the hub's cycle, the
+        # command goes out right after the state it answers instead of up to a period later
+        # (a free-running timer drifts against the hub's clock, and the loop's latency with it).
+        period = self.period
         next_t = time.monotonic()
+        last = -math.inf
         while self._running.is_set():
             now = time.monotonic()
+            early = last + 0.5 * period
             if next_t > now:
-                time.sleep(next_t - now)
-                now = time.monotonic()
+                if now < early:
+                    time.sleep(early - now)
+                    now = time.monotonic()
+                if next_t > now:
+                    self.link.wait(next_t - now)
+                    now = time.monotonic()
             try:
                 self.step(now)
             except Exception as exc:  # noqa: BLE001 - the loop must outlive a failed cycle, safely
                 self._cycle_failed(exc, now)
-            next_t += self.period
-            if now - next_t > 5 * self.period:
+            last = now
+            if now - next_t > 5 * period:
                 self.counters["overruns"] += 1
-                next_t = now + self.period
+            next_t = now + period
 
     def _cycle_failed(self, exc: Exception, now: float) -> None:
         """A cycle raised: FAULT with the reason, and a safe command (pretension) at once."""

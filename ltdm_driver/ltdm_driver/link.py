@@ -15,6 +15,7 @@ from what this returns. Times are ``time.monotonic()`` seconds.
 
 from __future__ import annotations
 
+import select
 import socket
 from dataclasses import dataclass
 
@@ -122,6 +123,17 @@ class UdpLink:
     @property
     def is_open(self) -> bool:
         return self._sock is not None
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a datagram; True if one is waiting (False if closed)."""
+        sock = self._sock
+        if sock is None:
+            return False
+        try:
+            readable, _, _ = select.select([sock], [], [], max(timeout, 0.0))
+        except (OSError, ValueError):  # closed meanwhile by another thread
+            return False
+        return bool(readable)
 
     @property
     def local_address(self) -> tuple[str, int]:

@@ -18,8 +18,10 @@ DRIVER_PARAMS = ParamSet(
         Param("hub_port", "int", 47100, "UDP port of the hub", min=1, max=65535, read_only=True),
         Param("bind_host", "string", "127.0.0.1", "local address of the driver's UDP socket", read_only=True),
         Param("bind_port", "int", 0, "local UDP port (0: ephemeral)", min=0, max=65535, read_only=True),
-        Param("rate_hz", "double", arm.CONTROL_RATE, "command rate to the hub (Hz)", min=1.0, max=1000.0,
-              read_only=True),
+        Param("rate_hz", "double", arm.CONTROL_RATE,
+              "cycle rate (Hz) while the hub is silent; a cycle also runs as each of the hub's "
+              "datagrams arrives (at most at twice this rate), so it follows the hub's clock",
+              min=1.0, max=1000.0, read_only=True),
         Param("hello_interval_s", "double", 0.1, "HELLO period while no hub session is open (s)",
               min=0.001, max=10.0, read_only=True),
         Param("late_after_s", "double", 0.005, "a feedback gap longer than this counts as late (s)",
