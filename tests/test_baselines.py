@@ -122,3 +122,36 @@ def test_bad_baseline_parameters_raise():
         PTypeIlc({"pilc.gamma": 1.0})
     with pytest.raises(ControlError):
         PTypeIlc().begin_trial(0, SimpleNamespace(t=np.arange(5), dt=DT, y=np.zeros((5, 3))))
+
+
+def test_pid_and_cmc_step_across_late_periods(sim):
+    """After samples without a measurement: the PID integrates the time that passed; CMC
+    recomputes at once if the skipped samples held one of its recompute samples."""
+    plant, mp = sim
+    q0 = np.array(arm.JOINT_MID)
+    traj = _hold_traj(plant, q0, 0.2)
+    m = plant.reset(q0 + 0.01)
+    twins = []
+    for _ in range(2):
+        muscles = HillMuscles(mp, DT)
+        muscles.reset(m.muscle_length, 0.1)
+        pid = NonlinearPid(muscles=muscles, moment_arms=plant.moment_arms_at)
+        pid.begin_trial(0, traj)
+        pid.step(0, m)
+        twins.append(pid)
+    before = twins[0].integ.copy()
+    twins[0].step(1, m)
+    one = twins[0].integ - before
+    twins[1].step_across(0, 5, m)  # 4 samples went without a measurement
+    np.testing.assert_allclose(twins[1].integ - before, 5 * one, rtol=1e-9)
+    cmc = Cmc(muscles=HillMuscles(mp, DT), model=plant.model, moment_arms=plant.moment_arms_at)
+    cmc.muscles.reset(m.muscle_length, 0.1)
+    cmc.begin_trial(0, traj)
+    every = cmc.every
+    u0 = cmc.step(1, m).copy()
+    calls = []
+    orig = cmc.static_optimisation
+    cmc.static_optimisation = lambda *a: calls.append(1) or orig(*a)
+    assert np.array_equal(cmc.step_across(1, every - 1, m), u0) and not calls  # no boundary skipped
+    cmc.step_across(every - 1, every + 1, m)  # sample `every` (a recompute) was skipped
+    assert calls == [1]

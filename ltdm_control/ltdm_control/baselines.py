@@ -96,9 +96,20 @@ class NonlinearPid(Controller):
         p = self.p
         e = self.qd[i] - q
         fe = fal(e, p["alpha"], p["delta"]) * self._scale
-        self.integ = np.clip(self.integ + p["ki"] * fe * self.dt, -p["i_limit"], p["i_limit"])
+        dt = self.dt * self._periods  # the time since the previous step (> dt after late periods)
+        self.integ = np.clip(self.integ + p["ki"] * fe * dt, -p["i_limit"], p["i_limit"])
         tau = p["kp"] * fe + self.integ + p["kd"] * (self.qd_dot[i] - qdot)
         return np.clip(tau, -p["tau_limit"], p["tau_limit"])
+
+    _periods = 1
+
+    def step_across(self, i0: int, i: int, measurement: Any) -> np.ndarray:
+        """:meth:`step` at sample ``i``; the integrator integrates the ``i - i0`` periods since ``i0``."""
+        self._periods = max(i - i0, 1)
+        try:
+            return self.step(i, measurement)
+        finally:
+            self._periods = 1
 
     def step(self, i: int, measurement: Any) -> np.ndarray:
         q = np.asarray(measurement.q)
@@ -184,6 +195,12 @@ class Cmc(Controller):
         res = lsq_linear(A_aug, b_aug, bounds=(self.p["u_floor"], 1.0), method="bvls")
         self.residual = float(np.linalg.norm(A @ res.x - b))
         return res.x
+
+    def step_across(self, i0: int, i: int, measurement: Any) -> np.ndarray:
+        """:meth:`step` at sample ``i``; if the samples skipped since ``i0`` held a recompute, now."""
+        if i // self.every != i0 // self.every:
+            self.u = None
+        return self.step(i, measurement)
 
     def step(self, i: int, measurement: Any) -> np.ndarray:
         if self.u is None or i % self.every == 0:
