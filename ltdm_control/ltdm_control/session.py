@@ -92,6 +92,13 @@ CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
 #: trial whose measurements stop for longer is abandoned (no learning update) and repeated.
 MAX_CATCH_UP = 50
 
+
+def _periods_since(t: float, t0: float, inv_dt: float) -> int:
+    """Whole control periods from stamp ``t0`` to stamp ``t`` (s), ``inv_dt`` periods per second:
+    a quarter period of slack for a jittery clock (0.75 periods still count as one)."""
+    return int((t - t0) * inv_dt + 0.25)
+
+
 #: Experiment-level parameters, shared by ``ltdm run`` and ``controller_node``.
 EXPERIMENT_PARAMS = ParamSet(
     (
@@ -354,42 +361,36 @@ class ExperimentSession:
     def _hold_step(self, m: Any) -> np.ndarray:
         # The path's sample by the stamp: late periods skip samples, they do not slow the move.
         i = self._hold_i
-        j = int((float(m.t) - self._hold_t0) * self._inv_dt + 0.25)
+        j = _periods_since(float(m.t), self._hold_t0, self._inv_dt)
         if j > i:
             i = j
         self._hold_i = i + 1
         return self.hold.step(min(i, len(self._hold_path) - 1), m)
 
     def _tension(self, u: np.ndarray, m: Any, periods: int = 1) -> np.ndarray:
-        """The Hill model's tensions (15,) N for excitations ``u`` over ``periods`` control periods."""
-        if self.compensator is not None:
-            return self._compensated_tension(u, m, periods)
-        if not self._muscles_started:
-            self.muscles.reset(m.muscle_length, u)
-            self._muscles_started = True
-        elif periods > 1:  # late: the software muscles catch up with the arm's time first
-            for _ in range(min(periods, MAX_CATCH_UP) - 1):
-                self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
-        f = self.sustained = self.muscles.step(u, m.muscle_length, m.muscle_velocity, limits=_LIMITS)
-        return f
+        """The command (15,) N for excitations ``u`` over ``periods`` control periods.
 
-    def _compensated_tension(self, u: np.ndarray, m: Any, periods: int = 1) -> np.ndarray:
-        # The Hill model at the lengths predicted over the command latency, then
-        # the command that makes the (modelled) motor force loop deliver its tension.
+        The Hill model at the measured lengths or, with a compensator, at the lengths
+        predicted over the command latency, then the command that makes the (modelled) motor
+        force loop deliver its tension. After late periods the software muscles and the
+        force-loop model catch up with the arm's time first.
+        """
         comp = self.compensator
         v = m.muscle_velocity
-        l_mt = comp.lengths(m.muscle_length, v)
+        l_mt = m.muscle_length if comp is None else comp.lengths(m.muscle_length, v)
         if not self._muscles_started:
             self.muscles.reset(l_mt, u)
-            comp.reset(m.tension)
+            if comp is not None:
+                comp.reset(m.tension)
             self._muscles_started = True
-        elif periods > 1:  # late: the muscles and the force-loop model catch up first
+        elif periods > 1:
             extra = min(periods, MAX_CATCH_UP) - 1
             for _ in range(extra):
                 self.muscles.step(u, l_mt, v, limits=_LIMITS)
-            comp.hold(extra)
-        wanted = self.sustained = self.muscles.step(u, l_mt, v, limits=_LIMITS)
-        return comp.command(wanted)
+            if comp is not None:
+                comp.hold(extra)
+        f = self.sustained = self.muscles.step(u, l_mt, v, limits=_LIMITS)
+        return f if comp is None else comp.command(f)
 
     def on_measurement(self, m: Any) -> np.ndarray:
         """Advance one control period: the tension command (15,) N for measurement ``m``.
@@ -401,10 +402,8 @@ class ExperimentSession:
         prev = self._t_last
         self._t_last = t
         periods = 1
-        if prev is not None:
-            g = (t - prev) * self._inv_dt
-            if g >= 1.75:  # late periods (a quarter period of slack for a jittery clock)
-                periods = min(int(g + 0.25), MAX_CATCH_UP)
+        if prev is not None:  # more than one after late periods
+            periods = min(max(_periods_since(t, prev, self._inv_dt), 1), MAX_CATCH_UP)
         self._periods = periods
         if self._filter:
             m = _FilteredMeasurement(
@@ -463,7 +462,7 @@ class ExperimentSession:
     def _run_step(self, m: Any) -> np.ndarray:
         i = self._i
         # The sample by the stamp (module docs, "Late periods"); the next one at the earliest.
-        j = int((float(m.t) - self._t0) * self._inv_dt + 0.25)
+        j = _periods_since(float(m.t), self._t0, self._inv_dt)
         if j > i and i > 0:
             if j - i > MAX_CATCH_UP:
                 return self._lose_trial(m, j - i)
