@@ -222,8 +222,24 @@ def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
     assert len(log.complete_trials()) >= 1
 
 
+@pytest.fixture
+def frozen_heap():
+    """As ``ltdm up`` does before it spins (``freeze_startup_heap``), here before the hub starts:
+    a full garbage collection of the suite's heap (the tests before this one) holds the GIL for
+    hundreds of ms, the driver's queued feedback is then stale, and it faults for silence."""
+    import gc
+
+    from ltdm_msgs_py.ros import freeze_startup_heap
+
+    freeze_startup_heap()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 @pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
-def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path, direct):
+def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path, direct, frozen_heap):
     """``ltdm up arm``: by default the controller commands the driver from the driver's cycle
     (no DDS in the loop); ``--via-topics`` over the state and command topics."""
     from ltdm_driver.safety import State
@@ -267,7 +283,7 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
         hub.stop()
 
 
-def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ros_context):
+def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ros_context, frozen_heap):
     """--enable enables once, at the first feedback; after an e-stop that came first, the
     operator's reset leads back to CONNECTED, never straight to ENABLED."""
     from ltdm_driver.safety import State
