@@ -7,7 +7,11 @@ Prints (no absolute pass/fail; ratios are to a baseline measured in the same run
   bare ``struct.pack``/``unpack`` of the same bytes (the floor any codec pays);
 * round trip (s) p50 / p99 / max at each rate, with the hub emulator on the real
   ArmPlant, and the highest rate held without loss (no lost feedback and every
-  command arrived).
+  command arrived);
+* answer delay at each rate, as fractions of the hub's period: an in-process controller
+  (``ltdm_sim.hub_emulator.AnswerProbe``) answers each state, and the hub's logs say how long
+  after each feedback left its answer arrived (p50, p99, and the share answered within one
+  period, i.e. in time for the hub's next cycle).
 
 The 60 s clean-run test: ``LTDM_LONG_RUN=60 pytest tests/test_driver_link.py -k clean``.
 """
@@ -106,6 +110,40 @@ def bench_rtt(rate: float, seconds: float) -> dict:
     return s
 
 
+def bench_answer(rate: float, seconds: float) -> np.ndarray:
+    """Answer delays (s), shape (n,), of an in-process controller at ``rate`` Hz."""
+    from ltdm_driver.core import DriverConfig, DriverCore
+    from ltdm_driver.safety import SafetyConfig, State
+    from ltdm_sim.hub_emulator import AnswerProbe, HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(rate_hz=rate)).start()
+    probe = AnswerProbe(1.0 / rate)
+    core = DriverCore(
+        DriverConfig(
+            hub_port=hub.address[1],
+            rate_hz=rate,
+            safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
+        )
+    )
+    core.controller = probe
+    core.start()
+    try:
+        deadline = time.monotonic() + 10
+        while core.state is not State.CONNECTED and time.monotonic() < deadline:
+            time.sleep(0.01)
+        while core.latest is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        ok, why = core.enable(True)
+        if not ok:
+            raise SystemExit(f"bench_answer: the driver did not enable: {why}")
+        since = time.monotonic() + 0.2
+        time.sleep(seconds + 0.2)
+    finally:
+        core.close()
+        hub.stop()
+    return probe.delays(hub, since)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=10.0, help="duration of each round-trip run (s)")
@@ -127,6 +165,13 @@ def main() -> None:
         if ok:
             best = rate
     print(f"highest rate held without loss: {best if best else 'none'} Hz")
+    for rate in sorted(float(r) for r in ns.rates.split(",")):
+        d = bench_answer(rate, ns.seconds) * rate
+        print(
+            f"rate {rate:6.0f} Hz: answer delay p50 {np.percentile(d, 50):.2f}, "
+            f"p99 {np.percentile(d, 99):.2f} periods; answered within one period "
+            f"{np.mean(d < 1.0) * 100:.1f} % ({d.size} feedbacks)"
+        )
 
 
 if __name__ == "__main__":

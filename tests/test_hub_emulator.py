@@ -336,7 +336,7 @@ def test_fault_injection_is_deterministic_for_a_seed():
     def run(seed):
         h = HubEmulator(StandInPlant(), HubConfig(seed=seed))
         out = []
-        h._send = lambda data, addr, sock=None: out.append(data)
+        h._send = lambda data, addr, sock=None, hub_ns=None: out.append(data)
         h.set_faults(drop=0.3, corrupt=0.2, duplicate=0.2, reorder=0.2)
         for k in range(300):
             h._emit(k.to_bytes(4, "little") * 4, ("127.0.0.1", 9))

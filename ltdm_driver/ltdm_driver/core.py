@@ -1,8 +1,8 @@
 """DriverCore: the UDP link and the safety layer combined; what the driver node wraps.
 
 One control cycle (:meth:`DriverCore.step`, run by :meth:`DriverCore.start` in a background
-thread as each of the hub's datagrams arrives, at most every half period, and one period after
-the last cycle while the hub is silent; or called by the owner):
+thread as each of the hub's datagrams arrives, at most every half period; while the hub is
+silent, every period from 1.5 periods after the last feedback's cycle; or called by the owner):
 
 1. read every datagram waiting (:class:`~ltdm_driver.link.UdpLink` filters
    source, CRC, session and sequence);
@@ -275,10 +275,14 @@ class DriverCore:
         self.close()
 
     def _loop(self) -> None:
-        # A cycle runs as soon as the hub's datagram arrives (at most once per half period),
-        # or one period after the previous cycle if none came: locked to the hub's cycle, the
-        # command goes out right after the state it answers instead of up to a period later
-        # (a free-running timer drifts against the hub's clock, and the loop's latency with it).
+        # A cycle runs as soon as the hub's datagram arrives (at most once per half period):
+        # locked to the hub's cycle, the command goes out right after the state it answers
+        # instead of up to a period later (a free-running timer drifts against the hub's
+        # clock, and the loop's latency with it). If none came, a cycle runs anyway, every
+        # period, starting 1.5 periods after the last cycle that had a feedback: a feedback
+        # that arrives a little later than one period after the previous one (jitter) is
+        # answered when it arrives, not half a period later behind a cycle that had nothing
+        # new to answer.
         period = self.period
         next_t = time.monotonic()
         last = -math.inf
@@ -299,7 +303,7 @@ class DriverCore:
             last = now
             if now - next_t > 5 * period:
                 self.counters["overruns"] += 1
-            next_t = now + period
+            next_t = now + (1.5 * period if self._took_feedback else period)
 
     def _cycle_failed(self, exc: Exception, now: float) -> None:
         """A cycle raised: FAULT with the reason, and a safe command (pretension) at once."""
@@ -486,6 +490,7 @@ class DriverCore:
                 self.link.dissociate()
                 sf.fault(f"hub restarted (session {old:#x} -> {foreign[-1]:#x})", now)
                 self._last_hello = -math.inf  # say HELLO at once
+            self._took_feedback = n_fb > 0
             if n_fb:
                 if self.link.worst_gap >= sf.config.max_consecutive_lost:
                     sf.fault(f"{self.link.worst_gap} consecutive feedback packets lost", now)
@@ -521,6 +526,7 @@ class DriverCore:
         return self.latest
 
     _late_seen = 0
+    _took_feedback = False  #: whether the latest cycle took a feedback (the loop's timing)
 
     def _late_delta(self) -> int:
         d = self.link.stats.late - self._late_seen

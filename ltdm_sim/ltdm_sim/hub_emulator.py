@@ -228,6 +228,9 @@ class HubEmulator:
         self.received: deque[ReceivedCommand] = deque(maxlen=self.config.log_size)
         #: tensions (N, shape (15,)) applied in each cycle, newest last (bounded like ``received``).
         self.applied: deque[tuple[float, np.ndarray]] = deque(maxlen=self.config.log_size)
+        #: each FEEDBACK datagram as it left (after any injected delay): (time.monotonic s, its
+        #: hub time ns), newest last (bounded like ``received``; duplicates appear twice).
+        self.sent_feedback: deque[tuple[float, int]] = deque(maxlen=self.config.log_size)
         self._sock: socket.socket | None = None
         self._spoof_sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -478,7 +481,7 @@ class HubEmulator:
         if self._client is None:
             return
         fb = self._feedback(m, status, cmd)
-        self._emit(fb.encode(), self._client)
+        self._emit(fb.encode(), self._client, fb.hub_time_ns)
         self.counters.tx_feedback += 1
         f = self._faults
         if f.spoof and self._rng.random() < f.spoof:
@@ -523,7 +526,8 @@ class HubEmulator:
 
     # ----- fault-injecting transmit path --------------------------------------------------------------
 
-    def _emit(self, data: bytes, addr) -> None:
+    def _emit(self, data: bytes, addr, hub_ns: int | None = None) -> None:
+        """Send ``data`` through the injected faults; ``hub_ns``: a feedback's hub time (ns)."""
         f = self._faults
         rng = self._rng
         if f.silent:
@@ -545,31 +549,93 @@ class HubEmulator:
         if f.delay and rng.random() < f.delay:
             self.counters.tx_delayed += 1
             for _ in range(copies):
-                heapq.heappush(self._delayed, (time.monotonic() + f.delay_s, rng.random(), data, addr))
+                heapq.heappush(
+                    self._delayed, (time.monotonic() + f.delay_s, rng.random(), data, addr, hub_ns)
+                )
             return
         if f.reorder and self._held is None and rng.random() < f.reorder:
             self.counters.tx_reordered += 1
-            self._held = (data, addr, copies)
+            self._held = (data, addr, copies, hub_ns)
             return
         for _ in range(copies):
-            self._send(data, addr)
+            self._send(data, addr, hub_ns=hub_ns)
         if self._held is not None:
             held, self._held = self._held, None
             for _ in range(held[2]):
-                self._send(held[0], held[1])
+                self._send(held[0], held[1], hub_ns=held[3])
 
     def _flush_delayed(self) -> None:
         now = time.monotonic()
         while self._delayed and self._delayed[0][0] <= now:
-            _, _, data, addr = heapq.heappop(self._delayed)
+            _, _, data, addr, hub_ns = heapq.heappop(self._delayed)
             if not self._faults.silent:
-                self._send(data, addr)
+                self._send(data, addr, hub_ns=hub_ns)
 
-    def _send(self, data: bytes, addr, sock: socket.socket | None = None) -> None:
+    def _send(self, data: bytes, addr, sock: socket.socket | None = None, hub_ns: int | None = None) -> None:
         try:
             (sock or self._sock).sendto(data, addr)
         except OSError:
-            pass  # a full buffer or a closed peer: a lost datagram, as on a real link
+            return  # a full buffer or a closed peer: a lost datagram, as on a real link
+        if hub_ns is not None:
+            self.sent_feedback.append((time.monotonic(), hub_ns))
+
+
+class AnswerProbe:
+    """An in-process controller for timing studies of a driver against this emulator.
+
+    Called with a state (anything with ``t``, the hub time in s), it returns constant
+    tensions (15,) N except channel 0, which says the hub period of the state it answers
+    (``modulo`` periods apart, ``step`` N per period), and no local term: the
+    ``(tensions, local)`` pair ``ltdm_driver.core.DriverCore.controller`` returns. With the
+    emulator's logs (:attr:`HubEmulator.sent_feedback`, :attr:`HubEmulator.received`),
+    :meth:`delays` then says, for each feedback, how long after it left the command that
+    answers it arrived.
+
+    Args:
+        period: the hub's period (s).
+        modulo: how many periods the code tells apart (a wait longer than this is misread).
+        step: tension (N) per period of the code; the code rides ``2 N`` above the pretension.
+    """
+
+    def __init__(self, period: float, modulo: int = 50, step: float = 0.02) -> None:
+        if not (period > 0 and modulo >= 2 and step > 0):
+            raise HubError(f"AnswerProbe: period {period} s, modulo {modulo}, step {step} N")
+        self.period, self.modulo, self.step = float(period), int(modulo), float(step)
+        self._base = np.array(arm.MIN_TENSION) + 2.0
+        if np.any(self._base + step * modulo > arm.MAX_TENSION):
+            raise HubError("AnswerProbe: the code does not fit under MAX_TENSION")
+
+    def _code(self, t: float) -> int:
+        return round(t / self.period) % self.modulo
+
+    def __call__(self, state) -> tuple[np.ndarray, None]:
+        tensions = self._base.copy()
+        tensions[0] += self.step * self._code(state.t)
+        return tensions, None
+
+    def delays(self, hub: HubEmulator, since: float = -math.inf) -> np.ndarray:
+        """Answer delays (s), shape (n,): for each feedback that left after ``since``
+        (``time.monotonic``) and was answered, the first answering command's arrival at the hub
+        minus the feedback's departure. Feedbacks not (yet) answered are left out."""
+        left: dict[int, list[float]] = {}
+        for t, hub_ns in list(hub.sent_feedback):
+            if t >= since:
+                left.setdefault(self._code(hub_ns * 1e-9), []).append(t)
+        out = []
+        answered = set()
+        for rc in list(hub.received):
+            if rc.t < since or not rc.accepted:
+                continue
+            x = (rc.command.tensions[0] - self._base[0]) / self.step
+            if not -0.5 < x < self.modulo - 0.5:
+                continue  # not the probe's command (the pretension of a disabled driver)
+            code = round(x) % self.modulo
+            sent = [t for t in left.get(code, ()) if t <= rc.t]
+            if not sent or (code, sent[-1]) in answered:
+                continue  # a repeat of an answered state (a cycle without a new feedback)
+            answered.add((code, sent[-1]))
+            out.append(rc.t - sent[-1])
+        return np.array(out)
 
 
 def emulator_plant(rate_hz: float, effects: str = "none", seed: int = 0) -> Any:
