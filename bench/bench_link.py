@@ -85,6 +85,7 @@ def bench_rtt(rate: float, seconds: float) -> dict:
         DriverConfig(
             hub_port=hub.address[1],
             rate_hz=rate,
+            late_after_s=max(0.005, 2.5 / rate),
             safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
         )
     ).start()
@@ -122,6 +123,7 @@ def bench_answer(rate: float, seconds: float) -> np.ndarray:
         DriverConfig(
             hub_port=hub.address[1],
             rate_hz=rate,
+            late_after_s=max(0.005, 2.5 / rate),
             safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
         )
     )

@@ -59,15 +59,29 @@ class RawHub:
         self._seq = (s + 1) & 0xFFFFFFFF
         return s
 
-    def ack(self, host_session: int, session: int | None = None) -> None:
+    def ack(
+        self, host_session: int, session: int | None = None, *, version: int = 1, rate_hz: int = 1000
+    ) -> None:
         s = self.session if session is None else session
-        self.sock.sendto(wire.HelloAck(s, self._seqno(), 0, 1, host_session, "raw hub").encode(), self.peer)
+        ack = wire.HelloAck(s, self._seqno(), 0, version, host_session, "raw hub", rate_hz=rate_hz)
+        self.sock.sendto(ack.encode(), self.peer)
 
-    def feedback(self, *, tension=None, status: int = 0, command_seq: int = NO_ECHO) -> None:
+    def feedback(
+        self,
+        *,
+        tension=None,
+        status: int = 0,
+        command_seq: int = NO_ECHO,
+        motor_pos=None,
+        motor_vel=None,
+        joint_vel=None,
+    ) -> None:
         fb = wire.Feedback(
             self.session, self._seqno(), command_seq, status, 0, 0, 0,
             np.array(arm.MIN_TENSION) if tension is None else np.asarray(tension, float),
-            np.zeros(15), np.zeros(15), np.array(arm.JOINT_MID), np.zeros(7), [0] * 15,
+            np.zeros(15) if motor_pos is None else motor_pos,
+            np.zeros(15) if motor_vel is None else motor_vel,
+            np.array(arm.JOINT_MID), np.zeros(7) if joint_vel is None else joint_vel, [0] * 15,
         )  # fmt: skip
         self.sock.sendto(fb.encode(), self.peer)
 
@@ -463,3 +477,137 @@ def test_safety_events_reach_the_owner_and_the_stats(raw):
     step_until(core, lambda: bool(seen), now)
     assert "e-stop reset refused" in seen[-1] and core.stats()["last_event"] == seen[-1]
     assert core.state is State.ESTOP
+
+
+def test_the_enable_guard_still_works_after_the_command_numbers_wrap(raw):
+    """Once the hub has echoed an enabled command, the guard no longer compares sequence numbers:
+    after 2**31 commands (25 days at 1 kHz) it would otherwise take every echo for an old one."""
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core._enable_confirmed, now)
+    core._seq = (core._seq + 2**31 + 10) & 0xFFFFFFFF  # 25 days of commands later
+    now += 0.001
+    core.step(now)
+    latest = commands(hub.receive())[-1]
+    hub.feedback(status=wire.STATUS_COMMAND_TIMEOUT | wire.STATUS_COMMAND_REJECTED, command_seq=latest.seq)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT and "does not apply" in core.safety.fault_reason
+
+
+def test_a_hub_that_stays_enabled_after_the_disable_faults(raw):
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core._enable_confirmed, now)
+    assert core.enable(False, now) == (True, "disabled")
+    now += 0.001
+    core.step(now)
+    stop = [c for c in commands(hub.receive()) if not c.flags & wire.FLAG_ENABLE][-1]
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=(stop.seq - 1) & 0xFFFFFFFF)  # still on the old one
+    now = step_until(core, lambda: core.latest.command_seq != cmd.seq, now)
+    assert core.state is State.CONNECTED  # that was right: the stop had not reached the hub yet
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=stop.seq)
+    now = step_until(core, lambda: core.state is not State.CONNECTED, now)
+    assert core.state is State.FAULT and "does not stop applying setpoints" in core.safety.fault_reason
+
+
+def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
+    hub, core, now = raw
+    seen = []
+    core.safety.on_event = lambda t, text: seen.append(text)
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    core.estop("operator", now)
+    estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][0]
+    hub.feedback(status=0, command_seq=estop.seq)  # echoed, yet no STATUS_ESTOP
+    step_until(core, lambda: any("does not report its e-stop latched" in t for t in seen), now)
+    ok, why = core.reset(now)
+    assert not ok and "has not reported it latched" in why and core.state is State.ESTOP
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)  # the hub latches after all
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    assert core.reset(now)[0]
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "why"),
+    [
+        ("motor_pos", -1e4, "muscle length of"),
+        ("motor_vel", 1e6, "muscle velocity of"),
+        ("joint_vel", 1e3, "joint velocity of"),
+    ],
+)
+def test_absurd_encoder_values_fault_before_the_local_term_uses_them(raw, field, value, why):
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now)[0]
+    n = 7 if field == "joint_vel" else 15
+    bad = np.zeros(n)
+    bad[2] = value
+    hub.feedback(**{field: bad})
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT and why in core.safety.fault_reason, core.safety.fault_reason
+    assert not core.reset(now)[0]  # the latest feedback still says so
+
+
+def test_a_hub_at_another_rate_is_refused_with_the_rates():
+    hub = RawHub()
+    core = DriverCore(DriverConfig(hub_port=hub.port))
+    core.open()
+    try:
+        core.step(100.0)
+        (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
+        hub.ack(hello.session, rate_hz=100)
+        step_until(core, lambda: core.state is not State.DISCONNECTED, 100.0)
+        assert core.state is State.FAULT
+        assert "runs at 100 Hz, the driver is set for rate_hz=1000 Hz" in core.safety.fault_reason
+    finally:
+        core.close()
+        hub.close()
+
+
+def test_a_hub_without_a_common_protocol_version_is_said_once():
+    hub = RawHub()
+    core = DriverCore(DriverConfig(hub_port=hub.port, hello_interval_s=0.001))
+    seen = []
+    core.safety.on_event = lambda t, text: seen.append(text)
+    core.open()
+    try:
+        now = 100.0
+        for _ in range(3):
+            now += 0.01
+            core.step(now)
+            (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)][-1:]
+            hub.ack(hello.session, version=0)
+            select.select([core.link.fileno()], [], [], 5.0)
+        core.step(now + 0.001)
+        assert core.state is State.DISCONNECTED
+        said = "hub 'raw hub' shares no protocol version with this driver (speaks [1]; the hub answered"
+        assert seen == [said + " none in common)"]
+    finally:
+        core.close()
+        hub.close()
+
+
+def test_a_hub_that_restarts_its_numbering_in_a_session_is_followed_after_a_hello(raw):
+    """Sequence numbers run on within a session; if a hub restarts them anyway, its feedback
+    is dropped as out of order until the link is quiet and the hub answers a HELLO."""
+    hub, core, now = raw
+    for _ in range(5):
+        hub.feedback()
+    now = step_until(core, lambda: core.link.stats.rx_valid >= 6, now)
+    hub._seq = 0  # the hub starts counting afresh, in the same session
+    hub.feedback()
+    now = step_until(core, lambda: core.link.stats.rx_out_of_order >= 1, now)
+    quiet = core.config.safety.feedback_timeout_s
+    now += 1.5 * quiet
+    core.step(now)  # the feedback watchdog FAULTs, and the driver says HELLO again
+    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)][-1:]
+    hub.ack(hello.session)
+    now = step_until(core, lambda: any("confirmed" in t for _, t in core.safety.events), now)
+    before = core.link.stats.rx_valid
+    hub.feedback()
+    now = step_until(core, lambda: core.link.stats.rx_valid > before, now)
+    assert core.reset(now) == (True, "fault reset")

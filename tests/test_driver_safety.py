@@ -59,6 +59,35 @@ def test_configs_reject_bad_values():
         UdpLink("127.0.0.1", 9).send(None, 0.0)
 
 
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: SafetyConfig(late_window=2.5), "late_window=2.5: must be an integer"),
+        (lambda: SafetyConfig(max_consecutive_lost=1.5), "max_consecutive_lost=1.5: must be an integer"),
+        (lambda: SafetyConfig(max_send_errors=True), "must be an integer"),
+        (lambda: DriverConfig(rate_hz="1000"), "rate_hz='1000': must be a number"),
+        (lambda: DriverConfig(success_window=100.5), "success_window=100.5: must be an integer"),
+        (lambda: DriverConfig(rate_hz=50.0), "late_after_s=0.005: not longer than a period"),
+    ],
+)
+def test_configs_say_what_is_wrong_with_the_type(make, message):
+    with pytest.raises((SafetyConfigError, DriverConfigError), match=message):
+        make()
+
+
+def test_configs_take_numpy_integers():
+    assert SafetyConfig(late_window=np.int64(1000)).late_window == 1000
+    assert DriverConfig(success_window=np.int64(50)).success_window == 50
+
+
+def test_the_socket_binds_where_it_can_reach_the_hub():
+    """A socket bound to loopback cannot send to a hub on the LAN: by default the driver binds
+    loopback only for a hub on loopback (nothing is sent here)."""
+    assert UdpLink("127.0.0.1", 9).bind_addr == ("127.0.0.1", 0)
+    assert UdpLink("192.0.2.7", 9).bind_addr == ("0.0.0.0", 0)  # TEST-NET-1: never routed
+    assert UdpLink("192.0.2.7", 9, "127.0.0.1", 5).bind_addr == ("127.0.0.1", 5)  # as asked
+
+
 def test_transitions_are_logged_and_estop_outranks_fault():
     seen = []
     sv = Supervisor(SafetyConfig(), on_transition=seen.append)

@@ -54,7 +54,8 @@ class DriverConfig:
 
     Attributes:
         hub_host, hub_port: the hub's UDP address.
-        bind_host, bind_port: local address of the driver's socket (0: ephemeral port).
+        bind_host, bind_port: local address of the driver's socket (0: ephemeral port; an
+            empty host: 127.0.0.1 for a hub on loopback, else all interfaces).
         rate_hz: command rate (Hz), up to 1000.
         hello_interval_s: period of HELLO while no session is open (s).
         late_after_s: a feedback gap longer than this counts as late (s).
@@ -64,7 +65,7 @@ class DriverConfig:
 
     hub_host: str = "127.0.0.1"
     hub_port: int = 47100
-    bind_host: str = "127.0.0.1"
+    bind_host: str = ""
     bind_port: int = 0
     rate_hz: float = arm.CONTROL_RATE
     hello_interval_s: float = 0.1
@@ -73,12 +74,23 @@ class DriverConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
+        for name in ("rate_hz", "hello_interval_s", "late_after_s", "success_window"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or v != v:
+                raise DriverConfigError(f"{name}={v!r}: must be a number")
+        if not isinstance(self.success_window, (int, np.integer)):
+            raise DriverConfigError(f"success_window={self.success_window!r}: must be an integer")
         if not 1.0 <= self.rate_hz <= 1000.0:
             raise DriverConfigError(f"rate_hz={self.rate_hz}: must be within [1, 1000] Hz")
         if not 1e-3 <= self.hello_interval_s <= 10.0:
             raise DriverConfigError(f"hello_interval_s={self.hello_interval_s}: must be within [0.001, 10] s")
         if not 1e-4 <= self.late_after_s <= 10.0:
             raise DriverConfigError(f"late_after_s={self.late_after_s}: must be within [1e-4, 10] s")
+        if self.late_after_s <= 1.0 / self.rate_hz:
+            raise DriverConfigError(
+                f"late_after_s={self.late_after_s}: not longer than a period at rate_hz={self.rate_hz:g} "
+                f"({1e3 / self.rate_hz:g} ms): every feedback would count as late"
+            )
         if not 10 <= self.success_window <= 100_000:
             raise DriverConfigError(f"success_window={self.success_window}: must be within [10, 100000]")
 
@@ -213,6 +225,20 @@ class DriverCore:
         self._enable_seq: int | None = None  # first command sent with FLAG_ENABLE since the enable
         self._enabled_at = -math.inf
         self._enable_confirmed = False  # the hub reported itself enabled on such a command
+        self._enable_reached = False  # a feedback echoed a command from _enable_seq on
+        # Does the hub stop when told? The first command without FLAG_ENABLE since the last
+        # enabled one, and whether the hub has echoed it (then STATUS_ENABLED is disobedience);
+        # the first FLAG_ESTOP command of the e-stop, whether the hub echoed it, and whether it
+        # reported STATUS_ESTOP since (a reset needs that). "Reached" is kept as a flag, so no
+        # sequence comparison spans more than the moments until the hub's echo.
+        self._stop_seq: int | None = None
+        self._stop_reached = False
+        self._estop_seq: int | None = None
+        self._estop_reached = False
+        self._hub_estop_seen = False
+        self._disobedience_said = ""
+        self._refused_version: int | None = None  # the last protocol version refusal said
+        self._hello_error = ""  # the last failed HELLO send said
         self._send_errors = 0  # command sends refused by the OS in a row
         self._success = deque(maxlen=c.success_window)
         self.counters = {
@@ -403,6 +429,7 @@ class DriverCore:
             self._enable_seq = self._seq  # the next command, the first with FLAG_ENABLE
             self._enabled_at = now
             self._enable_confirmed = False
+            self._enable_reached = False
             self.safety.transition(State.ENABLED, "enabled on request", now)
             return True, "enabled"
 
@@ -411,6 +438,8 @@ class DriverCore:
         now = time.monotonic() if now is None else now
         with self._lock:
             self._reset_from_seq = None
+            if self.safety.state is not State.ESTOP:
+                self._new_estop(hub_reported=False)
             self.safety.transition(State.ESTOP, reason, now)
             if self.link.is_open and self.link.hub_session is not None:
                 self._send_command(now)
@@ -428,6 +457,11 @@ class DriverCore:
             if st is State.ESTOP:
                 if self.link.hub_session is None:
                     return False, "cannot reset the e-stop: no hub session"
+                if not self._hub_estop_seen:
+                    return False, (
+                        "cannot reset the e-stop: the hub has not reported it latched (no STATUS_ESTOP "
+                        "since the e-stop command); a hub that ignores FLAG_ESTOP must not be driven"
+                    )
                 self._reset_from_seq = self._seq
                 return True, "e-stop reset requested; waiting for the hub to clear its e-stop"
             if st is State.FAULT:
@@ -537,9 +571,17 @@ class DriverCore:
         if ack.echo_session != self.session:
             return
         if ack.version != wire.PROTOCOL_VERSION:
-            ours = wire.PROTOCOL_VERSION
-            self.safety.event(f"hub refused protocol version {ours} (offered {ack.version})", now)
+            if self._refused_version != ack.version:  # said once, not at every HELLO
+                self._refused_version = ack.version
+                ours = sorted(wire.SUPPORTED_VERSIONS)
+                answer = "none in common" if ack.version == 0 else f"version {ack.version}"
+                self.safety.event(
+                    f"hub {ack.hub_id!r} shares no protocol version with this driver (speaks {ours}; "
+                    f"the hub answered {answer})",
+                    now,
+                )
             return
+        self._refused_version = None
         if (ack.n_muscles, ack.n_joints) != (arm.N_MUSCLES, arm.N_JOINTS):
             self.safety.fault(
                 f"hub {ack.hub_id} serves {ack.n_muscles} muscles / {ack.n_joints} joints, "
@@ -547,8 +589,20 @@ class DriverCore:
                 now,
             )
             return
+        rate = self.config.rate_hz
+        if abs(ack.rate_hz - rate) > 0.01 * rate:
+            self.safety.fault(
+                f"hub {ack.hub_id!r} runs at {ack.rate_hz} Hz, the driver is set for rate_hz={rate:g} Hz "
+                "(its watchdogs, late-feedback guard and fallback cycle assume the hub's rate)",
+                now,
+            )
+            return
         old = self.link.hub_session
         if old == ack.session:
+            # The hub answered a HELLO of a quiet link: it is alive. Its sequence numbers are
+            # meant to run on within a session, but one that restarted them would otherwise
+            # have every feedback dropped as out of order until they pass the old ones.
+            self.link.associate(ack.session)
             self.safety.event(f"hub session {ack.session:#x} confirmed", now)
             return
         if old is not None:  # a new session while one was open: the hub restarted
@@ -563,6 +617,9 @@ class DriverCore:
         self._last_feedback = -math.inf
         self._watch_from = now
         self._success.clear()
+        # the new session has latched nothing, and has echoed none of the stop commands yet
+        self._stop_seq, self._stop_reached = None, False
+        self._new_estop(hub_reported=False)
         if self.safety.state is State.DISCONNECTED:
             self.safety.transition(
                 State.CONNECTED, f"session {ack.session:#x} with hub {ack.hub_id!r} ({ack.rate_hz} Hz)", now
@@ -577,6 +634,7 @@ class DriverCore:
         self._last_feedback = now
         self._success.append((self.link.stats.tx_commands, fb.commands_received))
         sf = self.safety
+        self._check_obedience(fb, now)
         if sf.state is State.ESTOP:
             if (
                 self._reset_from_seq is not None
@@ -587,12 +645,14 @@ class DriverCore:
                 if fb.status & wire.STATUS_ESTOP:
                     sf.event("e-stop reset refused: the hub's e-stop is still active", now)
                 else:
+                    self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
         elif fb.status & wire.STATUS_ESTOP:
             self._reset_from_seq = None
+            self._new_estop(hub_reported=True)
             sf.transition(State.ESTOP, "hub reports e-stop", now)
         if sf.state in (State.CONNECTED, State.ENABLED):
-            why = self._feedback_cause(fb)
+            why = self._feedback_cause(fb, state)
             if why:
                 sf.fault(why, now)
         if sf.state is State.ENABLED:
@@ -600,6 +660,49 @@ class DriverCore:
             if why:
                 sf.fault(why, now)
         return state
+
+    def _new_estop(self, hub_reported: bool) -> None:
+        """An e-stop begins: its first FLAG_ESTOP command is still to be sent and echoed."""
+        self._estop_seq = None
+        self._estop_reached = False
+        self._hub_estop_seen = hub_reported
+
+    def _check_obedience(self, fb: wire.Feedback, now: float) -> None:
+        """Does the hub stop when told? Checked on every feedback that echoes a command.
+
+        Once the hub has echoed a command sent without FLAG_ENABLE (after the last enabled
+        one), it must not report itself enabled: FAULT from CONNECTED, said once otherwise.
+        Once it has echoed the e-stop's first FLAG_ESTOP command, it must report STATUS_ESTOP;
+        until it has, the e-stop cannot be reset, and that is said once.
+        """
+        sf = self.safety
+        if sf.state is State.ESTOP and fb.status & wire.STATUS_ESTOP:
+            self._hub_estop_seen = True
+        echoed = fb.command_seq
+        if echoed == 0xFFFFFFFF:
+            return
+        if self._stop_seq is not None and not self._stop_reached:
+            self._stop_reached = not wire.seq_newer(self._stop_seq, echoed)
+        if self._stop_reached and fb.status & wire.STATUS_ENABLED:
+            why = (
+                f"the hub reports itself enabled on command #{echoed}, sent without FLAG_ENABLE: "
+                "it does not stop applying setpoints when told"
+            )
+            if sf.state is State.CONNECTED:
+                sf.fault(why, now)
+            elif self._disobedience_said != why.split(" on command")[0]:
+                self._disobedience_said = why.split(" on command")[0]
+                sf.event(why, now)
+        if sf.state is not State.ESTOP or self._hub_estop_seen:
+            return
+        if self._estop_seq is not None and not self._estop_reached:
+            self._estop_reached = not wire.seq_newer(self._estop_seq, echoed)
+            if self._estop_reached:
+                sf.event(
+                    f"the hub does not report its e-stop latched after command #{echoed} (FLAG_ESTOP): "
+                    "the e-stop cannot be reset until it does",
+                    now,
+                )
 
     def _not_applying_cause(self, fb: wire.Feedback) -> str:
         """While ENABLED: the reason if the hub does not apply the commands sent since the enable.
@@ -609,8 +712,10 @@ class DriverCore:
         pretension when commands stop arriving) and no rejected command.
         """
         echoed = fb.command_seq
-        if self._enable_seq is None or echoed == 0xFFFFFFFF or wire.seq_newer(self._enable_seq, echoed):
-            return ""  # not yet a feedback on an enabled command (see _watchdogs for how long)
+        if not self._enable_reached:
+            if self._enable_seq is None or echoed == 0xFFFFFFFF or wire.seq_newer(self._enable_seq, echoed):
+                return ""  # not yet a feedback on an enabled command (see _watchdogs for how long)
+            self._enable_reached = True  # from now on every echo is of an enabled command
         bad = fb.status & (wire.STATUS_COMMAND_TIMEOUT | wire.STATUS_COMMAND_REJECTED)
         if bad:
             names = ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
@@ -620,7 +725,7 @@ class DriverCore:
         self._enable_confirmed = True
         return ""
 
-    def _feedback_cause(self, fb: wire.Feedback) -> str:
+    def _feedback_cause(self, fb: wire.Feedback, state: ArmState) -> str:
         parts = []
         bad = fb.status & wire.STATUS_FAULT_MASK
         if bad:
@@ -630,7 +735,16 @@ class DriverCore:
             parts.append(f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}")
         if parts:
             return "; ".join(parts)
-        return self.safety.check_joints(fb.joint_pos) or self.safety.check_tensions(fb.tension) or ""
+        return self._sensor_cause(state)
+
+    def _sensor_cause(self, s: ArmState) -> str:
+        sf = self.safety
+        return (
+            sf.check_joints(s.q)
+            or sf.check_tensions(s.tension)
+            or sf.check_encoders(s.muscle_length, s.muscle_velocity, s.qd)
+            or ""
+        )
 
     def _fault_cause(self, now: float) -> str:
         if self.link.hub_session is None:
@@ -640,7 +754,7 @@ class DriverCore:
         latest = self.latest
         if latest.hub_status & wire.STATUS_FAULT_MASK or latest.channel_faults.any():
             return "hub still reports a fault"
-        return self.safety.check_joints(latest.q) or self.safety.check_tensions(latest.tension) or ""
+        return self._sensor_cause(latest)
 
     def _silence(self, now: float) -> float:
         """Time (s) since the latest feedback of this session, or since the session opened."""
@@ -678,7 +792,12 @@ class DriverCore:
             # No session, or the hub went quiet (it may have restarted and forgotten us):
             # say HELLO, and keep sending safe commands to the session we know meanwhile.
             self._last_hello = now
-            link.send(wire.Hello(self.session, self._next_seq(), time.monotonic_ns()), now)
+            if link.send(wire.Hello(self.session, self._next_seq(), time.monotonic_ns()), now):
+                self._hello_error = ""
+            elif link.stats.last_error != self._hello_error:  # said once per kind of failure
+                self._hello_error = link.stats.last_error
+                hub = f"{link.hub_addr[0]}:{link.hub_addr[1]}"
+                self.safety.event(f"cannot say HELLO to the hub at {hub} ({self._hello_error})", now)
         if link.hub_session is not None:
             self._send_command(now)
 
@@ -703,6 +822,14 @@ class DriverCore:
         # last line of defence: never send anything outside the limits
         tensions = np.clip(tensions, arm.MIN_TENSION, arm.MAX_TENSION)
         cmd = wire.Command(self.session, self._next_seq(), time.monotonic_ns(), flags, tensions)
+        if flags & wire.FLAG_ENABLE:
+            self._stop_seq = None
+            self._stop_reached = False
+            self._disobedience_said = ""
+        elif self._stop_seq is None:
+            self._stop_seq = cmd.seq
+        if flags & wire.FLAG_ESTOP and self._estop_seq is None:
+            self._estop_seq = cmd.seq
         if self.link.send(cmd, now):
             self._sent = cmd.tensions
             self._just_sent = (now + self._wall_minus_mono, cmd.tensions, flags)

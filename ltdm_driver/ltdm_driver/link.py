@@ -15,6 +15,7 @@ from what this returns. Times are ``time.monotonic()`` seconds.
 
 from __future__ import annotations
 
+import ipaddress
 import select
 import socket
 from dataclasses import dataclass
@@ -63,7 +64,9 @@ class UdpLink:
 
     Args:
         hub_host, hub_port: the hub's address (datagrams from anywhere else are dropped).
-        bind_host, bind_port: local address (port 0: ephemeral).
+        bind_host, bind_port: local address (port 0: ephemeral). An empty ``bind_host`` picks
+            127.0.0.1 for a hub on loopback and all interfaces (0.0.0.0) for any other: a socket
+            bound to loopback cannot send to a hub on the LAN (every send fails with EINVAL).
         late_after_s: a feedback arriving more than this after the previous one counts as late (s).
     """
 
@@ -71,7 +74,7 @@ class UdpLink:
         self,
         hub_host: str,
         hub_port: int,
-        bind_host: str = "127.0.0.1",
+        bind_host: str = "",
         bind_port: int = 0,
         late_after_s: float = 0.003,
     ) -> None:
@@ -83,6 +86,8 @@ class UdpLink:
             self.hub_addr = (socket.gethostbyname(hub_host), int(hub_port))
         except OSError as exc:
             raise LinkError(f"hub_host {hub_host!r}: {exc}") from None
+        if not bind_host:
+            bind_host = "127.0.0.1" if ipaddress.ip_address(self.hub_addr[0]).is_loopback else "0.0.0.0"
         self.bind_addr = (bind_host, int(bind_port))
         self.late_after_s = float(late_after_s)
         self._sock: socket.socket | None = None

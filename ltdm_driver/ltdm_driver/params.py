@@ -16,7 +16,9 @@ DRIVER_PARAMS = ParamSet(
     (
         Param("hub_host", "string", "127.0.0.1", "IPv4 address of the EtherCAT hub", read_only=True),
         Param("hub_port", "int", 47100, "UDP port of the hub", min=1, max=65535, read_only=True),
-        Param("bind_host", "string", "127.0.0.1", "local address of the driver's UDP socket", read_only=True),
+        Param("bind_host", "string", "",
+              "local address of the driver's UDP socket; empty: 127.0.0.1 for a hub on loopback, "
+              "else all interfaces (0.0.0.0)", read_only=True),
         Param("bind_port", "int", 0, "local UDP port (0: ephemeral)", min=0, max=65535, read_only=True),
         Param("rate_hz", "double", arm.CONTROL_RATE,
               "cycle rate (Hz) while the hub is silent; a cycle also runs as each of the hub's "
@@ -34,7 +36,8 @@ DRIVER_PARAMS = ParamSet(
               min=0.0, max=1.0, read_only=True),
         Param("max_consecutive_lost", "int", 20, "feedback packets lost in a row before FAULT",
               min=1, max=100000, read_only=True),
-        Param("late_limit", "int", 100, "late feedback packets within late_window before FAULT",
+        Param("late_limit", "int", 100,
+              "late feedback packets within late_window before FAULT (>= late_window: guard off)",
               min=0, max=1000000, read_only=True),
         Param("late_window", "int", 1000, "feedback packets the late limit looks at", min=1, max=1000000,
               read_only=True),
@@ -47,6 +50,12 @@ DRIVER_PARAMS = ParamSet(
               min=0.0, max=1e4, read_only=True),
         Param("max_send_errors", "int", 20, "command sends in a row refused by the OS before FAULT",
               min=1, max=100000, read_only=True),
+        Param("max_joint_velocity", "double", 20.0,
+              "a measured joint speed above this: FAULT (rad/s; an encoder fault)",
+              min=0.1, max=1e4, read_only=True),
+        Param("max_muscle_velocity", "double", 5.0,
+              "a muscle speed from the motor encoders above this: FAULT (m/s; an encoder fault)",
+              min=0.01, max=1e3, read_only=True),
         Param(
             "publish_every",
             "int",
@@ -103,5 +112,7 @@ def config_from_params(values: dict[str, Any]) -> DriverConfig:
             min_success_rate=v["min_success_rate"],
             tension_margin=v["tension_margin"],
             max_send_errors=v["max_send_errors"],
+            max_joint_velocity=v["max_joint_velocity"],
+            max_muscle_velocity=v["max_muscle_velocity"],
         ),
     )

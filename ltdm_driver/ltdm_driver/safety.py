@@ -14,9 +14,11 @@ ESTOP          e-stop (topic, service, API or the hub's button): pretension with
 
 Transitions (each logged with its time and reason, :attr:`Supervisor.log`):
 DISCONNECTED -> CONNECTED on a valid HELLO_ACK; CONNECTED <-> ENABLED by
-``enable(True/False)``; CONNECTED/ENABLED -> FAULT on a guard; any -> ESTOP
+``enable(True/False)``; CONNECTED/ENABLED -> FAULT on a guard (and DISCONNECTED ->
+FAULT on a HELLO_ACK with the wrong channel counts or rate); any -> ESTOP
 on e-stop; FAULT -> CONNECTED / ESTOP -> CONNECTED only by ``reset()`` once
-the cause is gone (never straight back to ENABLED).
+the cause is gone (never straight back to ENABLED); an e-stop only once the hub has
+reported it latched (STATUS_ESTOP).
 
 Guards (FAULT): no valid feedback for ``feedback_timeout_s``; a hub fault
 status bit (EtherCAT, overtemp, power, channel) or a channel fault bit; a
@@ -25,7 +27,10 @@ feedback packets lost in a row (libfranka stops after 20); more than
 ``late_limit`` late feedback packets within the last ``late_window`` (the
 KUKA RSI idea); a hub restart (new session); optionally a command success
 rate below ``min_success_rate``; a measured tension outside
-[-``tension_margin``, MAX_TENSION + ``tension_margin``]; while ENABLED, a hub that does not
+[-``tension_margin``, MAX_TENSION + ``tension_margin``]; absurd encoder values (muscle
+lengths outside (0, ``command.MAX_LENGTH``], muscle or joint speeds beyond
+``max_muscle_velocity`` / ``max_joint_velocity``); in CONNECTED, a hub that reports
+itself enabled on a command sent without FLAG_ENABLE; while ENABLED, a hub that does not
 apply the enabled commands (it reports a command time-out or a rejected command, or does
 not report itself enabled, for a command sent since the enable; or confirms none within
 ``command_timeout_s + feedback_timeout_s``); ``max_send_errors`` command sends in a row
@@ -36,11 +41,13 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from ltdm_msgs_py.command import MAX_LENGTH
 
 from ltdm_msgs_py import arm
 
@@ -72,13 +79,18 @@ class SafetyConfig:
         feedback_timeout_s: no valid feedback for this long -> FAULT.
         joint_margin: a joint this far outside its range (rad) -> FAULT.
         max_consecutive_lost: this many feedback packets lost in a row -> FAULT.
-        late_limit: more late feedback packets than this within ``late_window`` -> FAULT.
+        late_limit: more late feedback packets than this within ``late_window`` -> FAULT
+            (``late_limit >= late_window`` turns the guard off: it can never trip).
         late_window: number of recent feedback packets the late limit looks at.
         slew_limit: largest tension rate of change (N/s); 0 disables the limiter.
         min_success_rate: command success rate below this -> FAULT (0 disables).
         tension_margin: a measured tension below -tension_margin or above its channel's
             MAX_TENSION + tension_margin (N) -> FAULT (a sensor or drive fault).
         max_send_errors: this many command sends in a row refused by the OS -> FAULT.
+        max_joint_velocity: a measured joint speed above this (rad/s) -> FAULT (an encoder
+            fault: far above anything the arm does).
+        max_muscle_velocity: a muscle speed from the motor encoders above this (m/s) -> FAULT;
+            muscle lengths from the motor encoders must be in (0, ``command.MAX_LENGTH``] m.
     """
 
     command_timeout_s: float = 0.05
@@ -91,6 +103,8 @@ class SafetyConfig:
     min_success_rate: float = 0.0
     tension_margin: float = 50.0
     max_send_errors: int = 20
+    max_joint_velocity: float = 20.0
+    max_muscle_velocity: float = 5.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -104,10 +118,16 @@ class SafetyConfig:
             ("min_success_rate", 0.0, 1.0),
             ("tension_margin", 0.0, 1e4),
             ("max_send_errors", 1, 100_000),
+            ("max_joint_velocity", 0.1, 1e4),
+            ("max_muscle_velocity", 0.01, 1e3),
         )
         for name, lo, hi in checks:
             v = getattr(self, name)
-            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if isinstance(lo, int):  # a count: an integer (numpy's too), never a bool or a fraction
+                if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not lo <= v <= hi:
+                    raise SafetyConfigError(f"{name}={v!r}: must be an integer within [{lo}, {hi}]")
+                continue
+            number = isinstance(v, numbers.Real) and not isinstance(v, bool)
             if not number or not math.isfinite(v) or not lo <= v <= hi:
                 raise SafetyConfigError(f"{name}={v!r}: must be a number within [{lo}, {hi}]")
 
@@ -233,6 +253,32 @@ class Supervisor:
         return (
             f"measured tension of {arm.MUSCLE_NAMES[i]} is {tension[i]:g} N, outside "
             f"[{-m:g}, {arm.MAX_TENSION[i] + m:g}] N"
+        )
+
+    def check_encoders(self, length: np.ndarray, velocity: np.ndarray, qd: np.ndarray) -> str | None:
+        """Reason if encoder-derived values are absurd: muscle lengths (m, (15,)) outside
+        (0, ``command.MAX_LENGTH``], muscle speeds (m/s, (15,)) or joint speeds (rad/s, (7,))
+        above their limits. Such values are a sensor fault, and the driver's local term would
+        act on them."""
+        c = self.config
+        if 0.0 < length.min() and length.max() <= MAX_LENGTH:
+            i = _first_outside(velocity, -c.max_muscle_velocity, c.max_muscle_velocity)
+            if i is not None:
+                return (
+                    f"muscle velocity of {arm.MUSCLE_NAMES[i]} is {velocity[i]:g} m/s (motor encoder), "
+                    f"beyond +-{c.max_muscle_velocity:g} m/s"
+                )
+            i = _first_outside(qd, -c.max_joint_velocity, c.max_joint_velocity)
+            if i is not None:
+                return (
+                    f"joint velocity of {arm.JOINT_NAMES[i]} is {qd[i]:g} rad/s, "
+                    f"beyond +-{c.max_joint_velocity:g} rad/s"
+                )
+            return None
+        i = _first_outside(length, 1e-300, MAX_LENGTH)
+        return (
+            f"muscle length of {arm.MUSCLE_NAMES[i]} is {length[i]:g} m (motor encoder), "
+            f"outside (0, {MAX_LENGTH:g}] m"
         )
 
     def clear_timing(self) -> None:
