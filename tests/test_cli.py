@@ -417,3 +417,46 @@ def test_up_help_lists_the_options_of_up(capsys):
     assert main(["up", "-h"]) == 0
     out = capsys.readouterr().out
     assert "--until-done" in out and "--print-params" in out and "hub_address" in out
+
+
+def test_options_that_need_a_log_are_refused_when_recording_is_off(run_log, tmp_path, capsys):
+    plots = tmp_path / "plots"
+    off = ["--set", "record.enabled=false"]
+    assert main(["run", "--iterations", "1", "--plots", str(plots), *SHORT, *off]) == 2
+    assert "--plots" in capsys.readouterr().err and not plots.exists()
+    out = tmp_path / "replay.mcap"
+    argv = ["replay", str(run_log), "--iteration", "1", "--out", str(out), "--plots", str(plots), *off]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--out and --plots with record.enabled=false" in err, err
+    assert not out.exists() and not plots.exists()
+
+
+def test_an_interrupted_run_without_recording_says_nothing_was_recorded(capsys):
+    from ltdm_bringup.cli import _finish
+    from ltdm_bringup.runner import RunResult
+
+    assert _finish(RunResult(interrupted=True, where="iteration 3, running")) == 130
+    err = capsys.readouterr().err
+    assert "interrupted in iteration 3, running; nothing was recorded" in err and "None" not in err
+
+
+def test_a_controller_node_log_replays_like_a_run_log(run_log, tmp_path, capsys):
+    """controller_node writes its control parameters under the key `ltdm run` uses (older node
+    logs: "parameters", no sim_params); replay rebuilds the trajectory from either."""
+    import json
+
+    from ltdm_bringup.replay import replay
+    from ltdm_control.logread import read_log
+
+    lg = read_log(run_log, only={1})
+    exp = lg.metadata["ltdm_experiment"][0]
+    exp["parameters"] = exp.pop("control_params")
+    del exp["sim_params"]
+    out = tmp_path / "node-replay.mcap"
+    res = replay(run_log, 1, loaded=lg, out=str(out))
+    assert res.summaries and json.loads(read_log(out).experiment["control_params"])
+    del exp["parameters"]
+    with pytest.raises(Exception, match="has no control_params \\(keys: controller, model"):
+        replay(run_log, 1, loaded=lg, out=str(tmp_path / "never.mcap"))
+    assert not (tmp_path / "never.mcap").exists()

@@ -281,6 +281,10 @@ def test_a_controller_swap_while_paused_keeps_recording_after_resume(model, traj
     assert len(core.logs) == 2 and not errors
     log = read_log(core.logs[-1])
     assert log.experiment["controller"] == "pid" and [k for k, ok in log.iterations if ok] == [0]
+    import json
+
+    params = json.loads(log.experiment["control_params"])  # the key `ltdm replay` reads
+    assert params["experiment.controller"] == "pid"
 
 
 def test_a_state_file_that_cannot_be_written_stops_with_the_reason_and_the_log_closes(model, traj, tmp_path):

@@ -62,7 +62,12 @@ def _finish(result, analyze_plots: Path | None = None) -> int:
 
     if result.interrupted:
         where = f" in {result.where}" if result.where else ""
-        print(f"interrupted{where}; every completed iteration is in {result.log_path}", file=sys.stderr)
+        kept = (
+            f"every completed iteration is in {result.log_path}"
+            if result.log_path is not None
+            else "nothing was recorded (record.enabled=false)"
+        )
+        print(f"interrupted{where}; {kept}", file=sys.stderr)
         return 130
     if result.log_path is not None and result.summaries:
         report = analyze([result.log_path])
@@ -85,8 +90,7 @@ def cmd_run(args) -> int:
 
     cfg = make_config(_values(args))
     c = cfg.control
-    if args.out and not cfg.record["record.enabled"]:
-        raise BringupError(f"--out {args.out} with record.enabled=false: nothing would be written there")
+    _check_recording(args, cfg.record["record.enabled"])
     if args.plots:
         _make_folder(Path(args.plots))  # before the run, not after it
     print(
@@ -108,6 +112,18 @@ def cmd_run(args) -> int:
         if plots == result.log_path:  # a log name without .mcap: the folder cannot have its name
             plots = result.log_path.with_name(result.log_path.name + "_plots")
     return _finish(result, plots)
+
+
+def _check_recording(args, enabled: bool) -> None:
+    """--out and --plots need a log: refuse them, before any run, when recording is off."""
+    if enabled:
+        return
+    for flag, value in (("--out", args.out), ("--plots", args.plots)):
+        if value:
+            raise BringupError(
+                f"{flag} {value} with record.enabled=false: nothing would be written there "
+                "(the plots are drawn from the log)"
+            )
 
 
 def _make_folder(path: Path) -> None:
@@ -143,6 +159,7 @@ def cmd_replay(args) -> int:
         out=args.out,
         overrides=values,
         on_iteration=_print_summary,
+        needs_log=" and ".join(f for f, v in (("--out", args.out), ("--plots", args.plots)) if v),
     )
     return _finish(result, Path(args.plots) if args.plots else None)
 

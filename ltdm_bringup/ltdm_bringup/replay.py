@@ -64,11 +64,14 @@ def replay(
     overrides: dict[str, Any] | None = None,
     on_iteration=None,
     loaded: Any = None,
+    needs_log: str = "",
 ):
     """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult.
 
     ``loaded``: the log already read by ``read_log`` (several replays of one log read it once),
-    e.g. ``read_log(log, only={iteration})`` to hold just that trial.
+    e.g. ``read_log(log, only={iteration})`` to hold just that trial. ``needs_log``: the
+    caller's options that need the replay's log (e.g. "--out"): refused, before the replay
+    runs, if the configuration turns recording off.
     """
     from ltdm_control.logread import read_log
 
@@ -80,13 +83,20 @@ def replay(
         have = ", ".join(str(k) for k, done in lg.iterations if done) or "none"
         raise BringupError(f"{log}: no complete iteration {iteration} (complete: {have})")
     exp = lg.experiment
+    # controller_node logs before 2026-12 kept the same values under "parameters", and no sim_params
+    key = "control_params" if "control_params" in exp else "parameters"
     try:
-        control = json.loads(exp.get("control_params", "{}"))
+        control = json.loads(exp.get(key, "{}"))
         sim = json.loads(exp.get("sim_params", "{}"))
     except json.JSONDecodeError as exc:
         raise BringupError(f"{log}: unreadable experiment metadata: {exc}") from None
     if not control:
-        raise BringupError(f"{log}: no ltdm_experiment metadata; cannot rebuild its trajectory")
+        if not exp:
+            raise BringupError(f"{log}: no ltdm_experiment metadata; cannot rebuild its trajectory")
+        raise BringupError(
+            f"{log}: its ltdm_experiment metadata has no control_params (keys: {', '.join(sorted(exp))}); "
+            "cannot rebuild its trajectory"
+        )
     values = dict(control)
     values.update({f"sim.{k}": v for k, v in sim.items()})
     values.update(overrides or {})
@@ -102,6 +112,11 @@ def replay(
     if payload is not None:
         values["sim.payload"] = payload
     cfg = make_config(values)
+    if needs_log and not cfg.record["record.enabled"]:
+        raise BringupError(
+            f"{needs_log} with record.enabled=false: nothing would be written there "
+            "(the plots are drawn from the log)"
+        )
     traj = _checked_trajectory(log, cfg, trials[iteration])
     ctrl = OpenLoopReplay(trials[iteration].activation)
     path = (

@@ -790,7 +790,8 @@ class ControllerCore:
             "source": "controller_node",
             "payload_kg": self.values["record.payload"],
             "ee_source": self.values["ee_source"],
-            "parameters": self._control_values(),
+            # under the key `ltdm run` writes them, so `ltdm replay` rebuilds the node's trajectory
+            "control_params": self._control_values(),
         }
         self.recorder = Recorder(path, meta, overwrite=self.values["record.overwrite"])
         self.session.recorder = self.recorder
