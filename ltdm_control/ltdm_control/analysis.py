@@ -84,7 +84,11 @@ def _readonly(a):
 def trial_metrics(trial: Trial) -> IterationMetrics:
     """Metrics of one trial (NaN samples excluded).
 
-    A trial without one valid end-effector sample (the hand's sensor lost throughout) has
+    The hand statistics (mean, rms, max, %, MSE) are over the samples whose error is finite:
+    a NaN measured point (a lost marker) or a NaN desired point (a bag that lost the trial's
+    first desired points, or thinned them: NaN until the trial's own first one, see
+    ``logread``) leaves the sample out; ``samples`` counts those kept. A trial without one
+    valid sample (the hand's sensor lost throughout, or no desired point recorded in it) has
     ``samples == 0`` and NaN hand metrics: it stays in the table, and the other trials of the
     log are still analysed.
     """

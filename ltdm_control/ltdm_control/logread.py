@@ -11,13 +11,21 @@ short logs and tests.
 Fixed layouts (``recording.FIXED_LAYOUTS``) are decoded with vectorised numpy
 straight from the CDR bytes; a run of identical record structures in a chunk (the
 Recorder's control steps) is decoded as one block; anything else falls back to a
-per-message decode with full checks.
+per-message decode with full checks. The tension command may also come in the controller
+node's impedance layout (``command_stiffness``: 60 values, see ``docs/ros.md``); the
+trial's ``command`` is then its tension row.
 
 Alignment: the time base of a trial is the measured end-effector stamps; every other
 topic is aligned to it by zero-order hold on its header stamp (log time for
-Float64MultiArray), NaN before its first message. Trials are split at the
-``running k`` experiment-state messages (ended by the next state message, or the log
-end: then ``complete=False``); with no state messages the whole log is one trial k=0.
+Float64MultiArray), NaN before its first message. What the controller sends during a trial
+(the desired point and lengths, the tension command, the activation: :data:`PER_TRIAL`) is
+not carried into the next trial: NaN from a trial's start until that trial's own first
+message of the topic (a bag that lost it, best-effort or thinned by ``monitor_every``, must
+not score the start against the previous trial's end point). The measured states (joints,
+muscles) are held across a trial's start like anywhere else: the arm's state goes on.
+Trials are split at the ``running k`` experiment-state messages (ended by the next state
+message, or the log end: then ``complete=False``); with no state messages the whole log is
+one trial k=0.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ from __future__ import annotations
 import os
 import struct
 import zlib
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +42,7 @@ from ltdm_msgs_py.convert import FixedLayout
 from ltdm_msgs_py.errors import ConversionError
 from ltdm_msgs_py.msgtypes import plain_types
 
-from ltdm_msgs_py import arm, topics
+from ltdm_msgs_py import arm, command, topics
 
 from . import ControlError
 from .recording import LOG_TOPICS, MAGIC, MUSCLE_DESIRED, SUMMARY_FIELDS, fixed_layouts
@@ -56,6 +64,26 @@ _SERIES = (
     (topics.ACTIVATION, 1, arm.N_MUSCLES, ("activation",)),
 )
 
+#: Series of the controller's own output in a trial: not held across a trial's start
+#: (NaN until the trial's first message of the topic), see the module docstring.
+PER_TRIAL = frozenset(
+    t.name for t in (topics.EE_DESIRED, MUSCLE_DESIRED, topics.TENSION_COMMAND, topics.ACTIVATION)
+)
+
+#: Other layouts a topic may come in (``ros2 bag record`` of the controller node), tried after
+#: the Recorder's: the impedance command (``command_stiffness``, 60 values: dims ("field", 4,
+#: 60), ("muscles", 15, 15)), whose first row (block) is the tension command.
+_ALT_LAYOUTS = {topics.TENSION_COMMAND.name: (FixedLayout.impedance_command(),)}
+
+#: What the width error adds for a topic with alternative layouts.
+_ALT_NOTE = {
+    topics.TENSION_COMMAND.name: (
+        f" (or {len(command.FIELDS) * arm.N_MUSCLES} in the impedance command layout, dims"
+        f" ({command.FIELD_LABEL!r}, {len(command.FIELDS)}, {len(command.FIELDS) * arm.N_MUSCLES}),"
+        f" ('muscles', {arm.N_MUSCLES}, {arm.N_MUSCLES}), data_offset 0)"
+    )
+}
+
 
 @dataclass
 class Trial:
@@ -68,8 +96,12 @@ class Trial:
         q, dq: joint angles (rad) / velocities (rad/s), (N, 7).
         length, velocity, tension: measured muscle lengths (m), velocities (m/s), tensions (N), (N, 15).
         length_desired: desired muscle lengths (m), (N, 15) (NaN if not recorded).
-        command: tension command (N), (N, 15); activation: (N, 15).
+        command: tension command (N), (N, 15) (of an impedance command: its tension row);
+            activation: (N, 15).
         ee, ee_desired: measured / desired end-effector position (m), (N, 3).
+            length_desired, command, activation and ee_desired are NaN from the trial's
+            start until the trial's own first message of each (``PER_TRIAL``: never held
+            from before the trial); the measured states are held from before it.
         summary: the recorded /ltdm/iteration summary {field: value}, or None.
     """
 
@@ -401,19 +433,32 @@ class _BagSource:
 # ============================================================================= decoding
 
 
-def _decode_rows(ch: _Channel, layout: FixedLayout | None, n_blocks: int, log_times: list | None = None):
+def _decode_fixed(layouts: Sequence[FixedLayout], rows: np.ndarray, n_blocks: int):
+    """(stamps or None, [blocks (M, n)]) of ``rows`` by the first of ``layouts`` all of them
+    match, keeping its first ``n_blocks`` blocks; None if none does."""
+    for layout in layouts:
+        try:
+            stamps, blocks = layout.decode(rows)  # checks every constant byte
+        except ConversionError:
+            continue
+        return stamps, blocks[:n_blocks]
+    return None
+
+
+def _decode_rows(ch: _Channel, layouts: Sequence[FixedLayout], n_blocks: int, log_times: list | None = None):
     """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time.
 
+    ``layouts``: the fixed layouts to try in order (of each, the first ``n_blocks`` float
+    blocks are kept); rows none of them fits are decoded one by one (:func:`_decode_slow`).
     ``log_times``: a list that receives the log times (M,) in the same order.
     """
     ts_all, blocks_all, logs_all = [], [[] for _ in range(n_blocks)], []
     for log_t, rows in ch.rows():
         logs_all.append(log_t)
-        try:
-            if layout is None:
-                raise ConversionError("no fixed layout")
-            stamps, blocks = layout.decode(rows)  # checks every constant byte
-        except ConversionError:
+        got = _decode_fixed(layouts, rows, n_blocks)
+        if got is not None:
+            stamps, blocks = got
+        else:
             stamps, blocks = _decode_slow(ch, rows, log_t, n_blocks)
         ts_all.append(log_t if stamps is None else stamps)
         for i, b in enumerate(blocks):
@@ -450,7 +495,7 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
                 vals = [p]
                 stamps.append(convert.time_to_ns(msg.header.stamp))
             elif ch.typename == "std_msgs/msg/Float64MultiArray":
-                vals = [np.asarray(msg.data, dtype=float)]
+                vals = [_float_array_values(msg, ch.topic)]
             else:
                 raise ControlError(f"topic {ch.topic}: unexpected type {ch.typename}")
             for i in range(n_blocks):
@@ -459,6 +504,23 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
         raise ControlError(f"topic {ch.topic}: {exc}") from None
     st = np.array(stamps, dtype=np.int64) if stamps else np.asarray(log_t, np.int64)
     return st, [np.array(c, dtype=float).reshape(len(rows), -1) for c in cols]
+
+
+def _float_array_values(msg, topic: str) -> np.ndarray:
+    """The values of a Float64MultiArray (n,): all of them, or of a tension command in the
+    impedance layout (:func:`ltdm_msgs_py.convert.impedance_command_msg`) its tension row (15,)."""
+    data = np.asarray(msg.data, dtype=float)
+    if topic != topics.TENSION_COMMAND.name:
+        return data
+    n, rows = arm.N_MUSCLES, len(command.FIELDS)
+    dims = tuple((d.label, d.size, d.stride) for d in msg.layout.dim)
+    if (
+        dims == ((command.FIELD_LABEL, rows, rows * n), ("muscles", n, n))
+        and msg.layout.data_offset == 0
+        and data.size == rows * n
+    ):
+        return data[:n]
+    return data  # another layout: its size is checked (and reported) by the caller
 
 
 class _Series:
@@ -535,8 +597,9 @@ class LogStream:
             sqlite3 ``.db3`` file, or a rosbag2 bag folder.
         require: topics that must have messages (ControlError before the first trial).
         only: iteration indices to hand out (None: all). The others are still read
-            (their span is needed) but not assembled; the pass ends after the last
-            wanted one.
+            (their span is needed) but not assembled. Every run of a wanted k is handed
+            out, also one cut short (``complete=False``); the pass ends once each wanted
+            k has had a complete run (a cut-short run of k is usually repeated later).
 
     Raises (when iterated):
         ControlError: missing file, not a log (foreign file), corrupt chunk, missing
@@ -605,7 +668,7 @@ class LogStream:
                         self._check_required(asm)
                         checked = True
                     yield trial
-                    if wanted is not None:
+                    if wanted is not None and trial.complete:  # a cut-short k may be repeated
                         wanted.discard(trial.k)
                 if wanted is not None and not wanted and self.only:
                     return
@@ -632,7 +695,8 @@ class _Assembler:
 
     def __init__(self, path: Path, only: set[int] | None, count: Callable[[int], None]):
         self.path, self.only, self.count = path, only, count
-        self.layouts = fixed_layouts()
+        fixed = fixed_layouts()  # topic -> the layouts to try, the Recorder's first
+        self.layouts = {name: (lay, *_ALT_LAYOUTS.get(name, ())) for name, lay in fixed.items()}
         self.ee = _Series(1)
         self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
         self.summaries: dict[int, dict[str, float]] = {}
@@ -669,12 +733,13 @@ class _Assembler:
         return self._ee_stamp[np.clip(i, 0, None)]
 
     def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int, log_times=None):
-        ts, vals = _decode_rows(ch, self.layouts.get(topic.name), n_blocks, log_times)
+        ts, vals = _decode_rows(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
         self.count(len(ts))
         for v in vals:
             if len(ts) and v.shape[1:] != (width,):
                 raise ControlError(
                     f"{self.path}: {topic.name} has {v.shape[1:]} values per message, expected {width}"
+                    f"{_ALT_NOTE.get(topic.name, '')}"
                 )
         return ts, vals
 
@@ -782,16 +847,18 @@ class _Assembler:
         sel = (ee_t >= t0) & (ee_t < t1)  # a cut-off last trial's t1 is past the log's last sample
         t = ee_t[sel]
         out = {"ee": ee[sel]}
-        for s, width, names in self.series.values():
+        for topic, (s, width, names) in self.series.items():
             ts, vals = s.arrays()
             if not len(ts):
                 for nm in names:
                     out[nm] = np.full((len(t), width), np.nan)
                 continue
             idx = np.searchsorted(ts, t, side="right") - 1
+            # held from the first message on; the controller's outputs only from the trial's own
+            first = int(np.searchsorted(ts, t0, side="left")) if topic in PER_TRIAL else 0
             for nm, v in zip(names, vals, strict=True):
                 col = v[np.clip(idx, 0, None)]
-                col[idx < 0] = np.nan
+                col[idx < first] = np.nan
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
         summary = self.summaries.get(k) if complete else None
