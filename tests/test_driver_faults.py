@@ -535,7 +535,7 @@ def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
     [
         ("motor_pos", -1e4, "muscle length of"),
         ("motor_vel", 1e6, "muscle velocity of"),
-        ("joint_vel", 1e3, "joint velocity of"),
+        ("joint_vel", 1e4, "joint velocity of"),
     ],
 )
 def test_absurd_encoder_values_fault_before_the_local_term_uses_them(raw, field, value, why):

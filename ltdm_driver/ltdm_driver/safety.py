@@ -87,10 +87,12 @@ class SafetyConfig:
         tension_margin: a measured tension below -tension_margin or above its channel's
             MAX_TENSION + tension_margin (N) -> FAULT (a sensor or drive fault).
         max_send_errors: this many command sends in a row refused by the OS -> FAULT.
-        max_joint_velocity: a measured joint speed above this (rad/s) -> FAULT (an encoder
-            fault: far above anything the arm does).
-        max_muscle_velocity: a muscle speed from the motor encoders above this (m/s) -> FAULT;
-            muscle lengths from the motor encoders must be in (0, ``command.MAX_LENGTH``] m.
+        max_joint_velocity: a measured joint speed above this (rad/s) -> FAULT. The default is
+            a sensor-sanity bound, not a motion limit: the emulator's light MuJoCo arm, shaken
+            by an unstable loop, reached 155 rad/s; set it lower as a motion guard on hardware.
+        max_muscle_velocity: a muscle speed from the motor encoders above this (m/s) -> FAULT
+            (the emulator reached 4.2 m/s); muscle lengths from the motor encoders must be in
+            (0, ``command.MAX_LENGTH``] m.
     """
 
     command_timeout_s: float = 0.05
@@ -103,8 +105,8 @@ class SafetyConfig:
     min_success_rate: float = 0.0
     tension_margin: float = 50.0
     max_send_errors: int = 20
-    max_joint_velocity: float = 20.0
-    max_muscle_velocity: float = 5.0
+    max_joint_velocity: float = 500.0
+    max_muscle_velocity: float = 20.0
 
     def __post_init__(self) -> None:
         checks = (
