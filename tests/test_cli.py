@@ -460,3 +460,17 @@ def test_a_controller_node_log_replays_like_a_run_log(run_log, tmp_path, capsys)
     with pytest.raises(Exception, match="has no control_params \\(keys: controller, model"):
         replay(run_log, 1, loaded=lg, out=str(tmp_path / "never.mcap"))
     assert not (tmp_path / "never.mcap").exists()
+
+
+def test_a_replay_of_an_iteration_with_missing_activations_says_where(run_log, tmp_path):
+    """A bag that lost /ltdm/activation messages reads them as NaN (not the previous trial's):
+    the replay says how many samples have none, instead of replaying something else."""
+    from ltdm_bringup.replay import replay
+    from ltdm_control.logread import read_log
+
+    lg = read_log(run_log, only={1})
+    (tr,) = [t for t in lg.complete_trials() if t.k == 1]
+    tr.activation = np.array(tr.activation)
+    tr.activation[:5] = np.nan
+    with pytest.raises(Exception, match="iteration 1 has no activation for 5 of its 1001 samples"):
+        replay(run_log, 1, loaded=lg, out=str(tmp_path / "never.mcap"))

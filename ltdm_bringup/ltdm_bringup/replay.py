@@ -118,7 +118,16 @@ def replay(
             "(the plots are drawn from the log)"
         )
     traj = _checked_trajectory(log, cfg, trials[iteration])
-    ctrl = OpenLoopReplay(trials[iteration].activation)
+    u = np.asarray(trials[iteration].activation, dtype=float)
+    missing = ~np.all(np.isfinite(u), axis=1)
+    if missing.any():
+        first = int(np.flatnonzero(missing)[0])
+        raise BringupError(
+            f"{log}: iteration {iteration} has no activation for {int(missing.sum())} of its "
+            f"{len(u)} samples (the first at sample {first}; a bag that lost or thinned "
+            "/ltdm/activation): there is nothing to replay there"
+        )
+    ctrl = OpenLoopReplay(u)
     path = (
         Path(out) if out else default_log_path(cfg, suffix=f"-replay{iteration}-{cfg.sim['payload']:.3f}kg")
     )
