@@ -8,7 +8,7 @@ is ~5 GB on disk and ~15 GB decoded; a trial of it is ~50 MB.
 :func:`read_log` is the all-in-memory form (a :class:`Log` with every trial) for
 short logs and tests.
 
-Fixed layouts (``recording.FIXED_LAYOUTS``) are decoded with vectorised numpy
+Fixed layouts (``recording.fixed_layouts()``) are decoded with vectorised numpy
 straight from the CDR bytes; a run of identical record structures in a chunk (the
 Recorder's control steps) is decoded as one block; anything else falls back to a
 per-message decode with full checks. The tension command may also come in the controller
