@@ -616,14 +616,19 @@ def _decode_small(ptype: int, session: int, seq: int, values: tuple) -> _Packet:
 # --- hub units: motor (spool) angle <-> muscle length --------------------------------------------
 
 
+# Made once (the driver converts every feedback): read-only, shape (15,).
+_SPOOL_RADIUS = np.broadcast_to(np.asarray(arm.SPOOL_RADIUS, float), (N_MUSCLES,))
+_LENGTH_AT_ZERO = np.broadcast_to(np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, float), (N_MUSCLES,))
+
+
 def spool_radius() -> np.ndarray:
     """Spool radius of each motor (m), shape (15,) (read-only), from arm.SPOOL_RADIUS."""
-    return np.broadcast_to(np.asarray(arm.SPOOL_RADIUS, float), (N_MUSCLES,))
+    return _SPOOL_RADIUS
 
 
 def length_at_zero() -> np.ndarray:
     """Muscle length at zero motor angle (m), shape (15,) (read-only), from arm.MUSCLE_LENGTH_AT_ZERO."""
-    return np.broadcast_to(np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, float), (N_MUSCLES,))
+    return _LENGTH_AT_ZERO
 
 
 def motor_from_length(length, velocity=None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -640,7 +645,7 @@ def motor_from_length(length, velocity=None) -> tuple[np.ndarray, np.ndarray | N
 
 def length_from_motor(motor_pos, motor_vel=None) -> tuple[np.ndarray, np.ndarray | None]:
     """Muscle length (m) and velocity (m/s) of motor angle (rad) and velocity (rad/s), shapes (15,)."""
-    r = spool_radius()
-    length = length_at_zero() - np.asarray(motor_pos, float) * r
+    r = _SPOOL_RADIUS
+    length = _LENGTH_AT_ZERO - np.asarray(motor_pos, float) * r
     vel = None if motor_vel is None else -np.asarray(motor_vel, float) * r
     return length, vel
