@@ -530,6 +530,25 @@ def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
     assert core.reset(now)[0]
 
 
+def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
+    """A reset right after the e-stop is taken as a request; a hub that then clears an e-stop it
+    never reported latched does not release the driver."""
+    hub, core, now = raw
+    seen = []
+    core.safety.on_event = lambda t, text: seen.append(text)
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    core.estop("operator", now)
+    ok, why = core.reset(now)  # nothing echoed yet: a request
+    assert ok and "waiting for the hub" in why
+    now += 0.001
+    core.step(now)
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    hub.feedback(status=0, command_seq=reset.seq)  # "cleared", never latched
+    step_until(core, lambda: any("never reported its e-stop latched" in t for t in seen), now)
+    assert core.state is State.ESTOP
+
+
 @pytest.mark.parametrize(
     ("field", "value", "why"),
     [

@@ -457,7 +457,7 @@ class DriverCore:
             if st is State.ESTOP:
                 if self.link.hub_session is None:
                     return False, "cannot reset the e-stop: no hub session"
-                if not self._hub_estop_seen:
+                if self._estop_reached and not self._hub_estop_seen:
                     return False, (
                         "cannot reset the e-stop: the hub has not reported it latched (no STATUS_ESTOP "
                         "since the e-stop command); a hub that ignores FLAG_ESTOP must not be driven"
@@ -644,6 +644,8 @@ class DriverCore:
                 self._reset_from_seq = None
                 if fb.status & wire.STATUS_ESTOP:
                     sf.event("e-stop reset refused: the hub's e-stop is still active", now)
+                elif not self._hub_estop_seen:  # FLAG_ESTOP again; a later reset() is refused
+                    sf.event("e-stop reset refused: the hub never reported its e-stop latched", now)
                 else:
                     self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
