@@ -626,3 +626,55 @@ def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
         assert node.get_parameter("experiment.iterations").value == 4
     finally:
         node.destroy_node()
+
+
+def test_a_learning_reset_between_trials_keeps_recording(model, traj, tmp_path):
+    """`reset` while the arm returns closes the log (one learning run per log) and opens the next:
+    the next trial 0 comes without a `start`, and used to run unrecorded."""
+    from ltdm_control.logread import read_log
+
+    core, plant, m, errors, _ = _running_core(
+        model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    m = _drive(core, plant, m, lambda c: c.session.phase == "returning")
+    assert core.command("reset") == "learning reset: the next trial is iteration 0"
+    assert core.recorder is not None and len(core.logs) == 2
+    _drive(core, plant, m, lambda c: c.session.phase == "returning" and c.session.summaries)
+    core.close()
+    assert [k for k, ok in read_log(core.logs[-1]).iterations if ok] == [0] and not errors
+
+
+def test_an_autostart_the_state_file_refuses_is_said_once_and_the_arm_is_held(model, traj, tmp_path):
+    state = tmp_path / "state.npz"
+    core, plant, m, _, _ = _running_core(
+        model, traj, **{"experiment.state_file": str(state), "experiment.iterations": 1}
+    )
+    m = _drive(core, plant, m, lambda c: c.session.phase == "done")
+    core.close()
+    errors = []
+    again = ControllerCore(
+        {**EXPERIMENT, "experiment.state_file": str(state), "experiment.iterations": 1, "autostart": True},
+        model=model,
+        trajectory=traj,
+        log_error=errors.append,
+    )
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    pretension = 0
+    for _ in range(300):
+        out = again.step(_meas(m))
+        pretension += bool(np.array_equal(out.command, arm.MIN_TENSION))
+        m = plant.step(out.command)
+    assert len(errors) == 1 and "autostart refused: all 1 iterations done" in errors[0], errors
+    assert pretension == 0 and again.refused == 0  # held by the hold controller, not refused
+    assert np.max(np.abs(m.q - np.asarray(arm.JOINT_MID))) < 0.2
+
+
+def test_a_pause_during_the_last_trials_learning_update_says_it_ended(model, traj):
+    """The node spreads the learning update over the periods after a trial (phase still
+    "running"); a pause then finishes it, and the last trial ends the experiment: the reply
+    says so instead of "paused"."""
+    core, plant, m, _, _ = _running_core(model, traj, **{"experiment.iterations": 1})
+    m = _drive(core, plant, m, lambda c: c.session._learning is not None)
+    assert core.session.phase == "running"
+    assert core.command("pause") == "done: all 1 iterations (the last one ended before the pause)"
+    assert core.session.phase == "done"

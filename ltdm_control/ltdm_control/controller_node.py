@@ -605,7 +605,11 @@ class ControllerCore:
     def _step(self, m: Measurement) -> Output:
         s = self.session
         if self.values["autostart"] and not self._started_once and s.phase == "idle":
-            self.command("start")
+            self._started_once = True  # tried once: a refusal is said once, the arm stays held
+            try:
+                self.command("start")
+            except ControlError as exc:
+                self.log_error(f"autostart refused: {exc}; holding the posture (start by command)")
         running_before = s.phase == "running"
         f = np.asarray(s.on_measurement(m), dtype=float)
         if f.shape != (arm.N_MUSCLES,) or not (math.isfinite(f.dot(f)) or np.isfinite(f).all()):
@@ -646,7 +650,10 @@ class ControllerCore:
             if s.phase not in ("running", "returning"):
                 raise ControlError(f"nothing to pause (phase {s.phase})")
             s.pause()
-            reply = f"paused at iteration {s.k}"
+            if s.phase == "done":  # the last trial's learning update was still running: it ended
+                reply = f"done: all {s.iterations} iterations (the last one ended before the pause)"
+            else:
+                reply = f"paused at iteration {s.k}"
         elif verb == "resume":
             if s.phase != "paused":
                 raise ControlError(f"nothing to resume (phase {s.phase})")
@@ -660,10 +667,12 @@ class ControllerCore:
             if s.finished:
                 raise ControlError(f"nothing to stop (phase {s.phase})")
             s.stop()
-            reply = f"stopped at iteration {s.k}"
+            reply = f"stopped at iteration {s.k}" if s.phase == "stopped" else f"{s.phase}: iteration {s.k}"
         elif verb == "reset":
             s.reset_learning()
             self._close_recorder()  # one learning run per log: the next trial 0 starts a new one
+            if s.phase in ("running", "returning"):  # ... which comes without a start: open it now
+                self._open_recorder()
             state_file = self.values["experiment.state_file"]
             if state_file and os.path.exists(state_file):
                 os.remove(state_file)  # forgotten there too: a restart must not bring it back
