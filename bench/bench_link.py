@@ -75,20 +75,27 @@ def bench_codec() -> None:
         )
 
 
-def bench_rtt(rate: float, seconds: float) -> dict:
+def _hub_and_driver(rate: float):
+    """An emulated hub on the real plant and a driver core for it at ``rate`` Hz (not started)."""
     from ltdm_driver.core import DriverConfig, DriverCore
-    from ltdm_driver.safety import SafetyConfig, State
+    from ltdm_driver.safety import SafetyConfig
     from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
     hub = HubEmulator(None, HubConfig(rate_hz=rate)).start()
-    core = DriverCore(
-        DriverConfig(
-            hub_port=hub.address[1],
-            rate_hz=rate,
-            late_after_s=max(0.005, 2.5 / rate),
-            safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
-        )
-    ).start()
+    config = DriverConfig(
+        hub_port=hub.address[1],
+        rate_hz=rate,
+        late_after_s=max(0.005, 2.5 / rate),
+        safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
+    )
+    return hub, DriverCore(config)
+
+
+def bench_rtt(rate: float, seconds: float) -> dict:
+    from ltdm_driver.safety import State
+
+    hub, core = _hub_and_driver(rate)
+    core.start()
     try:
         deadline = time.monotonic() + 10
         while core.state is not State.CONNECTED and time.monotonic() < deadline:
@@ -113,20 +120,11 @@ def bench_rtt(rate: float, seconds: float) -> dict:
 
 def bench_answer(rate: float, seconds: float) -> np.ndarray:
     """Answer delays (s), shape (n,), of an in-process controller at ``rate`` Hz."""
-    from ltdm_driver.core import DriverConfig, DriverCore
-    from ltdm_driver.safety import SafetyConfig, State
-    from ltdm_sim.hub_emulator import AnswerProbe, HubConfig, HubEmulator
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import AnswerProbe
 
-    hub = HubEmulator(None, HubConfig(rate_hz=rate)).start()
+    hub, core = _hub_and_driver(rate)
     probe = AnswerProbe(1.0 / rate)
-    core = DriverCore(
-        DriverConfig(
-            hub_port=hub.address[1],
-            rate_hz=rate,
-            late_after_s=max(0.005, 2.5 / rate),
-            safety=SafetyConfig(late_limit=10**6, feedback_timeout_s=1.0),
-        )
-    )
     core.controller = probe
     core.start()
     try:

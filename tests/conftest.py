@@ -51,6 +51,18 @@ def spin_until(executor, predicate, timeout=30.0):
     return predicate()
 
 
+def wait_for(pred, timeout=15.0):
+    """Poll ``pred`` (no ROS) every 5 ms until true or ``timeout`` s; its last value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return pred()
+
+
 def kill_leftovers(*procs):
     """Kill and reap each subprocess still running (a test's clean-up after a failure)."""
     for p in procs:

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
 from ltdm_msgs_py.ros import freeze_startup_heap
@@ -25,16 +26,6 @@ from ltdm_msgs_py import arm, wire
 LONG_RUN_S = float(os.environ.get("LTDM_LONG_RUN", "10"))
 FEEDBACK_TIMEOUT = 0.25
 COMMAND_TIMEOUT = 0.1
-
-
-def wait_for(pred, timeout=15.0):
-    """Poll ``pred`` until true or the time-out; returns its last value."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 class Commander:

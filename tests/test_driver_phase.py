@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
 from ltdm_sim.hub_emulator import AnswerProbe, HubConfig, HubEmulator
@@ -21,15 +22,6 @@ RATE = 50.0
 PERIOD = 1.0 / RATE
 #: an answer within this long of its feedback leaving counts as locked (s): a tenth of a period
 LOCKED = 0.1 * PERIOD
-
-
-def wait_for(pred, timeout=30.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture
@@ -47,7 +39,7 @@ def link():
     core.controller = probe
     core.start()
     try:
-        assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
+        assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None, 30.0), core.stats()
         ok, why = core.enable(True)
         assert ok, why
         yield hub, core, probe
