@@ -678,3 +678,29 @@ def test_a_pause_during_the_last_trials_learning_update_says_it_ended(model, tra
     assert core.session.phase == "running"
     assert core.command("pause") == "done: all 1 iterations (the last one ended before the pause)"
     assert core.session.phase == "done"
+
+
+def test_a_state_file_named_anew_is_loaded_in_every_phase_never_overwritten(model, traj, tmp_path):
+    """Naming an existing state file loads it, whether the session is idle, done or stopped (it
+    used to be loaded only when stopped, and overwritten with the state in memory otherwise)."""
+    other = tmp_path / "other.npz"
+    core, plant, m, _, _ = _running_core(model, traj, **{"experiment.state_file": str(other)})
+    m = _drive(core, plant, m, lambda c: c.session.k == 2)  # other.npz holds iteration 2
+    core.close()
+    for phase in ("idle", "done", "stopped"):
+        mine = tmp_path / f"mine-{phase}.npz"
+        core, plant, m, _, _ = _running_core(
+            model, traj, **{"experiment.state_file": str(mine), "experiment.iterations": 1}
+        )
+        if phase == "stopped":
+            core.command("stop")
+        else:
+            m = _drive(core, plant, m, lambda c: c.session.phase == "done")
+            if phase == "idle":
+                core.command("reset")
+        assert core.session.phase == phase and core.session.k in (0, 1)
+        before = other.read_bytes()
+        core.set_params({"experiment.state_file": str(other), "experiment.iterations": 5})
+        assert core.session.k == 2, phase  # loaded
+        assert other.read_bytes() == before  # and not overwritten
+        core.close()

@@ -727,13 +727,22 @@ class ControllerCore:
         ctrl_changed = "experiment.controller" in diff
         gains_changed = any(k.startswith(f"{name}.") for k in diff)
         state_file = new["experiment.state_file"]
-        if ctrl_changed and state_file and os.path.exists(state_file):
+        file_changed = "experiment.state_file" in diff
+        if (ctrl_changed or file_changed) and state_file and os.path.exists(state_file):
             kind = _state_kind(state_file)
             if kind != name:
                 raise ControlError(
                     f"experiment.state_file {state_file} holds the learned state of {kind!r}, not {name!r}: "
                     "set experiment.state_file for the new controller first"
                 )
+        # An existing state file named anew is loaded, in every phase alike (as a restart would),
+        # never overwritten by the state in memory; a new name just says where to save from now.
+        load_file = file_changed and bool(state_file) and os.path.exists(state_file)
+        if load_file and s.phase == "paused":
+            raise ControlError(
+                f"cannot load experiment.state_file {state_file} while paused (the paused trial belongs "
+                "to the learning in memory): stop first"
+            )
         traj = None
         if traj_changed:
             try:
@@ -745,7 +754,11 @@ class ControllerCore:
         old_values = self.values
         self.values = new
         try:
-            if ctrl_changed or gains_changed or traj_changed:
+            if load_file and not traj_changed:
+                ctrl = build_controller(name, self._control_values(), self.model, s.muscles.inner)
+                self._close_recorder()  # another learning run: another log
+                self.session = self._build_session(controller=ctrl)  # loads the file
+            elif ctrl_changed or gains_changed or traj_changed:
                 ctrl = build_controller(name, self._control_values(), self.model, s.muscles.inner)
                 if ctrl_changed and not traj_changed and state_file and os.path.exists(state_file):
                     ctrl.load(state_file)
