@@ -509,7 +509,9 @@ class DdilcCore:
         self._ub = ub
         self._u_prev = u
         self._e_prev = e
-        self._y_prev = y
+        # A copy: the caller may pass one array updated in place (the compensator's length
+        # filter returns its own state), and y - y_prev would then be 0 at every step.
+        self._y_prev[...] = y
         self.e_log[i] = e
         self.ub_log[i] = ub
         self.u_log[i] = u

@@ -1,0 +1,91 @@
+"""Defects of the experiment machinery found in review, one section each, pinned by tests
+that fail on the code before their fix."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+from ltdm_control.build import (  # noqa: E402
+    build_controller,
+    build_muscles,
+    build_session,
+    build_trajectory,
+    control_model,
+)
+from ltdm_control.ddilc import DdilcCore  # noqa: E402
+from ltdm_control.session import drive  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+#: The state file's record of the trajectory (ltdm_control.ddilc.FINGERPRINT_KEYS).
+FINGERPRINT_KEYS = ("trajectory_samples", "trajectory_dt", "trajectory_y_sha256")
+FAST = {"experiment.return_duration": 0.1, "experiment.settle_time": 0.2, "experiment.start_tolerance": 0.5}
+
+
+@pytest.fixture(scope="module")
+def model():
+    return control_model()
+
+
+@pytest.fixture(scope="module")
+def traj(model):
+    return build_trajectory({"trajectory.duration": 1.0}, model)
+
+
+def _one_trial(values, model, traj):
+    """A session of ``values`` after one whole trial in reset mode (its state file saved)."""
+    s = build_session({**FAST, "experiment.return_mode": "reset", **values}, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    s.start()
+    drive(s, plant, plant.reset(s.q0), until=lambda s: len(s.summaries) == 1)
+    assert len(s.summaries) == 1
+    return s
+
+
+# ----- the numpy step's y(t-1) --------------------------------------------------------------------
+def _phi_after_one_trial(backend, inplace):
+    rng = np.random.default_rng(0)
+    m, n = 3, 50
+    yd = 0.2 + np.cumsum(rng.normal(0, 1e-4, (n, m)), axis=0)
+    ys = yd + rng.normal(0, 2e-5, (n, m))
+    c = DdilcCore(m, 1e-3, {}, backend=backend)
+    c.begin_trial(yd)
+    buf = np.empty(m)  # one array updated in place, as Compensator.filter_lengths returns
+    for i in range(n):
+        if inplace:
+            buf[:] = ys[i]
+            c.step(i, buf)
+        else:
+            c.step(i, ys[i].copy())
+    return c.phi.copy()
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_ddilc_step_keeps_its_own_copy_of_the_last_outputs(backend):
+    if backend == "numba":
+        pytest.importorskip("numba")
+    fresh = _phi_after_one_trial(backend, inplace=False)
+    assert not np.allclose(fresh, np.eye(3) * fresh[0, 0])  # Phi was estimated from the data
+    np.testing.assert_array_equal(_phi_after_one_trial(backend, inplace=True), fresh)
+
+
+def test_numpy_and_numba_agree_with_the_length_filter_on(model, traj):
+    pytest.importorskip("numba")
+    values = {**FAST, "experiment.iterations": 2, "compensation.length_filter": 0.005}
+    out = {}
+    for backend in ("numpy", "numba"):
+        ctrl = build_controller("ddilc", values, model, build_muscles(model))
+        ctrl.backend = backend
+        s = build_session(
+            {**values, "experiment.return_mode": "reset"}, model=model, trajectory=traj, controller=ctrl
+        )
+        assert s.compensator is not None and s.compensator.length_filter > 0
+        plant = ArmPlant(PlantConfig())
+        s.start()
+        drive(s, plant, plant.reset(s.q0))
+        assert ctrl.core.backend == backend and len(s.summaries) == 2
+        out[backend] = (ctrl.core.phi.copy(), ctrl.core.u_f.copy(), [x["mean_mm"] for x in s.summaries])
+    (phi_a, uf_a, err_a), (phi_b, uf_b, err_b) = out["numpy"], out["numba"]
+    assert not np.allclose(phi_b, ctrl.core.phi_init)  # Phi moved off its start
+    np.testing.assert_allclose(phi_a, phi_b, rtol=1e-7, atol=1e-9 * np.abs(phi_b).max())
+    np.testing.assert_allclose(uf_a, uf_b, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(err_a, err_b, rtol=1e-7)
