@@ -4,6 +4,8 @@ that fail on the code before their fix."""
 import numpy as np
 import pytest
 
+from ltdm_msgs_py import arm
+
 pytest.importorskip("mujoco")
 from ltdm_control.build import (  # noqa: E402
     build_controller,
@@ -89,3 +91,11 @@ def test_numpy_and_numba_agree_with_the_length_filter_on(model, traj):
     np.testing.assert_allclose(phi_a, phi_b, rtol=1e-7, atol=1e-9 * np.abs(phi_b).max())
     np.testing.assert_allclose(uf_a, uf_b, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(err_a, err_b, rtol=1e-7)
+
+
+# ----- the muscles' period ------------------------------------------------------------------------
+def test_the_muscles_integrate_at_the_models_period(model):
+    slow = control_model(dt=0.002)
+    s = build_session({"trajectory.duration": 1.0}, model=slow)
+    assert s.dt == 0.002 and s.muscles.dt == 0.002
+    assert build_session({"trajectory.duration": 1.0}, model=model).muscles.dt == arm.CONTROL_PERIOD

@@ -193,7 +193,10 @@ def build_session(
 
     v = validate(values)
     model = model if model is not None else control_model()
-    muscles = build_muscles(model)
+    # The muscles integrate at the model's period, as the trajectory, the session and the
+    # compensator do (they stepped 1 ms per control period whatever sim.period was).
+    dt = float(getattr(model, "dt", arm.CONTROL_PERIOD))
+    muscles = build_muscles(model, dt)
     traj = trajectory if trajectory is not None else build_trajectory(v, model)
     ctrl = controller or build_controller(v["experiment.controller"], v, model, muscles)
     state_file = v["experiment.state_file"]
@@ -209,7 +212,7 @@ def build_session(
     from . import loop  # noqa: F401 - the hold's path planner, imported by the first hold
 
     exp = {k: val for k, val in v.items() if k.startswith("experiment.")}
-    comp = build_compensator(v, float(getattr(model, "dt", arm.CONTROL_PERIOD)))
+    comp = build_compensator(v, dt)
     return ExperimentSession(
         ctrl,
         muscles,
