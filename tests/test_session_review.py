@@ -99,3 +99,28 @@ def test_the_muscles_integrate_at_the_models_period(model):
     s = build_session({"trajectory.duration": 1.0}, model=slow)
     assert s.dt == 0.002 and s.muscles.dt == 0.002
     assert build_session({"trajectory.duration": 1.0}, model=model).muscles.dt == arm.CONTROL_PERIOD
+
+
+# ----- fewer iterations while returning -----------------------------------------------------------
+@pytest.mark.parametrize("mode", ["move", "reset"])
+def test_lowering_the_iterations_while_returning_ends_as_done(model, traj, mode):
+    s = build_session(
+        {**FAST, "experiment.iterations": 3, "experiment.return_mode": mode}, model=model, trajectory=traj
+    )
+    events = []
+    s.on_event = lambda kind, payload: events.append((kind, payload))
+    plant = ArmPlant(PlantConfig())
+    s.start()
+    m, _ = drive(s, plant, plant.reset(s.q0), until=lambda s: s.k == 1)
+    assert s.phase == "returning"
+    s.set_iterations(1)
+    assert s.phase == "done" and s.finished and not s.wants_reset
+    assert ("phase", "done") in events
+    for _ in range(50):  # the arm holds where it is
+        f = s.on_measurement(m)
+        m = plant.step(f)
+    assert s.phase == "done" and [x["k"] for x in s.summaries] == [0]
+    s.set_iterations(2)  # raised again: idle, startable, trial 1 next
+    assert s.phase == "idle"
+    s.start()
+    assert s.phase == "returning" and s.k == 1

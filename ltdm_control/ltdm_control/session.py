@@ -302,6 +302,12 @@ class ExperimentSession:
         self.iterations = int(EXPERIMENT_PARAMS["experiment.iterations"].validate(n))
         if self.phase == "done" and self.k < self.iterations:
             self._set_phase("idle")
+        elif self.phase == "returning" and self.k >= self.iterations:
+            # On the way to a trial that is no longer wanted: done, holding here (as resume()).
+            self.wants_reset = False
+            self._reset_seen = False
+            self._hold_here = True
+            self._set_phase("done")
 
     def set_controller(self, controller: Any) -> None:
         """Swap the controller between trials (not while one runs)."""
