@@ -1,6 +1,8 @@
 """Defects of the experiment machinery found in review, one section each, pinned by tests
 that fail on the code before their fix."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,8 @@ from ltdm_control.build import (  # noqa: E402
 from ltdm_control.ddilc import DdilcCore  # noqa: E402
 from ltdm_control.session import drive  # noqa: E402
 from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+from ltdm_control import ControlError  # noqa: E402
 
 #: The state file's record of the trajectory (ltdm_control.ddilc.FINGERPRINT_KEYS).
 FINGERPRINT_KEYS = ("trajectory_samples", "trajectory_dt", "trajectory_y_sha256")
@@ -124,3 +128,29 @@ def test_lowering_the_iterations_while_returning_ends_as_done(model, traj, mode)
     assert s.phase == "idle"
     s.start()
     assert s.phase == "returning" and s.k == 1
+
+
+# ----- ltdm run refuses before the log ------------------------------------------------------------
+def test_a_run_that_cannot_start_creates_no_log_and_replaces_none(tmp_path):
+    from ltdm_bringup.runner import make_config, run
+
+    state = tmp_path / "pid.npz"
+    with open(state, "wb") as fh:  # a state file at experiment.iterations
+        np.savez(fh, iteration=np.array(1, dtype=np.int64), controller=np.array("pid"))
+    logs = tmp_path / "logs"
+    values = {
+        "trajectory.duration": 1.0,
+        "experiment.controller": "pid",
+        "experiment.iterations": 1,
+        "experiment.state_file": str(state),
+        "record.dir": str(logs),
+    }
+    with pytest.raises(ControlError, match="all 1 iterations done"):
+        run(make_config(values))
+    assert not list(logs.glob("*"))
+    logs.mkdir(exist_ok=True)
+    keep = logs / "keep.mcap"
+    keep.write_bytes(b"precious")
+    with pytest.raises(ControlError, match="all 1 iterations done"):
+        run(make_config({**values, "record.name": "keep", "record.overwrite": True}))
+    assert keep.read_bytes() == b"precious" and os.listdir(logs) == ["keep.mcap"]

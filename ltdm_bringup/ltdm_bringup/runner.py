@@ -234,6 +234,7 @@ def run(
     session = build_session(
         cfg.control, model=model, on_event=on_event, controller=controller, trajectory=trajectory
     )
+    session.check_start()  # what start() refuses (a state file at experiment.iterations), before the log
     if cfg.record["record.enabled"]:
         path = Path(log_path) if log_path is not None else default_log_path(cfg)
         try:

@@ -251,11 +251,18 @@ class ExperimentSession:
         """Begin (or continue) the trials: go to the start posture first."""
         if self.phase in ("running", "returning"):
             return
+        self.check_start()
+        self._begin_return()
+
+    def check_start(self) -> None:
+        """Raise the ControlError :meth:`start` would raise (stopped, or every iteration done).
+
+        For an owner that creates something for the run (a log file) before it starts it.
+        """
         if self.phase == "stopped":
             raise ControlError("the experiment was stopped; make a new session")
-        if self.k >= self.iterations:
+        if self.k >= self.iterations and self.phase not in ("running", "returning"):
             raise ControlError(f"all {self.iterations} iterations done; raise experiment.iterations to go on")
-        self._begin_return()
 
     def pause(self) -> None:
         """Hold the arm; an unfinished trial is abandoned without learning."""
