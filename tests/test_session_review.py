@@ -154,3 +154,24 @@ def test_a_run_that_cannot_start_creates_no_log_and_replaces_none(tmp_path):
     with pytest.raises(ControlError, match="all 1 iterations done"):
         run(make_config({**values, "record.name": "keep", "record.overwrite": True}))
     assert keep.read_bytes() == b"precious" and os.listdir(logs) == ["keep.mcap"]
+
+
+# ----- set_controller prepares --------------------------------------------------------------------
+def test_set_controller_does_the_static_start_then_not_in_the_trial(model, traj):
+    s = build_session({**FAST, "experiment.iterations": 1}, model=model, trajectory=traj)
+    ctrl = build_controller("ddilc", {"ddilc.kp": 140.0}, model, s.muscles)
+    calls = []
+    base = ctrl.baseline
+
+    def counted(trajectory):
+        calls.append(trajectory)
+        return base(trajectory)
+
+    ctrl.baseline = counted
+    s.set_controller(ctrl)
+    assert len(calls) == 1 and calls[0] is traj  # here, between trials
+    plant = ArmPlant(PlantConfig())
+    s.start()
+    drive(s, plant, plant.reset(s.q0), until=lambda s: s.phase == "running" and s.sample > 2)
+    assert s.phase == "running" and s.controller is ctrl
+    assert len(calls) == 1  # not again in the trial's first control period

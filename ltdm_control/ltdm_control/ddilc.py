@@ -667,7 +667,10 @@ class DdilcController(Controller):
 
         check_trajectory(trajectory, ("y",))
         core = self._ensure_core(float(trajectory.dt))
-        if self._needs_static_start(core, trajectory):
+        prepared = self._prepared
+        if prepared is not None and prepared[0] is trajectory:
+            pass  # prepared already (a session's controller set again)
+        elif self._needs_static_start(core, trajectory):
             u0 = np.clip(np.asarray(self.baseline(trajectory), dtype=float), core.p["u_floor"], 1.0)
             self._prepared = (trajectory, u0)
         core.reserve(trajectory.y)  # the trial's logs (22 MB for 60 s) and desired outputs, now

@@ -321,6 +321,11 @@ class ExperimentSession:
         self._finish_learning()
         if self.phase == "running":
             raise ControlError("cannot change the controller during a trial: pause first")
+        # As build_session does: the work of the next trial's start (DDILC's static start, tens
+        # of ms on a 5 s path) now, not in that trial's first control period.
+        prepare = getattr(controller, "prepare", None)
+        if prepare is not None:
+            prepare(self.traj)
         self.controller = controller
         self.k = int(getattr(controller, "iteration", 0))
 
