@@ -1,6 +1,7 @@
 """Defects of the experiment machinery found in review, one section each, pinned by tests
 that fail on the code before their fix."""
 
+import logging
 import os
 
 import numpy as np
@@ -16,7 +17,7 @@ from ltdm_control.build import (  # noqa: E402
     build_trajectory,
     control_model,
 )
-from ltdm_control.ddilc import DdilcCore  # noqa: E402
+from ltdm_control.ddilc import DdilcController, DdilcCore  # noqa: E402
 from ltdm_control.session import drive  # noqa: E402
 from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
 
@@ -175,3 +176,94 @@ def test_set_controller_does_the_static_start_then_not_in_the_trial(model, traj)
     drive(s, plant, plant.reset(s.q0), until=lambda s: s.phase == "running" and s.sample > 2)
     assert s.phase == "running" and s.controller is ctrl
     assert len(calls) == 1  # not again in the trial's first control period
+
+
+# ----- the state file's trajectory ----------------------------------------------------------------
+def test_a_state_file_is_refused_on_another_trajectory_naming_both(model, traj, tmp_path):
+    state = tmp_path / "state.npz"
+    values = {"experiment.iterations": 3, "experiment.state_file": str(state)}
+    s = _one_trial(values, model, traj)
+    saved = dict(np.load(state))
+    assert set(FINGERPRINT_KEYS) <= saved.keys() and int(saved["trajectory_samples"]) == len(traj.t)
+    # another length: was the static baseline in place of the learned u_f, Phi/Xi/k kept
+    longer = build_trajectory({"trajectory.duration": 1.5}, model)
+    with pytest.raises(ControlError) as err:
+        build_session({**values}, model=model, trajectory=longer)
+    msg = str(err.value)
+    assert str(state) in msg and "1001 samples" in msg and "1501 samples" in msg, msg
+    assert "delete the file" in msg and "experiment.state_file" in msg, msg
+    # the same length, another path: was the old u_f applied to the new path
+    other = build_trajectory({"trajectory.duration": 1.0, "trajectory.amplitude": 0.1}, model)
+    assert len(other.t) == len(traj.t)
+    with pytest.raises(ControlError, match="learned on another trajectory"):
+        build_session({**values}, model=model, trajectory=other)
+    # the same trajectory (rebuilt, not the same object) resumes where it was
+    again = build_session(
+        values, model=model, trajectory=build_trajectory({"trajectory.duration": 1.0}, model)
+    )
+    assert again.k == 1
+    for key, val in s.controller.state_dict().items():
+        np.testing.assert_array_equal(again.controller.state_dict()[key], val, err_msg=key)
+
+
+def test_a_state_file_without_a_fingerprint_is_taken_with_a_warning_if_its_length_fits(
+    model, traj, tmp_path, caplog
+):
+    state = tmp_path / "state.npz"
+    values = {"experiment.iterations": 3, "experiment.state_file": str(state)}
+    _one_trial(values, model, traj)
+    old = {k: v for k, v in np.load(state).items() if k not in FINGERPRINT_KEYS}  # as saved before
+    with open(state, "wb") as fh:
+        np.savez(fh, **old)
+    longer = build_trajectory({"trajectory.duration": 1.5}, model)
+    with pytest.raises(ControlError, match="u_f of 1001 samples and no record of its trajectory"):
+        build_session(values, model=model, trajectory=longer)
+    with caplog.at_level(logging.WARNING, logger="ltdm_control.ddilc"):
+        s = build_session(values, model=model, trajectory=traj)
+    assert s.k == 1 and "no record of the trajectory" in caplog.text
+    # from the next save on the file has the fingerprint
+    assert int(s.controller.state_dict()["trajectory_samples"]) == len(traj.t)
+
+
+def test_a_learned_state_handed_over_keeps_its_trajectory():
+    """In memory (a gain change of the node: state_dict -> load_state_dict) the check holds too."""
+
+    class Traj:
+        dt = 1e-3
+        t = np.arange(50) * 1e-3
+        y = 0.15 + 0.001 * np.sin(np.arange(50)[:, None] * 0.01 + np.arange(15))
+
+    class Other(Traj):
+        y = Traj.y + 1e-4
+
+    class Meas:
+        def __init__(self, y):
+            self.muscle_length = y
+
+    c = DdilcController({"kp": 10.0})
+    c.begin_trial(0, Traj)
+    for i in range(50):
+        c.step(i, Meas(Traj.y[i] + 0.001))
+    c.end_trial()
+    d = DdilcController({"kp": 20.0})
+    d.load_state_dict(c.state_dict())
+    with pytest.raises(ControlError, match="the loaded learned state was learned on another trajectory"):
+        d.prepare(Other)
+    d.prepare(Traj)
+    d.begin_trial(1, Traj)
+    np.testing.assert_array_equal(d.core.u_f, c.core.u_f)
+    d.reset_learning()
+    d.begin_trial(0, Other)  # nothing learned: any trajectory
+
+
+def test_set_controller_refuses_a_state_of_another_trajectory_and_keeps_the_old(model, traj, tmp_path):
+    state = tmp_path / "state.npz"
+    _one_trial({"experiment.iterations": 3, "experiment.state_file": str(state)}, model, traj)
+    longer = build_trajectory({"trajectory.duration": 1.5}, model)
+    s = build_session({**FAST, "experiment.iterations": 1}, model=model, trajectory=longer)
+    old = s.controller
+    ctrl = build_controller("ddilc", {}, model, s.muscles)
+    ctrl.load(state)
+    with pytest.raises(ControlError, match="learned on another trajectory"):
+        s.set_controller(ctrl)
+    assert s.controller is old and s.k == 0

@@ -88,6 +88,9 @@ Iteration count: a parameter of the experiment, not of this module.
 
 from __future__ import annotations
 
+import hashlib
+import logging
+import os
 from collections.abc import Iterator
 from typing import Any
 
@@ -99,6 +102,36 @@ from .controller import Controller, check_trajectory, drain, zero_phase_lowpass
 from .controller_params import DDILC_PARAMS, section
 
 _F8 = np.dtype(np.float64)
+_log = logging.getLogger("ltdm_control.ddilc")
+
+#: The entries of a saved state that say which trajectory its u_f was learned on.
+FINGERPRINT_KEYS = ("trajectory_samples", "trajectory_dt", "trajectory_y_sha256")
+
+
+def trajectory_fingerprint(trajectory: Any) -> dict[str, np.ndarray]:
+    """What identifies a trajectory to a learned u_f: its samples N, dt (s), and the sha256 of
+    its desired muscle lengths y (N, 15) rounded to 10 nm (a path rebuilt elsewhere may differ
+    in its last bits; any other path differs by far more). ~10 ms for a 60 s path."""
+    y = np.round(np.ascontiguousarray(trajectory.y, dtype=float), 8) + 0.0  # + 0.0: no -0.0
+    return {
+        "trajectory_samples": np.array(len(trajectory.t), dtype=np.int64),
+        "trajectory_dt": np.array(float(trajectory.dt)),
+        "trajectory_y_sha256": np.array(hashlib.sha256(y.tobytes()).hexdigest()),
+    }
+
+
+def _describe(fp: dict[str, Any]) -> str:
+    n, dt, sha = (fp[k] for k in FINGERPRINT_KEYS)
+    return f"{int(n)} samples at dt {float(dt) * 1e3:g} ms, y sha256 {str(sha)[:12]}"
+
+
+def _same_trajectory(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return (
+        int(a["trajectory_samples"]) == int(b["trajectory_samples"])
+        and abs(float(a["trajectory_dt"]) - float(b["trajectory_dt"])) <= 1e-12
+        and str(a["trajectory_y_sha256"]) == str(b["trajectory_y_sha256"])
+    )
+
 
 # ---------------------------------------------------------------------------
 # The steps of Table 1, each a pure function (testable against a hand computation)
@@ -634,6 +667,13 @@ class DdilcController(Controller):
             co-contraction baseline that starts u_f (``ddilc.baseline="static"``);
             see ``controller.StaticBaseline``. Without it the constant floor is used.
         backend: ``"auto"``, ``"numba"`` or ``"numpy"``, passed to :class:`DdilcCore`.
+
+    The learned u_f belongs to one trajectory (one value per sample): a saved state carries the
+    :func:`trajectory_fingerprint` of the trajectory it was learned on, and a loaded state is
+    checked against the trajectory of the first :meth:`prepare` or :meth:`begin_trial`
+    (ControlError on another one). A state saved before fingerprints were (none in the file) is
+    refused when its u_f has another number of samples, and taken with a logged warning when
+    the number fits (the path itself cannot be checked then; the next save adds the fingerprint).
     """
 
     name = "ddilc"
@@ -646,6 +686,11 @@ class DdilcController(Controller):
         self.core: DdilcCore | None = None
         self._pending_state: dict | None = None
         self._prepared: tuple[Any, np.ndarray] | None = None  # (trajectory, its static start)
+        #: The fingerprint of the trajectory u_f was learned on (None: unknown or nothing learned).
+        self._fp: dict[str, np.ndarray] | None = None
+        self._fp_cache: tuple[Any, dict[str, np.ndarray]] | None = None  # (trajectory, its fingerprint)
+        self._unchecked = False  # a loaded state not yet checked against a trajectory
+        self._state_source = "the loaded learned state"
 
     def _ensure_core(self, dt: float) -> DdilcCore:
         if self.core is None or abs(self.core.dt - dt) > 1e-12:
@@ -660,12 +705,58 @@ class DdilcController(Controller):
         fresh = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
         return fresh and core.p["baseline"] == "static" and self.baseline is not None
 
+    def _fingerprint(self, trajectory: Any) -> dict[str, np.ndarray]:
+        """The trajectory's fingerprint, computed once per trajectory object."""
+        cached = self._fp_cache
+        if cached is None or cached[0] is not trajectory:
+            cached = self._fp_cache = (trajectory, trajectory_fingerprint(trajectory))
+        return cached[1]
+
+    def _check_loaded(self, trajectory: Any) -> None:
+        """A loaded state's u_f must have been learned on ``trajectory``: ControlError if not."""
+        if not self._unchecked:
+            return
+        u_f = self._pending_state.get("u_f") if self._pending_state is not None else None
+        if u_f is None and self.core is not None:
+            u_f = self.core.u_f
+        n_uf = len(u_f) if u_f is not None and np.ndim(u_f) == 2 else 0
+        if n_uf:
+            fp, saved = self._fingerprint(trajectory), self._fp
+            fresh = (
+                "; to start afresh delete the file, or choose another experiment.state_file"
+                if self._state_source.startswith("state file")
+                else "; to start afresh reset the learning"
+            )
+            if saved is None and n_uf != int(fp["trajectory_samples"]):
+                raise ControlError(
+                    f"ddilc: {self._state_source} has a u_f of {n_uf} samples and no record of its "
+                    f"trajectory (saved by an older version), and this trajectory has "
+                    f"{_describe(fp)}: it was learned on another trajectory{fresh}"
+                )
+            if saved is None:
+                _log.warning(
+                    "ddilc: %s has no record of the trajectory it was learned on (saved by an older "
+                    "version); its u_f has this trajectory's %d samples and is taken as learned on it",
+                    self._state_source,
+                    n_uf,
+                )
+            elif not _same_trajectory(saved, fp):
+                raise ControlError(
+                    f"ddilc: {self._state_source} was learned on another trajectory "
+                    f"({_describe(saved)}) than this one ({_describe(fp)}){fresh}"
+                )
+            self._fp = fp
+        self._unchecked = False
+
     def prepare(self, trajectory: Any) -> None:
         """Do now what the first :meth:`begin_trial` on ``trajectory`` would: the static start
-        (hundreds of ms for a 60 s path) and the Q-filter's import. Nothing changes otherwise."""
+        (hundreds of ms for a 60 s path), the Q-filter's import and the check of a loaded state
+        against ``trajectory`` (ControlError on another one). Nothing changes otherwise."""
         import scipy.signal  # noqa: F401 - the learning update's filter; ~0.8 s on first import
 
         check_trajectory(trajectory, ("y",))
+        self._check_loaded(trajectory)
+        self._fingerprint(trajectory)  # for the saves after its trials
         core = self._ensure_core(float(trajectory.dt))
         prepared = self._prepared
         if prepared is not None and prepared[0] is trajectory:
@@ -682,6 +773,8 @@ class DdilcController(Controller):
 
     def begin_trial(self, k: int, trajectory: Any) -> None:
         check_trajectory(trajectory, ("y",))
+        self._check_loaded(trajectory)
+        self._fp = self._fingerprint(trajectory)  # u_f is this trajectory's from here on
         core = self._ensure_core(float(trajectory.dt))
         u0, clipped = None, False
         if self._needs_static_start(core, trajectory):
@@ -712,22 +805,44 @@ class DdilcController(Controller):
         return stats
 
     def state_dict(self) -> dict[str, np.ndarray]:
+        """u_f, Phi, Xi, iteration and, with a u_f, the fingerprint of its trajectory."""
         if self.core is None:
-            if self._pending_state is not None:
-                return dict(self._pending_state)
-            raise ControlError("ddilc: no state yet (run a trial or load one first)")
-        return self.core.state_dict()
+            if self._pending_state is None:
+                raise ControlError("ddilc: no state yet (run a trial or load one first)")
+            state = {k: v for k, v in self._pending_state.items() if k not in FINGERPRINT_KEYS}
+        else:
+            state = self.core.state_dict()
+        if self._fp is not None and state["u_f"].shape[0]:
+            state.update({k: np.array(v) for k, v in self._fp.items()})
+        return state
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Read a state written by :meth:`save`; it is checked against the trajectory of the next
+        :meth:`prepare` or :meth:`begin_trial`."""
+        super().load(path)
+        self._state_source = f"state file {os.fspath(path)}"
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        present = [k for k in FINGERPRINT_KEYS if k in state]
+        if present and len(present) != len(FINGERPRINT_KEYS):
+            raise ControlError(
+                f"ddilc: state has {', '.join(present)} but not all of {', '.join(FINGERPRINT_KEYS)}"
+            )
+        fp = {k: np.array(state[k]) for k in FINGERPRINT_KEYS} if present else None
         if self.core is None:
             self._pending_state = dict(state)
             self.iteration = int(np.asarray(state["iteration"]))
         else:
             self.core.load_state_dict(state)
             self.iteration = self.core.iteration
+        self._fp = fp
+        self._unchecked = True
+        self._state_source = "the loaded learned state"
 
     def reset_learning(self) -> None:
         super().reset_learning()
         self._pending_state = None
+        self._fp = None
+        self._unchecked = False
         if self.core is not None:
             self.core.reset_learning()

@@ -322,7 +322,8 @@ class ExperimentSession:
         if self.phase == "running":
             raise ControlError("cannot change the controller during a trial: pause first")
         # As build_session does: the work of the next trial's start (DDILC's static start, tens
-        # of ms on a 5 s path) now, not in that trial's first control period.
+        # of ms on a 5 s path) now, not in that trial's first control period. It also checks a
+        # loaded learned state against the trajectory (refused: the session keeps its controller).
         prepare = getattr(controller, "prepare", None)
         if prepare is not None:
             prepare(self.traj)
