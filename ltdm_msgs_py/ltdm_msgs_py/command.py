@@ -92,6 +92,33 @@ def local_term_problem(stiffness, length, sustained) -> str | None:
     return None
 
 
+def tension_problem(tension) -> str | None:
+    """Why ``tension`` is no valid tension command (15 finite values (N) within
+    [arm.MIN_TENSION, arm.MAX_TENSION]), or None.
+
+    The one rule of the lower level, the driver's (``ltdm_driver.safety.validate_tensions``
+    raises with these texts) and the sim's: a command outside it is refused whole and the
+    previous one is held, never clipped into range.
+    """
+    try:
+        t = np.asarray(tension, dtype=float)
+    except (TypeError, ValueError) as exc:
+        return f"tension command is not numeric: {exc}"
+    if t.shape != (arm.N_MUSCLES,):
+        return f"tension command: expected {arm.N_MUSCLES} values, got shape {t.shape}"
+    if np.all(t >= arm.MIN_TENSION) and np.all(t <= arm.MAX_TENSION):  # NaN fails both
+        return None
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        return f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]} is not finite"
+    i = int(np.flatnonzero((t < arm.MIN_TENSION) | (t > arm.MAX_TENSION))[0])
+    return (
+        f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]:g} N outside "
+        f"[{arm.MIN_TENSION[i]:g}, {arm.MAX_TENSION[i]:g}] N"
+    )
+
+
 def base_tension(tension: np.ndarray, local: LocalTerm | None, first: bool) -> np.ndarray:
     """``T0`` of :func:`local_tension`: the command's ``tension`` in its ``first`` cycle, its
     ``sustained`` tension after (the plain ``tension`` without a local term)."""
@@ -140,4 +167,5 @@ __all__ = [
     "MAX_STIFFNESS",
     "local_tension",
     "local_term_problem",
+    "tension_problem",
 ]

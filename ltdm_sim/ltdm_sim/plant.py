@@ -325,7 +325,10 @@ class ArmPlant:
     def step(self, tension_cmd) -> Measurement:
         """Apply ``tension_cmd`` (N, shape (15,)) for one control period and measure.
 
-        Commands are clipped to [0, arm.MAX_TENSION] (a cable cannot push).
+        Commands are clipped to [0, arm.MAX_TENSION] (a cable cannot push). The lower level's
+        own limits are [arm.MIN_TENSION, arm.MAX_TENSION]: the driver and the sim node refuse a
+        command outside them before it gets here, and the controller's are within them. (The
+        clip stays at 0: ``ltdm_control.kernels`` runs this period bit for bit, clipping at 0.)
 
         Raises:
             SimError: wrong shape or non-finite command, or the simulation diverged.

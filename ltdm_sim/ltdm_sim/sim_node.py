@@ -20,6 +20,12 @@ Modes:
   the pretension (the hub's watchdog does the same). Stamps are sim time
   (which tracks the wall clock, not /clock).
 
+Commands are checked as the driver checks them (``command.tension_problem``):
+15 finite tensions within [arm.MIN_TENSION, arm.MAX_TENSION] and a valid local
+term, else refused whole, never clipped: counted as ``rejected``, the reason in
+``last_reject_reason`` on /diagnostics (the driver's words), not answered in
+lock-step, the previous command held in realtime.
+
 The node is thin: :class:`SimCore` (no rclpy) turns commands into
 measurements and keeps the counters; the node wires parameters, topics and
 timers to it. rclpy is imported only when the node is built, so ``SimCore``
@@ -192,6 +198,8 @@ class SimCore:
         self.rejected = 0
         self.timeouts = 0
         self.last_error = ""
+        #: why the latest rejected command was refused (the driver's ``last_reject_reason`` text)
+        self.last_reject_reason = ""
         self._latest = np.array(arm.MIN_TENSION, dtype=float)
         self._latest_local = None
         self._latest_first = True
@@ -207,21 +215,27 @@ class SimCore:
     def check(self, tension, local=None) -> np.ndarray | None:
         """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``).
 
-        ``local``: the command's ``ltdm_msgs_py.command.LocalTerm`` or None.
+        The driver's rule (``ltdm_msgs_py.command.tension_problem``, as
+        ``ltdm_driver.safety.validate_tensions``): 15 finite tensions within
+        [arm.MIN_TENSION, arm.MAX_TENSION], else the whole command is refused and the previous
+        one held (lock-step: not answered; realtime: the latest valid command stays), never
+        clipped into range. ``local``: the command's ``ltdm_msgs_py.command.LocalTerm`` or None.
         """
-        t = np.asarray(tension, dtype=float)
-        if t.shape != (arm.N_MUSCLES,) or not np.isfinite(t).all():
-            self.rejected += 1
-            self.last_error = (
-                f"command rejected: expected {arm.N_MUSCLES} finite tensions, got shape {t.shape}"
-            )
-            return None
-        why = None if local is None else command.local_term_problem(*local)
+        why = command.tension_problem(tension)
+        if why is None and local is not None:
+            why = command.local_term_problem(*local)
+            if why:
+                why = f"tension command: {why}"
         if why:
-            self.rejected += 1
-            self.last_error = f"command rejected: {why}"
+            self.note_rejected(why)
             return None
-        return t
+        return np.asarray(tension, dtype=float)
+
+    def note_rejected(self, reason: str) -> None:
+        """Count a command refused (``reason``: why, as the driver's ``last_reject_reason``)."""
+        self.rejected += 1
+        self.last_reject_reason = reason
+        self.last_error = f"command rejected: {reason}"
 
     def _applied(self, t: np.ndarray, local, first: bool = True) -> np.ndarray:
         """The tensions to step with: ``command.apply`` at the plant's latest measured lengths
@@ -284,6 +298,7 @@ class SimCore:
                 "payload_kg": self.plant.payload,
                 "commands": self.commands,
                 "rejected": self.rejected,
+                "last_reject_reason": self.last_reject_reason,
                 "timeouts": self.timeouts,
             },
         }
@@ -346,8 +361,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             try:
                 tension, local = self._in_command.decode(data)
             except Exception as exc:  # a malformed message must not kill the sim
-                self.core.rejected += 1
-                self.core.last_error = f"command rejected: {exc}"
+                self.core.note_rejected(str(exc))
                 self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
                 return
             if self._lockstep:
@@ -360,8 +374,10 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 if m is not None:
                     self._publish(m)
                     self._publish_applied()
-            else:
-                self.core.latch(tension, time.monotonic(), local)
+                    return
+            elif self.core.latch(tension, time.monotonic(), local):
+                return
+            self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
 
         def _on_tick(self) -> None:
             self._publish(self.core.tick(time.monotonic()))

@@ -1,0 +1,151 @@
+"""The sim behaves as the driver below the controller: the review's findings, one test each.
+
+Command limits and reasons, what /ltdm/tension_applied carries, fresh sensor noise per trial,
+timers that run with use_sim_time, realtime lag accounting, the hub's rate bound and the
+stall re-publish's lateness.
+"""
+
+import numpy as np
+import pytest
+from conftest import spin_until
+from ltdm_sim.sim_node import SIM_PARAMS, SimCore
+
+from ltdm_msgs_py import arm, command, convert, topics
+
+LO = np.array(arm.MIN_TENSION)
+HI = np.array(arm.MAX_TENSION)
+
+
+def _bad_commands():
+    one_high = LO.copy()
+    one_high[7] = HI[7] + 1e-9
+    nan = LO.copy()
+    nan[3] = np.nan
+    return {
+        "zero": np.zeros(15),
+        "negative": np.full(15, -50.0),
+        "above max": np.full(15, 1000.0),
+        "one channel just above": one_high,
+        "just below pretension": LO - 1e-9,
+        "nan": nan,
+        "inf": np.full(15, np.inf),
+        "14 values": np.full(14, 5.0),
+        "not numeric": ["a"] * 15,
+    }
+
+
+@pytest.mark.parametrize("name", list(_bad_commands()))
+def test_the_sim_refuses_what_the_driver_refuses_with_its_reason(name):
+    from ltdm_driver.safety import CommandError, validate_tensions
+
+    cmd = _bad_commands()[name]
+    with pytest.raises(CommandError) as exc:
+        validate_tensions(cmd)
+    assert command.tension_problem(cmd) == str(exc.value)
+    # lock-step: refused, counted, not answered, the plant does not advance
+    core = SimCore(SIM_PARAMS.validate({}))
+    t0 = core.plant.time
+    assert core.on_command(cmd) is None
+    assert core.rejected == 1 and core.commands == 0 and core.plant.time == t0
+    assert core.last_reject_reason == str(exc.value)
+    status = core.status()
+    assert status["level"] == "WARN" and status["values"]["last_reject_reason"] == str(exc.value)
+    assert str(exc.value) in status["message"]
+    # realtime: the previous command is held
+    rt = SimCore(SIM_PARAMS.validate({"mode": "realtime", "command_timeout": 1.0}))
+    held = LO + 7.0
+    assert rt.latch(held, 0.0)
+    assert not rt.latch(cmd, 0.001) and rt.rejected == 1 and rt.commands == 1
+    rt.tick(0.002)
+    np.testing.assert_array_equal(rt.applied, held)
+
+
+def test_the_limits_themselves_are_accepted_as_by_the_driver():
+    from ltdm_driver.safety import validate_tensions
+
+    core = SimCore(SIM_PARAMS.validate({}))
+    for cmd in (LO, HI, 0.5 * (LO + HI)):
+        validate_tensions(cmd)
+        assert command.tension_problem(cmd) is None
+        assert core.on_command(cmd) is not None
+        np.testing.assert_array_equal(core.applied, cmd)
+    assert core.rejected == 0 and core.commands == 3
+
+
+def test_a_bad_local_term_is_refused_with_the_drivers_wording():
+    core = SimCore(SIM_PARAMS.validate({}))
+    l0 = core.measurement.muscle_length
+    local = command.LocalTerm(np.full(15, -1.0), l0, LO)
+    assert core.on_command(LO + 1.0, local) is None and core.rejected == 1
+    assert core.last_reject_reason.startswith("tension command: local term: stiffness")
+
+
+# -- over rclpy ---------------------------------------------------------------------------------
+
+
+def _make_sim(ctx, **overrides):
+    from ltdm_sim.sim_node import make_node
+    from rclpy.parameter import Parameter
+
+    return make_node(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
+def _listener(ctx, sim, topic):
+    import rclpy
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+
+    T = ros_types()
+    node = rclpy.create_node("test_sim_review", context=ctx)
+    got = []
+    node.create_subscription(T.get(topic.type), topic.name, got.append, qos_profile(topic.qos))
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(sim)
+    return node, ex, got
+
+
+@pytest.mark.ros
+def test_the_sim_reports_a_refused_command_on_diagnostics(ros_context):
+    """Over the topics: a command outside the limits is refused and the reason is reported."""
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+
+    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.1, stall_republish=0.0)
+    node, ex, diag = _listener(ros_context, sim, topics.DIAGNOSTICS)
+    T = ros_types()
+    states = []
+    node.create_subscription(
+        T.get(topics.JOINT_STATES.type),
+        topics.JOINT_STATES.name,
+        states.append,
+        qos_profile(topics.JOINT_STATES.qos),
+    )
+    pub = node.create_publisher(
+        T.get(topics.TENSION_COMMAND.type),
+        topics.TENSION_COMMAND.name,
+        qos_profile(topics.TENSION_COMMAND.qos),
+    )
+    try:
+        assert spin_until(ex, lambda: node.count_subscribers(topics.TENSION_COMMAND.name) > 0, timeout=30.0)
+        pub.publish(convert.tension_command_msg(np.full(15, 1000.0), types=T))
+        assert spin_until(ex, lambda: sim.core.rejected == 1, timeout=30.0)
+        assert sim.core.commands == 0 and sim.core.plant.time == 0.0
+
+        def reported():
+            for d in diag:
+                v = convert.diagnostic_array_to_dicts(d)[0]["values"]
+                if v["rejected"] == "1" and "1000 N outside [2, 600] N" in v["last_reject_reason"]:
+                    return True
+            return False
+
+        assert spin_until(ex, reported, timeout=30.0), "the reason is not on /diagnostics"
+        # the held command: a valid one afterwards is answered as the first period
+        pub.publish(convert.tension_command_msg(LO + 3.0, types=T))
+        assert spin_until(ex, lambda: sim.core.commands == 1, timeout=30.0)
+        assert sim.core.plant.time == pytest.approx(arm.CONTROL_PERIOD)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        sim.destroy_node()
