@@ -235,7 +235,7 @@ class ArmPlant:
         self._badqacc = d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
         self._badqpos = d.warning[int(mujoco.mjtWarning.mjWARN_BADQPOS)]
         self._badqvel = d.warning[int(mujoco.mjtWarning.mjWARN_BADQVEL)]
-        self._cmd = np.empty(arm.N_MUSCLES)
+        self._cmd = np.array(arm.MIN_TENSION, dtype=float)
         self._no_tension = np.zeros(arm.N_MUSCLES)
         self._zero_len = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO, dtype=float)
         # The spool radius as an array: the same division, without converting a scalar per call.
@@ -272,6 +272,13 @@ class ArmPlant:
     @property
     def n_muscles(self) -> int:
         return arm.N_MUSCLES
+
+    @property
+    def commanded_tension(self) -> np.ndarray:
+        """The command (N), shape (15,), the last :meth:`step` stepped with, after its clip (a copy;
+        the pretension after a reset): what the lower level was told, before any effect. The
+        periods of a compiled loop (:meth:`kernel_view`) do not update it."""
+        return self._cmd.copy()
 
     @property
     def applied_tension(self) -> np.ndarray:
@@ -317,6 +324,7 @@ class ArmPlant:
         self.data.qpos[:] = q
         self.data.qvel[:] = 0.0
         self.data.ctrl[:] = arm.MIN_TENSION
+        self._cmd[:] = arm.MIN_TENSION
         self.effects.reset()
         self._steps = self._steps + 1 if keep_time else 0
         mujoco.mj_step1(self.model, self.data)
@@ -344,7 +352,7 @@ class ArmPlant:
             or not math.isfinite(x.dot(x))
         ):
             x = _as_vector(x, arm.N_MUSCLES, "tension command")
-        cmd = self._cmd  # the command is not kept past this call: a reused buffer
+        cmd = self._cmd  # a reused buffer (:attr:`commanded_tension` copies it)
         np.clip(x, self._no_tension, self._max, out=cmd)  # = minimum(maximum(x, 0), max): x is finite
         m, d, fx = self.model, self.data, self.effects
         if fx.plain:

@@ -237,12 +237,15 @@ class SimCore:
         self.last_reject_reason = reason
         self.last_error = f"command rejected: {reason}"
 
-    def _applied(self, t: np.ndarray, local, first: bool = True) -> np.ndarray:
-        """The tensions to step with: ``command.apply`` at the plant's latest measured lengths
-        (kept as :attr:`applied`, from :attr:`applied_t`)."""
-        self.applied = command.apply(t, local, first, self.measurement.muscle_length)
+    def _step(self, t: np.ndarray, local, first: bool = True) -> Measurement:
+        """One period with ``command.apply`` of the command at the plant's latest measured lengths.
+
+        :attr:`applied` is then what the plant stepped with (after its clip), from :attr:`applied_t`.
+        """
         self.applied_t = self.measurement.t
-        return self.applied
+        self.measurement = self.plant.step(command.apply(t, local, first, self.measurement.muscle_length))
+        self.applied = self.plant.commanded_tension
+        return self.measurement
 
     def on_command(self, tension, local=None) -> Measurement | None:
         """Lock-step: advance one period with ``tension`` (and its local term); None if invalid."""
@@ -250,8 +253,7 @@ class SimCore:
         if t is None:
             return None
         self.commands += 1
-        self.measurement = self.plant.step(self._applied(t, local))
-        return self.measurement
+        return self._step(t, local)
 
     def latch(self, tension, now: float, local=None) -> bool:
         """Realtime: remember ``tension`` (and its local term) as the latest command at ``now`` (s, wall)."""
@@ -272,8 +274,7 @@ class SimCore:
             self._latest = np.array(arm.MIN_TENSION, dtype=float)
             self._latest_local = None
         first, self._latest_first = self._latest_first, False
-        self.measurement = self.plant.step(self._applied(self._latest, self._latest_local, first))
-        return self.measurement
+        return self._step(self._latest, self._latest_local, first)
 
     def set_payload(self, mass: float) -> None:
         try:
