@@ -92,6 +92,33 @@ def test_tension_applied_is_what_the_plant_stepped_with_after_its_clip(monkeypat
     assert core.applied_t == pytest.approx(arm.CONTROL_PERIOD)  # stamped with the period's start
 
 
+def test_each_trial_gets_fresh_sensor_noise_on_the_same_arm():
+    from ltdm_sim.effects import EffectsConfig
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+
+    fx = EffectsConfig(angle_noise_std=3e-4, tension_noise_std=0.3, angle_bias_std=2e-3)
+
+    def trial(p):
+        out = []
+        for _ in range(50):
+            m = p.step(np.full(15, 20.0))
+            out.append(np.concatenate([m.q - p.true_q, m.tension]))
+        return np.array(out)
+
+    p = ArmPlant(PlantConfig(effects=fx, seed=3))
+    bias = p.effects.angle_bias.copy()
+    first = trial(p)
+    p.reset(keep_time=True)  # the next trial (return_mode=reset)
+    second = trial(p)
+    assert not np.array_equal(first, second), "the same noise again: a learner could cancel it"
+    np.testing.assert_array_equal(p.effects.angle_bias, bias)  # the same arm: the same calibration
+    # a full reset is a new run: the same seed, the same run
+    p.reset()
+    np.testing.assert_array_equal(trial(p), first)
+    q = ArmPlant(PlantConfig(effects=fx, seed=3))
+    np.testing.assert_array_equal(trial(q), first)
+
+
 # -- over rclpy ---------------------------------------------------------------------------------
 
 

@@ -21,7 +21,7 @@ Command path (applied in this order, once per control period):
 
 Sensor path: the tension sensor sits at the motor end (it measures
 ``T_motor``, not what reaches the joint), plus Gaussian noise; joint angles
-get a fixed calibration bias (drawn at reset), noise and encoder
+get a fixed calibration bias (drawn at a full reset, kept between trials), noise and encoder
 quantisation; muscle lengths come from the motor encoders (quantised in motor
 radians through ``arm.SPOOL_RADIUS``) plus noise; velocities and the
 end-effector position (the external visual sensor) get noise.
@@ -151,7 +151,7 @@ class Effects:
     Args:
         config: which effects and how strong.
         dt: control period (s).
-        seed: seed of the noise generator (re-seeded by :meth:`reset`).
+        seed: seed of the noise generator (re-seeded by a full :meth:`reset`).
     """
 
     def __init__(self, config: EffectsConfig, dt: float, seed: int) -> None:
@@ -166,16 +166,23 @@ class Effects:
         self.plain = all(getattr(c, f.name) == 0 for f in fields(c) if f.name != "friction_v0")
         self.reset()
 
-    def reset(self) -> None:
-        """Empty the latency queue (pretension), settle the lag, re-seed the noise, redraw the biases."""
-        self.rng = np.random.default_rng(self.seed)
+    def reset(self, reseed: bool = True) -> None:
+        """Empty the latency queue (pretension) and settle the lag.
+
+        ``reseed`` (a new run): also re-seed the noise generator and redraw the calibration
+        biases. Without it (the next trial on the same arm) the noise stream runs on and the
+        biases (a fixed assembly offset, ``angle_bias`` (7,) rad) stay.
+        """
+        if reseed:
+            self.rng = np.random.default_rng(self.seed)
         self._queue[:] = arm.MIN_TENSION
         self._head = 0
         self.motor_tension = np.array(arm.MIN_TENSION, dtype=float)
-        c = self.config
-        self.angle_bias = np.zeros(arm.N_JOINTS)
-        if c.angle_bias_std > 0:
-            self.angle_bias = self.rng.normal(0.0, c.angle_bias_std, arm.N_JOINTS)
+        if reseed:
+            c = self.config
+            self.angle_bias = np.zeros(arm.N_JOINTS)
+            if c.angle_bias_std > 0:
+                self.angle_bias = self.rng.normal(0.0, c.angle_bias_std, arm.N_JOINTS)
 
     # -- command path -------------------------------------------------------------------------
     def command_to_joint_tension(self, cmd: np.ndarray, velocity: np.ndarray) -> np.ndarray:

@@ -306,11 +306,14 @@ class ArmPlant:
         self._payload = m
 
     def reset(self, q0=None, *, keep_time: bool = False) -> Measurement:
-        """Start again at rest at ``q0`` (rad, (7,), default arm.JOINT_MID); re-seeds the noise.
+        """Start again at rest at ``q0`` (rad, (7,), default arm.JOINT_MID).
 
-        With ``keep_time`` the clock runs on, the reset taking one control
-        period (sim time stays strictly monotonic across the trials of one
-        experiment, as its log needs); else it restarts at 0.
+        With ``keep_time`` (the next trial of one experiment) the clock runs on, the reset
+        taking one control period (sim time stays strictly monotonic across the trials, as
+        its log needs), and the sensor noise runs on too (a new draw each trial, not the
+        same one again, which a learning controller could learn and cancel) with the same
+        calibration biases (the same arm). Else (a new run) the clock restarts at 0, the
+        noise is re-seeded and the biases redrawn: the same seed, the same run.
 
         Raises:
             SimError: ``q0`` of the wrong shape, not finite or outside the joint ranges.
@@ -325,7 +328,7 @@ class ArmPlant:
         self.data.qvel[:] = 0.0
         self.data.ctrl[:] = arm.MIN_TENSION
         self._cmd[:] = arm.MIN_TENSION
-        self.effects.reset()
+        self.effects.reset(reseed=not keep_time)
         self._steps = self._steps + 1 if keep_time else 0
         mujoco.mj_step1(self.model, self.data)
         return self._measure()
