@@ -119,6 +119,17 @@ def test_each_trial_gets_fresh_sensor_noise_on_the_same_arm():
     np.testing.assert_array_equal(trial(q), first)
 
 
+def test_the_hub_refuses_a_rate_its_plant_cannot_run_at():
+    from ltdm_sim.hub_emulator import MIN_RATE_HZ, HubConfig, HubEmulator, HubError
+    from ltdm_sim.plant import MAX_PERIOD
+
+    assert MIN_RATE_HZ == pytest.approx(1.0 / MAX_PERIOD)
+    for rate in (1.0, 5.0, 9.99, float("nan"), 10_001.0):
+        with pytest.raises(HubError, match=r"rate_hz=.*within \[10, 10000\] Hz.*at most 0.1 s"):
+            HubConfig(rate_hz=rate)
+    assert HubEmulator(None, HubConfig(rate_hz=MIN_RATE_HZ)).plant.dt == pytest.approx(MAX_PERIOD)
+
+
 # -- over rclpy ---------------------------------------------------------------------------------
 
 

@@ -64,6 +64,12 @@ class HubError(SimError):
     """The hub emulator was misconfigured or misused."""
 
 
+#: The hub's cycle rate (Hz) range: at most a 0.1 s period (``ltdm_sim.plant.MAX_PERIOD``,
+#: one plant step per cycle; a test keeps the two equal), at least 0.1 ms.
+MIN_RATE_HZ = 10.0
+MAX_RATE_HZ = 10_000.0
+
+
 @dataclass(frozen=True)
 class HubConfig:
     """Configuration of the emulator.
@@ -71,7 +77,8 @@ class HubConfig:
     Attributes:
         host: address to bind (loopback only by default).
         port: UDP port to bind (0: an ephemeral port; see ``HubEmulator.address``).
-        rate_hz: hub cycle rate (Hz): one plant step and one feedback per cycle.
+        rate_hz: hub cycle rate (Hz), in [MIN_RATE_HZ, MAX_RATE_HZ]: one plant step and one
+            feedback per cycle.
         command_timeout_s: no accepted command for this long (s) -> pretension.
         hub_id: identity sent in HELLO_ACK (ASCII, <= 16 bytes).
         firmware: firmware number sent in HELLO_ACK.
@@ -91,8 +98,11 @@ class HubConfig:
     log_size: int = 200_000
 
     def __post_init__(self) -> None:
-        if not 1.0 <= self.rate_hz <= 10_000.0:
-            raise HubError(f"rate_hz={self.rate_hz}: must be within [1, 10000] Hz")
+        if not MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ:  # NaN fails too
+            raise HubError(
+                f"rate_hz={self.rate_hz}: must be within [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz "
+                f"(one plant step per cycle, and the plant's period is at most {1 / MIN_RATE_HZ:g} s)"
+            )
         if not 0.0 < self.command_timeout_s <= 10.0:
             raise HubError(f"command_timeout_s={self.command_timeout_s}: must be within (0, 10] s")
         if not 0 <= self.port <= 65535:

@@ -43,6 +43,11 @@ MAX_PAYLOAD = 2.0 * arm.RATED_LOAD
 #: (ltdm_sim.model), and at 10 ms the arm diverges.
 MAX_PHYSICS_STEP = 1e-3
 
+#: Shortest and longest control period (s) a plant runs at (:class:`PlantConfig` ``dt``): a
+#: hub or a node at a rate outside [1 / MAX_PERIOD, 1 / MIN_PERIOD] Hz cannot have one.
+MIN_PERIOD = 1e-5
+MAX_PERIOD = 0.1
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -63,8 +68,9 @@ class PlantConfig:
     effects: EffectsConfig = field(default_factory=EffectsConfig)
 
     def __post_init__(self) -> None:
-        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not 1e-5 <= self.dt <= 0.1:
-            raise SimError(f"dt must be a period in [1e-5, 0.1] s, got {self.dt!r}")
+        dt = self.dt
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not MIN_PERIOD <= dt <= MAX_PERIOD:
+            raise SimError(f"dt must be a period in [{MIN_PERIOD:g}, {MAX_PERIOD:g}] s, got {dt!r}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer)):
             raise SimError(f"substeps must be an integer, got {self.substeps!r}")
         if not 1 <= self.substeps <= 100:

@@ -46,7 +46,7 @@ from ltdm_msgs_py import arm, command, topics
 
 from . import SimError
 from .effects import EffectsConfig
-from .plant import MAX_PAYLOAD, ArmPlant, Measurement, PlantConfig
+from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig
 
 _EFFECT_FIELDS = tuple(f for f in dataclasses.fields(EffectsConfig))
 
@@ -81,7 +81,13 @@ def _effect_params() -> tuple[Param, ...]:
 SIM_PARAMS = ParamSet(
     (
         Param(
-            "period", "double", arm.CONTROL_PERIOD, "control period (s)", min=1e-4, max=0.1, read_only=True
+            "period",
+            "double",
+            arm.CONTROL_PERIOD,
+            "control period (s)",
+            min=1e-4,
+            max=MAX_PERIOD,
+            read_only=True,
         ),
         Param("substeps", "int", 2, "physics steps per control period", min=1, max=100, read_only=True),
         Param(
