@@ -157,6 +157,26 @@ def _listener(ctx, sim, topic):
 
 
 @pytest.mark.ros
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_the_sim_runs_with_use_sim_time(ros_context, mode):
+    """`ltdm up sim --set use_sim_time=true` sets it on the sim too: its timers must still fire."""
+    sim = _make_sim(ros_context, mode=mode, use_sim_time=True, startup_republish=0.05, diagnostics_period=0.1)
+    node, ex, got = _listener(ros_context, sim, topics.JOINT_STATES)
+    try:
+        assert spin_until(ex, lambda: len(got) >= 5, timeout=30.0), f"{mode}: only {len(got)} states"
+        if mode == "realtime":
+            assert spin_until(ex, lambda: sim.core.plant.time >= 10 * sim.core.plant.dt, timeout=30.0)
+        else:
+            assert sim.core.plant.time == 0.0  # re-published initial states, no steps
+            stamps = {convert.time_to_sec(m.header.stamp) for m in got}
+            assert stamps == {0.0}
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        sim.destroy_node()
+
+
+@pytest.mark.ros
 def test_the_sim_reports_a_refused_command_on_diagnostics(ros_context):
     """Over the topics: a command outside the limits is refused and the reason is reported."""
     from ltdm_msgs_py.msgtypes import ros_types

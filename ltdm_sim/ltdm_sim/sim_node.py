@@ -26,6 +26,10 @@ term, else refused whole, never clipped: counted as ``rejected``, the reason in
 ``last_reject_reason`` on /diagnostics (the driver's words), not answered in
 lock-step, the previous command held in realtime.
 
+Every timer runs on the steady clock, not the node's: ``use_sim_time=true`` on
+this node (``ltdm up sim --set use_sim_time=true`` sets it on every node)
+changes nothing here.
+
 The node is thin: :class:`SimCore` (no rclpy) turns commands into
 measurements and keeps the counters; the node wires parameters, topics and
 timers to it. rclpy is imported only when the node is built, so ``SimCore``
@@ -315,6 +319,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
     """Build the sim node (imports rclpy here). See the module docstring."""
     from ltdm_msgs_py.msgtypes import ros_types
     from ltdm_msgs_py.ros import declare_params
+    from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
 
     from ltdm_msgs_py import convert, ros
@@ -344,16 +349,22 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             self._out_muscles = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
             self._out_ee = convert.CdrWriter.point_stamped()
             self._out_applied = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, ("effort",))
-            self.create_timer(values["diagnostics_period"], self._publish_diagnostics)
+            # Every timer on the steady (wall) clock, never the node's: with use_sim_time the
+            # node's clock follows /clock, which the lock-step sim itself only advances when
+            # a command comes, and nobody publishes in realtime mode; timers on it never fire.
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(values["diagnostics_period"], self._publish_diagnostics, clock=steady)
             if self._lockstep:
-                self._startup = self.create_timer(values["startup_republish"], self._republish_initial)
+                self._startup = self.create_timer(
+                    values["startup_republish"], self._republish_initial, clock=steady
+                )
                 self._last_command = time.monotonic()
                 if values["stall_republish"] > 0:
-                    self.create_timer(values["stall_republish"], self._republish_stalled)
+                    self.create_timer(values["stall_republish"], self._republish_stalled, clock=steady)
                 self._publish(self.core.measurement)
             else:
                 self._startup = None
-                self.create_timer(self.core.plant.dt, self._on_tick)
+                self.create_timer(self.core.plant.dt, self._on_tick, clock=steady)
             self.get_logger().info(f"LTDM-Arm sim up: {values['mode']}, period {self.core.plant.dt} s")
 
         # -- callbacks ------------------------------------------------------------------------
