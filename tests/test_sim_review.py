@@ -119,6 +119,21 @@ def test_each_trial_gets_fresh_sensor_noise_on_the_same_arm():
     np.testing.assert_array_equal(trial(q), first)
 
 
+def test_the_stall_republish_comes_right_after_the_threshold():
+    core = SimCore(SIM_PARAMS.validate({"stall_republish": 0.5}))
+    core.note_command_time(10.0)
+    assert not core.stall_due(10.6)  # no command yet: the startup re-publish does that
+    core.on_command(LO + 1.0)
+    core.note_command_time(20.0)
+    assert not core.stall_due(20.49)
+    assert core.stall_due(20.5)  # at the threshold, not up to one more threshold later
+    assert not core.stall_due(20.6) and not core.stall_due(20.99)
+    assert core.stall_due(21.0)  # then again every threshold while stalled
+    off = SimCore(SIM_PARAMS.validate({"stall_republish": 0.0}))
+    off.on_command(LO + 1.0)
+    assert not off.stall_due(1e9)
+
+
 def test_the_hub_refuses_a_rate_its_plant_cannot_run_at():
     from ltdm_sim.hub_emulator import MIN_RATE_HZ, HubConfig, HubEmulator, HubError
     from ltdm_sim.plant import MAX_PERIOD
@@ -173,6 +188,18 @@ def test_the_sim_runs_with_use_sim_time(ros_context, mode):
     finally:
         ex.shutdown()
         node.destroy_node()
+        sim.destroy_node()
+
+
+@pytest.mark.ros
+def test_the_stall_check_runs_at_a_fraction_of_the_threshold(ros_context):
+    from ltdm_sim.sim_node import STALL_CHECKS
+
+    sim = _make_sim(ros_context, stall_republish=0.5)
+    try:
+        assert sim._stall_timer.timer_period_ns <= 0.5e9 / STALL_CHECKS
+        assert sim._stall_timer.clock.clock_type.name == "STEADY_TIME"
+    finally:
         sim.destroy_node()
 
 

@@ -14,7 +14,8 @@ Modes:
   that starts later still gets a state to answer; after that, one state per
   command, except that a stall (no command for ``stall_republish`` s of wall
   time: a controller restarted, or a lost message) re-publishes the latest
-  state, so that the loop picks up again instead of waiting forever.
+  state, so that the loop picks up again instead of waiting forever (checked
+  every ``stall_republish / STALL_CHECKS`` s, so within 10 % of it).
 * ``realtime``: a wall-clock timer steps the plant every period with the
   latest command; a command older than ``command_timeout`` s falls back to
   the pretension (the hub's watchdog does the same). Stamps are sim time
@@ -51,6 +52,11 @@ from ltdm_msgs_py import arm, command, topics
 from . import SimError
 from .effects import EffectsConfig
 from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig
+
+#: Lock-step: the stall check runs this many times per ``stall_republish`` (at least every
+#: ``STALL_CHECK_MIN`` s), so a stall is answered within 1 + 1/STALL_CHECKS of the threshold.
+STALL_CHECKS = 10
+STALL_CHECK_MIN = 1e-3
 
 _EFFECT_FIELDS = tuple(f for f in dataclasses.fields(EffectsConfig))
 
@@ -214,6 +220,8 @@ class SimCore:
         self._latest_local = None
         self._latest_first = True
         self._latest_time = -float("inf")
+        #: lock-step: wall time (s) of the latest command or stall re-publish
+        self._last_activity = -float("inf")
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
         self.applied = np.array(arm.MIN_TENSION, dtype=float)
         self.applied_t = 0.0
@@ -286,6 +294,22 @@ class SimCore:
         first, self._latest_first = self._latest_first, False
         return self._step(self._latest, self._latest_local, first)
 
+    def note_command_time(self, now: float) -> None:
+        """Lock-step: a command (valid or not) arrived at ``now`` (s, wall)."""
+        self._last_activity = now
+
+    def stall_due(self, now: float) -> bool:
+        """Lock-step: whether to re-publish the latest state at ``now`` (s, wall).
+
+        True once ``stall_republish`` s have passed since the latest command (after the
+        first) or the latest stall re-publish; never with ``stall_republish`` 0.
+        """
+        limit = self.values["stall_republish"]
+        if limit <= 0 or self.commands == 0 or now - self._last_activity < limit:
+            return False
+        self._last_activity = now
+        return True
+
     def set_payload(self, mass: float) -> None:
         try:
             self.plant.set_payload(mass)
@@ -354,13 +378,16 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             # a command comes, and nobody publishes in realtime mode; timers on it never fire.
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             self.create_timer(values["diagnostics_period"], self._publish_diagnostics, clock=steady)
+            self._stall_timer = None
             if self._lockstep:
                 self._startup = self.create_timer(
                     values["startup_republish"], self._republish_initial, clock=steady
                 )
-                self._last_command = time.monotonic()
-                if values["stall_republish"] > 0:
-                    self.create_timer(values["stall_republish"], self._republish_stalled, clock=steady)
+                self.core.note_command_time(time.monotonic())
+                stall = values["stall_republish"]
+                if stall > 0:
+                    check = max(stall / STALL_CHECKS, min(stall, STALL_CHECK_MIN))
+                    self._stall_timer = self.create_timer(check, self._republish_stalled, clock=steady)
                 self._publish(self.core.measurement)
             else:
                 self._startup = None
@@ -383,7 +410,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
                 return
             if self._lockstep:
-                self._last_command = time.monotonic()
+                self.core.note_command_time(time.monotonic())
                 if self._startup is not None:
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
@@ -410,8 +437,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self._publish(self.core.measurement)
 
         def _republish_stalled(self) -> None:
-            stalled = time.monotonic() - self._last_command >= self.core.values["stall_republish"]
-            if self.core.commands > 0 and stalled:
+            if self.core.stall_due(time.monotonic()):
                 self._publish(self.core.measurement)
 
         def _publish_diagnostics(self) -> None:
