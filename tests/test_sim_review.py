@@ -119,6 +119,26 @@ def test_each_trial_gets_fresh_sensor_noise_on_the_same_arm():
     np.testing.assert_array_equal(trial(q), first)
 
 
+def test_realtime_catches_up_a_few_late_periods_and_counts_a_stall():
+    from ltdm_sim.sim_node import MAX_CATCH_UP
+
+    core = SimCore(SIM_PARAMS.validate({"mode": "realtime"}))
+    dt = core.plant.dt
+    core.start_clock(100.0)
+    assert core.due(100.0) == 0 and core.due(100.0 + 0.5 * dt) == 0
+    assert core.due(100.0 + 1.0 * dt) == 1
+    assert core.due(100.0 + 1.2 * dt) == 0  # that period is done
+    assert core.due(100.0 + 4.0 * dt) == 3 and core.late_periods == 2 and core.overruns == 0
+    # a stall of 1 s: a bounded catch-up, the rest skipped and reported
+    assert core.due(101.0 + 4.0 * dt) == MAX_CATCH_UP
+    assert core.overruns == 1 and core.skipped_periods == 1000 - MAX_CATCH_UP
+    assert core.due(101.0 + 5.0 * dt) == 1 and core.overruns == 1
+    values = core.status()["values"]
+    assert values["overruns"] == 1 and values["skipped_periods"] == 1000 - MAX_CATCH_UP
+    assert float(values["lag_s"]) == pytest.approx((1000 - MAX_CATCH_UP) * dt)
+    assert "overruns" not in SimCore(SIM_PARAMS.validate({})).status()["values"]  # lock-step
+
+
 def test_the_stall_republish_comes_right_after_the_threshold():
     core = SimCore(SIM_PARAMS.validate({"stall_republish": 0.5}))
     core.note_command_time(10.0)

@@ -19,7 +19,10 @@ Modes:
 * ``realtime``: a wall-clock timer steps the plant every period with the
   latest command; a command older than ``command_timeout`` s falls back to
   the pretension (the hub's watchdog does the same). Stamps are sim time
-  (which tracks the wall clock, not /clock).
+  (which tracks the wall clock, not /clock). A tick that finds periods missed
+  steps them (at most ``MAX_CATCH_UP``); further behind (a stall) the sim skips
+  the rest and counts an overrun: ``overruns``, ``skipped_periods`` and
+  ``lag_s`` (how far sim time is behind the wall clock) on /diagnostics.
 
 Commands are checked as the driver checks them (``command.tension_problem``):
 15 finite tensions within [arm.MIN_TENSION, arm.MAX_TENSION] and a valid local
@@ -53,6 +56,9 @@ from . import SimError
 from .effects import EffectsConfig
 from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig
 
+#: Realtime: the most periods one timer tick steps to catch up with the wall clock; a sim
+#: further behind (a stall) skips the rest, counted (``overruns``, ``skipped_periods``).
+MAX_CATCH_UP = 5
 #: Lock-step: the stall check runs this many times per ``stall_republish`` (at least every
 #: ``STALL_CHECK_MIN`` s), so a stall is answered within 1 + 1/STALL_CHECKS of the threshold.
 STALL_CHECKS = 10
@@ -220,6 +226,13 @@ class SimCore:
         self._latest_local = None
         self._latest_first = True
         self._latest_time = -float("inf")
+        #: realtime: overruns (ticks that found the sim more than MAX_CATCH_UP periods behind
+        #: the wall clock), the periods skipped then, and the periods stepped late (caught up)
+        self.overruns = 0
+        self.skipped_periods = 0
+        self.late_periods = 0
+        self._rt_origin: float | None = None
+        self._rt_periods = 0
         #: lock-step: wall time (s) of the latest command or stall re-publish
         self._last_activity = -float("inf")
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
@@ -294,6 +307,33 @@ class SimCore:
         first, self._latest_first = self._latest_first, False
         return self._step(self._latest, self._latest_local, first)
 
+    def start_clock(self, now: float) -> None:
+        """Realtime: period k of the plant is due at ``now + k * dt`` (``now``: s, wall, monotonic)."""
+        self._rt_origin, self._rt_periods = float(now), 0
+
+    def due(self, now: float) -> int:
+        """Realtime: how many periods to :meth:`tick` at ``now`` (s, wall) to keep up with the wall clock.
+
+        Every period whose time has come since the last call, at most :data:`MAX_CATCH_UP`
+        (more than one: counted in ``late_periods``); beyond that the sim fell behind (a
+        stall): it counts an overrun, skips the rest (``skipped_periods``; sim time is then
+        that many periods behind the wall clock, ``lag_s`` in the diagnostics) and steps
+        MAX_CATCH_UP. The caller steps exactly the number returned.
+        """
+        if self._rt_origin is None:
+            self.start_clock(now)
+        elapsed = int((now - self._rt_origin) / self.plant.dt + 1e-9)
+        n = elapsed - self._rt_periods
+        if n <= 0:
+            return 0
+        if n > MAX_CATCH_UP:
+            self.overruns += 1
+            self.skipped_periods += n - MAX_CATCH_UP
+            n = MAX_CATCH_UP
+        self.late_periods += n - 1
+        self._rt_periods = elapsed
+        return n
+
     def note_command_time(self, now: float) -> None:
         """Lock-step: a command (valid or not) arrived at ``now`` (s, wall)."""
         self._last_activity = now
@@ -335,6 +375,16 @@ class SimCore:
                 "rejected": self.rejected,
                 "last_reject_reason": self.last_reject_reason,
                 "timeouts": self.timeouts,
+                **(
+                    {
+                        "overruns": self.overruns,
+                        "skipped_periods": self.skipped_periods,
+                        "late_periods": self.late_periods,
+                        "lag_s": f"{self.skipped_periods * self.plant.dt:.6f}",
+                    }
+                    if self.values["mode"] == "realtime"
+                    else {}
+                ),
             },
         }
 
@@ -391,6 +441,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self._publish(self.core.measurement)
             else:
                 self._startup = None
+                self.core.start_clock(time.monotonic())
                 self.create_timer(self.core.plant.dt, self._on_tick, clock=steady)
             self.get_logger().info(f"LTDM-Arm sim up: {values['mode']}, period {self.core.plant.dt} s")
 
@@ -425,8 +476,10 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
 
         def _on_tick(self) -> None:
-            self._publish(self.core.tick(time.monotonic()))
-            self._publish_applied()
+            now = time.monotonic()
+            for _ in range(self.core.due(now)):
+                self._publish(self.core.tick(now))
+                self._publish_applied()
 
         def _publish_applied(self) -> None:
             c = self.core
