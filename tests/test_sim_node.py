@@ -236,3 +236,66 @@ def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
     finally:
         ctl.close()
         sim.destroy_node()
+
+
+def test_core_has_the_drivers_states_and_steps_the_pretension_unless_enabled():
+    core = SimCore(SIM_PARAMS.validate({}))
+    high = np.array(arm.MIN_TENSION) + 20.0
+    assert core.state == "enabled" and np.allclose(core.on_command(high).tension, high)
+    assert core.estop("operator") and core.state == "estop" and core.status()["level"] == "ERROR"
+    m = core.on_command(high)  # lock-step: time goes on, with the pretension
+    assert m is not None and np.allclose(core.applied, arm.MIN_TENSION) and core.commands == 2
+    assert core.enable(True) == (False, "cannot enable in state estop (operator)")
+    assert core.reset_estop() == (True, "e-stop reset") and core.state == "connected"
+    core.on_command(high)
+    assert np.allclose(core.applied, arm.MIN_TENSION)  # disabled until enabled, as the driver
+    assert core.enable(True) == (True, "enabled")
+    core.on_command(high)
+    assert np.allclose(core.applied, high)
+    assert core.enable(False) == (True, "disabled") and core.state == "connected"
+    waiting = SimCore(SIM_PARAMS.validate({"start_enabled": False}))
+    waiting.on_command(high)
+    assert waiting.state == "connected" and np.allclose(waiting.applied, arm.MIN_TENSION)
+
+
+def test_the_sim_takes_the_drivers_estop_topic_and_services(ros_context):
+    """The operator's e-stop works on the sim as on the driver: same topic, services, state topic."""
+    from ltdm_msgs_py.ros import qos_profile
+    from std_msgs.msg import Bool, String
+    from std_srvs.srv import SetBool, Trigger
+
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.0)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+    states = []
+    ctl.node.create_subscription(
+        String,
+        topics.DRIVER_STATE.name,
+        lambda m: states.append(m.data),
+        qos_profile(topics.DRIVER_STATE.qos),
+    )
+    estop_pub = ctl.node.create_publisher(Bool, topics.ESTOP.name, qos_profile(topics.ESTOP.qos))
+    reset = ctl.node.create_client(Trigger, topics.SRV_RESET_ESTOP[0])
+    enable = ctl.node.create_client(SetBool, topics.SRV_ENABLE[0])
+
+    def call(client, request):
+        assert client.wait_for_service(timeout_sec=30.0)
+        future = client.call_async(request)
+        assert spin_until(ctl.executor, future.done, timeout=30.0)
+        return future.result()
+
+    try:
+        assert spin_until(ctl.executor, lambda: states and states[-1] == "enabled", timeout=30.0), states
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.ESTOP.name) > 0)
+        estop_pub.publish(Bool(data=True))
+        assert spin_until(ctl.executor, lambda: states[-1] == "estop", timeout=30.0), states
+        res = call(enable, SetBool.Request(data=True))
+        assert not res.success and "estop" in res.message
+        res = call(reset, Trigger.Request())
+        assert res.success and sim.core.state == "connected"
+        res = call(enable, SetBool.Request(data=True))
+        assert res.success and res.message == "enabled"
+        assert spin_until(ctl.executor, lambda: states[-1] == "enabled", timeout=30.0), states
+    finally:
+        ctl.close()
+        sim.destroy_node()

@@ -30,6 +30,15 @@ term, else refused whole, never clipped: counted as ``rejected``, the reason in
 ``last_reject_reason`` on /diagnostics (the driver's words), not answered in
 lock-step, the previous command held in realtime.
 
+The driver's safety interface, so that an operator's e-stop works on the sim
+too: ``/ltdm/estop`` (Bool topic) and the ``/ltdm/estop``, ``/ltdm/reset_estop``
+and ``/ltdm/enable`` services, and the latched ``/ltdm/driver/state``
+(``enabled``, ``connected`` = disabled, ``estop``). Unless enabled, the plant
+steps with the pretension whatever is commanded (lock-step still answers each
+command: time goes on), as the driver sends the pretension; an e-stop latches
+until ``reset_estop`` (then ``connected``: enable again). The sim starts
+``enabled`` (``start_enabled``; false waits for ``/ltdm/enable`` like the arm).
+
 Every timer runs on the steady clock, not the node's: ``use_sim_time=true`` on
 this node (``ltdm up sim --set use_sim_time=true`` sets it on every node)
 changes nothing here.
@@ -124,6 +133,14 @@ SIM_PARAMS = ParamSet(
         ),
         Param("seed", "int", 0, "seed of the sensor noise", min=0, max=2**31 - 1, read_only=True),
         Param(
+            "start_enabled",
+            "bool",
+            True,
+            "start enabled (the controller's tensions applied at once); false: hold the pretension "
+            "until /ltdm/enable, as the driver does",
+            read_only=True,
+        ),
+        Param(
             "initial_posture",
             "double_array",
             [float(x) for x in arm.JOINT_MID],
@@ -206,6 +223,10 @@ def plant_config_from_params(values: dict[str, Any]) -> PlantConfig:
         raise ParameterError(str(exc)) from None
 
 
+_PRETENSION = np.array(arm.MIN_TENSION, dtype=float)
+_PRETENSION.setflags(write=False)
+
+
 class SimCore:
     """Commands in, measurements out, with the counters the diagnostics report (no rclpy).
 
@@ -238,6 +259,9 @@ class SimCore:
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
         self.applied = np.array(arm.MIN_TENSION, dtype=float)
         self.applied_t = 0.0
+        #: the driver's states that apply to a sim: "enabled", "connected" (disabled), "estop"
+        self.state = "enabled" if values.get("start_enabled", True) else "connected"
+        self.state_reason = "started enabled" if self.state == "enabled" else "started disabled"
         try:
             self.measurement: Measurement = self.plant.reset(np.asarray(values["initial_posture"], float))
         except SimError as exc:
@@ -274,6 +298,8 @@ class SimCore:
         :attr:`applied` is then what the plant stepped with (after its clip), from :attr:`applied_t`.
         """
         self.applied_t = self.measurement.t
+        if self.state != "enabled":  # disabled or e-stopped: the pretension, as the driver sends
+            t, local = _PRETENSION, None
         self.measurement = self.plant.step(command.apply(t, local, first, self.measurement.muscle_length))
         self.applied = self.plant.commanded_tension
         return self.measurement
@@ -350,6 +376,38 @@ class SimCore:
         self._last_activity = now
         return True
 
+    # ----- the driver's safety interface --------------------------------------------------------
+    def estop(self, reason: str) -> bool:
+        """Latch the e-stop (the pretension from the next period); True if the state changed."""
+        return self._set_state("estop", reason)
+
+    def reset_estop(self) -> tuple[bool, str]:
+        """Clear a latched e-stop (then disabled: enable again), as the driver's reset does."""
+        if self.state != "estop":
+            return True, f"nothing to reset ({self.state})"
+        self._set_state("connected", "e-stop reset")
+        return True, "e-stop reset"
+
+    def enable(self, on: bool) -> tuple[bool, str]:
+        """Enable (the commands applied) or disable (the pretension); (success, message)."""
+        if not on:
+            if self.state == "enabled":
+                self._set_state("connected", "disabled on request")
+                return True, "disabled"
+            return True, f"not enabled ({self.state})"
+        if self.state == "estop":
+            return False, f"cannot enable in state estop ({self.state_reason})"
+        if self.state == "enabled":
+            return True, "already enabled"
+        self._set_state("enabled", "enabled on request")
+        return True, "enabled"
+
+    def _set_state(self, state: str, reason: str) -> bool:
+        if state == self.state:
+            return False
+        self.state, self.state_reason = state, reason
+        return True
+
     def set_payload(self, mass: float) -> None:
         try:
             self.plant.set_payload(mass)
@@ -359,7 +417,7 @@ class SimCore:
 
     def status(self) -> dict[str, Any]:
         """One diagnostic status (a dict for ``convert.diagnostic_array_msg``)."""
-        level = "WARN" if self.rejected else "OK"
+        level = "ERROR" if self.state == "estop" else "WARN" if self.rejected else "OK"
         return {
             "name": "ltdm_sim: plant",
             "level": level,
@@ -367,6 +425,8 @@ class SimCore:
             "hardware_id": "ltdm_arm_sim",
             "values": {
                 "mode": self.values["mode"],
+                "state": self.state,
+                "state_reason": self.state_reason,
                 "sim_time_s": f"{self.plant.time:.6f}",
                 "period_s": self.plant.dt,
                 "substeps": self.plant.substeps,
@@ -410,6 +470,15 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             self._pub_ee = ros.publisher(self, topics.EE_MEASURED, T)
             self._pub_diag = ros.publisher(self, topics.DIAGNOSTICS, T)
             self._pub_applied = ros.publisher(self, topics.TENSION_APPLIED, T)
+            # the driver's safety interface (see the module docs)
+            from std_srvs.srv import SetBool, Trigger
+
+            self._pub_state = ros.publisher(self, topics.DRIVER_STATE, T)
+            ros.subscription(self, topics.ESTOP, self._on_estop_topic, T)
+            self.create_service(Trigger, topics.SRV_ESTOP[0], self._srv_estop)
+            self.create_service(Trigger, topics.SRV_RESET_ESTOP[0], self._srv_reset)
+            self.create_service(SetBool, topics.SRV_ENABLE[0], self._srv_enable)
+            self._publish_state()
             self._lockstep = values["mode"] == "lockstep"
             self._pub_clock = None
             if self._lockstep:
@@ -480,6 +549,38 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             for _ in range(self.core.due(now)):
                 self._publish(self.core.tick(now))
                 self._publish_applied()
+
+        def _publish_state(self) -> None:
+            self._pub_state.publish(convert.string_msg(self.core.state, self._types))
+
+        def _on_estop_topic(self, msg) -> None:
+            if msg.data:
+                self._estop("e-stop topic")
+
+        def _estop(self, why: str) -> None:
+            if self.core.estop(why):
+                self.get_logger().warning(f"-> estop: {why}")
+                self._publish_state()
+
+        def _srv_estop(self, request, response):
+            self._estop("e-stop service")
+            response.success, response.message = True, "e-stop latched"
+            return response
+
+        def _srv_reset(self, request, response):
+            before = self.core.state
+            response.success, response.message = self.core.reset_estop()
+            if self.core.state != before:
+                self._publish_state()
+            return response
+
+        def _srv_enable(self, request, response):
+            before = self.core.state
+            response.success, response.message = self.core.enable(bool(request.data))
+            if self.core.state != before:
+                self.get_logger().info(f"{before} -> {self.core.state}: {self.core.state_reason}")
+                self._publish_state()
+            return response
 
         def _publish_applied(self) -> None:
             c = self.core
