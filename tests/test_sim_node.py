@@ -299,3 +299,28 @@ def test_the_sim_takes_the_drivers_estop_topic_and_services(ros_context):
     finally:
         ctl.close()
         sim.destroy_node()
+
+
+def test_a_diverged_simulation_faults_instead_of_killing_the_node_and_resets():
+    """MuJoCo's divergence (here: NaN velocities put into the real model's state) raised out of
+    the ROS callback and ended the node; now the sim goes to FAULT, refuses commands with the
+    reason, and reset_estop puts the arm back at its initial posture, time going on."""
+    core = SimCore(SIM_PARAMS.validate({}))
+    cmd = np.array(arm.MIN_TENSION) + 5.0
+    for _ in range(3):
+        core.on_command(cmd)
+    t = core.measurement.t
+    core.plant.data.qvel[:] = np.nan
+    assert core.on_command(cmd) is None and core.state == "fault"
+    assert "diverged" in core.state_reason and core.status()["level"] == "ERROR"
+    n = core.rejected
+    assert core.on_command(cmd) is None and core.rejected == n + 1
+    assert "in fault" in core.last_reject_reason
+    assert core.tick(0.0) is None
+    assert core.reset_estop() == (True, "fault reset") and core.state == "connected"
+    assert core.measurement.t >= t and np.allclose(
+        core.measurement.q, SIM_PARAMS.validate({})["initial_posture"]
+    )
+    assert core.enable(True)[0]
+    m = core.on_command(cmd)
+    assert m is not None and np.isfinite(m.q).all() and m.t > t

@@ -33,7 +33,9 @@ lock-step, the previous command held in realtime.
 The driver's safety interface, so that an operator's e-stop works on the sim
 too: ``/ltdm/estop`` (Bool topic) and the ``/ltdm/estop``, ``/ltdm/reset_estop``
 and ``/ltdm/enable`` services, and the latched ``/ltdm/driver/state``
-(``enabled``, ``connected`` = disabled, ``estop``). Unless enabled, the plant
+(``enabled``, ``connected`` = disabled, ``estop``, ``fault``: the simulation
+diverged, and stands still until ``reset_estop`` puts the arm back at its initial
+posture, its time going on). Unless enabled, the plant
 steps with the pretension whatever is commanded (lock-step still answers each
 command: time goes on), as the driver sends the pretension; an e-stop latches
 until ``reset_estop`` (then ``connected``: enable again). The sim starts
@@ -300,12 +302,21 @@ class SimCore:
         self.applied_t = self.measurement.t
         if self.state != "enabled":  # disabled or e-stopped: the pretension, as the driver sends
             t, local = _PRETENSION, None
-        self.measurement = self.plant.step(command.apply(t, local, first, self.measurement.muscle_length))
+        try:
+            self.measurement = self.plant.step(command.apply(t, local, first, self.measurement.muscle_length))
+        except SimError as exc:  # diverged: no state to publish; FAULT until reset_estop
+            self._set_state("fault", f"{exc}: reset_estop puts the arm back at its initial posture")
+            self.last_error = self.state_reason
+            return None
         self.applied = self.plant.commanded_tension
         return self.measurement
 
     def on_command(self, tension, local=None) -> Measurement | None:
-        """Lock-step: advance one period with ``tension`` (and its local term); None if invalid."""
+        """Lock-step: advance one period with ``tension`` (and its local term); None if invalid
+        or the sim is in FAULT (it diverged)."""
+        if self.state == "fault":
+            self.note_rejected(f"the sim is in fault ({self.state_reason})")
+            return None
         t = self.check(tension, local)
         if t is None:
             return None
@@ -322,9 +333,11 @@ class SimCore:
         self._latest_first = True
         return True
 
-    def tick(self, now: float) -> Measurement:
+    def tick(self, now: float) -> Measurement | None:
         """Realtime: one period with the latest command (its local term at the latest lengths),
-        or the pretension if it is stale."""
+        or the pretension if it is stale; None in FAULT (the sim diverged: it stands still)."""
+        if self.state == "fault":
+            return None
         if now - self._latest_time > self.values["command_timeout"]:
             if self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION):
                 self.timeouts += 1
@@ -382,7 +395,14 @@ class SimCore:
         return self._set_state("estop", reason)
 
     def reset_estop(self) -> tuple[bool, str]:
-        """Clear a latched e-stop (then disabled: enable again), as the driver's reset does."""
+        """Clear a latched e-stop, or a FAULT (the plant back at its initial posture, its time
+        going on); then disabled: enable again, as after the driver's reset."""
+        if self.state == "fault":
+            self.measurement = self.plant.reset(
+                np.asarray(self.values["initial_posture"], float), keep_time=True
+            )
+            self._set_state("connected", "fault reset: the arm back at its initial posture")
+            return True, "fault reset"
         if self.state != "estop":
             return True, f"nothing to reset ({self.state})"
         self._set_state("connected", "e-stop reset")
@@ -417,7 +437,7 @@ class SimCore:
 
     def status(self) -> dict[str, Any]:
         """One diagnostic status (a dict for ``convert.diagnostic_array_msg``)."""
-        level = "ERROR" if self.state == "estop" else "WARN" if self.rejected else "OK"
+        level = "ERROR" if self.state in ("estop", "fault") else "WARN" if self.rejected else "OK"
         return {
             "name": "ltdm_sim: plant",
             "level": level,
@@ -535,10 +555,15 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
                     self._startup = None
+                before = self.core.state
                 m = self.core.on_command(tension, local)
                 if m is not None:
                     self._publish(m)
                     self._publish_applied()
+                    return
+                if self.core.state != before:  # it diverged in this period
+                    self.get_logger().error(self.core.state_reason)
+                    self._publish_state()
                     return
             elif self.core.latch(tension, time.monotonic(), local):
                 return
@@ -547,7 +572,14 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
         def _on_tick(self) -> None:
             now = time.monotonic()
             for _ in range(self.core.due(now)):
-                self._publish(self.core.tick(now))
+                before = self.core.state
+                m = self.core.tick(now)
+                if m is None:
+                    if self.core.state != before:
+                        self.get_logger().error(self.core.state_reason)
+                        self._publish_state()
+                    return
+                self._publish(m)
                 self._publish_applied()
 
         def _publish_state(self) -> None:
@@ -572,6 +604,8 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             response.success, response.message = self.core.reset_estop()
             if self.core.state != before:
                 self._publish_state()
+                if before == "fault":  # the arm is back at its posture: a state to answer
+                    self._publish(self.core.measurement)
             return response
 
         def _srv_enable(self, request, response):
