@@ -127,6 +127,23 @@ def test_p_type_ilc_learns_and_round_trips(sim, tmp_path):
     other.load(tmp_path / "pilc.npz")
     np.testing.assert_array_equal(other.state_dict()["u_f"], ilc.state_dict()["u_f"])
     assert other.iteration == 3
+    other.prepare(traj)  # the trajectory it was learned on
+    # another path of the same length is refused, naming both; so is another length
+    bent = SimpleNamespace(t=traj.t, q=traj.q, y=traj.y + 1e-3, p=traj.p, dt=DT)
+    again = PTypeIlc()
+    again.load(tmp_path / "pilc.npz")
+    with pytest.raises(ControlError, match="learned on another trajectory .1500 samples"):
+        again.prepare(bent)
+    short = SimpleNamespace(t=traj.t[:900], q=traj.q[:900], y=traj.y[:900], p=traj.p[:900], dt=DT)
+    with pytest.raises(ControlError, match="than this one .900 samples"):
+        again.begin_trial(0, short)
+    # a state saved before the fingerprint: refused only when its length differs
+    old = {k: v for k, v in ilc.state_dict().items() if not k.startswith("trajectory_")}
+    legacy = PTypeIlc()
+    legacy.load_state_dict(old)
+    with pytest.raises(ControlError, match="no record of its trajectory"):
+        legacy.prepare(short)
+    legacy.prepare(traj)
 
 
 def test_bad_baseline_parameters_raise():

@@ -36,7 +36,14 @@ from ltdm_msgs_py import arm
 from . import ControlError
 from .controller import Controller, TorqueDistributor, check_trajectory, drain, fill_gap
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
-from .ddilc import feedforward_update, feedforward_update_steps
+from .ddilc import (
+    FINGERPRINT_KEYS,
+    describe_fingerprint,
+    feedforward_update,
+    feedforward_update_steps,
+    same_trajectory,
+    trajectory_fingerprint,
+)
 
 _NOMINAL_R = arm.nominal_moment_arm_matrix()
 
@@ -221,6 +228,11 @@ class PTypeIlc(Controller):
     Args:
         params: ``pilc.*`` values.
         baseline: optional callable trajectory -> u0 (N, 15) (static start).
+
+    Its learned u_ff belongs to one trajectory, as DDILC's u_f: a saved state carries the
+    trajectory's fingerprint (``ddilc.trajectory_fingerprint``), and a loaded one is checked
+    against the trajectory of the next :meth:`prepare` or :meth:`begin_trial` (ControlError on
+    another; an older state without it is refused if its length differs).
     """
 
     name = "pilc"
@@ -230,9 +242,43 @@ class PTypeIlc(Controller):
         self.p = _validated(PILC_PARAMS, "pilc", params)
         self.baseline = baseline
         self.u_ff: np.ndarray | None = None
+        self._fp: dict[str, np.ndarray] | None = None  # the trajectory u_ff was learned on
+        self._fp_cache: tuple[Any, dict[str, np.ndarray]] | None = None
+        self._unchecked = False  # a loaded u_ff not yet checked against a trajectory
+
+    def _fingerprint(self, trajectory: Any) -> dict[str, np.ndarray]:
+        cached = self._fp_cache
+        if cached is None or cached[0] is not trajectory:
+            cached = self._fp_cache = (trajectory, trajectory_fingerprint(trajectory))
+        return cached[1]
+
+    def _check_loaded(self, trajectory: Any) -> None:
+        if not self._unchecked:
+            return
+        fp = self._fingerprint(trajectory)
+        fresh = "; to start afresh reset the learning, or choose another experiment.state_file"
+        if self._fp is None and self.u_ff is not None and len(self.u_ff) != int(fp["trajectory_samples"]):
+            raise ControlError(
+                f"pilc: the loaded u_ff has {len(self.u_ff)} samples and no record of its trajectory, "
+                f"and this trajectory has {describe_fingerprint(fp)}: it was learned on another{fresh}"
+            )
+        if self._fp is not None and not same_trajectory(self._fp, fp):
+            raise ControlError(
+                f"pilc: the loaded state was learned on another trajectory "
+                f"({describe_fingerprint(self._fp)}) than this one ({describe_fingerprint(fp)}){fresh}"
+            )
+        self._unchecked = False
+
+    def prepare(self, trajectory: Any) -> None:
+        """Check a loaded state against ``trajectory`` and hash it, before the trial's first period."""
+        check_trajectory(trajectory, ("y",))
+        self._check_loaded(trajectory)
+        self._fingerprint(trajectory)
 
     def begin_trial(self, k: int, trajectory: Any) -> None:
         n = check_trajectory(trajectory, ("y",))
+        self._check_loaded(trajectory)
+        self._fp = self._fingerprint(trajectory)
         self.dt = float(trajectory.dt)
         self.yd = np.asarray(trajectory.y, dtype=float)
         if self.u_ff is None or self.u_ff.shape[0] != n:
@@ -281,15 +327,27 @@ class PTypeIlc(Controller):
 
     def state_dict(self) -> dict[str, np.ndarray]:
         u = self.u_ff if self.u_ff is not None else np.zeros((0, arm.N_MUSCLES))
-        return {"u_f": np.array(u), "iteration": np.array(self.iteration, dtype=np.int64)}
+        state = {"u_f": np.array(u), "iteration": np.array(self.iteration, dtype=np.int64)}
+        if self.u_ff is not None and self._fp is not None:
+            state.update({k: np.array(v) for k, v in self._fp.items()})
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        present = [k for k in FINGERPRINT_KEYS if k in state]
+        if present and len(present) != len(FINGERPRINT_KEYS):
+            raise ControlError(
+                f"pilc: state has {', '.join(present)} but not all of {', '.join(FINGERPRINT_KEYS)}"
+            )
         super().load_state_dict(state)
         u = np.asarray(state.get("u_f", np.zeros((0, arm.N_MUSCLES))), dtype=float)
         if u.ndim != 2 or u.shape[1] != arm.N_MUSCLES:
             raise ControlError(f"pilc state u_f must be (N, 15), got {u.shape}")
         self.u_ff = u.copy() if u.shape[0] else None
+        self._fp = {k: np.asarray(state[k]) for k in FINGERPRINT_KEYS} if present else None
+        self._unchecked = self.u_ff is not None
 
     def reset_learning(self) -> None:
         super().reset_learning()
         self.u_ff = None
+        self._fp = None
+        self._unchecked = False

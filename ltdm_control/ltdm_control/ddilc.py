@@ -120,12 +120,12 @@ def trajectory_fingerprint(trajectory: Any) -> dict[str, np.ndarray]:
     }
 
 
-def _describe(fp: dict[str, Any]) -> str:
+def describe_fingerprint(fp: dict[str, Any]) -> str:
     n, dt, sha = (fp[k] for k in FINGERPRINT_KEYS)
     return f"{int(n)} samples at dt {float(dt) * 1e3:g} ms, y sha256 {str(sha)[:12]}"
 
 
-def _same_trajectory(a: dict[str, Any], b: dict[str, Any]) -> bool:
+def same_trajectory(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return (
         int(a["trajectory_samples"]) == int(b["trajectory_samples"])
         and abs(float(a["trajectory_dt"]) - float(b["trajectory_dt"])) <= 1e-12
@@ -731,7 +731,7 @@ class DdilcController(Controller):
                 raise ControlError(
                     f"ddilc: {self._state_source} has a u_f of {n_uf} samples and no record of its "
                     f"trajectory (saved by an older version), and this trajectory has "
-                    f"{_describe(fp)}: it was learned on another trajectory{fresh}"
+                    f"{describe_fingerprint(fp)}: it was learned on another trajectory{fresh}"
                 )
             if saved is None:
                 _log.warning(
@@ -740,10 +740,10 @@ class DdilcController(Controller):
                     self._state_source,
                     n_uf,
                 )
-            elif not _same_trajectory(saved, fp):
+            elif not same_trajectory(saved, fp):
                 raise ControlError(
                     f"ddilc: {self._state_source} was learned on another trajectory "
-                    f"({_describe(saved)}) than this one ({_describe(fp)}){fresh}"
+                    f"({describe_fingerprint(saved)}) than this one ({describe_fingerprint(fp)}){fresh}"
                 )
             self._fp = fp
         self._unchecked = False
