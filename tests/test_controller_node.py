@@ -704,3 +704,23 @@ def test_a_state_file_named_anew_is_loaded_in_every_phase_never_overwritten(mode
         assert core.session.k == 2, phase  # loaded
         assert other.read_bytes() == before  # and not overwritten
         core.close()
+
+
+def test_a_gain_change_between_trials_is_noted_in_the_log_that_goes_on(model, traj, tmp_path):
+    import json
+
+    from ltdm_control.logread import read_log
+
+    core, plant, m, errors, _ = _running_core(
+        model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    m = _drive(core, plant, m, lambda c: c.session.phase == "returning")
+    core.command("pause")
+    core.set_params({"ddilc.kp": 90.0})
+    core.command("resume")
+    _drive(core, plant, m, lambda c: c.session.k == 2)
+    core.close()
+    assert len(core.logs) == 1 and not errors  # the same controller: the same log
+    (note,) = read_log(core.logs[0]).metadata["ltdm_parameters_changed"]
+    assert note["before_iteration"] == "1" and json.loads(note["changed"]) == {"ddilc.kp": 90.0}
+    assert json.loads(note["control_params"])["ddilc.kp"] == 90.0

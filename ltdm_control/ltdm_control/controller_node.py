@@ -786,7 +786,28 @@ class ControllerCore:
         except LtdmError as exc:
             self.values = old_values
             raise ControlError(str(exc)) from exc
+        self._note_change_in_log(diff)
         self._publish_state()
+
+    def _note_change_in_log(self, diff: dict[str, Any]) -> None:
+        """A log that goes on across a parameter change (new gains between trials, iterations)
+        records it: its ltdm_experiment metadata holds the values it started with."""
+        changed = {k: v for k, v in diff.items() if k in CONTROL_PARAMS.by_name}
+        if self.recorder is None or not changed:
+            return
+        import json
+
+        try:
+            self.recorder.write_metadata(
+                "ltdm_parameters_changed",
+                {
+                    "before_iteration": str(self.session.k),
+                    "changed": json.dumps(changed, sort_keys=True),
+                    "control_params": json.dumps(self._control_values(), sort_keys=True),
+                },
+            )
+        except LtdmError as exc:  # the log's own failure is said at its next step
+            self.log_error(f"could not note the parameter change in the log: {exc}")
 
     # ----- recording ----------------------------------------------------------------------------------
     def _open_recorder(self) -> None:
