@@ -630,3 +630,16 @@ def test_a_hub_that_restarts_its_numbering_in_a_session_is_followed_after_a_hell
     hub.feedback()
     now = step_until(core, lambda: core.link.stats.rx_valid > before, now)
     assert core.reset(now) == (True, "fault reset")
+
+
+def test_commands_sent_outside_the_cycle_reach_on_sent(raw):
+    """The e-stop's command (sent at once, from the caller's thread) and the last safe command
+    of close() are on /ltdm/tension_applied like every other: on_sent is told of them."""
+    hub, core, now = raw
+    told = []
+    core.on_sent = lambda wall, tensions, flags: told.append(flags)
+    core.estop("operator", now)
+    assert told == [wire.FLAG_ESTOP]
+    (cmd,) = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1:]
+    core.close()
+    assert len(told) == 2 and told[-1] & wire.FLAG_ESTOP  # close() in ESTOP: the e-stop command again

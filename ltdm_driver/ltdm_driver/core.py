@@ -288,11 +288,12 @@ class DriverCore:
                 self._thread.join(timeout=10.0)
                 self._thread = None
         finally:
+            now = time.monotonic()
             with self._lock:
                 if self.safety.state is State.ENABLED:
-                    self.safety.transition(State.CONNECTED, "driver stopped", time.monotonic())
-                if self.link.is_open and self.link.hub_session is not None:
-                    self._send_command(time.monotonic())
+                    self.safety.transition(State.CONNECTED, "driver stopped", now)
+                sent = self._send_outside_cycle(now)
+            self._tell_sent(sent, now)
 
     def __enter__(self) -> DriverCore:
         return self.start()
@@ -441,8 +442,28 @@ class DriverCore:
             if self.safety.state is not State.ESTOP:
                 self._new_estop(hub_reported=False)
             self.safety.transition(State.ESTOP, reason, now)
-            if self.link.is_open and self.link.hub_session is not None:
-                self._send_command(now)
+            sent = self._send_outside_cycle(now)
+        self._tell_sent(sent, now)
+
+    def _send_outside_cycle(self, now: float):
+        """Send one command now (under the lock), outside the cycle; what ``on_sent`` is told."""
+        if not (self.link.is_open and self.link.hub_session is not None):
+            return None
+        self._just_sent = None
+        self._send_command(now)
+        sent, self._just_sent = self._just_sent, None
+        return sent
+
+    def _tell_sent(self, sent, now: float) -> None:
+        """``on_sent`` of a command the cycle sent, or one sent outside it (e-stop, stop)."""
+        if sent is None or self.on_sent is None:
+            return
+        try:
+            self.on_sent(*sent)
+        except Exception as exc:  # noqa: BLE001 - a record of what was sent: counted, said, no FAULT
+            with self._lock:
+                self.counters["callback_errors"] += 1
+                self.safety.event(f"sent-command callback failed: {type(exc).__name__}: {exc}", now)
 
     def reset(self, now: float | None = None) -> tuple[bool, str]:
         """Clear a latched ESTOP or FAULT once its cause is gone; (accepted, message).
@@ -550,13 +571,7 @@ class DriverCore:
                 except Exception as exc:  # noqa: BLE001 - see _callback_failed
                     self._callback_failed("state", exc, now)
                     break
-        if sent is not None and self.on_sent is not None:
-            try:
-                self.on_sent(*sent)
-            except Exception as exc:  # noqa: BLE001 - a record of what was sent: counted, said, no FAULT
-                with self._lock:
-                    self.counters["callback_errors"] += 1
-                    self.safety.event(f"sent-command callback failed: {type(exc).__name__}: {exc}", now)
+        self._tell_sent(sent, now)
         return self.latest
 
     _late_seen = 0
