@@ -64,6 +64,8 @@ def test_core_without_ros_answers_commands_and_rejects_bad_ones():
     assert m.t == pytest.approx(arm.CONTROL_PERIOD) and core.commands == 1
     assert core.on_command(np.full(14, 5.0)) is None and core.rejected == 1
     assert core.status()["level"] == "WARN"
+    core.on_command(np.full(15, 5.0))  # a command taken again: OK, the count stays
+    assert core.status()["level"] == "OK" and core.status()["values"]["rejected"] == 1
     eff = effects_from_params(
         SIM_PARAMS.validate({"effects.preset": "prototype", "effects.latency_steps": 0})
     )

@@ -241,6 +241,7 @@ class SimCore:
         self.plant = ArmPlant(plant_config_from_params(values))
         self.commands = 0
         self.rejected = 0
+        self.rejecting = False  #: the latest command was refused
         self.timeouts = 0
         self.last_error = ""
         #: why the latest rejected command was refused (the driver's ``last_reject_reason`` text)
@@ -290,6 +291,7 @@ class SimCore:
 
     def note_rejected(self, reason: str) -> None:
         """Count a command refused (``reason``: why, as the driver's ``last_reject_reason``)."""
+        self.rejecting = True  # /diagnostics says WARN until a command is taken again
         self.rejected += 1
         self.last_reject_reason = reason
         self.last_error = f"command rejected: {reason}"
@@ -321,6 +323,7 @@ class SimCore:
         if t is None:
             return None
         self.commands += 1
+        self.rejecting = False
         return self._step(t, local)
 
     def latch(self, tension, now: float, local=None) -> bool:
@@ -329,6 +332,7 @@ class SimCore:
         if t is None:
             return False
         self.commands += 1
+        self.rejecting = False
         self._latest, self._latest_local, self._latest_time = t, local, now
         self._latest_first = True
         return True
@@ -437,7 +441,7 @@ class SimCore:
 
     def status(self) -> dict[str, Any]:
         """One diagnostic status (a dict for ``convert.diagnostic_array_msg``)."""
-        level = "ERROR" if self.state in ("estop", "fault") else "WARN" if self.rejected else "OK"
+        level = "ERROR" if self.state in ("estop", "fault") else "WARN" if self.rejecting else "OK"
         return {
             "name": "ltdm_sim: plant",
             "level": level,
