@@ -38,11 +38,11 @@ from .controller import Controller, TorqueDistributor, check_trajectory, drain, 
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
 from .ddilc import (
     FINGERPRINT_KEYS,
+    FingerprintCache,
     describe_fingerprint,
     feedforward_update,
     feedforward_update_steps,
     same_trajectory,
-    trajectory_fingerprint,
 )
 
 _NOMINAL_R = arm.nominal_moment_arm_matrix()
@@ -243,14 +243,8 @@ class PTypeIlc(Controller):
         self.baseline = baseline
         self.u_ff: np.ndarray | None = None
         self._fp: dict[str, np.ndarray] | None = None  # the trajectory u_ff was learned on
-        self._fp_cache: tuple[Any, dict[str, np.ndarray]] | None = None
+        self._fingerprint = FingerprintCache()
         self._unchecked = False  # a loaded u_ff not yet checked against a trajectory
-
-    def _fingerprint(self, trajectory: Any) -> dict[str, np.ndarray]:
-        cached = self._fp_cache
-        if cached is None or cached[0] is not trajectory:
-            cached = self._fp_cache = (trajectory, trajectory_fingerprint(trajectory))
-        return cached[1]
 
     def _check_loaded(self, trajectory: Any) -> None:
         if not self._unchecked:

@@ -120,6 +120,19 @@ def trajectory_fingerprint(trajectory: Any) -> dict[str, np.ndarray]:
     }
 
 
+class FingerprintCache:
+    """:func:`trajectory_fingerprint` computed once per trajectory object (call it with one)."""
+
+    def __init__(self) -> None:
+        self._last: tuple[Any, dict[str, np.ndarray]] | None = None
+
+    def __call__(self, trajectory: Any) -> dict[str, np.ndarray]:
+        last = self._last
+        if last is None or last[0] is not trajectory:
+            last = self._last = (trajectory, trajectory_fingerprint(trajectory))
+        return last[1]
+
+
 def describe_fingerprint(fp: dict[str, Any]) -> str:
     n, dt, sha = (fp[k] for k in FINGERPRINT_KEYS)
     return f"{int(n)} samples at dt {float(dt) * 1e3:g} ms, y sha256 {str(sha)[:12]}"
@@ -688,7 +701,7 @@ class DdilcController(Controller):
         self._prepared: tuple[Any, np.ndarray] | None = None  # (trajectory, its static start)
         #: The fingerprint of the trajectory u_f was learned on (None: unknown or nothing learned).
         self._fp: dict[str, np.ndarray] | None = None
-        self._fp_cache: tuple[Any, dict[str, np.ndarray]] | None = None  # (trajectory, its fingerprint)
+        self._fingerprint = FingerprintCache()
         self._unchecked = False  # a loaded state not yet checked against a trajectory
         self._state_source = "the loaded learned state"
 
@@ -704,13 +717,6 @@ class DdilcController(Controller):
         """No u_f learned for this trajectory's length, and a static baseline to start from."""
         fresh = core.u_f is None or core.u_f.shape[0] != len(trajectory.t)
         return fresh and core.p["baseline"] == "static" and self.baseline is not None
-
-    def _fingerprint(self, trajectory: Any) -> dict[str, np.ndarray]:
-        """The trajectory's fingerprint, computed once per trajectory object."""
-        cached = self._fp_cache
-        if cached is None or cached[0] is not trajectory:
-            cached = self._fp_cache = (trajectory, trajectory_fingerprint(trajectory))
-        return cached[1]
 
     def _check_loaded(self, trajectory: Any) -> None:
         """A loaded state's u_f must have been learned on ``trajectory``: ControlError if not."""
