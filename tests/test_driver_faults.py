@@ -13,6 +13,7 @@ import select
 import socket
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -76,8 +77,9 @@ class RawHub:
         motor_vel=None,
         joint_vel=None,
     ) -> None:
+        seq = self._seqno()
         fb = wire.Feedback(
-            self.session, self._seqno(), command_seq, status, 0, 0, 0,
+            self.session, seq, command_seq, status, seq * 1_000_000, 0, 0,  # hub time: 1 ms a sample
             np.array(arm.MIN_TENSION) if tension is None else np.asarray(tension, float),
             np.zeros(15) if motor_pos is None else motor_pos,
             np.zeros(15) if motor_vel is None else motor_vel,
@@ -643,3 +645,29 @@ def test_commands_sent_outside_the_cycle_reach_on_sent(raw):
     (cmd,) = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1:]
     core.close()
     assert len(told) == 2 and told[-1] & wire.FLAG_ESTOP  # close() in ESTOP: the e-stop command again
+
+
+def test_a_hub_clock_that_stands_still_faults(raw):
+    """The hub time places each sample (the stamps, the controller's trial index); a hub whose
+    clock froze while it goes on sending is broken: FAULT after max_consecutive_lost in a row."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.enable(True, now)[0]
+    frozen = wire.Feedback(
+        hub.session, 0, NO_ECHO, 0, 123_000_000, 0, 0, np.array(arm.MIN_TENSION), np.zeros(15), np.zeros(15),
+        np.array(arm.JOINT_MID), np.zeros(7), [0] * 15,
+    )  # fmt: skip
+    limit = core.config.safety.max_consecutive_lost
+    for i in range(limit):  # the first at the frozen time, then limit - 1 repeats: no fault yet
+        hub.sock.sendto(replace(frozen, seq=hub._seqno()).encode(), hub.peer)
+        now = step_until(core, lambda i=i: core._hub_ns_same == i and core._hub_ns_last == 123_000_000, now)
+        assert core.state is State.ENABLED, core.safety.fault_reason
+    hub.sock.sendto(replace(frozen, seq=hub._seqno()).encode(), hub.peer)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT and "clock stands still" in core.safety.fault_reason
+    ok, why = core.reset(now)
+    assert not ok and "still stands still" in why
+    hub.feedback()  # the clock moves again
+    now = step_until(core, lambda: core._hub_ns_same == 0, now)
+    assert core.reset(now) == (True, "fault reset")

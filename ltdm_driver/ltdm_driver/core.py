@@ -238,6 +238,8 @@ class DriverCore:
         self._hub_estop_seen = False
         self._disobedience_said = ""
         self._refused_version: int | None = None  # the last protocol version refusal said
+        self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
+        self._hub_ns_same = 0
         self._hello_error = ""  # the last failed HELLO send said
         self._send_errors = 0  # command sends refused by the OS in a row
         self._success = deque(maxlen=c.success_window)
@@ -632,6 +634,7 @@ class DriverCore:
         self._last_feedback = -math.inf
         self._watch_from = now
         self._success.clear()
+        self._hub_ns_last, self._hub_ns_same = -1, 0
         # the new session has latched nothing, and has echoed none of the stop commands yet
         self._stop_seq, self._stop_reached = None, False
         self._new_estop(hub_reported=False)
@@ -649,6 +652,19 @@ class DriverCore:
         self._last_feedback = now
         self._success.append((self.link.stats.tx_commands, fb.commands_received))
         sf = self.safety
+        if fb.hub_time_ns == self._hub_ns_last:
+            self._hub_ns_same += 1
+            if self._hub_ns_same == sf.config.max_consecutive_lost and sf.state in (
+                State.CONNECTED,
+                State.ENABLED,
+            ):
+                sf.fault(
+                    f"the hub's clock stands still: {self._hub_ns_same + 1} feedbacks in a row at hub time "
+                    f"{fb.hub_time_ns * 1e-9:.6f} s (its samples cannot be placed in time)",
+                    now,
+                )
+        else:
+            self._hub_ns_last, self._hub_ns_same = fb.hub_time_ns, 0
         self._check_obedience(fb, now)
         if sf.state is State.ESTOP:
             if (
@@ -771,6 +787,8 @@ class DriverCore:
         latest = self.latest
         if latest.hub_status & wire.STATUS_FAULT_MASK or latest.channel_faults.any():
             return "hub still reports a fault"
+        if self._hub_ns_same >= self.config.safety.max_consecutive_lost:
+            return f"the hub's clock still stands still ({self._hub_ns_same + 1} feedbacks at one hub time)"
         return self._sensor_cause(latest)
 
     def _silence(self, now: float) -> float:
