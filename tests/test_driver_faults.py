@@ -533,22 +533,29 @@ def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
 
 
 def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
-    """A reset right after the e-stop is taken as a request; a hub that then clears an e-stop it
-    never reported latched does not release the driver."""
+    """A reset right after the e-stop is a request: FLAG_RESET goes out only once the hub has
+    reported the e-stop latched (a RESET within the same hub cycle as the ESTOP would clear a
+    latch the hub never reported: a race CI met), and the hub's clear then releases the driver."""
     hub, core, now = raw
-    seen = []
-    core.safety.on_event = lambda t, text: seen.append(text)
     hub.feedback()
     now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()  # the commands before the e-stop
     core.estop("operator", now)
     ok, why = core.reset(now)  # nothing echoed yet: a request
     assert ok and "waiting for the hub" in why
+    for _ in range(3):
+        now += 0.001
+        core.step(now)
+    sent = commands(hub.receive())
+    assert sent and all(c.flags == wire.FLAG_ESTOP for c in sent), [c.flags for c in sent]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=sent[-1].seq)  # latched
+    now = step_until(core, lambda: core._hub_estop_seen, now)
     now += 0.001
     core.step(now)
-    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
-    hub.feedback(status=0, command_seq=reset.seq)  # "cleared", never latched
-    step_until(core, lambda: any("never reported its e-stop latched" in t for t in seen), now)
-    assert core.state is State.ESTOP
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET]
+    assert reset, "no FLAG_RESET after the hub reported the latch"
+    hub.feedback(status=0, command_seq=reset[0].seq)  # cleared
+    now = step_until(core, lambda: core.state is State.CONNECTED, now)
 
 
 @pytest.mark.parametrize(

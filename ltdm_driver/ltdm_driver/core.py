@@ -221,7 +221,11 @@ class DriverCore:
         self._cmd_stale = True
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
-        self._reset_from_seq: int | None = None
+        self._reset_from_seq: int | None = None  # the first FLAG_RESET command of a reset
+        #: a reset() of the e-stop waits to send FLAG_RESET until the hub has reported the e-stop
+        #: latched: a RESET on the heels of the ESTOP (within one hub cycle) would clear a latch
+        #: the hub never reported, and a hub that does not latch at all must not be released
+        self._reset_pending = False
         self._enable_seq: int | None = None  # first command sent with FLAG_ENABLE since the enable
         self._enabled_at = -math.inf
         self._enable_confirmed = False  # the hub reported itself enabled on such a command
@@ -440,7 +444,7 @@ class DriverCore:
         """Latch the e-stop (any state); the hub is told at once."""
         now = time.monotonic() if now is None else now
         with self._lock:
-            self._reset_from_seq = None
+            self._reset_from_seq, self._reset_pending = None, False
             if self.safety.state is not State.ESTOP:
                 self._new_estop(hub_reported=False)
             self.safety.transition(State.ESTOP, reason, now)
@@ -470,9 +474,10 @@ class DriverCore:
     def reset(self, now: float | None = None) -> tuple[bool, str]:
         """Clear a latched ESTOP or FAULT once its cause is gone; (accepted, message).
 
-        ESTOP: FLAG_RESET is sent until the hub reports its e-stop clear for a
-        command sent after the request; then CONNECTED. FAULT: CONNECTED at once
-        if the feedback is fresh and the hub reports no fault.
+        ESTOP: once the hub has reported its e-stop latched (at once, if it has), FLAG_RESET is
+        sent until the hub reports the e-stop clear for one of those commands; then CONNECTED.
+        Refused if the hub echoed the e-stop command without ever reporting the latch.
+        FAULT: CONNECTED at once if the feedback is fresh and the hub reports no fault.
         """
         now = time.monotonic() if now is None else now
         with self._lock:
@@ -485,7 +490,7 @@ class DriverCore:
                         "cannot reset the e-stop: the hub has not reported it latched (no STATUS_ESTOP "
                         "since the e-stop command); a hub that ignores FLAG_ESTOP must not be driven"
                     )
-                self._reset_from_seq = self._seq
+                self._reset_pending = True  # FLAG_RESET from the cycle once the hub reports the latch
                 return True, "e-stop reset requested; waiting for the hub to clear its e-stop"
             if st is State.FAULT:
                 why = self._fault_cause(now)
@@ -672,16 +677,14 @@ class DriverCore:
                 and fb.command_seq != 0xFFFFFFFF
                 and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
             ):
-                self._reset_from_seq = None
+                self._reset_from_seq, self._reset_pending = None, False
                 if fb.status & wire.STATUS_ESTOP:
                     sf.event("e-stop reset refused: the hub's e-stop is still active", now)
-                elif not self._hub_estop_seen:  # FLAG_ESTOP again; a later reset() is refused
-                    sf.event("e-stop reset refused: the hub never reported its e-stop latched", now)
-                else:
+                else:  # FLAG_RESET goes out only after the hub reported the latch
                     self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
         elif fb.status & wire.STATUS_ESTOP:
-            self._reset_from_seq = None
+            self._reset_from_seq, self._reset_pending = None, False
             self._new_estop(hub_reported=True)
             sf.transition(State.ESTOP, "hub reports e-stop", now)
         if sf.state in (State.CONNECTED, State.ENABLED):
@@ -851,7 +854,11 @@ class DriverCore:
                 if limited:
                     self.counters["commands_slew_limited"] += 1
         elif st is State.ESTOP:
-            flags = wire.FLAG_RESET if self._reset_from_seq is not None else wire.FLAG_ESTOP
+            flags = wire.FLAG_ESTOP
+            if self._reset_pending and self._hub_estop_seen:
+                flags = wire.FLAG_RESET
+                if self._reset_from_seq is None:
+                    self._reset_from_seq = self._seq  # this command's: its echo answers the reset
         if st is not State.ENABLED or self._cmd_stale:
             tensions = _PRETENSION
         # last line of defence: never send anything outside the limits
