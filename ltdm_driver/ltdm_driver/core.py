@@ -240,7 +240,7 @@ class DriverCore:
         self._estop_seq: int | None = None
         self._estop_reached = False
         self._hub_estop_seen = False
-        self._disobedience_said = ""
+        self._disobedience_said = False  # said once per stop (FAULT/ESTOP: an event, not a fault)
         self._refused_version: int | None = None  # the last protocol version refusal said
         self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
         self._hub_ns_same = 0
@@ -726,8 +726,8 @@ class DriverCore:
             )
             if sf.state is State.CONNECTED:
                 sf.fault(why, now)
-            elif self._disobedience_said != why.split(" on command")[0]:
-                self._disobedience_said = why.split(" on command")[0]
+            elif not self._disobedience_said:
+                self._disobedience_said = True
                 sf.event(why, now)
         if sf.state is not State.ESTOP or self._hub_estop_seen:
             return
@@ -867,7 +867,7 @@ class DriverCore:
         if flags & wire.FLAG_ENABLE:
             self._stop_seq = None
             self._stop_reached = False
-            self._disobedience_said = ""
+            self._disobedience_said = False
         elif self._stop_seq is None:
             self._stop_seq = cmd.seq
         if flags & wire.FLAG_ESTOP and self._estop_seq is None:
