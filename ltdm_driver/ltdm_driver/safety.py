@@ -48,7 +48,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from ltdm_msgs_py.command import MAX_LENGTH
+from ltdm_msgs_py.command import MAX_LENGTH, tension_problem
 
 from ltdm_msgs_py import arm
 
@@ -148,26 +148,14 @@ class Transition:
 def validate_tensions(tensions) -> np.ndarray:
     """Check a controller command: 15 finite tensions (N) within [MIN_TENSION, MAX_TENSION].
 
-    Returns a read-only float64 copy, shape (15,); raises CommandError saying what is wrong.
+    Returns a read-only float64 copy, shape (15,); raises CommandError saying what is wrong
+    (the lower level's one rule, ``ltdm_msgs_py.command.tension_problem``, which the sim
+    applies too).
     """
-    try:
-        t = np.array(tensions, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise CommandError(f"tension command is not numeric: {exc}") from None
-    if t.shape != (arm.N_MUSCLES,):
-        raise CommandError(f"tension command: expected {arm.N_MUSCLES} values, got shape {t.shape}")
-    bad = ~np.isfinite(t)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise CommandError(f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]} is not finite")
-    low = t < arm.MIN_TENSION
-    high = t > arm.MAX_TENSION
-    if low.any() or high.any():
-        i = int(np.flatnonzero(low | high)[0])
-        raise CommandError(
-            f"tension command: {arm.MUSCLE_NAMES[i]} = {t[i]:g} N outside "
-            f"[{arm.MIN_TENSION[i]:g}, {arm.MAX_TENSION[i]:g}] N"
-        )
+    why = tension_problem(tensions)
+    if why:
+        raise CommandError(why)
+    t = np.array(tensions, dtype=float)
     t.setflags(write=False)
     return t
 
