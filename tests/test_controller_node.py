@@ -724,3 +724,48 @@ def test_a_gain_change_between_trials_is_noted_in_the_log_that_goes_on(model, tr
     (note,) = read_log(core.logs[0]).metadata["ltdm_parameters_changed"]
     assert note["before_iteration"] == "1" and json.loads(note["changed"]) == {"ddilc.kp": 90.0}
     assert json.loads(note["control_params"])["ddilc.kp"] == 90.0
+
+
+def test_a_wall_clock_run_is_logged_with_the_topics_exact_stamps(model, traj, tmp_path):
+    """Stamps near 1.8e9 s (the driver's, the realtime sim's): a float second resolves only ~240
+    ns there, and the log used to carry the stamp rounded through it, so a join with a bag of the
+    driver's topics by exact stamp failed. Read back by mcap's own reader."""
+    from ltdm_control.logread import read_log
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    base = 1_800_000_000_123_456_789  # odd ns: not representable as float seconds
+    values = {**EXPERIMENT, "experiment.iterations": 1, "record.enabled": True, "record.dir": str(tmp_path)}
+    core = ControllerCore(values, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    core.command("start")
+    sent = []
+    for _ in range(5000):
+        if core.session.phase == "done":
+            break
+        ns = base + int(round(m.t * 1e9))
+        sent.append(ns)
+        core.add("joints", ns, (m.q, m.qd))
+        core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+        m = plant.step(core.add("ee", ns, m.ee_pos).command)
+    core.close()
+    (path,) = core.logs
+    assert any(round((ns * 1e-9) * 1e9) != ns for ns in sent)  # the float path would lose them
+    logged, stamps, states = [], [], {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, msg in reader.iter_decoded_messages():
+            if channel.topic == topics.JOINT_STATES.name:
+                logged.append(message.log_time)
+                stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+            elif channel.topic == topics.EXPERIMENT_STATE.name:
+                states[msg.data] = message.log_time
+        (trial,) = [r.metadata for r in reader.iter_metadata() if r.name == "ltdm_iteration"]
+    assert logged == stamps and set(logged) <= set(sent)
+    assert len(logged) == len(traj.t)  # every sample of the trial, each at the stamp it was measured at
+    assert states["running 0"] == logged[0] == int(trial["start_ns"])
+    assert states["done 0"] == int(trial["end_ns"]) == logged[-1]  # ended at its last sample
+    (trial,) = read_log(path).trials
+    assert trial.complete and len(trial) == len(traj.t)
+    assert trial.stamp_ns.tolist() == logged  # our reader gives them exactly too

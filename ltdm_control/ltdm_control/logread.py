@@ -103,6 +103,8 @@ class Trial:
             start until the trial's own first message of each (``PER_TRIAL``: never held
             from before the trial); the measured states are held from before it.
         summary: the recorded /ltdm/iteration summary {field: value}, or None.
+        stamp_ns: the samples' stamps (ns), (N,) int64: ``t`` exactly (``t`` near 1.8e9 s on
+            a wall-clock run resolves only ~240 ns; join with other recordings on these).
     """
 
     k: int
@@ -119,6 +121,7 @@ class Trial:
     ee: np.ndarray
     ee_desired: np.ndarray
     summary: dict[str, float] | None = None
+    stamp_ns: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -862,7 +865,7 @@ class _Assembler:
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
         summary = self.summaries.get(k) if complete else None
-        return Trial(k=k, complete=complete, t=t / 1e9, summary=summary, **out)
+        return Trial(k=k, complete=complete, t=t / 1e9, summary=summary, stamp_ns=t, **out)
 
 
 def read_log(

@@ -31,6 +31,13 @@ and per trial ``/ltdm/experiment/state`` ("running k" at the start, "done k"
 at the end) and ``/ltdm/iteration`` (the summary, ``topics.ITERATION`` layout).
 ``log_time`` = ``publish_time`` = the step's time stamp (sim time) in ns.
 
+Times are given in float seconds ``t``; a caller that has the exact stamp in int ns (a
+measurement from ROS topics, stamped near 1.8e9 s on the wall clock, where a float second
+resolves only ~240 ns) also passes ``t_ns``, which is then what the records carry: the log's
+stamps equal the driver's or sim's topic stamps, and a bag of those topics joins on them.
+A caller gives ``t_ns`` to all of its records of a trial or to none (trial boundaries are
+compared with step stamps).
+
 Reading: :mod:`ltdm_control.logread` (``LogStream``: one trial at a time;
 ``read_log``: all in memory) reads (a) our files, (b) bags of ``ros2 bag
 record`` on the same topics, MCAP or sqlite3, single file or bag folder.
@@ -50,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from ltdm_msgs_py.convert import FixedLayout
+from ltdm_msgs_py.convert import FixedLayout, ns_from_sec
 from ltdm_msgs_py.msgtypes import plain_types
 
 from ltdm_msgs_py import arm, topics
@@ -154,6 +161,17 @@ def _map(d: Mapping[str, str]) -> bytes:
 
 def _record(op: int, body: bytes) -> bytes:
     return struct.pack("<BQ", op, len(body)) + body
+
+
+#: "No exact stamp given" in the pending steps' ns column (no real stamp is this negative).
+_NO_NS = np.iinfo(np.int64).min
+
+
+def _stamp_ns(t: float, t_ns: int | None) -> int:
+    """A record's stamp (ns): the exact ``t_ns`` when given, else ``t`` s rounded to the ns."""
+    if t_ns is not None:
+        return int(t_ns)
+    return ns_from_sec(t)
 
 
 def _msg_record(channel: int, seq: int, t_ns: int, data: bytes) -> bytes:
@@ -308,10 +326,12 @@ class Recorder:
         self._step_channels = chans
         self._step_seq = 0
         # Steps not yet encoded (written by _encode_steps, at the latest when the chunk is full):
-        # their values (B, n_floats) and times (B,) s. A chunk never holds more steps than this.
+        # their values (B, n_floats), times (B,) s and exact stamps (B,) ns where the caller
+        # gave them (_NO_NS where not). A chunk never holds more steps than this.
         cap = self._chunk_size // self._step.size + 2
         self._pending = np.empty((cap, self._step.n_floats))
         self._pending_t = np.empty(cap)
+        self._pending_ns = np.full(cap, _NO_NS, dtype=np.int64)
         self._n_pending = 0
         meta = {
             k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
@@ -427,11 +447,11 @@ class Recorder:
         if self._chunk_len >= self._chunk_size:
             self.flush_chunk()
 
-    def write_message(self, topic: topics.Topic, t: float, msg: Any) -> None:
-        """Write a message object (either provider) on ``topic`` at ``t`` s."""
-        from ltdm_msgs_py.convert import ns_from_sec, serialize
+    def write_message(self, topic: topics.Topic, t: float, msg: Any, *, t_ns: int | None = None) -> None:
+        """Write a message object (either provider) on ``topic`` at ``t`` s (``t_ns``: exact, ns)."""
+        from ltdm_msgs_py.convert import serialize
 
-        self.write_raw(topic, ns_from_sec(t), serialize(msg))
+        self.write_raw(topic, _stamp_ns(t, t_ns), serialize(msg))
 
     def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
         """Write an MCAP metadata record (outside chunks; string values)."""
@@ -530,10 +550,12 @@ class Recorder:
         activation,
         ee,
         ee_desired,
+        t_ns: int | None = None,
     ) -> None:
         """Record one control step at ``t`` s (sim time).
 
         Args:
+            t_ns: the exact stamp (ns) when the caller has it; the record's stamp then.
             q, dq: joint angles (rad) and velocities (rad/s), shape (7,).
             length, velocity, tension: measured muscle lengths (m), velocities (m/s),
                 tensions (N), shape (15,).
@@ -556,6 +578,8 @@ class Recorder:
                 f"expected [7, 7, 15, 15, 15, 15, 15, 15, 3, 3] ({exc})"
             ) from None
         self._pending_t[j] = t
+        if t_ns is not None:
+            self._pending_ns[j] = t_ns
         j += 1
         self._n_pending = j
         if self._chunk_len + j * self._step.size >= self._chunk_size:
@@ -564,7 +588,8 @@ class Recorder:
     def step_rows(self) -> tuple[np.ndarray, np.ndarray, int, int] | None:
         """Where a compiled loop writes steps itself: ``(rows, times, j, free)``, or None.
 
-        ``rows`` (R, 110) and ``times`` (R,) s are the pending steps; a loop writes step number
+        ``rows`` (R, 110) and ``times`` (R,) s are the pending steps (stamped from ``times``: no
+        exact ns here); a loop writes step number
         ``j + s`` (s < ``free``) as :meth:`write_step` would (the columns in its argument order),
         then calls :meth:`steps_written`. ``free`` (>= 0) is how many steps fit *before* the one
         that closes the chunk: that step, which writes the file and may fail, is left to
@@ -595,6 +620,11 @@ class Recorder:
         if not b:
             return
         t_ns = np.rint(self._pending_t[:b] * 1e9).astype(np.int64)
+        exact = self._pending_ns[:b]
+        given = exact != _NO_NS
+        if given.any():
+            t_ns[given] = exact[given]
+            exact[:] = _NO_NS
         self._chunk.append((self._step_seq, t_ns, self._pending[:b]))
         self._pending = np.empty_like(self._pending)  # the block keeps the old rows
         self._step_blocks.append((t_ns, self._chunk_len))
@@ -606,14 +636,17 @@ class Recorder:
         self._span(int(t_ns.max()))
         self._n_pending = 0
 
-    def begin_iteration(self, k: int, t: float) -> None:
+    def begin_iteration(self, k: int, t: float, *, t_ns: int | None = None) -> None:
         """Mark the start of trial ``k`` at ``t`` s ("running k" on the experiment state topic)."""
         from ltdm_msgs_py.convert import string_msg
 
-        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"running {k}"))
-        self._iteration, self._iteration_start = int(k), int(round(t * 1e9))
+        start = _stamp_ns(t, t_ns)
+        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"running {k}"), t_ns=start)
+        self._iteration, self._iteration_start = int(k), start
 
-    def write_iteration(self, t: float, summary: Mapping[str, float] | Any) -> None:
+    def write_iteration(
+        self, t: float, summary: Mapping[str, float] | Any, *, t_ns: int | None = None
+    ) -> None:
         """Write a trial summary on /ltdm/iteration (``SUMMARY_FIELDS``; dict or (6,) array)."""
         if isinstance(summary, Mapping):
             try:
@@ -624,13 +657,20 @@ class Recorder:
             values = np.asarray(summary, dtype=float)
             if values.shape != (len(SUMMARY_FIELDS),):
                 raise ControlError(f"iteration summary: expected {len(SUMMARY_FIELDS)} values")
-        t_ns = int(round(t * 1e9))
         self.write_raw(
-            topics.ITERATION, t_ns, self._layouts[topics.ITERATION.name].encode(0, np.asarray(values, "<f8"))
+            topics.ITERATION,
+            _stamp_ns(t, t_ns),
+            self._layouts[topics.ITERATION.name].encode(0, np.asarray(values, "<f8")),
         )
 
     def end_iteration(
-        self, k: int, t: float, summary: Mapping[str, float] | None = None, *, complete: bool = True
+        self,
+        k: int,
+        t: float,
+        summary: Mapping[str, float] | None = None,
+        *,
+        complete: bool = True,
+        t_ns: int | None = None,
     ) -> None:
         """End trial ``k`` at ``t`` s: summary (optional), the end state, close the chunk, metadata, flush.
 
@@ -640,12 +680,12 @@ class Recorder:
         """
         from ltdm_msgs_py.convert import string_msg
 
+        end = _stamp_ns(t, t_ns)
         if summary is not None:
-            self.write_iteration(t, summary)
+            self.write_iteration(t, summary, t_ns=end)
         word = "done" if complete else "abandoned"
-        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"{word} {k}"))
-        start = self._iteration_start if self._iteration == k else int(round(t * 1e9))
-        end = int(round(t * 1e9))
+        self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"{word} {k}"), t_ns=end)
+        start = self._iteration_start if self._iteration == k else end
         meta = {"k": int(k), "start_ns": start, "end_ns": end, "complete": str(bool(complete))}
         self.write_metadata("ltdm_iteration", meta)
         self._iteration = None

@@ -217,6 +217,7 @@ class ExperimentSession:
         self._t0 = 0.0
         self._inv_dt = 1.0 / self.dt
         self._t_last: float | None = None  # the stamp (s) of the previous measurement
+        self._t_last_ns: int | None = None  # and its exact stamp (ns), if it has one
         #: Control periods (1) the current measurement stands for (> 1 after late periods).
         self._periods = 1
         #: The trial's sample of the last measurement answered while running (-1 before any).
@@ -341,7 +342,7 @@ class ExperimentSession:
                 self.controller.end_trial()
             if self.recorder is not None:
                 try:
-                    self.recorder.end_iteration(self.k, self._t_last, complete=False)
+                    self.recorder.end_iteration(self.k, self._t_last, complete=False, t_ns=self._t_last_ns)
                 except ControlError as exc:
                     self._recording_failed(exc, stop=False)
 
@@ -420,6 +421,7 @@ class ExperimentSession:
         t = float(m.t)
         prev = self._t_last
         self._t_last = t
+        self._t_last_ns = getattr(m, "stamp_ns", None)
         periods = 1
         if prev is not None:  # more than one after late periods
             periods = min(max(_periods_since(t, prev, self._inv_dt), 1), MAX_CATCH_UP)
@@ -473,7 +475,8 @@ class ExperimentSession:
         self._t0 = float(m.t)
         self.controller.begin_trial(self.k, self.traj)
         self._set_phase("running")
-        if self.recorder is not None and not self._record(self.recorder.begin_iteration, self.k, self._t0):
+        rec = self.recorder
+        if rec is not None and not self._record(rec.begin_iteration, self.k, self._t0, t_ns=self._t_last_ns):
             return self._tension(self._hold_step(m), m, self._periods)
         self._emit("trial_start", self.k)
         return self._run_step(m)
@@ -535,6 +538,7 @@ class ExperimentSession:
                     activation=u,
                     ee=e,
                     ee_desired=p_d,
+                    t_ns=self._t_last_ns,
                 )
             except ControlError as exc:
                 self._recording_failed(exc)
@@ -570,7 +574,7 @@ class ExperimentSession:
         # is then one trial ahead of the log).
         rec = self.recorder
         if rec is not None:
-            if not self._record(rec.end_iteration, self.k, float(m.t), dict(summary)):
+            if not self._record(rec.end_iteration, self.k, float(m.t), dict(summary), t_ns=self._t_last_ns):
                 return
             last = self.k + 1 >= self.iterations
             if (self.p["experiment.state_file"] or last) and not self._record(rec.sync):
@@ -627,10 +631,10 @@ class ExperimentSession:
         else:
             self._begin_return()
 
-    def _record(self, write: Callable[..., Any], *args: Any) -> bool:
-        """``write(*args)`` on the recorder; False (and the session stopped) if it failed."""
+    def _record(self, write: Callable[..., Any], *args: Any, **kwargs: Any) -> bool:
+        """``write(*args, **kwargs)`` on the recorder; False (and the session stopped) if it failed."""
         try:
-            write(*args)
+            write(*args, **kwargs)
         except ControlError as exc:
             self._recording_failed(exc)
             return False
