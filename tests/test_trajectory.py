@@ -111,6 +111,23 @@ def test_fast_traversal_of_a_reachable_path_is_not_called_unreachable():
     assert np.all(fast.q <= arm.JOINT_UPPER - ik.margin + 1e-12)
 
 
+@pytest.mark.parametrize(
+    ("duration", "dt", "ik_dt"), [(1.0, 0.05, 0.01), (0.5, 0.1, 0.01), (1.0, 0.1, 0.002)]
+)
+def test_a_coarse_control_period_is_no_reason_to_call_a_path_unreachable(duration, dt, ik_dt):
+    """sim.period may be 0.1 s and a trial 0.5 s: the CLIK's step is then long, and three Newton
+    corrections per sample left 0.3 mm ("not reachable"), or the long prediction led the arm out
+    of the shoulder's range, for points ik_point reaches to 1e-12 m. A finer ik_dt than dt is a
+    finer CLIK grid (it used to be ignored)."""
+    tr = T.build(duration=duration, dt=dt, ik_dt=ik_dt)
+    ik = K.IKConfig()
+    assert len(tr.t) == int(round(duration / dt)) + 1
+    assert np.linalg.norm(K.fk_batch(tr.q) - tr.p, axis=1).max() <= ik.tol
+    assert np.all((tr.q >= arm.JOINT_LOWER - 1e-12) & (tr.q <= arm.JOINT_UPPER + 1e-12))
+    res = K.ik_path(tr.p, dt, tr.q[0])  # each sample converged, not merely inside the tolerance
+    assert res.error.max() <= ik.tol * K.CONVERGED
+
+
 def test_unreachable_path_is_rejected_naming_the_sample():
     far = T.SinePath((1.5, 0.0, 0.0), (0, 1, 0), (0, 0, 1))
     with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0 s, point \[1\.5"):

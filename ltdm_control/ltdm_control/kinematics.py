@@ -444,7 +444,7 @@ class IKConfig:
     k_null: float = 2.0  #: null-space joint-limit gain (rad^2/s, times the cost gradient)
     sigma_min: float = 0.02  #: singular value below which damping starts (m/rad)
     lam_max: float = 0.02  #: largest damping (m/rad)
-    refine: int = 3  #: Newton corrections per sample
+    refine: int = 3  #: Newton corrections per sample (more, up to ``MAX_REFINE``, until converged)
     tol: float = 1e-4  #: largest accepted position error of a sample (m)
     margin: float = 0.0  #: joints must stay this far inside their ranges (rad)
 
@@ -460,6 +460,12 @@ class IKConfig:
             raise KinematicsError(f"IK tol must be finite and > 0, got {self.tol}")
         if not np.all(arm.JOINT_LOWER + self.margin < arm.JOINT_UPPER - self.margin):
             raise KinematicsError(f"IK margin {self.margin} rad leaves no room in some joint range")
+
+
+#: Newton corrections a CLIK sample may take at most (``IKConfig.refine`` first, then more
+#: while its error exceeds ``CONVERGED`` times ``IKConfig.tol``).
+MAX_REFINE = 50
+CONVERGED = 1e-3
 
 
 def _null_step(q, J, Jp, cfg: IKConfig) -> np.ndarray:
@@ -603,6 +609,7 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
     jacobian_and_fk = _DH_CHAIN.clone().jacobian_and_fk
     refine, sigma_min, lam_max, k_p, neg_k_null = cfg.refine, cfg.sigma_min, cfg.lam_max, cfg.k_p, -cfg.k_null
     rng2 = _JOINT_RANGE * _JOINT_RANGE
+    conv2 = (cfg.tol * CONVERGED) ** 2
     mid, n_joints = arm.JOINT_MID, arm.N_JOINTS
     dls = _dls if _FAST_LINALG else _dls_inverse
     for k in range(n):
@@ -617,6 +624,15 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
         J, x = jacobian_and_fk(q)
         Jp = dls(J, sigma_min, lam_max)
         e = pk - x
+        # A coarse dt (a long prediction step) can leave more than `refine` corrections to go:
+        # go on until converged, so that only a point that is really out of reach fails the check.
+        more = MAX_REFINE - refine
+        while more > 0 and e.dot(e) > conv2:
+            q = q + Jp.dot(e)
+            J, x = jacobian_and_fk(q)
+            Jp = dls(J, sigma_min, lam_max)
+            e = pk - x
+            more -= 1
         grad = (q - mid) / rng2 / n_joints  # joint_limit_gradient(q)
         qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot(neg_k_null * grad)
         Q[k], QD[k], err[k] = q, qd, math.sqrt(e.dot(e))

@@ -306,8 +306,12 @@ def build(
         musclemap: joint-to-muscle map (default :class:`TableMuscleMap`, the hardware table;
             pass ``ModelMuscleMap.from_sim()`` for the MuJoCo model).
         ik: IK settings; its ``tol`` (m) and ``margin`` (rad) decide what is rejected.
-        ik_dt: the CLIK runs at this step (s) (<= dt uses dt) and the joint path is
-            interpolated (cubic spline) to ``dt``; every control sample is then checked.
+        ik_dt: the CLIK runs at this step (s): every ``round(ik_dt / dt)``-th control sample,
+            or, below ``dt / 2``, a finer grid; the joint path is interpolated (cubic spline)
+            to ``dt`` and every control sample is then checked. A path that fails the check is
+            solved again at every control sample and, for a control period longer than
+            :data:`~ltdm_msgs_py.arm.CONTROL_PERIOD`, on a grid of that step, before it is
+            called unreachable (a long CLIK step can lead the redundant arm out of its ranges).
         q0: IK start posture (7,); default: solved from mid-range.
     Raises:
         TrajectoryError: bad arguments, or a sample that is unreachable or leaves the joint
@@ -349,12 +353,16 @@ def build(
         except K.KinematicsError as exc:
             raise TrajectoryError(f"sample 0 (t = 0 s, point {np.round(p[0], 6).tolist()} m): {exc}") from exc
 
-    def solve(step: int) -> tuple[np.ndarray, np.ndarray]:
-        """CLIK every ``step`` control samples, then a cubic spline of the joint path at ``dt``."""
-        idx = np.arange(0, n, step)
-        if idx[-1] != n - 1:
-            idx = np.append(idx, n - 1)
-        tc = t[idx]
+    def solve(h: float) -> tuple[np.ndarray, np.ndarray]:
+        """CLIK at a step of about ``h`` s, then a cubic spline of the joint path at ``dt``."""
+        step = int(round(h / dt))
+        if step >= 1:  # every step-th control sample
+            idx = np.arange(0, n, step)
+            if idx[-1] != n - 1:
+                idx = np.append(idx, n - 1)
+            tc = t[idx]
+        else:  # finer than the control period
+            tc = np.linspace(0.0, t[-1], int(math.ceil(t[-1] / h - 1e-9)) + 1)
         sc, sdc = timing(tc)
         res = K.ik_path(path.positions(sc), float(np.mean(np.diff(tc))) if tc.size > 1 else dt, q0, ik,
                         pd=path.velocities(sc, sdc))  # fmt: skip
@@ -363,17 +371,20 @@ def build(
         spline = CubicSpline(tc, res.q, axis=0)
         return spline(t), spline(t, 1)
 
-    step = max(1, int(round(ik_dt / dt)))
-    q, qd = solve(step)
-    try:
-        _check(t, p, q, ik)
-    except TrajectoryError:
-        if step == 1:
-            raise
-        # A fast path: the coarse CLIK lags or the spline between its samples misses by more
-        # than ik.tol. Solve at every control sample before calling the path unreachable.
-        q, qd = solve(1)
-        _check(t, p, q, ik)
+    # A fast path: the coarse CLIK lags or the spline between its samples misses by more than
+    # ik.tol; a long CLIK step leads the arm out of its ranges. Finer before unreachable.
+    grids: dict[int | float, float] = {}  # a control-sample stride, or a finer step (s): its h
+    for h in (ik_dt, dt, arm.CONTROL_PERIOD if dt > 2 * arm.CONTROL_PERIOD else None):
+        if h is not None:
+            grids.setdefault(int(round(h / dt)) or h, h)
+    for i, h in enumerate(grids.values()):
+        q, qd = solve(h)
+        try:
+            _check(t, p, q, ik)
+            break
+        except TrajectoryError:
+            if i == len(grids) - 1:
+                raise
     y, yd = mmap.path(q, qd)
     return Trajectory(t=t, p=p, q=q, qd=qd, y=y, yd=yd, dt=float(dt))
 
