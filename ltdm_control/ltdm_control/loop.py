@@ -82,7 +82,7 @@ class _MemoryRecorder:
         self.trials: list[dict[str, np.ndarray]] = []
         self._rows: dict[str, list] | None = None
 
-    def begin_iteration(self, k: int, t: float) -> None:
+    def begin_iteration(self, k: int, t: float, *, t_ns: int | None = None) -> None:
         self._rows = {"t": [], **{f: [] for f in self._FIELDS}}
 
     def write_step(self, t: float, **values: np.ndarray) -> None:
@@ -91,7 +91,9 @@ class _MemoryRecorder:
         for f in self._FIELDS:
             rows[f].append(values[f])
 
-    def end_iteration(self, k: int, t: float, summary: Any = None, *, complete: bool = True) -> None:
+    def end_iteration(
+        self, k: int, t: float, summary: Any = None, *, complete: bool = True, t_ns: int | None = None
+    ) -> None:
         if complete and summary is not None:  # a completed trial (an abandoned one has no summary)
             self.trials.append({f: np.array(v) for f, v in self._rows.items()})
         self._rows = None

@@ -167,7 +167,8 @@ class ExperimentSession:
             real-time caller (the controller node): a 60 s trial's update takes tens of ms in
             one piece, longer than the driver waits for a command. The result is the same bit
             for bit; only the time the next trial starts moves (by ~15 periods).
-        recorder: optional ``ltdm_control.recording.Recorder``.
+        recorder: optional ``ltdm_control.recording.Recorder`` (or its interface: ``begin_iteration``,
+            ``write_step``, ``end_iteration`` with the keyword ``t_ns``, ``sync``).
         on_event: optional ``on_event(kind, payload)`` callback.
     """
 
