@@ -193,3 +193,17 @@ def test_path_from_files(tmp_path):
         T.load_path(missing)
     with pytest.raises(T.TrajectoryError, match="cannot read"):
         T.load_path(tmp_path / "nope.csv")
+
+
+@pytest.mark.parametrize("duration", [0.5, 2.0])
+def test_the_joints_rest_where_the_hand_rests(duration):
+    """The CLIK's null-space term alone moved the joints at the path's ends, where the hand is
+    at rest (0.05 rad/s at the end of a 0.5 s trial, 0.039 at 2 s): a reference velocity that PID
+    and CMC feed to their D terms, and a posture still drifting when the trial ends."""
+    tr = T.build(duration=duration, dt=1e-3)
+    assert np.abs(tr.qd[0]).max() < 1e-4 and np.abs(tr.qd[-1]).max() < 1e-4  # rad/s
+    mid = len(tr.t) // 2
+    assert np.abs(tr.qd[mid]).max() > 0.1  # it does move in between
+    prefix = T.build(duration=duration, dt=1e-3, t_end=duration / 2)
+    m = len(prefix) - 10  # (the spline of the CLIK grid differs near the prefix's own end)
+    np.testing.assert_allclose(prefix.q[:m], tr.q[:m], atol=1e-6)  # the fade is the whole path's

@@ -23,7 +23,11 @@ Inverse kinematics (paper eq. 11) ``qdot = J+ Pdot + (I - J+ J) K_q`` is used in
 * ``H(q) = 1/(2n) sum ((q_i - mid_i) / (upper_i - lower_i))^2`` the joint-limit cost
   (Liegeois 1977), whose negative gradient in the null space keeps joints away from limits;
 * position error feedback ``K_p`` so the IK of a path does not drift; each sample is further
-  corrected by a few Newton iterations so the path is tracked to ~1e-9 m.
+  corrected by a few Newton iterations so the path is tracked to ~1e-9 m;
+* the null-space term of a path faded where the hand's desired speed is below
+  ``NULL_FADE`` of its peak (``k_0`` times ``min(1, |Pdot_d| / (NULL_FADE max |Pdot_d|))``):
+  where the hand is to rest, so are the joints (the term alone moved the wrist at
+  1.6 mrad/s at the end of a 60 s trial, 0.05 rad/s at a 0.5 s one).
 
 Units: m, rad. Arrays: q (7,), positions (3,), J (3, 7).
 """
@@ -462,6 +466,9 @@ class IKConfig:
             raise KinematicsError(f"IK margin {self.margin} rad leaves no room in some joint range")
 
 
+#: Below this fraction of the path's peak hand speed the null-space term fades (module docs).
+NULL_FADE = 0.1
+
 #: Newton corrections a CLIK sample may take at most (``IKConfig.refine`` first, then more
 #: while its error exceeds ``CONVERGED`` times ``IKConfig.tol``).
 MAX_REFINE = 50
@@ -572,7 +579,9 @@ class IKResult:
     error: np.ndarray
 
 
-def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKResult:
+def ik_path(
+    p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None, peak_speed: float | None = None
+) -> IKResult:
     """Redundancy-resolved CLIK of a sampled path (paper eq. 11 with feedback and damping).
 
     Args:
@@ -580,6 +589,8 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
         q0: start posture (7,); default: :func:`ik_point` of p[0] from mid-range.
         cfg: :class:`IKConfig`.
         pd: desired velocities (N, 3) m/s; default: central differences of ``p``.
+        peak_speed: the whole path's peak hand speed (m/s) that the null-space fade is relative
+            to (``NULL_FADE``); default the peak of ``pd`` (give it for a prefix of a path).
     Returns:
         :class:`IKResult`. It does not check the result (``trajectory.build`` does: ranges and ``cfg.tol``).
     """
@@ -598,6 +609,11 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
         )
     q = ik_point(p[0], q0, cfg) if q0 is None else _check_q(q0).copy()
     n = p.shape[0]
+    speed = np.sqrt(np.einsum("ij,ij->i", pd, pd))
+    peak = float(speed.max()) if peak_speed is None else float(peak_speed)
+    if not (math.isfinite(peak) and peak >= 0):
+        raise KinematicsError(f"peak_speed must be finite and >= 0 m/s, got {peak_speed}")
+    fade = np.minimum(speed / (NULL_FADE * peak), 1.0) if peak > 0 else np.zeros(n)
     Q = np.empty((n, arm.N_JOINTS))
     QD = np.empty((n, arm.N_JOINTS))
     err = np.empty(n)
@@ -634,6 +650,6 @@ def ik_path(p, dt: float, q0=None, cfg: IKConfig | None = None, pd=None) -> IKRe
             e = pk - x
             more -= 1
         grad = (q - mid) / rng2 / n_joints  # joint_limit_gradient(q)
-        qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot(neg_k_null * grad)
+        qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot((neg_k_null * fade[k]) * grad)
         Q[k], QD[k], err[k] = q, qd, math.sqrt(e.dot(e))
     return IKResult(_ro(Q), _ro(QD), _ro(err))

@@ -353,6 +353,10 @@ def build(
         except K.KinematicsError as exc:
             raise TrajectoryError(f"sample 0 (t = 0 s, point {np.round(p[0], 6).tolist()} m): {exc}") from exc
 
+    # the null-space fade is relative to the whole path's peak speed (a prefix is the same path)
+    t_all = np.linspace(0.0, duration, max(int(math.ceil(duration / dt)), 1) + 1)
+    peak = float(np.linalg.norm(path.velocities(*timing(t_all)), axis=1).max())
+
     def solve(h: float) -> tuple[np.ndarray, np.ndarray]:
         """CLIK at a step of about ``h`` s, then a cubic spline of the joint path at ``dt``."""
         step = int(round(h / dt))
@@ -365,7 +369,7 @@ def build(
             tc = np.linspace(0.0, t[-1], int(math.ceil(t[-1] / h - 1e-9)) + 1)
         sc, sdc = timing(tc)
         res = K.ik_path(path.positions(sc), float(np.mean(np.diff(tc))) if tc.size > 1 else dt, q0, ik,
-                        pd=path.velocities(sc, sdc))  # fmt: skip
+                        pd=path.velocities(sc, sdc), peak_speed=peak)  # fmt: skip
         if step == 1:
             return np.array(res.q), np.array(res.qd)
         spline = CubicSpline(tc, res.q, axis=0)
