@@ -267,3 +267,49 @@ def test_set_controller_refuses_a_state_of_another_trajectory_and_keeps_the_old(
     with pytest.raises(ControlError, match="learned on another trajectory"):
         s.set_controller(ctrl)
     assert s.controller is old and s.k == 0
+
+
+# ----------------------------------------------------------------- late periods and the muscles
+@pytest.mark.parametrize("where", ["middle", "second_last", "last"])
+def test_a_late_measurement_catches_the_muscles_up_over_the_whole_gap_along_the_path(model, where):
+    """A measurement 3 periods late: the Hill model steps 3 times, at lengths between the last
+    and this measurement's. At the trial's last samples it stepped 1 or 2 times (the sample is
+    capped at the end and the gap was taken from the capped sample), and the extra steps all saw
+    the new length at once (2-4 % of F0 off at 0.1 m/s)."""
+    traj = build_trajectory({"trajectory.duration": 0.5}, model)
+    n, gap = len(traj.t), 3
+    late_at = {"middle": 200, "second_last": n - 2, "last": n - 1}[where]
+    s = build_session(
+        {"experiment.iterations": 2, "experiment.return_mode": "reset"}, model=model, trajectory=traj
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+    s.start()
+    s.on_measurement(m)
+    m = plant.reset(s.q0, keep_time=True)
+    s.reset_done()
+    stepped = []
+    step = s.muscles.step
+
+    def recording_step(u, l_mt, v, **kw):
+        stepped.append(np.array(l_mt))
+        return step(u, l_mt, v, **kw)
+
+    s.muscles.step = recording_step
+    checked, l_prev = False, None
+    while s.k == 0:
+        i, running = s._i, s.phase == "running"
+        l_before = np.array(m.muscle_length)
+        del stepped[:]
+        f = s.on_measurement(m)
+        if i == late_at and running:
+            assert len(stepped) == gap and s.sample == min(late_at + gap - 1, n - 1)
+            l_now = np.array(m.muscle_length)
+            for k, l_k in enumerate(stepped, start=1):
+                np.testing.assert_allclose(l_k, l_prev + k / gap * (l_now - l_prev), atol=1e-15)
+            assert np.abs(stepped[0] - stepped[-1]).max() > 1e-6  # the arm did move in the gap
+            checked = True
+        l_prev = l_before
+        for _ in range(gap if s._i == late_at and s.phase == "running" else 1):
+            m = plant.step(f)
+    assert checked

@@ -219,6 +219,7 @@ class ExperimentSession:
         self._inv_dt = 1.0 / self.dt
         self._t_last: float | None = None  # the stamp (s) of the previous measurement
         self._t_last_ns: int | None = None  # and its exact stamp (ns), if it has one
+        self._l_mt_last = np.zeros(15)  # the lengths (15,) m the muscles last stepped at
         #: Control periods (1) the current measurement stands for (> 1 after late periods).
         self._periods = 1
         #: The trial's sample of the last measurement answered while running (-1 before any).
@@ -394,7 +395,8 @@ class ExperimentSession:
         The Hill model at the measured lengths or, with a compensator, at the lengths
         predicted over the command latency, then the command that makes the (modelled) motor
         force loop deliver its tension. After late periods the software muscles and the
-        force-loop model catch up with the arm's time first.
+        force-loop model catch up with the arm's time first, the muscles through the lengths
+        the arm passed (linear between the previous period's and these).
         """
         comp = self.compensator
         v = m.muscle_velocity
@@ -405,11 +407,13 @@ class ExperimentSession:
                 comp.reset(m.tension)
             self._muscles_started = True
         elif periods > 1:
-            extra = min(periods, MAX_CATCH_UP) - 1
-            for _ in range(extra):
-                self.muscles.step(u, l_mt, v, limits=_LIMITS)
+            g = min(periods, MAX_CATCH_UP)
+            l_prev = self._l_mt_last
+            for s in range(1, g):
+                self.muscles.step(u, l_prev + (s / g) * (l_mt - l_prev), v, limits=_LIMITS)
             if comp is not None:
-                comp.hold(extra)
+                comp.hold(g - 1)
+        self._l_mt_last = l_mt
         f = self.sustained = self.muscles.step(u, l_mt, v, limits=_LIMITS)
         return f if comp is None else comp.command(f)
 
@@ -494,7 +498,7 @@ class ExperimentSession:
                 return self._late_run_step(m, j)
         self.sample = i
         u = self.controller.step(i, m)
-        f = self._tension(u, m)
+        f = self._tension(u, m, self._periods)  # > 1 only at the trial's last sample (j capped)
         return self._record_sample(i, m, u, f)
 
     def _lose_trial(self, m: Any, gap: int) -> np.ndarray:
@@ -516,7 +520,7 @@ class ExperimentSession:
         self.skipped += j - i
         self.sample = j
         u = self.controller.step_across(i - 1, j, m)
-        f = self._tension(u, m, j - i + 1)
+        f = self._tension(u, m, self._periods)  # the whole gap, also where j was capped at the end
         return self._record_sample(j, m, u, f)
 
     def _record_sample(self, i: int, m: Any, u: np.ndarray, f: np.ndarray) -> np.ndarray:
