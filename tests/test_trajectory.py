@@ -128,6 +128,14 @@ def test_a_coarse_control_period_is_no_reason_to_call_a_path_unreachable(duratio
     assert res.error.max() <= ik.tol * K.CONVERGED
 
 
+@pytest.mark.parametrize("field", ["wavelength", "amplitude", "cycles", "depth"])
+@pytest.mark.parametrize("value", [np.inf, np.nan])
+def test_a_sine_path_of_infinite_size_is_refused_at_once(field, value):
+    """An infinite wavelength or cycle count was taken and failed later as a NaN IK target."""
+    with pytest.raises(T.TrajectoryError, match=f"{field} {value}"):
+        T.SinePath((0.5, 0.0, -0.7), (1, 0, 0), (0, 1, 0), **{field: value})
+
+
 def test_unreachable_path_is_rejected_naming_the_sample():
     far = T.SinePath((1.5, 0.0, 0.0), (0, 1, 0), (0, 0, 1))
     with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0 s, point \[1\.5"):

@@ -145,10 +145,15 @@ class SinePath:
         if np.linalg.norm(lat) < 1e-9:
             raise TrajectoryError("sine path: lateral must not be parallel to direction")
         lat = lat / np.linalg.norm(lat)
+        sizes = (self.wavelength, self.amplitude, self.cycles, self.depth)
         if not (
-            self.wavelength > 0 and self.amplitude >= 0 and self.cycles > 0 and math.isfinite(self.depth)
+            all(map(math.isfinite, sizes)) and self.wavelength > 0 and self.amplitude >= 0 and self.cycles > 0
         ):
-            raise TrajectoryError("sine path: wavelength and cycles must be > 0, amplitude >= 0")
+            raise TrajectoryError(
+                "sine path: wavelength and cycles must be finite and > 0, amplitude finite and >= 0, "
+                f"depth finite; got wavelength {self.wavelength}, cycles {self.cycles}, "
+                f"amplitude {self.amplitude}, depth {self.depth}"
+            )
         object.__setattr__(self, "_basis", _ro(np.stack([c, d, lat, np.cross(d, lat)])))
 
     @property
