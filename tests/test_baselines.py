@@ -186,3 +186,22 @@ def test_pid_and_cmc_step_across_late_periods(sim):
     assert np.array_equal(cmc.step_across(1, every - 1, m), u0) and not calls  # no boundary skipped
     cmc.step_across(every - 1, every + 1, m)  # sample `every` (a recompute) was skipped
     assert calls == [1]
+
+
+def test_the_baselines_take_moment_arms_within_the_stops(sim):
+    """A wrist overshooting its stop by 0.08 rad passes the model's wrap flip (~0.07 rad past
+    it), where the moment arms turn sign: PID and CMC took them there at the measured angle."""
+    from ltdm_control.baselines import _moment_arms
+
+    plant, _ = sim
+
+    j = arm.JOINT_NAMES.index("wrist_flexion")
+    q_over = np.asarray(arm.JOINT_MID, dtype=float).copy()
+    q_over[j] = arm.JOINT_UPPER[j] + 0.08
+    q_stop = q_over.copy()
+    q_stop[j] = arm.JOINT_UPPER[j]
+    R_over, R_stop = plant.moment_arms_at(q_over)[:, j], plant.moment_arms_at(q_stop)[:, j]
+    flipped = np.flatnonzero(np.sign(R_over) != np.sign(R_stop))
+    assert flipped.size  # the model's geometry past the stop (why the baselines must not use it)
+    np.testing.assert_array_equal(_moment_arms(plant.moment_arms_at, q_over), plant.moment_arms_at(q_stop))
+    np.testing.assert_array_equal(_moment_arms(plant.moment_arms_at, q_stop), plant.moment_arms_at(q_stop))

@@ -69,7 +69,16 @@ def fal(e: np.ndarray, alpha: float, delta: float) -> np.ndarray:
 
 
 def _moment_arms(fn, q: np.ndarray) -> np.ndarray:
-    return _NOMINAL_R if fn is None else np.asarray(fn(q), dtype=float)
+    """R (15, 7) m/rad at the measured ``q`` (7,) rad, taken at ``q`` within the joint ranges.
+
+    An arm driven into a stop overshoots it (up to ~0.08 rad at the wrist under full tensions);
+    past the stops the model's tendons wrap the other way and their moment arms flip sign
+    (ltdm_sim.model, "Muscles"), which would turn the baseline's distribution around. At a stop
+    the arm's geometry is the stop's.
+    """
+    if fn is None:
+        return _NOMINAL_R
+    return np.asarray(fn(np.clip(q, arm.JOINT_LOWER, arm.JOINT_UPPER)), dtype=float)
 
 
 class NonlinearPid(Controller):
