@@ -280,6 +280,64 @@ def test_params_from_config(sim_range):
         M.params_from_config(None, {})
 
 
+def test_params_from_config_rejects_what_it_would_silently_ignore(sim_range):
+    """Researchers edit muscles.yaml by hand: a typo, half of an explicit geometry or a value
+    out of range is an error that names it, not a default that quietly stays."""
+    from ltdm_sim.plant import ArmPlant
+
+    shipped = M.load_config()
+    assert set(shipped) <= set(M.CONFIG_KEYS)
+    lengths_at = ArmPlant().muscle_lengths_at
+    with pytest.raises(ControlError, match=r"unknown keys \['eps_0', 'penation'\].*'eps0'.*'pennation'"):
+        M.params_from_config(lengths_at, {**shipped, "eps_0": 0.08, "penation": 0.3})
+    with pytest.raises(ControlError, match=r"curves: unknown keys \['gama'\].*'gamma'"):
+        M.params_from_config(lengths_at, {"curves": {"gama": 0.4}})
+    with pytest.raises(ControlError, match="curves: expected a mapping"):
+        M.params_from_config(lengths_at, {"curves": [0.4]})
+    with pytest.raises(ControlError, match="l_opt is given but l_slack is not"):
+        M.params_from_config(lengths_at, {"l_opt": 0.05})
+    with pytest.raises(ControlError, match="l_slack is given but l_opt is not"):
+        M.params_from_config(lengths_at, {**shipped, "l_slack": 0.2})
+    for bad in (-3.0, 1.5, float("nan")):
+        with pytest.raises(ControlError, match="reference_force"):
+            M.params_from_config(lengths_at, {"reference_force": bad})
+    with pytest.raises(ControlError, match="reference_force"):
+        M.params_from_config(lengths_at, {"reference_force": "half"})
+    with pytest.raises(ControlError, match="fiber_range"):
+        M.params_from_config(lengths_at, {"fiber_range": [0.7]})
+    for bad in (-1, 2.5):
+        with pytest.raises(ControlError, match="range_samples"):
+            M.params_from_config(lengths_at, {"range_samples": bad})
+    with pytest.raises(ControlError, match="reference_force"):
+        M.params_for_lengths(*sim_range, reference_force=-3.0)
+    # the edges of the ranges and an omitted key still load
+    assert (
+        M.params_from_config(lengths_at, {"reference_force": 0.0, "range_samples": 0}).curves
+        == M.CurveConstants()
+    )
+
+
+def test_curve_constants_range_checked():
+    for bad, match in (
+        ({"solve_tol": -1.0}, "solve_tol"),
+        ({"solve_tol": 0.0}, "solve_tol"),
+        ({"min_fiber": 5.0}, "min_fiber"),
+        ({"min_fiber": 0.0}, "min_fiber"),
+        ({"newton_iters": 2.9}, "newton_iters"),
+        ({"newton_iters": 0}, "newton_iters"),
+        ({"newton_iters": True}, "newton_iters"),
+        ({"gamma": "0.45"}, "gamma"),
+        ({"t_act": math.inf}, "t_act"),
+        ({"damping": 0.0}, "damping"),
+    ):
+        with pytest.raises(ControlError, match=match):
+            M.CurveConstants(**bad)
+    # a whole number written as a float (YAML "4.0") is the integer
+    c = M.CurveConstants(newton_iters=4.0)
+    assert type(c.newton_iters) is int and c == M.CurveConstants()
+    assert M.CurveConstants(newton_iters=np.int64(3)).newton_iters == 3
+
+
 # --- implicit fiber step: accuracy and robustness ------------------------------------------------
 
 

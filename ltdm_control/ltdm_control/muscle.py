@@ -66,6 +66,7 @@ above ``min_fiber * l_opt`` (and below a pennation of 84 deg).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -264,7 +265,15 @@ class CurveConstants:
     solve_tol: float = 1e-3  #: the solve stops when the normalised fiber velocity changes less
 
     def __post_init__(self) -> None:
-        positive = ("t_act", "t_deact", "gamma", "k_pe", "eps0_m", "af", "vmax", "k_toe", "min_fiber")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise MuscleError(f"muscle constant {f.name} must be a finite number, got {value!r}")
+        iters = self.newton_iters
+        if not (isinstance(iters, numbers.Integral) or float(iters).is_integer()) or iters < 1:
+            raise MuscleError(f"newton_iters must be a whole number >= 1, got {iters!r}")
+        object.__setattr__(self, "newton_iters", int(iters))
+        positive = ("t_act", "t_deact", "gamma", "k_pe", "eps0_m", "af", "vmax", "k_toe", "solve_tol")
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise MuscleError(f"muscle constant {name} must be > 0, got {getattr(self, name)}")
@@ -276,8 +285,10 @@ class CurveConstants:
             raise MuscleError(f"fv_threshold must be in (1/flen, 1), got {self.fv_threshold}")
         if not 0.0 < self.f_toe < 1.0:
             raise MuscleError(f"f_toe must be in (0, 1), got {self.f_toe}")
-        if not self.damping > 0.0 or int(self.newton_iters) < 1:
-            raise MuscleError("damping must be > 0 and newton_iters >= 1")
+        if not self.damping > 0.0:
+            raise MuscleError(f"damping must be > 0, got {self.damping}")
+        if not 0.0 < self.min_fiber < 1.0:
+            raise MuscleError(f"min_fiber (a fraction of l_opt) must be in (0, 1), got {self.min_fiber}")
 
 
 @dataclass(frozen=True)
@@ -377,6 +388,11 @@ def params_for_lengths(
     r_lo, r_hi = fiber_range
     if not 0.0 < r_lo < r_hi:
         raise MuscleError(f"params_for_lengths: bad fiber_range {fiber_range}")
+    if not 0.0 <= reference_force <= 1.0:  # also catches NaN
+        raise MuscleError(
+            f"params_for_lengths: reference_force (tendon force / F0) must be in [0, 1], "
+            f"got {reference_force}"
+        )
     bad = np.flatnonzero(hi - lo <= 1e-6)
     if bad.size:
         i = int(bad[0])
@@ -453,6 +469,22 @@ def _per_muscle(value, name: str):
     return value
 
 
+#: The top-level keys of the muscle config (:func:`params_from_config`).
+CONFIG_KEYS = (
+    "f0", "eps0", "pennation", "l_opt", "l_slack",
+    "fiber_range", "reference_force", "range_samples", "curves",
+)  # fmt: skip
+
+
+def _unknown_keys(given, known, where: str) -> None:
+    """MuscleError naming the keys of ``given`` that are not in ``known`` (and the known ones)."""
+    unknown = [k for k in given if k not in known]
+    if unknown:
+        raise MuscleError(
+            f"{where}: unknown keys {sorted(map(str, unknown))} (a typo?); the known keys are {list(known)}"
+        )
+
+
 def params_from_config(lengths_at=None, config: dict | str | Path | None = None) -> MuscleParams:
     """Muscle parameters from the config, consistent with a length model.
 
@@ -460,41 +492,72 @@ def params_from_config(lengths_at=None, config: dict | str | Path | None = None)
         lengths_at: callable ``q (7,) -> l_mt (15,)`` m (e.g. ``ltdm_sim``'s
             ``ArmPlant.muscle_lengths_at`` or a :class:`ltdm_control.musclemap.MuscleMap`'s
             ``lengths``); its range over the joint box sets l_opt and l_slack unless the config
-            gives them explicitly (keys ``l_opt``, ``l_slack``).
+            gives them both explicitly (keys ``l_opt``, ``l_slack``; ``fiber_range``,
+            ``reference_force`` and ``range_samples`` are then unused).
         config: a dict, a YAML path, or None for :data:`CONFIG_PATH`.
+    Raises:
+        MuscleError: a key that is not one of :data:`CONFIG_KEYS` (or not a
+            :class:`CurveConstants` field under ``curves``), only one of ``l_opt`` and
+            ``l_slack``, or a value out of its range.
     """
     cfg = config if isinstance(config, dict) else load_config(config)
-    curves_cfg = dict(cfg.get("curves") or {})
-    try:
-        curves = CurveConstants(**curves_cfg)
-    except TypeError as exc:
-        raise MuscleError(f"muscle config curves: {exc}") from exc
+    _unknown_keys(cfg, CONFIG_KEYS, "muscle config")
+    curves_cfg = cfg.get("curves") or {}
+    if not isinstance(curves_cfg, dict):
+        raise MuscleError(f"muscle config curves: expected a mapping, got {curves_cfg!r}")
+    _unknown_keys(curves_cfg, [f.name for f in fields(CurveConstants)], "muscle config curves")
+    curves = CurveConstants(**curves_cfg)
     f0 = cfg.get("f0")
     f0 = arm.MAX_TENSION if f0 is None else _per_muscle(f0, "f0")
     eps0 = _per_muscle(cfg.get("eps0", 0.04), "eps0")
     pen = _per_muscle(cfg.get("pennation", 0.0), "pennation")
-    if cfg.get("l_opt") is not None and cfg.get("l_slack") is not None:
+    l_opt, l_slack = cfg.get("l_opt"), cfg.get("l_slack")
+    if (l_opt is None) != (l_slack is None):
+        given, missing = ("l_opt", "l_slack") if l_slack is None else ("l_slack", "l_opt")
+        raise MuscleError(
+            f"muscle config: {given} is given but {missing} is not; give both, or neither to derive "
+            "them from the length model"
+        )
+    if l_opt is not None:
         return MuscleParams(
             f0=f0,
-            l_opt=_per_muscle(cfg["l_opt"], "l_opt"),
-            l_slack=_per_muscle(cfg["l_slack"], "l_slack"),
+            l_opt=_per_muscle(l_opt, "l_opt"),
+            l_slack=_per_muscle(l_slack, "l_slack"),
             eps0=eps0,
             pennation=pen,
             curves=curves,
         )
     if lengths_at is None:
         raise MuscleError("params_from_config: give a length model (lengths_at) or l_opt and l_slack")
-    lo, hi = length_range(lengths_at, int(cfg.get("range_samples", 200)))
+    fiber_range = cfg.get("fiber_range", (0.7, 1.3))
+    if (
+        not isinstance(fiber_range, (list, tuple))
+        or len(fiber_range) != 2
+        or not all(_is_real(x) for x in fiber_range)
+    ):
+        raise MuscleError(f"muscle config fiber_range: expected two numbers [lo, hi], got {fiber_range!r}")
+    reference_force = cfg.get("reference_force", 0.5)
+    if not _is_real(reference_force):
+        raise MuscleError(f"muscle config reference_force: expected a number, got {reference_force!r}")
+    samples = cfg.get("range_samples", 200)
+    if not _is_real(samples) or not float(samples).is_integer() or samples < 0:
+        raise MuscleError(f"muscle config range_samples: expected a whole number >= 0, got {samples!r}")
+    lo, hi = length_range(lengths_at, int(samples))
     return params_for_lengths(
         lo,
         hi,
         f0,
-        fiber_range=tuple(cfg.get("fiber_range", (0.7, 1.3))),
-        reference_force=float(cfg.get("reference_force", 0.5)),
+        fiber_range=tuple(fiber_range),
+        reference_force=float(reference_force),
         eps0=eps0,
         pennation=pen,
         curves=curves,
     )
+
+
+def _is_real(x) -> bool:
+    """``x`` is a real number (not a bool)."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 # --------------------------------------------------------------------------------------------
