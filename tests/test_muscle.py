@@ -94,6 +94,33 @@ def test_force_velocity_known_points_and_inverse():
     assert np.all(np.isfinite(M.f_v_inv(np.array([-1e6, 1.33, 1.4, 1e6]))))
 
 
+def test_eccentric_force_velocity_is_linear_and_unbounded_past_the_threshold():
+    """Past threshold * flen the curve goes on along its tangent (as OpenSim's Thelen2003Muscle
+    extrapolates): it does not level off at flen, and the docstring and docs/science.md say so."""
+    v_hi = (0.95 * 1.4 - 1.0) / (25.0 * (1.4 - 0.95 * 1.4))  # f_v(v_hi) = 0.95 flen, c = 25
+    assert M.f_v(v_hi) == pytest.approx(1.33, rel=1e-12)
+    slope = M.df_v(v_hi + 1e-9)
+    v = np.linspace(v_hi, 100.0, 50)
+    np.testing.assert_allclose(M.f_v(v), 1.33 + slope * (v - v_hi), rtol=1e-12)
+    assert slope == pytest.approx(0.30625, rel=1e-9)
+    assert M.f_v(1.0) == pytest.approx(1.5785, rel=1e-9) and M.f_v(10.0) == pytest.approx(4.33475, rel=1e-9)
+    assert M.f_v(100.0) > 30.0  # unbounded, far above flen = 1.4
+    doc = " ".join(M.f_v.__doc__.split())
+    assert "-> flen" not in doc and "unbounded" in doc
+    assert "f_v(1) = 1.58, f_v(10) = 4.33" in doc and "slope 0.306" in doc
+    row = _science_row("eq. 9, force-velocity")
+    assert "unbounded" in row and "1.58" in row and "4.33" in row
+
+
+def _science_row(start: str) -> str:
+    """The row of docs/science.md's table of readings that starts with ``| start``."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "science.md").read_text()
+    (row,) = [line for line in text.splitlines() if line.startswith("| " + start)]
+    return row
+
+
 def test_activation_constants_validated():
     with pytest.raises(M.MuscleError):
         M.CurveConstants(t_act=0.0)

@@ -156,7 +156,10 @@ def f_v(vn, af: float = 0.25, flen: float = 1.4, threshold: float = 0.95):
         af, flen: Thelen's shape factor and eccentric force limit.
         threshold: above ``threshold * flen`` (and below ``vn = -1``) the curve continues linearly.
     Returns:
-        f_v, same shape as vn; f_v(0) = 1, f_v(-1) = 0, f_v -> flen for large lengthening.
+        f_v, same shape as vn; f_v(0) = 1, f_v(-1) = 0. It does *not* tend to ``flen`` for fast
+        lengthening: past ``threshold * flen`` (1.33 at vn = 0.189 with the defaults) it goes on
+        along its tangent, unbounded (slope 0.306; f_v(1) = 1.58, f_v(10) = 4.33), as the linear
+        extrapolation of OpenSim's Thelen2003Muscle; below vn = -1 it goes negative the same way.
     """
     c, _f_hi, v_hi, _dv_hi, _dv_lo = _fv_consts(af, flen, threshold)
     return _fv_kernel(np.asarray(vn, dtype=float), af, c, flen, v_hi)[0]
