@@ -144,6 +144,24 @@ def _reference_activation(u, a0, t_end, t_act=0.010, t_deact=0.040):
     return sol.sol
 
 
+@pytest.mark.parametrize("u, a0, t_end", [(1.0, 0.01, 0.02), (0.01, 1.0, 0.08), (0.5, 0.01, 0.02)])
+def test_activation_step_is_second_order_not_exact(u, a0, t_end):
+    """The exponential step with tau at the predicted midpoint: its error falls 4x per halving
+    of dt (second order), and it is not exact at any dt; docs/science.md says so."""
+    exact = _reference_activation(u, a0, t_end)(t_end)[0]
+    errs = []
+    for dt in (2e-3, 1e-3, 5e-4):
+        a = np.array(a0)
+        for _ in range(round(t_end / dt)):
+            a = M.activation_step(np.array(u), a, dt)
+        errs.append(abs(float(a) - exact))
+    assert errs[-1] > 1e-7  # not exact
+    for coarse, fine in zip(errs, errs[1:], strict=False):
+        assert 3.5 < coarse / fine < 4.5
+    row = _science_row("§2.1 eq. 1-2, activation dynamics")
+    assert "exact exponential" not in row and "second order" in row and "midpoint" in row
+
+
 @pytest.mark.parametrize("u, a0", [(1.0, 0.01), (0.01, 1.0)], ids=["rise", "fall"])
 def test_activation_step_response(params, u, a0, sim_range):
     lmt = 0.5 * (sim_range[0] + sim_range[1])
