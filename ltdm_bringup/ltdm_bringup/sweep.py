@@ -8,7 +8,7 @@
 * ``replay``: DDILC without load, then open-loop replay of iteration k's
   activations (default: the last) under the same loads.
 
-Every run is a log in ``out_dir/<study>/``; the table is printed and written
+Every run is a log in ``out_dir/<study>/``; the table is printed, then written
 to ``out_dir/<study>.md``. ``--effects`` runs them with the prototype's
 hardware-like effects.
 """
@@ -53,7 +53,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     except OSError as exc:
         raise BringupError(f"cannot create {folder}: {exc.strerror}") from None
     rows: list[str] = []
-    overwrite = bool(values.get("record.overwrite", False))
+    overwrite = checked.record["record.overwrite"]  # validated: the string "false" is False
 
     def one(label: str, vals: dict[str, Any]) -> Any:
         cfg = make_config(vals)
@@ -114,9 +114,9 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             *([f"({interrupted})", ""] if interrupted else []),
         ]
     )
-    (out_dir / f"{study}.md").write_text(table)
     print()
-    print(table)
+    print(table)  # first: if the table cannot be written, the results are still on the screen
+    (out_dir / f"{study}.md").write_text(table)
     print(f"logs in {folder}, table in {out_dir / f'{study}.md'}")
     if interrupted:
         print(f"ltdm sweep {study}: {interrupted}", file=sys.stderr)

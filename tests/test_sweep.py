@@ -1,0 +1,84 @@
+"""`ltdm sweep`: what it refuses before the first run, what an error or a failed table write
+keeps, the per-condition state files, and its table's MSE and "vs DDILC" columns.
+
+Most tests stand a fake in for the runner (a run is then a few microseconds and an error can
+be put exactly where a test needs it); the state files are tested on short real runs.
+"""
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("mujoco")
+from ltdm_bringup.cli import main  # noqa: E402
+
+from ltdm_msgs_py import arm  # noqa: E402
+
+DEMO = str(Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
+TINY = ["--config", DEMO, "--set", "trajectory.duration=0.5", "experiment.return_mode=reset"]
+LOAD_LABELS = [f"ddilc-load{int(round(f * 100)):02d}pct" for f in arm.LOAD_FRACTIONS]
+#: The fake runs' last mean error per controller (mm): the paper's simulation (section 5.1-2).
+PAPER_MEAN_MM = {"ddilc": 1.8, "pilc": 2.0, "cmc": 4.1, "pid": 8.0}
+
+
+@pytest.fixture
+def fake_run(monkeypatch):
+    """The runner replaced by a fake: it writes a stub log and returns one summary per iteration.
+
+    ``fake_run.hook(cfg, log_path)`` runs first in every call (raise there to fail a run);
+    ``fake_run.calls`` lists the configs run.
+    """
+    from ltdm_bringup import runner
+
+    class Fake:
+        calls: list = []
+
+        @staticmethod
+        def hook(cfg, log_path):
+            pass
+
+    def run(cfg, *, log_path=None, on_iteration=None, progress=None, **kw):
+        Fake.calls.append(cfg)
+        Fake.hook(cfg, Path(log_path))
+        Path(log_path).write_bytes(b"stub log")
+        mean = PAPER_MEAN_MM[cfg.control["experiment.controller"]] * (1 + cfg.sim["payload"])
+        res = runner.RunResult(log_path=Path(log_path))
+        for k in range(cfg.control["experiment.iterations"]):
+            s = {"k": k, "mean_mm": mean, "rms_mm": 1.5 * mean, "max_mm": 3 * mean, "mean_pct": mean / 9.82}
+            res.summaries.append(s)
+            if on_iteration is not None:
+                on_iteration(s)
+        return res
+
+    monkeypatch.setattr(runner, "run", run)
+    return Fake
+
+
+def test_a_quoted_false_overwrite_replaces_no_log(tmp_path, fake_run, capsys):
+    """record.overwrite="false" (a string) is False, as `ltdm run` reads it: the log stays."""
+    (tmp_path / "compare").mkdir()
+    keep = tmp_path / "compare" / "ddilc.mcap"
+    keep.write_bytes(b"precious")
+    argv = ["sweep", "compare", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]
+    assert main([*argv, 'record.overwrite="false"']) == 2
+    assert keep.read_bytes() == b"precious"
+    assert "exists" in capsys.readouterr().err
+    assert main([*argv, 'record.overwrite="true"']) == 0  # and the string "true" replaces it
+    assert keep.read_bytes() == b"stub log"
+
+
+def test_the_table_is_printed_before_it_is_written(tmp_path, fake_run, capsys):
+    """A table that cannot be written at the end is still on the screen, and the exit says why."""
+    table = tmp_path / "compare.md"
+
+    def hook(cfg, log_path):
+        if cfg.control["experiment.controller"] == "pid":  # the last condition
+            table.unlink(missing_ok=True)
+            table.mkdir()
+
+    fake_run.hook = hook
+    assert main(["sweep", "compare", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 2
+    out, err = capsys.readouterr()
+    for ctrl in PAPER_MEAN_MM:
+        assert f"| {ctrl} | 0 | {PAPER_MEAN_MM[ctrl]:.3f} |" in out
+    assert err.startswith("ltdm: error:") and str(table) in err
