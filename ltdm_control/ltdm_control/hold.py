@@ -27,10 +27,18 @@ computed-torque joint PD (the same bandwidth for every joint) was tried too: sta
 ~4 Hz, where joint friction leaves the light joints hunting by mrad. From 0.08 rad away on
 every joint, after a 1 s move, this hold is within 0.3 mrad at 3 s and within 0.03 mrad and
 still (3e-5 rad/s) at 5 s.
+
+The integral is over the time the measurements stand for, not per measurement: after late
+periods (the session indexes the path by the measurement's stamp, so samples are skipped) one
+measurement integrates the periods since the previous one, from the sample indices and, where
+they stop counting (past the path's end, where the index is held at the last sample), from the
+measurements' stamps ``t`` (s); at least one period, at most :data:`~ltdm_control.session.MAX_CATCH_UP`
+(a longer gap counts as that many, as the session's catch-up of the Hill model does).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -41,6 +49,7 @@ from .baselines import _validated
 from .controller import Controller, TorqueDistributor, check_trajectory
 from .controller_params import HOLD_PARAMS
 from .musclemap import ModelMuscleMap
+from .session import MAX_CATCH_UP
 
 #: Samples between the postures where :class:`PostureHold` solves the static baseline
 #: (linear in between); each solve is made the first time a step needs it.
@@ -71,6 +80,8 @@ class PostureHold(Controller):
         self.holding_torque = model.holding_torque_at
         self.dist = TorqueDistributor(self.p["baseline_tension"])
         self.integ = np.zeros(arm.N_MUSCLES)  # ki * int(l - l_ref) dt, excitation (1)
+        self._i_prev: int | None = None  # the sample and stamp (s) of the previous step
+        self._t_prev: float | None = None
 
     def begin_trial(self, k: int, trajectory: Any) -> None:
         """Start tracking ``trajectory.q`` (N, 7) rad at ``trajectory.dt`` s; the integrator restarts."""
@@ -81,6 +92,8 @@ class PostureHold(Controller):
         self.qd_ref = np.gradient(self.q_ref, self.dt, axis=0) if n > 1 else np.zeros_like(self.q_ref)
         self._static: dict[int, np.ndarray] = {}
         self.integ = np.zeros(arm.N_MUSCLES)
+        self._i_prev = None
+        self._t_prev = None
         self.k = k
 
     def _static_at(self, i: int) -> np.ndarray:
@@ -103,14 +116,39 @@ class PostureHold(Controller):
         w = (i - i0) / (i1 - i0)
         return (1.0 - w) * u0 + w * self._static_at(i1)
 
+    def periods_since_last_step(self, i: int, measurement: Any) -> int:
+        """Control periods (1 to MAX_CATCH_UP) that the step at sample ``i`` stands for.
+
+        ``i`` minus the previous step's sample, or, when the measurements carry stamps ``t``
+        (s) that say more (the caller holds ``i`` at the path's last sample), the whole periods
+        between the stamps (a quarter period of slack, as the session counts them). 1 at the
+        first step of a trial and whenever neither advanced. Remembers ``i`` and the stamp.
+        """
+        t = getattr(measurement, "t", None)
+        t = float(t) if t is not None and math.isfinite(float(t)) else None
+        n = 1
+        if self._i_prev is not None:
+            n = i - self._i_prev
+            if t is not None and self._t_prev is not None:
+                n = max(n, int((t - self._t_prev) / self.dt + 0.25))
+            n = min(max(n, 1), MAX_CATCH_UP)
+        self._i_prev = i
+        self._t_prev = t
+        return n
+
     def step(self, i: int, measurement: Any) -> np.ndarray:
-        """Excitations (15,) in [u_floor, 1] at sample i of the path (the last one after its end)."""
+        """Excitations (15,) in [u_floor, 1] at sample i of the path (the last one after its end).
+
+        The integrator adds ``ki e dt`` for every period since the previous step
+        (:meth:`periods_since_last_step`), so late measurements do not slow it down.
+        """
         p = self.p
+        periods = self.periods_since_last_step(i, measurement)
         i = min(i, len(self.q_ref) - 1)
         l_ref, R = self.map.lengths_and_moment_arms(self.q_ref[i])
         e = np.asarray(measurement.muscle_length, dtype=float) - l_ref
         lim = p["i_limit"]
-        self.integ = np.clip(self.integ + p["ki"] * self.dt * e, -lim, lim)
+        self.integ = np.clip(self.integ + p["ki"] * (periods * self.dt) * e, -lim, lim)
         e_dot = np.asarray(measurement.muscle_velocity, dtype=float) - R @ self.qd_ref[i]
         u = np.clip(self.static_baseline(i), p["u_floor"], 1.0) + p["kp"] * e + p["kd"] * e_dot + self.integ
         return np.clip(u, p["u_floor"], 1.0)
