@@ -12,6 +12,8 @@ import pytest
 pytest.importorskip("mujoco")
 from ltdm_bringup.cli import main  # noqa: E402
 
+from ltdm_bringup import BringupError  # noqa: E402
+from ltdm_control import ControlError  # noqa: E402
 from ltdm_msgs_py import arm  # noqa: E402
 
 DEMO = str(Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
@@ -82,3 +84,62 @@ def test_the_table_is_printed_before_it_is_written(tmp_path, fake_run, capsys):
     for ctrl in PAPER_MEAN_MM:
         assert f"| {ctrl} | 0 | {PAPER_MEAN_MM[ctrl]:.3f} |" in out
     assert err.startswith("ltdm: error:") and str(table) in err
+
+
+def test_every_target_is_checked_before_the_first_run(tmp_path, fake_run, capsys):
+    """A later condition's log that exists, a folder in a log's place, or a table that cannot be
+    written refuses the sweep before anything runs (it stopped at that condition, the finished
+    ones' results not even in a table)."""
+    argv = ["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]
+    later = tmp_path / "load" / f"{LOAD_LABELS[2]}.mcap"
+    later.parent.mkdir()
+    later.write_bytes(b"precious")
+    assert main(argv) == 2
+    assert str(later) in capsys.readouterr().err and not fake_run.calls
+    assert (
+        sorted(p.name for p in later.parent.iterdir()) == [later.name] and later.read_bytes() == b"precious"
+    )
+    later.unlink()
+    later.mkdir()  # a folder: not replaced, even when asked to overwrite
+    assert main([*argv, "record.overwrite=true"]) == 2
+    assert "is a folder" in capsys.readouterr().err and not fake_run.calls
+    later.rmdir()
+    (tmp_path / "load.md").mkdir()  # the table cannot be written
+    assert main(argv) == 2
+    assert "cannot write the table" in capsys.readouterr().err and not fake_run.calls
+    (tmp_path / "load.md").rmdir()
+    replay_log = tmp_path / "replay" / "replay2-load30pct.mcap"  # the replays' logs too (k = 2)
+    replay_log.parent.mkdir()
+    replay_log.write_bytes(b"precious")
+    assert main(["sweep", "replay", "--iterations", "3", "--out-dir", str(tmp_path), *TINY]) == 2
+    assert str(replay_log) in capsys.readouterr().err and not fake_run.calls
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        lambda: BringupError("recording failed, experiment stopped: [Errno 28] No space left on device"),
+        lambda: ControlError("ddilc: the state file was refused"),
+        lambda: OSError(28, "No space left on device", "x.mcap"),
+    ],
+    ids=["BringupError", "ControlError", "OSError"],
+)
+def test_an_error_partway_keeps_the_finished_conditions_table(tmp_path, fake_run, capsys, error):
+    """The package's errors (and OSError) end the sweep as Ctrl-C does: the finished
+    conditions' table printed and written; then the error, exit status 2."""
+
+    def hook(cfg, log_path):
+        if log_path.stem == LOAD_LABELS[2]:
+            raise error()
+
+    fake_run.hook = hook
+    assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 2
+    out, err = capsys.readouterr()
+    table = (tmp_path / "load.md").read_text()
+    for label in LOAD_LABELS[:2]:
+        assert f"| {label} |" in table and f"| {label} |" in out
+    assert f"| {LOAD_LABELS[2]} |" not in table
+    assert "(stopped by an error after 2 condition(s): " in table
+    assert err.startswith("ltdm: error: ltdm sweep load stopped after 2 condition(s)")
+    assert "No space left on device" in err or "the state file was refused" in err
+    assert len(fake_run.calls) == 3  # nothing after the error

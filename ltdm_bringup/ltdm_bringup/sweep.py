@@ -8,9 +8,15 @@
 * ``replay``: DDILC without load, then open-loop replay of iteration k's
   activations (default: the last) under the same loads.
 
-Every run is a log in ``out_dir/<study>/``; the table is printed, then written
+Every run is a log ``out_dir/<study>/<label>.mcap``; the table is printed, then written
 to ``out_dir/<study>.md``. ``--effects`` runs them with the prototype's
 hardware-like effects.
+
+Every file a study writes is checked before its first run: a log that exists (unless
+``record.overwrite=true``), a folder in a log's place, or a table that cannot be written
+refuses the sweep before anything runs. An error during a run (a log that cannot be
+written, a refused learned state, an unreachable path) or Ctrl-C ends the sweep with the
+finished conditions' table printed and written: exit status 2 with the error, or 130.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 from typing import Any
+
+from ltdm_msgs_py.errors import LtdmError
 
 from ltdm_msgs_py import arm
 
@@ -29,8 +37,37 @@ def _row(label: str, s: dict) -> str:
     return f"| {label} | {s['k']} | {stats} |"
 
 
+def _os_message(exc: OSError) -> str:
+    return f"{exc.filename or ''}: {exc.strerror}" if exc.strerror else str(exc)
+
+
+def _exists(path: Path) -> BringupError:
+    return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
+
+
+def _check_targets(files: list[Path], table: Path, overwrite: bool) -> None:
+    """Refuse, before the first run, what would stop the sweep on its way: a file that
+    exists (unless ``overwrite``), a folder in a file's place, a table that cannot be written."""
+    for path in files:
+        if path.is_dir():
+            raise BringupError(f"{path} is a folder: the sweep writes a file there")
+        if path.exists() and not overwrite:
+            raise _exists(path)
+    try:
+        with open(table, "a"):  # created if missing, never truncated here: it is written at the end
+            pass
+    except OSError as exc:
+        raise BringupError(f"cannot write the table {table}: {exc.strerror or exc}") from None
+
+
 def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration: int | None = None) -> int:
-    """Run one study; print and write its table. Returns the exit status."""
+    """Run one study; print and write its table. Returns the exit status (0, or 130 on Ctrl-C).
+
+    Raises:
+        BringupError: the study refused before its first run (a bad value, a log that
+            exists, a table that cannot be written), or an error stopped it during a run
+            (raised after the finished conditions' table was printed and written).
+    """
     from .cli import _print_summary
     from .replay import replay
     from .runner import Progress, make_config, run
@@ -40,8 +77,8 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     checked = make_config(values)
     if not checked.record["record.enabled"]:
         raise BringupError("ltdm sweep writes a log per run: record.enabled=false is not possible here")
+    n = checked.control["experiment.iterations"]
     if study == "replay" and replay_iteration is not None:
-        n = checked.control["experiment.iterations"]
         if not 0 <= replay_iteration < n:
             raise BringupError(
                 f"--replay-iteration {replay_iteration}: the learning run has iterations 0..{n - 1} "
@@ -52,15 +89,42 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BringupError(f"cannot create {folder}: {exc.strerror}") from None
-    rows: list[str] = []
     overwrite = checked.record["record.overwrite"]  # validated: the string "false" is False
 
-    def one(label: str, vals: dict[str, Any]) -> Any:
+    # The closed-loop conditions (label, values), each validated before the first run.
+    loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
+    plan: list[tuple[str, dict[str, Any]]] = []
+    if study == "compare":
+        for ctrl in ("ddilc", "pilc", "cmc", "pid"):
+            vals = dict(values, **{"experiment.controller": ctrl})
+            if ctrl in ("cmc", "pid"):
+                vals["experiment.iterations"] = 1
+            plan.append((ctrl, vals))
+    elif study == "load":
+        for label, kg in loads:
+            plan.append(
+                (f"ddilc-{label}", dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg}))
+            )
+    else:
+        plan.append(("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0})))
+    configs = []
+    for label, vals in plan:
         cfg = make_config(vals)
-        path = folder / f"{label}.mcap"
-        if path.exists() and not overwrite:
-            raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
         cfg.record["record.overwrite"] = overwrite
+        configs.append((label, cfg))
+    targets = [folder / f"{label}.mcap" for label, _ in configs]
+    if study == "replay":  # the learning run's last iteration, unless told
+        k_replay = n - 1 if replay_iteration is None else replay_iteration
+        targets += [folder / f"replay{k_replay}-{label}.mcap" for label, _ in loads]
+    table_path = out_dir / f"{study}.md"
+    _check_targets(targets, table_path, overwrite)
+
+    rows: list[str] = []
+
+    def one(label: str, cfg: Any) -> Any:
+        path = folder / f"{label}.mcap"
+        if path.exists() and not overwrite:  # checked before the first run; made since?
+            raise _exists(path)
         print(f"== {study}: {label}", flush=True)
         res = run(cfg, log_path=path, on_iteration=_print_summary, progress=Progress())
         if res.interrupted:
@@ -69,40 +133,36 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         return res
 
     def studies() -> None:
-        loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
-        if study == "compare":
-            for ctrl in ("ddilc", "pilc", "cmc", "pid"):
-                vals = dict(values, **{"experiment.controller": ctrl})
-                if ctrl in ("cmc", "pid"):
-                    vals["experiment.iterations"] = 1
-                one(ctrl, vals)
-        elif study == "load":
-            for label, kg in loads:
-                one(f"ddilc-{label}", dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg}))
-        elif study == "replay":
-            base = one("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0}))
-            k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
-            from ltdm_control.logread import read_log
+        results = [one(label, cfg) for label, cfg in configs]
+        if study != "replay":
+            return
+        base = results[0]
+        k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
+        from ltdm_control.logread import read_log
 
-            learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
-            for label, kg in loads:
-                path = folder / f"replay{k}-{label}.mcap"
-                if path.exists() and not overwrite:
-                    raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
-                print(f"== replay of iteration {k}: {label}", flush=True)
-                res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
-                             overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
-                if res.interrupted:
-                    raise KeyboardInterrupt
-                rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
+        learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
+        for label, kg in loads:
+            path = folder / f"replay{k}-{label}.mcap"
+            if path.exists() and not overwrite:
+                raise _exists(path)
+            print(f"== replay of iteration {k}: {label}", flush=True)
+            res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
+                         overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
+            if res.interrupted:
+                raise KeyboardInterrupt
+            rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
 
-    interrupted = ""
+    interrupted = error = ""
     try:
         studies()
     except KeyboardInterrupt:
         # The finished conditions still get their table; the cut one keeps its log (every
         # completed iteration readable), which a rerun will not overwrite unasked.
         interrupted = f"interrupted after {len(rows)} condition(s); the one running then kept its log"
+    except (LtdmError, OSError) as exc:
+        # An error, the same: the finished conditions' results are not thrown away.
+        error = str(exc) if isinstance(exc, LtdmError) else _os_message(exc)
+    stopped = interrupted or (error and f"stopped by an error after {len(rows)} condition(s): {error}")
     table = "\n".join(
         [
             f"# ltdm sweep {study}",
@@ -111,14 +171,24 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             "|---|---|---|---|---|---|",
             *rows,
             "",
-            *([f"({interrupted})", ""] if interrupted else []),
+            *([f"({stopped})", ""] if stopped else []),
         ]
     )
     print()
     print(table)  # first: if the table cannot be written, the results are still on the screen
-    (out_dir / f"{study}.md").write_text(table)
-    print(f"logs in {folder}, table in {out_dir / f'{study}.md'}")
+    write_error = ""
+    try:
+        table_path.write_text(table)
+    except OSError as exc:
+        write_error = f"cannot write the table {table_path}: {exc.strerror or exc}"
+    print(f"logs in {folder}" + ("" if write_error else f", table in {table_path}"))
     if interrupted:
         print(f"ltdm sweep {study}: {interrupted}", file=sys.stderr)
+        if write_error:
+            print(f"ltdm: error: {write_error}", file=sys.stderr)
         return 130
+    if error:
+        error = f"ltdm sweep {study} stopped after {len(rows)} condition(s), their table above: {error}"
+    if error or write_error:
+        raise BringupError("; ".join(m for m in (error, write_error) if m))
     return 0
