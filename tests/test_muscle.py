@@ -420,6 +420,40 @@ def test_step_solves_force_balance(params, sim_range):
     assert np.abs(h.force_balance_residual(l_mt + 1e-3 * v, before)).max() < 1e-6
 
 
+def test_v_mt_is_checked_but_not_used(params, sim_range):
+    """As the docstrings say: the fiber velocity comes from the implicit length step, so the
+    measured v_mt changes nothing (either backend), but a non-finite one is still refused."""
+    from ltdm_control import kernels
+
+    backends = ["numpy"] + (["numba"] if kernels.AVAILABLE else [])
+    l_mt = 0.5 * (sim_range[0] + sim_range[1])
+    for backend in backends:
+        runs = []
+        for v in (0.0, 5.0, -5.0):
+            h = M.HillMuscles(params, backend=backend)
+            h.reset(l_mt, 0.3)
+            runs.append([h.step(np.full(N, 0.6), l_mt + 1e-4 * k, np.full(N, v)) for k in range(30)])
+        np.testing.assert_array_equal(runs[0], runs[1])
+        np.testing.assert_array_equal(runs[0], runs[2])
+        with pytest.raises(M.MuscleError, match="v_mt finite"):
+            h.step(np.full(N, 0.6), l_mt, np.full(N, np.nan))
+    step_doc = " ".join(M.HillMuscles.step.__doc__.split())
+    assert "``v_mt`` (m/s) is checked to be finite" in step_doc and "otherwise unused" in step_doc
+    assert "muscle-tendon lengths and velocities" not in " ".join(M.__doc__.split())
+
+
+def test_force_balance_residual_without_lm_prev_is_the_static_residual(params, sim_range):
+    h = M.HillMuscles(params, backend="numpy")
+    l_mt = 0.5 * (sim_range[0] + sim_range[1])
+    h.reset(l_mt, 0.2)
+    h.step(np.full(N, 0.9), l_mt + 1e-3, np.zeros(N))  # a moving fiber: the step's residual is not static
+    lm = h.normalized_fiber_length
+    np.testing.assert_allclose(
+        h.force_balance_residual(l_mt + 1e-3), h._static_residual(lm, h.activation, l_mt + 1e-3), atol=1e-15
+    )
+    assert "static" in M.HillMuscles.force_balance_residual.__doc__
+
+
 def test_no_nan_over_edge_sweep(params, sim_range):
     lo, hi = sim_range
     h = M.HillMuscles(params)

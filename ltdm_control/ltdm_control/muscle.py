@@ -1,7 +1,8 @@
 """Thelen (2003) Hill-type muscle model of the 15 motor-cable muscles (paper section 2.1, eq. 1-10).
 
 The controller turns activations into cable-tension commands with this model, fed with the
-*measured* muscle-tendon lengths and velocities. Everything is vectorised over the 15 muscles;
+*measured* muscle-tendon lengths (the measured velocities are checked but not used: the fiber
+velocity comes from the implicit length step below). Everything is vectorised over the 15 muscles;
 all arrays have shape (15,) unless stated otherwise. Units: lengths m, velocities m/s, forces N,
 time s. The curve functions work on normalised quantities (fiber length / l_opt, fiber
 velocity / v_max, tendon strain, force / F0) and broadcast like numpy ufuncs.
@@ -576,9 +577,11 @@ class HillMuscles:
     """The 15 Thelen muscles, stepped at a fixed period.
 
     State per muscle: activation ``a`` and fiber length ``l_m`` (m). Inputs each step:
-    excitation ``u`` (15,) in [0, 1], measured muscle-tendon length ``l_mt`` (15,) m and
-    velocity ``v_mt`` (15,) m/s. Output: tendon tension (15,) N (not clipped to the motors'
-    range: the command layer does that, through ``step(..., limits=(lo, hi))``).
+    excitation ``u`` (15,) in [0, 1] and measured muscle-tendon length ``l_mt`` (15,) m (and
+    velocity ``v_mt`` (15,) m/s, checked to be finite but not used: both backends take the
+    fiber velocity from the backward-Euler length step, ``(l_m' - l_m) / dt``). Output: tendon
+    tension (15,) N (not clipped to the motors' range: the command layer does that, through
+    ``step(..., limits=(lo, hi))``).
 
     Args:
         params: :class:`MuscleParams`.
@@ -770,7 +773,12 @@ class HillMuscles:
         return self.tension
 
     def step(self, u, l_mt, v_mt, limits=None) -> np.ndarray:
-        """Advance one period with excitation ``u`` at the measured ``l_mt`` (m) and ``v_mt`` (m/s).
+        """Advance one period with excitation ``u`` at the measured ``l_mt`` (m).
+
+        The model is driven by ``l_mt`` alone: the fiber velocity is the backward-Euler
+        difference of the fiber length, solved with the tendon at the new ``l_mt``. ``v_mt``
+        (m/s) is checked to be finite (shape (15,) or scalar) and otherwise unused, by both
+        backends; it stays in the signature for the callers that pass the measurement.
 
         Args:
             limits: optional ``(lo, hi)``, each (15,) N: the returned tension is clipped to them,
@@ -1024,7 +1032,9 @@ class HillMuscles:
         """Residual of the implicit step's force balance at the current state (/ F0), (15,).
 
         ``lm_prev`` is the fiber length (m) before the last step. For diagnostics and tests: ~0
-        when the Newton iterations converged.
+        when the Newton iterations converged. Without ``lm_prev`` (None) the fiber velocity is
+        taken as 0, so this is the *static* residual at the current fiber length (with the last
+        step's activation), not the residual of the last step.
         """
         c = self._c
         l_mt = self._check_lmt(l_mt)
