@@ -143,3 +143,31 @@ def test_an_error_partway_keeps_the_finished_conditions_table(tmp_path, fake_run
     assert err.startswith("ltdm: error: ltdm sweep load stopped after 2 condition(s)")
     assert "No space left on device" in err or "the state file was refused" in err
     assert len(fake_run.calls) == 3  # nothing after the error
+
+
+def test_each_condition_learns_from_scratch_into_a_state_file_of_its_own(tmp_path, capsys):
+    """experiment.state_file set: every condition keeps its own <label>.npz next to its log (a
+    shared file handed the first condition's learning to the second, which then refused it);
+    the file named is not touched. Real, short runs."""
+    import numpy as np
+
+    shared = tmp_path / "shared.npz"
+    argv = ["sweep", "compare", "--iterations", "2", "--out-dir", str(tmp_path), *TINY]
+    argv += [f"experiment.state_file={shared}"]
+    assert main(argv) == 0, capsys.readouterr().err
+    folder = tmp_path / "compare"
+    assert not shared.exists()
+    for ctrl, iterations in (("ddilc", 2), ("pilc", 2), ("cmc", 1), ("pid", 1)):
+        with np.load(folder / f"{ctrl}.npz") as state:
+            assert str(state["controller"]) == ctrl and int(state["iteration"]) == iterations
+    table = (tmp_path / "compare.md").read_text()
+    assert "| pilc | 1 |" in table and "| cmc | 0 |" in table  # pilc ran its 2 trials, k = 0, 1
+    capsys.readouterr()
+    # a second sweep: the state files are refused like the logs, and replaced when asked
+    for log in folder.glob("*.mcap"):
+        log.unlink()
+    assert main(argv) == 2
+    assert f"{folder / 'ddilc.npz'} exists" in capsys.readouterr().err
+    assert main([*argv, "record.overwrite=true"]) == 0  # not "already at 2 iterations"
+    with np.load(folder / "ddilc.npz") as state:
+        assert int(state["iteration"]) == 2

@@ -12,11 +12,19 @@ Every run is a log ``out_dir/<study>/<label>.mcap``; the table is printed, then 
 to ``out_dir/<study>.md``. ``--effects`` runs them with the prototype's
 hardware-like effects.
 
-Every file a study writes is checked before its first run: a log that exists (unless
-``record.overwrite=true``), a folder in a log's place, or a table that cannot be written
-refuses the sweep before anything runs. An error during a run (a log that cannot be
-written, a refused learned state, an unreachable path) or Ctrl-C ends the sweep with the
-finished conditions' table printed and written: exit status 2 with the error, or 130.
+Every file a study writes is checked before its first run: a log or a per-condition state
+file (below) that exists (unless ``record.overwrite=true``), a folder in a file's place, or
+a table that cannot be written refuses the sweep before anything runs. An error during a
+run (a log that cannot be written, a refused learned state, an unreachable path) or Ctrl-C
+ends the sweep with the finished conditions' table printed and written: exit status 2 with
+the error, or 130.
+
+Every condition learns from scratch. ``experiment.state_file`` set (to any path) gives each
+closed-loop condition a state file of its own, ``out_dir/<study>/<label>.npz`` next to its
+log, where its learned state is saved after every iteration; the file the setting names is
+neither read nor written (one file shared by the conditions handed the first one's learning
+on to the next, or refused it). With ``record.overwrite=true`` an existing ``<label>.npz``
+is deleted when its condition starts. The open-loop replays learn nothing and keep no state.
 """
 
 from __future__ import annotations
@@ -90,6 +98,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     except OSError as exc:
         raise BringupError(f"cannot create {folder}: {exc.strerror}") from None
     overwrite = checked.record["record.overwrite"]  # validated: the string "false" is False
+    own_state = bool(checked.control["experiment.state_file"])  # one per condition, see above
 
     # The closed-loop conditions (label, values), each validated before the first run.
     loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
@@ -111,8 +120,10 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     for label, vals in plan:
         cfg = make_config(vals)
         cfg.record["record.overwrite"] = overwrite
+        cfg.control["experiment.state_file"] = str(folder / f"{label}.npz") if own_state else ""
         configs.append((label, cfg))
     targets = [folder / f"{label}.mcap" for label, _ in configs]
+    targets += [Path(cfg.control["experiment.state_file"]) for _, cfg in configs if own_state]
     if study == "replay":  # the learning run's last iteration, unless told
         k_replay = n - 1 if replay_iteration is None else replay_iteration
         targets += [folder / f"replay{k_replay}-{label}.mcap" for label, _ in loads]
@@ -125,6 +136,8 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         path = folder / f"{label}.mcap"
         if path.exists() and not overwrite:  # checked before the first run; made since?
             raise _exists(path)
+        if own_state:  # checked before the first run: here only with record.overwrite=true
+            Path(cfg.control["experiment.state_file"]).unlink(missing_ok=True)  # from scratch
         print(f"== {study}: {label}", flush=True)
         res = run(cfg, log_path=path, on_iteration=_print_summary, progress=Progress())
         if res.interrupted:
