@@ -432,6 +432,21 @@ def test_options_that_need_a_log_are_refused_when_recording_is_off(run_log, tmp_
     assert not out.exists() and not plots.exists()
 
 
+def test_replay_checks_its_plots_folder_before_it_runs(run_log, tmp_path, capsys):
+    """`ltdm replay --plots DIR` that cannot be made is refused before the replay, as `ltdm run`
+    does: no replay log left behind for a command that failed."""
+    (tmp_path / "afile").write_text("")
+    plots, out = tmp_path / "afile" / "plots", tmp_path / "replay.mcap"  # a folder under a file
+    argv = ["replay", str(run_log), "--iteration", "1", "--out", str(out), "--plots", str(plots)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ltdm: error: cannot create the plots folder") and str(plots) in err, err
+    assert not out.exists()
+    plots = tmp_path / "plots"
+    assert main([*argv[:-1], str(plots)]) == 0  # a folder that can be made: made, and the plots in it
+    assert (plots / "error_iterations.png").exists() and out.exists()
+
+
 def test_an_interrupted_run_without_recording_says_nothing_was_recorded(capsys):
     from ltdm_bringup.cli import _finish
     from ltdm_bringup.runner import RunResult

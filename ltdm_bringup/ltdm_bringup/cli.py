@@ -145,12 +145,21 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    from ltdm_msgs_py.errors import ParameterError
+
     from .replay import replay
-    from .runner import load_yaml, parse_overrides
+    from .runner import RECORD_PARAMS, load_yaml, parse_overrides
 
     # Only what the user says overrides the log's own parameters (not the default config).
     values = load_yaml(args.config) if args.config else {}
     values.update(parse_overrides(args.set or []))
+    if args.plots:  # before the replay, not after it (as cmd_run does)
+        try:
+            record = RECORD_PARAMS.validate({k: v for k, v in values.items() if k.startswith("record.")})
+        except ParameterError:
+            record = {"record.enabled": False}  # replay() refuses the value, naming it
+        if record["record.enabled"]:  # else replay() refuses --plots: no folder made for it
+            _make_folder(Path(args.plots))
     result = replay(
         Path(args.file),
         args.iteration,
