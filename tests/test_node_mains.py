@@ -67,3 +67,46 @@ def test_freeze_startup_heap_takes_the_heap_out_of_full_collections():
     finally:
         gc.unfreeze()
         del garbage
+
+
+def test_a_node_main_refuses_a_typo_in_its_section_of_a_shared_params_file(tmp_path, ros_context):
+    """``controller_node --ros-args --params-file`` with a misspelt key in its section stops with
+    the key's name (rclpy alone would ignore it and run on the default); ``sim_node`` on the
+    same file (its own section, a ``/**`` one) starts."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    params = tmp_path / "shared.yaml"
+    params.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: false\n"
+        "ltdm_sim:\n  ros__parameters:\n    substeps: 2\n"
+        "ltdm_controller:\n  ros__parameters:\n    record.enabled: false\n    experiment.iteratons: 1\n"
+    )
+
+    def start(module):
+        return subprocess.Popen(
+            [sys.executable, "-P", "-m", module, "--ros-args", "--params-file", str(params)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    ctl = start("ltdm_control.controller_node")
+    sim = start("ltdm_sim.sim_node")
+    probe = rclpy.create_node("typo_probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(probe)
+    try:
+        err = ctl.communicate(timeout=120)[1]
+        assert ctl.returncode != 0, err[-2000:]
+        assert "/ltdm_controller: unknown parameter(s) experiment.iteratons" in err, err[-2000:]
+        assert spin_until(
+            ex, lambda: probe.count_publishers("/ltdm/joint_states") > 0 or sim.poll() is not None, 120
+        )
+        assert sim.poll() is None, sim.communicate()[1][-2000:]
+        sim.send_signal(signal.SIGINT)
+        assert_clean_exit(sim, sim.communicate(timeout=60)[1])
+    finally:
+        kill_leftovers(ctl, sim)
+        ex.shutdown()
+        probe.destroy_node()

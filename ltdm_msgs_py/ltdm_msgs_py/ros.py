@@ -18,7 +18,7 @@ import gc
 import os
 import signal
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from .errors import LtdmError, ParameterError
@@ -117,7 +117,17 @@ def param_callback(paramset: ParamSet, on_change: Callable[[dict[str, Any]], Non
     return callback
 
 
-def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]], None] | None = None):
+#: Parameters rclpy's Node declares itself (Jazzy: the TimeSource, the TypeDescriptionService).
+RCLPY_PARAMS = ("use_sim_time", "start_type_description_service")
+
+
+def declare_params(
+    node,
+    paramset: ParamSet,
+    on_change: Callable[[dict[str, Any]], None] | None = None,
+    *,
+    later: Iterable[str] = (),
+):
     """Declare every parameter of ``paramset`` on ``node``; return {name: value}.
 
     Each gets a ParameterDescriptor (type, description, read_only, integer or
@@ -130,8 +140,18 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
     ``"true"`` for a bool) is coerced as :meth:`ParamSet.validate` coerces it for the runner,
     so a parameter file means the same to a node and to ``ltdm run``.
 
+    Every override the node got (its own sections of ``--params-file``: its name, ``/**``,
+    ``/*``; ``-p``; ``parameter_overrides``) must then name a declared parameter: one of
+    ``paramset``, one that rclpy itself declares (:data:`RCLPY_PARAMS`, ``use_sim_time`` ...),
+    one the node declared before, or one of ``later`` (names the node declares after this
+    call). rclpy ignores any other override, so a typo in a parameter file would silently
+    leave the default in place (``ltdm up`` refuses the same file for the same reason). A
+    section of another node never reaches this node's overrides: nodes sharing a YAML keep
+    working.
+
     Raises:
-        ParameterError: if an override (launch file, YAML) is invalid, with the reason.
+        ParameterError: if an override (launch file, YAML) is invalid, with the reason, or
+            names no parameter of the node.
     """
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.parameter import Parameter
@@ -172,8 +192,27 @@ def declare_params(node, paramset: ParamSet, on_change: Callable[[dict[str, Any]
             raise ParameterError(f"{p.name}: {exc}") from None
         value = got.value
         values[p.name] = p.validate(value if value is not None else p.default)
+    later = tuple(later)
+    known = {*RCLPY_PARAMS, *later}
+    unknown = sorted(k for k in overrides if k not in known and not node.has_parameter(k))
+    if unknown:
+        raise ParameterError(_unknown_message(node, unknown, [*paramset.by_name, *RCLPY_PARAMS, *later]))
     declared.append(True)
     return values
+
+
+def _unknown_message(node, unknown: list[str], names: list[str]) -> str:
+    """``node``'s refusal of the overrides ``unknown``, with the nearest of ``names`` for each."""
+    import difflib
+
+    def hint(name):
+        near = difflib.get_close_matches(name, names, n=1)
+        return f"{name} (did you mean {near[0]}?)" if near else name
+
+    return (
+        f"{node.get_fully_qualified_name()}: unknown parameter(s) {', '.join(hint(k) for k in unknown)}"
+        " (a typo in the parameter file or -p? `ros2 param list` lists the node's parameters)"
+    )
 
 
 #: Longest time (s, wall) :func:`spin_node` runs callbacks before it checks for a signal.

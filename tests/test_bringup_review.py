@@ -1,0 +1,82 @@
+"""Defects found in review of ``ltdm up`` and of the nodes' parameter handling, each pinned here.
+
+A node started with ``--ros-args --params-file`` refuses a key of its own section it does not
+declare (``ltdm up`` refuses the same file); ``ltdm up`` reads the ROS params files rclpy reads
+(``/**`` and ``/*`` sections), parses ``--set`` as ``ltdm run`` does, runs the nodes'
+cross-parameter checks for ``--print-params``, keeps ``direct_driver`` to the composition, and
+tells an interruption of ``--until-done`` by its exit status.
+"""
+
+import pytest
+from ltdm_msgs_py.errors import ParameterError
+from ltdm_msgs_py.params import Param, ParamSet
+
+PSET = ParamSet(
+    (
+        Param("gain", "double", 1.0, "learning gain (1)", min=0.0, max=2.0),
+        Param("experiment.iterations", "int", 10, "number of trials", min=1),
+    )
+)
+
+
+# ----------------------------------------------------------------------------- declare_params
+
+
+@pytest.mark.ros
+def test_declare_params_refuses_an_unknown_key_of_the_nodes_own_section(ros_context, tmp_path):
+    """A typo in the node's section is refused with the node's name and the nearest name; keys
+    of another node's section, rclpy's own parameters and a ``/**`` section pass."""
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    f = tmp_path / "p.yaml"
+    f.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n"
+        "review_typo:\n  ros__parameters:\n    gain: 0.5\n    experiment.iteratons: 3\n"
+        "review_other:\n  ros__parameters:\n    only.for.the.other: 1\n"
+    )
+    cli = ["--ros-args", "--params-file", str(f)]
+    node = rclpy.create_node("review_typo", context=ros_context, cli_args=cli)
+    try:
+        with pytest.raises(ParameterError) as err:
+            declare_params(node, PSET)
+        msg = str(err.value)
+        assert "/review_typo" in msg and "experiment.iteratons" in msg, msg
+        assert "did you mean experiment.iterations?" in msg, msg
+        assert "gain" not in msg  # a known key is not named
+    finally:
+        node.destroy_node()
+    # the other node of the same file: its own section only (the typo node's keys never reach it)
+    node = rclpy.create_node("review_other", context=ros_context, cli_args=cli)
+    try:
+        with pytest.raises(ParameterError, match=r"/review_other: unknown parameter\(s\) only.for.the.other"):
+            declare_params(node, PSET)
+    finally:
+        node.destroy_node()
+    node = rclpy.create_node("review_other", context=ros_context, cli_args=cli)
+    try:  # the same key, declared by the node itself after declare_params: named in ``later``
+        assert declare_params(node, PSET, later=["only.for.the.other"]) == PSET.defaults()
+        assert node.get_parameter("use_sim_time").value is True  # /** reaches every node
+    finally:
+        node.destroy_node()
+    f.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n    start_type_description_service: false\n"
+        "review_ok:\n  ros__parameters:\n    gain: 0.5\n"
+        "review_typo:\n  ros__parameters:\n    experiment.iteratons: 3\n"
+    )
+    node = rclpy.create_node("review_ok", context=ros_context, cli_args=cli)
+    try:  # a node sharing the YAML with the typo'd node is not concerned by its section
+        assert declare_params(node, PSET)["gain"] == 0.5
+    finally:
+        node.destroy_node()
+    node = rclpy.create_node(
+        "review_override",
+        context=ros_context,
+        parameter_overrides=[Parameter("gian", value=0.5)],
+    )
+    try:  # parameter_overrides (ltdm up's way) are checked as well
+        with pytest.raises(ParameterError, match="gian"):
+            declare_params(node, PSET)
+    finally:
+        node.destroy_node()
