@@ -17,17 +17,20 @@ def _amplitude(k, scale):
     return scale * 10.0 / (k + 1)  # mm, falls over iterations
 
 
-def _write(path, scale, iters=4, nan_steps=()):
-    """Trial k: error magnitude a_k (1 + 0.5 sin(2 pi t)) mm along U; muscle error OFFSETS/(k+1)."""
+def _write(path, scale, iters=4, nan_steps=(), lost=(), controller=None):
+    """Trial k: error magnitude a_k (1 + 0.5 sin(2 pi t)) mm along U; muscle error OFFSETS/(k+1).
+
+    ``nan_steps``: steps of every trial whose hand sample is lost; ``lost``: trials without one.
+    """
     t = np.arange(STEPS) * arm.CONTROL_PERIOD
-    with Recorder(path, metadata={"controller": f"ctl{scale}"}) as rec:
+    with Recorder(path, metadata={"controller": controller or f"ctl{scale}"}) as rec:
         for k in range(iters):
             rec.begin_iteration(k, 100.0 * k)
             d = _amplitude(k, scale) * (1.0 + 0.5 * np.sin(2 * np.pi * t))
             for i in range(STEPS):
                 desired = np.array([0.3 * np.sin(t[i]), 0.1, -0.5 + 0.15 * np.cos(t[i])])
                 ee = desired + U * d[i] / 1000.0
-                if i in nan_steps:
+                if i in nan_steps or k in lost:
                     ee = np.full(3, np.nan)  # a lost marker
                 ld = np.full(15, 0.3) + 0.01 * np.sin(t[i] + np.arange(15))
                 rec.write_step(
@@ -133,3 +136,29 @@ def test_runs_of_one_controller_are_labelled_by_file(tmp_path):
     _write(b, 1.0, iters=1)
     assert [r.name for r in analyze([a, b]).runs] == ["load00pct", "load10pct"]
     assert [r.name for r in analyze([a, b], names=["x", "x"]).runs] == ["x", "x (2)"]
+
+
+def test_comparison_shows_whole_run_names(runs):
+    """Names longer than 24 characters are not cut (two replays at one load looked the same)."""
+    names = ["replay2-load10pct-20261221-101500", "replay2-load10pct-20261221-101501"]
+    comp = analyze(list(runs), names=names).table().split("== comparison")[1]
+    rows = comp.splitlines()[2:]
+    assert [r.split()[0] for r in rows] == names
+    assert len({len(r) for r in comp.splitlines()[1:]}) == 1  # the header and rows aligned
+
+
+def test_a_last_trial_without_hand_samples_leaves_the_trend_on_the_last_with_samples(tmp_path):
+    path = tmp_path / "lost.mcap"
+    _write(path, 1.0, iters=4, lost=(0, 3))  # the first and the last trial: hand sensor lost
+    run = analyze(path).runs[0]
+    assert [m.samples for m in run.metrics] == [0, STEPS, STEPS, 0]
+    m1, m2 = run.metrics[1].mean_mm, run.metrics[2].mean_mm
+    trend = [line for line in analyze(path).table().splitlines() if "mean error" in line]
+    assert trend == [
+        f"   mean error {m1:.3f} -> {m2:.3f} mm (x{m2 / m1:.3f} over 4 trials; from k=1, the first trial "
+        "with hand samples; to k=2, the last trial with hand samples)"
+    ]
+    path = tmp_path / "lost2.mcap"
+    _write(path, 1.0, iters=3, lost=(1, 2))
+    (trend,) = [line for line in analyze(path).table().splitlines() if "mean error" in line]
+    assert trend == "   mean error: only k=0 has hand samples (3 trials)" and "nan" not in trend

@@ -212,6 +212,29 @@ def _unique_labels(runs: list[RunAnalysis], given: bool) -> None:
             seen[run.name] = 1
 
 
+def _trend(metrics: list[IterationMetrics]) -> str:
+    """The mean error (mm) of the first trial against the last, of the trials with hand samples.
+
+    A trial without one valid hand sample (``samples == 0``: NaN metrics) is passed over, and
+    the line says which trial it ends on (or starts from) instead.
+    """
+    valid = [m for m in metrics if m.samples > 0]
+    if len(valid) < 2:
+        have = f"only k={valid[0].k} has" if valid else "no trial has"
+        return f"   mean error: {have} hand samples ({len(metrics)} trials)"
+    first, last = valid[0], valid[-1]
+    ratio = last.mean_mm / first.mean_mm if first.mean_mm > 0 else float("nan")
+    notes = []
+    if first is not metrics[0]:
+        notes.append(f"from k={first.k}, the first trial with hand samples")
+    if last is not metrics[-1]:
+        notes.append(f"to k={last.k}, the last trial with hand samples")
+    return (
+        f"   mean error {first.mean_mm:.3f} -> {last.mean_mm:.3f} mm"
+        f" (x{ratio:.3f} over {len(metrics)} trials{''.join('; ' + n for n in notes)})"
+    )
+
+
 @dataclass
 class Report:
     """Analysis of one or more runs (what ``ltdm analyze`` prints and plots)."""
@@ -237,20 +260,16 @@ class Report:
                     f" {m.mse_mm2:>10.3f} {mus:>14.4f} {m.samples:>8d}"
                 )
             if len(run.metrics) > 1:
-                first, last = run.metrics[0].mean_mm, run.final.mean_mm
-                ratio = last / first if first > 0 else float("nan")
-                lines.append(
-                    f"   mean error {first:.3f} -> {last:.3f} mm"
-                    f" (x{ratio:.3f} over {len(run.metrics)} trials)"
-                )
+                lines.append(_trend(run.metrics))
             lines.append("")
         if len(self.runs) > 1:
+            w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end
             lines.append("== comparison (last complete iteration)")
-            lines.append(f"{'run':<24} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}")
+            lines.append(f"{'run':<{w}} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}")
             for run in self.runs:
                 m = run.final
                 lines.append(
-                    f"{run.name:<24.24} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
+                    f"{run.name:<{w}} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
                     f" {m.mean_pct:>8.3f}"
                 )
         return "\n".join(lines).rstrip() + "\n"
