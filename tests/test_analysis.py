@@ -162,3 +162,27 @@ def test_a_last_trial_without_hand_samples_leaves_the_trend_on_the_last_with_sam
     _write(path, 1.0, iters=3, lost=(1, 2))
     (trend,) = [line for line in analyze(path).table().splitlines() if "mean error" in line]
     assert trend == "   mean error: only k=0 has hand samples (3 trials)" and "nan" not in trend
+
+
+def test_error_iterations_of_one_iteration_shows_both_series_on_whole_k(tmp_path, monkeypatch):
+    """One iteration: the max series is a marker (a dashed line of one point is invisible), and
+    the k axis has whole ticks (it had -0.04 .. 0.04)."""
+    from ltdm_control import plots
+
+    path = tmp_path / "one.mcap"
+    _write(path, 1.0, iters=1)
+    figs = {}
+    save = plots._save
+
+    def keep(fig, p, plt):
+        figs[p.name] = [(line.get_label(), line.get_marker()) for line in fig.axes[0].get_lines()]
+        if p.name == "error_iterations.png":
+            fig.canvas.draw()
+            figs["k_ticks"] = list(fig.axes[0].get_xticks())
+        return save(fig, p, plt)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    analyze(path).plots(tmp_path / "figs")
+    lines = dict(figs["error_iterations.png"])
+    assert lines["ctl1.0 mean"] not in ("", "None") and lines["ctl1.0 max"] not in ("", "None")
+    assert figs["k_ticks"] and all(float(t).is_integer() for t in figs["k_ticks"]), figs["k_ticks"]

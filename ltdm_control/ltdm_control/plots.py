@@ -41,6 +41,8 @@ def write_all(report, outdir: Path) -> list[Path]:
     except OSError as exc:
         raise ControlError(f"cannot create {outdir}: {exc}") from None
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     out = []
 
     fig = plt.figure(figsize=(6 * len(report.runs), 5))
@@ -73,7 +75,9 @@ def write_all(report, outdir: Path) -> list[Path]:
     for run in report.runs:
         k = run.column("k")
         (line,) = ax.plot(k, run.column("mean_mm"), "o-", ms=3, label=f"{run.name} mean")
-        ax.plot(k, run.column("max_mm"), "--", color=line.get_color(), lw=0.8, label=f"{run.name} max")
+        # markers: a run of one iteration has no line to draw, only its point
+        ax.plot(k, run.column("max_mm"), "^--", ms=3, color=line.get_color(), lw=0.8, label=f"{run.name} max")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # whole k, even for one iteration
     ax.set_xlabel("iteration k")
     ax.set_ylabel("end-effector error (mm)")
     ax.set_yscale("log")
