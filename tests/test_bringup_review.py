@@ -80,3 +80,39 @@ def test_declare_params_refuses_an_unknown_key_of_the_nodes_own_section(ros_cont
             declare_params(node, PSET)
     finally:
         node.destroy_node()
+
+
+# ----------------------------------------------------------------------------- --set values
+
+
+def test_up_set_reads_values_as_ltdm_run_set_does(tmp_path, capsys):
+    """One parser for both ``--set``s: a date-like log name stays text (YAML would read a date,
+    which a string parameter refuses), in a list too, and in a params file as rcl reads it."""
+    from ltdm_bringup import runner, up
+
+    sets_of = up.paramsets("sim")
+    for text in (
+        "2024-01-01",
+        "2024-01-01 10:00:00",
+        "3",
+        "0.5",
+        "true",
+        "[1, 2024-01-01]",
+        "",
+        "[1",
+        "a: b",
+    ):
+        run = runner.parse_overrides([f"k={text}"])["k"]
+        got = up._set_overrides("sim", [f"ltdm_controller:k={text}"], sets_of)[up.CONTROLLER_NODE]["k"]
+        assert got == run and type(got) is type(run), (text, got, run)
+    assert runner.parse_scalar("2024-01-01") == "2024-01-01" and runner.parse_scalar("[1, 2024-01-01]") == [
+        1,
+        "2024-01-01",
+    ]
+    p = up.node_parameters("sim", sets=["ltdm_controller:record.name=2024-01-01"])
+    assert p[up.CONTROLLER_NODE]["record.name"] == "2024-01-01"
+    assert up.main_up(["sim", "--set", "record.name=2024-01-01", "--print-params"]) == 0
+    assert "record.name: '2024-01-01'" in capsys.readouterr().out
+    f = tmp_path / "date.yaml"
+    f.write_text("ltdm_controller:\n  ros__parameters:\n    record.name: 2024-01-01\n")
+    assert up.node_parameters("sim", params_file=f)[up.CONTROLLER_NODE]["record.name"] == "2024-01-01"

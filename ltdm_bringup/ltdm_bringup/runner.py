@@ -14,7 +14,7 @@ All three are validated before anything runs.
 
 from __future__ import annotations
 
-import datetime
+import functools
 import json
 import os
 import sys
@@ -81,22 +81,49 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
     return flatten(data)
 
 
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``key=value`` strings to a dict; values are parsed as YAML scalars/lists."""
+@functools.cache
+def yaml_loader() -> type:
+    """PyYAML's SafeLoader without timestamps: ``2024-01-01`` stays that text, at any depth.
+
+    A date-like log name is a string to rcl's parameter parser, and to ``--set`` here.
+    """
     import yaml
 
+    class NoDatesLoader(yaml.SafeLoader):
+        pass
+
+    NoDatesLoader.yaml_implicit_resolvers = {
+        first: [(tag, rx) for tag, rx in resolvers if tag != "tag:yaml.org,2002:timestamp"]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
+    return NoDatesLoader
+
+
+def parse_scalar(text: str) -> Any:
+    """The value of ``--set key=text``, the same for ``ltdm run`` and ``ltdm up``.
+
+    YAML scalars and lists (``3`` an int, ``0.5`` a float, ``true`` a bool, ``[1, 2]`` a list);
+    a date-like text stays text (:func:`yaml_loader`); an empty text, or one that is not
+    valid YAML, is the text itself.
+    """
+    import yaml
+
+    if not text.strip():
+        return text
+    try:
+        return yaml.load(text, Loader=yaml_loader())  # noqa: S506 - a SafeLoader
+    except yaml.YAMLError:
+        return text
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``key=value`` strings to a dict; values parsed by :func:`parse_scalar`."""
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
             raise BringupError(f"--set {item!r}: expected key=value")
         key, value = item.split("=", 1)
-        try:
-            parsed = yaml.safe_load(value)
-        except yaml.YAMLError:
-            parsed = value
-        if isinstance(parsed, datetime.date):  # YAML reads 2024-01-01 as a date: a name here
-            parsed = value
-        out[key.strip()] = parsed
+        out[key.strip()] = parse_scalar(value)
     return out
 
 

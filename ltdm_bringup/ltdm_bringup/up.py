@@ -158,9 +158,11 @@ def paramsets(mode: str) -> dict[str, ParamSet]:
 
 def load_params_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
     """A ROS params file (``<node>: {ros__parameters: {...}}``) -> node -> {dotted name: value}."""
+    from .runner import yaml_loader
+
     try:
-        with open(path) as fh:
-            tree = yaml.safe_load(fh) or {}
+        with open(path) as fh:  # no dates: rcl reads ``2024-01-01`` as a string, so do we
+            tree = yaml.load(fh, Loader=yaml_loader()) or {}  # noqa: S506 - a SafeLoader
     except OSError as exc:
         raise BringupError(f"cannot read parameter file {path}: {exc}") from None
     except UnicodeDecodeError:
@@ -243,6 +245,8 @@ def launch_overrides(mode: str, args: Mapping[str, str]) -> dict[str, dict[str, 
 
 
 def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet]) -> dict[str, dict[str, Any]]:
+    from .runner import parse_scalar
+
     out: dict[str, dict[str, Any]] = {n: {} for n in NODES[mode]}
     for item in sets:
         key, eq, value = item.partition("=")
@@ -251,10 +255,7 @@ def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet])
         node, colon, name = key.partition(":")
         if not colon:
             node, name = "", key
-        try:
-            parsed = yaml.safe_load(value) if value else ""
-        except yaml.YAMLError:
-            parsed = value
+        parsed = parse_scalar(value)  # as ``ltdm run --set`` reads it
         if node:
             if node not in out:
                 raise BringupError(f"--set {item!r}: no node {node!r} in '{mode}' ({', '.join(out)})")
