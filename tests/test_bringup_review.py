@@ -7,6 +7,8 @@ cross-parameter checks for ``--print-params``, keeps ``direct_driver`` to the co
 tells an interruption of ``--until-done`` by its exit status.
 """
 
+import re
+
 import pytest
 from ltdm_msgs_py.errors import ParameterError
 from ltdm_msgs_py.params import Param, ParamSet
@@ -116,3 +118,58 @@ def test_up_set_reads_values_as_ltdm_run_set_does(tmp_path, capsys):
     f = tmp_path / "date.yaml"
     f.write_text("ltdm_controller:\n  ros__parameters:\n    record.name: 2024-01-01\n")
     assert up.node_parameters("sim", params_file=f)[up.CONTROLLER_NODE]["record.name"] == "2024-01-01"
+
+
+# ----------------------------------------------------------------------------- params files
+
+
+@pytest.mark.ros
+def test_up_reads_a_params_file_with_wildcard_sections_as_rclpy_does(ros_context, tmp_path):
+    """``/**``, ``/*``, ``/**/<node>``, ``/<node>`` and ``<node>`` sections, in file order (a later
+    section over an earlier one): ``ltdm up`` gives each node what rclpy gives it."""
+    import rclpy
+
+    from ltdm_bringup import BringupError, up
+
+    f = tmp_path / "wild.yaml"
+    f.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n    seed: 1\n"
+        "ltdm_controller:\n  ros__parameters:\n    experiment:\n      iterations: 2\n    pid.kp: 1.0\n"
+        "/*:\n  ros__parameters:\n    seed: 2\n"
+        "/ltdm_sim:\n  ros__parameters:\n    seed: 3\n    substeps: 2\n"
+        "/**/ltdm_controller:\n  ros__parameters:\n    pid.kp: 2.0\n"
+    )
+    got = up.load_params_file(f, [up.SIM_NODE, up.CONTROLLER_NODE])
+    for name in (up.SIM_NODE, up.CONTROLLER_NODE):
+        node = rclpy.create_node(name, context=ros_context, cli_args=["--ros-args", "--params-file", str(f)])
+        try:
+            rcl = {k: p.value for k, p in node._parameter_overrides.items()}
+        finally:
+            node.destroy_node()
+        assert got[name] == rcl, (name, got[name], rcl)
+    assert got[up.SIM_NODE] == {"use_sim_time": True, "seed": 3, "substeps": 2}
+    assert got[up.CONTROLLER_NODE] == {
+        "use_sim_time": True, "seed": 2, "experiment.iterations": 2, "pid.kp": 2.0
+    }  # fmt: skip
+    # the usual wildcard section: use_sim_time for every node, then the nodes' own
+    f.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n"
+        "ltdm_controller:\n  ros__parameters:\n    experiment.iterations: 2\n"
+    )
+    p = up.node_parameters("sim", params_file=f)
+    assert p[up.SIM_NODE]["use_sim_time"] is True and p[up.CONTROLLER_NODE]["use_sim_time"] is True
+    assert p[up.CONTROLLER_NODE]["experiment.iterations"] == 2
+    assert up.main_up(["sim", "--params-file", str(f), "--print-params"]) == 0
+    # a key of one node in the wildcard section reaches the other node too, which refuses it
+    f.write_text("/**:\n  ros__parameters:\n    experiment.iterations: 2\n")
+    with pytest.raises(BringupError, match="ltdm_sim: unknown parameter 'experiment.iterations'"):
+        up.node_parameters("sim", params_file=f)
+    for section, reason in (
+        ("/ns/ltdm_controller", "for nodes in namespace /ns; ltdm up starts its nodes in the root"),
+        ("/ns/*", "for nodes in namespace /ns"),
+        ("ltdm_driver", "for no node of these \\(ltdm_sim, ltdm_controller\\)"),
+        ("/**/other", "for no node of these"),
+    ):
+        f.write_text(f"{section}:\n  ros__parameters:\n    seed: 1\n")
+        with pytest.raises(BringupError, match=f"section '{re.escape(section)}' is {reason}"):
+            up.node_parameters("sim", params_file=f)

@@ -21,8 +21,9 @@ Launch arguments (:data:`LAUNCH_ARGS`): ``controller``, ``iterations``,
 ``payload``, ``hub_address`` (``host[:port]``), ``log_dir``,
 ``use_sim_time``; an empty value keeps the YAML's. ``--set`` sets any node
 parameter: ``--set ltdm_controller:ddilc.beta=-0.5``, or without a node
-name on every node that declares it. Every value is checked against the
-node's ParamSet before any node starts, with the reason on error.
+name on every node that declares it. ``--params-file`` reads a ROS params file as
+rcl does (wildcard sections ``/**`` and ``/*`` included, in file order). Every value is
+checked against the node's ParamSet before any node starts, with the reason on error.
 
 The nodes spin in one executor (manual composition): rclpy's EventsExecutor by
 default (``--executor events``; ``single`` and ``multi`` for the classic ones).
@@ -156,8 +157,26 @@ def paramsets(mode: str) -> dict[str, ParamSet]:
     raise BringupError(f"unknown mode {mode!r}: choose sim or arm")
 
 
-def load_params_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
-    """A ROS params file (``<node>: {ros__parameters: {...}}``) -> node -> {dotted name: value}."""
+def _section_matches(pattern: Sequence[str], name: Sequence[str]) -> bool:
+    """rcl's match of a params-file section (tokens; ``*`` one token, ``**`` any number) to a
+    node's fully qualified name (tokens)."""
+    if not pattern:
+        return not name
+    head, rest = pattern[0], pattern[1:]
+    if head == "**":
+        return any(_section_matches(rest, name[i:]) for i in range(len(name) + 1))
+    return bool(name) and head in ("*", name[0]) and _section_matches(rest, name[1:])
+
+
+def load_params_file(path: str | os.PathLike, nodes: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """A ROS params file (``<node>: {ros__parameters: {...}}``) -> node -> {dotted name: value}
+    for each of ``nodes`` (in the root namespace, as ``ltdm up`` starts them).
+
+    As rcl reads it for a node: every section whose name matches the node's (``ltdm_sim``,
+    ``/ltdm_sim``, the wildcards ``/**`` and ``/*``, ``/**/ltdm_sim``), later sections over
+    earlier ones (file order). A section that matches none of ``nodes`` is an error: another
+    node's, or a namespaced one (``/ns/ltdm_sim``), which rcl would not give these nodes either.
+    """
     from .runner import yaml_loader
 
     try:
@@ -172,12 +191,24 @@ def load_params_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
         raise BringupError(f"{path}: not valid YAML: {why}") from None
     if not isinstance(tree, dict):
         raise BringupError(f"{path}: expected a mapping of node names")
-    out = {}
-    for node, body in tree.items():
-        node = str(node).lstrip("/")
+    out: dict[str, dict[str, Any]] = {n: {} for n in nodes}
+    for section, body in tree.items():
+        section = str(section)
         if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
-            raise BringupError(f"{path}: {node} needs a 'ros__parameters' mapping")
-        out[node] = flatten(body.get("ros__parameters") or {})
+            raise BringupError(f"{path}: {section} needs a 'ros__parameters' mapping")
+        pattern = section.strip("/").split("/")
+        targets = [n for n in nodes if _section_matches(pattern, [n])]
+        if not targets:
+            where = (
+                f"for nodes in namespace /{'/'.join(pattern[:-1])}; ltdm up starts its nodes in the "
+                f"root namespace (/{', /'.join(nodes)})"
+                if pattern[-1] in ("*", "**", *nodes)
+                else f"for no node of these ({', '.join(nodes)})"
+            )
+            raise BringupError(f"parameter file {path}: section {section!r} is {where}")
+        values = flatten(body.get("ros__parameters") or {})
+        for n in targets:
+            out[n].update(values)
     return out
 
 
@@ -282,10 +313,7 @@ def node_parameters(
     reason for an unknown node or parameter or a bad value.
     """
     sets_of = paramsets(mode)
-    from_file = load_params_file(params_file or config_path(mode))
-    extra = sorted(set(from_file) - set(sets_of))
-    if extra:
-        raise BringupError(f"parameter file: no node {', '.join(extra)} in '{mode}' ({', '.join(sets_of)})")
+    from_file = load_params_file(params_file or config_path(mode), list(sets_of))
     layers = [from_file, launch_overrides(mode, args or {}), _set_overrides(mode, sets, sets_of)]
     out = {}
     for node, spec in sets_of.items():
