@@ -173,3 +173,26 @@ def test_up_reads_a_params_file_with_wildcard_sections_as_rclpy_does(ros_context
         f.write_text(f"{section}:\n  ros__parameters:\n    seed: 1\n")
         with pytest.raises(BringupError, match=f"section '{re.escape(section)}' is {reason}"):
             up.node_parameters("sim", params_file=f)
+
+
+# ----------------------------------------------------------------------------- direct_driver
+
+
+def test_direct_driver_is_the_compositions_not_a_parameter(tmp_path, capsys):
+    """``--set direct_driver=true`` in sim (no driver to attach) idled forever; from --set or a
+    params file it is refused in both modes, with the reason (Composition sets it on the arm)."""
+    from ltdm_bringup import BringupError, up
+
+    for mode in up.MODES:
+        for sets in (["direct_driver=true", "ee_source=model"], ["ltdm_controller:direct_driver=false"]):
+            with pytest.raises(
+                BringupError, match="ltdm_controller: direct_driver is not set by a parameter"
+            ):
+                up.node_parameters(mode, {}, sets)
+    f = tmp_path / "p.yaml"
+    f.write_text("ltdm_controller:\n  ros__parameters:\n    direct_driver: true\n    ee_source: model\n")
+    with pytest.raises(BringupError, match="direct_driver"):
+        up.node_parameters("sim", params_file=f)
+    assert up.main_up(["sim", "--set", "direct_driver=true", "--set", "ee_source=model"]) == 2
+    assert "puts the controller in the driver's cycle itself" in capsys.readouterr().err
+    assert "direct_driver" not in up.node_parameters("arm")[up.CONTROLLER_NODE]  # Composition's to set

@@ -300,6 +300,12 @@ def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet])
     return out
 
 
+#: Node parameters only the composition sets (:class:`Composition`'s ``direct``), never a
+#: parameter file or ``--set``: the controller in the driver's cycle needs the driver in the
+#: same process, attached (``attach_driver``).
+COMPOSITION_PARAMS = {CONTROLLER_NODE: ("direct_driver",)}
+
+
 def node_parameters(
     mode: str,
     args: Mapping[str, str] | None = None,
@@ -310,7 +316,8 @@ def node_parameters(
 
     Returns node name -> {parameter: value} (values coerced to their declared
     types; ``use_sim_time`` passes as a bool). Raises BringupError with the
-    reason for an unknown node or parameter or a bad value.
+    reason for an unknown node or parameter or a bad value, and for the controller's
+    ``direct_driver`` (:data:`COMPOSITION_PARAMS`: the composition sets it).
     """
     sets_of = paramsets(mode)
     from_file = load_params_file(params_file or config_path(mode), list(sets_of))
@@ -320,6 +327,14 @@ def node_parameters(
         merged: dict[str, Any] = {}
         for layer in layers:
             merged.update(layer.get(node, {}))
+        owned = sorted(set(merged) & set(COMPOSITION_PARAMS.get(node, ())))
+        if owned:
+            raise BringupError(
+                f"{node}: {', '.join(owned)} is not set by a parameter file or --set: ltdm up arm "
+                "puts the controller in the driver's cycle itself (--via-topics: over the topics), "
+                "and with no driver in the process (sim, a controller_node of its own) the "
+                "controller would wait for states that never come"
+            )
         sim_time = merged.pop("use_sim_time", None)
         try:
             values = spec.validate(merged, partial=True)
