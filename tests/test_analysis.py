@@ -186,3 +186,45 @@ def test_error_iterations_of_one_iteration_shows_both_series_on_whole_k(tmp_path
     lines = dict(figs["error_iterations.png"])
     assert lines["ctl1.0 mean"] not in ("", "None") and lines["ctl1.0 max"] not in ("", "None")
     assert figs["k_ticks"] and all(float(t).is_integer() for t in figs["k_ticks"]), figs["k_ticks"]
+
+
+def test_improvement_is_the_papers_definition():
+    """1 - DDILC / baseline on the mean errors: the paper's margins from its own means (section 5)."""
+    from ltdm_control.analysis import improvement_pct
+
+    for ddilc, baseline, paper in [
+        (1.8, 4.1, 56.1),  # simulation: CMC, MTIS-FCC, nonlinear PID
+        (1.8, 6.8, 73.53),
+        (1.8, 8.0, 77.5),
+        (5.13, 12.16, 57.8),  # prototype
+        (5.13, 16.33, 68.59),
+        (5.13, 19.83, 74.13),
+    ]:
+        assert improvement_pct(ddilc, baseline) == pytest.approx(paper, abs=0.05)  # as it rounds them
+    assert improvement_pct(2.0, 1.0) == pytest.approx(-100.0)  # the baseline better: negative
+    for bad in [(1.0, 0.0), (np.nan, 1.0), (1.0, np.nan)]:
+        assert np.isnan(improvement_pct(*bad))
+
+
+def test_comparison_has_mse_and_the_margin_of_ddilc(tmp_path):
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    _write(a, 2.0, iters=2, controller="cmc")
+    _write(b, 1.0, iters=2, controller="ddilc")
+    _write(c, 4.0, iters=2, controller="pid")
+    report = analyze([a, b, c])
+    assert report.ddilc_reference() is report.runs[1]
+    comp = report.table().split("== comparison")[1].splitlines()
+    assert "MSE mm2" in comp[1] and "vs DDILC %" in comp[1]
+    rows = {r.split()[0]: r.split() for r in comp[2:5]}
+    ref = report.runs[1].final
+    for run in report.runs:
+        m = run.final
+        assert rows[run.name][6] == f"{m.mse_mm2:.3f}"
+    assert rows["ddilc"][7] == "ref"
+    # the errors scale with 2.0 and 4.0 against 1.0: DDILC 50 % and 75 % below
+    assert rows["cmc"][7] == f"{100 * (1 - ref.mean_mm / report.runs[0].final.mean_mm):.1f}" == "50.0"
+    assert rows["pid"][7] == "75.0"
+    assert "vs DDILC: 100 (1 - mean of ddilc / mean of the run)" in comp[-1]
+    # without a DDILC run: no reference, the column says so
+    comp = analyze([a, c]).table().split("== comparison")[1].splitlines()
+    assert [r.split()[-1] for r in comp[2:]] == ["-", "-"]

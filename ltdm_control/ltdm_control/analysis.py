@@ -6,6 +6,14 @@ the measured end effector to the desired point; "%" is that error divided by
 per muscle. Samples with NaN (a lost marker, a sensor dropout) are left out of
 every statistic, and counted.
 
+The comparison of several runs (their last complete iterations) adds, as the paper's
+comparisons do (section 5.1-2 and 5.2-2), the MSE (mm^2) and "vs DDILC": DDILC's
+improvement over each run, ``100 * (1 - mean_DDILC / mean_run)`` (%) of the two runs' last
+iterations' mean errors (the paper's "56.1 %" over CMC: 1 - 1.8 mm / 4.1 mm), positive
+where DDILC's error is the smaller; see :func:`improvement_pct`. The DDILC reference is
+the first run whose log names ``ddilc`` as its controller (``ref`` in its row; ``-`` in
+the column when no run is DDILC).
+
 Entry point for the ``ltdm analyze`` CLI::
 
     report = analyze(["run_ddilc.mcap", "run_cmc.mcap"])
@@ -73,6 +81,20 @@ def ee_error_mm(ee: np.ndarray, ee_desired: np.ndarray) -> np.ndarray:
     if ee.shape != ee_desired.shape or ee.ndim != 2 or ee.shape[1] != 3:
         raise ControlError(f"end-effector arrays must both be (N, 3), got {ee.shape} and {ee_desired.shape}")
     return 1000.0 * np.linalg.norm(ee - ee_desired, axis=1)
+
+
+def improvement_pct(reference_mm: float, baseline_mm: float) -> float:
+    """The improvement of a reference (DDILC) over a baseline, as the paper reports it (%).
+
+    ``100 * (1 - reference_mm / baseline_mm)``, of the two runs' mean end-effector errors (mm)
+    on their last iterations: 56.1 for the paper's 1.8 mm of DDILC against CMC's 4.1 mm;
+    negative when the baseline's error is the smaller. NaN when either is not finite or the
+    baseline's error is not positive.
+    """
+    r, b = float(reference_mm), float(baseline_mm)
+    if not (np.isfinite(r) and np.isfinite(b)) or b <= 0.0:
+        return float("nan")
+    return 100.0 * (1.0 - r / b)
 
 
 def _readonly(a):
@@ -242,7 +264,8 @@ class Report:
     runs: list[RunAnalysis] = field(default_factory=list)
 
     def table(self) -> str:
-        """Convergence table per run plus, for several runs, a comparison of the last trials."""
+        """Convergence table per run plus, for several runs, a comparison of the last trials
+        (errors in mm, % of the arm's length, MSE in mm^2, "vs DDILC" in %: see the module)."""
         lines = []
         for run in self.runs:
             lines.append(
@@ -264,15 +287,33 @@ class Report:
             lines.append("")
         if len(self.runs) > 1:
             w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end
+            ref = self.ddilc_reference()
             lines.append("== comparison (last complete iteration)")
-            lines.append(f"{'run':<{w}} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}")
+            lines.append(
+                f"{'run':<{w}} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}"
+                f" {'MSE mm2':>10} {'vs DDILC %':>10}"
+            )
             for run in self.runs:
                 m = run.final
+                if run is ref:
+                    vs = "ref"
+                else:
+                    v = improvement_pct(ref.final.mean_mm, m.mean_mm) if ref is not None else float("nan")
+                    vs = f"{v:.1f}" if np.isfinite(v) else "-"
                 lines.append(
                     f"{run.name:<{w}} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
-                    f" {m.mean_pct:>8.3f}"
+                    f" {m.mean_pct:>8.3f} {m.mse_mm2:>10.3f} {vs:>10}"
+                )
+            if ref is not None:
+                lines.append(
+                    f"   vs DDILC: 100 (1 - mean of {ref.name} / mean of the run), of the last iterations"
                 )
         return "\n".join(lines).rstrip() + "\n"
+
+    def ddilc_reference(self) -> RunAnalysis | None:
+        """The run the comparison's "vs DDILC" column is against: the first whose log names
+        ``ddilc`` as its controller (None without one)."""
+        return next((r for r in self.runs if r.log.experiment.get("controller") == "ddilc"), None)
 
     def plots(self, outdir: str | os.PathLike) -> list[Path]:
         """Write the paper-style PNG figures (see :mod:`ltdm_control.plots`); return their paths."""
