@@ -171,3 +171,37 @@ def test_each_condition_learns_from_scratch_into_a_state_file_of_its_own(tmp_pat
     assert main([*argv, "record.overwrite=true"]) == 0  # not "already at 2 iterations"
     with np.load(folder / "ddilc.npz") as state:
         assert int(state["iteration"]) == 2
+
+
+def test_the_table_has_the_mse_and_ddilcs_margin_over_each_row(tmp_path, fake_run):
+    """MSE = rms^2 (mm^2); "vs DDILC" = 100 (1 - DDILC's mean / the row's mean), computed: on the
+    paper's simulated means it gives the paper's margins (56.1 % over CMC, 77.5 % over the PID)."""
+    assert main(["sweep", "compare", "--iterations", "2", "--out-dir", str(tmp_path), *TINY]) == 0
+    lines = (tmp_path / "compare.md").read_text().splitlines()
+    assert lines[2] == "| run | last k | mean mm | rms mm | max mm | mean % | MSE mm^2 | vs DDILC % |"
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]] for r in lines[4:8]}
+    for ctrl, mean in PAPER_MEAN_MM.items():
+        assert rows[ctrl][5] == f"{(1.5 * mean) ** 2:.3f}"
+    assert [rows[c][6] for c in PAPER_MEAN_MM] == ["ref", "10.0", "56.1", "77.5"]
+    assert [rows[c][0] for c in PAPER_MEAN_MM] == ["1", "1", "0", "0"]  # last k
+    # load: against the unloaded DDILC (the fake's error grows as 1 + payload in kg)
+    assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 0
+    lines = (tmp_path / "load.md").read_text().splitlines()
+    vs = [r.split("|")[-2].strip() for r in lines[4 : 4 + len(LOAD_LABELS)]]
+    expect = [100 * (1 - 1 / (1 + f * arm.RATED_LOAD)) for f in arm.LOAD_FRACTIONS[1:]]
+    assert vs == ["ref", *(f"{v:.1f}" for v in expect)]
+
+
+def test_without_a_finished_ddilc_run_the_margin_column_says_so(tmp_path, fake_run, capsys):
+    def hook(cfg, log_path):
+        if cfg.control["experiment.controller"] == "ddilc":
+            raise BringupError("refused")
+
+    fake_run.hook = hook
+    assert main(["sweep", "compare", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 2
+    assert "(stopped by an error after 0 condition(s): refused)" in (tmp_path / "compare.md").read_text()
+    fake_run.hook = lambda cfg, log_path: None
+    from ltdm_bringup.sweep import _rows
+
+    s = {"k": 0, "mean_mm": 4.1, "rms_mm": 5.0, "max_mm": 9.0, "mean_pct": 0.4}
+    assert _rows([("cmc", "cmc", s)]) == ["| cmc | 0 | 4.100 | 5.000 | 9.000 | 0.400 | 25.000 | - |"]

@@ -12,6 +12,15 @@ Every run is a log ``out_dir/<study>/<label>.mcap``; the table is printed, then 
 to ``out_dir/<study>.md``. ``--effects`` runs them with the prototype's
 hardware-like effects.
 
+The table has a row per condition, of its last iteration: the mean, RMS and max
+end-effector error (mm), the mean error in % of the arm's length, the MSE (mm^2: the RMS
+error squared) and "vs DDILC": DDILC's improvement over the row as the paper reports it
+(section 5.1-2, "56.1 %" over CMC), ``100 * (1 - mean_DDILC / mean_row)`` (%) of the last
+iterations' mean errors (``ltdm_control.analysis.improvement_pct``), positive where
+DDILC's error is the smaller. The DDILC reference is the study's first DDILC run, ``ref``
+in its row: ``ddilc`` (compare), ``ddilc-load00pct`` (load: the unloaded run's margin over
+each load), ``ddilc-learn`` (replay: the closed loop's margin over each open-loop replay).
+
 Every file a study writes is checked before its first run: a log or a per-condition state
 file (below) that exists (unless ``record.overwrite=true``), a folder in a file's place, or
 a table that cannot be written refuses the sweep before anything runs. An error during a
@@ -29,6 +38,7 @@ is deleted when its condition starts. The open-loop replays learn nothing and ke
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -39,10 +49,33 @@ from ltdm_msgs_py import arm
 
 from . import BringupError
 
+_HEADER = (
+    "| run | last k | mean mm | rms mm | max mm | mean % | MSE mm^2 | vs DDILC % |",
+    "|---|---|---|---|---|---|---|---|",
+)
 
-def _row(label: str, s: dict) -> str:
+
+def _row(label: str, s: dict, vs_ddilc: str) -> str:
+    """The row of a condition's last iteration summary ``s`` (mm, %; its MSE, mm^2, is rms^2)."""
     stats = " | ".join(f"{s[k]:.3f}" for k in ("mean_mm", "rms_mm", "max_mm", "mean_pct"))
-    return f"| {label} | {s['k']} | {stats} |"
+    return f"| {label} | {s['k']} | {stats} | {s['rms_mm'] ** 2:.3f} | {vs_ddilc} |"
+
+
+def _rows(done: list[tuple[str, str, dict]]) -> list[str]:
+    """The rows of the finished conditions ``(label, controller, last summary)``, "vs DDILC"
+    against the first DDILC one (``-`` without one, or where it is not a number)."""
+    from ltdm_control.analysis import improvement_pct
+
+    ref = next((s for _, ctrl, s in done if ctrl == "ddilc"), None)
+    rows = []
+    for label, _, s in done:
+        if s is ref:
+            vs = "ref"
+        else:
+            v = improvement_pct(ref["mean_mm"], s["mean_mm"]) if ref is not None else math.nan
+            vs = f"{v:.1f}" if math.isfinite(v) else "-"
+        rows.append(_row(label, s, vs))
+    return rows
 
 
 def _os_message(exc: OSError) -> str:
@@ -100,39 +133,39 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     overwrite = checked.record["record.overwrite"]  # validated: the string "false" is False
     own_state = bool(checked.control["experiment.state_file"])  # one per condition, see above
 
-    # The closed-loop conditions (label, values), each validated before the first run.
+    # The closed-loop conditions (label, controller, values), each validated before the first run.
     loads = [(f"load{int(round(f * 100)):02d}pct", f * arm.RATED_LOAD) for f in arm.LOAD_FRACTIONS]
-    plan: list[tuple[str, dict[str, Any]]] = []
+    plan: list[tuple[str, str, dict[str, Any]]] = []
     if study == "compare":
         for ctrl in ("ddilc", "pilc", "cmc", "pid"):
             vals = dict(values, **{"experiment.controller": ctrl})
             if ctrl in ("cmc", "pid"):
                 vals["experiment.iterations"] = 1
-            plan.append((ctrl, vals))
+            plan.append((ctrl, ctrl, vals))
     elif study == "load":
         for label, kg in loads:
-            plan.append(
-                (f"ddilc-{label}", dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg}))
-            )
+            vals = dict(values, **{"experiment.controller": "ddilc", "sim.payload": kg})
+            plan.append((f"ddilc-{label}", "ddilc", vals))
     else:
-        plan.append(("ddilc-learn", dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0})))
+        vals = dict(values, **{"experiment.controller": "ddilc", "sim.payload": 0.0})
+        plan.append(("ddilc-learn", "ddilc", vals))
     configs = []
-    for label, vals in plan:
+    for label, ctrl, vals in plan:
         cfg = make_config(vals)
         cfg.record["record.overwrite"] = overwrite
         cfg.control["experiment.state_file"] = str(folder / f"{label}.npz") if own_state else ""
-        configs.append((label, cfg))
-    targets = [folder / f"{label}.mcap" for label, _ in configs]
-    targets += [Path(cfg.control["experiment.state_file"]) for _, cfg in configs if own_state]
+        configs.append((label, ctrl, cfg))
+    targets = [folder / f"{label}.mcap" for label, _, _ in configs]
+    targets += [Path(cfg.control["experiment.state_file"]) for _, _, cfg in configs if own_state]
     if study == "replay":  # the learning run's last iteration, unless told
         k_replay = n - 1 if replay_iteration is None else replay_iteration
         targets += [folder / f"replay{k_replay}-{label}.mcap" for label, _ in loads]
     table_path = out_dir / f"{study}.md"
     _check_targets(targets, table_path, overwrite)
 
-    rows: list[str] = []
+    done: list[tuple[str, str, dict]] = []  # label, controller, last iteration's summary
 
-    def one(label: str, cfg: Any) -> Any:
+    def one(label: str, ctrl: str, cfg: Any) -> Any:
         path = folder / f"{label}.mcap"
         if path.exists() and not overwrite:  # checked before the first run; made since?
             raise _exists(path)
@@ -142,11 +175,11 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         res = run(cfg, log_path=path, on_iteration=_print_summary, progress=Progress())
         if res.interrupted:
             raise KeyboardInterrupt
-        rows.append(_row(label, res.summaries[-1]))
+        done.append((label, ctrl, res.summaries[-1]))
         return res
 
     def studies() -> None:
-        results = [one(label, cfg) for label, cfg in configs]
+        results = [one(label, ctrl, cfg) for label, ctrl, cfg in configs]
         if study != "replay":
             return
         base = results[0]
@@ -163,7 +196,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
                          overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
             if res.interrupted:
                 raise KeyboardInterrupt
-            rows.append(_row(f"replay{k}-{label}", res.summaries[-1]))
+            done.append((f"replay{k}-{label}", "replay", res.summaries[-1]))
 
     interrupted = error = ""
     try:
@@ -171,18 +204,17 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     except KeyboardInterrupt:
         # The finished conditions still get their table; the cut one keeps its log (every
         # completed iteration readable), which a rerun will not overwrite unasked.
-        interrupted = f"interrupted after {len(rows)} condition(s); the one running then kept its log"
+        interrupted = f"interrupted after {len(done)} condition(s); the one running then kept its log"
     except (LtdmError, OSError) as exc:
         # An error, the same: the finished conditions' results are not thrown away.
         error = str(exc) if isinstance(exc, LtdmError) else _os_message(exc)
-    stopped = interrupted or (error and f"stopped by an error after {len(rows)} condition(s): {error}")
+    stopped = interrupted or (error and f"stopped by an error after {len(done)} condition(s): {error}")
     table = "\n".join(
         [
             f"# ltdm sweep {study}",
             "",
-            "| run | last k | mean mm | rms mm | max mm | mean % |",
-            "|---|---|---|---|---|---|",
-            *rows,
+            *_HEADER,
+            *_rows(done),
             "",
             *([f"({stopped})", ""] if stopped else []),
         ]
@@ -201,7 +233,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             print(f"ltdm: error: {write_error}", file=sys.stderr)
         return 130
     if error:
-        error = f"ltdm sweep {study} stopped after {len(rows)} condition(s), their table above: {error}"
+        error = f"ltdm sweep {study} stopped after {len(done)} condition(s), their table above: {error}"
     if error or write_error:
         raise BringupError("; ".join(m for m in (error, write_error) if m))
     return 0
