@@ -196,3 +196,40 @@ def test_direct_driver_is_the_compositions_not_a_parameter(tmp_path, capsys):
     assert up.main_up(["sim", "--set", "direct_driver=true", "--set", "ee_source=model"]) == 2
     assert "puts the controller in the driver's cycle itself" in capsys.readouterr().err
     assert "direct_driver" not in up.node_parameters("arm")[up.CONTROLLER_NODE]  # Composition's to set
+
+
+# ----------------------------------------------------------------------------- --print-params
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(
+    "mode, node, sets, reason",
+    [
+        ("arm", "ltdm_driver", {"publish_every": 100}, "not within the command time-out"),
+        ("arm", "ltdm_driver", {"late_after_s": 0.0005}, "every feedback would count as late"),
+        ("sim", "ltdm_sim", {"period": 0.004, "substeps": 1}, "too long for the arm's joint stops"),
+        ("sim", "ltdm_controller", {"experiment.return_mode": "reset"}, "the node cannot reset"),
+    ],
+)
+def test_print_params_refuses_what_the_node_would_refuse(ros_context, capsys, mode, node, sets, reason):
+    """Values each valid alone but not together: ``--print-params`` printed them (rc 0) and the
+    node refused them when built. Now node_parameters gives the node's own reason."""
+    from rclpy.parameter import Parameter
+
+    from ltdm_bringup import BringupError, up
+
+    argv = [x for k, v in sets.items() for x in ("--set", f"{node}:{k}={v}")]
+    assert up.main_up([mode, *argv, "--print-params"]) == 2
+    assert f"ltdm: error: {node}: " in capsys.readouterr().err
+    with pytest.raises(BringupError, match=reason):
+        up.node_parameters(mode, {}, [f"{node}:{k}={v}" for k, v in sets.items()])
+    # the node itself refuses the same values, for the same reason
+    overrides = [Parameter(k, value=v) for k, v in sets.items()]
+    if node == "ltdm_driver":
+        from ltdm_driver.driver_node import DriverNode as make
+    elif node == "ltdm_sim":
+        from ltdm_sim.sim_node import make_node as make
+    else:
+        from ltdm_control.controller_node import make_node as make
+    with pytest.raises(Exception, match=reason):
+        make(context=ros_context, parameter_overrides=overrides)

@@ -300,6 +300,28 @@ def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet])
     return out
 
 
+def check_together(node: str, values: Mapping[str, Any]) -> None:
+    """The checks across parameters that ``node`` runs when it is built (each value alone is
+    valid): the driver's ``config_from_params`` (``publish_every`` within the command
+    time-out, ``late_after_s`` past a period ...), the sim's ``plant_config_from_params``, the
+    controller's node-only rules. ``values``: all of the node's parameters. Raises the
+    node's LtdmError with the reason, so ``--print-params`` does not print what the node
+    would refuse.
+    """
+    if node == DRIVER_NODE:
+        from ltdm_driver.params import config_from_params
+
+        config_from_params(dict(values))
+    elif node == SIM_NODE:
+        from ltdm_sim.sim_node import plant_config_from_params
+
+        plant_config_from_params(dict(values))
+    elif node == CONTROLLER_NODE:
+        from ltdm_control.controller_node import _check_node_values
+
+        _check_node_values(dict(values))
+
+
 #: Node parameters only the composition sets (:class:`Composition`'s ``direct``), never a
 #: parameter file or ``--set``: the controller in the driver's cycle needs the driver in the
 #: same process, attached (``attach_driver``).
@@ -339,6 +361,10 @@ def node_parameters(
         try:
             values = spec.validate(merged, partial=True)
         except ParameterError as exc:
+            raise BringupError(f"{node}: {exc}") from None
+        try:
+            check_together(node, {**spec.defaults(), **values})
+        except LtdmError as exc:
             raise BringupError(f"{node}: {exc}") from None
         if sim_time is not None:
             if not isinstance(sim_time, bool):
