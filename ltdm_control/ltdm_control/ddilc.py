@@ -463,9 +463,10 @@ class DdilcCore:
         """Excitations u(i) (m,) in [u_floor, 1] from the measured outputs y(i) (m,) (m).
 
         The compiled kernel (``backend="numba"``) or the numpy reference, same results to rounding.
+        Both refuse the same calls (ControlError): no trial begun, ``i`` outside the trial's
+        samples (no negative index from the end), ``y`` of another shape than (m,) (no
+        broadcasting).
         """
-        if self.backend != "numba":
-            return self._step_numpy(i, y)
         if self.yd is None:
             raise ControlError("DDILC: step without begin_trial")
         if not 0 <= i < self._n:
@@ -476,6 +477,8 @@ class DdilcCore:
             y = np.array(y, dtype=float)
         if y.shape != (m,):
             raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
+        if self.backend != "numba":
+            return self._step_numpy(i, y)
         u = np.empty(m)
         try:
             resets, sat = kernels.ddilc_step(
