@@ -233,3 +233,40 @@ def test_print_params_refuses_what_the_node_would_refuse(ros_context, capsys, mo
         from ltdm_control.controller_node import make_node as make
     with pytest.raises(Exception, match=reason):
         make(context=ros_context, parameter_overrides=overrides)
+
+
+# ----------------------------------------------------------------------------- hub_address
+
+
+def test_hub_address_is_ipv4_or_a_host_name_and_for_the_arm_only(capsys):
+    """``::1`` was split at its last colon into host '::' and port 1; in sim the argument was
+    silently dropped."""
+    from ltdm_bringup import BringupError, up
+
+    for text, host, port in (
+        ("10.1.2.3:5000", "10.1.2.3", 5000),
+        ("127.0.0.1", "127.0.0.1", None),
+        ("hub.local:47100", "hub.local", 47100),
+        ("ethercat-hub", "ethercat-hub", None),
+    ):
+        assert up.parse_hub_address(text) == (host, port)
+        driver = up.launch_overrides("arm", {"hub_address": text})[up.DRIVER_NODE]
+        assert driver["hub_host"] == host and driver.get("hub_port") == port
+    for text, reason in (
+        ("::1", "IPv6 address\\? the hub speaks IPv4 only"),
+        ("[::1]:47100", "IPv6"),
+        ("fe80::1:47100", "IPv6"),
+        ("300.1.1.1", "'300.1.1.1' is not an IPv4 address"),
+        (":47100", "'' is not a host name"),
+        ("bad host:1", "'bad host' is not a host name"),
+        ("h:x", "port 'x' is not a number"),
+        ("h:0", "port 0 is not in \\[1, 65535\\]"),
+        ("h:70000", "port 70000 is not in"),
+    ):
+        with pytest.raises(BringupError, match=reason):
+            up.node_parameters("arm", {"hub_address": text})
+    with pytest.raises(BringupError, match="the sim has no hub; hub_address is for the arm"):
+        up.node_parameters("sim", {"hub_address": "10.1.2.3"})
+    assert up.main_up(["sim", "hub_address:=10.1.2.3", "--print-params"]) == 2
+    assert "the sim has no hub" in capsys.readouterr().err
+    assert up.node_parameters("sim", {"hub_address": ""})  # empty: not given (the launch default)

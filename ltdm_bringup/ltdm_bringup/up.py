@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -76,7 +77,11 @@ LAUNCH_ARGS = (
         {"sim": "", "arm": ""},
         "mass at the hand (kg): the sim's payload; on the arm written to the log metadata only",
     ),
-    LaunchArg("hub_address", {"sim": "", "arm": ""}, "EtherCAT hub as host[:port] (arm only)"),
+    LaunchArg(
+        "hub_address",
+        {"sim": "", "arm": ""},
+        "EtherCAT hub as host[:port], IPv4 or a host name (arm only: refused in sim)",
+    ),
     LaunchArg("log_dir", {"sim": "", "arm": ""}, "record the trials to MCAP logs in this folder"),
     LaunchArg(
         "use_sim_time",
@@ -220,6 +225,41 @@ def _bool(name: str, text: str) -> bool:
     raise BringupError(f"{name}:={text}: expected true or false")
 
 
+_HOST_LABEL = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?\Z")
+
+
+def parse_hub_address(text: str) -> tuple[str, int | None]:
+    """``host[:port]`` -> (host, port or None): an IPv4 address or a host name, a port in
+    [1, 65535]. The hub speaks IPv4 (docs/wire_format.md; the driver's socket is AF_INET), so an
+    IPv6 address (``::1``, ``[::1]:47100``) is refused rather than split at its last colon."""
+    import ipaddress
+
+    value = text.strip()
+    if "[" in value or value.count(":") > 1:
+        raise BringupError(
+            f"hub_address:={text}: an IPv6 address? the hub speaks IPv4 only (docs/wire_format.md); "
+            "expected host[:port] with an IPv4 address or a host name"
+        )
+    host, colon, port = value.partition(":")
+    labels = host.split(".")
+    if all(label.isdigit() for label in labels):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise BringupError(f"hub_address:={text}: {host!r} is not an IPv4 address") from None
+    elif len(host) > 253 or not all(_HOST_LABEL.match(label) for label in labels):
+        raise BringupError(f"hub_address:={text}: expected host[:port], {host!r} is not a host name")
+    if not colon:
+        return host, None
+    try:
+        number = int(port)
+    except ValueError:
+        raise BringupError(f"hub_address:={text}: port {port!r} is not a number") from None
+    if not 1 <= number <= 65535:
+        raise BringupError(f"hub_address:={text}: port {number} is not in [1, 65535]")
+    return host, number
+
+
 def launch_overrides(mode: str, args: Mapping[str, str]) -> dict[str, dict[str, Any]]:
     """Node parameters set by the launch arguments ``args`` (name -> text; '' = not set).
 
@@ -247,26 +287,16 @@ def launch_overrides(mode: str, args: Mapping[str, str]) -> dict[str, dict[str, 
         ctl["record.payload"] = mass
         if mode == "sim":
             out[SIM_NODE]["payload"] = mass
-    if values["hub_address"] and mode == "arm":
-        host, _, port = (
-            values["hub_address"].rpartition(":")
-            if ":" in values["hub_address"]
-            else (
-                values["hub_address"],
-                "",
-                "",
+    if values["hub_address"]:
+        if mode != "arm":
+            raise BringupError(
+                f"hub_address:={values['hub_address']}: the sim has no hub; hub_address is for the "
+                "arm (ltdm up arm, arm.launch.py)"
             )
-        )
-        if not host:
-            raise BringupError(f"hub_address:={values['hub_address']}: expected host[:port]")
+        host, port = parse_hub_address(values["hub_address"])
         out[DRIVER_NODE]["hub_host"] = host
-        if port:
-            try:
-                out[DRIVER_NODE]["hub_port"] = int(port)
-            except ValueError:
-                raise BringupError(
-                    f"hub_address:={values['hub_address']}: port {port!r} is not a number"
-                ) from None
+        if port is not None:
+            out[DRIVER_NODE]["hub_port"] = port
     if values["log_dir"]:
         ctl["record.dir"] = values["log_dir"]
         ctl["record.enabled"] = True
