@@ -43,3 +43,108 @@ def test_both_backends_refuse_the_same_steps(backend):
     with pytest.raises(ControlError, match="shape"):
         core.step(0, yd[:2])
     assert core.step(0, list(yd[0])).shape == (M,)  # a list is fine in both
+
+
+# --- item 3: a non-finite measurement or state is refused, never learned -------------------------
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_a_nan_measurement_is_refused_and_changes_nothing(backend):
+    core = _core(backend)
+    yd = _yd()
+    core.begin_trial(yd)
+    for i in range(10):
+        core.step(i, yd[i] + 1e-4)
+    before = [a.copy() for a in (core.phi, core.xi, core.e_log, core.ub_log, core.u_log)]
+    y = yd[10] + 1e-4
+    y[3] = np.nan
+    with pytest.raises(ControlError, match=r"sample 10 .*output\(s\) \[3\]"):
+        core.step(10, y)
+    for a, b in zip(before, (core.phi, core.xi, core.e_log, core.ub_log, core.u_log), strict=True):
+        np.testing.assert_array_equal(a, b)
+    y[3] = np.inf
+    with pytest.raises(ControlError, match="not finite"):
+        core.step(10, y)
+    for i in range(10, N):  # the trial goes on from the last good sample, nothing poisoned
+        assert np.isfinite(core.step(i, yd[i] + 1e-4)).all()
+    core.end_trial()
+    for a in (core.phi, core.xi, core.u_f):
+        assert np.isfinite(a).all()
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_a_nan_in_phi_is_reset_off_the_diagonal_too(backend):
+    """Defence in depth: NaN fails every comparison of the reset rules (|Phi_ij| > c1 among them)."""
+    core = _core(backend)
+    yd = _yd()
+    core.begin_trial(yd)
+    core.step(0, yd[0])
+    core.step(1, yd[1] + 1e-5)
+    core.phi[0, 1] = np.nan
+    core.phi[2, 2] = np.nan
+    core.step(2, yd[2] + 2e-5)
+    assert np.isfinite(core.phi).all()
+    assert core.phi[0, 1] == 0.0 and core.phi[2, 2] == core.p["phi0"]
+
+
+def test_reset_phi_resets_nan_entries():
+    from ltdm_control.ddilc import reset_phi
+
+    phi0 = -1e-3 * np.eye(3)
+    phi = phi0.copy()
+    phi[0, 1] = np.nan
+    phi[1, 1] = np.nan
+    out, mask = reset_phi(phi, phi0, 1e-5, 1e-4, 100.0)
+    np.testing.assert_array_equal(out, phi0)
+    assert mask[0, 1] and mask[1, 1] and mask.sum() == 2
+
+
+def test_begin_trial_refuses_non_finite_desired_outputs_and_start():
+    core = _core("numpy")
+    yd = _yd()
+    bad = yd.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ControlError, match="desired outputs not finite at samples 7"):
+        core.begin_trial(bad)
+    u0 = np.full_like(yd, 0.1)
+    u0[4, 0] = np.nan
+    with pytest.raises(ControlError, match="u_f0 not finite at samples 4"):
+        core.begin_trial(yd, u0)
+
+
+def _learned_state():
+    core = _core("numpy")
+    yd = _yd()
+    core.begin_trial(yd)
+    for i in range(N):
+        core.step(i, yd[i] + 1e-4)
+    core.end_trial()
+    return core.state_dict()
+
+
+@pytest.mark.parametrize(
+    ("key", "where", "value", "match"),
+    [
+        ("xi", (0, 0), np.nan, "Xi are not finite"),
+        ("phi", (1, 2), np.inf, "Phi are not finite"),
+        ("u_f", (5, 3), np.nan, "u_f are not finite"),
+        ("u_f", (5, 3), 0.0, r"outside \[ddilc.u_floor = 0.02, 1\]"),
+        ("u_f", (5, 3), 1.5, "outside"),
+    ],
+)
+def test_a_bad_state_is_refused_on_load(tmp_path, key, where, value, match):
+    from ltdm_control.ddilc import DdilcController
+
+    state = _learned_state()
+    core = _core("numpy")
+    core.load_state_dict(state)  # the good one loads
+    bad = {k: np.array(v) for k, v in state.items()}
+    bad[key][where] = value
+    with pytest.raises(ControlError, match=match):
+        core.load_state_dict(bad)
+    assert np.isfinite(core.xi).all() and np.isfinite(core.u_f).all()  # what was there stays
+    path = tmp_path / "state.npz"
+    np.savez(path, controller=np.array("ddilc"), **bad)
+    ctrl = DdilcController({"q_cutoff": 0.0, "lead": 1})
+    with pytest.raises(ControlError, match=match):
+        ctrl.load(path)  # at the load, not at the first trial

@@ -189,7 +189,7 @@ def reset_phi(
     sign_changed = (s0 != 0) & (np.sign(phi) != s0)
     bad_diag = diag & ((mag < c2) | (mag > a * c2) | sign_changed)
     bad_off = ~diag & ((mag > c1) | sign_changed)
-    mask = bad_diag | bad_off
+    mask = bad_diag | bad_off | ~np.isfinite(phi)  # NaN passes every comparison above
     return np.where(mask, phi_init, phi), mask
 
 
@@ -303,6 +303,54 @@ def feedforward_update_steps(
     return out
 
 
+def ddilc_values(params: dict[str, Any] | None) -> dict[str, Any]:
+    """``ddilc.*`` values without the prefix, validated against DDILC_PARAMS (missing ones take
+    their defaults); ControlError naming the bad one."""
+    try:
+        return section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
+    except ParameterError as exc:
+        raise ControlError(f"DDILC parameters: {exc}") from exc
+
+
+def _bad_rows(a: np.ndarray) -> str:
+    """The first rows (samples) of ``a`` (N, m) with a non-finite entry, as text."""
+    rows = np.flatnonzero(~np.isfinite(a).all(axis=1))
+    return ", ".join(map(str, rows[:5])) + (f" ... ({len(rows)} in all)" if len(rows) > 5 else "")
+
+
+def check_state(state: dict[str, Any], u_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(u_f, Phi, Xi, iteration) of a saved DDILC state, checked (ControlError otherwise).
+
+    Every value finite (a NaN in Phi or Xi would reach every excitation at the next step, one
+    in u_f its sample's; the learning update carries it on), u_f within [u_floor, 1] (where
+    every learning update clips it; below the floor it was learned with a lower
+    ``ddilc.u_floor``), the iteration >= 0. Shapes are the caller's to check.
+    """
+    try:
+        u_f = np.asarray(state["u_f"], dtype=float)
+        phi = np.asarray(state["phi"], dtype=float)
+        xi = np.asarray(state["xi"], dtype=float)
+        it = int(np.asarray(state["iteration"]))
+    except KeyError as exc:
+        raise ControlError(f"DDILC state lacks {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ControlError(f"DDILC state: not numbers ({exc})") from None
+    for name, a in (("Phi", phi), ("Xi", xi), ("u_f", u_f)):
+        if not np.isfinite(a).all():
+            raise ControlError(
+                f"DDILC state: {np.count_nonzero(~np.isfinite(a))} entries of {name} are not finite"
+            )
+    if u_f.size and (u_f.min() < u_floor or u_f.max() > 1.0):
+        raise ControlError(
+            f"DDILC state: u_f spans [{u_f.min():g}, {u_f.max():g}], "
+            f"outside [ddilc.u_floor = {u_floor:g}, 1] "
+            "(learned with another u_floor? keep that floor, or reset the learning)"
+        )
+    if it < 0:
+        raise ControlError(f"DDILC state: iteration {it} < 0")
+    return u_f, phi, xi, it
+
+
 # ---------------------------------------------------------------------------
 # The algorithm on arrays
 # ---------------------------------------------------------------------------
@@ -327,10 +375,7 @@ class DdilcCore:
     ) -> None:
         if m < 1 or not dt > 0:
             raise ControlError(f"DdilcCore needs m >= 1 and dt > 0, got m={m}, dt={dt}")
-        try:
-            p = section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
-        except ParameterError as exc:
-            raise ControlError(f"DDILC parameters: {exc}") from exc
+        p = ddilc_values(params)
         self.p = p
         self.m = m
         self.dt = float(dt)
@@ -399,6 +444,8 @@ class DdilcCore:
         yd = np.asarray(yd, dtype=float)
         if yd.ndim != 2 or yd.shape[1] != self.m or yd.shape[0] < 2:
             raise ControlError(f"DDILC: desired outputs must be (N >= 2, {self.m}), got {yd.shape}")
+        if not np.isfinite(yd).all():
+            raise ControlError(f"DDILC: desired outputs not finite at samples {_bad_rows(yd)}")
         n = yd.shape[0]
         self.yd = yd
         if self.u_f is None or self.u_f.shape != yd.shape:
@@ -408,6 +455,8 @@ class DdilcCore:
                 u_f0 = np.asarray(u_f0, dtype=float)
                 if u_f0.shape != yd.shape:
                     raise ControlError(f"DDILC: u_f0 must be {yd.shape}, got {u_f0.shape}")
+                if not np.isfinite(u_f0).all():
+                    raise ControlError(f"DDILC: u_f0 not finite at samples {_bad_rows(u_f0)}")
                 self.u_f = u_f0 if clipped else np.clip(u_f0, self.p["u_floor"], 1.0)
         if self.p["memory"] == "restart":
             self.reset_estimates()
@@ -465,7 +514,8 @@ class DdilcCore:
         The compiled kernel (``backend="numba"``) or the numpy reference, same results to rounding.
         Both refuse the same calls (ControlError): no trial begun, ``i`` outside the trial's
         samples (no negative index from the end), ``y`` of another shape than (m,) (no
-        broadcasting).
+        broadcasting), a non-finite entry in ``y`` (nothing is updated then: one NaN would
+        stay in Phi, Xi and, through the learning update, u_f).
         """
         if self.yd is None:
             raise ControlError("DDILC: step without begin_trial")
@@ -478,6 +528,8 @@ class DdilcCore:
         if y.shape != (m,):
             raise ControlError(f"DDILC: measured outputs must have shape ({m},), got {y.shape}")
         if self.backend != "numba":
+            if not np.isfinite(y).all():
+                raise self._nonfinite_error(i, y)
             return self._step_numpy(i, y)
         u = np.empty(m)
         try:
@@ -487,18 +539,29 @@ class DdilcCore:
             )  # fmt: skip
         except np.linalg.LinAlgError as exc:
             raise self.singular_error(exc) from exc
+        if resets < 0:  # the kernel refused a non-finite y and changed nothing
+            raise self._nonfinite_error(i, y)
         self.phi_resets += resets
         self.saturated += sat
         return u
+
+    @staticmethod
+    def _nonfinite_error(i: int, y: np.ndarray) -> ControlError:
+        bad = np.flatnonzero(~np.isfinite(y))
+        return ControlError(
+            f"DDILC: measured outputs at sample {i} are not finite (output(s) {bad.tolist()}: "
+            f"{y[bad].tolist()}); refused, nothing learned from them"
+        )
 
     def kernel_args(self) -> tuple | None:
         """:func:`~ltdm_control.kernels.ddilc_step`'s arguments after ``y`` and before ``u``.
 
         The live state arrays, updated in place by the kernel, for a compiled loop that runs
         the steps itself (it adds the kernel's Phi resets and saturated steps to
-        :attr:`phi_resets` and :attr:`saturated`, and turns ``LinAlgError`` into
-        :meth:`singular_error`). None when :meth:`step` would not use the kernel (numpy
-        backend, or no trial begun).
+        :attr:`phi_resets` and :attr:`saturated`, turns ``LinAlgError`` into
+        :meth:`singular_error`, and stops on a negative count of resets: the kernel refused a
+        non-finite y and changed nothing). None when :meth:`step` would not use the kernel
+        (numpy backend, or no trial begun).
         """
         if self.backend != "numba" or self.yd is None:
             return None
@@ -648,14 +711,8 @@ class DdilcCore:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (checks shapes)."""
-        try:
-            u_f = np.asarray(state["u_f"], dtype=float)
-            phi = np.asarray(state["phi"], dtype=float)
-            xi = np.asarray(state["xi"], dtype=float)
-            it = int(np.asarray(state["iteration"]))
-        except KeyError as exc:
-            raise ControlError(f"DDILC state lacks {exc}") from None
+        """Restore :meth:`state_dict` (checks shapes, and values with :func:`check_state`)."""
+        u_f, phi, xi, it = check_state(state, self.p["u_floor"])
         if phi.shape != self.phi_init.shape or xi.shape != self.xi_init.shape:
             raise ControlError(
                 f"DDILC state shapes Phi {phi.shape}, Xi {xi.shape} do not match "
@@ -839,8 +896,9 @@ class DdilcController(Controller):
             )
         fp = {k: np.array(state[k]) for k in FINGERPRINT_KEYS} if present else None
         if self.core is None:
+            _, _, _, it = check_state(state, ddilc_values(self.params)["u_floor"])  # now, not at the core
             self._pending_state = dict(state)
-            self.iteration = int(np.asarray(state["iteration"]))
+            self.iteration = it
         else:
             self.core.load_state_dict(state)
             self.iteration = self.core.iteration

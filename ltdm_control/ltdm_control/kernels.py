@@ -328,9 +328,13 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         u: output, the excitations (m,).
 
     Returns:
-        (number of Phi entries reset, 1 if u saturated else 0).
+        (number of Phi entries reset, 1 if u saturated else 0); (-1 - r, 0) when the output
+        y[r] is not finite (the first such r), and then nothing is changed.
     """
     m = y.shape[0]
+    for r in range(m):
+        if not math.isfinite(y[r]):
+            return -1 - r, 0
     le = hist.shape[0] // m
     n = yd.shape[0]
     e = st[_DW_E]
@@ -368,6 +372,8 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
                     bad = mag < c2 or mag > ac2 or changed
                 else:
                     bad = mag > c1 or changed
+                if not math.isfinite(p):
+                    bad = True
                 if bad:
                     resets += 1
                     p = p0
@@ -539,6 +545,9 @@ def trial_segment(i0, i1, plant, ctl, mus, traj, rec, prog):
         resets, sat = ddilc_step(
             i, ten_l, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u
         )
+        if resets < 0:  # a non-finite length, refused before DDILC learns from it
+            prog[SEG_STATUS] = SEG_BAD_LENGTHS
+            return
         prog[SEG_RESETS] += resets
         prog[SEG_SAT] += sat
         n = muscle_step(
