@@ -270,3 +270,43 @@ def test_hub_address_is_ipv4_or_a_host_name_and_for_the_arm_only(capsys):
     assert up.main_up(["sim", "hub_address:=10.1.2.3", "--print-params"]) == 2
     assert "the sim has no hub" in capsys.readouterr().err
     assert up.node_parameters("sim", {"hub_address": ""})  # empty: not given (the launch default)
+
+
+# ----------------------------------------------------------------------------- executor
+
+
+@pytest.mark.ros
+def test_an_executor_that_cannot_be_built_still_destroys_the_nodes(ros_context, monkeypatch, capsys):
+    """The executor was built outside the guard that destroys the nodes on failure (on the arm
+    the driver's destroy, its last pretension, would not run); --threads below 1 is refused."""
+    import rclpy.executors
+    import rclpy.node
+
+    from ltdm_bringup import BringupError, up
+
+    destroyed = []
+    real = rclpy.node.Node.destroy_node
+
+    def spy(self):
+        destroyed.append(self.get_name())
+        return real(self)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("no executor today")
+
+    monkeypatch.setattr(rclpy.node.Node, "destroy_node", spy)
+    monkeypatch.setattr(rclpy.executors, "SingleThreadedExecutor", boom)
+    params = up.node_parameters("sim", {"iterations": "1"}, ["trajectory.duration=1.0"])
+    with pytest.raises(RuntimeError, match="no executor today"):
+        up.Composition("sim", params, context=ros_context, executor="single")
+    assert sorted(destroyed) == sorted([up.SIM_NODE, up.CONTROLLER_NODE])
+    destroyed.clear()
+    for threads in (-1, 0):  # refused before any node is built
+        with pytest.raises(BringupError, match=f"threads={threads}: the multi-threaded executor needs"):
+            up.Composition("sim", params, context=ros_context, executor="multi", threads=threads)
+    with pytest.raises(BringupError, match="unknown executor 'fast'"):
+        up.Composition("sim", params, context=ros_context, executor="fast")
+    assert destroyed == []
+    for bad in ("-1", "0", "two"):
+        assert up.main_up(["sim", "--executor", "multi", "--threads", bad]) == 2
+        assert f"argument --threads: expected an integer >= 1, got '{bad}'" in capsys.readouterr().err

@@ -448,11 +448,18 @@ class Composition:
         def overrides(node):
             return [Parameter(k, value=v) for k, v in params.get(node, {}).items()]
 
+        if executor not in ("events", "single", "multi"):
+            raise BringupError(f"unknown executor {executor!r} (events, single, multi)")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise BringupError(f"threads={threads!r}: the multi-threaded executor needs at least 1 thread")
         self.mode = mode
         self.context = context
         self.enable = bool(enable)
         self._enable_refusals = 0
         self.nodes = []
+        self.executor = None
+        self._added = []  # the nodes added to the executor (destroy removes these)
+        self._spinner = None
         try:
             # The controller first: building it (trajectory, IK, compiled kernels) holds the
             # interpreter for a second or more, which would starve a driver whose link already
@@ -472,25 +479,25 @@ class Composition:
                 if self.direct:
                     self.controller.attach_driver(self.hardware.core)
             self.nodes.insert(0, self.hardware)
+            # Inside the guard: an executor that cannot be built must still destroy the nodes
+            # (on the arm, the driver's destroy sends its last pretension and closes the link).
+            if executor == "events":
+                from rclpy.experimental import EventsExecutor
+
+                self.executor = EventsExecutor(context=context)
+                self.controller.state_listeners.append(lambda text: self._wake())
+            elif executor == "single" or threads == 1:
+                from rclpy.executors import SingleThreadedExecutor
+
+                self.executor = SingleThreadedExecutor(context=context)
+            else:
+                self.executor = MultiThreadedExecutor(num_threads=threads or 4, context=context)
+            for n in self.nodes:
+                self.executor.add_node(n)
+                self._added.append(n)
         except BaseException:
             self.destroy()
             raise
-        self._spinner = None
-        if executor == "events":
-            from rclpy.experimental import EventsExecutor
-
-            self.executor = EventsExecutor(context=context)
-            self.controller.state_listeners.append(lambda text: self._wake())
-        elif executor == "single" or threads == 1:
-            from rclpy.executors import SingleThreadedExecutor
-
-            self.executor = SingleThreadedExecutor(context=context)
-        elif executor == "multi":
-            self.executor = MultiThreadedExecutor(num_threads=threads or 4, context=context)
-        else:
-            raise ValueError(f"unknown executor {executor!r} (events, single, multi)")
-        for n in self.nodes:
-            self.executor.add_node(n)
 
     @property
     def phase(self) -> str:
@@ -572,8 +579,9 @@ class Composition:
         """Stop the executor, then destroy the nodes (controller first: it closes its log)."""
         ex = getattr(self, "executor", None)
         if ex is not None:
-            for n in self.nodes:
+            for n in getattr(self, "_added", self.nodes):
                 ex.remove_node(n)
+            self._added = []
             ex.shutdown(timeout_sec=5.0)
             self.executor = None
         for n in reversed(self.nodes):
@@ -588,6 +596,17 @@ def _global_ok() -> bool:
     import rclpy
 
     return rclpy.ok()
+
+
+def _threads(text: str) -> int:
+    """``--threads``: an integer >= 1 (argparse's error, exit status 2, otherwise)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 
 def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]:
@@ -616,7 +635,9 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
         default="events",
         help="rclpy executor: events (EventsExecutor, fastest), single or multi-threaded",
     )
-    p.add_argument("--threads", type=int, default=4, help="threads of the multi-threaded executor")
+    p.add_argument(
+        "--threads", type=_threads, default=4, help="threads of the multi-threaded executor (at least 1)"
+    )
     p.add_argument(
         "--via-topics",
         action="store_true",
