@@ -310,3 +310,41 @@ def test_an_executor_that_cannot_be_built_still_destroys_the_nodes(ros_context, 
     for bad in ("-1", "0", "two"):
         assert up.main_up(["sim", "--executor", "multi", "--threads", bad]) == 2
         assert f"argument --threads: expected an integer >= 1, got '{bad}'" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- exit status
+
+
+@pytest.mark.ros
+def test_until_done_interrupted_by_a_signal_exits_130_or_143(monkeypatch, capsys):
+    """``--until-done`` ended by SIGINT or SIGTERM before the experiment was done exited 0, as if
+    it were done. Real signals, through ltdm up's handlers, as the spinning starts."""
+    import gc
+    import signal
+
+    from ltdm_bringup import up
+
+    real_spin = up.Composition.spin
+    sent = []
+
+    def spin(self, **kwargs):
+        for sig in sent:
+            signal.raise_signal(sig)  # the handler runs at once, in this (the main) thread
+        return real_spin(self, **kwargs)
+
+    monkeypatch.setattr(up.Composition, "spin", spin)
+    argv = ["sim", "iterations:=1", "controller:=pid", "--keep-ros-env", "--executor", "single"]
+    argv += ["--set", "record.enabled=false", "--set", "trajectory.duration=1.0"]
+    try:
+        for signals, until_done, status, said in (
+            ([signal.SIGINT], True, 130, "interrupted by SIGINT before the experiment was done"),
+            ([signal.SIGTERM], True, 143, "interrupted by SIGTERM before the experiment was done"),
+            ([signal.SIGINT, signal.SIGINT], True, 130, ""),  # the second Ctrl-C interrupts at once
+            ([signal.SIGTERM], False, 0, ""),  # without --until-done a signal is the normal end
+        ):
+            sent[:] = signals
+            assert up.main_up([*argv, *(["--until-done"] if until_done else [])]) == status, signals
+            assert said in capsys.readouterr().err
+    finally:
+        gc.unfreeze()  # main_up froze the test session's heap
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are back

@@ -30,7 +30,8 @@ default (``--executor events``; ``single`` and ``multi`` for the classic ones).
 Ctrl-C (SIGINT) or SIGTERM shuts down cleanly: the controller
 closes its log (a trial in progress is recorded as abandoned), the driver
 sends its last pretension command, then rclpy shuts down. ``--until-done``
-returns when the experiment is done (exit status 0) or stopped (1).
+returns when the experiment is done (exit status 0) or stopped (1); interrupted by a
+signal before it is done, with 130 (SIGINT) or 143 (SIGTERM). :data:`EXIT_STATUS` lists them.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import signal
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -615,7 +617,9 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
         prog="ltdm up",
         description="Start the sim or arm nodes with their parameters in one rclpy process.",
         epilog="launch arguments (name:=value): "
-        + "; ".join(f"{a.name}: {a.description}" for a in LAUNCH_ARGS),
+        + "; ".join(f"{a.name}: {a.description}" for a in LAUNCH_ARGS)
+        + ". exit status: "
+        + EXIT_STATUS,
     )
     p.add_argument("mode", choices=MODES)
     p.add_argument(
@@ -626,7 +630,11 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
         help="set a node parameter (repeatable)",
     )
     p.add_argument("--params-file", help="ROS params file instead of the shipped config/<mode>.yaml")
-    p.add_argument("--until-done", action="store_true", help="exit when the experiment is done or stopped")
+    p.add_argument(
+        "--until-done",
+        action="store_true",
+        help="exit when the experiment is done (0) or stopped (1); a signal before: 130 or 143",
+    )
     p.add_argument("--timeout", type=float, help="give up after this many seconds (exit status 3)")
     p.add_argument("--enable", action="store_true", help="arm: enable the driver once the hub is connected")
     p.add_argument(
@@ -661,8 +669,23 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
     return p.parse_args(rest), launch
 
 
+#: ``ltdm up``'s exit statuses (its help's epilog).
+EXIT_STATUS = (
+    "0: ended by SIGINT/SIGTERM, or with --until-done the experiment done; "
+    "1: --until-done and the experiment stopped; 2: bad arguments or parameters, or an error; "
+    "3: --timeout; 130/143: --until-done interrupted by SIGINT/SIGTERM before the experiment was done"
+)
+
+
+def interrupted_status(signum: int | None) -> int:
+    """The exit status of ``--until-done`` ended by signal ``signum`` before the experiment was
+    done: 128 + the signal's number, as a shell reports it (130 SIGINT, 143 SIGTERM; ``ltdm run``
+    returns 130 when interrupted)."""
+    return 128 + int(signum or signal.SIGINT)
+
+
 def main_up(argv: Sequence[str] | None = None) -> int:
-    """``ltdm up sim|arm ...``; returns the exit status (2: bad arguments or parameters)."""
+    """``ltdm up sim|arm ...``; returns the exit status (:data:`EXIT_STATUS`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         opts, launch = parse_args(argv)
@@ -703,10 +726,18 @@ def main_up(argv: Sequence[str] | None = None) -> int:
             where = f"{comp.phase}, iteration {comp.controller.core.session.k}"
             if status == 3:
                 print(f"ltdm up: gave up after --timeout {opts.timeout:g} s ({where})", file=sys.stderr)
-            elif stop is not None and stop.is_set() and comp.phase not in ("done", "stopped", "idle"):
+            elif status == 0 and stop.is_set() and opts.until_done and comp.phase != "done":
+                status = interrupted_status(stop.signum)
+                name = signal.Signals(stop.signum).name if stop.signum else "a signal"
+                print(
+                    f"ltdm up: interrupted by {name} before the experiment was done ({where})",
+                    file=sys.stderr,
+                )
+            elif stop.is_set() and comp.phase not in ("done", "stopped", "idle"):
                 print(f"ltdm up: interrupted ({where})", file=sys.stderr)
-        except KeyboardInterrupt:
-            status = 0
+        except KeyboardInterrupt:  # a second Ctrl-C
+            done = comp is not None and comp.phase == "done"
+            status = interrupted_status(signal.SIGINT) if opts.until_done and not done else 0
         except LtdmError as exc:
             print(f"ltdm: error: {exc}", file=sys.stderr)
             status = 2

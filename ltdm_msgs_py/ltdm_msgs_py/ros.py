@@ -312,9 +312,18 @@ def _is_events_executor(executor: Any) -> bool:
     return not isinstance(executor, Executor)
 
 
+class StopEvent(threading.Event):
+    """The event :func:`stop_on_signals` sets; ``signum``: the signal that set it (None before)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signum: int | None = None
+
+
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """Our own SIGINT/SIGTERM handlers for the ``with`` block; yields the event they set.
+def stop_on_signals() -> Iterator[StopEvent]:
+    """Our own SIGINT/SIGTERM handlers for the ``with`` block; yields the event they set
+    (a :class:`StopEvent`: its ``signum`` says which signal came first).
 
     The first SIGINT or SIGTERM only sets the event, so no ``KeyboardInterrupt`` can land
     inside a callback (a log half-written, a command half-sent) and the spin loop ends
@@ -323,11 +332,14 @@ def stop_on_signals() -> Iterator[threading.Event]:
     shuts the context down from its signal thread, which races the node's clean-up
     (``rcl_shutdown already called``). The previous handlers come back on exit.
     """
-    stop = threading.Event()
+    stop = StopEvent()
 
     def on_signal(signum: int, frame: Any) -> None:
-        if stop.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
+        if stop.is_set():
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        stop.signum = signum
         stop.set()
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
