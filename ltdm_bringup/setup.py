@@ -31,7 +31,7 @@ setup(
         *_tree("launch"),
         *_tree("ltdm_bringup/config", "config"),
     ],
-    install_requires=["pyyaml>=6", "ltdm_msgs_py", "ltdm_sim", "ltdm_driver", "ltdm_control"],
+    install_requires=["pyyaml>=6", "numpy>=1.24", "ltdm_msgs_py", "ltdm_sim", "ltdm_driver", "ltdm_control"],
     zip_safe=True,
     maintainer="LTDM-Arm maintainers",
     maintainer_email="ltdm-arm@example.org",

@@ -348,3 +348,93 @@ def test_until_done_interrupted_by_a_signal_exits_130_or_143(monkeypatch, capsys
     finally:
         gc.unfreeze()  # main_up froze the test session's heap
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are back
+
+
+# ----------------------------------------------------------------------------- dependencies
+
+#: ROS packages (package.xml only: a ROS installation, or the dev venv's wheels, provides them).
+ROS_PACKAGES = {
+    "rclpy", "rcl_interfaces", "builtin_interfaces", "std_msgs", "std_srvs", "sensor_msgs",
+    "geometry_msgs", "diagnostic_msgs", "rosgraph_msgs", "lifecycle_msgs", "launch", "launch_ros",
+    "ament_index_python",
+}  # fmt: skip
+#: Python imports -> (pip distribution for install_requires, rosdep key for package.xml or None:
+#: pip only, README's `pip install` line).
+PYTHON_DEPS = {
+    "numpy": ("numpy", "python3-numpy"),
+    "yaml": ("pyyaml", "python3-yaml"),
+    "scipy": ("scipy", "python3-scipy"),
+    "matplotlib": ("matplotlib", "python3-matplotlib"),
+    "numba": ("numba", "python3-numba"),
+    "llvmlite": ("numba", "python3-numba"),  # numba's own, at the version numba pins
+    "mujoco": ("mujoco", None),
+    "mcap": ("mcap", None),
+    "mcap_ros2": ("mcap-ros2-support", None),
+    "rosbags": ("rosbags", None),
+    "lz4": ("lz4", None),
+    "zstandard": ("zstandard", None),
+}
+PACKAGES = ("ltdm_msgs_py", "ltdm_sim", "ltdm_driver", "ltdm_control", "ltdm_bringup")
+
+
+def _imports(pkg_dir):
+    import ast
+    import sys
+
+    found = {}
+    files = [*(pkg_dir / pkg_dir.name).rglob("*.py"), *(pkg_dir / "launch").glob("*.py")]
+    for f in files:
+        for n in ast.walk(ast.parse(f.read_text())):
+            if isinstance(n, ast.Import):
+                names = [a.name.split(".")[0] for a in n.names]
+            elif isinstance(n, ast.ImportFrom) and n.level == 0 and n.module:
+                names = [n.module.split(".")[0]]
+            else:
+                continue
+            for m in names:
+                if m not in sys.stdlib_module_names and m != pkg_dir.name:
+                    found.setdefault(m, f.name)
+    return found
+
+
+def _declared(pkg_dir):
+    import ast
+    import re
+    import xml.etree.ElementTree as ET
+
+    xml = {e.text for e in ET.parse(pkg_dir / "package.xml").getroot() if e.tag in ("exec_depend", "depend")}
+    setup = ast.parse((pkg_dir / "setup.py").read_text())
+    (req,) = [k.value for n in ast.walk(setup) if isinstance(n, ast.Call) for k in n.keywords
+              if k.arg == "install_requires"]  # fmt: skip
+    pip = {re.split(r"[<>=!~ \[]", ast.literal_eval(r))[0].lower() for r in req.elts}
+    return xml, pip
+
+
+def test_every_import_of_a_package_is_declared_in_its_package_xml_and_setup_py():
+    """ltdm_control imported ltdm_sim and mujoco, ltdm_sim std_srvs, ltdm_bringup yaml, numpy
+    and (its launch files) launch, launch_ros, ament_index_python, undeclared; ltdm_driver
+    declared lifecycle_msgs, which nothing imports."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    missing = []
+    for pkg in PACKAGES:
+        xml, pip = _declared(root / pkg)
+        assert not pip & ROS_PACKAGES, (pkg, "ROS wheels are not install requirements", pip & ROS_PACKAGES)
+        for module, where in sorted(_imports(root / pkg).items()):
+            if module in ROS_PACKAGES or module.startswith("ltdm_"):
+                if module not in xml:
+                    missing.append(f"{pkg}/package.xml: exec_depend {module} ({where})")
+                if module.startswith("ltdm_") and module not in pip:
+                    missing.append(f"{pkg}/setup.py: install_requires {module} ({where})")
+            elif module in PYTHON_DEPS:
+                dist, key = PYTHON_DEPS[module]
+                if dist not in pip:
+                    missing.append(f"{pkg}/setup.py: install_requires {dist} ({where})")
+                if key is not None and key not in xml:
+                    missing.append(f"{pkg}/package.xml: exec_depend {key} ({where})")
+            else:
+                missing.append(f"{pkg}: {module} ({where}) is in neither table of this test")
+    assert not missing, "\n".join(missing)
+    driver_xml, _ = _declared(root / "ltdm_driver")
+    assert "lifecycle_msgs" not in driver_xml and "lifecycle_msgs" not in _imports(root / "ltdm_driver")
