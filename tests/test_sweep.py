@@ -156,13 +156,15 @@ def test_each_condition_learns_from_scratch_into_a_state_file_of_its_own(tmp_pat
     argv += [f"experiment.state_file={shared}"]
     assert main(argv) == 0, capsys.readouterr().err
     folder = tmp_path / "compare"
+    assert f"learned state in {folder}/<label>.npz (experiment.state_file {shared} is not used)" in (
+        capsys.readouterr().out
+    )
     assert not shared.exists()
     for ctrl, iterations in (("ddilc", 2), ("pilc", 2), ("cmc", 1), ("pid", 1)):
         with np.load(folder / f"{ctrl}.npz") as state:
             assert str(state["controller"]) == ctrl and int(state["iteration"]) == iterations
     table = (tmp_path / "compare.md").read_text()
     assert "| pilc | 1 |" in table and "| cmc | 0 |" in table  # pilc ran its 2 trials, k = 0, 1
-    capsys.readouterr()
     # a second sweep: the state files are refused like the logs, and replaced when asked
     for log in folder.glob("*.mcap"):
         log.unlink()
@@ -200,6 +202,9 @@ def test_without_a_finished_ddilc_run_the_margin_column_says_so(tmp_path, fake_r
     fake_run.hook = hook
     assert main(["sweep", "compare", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 2
     assert "(stopped by an error after 0 condition(s): refused)" in (tmp_path / "compare.md").read_text()
+    assert (
+        capsys.readouterr().err == "ltdm: error: ltdm sweep compare stopped after 0 condition(s): refused\n"
+    )
     fake_run.hook = lambda cfg, log_path: None
     from ltdm_bringup.sweep import _rows
 

@@ -162,6 +162,12 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         targets += [folder / f"replay{k_replay}-{label}.mcap" for label, _ in loads]
     table_path = out_dir / f"{study}.md"
     _check_targets(targets, table_path, overwrite)
+    if own_state:
+        print(
+            f"ltdm sweep {study}: each condition keeps its learned state in {folder}/<label>.npz "
+            f"(experiment.state_file {checked.control['experiment.state_file']} is not used)",
+            flush=True,
+        )
 
     done: list[tuple[str, str, dict]] = []  # label, controller, last iteration's summary
 
@@ -233,7 +239,8 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             print(f"ltdm: error: {write_error}", file=sys.stderr)
         return 130
     if error:
-        error = f"ltdm sweep {study} stopped after {len(done)} condition(s), their table above: {error}"
+        table_note = ", their table above" if done else ""
+        error = f"ltdm sweep {study} stopped after {len(done)} condition(s){table_note}: {error}"
     if error or write_error:
         raise BringupError("; ".join(m for m in (error, write_error) if m))
     return 0
