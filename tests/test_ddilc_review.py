@@ -5,6 +5,8 @@ learned; impossible reset bounds are refused at construction; ``causality="fixed
 negative feedback on the measured error; the normalised Xi step is opt-in.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from ltdm_control.ddilc import DdilcCore
@@ -148,3 +150,51 @@ def test_a_bad_state_is_refused_on_load(tmp_path, key, where, value, match):
     ctrl = DdilcController({"q_cutoff": 0.0, "lead": 1})
     with pytest.raises(ControlError, match=match):
         ctrl.load(path)  # at the load, not at the first trial
+
+
+# --- item 4: impossible reset bounds are refused at construction --------------------------------
+
+
+@pytest.mark.parametrize(
+    ("params", "match"),
+    [
+        ({"phi0": -1e-5}, r"\|ddilc.phi0\| = 1e-05 must lie in \[ddilc.phi_c2"),  # below c2 = 1e-4
+        ({"phi0": -0.5}, "must lie in"),  # above a c2 = 1e-2
+        ({"phi_c2": 1e-3, "phi_a": 1.5, "phi0": -2e-3}, "must lie in"),
+        ({"phi_c1": 1e-4}, "phi_c1 = 0.0001 .* must be below"),  # = c2
+        ({"phi_c1": 1e-3}, "must be below"),
+    ],
+)
+def test_impossible_reset_bounds_are_refused(params, match):
+    from ltdm_control.ddilc import DdilcController
+
+    with pytest.raises(ControlError, match=match):
+        DdilcCore(M, DT, params)
+    with pytest.raises(ControlError, match=match):
+        DdilcController(params)  # at construction, not at the first trial
+
+
+def test_the_bounds_accept_their_edges():
+    DdilcCore(M, DT, {"phi0": -1e-4})  # = c2
+    DdilcCore(M, DT, {"phi0": -1e-2})  # = a c2
+    DdilcCore(M, DT, {"phi_c1": 9.9e-5})
+
+
+CONFIG = Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config"
+
+
+def test_every_shipped_config_passes_the_ddilc_checks():
+    """Every shipped file's ddilc.* values (run files and ROS params files alike) pass the rules."""
+    import yaml
+    from ltdm_bringup.runner import load_yaml, make_config
+    from ltdm_msgs_py.params import flatten
+
+    files = sorted(CONFIG.glob("*.yaml"))
+    assert len(files) >= 5, files
+    for path in files:
+        flat = flatten(yaml.safe_load(path.read_text()) or {})
+        names = {k.split("ros__parameters.", 1)[-1]: v for k, v in flat.items()}
+        DdilcCore(M, DT, {k[6:]: v for k, v in names.items() if k.startswith("ddilc.")})
+    for name in ("demo.yaml", "run.yaml", "prototype.yaml"):  # the run files, as `ltdm run` reads them
+        cfg = make_config(load_yaml(CONFIG / name))
+        DdilcCore(M, DT, {k[6:]: v for k, v in cfg.control.items() if k.startswith("ddilc.")})

@@ -305,11 +305,32 @@ def feedforward_update_steps(
 
 def ddilc_values(params: dict[str, Any] | None) -> dict[str, Any]:
     """``ddilc.*`` values without the prefix, validated against DDILC_PARAMS (missing ones take
-    their defaults); ControlError naming the bad one."""
+    their defaults) and against each other; ControlError naming the bad one.
+
+    The rules across parameters (the spec checks each value on its own):
+
+    * c2 <= |phi0| <= a c2: Phi's start must satisfy its own reset rule, or every diagonal
+      entry is reset at every step to a value that breaks it again (Phi then never moves);
+    * c1 < c2: Assumption 1's diagonal dominance, entry by entry (the paper's condition
+      c2 > c1 (2a + 1)(m - 1) is stronger; the defaults do not meet it, docs/science.md).
+    """
     try:
-        return section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
+        p = section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
     except ParameterError as exc:
         raise ControlError(f"DDILC parameters: {exc}") from exc
+    c1, c2, a, phi0 = p["phi_c1"], p["phi_c2"], p["phi_a"], p["phi0"]
+    if not c2 <= abs(phi0) <= a * c2:
+        raise ControlError(
+            f"DDILC parameters: |ddilc.phi0| = {abs(phi0):g} must lie in [ddilc.phi_c2, ddilc.phi_a * "
+            f"ddilc.phi_c2] = [{c2:g}, {a * c2:g}], the band Phi's reset rule keeps its diagonal in "
+            "(outside it every diagonal entry is reset at every step to a start that breaks the rule)"
+        )
+    if not c1 < c2:
+        raise ControlError(
+            f"DDILC parameters: ddilc.phi_c1 = {c1:g} (bound on |Phi_ij|, i != j) must be below "
+            f"ddilc.phi_c2 = {c2:g} (least |Phi_ii|): Assumption 1's diagonal dominance"
+        )
+    return p
 
 
 def _bad_rows(a: np.ndarray) -> str:
@@ -754,6 +775,7 @@ class DdilcController(Controller):
     def __init__(self, params: dict[str, Any] | None = None, *, baseline=None, backend: str = "auto") -> None:
         super().__init__()
         self.params = {k.removeprefix("ddilc."): v for k, v in (params or {}).items()}
+        ddilc_values(self.params)  # bad values fail here, not at the first trial
         self.baseline = baseline
         self.backend = backend
         self.core: DdilcCore | None = None
