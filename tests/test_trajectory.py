@@ -136,11 +136,25 @@ def test_a_sine_path_of_infinite_size_is_refused_at_once(field, value):
         T.SinePath((0.5, 0.0, -0.7), (1, 0, 0), (0, 1, 0), **{field: value})
 
 
+def test_a_point_beyond_the_arms_length_is_refused_before_any_ik():
+    """A path leaving the workspace was found out by the CLIK of every sample, on two grids
+    (tens of seconds for a 60 s path); it is refused at once, naming the sample."""
+    far = T.SinePath((0.9, 0.0, -0.3), (1, 0, 0), (0, 1, 0))  # starts 0.95 m out, ends beyond
+    with pytest.raises(T.TrajectoryError, match=r"sample \d+ .* out of the arm's reach: 0\.98\d+ m") as info:
+        T.build(far, duration=60.0, dt=1e-3)
+    k = int(str(info.value).split()[1])
+    p = far.positions(T.quintic(np.array([(k - 1) * 1e-3, k * 1e-3]) / 60.0))
+    d = np.linalg.norm(p - K.SHOULDER, axis=1)
+    assert d[0] <= K.REACH < d[1]  # the first sample beyond it
+    Q = np.random.default_rng(1).uniform(arm.JOINT_LOWER - 2, arm.JOINT_UPPER + 2, (5000, 7))
+    assert np.linalg.norm(K.fk_batch(Q) - K.SHOULDER, axis=1).max() <= K.REACH  # a true bound
+
+
 def test_unreachable_path_is_rejected_naming_the_sample():
     far = T.SinePath((1.5, 0.0, 0.0), (0, 1, 0), (0, 0, 1))
-    with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0 s, point \[1\.5"):
+    with pytest.raises(T.TrajectoryError, match=r"sample 0 \(t = 0(\.0+)? s, point \[1\.5"):
         T.build(far, duration=2.0, dt=1e-2)
-    wide = T.default_sine(amplitude=0.45)  # starts fine, then swings out of the joint ranges
+    wide = T.SinePath((0.0, 0.5, -0.5), (0, 1, 0), (0, 0, 1))  # in reach; starts fine, then leaves a range
     with pytest.raises(T.TrajectoryError, match=r"sample [1-9]\d* \(t = \d+\.\d+ s, point \[") as info:
         T.build(wide, duration=2.0, dt=1e-2)
     assert "range of" in str(info.value) or "not reachable" in str(info.value)

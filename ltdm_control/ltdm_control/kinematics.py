@@ -342,6 +342,22 @@ def _jacobian_and_fk(q, dh: DHTable = DH) -> tuple[np.ndarray, np.ndarray]:
     return J, p.copy()
 
 
+def _reach() -> tuple[np.ndarray, float]:
+    """The first joint's origin (3,) m and a bound (m) on the hand's distance from it.
+
+    Each link is rigid, so the distance is at most the sum of the distances between
+    successive joint origins and from the last to the hand (at any posture, with no limits).
+    """
+    F = link_frames(np.zeros(arm.N_JOINTS))
+    points = np.vstack([F[:-1, :3, 3], F[-1, :3, 3]])
+    return _ro(points[0]), float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+#: Where reaching is measured from (the shoulder, m) and how far the hand can be from it (m):
+#: a target farther is out of reach whatever the joint ranges.
+SHOULDER, REACH = _reach()
+
+
 def joint_limit_cost(q) -> float:
     """H(q) = 1/(2n) sum(((q - mid) / range)^2): 0 at mid-range, 1/(8n) per joint at a limit."""
     r = (np.asarray(q, dtype=float) - arm.JOINT_MID) / (arm.JOINT_UPPER - arm.JOINT_LOWER)
@@ -641,13 +657,21 @@ def ik_path(
         Jp = dls(J, sigma_min, lam_max)
         e = pk - x
         # A coarse dt (a long prediction step) can leave more than `refine` corrections to go:
-        # go on until converged, so that only a point that is really out of reach fails the check.
-        more = MAX_REFINE - refine
-        while more > 0 and e.dot(e) > conv2:
-            q = q + Jp.dot(e)
-            J, x = jacobian_and_fk(q)
+        # go on while they converge (each at least halves the error), so that only a point out of
+        # reach fails the check; there the corrections stall at once and cost one more each.
+        more, e2 = MAX_REFINE - refine, e.dot(e)
+        while more > 0 and e2 > conv2:
+            q_next = q + Jp.dot(e)
+            J_next, x = jacobian_and_fk(q_next)
+            e_next = pk - x
+            e2_next = e_next.dot(e_next)
+            if not e2_next < 0.25 * e2:  # stalled: keep the better of the two
+                if e2_next < e2:
+                    q, J, e = q_next, J_next, e_next
+                    Jp = dls(J, sigma_min, lam_max)
+                break
+            q, J, e, e2 = q_next, J_next, e_next, e2_next
             Jp = dls(J, sigma_min, lam_max)
-            e = pk - x
             more -= 1
         grad = (q - mid) / rng2 / n_joints  # joint_limit_gradient(q)
         qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot((neg_k_null * fade[k]) * grad)

@@ -352,6 +352,16 @@ def build(
     s, _ = timing(t)
     p = path.positions(s)
 
+    # Beyond the arm's length from the shoulder no posture reaches: said at once (the CLIK of a
+    # 60 s path that leaves the workspace takes tens of seconds to find it out).
+    dist = np.linalg.norm(p - K.SHOULDER, axis=1)
+    far = np.flatnonzero(dist > K.REACH)
+    if far.size:
+        k = int(far[0])
+        raise TrajectoryError(
+            f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m) is out of the arm's "
+            f"reach: {dist[k]:.4f} m from the shoulder, the arm reaches {K.REACH:.4f} m"
+        )
     if q0 is None:
         try:
             q0 = K.ik_point(p[0], None, ik)
