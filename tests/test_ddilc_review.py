@@ -198,3 +198,52 @@ def test_every_shipped_config_passes_the_ddilc_checks():
     for name in ("demo.yaml", "run.yaml", "prototype.yaml"):  # the run files, as `ltdm run` reads them
         cfg = make_config(load_yaml(CONFIG / name))
         DdilcCore(M, DT, {k[6:]: v for k, v in cfg.control.items() if k.startswith("ddilc.")})
+
+
+# --- item 1: causality="fixed_point" is a negative feedback on the measured error ---------------
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize(
+    "params",
+    [{}, {"kd": 0.0, "kp": 40.0}, {"window": 1}, {"window": 3, "eta": 0.0}],
+    ids=["defaults", "kd0", "window1", "window3"],
+)
+def test_fixed_point_gives_more_excitation_to_a_muscle_measured_too_long(backend, params):
+    """y > y_d (e < 0) on muscle 0 from sample 100: dy/du < 0, so u_0 must rise, as in lag mode.
+
+    Before the fix the PD start sat on [de^(t+1), de(t)] and the measured y(t) cancels in the
+    prediction: with the defaults u_0 fell (+kd/dt on de(t)), with kd = 0 or window 1 it did
+    not move at all.
+    """
+    n = 200
+    yd = np.full((n, M), 0.3)
+
+    def response(causality):
+        core = _core(backend, {**params, "causality": causality})
+        core.begin_trial(yd, np.full((n, M), 0.3))
+        us = []
+        for i in range(n):
+            y = yd[i].copy()
+            if i >= 100:
+                y[0] += 1e-4
+            us.append(core.step(i, y).copy())
+        return np.array(us)
+
+    fixed, lag = response("fixed_point"), response("lag")
+    rise = fixed[100:110, 0] - fixed[99, 0]
+    assert np.all(rise > 1e-4), rise
+    assert np.all(np.abs(fixed[:, 1:] - 0.3) < 1e-12)  # the others are not touched
+    # the predicted block starts at 0 and stays there (xi_off_bound = 0): the lag law exactly
+    np.testing.assert_allclose(fixed, lag, rtol=0, atol=1e-12)
+
+
+def test_fixed_point_xi_has_the_predicted_block_ahead_of_the_pd_start():
+    lag = DdilcCore(M, DT, {"window": 2})
+    fixed = DdilcCore(M, DT, {"window": 2, "causality": "fixed_point"})
+    assert fixed.blocks == 3 and fixed.xi_init.shape == (M, 3 * M)
+    np.testing.assert_array_equal(fixed.xi_init[:, :M], 0.0)
+    np.testing.assert_array_equal(fixed.xi_init[:, M:], lag.xi_init)
+    # a state of the other reading does not fit
+    with pytest.raises(ControlError, match="causality"):
+        fixed.load_state_dict(lag.state_dict())

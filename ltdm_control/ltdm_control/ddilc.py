@@ -22,10 +22,23 @@ How this module reads the points where the paper's notation slips
     ``du_b(t) = Xi dE(t) = Xi [de(t), ..., de(t-l_e+1)]``. With a constant Xi
     and l_e = 2 this is exactly an incremental PD law (Xi_1 = -(kp + kd/dt),
     Xi_2 = kd/dt): the initial Xi is built that way from ``kp``, ``kd``.
-  - ``"fixed_point"``: replace de(t+1) by its prediction from eq. 23,
+  - ``"fixed_point"``: put the prediction of de(t+1) from eq. 23 ahead of the
+    l_e measured increments, ``dE = [de^(t+1), de(t), ..., de(t-l_e+1)]``
+    (m*(l_e+1),; the paper's l_e is ``window`` + 1), with
     de^(t+1) = e^(t+1) - e(t) = dy_d(t+1) - Phi du_b(t), which itself depends on
     du_b(t); the fixed point is the m x m linear solve
-    ``(I + Xi_1 Phi) du_b = Xi_1 dy_d(t+1) + Xi_rest [de(t), ..., de(t-l_e+2)]``.
+    ``(I + Xi_1 Phi) du_b = Xi_1 dy_d(t+1) + Xi_rest [de(t), ..., de(t-l_e+1)]``.
+    The measured y(t) cancels in de^(t+1), so the feedback on measurements is
+    Xi_rest alone: Xi_rest starts as the lag law's PD gains and Xi_1 at 0 (within
+    +-``xi_off_bound``, like every entry that starts at 0). At the start the law
+    is therefore the lag law; the predicted block acts only once learned.
+    (Until the ninth session the PD start sat on [de^(t+1), de(t)]: the only
+    measured term was +kd/dt de(t), positive feedback, and with kd = 0 or
+    window = 1 none; hundreds of mm on the arm. A nonzero start of Xi_1 does
+    not help either: -g I on de^(t+1) is a feed-forward -g dy_d / (1 + g |Phi|)
+    with Phi a regression scale, not a one-step Jacobian; on the arm, 2 s x 4
+    trials, g = 15, 150, 1000 give 20, 176, 339 mm at the 4th trial against 6.7 mm
+    for g = 0: docs/science.md.)
 * Phi's projection estimator (eq. 22) is written with du_b, but the plant
   answers the whole applied input increment du = u(t-1) - u(t-2) (feedback,
   feed-forward and saturation). Default ``phi_increment="total"``: driving
@@ -45,7 +58,8 @@ How this module reads the points where the paper's notation slips
   taken at t-1, whose regressor was r and whose outcome e(t) is now measured:
   ``Xi(t) = Xi(t-1) + eta Phi^T e(t) r^T - eta lambda Xi(t-1) r r^T``.
   With ``causality="fixed_point"``, r is the paper's dE(t,k) (its predicted
-  first block replaced by the measured de(t)), i.e. eq. 20 as printed; with
+  first block replaced by the measured de(t)), i.e. eq. 20 as printed: the
+  history then keeps one block more, de(t-l_e), for it; with
   ``"lag"``, r = dE(t-1). The paper writes Phi e; the gradient of Q is Phi^T e
   (identical for a symmetric Phi). Table 1's sat(Xi): entries that start
   nonzero stay within [1/r, r] times their start (same sign), entries that
@@ -224,8 +238,10 @@ def fixed_point_increment(
     """du_b(t) solving du_b = Xi_1 (dy_d(t+1) - Phi du_b) + Xi_rest reg_rest (eq. 23 in eq. 26).
 
     Args:
-        xi: (m, m*l_e). phi: (m, m). dyd_next: y_d(t+1) - y_d(t), (m,).
-        reg_rest: [de(t), ..., de(t-l_e+2)], shape (m*(l_e-1),) (empty if l_e = 1).
+        xi: (m, m*b), its first block Xi_1 on the predicted de^(t+1). phi: (m, m).
+        dyd_next: y_d(t+1) - y_d(t), (m,).
+        reg_rest: the measured increments the other blocks weigh, [de(t), ...],
+            shape (m*(b-1),) (empty if b = 1).
 
     Returns:
         du_b, shape (m,).
@@ -401,6 +417,10 @@ class DdilcCore:
         self.m = m
         self.dt = float(dt)
         self.le = p["window"]
+        self._fixed = p["causality"] == "fixed_point"
+        #: Blocks of m in the regressor and in Xi: l_e measured error increments, and with
+        #: ``causality="fixed_point"`` the predicted de^(t+1) ahead of them.
+        self.blocks = self.le + 1 if self._fixed else self.le
         self.phi_init = np.eye(m) * p["phi0"]
         self.phi_init.setflags(write=False)
         self.xi_init, self.xi_lo, self.xi_hi = self._initial_xi()
@@ -425,13 +445,21 @@ class DdilcCore:
         self._k_prm = prm
 
     def _initial_xi(self):
+        """Xi's start and bounds: the incremental PD law on the measured error increments.
+
+        ``-(kp + kd/dt)`` on de(t), ``kd/dt`` on de(t-1) (with l_e >= 2), 0 on older ones. With
+        ``causality="fixed_point"`` the predicted block de^(t+1) comes first and starts at 0:
+        in it the measured y(t) cancels (de^(t+1) = dy_d(t+1) - Phi du_b), so a PD gain there
+        would act on no measurement (and its kd/dt part, on de(t), would be positive feedback).
+        """
         m, le, p, dt = self.m, self.le, self.p, self.dt
-        xi = np.zeros((m, m * le))
+        xi = np.zeros((m, m * self.blocks))
         eye = np.eye(m)
         kd = p["kd"] if le >= 2 else 0.0
-        xi[:, :m] = -(p["kp"] + kd / dt) * eye
+        o = m if self._fixed else 0  # the first measured block
+        xi[:, o : o + m] = -(p["kp"] + kd / dt) * eye
         if le >= 2:
-            xi[:, m : 2 * m] = (kd / dt) * eye
+            xi[:, o + m : o + 2 * m] = (kd / dt) * eye
         if p["xi_random"] > 0:
             rng = np.random.default_rng(p["seed"])
             xi = xi * (1.0 + p["xi_random"] * rng.uniform(-1.0, 1.0, xi.shape) * (xi != 0))
@@ -481,13 +509,13 @@ class DdilcCore:
                 self.u_f = u_f0 if clipped else np.clip(u_f0, self.p["u_floor"], 1.0)
         if self.p["memory"] == "restart":
             self.reset_estimates()
-        m, le = self.m, self.le
+        m, nb = self.m, self.blocks
         if self.backend != "numba":
             self.e_log = np.zeros((n, m))
             self.ub_log = np.zeros((n, m))
             self.u_log = np.zeros((n, m))
-        self._hist = np.zeros(m * le)
-        self._reg = np.zeros(m * le)
+        self._hist = np.zeros(m * nb)
+        self._reg = np.zeros(m * nb)
         self._e_prev = np.zeros(m)
         self._y_prev = np.zeros(m)
         self._u_prev = np.zeros(m)
@@ -497,7 +525,6 @@ class DdilcCore:
         self.phi_resets = 0
         self.saturated = 0
         self._n = n
-        self._fixed = self.p["causality"] == "fixed_point"
         self._total = self.p["phi_increment"] == "total"
         if self.backend == "numba":
             # The kernel's arrays: float64, C-contiguous, writable (one compilation for all runs).
@@ -607,7 +634,7 @@ class DdilcCore:
             self.phi = projection_update(self.phi, y - self._y_prev, du, p["rho"], p["mu"])
             self.phi, mask = reset_phi(self.phi, self.phi_init, p["phi_c1"], p["phi_c2"], p["phi_a"])
             self.phi_resets += int(mask.sum())
-            # Shift the history of error increments: hist = [de(t), ..., de(t-l_e+1)].
+            # Shift the history of error increments: hist = [de(t), ..., de(t-b+1)], b blocks.
             hist = self._hist
             hist[m:] = hist[:-m]
             hist[:m] = de
@@ -620,7 +647,7 @@ class DdilcCore:
             if self._fixed:
                 i1 = min(i + 1, self._n - 1)
                 dub = fixed_point_increment(
-                    self.xi, self.phi, self.yd[i1] - self.yd[i], hist[: m * (self.le - 1)]
+                    self.xi, self.phi, self.yd[i1] - self.yd[i], hist[: m * (self.blocks - 1)]
                 )
             else:
                 self._reg = hist.copy()
@@ -737,7 +764,8 @@ class DdilcCore:
         if phi.shape != self.phi_init.shape or xi.shape != self.xi_init.shape:
             raise ControlError(
                 f"DDILC state shapes Phi {phi.shape}, Xi {xi.shape} do not match "
-                f"{self.phi_init.shape}, {self.xi_init.shape} (window l_e={self.le})"
+                f"{self.phi_init.shape}, {self.xi_init.shape} "
+                f"(window l_e={self.le}, causality {self.p['causality']})"
             )
         if u_f.ndim != 2 or u_f.shape[1] != self.m:
             raise ControlError(f"DDILC state u_f must be (N, {self.m}), got {u_f.shape}")

@@ -315,13 +315,14 @@ def _sign(x):
 
 @_njit
 def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, logs, prm, fixed, total, u):
-    """One DDILC step at sample ``i``, in place (m outputs, window l_e).
+    """One DDILC step at sample ``i``, in place (m outputs, b blocks of m in the regressor: the
+    window l_e, and with ``fixed`` the predicted de^(t+1) ahead of them, b = l_e + 1).
 
     Args:
         i: sample index, 0 <= i < N. y: measured outputs (m,) m. yd: desired outputs (N, m) m.
         u_f: feed-forward (N, m). phi: Phi (m, m), updated. phi_init: its start (m, m).
-        xi: Xi (m, m l_e), updated; xi_lo, xi_hi: its bounds. hist: [de(t), ..., de(t-l_e+1)]
-            (m l_e,), updated. reg: the regressor of the last decision (m l_e,), updated.
+        xi: Xi (m, m b), updated; xi_lo, xi_hi: its bounds. hist: [de(t), ..., de(t-b+1)]
+            (m b,), updated. reg: the regressor of the last decision (m b,), updated.
         st: state and work rows ``DS_*`` (DS_ROWS, m), updated. logs: (3, N, m) e, u_b, u logs,
             row i written.
         prm: parameters ``DP_*``. fixed: causality "fixed_point". total: phi_increment "total".
