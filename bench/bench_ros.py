@@ -1,7 +1,6 @@
 """The ROS lock-step loop (sim_node + controller_node) against bare rclpy loops of the same run.
 
-    ROS_DOMAIN_ID=30 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \\
-        .venv/bin/python -P bench/bench_ros.py [--executor events|single|all] [--seconds 3]
+    .venv/bin/python -P bench/bench_ros.py [--executor events|single|all] [--seconds 3]
 
 Every row runs in its own rclpy context, one process, both nodes on one executor of the
 chosen kind, spun as ``ltdm up`` spins (``up.Composition.spin``: on the EventsExecutor the
@@ -33,7 +32,11 @@ after a warm-up. Rows (per executor):
 No pass/fail: the figures are ratios to the bare ping-pong of the same run and executor, and
 the lock-step period also to the same-message ping-pong's. Both ping-pongs run before and after
 the lock-step loop; the larger of each pair is the baseline (the machine is shared).
-``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` must be set by the caller.
+DDS stays on loopback: unset, ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST`` and
+``ROS_DOMAIN_ID`` to one picked at random from :data:`DOMAIN_IDS` (outside the 10-99 that
+``scripts/test`` and ``tests/conftest.py`` draw from, and 42, ``ltdm up``'s); the line printed
+first says which. The child processes inherit both. A discovery range other than ``LOCALHOST``
+is refused.
 """
 
 from __future__ import annotations
@@ -62,9 +65,33 @@ def _py_executors():
     return (Executor,)
 
 
-def _check_env() -> None:
-    if "ROS_DOMAIN_ID" not in os.environ or os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
-        raise SystemExit("set ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST first")
+# Domains a benchmark picks from when ROS_DOMAIN_ID is unset: valid on Linux (0-101), not 0 (the
+# default of any unconfigured ROS process), not 10-99 (the test runs' random range), not 42.
+DOMAIN_IDS = (*range(1, 10), 100, 101)
+
+
+def ros_env() -> str | None:
+    """Keep DDS on loopback, on a domain of this run's own; must run before rclpy starts.
+
+    Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a random ``ROS_DOMAIN_ID`` of
+    :data:`DOMAIN_IDS` where the environment has none (``os.environ``: child processes inherit
+    them). Returns a line saying which, or None when the environment asks for a discovery
+    range other than ``LOCALHOST`` (then nothing is changed, and nothing here may start).
+    """
+    import random
+
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST") != "LOCALHOST":
+        return None
+    given_range = "ROS_AUTOMATIC_DISCOVERY_RANGE" in os.environ
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    given_id = bool(os.environ.get("ROS_DOMAIN_ID", "").strip())
+    if not given_id:
+        os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().choice(DOMAIN_IDS))
+    return (
+        f"ROS: ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
+        f"({'from the environment' if given_id else 'picked at random from 1-9, 100, 101'}), "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ({'from the environment' if given_range else 'default'})"
+    )
 
 
 def _executor(kind: str, context):
@@ -688,9 +715,15 @@ def main(argv=None) -> None:
     p.add_argument("--repeat", type=int, default=1, help="two-process rows: rounds (median)")
     p.add_argument("--serve-pong", choices=(*EXECUTORS, "multi"), help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
-    _check_env()
+    env_line = ros_env()  # before anything starts rclpy
+    if env_line is None:
+        raise SystemExit(
+            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}: "
+            "this benchmark keeps DDS on loopback (unset it, or set LOCALHOST)"
+        )
     if ns.serve_pong:
         return _serve_pong(ns.serve_pong)
+    print(env_line, flush=True)
     kinds = EXECUTORS if ns.executor == "all" else (ns.executor,)
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)

@@ -20,10 +20,15 @@ Figures (baseline in brackets):
   wall time and peak memory of ``analyze`` on a real log of that size [the 60 s target];
 * ROS lock-step loop periods/s, sim_node + controller_node in ``ltdm up sim``'s composition
   (7 publishes, 5 takes per period) [a bare rclpy ping-pong, 2 publishes and 2 takes per round
-  trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py;
-  needs ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, else skipped); and the same
-  two nodes as two processes, as the launch files start them [a bare ping-pong between two
-  processes, the faster of the rounds before and after].
+  trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py);
+  and the same two nodes as two processes, as the launch files start them [a bare ping-pong
+  between two processes, the faster of the rounds before and after].
+
+DDS stays on loopback: where the environment does not say otherwise, ``ROS_AUTOMATIC_DISCOVERY_RANGE``
+is set to ``LOCALHOST`` and ``ROS_DOMAIN_ID`` to one picked at random from 1-9, 100, 101 (not the
+10-99 the test runs draw from, nor ``ltdm up``'s 42) before anything starts rclpy; the second
+line of the output says which. Child processes inherit both. A discovery range set to anything
+but ``LOCALHOST`` skips the ROS rows.
 
 ``--profile`` also prints the top 10 cumulative costs of one ``ltdm run`` loop under cProfile.
 """
@@ -46,6 +51,7 @@ from ltdm_msgs_py import arm
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench_*.py modules
 
 import bench_loop  # noqa: E402
+import bench_ros  # noqa: E402  (rclpy only when a ROS row runs)
 
 
 def best_per_call(fn, n: int, repeats: int = 3, setup=None) -> float:
@@ -314,6 +320,8 @@ def main(argv=None) -> None:
         help="also time `ltdm analyze` on this log (e.g. runs/study-ideal/compare/ddilc.mcap, 100 x 60 s)",
     )
     ns = p.parse_args(argv)
+    # Before anything starts rclpy: DDS on loopback, a domain of this run's own (children inherit).
+    ros_line = bench_ros.ros_env()
     n = 1000 if ns.quick else 4000
     seconds = 0.3 if ns.quick else 1.0
     link_s = 2.0 if ns.quick else 10.0
@@ -321,6 +329,10 @@ def main(argv=None) -> None:
     print(
         f"python {sys.version.split()[0]}, numpy {np.__version__}, mujoco {mujoco.__version__}; "
         f"{'quick' if ns.quick else 'full'} run",
+        flush=True,
+    )
+    print(
+        ros_line or "ROS: ROS_AUTOMATIC_DISCOVERY_RANGE is not LOCALHOST: the ROS rows will be skipped",
         flush=True,
     )
     table = Table()
@@ -336,18 +348,14 @@ def main(argv=None) -> None:
             analyze_big(table, ns.big_log)
         if ns.profile:
             print(bench_loop.profile_loop(tmp / "prof", 10, duration, 2))
-        ros_lockstep(table, 1.0 if ns.quick else 3.0, tmp)
+        if ros_line is None:
+            print("ROS lock-step: skipped (ROS_AUTOMATIC_DISCOVERY_RANGE is set, not to LOCALHOST)")
+        else:
+            ros_lockstep(table, 1.0 if ns.quick else 3.0, tmp)
 
 
 def ros_lockstep(table: Table, seconds: float, tmp: Path) -> None:
     """ROS lock-step loop periods/s vs the bare rclpy ping-pong on the same executor (bench_ros.py)."""
-    import os
-
-    if "ROS_DOMAIN_ID" not in os.environ or os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
-        print("ROS lock-step: skipped (set ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)")
-        return
-    import bench_ros
-
     for kind in ("events", "single"):
         r2 = bench_ros.measure_processes(kind, seconds, tmp)
         base2 = max(r2["ping_pong"])
