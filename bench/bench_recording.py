@@ -43,6 +43,42 @@ def step_arrays(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {name: rng.random(n) for name, n in sizes.items()}
 
 
+def write_costs(folder: Path, chunks: int = 4, repeats: int = 3) -> dict[str, float]:
+    """Seconds per ``write_step`` over ``chunks`` full 4 MB chunks, the writer thread included.
+
+    Each of ``repeats`` runs opens a fresh log (untimed), writes ``chunks`` chunks' worth of steps
+    and calls ``sync()`` (the last chunk encoded, compressed, CRC'd and written, and the file
+    flushed); the best run of each figure is kept. Returns, per step:
+
+    * ``calls``: wall time of the ``write_step`` calls alone, first to last (what the control
+      loop pays in line, the writer thread running alongside on the other core);
+    * ``to_sync``: wall time from the first step until ``sync()`` returned;
+    * ``cpu``: CPU time of the whole process over the same span (control thread + writer
+      thread: the work recording costs, wherever it runs);
+
+    and ``steps``, ``per_chunk`` (steps per chunk), ``chunks``.
+    """
+    data = step_arrays(np.random.default_rng(0))
+    best = {"calls": float("inf"), "to_sync": float("inf"), "cpu": float("inf")}
+    steps = per_chunk = 0
+    for r in range(repeats):
+        with Recorder(Path(folder) / f"write_costs_{r}.mcap", overwrite=True) as rec:
+            rec.begin_iteration(0, 0.0)
+            per_chunk = rec.step_rows()[3] + 1  # the step that fills the chunk closes it
+            steps = chunks * per_chunk
+            c0, t0 = time.process_time(), time.perf_counter()
+            for i in range(steps):
+                rec.write_step(i * 1e-3, **data)
+            t1 = time.perf_counter()
+            rec.sync()
+            t2, c2 = time.perf_counter(), time.process_time()
+            rec.end_iteration(0, steps * 1e-3)
+        best["calls"] = min(best["calls"], (t1 - t0) / steps)
+        best["to_sync"] = min(best["to_sync"], (t2 - t0) / steps)
+        best["cpu"] = min(best["cpu"], (c2 - c0) / steps)
+    return {**best, "steps": steps, "per_chunk": per_chunk, "chunks": chunks}
+
+
 def main(steps: int = 20000) -> None:
     rng = np.random.default_rng(0)
     data = step_arrays(rng)

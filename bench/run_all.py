@@ -8,7 +8,8 @@ for context only. Issue 8's targets are printed beside the ratios they apply to.
 
 Figures (baseline in brackets):
 * per 1 ms control step [``substeps`` bare ``mujoco.mj_step`` of the arm model]: plant step,
-  Hill muscle step, DDILC step, recorder ``write_step``, the whole ``ltdm run`` loop (with
+  Hill muscle step, DDILC step, the recorder over whole chunks (the ``write_step`` calls, first
+  step to ``sync()`` with the writer thread's work, CPU of both threads), the whole ``ltdm run`` loop (with
   set-up, marginal, trial cycle), and its trial cycle without compiled segments
   (``--step-by-step``);
 * real-time factors [the 1 ms control period, and the simulated time]: the loop's trial cycle,
@@ -81,10 +82,9 @@ class Table:
 # -- per control step ---------------------------------------------------------------------------
 
 
-def step_costs(table: Table, n: int, tmp: Path) -> float:
+def step_costs(table: Table, n: int, tmp: Path, rec_chunks: int) -> float:
     """Per-step figures; returns the baseline (s per control period of bare physics)."""
     from ltdm_control.build import build_controller, build_muscles, build_trajectory, control_model
-    from ltdm_control.recording import Recorder
     from ltdm_sim.plant import ArmPlant, PlantConfig
 
     substeps = PlantConfig().substeps
@@ -128,12 +128,16 @@ def step_costs(table: Table, n: int, tmp: Path) -> float:
 
     import bench_recording
 
-    parts = bench_recording.step_arrays(rng)
-    with Recorder(tmp / "rec.mcap", overwrite=True) as rec:
-        rec.begin_iteration(0, 0.0)
-        t = best_per_call(lambda i: rec.write_step(i * 1e-3, **parts), n)
-        rec.end_iteration(0, n * 1e-3)
-    table.add("Recorder.write_step (incl. chunk flush)", f"{t * 1e6:.1f} us", bs, t / base)
+    # Over whole chunks: a chunk (4 MB, ~1,850 steps) is encoded, compressed and written by the
+    # writer thread when it closes, so a span of steps without a chunk end leaves that out.
+    r = bench_recording.write_costs(tmp, chunks=rec_chunks)
+    what = f"{r['steps']} steps = {r['chunks']} chunks"
+    t = r["calls"]
+    table.add(f"Recorder.write_step calls ({what}), wall", f"{t * 1e6:.1f} us", bs, t / base)
+    t = r["to_sync"]
+    table.add("Recorder, first step to sync() (writer incl.), wall", f"{t * 1e6:.1f} us", bs, t / base)
+    t = r["cpu"]
+    table.add("Recorder, CPU of both threads per step", f"{t * 1e6:.1f} us", bs, t / base)
     return base
 
 
@@ -338,7 +342,7 @@ def main(argv=None) -> None:
     table = Table()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
-        base = step_costs(table, n, tmp)
+        base = step_costs(table, n, tmp, 4 if ns.quick else 8)
         log = loop_cost(table, base, tmp, duration, 2)
         whole_run(table, tmp, 3)  # set-up (trajectory, static baseline) ~1.5 s of ~6 s
         codec(table, seconds)
