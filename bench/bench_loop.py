@@ -11,11 +11,14 @@ control period of physics), measured in the same process.
 prints each round's ratios and their medians, for two figures of the steady state, both
 without the one-off set-up (model, trajectory, first compilation):
 
-* *marginal*: the wall time of a run of ``iterations`` trials minus that of a run of one
-  trial, per extra control step (the figure of ``run_all.py``);
-* *trial cycle*: the time between the ends of consecutive trials of one run, per control
-  step of a cycle (the trial's steps, its start and end: muscle reset, learning update,
-  recorder flush, plant reset; needs ``iterations`` >= 2).
+* *marginal*: the wall time from the first trial's end to the last's, per control step in
+  between (trials 2..N of one run: a mean over its cycles);
+* *trial cycle*: the median of the times between the ends of consecutive trials of one run,
+  per control step of a cycle (the trial's steps, its start and end: muscle reset, learning
+  update, recorder flush, plant reset); the run has ``iterations`` - 1 cycles.
+
+Both come from the trial-end timestamps of one run (``iterations`` >= 2). Each round's line
+says how many cycles its median is of; the last line gives the medians over the rounds.
 
 Each figure is also printed as a *real-time factor*: simulated time over wall time, the
 1 ms control period over the cost of a step (issue 8: at least 25x).
@@ -43,6 +46,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -119,22 +123,43 @@ def run_loop(
 
 def steady_costs(
     record_dir: str | Path, duration: float, iterations: int, record: bool = True, compiled: bool = True
-) -> tuple[float, float]:
-    """Seconds per control step of the loop's steady state: ``(marginal, trial cycle)`` (see the docs).
+) -> dict[str, float]:
+    """Seconds per control step of one run of ``iterations`` (>= 2) trials, from its trial ends.
 
-    The trial cycle is the median over the cycles of the ``iterations``-trial run (nan when < 2).
+    All from the one run (the perf_counter of each trial's end, ``on_iteration``):
+
+    * ``marginal``: wall time from the first trial's end to the last's, over the control steps
+      in between (trials 2..N with everything between trials: the set-up and the first trial,
+      with the trajectory's IK and the first compilation, are left out);
+    * ``cycle``: the median of the times between consecutive trial ends, per step of a cycle;
+    * ``per_step``: the whole run's wall time per step, set-up included;
+
+    and ``cycles`` (how many cycles the median is of), ``steps_per_cycle``, ``steps``. The
+    steps after the first trial's end are taken as ``steps`` minus that trial's ``samples``
+    (the run ends with its last trial).
     """
+    if iterations < 2:
+        raise ValueError("steady_costs needs at least 2 trials (1 cycle)")
     ends: list[float] = []
-    _, res = run_loop(
-        Path(record_dir) / "n", duration, iterations, trial_ends=ends, record=record, compiled=compiled
+    per_step, res = run_loop(
+        record_dir, duration, iterations, trial_ends=ends, record=record, compiled=compiled
     )
-    _, res1 = run_loop(Path(record_dir) / "one", duration, 1, record=record, compiled=compiled)
-    marginal = (res.wall_time - res1.wall_time) / (res.steps - res1.steps)
-    # control steps per cycle: those one more trial adds (the plant reset between trials is none)
-    per_cycle = (res.steps - res1.steps) / (iterations - 1) if iterations > 1 else 0
+    if len(ends) != iterations or len(res.summaries) != iterations:
+        raise RuntimeError(f"the loop ended {len(ends)} of {iterations} trials")
+    after_first = res.steps - int(res.summaries[0]["samples"])
+    per_cycle = after_first / (iterations - 1)
+    if after_first <= 0:
+        raise RuntimeError("no control steps after the first trial's end")
     cycles = [b - a for a, b in zip(ends, ends[1:], strict=False)]
-    cycle = statistics.median(cycles) / per_cycle if cycles and per_cycle else float("nan")
-    return marginal, cycle
+    return {
+        "marginal": (ends[-1] - ends[0]) / after_first,
+        "cycle": statistics.median(cycles) / per_cycle,
+        "per_step": per_step,
+        "cycles": len(cycles),
+        "steps_per_cycle": per_cycle,
+        "steps": res.steps,
+        "log": res.log_path,
+    }
 
 
 RUN_YAML = Path(__file__).resolve().parents[1] / "ltdm_bringup" / "ltdm_bringup" / "config" / "run.yaml"
@@ -175,29 +200,56 @@ def repeated(
     iterations: int,
     record: bool = True,
     compiled: bool = True,
-) -> None:
-    """Print ``rounds`` interleaved rounds of baseline / steady loop costs and the median ratios."""
+    step_by_step: bool = False,
+    out=print,
+) -> dict[str, Any]:
+    """``rounds`` interleaved rounds of baseline and loop; the per-round figures and their medians.
+
+    A round: the baseline (``substeps`` bare mj_step), one run of ``iterations`` trials
+    (:func:`steady_costs`), with ``step_by_step`` also one run without compiled segments, then
+    the baseline again; the quieter (smaller) baseline of the round divides the round's figures.
+    ``out`` gets one line per round and the medians (None: silent).
+
+    Returns ``rounds``: a list of dicts (``base`` s, ``marginal`` / ``cycle`` / ``per_step`` s,
+    ``slow_cycle`` s with ``step_by_step``, ``cycles``, ``steps``), and ``median``: per figure,
+    the median over the rounds of its ratio to the round's baseline (``rtf``: of the trial
+    cycle's real-time factor), and ``log``, the last round's log.
+    """
     run_loop(Path(record_dir) / "warm", 1.0, 1)  # imports, caches, compilation: not part of a figure
-    marg_r, cyc_r, rtf_r = [], [], []
+    rows: list[dict[str, Any]] = []
+    log = None
     for k in range(rounds):
         base = bare_control_step(substeps)
-        marginal, cycle = steady_costs(record_dir, duration, iterations, record, compiled)
-        base = min(base, bare_control_step(substeps))  # the quieter of the two, as run_all does
-        marg_r.append(marginal / base)
-        cyc_r.append(cycle / base)
-        rtf_r.append(arm.CONTROL_PERIOD / cycle)
-        print(
-            f"round {k}: baseline {base * 1e6:6.1f} us; marginal {marginal * 1e6:6.1f} us = "
-            f"{marginal / base:5.2f} x; trial cycle {cycle * 1e6:6.1f} us = {cycle / base:5.2f} x "
-            f"= {rtf_r[-1]:5.1f} x real time",
-            flush=True,
+        r = steady_costs(Path(record_dir) / "loop", duration, iterations, record, compiled)
+        log = r.pop("log")
+        if step_by_step:
+            slow = steady_costs(Path(record_dir) / "slow", duration, iterations, record, compiled=False)
+            r["slow_cycle"] = slow["cycle"]
+        r["base"] = min(base, bare_control_step(substeps))  # the quieter of the two
+        rows.append(r)
+        if out is not None:
+            b = r["base"]
+            slow = f"; step-by-step cycle {r['slow_cycle'] / b:5.2f} x" if step_by_step else ""
+            out(
+                f"round {k}: baseline {b * 1e6:6.1f} us; incl. set-up {r['per_step'] / b:5.2f} x; "
+                f"marginal {r['marginal'] * 1e6:6.1f} us = {r['marginal'] / b:5.2f} x; trial cycle "
+                f"{r['cycle'] * 1e6:6.1f} us = {r['cycle'] / b:5.2f} x (median of {r['cycles']} cycles) "
+                f"= {arm.CONTROL_PERIOD / r['cycle']:5.1f} x real time{slow}"
+            )
+    keys = ["per_step", "marginal", "cycle"] + (["slow_cycle"] if step_by_step else [])
+    med = {key: statistics.median(r[key] / r["base"] for r in rows) for key in keys}
+    med["rtf"] = statistics.median(arm.CONTROL_PERIOD / r["cycle"] for r in rows)
+    med["base"] = statistics.median(r["base"] for r in rows)
+    med["log"] = log
+    if out is not None:
+        best_m = min(r["marginal"] / r["base"] for r in rows)
+        best_c = min(r["cycle"] / r["base"] for r in rows)
+        out(
+            f"median of {rounds} rounds: marginal {med['marginal']:.2f} x, trial cycle {med['cycle']:.2f} x "
+            f"baseline (target <= 3); best {best_m:.2f} x, {best_c:.2f} x; trial cycle {med['rtf']:.1f} x "
+            f"real time (target >= 25), best {max(arm.CONTROL_PERIOD / r['cycle'] for r in rows):.1f} x"
         )
-    print(
-        f"median of {rounds} rounds: marginal {statistics.median(marg_r):.2f} x, "
-        f"trial cycle {statistics.median(cyc_r):.2f} x baseline (target <= 3); "
-        f"best {min(marg_r):.2f} x, {min(cyc_r):.2f} x; trial cycle {statistics.median(rtf_r):.1f} x "
-        f"real time (target >= 25), best {max(rtf_r):.1f} x"
-    )
+    return {"rounds": rows, "median": med}
 
 
 def main() -> None:

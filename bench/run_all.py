@@ -9,8 +9,9 @@ for context only. Issue 8's targets are printed beside the ratios they apply to.
 Figures (baseline in brackets):
 * per 1 ms control step [``substeps`` bare ``mujoco.mj_step`` of the arm model]: plant step,
   Hill muscle step, DDILC step, the recorder over whole chunks (the ``write_step`` calls, first
-  step to ``sync()`` with the writer thread's work, CPU of both threads), the whole ``ltdm run`` loop (with
-  set-up, marginal, trial cycle), and its trial cycle without compiled segments
+  step to ``sync()`` with the writer thread's work, CPU of both threads), the whole ``ltdm run``
+  loop (with set-up, marginal, trial cycle: medians of 3 interleaved rounds, 5 without
+  ``--quick``, of ``bench_loop.repeated``), and its trial cycle without compiled segments
   (``--step-by-step``);
 * real-time factors [the 1 ms control period, and the simulated time]: the loop's trial cycle,
   and a whole ``ltdm run`` of ``run.yaml`` (60 s trials, set-up included);
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import socket
+import statistics
 import sys
 import tempfile
 import threading
@@ -141,34 +143,50 @@ def step_costs(table: Table, n: int, tmp: Path, rec_chunks: int) -> float:
     return base
 
 
-def loop_cost(table: Table, base: float, tmp: Path, duration: float, iterations: int) -> Path:
-    """The whole ``ltdm run`` loop; returns the log it wrote (for the analyze figure)."""
+def loop_cost(table: Table, tmp: Path, duration: float, iterations: int, rounds: int) -> Path:
+    """The whole ``ltdm run`` loop, medians of interleaved rounds; returns the last round's log."""
     from ltdm_sim.plant import PlantConfig
 
-    bench_loop.run_loop(tmp / "warm", 1.0, 1)  # imports, caches: not part of the figure
-    # Re-measure the baseline right before the loop, so a load change since the step rows
-    # does not land in the ratio; keep the smaller (quieter) of the two.
-    base = min(base, bench_loop.bare_control_step(PlantConfig().substeps))
-    bs = f"{base * 1e6:.1f} us"
-    per, res = bench_loop.run_loop(tmp, duration, iterations)
-    name = f"ltdm run loop ({res.steps} steps, incl. setup)"
-    table.add(name, f"{per * 1e6:.1f} us", bs, per / base, "target <= 3")
-    # Steady state: one more trial's cost (set-up cancels), and the time between trial ends.
-    marg, cycle = bench_loop.steady_costs(tmp / "steady", duration, max(iterations, 3))
-    table.add("ltdm run loop, marginal per step", f"{marg * 1e6:.1f} us", bs, marg / base, "target <= 3")
-    table.add("ltdm run loop, trial cycle per step", f"{cycle * 1e6:.1f} us", bs, cycle / base, "target <= 3")
+    substeps = PlantConfig().substeps
+    # Each round: the baseline, one run of `iterations` trials (compiled), one without its
+    # compiled segments (--step-by-step), the baseline again; its figures over the smaller one.
+    r = bench_loop.repeated(
+        tmp / "loop",
+        substeps,
+        rounds,
+        duration,
+        iterations,
+        step_by_step=True,
+        out=lambda line: print("   ", line),
+    )
+    med = r["median"]
+    cycles = sorted({row["cycles"] for row in r["rounds"]})
+    steps = r["rounds"][-1]["steps"]
+    of = f"median of {rounds} rounds"
+    bs = f"{med['base'] * 1e6:.1f} us"
+    raw = {key: statistics.median(row[key] for row in r["rounds"]) for key in med if key in r["rounds"][0]}
+
+    def add(name, key, target=""):
+        table.add(name, f"{raw[key] * 1e6:.1f} us", bs, med[key], target)
+
+    add(f"ltdm run loop ({steps} steps, incl. setup), {of}", "per_step", "target <= 3")
+    add(f"ltdm run loop, marginal per step (trials 2..{iterations}), {of}", "marginal", "target <= 3")
+    add(
+        f"ltdm run loop, trial cycle per step ({of}, each of {'/'.join(map(str, cycles))} cycles)",
+        "cycle",
+        "target <= 3",
+    )
     period = f"{arm.CONTROL_PERIOD * 1e3:.0f} ms"
     table.add(
-        "ltdm run loop, trial cycle: real-time factor",
-        f"{arm.CONTROL_PERIOD / cycle:.1f} x",
+        f"ltdm run loop, trial cycle: real-time factor, {of}",
+        f"{med['rtf']:.1f} x",
         period,
-        cycle / arm.CONTROL_PERIOD,
+        1.0 / med["rtf"],
         "(cost ratio) target >= 25 x",
     )
     # The same loop without its compiled segments: every step the Python way.
-    _, slow = bench_loop.steady_costs(tmp / "slow", duration, max(iterations, 3), compiled=False)
-    table.add("ltdm run --step-by-step, trial cycle per step", f"{slow * 1e6:.1f} us", bs, slow / base)
-    return res.log_path
+    add(f"ltdm run --step-by-step, trial cycle per step, {of}", "slow_cycle")
+    return med["log"]
 
 
 def whole_run(table: Table, tmp: Path, iterations: int) -> None:
@@ -342,8 +360,8 @@ def main(argv=None) -> None:
     table = Table()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
-        base = step_costs(table, n, tmp, 4 if ns.quick else 8)
-        log = loop_cost(table, base, tmp, duration, 2)
+        step_costs(table, n, tmp, 4 if ns.quick else 8)
+        log = loop_cost(table, tmp, duration, 4, 3 if ns.quick else 5)
         whole_run(table, tmp, 3)  # set-up (trajectory, static baseline) ~1.5 s of ~6 s
         codec(table, seconds)
         link(table, link_s)
