@@ -17,9 +17,12 @@ Figures (baseline in brackets):
   and a whole ``ltdm run`` of ``run.yaml`` (60 s trials, set-up included);
 * driver codec encode+decode per second [bare ``struct`` pack/unpack of the same bytes];
 * link round trip p50/p99 at 1 kHz, hub emulator on the real plant [bare UDP echo on loopback];
-* ``ltdm analyze`` messages per second [the independent ``mcap`` reader iterating the same log],
-  and the extrapolated time for a 100-iteration x 60 s log; with ``--big-log`` the measured
-  wall time and peak memory of ``analyze`` on a real log of that size [the 60 s target];
+* ``ltdm analyze`` messages per second on the loop's log [the independent ``mcap`` reader
+  iterating the same log]; the time for a 100-iteration x 60 s log [the 60 s target],
+  extrapolated from two real ``run.yaml`` logs of 60 s trials (the whole run's 2 trials, 3
+  without ``--quick``, and one of 1 trial), each analysed in a fresh process: a fixed cost plus
+  a cost per trial through the two; with ``--big-log`` the measured wall time and peak memory
+  of ``analyze`` on a real log of that size [the 60 s target];
 * ROS lock-step loop periods/s, sim_node + controller_node in ``ltdm up sim``'s composition
   (7 publishes, 5 takes per period) [a bare rclpy ping-pong, 2 publishes and 2 takes per round
   trip, same executor], on the EventsExecutor and the SingleThreadedExecutor (bench_ros.py);
@@ -78,7 +81,7 @@ class Table:
 
     def add(self, name: str, raw: str, base: str, ratio: float, target: str = "") -> None:
         self.rows.append((name, raw, base, ratio, target))
-        print(f"{name:44s} {raw:>18s}  vs {base:>18s}  ratio {ratio:8.2f}  {target}", flush=True)
+        print(f"{name:72s} {raw:>18s}  vs {base:>18s}  ratio {ratio:8.2f}  {target}", flush=True)
 
 
 # -- per control step ---------------------------------------------------------------------------
@@ -189,8 +192,8 @@ def loop_cost(table: Table, tmp: Path, duration: float, iterations: int, rounds:
     return med["log"]
 
 
-def whole_run(table: Table, tmp: Path, iterations: int) -> None:
-    """A whole ``ltdm run`` of run.yaml (60 s trials, set-up included): its real-time factor."""
+def whole_run(table: Table, tmp: Path, iterations: int) -> Path:
+    """A whole ``ltdm run`` of run.yaml (60 s trials, set-up included): its real-time factor; its log."""
     wall, sim, res = bench_loop.whole_run(tmp / "whole", iterations)
     table.add(
         f"ltdm run of run.yaml, {iterations} x 60 s incl. set-up: real-time factor",
@@ -199,6 +202,7 @@ def whole_run(table: Table, tmp: Path, iterations: int) -> None:
         wall / sim,
         "(cost ratio) target >= 25 x",
     )
+    return res.log_path
 
 
 # -- driver link ---------------------------------------------------------------------------------
@@ -278,7 +282,6 @@ def link(table: Table, seconds: float) -> None:
 
 def analyze_rate(table: Table, log: Path) -> None:
     from ltdm_control.analysis import analyze
-    from ltdm_control.recording import STEP_TOPICS
     from mcap.reader import make_reader
 
     def bare():
@@ -297,19 +300,14 @@ def analyze_rate(table: Table, log: Path) -> None:
         n_ours = rep.runs[0].log.message_count
     r_ours, r_bare = n_ours / t_ours, n_bare / t_bare
     table.add(
-        f"ltdm analyze ({n_ours} messages)", f"{r_ours:,.0f} msg/s", f"{r_bare:,.0f} msg/s", r_bare / r_ours,
-        "(cost ratio)",
+        f"ltdm analyze ({n_ours} messages, in process)", f"{r_ours:,.0f} msg/s", f"{r_bare:,.0f} msg/s",
+        r_bare / r_ours, "(cost ratio)",
     )  # fmt: skip
-    worst = 100 * 60 * 1000 * len(STEP_TOPICS)
-    print(
-        f"    extrapolated: 100 iterations x 60 s at 1 kHz = {worst:.2e} messages -> {worst / r_ours:.1f} s "
-        f"(target <= 60 s; linear extrapolation from a {n_ours}-message log, memory permitting)",
-        flush=True,
-    )
 
 
-def analyze_big(table: Table, log: Path) -> None:
-    """Wall time and peak memory of ``analyze`` on a real (e.g. 100 x 60 s) log, in a fresh process."""
+def analyze_fresh(log: Path) -> dict:
+    """``analyze(log)`` in a fresh process: ``s`` (wall of the call), ``rss`` (peak, bytes),
+    ``n`` (messages), ``k`` (trials)."""
     import json
     import subprocess
 
@@ -323,7 +321,50 @@ def analyze_big(table: Table, log: Path) -> None:
     )
     cmd = [sys.executable, "-P", "-c", code, str(log)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def analyze_extrapolated(table: Table, logs: dict[int, Path], repeats: int, trials: int = 100) -> None:
+    """``analyze`` of a ``trials`` x 60 s log, fitted on two real logs of 60 s trials.
+
+    ``logs`` maps a trial count to a log of that many 60 s trials (two sizes). Each is analysed
+    in a fresh process (best of ``repeats``); the fit is a fixed cost plus a cost per trial,
+    through the two points, extrapolated to ``trials`` trials (peak memory the same way).
+    """
+    (k1, log1), (k2, log2) = sorted(logs.items())
+    pts = {}
+    for k, log in ((k1, log1), (k2, log2)):
+        runs = [analyze_fresh(log) for _ in range(repeats)]
+        best = min(runs, key=lambda r: r["s"])
+        if best["k"] != k:
+            raise RuntimeError(f"{log}: analyze found {best['k']} trials, expected {k}")
+        pts[k] = {**best, "rss": min(r["rss"] for r in runs), "size": log.stat().st_size}
+    per_trial = (pts[k2]["s"] - pts[k1]["s"]) / (k2 - k1)
+    fixed = pts[k1]["s"] - k1 * per_trial
+    total = fixed + trials * per_trial
+    rss_per = (pts[k2]["rss"] - pts[k1]["rss"]) / (k2 - k1)
+    rss = pts[k1]["rss"] + (trials - k1) * rss_per
+    table.add(
+        f"ltdm analyze, {trials} x 60 s log, extrapolated from {k1} and {k2} x 60 s",
+        f"{total:.1f} s", "60 s", total / 60.0, "<= 1 (<= 60 s)",
+    )  # fmt: skip
+    for k, pt in pts.items():
+        print(
+            f"    {k} x 60 s: {pt['n']:,} messages, {pt['size'] / 1e6:.0f} MB: analyze {pt['s']:.2f} s "
+            f"({pt['n'] / pt['s']:,.0f} msg/s), peak RSS {pt['rss'] / 1e6:,.0f} MB "
+            f"(fresh process, best of {repeats})",
+            flush=True,
+        )
+    print(
+        f"    fit through the two: {fixed:.2f} s fixed + {per_trial:.2f} s per 60 s trial -> {trials} trials "
+        f"{total:.1f} s; peak RSS fitted the same way ~{rss / 1e6:,.0f} MB (--big-log: a real one)",
+        flush=True,
+    )
+
+
+def analyze_big(table: Table, log: Path) -> None:
+    """Wall time and peak memory of ``analyze`` on a real (e.g. 100 x 60 s) log, in a fresh process."""
+    r = analyze_fresh(log)
     size = log.stat().st_size
     table.add(
         f"ltdm analyze of {log.name}: {r['k']} trials, {r['n']:.2e} messages, {size / 1e9:.1f} GB",
@@ -362,10 +403,14 @@ def main(argv=None) -> None:
         tmp = Path(tmp_s)
         step_costs(table, n, tmp, 4 if ns.quick else 8)
         log = loop_cost(table, tmp, duration, 4, 3 if ns.quick else 5)
-        whole_run(table, tmp, 3)  # set-up (trajectory, static baseline) ~1.5 s of ~6 s
+        k_whole = 2 if ns.quick else 3
+        whole_log = whole_run(table, tmp, k_whole)
         codec(table, seconds)
         link(table, link_s)
         analyze_rate(table, log)
+        # A second log of 60 s trials (one), for the fit of analyze's fixed and per-trial costs.
+        one_log = bench_loop.whole_run(tmp / "whole1", 1)[2].log_path
+        analyze_extrapolated(table, {1: one_log, k_whole: whole_log}, 1 if ns.quick else 2)
         if ns.big_log is not None:
             analyze_big(table, ns.big_log)
         if ns.profile:
