@@ -247,3 +247,40 @@ def test_fixed_point_xi_has_the_predicted_block_ahead_of_the_pd_start():
     # a state of the other reading does not fit
     with pytest.raises(ControlError, match="causality"):
         fixed.load_state_dict(lag.state_dict())
+
+
+# --- item 2: the normalised Xi step, opt-in ------------------------------------------------------
+
+
+def test_xi_step_size_matches_hand_computation():
+    from ltdm_control.ddilc import xi_step_size
+
+    phi = np.array([[-2e-3, 1e-5], [0.0, -1e-3]])
+    reg = np.array([1e-6, -2e-6, 3e-6, 0.0])
+    assert xi_step_size(1e-3, 0.0, 1e-18, phi, reg) == 1e-3  # the default: eq. 20's eta
+    pp = 4e-6 + 1e-10 + 1e-6
+    rr = 1e-12 + 4e-12 + 9e-12
+    assert xi_step_size(1e-3, 0.1, 1e-18, phi, reg) == pytest.approx(0.1 / (1e-18 + pp * rr), rel=1e-12)
+    assert xi_step_size(1e-3, 0.1, 1e-18, phi, np.zeros(4)) == pytest.approx(1e17)  # eps bounds it
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_the_normalised_step_moves_xi_where_the_default_eta_cannot(backend):
+    """A 15-output plant at the arm's scales (Phi ~ 1e-3, r ~ 1e-6 m per sample): eq. 20's step
+    eta = 1e-3 is ~1e-14 against entries of ~6e3, below their float64 spacing (9e-13)."""
+    n = 400
+    t = np.arange(n) * DT
+    yd = 0.3 + 0.002 * np.sin(2 * np.pi * t)[:, None] * np.linspace(-1, 1, M)
+
+    def moved(params):
+        core = _core(backend, params)
+        core.begin_trial(yd)
+        y = yd[0] + 1e-3
+        for i in range(n):
+            u = core.step(i, y)
+            y = y + 1e-4 * (yd[i] - y) - 2e-6 * (u - 0.3)  # a sluggish plant, dy/du < 0
+        nz = core.xi_init != 0
+        return np.abs(core.xi[nz] / core.xi_init[nz] - 1.0).max()
+
+    assert moved({}) < 1e-12
+    assert moved({"xi_eta_n": 1e-3}) > 1e-3

@@ -204,6 +204,7 @@ def _run_ddilc(params, backend, trials=3, n=1200):
         {"causality": "fixed_point", "phi_increment": "feedback", "memory": "restart"},
         {"window": 3, "xi_random": 0.2, "absorb_feedback": False, "kd": 0.0},
         {"phi_c2": 1e-3, "phi_a": 1.5, "u_floor": 0.1},  # Phi resets and saturation fire
+        {"xi_eta_n": 0.05, "xi_off_bound": 2.0},  # the normalised Xi step: Xi moves
     ],
 )
 def test_ddilc_kernel_matches_numpy_reference(params):
@@ -221,6 +222,23 @@ def test_ddilc_kernel_matches_numpy_reference(params):
         assert ref_stats[0]["phi_resets"] > 0 and ref_stats[0]["saturated_fraction"] > 0
     else:  # a realistic run: it learns
         assert ref_stats[-1]["y_error_mean_mm"] < 0.8 * ref_stats[0]["y_error_mean_mm"], ref_stats
+
+
+def test_ddilc_kernel_matches_numpy_with_a_learned_predicted_block():
+    """fixed_point with the normalised Xi step: the predicted block Xi_1 learns (xi_off_bound > 0).
+
+    The fixed-point solve with a nonzero Xi_1 amplifies the rounding of the backends' sums
+    (their orders differ): after 3 trials Phi and Xi agree to ~1e-9 relative, u to ~1e-10.
+    """
+    params = {"causality": "fixed_point", "xi_eta_n": 0.05, "xi_off_bound": 2.0}
+    ref_u, ref_stats, ref = _run_ddilc(params, "numpy")
+    fast_u, _, fast = _run_ddilc(params, "numba")
+    np.testing.assert_allclose(fast_u, ref_u, rtol=1e-8, atol=1e-9)
+    for name in ("phi", "xi", "u_f"):
+        a, b = getattr(ref, name), getattr(fast, name)
+        np.testing.assert_allclose(b, a, rtol=1e-7, atol=1e-8 * np.abs(a).max(), err_msg=name)
+    assert np.abs(ref.xi[:, :N]).max() > 0.1  # the predicted block did learn
+    assert ref_stats[-1]["y_error_mean_mm"] < 0.8 * ref_stats[0]["y_error_mean_mm"], ref_stats
 
 
 def test_ddilc_kernel_bad_steps_raise():

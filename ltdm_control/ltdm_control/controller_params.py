@@ -75,6 +75,23 @@ DDILC_PARAMS = ParamSet(
             Param("eta", "double", 1.0e-3, "eta: step of Xi's gradient update (eq. 20)", 0.0, 1.0e12),
             Param("lam", "double", 1.0e-3, "lambda: weight of the input increment in Q (eq. 18)", 0.0, 1.0e6),
             Param(
+                "xi_eta_n",
+                "double",
+                0.0,
+                "normalised step of Xi's update (1): > 0 replaces eta by xi_eta_n / (xi_eps + "
+                "|Phi|_F^2 |r|^2), scale-free (docs/science.md); 0 = eq. 20's fixed eta",
+                0.0,
+                2.0,
+            ),
+            Param(
+                "xi_eps",
+                "double",
+                1.0e-18,
+                "regulariser of the normalised step (m^4 per unit excitation^2)",
+                1.0e-30,
+                1.0,
+            ),
+            Param(
                 "phi0",
                 "double",
                 -1.0e-3,

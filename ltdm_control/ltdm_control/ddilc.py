@@ -65,6 +65,12 @@ How this module reads the points where the paper's notation slips
   nonzero stay within [1/r, r] times their start (same sign), entries that
   start at zero within +-``xi_off_bound``. Xi's start may be perturbed at
   random (Table 1 "randomly initialise"; ``xi_random``, seeded).
+  At the arm's scales and the default eta the step is ~1e-14 against entries
+  of ~6e3, below their float64 spacing: Xi does not move, and the default law
+  is a fixed incremental PD (docs/science.md, "What the default DDILC law
+  is"). ``xi_eta_n > 0`` replaces eta by the scale-free normalised step
+  ``xi_eta_n / (xi_eps + |Phi|_F^2 |r|^2)`` (:func:`xi_step_size`); an
+  option for experiments: on the arm every setting that moves Xi tracks worse.
 * Feed-forward (eq. 25): ``u_f(t,k) = u_f(t,k-1) + beta e(t+1,k-1)`` assumes
   u(t) shows in y(t+1). At 1 kHz the arm answers through activation
   dynamics (10/40 ms) and second-order mechanics, tens of ms later, so the
@@ -230,6 +236,25 @@ def xi_update(
         The new gains (a new array).
     """
     return xi + np.outer(eta * (phi.T @ e) - (eta * lam) * (xi @ reg), reg)
+
+
+def xi_step_size(eta: float, eta_n: float, eps: float, phi: np.ndarray, reg: np.ndarray) -> float:
+    """The step of :func:`xi_update`: ``eta`` (eq. 20), or with ``eta_n > 0`` the normalised step
+    ``eta_n / (eps + |Phi|_F^2 |r|^2)`` (``ddilc.xi_eta_n``, ``ddilc.xi_eps``).
+
+    The normalised step is the projection (NLMS) form of eq. 22 applied to Xi: the change it
+    makes predicts an output change Phi dXi r of about eta_n e / m (for a Phi near a multiple
+    of I), whatever the scales of Phi and r. eq. 20's fixed eta is not scale-free: with
+    Phi ~ 1e-3 m, e ~ 1e-3 m and r ~ 1e-6 m per sample its step is ~1e-12 eta, against a Xi of
+    ~6e3 (docs/science.md).
+
+    Args:
+        eta: eq. 20's step. eta_n: normalised step (1), 0 = use ``eta``.
+        eps: regulariser (m^4 per unit excitation^2) > 0. phi: (m, m). reg: the regressor r.
+    """
+    if eta_n > 0.0:
+        return eta_n / (eps + float(np.sum(phi * phi)) * float(reg @ reg))
+    return eta
 
 
 def fixed_point_increment(
@@ -438,10 +463,13 @@ class DdilcCore:
         #: The implementation that runs: "numba" (compiled kernel) or "numpy" (reference).
         self.backend = "numba" if compiled else "numpy"
         K = kernels
-        prm = np.empty(8)
-        prm[[K.DP_RHO, K.DP_MU, K.DP_C1, K.DP_C2, K.DP_A, K.DP_ETA, K.DP_LAM, K.DP_FLOOR]] = [
-            p[k] for k in ("rho", "mu", "phi_c1", "phi_c2", "phi_a", "eta", "lam", "u_floor")
-        ]
+        prm = np.empty(K.DP_SIZE)
+        for slot, name in (
+            (K.DP_RHO, "rho"), (K.DP_MU, "mu"), (K.DP_C1, "phi_c1"), (K.DP_C2, "phi_c2"),
+            (K.DP_A, "phi_a"), (K.DP_ETA, "eta"), (K.DP_LAM, "lam"), (K.DP_FLOOR, "u_floor"),
+            (K.DP_ETA_N, "xi_eta_n"), (K.DP_XI_EPS, "xi_eps"),
+        ):  # fmt: skip
+            prm[slot] = p[name]
         self._k_prm = prm
 
     def _initial_xi(self):
@@ -640,8 +668,9 @@ class DdilcCore:
             hist[:m] = de
             # Step 4: Xi by eq. 20, for the decision whose outcome e(t) we now see.
             reg_used = hist if self._fixed else self._reg
+            eta = xi_step_size(p["eta"], p["xi_eta_n"], p["xi_eps"], self.phi, reg_used)
             self.xi = np.clip(
-                xi_update(self.xi, self.phi, e, reg_used, p["eta"], p["lam"]), self.xi_lo, self.xi_hi
+                xi_update(self.xi, self.phi, e, reg_used, eta, p["lam"]), self.xi_lo, self.xi_hi
             )
             # Step 2: the feedback increment (eq. 26, 28).
             if self._fixed:

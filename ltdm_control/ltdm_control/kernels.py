@@ -295,7 +295,8 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
 # ------------------------------------------------------------------------------------------------
 
 #: Entries of the parameter vector of :func:`ddilc_step`.
-DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR = range(8)
+DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR, DP_ETA_N, DP_XI_EPS = range(10)
+DP_SIZE = 10
 #: Rows of the state array (DS_ROWS, m) of :func:`ddilc_step`: the state carried from step to
 #: step, then the step's work rows (e, u_b, Phi's residual, Xi's gradient, du_b; no allocations).
 DS_E_PREV, DS_Y_PREV, DS_U_PREV, DS_DU, DS_UB, DS_DUB, _DW_E, _DW_UB, _DW_RESID, _DW_G, _DW_DUB = range(11)
@@ -388,6 +389,16 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
         rv = hist if fixed else reg
         ncol = m * le
         g = st[_DW_G]
+        eta_n = prm[DP_ETA_N]
+        if eta_n > 0.0:  # the normalised step eta_n / (eps + |Phi|_F^2 |r|^2), as xi_step_size
+            pp = 0.0
+            for r in range(m):
+                for c in range(m):
+                    pp += phi[r, c] * phi[r, c]
+            rr = 0.0
+            for c in range(ncol):
+                rr += rv[c] * rv[c]
+            eta = eta_n / (prm[DP_XI_EPS] + pp * rr)
         el = eta * lam
         for r in range(m):
             pe = 0.0
