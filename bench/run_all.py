@@ -81,7 +81,7 @@ class Table:
 
     def add(self, name: str, raw: str, base: str, ratio: float, target: str = "") -> None:
         self.rows.append((name, raw, base, ratio, target))
-        print(f"{name:72s} {raw:>18s}  vs {base:>18s}  ratio {ratio:8.2f}  {target}", flush=True)
+        print(f"{name:76s} {raw:>18s}  vs {base:>18s}  ratio {ratio:8.2f}  {target}", flush=True)
 
 
 # -- per control step ---------------------------------------------------------------------------
@@ -375,7 +375,12 @@ def analyze_big(table: Table, log: Path) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="fewer steps and shorter runs (about 30 s)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer steps and shorter runs (1 min 19 s against the full run's 2 min 20 s, measured "
+        "on the 2-core VM at load average 1.1-2.0; a busier machine takes longer)",
+    )
     p.add_argument("--profile", action="store_true", help="profile one ltdm run loop (top 10 cumulative)")
     p.add_argument(
         "--big-log",
