@@ -129,7 +129,8 @@ def main(steps: int = 20000) -> None:
     worst = 100 * 60 * 1000 * len(STEP_TOPICS)
     print(
         f"implied read time for 100 x 60 s at 1 kHz ({worst:.1e} messages): {worst / rate:.1f} s "
-        "(memory permitting)"
+        f"(linear from this {n_msgs:,}-message log, its per-file costs scaled along; run_all.py fits "
+        "two real 60 s-trial logs instead)"
     )
 
 
