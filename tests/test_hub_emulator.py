@@ -153,6 +153,12 @@ def test_config_and_fault_validation():
         HubConfig(rate_hz=0.0)
     with pytest.raises(HubError, match="command_timeout_s"):
         HubConfig(command_timeout_s=-1)
+    # a watchdog no longer than a period fires between any two commands: at 20 Hz the old fixed
+    # 50 ms default did, and the driver faulted ("the hub does not apply the driver's commands")
+    with pytest.raises(HubError, match=r"command_timeout_s=0.05: .*one period.*0.05, 10\] s at 20 Hz"):
+        HubConfig(rate_hz=20.0, command_timeout_s=0.05)
+    assert HubConfig(rate_hz=20.0).command_timeout_s == pytest.approx(0.125)
+    assert HubConfig().command_timeout_s == 0.05  # 1 kHz: unchanged
     with pytest.raises(HubError, match="hub_id"):
         HubConfig(hub_id="x" * 40)
     with pytest.raises(HubError, match="q0"):

@@ -79,7 +79,9 @@ class HubConfig:
         port: UDP port to bind (0: an ephemeral port; see ``HubEmulator.address``).
         rate_hz: hub cycle rate (Hz), in [MIN_RATE_HZ, MAX_RATE_HZ]: one plant step and one
             feedback per cycle.
-        command_timeout_s: no accepted command for this long (s) -> pretension.
+        command_timeout_s: no accepted command for this long (s) -> pretension; more than one
+            period (a shorter watchdog fires between any two commands). None (the default):
+            50 ms, or 2.5 periods at rates below 50 Hz.
         hub_id: identity sent in HELLO_ACK (ASCII, <= 16 bytes).
         firmware: firmware number sent in HELLO_ACK.
         seed: seed of the fault-injection random stream.
@@ -90,7 +92,7 @@ class HubConfig:
     host: str = "127.0.0.1"
     port: int = 0
     rate_hz: float = arm.CONTROL_RATE
-    command_timeout_s: float = 0.05
+    command_timeout_s: float | None = None
     hub_id: str = "ltdm-hub-emu"
     firmware: int = 1
     seed: int = 0
@@ -103,8 +105,14 @@ class HubConfig:
                 f"rate_hz={self.rate_hz}: must be within [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz "
                 f"(one plant step per cycle, and the plant's period is at most {1 / MIN_RATE_HZ:g} s)"
             )
-        if not 0.0 < self.command_timeout_s <= 10.0:
-            raise HubError(f"command_timeout_s={self.command_timeout_s}: must be within (0, 10] s")
+        if self.command_timeout_s is None:
+            object.__setattr__(self, "command_timeout_s", max(0.05, 2.5 / self.rate_hz))
+        if not 1.0 / self.rate_hz < self.command_timeout_s <= 10.0:
+            raise HubError(
+                f"command_timeout_s={self.command_timeout_s}: must be within (one period, 10] s = "
+                f"({1.0 / self.rate_hz:g}, 10] s at {self.rate_hz:g} Hz (a shorter watchdog fires "
+                "between any two commands)"
+            )
         if not 0 <= self.port <= 65535:
             raise HubError(f"port={self.port}: not a UDP port")
         try:
@@ -627,10 +635,17 @@ class AnswerProbe:
         """Answer delays (s), shape (n,): for each feedback that left after ``since``
         (``time.monotonic``) and was answered, the first answering command's arrival at the hub
         minus the feedback's departure. Feedbacks not (yet) answered are left out."""
+        return self.answers(hub, since)[:, 2]
+
+    def answers(self, hub: HubEmulator, since: float = -math.inf) -> np.ndarray:
+        """:meth:`delays` with their feedbacks, shape (n, 3): the feedback's departure
+        (``time.monotonic``, s), its hub time (s) and the answer's delay (s)."""
         left: dict[int, list[float]] = {}
+        hub_time: dict[float, float] = {}
         for t, hub_ns in list(hub.sent_feedback):
             if t >= since:
                 left.setdefault(self._code(hub_ns * 1e-9), []).append(t)
+                hub_time[t] = hub_ns * 1e-9
         out = []
         answered = set()
         for rc in list(hub.received):
@@ -644,8 +659,8 @@ class AnswerProbe:
             if not sent or (code, sent[-1]) in answered:
                 continue  # a repeat of an answered state (a cycle without a new feedback)
             answered.add((code, sent[-1]))
-            out.append(rc.t - sent[-1])
-        return np.array(out)
+            out.append((sent[-1], hub_time[sent[-1]], rc.t - sent[-1]))
+        return np.array(out, dtype=float).reshape(-1, 3)
 
 
 def emulator_plant(rate_hz: float, effects: str = "none", seed: int = 0) -> Any:
@@ -672,7 +687,12 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
     p.add_argument("--port", type=int, default=0, help="UDP port (0: ephemeral, printed)")
     p.add_argument("--rate", type=float, default=arm.CONTROL_RATE, help="cycle rate (Hz)")
-    p.add_argument("--command-timeout", type=float, default=0.05, help="command timeout (s)")
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=None,
+        help="command timeout (s; default 0.05, or 2.5 periods below 50 Hz)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of fault injection")
     p.add_argument("--drop", type=float, default=0.0, help="probability of dropping a feedback datagram")
     p.add_argument(
