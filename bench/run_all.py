@@ -58,19 +58,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench_*.
 
 import bench_loop  # noqa: E402
 import bench_ros  # noqa: E402  (rclpy only when a ROS row runs)
+from bench_control import best_per_call as _best  # noqa: E402
 
 
 def best_per_call(fn, n: int, repeats: int = 3, setup=None) -> float:
-    """Seconds per call of ``fn(i)`` for i in range(n), best of ``repeats`` (``setup()`` before each)."""
-    best = float("inf")
-    for _ in range(repeats):
-        if setup is not None:
-            setup()
-        t0 = time.perf_counter()
-        for i in range(n):
-            fn(i)
-        best = min(best, time.perf_counter() - t0)
-    return best / n
+    """Seconds per call of ``fn(i)``, i < n: bench_control's warm-up, then the best of ``repeats``."""
+    return _best(fn, n, repeats, setup)
 
 
 class Table:
