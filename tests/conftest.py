@@ -75,3 +75,15 @@ def assert_clean_exit(proc, err: str, status: int = 0) -> None:
     """``proc`` ended with ``status`` and no traceback in its stderr text ``err``."""
     assert proc.returncode == status, err[-2000:]
     assert "Traceback" not in err, err[-3000:]
+
+
+def start_first_trial(session, plant, q_start):
+    """Start ``session``'s first trial on ``plant`` as ``return_mode = reset`` does: a measurement
+    at ``q_start`` (7,) rad, the plant reset to the session's start posture, ``reset_done``.
+    Returns the trial's first measurement."""
+    m = plant.reset(q_start)
+    session.start()
+    session.on_measurement(m)
+    m = plant.reset(session.q0, keep_time=True)
+    session.reset_done()
+    return m

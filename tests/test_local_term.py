@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import start_first_trial
 from ltdm_msgs_py.errors import ConversionError
 
 from ltdm_msgs_py import arm, command, convert
@@ -258,11 +259,7 @@ def test_the_sessions_sustained_tension_is_the_command_without_the_one_period_le
         values = {"experiment.iterations": 1, "experiment.return_mode": "reset", **comp}
         s = build_session(values, model=model, trajectory=traj)
         plant = ArmPlant(PlantConfig(effects=EffectsConfig(force_lag_tau=0.005)))
-        m = plant.reset(traj.q[0])
-        s.start()
-        s.on_measurement(m)
-        m = plant.reset(s.q0, keep_time=True)
-        s.reset_done()
+        m = start_first_trial(s, plant, traj.q[0])
         diffs = []
         for _ in range(300):  # the trial: the arm moves, the wanted tensions change
             f = s.on_measurement(m)

@@ -4,6 +4,7 @@ import copy
 
 import numpy as np
 import pytest
+from conftest import start_first_trial
 from test_closed_loop import sine_trajectory
 
 from ltdm_msgs_py import arm
@@ -359,11 +360,7 @@ def test_a_trial_whose_measurements_stop_is_lost_and_repeated_not_learned_from(w
         on_event=lambda k, p: events.append((k, p)),
     )
     plant = ArmPlant(PlantConfig())
-    m = plant.reset(traj.q[0])
-    s.start()
-    s.on_measurement(m)
-    m = plant.reset(s.q0, keep_time=True)
-    s.reset_done()
+    m = start_first_trial(s, plant, traj.q[0])
     for _ in range(200):
         m = plant.step(s.on_measurement(m))
     assert s.phase == "running" and s.k == 0

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import start_first_trial
 
 from ltdm_msgs_py import arm
 
@@ -283,11 +284,7 @@ def test_a_late_measurement_catches_the_muscles_up_over_the_whole_gap_along_the_
         {"experiment.iterations": 2, "experiment.return_mode": "reset"}, model=model, trajectory=traj
     )
     plant = ArmPlant(PlantConfig())
-    m = plant.reset(traj.q[0])
-    s.start()
-    s.on_measurement(m)
-    m = plant.reset(s.q0, keep_time=True)
-    s.reset_done()
+    m = start_first_trial(s, plant, traj.q[0])
     stepped = []
     step = s.muscles.step
 
