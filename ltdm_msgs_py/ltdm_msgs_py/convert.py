@@ -576,6 +576,10 @@ class ClockWriter:
 # --------------------------------------------------------------------------- fast CDR
 
 
+#: A builtin_interfaces/Time in CDR: int32 sec, uint32 nanosec.
+_STAMP = struct.Struct("<iI")
+
+
 class _CdrBuilder:
     """Little-endian CDR (XCDR1 plain, as ROS 2 uses) with alignment bookkeeping."""
 
@@ -725,13 +729,21 @@ class FixedLayout:
         Args:
             stamp_ns: header stamp (int ns; ignored when the type has no header).
             blocks: one array per float block, shapes (n,) in the order of ``blocks``
-                (no size or NaN checks here: this is the recorder's hot path).
+                (no size or NaN checks here: this is the recorder's hot path); none when
+                the layout has no float block (:meth:`clock`, a JointState without names).
+
+        Raises:
+            ConversionError: ``stamp_ns`` does not fit builtin_interfaces/Time (int32 seconds).
         """
         buf = bytearray(self.template)
         if self.stamp_offset is not None:
-            sec, nsec = divmod(stamp_ns, _NS)
-            struct.pack_into("<iI", buf, self.stamp_offset, sec, nsec)
-        if self._contig:
+            sec, nsec = divmod(int(stamp_ns), _NS)
+            if not -(2**31) <= sec < 2**31:  # as _set_stamp and CdrWriter.fill: not a struct.error
+                raise ConversionError(f"time {stamp_ns} ns does not fit builtin_interfaces/Time")
+            _STAMP.pack_into(buf, self.stamp_offset, sec, nsec)
+        if not self.blocks:  # a Clock, a JointState without names: the stamp is all there is
+            pass
+        elif self._contig:
             flat = (
                 np.concatenate([np.asarray(x, dtype="<f8").ravel() for x in blocks])
                 if len(blocks) > 1
@@ -902,9 +914,6 @@ class CdrWriter:
                 raise ConversionError(f"time {args[0]} ns does not fit builtin_interfaces/Time")
             _STAMP.pack_into(self._buf, self._stamp_offset, sec, nsec)
         return bytes(self._buf)
-
-
-_STAMP = struct.Struct("<iI")
 
 
 #: Trailing bytes a serialized message may carry beyond its layout's size, exclusive.
