@@ -489,3 +489,67 @@ def test_a_replay_of_an_iteration_with_missing_activations_says_where(run_log, t
     tr.activation[:5] = np.nan
     with pytest.raises(Exception, match="iteration 1 has no activation for 5 of its 1001 samples"):
         replay(run_log, 1, loaded=lg, out=str(tmp_path / "never.mcap"))
+
+
+_NO_ROS = (
+    "import sys, importlib.abc\n"
+    "class NoRos(importlib.abc.MetaPathFinder):\n"
+    "    def find_spec(self, name, path, target=None):\n"
+    "        if name.split('.')[0] in ('rclpy', 'rcl_interfaces', 'launch', 'launch_ros'):\n"
+    "            raise ImportError('no ROS here: ' + name)\n"
+    "sys.meta_path.insert(0, NoRos())\n"
+    "from ltdm_bringup.cli import main\n"
+    "sys.exit(main(['params']))\n"
+)
+
+
+def test_params_lists_the_experiment_and_every_nodes_own_parameters():
+    """`ltdm params` (without rclpy, as on a machine with no ROS): first the experiment's
+    parameters exactly as before, then a group per node under the names its parameter file
+    takes: the controller node's own (autostart, ee_source, record.payload, ...), the sim
+    node's (no ``sim.`` prefix) and the driver node's, each line with type, range, read-only,
+    default and meaning."""
+    from ltdm_bringup.cli import _param_line
+    from ltdm_bringup.runner import RECORD_PARAMS
+    from ltdm_control.build import CONTROL_PARAMS
+    from ltdm_control.controller_node import NODE_PARAMS
+    from ltdm_driver.params import DRIVER_PARAMS
+    from ltdm_sim.sim_node import SIM_PARAMS
+
+    r = subprocess.run([sys.executable, "-P", "-c", _NO_ROS], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stderr == "", r.stderr[-2000:]
+    groups: dict[str, list[str]] = {}
+    heading = None
+    for line in r.stdout.splitlines():
+        if line.startswith("# "):
+            heading = line.split(" (")[0][2:]
+            groups[heading] = []
+        else:
+            groups[heading].append(line)
+    assert list(groups) == [
+        "the experiment: ltdm run, sweep, replay",
+        "controller_node",
+        "sim_node",
+        "driver_node",
+    ]
+    experiment = [
+        *(_param_line("", p) for p in CONTROL_PARAMS),
+        *(_param_line("sim.", p) for p in SIM_PARAMS),
+        *(_param_line("", p) for p in RECORD_PARAMS),
+    ]
+    assert groups["the experiment: ltdm run, sweep, replay"] == experiment
+    assert groups["controller_node"] == [_param_line("", p) for p in NODE_PARAMS]
+    assert groups["sim_node"] == [_param_line("", p) for p in SIM_PARAMS]
+    assert groups["driver_node"] == [_param_line("", p) for p in DRIVER_PARAMS]
+    ctl = "\n".join(groups["controller_node"])
+    for needle in (
+        "autostart (bool (read-only)) = False: start the experiment",
+        "ee_source (string {topic|sensor|model} (read-only)) = 'topic': ",
+        "record.payload (double [0.0, 10.0]) = 0.0: mass at the hand",
+        "measurement_timeout (double [0.001, 10.0]) = 0.2: ",
+    ):
+        assert needle in ctl, needle
+    assert "hub_port (int [1, 65535] (read-only)) = 47100: UDP port of the hub" in groups["driver_node"]
+    assert "substeps (int [1, 100] (read-only)) = 2: physics steps per control period" in groups["sim_node"]
+    # the first lines are what `ltdm params` printed before the node groups came
+    assert experiment[0] == "experiment.controller (string {ddilc|cmc|pid|pilc}) = 'ddilc': controller to run"

@@ -5,7 +5,8 @@
     ltdm analyze  FILE... [--plots DIR]
     ltdm replay   FILE --iteration K [--payload KG | --load-fraction F] [--out FILE]
     ltdm up       sim|arm [--set key=value ...]
-    ltdm params   (every parameter: name, type, default, range, description)
+    ltdm params   (every parameter, the experiment's then each node's: name, type, default,
+                  range, read-only, description)
 
 Errors (missing or bad files, values out of range, unreachable paths) print
 one line ``ltdm: error: ...`` and exit with status 2; Ctrl-C ends a run
@@ -185,22 +186,65 @@ def cmd_up(args) -> int:
     return main_up([args.target, *args.rest])
 
 
-def cmd_params(args) -> int:
+def _param_line(prefix: str, p) -> str:
+    """One ``ltdm params`` line: name, type, range or choices, read-only, default, meaning."""
+    rng = ""
+    if p.min is not None or p.max is not None:
+        rng = f" [{p.min}, {p.max}]"
+    if p.choices:
+        rng = f" {{{'|'.join(p.choices)}}}"
+    ro = " (read-only)" if p.read_only else ""
+    return f"{prefix}{p.name} ({p.type}{rng}{ro}) = {p.default!r}: {p.description}"
+
+
+def param_groups() -> list[tuple[str, str, object]]:
+    """What ``ltdm params`` lists: (heading, name prefix, ParamSet) per group (ROS-free imports).
+
+    First the experiment's parameters (``ltdm run``, ``sweep``, ``replay``: ``--config``,
+    ``--set``), then those of each node under the names its parameter file and ``ltdm up
+    --set node:name=value`` use: the controller node's own (it also declares the experiment's
+    unprefixed ones, under the same names), the sim node's (the experiment's ``sim.*`` without
+    the prefix) and the driver node's.
+    """
     from ltdm_control.build import CONTROL_PARAMS
+    from ltdm_control.controller_node import NODE_PARAMS
+    from ltdm_driver.params import DRIVER_PARAMS
     from ltdm_sim.sim_node import SIM_PARAMS
 
     from .runner import RECORD_PARAMS
+    from .up import CONTROLLER_NODE, DRIVER_NODE, SIM_NODE
 
-    groups = (("", CONTROL_PARAMS), ("sim.", SIM_PARAMS), ("", RECORD_PARAMS))
-    for prefix, pset in groups:
+    return [
+        ("# the experiment: ltdm run, sweep, replay (--config FILE, --set NAME=VALUE)", "", CONTROL_PARAMS),
+        ("", "sim.", SIM_PARAMS),
+        ("", "", RECORD_PARAMS),
+        (
+            f"# controller_node (node {CONTROLLER_NODE}; ltdm up --set {CONTROLLER_NODE}:NAME=VALUE): "
+            "its own parameters below, and every experiment parameter above but sim.* and record.*, "
+            "under the same name",
+            "",
+            NODE_PARAMS,
+        ),
+        (
+            f"# sim_node (node {SIM_NODE}; ltdm up sim --set {SIM_NODE}:NAME=VALUE): "
+            "the experiment's sim.* parameters, named without 'sim.'",
+            "",
+            SIM_PARAMS,
+        ),
+        (
+            f"# driver_node (node {DRIVER_NODE}; ltdm up arm --set {DRIVER_NODE}:NAME=VALUE)",
+            "",
+            DRIVER_PARAMS,
+        ),
+    ]
+
+
+def cmd_params(args) -> int:
+    for heading, prefix, pset in param_groups():
+        if heading:
+            print(heading)
         for p in pset:
-            rng = ""
-            if p.min is not None or p.max is not None:
-                rng = f" [{p.min}, {p.max}]"
-            if p.choices:
-                rng = f" {{{'|'.join(p.choices)}}}"
-            ro = " (read-only)" if p.read_only else ""
-            print(f"{prefix}{p.name} ({p.type}{rng}{ro}) = {p.default!r}: {p.description}")
+            print(_param_line(prefix, p))
     return 0
 
 
