@@ -1,5 +1,8 @@
 """Defects a review of ltdm_msgs_py found (convert, params, arm), each pinned by a test."""
 
+import math
+from fractions import Fraction
+
 import numpy as np
 import pytest
 from ltdm_msgs_py.errors import ConversionError
@@ -38,3 +41,54 @@ def test_fixed_layout_refuses_a_stamp_beyond_int32_seconds(stamp_ns):
             layout.encode(stamp_ns, *blocks)
     edge = (2**31) * 10**9 - 1  # the last stamp that fits
     assert convert.FixedLayout.clock().encode(edge) == convert.CdrWriter.clock().fill(edge)
+
+
+# ---------------------------------------------------------------- ns_from_sec
+
+
+def _nearest_ns(t):
+    return round(Fraction(t) * 10**9)  # the float's exact value; ties to even
+
+
+def test_ns_from_sec_is_the_nearest_ns_of_the_exact_value():
+    rng = np.random.default_rng(11)
+    ts = np.concatenate(
+        [
+            rng.uniform(-60, 60, 3000),
+            rng.uniform(1e4, 1e6, 3000),  # t * 1e9 rounded: 1 ns off in ~4 %
+            rng.uniform(1e6, 2e6, 1000),
+            rng.uniform(1.7e9, 1.8e9, 3000),  # epoch scale: t * 1e9 is a multiple of 256 ns
+            -rng.uniform(1.7e9, 1.8e9, 1000),
+        ]
+    ).tolist()
+    ts += [0.0, -0.0, 5e-324, -5e-324, 0.5e-9, 1.5e-9, 2.5e-9, -0.5e-9, 1 / 1024, 914835.1459288945]
+    ts += [k / 1000 for k in range(2000)] + [1e6 + k / 1000 for k in range(100)]
+    bad = [t for t in ts if convert.ns_from_sec(t) != _nearest_ns(t)]
+    assert not bad, bad[:5]
+    assert convert.ns_from_sec(914835.1459288945) == 914835145928895  # was ...894
+    assert convert.ns_from_sec(1 / 1024) == 976562  # exactly 976562.5 ns: ties to even
+    assert all(type(convert.ns_from_sec(t)) is int for t in (1.5, np.float64(1.5), 3, 1.7e9))
+    assert convert.ns_from_sec(np.float64(12.345)) == 12_345_000_000
+    # a wall-clock time survives float s -> Time -> float s
+    t = 1704131100.389682
+    assert convert.time_to_sec(convert.time_msg(t)) == t
+    assert convert.time_to_ns(convert.time_msg(t)) == _nearest_ns(t)
+
+
+def test_ns_from_sec_refuses_what_does_not_fit_int64_ns():
+    over = 2.0**63 / 1e9  # this float is 2**63 + 574 ns
+    assert _nearest_ns(over) > 2**63 - 1
+    edge = math.nextafter(over, 0)  # the largest float whose ns fit: 2**63 - 1333 ns
+    for t in (edge, -edge, 9e9, 9.2e9, -9.2e9):
+        assert convert.ns_from_sec(t) == _nearest_ns(t)
+    for t in (over, -over, 1e10, 1e300, -1e300, 1.7976931348623157e308):
+        with pytest.raises(ConversionError, match="does not fit int64 nanoseconds"):
+            convert.ns_from_sec(t)
+        with pytest.raises(ConversionError):  # not an OverflowError
+            convert.time_msg(t)
+    for t in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(ConversionError, match="not finite"):
+            convert.ns_from_sec(t)
+    with pytest.raises(ConversionError, match="does not fit builtin_interfaces/Time"):
+        convert.time_msg(2.0**31)
+    assert convert.time_msg(-(2.0**31)).sec == -(2**31)

@@ -61,17 +61,64 @@ _NS = 1_000_000_000
 # --------------------------------------------------------------------------- time
 
 
+#: ns_from_sec's result is an int64 (the recorder's stamp columns; MCAP log times).
+_NS_MIN, _NS_MAX = -(2**63), 2**63 - 1
+#: Below this many ns the float product t * 1e9 is within 1/16 ns of the exact product.
+_FAST_NS = 2.0**50
+
+
 def ns_from_sec(t: float) -> int:
-    """Float seconds -> int nanoseconds (rounded to the nearest ns)."""
+    """Float seconds -> int nanoseconds: the nearest ns to the float's exact value (ties to even).
+
+    Exact for every float, not only where ``t * 1e9`` happens to round right (for t in
+    1e4..1e6 s it is 1 ns off in some 4 % of cases; at epoch scale the product is a multiple
+    of 256 ns). Each float step below is checked to leave the nearest ns unambiguous; exact
+    integer arithmetic decides the rest (products near a half ns).
+
+    Raises:
+        ConversionError: ``t`` is not finite, or its ns do not fit an int64 (|t| >~ 9.2e9 s).
+            Whether they fit a message stamp (int32 seconds) is :func:`time_msg`'s check.
+    """
+    p = t * 1e9
+    if -_FAST_NS < p < _FAST_NS:  # |t| < 1.1e6 s: every time of a run
+        n = round(p)
+        d = p - n  # exact; p is within 1/16 ns of the exact product
+        if -0.4375 < d < 0.4375:
+            return n
+    elif -9e9 < t < 9e9:  # whole seconds apart: t - s is exact, f * 1e9 within 1e-7 ns
+        s = int(t)
+        f = (t - s) * 1e9
+        n = round(f)
+        d = f - n
+        if -0.4999 < d < 0.4999:
+            return s * _NS + n
+    return _ns_exact(t)
+
+
+def _ns_exact(t: float) -> int:
+    """:func:`ns_from_sec` in integer arithmetic, with its checks."""
+    t = float(t)
     if not math.isfinite(t):
         raise ConversionError(f"time {t} is not finite")
-    return int(round(t * _NS))
+    if not -1e10 < t < 1e10:  # before the integer arithmetic: 1e300 s is a 1000-bit number
+        raise ConversionError(f"time {t} s does not fit int64 nanoseconds")
+    num, den = t.as_integer_ratio()  # den is a power of two
+    n, r = divmod(num * _NS, den)
+    if 2 * r > den or (2 * r == den and n & 1):
+        n += 1
+    if not _NS_MIN <= n <= _NS_MAX:
+        raise ConversionError(f"time {t} s does not fit int64 nanoseconds")
+    return n
 
 
 def time_msg(t: float | int, types: TypeProvider | None = None, *, ns: bool = False) -> Any:
     """A builtin_interfaces/Time from float seconds (or int ns if ``ns``).
 
-    Negative times follow ROS: ``sec`` is floored, ``nanosec`` in [0, 1e9).
+    Negative times follow ROS: ``sec`` is floored, ``nanosec`` in [0, 1e9). Float seconds
+    are rounded to the nearest ns (:func:`ns_from_sec`).
+
+    Raises:
+        ConversionError: not finite, or beyond int32 seconds.
     """
     types = types or plain_types()
     n = int(t) if ns else ns_from_sec(float(t))
