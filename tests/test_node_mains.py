@@ -1,5 +1,6 @@
 """Each node's console-script main(): starts, appears on the ROS graph, and exits cleanly on
-Ctrl-C (SIGINT) and on SIGTERM (what launch sends after SIGINT, and what systemd sends)."""
+Ctrl-C (SIGINT) and on SIGTERM (what launch sends after SIGINT, and what systemd sends); and
+refuses parameters it cannot take with one error line and status 2, as ``ltdm`` does."""
 
 import os
 import signal
@@ -98,7 +99,7 @@ def test_a_node_main_refuses_a_typo_in_its_section_of_a_shared_params_file(tmp_p
     ex.add_node(probe)
     try:
         err = ctl.communicate(timeout=120)[1]
-        assert ctl.returncode != 0, err[-2000:]
+        assert_clean_exit(ctl, err, status=2)
         assert "/ltdm_controller: unknown parameter(s) experiment.iteratons" in err, err[-2000:]
         assert spin_until(
             ex, lambda: probe.count_publishers("/ltdm/joint_states") > 0 or sim.poll() is not None, 120
@@ -110,3 +111,108 @@ def test_a_node_main_refuses_a_typo_in_its_section_of_a_shared_params_file(tmp_p
         kill_leftovers(ctl, sim)
         ex.shutdown()
         probe.destroy_node()
+
+
+def _console_script(name):
+    """The installed console script ``name`` (next to this interpreter, as in .venv/bin/)."""
+    path = os.path.join(os.path.dirname(sys.executable), name)
+    if not os.access(path, os.X_OK):
+        pytest.skip(f"no console script {path} (the packages are not installed in this environment)")
+    return path
+
+
+def _refusal(command, yaml_text, tmp_path):
+    """Run the console script ``command`` on a parameter file; (status, stderr)."""
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml_text)
+    proc = subprocess.Popen(
+        [_console_script(command), "--ros-args", "--params-file", str(params)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        err = proc.communicate(timeout=180)[1]
+    finally:
+        kill_leftovers(proc)
+    return proc.returncode, err
+
+
+@pytest.mark.parametrize(
+    "command, yaml_text, line",
+    [
+        (
+            "sim_node",
+            "ltdm_sim:\n  ros__parameters:\n    substepz: 2\n",
+            "sim_node: error: /ltdm_sim: unknown parameter(s) substepz (did you mean substeps?)",
+        ),
+        (
+            "sim_node",
+            "/**:\n  ros__parameters:\n    substeps: 0\n",
+            "sim_node: error: substeps: ",
+        ),
+        (
+            "driver_node",
+            "ltdm_driver:\n  ros__parameters:\n    hub_prot: 47100\n",
+            "driver_node: error: /ltdm_driver: unknown parameter(s) hub_prot (did you mean hub_port?)",
+        ),
+        (
+            "driver_node",
+            "ltdm_driver:\n  ros__parameters:\n    publish_every: 100\n",
+            "driver_node: error: publish_every=100: ",
+        ),
+        (
+            "controller_node",
+            "ltdm_controller:\n  ros__parameters:\n    record.enabled: false\n    autostrat: true\n",
+            "controller_node: error: /ltdm_controller: unknown parameter(s) autostrat (did you mean "
+            "autostart?)",
+        ),
+        (
+            "controller_node",
+            "ltdm_controller:\n  ros__parameters:\n    record.enabled: false\n    ee_source: camera\n",
+            "controller_node: error: ee_source",
+        ),
+    ],
+    ids=["sim-typo", "sim-value", "driver-typo", "driver-together", "controller-typo", "controller-value"],
+)
+def test_a_node_refusing_its_parameters_says_so_in_one_line_and_exits_2(command, yaml_text, line, tmp_path):
+    """A node started from its own command on a parameter file it refuses (a misspelt key, a
+    value out of range, values that do not go together) prints one line ``<command>: error:
+    <reason>`` on stderr, as ``ltdm`` does, and exits with status 2: no traceback, and nothing
+    else on stderr (rclpy shut down without complaint)."""
+    status, err = _refusal(command, yaml_text, tmp_path)
+    assert status == 2 and "Traceback" not in err, (status, err[-3000:])
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(line), err[-2000:]
+
+
+_SPIN = (
+    "import sys\n"
+    "import rclpy\n"
+    "from ltdm_msgs_py.errors import ParameterError\n"
+    "from ltdm_msgs_py.ros import spin_node\n"
+    "def factory():\n"
+    "    raise {exc}\n"
+    "try:\n"
+    "    spin_node(factory, [])\n"
+    "except SystemExit as exc:\n"
+    "    print(f'status {{exc.code}}, rclpy ok {{rclpy.ok()}}')\n"
+    "    sys.exit(exc.code)\n"
+)
+
+
+def test_spin_node_shuts_rclpy_down_on_a_refusal_and_keeps_other_tracebacks():
+    """spin_node: a refusal (an LtdmError while the node is built) ends with rclpy shut down
+    before the one-line error and SystemExit(2); any other exception keeps its traceback."""
+
+    def run(exc):
+        code = _SPIN.format(exc=exc)
+        return subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=180)
+
+    r = run("ParameterError('period: 0.5 is above 0.1')")
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert r.stdout == "status 2, rclpy ok False\n", r.stdout
+    assert r.stderr == "node: error: period: 0.5 is above 0.1\n", r.stderr[-2000:]
+    r = run("RuntimeError('a bug, not a refusal')")
+    assert r.returncode == 1 and r.stdout == "", r.stdout
+    assert "Traceback" in r.stderr and "RuntimeError: a bug, not a refusal" in r.stderr, r.stderr[-2000:]

@@ -17,6 +17,7 @@ import contextlib
 import gc
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -365,7 +366,21 @@ def freeze_startup_heap() -> int:
     return gc.get_freeze_count()
 
 
-def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executor: str | None = None) -> None:
+def _prog() -> str:
+    """The command's name for its error line: ``sim_node`` of ``.venv/bin/sim_node`` or of
+    ``python -m ltdm_sim.sim_node`` (whose ``argv[0]`` is the module's file)."""
+    name = os.path.basename(sys.argv[0] if sys.argv and sys.argv[0] else "")
+    name = name[:-3] if name.endswith(".py") else name
+    return name if name and name not in ("-c", "-m") else "node"
+
+
+def spin_node(
+    factory: Callable[[], Any],
+    args: list[str] | None = None,
+    executor: str | None = None,
+    *,
+    prog: str | None = None,
+) -> None:
     """The Jazzy ``main()`` of a node: init, spin ``factory()``'s node, shut down cleanly.
 
     ``executor``: see :func:`make_executor`; default the ``LTDM_EXECUTOR`` environment
@@ -373,8 +388,15 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
     external shutdown end the spin quietly; the node is always destroyed (a driver's
     safe state sent) before ``rclpy.try_shutdown()``.
 
+    A node that refuses to start (``factory()`` raises an :class:`~ltdm_msgs_py.errors.LtdmError`:
+    a parameter file's misspelt key, a value out of range, values that do not go together)
+    ends as ``ltdm`` does: one line ``<prog>: error: <reason>`` on stderr and exit status 2,
+    after rclpy is shut down. ``prog``: default the command's name (``sys.argv[0]``). Any other
+    exception, and any raised once the node spins, propagates with its traceback.
+
     Raises:
         ParameterError: an unknown executor (before rclpy is initialised).
+        SystemExit: status 2, when the node refused its configuration.
     """
     kind = executor or os.environ.get("LTDM_EXECUTOR", "") or "events"
     if kind not in EXECUTORS:
@@ -383,19 +405,24 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
+    refused: str | None = None  # the reason, not the exception: no frames kept past the shutdown
     with stop_on_signals() as stop:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = None
         ex = None
         try:
-            node = factory()
-            ex = make_executor(kind)
-            ex.add_node(node)
-            freeze_startup_heap()  # no full-heap GC pauses while the node runs
-            # in chunks, not spin(): the EventsExecutor's spin() does not end on a signal
-            with Spinner(ex, check_period=SPIN_CHECK_PERIOD) as spinner:
-                while rclpy.ok() and not stop.is_set():
-                    spinner.spin()
+            try:
+                node = factory()
+            except LtdmError as exc:
+                refused = str(exc)
+            if refused is None:
+                ex = make_executor(kind)
+                ex.add_node(node)
+                freeze_startup_heap()  # no full-heap GC pauses while the node runs
+                # in chunks, not spin(): the EventsExecutor's spin() does not end on a signal
+                with Spinner(ex, check_period=SPIN_CHECK_PERIOD) as spinner:
+                    while rclpy.ok() and not stop.is_set():
+                        spinner.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
@@ -404,6 +431,9 @@ def spin_node(factory: Callable[[], Any], args: list[str] | None = None, executo
             if node is not None:
                 node.destroy_node()
             rclpy.try_shutdown()
+    if refused is not None:
+        print(f"{prog or _prog()}: error: {refused}", file=sys.stderr, flush=True)
+        raise SystemExit(2)
 
 
 def publisher(node: Any, topic: Any, types: Any) -> Any:
