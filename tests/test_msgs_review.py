@@ -5,8 +5,9 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from ltdm_msgs_py.errors import ConversionError
+from ltdm_msgs_py.errors import ConversionError, ParameterError
 from ltdm_msgs_py.msgtypes import plain_types
+from ltdm_msgs_py.params import Param, ParamSet
 
 from ltdm_msgs_py import convert
 
@@ -92,3 +93,19 @@ def test_ns_from_sec_refuses_what_does_not_fit_int64_ns():
     with pytest.raises(ConversionError, match="does not fit builtin_interfaces/Time"):
         convert.time_msg(2.0**31)
     assert convert.time_msg(-(2.0**31)).sec == -(2**31)
+
+
+# ---------------------------------------------------------------- params
+
+
+def test_a_double_array_refuses_bools_as_a_double_does():
+    d = Param("gain", "double", 1.0, "a double")
+    a = Param("posture", "double_array", [0.0, 0.0], "a double array", min=-2.0, max=2.0, length=2)
+    with pytest.raises(ParameterError, match="gain: expected a number, got True"):
+        d.validate(True)
+    for v in ([True, False], [True, 1.5], (0.5, False)):
+        with pytest.raises(ParameterError, match="posture: expected a list of numbers"):
+            a.validate(v)
+    assert a.validate([1, 1.5]) == [1.0, 1.5]  # ints still are numbers
+    with pytest.raises(ParameterError, match="posture"):
+        ParamSet((a,)).validate({"posture": [False, True]})

@@ -89,6 +89,8 @@ class Param:
             raise ParameterError(f"{self.name}: expected a list, got {value!r}")
         items = list(value)
         if t == "double_array":
+            if any(isinstance(v, bool) for v in items):  # as a bool for a double: not a number
+                raise ParameterError(f"{self.name}: expected a list of numbers, got {value!r}")
             try:
                 return [float(v) for v in items]
             except (TypeError, ValueError, OverflowError):
