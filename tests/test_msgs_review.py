@@ -109,3 +109,36 @@ def test_a_double_array_refuses_bools_as_a_double_does():
     assert a.validate([1, 1.5]) == [1.0, 1.5]  # ints still are numbers
     with pytest.raises(ParameterError, match="posture"):
         ParamSet((a,)).validate({"posture": [False, True]})
+
+
+def test_a_default_is_kept_as_its_parameters_type():
+    y = Param("y", "double", 1, "double, int default", min=0.0, max=10.0)
+    x = Param("x", "int", 2.0, "int, float default", min=0, max=10)
+    w = Param("w", "double_array", (1, 2), "array, tuple of ints")
+    b = Param("b", "bool", "true", "bool, text default")
+    assert (type(y.default), y.default) == (float, 1.0)
+    assert (type(x.default), x.default) == (int, 2)
+    assert w.default == [1.0, 2.0] and all(type(v) is float for v in w.default)
+    assert b.default is True
+    assert ParamSet((y, x)).defaults() == {"y": 1.0, "x": 2}
+    assert y == Param("y", "double", 1.0, "double, int default", min=0.0, max=10.0)
+    with pytest.raises(ParameterError, match="above the maximum"):
+        Param("z", "double", 11, "out of range", max=10.0)
+
+
+@pytest.mark.ros
+def test_an_int_default_for_a_double_declares_a_double(ros_context):
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    node = rclpy.create_node("msgs_review_param_type", context=ros_context)
+    try:
+        spec = ParamSet((Param("y", "double", 1, "a double", min=0.0, max=10.0),))
+        assert declare_params(node, spec) == {"y": 1.0}
+        assert node.get_parameter("y").type_ is Parameter.Type.DOUBLE
+        r = node.set_parameters([Parameter("y", value=2.5)])[0]
+        assert r.successful, r.reason
+        assert node.get_parameter("y").value == 2.5
+    finally:
+        node.destroy_node()

@@ -33,7 +33,7 @@ class Param:
     Attributes:
         name: dotted ROS parameter name.
         type: "bool", "int", "double", "string", "double_array" or "string_array".
-        default: default value (of ``type``).
+        default: default value, stored validated as ``type`` (``1`` for a double is ``1.0``).
         description: what it is, with its unit.
         min, max: inclusive numeric range (for arrays: of every element).
         choices: allowed values of a string parameter.
@@ -54,7 +54,9 @@ class Param:
     def __post_init__(self) -> None:
         if self.type not in _TYPES:
             raise ValueError(f"parameter {self.name}: unknown type {self.type!r}")
-        self.validate(self.default)
+        # Kept as its type (1 for a double is 1.0): rclpy types a parameter by its default, and
+        # an INTEGER "double" would then refuse every non-integer value.
+        object.__setattr__(self, "default", self.validate(self.default))
 
     def coerce(self, value: Any) -> Any:
         """Return ``value`` as this parameter's type, or raise ParameterError."""
