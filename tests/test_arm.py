@@ -24,10 +24,31 @@ def test_every_joint_has_an_antagonistic_pair_and_each_muscle_one_joint():
         assert all(arm.MUSCLES[a].joint == arm.MUSCLES[i].joint for a in arm.antagonists(i))
 
 
+def _constant_arrays():
+    return {n: v for n, v in vars(arm).items() if isinstance(v, np.ndarray)}
+
+
 def test_constants_are_read_only():
     for a in (arm.JOINT_LOWER, arm.JOINT_UPPER, arm.MAX_TENSION, arm.MUSCLE_SIDE):
         with pytest.raises(ValueError):
             a[0] = 1.0
+
+
+def test_constants_cannot_be_made_writable_again():
+    """An array owning its data takes ``setflags(write=True)``; the constants must refuse it,
+    their bases too (a view of a writable private array would only move the door)."""
+    arrays = _constant_arrays()
+    assert {"JOINT_LOWER", "JOINT_UPPER", "MAX_TENSION", "MIN_TENSION", "MUSCLE_JOINT"} <= set(arrays)
+    for name, a in arrays.items():
+        before = a.copy()
+        b = a
+        while isinstance(b, np.ndarray):
+            with pytest.raises(ValueError, match="WRITEABLE"):
+                b.setflags(write=True)
+            b = b.base
+        assert a.flags.aligned and a.flags.c_contiguous, name
+        np.testing.assert_array_equal(a, before)
+    assert arm.MUSCLE_JOINT.dtype == np.int64 and arm.JOINT_LOWER.dtype == np.float64
 
 
 def test_nominal_moment_arm_matrix_signs():

@@ -28,9 +28,13 @@ import numpy as np
 
 
 def _readonly(values, dtype=float) -> np.ndarray:
+    """A constant array: a read-only view of immutable bytes.
+
+    An array that owns its data can be made writable again (``setflags(write=True)``);
+    one whose memory is a ``bytes`` object cannot, nor can its base.
+    """
     arr = np.array(values, dtype=dtype)
-    arr.setflags(write=False)
-    return arr
+    return np.frombuffer(arr.tobytes(), dtype=arr.dtype).reshape(arr.shape)
 
 
 @dataclass(frozen=True)
