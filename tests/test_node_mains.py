@@ -216,3 +216,22 @@ def test_spin_node_shuts_rclpy_down_on_a_refusal_and_keeps_other_tracebacks():
     r = run("RuntimeError('a bug, not a refusal')")
     assert r.returncode == 1 and r.stdout == "", r.stdout
     assert "Traceback" in r.stderr and "RuntimeError: a bug, not a refusal" in r.stderr, r.stderr[-2000:]
+
+
+def test_a_lone_controller_node_refuses_direct_driver(tmp_path):
+    """``controller_node`` on its own with ``direct_driver: true`` would wait forever for a driver
+    in its process that nobody attaches: it refuses to start, saying why (``ltdm up arm`` sets
+    the parameter itself, on the node it builds with the driver)."""
+    status, err = _refusal(
+        "controller_node",
+        "ltdm_controller:\n  ros__parameters:\n    record.enabled: false\n    direct_driver: true\n"
+        "    ee_source: model\n",
+        tmp_path,
+    )
+    assert status == 2 and "Traceback" not in err, (status, err[-3000:])
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err[-2000:]
+    assert lines[0].startswith(
+        "controller_node: error: direct_driver: true takes the arm's state from a driver"
+    )
+    assert "ltdm up arm" in lines[0]

@@ -901,7 +901,13 @@ def _state_kind(path: str) -> str:
 
 
 def make_node(
-    *, context=None, parameter_overrides=None, node_name: str = "ltdm_controller", model=None, trajectory=None
+    *,
+    context=None,
+    parameter_overrides=None,
+    node_name: str = "ltdm_controller",
+    model=None,
+    trajectory=None,
+    alone: bool = False,
 ):
     """Build the controller node (imports rclpy here).
 
@@ -910,9 +916,12 @@ def make_node(
         parameter_overrides: list of ``rclpy.parameter.Parameter`` (launch/YAML values).
         model, trajectory: optional prebuilt controller model and trajectory (tests, tools);
             by default from ``control_model()`` and the ``trajectory.*`` parameters.
+        alone: the node is its process's only one (``controller_node``'s :func:`main`): no
+            driver can ever be attached, so ``direct_driver`` is refused.
 
     Raises:
-        ParameterError: an invalid parameter value, with the reason.
+        ParameterError: an invalid parameter value, with the reason; ``direct_driver`` with
+            ``alone``.
     """
     from ltdm_msgs_py.msgtypes import ros_types
     from ltdm_msgs_py.ros import declare_params
@@ -932,6 +941,8 @@ def make_node(
             self.state_listeners: list[Callable[[str], None]] = []
             T = self._types = ros_types()
             values = declare_params(self, ALL_NODE_PARAMS, self._on_params)
+            if alone and values["direct_driver"]:
+                raise ParameterError(_DIRECT_ALONE)
             self._pub_state = ros.publisher(self, topics.EXPERIMENT_STATE, T)
             self._pub_iter = ros.publisher(self, topics.ITERATION, T)
             try:
@@ -1163,11 +1174,20 @@ def make_node(
     return ControllerNode()
 
 
+#: Why ``controller_node`` on its own refuses ``direct_driver``.
+_DIRECT_ALONE = (
+    "direct_driver: true takes the arm's state from a driver node in the same process, and "
+    "controller_node runs alone: it would wait for states that never come. Leave it false (the "
+    "state topics, from a driver_node or sim_node of its own); ltdm up arm (arm.launch.py "
+    "processes:=one) sets it itself, with the driver in its process"
+)
+
+
 def main(args=None) -> None:
-    """Console script ``controller_node``."""
+    """Console script ``controller_node``: the node alone in its process (``direct_driver`` refused)."""
     from ltdm_msgs_py.ros import spin_node
 
-    spin_node(make_node, args)
+    spin_node(lambda: make_node(alone=True), args)
 
 
 if __name__ == "__main__":
