@@ -553,3 +553,29 @@ def test_params_lists_the_experiment_and_every_nodes_own_parameters():
     assert "substeps (int [1, 100] (read-only)) = 2: physics steps per control period" in groups["sim_node"]
     # the first lines are what `ltdm params` printed before the node groups came
     assert experiment[0] == "experiment.controller (string {ddilc|cmc|pid|pilc}) = 'ddilc': controller to run"
+
+
+def _launch_descriptions(mode: str) -> dict[str, str]:
+    import ast
+
+    path = Path(__file__).resolve().parents[1] / "ltdm_bringup" / "launch" / f"{mode}.launch.py"
+    out = {}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "DeclareLaunchArgument":
+            kw = {k.arg: ast.literal_eval(k.value) for k in node.keywords}
+            out[node.args[0].value] = kw["description"]
+    return out
+
+
+@pytest.mark.parametrize("mode", ["sim", "arm"])
+def test_launch_argument_descriptions_say_what_ltdm_up_accepts(mode):
+    """Each launch file describes its arguments as ``ltdm up -h`` does (``up.LAUNCH_ARGS``, the
+    one mapping both use): ``hub_address`` is refused in sim, not "unused"; ``log_dir`` turns
+    recording on; ``payload`` is the sim's payload and the log's metadata."""
+    from ltdm_bringup import up
+
+    got = _launch_descriptions(mode)
+    for a in up.LAUNCH_ARGS:
+        assert got[a.name] == a.description, (mode, a.name)
+    assert "unused" not in got["hub_address"]
+    assert "refused in sim" in got["hub_address"]

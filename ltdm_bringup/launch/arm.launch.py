@@ -61,12 +61,23 @@ def generate_launch_description():
             DeclareLaunchArgument("controller", default_value="", description="ddilc, cmc, pid or pilc"),
             DeclareLaunchArgument("iterations", default_value="", description="number of trials"),
             DeclareLaunchArgument(
-                "payload", default_value="", description="mass at the hand (kg), for the log metadata"
+                "payload",
+                default_value="",
+                description="mass at the hand (kg): the sim's payload; on the arm written to the log "
+                "metadata only",
             ),
-            DeclareLaunchArgument("hub_address", default_value="", description="hub as host[:port]"),
-            DeclareLaunchArgument("log_dir", default_value="", description="folder of the MCAP logs"),
             DeclareLaunchArgument(
-                "use_sim_time", default_value="false", description="controller on /clock (not on hardware)"
+                "hub_address",
+                default_value="",
+                description="EtherCAT hub as host[:port], IPv4 or a host name (arm only: refused in sim)",
+            ),
+            DeclareLaunchArgument(
+                "log_dir", default_value="", description="record the trials to MCAP logs in this folder"
+            ),
+            DeclareLaunchArgument(
+                "use_sim_time",
+                default_value="false",
+                description="controller on /clock (the lock-step sim's time) instead of the wall clock",
             ),
             DeclareLaunchArgument(
                 "processes",

@@ -57,11 +57,24 @@ def generate_launch_description():
         [
             DeclareLaunchArgument("controller", default_value="", description="ddilc, cmc, pid or pilc"),
             DeclareLaunchArgument("iterations", default_value="", description="number of trials"),
-            DeclareLaunchArgument("payload", default_value="", description="mass at the hand (kg)"),
-            DeclareLaunchArgument("hub_address", default_value="", description="unused in sim"),
-            DeclareLaunchArgument("log_dir", default_value="", description="folder of the MCAP logs"),
             DeclareLaunchArgument(
-                "use_sim_time", default_value="true", description="controller on the sim's /clock"
+                "payload",
+                default_value="",
+                description="mass at the hand (kg): the sim's payload; on the arm written to the log "
+                "metadata only",
+            ),
+            DeclareLaunchArgument(
+                "hub_address",
+                default_value="",
+                description="EtherCAT hub as host[:port], IPv4 or a host name (arm only: refused in sim)",
+            ),
+            DeclareLaunchArgument(
+                "log_dir", default_value="", description="record the trials to MCAP logs in this folder"
+            ),
+            DeclareLaunchArgument(
+                "use_sim_time",
+                default_value="true",
+                description="controller on /clock (the lock-step sim's time) instead of the wall clock",
             ),
             DeclareLaunchArgument(
                 "processes",
