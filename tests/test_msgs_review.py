@@ -6,7 +6,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 from ltdm_msgs_py.errors import ConversionError, ParameterError
-from ltdm_msgs_py.msgtypes import plain_types
+from ltdm_msgs_py.msgtypes import plain_types, ros_types
 from ltdm_msgs_py.params import Param, ParamSet
 
 from ltdm_msgs_py import convert
@@ -142,3 +142,47 @@ def test_an_int_default_for_a_double_declares_a_double(ros_context):
         assert node.get_parameter("y").value == 2.5
     finally:
         node.destroy_node()
+
+
+# ---------------------------------------------------------------- RawDecoder
+
+
+@pytest.mark.parametrize("kind", ["plain", "ros"])
+@pytest.mark.parametrize("fields", [1, 2])
+def test_raw_decoder_decodes_empty_fields_alike_on_both_paths(fields, kind):
+    """An empty velocity/effort decodes to the same all-NaN array, read-only, on the fast path
+    and on the full one (the docstring: the same result): a caller that wrote into it would
+    fail on both, not corrupt every later message on one."""
+    if kind == "ros":
+        pytest.importorskip("rclpy")
+    T = ros_types() if kind == "ros" else plain_types()
+    dec = convert.RawDecoder.muscles(T)
+    x = np.linspace(0.1, 1.5, 15)
+    fast_bytes = convert.CdrWriter.joint_state(convert.arm.MUSCLE_NAMES, fields).fill(7, *[x] * fields)
+    slow_bytes = convert.serialize(  # another frame: not the fast layout, the same values
+        convert.muscles_msg(7, *[x] * fields, frame_id="elsewhere", types=T, ns=True)
+    )
+    a = dec.decode(fast_bytes)
+    b = dec.decode(fast_bytes)
+    c = dec.decode(slow_bytes)
+    d = dec.decode(slow_bytes)
+    assert (dec.fast_hits, dec.slow_hits) == (2, 2)
+    for got in (a, b, c, d):
+        assert got[0] == 7
+        for arr in got[1 : 1 + fields]:
+            np.testing.assert_array_equal(arr, x)
+            assert arr.flags.writeable
+        for arr in got[1 + fields :]:
+            assert arr.shape == (15,) and np.isnan(arr).all()
+            assert not arr.flags.writeable
+    for i in range(1, 4):
+        absent = i > fields
+        assert a[i].flags.writeable == c[i].flags.writeable == (not absent)
+        if absent:
+            assert a[i] is b[i] is c[i] is d[i]  # one shared array, never a copy per message
+            with pytest.raises(ValueError, match="read-only"):
+                c[i][0] = 1.0
+        else:  # filled fields: the caller's own
+            assert not np.shares_memory(a[i], b[i]) and not np.shares_memory(c[i], d[i])
+    # the converter itself still gives fresh arrays (a message's own)
+    assert convert.msg_to_muscles(T.deserialize(slow_bytes, "sensor_msgs/msg/JointState"))[3].flags.writeable

@@ -1061,16 +1061,21 @@ class RawDecoder:
 
     @classmethod
     def _joint_state(cls, names: Sequence[str], order: Sequence[int], types) -> RawDecoder:
+        # An empty velocity/effort decodes to NaN (joint_state_to_arrays): this one read-only
+        # array on both paths, so the result does not depend on the sender's layout.
         nan = np.full(len(names), np.nan)
-        nan.setflags(write=False)  # shared by every message without velocity/effort: read-only
+        nan.setflags(write=False)
 
         def fast(stamp, blocks):
-            while len(blocks) < 3:  # an empty velocity/effort decodes to NaN (joint_state_to_arrays)
+            while len(blocks) < 3:
                 blocks.append(nan)
             return (stamp, *blocks)
 
         def slow(msg):
             _, *arrays = joint_state_to_arrays(msg, names)
+            for k in (1, 2):
+                if len(getattr(msg, _JOINT_FIELDS[k])) == 0:
+                    arrays[k] = nan
             return (time_to_ns(msg.header.stamp), *arrays)
 
         readers = [CdrReader(FixedLayout.joint_state(names, BASE_FRAME, k)) for k in order]
@@ -1078,12 +1083,16 @@ class RawDecoder:
 
     @classmethod
     def joints(cls, types: TypeProvider | None = None) -> RawDecoder:
-        """JOINT_STATES -> (stamp ns, q (7,), dq (7,), tau (7,)), as :func:`msg_to_joints`."""
+        """JOINT_STATES -> (stamp ns, q (7,), dq (7,), tau (7,)), as :func:`msg_to_joints`.
+
+        The filled arrays are the caller's (writable); an empty dq or tau is one shared
+        read-only all-NaN array."""
         return cls._joint_state(arm.JOINT_NAMES, (2, 3, 1), types)
 
     @classmethod
     def muscles(cls, types: TypeProvider | None = None) -> RawDecoder:
-        """MUSCLE_STATES -> (stamp ns, length, velocity, tension), as :func:`msg_to_muscles`."""
+        """MUSCLE_STATES -> (stamp ns, length, velocity, tension), as :func:`msg_to_muscles`
+        (an empty velocity or tension: the shared read-only NaN array, as in :meth:`joints`)."""
         return cls._joint_state(arm.MUSCLE_NAMES, (3, 2, 1), types)
 
     @classmethod
