@@ -631,3 +631,32 @@ def test_a_log_cut_before_its_first_chunk_says_so(tmp_path, log_file):
     part.write_bytes(data[: first_chunk + 20])
     with pytest.raises(ControlError, match=r"no messages on .* \(the file is truncated"):
         read_log(part)
+
+
+def test_steps_and_trial_records_given_in_seconds_get_the_same_nearest_ns(tmp_path):
+    """Steps were stamped rint(t * 1e9) and the trial records ns_from_sec(t): past ~1e4 s of sim
+    time (a long study) the two differ by 1 ns for some t, and a trial's first step could sit 1 ns
+    before its own start. Every record's stamp is now the nearest ns of t's exact value."""
+    from mcap.reader import make_reader
+
+    rng = np.random.default_rng(4)
+    starts = np.sort(rng.uniform(1e4, 1e6, 40))  # trial starts (s) where t * 1e9 rounds wrong at times
+    path = tmp_path / "long.mcap"
+    with Recorder(path) as rec:
+        for k, t0 in enumerate(starts):
+            rec.begin_iteration(k, t0)
+            for i in range(3):
+                rec.write_step(t0 + i * arm.CONTROL_PERIOD, **_step(rng))
+            rec.end_iteration(k, t0 + 3 * arm.CONTROL_PERIOD, summary=_summary(k))
+    steps, states = [], []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic == topics.JOINT_STATES.name:
+                steps.append(message.log_time)
+            elif channel.topic == topics.EXPERIMENT_STATE.name:
+                states.append(message.log_time)  # "running k", "done k"
+    ts = [t0 + i * arm.CONTROL_PERIOD for t0 in starts for i in range(3)]
+    want = [convert.ns_from_sec(t) for t in ts]
+    assert steps == want
+    assert steps[::3] == states[::2]  # each trial's first step is at its start, to the ns
+    assert any(round(t * 1e9) != n for t, n in zip(ts, want, strict=True))  # where the old rule was off

@@ -167,6 +167,22 @@ def _record(op: int, body: bytes) -> bytes:
 _NO_NS = np.iinfo(np.int64).min
 
 
+def _ns_of_seconds(t: np.ndarray) -> np.ndarray:
+    """:func:`~ltdm_msgs_py.convert.ns_from_sec` of every time (s) of ``t`` (B,): int64 (B,) ns.
+
+    The product rounded where it is unambiguous (within 1/16 ns of the exact one, below 1.1e6 s),
+    ``ns_from_sec`` where not: the steps' stamps and the trial records' (given as float seconds)
+    are the same nearest ns, so a trial's first step is not 1 ns before its start.
+    """
+    p = t * 1e9
+    n = np.rint(p)
+    odd = ~((np.abs(p) < 1.1e15) & (np.abs(p - n) < 0.4375))
+    out = n.astype(np.int64)
+    for k in np.flatnonzero(odd):
+        out[k] = ns_from_sec(float(t[k]))
+    return out
+
+
 def _stamp_ns(t: float, t_ns: int | None) -> int:
     """A record's stamp (ns): the exact ``t_ns`` when given, else ``t`` s rounded to the ns."""
     if t_ns is not None:
@@ -619,7 +635,7 @@ class Recorder:
         b = self._n_pending
         if not b:
             return
-        t_ns = np.rint(self._pending_t[:b] * 1e9).astype(np.int64)
+        t_ns = _ns_of_seconds(self._pending_t[:b])
         exact = self._pending_ns[:b]
         given = exact != _NO_NS
         if given.any():
