@@ -629,7 +629,8 @@ def ik_path(
     peak = float(speed.max()) if peak_speed is None else float(peak_speed)
     if not (math.isfinite(peak) and peak >= 0):
         raise KinematicsError(f"peak_speed must be finite and >= 0 m/s, got {peak_speed}")
-    fade = np.minimum(speed / (NULL_FADE * peak), 1.0) if peak > 0 else np.zeros(n)
+    x = np.minimum(speed / (NULL_FADE * peak), 1.0) if peak > 0 else np.zeros(n)
+    fade = x * x * x * (10.0 + x * (6.0 * x - 15.0))  # smooth (C2) in x: no kink in the path's qdd
     Q = np.empty((n, arm.N_JOINTS))
     QD = np.empty((n, arm.N_JOINTS))
     err = np.empty(n)
