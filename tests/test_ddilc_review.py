@@ -163,6 +163,7 @@ def test_a_bad_state_is_refused_on_load(tmp_path, key, where, value, match):
         ({"phi_c2": 1e-3, "phi_a": 1.5, "phi0": -2e-3}, "must lie in"),
         ({"phi_c1": 1e-4}, "phi_c1 = 0.0001 .* must be below"),  # = c2
         ({"phi_c1": 1e-3}, "must be below"),
+        ({"window": 1}, r"ddilc.kd = 6 s/m needs ddilc.window >= 2"),  # kd was dropped silently
     ],
 )
 def test_impossible_reset_bounds_are_refused(params, match):
@@ -206,7 +207,7 @@ def test_every_shipped_config_passes_the_ddilc_checks():
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize(
     "params",
-    [{}, {"kd": 0.0, "kp": 40.0}, {"window": 1}, {"window": 3, "eta": 0.0}],
+    [{}, {"kd": 0.0, "kp": 40.0}, {"window": 1, "kd": 0.0}, {"window": 3, "eta": 0.0}],
     ids=["defaults", "kd0", "window1", "window3"],
 )
 def test_fixed_point_gives_more_excitation_to_a_muscle_measured_too_long(backend, params):

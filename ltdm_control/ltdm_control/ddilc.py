@@ -353,7 +353,9 @@ def ddilc_values(params: dict[str, Any] | None) -> dict[str, Any]:
     * c2 <= |phi0| <= a c2: Phi's start must satisfy its own reset rule, or every diagonal
       entry is reset at every step to a value that breaks it again (Phi then never moves);
     * c1 < c2: Assumption 1's diagonal dominance, entry by entry (the paper's condition
-      c2 > c1 (2a + 1)(m - 1) is stronger; the defaults do not meet it, docs/science.md).
+      c2 > c1 (2a + 1)(m - 1) is stronger; the defaults do not meet it, docs/science.md);
+    * kd > 0 needs window >= 2: the derivative gain sits on the second error increment, which a
+      one-increment regressor does not have (the gain was silently dropped).
     """
     try:
         p = section(DDILC_PARAMS.validate({f"ddilc.{k}": v for k, v in (params or {}).items()}), "ddilc")
@@ -370,6 +372,11 @@ def ddilc_values(params: dict[str, Any] | None) -> dict[str, Any]:
         raise ControlError(
             f"DDILC parameters: ddilc.phi_c1 = {c1:g} (bound on |Phi_ij|, i != j) must be below "
             f"ddilc.phi_c2 = {c2:g} (least |Phi_ii|): Assumption 1's diagonal dominance"
+        )
+    if p["kd"] > 0 and p["window"] < 2:
+        raise ControlError(
+            f"DDILC parameters: ddilc.kd = {p['kd']:g} s/m needs ddilc.window >= 2 (the derivative "
+            f"gain acts on the previous error increment); with window = {p['window']} set kd = 0"
         )
     return p
 
