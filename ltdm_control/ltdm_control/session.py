@@ -413,7 +413,7 @@ class ExperimentSession:
                 self.muscles.step(u, l_prev + (s / g) * (l_mt - l_prev), v, limits=_LIMITS)
             if comp is not None:
                 comp.hold(g - 1)
-        self._l_mt_last = l_mt
+        self._l_mt_last[:] = l_mt  # a copy: a source may reuse its measurement's buffers
         f = self.sustained = self.muscles.step(u, l_mt, v, limits=_LIMITS)
         return f if comp is None else comp.command(f)
 
