@@ -49,7 +49,7 @@ from .baselines import _validated
 from .controller import Controller, TorqueDistributor, check_trajectory
 from .controller_params import HOLD_PARAMS
 from .musclemap import ModelMuscleMap
-from .session import MAX_CATCH_UP
+from .session import MAX_CATCH_UP, periods_since
 
 #: Samples between the postures where :class:`PostureHold` solves the static baseline
 #: (linear in between); each solve is made the first time a step needs it.
@@ -130,7 +130,7 @@ class PostureHold(Controller):
         if self._i_prev is not None:
             n = i - self._i_prev
             if t is not None and self._t_prev is not None:
-                n = max(n, int((t - self._t_prev) / self.dt + 0.25))
+                n = max(n, periods_since(t, self._t_prev, 1.0 / self.dt))
             n = min(max(n, 1), MAX_CATCH_UP)
         self._i_prev = i
         self._t_prev = t

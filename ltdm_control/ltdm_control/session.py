@@ -93,7 +93,7 @@ CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
 MAX_CATCH_UP = 50
 
 
-def _periods_since(t: float, t0: float, inv_dt: float) -> int:
+def periods_since(t: float, t0: float, inv_dt: float) -> int:
     """Whole control periods from stamp ``t0`` to stamp ``t`` (s), ``inv_dt`` periods per second:
     a quarter period of slack for a jittery clock (0.75 periods still count as one)."""
     return int((t - t0) * inv_dt + 0.25)
@@ -383,7 +383,7 @@ class ExperimentSession:
     def _hold_step(self, m: Any) -> np.ndarray:
         # The path's sample by the stamp: late periods skip samples, they do not slow the move.
         i = self._hold_i
-        j = _periods_since(float(m.t), self._hold_t0, self._inv_dt)
+        j = periods_since(float(m.t), self._hold_t0, self._inv_dt)
         if j > i:
             i = j
         self._hold_i = i + 1
@@ -429,7 +429,7 @@ class ExperimentSession:
         self._t_last_ns = getattr(m, "stamp_ns", None)
         periods = 1
         if prev is not None:  # more than one after late periods
-            periods = min(max(_periods_since(t, prev, self._inv_dt), 1), MAX_CATCH_UP)
+            periods = min(max(periods_since(t, prev, self._inv_dt), 1), MAX_CATCH_UP)
         self._periods = periods
         if self._filter:
             m = _FilteredMeasurement(
@@ -489,7 +489,7 @@ class ExperimentSession:
     def _run_step(self, m: Any) -> np.ndarray:
         i = self._i
         # The sample by the stamp (module docs, "Late periods"); the next one at the earliest.
-        j = _periods_since(float(m.t), self._t0, self._inv_dt)
+        j = periods_since(float(m.t), self._t0, self._inv_dt)
         if j > i and i > 0:
             if j - i > MAX_CATCH_UP:
                 return self._lose_trial(m, j - i)
