@@ -6,6 +6,7 @@ are set at import time of this conftest (pytest imports it first).
 
 import os
 import random
+import signal
 import sys
 
 # `python -m pytest` puts the current folder first on sys.path; from the repo
@@ -17,6 +18,12 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _root]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(10, 99)))
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Ctrl-C as from a terminal: a test run started in the background (`cmd &` without job control,
+# nohup) inherits SIGINT ignored, and so would every process it starts; Python then installs no
+# KeyboardInterrupt handler, and the tests of what Ctrl-C does would test nothing but that.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import pytest  # noqa: E402
 
