@@ -356,6 +356,27 @@ def test_declare_params_rejects_bad_override(ros_context):
 
 
 @pytest.mark.ros
+def test_an_out_of_range_override_is_refused_in_the_specs_words(ros_context):
+    """rclpy's descriptor range refused it first, in its own words ("Invalid parameter value
+    (5.0) ..."); the node now says what ``ltdm run`` says for the same value."""
+    import rclpy
+    from ltdm_msgs_py.ros import declare_params
+    from rclpy.parameter import Parameter
+
+    with pytest.raises(ParameterError) as spec:
+        PSET.validate({"gain": 5.0})
+    node = rclpy.create_node(
+        "convert_params_range", context=ros_context, parameter_overrides=[Parameter("gain", value=5.0)]
+    )
+    try:
+        with pytest.raises(ParameterError) as got:
+            declare_params(node, PSET)
+    finally:
+        node.destroy_node()
+    assert str(got.value) == str(spec.value) and "Invalid parameter value" not in str(got.value)
+
+
+@pytest.mark.ros
 def test_declare_params_coerces_a_parameter_file_as_the_runner_does(ros_context, tmp_path):
     """A YAML parameter file (as a launch file passes it) with ints for doubles and floats for ints."""
     import rclpy

@@ -190,6 +190,8 @@ def declare_params(
         try:
             got = node.declare_parameter(p.name, default, _descriptor(p), ignore_override=ignore_override)
         except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
+            if override is not None:
+                p.validate(override.value)  # ParameterError: the spec's reason, as the runner says it
             raise ParameterError(f"{p.name}: {exc}") from None
         value = got.value
         values[p.name] = p.validate(value if value is not None else p.default)
