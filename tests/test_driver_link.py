@@ -251,6 +251,14 @@ def test_hub_faults_and_restart(rig):
     assert not core.reset()[0]
     hub.clear_faults()
     assert wait_for(lambda: core.reset()[0])
+    # a status bit protocol version 1 does not define: another dialect than the hub says (it was
+    # ignored); the reset is refused while the hub still sets it
+    hub.set_faults(status_bits=1 << 12)
+    assert wait_for(lambda: core.state is State.FAULT)
+    assert "hub status bits undefined in protocol version 1: bit12" in core.safety.fault_reason
+    assert not core.reset()[0]
+    hub.clear_faults()
+    assert wait_for(lambda: core.reset()[0])
     faults = [0] * 15
     faults[7] = wire.CH_ENCODER
     core.enable(True)

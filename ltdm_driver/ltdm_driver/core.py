@@ -766,6 +766,10 @@ class DriverCore:
         bad = fb.status & wire.STATUS_FAULT_MASK
         if bad:
             parts.append("hub status: " + ", ".join(wire.flag_names(bad, wire.STATUS_NAMES)))
+        undefined = fb.status & ~wire.STATUS_KNOWN_MASK
+        if undefined:
+            names = ", ".join(wire.flag_names(undefined, wire.STATUS_NAMES))
+            parts.append(f"hub status bits undefined in protocol version {wire.PROTOCOL_VERSION}: {names}")
         for i in np.flatnonzero(fb.channel_faults):
             names = wire.flag_names(int(fb.channel_faults[i]), wire.CHANNEL_FAULT_NAMES)
             parts.append(f"channel fault on {arm.MUSCLE_NAMES[i]}: {', '.join(names)}")
@@ -788,7 +792,10 @@ class DriverCore:
         if self.latest is None or now - self._last_feedback > self.config.safety.feedback_timeout_s:
             return "no fresh feedback from the hub's current session"
         latest = self.latest
-        if latest.hub_status & wire.STATUS_FAULT_MASK or latest.channel_faults.any():
+        if (
+            latest.hub_status & (wire.STATUS_FAULT_MASK | ~wire.STATUS_KNOWN_MASK)
+            or latest.channel_faults.any()
+        ):
             return "hub still reports a fault"
         if self._hub_ns_same >= self.config.safety.max_consecutive_lost:
             return f"the hub's clock still stands still ({self._hub_ns_same + 1} feedbacks at one hub time)"

@@ -93,6 +93,9 @@ STATUS_NAMES = {
     STATUS_COMMAND_TIMEOUT: "command_timeout",
     STATUS_COMMAND_REJECTED: "command_rejected",
 }
+#: The hub status bits this protocol version defines; the others are undefined (a hub that sets
+#: one speaks another dialect than it says, and the driver goes to FAULT on it).
+STATUS_KNOWN_MASK = sum(STATUS_NAMES)
 CHANNEL_FAULT_NAMES = {
     CH_OVERCURRENT: "overcurrent",
     CH_ENCODER: "encoder",
