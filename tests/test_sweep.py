@@ -210,3 +210,14 @@ def test_without_a_finished_ddilc_run_the_margin_column_says_so(tmp_path, fake_r
 
     s = {"k": 0, "mean_mm": 4.1, "rms_mm": 5.0, "max_mm": 9.0, "mean_pct": 0.4}
     assert _rows([("cmc", "cmc", s)]) == ["| cmc | 0 | 4.100 | 5.000 | 9.000 | 0.400 | 25.000 | - |"]
+
+
+@pytest.mark.parametrize("study", ["compare", "load"])
+def test_replay_iteration_is_refused_by_the_studies_that_replay_nothing(tmp_path, fake_run, capsys, study):
+    """`--replay-iteration 3` was silently ignored by compare and load."""
+    fake_run.calls.clear()
+    argv = ["sweep", study, "--iterations", "1", "--replay-iteration", "3", "--out-dir", str(tmp_path), *TINY]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ltdm: error:") and "--replay-iteration is for `ltdm sweep replay`" in err
+    assert fake_run.calls == [] and not (tmp_path / study).exists()  # refused before anything ran

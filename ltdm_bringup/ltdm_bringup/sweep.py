@@ -119,6 +119,10 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     if not checked.record["record.enabled"]:
         raise BringupError("ltdm sweep writes a log per run: record.enabled=false is not possible here")
     n = checked.control["experiment.iterations"]
+    if study != "replay" and replay_iteration is not None:
+        raise BringupError(
+            f"--replay-iteration is for `ltdm sweep replay`; the {study} study replays nothing"
+        )
     if study == "replay" and replay_iteration is not None:
         if not 0 <= replay_iteration < n:
             raise BringupError(
