@@ -186,3 +186,13 @@ def test_raw_decoder_decodes_empty_fields_alike_on_both_paths(fields, kind):
             assert not np.shares_memory(a[i], b[i]) and not np.shares_memory(c[i], d[i])
     # the converter itself still gives fresh arrays (a message's own)
     assert convert.msg_to_muscles(T.deserialize(slow_bytes, "sensor_msgs/msg/JointState"))[3].flags.writeable
+
+
+def test_defaults_hand_out_copies_of_list_defaults():
+    """ParamSet.defaults() returned the spec's own lists: a caller appending to one changed the
+    default of every later user (the sim's initial_posture, for one)."""
+    spec = ParamSet((Param("w", "double_array", [1.0, 2.0], "weights"), Param("g", "double", 1.0, "gain")))
+    d = spec.defaults()
+    d["w"].append(3.0)
+    assert spec.defaults() == {"w": [1.0, 2.0], "g": 1.0}
+    assert spec.by_name["w"].default == [1.0, 2.0]

@@ -142,8 +142,8 @@ class ParamSet:
             raise ParameterError(f"unknown parameter {name!r}") from None
 
     def defaults(self) -> dict[str, Any]:
-        """Every parameter's default, by name."""
-        return {p.name: p.default for p in self.params}
+        """Every parameter's default, by name (lists as copies: changing one leaves the spec)."""
+        return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in self.params}
 
     def validate(self, values: Mapping[str, Any], *, partial: bool = False) -> dict[str, Any]:
         """Check ``values`` (unknown names are errors).
