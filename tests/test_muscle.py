@@ -529,3 +529,15 @@ def test_the_closed_form_force_velocity_root_is_the_root_on_every_branch():
                 vk = K._solve_fv(A, Kv, F, c.af, cc, c.flen, vhi, fhi, dvhi, dvlo)
                 worst = max(worst, abs(vn - lo), abs(vk - lo))
     assert worst < 1e-9, worst
+
+
+@pytest.mark.parametrize("value", [None, "0.04", float("nan"), [0.04] * 14 + [None], {"default": None}])
+def test_a_null_or_non_number_eps0_or_pennation_is_named(value):
+    """A YAML null for eps0 failed far from its cause ("l_slack has non-finite values")."""
+    from ltdm_sim.plant import ArmPlant
+
+    plant = ArmPlant()
+    for key in ("eps0", "pennation"):
+        cfg = {**M.load_config(), key: value}
+        with pytest.raises(M.MuscleError, match=f"muscle config {key}: expected finite numbers"):
+            M.params_from_config(plant.muscle_lengths_at, cfg)

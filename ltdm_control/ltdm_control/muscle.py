@@ -469,8 +469,16 @@ def _per_muscle(value, name: str):
             raise MuscleError(f"muscle config {name}: unknown muscles {sorted(unknown)}")
         if "default" not in value:
             raise MuscleError(f"muscle config {name}: a per-muscle mapping needs a 'default'")
-        return np.array([float(value.get(m, value["default"])) for m in arm.MUSCLE_NAMES])
+        listed = [value.get(m, value["default"]) for m in arm.MUSCLE_NAMES]
+        _check_finite(listed, name)
+        return np.array(listed, dtype=float)
+    _check_finite(value if isinstance(value, (list, tuple)) else [value], name)
     return value
+
+
+def _check_finite(values, name: str) -> None:
+    if not all(_is_real(v) and math.isfinite(v) for v in values):
+        raise MuscleError(f"muscle config {name}: expected finite numbers, got {values!r}")
 
 
 #: The top-level keys of the muscle config (:func:`params_from_config`).
