@@ -25,8 +25,9 @@ Inverse kinematics (paper eq. 11) ``qdot = J+ Pdot + (I - J+ J) K_q`` is used in
 * position error feedback ``K_p`` so the IK of a path does not drift; each sample is further
   corrected by a few Newton iterations so the path is tracked to ~1e-9 m;
 * the null-space term of a path faded where the hand's desired speed is below
-  ``NULL_FADE`` of its peak (``k_0`` times ``min(1, |Pdot_d| / (NULL_FADE max |Pdot_d|))``):
-  where the hand is to rest, so are the joints (the term alone moved the wrist at
+  ``NULL_FADE`` of its peak (``k_0`` times a quintic smoothstep of
+  ``x = min(1, |Pdot_d| / (NULL_FADE max |Pdot_d|))``, C2 so that the joint path's acceleration
+  has no step): where the hand is to rest, so are the joints (the term alone moved the wrist at
   1.6 mrad/s at the end of a 60 s trial, 0.05 rad/s at a 0.5 s one).
 
 Units: m, rad. Arrays: q (7,), positions (3,), J (3, 7).
@@ -666,13 +667,12 @@ def ik_path(
             J_next, x = jacobian_and_fk(q_next)
             e_next = pk - x
             e2_next = e_next.dot(e_next)
-            if not e2_next < 0.25 * e2:  # stalled: keep the better of the two
-                if e2_next < e2:
-                    q, J, e = q_next, J_next, e_next
-                    Jp = dls(J, sigma_min, lam_max)
+            if e2_next < e2:  # better: taken
+                q, J, e = q_next, J_next, e_next
+                Jp = dls(J, sigma_min, lam_max)
+            if not e2_next < 0.25 * e2:  # stalled
                 break
-            q, J, e, e2 = q_next, J_next, e_next, e2_next
-            Jp = dls(J, sigma_min, lam_max)
+            e2 = e2_next
             more -= 1
         grad = (q - mid) / rng2 / n_joints  # joint_limit_gradient(q)
         qd = Jp.dot(pd[k] + k_p * e) + (eye - Jp.dot(J)).dot((neg_k_null * fade[k]) * grad)
