@@ -196,3 +196,26 @@ def test_defaults_hand_out_copies_of_list_defaults():
     d["w"].append(3.0)
     assert spec.defaults() == {"w": [1.0, 2.0], "g": 1.0}
     assert spec.by_name["w"].default == [1.0, 2.0]
+
+
+def test_tension_problem_fast_path_agrees_with_the_rule_at_the_bounds():
+    """The float64 (15,) fast path refuses exactly what the rule refuses: the bounds themselves
+    pass, one ulp beyond fails, NaN/inf fail, and a refusal keeps its text (names the channel)."""
+    from ltdm_msgs_py import arm, command
+
+    lo, hi = np.asarray(arm.MIN_TENSION), np.asarray(arm.MAX_TENSION)
+    edges = (lo, hi, np.nextafter(lo, -np.inf), np.nextafter(hi, np.inf), np.nextafter(lo, np.inf))
+    rng = np.random.default_rng(8)
+    for _ in range(3000):
+        x = rng.uniform(lo - 1.0, hi + 1.0)
+        for i in rng.integers(0, 15, rng.integers(0, 4)):
+            x[i] = rng.choice([np.nan, np.inf, -np.inf, edges[rng.integers(len(edges))][i]])
+        inside = bool(np.all(x >= lo) and np.all(x <= hi))
+        why = command.tension_problem(x)
+        assert (why is None) == inside, (x, why)
+        # the same values as a list take the general path: the same verdict and text
+        assert command.tension_problem(list(x)) == why
+    assert command.tension_problem(lo.copy()) is None and command.tension_problem(hi.copy()) is None
+    x = hi.copy()
+    x[4] = np.nextafter(hi[4], np.inf)
+    assert arm.MUSCLE_NAMES[4] in command.tension_problem(x)

@@ -92,6 +92,10 @@ def local_term_problem(stiffness, length, sustained) -> str | None:
     return None
 
 
+_F8 = np.dtype(np.float64)
+_SHAPE = (arm.N_MUSCLES,)
+
+
 def tension_problem(tension) -> str | None:
     """Why ``tension`` is no valid tension command (15 finite values (N) within
     [arm.MIN_TENSION, arm.MAX_TENSION]), or None.
@@ -100,6 +104,13 @@ def tension_problem(tension) -> str | None:
     raises with these texts) and the sim's: a command outside it is refused whole and the
     previous one is held, never clipped into range.
     """
+    t = tension
+    if type(t) is np.ndarray and t.dtype is _F8 and t.shape == _SHAPE:
+        # The per-period case (a float64 (15,) array): the smaller margin to either bound is
+        # >= 0 exactly when every value is within its bounds (IEEE: x - y >= 0 <=> x >= y; NaN
+        # and inf fail). No shared scratch: the driver checks from more than one thread.
+        if np.minimum(t - arm.MIN_TENSION, arm.MAX_TENSION - t).min() >= 0.0:
+            return None
     try:
         t = np.asarray(tension, dtype=float)
     except (TypeError, ValueError) as exc:
