@@ -362,7 +362,8 @@ class ArmPlant:
         ):
             x = _as_vector(x, arm.N_MUSCLES, "tension command")
         cmd = self._cmd  # a reused buffer (:attr:`commanded_tension` copies it)
-        np.clip(x, self._no_tension, self._max, out=cmd)  # = minimum(maximum(x, 0), max): x is finite
+        # clip(x, 0, max), as two ufuncs (np.clip's wrappers cost ~1.5 us more; x is finite)
+        np.minimum(np.maximum(x, self._no_tension, out=cmd), self._max, out=cmd)
         m, d, fx = self.model, self.data, self.effects
         if fx.plain:
             applied = fx.plain_command(cmd)
