@@ -189,3 +189,71 @@ def test_missing_required_topic_is_reported_before_any_trial(tmp_path):
         rec.end_iteration(0, 0.01)
     with pytest.raises(ControlError, match="no messages on /ltdm/end_effector/desired"):
         next(iter(LogStream(path)))
+
+
+def _odd_values(rng, shape):
+    """Normal values with the float bit patterns a decoder may spoil mixed in: -0.0, NaNs with
+    payloads and either sign, infinities, subnormals."""
+    v = rng.normal(size=shape)
+    odd = np.array(
+        [0x8000000000000000, 0x7FF8000000000001, 0xFFF0000000ABCDEF, 0x7FF0000000000000, 1, 0x800F]
+    )
+    picks = rng.random(shape) < 0.05
+    v[picks] = odd.view(np.float64)[rng.integers(0, len(odd), picks.sum())]
+    return v
+
+
+def _bits(a):
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+def test_values_are_the_recorded_bits_also_where_messages_break_the_fixed_layout(tmp_path):
+    """Every value comes out bit for bit as recorded (-0.0, NaN payloads, subnormals), also in
+    chunks where a few messages do not fit the fixed layout (another frame id: decoded one by
+    one) or carry other alignment padding (not part of the layout: decoded with the rest)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(11)
+    steps, iters = 1200, 3
+    src, path = tmp_path / "rec.mcap", tmp_path / "edited.mcap"
+    written = []
+    with Recorder(src, metadata={"controller": "ddilc"}, chunk_size=48 * 1024) as rec:
+        for k in range(iters):
+            t0 = 2.0 * k
+            rec.begin_iteration(k, t0)
+            ts = t0 + np.arange(steps) * arm.CONTROL_PERIOD
+            widths = {"q": 7, "dq": 7, "ee": 3, "ee_desired": 3}
+            fields = ("q", "dq", "length", "velocity", "tension", "length_desired", "command", "activation")
+            data = {f: _odd_values(rng, (steps, widths.get(f, 15))) for f in (*fields, "ee", "ee_desired")}
+            for i, t in enumerate(ts):
+                rec.write_step(t, **{f: v[i] for f, v in data.items()})
+            rec.end_iteration(k, ts[-1] + arm.CONTROL_PERIOD)
+            written.append((k, ts, data))
+    seen: dict[str, int] = {}
+    with open(src, "rb") as fin, open(path, "wb") as fout:
+        reader = make_reader(fin)
+        w = Writer(fout, chunk_size=48 * 1024)
+        w.start(profile="ros2", library="test")
+        for name, meta in ((m.name, m.metadata) for m in reader.iter_metadata()):
+            w.add_metadata(name, meta)
+        ids: dict[str, int] = {}
+        for schema, ch, m in reader.iter_messages(log_time_order=False):
+            if ch.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sid)
+            i = seen[ch.topic] = seen.get(ch.topic, -1) + 1
+            data = bytearray(m.data)
+            if ch.topic == topics.EE_MEASURED.name and i in (700, 701, 1900, 3000):
+                data[16:25] = b"ltdm_bose"  # a foreign frame id of the same length
+            if ch.topic == topics.EE_DESIRED.name and i in (800, 2500):
+                data[26:28] = b"\xaa\x55"  # the padding before the point
+            w.add_message(ids[ch.topic], m.log_time, bytes(data), m.publish_time, m.sequence)
+        w.finish()
+    got = list(LogStream(path))
+    assert [tr.k for tr in got] == list(range(iters))
+    for tr, (k, ts, data) in zip(got, written, strict=True):
+        assert tr.complete and len(tr) == steps
+        np.testing.assert_array_equal(tr.stamp_ns, np.round(ts * 1e9).astype(np.int64))
+        for f, v in data.items():
+            np.testing.assert_array_equal(_bits(getattr(tr, f)), _bits(v), err_msg=f"k={k} {f}")
