@@ -481,6 +481,7 @@ def _serve_pong(executor: str) -> None:
 def _stop(procs) -> list[str]:
     """SIGINT every process, wait, kill the stragglers; their stderr tails of failures."""
     import signal
+    import subprocess
 
     for proc in procs:
         if proc.poll() is None:
@@ -488,21 +489,63 @@ def _stop(procs) -> list[str]:
     errors = []
     for proc in procs:
         try:
-            _, err = proc.communicate(timeout=30)
-        except Exception:  # noqa: BLE001 - a process that does not stop is killed
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # a process that does not stop is killed
             proc.kill()
-            _, err = proc.communicate()
+            proc.wait()
         if proc.returncode not in (0, -2):
-            errors.append(f"{proc.args[3]}: status {proc.returncode}: {(err or '')[-1500:]}")
+            errors.append(f"{proc.label}: status {proc.returncode}: {_stderr_tail(proc)}")
     return errors
 
 
+def _stderr_tail(proc, chars: int = 1500) -> str:
+    """The last ``chars`` characters a child (of :func:`_popen`) wrote to its stderr so far."""
+    f = proc.stderr_file
+    f.flush()
+    f.seek(0)
+    return f.read()[-chars:]
+
+
 def _popen(args, env=None):
+    """Start ``python -P args...`` as a child of this bench (``args``: a script and its arguments,
+    or ``-m module ...``), through :func:`_child`: it ends with this process, even a killed one.
+
+    Its stderr goes to a temporary file, not a pipe (a pipe read only at the end fills up and
+    blocks a chatty child): :func:`_stderr_tail` reads it. ``proc.label`` names the child.
+    """
     import subprocess
 
-    return subprocess.Popen(
-        [sys.executable, "-P", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
+    err = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(
+        [sys.executable, "-P", str(Path(__file__).resolve()), "--child", str(os.getpid()), *args],
+        env=env, stdout=subprocess.DEVNULL, stderr=err, text=True,
+    )  # fmt: skip
+    proc.stderr_file = err
+    proc.label = args[1] if args[0] == "-m" else " ".join(args[1:])
+    return proc
+
+
+def _child(argv: list[str]) -> None:
+    """``bench_ros.py --child PARENT_PID (-m MODULE | SCRIPT) ARGS...``: run the module or script
+    as ``python -P`` would, ended by SIGTERM when the bench process dies (Linux PR_SET_PDEATHSIG;
+    a parent gone before that is seen by its pid), so that a killed bench orphans no node."""
+    import ctypes
+    import runpy
+    import signal
+
+    parent, args = int(argv[0]), argv[1:]
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the children may outlive a killed bench
+        pass
+    if os.getppid() != parent:
+        raise SystemExit("bench_ros child: the bench process is gone")
+    if args[0] == "-m":
+        sys.argv = [args[1], *args[2:]]
+        runpy.run_module(args[1], run_name="__main__", alter_sys=True)
+    else:
+        sys.argv = list(args)
+        runpy.run_path(args[0], run_name="__main__")
 
 
 def two_process_ping_pong(executor: str, seconds: float) -> float:
@@ -528,7 +571,7 @@ def two_process_ping_pong(executor: str, seconds: float) -> float:
 
             def ready():
                 if server.poll() is not None:
-                    raise RuntimeError(f"the pong process ended: {server.communicate()[1][-1500:]}")
+                    raise RuntimeError(f"the pong process ended: {_stderr_tail(server)}")
                 if n[0] > 0:
                     return True
                 matched = pub.get_subscription_count() and a.count_publishers("bench/two/pong")
@@ -595,7 +638,7 @@ def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
                     while not pred():
                         for proc in procs:
                             if proc.poll() is not None:
-                                raise RuntimeError("; ".join(_stop(procs)) or f"{proc.args[3]} ended")
+                                raise RuntimeError("; ".join(_stop(procs)) or f"{proc.label} ended")
                         if time.monotonic() > deadline:
                             raise RuntimeError(f"time-out, experiment state {phase[0]!r}")
                         ex.spin_once(timeout_sec=0.05)
@@ -704,6 +747,9 @@ def report(executor: str, r: dict[str, float], free: float | None = None) -> lis
 
 
 def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--child"]:  # a child of _popen (the node mains, the pong), not the bench
+        return _child(argv[1:])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--executor", default="all", choices=("all", *EXECUTORS, "multi"))
     p.add_argument("--seconds", type=float, default=3.0, help="counting window of each row (s)")
