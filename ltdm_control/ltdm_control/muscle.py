@@ -593,7 +593,11 @@ class HillMuscles:
 
     Args:
         params: :class:`MuscleParams`.
-        dt: step (s), > 0.
+        dt: step (s), > 0: the control period. Any is taken; the backward-Euler step is
+            first order: on a smooth 1-1.5 Hz excitation and length swing (F up to 460 N),
+            against a 0.5 ms step, the tension is within 0.3 N at 1 ms, 2.8 N at 5 ms and
+            29 N at 50 ms; above ~4 ms the step's residual is no longer provably monotone (see
+            the module docs), and the bisection bracket keeps the solve bounded.
         backend: ``"auto"`` (default: the compiled kernel of :mod:`ltdm_control.kernels` when
             numba is available, else numpy), ``"numba"`` (the kernel, or MuscleError) or
             ``"numpy"`` (the reference implementation). Both give the same results to rounding;
