@@ -436,7 +436,53 @@ class _BagSource:
 # ============================================================================= decoding
 
 
-def _decode_fixed(layouts: Sequence[FixedLayout], rows: np.ndarray, n_blocks: int):
+class _FastLayout:
+    """A :class:`FixedLayout` that checks and decodes many rows in a few numpy passes.
+
+    ``FixedLayout.decode`` compares each run of constant bytes (one per name of a JointState)
+    on its own, over a contiguous copy of the rows. Here the constant bytes are checked in one
+    pass: the XOR of every row with the template, OR-reduced over the rows, must be zero
+    wherever the layout has a constant byte (its template, not the stamp, the floats or the
+    alignment padding: the bytes ``FixedLayout.matches`` checks). Rows that pass give the same
+    stamps and floats as ``FixedLayout.decode``, read from the rows in place (strided views);
+    any other rows go to ``FixedLayout.decode`` itself, for its answer or its error.
+    """
+
+    def __init__(self, layout: FixedLayout):
+        self.layout = layout
+        const = np.ones(layout.size, dtype=bool)
+        if layout.stamp_offset is not None:
+            const[layout.stamp_offset : layout.stamp_offset + 8] = False
+        for off, n in layout.blocks:
+            const[off : off + 8 * n] = False
+        const[layout.padding] = False
+        idx = np.flatnonzero(const)
+        self.lo, self.hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) else (0, 0)
+        tmpl = np.frombuffer(layout.template, dtype=np.uint8)
+        self.template = tmpl[self.lo : self.hi].copy()
+        self.mask = np.where(const, 0xFF, 0).astype(np.uint8)[self.lo : self.hi]
+
+    def decode(self, rows: np.ndarray) -> tuple[np.ndarray | None, list[np.ndarray]]:
+        """``FixedLayout.decode(rows)``: rows (N, size) uint8 -> (stamps ns (N,) int64 or None,
+        [float64 blocks (N, n)]); ConversionError if a row is not of the layout."""
+        lay = self.layout
+        if rows.dtype != np.uint8 or rows.ndim != 2 or rows.shape[1] != lay.size or not len(rows):
+            return lay.decode(rows)
+        if self.hi > self.lo:
+            diff = np.bitwise_or.reduce(np.bitwise_xor(rows[:, self.lo : self.hi], self.template), axis=0)
+            if (diff & self.mask).any():
+                return lay.decode(rows)  # some row is not of this layout: its own check and error
+        stamps = None
+        if lay.stamp_offset is not None:
+            o = lay.stamp_offset
+            sec = rows[:, o : o + 4].view("<i4")[:, 0].astype(np.int64)
+            nsec = rows[:, o + 4 : o + 8].view("<u4")[:, 0].astype(np.int64)
+            stamps = sec * 1_000_000_000 + nsec
+        out = [np.array(rows[:, off : off + 8 * n].view("<f8"), dtype=np.float64) for off, n in lay.blocks]
+        return stamps, out
+
+
+def _decode_fixed(layouts: Sequence[_FastLayout], rows: np.ndarray, n_blocks: int):
     """(stamps or None, [blocks (M, n)]) of ``rows`` by the first of ``layouts`` all of them
     match, keeping its first ``n_blocks`` blocks; None if none does."""
     for layout in layouts:
@@ -448,7 +494,7 @@ def _decode_fixed(layouts: Sequence[FixedLayout], rows: np.ndarray, n_blocks: in
     return None
 
 
-def _decode_rows(ch: _Channel, layouts: Sequence[FixedLayout], n_blocks: int, log_times: list | None = None):
+def _decode_rows(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, log_times: list | None = None):
     """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time.
 
     ``layouts``: the fixed layouts to try in order (of each, the first ``n_blocks`` float
@@ -699,7 +745,10 @@ class _Assembler:
     def __init__(self, path: Path, only: set[int] | None, count: Callable[[int], None]):
         self.path, self.only, self.count = path, only, count
         fixed = fixed_layouts()  # topic -> the layouts to try, the Recorder's first
-        self.layouts = {name: (lay, *_ALT_LAYOUTS.get(name, ())) for name, lay in fixed.items()}
+        self.layouts = {
+            name: tuple(_FastLayout(x) for x in (lay, *_ALT_LAYOUTS.get(name, ())))
+            for name, lay in fixed.items()
+        }
         self.ee = _Series(1)
         self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
         self.summaries: dict[int, dict[str, float]] = {}
