@@ -44,6 +44,10 @@ quarter period of slack for a jittery clock) stands for ``g`` periods. The trial
 sample jumps ahead; the Hill model advances ``g`` steps (at most :data:`MAX_CATCH_UP`) and
 the compensator's models as many periods, so that the software muscles and the force-loop
 model keep the arm's time; the hold's path (between trials) is indexed by time too. The
+muscles' catch-up steps go along the lengths the arm passed (linear between the two
+measurements) with this period's excitation: no excitation was computed in time for the
+skipped periods (the controller's ``step_across`` reconstructs its own records for them
+after the fact), and the arm itself got no new command in them. The
 skipped samples have no measurement: the controller steps across them
 (``controller.step_across(i0, i, m)``; DDILC runs its feedback law through them on
 interpolated outputs, which also fills its records for the learning update); their hand error is
