@@ -165,19 +165,46 @@ def _experiment(metadata) -> dict[str, str]:
 # ============================================================================= raw messages
 
 
+#: (OR, AND) over the rows of a group of CDR rows, per byte column: ((L,), (L,)) uint8.
+Bounds = tuple[np.ndarray, np.ndarray]
+
+
+def _column_bounds(rows: np.ndarray) -> Bounds:
+    """(OR, AND) over the rows of ``rows`` (R, L) uint8 per column, each (L,) uint8.
+
+    A column holds the byte v in every row iff both are v (OR == v: no row has a bit v has
+    not; AND == v: every row has v's bits). Rows are taken 8 at a time (rows 8 L long), so the
+    reductions run over long rows: one fast pass over a chunk's control steps for all topics.
+    """
+    r, w = rows.shape
+    g = r // 8 * 8
+    if g:
+        wide = rows[:g].reshape(g // 8, 8 * w)
+        o = np.bitwise_or.reduce(np.bitwise_or.reduce(wide, axis=0).reshape(8, w), axis=0)
+        a = np.bitwise_and.reduce(np.bitwise_and.reduce(wide, axis=0).reshape(8, w), axis=0)
+    else:
+        o, a = np.zeros(w, np.uint8), np.full(w, 0xFF, np.uint8)
+    if g < r:
+        o |= np.bitwise_or.reduce(rows[g:], axis=0)
+        a &= np.bitwise_and.reduce(rows[g:], axis=0)
+    return o, a
+
+
 class _Channel:
     """Raw messages of one channel not yet decoded: blocks of equal-length CDR rows."""
 
     def __init__(self, topic: str, typename: str):
         self.topic, self.typename = topic, typename
-        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # (log_time (n,), rows (n, L) uint8)
+        # (log_time (n,), rows (n, L) uint8, the rows' column bounds or None)
+        self.blocks: list[tuple[np.ndarray, np.ndarray, Bounds | None]] = []
         self.singles: list[tuple[int, bytes]] = []
 
     def __bool__(self) -> bool:
         return bool(self.blocks or self.singles)
 
-    def rows(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """All messages as (log_times, rows) groups of equal length, singles stacked."""
+    def rows(self) -> list[tuple[np.ndarray, np.ndarray, Bounds | None]]:
+        """All messages as (log_times, rows, bounds) groups of equal length, singles stacked
+        (their bounds None: not computed)."""
         out = list(self.blocks)
         by_len: dict[int, list[tuple[int, bytes]]] = {}
         for t, d in self.singles:
@@ -185,7 +212,7 @@ class _Channel:
         for length, items in by_len.items():
             ts = np.array([t for t, _ in items], dtype=np.int64)
             rows = np.frombuffer(b"".join(d for _, d in items), dtype=np.uint8).reshape(len(items), length)
-            out.append((ts, rows))
+            out.append((ts, rows, None))
         return out
 
     def take(self) -> _Channel:
@@ -389,15 +416,20 @@ class _McapSource:
         if not np.array_equal(arr[pos : pos + period][struct_cols], proto):
             return 0
         block = arr[pos : pos + reps * period].reshape(reps, period)
-        ok = np.all(block[:, struct_cols] == proto, axis=1)
-        good = reps if ok.all() else int(np.argmin(ok))
-        block = block[:good]  # the first instance [start, pos) was read record by record
+        o, a = _column_bounds(block)
+        if not (np.array_equal(o[struct_cols], proto) and np.array_equal(a[struct_cols], proto)):
+            ok = np.all(block[:, struct_cols] == proto, axis=1)  # where the repeats end
+            good = int(np.argmin(ok))
+            block = block[:good]  # the first instance [start, pos) was read record by record
+            o, a = _column_bounds(block)
+        good = len(block)
         for off, cid, length in recs:
             ch = self.channels.get(cid)
             if ch is None:
                 continue
             ts = block[:, off + 15 : off + 23].copy().view("<u8")[:, 0].astype(np.int64)
-            ch.blocks.append((ts, block[:, off + 31 : off + 9 + length]))
+            cols = slice(off + 31, off + 9 + length)
+            ch.blocks.append((ts, block[:, cols], (o[cols], a[cols])))
         return good * period
 
 
@@ -462,15 +494,25 @@ class _FastLayout:
         self.template = tmpl[self.lo : self.hi].copy()
         self.mask = np.where(const, 0xFF, 0).astype(np.uint8)[self.lo : self.hi]
 
-    def decode(self, rows: np.ndarray) -> tuple[np.ndarray | None, list[np.ndarray]]:
+    def decode(
+        self, rows: np.ndarray, bounds: Bounds | None = None
+    ) -> tuple[np.ndarray | None, list[np.ndarray]]:
         """``FixedLayout.decode(rows)``: rows (N, size) uint8 -> (stamps ns (N,) int64 or None,
-        [float64 blocks (N, n)]); ConversionError if a row is not of the layout."""
+        [float64 blocks (N, n)]); ConversionError if a row is not of the layout.
+
+        ``bounds``: the rows' :func:`_column_bounds` if known (else computed here).
+        """
         lay = self.layout
         if rows.dtype != np.uint8 or rows.ndim != 2 or rows.shape[1] != lay.size or not len(rows):
             return lay.decode(rows)
         if self.hi > self.lo:
-            diff = np.bitwise_or.reduce(np.bitwise_xor(rows[:, self.lo : self.hi], self.template), axis=0)
-            if (diff & self.mask).any():
+            lo, hi, t = self.lo, self.hi, self.template
+            if bounds is None:
+                o = np.bitwise_or.reduce(rows[:, lo:hi], axis=0)
+                a = np.bitwise_and.reduce(rows[:, lo:hi], axis=0)
+            else:
+                o, a = bounds[0][lo:hi], bounds[1][lo:hi]
+            if (((o ^ t) | (a ^ t)) & self.mask).any():
                 return lay.decode(rows)  # some row is not of this layout: its own check and error
         stamps = None
         if lay.stamp_offset is not None:
@@ -482,12 +524,15 @@ class _FastLayout:
         return stamps, out
 
 
-def _decode_fixed(layouts: Sequence[_FastLayout], rows: np.ndarray, n_blocks: int):
+def _decode_fixed(
+    layouts: Sequence[_FastLayout], rows: np.ndarray, n_blocks: int, bounds: Bounds | None = None
+):
     """(stamps or None, [blocks (M, n)]) of ``rows`` by the first of ``layouts`` all of them
-    match, keeping its first ``n_blocks`` blocks; None if none does."""
+    match, keeping its first ``n_blocks`` blocks; None if none does (``bounds``: the rows'
+    :func:`_column_bounds`, or None)."""
     for layout in layouts:
         try:
-            stamps, blocks = layout.decode(rows)  # checks every constant byte
+            stamps, blocks = layout.decode(rows, bounds)  # checks every constant byte
         except ConversionError:
             continue
         return stamps, blocks[:n_blocks]
@@ -502,9 +547,9 @@ def _decode_rows(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, lo
     ``log_times``: a list that receives the log times (M,) in the same order.
     """
     ts_all, blocks_all, logs_all = [], [[] for _ in range(n_blocks)], []
-    for log_t, rows in ch.rows():
+    for log_t, rows, bounds in ch.rows():
         logs_all.append(log_t)
-        got = _decode_fixed(layouts, rows, n_blocks)
+        got = _decode_fixed(layouts, rows, n_blocks, bounds)
         if got is not None:
             stamps, blocks = got
         else:
@@ -821,7 +866,7 @@ class _Assembler:
         ch = batch.get(topics.EXPERIMENT_STATE.name)
         if ch:
             new = []
-            for t, rows in ch.rows():
+            for t, rows, _ in ch.rows():
                 for ti, row in zip(self._to_stamps(t), rows, strict=True):
                     new.append((int(ti), self.types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
             self.events.extend(new)
