@@ -565,7 +565,44 @@ def _decode_rows(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, lo
     order = np.argsort(ts, kind="stable")
     if log_times is not None:
         log_times.append(np.concatenate(logs_all)[order])
-    return ts[order], [np.concatenate(b)[order] for b in blocks_all]
+    runs = _sorted_runs(order, [len(t) for t in ts_all])
+    if runs is None or any(len({v.shape[1:] for v in b}) > 1 for b in blocks_all):
+        return ts[order], [np.concatenate(b)[order] for b in blocks_all]
+    if len(runs) == 1 and runs[0] == (0, 0, len(ts)):  # one group, in order: as decoded
+        return ts, [b[0] for b in blocks_all]
+    return ts[order], [np.concatenate([b[g][lo:hi] for g, lo, hi in runs]) for b in blocks_all]
+
+
+#: At most this many runs make :func:`_sorted_runs`'s answer (else: a gather by the order).
+MAX_RUNS = 32
+
+
+def _sorted_runs(order: np.ndarray, sizes: Sequence[int]) -> list[tuple[int, int, int]] | None:
+    """The rows ``order`` (M,) picks from groups of ``sizes`` rows laid end to end, as runs
+    (group, first row, end row) of consecutive rows, in order; None if more than MAX_RUNS.
+
+    The concatenation of the runs' rows is the concatenation of the groups indexed by
+    ``order`` (the Recorder's chunk: the first step read record by record, the repeats as
+    a block, the rest record by record: three runs), without the gather.
+    """
+    if not len(order):
+        return None
+    breaks = np.flatnonzero(np.diff(order) != 1) + 1
+    if len(breaks) >= MAX_RUNS:
+        return None
+    ends = np.cumsum(sizes)
+    runs = []
+    for a, b in zip([0, *breaks.tolist()], [*breaks.tolist(), len(order)], strict=True):
+        lo, hi = int(order[a]), int(order[a]) + (b - a)  # rows [lo, hi) of the concatenation
+        while lo < hi:  # split at the groups' ends
+            g = int(np.searchsorted(ends, lo, side="right"))
+            start = int(ends[g - 1]) if g else 0
+            end = min(hi, int(ends[g]))
+            runs.append((g, lo - start, end - start))
+            lo = end
+        if len(runs) > MAX_RUNS:
+            return None
+    return runs
 
 
 def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: int):
@@ -653,6 +690,30 @@ class _Series:
         self.ts, self.vals = [ts], [[v] for v in vals]
         return ts, vals
 
+    def stamps(self) -> np.ndarray:
+        """Every stamp held (M,) ns, sorted (stable); the values stay in their batches."""
+        if not self._ordered:
+            return self.arrays()[0]
+        if len(self.ts) == 1:
+            return self.ts[0]
+        return np.concatenate(self.ts) if self.ts else np.zeros(0, np.int64)
+
+    def rows(self, block: int, lo: int, hi: int) -> np.ndarray:
+        """A new array of rows [lo, hi) of block ``block``, as in ``arrays()[1][block][lo:hi]``
+        (0 <= lo < hi <= M), copied from the batches that hold them (no gather, no concatenation
+        of all)."""
+        if not self._ordered:
+            self.arrays()
+        parts, start = [], 0
+        for v in self.vals[block]:
+            end = start + len(v)
+            if end > lo and start < hi:
+                parts.append(v[max(lo - start, 0) : min(hi, end) - start])
+            start = end
+            if start >= hi:
+                break
+        return np.concatenate(parts)
+
     def drop_before(self, cut: int, keep_last: bool) -> None:
         """Forget rows stamped before ``cut`` ns (all but the last of them if ``keep_last``)."""
         if not self.ts:
@@ -664,14 +725,20 @@ class _Series:
             second = first[1] if len(first) > 1 else self.ts[1][0] if len(self.ts) > 1 else cut
             if keep_last and second >= cut:  # only the one row to keep is before cut
                 return
-        ts, vals = self.arrays()
+        ts = self.stamps()  # sorted now
         i = int(np.searchsorted(ts, cut, side="left"))
         if keep_last and i > 0:
             i -= 1
         if i >= len(ts):  # everything goes: hold no empty arrays (the cheap exits read [0])
             self.ts, self.vals = [], [[] for _ in self.vals]
-        elif i:
-            self.ts, self.vals = [ts[i:].copy()], [[v[i:].copy()] for v in vals]
+        elif i:  # whole batches before row i go; of the batch that holds it, the rest is copied
+            j, start = 0, 0
+            while start + len(self.ts[j]) <= i:
+                start += len(self.ts[j])
+                j += 1
+            k = i - start
+            self.ts = [self.ts[j][k:].copy(), *self.ts[j + 1 :]]
+            self.vals = [[v[j][k:].copy(), *v[j + 1 :]] for v in self.vals]
 
 
 # ============================================================================= streaming
@@ -945,7 +1012,7 @@ class _Assembler:
         t = ee_t[sel]
         out = {"ee": ee[sel]}
         for topic, (s, width, names) in self.series.items():
-            ts, vals = s.arrays()
+            ts = s.stamps()
             if not len(ts):
                 for nm in names:
                     out[nm] = np.full((len(t), width), np.nan)
@@ -953,8 +1020,14 @@ class _Assembler:
             idx = np.searchsorted(ts, t, side="right") - 1
             # held from the first message on; the controller's outputs only from the trial's own
             first = int(np.searchsorted(ts, t0, side="left")) if topic in PER_TRIAL else 0
-            for nm, v in zip(names, vals, strict=True):
-                col = v[np.clip(idx, 0, None)]
+            # one message per sample, in a row (the Recorder's steps): copy the rows, no gather
+            n = len(t)
+            span = n and idx[0] >= 0 and idx[-1] - idx[0] == n - 1 and not (idx[1:] == idx[:-1]).any()
+            for j, nm in enumerate(names):
+                if span:
+                    col = s.rows(j, int(idx[0]), int(idx[-1]) + 1)
+                else:
+                    col = s.arrays()[1][j][np.clip(idx, 0, None)]
                 col[idx < first] = np.nan
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
