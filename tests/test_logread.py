@@ -257,3 +257,55 @@ def test_values_are_the_recorded_bits_also_where_messages_break_the_fixed_layout
         np.testing.assert_array_equal(tr.stamp_ns, np.round(ts * 1e9).astype(np.int64))
         for f, v in data.items():
             np.testing.assert_array_equal(_bits(getattr(tr, f)), _bits(v), err_msg=f"k={k} {f}")
+
+
+def test_experiment_states_read_without_the_typestore_are_its_strings():
+    """The experiment states' own decoder gives the typestore's text, and hands it what it
+    does not read (other text, padding, big-endian, bad bytes) for the same answer or error."""
+    from ltdm_control.logread import _string_data
+    from ltdm_msgs_py.msgtypes import plain_types
+
+    types = plain_types()
+    for text in ["running 0", "done 12", "", "returning 3", "h\u00e9llo", "a\x00b"]:
+        raw = bytes(
+            types.store.serialize_cdr(types.make("std_msgs/msg/String", data=text), "std_msgs/msg/String")
+        )
+        assert _string_data(raw) == text == types.deserialize(raw, "std_msgs/msg/String").data
+        big = bytes(
+            types.store.serialize_cdr(
+                types.make("std_msgs/msg/String", data=text), "std_msgs/msg/String", little_endian=False
+            )
+        )
+        assert _string_data(big) == text
+    padded = b"\x00\x01\x00\x00\x0a\x00\x00\x00running 0\x00\x00\x00"  # rclpy's slack after it
+    assert _string_data(padded) == types.deserialize(padded, "std_msgs/msg/String").data
+    for bad in (b"\x00\x01\x00\x00\x0a\x00\x00\x00running 0X", b"\x00\x01\x00\x00\x02\x00\x00\x00x"):
+        with pytest.raises(Exception) as mine:
+            _string_data(bad)
+        with pytest.raises(Exception) as theirs:
+            types.deserialize(bad, "std_msgs/msg/String")
+        assert (type(mine.value), str(mine.value)) == (type(theirs.value), str(theirs.value))
+
+
+def test_sorted_runs_are_the_gather_by_the_order():
+    """A chunk's groups put in time order by runs of rows give the gather's rows, ties included."""
+    from ltdm_control.logread import _sorted_runs
+
+    rng = np.random.default_rng(4)
+    answered = 0
+    for _ in range(400):
+        sizes = rng.integers(0, rng.choice([6, 60]), rng.integers(1, 5)).tolist()
+        ts = rng.integers(0, 8, sum(sizes)) if rng.random() < 0.5 else np.arange(sum(sizes))[::-1]
+        if rng.random() < 0.5:
+            ts = np.sort(ts)
+        vals = rng.normal(size=(sum(sizes), 2))
+        order = np.argsort(ts, kind="stable")
+        runs = _sorted_runs(order, sizes)
+        if runs is None:  # none, or too many runs: the caller gathers
+            continue
+        answered += 1
+        ends = np.cumsum([0, *sizes])
+        groups = [vals[a:b] for a, b in zip(ends[:-1], ends[1:], strict=True)]
+        got = np.concatenate([groups[g][lo:hi] for g, lo, hi in runs])
+        np.testing.assert_array_equal(got, vals[order])
+    assert 100 < answered < 400

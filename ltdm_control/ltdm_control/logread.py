@@ -605,6 +605,22 @@ def _sorted_runs(order: np.ndarray, sizes: Sequence[int]) -> list[tuple[int, int
     return runs
 
 
+def _string_data(raw: bytes) -> str:
+    """The text of a std_msgs/String from its CDR bytes (an experiment state).
+
+    The plain little-endian CDR of ASCII text (what the Recorder and rclpy write: the
+    encapsulation, the length with the NUL, the text, the NUL, nothing after) is read here;
+    anything else goes to the typestore's decoder (for its answer or error). The typestore
+    takes ~0.1 s to build, so a log of ours never builds it.
+    """
+    if len(raw) >= 9 and raw[:4] == b"\x00\x01\x00\x00" and raw[-1] == 0:
+        (n,) = struct.unpack_from("<I", raw, 4)
+        text = raw[8:-1]
+        if n == len(raw) - 8 and text.isascii():
+            return text.decode("ascii")
+    return plain_types().deserialize(raw, "std_msgs/msg/String").data
+
+
 def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: int):
     """Per-message decode (other layouts, e.g. foreign frame ids) with full checks.
 
@@ -867,7 +883,6 @@ class _Assembler:
         self.events: list[tuple[int, str]] = []
         self.n_spans_done = 0  # spans (trials) already handed out or skipped
         self.iterations: list[tuple[int, bool]] = []
-        self.types = plain_types()
         self.first_ee: int | None = None
         self.last_ee: int | None = None
         # Bags: log times are the recorder's receive times, on its own clock (the wall clock,
@@ -935,7 +950,7 @@ class _Assembler:
             new = []
             for t, rows, _ in ch.rows():
                 for ti, row in zip(self._to_stamps(t), rows, strict=True):
-                    new.append((int(ti), self.types.deserialize(row.tobytes(), "std_msgs/msg/String").data))
+                    new.append((int(ti), _string_data(row.tobytes())))
             self.events.extend(new)
             self.events.sort(key=lambda e: e[0])
 
