@@ -769,3 +769,101 @@ def test_a_wall_clock_run_is_logged_with_the_topics_exact_stamps(model, traj, tm
     (trial,) = read_log(path).trials
     assert trial.complete and len(trial) == len(traj.t)
     assert trial.stamp_ns.tolist() == logged  # our reader gives them exactly too
+
+
+# ------------------------------------------------------------------ the lower level's state (DRIVER_STATE)
+
+
+def test_a_driver_that_leaves_enabled_pauses_the_trial_unlearned_until_enabled_again(model, traj):
+    """A fault mid-trial (the driver then holds the pretension, the arm is not driven) pauses
+    the trial with the reason; it is not learned from; start/resume are refused until the arm
+    is enabled again; then the trial is repeated and learned from as iteration 0."""
+    core, plant, m, errors, states = _running_core(model, traj)
+    core.hardware_state("enabled")
+    before = core.session.controller.state_dict() if core.session.controller.iteration else None
+    core.hardware_state("fault")
+    assert core.session.phase == "paused" and states[-1] == "paused 0"
+    assert len(errors) == 1 and "driver state 'fault'" in errors[0] and "not learned from" in errors[0], (
+        errors
+    )
+    for verb in ("resume", "start"):
+        with pytest.raises(ControlError, match=r"not enabled \(driver state 'fault'\)"):
+            core.command(verb)
+    for _ in range(100):  # held meanwhile, with finite commands; still paused
+        out = core.step(_meas(m))
+        assert np.isfinite(out.command).all()
+        m = plant.step(out.command)
+    assert core.session.phase == "paused" and core.session.controller.iteration == 0 and before is None
+    core.hardware_state("connected")  # the fault reset, not enabled yet
+    with pytest.raises(ControlError, match="'connected'"):
+        core.command("resume")
+    core.hardware_state("enabled")
+    assert core.command("resume") == "resumed: iteration 0"
+    m = _drive(core, plant, m, lambda c: len(c.session.summaries) == 1)
+    assert core.session.summaries[0]["k"] == 0 and core.session.controller.iteration == 1
+    assert len(errors) == 1, errors
+
+
+@pytest.mark.parametrize("state", ["estop", "disconnected"])
+def test_a_driver_state_change_while_returning_pauses_too_and_repeats_are_said_once(model, traj, state):
+    errors = []
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj, log_error=errors.append)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    core.command("start")
+    m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "returning"
+    core.hardware_state(state)
+    core.hardware_state(state)  # the latched state again: nothing new
+    assert core.session.phase == "paused" and len(errors) == 1 and repr(state) in errors[0]
+
+
+def test_autostart_waits_until_the_arm_is_enabled(model, traj):
+    errors = []
+    core = ControllerCore(
+        {**EXPERIMENT, "autostart": True}, model=model, trajectory=traj, log_error=errors.append
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    core.hardware_state("connected")  # as `ltdm up arm --enable` starts: connected, then enabled
+    for _ in range(50):
+        m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "idle" and not errors
+    core.hardware_state("enabled")
+    m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "returning" and not errors
+
+
+def test_an_estopped_sim_pauses_the_trial_over_ros_and_resume_waits_for_enable(ros_context, model, traj):
+    """Over DDS: the lock-step sim's e-stop reaches the controller as DRIVER_STATE; the trial
+    is paused; after reset_estop (connected) resume is refused; after enable it runs again."""
+    from std_srvs.srv import SetBool, Trigger
+
+    params = dict(EXPERIMENT, **{"autostart": True, "experiment.iterations": 2})
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    try:
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=120.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: ctl.core.hardware == "enabled", timeout=30.0)
+        estop = op.node.create_client(Trigger, topics.SRV_ESTOP[0])
+        reset = op.node.create_client(Trigger, topics.SRV_RESET_ESTOP[0])
+        enable = op.node.create_client(SetBool, topics.SRV_ENABLE[0])
+        for client, request in ((estop, Trigger.Request()), (reset, Trigger.Request())):
+            assert client.wait_for_service(timeout_sec=30.0)
+            fut = client.call_async(request)
+            assert spin_until(ex, fut.done, timeout=30.0) and fut.result().success
+            if client is estop:
+                assert spin_until(ex, lambda: op.state() == "paused 0", timeout=30.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: ctl.core.hardware == "connected", timeout=30.0)
+        answer = op.call(ex, "resume")
+        assert not answer.success and "not enabled (driver state 'connected')" in answer.message
+        assert op.state() == "paused 0"
+        assert enable.wait_for_service(timeout_sec=30.0)
+        fut = enable.call_async(SetBool.Request(data=True))
+        assert spin_until(ex, fut.done, timeout=30.0) and fut.result().success
+        assert spin_until(ex, lambda: ctl.core.hardware == "enabled", timeout=30.0)
+        assert op.call(ex, "resume").success
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=120.0), f"state {op.state()}"
+    finally:
+        ex.shutdown()
+        for n in (ctl, sim, op.node):
+            n.destroy_node()

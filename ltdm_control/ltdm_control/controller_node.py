@@ -23,6 +23,11 @@ Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the sa
   ([k, mean, rms, max (mm), mean %, samples] after each trial) and
   EXPERIMENT_STATE (latched String: "idle", "returning k", "running k",
   "paused k", "done k", "stopped k");
+* subscribes DRIVER_STATE (latched String, the driver's or the sim's): when it leaves
+  "enabled" (fault, e-stop, disabled, disconnected) the lower level holds the pretension, so
+  a trial in progress is paused, not learned from, and the reason logged; ``start`` and
+  ``resume`` are refused and ``autostart`` waits until it is "enabled" again
+  (:meth:`ControllerCore.hardware_state`);
 * experiment control: EXPERIMENT_COMMAND (String: ``start``, ``pause``,
   ``resume``, ``stop``, ``reset``, ``controller <name>``, ``iterations <n>``)
   and the std_srvs/Trigger services ``topics.SRV_EXPERIMENT_*``.
@@ -436,6 +441,8 @@ class ControllerCore:
             restart_after_ns=int(round(50 * dt * 1e9)),
         )
         self._started_once = False
+        #: The driver's (or sim's) latest DRIVER_STATE text; None until one arrives.
+        self.hardware: str | None = None
         if self.values["record.enabled"]:
             # The log's message definitions need rosbags' type store: imported now (~0.2 s),
             # not in the callback of the start command, where the import held the interpreter
@@ -492,6 +499,41 @@ class ControllerCore:
             self.log_error(payload)
         if kind == "phase" and payload in ("done", "stopped"):
             self._close_recorder()
+
+    # ----- the lower level's state ----------------------------------------------------------------------
+    def hardware_state(self, text: str) -> None:
+        """The driver's (or the sim's) DRIVER_STATE ``text`` (one of ``topics.DRIVER_STATES``).
+
+        Outside ``topics.ACTUATED_STATE`` ("enabled") the lower level holds the pretension
+        and the commands do not reach the arm: a trial measured then is no trial of the
+        controller. So a trial in progress (or the return to its start) is paused, not
+        learned from, and the reason logged; ``start`` and ``resume`` are refused until the
+        arm is enabled again, and ``autostart`` waits for it. While no state has arrived
+        (None) nothing is held back.
+        """
+        text = str(text)
+        before, self.hardware = self.hardware, text
+        if text == topics.ACTUATED_STATE or text == before:
+            return
+        s = self.session
+        if s.phase in ("running", "returning"):
+            k = s.k
+            s.pause()
+            what = (
+                f"iteration {k} paused, not learned from: clear the cause, enable the arm, "
+                "then 'resume' repeats it"
+                if s.phase == "paused"
+                else f"{s.phase} (the last trial had ended)"
+            )
+            self.log_error(f"the arm is no longer driven (driver state {text!r}): {what}")
+            self._publish_state()
+
+    def _not_actuated(self) -> str:
+        """Why the arm cannot run a trial now ('' if it can, or its state is unknown)."""
+        hw = self.hardware
+        if hw is None or hw == topics.ACTUATED_STATE:
+            return ""
+        return f"the arm is not enabled (driver state {hw!r}): enable it first"
 
     # ----- measurements ---------------------------------------------------------------------------------
     def add(self, part: str, stamp_ns: int, data: Any, now: float | None = None) -> Output | None:
@@ -604,7 +646,12 @@ class ControllerCore:
 
     def _step(self, m: Measurement) -> Output:
         s = self.session
-        if self.values["autostart"] and not self._started_once and s.phase == "idle":
+        if (
+            self.values["autostart"]
+            and not self._started_once
+            and s.phase == "idle"
+            and not self._not_actuated()
+        ):
             self._started_once = True  # tried once: a refusal is said once, the arm stays held
             try:
                 self.command("start")
@@ -635,6 +682,8 @@ class ControllerCore:
         if len(args) != nargs:
             raise ControlError(f"{verb!r} takes {nargs} argument(s), got {len(args)}: {text!r}")
         s = self.session
+        if verb in ("start", "resume") and self._not_actuated():
+            raise ControlError(self._not_actuated())
         if verb == "start":
             if s.phase in ("running", "returning"):
                 raise ControlError(f"already {s.phase} (iteration {s.k})")
@@ -990,6 +1039,7 @@ def make_node(
             for topic, cb in subs:
                 ros.subscription(self, topic, cb, T, raw=True)
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
+            ros.subscription(self, topics.DRIVER_STATE, self._on_driver_state, T)
             from std_srvs.srv import Trigger
 
             for (name, _type), verb in (
@@ -1029,6 +1079,11 @@ def make_node(
                     self.core.command(msg.data)
             except LtdmError as exc:
                 self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
+
+        def _on_driver_state(self, msg) -> None:
+            with self._lock:
+                if not self._closed:
+                    self.core.hardware_state(msg.data)
 
         def _srv(self, verb: str, response):
             try:

@@ -71,8 +71,13 @@ ITERATION = Topic(f"{NAMESPACE}/iteration", "std_msgs/msg/Float64MultiArray", EV
 EXPERIMENT_STATE = Topic(f"{NAMESPACE}/experiment/state", "std_msgs/msg/String", LATCHED)
 #: Experiment commands as strings: "start", "pause", "resume", "stop", "reset".
 EXPERIMENT_COMMAND = Topic(f"{NAMESPACE}/experiment/command", "std_msgs/msg/String", EVENTS)
-#: Driver state ("disconnected", "connected", "enabled", "fault", "estop").
+#: Driver state, one of :data:`DRIVER_STATES` (the sim node publishes the same).
 DRIVER_STATE = Topic(f"{NAMESPACE}/driver/state", "std_msgs/msg/String", LATCHED)
+#: The texts DRIVER_STATE carries (``ltdm_driver.safety.State``'s values).
+DRIVER_STATES = ("disconnected", "connected", "enabled", "fault", "estop")
+#: The one driver state in which the arm follows the controller's commands; in every other
+#: one the lower level holds the pretension (a trial then measures an arm it does not drive).
+ACTUATED_STATE = "enabled"
 #: Publishing True latches the e-stop.
 ESTOP = Topic(f"{NAMESPACE}/estop", "std_msgs/msg/Bool", EVENTS)
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", EVENTS)
