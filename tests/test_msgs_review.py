@@ -219,3 +219,22 @@ def test_tension_problem_fast_path_agrees_with_the_rule_at_the_bounds():
     x = hi.copy()
     x[4] = np.nextafter(hi[4], np.inf)
     assert arm.MUSCLE_NAMES[4] in command.tension_problem(x)
+
+
+def test_the_driver_state_names_are_the_drivers_and_the_sims():
+    """topics.DRIVER_STATES (what the controller reacts to) are the driver's state values, and
+    every state the sim node can be in is one of them."""
+    import re
+    from pathlib import Path
+
+    from ltdm_driver.safety import State
+
+    from ltdm_msgs_py import topics
+
+    assert tuple(s.value for s in State) == topics.DRIVER_STATES
+    assert topics.ACTUATED_STATE in topics.DRIVER_STATES
+    import ltdm_sim.sim_node as sim_node
+
+    text = Path(sim_node.__file__).read_text()
+    used = set(re.findall(r'_set_state\("(\w+)"', text)) | set(re.findall(r'self\.state = "(\w+)"', text))
+    assert used and used <= set(topics.DRIVER_STATES), used
