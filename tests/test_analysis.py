@@ -228,3 +228,62 @@ def test_comparison_has_mse_and_the_margin_of_ddilc(tmp_path):
     # without a DDILC run: no reference, the column says so
     comp = analyze([a, c]).table().split("== comparison")[1].splitlines()
     assert [r.split()[-1] for r in comp[2:]] == ["-", "-"]
+
+
+def _reference_metrics(ee, ee_desired, length, length_desired):
+    """The metrics' formulas as first written (numpy's nan-functions on fresh arrays)."""
+    import warnings
+
+    err = ee_error_mm(ee, ee_desired)
+    e = err[np.isfinite(err)]
+    if e.size == 0:
+        e = np.full(1, np.nan)
+    dl = 1000.0 * (np.asarray(length, float) - np.asarray(length_desired, float))
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m_rms = np.sqrt(np.nanmean(dl**2, axis=0)) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
+        m_max = np.nanmax(np.abs(dl), axis=0) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
+        m_mse = float(np.nanmean(dl**2)) if np.isfinite(dl).any() else float("nan")
+    L = 1000.0 * arm.ARM_LENGTH
+    hand = (
+        e.mean(),
+        np.sqrt(np.mean(e**2)),
+        e.max(),
+        100.0 * e.mean() / L,
+        100.0 * e.max() / L,
+        np.mean(e**2),
+    )
+    return [float(x) for x in hand], m_rms, m_max, m_mse
+
+
+@pytest.mark.parametrize("case", ["plain", "nan_rows", "nan_muscle", "all_nan", "inf", "empty"])
+def test_metrics_are_the_nan_functions_bit_for_bit(case):
+    """trial_metrics gives exactly (bit for bit) what numpy's nanmean/nanmax give, NaNs or not."""
+    from ltdm_control.analysis import trial_metrics
+    from ltdm_control.logread import Trial
+
+    rng = np.random.default_rng(7)
+    n = 0 if case == "empty" else 5003
+    ee, ee_d = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    length, length_d = rng.uniform(0.2, 0.4, (n, 15)), rng.uniform(0.2, 0.4, (n, 15))
+    if case == "nan_rows":
+        ee[rng.random(n) < 0.1] = np.nan
+        length_d[rng.random(n) < 0.2] = np.nan
+    elif case == "nan_muscle":
+        length[:, 4] = np.nan
+        length_d[rng.random((n, 15)) < 0.05] = np.nan
+    elif case == "all_nan":
+        ee_d[:] = np.nan
+        length_d[:] = np.nan
+    elif case == "inf":
+        length[3, 2] = np.inf
+    z = np.zeros((n, 7))
+    tr = Trial(0, True, np.arange(n) * 1e-3, z, z, length, z, z, length_d, z, z, ee, ee_d)
+    m = trial_metrics(tr)
+    hand, m_rms, m_max, m_mse = _reference_metrics(ee, ee_d, length, length_d)
+    got = [m.mean_mm, m.rms_mm, m.max_mm, m.mean_pct, m.max_pct, m.mse_mm2]
+    assert np.array(got).view(np.uint64).tolist() == np.array(hand).view(np.uint64).tolist()
+    assert m.muscle_rms_mm.view(np.uint64).tolist() == m_rms.view(np.uint64).tolist()
+    assert m.muscle_max_mm.view(np.uint64).tolist() == m_max.view(np.uint64).tolist()
+    assert np.array(m.muscle_mse_mm2).view(np.uint64) == np.array(m_mse).view(np.uint64)
+    assert m.samples == int(np.isfinite(ee_error_mm(ee, ee_d)).sum())
