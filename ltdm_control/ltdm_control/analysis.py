@@ -119,11 +119,14 @@ def trial_metrics(trial: Trial) -> IterationMetrics:
     e = err[ok]
     if e.size == 0:
         e = np.full(1, np.nan)
-    dl = 1000.0 * (np.asarray(trial.length, float) - np.asarray(trial.length_desired, float))
+    dl = np.subtract(np.asarray(trial.length, float), np.asarray(trial.length_desired, float))
+    dl *= 1000.0  # (N, 15) mm
     with np.errstate(invalid="ignore"), _quiet():
-        m_rms = np.sqrt(np.nanmean(dl**2, axis=0)) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
-        m_max = np.nanmax(np.abs(dl), axis=0) if len(dl) else np.full(arm.N_MUSCLES, np.nan)
-        m_mse = float(np.nanmean(dl**2)) if np.isfinite(dl).any() else float("nan")
+        if len(dl):
+            m_rms, m_max, m_mse = _muscle_stats(dl)
+        else:
+            m_rms = m_max = np.full(arm.N_MUSCLES, np.nan)
+            m_mse = float("nan")
     L = 1000.0 * arm.ARM_LENGTH
     return IterationMetrics(
         k=int(trial.k),
@@ -138,6 +141,27 @@ def trial_metrics(trial: Trial) -> IterationMetrics:
         muscle_max_mm=_readonly(m_max),
         muscle_mse_mm2=m_mse,
     )
+
+
+def _muscle_stats(dl: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(RMS (15,), max |.| (15,), mean square) of muscle-length errors ``dl`` (N, 15) mm, N > 0,
+    NaNs left out; ``dl`` is overwritten (|dl|).
+
+    Bit for bit ``sqrt(nanmean(dl**2, axis=0))``, ``nanmax(abs(dl), axis=0)`` and
+    ``nanmean(dl**2)`` (NaN when no value is finite): the same sums and divisions as numpy's
+    nan-functions, on one array of squares whose NaNs are zeroed once, not on a copy per call.
+    """
+    sq = dl**2
+    finite = bool(np.isfinite(dl).any())
+    m_max = np.nanmax(np.abs(dl, out=dl), axis=0)
+    nan = np.isnan(sq)
+    np.copyto(sq, 0.0, where=nan)
+    np.logical_not(nan, out=nan)  # the values kept
+    m_rms = np.sum(sq, axis=0)
+    np.divide(m_rms, np.sum(nan, axis=0, dtype=np.intp), out=m_rms, casting="unsafe")
+    np.sqrt(m_rms, out=m_rms)
+    m_mse = float(np.sum(sq) / np.sum(nan, dtype=np.intp)) if finite else float("nan")
+    return m_rms, m_max, m_mse
 
 
 class _quiet:

@@ -30,6 +30,8 @@ one trial k=0.
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import os
 import struct
 import zlib
@@ -590,14 +592,16 @@ def _sorted_runs(order: np.ndarray, sizes: Sequence[int]) -> list[tuple[int, int
     breaks = np.flatnonzero(np.diff(order) != 1) + 1
     if len(breaks) >= MAX_RUNS:
         return None
-    ends = np.cumsum(sizes)
+    starts = [0, *breaks.tolist()]
+    stops = [*starts[1:], len(order)]
+    ends = list(itertools.accumulate(sizes))
     runs = []
-    for a, b in zip([0, *breaks.tolist()], [*breaks.tolist(), len(order)], strict=True):
-        lo, hi = int(order[a]), int(order[a]) + (b - a)  # rows [lo, hi) of the concatenation
+    for a, b, lo in zip(starts, stops, order[starts].tolist(), strict=True):
+        hi = lo + (b - a)  # rows [lo, hi) of the concatenation
         while lo < hi:  # split at the groups' ends
-            g = int(np.searchsorted(ends, lo, side="right"))
-            start = int(ends[g - 1]) if g else 0
-            end = min(hi, int(ends[g]))
+            g = bisect.bisect_right(ends, lo)
+            start = ends[g - 1] if g else 0
+            end = min(hi, ends[g])
             runs.append((g, lo - start, end - start))
             lo = end
         if len(runs) > MAX_RUNS:
