@@ -355,7 +355,8 @@ class _McapSource:
         _t0, t1, usize, crc = struct.unpack_from("<QQQI", data, body)
         comp, p = _read_str(data, body + 28)
         (csize,) = struct.unpack_from("<Q", data, p)
-        raw = data[p + 8 : p + 8 + csize]
+        # zstd reads straight from the record's bytes (a slice would copy them)
+        raw = memoryview(data)[p + 8 : p + 8 + csize] if comp == "zstd" else data[p + 8 : p + 8 + csize]
         try:
             if comp == "zstd":
                 import zstandard
