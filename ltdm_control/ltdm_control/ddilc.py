@@ -39,6 +39,14 @@ How this module reads the points where the paper's notation slips
     with Phi a regression scale, not a one-step Jacobian; on the arm, 2 s x 4
     trials, g = 15, 150, 1000 give 20, 176, 339 mm at the 4th trial against 6.7 mm
     for g = 0: docs/science.md.)
+    The prediction is eq. 23 as printed, Phi du_b(t) only, in both ``phi_increment``
+    modes. With ``"feedback"`` that is consistent (Phi is then dy/du_b); with the default
+    ``"total"`` Phi is estimated on the whole increment, and the consistent prediction
+    would also subtract Phi du_f(t), du_f(t) = u_f(t) - u_f(t-1), known before the step
+    (on a toy plant with Xi_1 learned, |Phi du_f| is a median 17 % of |dy_d(t+1)|). It is
+    left out because it is moot at the defaults: Xi_1 starts at 0 and the default
+    ``xi_off_bound = 0`` clips it there, so the predicted block never acts; and adding it
+    needs the compiled kernel (``kernels.ddilc_step``) changed with the reference.
 * Phi's projection estimator (eq. 22) is written with du_b, but the plant
   answers the whole applied input increment du = u(t-1) - u(t-2) (feedback,
   feed-forward and saturation). Default ``phi_increment="total"``: driving
@@ -558,7 +566,12 @@ class DdilcCore:
         self._ub = np.zeros(m)
         self._dub = np.zeros(m)
         self.phi_resets = 0
+        #: Steps whose command was clipped (Table 1's sat(u)), of the commands applied.
         self.saturated = 0
+        #: Steps computed across gaps (:meth:`step_across`): commands never applied.
+        self.virtual_steps = 0
+        #: Of those, the steps whose command was clipped.
+        self.virtual_saturated = 0
         self._n = n
         self._total = self.p["phi_increment"] == "total"
         if self.backend == "numba":
@@ -722,6 +735,13 @@ class DdilcCore:
         (the law's steps use them) and then restored to what they were before the gap: the
         plant held u(i0) meanwhile, and the increments seen across the gap are no
         input-output data of this law.
+
+        The plant held u(i0) until u(i): the input increment the next step's Phi update (eq. 22)
+        pairs with the measured y(i+1) - y(i) is therefore u(i) - u(i0) (``phi_increment =
+        "total"``; u_b(i) - u_b(i0) with ``"feedback"``), not the last virtual step's (about
+        1/g of it, before the twelfth session). The virtual steps' u were never applied: they
+        are counted in :attr:`virtual_steps`, their saturations in :attr:`virtual_saturated`,
+        not in :attr:`saturated` (the end's ``saturated_fraction`` is over applied commands).
         """
         g = i - i0
         if g <= 1 or i0 < 0:
@@ -730,15 +750,24 @@ class DdilcCore:
         if self.yd is None:
             raise ControlError("DDILC: step without begin_trial")
         y0 = self.yd[i0] - self.e_log[i0]
-        phi, xi, resets = self.phi.copy(), self.xi.copy(), self.phi_resets
+        phi, xi, resets, sat = self.phi.copy(), self.xi.copy(), self.phi_resets, self.saturated
         try:
             for s in range(1, g):
                 self.step(i0 + s, y0 + (s / g) * (y - y0))
+            self.virtual_steps += g - 1
+            self.virtual_saturated += self.saturated - sat
+            self.saturated = sat
             u = self.step(i, y)
         finally:
             self.phi[...] = phi
             self.xi[...] = xi
             self.phi_resets = resets
+        du, dub = u - self.u_log[i0], self.ub_log[i] - self.ub_log[i0]  # what the plant saw
+        if self.backend == "numba":
+            self._k_st[kernels.DS_DU] = du
+            self._k_st[kernels.DS_DUB] = dub
+        else:
+            self._du, self._dub = du, dub
         return u
 
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
@@ -762,7 +791,8 @@ class DdilcCore:
             "y_error_rms_mm": float(np.sqrt((err**2).mean()) * 1e3) if n else float("nan"),
             "y_error_max_mm": float(err.max() * 1e3) if n else float("nan"),
             "phi_resets": self.phi_resets,
-            "saturated_fraction": self.saturated / max(n, 1),
+            "saturated_fraction": self.saturated / max(n - self.virtual_steps, 1),  # of applied ones
+            "virtual_steps": self.virtual_steps,
             "u_mean": float(self.u_log[:n].mean()) if n else float("nan"),
             "xi_diag_mean": float(np.mean(np.diag(self.xi[:, : self.m]))),
             "learned": n == self._n,
