@@ -106,8 +106,20 @@ How this module reads the points where the paper's notation slips
   desired path on top of a pretension, see
   ``ltdm_control.controller.StaticBaseline``) or a constant u_floor.
 * Memory across trials (``memory``): Phi and Xi restart each trial from their
-  initial values (``"restart"``), or carry over from the end of the last trial
+  initial values (``"restart"``), or carry over from the end of the last complete trial
   (``"carry"``, default: the estimates keep improving over a repeated task).
+* Abandoned trials. A trial cut short (a pause, a stop, a NaN measurement that stops the
+  session, a lost trial; ``end_trial(n_steps < N)``, or a new ``begin_trial`` before its end)
+  changes no learned state: u_f is not updated (it changes only at a complete trial's end,
+  also when the update runs in pieces), the iteration count stays, and Phi and Xi go back to
+  what they were at its start. The paper's k counts complete trials, and Table 1 starts
+  trial k from the estimates of trial k-1 (step 3, Phi(t-1, k-1)): the repeated trial k
+  starts from those, not from a partial run's (kept until the twelfth session).
+* Control period. Every part of the learned state is per sample (u_f one value per sample,
+  Phi per one-sample increment, Xi holds kd/dt), so a saved state records its ``dt`` and a
+  state or a trajectory at another period is refused with both periods named
+  (:func:`check_period`, :meth:`DdilcController._ensure_core`), never taken or dropped
+  silently (a new period dropped it silently until the twelfth session).
   A per-time-index memory would cost N x m x m(l_e+1) floats (0.3 GB for a
   60 s trial at 1 kHz) and is not offered.
 
@@ -395,6 +407,43 @@ def _bad_rows(a: np.ndarray) -> str:
     return ", ".join(map(str, rows[:5])) + (f" ... ({len(rows)} in all)" if len(rows) > 5 else "")
 
 
+def state_period(state: dict[str, Any]) -> float | None:
+    """The control period (s) a saved DDILC state was learned at: its ``dt``, else its
+    trajectory fingerprint's ``trajectory_dt`` (saved before ``dt`` was), else None (unknown)."""
+    for key in ("dt", "trajectory_dt"):
+        if key in state:
+            try:
+                return float(np.asarray(state[key]))
+            except (TypeError, ValueError) as exc:
+                raise ControlError(f"DDILC state: {key} is not a number ({exc})") from None
+    return None
+
+
+def check_period(state: dict[str, Any], dt: float) -> None:
+    """ControlError unless ``state`` was learned at the control period ``dt`` (s).
+
+    Every part of the learned state is per sample: u_f has one value per sample, Phi is the
+    output increment per one-sample input increment, and Xi holds kd/dt on the error
+    increments (a Xi of 1 ms periods run at 2 ms doubles the derivative gain). A state of
+    another period is therefore refused, never taken nor dropped silently. A state that does
+    not say its period (saved by an older version without a u_f) is taken, with a logged
+    warning.
+    """
+    was = state_period(state)
+    if was is None:
+        _log.warning(
+            "ddilc: the learned state has no record of the control period it was learned at "
+            "(saved by an older version); taken as learned at this one, %g ms",
+            dt * 1e3,
+        )
+    elif not abs(was - dt) <= 1e-12:
+        raise ControlError(
+            f"DDILC state was learned at a control period of {was * 1e3:g} ms, and this controller "
+            f"runs at {dt * 1e3:g} ms: its u_f (one value per sample), Phi and Xi (per-sample "
+            "increments, kd/dt) belong to that period; run at that period, or reset the learning"
+        )
+
+
 def check_state(state: dict[str, Any], u_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """(u_f, Phi, Xi, iteration) of a saved DDILC state, checked (ControlError otherwise).
 
@@ -466,6 +515,7 @@ class DdilcCore:
         self.xi_init, self.xi_lo, self.xi_hi = self._initial_xi()
         self.u_f: np.ndarray | None = None
         self.iteration = 0
+        self._loaded = False  # a state was loaded (holds_learning)
         self._k_logs_pool: np.ndarray | None = None  # the trial logs, reused (_trial_logs)
         self._yd_src: Any = None  # the desired outputs the kernel's copy _k_yd was made from
         self._k_yd = np.zeros((0, m))
@@ -517,12 +567,27 @@ class DdilcCore:
         """Phi and Xi back to their initial values."""
         self.phi = self.phi_init.copy()
         self.xi = self.xi_init.copy()
+        self._at_start = (self.phi.copy(), self.xi.copy())
 
     def reset_learning(self) -> None:
         """Forget u_f, Phi, Xi and the iteration count."""
         self.reset_estimates()
         self.u_f = None
         self.iteration = 0
+        self._loaded = False
+
+    @property
+    def holds_learning(self) -> bool:
+        """True once a complete trial was learned from or a state was loaded (until
+        :meth:`reset_learning`): what a new core at another control period would lose."""
+        return self.iteration > 0 or self._loaded
+
+    def _restore_start(self) -> None:
+        """Phi and Xi back (in place: a compiled loop holds the arrays) to what they were when
+        the trial began: a trial cut short teaches nothing (module docs, "Abandoned trials")."""
+        phi, xi = self._at_start
+        self.phi[...] = phi
+        self.xi[...] = xi
 
     def begin_trial(self, yd: np.ndarray, u_f0: np.ndarray | None = None, *, clipped: bool = False) -> None:
         """Start a trial on desired outputs ``yd`` (N, m) (m).
@@ -539,6 +604,8 @@ class DdilcCore:
         if not np.isfinite(yd).all():
             raise ControlError(f"DDILC: desired outputs not finite at samples {_bad_rows(yd)}")
         n = yd.shape[0]
+        if self.yd is not None:  # the last trial was never ended: abandoned, it teaches nothing
+            self._restore_start()
         self.yd = yd
         if self.u_f is None or self.u_f.shape != yd.shape:
             if u_f0 is None:
@@ -588,6 +655,8 @@ class DdilcCore:
             self._k_st = np.zeros((kernels.DS_ROWS, m))
             self.phi = np.require(self.phi, dtype=float, requirements=("C", "W"))
             self.xi = np.require(self.xi, dtype=float, requirements=("C", "W"))
+        # Phi and Xi as the trial finds them: a trial cut short gives them back (end_trial).
+        self._at_start = (self.phi.copy(), self.xi.copy())
 
     def _trial_logs(self, n: int) -> np.ndarray:
         """The kernel's (3, n, m) trial logs: the last ones again if their shape fits, else new."""
@@ -773,8 +842,10 @@ class DdilcCore:
     def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
         """Learning update of u_f (eq. 25 on the iteration axis) and the trial's statistics.
 
-        ``n_steps``: samples actually run (default all); a trial cut short
-        does not update u_f.
+        ``n_steps``: samples actually run (default all). A trial cut short (``n_steps`` < N: a
+        pause, a stop, a lost trial) changes no learned state: u_f is not updated, the iteration
+        count stays, and Phi and Xi go back to what they were at its :meth:`begin_trial` (module
+        docs, "Abandoned trials"); its statistics are those of the samples it ran.
         """
         return drain(self.end_trial_steps(n_steps, pieces=False))
 
@@ -798,7 +869,9 @@ class DdilcCore:
             "learned": n == self._n,
         }
         self.yd = None  # the trial is closed from here on; the update (if any) finishes it
-        if n == self._n:
+        if n != self._n:
+            self._restore_start()
+        else:
             if pieces:
                 yield  # the statistics (~10 ms for a 60 s trial) are a piece of their own
             p = self.p
@@ -816,16 +889,21 @@ class DdilcCore:
         return stats
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """u_f (N, m) (or an empty array), Phi, Xi, iteration."""
+        """u_f (N, m) (or an empty array), Phi (m, m), Xi (m, m b), iteration, and ``dt``, the
+        control period (s) they were learned at (:func:`check_period`)."""
         return {
             "u_f": np.array(self.u_f) if self.u_f is not None else np.zeros((0, self.m)),
             "phi": self.phi.copy(),
             "xi": self.xi.copy(),
             "iteration": np.array(self.iteration, dtype=np.int64),
+            "dt": np.array(self.dt),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (checks shapes, and values with :func:`check_state`)."""
+        """Restore :meth:`state_dict` (checks shapes, the control period with
+        :func:`check_period`, and values with :func:`check_state`); nothing changes on a
+        ControlError."""
+        check_period(state, self.dt)
         u_f, phi, xi, it = check_state(state, self.p["u_floor"])
         if phi.shape != self.phi_init.shape or xi.shape != self.xi_init.shape:
             raise ControlError(
@@ -839,6 +917,9 @@ class DdilcCore:
         self.phi = phi.copy()
         self.xi = xi.copy()
         self.iteration = it
+        self._loaded = True
+        # Loaded during a trial (not the session's way): a cut-short end gives back this state.
+        self._at_start = (self.phi.copy(), self.xi.copy())
 
 
 # ---------------------------------------------------------------------------
@@ -882,12 +963,25 @@ class DdilcController(Controller):
         self._state_source = "the loaded learned state"
 
     def _ensure_core(self, dt: float) -> DdilcCore:
-        if self.core is None or abs(self.core.dt - dt) > 1e-12:
-            self.core = DdilcCore(15, dt, self.params, backend=self.backend)
-            if self._pending_state is not None:
-                self.core.load_state_dict(self._pending_state)
-                self._pending_state = None
-        return self.core
+        """The core for control period ``dt`` (s): the one there is, or a new one (with the loaded
+        state, if one waits). ControlError, naming both periods, when the period changed and
+        the core holds learning: u_f, Phi and Xi are per sample, and a new core would drop them
+        (it did, silently, until the twelfth session). Nothing changes on an error."""
+        core = self.core
+        if core is not None and abs(core.dt - dt) <= 1e-12:
+            return core
+        if core is not None and core.holds_learning:
+            raise ControlError(
+                f"ddilc: the control period changed from {core.dt * 1e3:g} ms to {dt * 1e3:g} ms, and "
+                f"what was learned at {core.dt * 1e3:g} ms (iteration {core.iteration}: u_f, Phi, Xi, "
+                "all per sample) does not carry over; keep the period, or reset the learning first"
+            )
+        new = DdilcCore(15, dt, self.params, backend=self.backend)
+        if self._pending_state is not None:
+            new.load_state_dict(self._pending_state)  # ControlError if learned at another period
+            self._pending_state = None
+        self.core = new
+        return new
 
     def _needs_static_start(self, core: DdilcCore, trajectory: Any) -> bool:
         """No u_f learned for this trajectory's length, and a static baseline to start from."""
@@ -923,9 +1017,16 @@ class DdilcController(Controller):
                     n_uf,
                 )
             elif not same_trajectory(saved, fp):
+                was, now = float(saved["trajectory_dt"]), float(fp["trajectory_dt"])
+                period = (
+                    f"; the control period changed from {was * 1e3:g} ms to {now * 1e3:g} ms"
+                    if abs(was - now) > 1e-12
+                    else ""
+                )
                 raise ControlError(
                     f"ddilc: {self._state_source} was learned on another trajectory "
-                    f"({describe_fingerprint(saved)}) than this one ({describe_fingerprint(fp)}){fresh}"
+                    f"({describe_fingerprint(saved)}) than this one ({describe_fingerprint(fp)})"
+                    f"{period}{fresh}"
                 )
             self._fp = fp
         self._unchecked = False
@@ -956,8 +1057,8 @@ class DdilcController(Controller):
     def begin_trial(self, k: int, trajectory: Any) -> None:
         check_trajectory(trajectory, ("y",))
         self._check_loaded(trajectory)
+        core = self._ensure_core(float(trajectory.dt))  # first: nothing changes if refused
         self._fp = self._fingerprint(trajectory)  # u_f is this trajectory's from here on
-        core = self._ensure_core(float(trajectory.dt))
         u0, clipped = None, False
         if self._needs_static_start(core, trajectory):
             prepared = self._prepared
@@ -1011,8 +1112,15 @@ class DdilcController(Controller):
                 f"ddilc: state has {', '.join(present)} but not all of {', '.join(FINGERPRINT_KEYS)}"
             )
         fp = {k: np.array(state[k]) for k in FINGERPRINT_KEYS} if present else None
-        if self.core is None:
+        core = self.core
+        was = state_period(state)
+        if core is not None and core.yd is None and was is not None and abs(was - core.dt) > 1e-12:
+            # Learned at another period than the last trial's: the state replaces everything
+            # learned, so it waits for the core of the next trajectory's period (checked there).
+            core = None
+        if core is None:
             _, _, _, it = check_state(state, ddilc_values(self.params)["u_floor"])  # now, not at the core
+            self.core = None
             self._pending_state = dict(state)
             self.iteration = it
         else:
