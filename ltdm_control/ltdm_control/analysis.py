@@ -145,15 +145,15 @@ def trial_metrics(trial: Trial) -> IterationMetrics:
 
 def _muscle_stats(dl: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(RMS (15,), max |.| (15,), mean square) of muscle-length errors ``dl`` (N, 15) mm, N > 0,
-    NaNs left out; ``dl`` is overwritten (|dl|).
+    NaNs left out; ``dl`` is overwritten (with the squares).
 
     Bit for bit ``sqrt(nanmean(dl**2, axis=0))``, ``nanmax(abs(dl), axis=0)`` and
     ``nanmean(dl**2)`` (NaN when no value is finite): the same sums and divisions as numpy's
     nan-functions, on one array of squares whose NaNs are zeroed once, not on a copy per call.
     """
-    sq = dl**2
     finite = bool(np.isfinite(dl).any())
     m_max = np.nanmax(np.abs(dl, out=dl), axis=0)
+    sq = np.square(dl, out=dl)  # |x|**2 is x**2, bit for bit
     nan = np.isnan(sq)
     np.copyto(sq, 0.0, where=nan)
     np.logical_not(nan, out=nan)  # the values kept

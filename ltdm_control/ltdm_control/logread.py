@@ -523,7 +523,11 @@ class _FastLayout:
             sec = rows[:, o : o + 4].view("<i4")[:, 0].astype(np.int64)
             nsec = rows[:, o + 4 : o + 8].view("<u4")[:, 0].astype(np.int64)
             stamps = sec * 1_000_000_000 + nsec
-        out = [np.array(rows[:, off : off + 8 * n].view("<f8"), dtype=np.float64) for off, n in lay.blocks]
+        # the bytes copied row by row (a memcpy each), then seen as floats
+        out = [
+            np.array(rows[:, off : off + 8 * n]).view("<f8").astype(np.float64, copy=False)
+            for off, n in lay.blocks
+        ]
         return stamps, out
 
 
