@@ -718,6 +718,13 @@ def test_a_gain_change_between_trials_is_noted_in_the_log_that_goes_on(model, tr
     core.command("pause")
     core.set_params({"ddilc.kp": 90.0})
     core.command("resume")
+    m = _drive(core, plant, m, lambda c: c.session.k == 1 and c.session.phase == "running")
+    # the new kp acts: Xi (the PD gain) restarts from it, the learned u_f carries over
+    ddilc = core.session.controller.core
+    kd = core.values["ddilc.kd"]
+    assert ddilc.xi_init[0, 0] == -(90.0 + kd / DT)
+    np.testing.assert_allclose(ddilc.xi, ddilc.xi_init, rtol=1e-9)
+    assert ddilc.iteration == 1 and ddilc.u_f is not None
     _drive(core, plant, m, lambda c: c.session.k == 2)
     core.close()
     assert len(core.logs) == 1 and not errors  # the same controller: the same log

@@ -305,3 +305,39 @@ def test_saturations_across_a_gap_are_not_counted_as_applied_commands(backend):
     stats = core.end_trial(n_steps=i + 1)
     assert stats["virtual_steps"] == i - i0 - 1
     assert stats["saturated_fraction"] == core.saturated / (i + 1 - core.virtual_steps)
+
+
+# --- gains changed since a state was learned --------------------------------------------------------
+
+
+def test_a_state_learned_with_other_gains_restarts_phi_and_xi_from_the_new_ones(caplog):
+    """Xi *is* the PD gain (inert at the default eta): a state carried across a kp change used
+    to bring the old Xi along, so the new kp never acted. Now Phi and Xi restart from the new
+    gains' seeds, u_f and the iteration carry over, and a warning says so; under the same
+    gains everything carries."""
+    plant, yd = ToyPlant(DT), _desired()
+    a = DdilcCore(3, DT, {"kp": 40.0, "u_floor": 0.0}, backend="numpy")
+    _trial(a, plant, yd)
+    a.end_trial()
+    learned = _learned(a)
+    same = DdilcCore(3, DT, {"kp": 40.0, "u_floor": 0.0}, backend="numpy")
+    same.load_state_dict(learned)
+    _assert_same(_learned(same), learned)
+    for gains in ({"kp": 80.0}, {"kd": 0.5}, {"xi_ratio": 3.0}, {"phi0": -2e-3}):
+        b = DdilcCore(3, DT, {"kp": 40.0, "u_floor": 0.0, **gains}, backend="numpy")
+        with caplog.at_level(logging.WARNING, logger="ltdm_control.ddilc"):
+            caplog.clear()
+            b.load_state_dict(learned)
+        assert "restart from the new gains' seeds" in caplog.text, gains
+        np.testing.assert_array_equal(b.xi, b.xi_init, err_msg=str(gains))
+        np.testing.assert_array_equal(b.phi, b.phi_init, err_msg=str(gains))
+        np.testing.assert_array_equal(b.u_f, learned["u_f"])
+        assert b.iteration == 1
+    # a state saved before seeds were recorded keeps its Phi and Xi (as before)
+    old = {k: v for k, v in learned.items() if not k.endswith("_seed") and "_seed_" not in k}
+    c = DdilcCore(3, DT, {"kp": 80.0, "u_floor": 0.0}, backend="numpy")
+    c.load_state_dict(old)
+    np.testing.assert_array_equal(c.xi, learned["xi"])
+    # another window is another law's shape: refused, not reseeded
+    with pytest.raises(ControlError, match="do not match"):
+        DdilcCore(3, DT, {"kp": 40.0, "u_floor": 0.0, "window": 3}, backend="numpy").load_state_dict(learned)

@@ -146,6 +146,10 @@ _log = logging.getLogger("ltdm_control.ddilc")
 
 #: The entries of a saved state that say which trajectory its u_f was learned on.
 FINGERPRINT_KEYS = ("trajectory_samples", "trajectory_dt", "trajectory_y_sha256")
+#: What the gains seed Phi and Xi with, recorded in a saved state: Phi's and Xi's start values
+#: and Xi's lower and upper bounds. A state loaded under other seeds (a gain changed since it
+#: was learned) restarts Phi and Xi from the new ones and keeps u_f and the iteration.
+SEED_KEYS = ("phi_seed", "xi_seed", "xi_seed_lo", "xi_seed_hi")
 
 
 def trajectory_fingerprint(trajectory: Any) -> dict[str, np.ndarray]:
@@ -889,15 +893,37 @@ class DdilcCore:
         return stats
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """u_f (N, m) (or an empty array), Phi (m, m), Xi (m, m b), iteration, and ``dt``, the
-        control period (s) they were learned at (:func:`check_period`)."""
+        """u_f (N, m) (or an empty array), Phi (m, m), Xi (m, m b), iteration, ``dt``, the
+        control period (s) they were learned at (:func:`check_period`), and the seeds the
+        gains gave Phi and Xi (:data:`SEED_KEYS`: their start values and Xi's bounds)."""
         return {
             "u_f": np.array(self.u_f) if self.u_f is not None else np.zeros((0, self.m)),
             "phi": self.phi.copy(),
             "xi": self.xi.copy(),
             "iteration": np.array(self.iteration, dtype=np.int64),
             "dt": np.array(self.dt),
+            **{k: np.array(v) for k, v in zip(SEED_KEYS, self._seeds(), strict=True)},
         }
+
+    def _seeds(self) -> tuple[np.ndarray, ...]:
+        return self.phi_init, self.xi_init, self.xi_lo, self.xi_hi
+
+    def _seeds_changed(self, state: dict[str, Any]) -> bool:
+        """Whether ``state`` records seeds of Phi and Xi (:data:`SEED_KEYS`) of this core's
+        shapes but other values (a gain changed; another window or causality is another shape,
+        refused by :meth:`load_state_dict`)."""
+        if not all(k in state for k in SEED_KEYS):
+            return False
+        changed = False
+        for k, own in zip(SEED_KEYS, self._seeds(), strict=True):
+            try:
+                theirs = np.asarray(state[k], dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ControlError(f"DDILC state: {k} is not numbers ({exc})") from None
+            if theirs.shape != own.shape:
+                return False
+            changed = changed or not np.array_equal(theirs, own)
+        return changed
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` (checks shapes, the control period with
@@ -905,6 +931,17 @@ class DdilcCore:
         ControlError."""
         check_period(state, self.dt)
         u_f, phi, xi, it = check_state(state, self.p["u_floor"])
+        reseeded = self._seeds_changed(state)
+        if reseeded:
+            # Learned with other gains (kp, kd, phi0, Xi's bounds ...): Phi and Xi
+            # start from these gains' seeds, as the user set them (Xi *is* the PD gain at the
+            # defaults, where it barely adapts); u_f and the iteration carry over.
+            phi, xi = self.phi_init.copy(), self.xi_init.copy()
+            _log.warning(
+                "ddilc: the learned state's Phi and Xi were seeded by other gains than these; "
+                "they restart from the new gains' seeds (u_f and iteration %d carry over)",
+                it,
+            )
         if phi.shape != self.phi_init.shape or xi.shape != self.xi_init.shape:
             raise ControlError(
                 f"DDILC state shapes Phi {phi.shape}, Xi {xi.shape} do not match "
