@@ -56,7 +56,8 @@ values are rejected with the reason. While a trial runs or the arm returns
 to the start, only ``experiment.iterations`` may change; other changes are
 rejected (pause or stop first). Between trials: a new controller
 (``experiment.controller``) or new gains take effect at the next trial (a
-learning controller keeps its learned state across a gain change); a new
+learning controller keeps its learned state across a gain change: DDILC its u_f and k, while
+its Phi and Xi, which the gains seed, restart from the new gains); a new
 trajectory starts the learning over (the learned signals are per sample).
 
 Recording (``record.enabled``) uses the same :class:`~ltdm_control.recording.Recorder`
