@@ -310,3 +310,43 @@ def test_a_late_measurement_catches_the_muscles_up_over_the_whole_gap_along_the_
         for _ in range(gap if s._i == late_at and s.phase == "running" else 1):
             m = plant.step(f)
     assert checked
+
+
+# ----- a trial cut short: end_trial(n_steps) asked of the signature -------------------------------
+
+
+def test_a_cut_short_trial_ends_by_the_controllers_signature_not_by_catching_typeerror(model, traj):
+    """A TypeError inside a controller's end_trial(n_steps=...) used to be taken for "takes no
+    n_steps" and answered with a full end_trial(): a learning update of a cut-short trial."""
+    from ltdm_control.session import _takes_n_steps
+
+    calls = []
+
+    def plain():
+        calls.append("plain")
+
+    def counted(n_steps=None):
+        calls.append(n_steps)
+
+    def keywords(**kw):
+        calls.append(kw)
+
+    assert not _takes_n_steps(plain) and _takes_n_steps(counted) and _takes_n_steps(keywords)
+    assert not _takes_n_steps(len)  # a builtin without n_steps
+
+    s = build_session({**FAST, "experiment.return_mode": "reset"}, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    m = start_first_trial(s, plant, s.q0)
+    for _ in range(5):
+        m = plant.step(s.on_measurement(m))
+    assert s.phase == "running"
+    ctrl = s.controller
+
+    def broken(n_steps=None):
+        calls.append(("broken", n_steps))
+        raise TypeError("a bug inside the controller")
+
+    ctrl.end_trial = broken
+    with pytest.raises(TypeError, match="a bug inside"):
+        s.stop()
+    assert calls == [("broken", 5)]  # one call, with n_steps; no full end after it

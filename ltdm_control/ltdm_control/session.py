@@ -73,6 +73,7 @@ last chunk only in the next trial: see ``ltdm_control.recording.Recorder``).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -95,6 +96,19 @@ CONTROLLERS = ("ddilc", "cmc", "pid", "pilc")
 #: by: a longer gap (the driver has long since held its pretension) counts as this many. A
 #: trial whose measurements stop for longer is abandoned (no learning update) and repeated.
 MAX_CATCH_UP = 50
+
+
+def _takes_n_steps(end_trial: Callable[..., Any]) -> bool:
+    """Whether a controller's ``end_trial`` takes ``n_steps`` (a trial cut short after them).
+
+    Asked of the signature, not by calling and catching TypeError: a TypeError raised inside
+    the call would otherwise run a full end (a learning update) of a cut-short trial.
+    """
+    try:
+        params = inspect.signature(end_trial).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): call it plainly
+        return False
+    return "n_steps" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 def periods_since(t: float, t0: float, inv_dt: float) -> int:
@@ -342,9 +356,9 @@ class ExperimentSession:
         if self.phase == "running":
             # Cut short, so no learning update; also at the last sample (its end was not recorded).
             n_run = min(self._i, self.n - 1)
-            try:
+            if _takes_n_steps(self.controller.end_trial):
                 self.controller.end_trial(n_steps=n_run)
-            except TypeError:
+            else:  # a controller that learns nothing from a trial's length
                 self.controller.end_trial()
             if self.recorder is not None:
                 try:
