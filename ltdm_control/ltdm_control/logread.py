@@ -546,9 +546,11 @@ def _decode_fixed(
     return None
 
 
-def _decode_rows(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, log_times: list | None = None):
-    """(stamps or log_times ns (M,), [blocks (M, n)]) of a channel, sorted by time.
+def _decode_parts(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, log_times: list | None = None):
+    """(stamps or log_times ns (M,), [parts of each block]) of a channel, sorted by time.
 
+    Each block (M, n) comes as parts [(m_i, n), ...] (sum m_i = M, the same for every block)
+    whose concatenation is the block: runs of rows of the decoded groups, not copied together.
     ``layouts``: the fixed layouts to try in order (of each, the first ``n_blocks`` float
     blocks are kept); rows none of them fits are decoded one by one (:func:`_decode_slow`).
     ``log_times``: a list that receives the log times (M,) in the same order.
@@ -567,17 +569,17 @@ def _decode_rows(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, lo
     if not ts_all:
         if log_times is not None:
             log_times.append(np.zeros(0, np.int64))
-        return np.zeros(0, np.int64), [np.zeros((0, 0)) for _ in range(n_blocks)]
+        return np.zeros(0, np.int64), [[np.zeros((0, 0))] for _ in range(n_blocks)]
     ts = np.concatenate(ts_all)
     order = np.argsort(ts, kind="stable")
     if log_times is not None:
         log_times.append(np.concatenate(logs_all)[order])
     runs = _sorted_runs(order, [len(t) for t in ts_all])
     if runs is None or any(len({v.shape[1:] for v in b}) > 1 for b in blocks_all):
-        return ts[order], [np.concatenate(b)[order] for b in blocks_all]
+        return ts[order], [[np.concatenate(b)[order]] for b in blocks_all]
     if len(runs) == 1 and runs[0] == (0, 0, len(ts)):  # one group, in order: as decoded
-        return ts, [b[0] for b in blocks_all]
-    return ts[order], [np.concatenate([b[g][lo:hi] for g, lo, hi in runs]) for b in blocks_all]
+        return ts, [[b[0]] for b in blocks_all]
+    return ts[order], [[b[g][lo:hi] for g, lo, hi in runs] for b in blocks_all]
 
 
 #: At most this many runs make :func:`_sorted_runs`'s answer (else: a gather by the order).
@@ -682,7 +684,8 @@ def _float_array_values(msg, topic: str) -> np.ndarray:
 class _Series:
     """Decoded messages of one topic not yet handed out: stamps (M,) ns, values [(M, width)].
 
-    Held as the list of per-batch arrays (each sorted by stamp) until a trial needs them.
+    Held as pieces (a batch's runs of rows, each sorted by stamp, in order) until a trial
+    needs them.
     """
 
     def __init__(self, n_blocks: int):
@@ -691,14 +694,19 @@ class _Series:
         self.seen = False
         self._ordered = True  # the batches follow each other in time
 
-    def add(self, ts: np.ndarray, vals: list[np.ndarray]) -> None:
+    def add(self, ts: np.ndarray, parts: list[list[np.ndarray]]) -> None:
+        """Add one batch sorted by stamp: stamps (M,) ns, each block as parts [(m_i, width)]
+        (the same lengths for every block, sum M), held as they are."""
         if len(ts):
             if self.ts and ts[0] < self.ts[-1][-1]:
                 self._ordered = False
             self.seen = True
-            self.ts.append(ts)
-            for dst, v in zip(self.vals, vals, strict=True):
-                dst.append(v)
+            start = 0
+            for m in (len(v) for v in parts[0]):
+                self.ts.append(ts[start : start + m])
+                start += m
+            for dst, p in zip(self.vals, parts, strict=True):
+                dst.extend(p)
 
     def arrays(self) -> tuple[np.ndarray, list[np.ndarray]]:
         """Everything held, sorted by stamp (stable), as one array per block."""
@@ -921,15 +929,16 @@ class _Assembler:
         return self._ee_stamp[np.clip(i, 0, None)]
 
     def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int, log_times=None):
-        ts, vals = _decode_rows(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
+        """(stamps (M,) ns, [parts of each block: [(m_i, width), ...]]), see :func:`_decode_parts`."""
+        ts, parts = _decode_parts(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
         self.count(len(ts))
-        for v in vals:
-            if len(ts) and v.shape[1:] != (width,):
+        for p in parts:
+            if len(ts) and p[0].shape[1:] != (width,):  # the parts agree (else one gather)
                 raise ControlError(
-                    f"{self.path}: {topic.name} has {v.shape[1:]} values per message, expected {width}"
+                    f"{self.path}: {topic.name} has {p[0].shape[1:]} values per message, expected {width}"
                     f"{_ALT_NOTE.get(topic.name, '')}"
                 )
-        return ts, vals
+        return ts, parts
 
     def add(self, batch: dict[str, _Channel]) -> None:
         """Decode one batch of raw messages into the series, summaries and events."""
@@ -951,8 +960,8 @@ class _Assembler:
                 self.series[topic.name][0].add(ts, vals)
         ch = batch.get(topics.ITERATION.name)
         if ch:
-            _, (rows,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
-            for row in rows:
+            _, (parts,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
+            for row in np.concatenate(parts):
                 self.summaries[int(row[0])] = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
         ch = batch.get(topics.EXPERIMENT_STATE.name)
         if ch:
@@ -1035,28 +1044,49 @@ class _Assembler:
         sel = (ee_t >= t0) & (ee_t < t1)  # a cut-off last trial's t1 is past the log's last sample
         t = ee_t[sel]
         out = {"ee": ee[sel]}
+        increasing = len(t) > 0 and bool((t[1:] > t[:-1]).all())
         for topic, (s, width, names) in self.series.items():
             ts = s.stamps()
             if not len(ts):
                 for nm in names:
                     out[nm] = np.full((len(t), width), np.nan)
                 continue
-            idx = np.searchsorted(ts, t, side="right") - 1
             # held from the first message on; the controller's outputs only from the trial's own
             first = int(np.searchsorted(ts, t0, side="left")) if topic in PER_TRIAL else 0
-            # one message per sample, in a row (the Recorder's steps): copy the rows, no gather
-            n = len(t)
-            span = n and idx[0] >= 0 and idx[-1] - idx[0] == n - 1 and not (idx[1:] == idx[:-1]).any()
+            # one message per sample, in a row (the Recorder's steps): copy rows [i0, i0 + n)
+            i0 = _same_stamps(ts, t, increasing)
+            if i0 is None:  # the sample-and-hold index of each sample, and a gather
+                idx = np.searchsorted(ts, t, side="right") - 1
+                n = len(t)
+                if n and idx[0] >= 0 and idx[-1] - idx[0] == n - 1 and not (idx[1:] == idx[:-1]).any():
+                    i0 = int(idx[0])
             for j, nm in enumerate(names):
-                if span:
-                    col = s.rows(j, int(idx[0]), int(idx[-1]) + 1)
+                if i0 is not None:
+                    col = s.rows(j, i0, i0 + len(t))
+                    col[: max(first - i0, 0)] = np.nan  # idx = i0 + arange(n) < first
                 else:
                     col = s.arrays()[1][j][np.clip(idx, 0, None)]
-                col[idx < first] = np.nan
+                    col[idx < first] = np.nan
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
         summary = self.summaries.get(k) if complete else None
         return Trial(k=k, complete=complete, t=t / 1e9, summary=summary, stamp_ns=t, **out)
+
+
+def _same_stamps(ts: np.ndarray, t: np.ndarray, increasing: bool) -> int | None:
+    """i0 such that ``searchsorted(ts, t, "right") - 1`` is ``i0 + arange(len(t))``, found
+    without that search: ``ts[i0:i0 + n]`` is ``t`` (strictly ``increasing``, n > 0) and
+    ``ts[i0 + n]`` (if any) is later than ``t[-1]``; None when that is not so.
+
+    ``ts`` (M,) and ``t`` (n,) ns, ``ts`` sorted.
+    """
+    if not increasing:
+        return None
+    n = len(t)
+    i0 = int(np.searchsorted(ts, t[0], side="right")) - 1
+    if i0 < 0 or i0 + n > len(ts) or (i0 + n < len(ts) and ts[i0 + n] <= t[-1]):
+        return None
+    return i0 if np.array_equal(ts[i0 : i0 + n], t) else None
 
 
 def read_log(
