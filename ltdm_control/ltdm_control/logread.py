@@ -475,12 +475,13 @@ class _FastLayout:
     """A :class:`FixedLayout` that checks and decodes many rows in a few numpy passes.
 
     ``FixedLayout.decode`` compares each run of constant bytes (one per name of a JointState)
-    on its own, over a contiguous copy of the rows. Here the constant bytes are checked in one
-    pass: the XOR of every row with the template, OR-reduced over the rows, must be zero
-    wherever the layout has a constant byte (its template, not the stamp, the floats or the
-    alignment padding: the bytes ``FixedLayout.matches`` checks). Rows that pass give the same
-    stamps and floats as ``FixedLayout.decode``, read from the rows in place (strided views);
-    any other rows go to ``FixedLayout.decode`` itself, for its answer or its error.
+    on its own, over a contiguous copy of the rows. Here all of them are checked at once on the
+    rows' :func:`_column_bounds` (the OR and the AND of every byte column, computed once for a
+    chunk's block of control steps): wherever the layout has a constant byte (its template,
+    not the stamp, the floats or the alignment padding: the bytes ``FixedLayout.matches``
+    checks) both must be the template's byte. Rows that pass give the same stamps and floats
+    as ``FixedLayout.decode``, read from the rows in place (strided views); any other rows go
+    to ``FixedLayout.decode`` itself, for its answer or its error.
     """
 
     def __init__(self, layout: FixedLayout):
@@ -591,8 +592,8 @@ def _sorted_runs(order: np.ndarray, sizes: Sequence[int]) -> list[tuple[int, int
     (group, first row, end row) of consecutive rows, in order; None if more than MAX_RUNS.
 
     The concatenation of the runs' rows is the concatenation of the groups indexed by
-    ``order`` (the Recorder's chunk: the first step read record by record, the repeats as
-    a block, the rest record by record: three runs), without the gather.
+    ``order``, without the gather. A Recorder chunk's topic has two groups, the repeats as a
+    block and the first step (read record by record, so a single): two runs, first then block.
     """
     if not len(order):
         return None
@@ -770,8 +771,8 @@ class _Series:
                 start += len(self.ts[j])
                 j += 1
             k = i - start
-            self.ts = [self.ts[j][k:].copy(), *self.ts[j + 1 :]]
-            self.vals = [[v[j][k:].copy(), *v[j + 1 :]] for v in self.vals]
+            self.ts = [self.ts[j][k:].copy() if k else self.ts[j], *self.ts[j + 1 :]]
+            self.vals = [[v[j][k:].copy() if k else v[j], *v[j + 1 :]] for v in self.vals]
 
 
 # ============================================================================= streaming
