@@ -560,6 +560,8 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
     ex.add_node(ctl2)
     try:
         assert ctl2.core.session.k == 3
+        # the sim's latched state reaches the new node (it starts nothing before)
+        assert spin_until(ex, lambda: ctl2.core.hardware == "enabled", timeout=30.0)
         learned_after = ctl2.core.session.controller.state_dict()
         assert learned_before.keys() == learned_after.keys()
         for key in learned_before:
@@ -606,6 +608,9 @@ def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
         assert not res.successful and "read-only" in res.reason.lower()
         res = node.set_parameters([Parameter("experiment.iterations", value=7)])[0]
         assert res.successful and node.core.session.iterations == 7
+        with pytest.raises(ControlError, match="no driver state yet"):  # no driver or sim here
+            node.core.command("start")
+        node.core.hardware_state("enabled")  # as a driver's latched state would say
         node.core.command("start")  # returning: gains are now locked
         gain = next(
             k for k in node.core.values if k.startswith("ddilc.") and isinstance(node.core.values[k], float)
@@ -874,3 +879,24 @@ def test_an_estopped_sim_pauses_the_trial_over_ros_and_resume_waits_for_enable(r
         ex.shutdown()
         for n in (ctl, sim, op.node):
             n.destroy_node()
+
+
+def test_with_a_driver_state_expected_nothing_starts_before_it_says_enabled(model, traj):
+    """The node's case: a driver in the same process calls before DDS delivers its latched
+    state. Autostart started on the unknown state, the latched 'connected' then paused the
+    trial, and 'enabled' a few ms later resumed nothing (found on the emulator)."""
+    core = ControllerCore({**EXPERIMENT, "autostart": True}, model=model, trajectory=traj)
+    core.hardware_expected = True
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    for _ in range(20):
+        m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "idle"
+    with pytest.raises(ControlError, match="no driver state yet"):
+        core.command("start")
+    core.hardware_state("connected")
+    m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "idle"
+    core.hardware_state("enabled")
+    m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "returning"

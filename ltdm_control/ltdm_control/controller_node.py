@@ -444,6 +444,9 @@ class ControllerCore:
         self._started_once = False
         #: The driver's (or sim's) latest DRIVER_STATE text; None until one arrives.
         self.hardware: str | None = None
+        #: Whether a DRIVER_STATE is to come (the node: it always runs against a driver or a
+        #: sim, both latch theirs): then no trial starts before it says "enabled".
+        self.hardware_expected = False
         if self.values["record.enabled"]:
             # The log's message definitions need rosbags' type store: imported now (~0.2 s),
             # not in the callback of the start command, where the import held the interpreter
@@ -510,7 +513,9 @@ class ControllerCore:
         controller. So a trial in progress (or the return to its start) is paused, not
         learned from, and the reason logged; ``start`` and ``resume`` are refused until the
         arm is enabled again, and ``autostart`` waits for it. While no state has arrived
-        (None) nothing is held back.
+        (None) the same holds if one is expected (:attr:`hardware_expected`, the node's case:
+        a measurement can come before the latched state, a driver in this process calls
+        before DDS delivers it); otherwise nothing is held back.
         """
         text = str(text)
         before, self.hardware = self.hardware, text
@@ -532,8 +537,10 @@ class ControllerCore:
     def _not_actuated(self) -> str:
         """Why the arm cannot run a trial now ('' if it can, or its state is unknown)."""
         hw = self.hardware
-        if hw is None or hw == topics.ACTUATED_STATE:
+        if hw == topics.ACTUATED_STATE or (hw is None and not self.hardware_expected):
             return ""
+        if hw is None:
+            return f"no driver state yet ({topics.DRIVER_STATE.name}): is the driver or the sim running?"
         return f"the arm is not enabled (driver state {hw!r}): enable it first"
 
     # ----- measurements ---------------------------------------------------------------------------------
@@ -1008,6 +1015,7 @@ def make_node(
                 )
             except ControlError as exc:
                 raise ParameterError(str(exc)) from exc
+            self.core.hardware_expected = True  # the driver's or the sim's latched state comes
             self._pub_cmd = ros.publisher(self, topics.TENSION_COMMAND, T)
             self._pub_act = ros.publisher(self, topics.ACTIVATION, T)
             self._pub_eed = ros.publisher(self, topics.EE_DESIRED, T)
@@ -1098,8 +1106,11 @@ def make_node(
         # -- measurements ------------------------------------------------------------------------------
         def _listened(self) -> bool:
             # Answer only once a sim/driver listens: a command sent before its subscription
-            # matched is lost, and the lock-step loop would wait for it.
-            if self._closed:
+            # matched is lost, and the lock-step loop would wait for it. And only once its
+            # latched DRIVER_STATE is in: what is answered before must not depend on which of
+            # the two DDS delivers first (the lock-step sim repeats its first state until a
+            # command comes, so the first answer is to it, as in the ROS-free run).
+            if self._closed or self.core.hardware is None:
                 return False
             try:
                 return self._pub_cmd.get_subscription_count() > 0
@@ -1178,7 +1189,7 @@ def make_node(
                 self.direct_busy += 1
                 return None
             try:
-                if self._closed:
+                if self._closed or self.core.hardware is None:  # the driver's state not in yet
                     return None
                 out = self.core.direct(state)
                 if out is None:
