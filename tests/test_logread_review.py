@@ -310,3 +310,26 @@ def test_a_trial_without_any_desired_point_has_no_samples_and_the_analysis_goes_
     assert len(row) == 1 and row[0].split()[1:4] == ["nan", "nan", "nan"] and row[0].split()[-1] == "0"
     paths = report.plots(tmp_path / "plots")
     assert paths and all(Path(p).stat().st_size > 0 for p in paths)
+
+
+@pytest.mark.parametrize("every", [2, 7])
+def test_a_bag_with_commands_of_mixed_sizes_is_refused_with_what_is_accepted(tmp_path, every):
+    """Some /ltdm/tension_command messages of 15 values, some of 30 (another writer joined):
+    the same clear error as for all of one wrong size, not numpy's concatenate error."""
+    log = tmp_path / "run.mcap"
+    _write(log, [(0, 50, True)])
+    types = plain_types()
+    mad = [types.make("std_msgs/msg/MultiArrayDimension", label="muscles", size=30, stride=30)]
+    layout = types.make("std_msgs/msg/MultiArrayLayout", dim=mad, data_offset=0)
+    msg = types.make("std_msgs/msg/Float64MultiArray", layout=layout, data=types.float_seq(np.ones(30)))
+    raw = convert.serialize(msg)
+
+    def mixed(topic, i, t_ns, data):
+        return raw if topic == topics.TENSION_COMMAND.name and i % every == 1 else data
+
+    bag = _to_bag(log, tmp_path / "mixed", mixed)
+    with pytest.raises(ControlError) as err:
+        read_log(bag)
+    words = str(err.value)
+    assert "/ltdm/tension_command has messages of (15,) and (30,) values, expected 15" in words, words
+    assert "or 60 in the impedance command layout" in words

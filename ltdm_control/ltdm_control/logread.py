@@ -576,7 +576,11 @@ def _decode_parts(ch: _Channel, layouts: Sequence[_FastLayout], n_blocks: int, l
     if log_times is not None:
         log_times.append(np.concatenate(logs_all)[order])
     runs = _sorted_runs(order, [len(t) for t in ts_all])
-    if runs is None or any(len({v.shape[1:] for v in b}) > 1 for b in blocks_all):
+    for b in blocks_all:
+        shapes = {v.shape[1:] for v in b if len(v)}
+        if len(shapes) > 1:  # messages of several sizes (another writer joined the bag)
+            raise _WidthError(shapes)
+    if runs is None:
         return ts[order], [[np.concatenate(b)[order]] for b in blocks_all]
     if len(runs) == 1 and runs[0] == (0, 0, len(ts)):  # one group, in order: as decoded
         return ts, [[b[0]] for b in blocks_all]
@@ -633,6 +637,14 @@ def _string_data(raw: bytes) -> str:
     return plain_types().deserialize(raw, "std_msgs/msg/String").data
 
 
+class _WidthError(Exception):
+    """Messages of one topic with different numbers of values: ``shapes`` (a set of tuples)."""
+
+    def __init__(self, shapes: set[tuple[int, ...]]):
+        super().__init__(shapes)
+        self.shapes = shapes
+
+
 def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: int):
     """Per-message decode (other layouts, e.g. foreign frame ids) with full checks.
 
@@ -662,6 +674,10 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
     except ConversionError as exc:
         raise ControlError(f"topic {ch.topic}: {exc}") from None
     st = np.array(stamps, dtype=np.int64) if stamps else np.asarray(log_t, np.int64)
+    for c in cols:
+        shapes = {np.shape(v) for v in c}
+        if len(shapes) > 1:
+            raise _WidthError(shapes)
     return st, [np.array(c, dtype=float).reshape(len(rows), -1) for c in cols]
 
 
@@ -931,15 +947,21 @@ class _Assembler:
 
     def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int, log_times=None):
         """(stamps (M,) ns, [parts of each block: [(m_i, width), ...]]), see :func:`_decode_parts`."""
-        ts, parts = _decode_parts(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
+        try:
+            ts, parts = _decode_parts(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
+        except _WidthError as exc:  # some of one size, some of another (another writer joined)
+            sizes = " and ".join(str(sh) for sh in sorted(exc.shapes))
+            raise self._width_error(topic, f"messages of {sizes} values", width) from None
         self.count(len(ts))
         for p in parts:
-            if len(ts) and p[0].shape[1:] != (width,):  # the parts agree (else one gather)
-                raise ControlError(
-                    f"{self.path}: {topic.name} has {p[0].shape[1:]} values per message, expected {width}"
-                    f"{_ALT_NOTE.get(topic.name, '')}"
-                )
+            if len(ts) and p[0].shape[1:] != (width,):  # the parts agree (checked there)
+                raise self._width_error(topic, f"{p[0].shape[1:]} values per message", width)
         return ts, parts
+
+    def _width_error(self, topic: topics.Topic, what: str, width: int) -> ControlError:
+        return ControlError(
+            f"{self.path}: {topic.name} has {what}, expected {width}{_ALT_NOTE.get(topic.name, '')}"
+        )
 
     def add(self, batch: dict[str, _Channel]) -> None:
         """Decode one batch of raw messages into the series, summaries and events."""
