@@ -333,3 +333,28 @@ def test_a_bag_with_commands_of_mixed_sizes_is_refused_with_what_is_accepted(tmp
     words = str(err.value)
     assert "/ltdm/tension_command has messages of (15,) and (30,) values, expected 15" in words, words
     assert "or 60 in the impedance command layout" in words
+
+
+def test_a_bag_spanning_a_learning_reset_is_analysed_as_its_learning_runs(tmp_path):
+    """``ros2 bag record`` across a ``reset``: complete trials 0, 1, then 0, 1, 2 (a cut-short
+    1 repeated in between). The table repeated k and the trend ran across both runs; now each
+    learning run is a run of its own, with its own first and last trial."""
+    from ltdm_control.analysis import analyze_stream
+
+    path = tmp_path / "reset.mcap"
+    runs = [(0, 200, True), (1, 120, False), (1, 200, True), (0, 200, True), (1, 200, True), (2, 200, True)]
+    _write(path, runs)
+    bag = _to_bag(path, tmp_path / "bag")
+    report = analyze([bag])
+    assert [r.name for r in report.runs] == ["bag (learning run 1 of 2)", "bag (learning run 2 of 2)"]
+    assert [[m.k for m in r.metrics] for r in report.runs] == [[0, 1], [0, 1, 2]]
+    first, second = report.runs
+    assert [tr.k for tr in first.log.trials] == [0, 1] and [tr.k for tr in second.log.trials] == [0, 2]
+    table = report.table()
+    assert "learning run 2 of 2" in table and "over 3 trials" in table and "over 5 trials" not in table
+    # one learning run (no reset): one run, named as before; analyze_stream keeps the whole log
+    _write(tmp_path / "plain.mcap", runs[:3])
+    (only,) = analyze([tmp_path / "plain.mcap"]).runs
+    assert only.name == "ddilc" and [m.k for m in only.metrics] == [0, 1]
+    whole = analyze_stream(LogStream(bag))
+    assert [m.k for m in whole.metrics] == [0, 1, 0, 1, 2]

@@ -219,24 +219,48 @@ def analyze_stream(
 ) -> RunAnalysis:
     """:func:`analyze_log` of a log read one trial at a time (any size of log).
 
-    Only the first and last analysed trials are kept (in ``RunAnalysis.log``).
+    Only the first and last analysed trials are kept (in ``RunAnalysis.log``). The whole log is
+    one run, even one spanning a learning reset (:func:`analyze_stream_runs` splits it).
     """
-    metrics: list[IterationMetrics] = []
-    first = last = None
+    return analyze_stream_runs(stream, name, include_incomplete, split=False)[0]
+
+
+def analyze_stream_runs(
+    stream: LogStream, name: str | None = None, include_incomplete: bool = False, *, split: bool = True
+) -> list[RunAnalysis]:
+    """:func:`analyze_stream`, one :class:`RunAnalysis` per learning run of the log.
+
+    A recorded bag can span a learning ``reset`` (the controller node starts a new log there,
+    ``ros2 bag record`` does not): its complete trials then go k = 0, 1, ..., 0, 1, ... A new
+    learning run starts at a complete trial whose k is not above the previous complete one's.
+    Several: each is labelled ``"<label> (learning run j of n)"`` and keeps its own first and
+    last trial. ``split=False``: the whole log as one run (:func:`analyze_stream`).
+    """
+    segments: list[list] = []  # [metrics, first trial, last trial, last complete k]
     for tr in stream:
         if not len(tr) or not (tr.complete or include_incomplete):
             continue
-        metrics.append(trial_metrics(tr))
-        if first is None:
-            first = tr
+        seg = segments[-1] if segments else None
+        if seg is None or (split and tr.complete and seg[3] is not None and tr.k <= seg[3]):
+            seg = [[], None, None, None]
+            segments.append(seg)
+        seg[0].append(trial_metrics(tr))
+        if seg[1] is None:
+            seg[1] = tr
         else:
-            last = tr
-    if first is None:
+            seg[2] = tr
+        if tr.complete:
+            seg[3] = tr.k
+    if not segments:
         raise ControlError(f"{stream.path}: no complete trial to analyse")
-    kept = [first] if last is None else [first, last]
-    log = stream.as_log(kept)
-    label = name or log.experiment.get("controller") or log.path.stem
-    return RunAnalysis(label, log, metrics)
+    runs = []
+    for j, (metrics, first, last, _) in enumerate(segments):
+        log = stream.as_log([first] if last is None else [first, last])
+        label = name or log.experiment.get("controller") or log.path.stem
+        if len(segments) > 1:
+            label = f"{label} (learning run {j + 1} of {len(segments)})"
+        runs.append(RunAnalysis(label, log, metrics))
+    return runs
 
 
 def _unique_labels(runs: list[RunAnalysis], given: bool) -> None:
@@ -362,7 +386,7 @@ def analyze(
     if names is not None and len(names) != len(paths):
         raise ControlError("analyze: one name per log")
     runs = []
-    for i, p in enumerate(paths):
-        runs.append(analyze_stream(LogStream(p), names[i] if names else None))
+    for i, p in enumerate(paths):  # a bag spanning a learning reset: one run per learning run
+        runs.extend(analyze_stream_runs(LogStream(p), names[i] if names else None))
     _unique_labels(runs, given=names is not None)
     return Report(runs)
