@@ -408,7 +408,8 @@ def main(argv=None) -> None:
         analyze_rate(table, log)
         # A second log of 60 s trials (one), for the fit of analyze's fixed and per-trial costs.
         one_log = bench_loop.whole_run(tmp / "whole1", 1)[2].log_path
-        analyze_extrapolated(table, {1: one_log, k_whole: whole_log}, 1 if ns.quick else 2)
+        # best of 3 each (one try each swung the quick fit by 50 % on a shared VM): ~0.5 s a try
+        analyze_extrapolated(table, {1: one_log, k_whole: whole_log}, 3)
         if ns.big_log is not None:
             analyze_big(table, ns.big_log)
         if ns.profile:
