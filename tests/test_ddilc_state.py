@@ -341,3 +341,48 @@ def test_a_state_learned_with_other_gains_restarts_phi_and_xi_from_the_new_ones(
     # another window is another law's shape: refused, not reseeded
     with pytest.raises(ControlError, match="do not match"):
         DdilcCore(3, DT, {"kp": 40.0, "u_floor": 0.0, "window": 3}, backend="numpy").load_state_dict(learned)
+
+
+# --- causality="fixed_point": the prediction with the whole increment ------------------------------
+
+
+def _fixed_point_run(backend, total, k=2):
+    """Two trials of fixed_point with Xi_1 learned (a large eta, Xi_1 free within +-100)."""
+    params = {"kp": 40.0, "kd": 0.0, "u_floor": 0.0, "causality": "fixed_point", "xi_off_bound": 100.0}
+    params |= {"eta": 1e8, "phi_increment": "total" if total else "feedback"}
+    core = DdilcCore(3, DT, params, backend=backend)
+    plant, yd = ToyPlant(DT), _desired()
+    for _ in range(k):
+        _trial(core, plant, yd)
+        core.end_trial()
+    return core, plant, yd
+
+
+@pytest.mark.parametrize("total", [True, False])
+def test_the_fixed_point_predicts_the_feedforward_increment_in_both_backends(total):
+    """With phi_increment="total" Phi answers du = du_b + du_f, so the fixed point solves
+    (I + Xi_1 Phi) du_b = Xi_1 (dy_d(t+1) - Phi du_f(t)) + Xi_rest dE (du_f was left out);
+    "feedback" keeps eq. 23 as printed. The two backends agree."""
+    pytest.importorskip("numba")
+    a, plant, yd = _fixed_point_run("numpy", total)
+    b, _, _ = _fixed_point_run("numba", total)
+    assert np.abs(a.xi[:, :3]).max() > 1.0  # the predicted block acts
+    la, lb = _learned(a), _learned(b)
+    for key in la:
+        np.testing.assert_allclose(la[key], lb[key], rtol=0, atol=1e-9, err_msg=key)
+    # the steps of the next trial by hand: each increment is the solve above (unsaturated ones)
+    m, checked = 3, 0
+    y = plant.reset()
+    a.begin_trial(yd)
+    y = plant.step(a.step(0, y))
+    for i in range(1, len(yd) - 1):
+        ub_before, u_f = a._ub.copy(), a.u_f[i] - a.u_f[i - 1]
+        u = a.step(i, y)
+        xi1, xir = a.xi[:, :m], a.xi[:, m:]
+        pred = yd[i + 1] - yd[i] - (a.phi @ u_f if total else 0.0)
+        dub = np.linalg.solve(np.eye(m) + xi1 @ a.phi, xi1 @ pred + xir @ a._hist[: m * (a.blocks - 1)])
+        if 0.0 < u.min() and u.max() < 1.0:  # not saturated: u = u_b + u_f exactly
+            np.testing.assert_allclose(u, ub_before + dub + a.u_f[i], rtol=0, atol=1e-12)
+            checked += 1
+        y = plant.step(u)
+    assert checked > 100

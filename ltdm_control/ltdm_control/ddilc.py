@@ -39,14 +39,13 @@ How this module reads the points where the paper's notation slips
     with Phi a regression scale, not a one-step Jacobian; on the arm, 2 s x 4
     trials, g = 15, 150, 1000 give 20, 176, 339 mm at the 4th trial against 6.7 mm
     for g = 0: docs/science.md.)
-    The prediction is eq. 23 as printed, Phi du_b(t) only, in both ``phi_increment``
-    modes. With ``"feedback"`` that is consistent (Phi is then dy/du_b); with the default
-    ``"total"`` Phi is estimated on the whole increment, and the consistent prediction
-    would also subtract Phi du_f(t), du_f(t) = u_f(t) - u_f(t-1), known before the step
-    (on a toy plant with Xi_1 learned, |Phi du_f| is a median 17 % of |dy_d(t+1)|). It is
-    left out because it is moot at the defaults: Xi_1 starts at 0 and the default
-    ``xi_off_bound = 0`` clips it there, so the predicted block never acts; and adding it
-    needs the compiled kernel (``kernels.ddilc_step``) changed with the reference.
+    The prediction follows ``phi_increment``: with ``"feedback"`` it is eq. 23 as printed,
+    Phi du_b(t) (Phi is then dy/du_b); with the default ``"total"`` Phi is estimated on the
+    whole increment du = du_b + du_f, so the prediction also subtracts Phi du_f(t),
+    du_f(t) = u_f(t) - u_f(t-1), known before the step (on a toy plant with Xi_1 learned,
+    |Phi du_f| is a median 17 % of |dy_d(t+1)|; until the twelfth session it was left out).
+    At the defaults it changes nothing: Xi_1 starts at 0 and ``xi_off_bound = 0`` clips it
+    there, so the predicted block never acts.
 * Phi's projection estimator (eq. 22) is written with du_b, but the plant
   answers the whole applied input increment du = u(t-1) - u(t-2) (feedback,
   feed-forward and saturation). Default ``phi_increment="total"``: driving
@@ -288,7 +287,8 @@ def fixed_point_increment(
 
     Args:
         xi: (m, m*b), its first block Xi_1 on the predicted de^(t+1). phi: (m, m).
-        dyd_next: y_d(t+1) - y_d(t), (m,).
+        dyd_next: the known part of the predicted output increment, (m,):
+            y_d(t+1) - y_d(t), less Phi du_f(t) with ``phi_increment="total"``.
         reg_rest: the measured increments the other blocks weigh, [de(t), ...],
             shape (m*(b-1),) (empty if b = 1).
 
@@ -768,9 +768,10 @@ class DdilcCore:
             # Step 2: the feedback increment (eq. 26, 28).
             if self._fixed:
                 i1 = min(i + 1, self._n - 1)
-                dub = fixed_point_increment(
-                    self.xi, self.phi, self.yd[i1] - self.yd[i], hist[: m * (self.blocks - 1)]
-                )
+                pred = self.yd[i1] - self.yd[i]
+                if self._total:  # Phi answers du = du_b + du_f: the known du_f(t) part is predicted
+                    pred = pred - self.phi @ (self.u_f[i] - self.u_f[i - 1])
+                dub = fixed_point_increment(self.xi, self.phi, pred, hist[: m * (self.blocks - 1)])
             else:
                 self._reg = hist.copy()
                 dub = self.xi @ hist

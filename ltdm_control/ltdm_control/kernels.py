@@ -418,6 +418,16 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
             i1 = min(i + 1, n - 1)
             mat = np.eye(m)
             rhs = np.zeros(m)
+            # the predicted output increment's known part: dy_d(t+1), less Phi du_f(t) when Phi
+            # answers the whole input increment ("total"), as fixed_point_increment
+            pred = np.empty(m)
+            for j in range(m):
+                pred[j] = yd[i1, j] - yd[i, j]
+                if total:
+                    acc = 0.0
+                    for c in range(m):
+                        acc += phi[j, c] * (u_f[i, c] - u_f[i - 1, c])
+                    pred[j] -= acc
             for r in range(m):
                 for c in range(m):
                     acc = 0.0
@@ -426,7 +436,7 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
                     mat[r, c] += acc
                 acc = 0.0
                 for j in range(m):
-                    acc += xi[r, j] * (yd[i1, j] - yd[i, j])
+                    acc += xi[r, j] * pred[j]
                 acc2 = 0.0
                 for j in range(m * (le - 1)):
                     acc2 += xi[r, m + j] * hist[j]
