@@ -900,3 +900,22 @@ def test_with_a_driver_state_expected_nothing_starts_before_it_says_enabled(mode
     core.hardware_state("enabled")
     m = plant.step(core.step(_meas(m)).command)
     assert core.session.phase == "returning"
+
+
+def test_a_fault_during_a_learning_update_says_the_trial_was_learned_and_the_return_is_paused(model, traj):
+    """The update of a complete trial k runs in the periods after it (phase still "running"):
+    a fault then finishes it, and what is paused is the return to k+1; the log said "iteration
+    k paused, not learned from". A resume that would only end the experiment needs no arm."""
+    core, plant, m, errors, states = _running_core(model, traj)
+    core.hardware_state("enabled")
+    m = _drive(core, plant, m, lambda c: c.session._learning is not None)
+    assert core.session.phase == "running" and core.session.k == 0
+    core.hardware_state("fault")
+    assert core.session.phase == "paused" and core.session.k == 1 and states[-1] == "paused 1"
+    assert len(core.session.summaries) == 1 and core.session.controller.iteration == 1
+    assert len(errors) == 1 and "iteration 0 was complete and is learned from" in errors[0], errors
+    assert "the return to iteration 1 is paused" in errors[0]
+    with pytest.raises(ControlError, match="not enabled"):
+        core.command("resume")
+    core.command("iterations 1")  # lowered to what is done: resume only marks it done
+    assert core.command("resume").startswith("done") and core.session.phase == "done"

@@ -523,14 +523,22 @@ class ControllerCore:
             return
         s = self.session
         if s.phase in ("running", "returning"):
-            k = s.k
-            s.pause()
-            what = (
-                f"iteration {k} paused, not learned from: clear the cause, enable the arm, "
-                "then 'resume' repeats it"
-                if s.phase == "paused"
-                else f"{s.phase} (the last trial had ended)"
-            )
+            k, phase, learning = s.k, s.phase, s._learning is not None
+            s.pause()  # a learning update in progress (trial k complete) is finished first
+            fix = "clear the cause, enable the arm, then 'resume'"
+            if s.phase == "paused" and learning and s.k != k:
+                what = (
+                    f"iteration {k} was complete and is learned from; "
+                    f"the return to iteration {s.k} is paused: {fix}"
+                )
+            elif s.phase == "paused" and phase == "running":
+                what = f"iteration {k} paused, not learned from: {fix} repeats it"
+            elif s.phase == "paused":
+                what = f"the return to iteration {k} is paused: {fix}"
+            elif s.phase == "done":
+                what = f"done: the last iteration, {k}, had ended and is learned from"
+            else:
+                what = f"{s.phase}" + (f": {s.error}" if s.error else "")
             self.log_error(f"the arm is no longer driven (driver state {text!r}): {what}")
             self._publish_state()
 
@@ -690,7 +698,8 @@ class ControllerCore:
         if len(args) != nargs:
             raise ControlError(f"{verb!r} takes {nargs} argument(s), got {len(args)}: {text!r}")
         s = self.session
-        if verb in ("start", "resume") and self._not_actuated():
+        ends = verb == "resume" and s.phase == "paused" and s.k >= s.iterations  # only marks it done
+        if verb in ("start", "resume") and not ends and self._not_actuated():
             raise ControlError(self._not_actuated())
         if verb == "start":
             if s.phase in ("running", "returning"):
@@ -1178,8 +1187,8 @@ def make_node(
             process) from its own cycle: its newest state in, this cycle's command out."""
             if not self._direct:
                 raise ControlError("attach_driver: set direct_driver to true first")
+            self._driver_core = driver_core  # before the cycle can call: it reads the state
             driver_core.controller = self._direct_cycle
-            self._driver_core = driver_core
 
         def _direct_cycle(self, state: Any):
             # In the driver's cycle thread, under the core's lock like every other callback, but
@@ -1191,6 +1200,9 @@ def make_node(
             try:
                 if self._closed or self.core.hardware is None:  # the driver's state not in yet
                     return None
+                # The driver's own state, in its cycle (the topic comes a DDS hop later, and a
+                # quick e-stop, reset, enable could reach it as 'enabled' alone: keep-last 1).
+                self.core.hardware_state(self._driver_core.state.value)
                 out = self.core.direct(state)
                 if out is None:
                     return None
