@@ -358,3 +358,13 @@ def test_a_bag_spanning_a_learning_reset_is_analysed_as_its_learning_runs(tmp_pa
     assert only.name == "ddilc" and [m.k for m in only.metrics] == [0, 1]
     whole = analyze_stream(LogStream(bag))
     assert [m.k for m in whole.metrics] == [0, 1, 0, 1, 2]
+    # with the cut-short trials: the one after the reset (0, cut) belongs to the second run
+    from ltdm_control.analysis import analyze_stream_runs
+
+    cut = [(0, 200, True), (1, 200, True), (0, 120, False), (0, 200, True), (1, 200, True)]
+    _write(tmp_path / "cut.mcap", cut)
+    got = analyze_stream_runs(LogStream(tmp_path / "cut.mcap"), include_incomplete=True)
+    assert [[(m.k, m.samples) for m in r.metrics] for r in got] == [
+        [(0, 200), (1, 200)],
+        [(0, 120), (0, 200), (1, 200)],
+    ]

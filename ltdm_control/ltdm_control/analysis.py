@@ -241,7 +241,9 @@ def analyze_stream_runs(
         if not len(tr) or not (tr.complete or include_incomplete):
             continue
         seg = segments[-1] if segments else None
-        if seg is None or (split and tr.complete and seg[3] is not None and tr.k <= seg[3]):
+        # a trial (complete or cut short) not past the last complete one: a new learning run
+        # (within one run a cut-short trial is always the last complete k + 1)
+        if seg is None or (split and seg[3] is not None and tr.k <= seg[3]):
             seg = [[], None, None, None]
             segments.append(seg)
         seg[0].append(trial_metrics(tr))
