@@ -404,6 +404,42 @@ def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ro
         hub.stop()
 
 
+@pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
+def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context, frozen_heap, direct):
+    """The hub's e-stop button mid-experiment: the driver goes to ESTOP (the pretension), and
+    the controller pauses, from the driver's own state in its cycle or from the state topic;
+    resume is refused until the arm is enabled again. It used to run on, learning from a held arm."""
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    from ltdm_control import ControlError
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    comp = None
+    try:
+        host, port = hub.address
+        params = up.node_parameters(
+            "arm", {"hub_address": f"{host}:{port}", "iterations": "2"}, ["trajectory.duration=1.0"]
+        )
+        comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
+        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
+        ctl = node.core
+        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
+        assert spin_until(ex, lambda: ctl.hardware == "enabled", 30)
+        with node._lock:
+            ctl.command("start")
+        assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
+        hub.press_estop()
+        assert spin_until(ex, lambda: comp.phase == "paused", 30), (comp.phase, ctl.hardware)
+        assert ctl.hardware == "estop" and ctl.session.controller.iteration == 0
+        with node._lock, pytest.raises(ControlError, match="not enabled .driver state 'estop'."):
+            ctl.command("resume")
+    finally:
+        if comp is not None:
+            comp.destroy()
+        hub.stop()
+
+
 def test_composition_spin_keeps_its_checks_while_the_lockstep_loop_never_idles(ros_context, tmp_path):
     """The EventsExecutor runs the lock-step callbacks back to back (it never runs out of work);
     Composition.spin still honours its time-out and the stop event within a few check periods,
