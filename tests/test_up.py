@@ -264,6 +264,15 @@ def frozen_heap():
         gc.unfreeze()
 
 
+def _arm_on_emulator(ros_context, hub, direct, iterations):
+    """``ltdm up arm``'s composition (1 s trials, --enable) on the hub emulator ``hub``."""
+    host, port = hub.address
+    params = up.node_parameters(
+        "arm", {"hub_address": f"{host}:{port}", "iterations": str(iterations)}, ["trajectory.duration=1.0"]
+    )
+    return up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
+
+
 @pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
 def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_path, direct, frozen_heap):
     """``ltdm up arm``: by default the controller commands the driver from the driver's cycle
@@ -274,11 +283,7 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     comp = None
     try:
-        host, port = hub.address
-        params = up.node_parameters(
-            "arm", {"hub_address": f"{host}:{port}", "iterations": "1"}, ["trajectory.duration=1.0"]
-        )
-        comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
+        comp = _arm_on_emulator(ros_context, hub, direct, 1)
         ctl = comp.controller.core
         ex = comp.executor
         assert ctl.values["direct_driver"] is direct
@@ -417,11 +422,7 @@ def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context,
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     comp = None
     try:
-        host, port = hub.address
-        params = up.node_parameters(
-            "arm", {"hub_address": f"{host}:{port}", "iterations": "2"}, ["trajectory.duration=1.0"]
-        )
-        comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
+        comp = _arm_on_emulator(ros_context, hub, direct, 2)
         node, ex, driver = comp.controller, comp.executor, comp.hardware.core
         ctl = node.core
         assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
