@@ -441,6 +441,48 @@ def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context,
         hub.stop()
 
 
+def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_context, frozen_heap):
+    """In the driver's cycle the controller reads the driver's state itself: a DRIVER_STATE
+    message that lags it (here a stale 'connected' published by another node after the
+    experiment started) must not pause the trial."""
+    from ltdm_driver.safety import State
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    from ltdm_msgs_py import convert, topics
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    comp = probe = None
+    try:
+        comp = _arm_on_emulator(ros_context, hub, True, 2)
+        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
+        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
+        assert spin_until(ex, lambda: node.core.hardware == "enabled", 30)
+        with node._lock:
+            node.core.command("start")
+        assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
+        T = ros_types()
+        probe = __import__("rclpy").create_node("stale_state", context=ros_context)
+        seen = []
+        qos = qos_profile(topics.DRIVER_STATE.qos)
+        probe.create_subscription(T.get(topics.DRIVER_STATE.type), topics.DRIVER_STATE.name, seen.append, qos)
+        pub = probe.create_publisher(T.get(topics.DRIVER_STATE.type), topics.DRIVER_STATE.name, qos)
+        ex.add_node(probe)
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 2, 30)  # the controller's too
+        pub.publish(convert.string_msg("connected", T))
+        assert spin_until(ex, lambda: any(m.data == "connected" for m in seen), 30)
+        n = node.core.steps
+        assert spin_until(ex, lambda: node.core.steps > n + 100, 30)  # cycles after it
+        assert comp.phase in ("returning", "running") and node.core.hardware == "enabled", comp.phase
+    finally:
+        if probe is not None:
+            probe.destroy_node()
+        if comp is not None:
+            comp.destroy()
+        hub.stop()
+
+
 def test_composition_spin_keeps_its_checks_while_the_lockstep_loop_never_idles(ros_context, tmp_path):
     """The EventsExecutor runs the lock-step callbacks back to back (it never runs out of work);
     Composition.spin still honours its time-out and the stop event within a few check periods,

@@ -1099,6 +1099,8 @@ def make_node(
                 self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
 
         def _on_driver_state(self, msg) -> None:
+            if self._direct:  # the driver's own state is read in its cycle: the topic lags it
+                return
             with self._lock:
                 if not self._closed:
                     self.core.hardware_state(msg.data)
@@ -1198,10 +1200,12 @@ def make_node(
                 self.direct_busy += 1
                 return None
             try:
-                if self._closed or self.core.hardware is None:  # the driver's state not in yet
+                if self._closed:
                     return None
-                # The driver's own state, in its cycle (the topic comes a DDS hop later, and a
-                # quick e-stop, reset, enable could reach it as 'enabled' alone: keep-last 1).
+                # The driver's own state, in its cycle, and not the topic's: that comes a DDS hop
+                # later (an older 'connected' delivered after the cycle saw 'enabled' would
+                # pause the trial just started), and keep-last 1 can merge a quick e-stop,
+                # reset, enable into 'enabled' alone.
                 self.core.hardware_state(self._driver_core.state.value)
                 out = self.core.direct(state)
                 if out is None:
