@@ -523,10 +523,10 @@ class ControllerCore:
             return
         s = self.session
         if s.phase in ("running", "returning"):
-            k, phase, learning = s.k, s.phase, s._learning is not None
+            k, phase = s.k, s.phase
             s.pause()  # a learning update in progress (trial k complete) is finished first
             fix = "clear the cause, enable the arm, then 'resume'"
-            if s.phase == "paused" and learning and s.k != k:
+            if s.phase == "paused" and s.k != k:  # only a finished learning update moves k
                 what = (
                     f"iteration {k} was complete and is learned from; "
                     f"the return to iteration {s.k} is paused: {fix}"
