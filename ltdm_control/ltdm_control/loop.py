@@ -92,8 +92,16 @@ class _MemoryRecorder:
             rows[f].append(values[f])
 
     def end_iteration(
-        self, k: int, t: float, summary: Any = None, *, complete: bool = True, t_ns: int | None = None
+        self,
+        k: int,
+        t: float,
+        summary: Any = None,
+        *,
+        complete: bool = True,
+        reason: str = "",
+        t_ns: int | None = None,
     ) -> None:
+        """Keep a completed trial's rows; a cut-short one (``reason``: why) is dropped."""
         if complete and summary is not None:  # a completed trial (an abandoned one has no summary)
             self.trials.append({f: np.array(v) for f, v in self._rows.items()})
         self._rows = None

@@ -28,8 +28,19 @@ Recorded topics (``STEP_TOPICS`` every control step, at the control rate):
 * ``/ltdm/end_effector/measured`` and ``/desired`` PointStamped (m)
 
 and per trial ``/ltdm/experiment/state`` ("running k" at the start, "done k"
-at the end) and ``/ltdm/iteration`` (the summary, ``topics.ITERATION`` layout).
+at the end, "abandoned k" for a trial cut short) and ``/ltdm/iteration`` (the summary,
+``topics.ITERATION`` layout). Each trial's end also writes an ``ltdm_iteration`` MCAP
+metadata record: ``k``, ``start_ns``, ``end_ns`` (int ns, as text), ``complete``
+("True"/"False") and, for a trial cut short only, ``reason`` (why, e.g. "driver state
+'fault'", "operator command 'pause'"; logs written before it have no such key).
 ``log_time`` = ``publish_time`` = the step's time stamp (sim time) in ns.
+
+``/ltdm/driver/state`` (``topics.DRIVER_STATE``, std_msgs/String, latched QoS): the
+driver's (or the sim's) state as the controller node saw it, once when the log opens and at
+each change (:meth:`Recorder.write_driver_state`), stamped on the log's time axis (the
+latest measurement's stamp: see ``ltdm_control.controller_node.ControllerCore``). Only the
+controller node writes it; its channel is registered with its first message, so a log of
+``ltdm run`` (no driver) has no such channel and is byte for byte what it was before.
 
 Times are given in float seconds ``t``; a caller that has the exact stamp in int ns (a
 measurement from ROS topics, stamped near 1.8e9 s on the wall clock, where a float second
@@ -78,8 +89,10 @@ STEP_TOPICS = (
     topics.EE_MEASURED,
     topics.EE_DESIRED,
 )
-#: Every topic of a log.
+#: Every topic of a log whose channel is registered when the log opens.
 LOG_TOPICS = (*STEP_TOPICS, topics.ITERATION, topics.EXPERIMENT_STATE)
+#: Topics registered with their first message (the controller node's driver-state changes).
+EVENT_TOPICS = (topics.DRIVER_STATE,)
 
 #: Fields of the /ltdm/iteration summary (topics.ITERATION), in order.
 SUMMARY_FIELDS = ("iteration", "mean_mm", "rms_mm", "max_mm", "mean_pct", "samples")
@@ -686,16 +699,21 @@ class Recorder:
         summary: Mapping[str, float] | None = None,
         *,
         complete: bool = True,
+        reason: str = "",
         t_ns: int | None = None,
     ) -> None:
         """End trial ``k`` at ``t`` s: summary (optional), the end state, close the chunk, metadata, flush.
 
         The end state is "done k" for a trial that ran to its end, "abandoned k" for one cut
         short (``complete=False``: paused, stopped, shut down), which the reader keeps apart
-        from the repeat of the same k.
+        from the repeat of the same k. ``reason``: why a trial was cut short (short text),
+        written as the ``reason`` of its ``ltdm_iteration`` metadata record (also when "");
+        a complete trial has none (ControlError if one is given).
         """
         from ltdm_msgs_py.convert import string_msg
 
+        if complete and reason:
+            raise ControlError(f"end_iteration: trial {k} is complete, yet a reason was given: {reason!r}")
         end = _stamp_ns(t, t_ns)
         if summary is not None:
             self.write_iteration(t, summary, t_ns=end)
@@ -703,9 +721,23 @@ class Recorder:
         self.write_message(topics.EXPERIMENT_STATE, t, string_msg(f"{word} {k}"), t_ns=end)
         start = self._iteration_start if self._iteration == k else end
         meta = {"k": int(k), "start_ns": start, "end_ns": end, "complete": str(bool(complete))}
+        if not complete:  # (a complete trial's record stays as it was)
+            meta["reason"] = str(reason)
         self.write_metadata("ltdm_iteration", meta)
         self._iteration = None
         self._io(self._f.flush)
+
+    def write_driver_state(self, t: float, text: str, *, t_ns: int | None = None) -> None:
+        """Record the driver's state ``text`` (``topics.DRIVER_STATES``) at ``t`` s (``t_ns``: exact).
+
+        On ``topics.DRIVER_STATE`` (std_msgs/String), its channel registered with the first
+        one; the open chunk is closed and flushed after it (a state change is rare, and one
+        while no trial runs would otherwise wait in memory for the next trial's end).
+        """
+        from ltdm_msgs_py.convert import string_msg
+
+        self.write_message(topics.DRIVER_STATE, t, string_msg(str(text)), t_ns=t_ns)
+        self.flush_chunk()
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:

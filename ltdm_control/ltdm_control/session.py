@@ -37,7 +37,9 @@ Phases (``session.phase``)::
 * **paused / idle / done / stopped**: the arm holds its posture (the hold controller
   tracks the posture at the moment of the change). A trial interrupted by a
   pause is abandoned without a learning update (ILC learns from whole
-  trials only) and repeated after ``resume()``.
+  trials only) and repeated after ``resume()``. The log records it as cut short, with
+  the reason the owner gives (``pause(reason)``, ``stop(reason)``; the session's own:
+  a lost trial's gap, see below).
 
 Late periods: a measurement stamped ``g`` > 1 periods after the previous one (with a
 quarter period of slack for a jittery clock) stands for ``g`` periods. The trial's
@@ -186,7 +188,8 @@ class ExperimentSession:
             one piece, longer than the driver waits for a command. The result is the same bit
             for bit; only the time the next trial starts moves (by ~15 periods).
         recorder: optional ``ltdm_control.recording.Recorder`` (or its interface: ``begin_iteration``,
-            ``write_step``, ``end_iteration`` with the keyword ``t_ns``, ``sync``).
+            ``write_step``, ``end_iteration`` with the keywords ``complete``, ``reason`` and
+            ``t_ns``, ``sync``).
         on_event: optional ``on_event(kind, payload)`` callback.
     """
 
@@ -285,11 +288,14 @@ class ExperimentSession:
         if self.k >= self.iterations and self.phase not in ("running", "returning"):
             raise ControlError(f"all {self.iterations} iterations done; raise experiment.iterations to go on")
 
-    def pause(self) -> None:
-        """Hold the arm; an unfinished trial is abandoned without learning."""
+    def pause(self, reason: str = "paused") -> None:
+        """Hold the arm; an unfinished trial is abandoned without learning.
+
+        ``reason``: why (short text), recorded with the abandoned trial (``Recorder.end_iteration``).
+        """
         self._finish_learning()
         if self.phase in ("running", "returning"):
-            self._abandon_trial()
+            self._abandon_trial(reason)
             self._hold_here = True
             self._set_phase("paused")
 
@@ -305,11 +311,14 @@ class ExperimentSession:
                 return
             self._begin_return()
 
-    def stop(self) -> None:
-        """End the experiment (the arm keeps holding its posture)."""
+    def stop(self, reason: str = "stopped") -> None:
+        """End the experiment (the arm keeps holding its posture).
+
+        ``reason``: why (short text), recorded with a trial it cuts short (``Recorder.end_iteration``).
+        """
         self._finish_learning()
         if not self.finished:
-            self._abandon_trial()
+            self._abandon_trial(reason)
             self._hold_here = True  # hold where the arm is now, not at the end of an older path
             self._set_phase("stopped")
 
@@ -352,7 +361,8 @@ class ExperimentSession:
         self.k = int(getattr(controller, "iteration", 0))
 
     # ----- internals ------------------------------------------------------------------------------
-    def _abandon_trial(self) -> None:
+    def _abandon_trial(self, reason: str) -> None:
+        """End a trial in progress unlearned, recorded as cut short for ``reason`` (text)."""
         if self.phase == "running":
             # Cut short, so no learning update; also at the last sample (its end was not recorded).
             n_run = min(self._i, self.n - 1)
@@ -362,7 +372,9 @@ class ExperimentSession:
                 self.controller.end_trial()
             if self.recorder is not None:
                 try:
-                    self.recorder.end_iteration(self.k, self._t_last, complete=False, t_ns=self._t_last_ns)
+                    self.recorder.end_iteration(
+                        self.k, self._t_last, complete=False, reason=reason, t_ns=self._t_last_ns
+                    )
                 except ControlError as exc:
                     self._recording_failed(exc, stop=False)
 
@@ -521,11 +533,9 @@ class ExperimentSession:
 
     def _lose_trial(self, m: Any, gap: int) -> np.ndarray:
         """The measurements stopped for ``gap`` samples mid-trial: abandon it, go back, repeat it."""
-        why = (
-            f"trial {self.k} abandoned at sample {self._i}: no measurement for {gap} samples "
-            f"({gap * self.dt * 1e3:.0f} ms); it is repeated, not learned from"
-        )
-        self._abandon_trial()
+        lost = f"no measurement for {gap} samples ({gap * self.dt * 1e3:.0f} ms)"
+        why = f"trial {self.k} abandoned at sample {self._i}: {lost}; it is repeated, not learned from"
+        self._abandon_trial(lost)
         self.lost += 1
         self._emit("warning", why)
         self._begin_return()
@@ -669,7 +679,7 @@ class ExperimentSession:
         self.recorder = None  # its owner closes it
         self._emit("error", self.error)
         if stop:
-            self.stop()
+            self.stop("recording failed")  # (not in the log: the recorder is gone)
 
     @property
     def progress(self) -> float:
