@@ -62,7 +62,12 @@ trajectory starts the learning over (the learned signals are per sample).
 
 Recording (``record.enabled``) uses the same :class:`~ltdm_control.recording.Recorder`
 as ``ltdm run``: one MCAP file per experiment (from start to done or stop),
-so ``ltdm analyze`` reads both. The learned state is saved after every
+so ``ltdm analyze`` reads both. A trial cut short is recorded with why ("driver state
+'fault'", "operator command 'pause'", "operator command 'stop'", "shutdown", "measurements
+restarted", the refused measurement's or step's reason, the session's own "no measurement
+for N samples ..."); the log also holds the DRIVER_STATE texts (the state when it opens, then
+each change) on that topic, stamped with the latest measurement's stamp (see
+:meth:`ControllerCore.hardware_state`). The learned state is saved after every
 iteration to ``experiment.state_file`` and loaded when the node starts;
 ``reset`` deletes that file (the learned state is forgotten there too).
 
@@ -447,6 +452,10 @@ class ControllerCore:
         #: Whether a DRIVER_STATE is to come (the node: it always runs against a driver or a
         #: sim, both latch theirs): then no trial starts before it says "enabled".
         self.hardware_expected = False
+        #: The latest measurement :meth:`step` took (its stamp is the log's "now"), or None.
+        self._last_m: Measurement | None = None
+        #: The open log still lacks the driver's state (it opened before any measurement).
+        self._hardware_unlogged = False
         if self.values["record.enabled"]:
             # The log's message definitions need rosbags' type store: imported now (~0.2 s),
             # not in the callback of the start command, where the import held the interpreter
@@ -516,15 +525,27 @@ class ControllerCore:
         (None) the same holds if one is expected (:attr:`hardware_expected`, the node's case:
         a measurement can come before the latched state, a driver in this process calls
         before DDS delivers it); otherwise nothing is held back.
+
+        While a log is open each change is recorded on DRIVER_STATE
+        (:meth:`~ltdm_control.recording.Recorder.write_driver_state`; a repeat of the same text
+        is no change: the driver in this process reports its state every cycle), stamped with
+        the stamp (ns) of the latest measurement taken, the log's time axis, on which the
+        session stamps its steps and the end of the trial it cuts short; DDS delivers the state
+        between measurements, and the driver's or the sim's clock, not this host's, is the
+        log's. A trial paused here is recorded as cut short for "driver state '<text>'".
         """
         text = str(text)
         before, self.hardware = self.hardware, text
-        if text == topics.ACTUATED_STATE or text == before:
+        if text == before:
+            return
+        self._log_hardware()
+        if text == topics.ACTUATED_STATE:
             return
         s = self.session
         if s.phase in ("running", "returning"):
             k, phase = s.k, s.phase
-            s.pause()  # a learning update in progress (trial k complete) is finished first
+            # (a learning update in progress, trial k complete, is finished first)
+            s.pause(f"driver state {text!r}")
             fix = "clear the cause, enable the arm, then 'resume'"
             if s.phase == "paused" and s.k != k:  # only a finished learning update moves k
                 what = (
@@ -541,6 +562,21 @@ class ControllerCore:
                 what = f"{s.phase}" + (f": {s.error}" if s.error else "")
             self.log_error(f"the arm is no longer driven (driver state {text!r}): {what}")
             self._publish_state()
+
+    def _log_hardware(self) -> None:
+        """Write the driver's state to the open log at the latest measurement's stamp; before
+        any measurement, at the next one's (:meth:`step`)."""
+        rec, m = self.recorder, self._last_m
+        self._hardware_unlogged = False
+        if rec is None or self.hardware is None:
+            return
+        if m is None:
+            self._hardware_unlogged = True
+            return
+        try:
+            rec.write_driver_state(m.t, self.hardware, t_ns=m.stamp_ns)
+        except LtdmError as exc:  # the log's own failure stops the session at its next step
+            self.log_error(f"could not record the driver state in the log: {exc}")
 
     def _not_actuated(self) -> str:
         """Why the arm cannot run a trial now ('' if it can, or its state is unknown)."""
@@ -571,7 +607,7 @@ class ControllerCore:
         )
         s = self.session
         if s.phase in ("running", "returning"):
-            s.stop()
+            s.stop("measurements restarted (the sim or driver restarted, or its clock stepped back)")
             why += f": experiment stopped at iteration {s.k}"
         self.log_error(why)
         self._publish_state()
@@ -636,6 +672,9 @@ class ControllerCore:
         (at most once a second while it persists). Nothing non-finite reaches the controller.
         """
         self.steps += 1
+        self._last_m = m
+        if self._hardware_unlogged:
+            self._log_hardware()
         bad = _non_finite(m)
         if bad:
             return self._refuse("measurement", f"measurement at t = {m.t:.3f} s: {bad} not finite")
@@ -649,7 +688,7 @@ class ControllerCore:
         self.refused += 1
         s = self.session
         if s.phase in ("running", "returning"):
-            s.stop()
+            s.stop(why)
             why += f": experiment stopped at iteration {s.k}"
             self._refusal = ("", -float("inf"))  # always said
         last, at = self._refusal
@@ -715,7 +754,7 @@ class ControllerCore:
         elif verb == "pause":
             if s.phase not in ("running", "returning"):
                 raise ControlError(f"nothing to pause (phase {s.phase})")
-            s.pause()
+            s.pause("operator command 'pause'")
             if s.phase == "done":  # the last trial's learning update was still running: it ended
                 reply = f"done: all {s.iterations} iterations (the last one ended before the pause)"
             else:
@@ -732,7 +771,7 @@ class ControllerCore:
         elif verb == "stop":
             if s.finished:
                 raise ControlError(f"nothing to stop (phase {s.phase})")
-            s.stop()
+            s.stop("operator command 'stop'")
             reply = f"stopped at iteration {s.k}" if s.phase == "stopped" else f"{s.phase}: iteration {s.k}"
         elif verb == "reset":
             s.reset_learning()
@@ -907,6 +946,7 @@ class ControllerCore:
         self._log_trials = 0  # complete trials in this log
         self.logs.append(path)
         self.log(f"recording to {path}")
+        self._log_hardware()  # the state the log starts in
 
     def _close_recorder(self) -> None:
         rec, self.recorder = self.recorder, None
@@ -920,11 +960,12 @@ class ControllerCore:
                 n = getattr(self, "_log_trials", 0)
                 self.log(f"log closed: {rec.path} ({n} complete trial{'' if n == 1 else 's'})")
 
-    def close(self) -> None:
-        """Close the log (a trial in progress is ended as abandoned first) and say the final state."""
+    def close(self, reason: str = "shutdown") -> None:
+        """Close the log (a trial in progress is ended as abandoned first, for ``reason``) and
+        say the final state."""
         try:
             if self.session.phase in ("running", "returning"):
-                self.session.stop()
+                self.session.stop(reason)
         finally:
             self._close_recorder()
             self._publish_state()
