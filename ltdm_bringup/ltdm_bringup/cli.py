@@ -292,7 +292,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", default="runs/sweep")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("analyze", help="tables and plots from logs (ours, or ros2 bag record MCAP/sqlite3)")
+    p = sub.add_parser(
+        "analyze",
+        help="tables (and, of trials cut short, when and why) and plots from logs (ours, or ros2 bag "
+        "record MCAP/sqlite3)",
+    )
     p.add_argument("files", nargs="+")
     p.add_argument("--plots", help="write PNG plots into this folder")
     p.set_defaults(func=cmd_analyze)

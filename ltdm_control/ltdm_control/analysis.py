@@ -14,6 +14,11 @@ where DDILC's error is the smaller; see :func:`improvement_pct`. The DDILC refer
 the first run whose log names ``ddilc`` as its controller (``ref`` in its row; ``-`` in
 the column when no run is DDILC).
 
+Trials cut short (paused, stopped, a driver fault ...) are not scored; the table lists each
+with its k, when it was cut (the stamp of its end on the log's time axis: sim time in s, or
+the UTC date and time of a wall-clock log) and why (the reason the log recorded, see
+``ltdm_control.recording``), and the driver-state changes the log holds.
+
 Entry point for the ``ltdm analyze`` CLI::
 
     report = analyze(["run_ddilc.mcap", "run_cmc.mcap"])
@@ -178,6 +183,66 @@ class _quiet:
         self._w.__exit__(*exc)
 
 
+@dataclass(frozen=True)
+class CutShort:
+    """A trial that did not run to its end (not scored unless asked).
+
+    Attributes:
+        k: iteration index.
+        samples: steps recorded in it.
+        start_ns: stamp (ns) of its start ("running k"; its first sample's without one),
+            None if unknown.
+        end_ns: stamp (ns) of its end: the state that ended it ("abandoned k", "paused k"
+            ...), or its last sample's when the log ends in it; None if unknown.
+        reason: why, as recorded ("" when the log does not say: older logs, bags).
+        ended: False when the log ends in the trial (a killed run, a bag stopped mid-trial).
+    """
+
+    k: int
+    samples: int
+    start_ns: int | None
+    end_ns: int | None
+    reason: str
+    ended: bool
+
+    @classmethod
+    def of(cls, trial: Trial) -> CutShort:
+        """The record of the cut-short ``trial``."""
+        st = trial.stamp_ns
+        first = int(st[0]) if st is not None and len(st) else None
+        last = int(st[-1]) if st is not None and len(st) else None
+        start = trial.start_ns if trial.start_ns is not None else first
+        end = trial.end_ns if trial.end_ns is not None else last
+        return cls(int(trial.k), len(trial), start, end, trial.reason, trial.end_ns is not None)
+
+    def line(self) -> str:
+        """One line of the table: k, when, after how long, and why."""
+        when = "at an unknown time" if self.end_ns is None else f"at {format_stamp(self.end_ns)}"
+        after = ""
+        if self.start_ns is not None and self.end_ns is not None:
+            after = f" after {(self.end_ns - self.start_ns) * 1e-9:.3f} s"
+        why = self.reason or "no reason recorded"
+        if not self.ended:
+            why = "the log ends in it" + (f" ({self.reason})" if self.reason else "")
+        return f"k={self.k} {when}{after} ({self.samples} samples): {why}"
+
+
+def format_stamp(stamp_ns: int) -> str:
+    """A stamp (ns) on a log's time axis for people: ``t = 12.345 s`` (sim time), or the UTC
+    date and time (ms) of a wall-clock stamp (from 1e9 s, 2001-09-09, on: no sim runs that long)."""
+    if stamp_ns >= 1_000_000_000 * 1_000_000_000:
+        import datetime
+
+        sec, ns = divmod(int(stamp_ns), 1_000_000_000)
+        d = datetime.datetime.fromtimestamp(sec, tz=datetime.timezone.utc)
+        return f"{d:%Y-%m-%d %H:%M:%S}.{ns // 1_000_000:03d} UTC"
+    return f"t = {stamp_ns * 1e-9:.3f} s"
+
+
+#: At most this many driver-state changes are listed per run in the table.
+MAX_STATES_LISTED = 12
+
+
 @dataclass
 class RunAnalysis:
     """One log analysed.
@@ -188,11 +253,15 @@ class RunAnalysis:
             first and the last complete trial (what the plots draw), with the whole
             log's metadata, message count and ``iterations``.
         metrics: per complete trial.
+        cut_short: the run's trials cut short, in order.
+        driver_states: the driver-state changes recorded during the run, [(stamp ns, text)].
     """
 
     name: str
     log: Log
     metrics: list[IterationMetrics]
+    cut_short: list[CutShort] = field(default_factory=list)
+    driver_states: list[tuple[int, str]] = field(default_factory=list)
 
     def column(self, attr: str) -> np.ndarray:
         """One metric over iterations, shape (K,)."""
@@ -211,7 +280,8 @@ def analyze_log(log: Log, name: str | None = None, include_incomplete: bool = Fa
     if not trials:
         raise ControlError(f"{log.path}: no complete trial to analyse")
     label = name or log.experiment.get("controller") or log.path.stem
-    return RunAnalysis(label, log, [trial_metrics(tr) for tr in trials])
+    cut = [CutShort.of(tr) for tr in log.trials if not tr.complete]
+    return RunAnalysis(label, log, [trial_metrics(tr) for tr in trials], cut, list(log.driver_states))
 
 
 def analyze_stream(
@@ -236,16 +306,30 @@ def analyze_stream_runs(
     Several: each is labelled ``"<label> (learning run j of n)"`` and keeps its own first and
     last trial. ``split=False``: the whole log as one run (:func:`analyze_stream`).
     """
-    segments: list[list] = []  # [metrics, first trial, last trial, last complete k]
+    # [metrics, first trial, last trial, last complete k, cut-short trials, start (ns)]
+    segments: list[list] = []
+    cut: list[CutShort] = []  # cut-short trials not yet given to a run
     for tr in stream:
-        if not len(tr) or not (tr.complete or include_incomplete):
-            continue
         seg = segments[-1] if segments else None
         # a trial (complete or cut short) not past the last complete one: a new learning run
         # (within one run a cut-short trial is always the last complete k + 1)
-        if seg is None or (split and seg[3] is not None and tr.k <= seg[3]):
-            seg = [[], None, None, None]
+        new_run = seg is None or (split and seg[3] is not None and tr.k <= seg[3])
+        if not tr.complete:
+            cut.append(CutShort.of(tr))
+            if seg is not None and not new_run:
+                seg[4].extend(cut)
+                cut = []
+        if not len(tr) or not (tr.complete or include_incomplete):
+            continue
+        if new_run:
+            start = tr.start_ns if tr.start_ns is not None else int(tr.stamp_ns[0])
+            start = min([start, *(c.start_ns for c in cut if c.start_ns is not None)])
+            seg = [[], None, None, None, cut, start]
+            cut = []
             segments.append(seg)
+        elif cut:
+            seg[4].extend(cut)
+            cut = []
         seg[0].append(trial_metrics(tr))
         if seg[1] is None:
             seg[1] = tr
@@ -255,13 +339,19 @@ def analyze_stream_runs(
             seg[3] = tr.k
     if not segments:
         raise ControlError(f"{stream.path}: no complete trial to analyse")
+    segments[-1][4].extend(cut)  # cut short after the last scored trial
+    states = stream.driver_states
     runs = []
-    for j, (metrics, first, last, _) in enumerate(segments):
+    for j, (metrics, first, last, _, cut_short, _start) in enumerate(segments):
         log = stream.as_log([first] if last is None else [first, last])
         label = name or log.experiment.get("controller") or log.path.stem
         if len(segments) > 1:
             label = f"{label} (learning run {j + 1} of {len(segments)})"
-        runs.append(RunAnalysis(label, log, metrics))
+        # the states from this run's start (the first run's: all before) to the next run's
+        lo = -np.inf if j == 0 else segments[j][5]
+        hi = segments[j + 1][5] if j + 1 < len(segments) else np.inf
+        mine = [(t, text) for t, text in states if lo <= t < hi]
+        runs.append(RunAnalysis(label, log, metrics, cut_short, mine))
     return runs
 
 
@@ -307,6 +397,20 @@ def _trend(metrics: list[IterationMetrics]) -> str:
     )
 
 
+def _cut_short_lines(run: RunAnalysis) -> list[str]:
+    """The table's lines on a run's cut-short trials and driver-state changes (none if neither)."""
+    lines = []
+    if run.cut_short:
+        n = len(run.cut_short)
+        lines.append(f"   cut short: {n} trial{'' if n == 1 else 's'} (not scored)")
+        lines.extend(f"     {c.line()}" for c in run.cut_short)
+    if run.driver_states:
+        shown = [f"{text} at {format_stamp(t)}" for t, text in run.driver_states[:MAX_STATES_LISTED]]
+        more = len(run.driver_states) - len(shown)
+        lines.append("   driver state: " + ", ".join(shown) + (f", ... ({more} more)" if more > 0 else ""))
+    return lines
+
+
 @dataclass
 class Report:
     """Analysis of one or more runs (what ``ltdm analyze`` prints and plots)."""
@@ -334,6 +438,7 @@ class Report:
                 )
             if len(run.metrics) > 1:
                 lines.append(_trend(run.metrics))
+            lines.extend(_cut_short_lines(run))
             lines.append("")
         if len(self.runs) > 1:
             w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end

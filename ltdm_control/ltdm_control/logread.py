@@ -26,6 +26,13 @@ muscles) are held across a trial's start like anywhere else: the arm's state goe
 Trials are split at the ``running k`` experiment-state messages (ended by the next state
 message, or the log end: then ``complete=False``); with no state messages the whole log is
 one trial k=0.
+
+Why a trial was cut short (``Trial.reason``) is read from its ``ltdm_iteration`` metadata
+record (our logs since the reason was recorded; "" for older logs, bags, complete trials and
+a trial the log ends in). The driver-state changes the controller node recorded on
+``topics.DRIVER_STATE`` (also from a bag that recorded that topic) are
+``LogStream.driver_states`` / ``Log.driver_states``: (stamp ns, text) in time order, on the
+trials' time axis.
 """
 
 from __future__ import annotations
@@ -47,7 +54,7 @@ from ltdm_msgs_py.msgtypes import plain_types
 from ltdm_msgs_py import arm, command, topics
 
 from . import ControlError
-from .recording import LOG_TOPICS, MAGIC, MUSCLE_DESIRED, SUMMARY_FIELDS, fixed_layouts
+from .recording import EVENT_TOPICS, LOG_TOPICS, MAGIC, MUSCLE_DESIRED, SUMMARY_FIELDS, fixed_layouts
 
 #: A trial is handed out once the log's time has run this far past its end (ns), so
 #: messages stamped before the end but written a little later (bag recorders) are in.
@@ -107,6 +114,13 @@ class Trial:
         summary: the recorded /ltdm/iteration summary {field: value}, or None.
         stamp_ns: the samples' stamps (ns), (N,) int64: ``t`` exactly (``t`` near 1.8e9 s on
             a wall-clock run resolves only ~240 ns; join with other recordings on these).
+        reason: why the trial was cut short, as recorded ("driver state 'fault'",
+            "operator command 'pause'", ...); "" for a complete trial, and for one whose log
+            says no reason (older logs, bags, a log that ends in the trial).
+        start_ns: the stamp (ns) of the trial's start (its "running k" state), or None (a log
+            without experiment states).
+        end_ns: the stamp (ns) of the state that ended it ("done k", "abandoned k", ...), or
+            None when the log ends in the trial (or has no experiment states).
     """
 
     k: int
@@ -124,6 +138,9 @@ class Trial:
     ee_desired: np.ndarray
     summary: dict[str, float] | None = None
     stamp_ns: np.ndarray | None = None
+    reason: str = ""
+    start_ns: int | None = None
+    end_ns: int | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -140,6 +157,8 @@ class Log:
         truncated: the file ended mid-record or without a summary (a killed run).
         message_count: messages decoded.
         iterations: (k, complete) of every trial in the log, also those not kept.
+        driver_states: the recorded driver-state changes, [(stamp ns, text)] in time order
+            (empty if none were recorded: ``ltdm run``, older logs).
     """
 
     path: Path
@@ -148,6 +167,7 @@ class Log:
     truncated: bool = False
     message_count: int = 0
     iterations: list[tuple[int, bool]] = field(default_factory=list)
+    driver_states: list[tuple[int, str]] = field(default_factory=list)
 
     @property
     def experiment(self) -> dict[str, str]:
@@ -452,7 +472,8 @@ class _BagSource:
         try:
             with Reader(target) as reader:
                 chans = {c.topic: _Channel(c.topic, c.msgtype) for c in reader.connections}
-                wanted = [c for c in reader.connections if c.topic in {t.name for t in LOG_TOPICS}]
+                names = {t.name for t in (*LOG_TOPICS, *EVENT_TOPICS)}
+                wanted = [c for c in reader.connections if c.topic in names]
                 n, latest = 0, 0
                 for conn, t, raw in reader.messages(connections=wanted):
                     chans[conn.topic].singles.append((t, bytes(raw)))
@@ -798,9 +819,10 @@ class LogStream:
     """The trials of a log, read in one pass with one trial in memory at a time.
 
     Iterate to get :class:`Trial` objects in order (each iteration re-reads the
-    file); :attr:`metadata`, :attr:`truncated`, :attr:`message_count` and
-    :attr:`iterations` describe what the last pass has read so far (all of the log
-    once it ends). Our Recorder writes the experiment metadata before any message,
+    file); :attr:`metadata`, :attr:`truncated`, :attr:`message_count`,
+    :attr:`iterations` and :attr:`driver_states` (the recorded driver-state changes,
+    [(stamp ns, text)] in time order) describe what the last pass has read so far (all of
+    the log once it ends). Our Recorder writes the experiment metadata before any message,
     so :attr:`experiment` is there when the first trial is.
 
     Args:
@@ -831,6 +853,7 @@ class LogStream:
         self.truncated = False
         self.message_count = 0
         self.iterations: list[tuple[int, bool]] = []
+        self.driver_states: list[tuple[int, str]] = []
 
     @property
     def experiment(self) -> dict[str, str]:
@@ -846,6 +869,7 @@ class LogStream:
             truncated=self.truncated,
             message_count=self.message_count,
             iterations=self.iterations,
+            driver_states=list(self.driver_states),
         )
 
     def _source(self):
@@ -868,7 +892,8 @@ class LogStream:
         self.message_count = 0
         self.iterations = []
         self.truncated = False
-        asm = _Assembler(self.path, self.only, self._count)
+        asm = _Assembler(self.path, self.only, self._count, src.metadata)
+        self.driver_states = asm.driver_states  # filled as the pass reads them
         checked = False
         wanted = None if self.only is None else set(self.only)
         try:
@@ -904,8 +929,18 @@ class LogStream:
 class _Assembler:
     """Decoded series and experiment-state events -> trials, as the data arrives."""
 
-    def __init__(self, path: Path, only: set[int] | None, count: Callable[[int], None]):
+    def __init__(
+        self,
+        path: Path,
+        only: set[int] | None,
+        count: Callable[[int], None],
+        metadata: dict[str, list[dict[str, str]]] | None = None,
+    ):
         self.path, self.only, self.count = path, only, count
+        self.metadata = metadata if metadata is not None else {}  # the source's, filled as it reads
+        self._reasons: dict[tuple[int, int], str] = {}  # (k, start ns) -> reason, of cut-short trials
+        self._n_iteration_records = 0  # ltdm_iteration records already put into _reasons
+        self.driver_states: list[tuple[int, str]] = []
         fixed = fixed_layouts()  # topic -> the layouts to try, the Recorder's first
         self.layouts = {
             name: tuple(_FastLayout(x) for x in (lay, *_ALT_LAYOUTS.get(name, ())))
@@ -994,6 +1029,12 @@ class _Assembler:
                     new.append((int(ti), _string_data(row.tobytes())))
             self.events.extend(new)
             self.events.sort(key=lambda e: e[0])
+        ch = batch.get(topics.DRIVER_STATE.name)
+        if ch:  # rare (a change of the driver's state), so as the experiment states
+            for t, rows, _ in ch.rows():
+                for ti, row in zip(self._to_stamps(t), rows, strict=True):
+                    self.driver_states.append((int(ti), _string_data(row.tobytes())))
+            self.driver_states.sort(key=lambda e: e[0])
 
     def _note_ee_clock(self, stamps: np.ndarray, log_t: np.ndarray) -> None:
         """Keep this batch's hand messages by log time (see ``map_log_times``)."""
@@ -1014,14 +1055,17 @@ class _Assembler:
             return latest
         return int(self._to_stamps(np.array([latest], np.int64))[0])
 
-    def _spans(self, final: bool) -> list[tuple[int, int, int, bool]]:
+    def _spans(self, final: bool) -> list[tuple[int, int, int, bool, int | None, int | None]]:
         # A trial ends at the next experiment state; it is complete only if that state says it
         # ran to its end (see _ends_trial), not if it was paused, stopped or abandoned.
-        """(k, start ns, end ns, complete) of every trial whose end is known (all if ``final``)."""
+        """(k, t0, t1, complete, start state ns, end state ns) of every trial whose end is
+        known (all if ``final``): its samples are those stamped in [t0, t1) ns; the stamps of
+        the states that start ("running k") and end it, None where there is none (a log without
+        states; the log ends in the trial)."""
         starts = [(i, t, s) for i, (t, s) in enumerate(self.events) if s.startswith("running ")]
         t_end = self.last_ee + 1 if self.last_ee is not None else 0
         if not starts:
-            return [(0, self.first_ee or 0, t_end, True)] if final else []
+            return [(0, self.first_ee or 0, t_end, True, None, None)] if final else []
         spans = []
         for i, t, s in starts:
             try:
@@ -1030,26 +1074,26 @@ class _Assembler:
                 raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
             if i + 1 < len(self.events):
                 t_next, s_next = self.events[i + 1]
-                spans.append((k, t, t_next + 1, _ends_trial(k, s_next)))
+                spans.append((k, t, t_next + 1, _ends_trial(k, s_next), t, t_next))
             elif final:
-                spans.append((k, t, t_end, False))
+                spans.append((k, t, t_end, False, t, None))
         return spans
 
     def ready(self, latest: int | None) -> Iterator[Trial]:
         """Trials whose data is all in: ended at least HOLD_MARGIN_NS before ``latest`` (None: log end)."""
         spans = self._spans(final=latest is None)
-        for k, t0, t1, complete in spans[self.n_spans_done :]:
+        for k, t0, t1, complete, start_ns, end_ns in spans[self.n_spans_done :]:
             if latest is not None and latest < t1 + HOLD_MARGIN_NS:
                 break
             self.n_spans_done += 1
             self.iterations.append((k, complete))
             if self.only is None or k in self.only:
-                yield self._trial(k, t0, t1, complete)
+                yield self._trial(k, t0, t1, complete, start_ns, end_ns)
             self._forget(t1)
         if latest is not None:
             pending = spans[self.n_spans_done :]
             # data before the next trial's start is never needed again
-            nxt = [t0 for _, t0, _, _ in pending]
+            nxt = [sp[1] for sp in pending]
             if not nxt and self.events and self.events[-1][1].startswith("running "):
                 nxt = [self.events[-1][0]]
             if nxt:
@@ -1060,7 +1104,28 @@ class _Assembler:
         for s, _, _ in self.series.values():
             s.drop_before(cut, keep_last=True)
 
-    def _trial(self, k: int, t0: int, t1: int, complete: bool) -> Trial:
+    def _reason(self, k: int, start_ns: int | None) -> str:
+        """The recorded reason of the cut-short trial ``k`` that started at ``start_ns`` ("" if none).
+
+        From the ``ltdm_iteration`` metadata records (read so far: a trial's record follows the
+        chunk of its end, and the trial is handed out only once the log has gone on past it).
+        """
+        if start_ns is None:
+            return ""
+        recs = self.metadata.get("ltdm_iteration", ())
+        for rec in recs[self._n_iteration_records :]:
+            if rec.get("complete") == "False":
+                try:
+                    key = (int(rec["k"]), int(rec["start_ns"]))
+                except (KeyError, ValueError):
+                    continue
+                self._reasons[key] = rec.get("reason", "")
+        self._n_iteration_records = len(recs)
+        return self._reasons.get((k, start_ns), "")
+
+    def _trial(
+        self, k: int, t0: int, t1: int, complete: bool, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Trial:
         ee_t, (ee,) = self.ee.arrays()
         if not len(ee_t):
             ee = np.zeros((0, 3))
@@ -1093,7 +1158,18 @@ class _Assembler:
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
         summary = self.summaries.get(k) if complete else None
-        return Trial(k=k, complete=complete, t=t / 1e9, summary=summary, stamp_ns=t, **out)
+        reason = "" if complete else self._reason(k, start_ns)
+        return Trial(
+            k=k,
+            complete=complete,
+            t=t / 1e9,
+            summary=summary,
+            stamp_ns=t,
+            reason=reason,
+            start_ns=start_ns,
+            end_ns=end_ns,
+            **out,
+        )
 
 
 def _same_stamps(ts: np.ndarray, t: np.ndarray, increasing: bool) -> int | None:
