@@ -408,6 +408,12 @@ class ArmPlant:
         self._steps += int(periods)
         return self._measure()
 
+    def pass_periods(self, periods: int) -> None:
+        """Let ``periods`` control periods pass without stepping the physics: :attr:`time` (s)
+        runs on, nothing else changes (the sim node's held state after a divergence, whose
+        physics must not be stepped again until :meth:`reset`)."""
+        self._steps += int(periods)
+
     def _measure(self) -> Measurement:
         """The sensors at the current state: fresh arrays (callers keep measurements)."""
         fx = self.effects
