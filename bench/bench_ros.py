@@ -603,7 +603,7 @@ def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
     from ltdm_msgs_py import topics
 
     duration = max(20.0, 5000 * (seconds + 1.5) / 1000)
-    params = _sim_params(log_dir, duration, ["ltdm_sim:diagnostics_period=0.25"])
+    params = _sim_params(log_dir, duration, ["ltdm_sim:diagnostics_rate_hz=4.0"])
     Path(log_dir).mkdir(parents=True, exist_ok=True)
     params_file = Path(log_dir) / "params.yaml"
     params_file.write_text(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}))
@@ -621,7 +621,7 @@ def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
             def on_diag(msg):
                 for st in msg.status:
                     for kv in st.values:
-                        if kv.key == "commands":
+                        if kv.key == "commands_submitted":
                             counts.append((time.perf_counter(), int(kv.value)))
 
             probe.create_subscription(DiagnosticArray, topics.DIAGNOSTICS.name, on_diag, 10)

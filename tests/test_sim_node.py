@@ -65,7 +65,7 @@ def test_core_without_ros_answers_commands_and_rejects_bad_ones():
     assert core.on_command(np.full(14, 5.0)) is None and core.rejected == 1
     assert core.status()["level"] == "WARN"
     core.on_command(np.full(15, 5.0))  # a command taken again: OK, the count stays
-    assert core.status()["level"] == "OK" and core.status()["values"]["rejected"] == 1
+    assert core.status()["level"] == "OK" and core.status()["values"]["commands_rejected"] == 1
     eff = effects_from_params(
         SIM_PARAMS.validate({"effects.preset": "prototype", "effects.latency_steps": 0})
     )
@@ -75,7 +75,7 @@ def test_core_without_ros_answers_commands_and_rejects_bad_ones():
 
 
 def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
-    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.2, stall_republish=0.0)
+    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_rate_hz=5.0, stall_republish=0.0)
     ctl = Controller(ros_context)
     ctl.executor.add_node(sim)
     try:
@@ -131,7 +131,10 @@ def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
         assert sim.core.commands == before
 
         def reported():
-            return any(convert.diagnostic_array_to_dicts(d)[0]["values"]["rejected"] == "1" for d in ctl.diag)
+            return any(
+                convert.diagnostic_array_to_dicts(d)[0]["values"]["commands_rejected"] == "1"
+                for d in ctl.diag
+            )
 
         assert spin_until(ctl.executor, reported, timeout=30.0), "rejection not in /diagnostics"
     finally:
@@ -153,11 +156,17 @@ def test_parameters_are_checked_and_payload_may_change(ros_context):
         res = sim.set_parameters([Parameter("mode", value="realtime")])[0]
         assert not res.successful
         # the timers' periods are set at start: a change would be accepted and do nothing
-        for name in ("diagnostics_period", "startup_republish", "stall_republish"):
+        for name in (
+            "diagnostics_rate_hz",
+            "startup_republish",
+            "stall_republish",
+            "command_timeout",  # the deprecated aliases: at start-up only
+            "diagnostics_period",
+        ):
             res = sim.set_parameters([Parameter(name, value=5.0)])[0]
             assert not res.successful and "read-only" in res.reason, (name, res.reason)
-        res = sim.set_parameters([Parameter("command_timeout", value=0.2)])[0]
-        assert res.successful and sim.core.values["command_timeout"] == 0.2
+        res = sim.set_parameters([Parameter("command_timeout_s", value=0.2)])[0]
+        assert res.successful and sim.core.values["command_timeout_s"] == 0.2
     finally:
         sim.destroy_node()
     with pytest.raises(ParameterError, match="mode"):
@@ -170,13 +179,13 @@ def test_integer_overrides_of_double_parameters_start_the_sim(ros_context):
     """A parameter file's ``payload: 1`` (an INTEGER to rclpy) means 1.0 kg, as it does to ``ltdm run``."""
     from rclpy.parameter import Parameter
 
-    sim = _make_sim(ros_context, payload=1, substeps=2.0, command_timeout=1)
+    sim = _make_sim(ros_context, payload=1, substeps=2.0, command_timeout_s=1)
     try:
         assert sim.core.plant.payload == 1.0
         assert sim.get_parameter("payload").type_ is Parameter.Type.DOUBLE
         assert sim.get_parameter("substeps").value == 2
         assert sim.get_parameter("substeps").type_ is Parameter.Type.INTEGER
-        assert sim.core.values["command_timeout"] == 1.0
+        assert sim.core.values["command_timeout_s"] == 1.0
     finally:
         sim.destroy_node()
     with pytest.raises(ParameterError, match="period"):
@@ -184,7 +193,7 @@ def test_integer_overrides_of_double_parameters_start_the_sim(ros_context):
 
 
 def test_realtime_applies_the_latest_command_and_falls_back_to_pretension(ros_context):
-    sim = _make_sim(ros_context, mode="realtime", period=0.01, substeps=20, command_timeout=0.2)
+    sim = _make_sim(ros_context, mode="realtime", period=0.01, substeps=20, command_timeout_s=0.2)
     ctl = Controller(ros_context)
     ctl.executor.add_node(sim)
 
@@ -248,7 +257,7 @@ def test_core_has_the_drivers_states_and_steps_the_pretension_unless_enabled():
     m = core.on_command(high)  # lock-step: time goes on, with the pretension
     assert m is not None and np.allclose(core.applied, arm.MIN_TENSION) and core.commands == 2
     assert core.enable(True) == (False, "cannot enable in state estop (operator)")
-    assert core.reset_estop() == (True, "e-stop reset") and core.state == "connected"
+    assert core.reset_estop() == (True, "e-stop reset; state connected") and core.state == "connected"
     core.on_command(high)
     assert np.allclose(core.applied, arm.MIN_TENSION)  # disabled until enabled, as the driver
     assert core.enable(True) == (True, "enabled")
@@ -305,24 +314,27 @@ def test_the_sim_takes_the_drivers_estop_topic_and_services(ros_context):
 
 def test_a_diverged_simulation_faults_instead_of_killing_the_node_and_resets():
     """MuJoCo's divergence (here: NaN velocities put into the real model's state) raised out of
-    the ROS callback and ended the node; now the sim goes to FAULT, refuses commands with the
-    reason, and reset_estop puts the arm back at its initial posture, time going on."""
+    the ROS callback and ended the node; now the sim goes to FAULT, answers each command with
+    the last finite state held (time going on, the pretension applied), and reset_estop puts
+    the arm back at its initial posture, time going on."""
     core = SimCore(SIM_PARAMS.validate({}))
     cmd = np.array(arm.MIN_TENSION) + 5.0
     for _ in range(3):
-        core.on_command(cmd)
+        last = core.on_command(cmd)
     t = core.measurement.t
     core.plant.data.qvel[:] = np.nan
-    assert core.on_command(cmd) is None and core.state == "fault"
-    assert "diverged" in core.state_reason and core.status()["level"] == "ERROR"
-    n = core.rejected
-    assert core.on_command(cmd) is None and core.rejected == n + 1
-    assert "in fault" in core.last_reject_reason
-    assert core.tick(0.0) is None
+    held = core.on_command(cmd)
+    assert core.state == "fault" and held is not None and held.t == pytest.approx(t + arm.CONTROL_PERIOD)
+    np.testing.assert_array_equal(held.q, last.q)  # the last finite state, held
+    assert "diverged" in core.fault_reason and core.status()["level"] == "ERROR"
+    n, r = core.commands, core.rejected
+    again = core.on_command(cmd)  # answered, counted as submitted (the driver counts it), not applied
+    assert again.t == pytest.approx(t + 2 * arm.CONTROL_PERIOD) and core.commands == n + 1
+    assert core.rejected == r and np.array_equal(core.applied, arm.MIN_TENSION)
     assert core.reset_estop() == (True, "fault reset") and core.state == "connected"
-    assert core.measurement.t >= t and np.allclose(
+    assert core.measurement.t > again.t and np.allclose(
         core.measurement.q, SIM_PARAMS.validate({})["initial_posture"]
     )
     assert core.enable(True)[0]
     m = core.on_command(cmd)
-    assert m is not None and np.isfinite(m.q).all() and m.t > t
+    assert m is not None and np.isfinite(m.q).all() and m.t > again.t and core.state == "enabled"

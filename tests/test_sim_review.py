@@ -50,9 +50,9 @@ def test_the_sim_refuses_what_the_driver_refuses_with_its_reason(name):
     assert core.last_reject_reason == str(exc.value)
     status = core.status()
     assert status["level"] == "WARN" and status["values"]["last_reject_reason"] == str(exc.value)
-    assert str(exc.value) in status["message"]
+    assert str(exc.value) in status["values"]["last_error"] and status["message"] == "enabled"
     # realtime: the previous command is held
-    rt = SimCore(SIM_PARAMS.validate({"mode": "realtime", "command_timeout": 1.0}))
+    rt = SimCore(SIM_PARAMS.validate({"mode": "realtime", "command_timeout_s": 1.0}))
     held = LO + 7.0
     assert rt.latch(held, 0.0)
     assert not rt.latch(cmd, 0.001) and rt.rejected == 1 and rt.commands == 1
@@ -195,7 +195,9 @@ def _listener(ctx, sim, topic):
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_the_sim_runs_with_use_sim_time(ros_context, mode):
     """`ltdm up sim --set use_sim_time=true` sets it on the sim too: its timers must still fire."""
-    sim = _make_sim(ros_context, mode=mode, use_sim_time=True, startup_republish=0.05, diagnostics_period=0.1)
+    sim = _make_sim(
+        ros_context, mode=mode, use_sim_time=True, startup_republish=0.05, diagnostics_rate_hz=10.0
+    )
     node, ex, got = _listener(ros_context, sim, topics.JOINT_STATES)
     try:
         assert spin_until(ex, lambda: len(got) >= 5, timeout=30.0), f"{mode}: only {len(got)} states"
@@ -229,7 +231,7 @@ def test_the_sim_reports_a_refused_command_on_diagnostics(ros_context):
     from ltdm_msgs_py.msgtypes import ros_types
     from ltdm_msgs_py.ros import qos_profile
 
-    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_period=0.1, stall_republish=0.0)
+    sim = _make_sim(ros_context, startup_republish=0.05, diagnostics_rate_hz=10.0, stall_republish=0.0)
     node, ex, diag = _listener(ros_context, sim, topics.DIAGNOSTICS)
     T = ros_types()
     states = []
@@ -253,7 +255,7 @@ def test_the_sim_reports_a_refused_command_on_diagnostics(ros_context):
         def reported():
             for d in diag:
                 v = convert.diagnostic_array_to_dicts(d)[0]["values"]
-                if v["rejected"] == "1" and "1000 N outside [2, 600] N" in v["last_reject_reason"]:
+                if v["commands_rejected"] == "1" and "1000 N outside [2, 600] N" in v["last_reject_reason"]:
                     return True
             return False
 

@@ -17,7 +17,7 @@ Modes:
   state, so that the loop picks up again instead of waiting forever (checked
   every ``stall_republish / STALL_CHECKS`` s, so within 10 % of it).
 * ``realtime``: a wall-clock timer steps the plant every period with the
-  latest command; a command older than ``command_timeout`` s falls back to
+  latest command; a command older than ``command_timeout_s`` s falls back to
   the pretension (the hub's watchdog does the same). Stamps are sim time
   (which tracks the wall clock, not /clock). A tick that finds periods missed
   steps them (at most ``MAX_CATCH_UP``); further behind (a stall) the sim skips
@@ -26,20 +26,47 @@ Modes:
 
 Commands are checked as the driver checks them (``command.tension_problem``):
 15 finite tensions within [arm.MIN_TENSION, arm.MAX_TENSION] and a valid local
-term, else refused whole, never clipped: counted as ``rejected``, the reason in
-``last_reject_reason`` on /diagnostics (the driver's words), not answered in
-lock-step, the previous command held in realtime.
+term, else refused whole, never clipped: counted in ``commands_rejected``, the
+reason in ``last_reject_reason`` on /diagnostics (the driver's words), not
+answered in lock-step, the previous command held in realtime.
 
 The driver's safety interface, so that an operator's e-stop works on the sim
 too: ``/ltdm/estop`` (Bool topic) and the ``/ltdm/estop``, ``/ltdm/reset_estop``
 and ``/ltdm/enable`` services, and the latched ``/ltdm/driver/state``
-(``enabled``, ``connected`` = disabled, ``estop``, ``fault``: the simulation
-diverged, and stands still until ``reset_estop`` puts the arm back at its initial
-posture, its time going on). Unless enabled, the plant
-steps with the pretension whatever is commanded (lock-step still answers each
-command: time goes on), as the driver sends the pretension; an e-stop latches
-until ``reset_estop`` (then ``connected``: enable again). The sim starts
+(``enabled``, ``connected`` = disabled, ``estop``, ``fault``). Unless enabled,
+the plant steps with the pretension whatever is commanded (lock-step still
+answers each command: time goes on), as the driver sends the pretension. An
+e-stop latches until ``reset_estop``, which answers ``"e-stop reset; state
+connected"`` and is done at once (the driver asks the hub and gets to
+``connected`` when the hub confirms); then enable again. The sim starts
 ``enabled`` (``start_enabled``; false waits for ``/ltdm/enable`` like the arm).
+``enable`` is refused in ``estop`` and ``fault`` with the driver's words,
+``"cannot enable in state <state> (<fault_reason>)"``.
+
+``fault``: the simulation diverged. As the driver in FAULT goes on publishing the
+hub's feedback and sending the pretension, the sim goes on answering: in both
+modes every period (lock-step: every valid command, counted as submitted, as the
+driver counts it) publishes the last finite state, held (the same values,
+stamped with the period's sim time: the clock and /clock run on, one period per
+answer), and ``tension_applied`` the pretension; the diverged physics are not
+stepped again. ``reset_estop`` puts the arm back at its initial posture (its
+time going on) and answers ``"fault reset"`` (the driver's words); then
+``connected``. A divergence during an e-stop (which outranks a fault, as in
+the driver) leaves the state ``estop`` with the same held state, and the
+e-stop's reset puts the arm back too; so does the reset of an e-stop latched
+during a fault: whichever reset leaves the fault, the plant is reset.
+
+/diagnostics (every 1 / ``diagnostics_rate_hz`` s, wall time) uses the driver's
+names: ``state``, ``fault_reason`` (the latest fault's or e-stop's reason),
+``commands_submitted``, ``commands_rejected``, ``command_timeouts`` (a command
+going stale while enabled, realtime only), ``last_reject_reason``,
+``last_error``, and its message form: ``"<state>"``, or ``"<state>: <fault_reason>"``
+in ``fault`` and ``estop``.
+
+Parameters are the driver's where they mean the same (``command_timeout_s``,
+``diagnostics_rate_hz``); the older ``command_timeout`` (s) and
+``diagnostics_period`` (s) are accepted at start-up as deprecated aliases,
+with a warning naming the new name (:data:`DEPRECATED_PARAMS`).
 
 Every timer runs on the steady clock, not the node's: ``use_sim_time=true`` on
 this node (``ltdm up sim --set use_sim_time=true`` sets it on every node)
@@ -154,19 +181,38 @@ SIM_PARAMS = ParamSet(
             read_only=True,
         ),
         Param(
-            "command_timeout",
+            "command_timeout_s",
             "double",
             0.05,
-            "realtime mode: a command older than this (s) falls back to the pretension",
+            "realtime mode: a command older than this (s) falls back to the pretension (the driver's "
+            "command_timeout_s)",
             min=1e-3,
             max=10.0,
         ),
         Param(
+            "diagnostics_rate_hz",
+            "double",
+            2.0,
+            "rate of /diagnostics (Hz, wall time; the driver's diagnostics_rate_hz)",
+            min=0.1,
+            max=100.0,
+            read_only=True,
+        ),
+        Param(
+            "command_timeout",
+            "double",
+            0.0,
+            "deprecated: use command_timeout_s (the same value, s); 0: not set",
+            min=0.0,
+            max=10.0,
+            read_only=True,
+        ),
+        Param(
             "diagnostics_period",
             "double",
-            1.0,
-            "period of /diagnostics (s, wall time)",
-            min=0.01,
+            0.0,
+            "deprecated: use diagnostics_rate_hz = 1 / diagnostics_period (s, wall time); 0: not set",
+            min=0.0,
             max=60.0,
             read_only=True,
         ),
@@ -191,6 +237,39 @@ SIM_PARAMS = ParamSet(
     )
     + _effect_params()
 )
+
+
+#: Deprecated sim parameter -> (the driver's name it became, old value -> new value, the new unit).
+#: An alias left at 0 is not set; one set moves to its new name with a warning (:func:`resolve_deprecated`).
+DEPRECATED_PARAMS = {
+    "command_timeout": ("command_timeout_s", lambda v: v, "s"),
+    "diagnostics_period": ("diagnostics_rate_hz", lambda v: 1.0 / v, "Hz"),
+}
+
+
+def resolve_deprecated(values: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """Validated SIM_PARAMS ``values`` with each deprecated alias that was set (not 0) moved to
+    its new name, and a warning for each (the text names the new parameter and its unit).
+
+    Raises:
+        ParameterError: the converted value is outside the new parameter's range, or both
+            names were set to different values.
+    """
+    out, warnings = dict(values), []
+    for old, (new, convert_value, unit) in DEPRECATED_PARAMS.items():
+        v = out.get(old, 0.0)
+        if not v:
+            continue
+        try:
+            value = SIM_PARAMS[new].validate(convert_value(v))
+        except ParameterError as exc:
+            raise ParameterError(f"{old} (deprecated, use {new}): {v:g} gives {exc}") from None
+        given = out.get(new, SIM_PARAMS[new].default)
+        if given != SIM_PARAMS[new].default and given != value:
+            raise ParameterError(f"{old} (deprecated) = {v:g} and {new} = {given:g} disagree: set {new} only")
+        out[new], out[old] = value, 0.0
+        warnings.append(f"parameter {old} is deprecated: use {new} (here {new} = {value:g} {unit})")
+    return out, warnings
 
 
 def effects_from_params(values: dict[str, Any]) -> EffectsConfig:
@@ -233,10 +312,13 @@ class SimCore:
     """Commands in, measurements out, with the counters the diagnostics report (no rclpy).
 
     Args:
-        values: validated SIM_PARAMS values (defaults filled in).
+        values: validated SIM_PARAMS values (defaults filled in); a deprecated alias set in
+            them is moved to its new name (:func:`resolve_deprecated`; the warnings in
+            :attr:`deprecations`).
     """
 
     def __init__(self, values: dict[str, Any]) -> None:
+        values, self.deprecations = resolve_deprecated(values)
         self.values = dict(values)
         self.plant = ArmPlant(plant_config_from_params(values))
         self.commands = 0
@@ -262,9 +344,16 @@ class SimCore:
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
         self.applied = np.array(arm.MIN_TENSION, dtype=float)
         self.applied_t = 0.0
-        #: the driver's states that apply to a sim: "enabled", "connected" (disabled), "estop"
+        #: the driver's states that apply to a sim: "enabled", "connected" (disabled), "estop",
+        #: "fault" (the simulation diverged); the latest transition's reason (for the logs)
         self.state = "enabled" if values.get("start_enabled", True) else "connected"
         self.state_reason = "started enabled" if self.state == "enabled" else "started disabled"
+        #: the driver's ``fault_reason``: the reason of the latest FAULT or ESTOP ("" before any)
+        self.fault_reason = ""
+        #: why the plant diverged, until a reset puts it back ("": it runs). Kept through an
+        #: e-stop latched during the fault (or one the divergence happened in), so that the
+        #: reset that leaves it resets the plant whichever path it takes.
+        self.diverged = ""
         try:
             self.measurement: Measurement = self.plant.reset(np.asarray(values["initial_posture"], float))
         except SimError as exc:
@@ -300,25 +389,41 @@ class SimCore:
         """One period with ``command.apply`` of the command at the plant's latest measured lengths.
 
         :attr:`applied` is then what the plant stepped with (after its clip), from :attr:`applied_t`.
+        A diverged plant is not stepped: the period passes (:meth:`_hold`).
         """
         self.applied_t = self.measurement.t
-        if self.state != "enabled":  # disabled or e-stopped: the pretension, as the driver sends
+        if self.diverged:
+            return self._hold()
+        if self.state != "enabled":  # disabled, e-stopped or faulted: the pretension, as the driver sends
             t, local = _PRETENSION, None
         try:
             self.measurement = self.plant.step(command.apply(t, local, first, self.measurement.muscle_length))
-        except SimError as exc:  # diverged: no state to publish; FAULT until reset_estop
-            self._set_state("fault", f"{exc}: reset_estop puts the arm back at its initial posture")
-            self.last_error = self.state_reason
-            return None
+        except SimError as exc:  # diverged: FAULT (an e-stop outranks it) until a reset
+            self.diverged = f"{exc}: reset_estop puts the arm back at its initial posture"
+            self.last_error = self.diverged
+            if self.state != "estop":
+                self._set_state("fault", self.diverged)
+            self.plant.pass_periods(1)  # this period, with what the diverging step was told
+            self.applied = self.plant.commanded_tension
+            self.measurement = dataclasses.replace(self.measurement, t=self.plant.time)
+            return self.measurement
         self.applied = self.plant.commanded_tension
         return self.measurement
 
+    def _hold(self) -> Measurement:
+        """One period of a diverged plant: the last finite state held (its values, stamped with
+        the period's end, s), the pretension applied; the physics are not stepped."""
+        self.plant.pass_periods(1)
+        self.applied = _PRETENSION.copy()
+        self.measurement = dataclasses.replace(self.measurement, t=self.plant.time)
+        return self.measurement
+
     def on_command(self, tension, local=None) -> Measurement | None:
-        """Lock-step: advance one period with ``tension`` (and its local term); None if invalid
-        or the sim is in FAULT (it diverged)."""
-        if self.state == "fault":
-            self.note_rejected(f"the sim is in fault ({self.state_reason})")
-            return None
+        """Lock-step: advance one period with ``tension`` (and its local term); None if invalid.
+
+        In every state a valid command is counted and answered; in FAULT (or after a divergence
+        in ESTOP) with the held last finite state, one period later (:meth:`_hold`).
+        """
         t = self.check(tension, local)
         if t is None:
             return None
@@ -339,11 +444,12 @@ class SimCore:
 
     def tick(self, now: float) -> Measurement | None:
         """Realtime: one period with the latest command (its local term at the latest lengths),
-        or the pretension if it is stale; None in FAULT (the sim diverged: it stands still)."""
-        if self.state == "fault":
-            return None
-        if now - self._latest_time > self.values["command_timeout"]:
-            if self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION):
+        or the pretension if it is stale (older than ``command_timeout_s`` s; counted in
+        :attr:`timeouts` while enabled, as the driver counts ``command_timeouts``). In FAULT
+        the held last finite state, one period later (:meth:`_hold`)."""
+        if now - self._latest_time > self.values["command_timeout_s"]:
+            stale = self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION)
+            if stale and self.state == "enabled":
                 self.timeouts += 1
             self._latest = np.array(arm.MIN_TENSION, dtype=float)
             self._latest_local = None
@@ -399,37 +505,53 @@ class SimCore:
         return self._set_state("estop", reason)
 
     def reset_estop(self) -> tuple[bool, str]:
-        """Clear a latched e-stop, or a FAULT (the plant back at its initial posture, its time
-        going on); then disabled: enable again, as after the driver's reset."""
-        if self.state == "fault":
+        """Clear a latched e-stop or a FAULT at once; then ``connected`` (disabled): enable
+        again, as after the driver's reset. (success, message).
+
+        A diverged plant (a FAULT, or a divergence before or during the e-stop) is put back at
+        its initial posture, its time going on (one period: ``ArmPlant.reset(keep_time=True)``).
+        The messages: ``"fault reset"`` (the driver's), ``"e-stop reset; state connected"``
+        (the driver's reset of an e-stop waits for the hub and says so; the sim's is done),
+        ``"nothing to reset (<state>)"`` (the driver's).
+        """
+        was = self.state
+        if was not in ("estop", "fault"):
+            return True, f"nothing to reset ({was})"
+        back = ""
+        if self.diverged:
             self.measurement = self.plant.reset(
                 np.asarray(self.values["initial_posture"], float), keep_time=True
             )
-            self._set_state("connected", "fault reset: the arm back at its initial posture")
+            self.diverged = ""
+            back = "the arm back at its initial posture"
+        if was == "fault":
+            self._set_state("connected", f"fault reset on request: {back}")
             return True, "fault reset"
-        if self.state != "estop":
-            return True, f"nothing to reset ({self.state})"
-        self._set_state("connected", "e-stop reset")
-        return True, "e-stop reset"
+        self._set_state("connected", "e-stop reset" + (f": {back} (it had diverged)" if back else ""))
+        return True, "e-stop reset" + (f"; {back} (it had diverged)" if back else "") + "; state connected"
 
     def enable(self, on: bool) -> tuple[bool, str]:
-        """Enable (the commands applied) or disable (the pretension); (success, message)."""
+        """Enable (the commands applied) or disable (the pretension); (success, message), the
+        driver's messages (``"cannot enable in state <state> (<fault_reason>)"`` in ESTOP and FAULT)."""
         if not on:
             if self.state == "enabled":
                 self._set_state("connected", "disabled on request")
                 return True, "disabled"
             return True, f"not enabled ({self.state})"
-        if self.state == "estop":
-            return False, f"cannot enable in state estop ({self.state_reason})"
         if self.state == "enabled":
             return True, "already enabled"
+        if self.state in ("estop", "fault"):
+            return False, f"cannot enable in state {self.state} ({self.fault_reason})"
         self._set_state("enabled", "enabled on request")
         return True, "enabled"
 
     def _set_state(self, state: str, reason: str) -> bool:
+        """Go to ``state`` for ``reason``; False if already there (as the driver's ``transition``)."""
         if state == self.state:
             return False
         self.state, self.state_reason = state, reason
+        if state in ("fault", "estop"):
+            self.fault_reason = reason
         return True
 
     def set_payload(self, mass: float) -> None:
@@ -440,25 +562,33 @@ class SimCore:
         self.values["payload"] = float(mass)
 
     def status(self) -> dict[str, Any]:
-        """One diagnostic status (a dict for ``convert.diagnostic_array_msg``)."""
-        level = "ERROR" if self.state in ("estop", "fault") else "WARN" if self.rejecting else "OK"
+        """One diagnostic status (a dict for ``convert.diagnostic_array_msg``).
+
+        The driver's key names and message form (``ltdm_driver.driver_node``): ``"<state>"``,
+        ``"<state>: <fault_reason>"`` in FAULT and ESTOP. The level: ERROR in FAULT and ESTOP,
+        WARN while the latest command was refused (the driver stays OK), else OK.
+        """
+        st = self.state
+        bad = st in ("estop", "fault")
+        level = "ERROR" if bad else "WARN" if self.rejecting else "OK"
         return {
             "name": "ltdm_sim: plant",
             "level": level,
-            "message": self.last_error or f"{self.values['mode']} simulation running",
+            "message": st + (f": {self.fault_reason}" if bad else ""),
             "hardware_id": "ltdm_arm_sim",
             "values": {
                 "mode": self.values["mode"],
-                "state": self.state,
-                "state_reason": self.state_reason,
+                "state": st,
+                "fault_reason": self.fault_reason,
                 "sim_time_s": f"{self.plant.time:.6f}",
                 "period_s": self.plant.dt,
                 "substeps": self.plant.substeps,
                 "payload_kg": self.plant.payload,
-                "commands": self.commands,
-                "rejected": self.rejected,
+                "commands_submitted": self.commands,
+                "commands_rejected": self.rejected,
                 "last_reject_reason": self.last_reject_reason,
-                "timeouts": self.timeouts,
+                "command_timeouts": self.timeouts,
+                "last_error": self.last_error,
                 **(
                     {
                         "overruns": self.overruns,
@@ -486,6 +616,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
         def __init__(self) -> None:
             super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [])
             self._types = ros_types()
+            self._move_deprecated_overrides()
             values = declare_params(self, SIM_PARAMS, self._on_params)
             self.core = SimCore(values)
             T = self._types
@@ -520,7 +651,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             # node's clock follows /clock, which the lock-step sim itself only advances when
             # a command comes, and nobody publishes in realtime mode; timers on it never fire.
             steady = Clock(clock_type=ClockType.STEADY_TIME)
-            self.create_timer(values["diagnostics_period"], self._publish_diagnostics, clock=steady)
+            self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics, clock=steady)
             self._stall_timer = None
             if self._lockstep:
                 self._startup = self.create_timer(
@@ -538,11 +669,33 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self.create_timer(self.core.plant.dt, self._on_tick, clock=steady)
             self.get_logger().info(f"LTDM-Arm sim up: {values['mode']}, period {self.core.plant.dt} s")
 
+        def _move_deprecated_overrides(self) -> None:
+            """Move a deprecated alias given at start-up (parameter file, ``-p``, overrides) to
+            its new name before the parameters are declared, with a warning: the node's
+            parameters then say what runs (``ros2 param get`` of the new name; the alias 0).
+
+            rclpy keeps the overrides in ``Node._parameter_overrides`` (name -> Parameter), which
+            ``ltdm_msgs_py.ros.declare_params`` reads too. Raises ParameterError as the spec does.
+            """
+            from rclpy.parameter import Parameter
+
+            ov = getattr(self, "_parameter_overrides", None)
+            if not ov:
+                return
+            names = [n for old, (new, _, _) in DEPRECATED_PARAMS.items() for n in (old, new)]
+            given = SIM_PARAMS.validate({n: ov[n].value for n in names if n in ov}, partial=True)
+            moved, warnings = resolve_deprecated(given)
+            for name, value in moved.items():
+                if name not in given or given[name] != value:
+                    ov[name] = Parameter(name, value=value)
+            for text in warnings:
+                self.get_logger().warning(text)
+
         # -- callbacks ------------------------------------------------------------------------
         def _on_params(self, changed: dict[str, Any]) -> None:
             if "payload" in changed:
                 self.core.set_payload(changed["payload"])
-            for name in ("command_timeout",):
+            for name in ("command_timeout_s",):
                 if name in changed:
                     self.core.values[name] = changed[name]
 
@@ -559,15 +712,12 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
                     self._startup = None
-                before = self.core.state
+                before = self.core.state, self.core.diverged
                 m = self.core.on_command(tension, local)
                 if m is not None:
+                    self._said_divergence(*before)
                     self._publish(m)
                     self._publish_applied()
-                    return
-                if self.core.state != before:  # it diverged in this period
-                    self.get_logger().error(self.core.state_reason)
-                    self._publish_state()
                     return
             elif self.core.latch(tension, time.monotonic(), local):
                 return
@@ -576,15 +726,19 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
         def _on_tick(self) -> None:
             now = time.monotonic()
             for _ in range(self.core.due(now)):
-                before = self.core.state
+                before = self.core.state, self.core.diverged
                 m = self.core.tick(now)
-                if m is None:
-                    if self.core.state != before:
-                        self.get_logger().error(self.core.state_reason)
-                        self._publish_state()
-                    return
+                self._said_divergence(*before)
                 self._publish(m)
                 self._publish_applied()
+
+        def _said_divergence(self, state: str, diverged: str) -> None:
+            """After a step: log a divergence it found, and publish the state it changed to
+            (before the held measurement goes out, so that its answer knows)."""
+            if self.core.diverged and not diverged:
+                self.get_logger().error(self.core.diverged)
+            if self.core.state != state:
+                self._publish_state()
 
         def _publish_state(self) -> None:
             self._pub_state.publish(convert.string_msg(self.core.state, self._types))
@@ -607,9 +761,10 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             before = self.core.state
             response.success, response.message = self.core.reset_estop()
             if self.core.state != before:
+                # No extra state: the loop goes on through a fault (one state per command in
+                # lock-step; a second one would start a second loop beside it).
+                self.get_logger().info(f"{before} -> {self.core.state}: {self.core.state_reason}")
                 self._publish_state()
-                if before == "fault":  # the arm is back at its posture: a state to answer
-                    self._publish(self.core.measurement)
             return response
 
         def _srv_enable(self, request, response):
