@@ -229,7 +229,10 @@ def test_feedback_on_commands_from_before_the_enable_is_no_fault(raw):
     assert core.state is State.ENABLED and core._enable_confirmed
     # ... and once confirmed, the confirmation has no time-out
     limit = core.config.safety.command_timeout_s + core.config.safety.feedback_timeout_s
-    fb = lambda: hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)  # noqa: E731
+
+    def fb():  # the hub takes every command: each feedback echoes the newest
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=commands(hub.receive())[-1].seq)
+
     deliver(core, fb, core._enabled_at + 0.8 * core.config.safety.feedback_timeout_s)
     deliver(core, fb, core._enabled_at + 1.5 * core.config.safety.feedback_timeout_s)
     deliver(core, fb, core._enabled_at + 2 * limit)
@@ -678,3 +681,286 @@ def test_a_hub_clock_that_stands_still_faults(raw):
     hub.feedback()  # the clock moves again
     now = step_until(core, lambda: core._hub_ns_same == 0, now)
     assert core.reset(now) == (True, "fault reset")
+
+
+# ------------------------------------------------------------------ the second driver review
+
+
+@pytest.fixture
+def in_process():
+    """The driver's own loop against the emulator, commanded by an in-process controller that
+    blocks while ``hold`` is set (a deadlock, a stuck I/O) until ``release`` is."""
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.05, seed=4)).start()
+    core = DriverCore(
+        DriverConfig(hub_port=hub.address[1], late_after_s=0.05, safety=SafetyConfig(late_limit=1000))
+    )
+    hold, release, blocked = threading.Event(), threading.Event(), threading.Event()
+
+    def controller(state):
+        if hold.is_set():
+            blocked.set()
+            release.wait(60.0)
+        return np.array(arm.MIN_TENSION) + 20.0, None
+
+    core.controller = controller
+    try:
+        core.start()
+        assert _wait(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
+        assert core.enable(True)[0]
+        assert _wait(lambda: core._enable_confirmed), core.stats()
+        yield hub, core, hold, release, blocked
+    finally:
+        release.set()
+        core.close()
+        hub.stop()
+
+
+def test_a_hung_in_process_controller_does_not_hold_up_the_estop(in_process):
+    """The cycle calls the controller without its lock: an e-stop from another thread (the
+    service, the topic) goes out at once, not when (if ever) the controller returns."""
+    hub, core, hold, release, blocked = in_process
+    hold.set()
+    assert blocked.wait(15.0)
+    t0 = time.monotonic()
+    core.estop("operator")  # returns: nothing holds the lock
+    assert not release.is_set() and core.state is State.ESTOP
+    assert _wait(lambda: any(r.t > t0 and r.command.flags & wire.FLAG_ESTOP for r in list(hub.received)))
+    assert not release.is_set()  # all that while, the controller had not returned
+
+
+def test_a_hung_in_process_controller_faults_the_driver_while_it_hangs(in_process):
+    """The controller watchdog: FAULT, and pretension to the hub, within feedback_timeout_s of
+    the call, while the controller still has not returned; nothing enabled after it returns."""
+    hub, core, hold, release, blocked = in_process
+    hold.set()
+    assert blocked.wait(15.0)
+    assert _wait(lambda: core.state is State.FAULT), core.stats()
+    assert "in-process controller has not returned" in core.safety.fault_reason
+    assert "cycle is blocked" in core.safety.fault_reason
+    t_fault = time.monotonic()
+    safe = lambda: any(  # noqa: E731
+        r.t > t_fault - 0.05 and not r.command.flags & wire.FLAG_ENABLE for r in list(hub.received)
+    )
+    assert _wait(safe) and not release.is_set()
+    hold.clear()
+    release.set()
+    n = len(hub.received)
+    assert _wait(lambda: len(hub.received) > n + 20)  # the loop lives on
+    assert not _enabled_after(hub, t_fault + 0.01) and core.state is State.FAULT
+
+
+def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
+    """A reset belongs to the e-stop of one session: a hub that restarts before it confirms the
+    reset has latched nothing, and its first echo without STATUS_ESTOP releases nothing."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    core.estop("operator", now)
+    estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)  # latched
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    assert core.reset(now)[0]
+    now += 0.001
+    core.step(now)
+    assert any(c.flags & wire.FLAG_RESET for c in commands(hub.receive()))
+    hub.session, hub._seq = 0xBEEF0002, 0  # the hub restarts before it answers
+    hub.ack(core.session)
+    now = step_until(core, lambda: core.link.hub_session == 0xBEEF0002, now)
+    now += 0.001
+    core.step(now)
+    first = commands(hub.receive())[-1]
+    assert first.flags == wire.FLAG_ESTOP  # the e-stop again, no reset, to the new session
+    hub.feedback(status=0, command_seq=first.seq)  # echoed, not latched
+    now = step_until(core, lambda: core.latest is not None and core.latest.command_seq == first.seq, now)
+    assert core.state is State.ESTOP
+    assert not core.enable(True, now)[0]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=first.seq)  # the new hub latches
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    for _ in range(3):
+        now += 0.001
+        core.step(now)
+    assert not any(c.flags & wire.FLAG_RESET for c in commands(hub.receive()))  # nobody asked it
+    assert core.reset(now)[0]
+    now += 0.001
+    core.step(now)
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET]
+    assert reset
+    hub.feedback(status=0, command_seq=reset[0].seq)
+    step_until(core, lambda: core.state is State.CONNECTED, now)
+
+
+def _took(core: DriverCore, now: float, dt: float = 0.01) -> float:
+    """One step at ``now + dt`` once the datagram just sent is there (it must take it)."""
+    assert select.select([core.link.fileno()], [], [], 10.0)[0], "the datagram never arrived"
+    now += dt
+    core.step(now)
+    assert core._took_feedback
+    return now
+
+
+def _enabled_and_confirmed(hub, core, now):
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core._enable_confirmed, now)
+    return cmd, now
+
+
+def test_a_hub_whose_echo_stands_still_after_the_disable_faults(raw):
+    """A hub stuck on its last command never echoes the stop: the stop is bound in time too."""
+    hub, core, now = raw
+    cmd, now = _enabled_and_confirmed(hub, core, now)
+    assert core.enable(False, now) == (True, "disabled")
+    bound = core.config.safety.command_timeout_s + core.config.safety.feedback_timeout_s
+    t_stop = now + 0.001
+    while now < t_stop + 0.9 * bound:  # the stop still on its way: no fault yet
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+        now = _took(core, now)
+        assert core.state is State.CONNECTED, core.safety.fault_reason
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core.state is not State.CONNECTED, now + 0.2 * bound)
+    assert core.state is State.FAULT
+    assert "still reports itself enabled" in core.safety.fault_reason
+    assert f"it echoes #{cmd.seq}" in core.safety.fault_reason
+
+
+def test_a_hub_stuck_on_one_setpoint_while_enabled_faults(raw):
+    """Enabled, and the hub reports itself enabled, but its echo no longer moves while the
+    driver sends a command every cycle: it applies an old setpoint, not the controller's."""
+    hub, core, now = raw
+    cmd, now = _enabled_and_confirmed(hub, core, now)
+    bound = core.config.safety.command_timeout_s + core.config.safety.feedback_timeout_s
+    t0 = now
+    while now < t0 + 0.8 * bound:
+        core.submit_command(np.array(arm.MIN_TENSION) + 5.0, now)
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+        now = _took(core, now)
+        assert core.state is State.ENABLED, core.safety.fault_reason
+    while core.state is State.ENABLED and now < t0 + 3 * bound:
+        core.submit_command(np.array(arm.MIN_TENSION) + 5.0, now)
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+        now = _took(core, now)
+    assert core.state is State.FAULT
+    assert f"has echoed command #{cmd.seq}" in core.safety.fault_reason
+    assert "does not take the driver's commands" in core.safety.fault_reason
+
+
+def test_a_hub_clock_that_froze_during_an_estop_is_caught_after_the_reset(raw):
+    """The count of feedbacks at one hub time passes the limit while e-stopped: after the reset
+    the arm cannot be enabled on those frozen samples, and the next one faults."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    core.estop("operator", now)
+    estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1]
+    limit = core.config.safety.max_consecutive_lost
+
+    def frozen(status, echo):
+        fb = wire.Feedback(
+            hub.session, hub._seqno(), echo, status, 123_000_000, 0, 0, np.array(arm.MIN_TENSION),
+            np.zeros(15), np.zeros(15), np.array(arm.JOINT_MID), np.zeros(7), [0] * 15,
+        )  # fmt: skip
+        hub.sock.sendto(fb.encode(), hub.peer)
+
+    for i in range(limit + 10):
+        frozen(wire.STATUS_ESTOP, estop.seq)
+        now = step_until(core, lambda i=i: core._hub_ns_same == i, now)
+    assert core.state is State.ESTOP and core.reset(now)[0]
+    now += 0.001
+    core.step(now)
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    frozen(0, reset.seq)  # the hub clears its e-stop, its clock still frozen
+    now = step_until(core, lambda: core.state is not State.ESTOP, now)
+    ok, why = core.enable(True, now)
+    assert not ok and "clock still stands still" in why, why
+    frozen(0, reset.seq)
+    now = step_until(core, lambda: core.state is State.FAULT, now)
+    assert "clock stands still" in core.safety.fault_reason
+
+
+def test_the_enable_refuses_what_a_fault_reset_refuses(raw):
+    """A hub that reports a fault (or a sensor out of range) in CONNECTED faults the driver;
+    enable() checks the same causes, so no enable slips in before that feedback is read."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    tension = np.array(arm.MIN_TENSION)
+    tension[2] = 1e6
+    hub.feedback(tension=tension)
+    select.select([core.link.fileno()], [], [], 10.0)
+    core.latest = replace(core.latest, tension=tension)  # as if read, its guards not yet run
+    ok, why = core.enable(True, now)
+    assert not ok and why.startswith("cannot enable: measured tension of") and arm.MUSCLE_NAMES[2] in why
+
+
+def test_a_command_is_checked_as_it_is_kept():
+    """validate_tensions converts once and checks that copy: a caller's buffer that changes
+    between the check and the copy (another thread) cannot slip a NaN past it."""
+    from ltdm_driver.safety import CommandError, validate_tensions
+
+    class Changing:  # a different array at every conversion, as a buffer rewritten meanwhile
+        def __init__(self):
+            self.n = 0
+
+        def __array__(self, dtype=None, copy=None):
+            self.n += 1
+            x = np.array(arm.MIN_TENSION) + 1.0
+            if self.n > 1:
+                x[0] = np.nan
+            return x.astype(dtype or float)
+
+    t = validate_tensions(Changing())
+    assert np.isfinite(t).all() and not t.flags.writeable
+    src = np.array(arm.MIN_TENSION) + 1.0
+    t = validate_tensions(src)
+    src[0] = np.nan
+    assert np.isfinite(t).all()
+    with pytest.raises(CommandError, match="not numeric"):
+        validate_tensions(["a"] * 15)
+
+
+def test_timeouts_shorter_than_two_periods_are_refused_with_the_rate():
+    from ltdm_driver.core import DriverConfigError
+
+    with pytest.raises(
+        DriverConfigError, match=r"feedback_timeout_s=0.005: shorter than two periods at rate_hz=100"
+    ):
+        DriverConfig(rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(feedback_timeout_s=0.005))
+    with pytest.raises(DriverConfigError, match=r"command_timeout_s=0.01: .*every command would be stale"):
+        DriverConfig(rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(command_timeout_s=0.01))
+    DriverConfig(
+        rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(command_timeout_s=0.02, feedback_timeout_s=0.02)
+    )
+
+
+def test_refused_in_process_commands_are_said_once_a_second_with_the_count(raw):
+    """A controller that emits NaN at every cycle: each refusal counted, said at most once a
+    second (through the owner's logger, in the cycle), with how many were not said."""
+    hub, core, now = raw
+    said = []
+    core.safety.on_event = lambda t, text: said.append(text)
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    bad = np.array(arm.MIN_TENSION)
+    bad[1] = np.nan
+    core.controller = lambda state: (bad, None)
+    n0 = core.counters["commands_rejected"]
+    for _ in range(150):  # 1.5 s of hub cycles, 10 ms apart
+        hub.feedback()
+        now = _took(core, now)
+    refused = [t for t in said if "in-process controller's command refused" in t]
+    assert core.counters["commands_rejected"] - n0 >= 150
+    assert len(refused) == 2, refused
+    assert "is not finite" in refused[0] and "more refused since the last said" in refused[1]
+
+
+def test_no_command_takes_the_number_the_hub_echoes_for_none(raw):
+    hub, core, now = raw
+    hub.receive()
+    core._seq = NO_ECHO - 1
+    for _ in range(2):
+        now += 0.001
+        core.step(now)
+    seqs = [c.seq for c in commands(hub.receive(until=lambda got: len(commands(got)) >= 2))]
+    assert seqs[:2] == [NO_ECHO - 1, 0]

@@ -15,7 +15,15 @@ silent, every period from 1.5 periods after the last feedback's cycle; or called
    or a HELLO while no session is open or the feedback has stopped.
 
 Thread safety: ``submit_command``, ``enable``, ``estop`` and ``reset`` may be
-called from any thread; they take the same lock as ``step``.
+called from any thread; they take the same lock as ``step``, which releases it while an
+in-process controller runs (step 3): a slow or hung controller holds up no e-stop, and
+the controller watchdog (a thread of :meth:`DriverCore.start`) FAULTs and sends
+pretension if it has not returned within ``feedback_timeout_s``.
+
+A hub must obey within ``command_timeout_s + feedback_timeout_s``: report itself enabled
+on the enabled commands, stop reporting it after the first command without FLAG_ENABLE
+(whether or not its echo moves), and, while enabled, echo ever newer commands; otherwise
+FAULT with the reason.
 
 Muscle lengths and velocities come from the motor encoders through the arm
 table (``length = MUSCLE_LENGTH_AT_ZERO - SPOOL_RADIUS * motor_pos``); joint
@@ -93,6 +101,17 @@ class DriverConfig:
             )
         if not 10 <= self.success_window <= 100_000:
             raise DriverConfigError(f"success_window={self.success_window}: must be within [10, 100000]")
+        period_ms = 1e3 / self.rate_hz
+        for name, what in (
+            ("feedback_timeout_s", "every gap between two feedbacks would fault"),
+            ("command_timeout_s", "every command would be stale before the next one came"),
+        ):
+            v = getattr(self.safety, name)
+            if v < 2.0 / self.rate_hz:
+                raise DriverConfigError(
+                    f"{name}={v:g}: shorter than two periods at rate_hz={self.rate_hz:g} "
+                    f"({2 * period_ms:g} ms): {what}"
+                )
 
 
 @dataclass(frozen=True)
@@ -150,6 +169,15 @@ class ArmState:
 
 _PRETENSION = np.array(arm.MIN_TENSION)
 _PRETENSION.setflags(write=False)
+NO_ECHO = 0xFFFFFFFF  #: the echoed command number of a hub that has accepted none
+
+
+def _copy(x):
+    """A float copy of ``x`` (the caller's own if it is not numeric: the check says so)."""
+    try:
+        return np.array(x, dtype=float)
+    except (TypeError, ValueError):
+        return x
 
 
 class DriverCore:
@@ -199,6 +227,11 @@ class DriverCore:
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
+        self._watcher: threading.Thread | None = None  # the controller watchdog (see start)
+        self._watch_stop = threading.Event()
+        self._controller_since: float | None = None  # when the running controller call began
+        self._refusal_said_at = -math.inf  # the last refused in-process command said, and since
+        self._refusals_unsaid = 0
         self.latest: ArmState | None = None
         #: maps the hub's sample times onto the host's clock (reset with each new session)
         self.clock = HubClock()
@@ -236,7 +269,15 @@ class DriverCore:
         # reported STATUS_ESTOP since (a reset needs that). "Reached" is kept as a flag, so no
         # sequence comparison spans more than the moments until the hub's echo.
         self._stop_seq: int | None = None
+        self._stop_sent_at = -math.inf
+        self._stop_late = False  # reached by the time bound, not by the hub's echo
         self._stop_reached = False
+        s = c.safety
+        #: how long a hub may take to obey (its echo of a stop or an enable), s
+        self._obey_within = s.command_timeout_s + s.feedback_timeout_s
+        self._sent_seq = -1  # the number of the latest command sent
+        self._echo_seq = -1  # the latest echoed command number, and when it last changed (s)
+        self._echo_at = -math.inf
         self._estop_seq: int | None = None
         self._estop_reached = False
         self._hub_estop_seen = False
@@ -276,8 +317,11 @@ class DriverCore:
             raise DriverError("the driver is already running")
         self.open()
         self._running.set()
+        self._watch_stop.clear()
         self._thread = threading.Thread(target=self._loop, name="ltdm-driver", daemon=True)
         self._thread.start()
+        self._watcher = threading.Thread(target=self._watch_controller, name="ltdm-driver-watch", daemon=True)
+        self._watcher.start()
         return self
 
     def stop(self) -> None:
@@ -293,6 +337,10 @@ class DriverCore:
                 self._running.clear()
                 self._thread.join(timeout=10.0)
                 self._thread = None
+            self._watch_stop.set()
+            if self._watcher is not None:
+                self._watcher.join(timeout=10.0)
+                self._watcher = None
         finally:
             now = time.monotonic()
             with self._lock:
@@ -350,7 +398,12 @@ class DriverCore:
                 self.safety.event(f"safe command after a failed cycle not sent: {exc2}", now)
 
     def _ask_controller(self, controller: Callable[[ArmState], Any], state: ArmState, now: float) -> None:
-        """This cycle's command from the in-process ``controller`` (see :attr:`controller`)."""
+        """This cycle's command from the in-process ``controller`` (see :attr:`controller`).
+
+        Called without the cycle's lock; ``_controller_since`` (monotonic s) is set while it
+        runs, for the controller watchdog.
+        """
+        self._controller_since = time.monotonic()
         try:
             out = controller(state)
             if out is None:
@@ -358,9 +411,53 @@ class DriverCore:
             tensions, local = out
             self._submit(tensions, now, local)
         except DriverError as exc:  # a refused command: counted; the last valid one stays
-            self.safety.event(f"in-process controller's command refused: {exc}", now)
+            with self._lock:
+                self._refused(f"in-process controller's command refused: {exc}", now)
         except Exception as exc:  # noqa: BLE001 - the controller is blind or broken: stop the arm
             self._callback_failed("in-process controller", exc, now)
+        finally:
+            self._controller_since = None
+
+    def _refused(self, text: str, now: float) -> None:
+        """Say a refused in-process command: the first at once, then at most once a second
+        with the count of those not said (a controller that emits NaN would say it 1000 times
+        a second, each through the owner's logger, in the cycle)."""
+        self._refusals_unsaid += 1
+        if now - self._refusal_said_at < 1.0:
+            return
+        if self._refusals_unsaid > 1:
+            text = f"{text} ({self._refusals_unsaid - 1} more refused since the last said)"
+        self._refusal_said_at, self._refusals_unsaid = now, 0
+        self.safety.event(text, now)
+
+    def _watch_controller(self) -> None:
+        """The controller watchdog's thread: FAULT and pretension if the in-process controller has
+        not returned within ``feedback_timeout_s``.
+
+        The cycle waits for the controller, so while it has not returned no feedback is looked
+        at, no watchdog runs and no command goes to the hub (whose own command time-out then
+        holds pretension): the driver is as blind as without feedback, and says so at once
+        instead of when (if ever) the controller returns.
+        """
+        limit = self.config.safety.feedback_timeout_s
+        tick = min(0.01, limit / 4)
+        while not self._watch_stop.wait(tick):
+            since = self._controller_since
+            if since is None:
+                continue
+            now = time.monotonic()
+            if now - since <= limit or self.safety.state is not State.ENABLED:
+                continue
+            with self._lock:  # free: the cycle calls the controller without it
+                if self._controller_since is not since or self.safety.state is not State.ENABLED:
+                    continue
+                self.safety.fault(
+                    f"the in-process controller has not returned for {(now - since) * 1e3:.0f} ms "
+                    f"(limit feedback_timeout_s = {limit * 1e3:.0f} ms): the driver's cycle is blocked",
+                    now,
+                )
+                sent = self._send_outside_cycle(now)
+            self._tell_sent(sent, now)
 
     def _callback_failed(self, what: str, exc: Exception, now: float) -> None:
         """A callback of the owner raised: the owner is blind or deaf now, so FAULT with the reason."""
@@ -393,12 +490,12 @@ class DriverCore:
 
     def _submit(self, tensions, now, local) -> np.ndarray:
         try:
-            t = validate_tensions(tensions)
-            if local is not None:
+            t = validate_tensions(tensions)  # a checked copy
+            if local is not None:  # copied, then checked (as the tensions)
+                local = command.LocalTerm(*(_copy(x) for x in local))
                 why = command.local_term_problem(*local)
                 if why:
                     raise CommandError(f"tension command: {why}")
-                local = command.LocalTerm(*(np.array(x, dtype=float) for x in local))
         except DriverError as exc:
             self.note_rejected(str(exc))
             raise
@@ -430,8 +527,9 @@ class DriverCore:
                 return False, f"cannot enable in state {st.value}" + (
                     f" ({self.safety.fault_reason})" if st in (State.FAULT, State.ESTOP) else ""
                 )
-            if self.latest is None or now - self._last_feedback > self.config.safety.feedback_timeout_s:
-                return False, "cannot enable: no fresh feedback from the hub's current session"
+            why = self._fault_cause(now)  # what a fault reset would refuse, an enable refuses too
+            if why:
+                return False, f"cannot enable: {why}"
             self._sent = np.clip(self.latest.tension, arm.MIN_TENSION, arm.MAX_TENSION)
             self._enable_seq = self._seq  # the next command, the first with FLAG_ENABLE
             self._enabled_at = now
@@ -444,9 +542,10 @@ class DriverCore:
         """Latch the e-stop (any state); the hub is told at once."""
         now = time.monotonic() if now is None else now
         with self._lock:
-            self._reset_from_seq, self._reset_pending = None, False
             if self.safety.state is not State.ESTOP:
                 self._new_estop(hub_reported=False)
+            else:  # the e-stop again: a reset asked meanwhile is withdrawn
+                self._reset_from_seq, self._reset_pending = None, False
             self.safety.transition(State.ESTOP, reason, now)
             sent = self._send_outside_cycle(now)
         self._tell_sent(sent, now)
@@ -565,8 +664,12 @@ class DriverCore:
                     if rate < floor:
                         sf.fault(f"command success rate {rate:.3f} below {floor:g}", now)
             controller = self.controller  # read once: another thread may detach it meanwhile
-            if fresh and controller is not None:
-                self._ask_controller(controller, fresh[-1], now)
+        if fresh and controller is not None:
+            # Outside the lock: a slow or hung controller must not hold up an e-stop, enable
+            # or reset from another thread (they take the lock), and the controller watchdog
+            # (see start) can FAULT and send pretension while it has not returned.
+            self._ask_controller(controller, fresh[-1], now)
+        with self._lock:
             self._watchdogs(now)
             self._just_sent = None
             self._transmit(now)
@@ -655,11 +758,15 @@ class DriverCore:
         state = ArmState.from_feedback(fb, now, self.clock.stamp(t_hub, now) + self._wall_minus_mono)
         self.latest = state
         self._last_feedback = now
+        if fb.command_seq != self._echo_seq:  # when the hub's echo last moved
+            self._echo_seq, self._echo_at = fb.command_seq, now
         self._success.append((self.link.stats.tx_commands, fb.commands_received))
         sf = self.safety
         if fb.hub_time_ns == self._hub_ns_last:
             self._hub_ns_same += 1
-            if self._hub_ns_same == sf.config.max_consecutive_lost and sf.state in (
+            # >=, not ==: the count passes the limit during an e-stop, and a reset must not
+            # bring back a frozen clock unnoticed (a fault repeated is no new transition)
+            if self._hub_ns_same >= sf.config.max_consecutive_lost and sf.state in (
                 State.CONNECTED,
                 State.ENABLED,
             ):
@@ -674,7 +781,8 @@ class DriverCore:
         if sf.state is State.ESTOP:
             if (
                 self._reset_from_seq is not None
-                and fb.command_seq != 0xFFFFFFFF
+                and self._hub_estop_seen  # this session latched, and FLAG_RESET went to it
+                and fb.command_seq != NO_ECHO
                 and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
             ):
                 self._reset_from_seq, self._reset_pending = None, False
@@ -684,7 +792,6 @@ class DriverCore:
                     self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
         elif fb.status & wire.STATUS_ESTOP:
-            self._reset_from_seq, self._reset_pending = None, False
             self._new_estop(hub_reported=True)
             sf.transition(State.ESTOP, "hub reports e-stop", now)
         if sf.state in (State.CONNECTED, State.ENABLED):
@@ -692,13 +799,16 @@ class DriverCore:
             if why:
                 sf.fault(why, now)
         if sf.state is State.ENABLED:
-            why = self._not_applying_cause(fb)
+            why = self._not_applying_cause(fb, now)
             if why:
                 sf.fault(why, now)
         return state
 
     def _new_estop(self, hub_reported: bool) -> None:
-        """An e-stop begins: its first FLAG_ESTOP command is still to be sent and echoed."""
+        """An e-stop begins (or a new hub session, which has latched nothing): its first
+        FLAG_ESTOP command is still to be sent and echoed, and no reset is asked of it yet (a
+        reset asked of the previous session must not release one that never latched)."""
+        self._reset_from_seq, self._reset_pending = None, False
         self._estop_seq = None
         self._estop_reached = False
         self._hub_estop_seen = hub_reported
@@ -715,21 +825,32 @@ class DriverCore:
         if sf.state is State.ESTOP and fb.status & wire.STATUS_ESTOP:
             self._hub_estop_seen = True
         echoed = fb.command_seq
-        if echoed == 0xFFFFFFFF:
-            return
         if self._stop_seq is not None and not self._stop_reached:
-            self._stop_reached = not wire.seq_newer(self._stop_seq, echoed)
+            if echoed != NO_ECHO and not wire.seq_newer(self._stop_seq, echoed):
+                self._stop_reached = True
+            elif now - self._stop_sent_at > self._obey_within:
+                # A hub whose echo stands still (stuck on its last command) never echoes the
+                # stop: bound in time as the enable is (STATUS_ENABLED means it applies a
+                # fresh enabled command; by now it has had the stop, or its own time-out).
+                self._stop_reached = self._stop_late = True
         if self._stop_reached and fb.status & wire.STATUS_ENABLED:
-            why = (
-                f"the hub reports itself enabled on command #{echoed}, sent without FLAG_ENABLE: "
-                "it does not stop applying setpoints when told"
-            )
+            if self._stop_late:
+                why = (
+                    f"the hub still reports itself enabled {(now - self._stop_sent_at) * 1e3:.0f} ms after "
+                    f"command #{self._stop_seq}, the first sent without FLAG_ENABLE (it echoes #{echoed}): "
+                    "it does not stop applying setpoints when told"
+                )
+            else:
+                why = (
+                    f"the hub reports itself enabled on command #{echoed}, sent without FLAG_ENABLE: "
+                    "it does not stop applying setpoints when told"
+                )
             if sf.state is State.CONNECTED:
                 sf.fault(why, now)
             elif not self._disobedience_said:
                 self._disobedience_said = True
                 sf.event(why, now)
-        if sf.state is not State.ESTOP or self._hub_estop_seen:
+        if sf.state is not State.ESTOP or self._hub_estop_seen or echoed == NO_ECHO:
             return
         if self._estop_seq is not None and not self._estop_reached:
             self._estop_reached = not wire.seq_newer(self._estop_seq, echoed)
@@ -740,22 +861,30 @@ class DriverCore:
                     now,
                 )
 
-    def _not_applying_cause(self, fb: wire.Feedback) -> str:
+    def _not_applying_cause(self, fb: wire.Feedback, now: float) -> str:
         """While ENABLED: the reason if the hub does not apply the commands sent since the enable.
 
         A feedback echoes the last command the hub accepted. Once that is one of the enabled
         commands, the hub must report itself enabled, with no command time-out (it holds
-        pretension when commands stop arriving) and no rejected command.
+        pretension when commands stop arriving) and no rejected command, and its echo must
+        move on: one that stands still for ``command_timeout_s + feedback_timeout_s`` while
+        the driver sends a command every cycle is a hub stuck on an old setpoint.
         """
         echoed = fb.command_seq
         if not self._enable_reached:
-            if self._enable_seq is None or echoed == 0xFFFFFFFF or wire.seq_newer(self._enable_seq, echoed):
+            if self._enable_seq is None or echoed == NO_ECHO or wire.seq_newer(self._enable_seq, echoed):
                 return ""  # not yet a feedback on an enabled command (see _watchdogs for how long)
             self._enable_reached = True  # from now on every echo is of an enabled command
         bad = fb.status & (wire.STATUS_COMMAND_TIMEOUT | wire.STATUS_COMMAND_REJECTED)
         if bad:
             names = ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
             return f"the hub does not apply the driver's commands ({names})"
+        still = now - max(self._echo_at, self._enabled_at)
+        if still > self._obey_within and echoed != self._sent_seq:
+            return (
+                f"the hub has echoed command #{echoed} for {still * 1e3:.0f} ms while the driver sent "
+                f"newer ones (up to #{self._sent_seq}): it does not take the driver's commands"
+            )
         if not fb.status & wire.STATUS_ENABLED:
             return f"the hub does not report itself enabled for command #{echoed}"
         self._enable_confirmed = True
@@ -811,7 +940,7 @@ class DriverCore:
         silent = self._silence(now)
         if sf.state in (State.CONNECTED, State.ENABLED) and silent > cfg.feedback_timeout_s:
             sf.fault(f"no valid feedback for {silent * 1e3:.0f} ms", now)
-        confirm_within = cfg.command_timeout_s + cfg.feedback_timeout_s
+        confirm_within = self._obey_within
         unconfirmed = sf.state is State.ENABLED and not self._enable_confirmed
         if unconfirmed and now - self._enabled_at > confirm_within:
             sf.fault(
@@ -876,10 +1005,11 @@ class DriverCore:
             self._stop_reached = False
             self._disobedience_said = False
         elif self._stop_seq is None:
-            self._stop_seq = cmd.seq
+            self._stop_seq, self._stop_sent_at, self._stop_late = cmd.seq, now, False
         if flags & wire.FLAG_ESTOP and self._estop_seq is None:
             self._estop_seq = cmd.seq
         if self.link.send(cmd, now):
+            self._sent_seq = cmd.seq
             self._sent = cmd.tensions
             self._just_sent = (now + self._wall_minus_mono, cmd.tensions, flags)
             self._last_send_time = now
@@ -893,5 +1023,6 @@ class DriverCore:
 
     def _next_seq(self) -> int:
         s = self._seq
-        self._seq = (s + 1) & 0xFFFFFFFF
+        # NO_ECHO is the hub's "none accepted": never a command's number (once in 49.7 days)
+        self._seq = (s + 1) & 0xFFFFFFFF if s + 1 != NO_ECHO else 0
         return s

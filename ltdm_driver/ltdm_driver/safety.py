@@ -152,10 +152,15 @@ def validate_tensions(tensions) -> np.ndarray:
     (the lower level's one rule, ``ltdm_msgs_py.command.tension_problem``, which the sim
     applies too).
     """
-    why = tension_problem(tensions)
+    # Copied first, then checked: the caller (a controller in another thread, reusing its
+    # output buffer) cannot change what was checked before it is used.
+    try:
+        t = np.array(tensions, dtype=float)
+    except (TypeError, ValueError):
+        t = tensions  # not numeric: tension_problem says so
+    why = tension_problem(t)
     if why:
         raise CommandError(why)
-    t = np.array(tensions, dtype=float)
     t.setflags(write=False)
     return t
 
