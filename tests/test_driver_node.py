@@ -141,7 +141,14 @@ def test_driver_node_end_to_end(ros_context, hub):
             pub_cmd.publish(bad)
             assert spin_until(ex, lambda n=n: driver.core.counters["commands_rejected"] > n, 30)
             assert why in driver.core.stats()["last_reject_reason"]
-        assert all(np.isfinite(r.command.tensions).all() for r in list(hub.received))
+        # ... and the hub goes on getting the last valid command, or pretension once it is
+        # older than the command time-out, enabled: never the refused ones
+        n = len(hub.received)
+        assert spin_until(ex, lambda: len(hub.received) > n + 5, 30)
+        after = [r.command for r in list(hub.received)[n:]]
+        held = (np.asarray(target), np.asarray(arm.MIN_TENSION))
+        assert all(c.flags & wire.FLAG_ENABLE for c in after), after[-1]
+        assert all(any(np.allclose(c.tensions, h) for h in held) for c in after), after[-1]
 
         # e-stop by topic
         pub_estop.publish(Bool(data=True))
@@ -171,3 +178,42 @@ def test_driver_node_rejects_invalid_parameters(ros_context):
 
     with pytest.raises(ParameterError, match="hub_port"):
         DriverNode(context=ros_context, parameter_overrides=[Parameter("hub_port", value=70000)])
+
+
+def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context, hub):
+    """One parameter file for a whole launch may set use_sim_time; the arm has no /clock, so the
+    node's clock stands at 0: /diagnostics runs on the steady clock and is stamped with the
+    wall clock, as the states are."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from ltdm_driver.driver_node import DriverNode
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    driver = DriverNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("hub_port", value=hub.address[1]),
+            Parameter("use_sim_time", value=True),
+            Parameter("diagnostics_rate_hz", value=20.0),
+        ],
+    )
+    peer = Node("ltdm_driver_diag_peer", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(driver)
+    ex.add_node(peer)
+    got = []
+    peer.create_subscription(
+        DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
+    )
+    try:
+        assert driver.get_clock().now().nanoseconds == 0  # sim time, and no /clock
+        assert spin_until(ex, lambda: len(got) >= 2, 30)
+        stamp = got[-1].header.stamp.sec + got[-1].header.stamp.nanosec * 1e-9
+        assert abs(stamp - time.time()) < 5.0
+        assert any(s.name == "ltdm_driver: link" for s in got[-1].status)
+    finally:
+        ex.shutdown()
+        driver.destroy_node()
+        peer.destroy_node()

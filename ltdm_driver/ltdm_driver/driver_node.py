@@ -33,9 +33,12 @@ Messages are built with ltdm_msgs_py.convert.
 
 from __future__ import annotations
 
+import time
+
 from ltdm_msgs_py.errors import LtdmError
 from ltdm_msgs_py.msgtypes import ros_types
 from ltdm_msgs_py.ros import declare_params, qos_profile
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from ltdm_msgs_py import arm, convert, topics, wire
@@ -85,7 +88,10 @@ class DriverNode(Node):
         self.create_service(Trigger, topics.SRV_ESTOP[0], self._srv_estop)
         self.create_service(Trigger, topics.SRV_RESET_ESTOP[0], self._srv_reset)
         self.create_service(SetBool, topics.SRV_ENABLE[0], self._srv_enable)
-        self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics)
+        # On the steady clock, as the sim's timers: with use_sim_time=true (one parameter file
+        # for a whole launch) and no /clock, the node's clock stands still at 0.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics, clock=steady)
         self._publish_state_text(self.core.state.value)
         self.core.start()
         host, port = self.core.link.local_address
@@ -205,7 +211,7 @@ class DriverNode(Node):
                     "values": ch,
                 }
             )
-        stamp = self.get_clock().now().nanoseconds
+        stamp = time.time_ns()  # the wall clock, as the states' stamps (the node's clock may be sim time)
         self._pub_diag.publish(convert.diagnostic_array_msg(stamp, statuses, types=self._types, ns=True))
 
     def destroy_node(self) -> None:
