@@ -919,3 +919,34 @@ def test_a_fault_during_a_learning_update_says_the_trial_was_learned_and_the_ret
         core.command("resume")
     core.command("iterations 1")  # lowered to what is done: resume only marks it done
     assert core.command("resume").startswith("done") and core.session.phase == "done"
+
+
+def test_a_hand_position_that_never_comes_is_said_with_the_fix(model, traj):
+    """ee_source 'topic' against the driver (which publishes no hand position): measurements
+    keep coming, none complete, none answered; the controller says why and what to set,
+    at once and then every 10 s, not at every poll."""
+    errors = []
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj, log_error=errors.append)
+    assert core.values["ee_source"] == "topic"
+    m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
+    for k in range(40):  # fewer than the start of a lock-step loop may lose: nothing said
+        ns = int(round((m.t + k * DT) * 1e9))
+        core.add("joints", ns, (m.q, m.qd))
+        assert core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension)) is None
+    assert core.poll(now=100.0) is None and not errors
+    for k in range(40, 100):
+        ns = int(round((m.t + k * DT) * 1e9))
+        core.add("joints", ns, (m.q, m.qd))
+        core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    assert core.poll(now=101.0) is None and core.steps == 0
+    (text,) = errors
+    assert topics.EE_MEASURED.name in text and "set ee_source to 'model'" in text and "none answered" in text
+    assert core.poll(now=105.0) is None and len(errors) == 1  # not again within 10 s
+    core.poll(now=112.0)
+    assert len(errors) == 2
+    hand = ControllerCore(
+        {**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
+    )
+    ns = int(round(m.t * 1e9))
+    hand.add("joints", ns, (m.q, m.qd))
+    assert hand.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension)) is not None

@@ -184,6 +184,14 @@ NODE_PARAMS = ParamSet(
 ALL_NODE_PARAMS = CONTROL_PARAMS.merged(NODE_PARAMS)
 
 _PARTS_TOPIC = ("joints", "muscles", "ee")
+#: the topic of each part, for the messages
+_PART_TOPICS = {
+    "joints": topics.JOINT_STATES.name,
+    "muscles": topics.MUSCLE_STATES.name,
+    "ee": topics.EE_MEASURED.name,
+}
+#: measurements dropped before a part never received is said (a lock-step start may lose a few)
+_MISSING_AFTER = 50
 _PARTS_MODEL = ("joints", "muscles")
 
 
@@ -313,6 +321,10 @@ class MeasurementAssembler:
         self.filled += 1
         return self._emit(newest, got, now)
 
+    def never_seen(self) -> tuple[str, ...]:
+        """The parts not received even once (each measurement waits for them in vain)."""
+        return tuple(p for p in self.parts if p not in self._last)
+
     def _forget(self, stamp_ns: int) -> None:
         self._pending.pop(stamp_ns, None)
         self._first_seen.pop(stamp_ns, None)
@@ -440,6 +452,7 @@ class ControllerCore:
         parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
         self._sensor_ee = (np.full(3, np.nan), -float("inf"))  # latest sensor position, wall time
+        self._missing_said = -float("inf")  # when a part never received was last said (s, monotonic)
         self.assembler = MeasurementAssembler(
             parts,
             ee_of=self._latest_sensor_ee if source == "sensor" else self.model.ee_pos_at,
@@ -661,7 +674,30 @@ class ControllerCore:
         """Complete a stalled partial measurement (see the module docs); the output if one was."""
         now = time.monotonic() if now is None else now
         m = self.assembler.poll(now, self.values["measurement_timeout"])
-        return None if m is None else self.step(m)
+        if m is None:
+            self._say_missing(now)
+            return None
+        return self.step(m)
+
+    def _say_missing(self, now: float) -> None:
+        """Say (at once, then every 10 s) that measurements keep coming without a part that never
+        came: none is answered. The driver publishes no hand position, so 'topic' against it
+        waits for ever (``direct_driver`` refuses it; over DDS nothing else would say so)."""
+        a = self.assembler
+        if a.dropped < _MISSING_AFTER or now - self._missing_said < 10.0:
+            return
+        missing = a.never_seen()
+        if not missing:
+            return
+        self._missing_said = now
+        never = ", ".join(_PART_TOPICS[p] for p in missing)
+        text = f"{a.dropped} measurements dropped, none answered: no {never} received yet"
+        if "ee" in missing:
+            text += (
+                " (ee_source 'topic' waits for the hand position stamped like the joint states; the driver "
+                "publishes none: set ee_source to 'model', forward kinematics of the joints, or 'sensor')"
+            )
+        self.log_error(text)
 
     def step(self, m: Measurement) -> Output:
         """One control period: the session's command for ``m``.
