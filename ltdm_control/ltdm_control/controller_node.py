@@ -71,10 +71,10 @@ each change) on that topic, stamped with the latest measurement's stamp (see
 iteration to ``experiment.state_file`` and loaded when the node starts;
 ``reset`` deletes that file (the learned state is forgotten there too).
 
-Time: stamps of the published messages are the measurement's stamp (the sim
-time from /clock in lock-step with ``use_sim_time``, the driver's ROS clock
-otherwise); the lost-message timer runs on the steady (wall) clock because
-sim time stops when the loop stalls.
+Time: stamps of the published messages are the measurement's stamp (the sim time from
+/clock in lock-step with ``use_sim_time``; from the driver, the sample's time: the hub's
+clock mapped onto the host's wall clock); the lost-message timer runs on the steady (wall)
+clock because sim time stops when the loop stalls.
 
 :class:`ControllerCore` and :class:`MeasurementAssembler` hold no rclpy, so
 they import and test without ROS.
