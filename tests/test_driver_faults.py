@@ -749,15 +749,20 @@ def test_a_hung_in_process_controller_faults_the_driver_while_it_hangs(in_proces
     assert not _enabled_after(hub, t_fault + 0.01) and core.state is State.FAULT
 
 
-def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
-    """A reset belongs to the e-stop of one session: a hub that restarts before it confirms the
-    reset has latched nothing, and its first echo without STATUS_ESTOP releases nothing."""
-    hub, core, now = raw
+def _estopped(hub, core, now):
+    """The driver e-stopped after a first feedback: its first FLAG_ESTOP command, the clock."""
     hub.feedback()
     now = step_until(core, lambda: core.latest is not None, now)
     hub.receive()
     core.estop("operator", now)
-    estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1]
+    return [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1], now
+
+
+def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
+    """A reset belongs to the e-stop of one session: a hub that restarts before it confirms the
+    reset has latched nothing, and its first echo without STATUS_ESTOP releases nothing."""
+    hub, core, now = raw
+    estop, now = _estopped(hub, core, now)
     hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)  # latched
     now = step_until(core, lambda: core._hub_estop_seen, now)
     assert core.reset(now)[0]
@@ -849,11 +854,7 @@ def test_a_hub_clock_that_froze_during_an_estop_is_caught_after_the_reset(raw):
     """The count of feedbacks at one hub time passes the limit while e-stopped: after the reset
     the arm cannot be enabled on those frozen samples, and the next one faults."""
     hub, core, now = raw
-    hub.feedback()
-    now = step_until(core, lambda: core.latest is not None, now)
-    hub.receive()
-    core.estop("operator", now)
-    estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1]
+    estop, now = _estopped(hub, core, now)
     limit = core.config.safety.max_consecutive_lost
 
     def frozen(status, echo):
