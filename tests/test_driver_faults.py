@@ -107,6 +107,24 @@ def step_until(core: DriverCore, pred, now: float, timeout: float = 10.0, dt: fl
     return now
 
 
+def _took(core: DriverCore, now: float, dt: float = 0.01) -> float:
+    """One step at ``now + dt`` once the datagram just sent is there (it must take it)."""
+    assert select.select([core.link.fileno()], [], [], 10.0)[0], "the datagram never arrived"
+    now += dt
+    core.step(now)
+    assert core._took_feedback
+    return now
+
+
+def _estopped(hub, core, now):
+    """The driver e-stopped after a first feedback: its first FLAG_ESTOP command, the clock."""
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    core.estop("operator", now)
+    return [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1], now
+
+
 @pytest.fixture
 def raw():
     hub = RawHub()
@@ -202,7 +220,6 @@ def _enable_and_first_command(hub, core, now):
     [
         (wire.STATUS_COMMAND_TIMEOUT, "command_timeout"),
         (wire.STATUS_ENABLED | wire.STATUS_COMMAND_REJECTED, "command_rejected"),
-        (0, "does not report itself enabled"),
     ],
 )
 def test_a_hub_that_does_not_apply_the_enabled_commands_faults(raw, status, why):
@@ -211,6 +228,38 @@ def test_a_hub_that_does_not_apply_the_enabled_commands_faults(raw, status, why)
     hub.feedback(status=status, command_seq=cmd.seq)
     now = step_until(core, lambda: core.state is not State.ENABLED, now)
     assert core.state is State.FAULT and why in core.safety.fault_reason, core.safety.fault_reason
+
+
+def test_a_hub_that_never_reports_itself_enabled_faults_after_the_time_to_obey(raw):
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    seq = cmd.seq
+    while core.state is State.ENABLED and now < core._enabled_at + 1.0:
+        hub.feedback(status=0, command_seq=seq)  # takes every command, never enabled
+        now = _took(core, now, 0.01)
+        seq = commands(hub.receive())[-1].seq
+    assert core.state is State.FAULT
+    assert "does not report itself enabled for command" in core.safety.fault_reason
+    assert 0.15 < now - core._enabled_at < 0.2
+
+
+def test_a_hub_that_reports_the_enable_a_cycle_late_is_no_fault_but_one_that_drops_it_is(raw):
+    """A hub may echo an enabled command in the cycle it takes it and report itself enabled
+    from the next: fine, within the time a hub may take to obey. Once it has, a feedback
+    without STATUS_ENABLED on an enabled command is a FAULT at once."""
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=0, command_seq=cmd.seq)  # echoed, not yet reported enabled
+    now = _took(core, now, 0.001)
+    assert core.state is State.ENABLED and not core._enable_confirmed
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=commands(hub.receive())[-1].seq)
+    now = _took(core, now, 0.001)
+    assert core.state is State.ENABLED and core._enable_confirmed
+    hub.feedback(status=0, command_seq=commands(hub.receive())[-1].seq)
+    now = _took(core, now, 0.001)
+    assert (
+        core.state is State.FAULT and "does not report itself enabled for command" in core.safety.fault_reason
+    )
 
 
 def test_feedback_on_commands_from_before_the_enable_is_no_fault(raw):
@@ -478,10 +527,37 @@ def test_safety_events_reach_the_owner_and_the_stats(raw):
     core.step(now)  # a command with FLAG_RESET
     got = commands(hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got)))
     (cmd,) = [c for c in got if c.flags & wire.FLAG_RESET][-1:]
-    hub.feedback(status=wire.STATUS_ESTOP, command_seq=cmd.seq)
-    step_until(core, lambda: bool(seen), now)
+    t_reset = now
+    while not seen:  # the hub echoes each RESET with its e-stop still active
+        hub.feedback(status=wire.STATUS_ESTOP, command_seq=cmd.seq)
+        now = _took(core, now)
+        cmd = commands(hub.receive())[-1]
+        assert now < t_reset + 1.0
+        if not seen:
+            assert cmd.flags == wire.FLAG_RESET  # asked again while the hub may still obey
     assert "e-stop reset refused" in seen[-1] and core.stats()["last_event"] == seen[-1]
-    assert core.state is State.ESTOP
+    assert now - t_reset > 0.15 and core.state is State.ESTOP
+    now += 0.001
+    core.step(now)
+    assert commands(hub.receive())[-1].flags == wire.FLAG_ESTOP  # refused: the e-stop again
+
+
+def test_a_hub_that_clears_its_estop_a_cycle_after_the_reset_echo_is_reset(raw):
+    hub, core, now = raw
+    estop, now = _estopped(hub, core, now)
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
+    now = _took(core, now, 0.001)
+    assert core.reset(now)[0]
+    now += 0.001
+    core.step(now)
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=reset.seq)  # echoed, still latched
+    now = _took(core, now, 0.001)
+    assert core.state is State.ESTOP and not any("refused" in t for _, t in core.safety.events)
+    again = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    hub.feedback(status=0, command_seq=again.seq)  # cleared one cycle later
+    now = _took(core, now, 0.001)
+    assert core.state is State.CONNECTED
 
 
 def test_the_enable_guard_still_works_after_the_command_numbers_wrap(raw):
@@ -749,15 +825,6 @@ def test_a_hung_in_process_controller_faults_the_driver_while_it_hangs(in_proces
     assert not _enabled_after(hub, t_fault + 0.01) and core.state is State.FAULT
 
 
-def _estopped(hub, core, now):
-    """The driver e-stopped after a first feedback: its first FLAG_ESTOP command, the clock."""
-    hub.feedback()
-    now = step_until(core, lambda: core.latest is not None, now)
-    hub.receive()
-    core.estop("operator", now)
-    return [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1], now
-
-
 def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
     """A reset belongs to the e-stop of one session: a hub that restarts before it confirms the
     reset has latched nothing, and its first echo without STATUS_ESTOP releases nothing."""
@@ -793,15 +860,6 @@ def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
     assert reset
     hub.feedback(status=0, command_seq=reset[0].seq)
     step_until(core, lambda: core.state is State.CONNECTED, now)
-
-
-def _took(core: DriverCore, now: float, dt: float = 0.01) -> float:
-    """One step at ``now + dt`` once the datagram just sent is there (it must take it)."""
-    assert select.select([core.link.fileno()], [], [], 10.0)[0], "the datagram never arrived"
-    now += dt
-    core.step(now)
-    assert core._took_feedback
-    return now
 
 
 def _enabled_and_confirmed(hub, core, now):

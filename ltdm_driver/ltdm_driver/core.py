@@ -255,6 +255,7 @@ class DriverCore:
         self._sent = _PRETENSION
         self._last_send_time: float | None = None
         self._reset_from_seq: int | None = None  # the first FLAG_RESET command of a reset
+        self._reset_sent_at = -math.inf  # when it was sent (s)
         #: a reset() of the e-stop waits to send FLAG_RESET until the hub has reported the e-stop
         #: latched: a RESET on the heels of the ESTOP (within one hub cycle) would clear a latch
         #: the hub never reported, and a hub that does not latch at all must not be released
@@ -785,10 +786,19 @@ class DriverCore:
                 and fb.command_seq != NO_ECHO
                 and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
             ):
-                self._reset_from_seq, self._reset_pending = None, False
                 if fb.status & wire.STATUS_ESTOP:
-                    sf.event("e-stop reset refused: the hub's e-stop is still active", now)
+                    # A hub may clear its latch a cycle after it echoes the RESET: FLAG_RESET
+                    # goes on for as long as a hub may take to obey, then the reset is refused.
+                    if now - self._reset_sent_at > self._obey_within:
+                        self._reset_from_seq, self._reset_pending = None, False
+                        ms = (now - self._reset_sent_at) * 1e3
+                        sf.event(
+                            f"e-stop reset refused: the hub's e-stop is still active {ms:.0f} ms after "
+                            "the reset (a pressed e-stop button?)",
+                            now,
+                        )
                 else:  # FLAG_RESET goes out only after the hub reported the latch
+                    self._reset_from_seq, self._reset_pending = None, False
                     self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
         elif fb.status & wire.STATUS_ESTOP:
@@ -886,6 +896,8 @@ class DriverCore:
                 f"newer ones (up to #{self._sent_seq}): it does not take the driver's commands"
             )
         if not fb.status & wire.STATUS_ENABLED:
+            if not self._enable_confirmed and now - self._enabled_at <= self._obey_within:
+                return ""  # a hub may report the enable a cycle after it echoes it (see _watchdogs)
             return f"the hub does not report itself enabled for command #{echoed}"
         self._enable_confirmed = True
         return ""
@@ -995,6 +1007,7 @@ class DriverCore:
                 flags = wire.FLAG_RESET
                 if self._reset_from_seq is None:
                     self._reset_from_seq = self._seq  # this command's: its echo answers the reset
+                    self._reset_sent_at = now
         if st is not State.ENABLED or self._cmd_stale:
             tensions = _PRETENSION
         # last line of defence: never send anything outside the limits
