@@ -263,6 +263,10 @@ def test_estop_latches_until_reset_and_button(hub, client):
     np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
     client.command(12.0, flags=wire.FLAG_ENABLE | wire.FLAG_RESET)
     fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
+    # a reset never enables, even with FLAG_ENABLE: the next enabled command does
+    assert not fb.status & wire.STATUS_ENABLED and np.allclose(fb.tension, arm.MIN_TENSION)
+    client.command(12.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
     # the hardware button: reset has no effect while pressed
     hub.press_estop()
     client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
@@ -350,3 +354,35 @@ def test_fault_injection_is_deterministic_for_a_seed():
 
     a, b, c = run(1), run(1), run(2)
     assert a == b and a != c
+
+
+def test_an_estop_counts_even_in_a_stale_or_refused_command(hub, client):
+    """The host's e-stop latches whatever else is wrong with its command (an old number, a
+    tension out of range); only another host's (a foreign session) is ignored."""
+    client.hello()
+    client.command(10.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    client.command(10.0, flags=wire.FLAG_ESTOP, session=99)  # not this host's
+    client.command(11.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and np.allclose(p.tension, 11.0))
+    assert not fb.status & wire.STATUS_ESTOP
+    client.command(10.0, flags=wire.FLAG_ESTOP, seq=fb.command_seq)  # stale
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    assert hub.received[-1].reason == "stale"
+    client.command(12.0, flags=wire.FLAG_RESET)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
+    client.command(arm.MAX_TENSION + 1.0, flags=wire.FLAG_ESTOP)  # out of range
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    assert hub.received[-1].reason == "out of range"
+
+
+def test_a_command_numbered_like_the_no_echo_is_dropped(hub, client):
+    client.hello()
+    client.command(10.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    n = hub.counters.rx_invalid
+    client.command(13.0, seq=wire.NO_ECHO)
+    client.wait(lambda p, a: hub.received[-1].reason == "reserved sequence number")
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.rx_errors > 0)
+    assert np.allclose(fb.tension, 10.0) and fb.command_seq != wire.NO_ECHO
+    assert hub.counters.rx_invalid == n + 1

@@ -169,7 +169,7 @@ class ArmState:
 
 _PRETENSION = np.array(arm.MIN_TENSION)
 _PRETENSION.setflags(write=False)
-NO_ECHO = 0xFFFFFFFF  #: the echoed command number of a hub that has accepted none
+NO_ECHO = wire.NO_ECHO  #: the echoed command number of a hub that has accepted none
 
 
 def _copy(x):

@@ -112,6 +112,9 @@ HEADER_SIZE = _HEADER.size
 CRC_SIZE = _CRC.size
 
 _U32 = 0xFFFFFFFF
+#: FEEDBACK.command_seq of a hub that has accepted no command of this host yet; never the
+#: number of a command (the host skips it; a hub drops a command that carries it)
+NO_ECHO = 0xFFFFFFFF
 _U64 = 0xFFFFFFFFFFFFFFFF
 _F64 = np.dtype("<f8")
 _U16 = np.dtype("<u2")

@@ -446,6 +446,10 @@ class HubEmulator:
         if self._host_session is None or cmd.session != self._host_session or addr != self._client:
             reason = "foreign session"
             self.counters.commands_foreign += 1
+        elif cmd.seq == wire.NO_ECHO:  # the "none accepted" of the echo: never a command's number
+            reason = "reserved sequence number"
+            self.counters.rx_invalid += 1
+            self._n_rx_errors = (self._n_rx_errors + 1) & 0xFFFFFFFF
         elif self._last_cmd is not None and not wire.seq_newer(cmd.seq, self._last_cmd.seq):
             reason = "stale"
             self.counters.commands_stale += 1
@@ -454,6 +458,8 @@ class HubEmulator:
             self.counters.commands_rejected += 1
             self._rejected = True
         self.received.append(ReceivedCommand(now, cmd, not reason, reason))
+        if reason and reason != "foreign session" and cmd.flags & wire.FLAG_ESTOP:
+            self._estop_latched = True  # the host's e-stop counts even in a command otherwise refused
         if reason:
             return
         self._rejected = False
@@ -484,7 +490,13 @@ class HubEmulator:
         fresh = cmd is not None and now - self._last_cmd_time <= self.config.command_timeout_s
         status = self._status()
         blocked = status & (wire.STATUS_ESTOP | wire.STATUS_FAULT_MASK)
-        if fresh and cmd.flags & wire.FLAG_ENABLE and not blocked:
+        # a command that resets the e-stop (or asks for one) never enables: it is a request of its own
+        enables = (
+            cmd is not None
+            and cmd.flags & wire.FLAG_ENABLE
+            and not cmd.flags & (wire.FLAG_RESET | wire.FLAG_ESTOP)
+        )
+        if fresh and enables and not blocked:
             tension = np.array(cmd.tensions)
             status |= wire.STATUS_ENABLED
         else:
