@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from ltdm_msgs_py.errors import WireError
 
-from ltdm_msgs_py import wire
+from ltdm_msgs_py import arm, wire
 
 U32 = st.integers(0, 2**32 - 1)
 SESSION = st.integers(1, 2**32 - 1)  # session ids are non-zero
@@ -128,6 +128,26 @@ def test_layout_matches_the_spec():
     assert struct.unpack_from("<II", data, 8) == (0x01020304, 0x0A0B0C0D)
     assert struct.unpack_from("<15d", data, 32) == (4.0,) * 15
     assert struct.unpack_from("<I", data, 152)[0] == zlib.crc32(data[:152])
+
+
+def test_the_spec_states_the_arms_numbers_as_the_code_has_them():
+    """docs/wire_format.md spells out the channel orders and limits a hub needs: they must
+    not drift from ltdm_msgs_py.arm."""
+    from pathlib import Path
+
+    doc = " ".join((Path(__file__).parents[1] / "docs" / "wire_format.md").read_text().split())
+
+    def listed(values, fmt="{:g}"):
+        return ", ".join(fmt.format(v) for v in values)
+
+    assert listed(arm.MUSCLE_NAMES, "{}") in doc
+    assert listed(arm.JOINT_NAMES, "{}") in doc
+    assert f"`MAX_TENSION` {listed(arm.MAX_TENSION)} N" in doc
+    assert set(arm.MIN_TENSION) == {2.0} and "`MIN_TENSION` 2 N on every channel" in doc
+    ranges = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(arm.JOINT_LOWER, arm.JOINT_UPPER, strict=True))
+    assert f"ranges {ranges} rad" in doc
+    assert f"`SPOOL_RADIUS` {arm.SPOOL_RADIUS:g} m" in doc
+    assert f"check value {zlib.crc32(b'123456789'):#X}".replace("0X", "0x") in doc
 
 
 @pytest.mark.parametrize(
