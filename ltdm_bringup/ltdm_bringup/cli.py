@@ -5,6 +5,8 @@
     ltdm analyze  FILE... [--plots DIR]
     ltdm replay   FILE --iteration K [--payload KG | --load-fraction F] [--out FILE]
     ltdm up       sim|arm [--set key=value ...]
+    ltdm command  start|pause|resume|stop|reset-learning|enable|disable|estop|reset-estop|status
+                  | send LINE   (the services and states of running nodes, without the ros2 CLI)
     ltdm params   (every parameter, the experiment's then each node's: name, type, default,
                   range, read-only, description)
 
@@ -27,6 +29,14 @@ from . import BringupError
 DEFAULT_CONFIG = Path(__file__).with_name("config") / "run.yaml"
 #: With --effects and no --config: the prototype's effects and the compensation matched to them.
 PROTOTYPE_CONFIG = Path(__file__).with_name("config") / "prototype.yaml"
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory where it is below it (a checkout), else whole."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _err(msg: str) -> int:
@@ -220,8 +230,8 @@ def param_groups() -> list[tuple[str, str, object]]:
         ("", "", RECORD_PARAMS),
         (
             f"# controller_node (node {CONTROLLER_NODE}; ltdm up --set {CONTROLLER_NODE}:NAME=VALUE): "
-            "its own parameters below, and every experiment parameter above but sim.* and record.*, "
-            "under the same name",
+            "its own parameters below (record.* among them, with the node's own defaults), and every "
+            "other experiment parameter above but sim.*, under the same name",
             "",
             NODE_PARAMS,
         ),
@@ -255,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     def common(p):
-        p.add_argument("--config", help="YAML config (default: ltdm_bringup/config/run.yaml)")
+        p.add_argument("--config", help=f"YAML config (default: {_shown(DEFAULT_CONFIG)})")
         p.add_argument(
             "--set",
             action="append",
@@ -317,6 +327,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rest", nargs=argparse.REMAINDER, help="name:=value, --set node:param=value, ... (see -h)")
     p.set_defaults(func=cmd_up)
 
+    p = sub.add_parser(
+        "command",
+        help="call a running experiment's or arm's services (start, pause, estop, status, ...) "
+        "without the ros2 CLI; see `ltdm command -h`",
+        add_help=False,
+    )
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+
     p = sub.add_parser("params", help="list every parameter")
     p.set_defaults(func=cmd_params)
     return ap
@@ -355,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
         from .up import main_up  # its own parser: `ltdm up -h` lists its options
 
         return main_up(argv[1:])
+    if argv[:1] == ["command"]:
+        from .command import main as main_command  # its own parser and exit statuses
+
+        return main_command(argv[1:])
     args = build_parser().parse_args(split_set_values(argv))
     try:
         return int(args.func(args) or 0)

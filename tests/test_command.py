@@ -1,0 +1,96 @@
+"""`ltdm command`: the services and states of running nodes over real DDS, without the ros2 CLI.
+
+The nodes run as ``ltdm up sim`` runs them (``up.Composition``, lock-step sim + controller),
+spun in a thread of this process; each ``ltdm command`` is its own node in its own context.
+"""
+
+import io
+import threading
+
+import pytest
+
+from ltdm_bringup import cli, command, up
+
+pytest.importorskip("mujoco")
+pytestmark = pytest.mark.ros
+
+
+def run(*argv, timeout=30.0):
+    """``ltdm command ARGV`` (through ``ltdm``'s main, as the shell runs it): (status, stdout)."""
+    out = io.StringIO()
+    status = command.main([*argv, "--timeout", str(timeout)], out=out)
+    return status, out.getvalue().strip()
+
+
+def test_without_nodes_it_says_what_is_missing_and_exits_3(capsys):
+    assert command.main(["start", "--timeout", "0.5"]) == command.NO_ANSWER
+    err = capsys.readouterr().err
+    assert "no node offers /ltdm/experiment/start" in err and "ROS_DOMAIN_ID=" in err
+    assert command.main(["status", "--timeout", "0.5"]) == command.NO_ANSWER
+    assert "no experiment or driver state" in capsys.readouterr().err
+
+
+def test_bad_arguments_exit_2(capsys):
+    assert command.main(["send"]) == command.USAGE
+    assert "send needs the line" in capsys.readouterr().err
+    assert command.main(["start", "now"]) == command.USAGE
+    assert command.main(["fly"]) == command.USAGE
+    assert command.main(["status", "--timeout", "0"]) == command.USAGE
+    assert cli.main(["command", "start", "now"]) == command.USAGE  # through `ltdm`
+
+
+def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_context, tmp_path):
+    params = up.node_parameters(
+        "sim",
+        {"iterations": "50", "log_dir": str(tmp_path)},
+        [
+            "trajectory.duration=8.0",
+            "trajectory.fraction=0.5",
+            "experiment.return_duration=0.2",
+            "ltdm_controller:autostart=false",
+        ],
+    )
+    comp = up.Composition("sim", params, context=ros_context)
+    stop = threading.Event()
+    spinner = threading.Thread(target=comp.spin, kwargs={"stop": stop, "timeout": 600}, daemon=True)
+    spinner.start()
+    try:
+        status, text = run("status")
+        assert status == 0 and "experiment: idle" in text and "driver: enabled" in text, text
+        status, text = run("start")
+        assert status == 0 and text.startswith("started: iteration 0 of 50"), text
+        status, text = run("start")  # the controller refuses: the reason, status 1
+        assert status == 1 and text, text
+        status, text = run("send", "iterations 40")
+        assert status == 0 and "sent 'iterations 40'" in text, text
+        deadline = 60
+        assert _wait(lambda: comp.controller.core.values["experiment.iterations"] == 40, deadline)
+        status, text = run("pause")
+        assert status == 0 and comp.phase == "paused", (text, comp.phase)
+        status, text = run("estop")
+        assert status == 0 and comp.hardware.core.state == "estop", text
+        status, text = run("enable")
+        assert status == 1 and "cannot enable in state estop" in text, text
+        status, text = run("reset-estop")
+        assert status == 0 and "e-stop reset" in text, text
+        status, text = run("enable")
+        assert status == 0 and comp.hardware.core.state == "enabled", text
+        status, text = run("status")
+        assert status == 0 and "experiment: paused " in text and "driver: enabled" in text, text
+        status, text = run("stop")
+        assert status == 0 and _wait(lambda: comp.phase == "stopped", deadline), (text, comp.phase)
+    finally:
+        stop.set()
+        spinner.join(60)
+        comp.destroy()
+
+
+def _wait(pred, timeout):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
