@@ -336,14 +336,16 @@ def test_until_done_interrupted_by_a_signal_exits_130_or_143(monkeypatch, capsys
     argv = ["sim", "iterations:=1", "controller:=pid", "--keep-ros-env", "--executor", "single"]
     argv += ["--set", "record.enabled=false", "--set", "trajectory.duration=1.0"]
     try:
-        for signals, until_done, status, said in (
-            ([signal.SIGINT], True, 130, "interrupted by SIGINT before the experiment was done"),
-            ([signal.SIGTERM], True, 143, "interrupted by SIGTERM before the experiment was done"),
-            ([signal.SIGINT, signal.SIGINT], True, 130, ""),  # the second Ctrl-C interrupts at once
-            ([signal.SIGTERM], False, 0, ""),  # without --until-done a signal is the normal end
+        idle = ["--set", "ltdm_controller:autostart=false"]
+        for signals, until_done, status, said, extra in (
+            ([signal.SIGINT], True, 130, "interrupted by SIGINT before the experiment was done", []),
+            ([signal.SIGTERM], True, 143, "interrupted by SIGTERM before the experiment was done", []),
+            ([signal.SIGINT, signal.SIGINT], True, 130, "", []),  # the second Ctrl-C interrupts at once
+            ([signal.SIGTERM], False, 0, "", []),  # without --until-done a signal is the normal end
+            ([signal.SIGINT], False, 0, "ltdm up: interrupted (idle: no experiment was started)", idle),
         ):
             sent[:] = signals
-            assert up.main_up([*argv, *(["--until-done"] if until_done else [])]) == status, signals
+            assert up.main_up([*argv, *extra, *(["--until-done"] if until_done else [])]) == status, signals
             assert said in capsys.readouterr().err
     finally:
         gc.unfreeze()  # main_up froze the test session's heap

@@ -217,3 +217,38 @@ def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context,
         ex.shutdown()
         driver.destroy_node()
         peer.destroy_node()
+
+
+def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
+    """A wrong address or a hub switched off: the link only says HELLO; the node warns, after
+    2 s, with the address and what to check."""
+    import socket
+
+    from ltdm_driver.driver_node import DriverNode
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    mute = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a port that never answers
+    mute.bind(("127.0.0.1", 0))
+    port = mute.getsockname()[1]
+    driver = DriverNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("hub_port", value=port), Parameter("diagnostics_rate_hz", value=20.0)],
+    )
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(driver)
+    seen = []
+
+    def warned():
+        seen.append(capfd.readouterr().err)
+        return "no answer from the hub at 127.0.0.1:" in "".join(seen)
+
+    try:
+        assert spin_until(ex, warned, 30), "".join(seen)[-2000:]
+        text = "".join(seen)
+        assert f"127.0.0.1:{port}" in text and "hub_host and hub_port" in text
+        assert driver.core.state.value == "disconnected"
+    finally:
+        ex.shutdown()
+        driver.destroy_node()
+        mute.close()

@@ -733,7 +733,9 @@ def main_up(argv: Sequence[str] | None = None) -> int:
                     f"ltdm up: interrupted by {name} before the experiment was done ({where})",
                     file=sys.stderr,
                 )
-            elif stop.is_set() and comp.phase not in ("done", "stopped", "idle"):
+            elif stop.is_set() and comp.phase == "idle":
+                print("ltdm up: interrupted (idle: no experiment was started)", file=sys.stderr)
+            elif stop.is_set() and comp.phase not in ("done", "stopped"):
                 print(f"ltdm up: interrupted ({where})", file=sys.stderr)
         except KeyboardInterrupt:  # a second Ctrl-C
             done = comp is not None and comp.phase == "done"

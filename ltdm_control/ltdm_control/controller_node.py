@@ -1148,9 +1148,16 @@ def make_node(
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             period = min(0.05, values["measurement_timeout"] / 2)
             self.create_timer(period, self._on_poll, clock=steady)
+            n = values["experiment.iterations"]
+            start = (
+                "starts at the first measurement (autostart)"
+                if values["autostart"]
+                else f"waiting for start ({topics.SRV_EXPERIMENT_START[0]}, or 'start' on "
+                f"{topics.EXPERIMENT_COMMAND.name}; without the ros2 CLI: ltdm command start)"
+            )
             self.get_logger().info(
-                f"controller up: {values['experiment.controller']}, {values['experiment.iterations']} "
-                f"iterations, {self.core.session.n} samples per trial, ee from {values['ee_source']}"
+                f"controller up: {values['experiment.controller']}, {n} iteration{'s' if n != 1 else ''}, "
+                f"{self.core.session.n} samples per trial, ee from {values['ee_source']}; {start}"
             )
 
         # -- parameters and commands ----------------------------------------------------------------

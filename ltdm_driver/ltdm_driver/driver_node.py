@@ -91,6 +91,8 @@ class DriverNode(Node):
         # On the steady clock, as the sim's timers: with use_sim_time=true (one parameter file
         # for a whole launch) and no /clock, the node's clock stands still at 0.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._silent_since: float | None = None  # since when no hub answers (monotonic s)
+        self._silence_said = -float("inf")
         self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics, clock=steady)
         self._publish_state_text(self.core.state.value)
         self.core.start()
@@ -173,9 +175,31 @@ class DriverNode(Node):
         response.success, response.message = self.core.enable(bool(request.data))
         return response
 
+    def _say_disconnected(self, st: State) -> None:
+        """While no hub answers: say so after 2 s, then every 10 s, with what to check (the
+        link says nothing else: HELLO goes out every ``hello_interval_s`` in silence)."""
+        now = time.monotonic()
+        if st is not State.DISCONNECTED:
+            self._silent_since = None
+            return
+        if self._silent_since is None:
+            self._silent_since = now
+        waited = now - self._silent_since
+        if waited < 2.0 or now - self._silence_said < 10.0:
+            return
+        self._silence_said = now
+        c = self.core.config
+        last = self.core.stats().get("last_event", "")
+        self.get_logger().warn(
+            f"no answer from the hub at {c.hub_host}:{c.hub_port} for {waited:.0f} s (HELLO every "
+            f"{c.hello_interval_s:g} s): is it on and reachable, and are hub_host and hub_port right?"
+            + (f" (last: {last})" if last else "")
+        )
+
     def _publish_diagnostics(self) -> None:
         s = self.core.stats()
         st = self.core.state
+        self._say_disconnected(st)
         level = "ERROR" if st in (State.FAULT, State.ESTOP) else "WARN" if st is State.DISCONNECTED else "OK"
         latest = self.core.latest
         link_values = {
