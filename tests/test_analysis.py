@@ -17,13 +17,16 @@ def _amplitude(k, scale):
     return scale * 10.0 / (k + 1)  # mm, falls over iterations
 
 
-def _write(path, scale, iters=4, nan_steps=(), lost=(), controller=None):
+def _write(path, scale, iters=4, nan_steps=(), lost=(), controller=None, control_params=None):
     """Trial k: error magnitude a_k (1 + 0.5 sin(2 pi t)) mm along U; muscle error OFFSETS/(k+1).
 
     ``nan_steps``: steps of every trial whose hand sample is lost; ``lost``: trials without one.
     """
     t = np.arange(STEPS) * arm.CONTROL_PERIOD
-    with Recorder(path, metadata={"controller": controller or f"ctl{scale}"}) as rec:
+    meta = {"controller": controller or f"ctl{scale}"}
+    if control_params is not None:
+        meta["control_params"] = control_params
+    with Recorder(path, metadata=meta) as rec:
         for k in range(iters):
             rec.begin_iteration(k, 100.0 * k)
             d = _amplitude(k, scale) * (1.0 + 0.5 * np.sin(2 * np.pi * t))
@@ -287,3 +290,139 @@ def test_metrics_are_the_nan_functions_bit_for_bit(case):
     assert m.muscle_max_mm.view(np.uint64).tolist() == m_max.view(np.uint64).tolist()
     assert np.array(m.muscle_mse_mm2).view(np.uint64) == np.array(m_mse).view(np.uint64)
     assert m.samples == int(np.isfinite(ee_error_mm(ee, ee_d)).sum())
+
+
+def _steps(rec, t0, n, offset_mm=1.0):
+    """``n`` control steps from ``t0`` s, the hand ``offset_mm`` off the desired point."""
+    for i in range(n):
+        t = t0 + i * arm.CONTROL_PERIOD
+        desired = np.array([0.3, 0.1, -0.5])
+        z7, z15 = np.zeros(7), np.full(15, 0.3)
+        rec.write_step(
+            t, q=z7, dq=z7, length=z15, velocity=z15, tension=z15, length_desired=z15,
+            command=z15, activation=z15 * 0, ee=desired + U * offset_mm / 1000.0, ee_desired=desired,
+        )  # fmt: skip
+
+
+def _interrupted(path):
+    """A run that never finished a trial: trial 0 cut short by an e-stop, its repeat cut by
+    the recorder closing mid-trial (Ctrl-C: no end_iteration)."""
+    with Recorder(path, metadata={"controller": "ddilc"}) as rec:
+        rec.write_driver_state(0.0, "enabled")
+        rec.begin_iteration(0, 0.0)
+        _steps(rec, 0.0, 100)
+        rec.write_driver_state(0.099, "estop")
+        rec.end_iteration(0, 0.099, complete=False, reason="driver state 'estop'")
+        rec.write_driver_state(1.0, "enabled")
+        rec.begin_iteration(0, 2.0)
+        _steps(rec, 2.0, 50)
+
+
+def test_a_log_without_a_complete_trial_is_listed_not_an_error(runs, tmp_path):
+    """`ltdm analyze` of a set of logs, one of them from a run interrupted before its first
+    trial ended: the others are analysed, and that one is listed with its cut-short trials
+    and driver states, as "no complete trial"; the plots leave it out."""
+    cut = tmp_path / "cut.mcap"
+    _interrupted(cut)
+    report = analyze([runs[0], cut, runs[1]])
+    assert [r.name for r in report.runs] == ["ctl1.0", "ctl2.0"]
+    (un,) = report.unscored
+    assert un.metrics == [] and un.log.trials == [] and un.log.path == cut
+    why = "no complete trial (2 trials cut short; the last, k=0: the log ends in it)"
+    assert report.incomplete == [(cut, why)] and un.no_complete_trial == why
+    assert [(c.k, c.samples, c.reason, c.ended) for c in un.cut_short] == [
+        (0, 100, "driver state 'estop'", True),
+        (0, 50, "", False),
+    ]
+    assert [text for _, text in un.driver_states] == ["enabled", "estop", "enabled"]
+    table = report.table()
+    section = table.split(f"== ddilc  ({cut}): ")[1].split("\n\n")[0].splitlines()
+    assert section == [
+        f"{why}, nothing to tabulate",
+        "   cut short: 2 trials (not scored)",
+        "     k=0 at t = 0.099 s after 0.099 s (100 samples): driver state 'estop'",
+        "     k=0 at t = 2.049 s after 0.049 s (50 samples): the log ends in it",
+        "   driver state: enabled at t = 0.000 s, estop at t = 0.099 s, enabled at t = 1.000 s",
+    ]
+    comp = table.split("== comparison")[1].splitlines()
+    assert [r.split()[0] for r in comp[2:]] == ["ctl1.0", "ctl2.0"]  # not in the comparison
+    assert len(report.plots(tmp_path / "figs")) == 4
+    assert analyze([runs[0], cut]).table().count("== comparison") == 0  # one run left: none
+
+
+def test_logs_without_any_complete_trial_still_give_their_lists(tmp_path):
+    """No log with a complete trial: no error; the table lists what each holds, no plots.
+    One log was closed before its first measurement (metadata and a driver state only)."""
+    cut, empty = tmp_path / "cut.mcap", tmp_path / "empty.mcap"
+    _interrupted(cut)
+    with Recorder(empty, metadata={"controller": "cmc"}) as rec:
+        rec.write_driver_state(0.0, "enabled")
+    report = analyze([cut, empty])
+    assert report.runs == [] and [r.log.path for r in report.unscored] == [cut, empty]
+    assert report.incomplete[1] == (
+        empty,
+        "no complete trial (no samples recorded: the run ended before its first trial)",
+    )
+    table = report.table()
+    assert f"== ddilc  ({cut}): no complete trial (2 trials cut short" in table
+    assert f"== cmc  ({empty}): no complete trial (no samples" in table
+    assert "   driver state: enabled at t = 0.000 s" in table.split(f"({empty})")[1]
+    assert "comparison" not in table
+    assert report.plots(tmp_path / "figs") == [] and not (tmp_path / "figs").exists()
+    (only,) = analyze(cut).incomplete
+    assert only[0] == cut
+
+
+def test_a_log_that_cannot_be_read_is_still_an_error(runs, tmp_path):
+    """Missing, foreign, truncated before anything of a run, or without a run's data at all:
+    the reader's error, as before (also next to good logs)."""
+    from ltdm_control.analysis import analyze_stream
+    from ltdm_control.logread import LogStream
+
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"not an MCAP file" * 20)
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(runs[0].read_bytes()[:200])
+    bare = tmp_path / "bare.mcap"
+    Recorder(bare).close()  # no metadata, no message: nothing of a run
+    desired_lost = tmp_path / "no_desired.mcap"
+    with Recorder(desired_lost, metadata={"controller": "ddilc"}) as rec:
+        from ltdm_msgs_py import convert, topics
+
+        rec.begin_iteration(0, 0.0)
+        for i in range(10):
+            rec.write_message(topics.EE_MEASURED, i * 1e-3, convert.point_stamped_msg(i * 1e-3, np.zeros(3)))
+        rec.end_iteration(0, 0.01)
+    for path, words in [
+        (tmp_path / "missing.mcap", "no such file"),
+        (foreign, "neither an MCAP file nor a rosbag2 bag"),
+        (stub, "no messages on"),
+        (bare, "no messages on /ltdm/end_effector/measured"),
+        (desired_lost, "no messages on /ltdm/end_effector/desired"),
+    ]:
+        with pytest.raises(ControlError, match=words):
+            analyze([runs[0], path])
+    # the in-memory and stream forms still refuse a log without a complete trial
+    cut = tmp_path / "cut.mcap"
+    _interrupted(cut)
+    with pytest.raises(ControlError, match="no complete trial to analyse"):
+        analyze_stream(LogStream(cut))
+
+
+def test_a_run_shut_down_in_its_first_trial_by_the_controller_is_listed(runs, tmp_path):
+    """The controller core's own abandon path (a shutdown mid-trial 0): listed with its reason."""
+    pytest.importorskip("mujoco")
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+    from test_controller_node import short_trajectory
+    from test_cut_short_log import _Arm, _recording_core, _running
+
+    model = ArmPlant(PlantConfig())
+    core, errors = _recording_core(model, short_trajectory(model), tmp_path / "logs")
+    core.command("start")
+    _Arm(core).drive(_running(0, 100))
+    core.close()  # the node's destroy_node, as Ctrl-C
+    (path,) = core.logs
+    report = analyze([path, runs[1]])
+    assert [r.name for r in report.runs] == ["ctl2.0"] and not errors
+    assert report.incomplete == [(path, "no complete trial (k=0 cut short: shutdown)")]
+    assert "     k=0 at t = " in report.table() and "samples): shutdown" in report.table()

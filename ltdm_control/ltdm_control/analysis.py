@@ -17,13 +17,20 @@ the column when no run is DDILC).
 Trials cut short (paused, stopped, a driver fault ...) are not scored; the table lists each
 with its k, when it was cut (the stamp of its end on the log's time axis: sim time in s, or
 the UTC date and time of a wall-clock log) and why (the reason the log recorded, see
-``ltdm_control.recording``), and the driver-state changes the log holds.
+``ltdm_control.recording``), and the driver-state changes the log holds. A log without a
+complete trial (a run interrupted, e.g. by Ctrl-C, before its first trial ended, or before
+its first measurement) is no error: it has a section "no complete trial" with those lists
+(:attr:`Report.unscored`; ``[(path, why)]`` in :attr:`Report.incomplete`, for a warning per
+file), and is left out of the comparison and the plots. Only a log that cannot be read
+(missing, not a log, corrupt, truncated before anything of a run reached it) is an error.
 
 Entry point for the ``ltdm analyze`` CLI::
 
     report = analyze(["run_ddilc.mcap", "run_cmc.mcap"])
+    for path, why in report.incomplete:   # logs with nothing to tabulate (listed in the table)
+        print(f"ltdm: warning: {path}: {why}", file=sys.stderr)
     print(report.table())
-    report.plots("out/")   # -> list of PNG paths
+    report.plots("out/")   # -> list of PNG paths ([] when no log has a complete trial)
 """
 
 from __future__ import annotations
@@ -255,6 +262,9 @@ class RunAnalysis:
         metrics: per complete trial.
         cut_short: the run's trials cut short, in order.
         driver_states: the driver-state changes recorded during the run, [(stamp ns, text)].
+        no_complete_trial: "" for a run with complete trials; for a log without one (in
+            :attr:`Report.unscored`: ``metrics`` empty, ``log`` without trials, no
+            :attr:`final`) why, e.g. "no complete trial (k=0 cut short: shutdown)".
     """
 
     name: str
@@ -262,6 +272,7 @@ class RunAnalysis:
     metrics: list[IterationMetrics]
     cut_short: list[CutShort] = field(default_factory=list)
     driver_states: list[tuple[int, str]] = field(default_factory=list)
+    no_complete_trial: str = ""
 
     def column(self, attr: str) -> np.ndarray:
         """One metric over iterations, shape (K,)."""
@@ -305,7 +316,23 @@ def analyze_stream_runs(
     learning run starts at a complete trial whose k is not above the previous complete one's.
     Several: each is labelled ``"<label> (learning run j of n)"`` and keeps its own first and
     last trial. ``split=False``: the whole log as one run (:func:`analyze_stream`).
+
+    Raises:
+        ControlError: the log cannot be read, or holds no (complete) trial to analyse
+            (:func:`analyze` keeps such a log as one with nothing to tabulate instead).
     """
+    runs = _stream_runs(stream, name, include_incomplete, split)
+    if not runs[0].metrics:
+        raise ControlError(f"{stream.path}: no complete trial to analyse")
+    return runs
+
+
+def _stream_runs(
+    stream: LogStream, name: str | None, include_incomplete: bool, split: bool
+) -> list[RunAnalysis]:
+    """:func:`analyze_stream_runs` without its error: a log without a trial to analyse is
+    one :class:`RunAnalysis` with no metrics (its cut-short trials and driver states kept,
+    ``log`` without trials)."""
     # [metrics, first trial, last trial, last complete k, cut-short trials, start (ns)]
     segments: list[list] = []
     cut: list[CutShort] = []  # cut-short trials not yet given to a run
@@ -337,10 +364,12 @@ def analyze_stream_runs(
             seg[2] = tr
         if tr.complete:
             seg[3] = tr.k
-    if not segments:
-        raise ControlError(f"{stream.path}: no complete trial to analyse")
-    segments[-1][4].extend(cut)  # cut short after the last scored trial
     states = stream.driver_states
+    if not segments:
+        log = stream.as_log([])
+        label = name or log.experiment.get("controller") or log.path.stem
+        return [RunAnalysis(label, log, [], cut, list(states))]
+    segments[-1][4].extend(cut)  # cut short after the last scored trial
     runs = []
     for j, (metrics, first, last, _, cut_short, _start) in enumerate(segments):
         log = stream.as_log([first] if last is None else [first, last])
@@ -352,6 +381,51 @@ def analyze_stream_runs(
         hi = segments[j + 1][5] if j + 1 < len(segments) else np.inf
         mine = [(t, text) for t, text in states if lo <= t < hi]
         runs.append(RunAnalysis(label, log, metrics, cut_short, mine))
+    return runs
+
+
+def _why_unscored(run: RunAnalysis, no_samples: bool) -> str:
+    """Why a log has nothing to tabulate, for people (see :attr:`Report.incomplete`)."""
+    if run.cut_short:
+        n, last = len(run.cut_short), run.cut_short[-1]
+        why = last.reason or "no reason recorded"
+        if not last.ended:
+            why = "the log ends in it" + (f", {last.reason}" if last.reason else "")
+        if n == 1:
+            return f"no complete trial (k={last.k} cut short: {why})"
+        return f"no complete trial ({n} trials cut short; the last, k={last.k}: {why})"
+    if no_samples:
+        return "no complete trial (no samples recorded: the run ended before its first trial)"
+    return "no complete trial (no trial with samples)"
+
+
+def _analyze_file(path: str | os.PathLike, name: str | None) -> list[RunAnalysis]:
+    """The runs of one log; a log without a complete trial is one run without metrics whose
+    :attr:`RunAnalysis.no_complete_trial` says why. ControlError for a log that cannot be read.
+
+    A log without the end-effector topics (a run interrupted before its first measurement)
+    is read again without requiring them: when that pass finds no samples and the log is one
+    of ours (its experiment metadata, a driver state or a cut-short trial was recorded) it is
+    such a log; otherwise (a foreign or truncated file with nothing of a run, or samples
+    without the desired point) the first pass's error is raised.
+    """
+    try:
+        runs = _stream_runs(LogStream(path), name, False, True)
+        no_samples = False
+    except ControlError as exc:
+        try:
+            bare = LogStream(path, require=())
+            runs = _stream_runs(bare, name, False, True)
+        except ControlError:
+            raise exc from None
+        run = runs[0]
+        samples = bool(run.metrics) or any(c.samples for c in run.cut_short)
+        ours = bool(run.log.experiment or run.driver_states or run.cut_short)
+        if samples or not ours:
+            raise exc from None
+        no_samples = True
+    if not runs[0].metrics:
+        runs[0].no_complete_trial = _why_unscored(runs[0], no_samples)
     return runs
 
 
@@ -413,12 +487,30 @@ def _cut_short_lines(run: RunAnalysis) -> list[str]:
 
 @dataclass
 class Report:
-    """Analysis of one or more runs (what ``ltdm analyze`` prints and plots)."""
+    """Analysis of one or more logs (what ``ltdm analyze`` prints and plots).
+
+    Attributes:
+        runs: the runs with complete trials, in the order of the logs (a log spanning a
+            learning reset gives one per learning run): what the tables and plots show.
+        unscored: the logs without a complete trial (a run interrupted before its first
+            trial ended), in order, each a :class:`RunAnalysis` without metrics whose
+            ``no_complete_trial`` says why: the table lists their cut-short trials and
+            driver-state changes, the plots leave them out.
+    """
 
     runs: list[RunAnalysis] = field(default_factory=list)
+    unscored: list[RunAnalysis] = field(default_factory=list)
+
+    @property
+    def incomplete(self) -> list[tuple[Path, str]]:
+        """The logs with no complete trial, ``[(path, why)]`` in order, ``why`` a short text
+        that starts "no complete trial" (e.g. "no complete trial (k=0 cut short: shutdown)").
+        For a warning per file: ``print(f"ltdm: warning: {path}: {why}", file=sys.stderr)``."""
+        return [(r.log.path, r.no_complete_trial) for r in self.unscored]
 
     def table(self) -> str:
-        """Convergence table per run plus, for several runs, a comparison of the last trials
+        """Convergence table per run; a section per log without a complete trial (its cut-short
+        trials and driver-state changes); for several runs, a comparison of the last trials
         (errors in mm, % of the arm's length, MSE in mm^2, "vs DDILC" in %: see the module)."""
         lines = []
         for run in self.runs:
@@ -439,6 +531,13 @@ class Report:
             if len(run.metrics) > 1:
                 lines.append(_trend(run.metrics))
             lines.extend(_cut_short_lines(run))
+            lines.append("")
+        for run in self.unscored:
+            lines.append(
+                f"== {run.name}  ({run.log.path}{', truncated' if run.log.truncated else ''}): "
+                f"{run.no_complete_trial}, nothing to tabulate"
+            )
+            lines.extend(_cut_short_lines(run) or ["   no trial cut short, no driver state recorded"])
             lines.append("")
         if len(self.runs) > 1:
             w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end
@@ -471,10 +570,14 @@ class Report:
         return next((r for r in self.runs if r.log.experiment.get("controller") == "ddilc"), None)
 
     def plots(self, outdir: str | os.PathLike) -> list[Path]:
-        """Write the paper-style PNG figures (see :mod:`ltdm_control.plots`); return their paths."""
+        """Write the paper-style PNG figures (see :mod:`ltdm_control.plots`) of :attr:`runs`;
+        return their paths. The logs without a complete trial (:attr:`unscored`) are left
+        out, never an error: with none of them scored, nothing is drawn (``[]``)."""
         from . import plots
 
-        return plots.write_all(self, Path(outdir))
+        if not self.runs:
+            return []
+        return plots.write_all(Report(self.runs), Path(outdir))
 
 
 def analyze(
@@ -482,8 +585,14 @@ def analyze(
 ) -> Report:
     """Read and analyse logs (MCAP files, rosbag2 bags), each streamed one trial at a time.
 
+    A log that holds no complete trial (a run interrupted before its first trial ended, or
+    before its first measurement) is no error: it is in :attr:`Report.unscored` and
+    :attr:`Report.incomplete`, and the table lists its cut-short trials and driver states.
+    That holds also when no log has a complete trial.
+
     Raises:
-        ControlError: an unreadable log, or one without a complete trial.
+        ControlError: a log that cannot be read at all (missing, not a log, truncated before
+            anything of a run reached it, corrupt).
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -492,8 +601,9 @@ def analyze(
         raise ControlError("analyze: no logs given")
     if names is not None and len(names) != len(paths):
         raise ControlError("analyze: one name per log")
-    runs = []
+    runs, unscored = [], []
     for i, p in enumerate(paths):  # a bag spanning a learning reset: one run per learning run
-        runs.extend(analyze_stream_runs(LogStream(p), names[i] if names else None))
+        for run in _analyze_file(p, names[i] if names else None):
+            (runs if run.metrics else unscored).append(run)
     _unique_labels(runs, given=names is not None)
-    return Report(runs)
+    return Report(runs, unscored)
