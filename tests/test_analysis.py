@@ -223,11 +223,15 @@ def test_comparison_has_mse_and_the_margin_of_ddilc(tmp_path):
     for run in report.runs:
         m = run.final
         assert rows[run.name][6] == f"{m.mse_mm2:.3f}"
-    assert rows["ddilc"][7] == "ref"
+    assert len(rows["ddilc"]) == 7  # DDILC is not compared with itself: its cell is empty
     # the errors scale with 2.0 and 4.0 against 1.0: DDILC 50 % and 75 % below
     assert rows["cmc"][7] == f"{100 * (1 - ref.mean_mm / report.runs[0].final.mean_mm):.1f}" == "50.0"
     assert rows["pid"][7] == "75.0"
-    assert "vs DDILC: 100 (1 - mean of ddilc / mean of the run)" in comp[-1]
+    notes = comp[5:]
+    assert (
+        "   vs DDILC: 100 (1 - mean of ddilc / mean of the run), of the last iterations;"
+        f" the DDILC reference is ddilc ({b})"
+    ) in notes
     # without a DDILC run: no reference, the column says so
     comp = analyze([a, c]).table().split("== comparison")[1].splitlines()
     assert [r.split()[-1] for r in comp[2:]] == ["-", "-"]
@@ -290,6 +294,74 @@ def test_metrics_are_the_nan_functions_bit_for_bit(case):
     assert m.muscle_max_mm.view(np.uint64).tolist() == m_max.view(np.uint64).tolist()
     assert np.array(m.muscle_mse_mm2).view(np.uint64) == np.array(m_mse).view(np.uint64)
     assert m.samples == int(np.isfinite(ee_error_mm(ee, ee_d)).sum())
+
+
+def _traj(**values):
+    """A log's control_params (as `ltdm run` and the controller node write them) of a sine path."""
+    import json
+
+    return json.dumps({"trajectory.kind": "sine", "trajectory.duration": 0.4, "ddilc.kp": 150.0, **values})
+
+
+def test_ddilc_runs_are_never_compared_with_ddilc(tmp_path):
+    """Two DDILC runs gave "-2417.5" against whichever came first: now their cells are empty,
+    and a note says the column compares the other controllers with DDILC."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    _write(a, 0.05, iters=2, controller="ddilc")
+    _write(b, 2.0, iters=2, controller="ddilc")
+    report = analyze([a, b])
+    assert [r.name for r in report.runs] == ["a", "b"]
+    assert report.ddilc_reference() is None and report.ddilc_references() == []
+    assert all(report.ddilc_reference(r) is None for r in report.runs)
+    comp = report.table().split("== comparison")[1].splitlines()
+    assert [len(r.split()) for r in comp[2:4]] == [7, 7]  # no value in the vs DDILC column
+    assert len({len(r) for r in comp[1:4]}) == 1  # still aligned
+    assert comp[4:] == [
+        "   vs DDILC: empty, every run is DDILC (it compares the other controllers with DDILC)"
+    ]
+
+
+def test_with_several_ddilc_logs_the_reference_is_named_and_of_the_same_trajectory(tmp_path):
+    """DDILC at two loads and at another trajectory, CMC on the first DDILC's path and on the
+    other: each CMC run against the first DDILC run of its trajectory, the files named."""
+    paths = {n: tmp_path / f"{n}.mcap" for n in ("d0", "d1", "dfig8", "cmc", "cmc_fig8", "pid")}
+    meta = {
+        "d0": ("ddilc", 1.0, _traj()),
+        "d1": ("ddilc", 0.5, _traj()),
+        "dfig8": ("ddilc", 0.25, _traj(**{"trajectory.kind": "file"})),
+        "cmc": ("cmc", 2.0, _traj(**{"ddilc.kp": 1.0})),  # other gains: the same trajectory
+        "cmc_fig8": ("cmc", 1.0, _traj(**{"trajectory.kind": "file"})),
+        "pid": ("pid", 4.0, _traj(**{"trajectory.duration": 0.5})),  # no DDILC run of this one
+    }
+    for n, (ctl, scale, params) in meta.items():
+        _write(paths[n], scale, iters=1, controller=ctl, control_params=params)
+    report = analyze(list(paths.values()))
+    runs = dict(zip(paths, report.runs, strict=True))
+    assert report.ddilc_reference(runs["cmc"]) is runs["d0"]
+    assert report.ddilc_reference(runs["cmc_fig8"]) is runs["dfig8"]
+    assert report.ddilc_reference(runs["pid"]) is None and report.ddilc_reference(runs["d1"]) is None
+    assert report.ddilc_references() == [runs["d0"], runs["dfig8"]]
+    comp = report.table().split("== comparison")[1].splitlines()
+    rows = {r.split()[0]: r for r in comp[2:8]}
+    assert [rows[n].split()[7:] for n in ("d0", "d1", "dfig8")] == [[], [], []]
+    assert rows["cmc"].split()[7:] == ["50.0", "[1]"]  # 1 - 1.0 / 2.0
+    assert rows["cmc_fig8"].split()[7:] == ["75.0", "[2]"]  # 1 - 0.25 / 1.0
+    assert rows["pid"].split()[7:] == ["-"]
+    assert len({len(r) for r in comp[1:8]}) == 1
+    notes = comp[8:]
+    assert f"     [1] d0 ({paths['d0']})" in notes and f"     [2] dfig8 ({paths['dfig8']})" in notes
+    assert "   vs DDILC: no DDILC run of the same trajectory for pid" in notes
+    assert "   vs DDILC: empty for the DDILC runs (it compares the other controllers with DDILC)" in notes
+    assert not any("not recorded" in n for n in notes)
+    # one reference among several DDILC logs: the note names its file
+    report = analyze([paths["d1"], paths["d0"], paths["cmc"]])
+    assert report.ddilc_reference() is report.runs[0]
+    comp = report.table().split("== comparison")[1].splitlines()
+    assert comp[4].split()[7:] == ["75.0"]  # against d1, the first: 1 - 0.5 / 2.0
+    assert comp[5] == (
+        "   vs DDILC: 100 (1 - mean of d1 / mean of the run), of the last iterations;"
+        f" the DDILC reference is d1 ({paths['d1']})"
+    )
 
 
 def _steps(rec, t0, n, offset_mm=1.0):

@@ -8,11 +8,18 @@ every statistic, and counted.
 
 The comparison of several runs (their last complete iterations) adds, as the paper's
 comparisons do (section 5.1-2 and 5.2-2), the MSE (mm^2) and "vs DDILC": DDILC's
-improvement over each run, ``100 * (1 - mean_DDILC / mean_run)`` (%) of the two runs' last
-iterations' mean errors (the paper's "56.1 %" over CMC: 1 - 1.8 mm / 4.1 mm), positive
-where DDILC's error is the smaller; see :func:`improvement_pct`. The DDILC reference is
-the first run whose log names ``ddilc`` as its controller (``ref`` in its row; ``-`` in
-the column when no run is DDILC).
+improvement over each other controller, ``100 * (1 - mean_DDILC / mean_run)`` (%) of the two
+runs' last iterations' mean errors (the paper's "56.1 %" over CMC: 1 - 1.8 mm / 4.1 mm),
+positive where DDILC's error is the smaller; see :func:`improvement_pct`. It compares a
+controller with DDILC on the same path, never DDILC with DDILC: the cell of a run whose log
+names ``ddilc`` as its controller is empty (two DDILC runs, say of two loads or gains, are
+compared by their mean errors, not by this margin). A non-DDILC run is compared with the
+first DDILC run (in the order of the logs) of its trajectory: the ``trajectory.*`` values
+of the logs' ``control_params``; a log that does not record them (a bag) is taken to be of
+the same trajectory as any, and a note says so. The notes under the comparison name the
+reference's file (with runs against several references, one per trajectory, the cells are
+tagged ``[j]`` and the notes list them); ``-`` where there is no DDILC run of the run's
+trajectory (or no finite error), see :meth:`Report.ddilc_reference`.
 
 Trials cut short (paused, stopped, a driver fault ...) are not scored; the table lists each
 with its k, when it was cut (the stamp of its end on the log's time axis: sim time in s, or
@@ -35,6 +42,7 @@ Entry point for the ``ltdm analyze`` CLI::
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -485,6 +493,33 @@ def _cut_short_lines(run: RunAnalysis) -> list[str]:
     return lines
 
 
+def _is_ddilc(run: RunAnalysis) -> bool:
+    return run.log.experiment.get("controller") == "ddilc"
+
+
+def _trajectory(run: RunAnalysis) -> str | None:
+    """The ``trajectory.*`` parameters the run's log ends with (its ``ltdm_experiment``
+    record's ``control_params``, or the last ``ltdm_parameters_changed`` record's), as one
+    string to compare; None when the log does not record them (bags, hand-made logs)."""
+    recs = [
+        *run.log.metadata.get("ltdm_experiment", ()),
+        *run.log.metadata.get("ltdm_parameters_changed", ()),
+    ]
+    for rec in reversed(recs):
+        raw = rec.get("control_params")
+        if not raw:
+            continue
+        try:
+            values = json.loads(raw)
+        except ValueError:
+            return None
+        if not isinstance(values, dict):
+            return None
+        traj = {k: v for k, v in values.items() if k.startswith("trajectory.")}
+        return json.dumps(traj, sort_keys=True) if traj else None
+    return None
+
+
 @dataclass
 class Report:
     """Analysis of one or more logs (what ``ltdm analyze`` prints and plots).
@@ -540,34 +575,101 @@ class Report:
             lines.extend(_cut_short_lines(run) or ["   no trial cut short, no driver state recorded"])
             lines.append("")
         if len(self.runs) > 1:
-            w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end
-            ref = self.ddilc_reference()
-            lines.append("== comparison (last complete iteration)")
-            lines.append(
-                f"{'run':<{w}} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}"
-                f" {'MSE mm2':>10} {'vs DDILC %':>10}"
-            )
-            for run in self.runs:
-                m = run.final
-                if run is ref:
-                    vs = "ref"
-                else:
-                    v = improvement_pct(ref.final.mean_mm, m.mean_mm) if ref is not None else float("nan")
-                    vs = f"{v:.1f}" if np.isfinite(v) else "-"
-                lines.append(
-                    f"{run.name:<{w}} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
-                    f" {m.mean_pct:>8.3f} {m.mse_mm2:>10.3f} {vs:>10}"
-                )
-            if ref is not None:
-                lines.append(
-                    f"   vs DDILC: 100 (1 - mean of {ref.name} / mean of the run), of the last iterations"
-                )
+            lines.extend(self._comparison())
         return "\n".join(lines).rstrip() + "\n"
 
-    def ddilc_reference(self) -> RunAnalysis | None:
-        """The run the comparison's "vs DDILC" column is against: the first whose log names
-        ``ddilc`` as its controller (None without one)."""
-        return next((r for r in self.runs if r.log.experiment.get("controller") == "ddilc"), None)
+    def _comparison(self) -> list[str]:
+        """The comparison of the runs' last complete trials, with its "vs DDILC" notes."""
+        refs = [self.ddilc_reference(run) for run in self.runs]
+        used = self.ddilc_references()
+        cells, unmatched, no_value = [], [], []
+        for run, ref in zip(self.runs, refs, strict=True):
+            if _is_ddilc(run):
+                cells.append("")
+                continue
+            v = improvement_pct(ref.final.mean_mm, run.final.mean_mm) if ref is not None else float("nan")
+            if not np.isfinite(v):
+                cells.append("-")
+                (unmatched if ref is None else no_value).append(run.name)
+                continue
+            tag = next(i for i, u in enumerate(used) if u is ref) + 1
+            cells.append(f"{v:.1f}" + (f" [{tag}]" if len(used) > 1 else ""))
+        w = max(len("run"), *(len(run.name) for run in self.runs))  # whole names: they differ at the end
+        wv = max(len("vs DDILC %"), *(len(c) for c in cells))
+        lines = ["== comparison (last complete iteration)"]
+        lines.append(
+            f"{'run':<{w}} {'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8}"
+            f" {'MSE mm2':>10} {'vs DDILC %':>{wv}}"
+        )
+        for run, vs in zip(self.runs, cells, strict=True):
+            m = run.final
+            lines.append(
+                f"{run.name:<{w}} {m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f}"
+                f" {m.mean_pct:>8.3f} {m.mse_mm2:>10.3f} {vs:>{wv}}"
+            )
+        n_ddilc = sum(_is_ddilc(run) for run in self.runs)
+        if len(used) == 1:
+            (ref,) = used
+            lines.append(
+                f"   vs DDILC: 100 (1 - mean of {ref.name} / mean of the run), of the last iterations;"
+                f" the DDILC reference is {ref.name} ({ref.log.path})"
+            )
+        elif used:
+            lines.append(
+                "   vs DDILC: 100 (1 - mean of DDILC [j] / mean of the run), of the last iterations,"
+                " against the DDILC run [j] of the run's trajectory:"
+            )
+            lines.extend(f"     [{j}] {ref.name} ({ref.log.path})" for j, ref in enumerate(used, 1))
+        unknown = [
+            run.name
+            for run, ref in zip(self.runs, refs, strict=True)
+            if ref is not None and (_trajectory(run) is None or _trajectory(ref) is None)
+        ]
+        if unknown:
+            lines.append(
+                f"   vs DDILC: the trajectory is not recorded for {', '.join(unknown)} or its"
+                " reference: taken to be the same"
+            )
+        if n_ddilc == len(self.runs):
+            lines.append(
+                "   vs DDILC: empty, every run is DDILC (it compares the other controllers with DDILC)"
+            )
+        elif n_ddilc:
+            lines.append(
+                "   vs DDILC: empty for the DDILC runs (it compares the other controllers with DDILC)"
+            )
+            if unmatched:
+                lines.append(f"   vs DDILC: no DDILC run of the same trajectory for {', '.join(unmatched)}")
+        if no_value:
+            lines.append(f"   vs DDILC: no finite mean error to compare for {', '.join(no_value)}")
+        return lines
+
+    def ddilc_reference(self, run: RunAnalysis | None = None) -> RunAnalysis | None:
+        """The DDILC run the comparison's "vs DDILC" cell of ``run`` is against: the first run
+        whose log names ``ddilc`` as its controller and whose trajectory (``trajectory.*``
+        parameters) is ``run``'s, else the first DDILC run whose trajectory cannot be told
+        (either log does not record it); None for a DDILC run (never compared with DDILC) or
+        when there is no such run. Without ``run``: the first of :meth:`ddilc_references`."""
+        if run is None:
+            used = self.ddilc_references()
+            return used[0] if used else None
+        if _is_ddilc(run):
+            return None
+        ddilc = [r for r in self.runs if _is_ddilc(r)]
+        mine = _trajectory(run)
+        same = [r for r in ddilc if mine is not None and _trajectory(r) == mine]
+        unknown = [r for r in ddilc if mine is None or _trajectory(r) is None]
+        return (same or unknown or [None])[0]
+
+    def ddilc_references(self) -> list[RunAnalysis]:
+        """The DDILC runs the "vs DDILC" column is against (one per trajectory), in order."""
+        used: list[RunAnalysis] = []
+        for run in self.runs:
+            ref = self.ddilc_reference(run)
+            if ref is not None and all(ref is not u for u in used):
+                used.append(ref)
+        pos = {id(r): i for i, r in enumerate(self.runs)}
+        return sorted(used, key=lambda r: pos[id(r)])
 
     def plots(self, outdir: str | os.PathLike) -> list[Path]:
         """Write the paper-style PNG figures (see :mod:`ltdm_control.plots`) of :attr:`runs`;
