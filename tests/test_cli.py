@@ -116,8 +116,10 @@ def test_set_takes_the_words_with_an_equals_sign_and_leaves_the_rest():
     [
         (["run", "--set", "experiment.iterations=0"], "experiment.iterations"),
         (["run", "--set", "trajectory.amplitude=9"], "trajectory.amplitude"),
-        (["run", "--set", "sim.payload=-1"], "payload"),
+        (["run", "--set", "sim.payload=-1"], "bad parameter: sim.payload: -1.0 is below the minimum"),
         (["run", "--set", "nonsense.key=1"], "unknown parameter"),
+        (["run", "--set", "trajectory.duraton=5"], "unknown parameter 'trajectory.duraton' (did you mean "),
+        (["run", "--set", "payload=1"], "(did you mean sim.payload?)"),
         (["run", "--config", "/nonexistent/x.yaml"], "cannot read config"),
         (["analyze", "/nonexistent/log.mcap"], "log.mcap"),
     ],

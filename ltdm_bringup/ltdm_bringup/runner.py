@@ -14,6 +14,7 @@ All three are validated before anything runs.
 
 from __future__ import annotations
 
+import difflib
 import functools
 import json
 import os
@@ -132,8 +133,17 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     from ltdm_control.build import CONTROL_PARAMS
     from ltdm_sim.sim_node import SIM_PARAMS
 
+    known = (
+        [p.name for p in CONTROL_PARAMS]
+        + [f"sim.{p.name}" for p in SIM_PARAMS]
+        + [p.name for p in RECORD_PARAMS]
+    )
     control, sim, record = {}, {}, {}
     for key, value in values.items():
+        if key not in known:
+            near = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {near[0]}?)" if near else " (`ltdm params` lists them)"
+            raise BringupError(f"bad parameter: unknown parameter {key!r}{hint}")
         if key.startswith("sim."):
             sim[key[4:]] = value
         elif key.startswith("record."):
@@ -143,11 +153,23 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     try:
         return RunConfig(
             CONTROL_PARAMS.validate(control),
-            SIM_PARAMS.validate(sim),
+            _validate_sim(SIM_PARAMS, sim),
             RECORD_PARAMS.validate(record),
         )
     except ParameterError as exc:
         raise BringupError(f"bad parameter: {exc}") from None
+
+
+def _validate_sim(spec, sim: dict[str, Any]) -> dict[str, Any]:
+    """``spec.validate(sim)``, its errors naming the parameters as the experiment does (``sim.*``)."""
+    try:
+        return spec.validate(sim)
+    except ParameterError as exc:
+        text = str(exc)
+        for name in sim:
+            if text.startswith(f"{name}:"):
+                raise ParameterError(f"sim.{text}") from None
+        raise
 
 
 @dataclass
