@@ -41,6 +41,23 @@ def test_run_records_every_iteration_and_the_error_falls(run_log, capsys):
     assert "mean error" in out and "error_iterations.png" in out
 
 
+def test_analyze_warns_of_a_log_without_a_complete_trial_and_analyses_the_rest(run_log, tmp_path, capsys):
+    """`ltdm analyze logs/*.mcap` with one log from a run interrupted before its first trial
+    ended: a warning line for it, the table for the others, status 0."""
+    from test_analysis import _interrupted
+
+    cut = tmp_path / "cut.mcap"
+    _interrupted(cut)
+    assert main(["analyze", str(run_log), str(cut)]) == 0
+    captured = capsys.readouterr()
+    assert (
+        captured.err.strip()
+        == f"ltdm: warning: {cut}: no complete trial (2 trials cut short; the last, "
+        + ("k=0: the log ends in it)")
+    )
+    assert "mean error" in captured.out and "no complete trial" in captured.out
+
+
 def test_step_by_step_records_the_same_run(run_log, tmp_path):
     """`ltdm run --step-by-step` (no compiled segments) records the same numbers, bit for bit."""
     from ltdm_control.logread import read_log

@@ -148,6 +148,8 @@ def cmd_analyze(args) -> int:
     from ltdm_control.analysis import analyze
 
     report = analyze([Path(p) for p in args.files])
+    for path, why in report.incomplete:  # listed in the table, nothing scored: a warning, not an error
+        print(f"ltdm: warning: {path}: {why}", file=sys.stderr)
     print(report.table())
     if args.plots:
         for p in report.plots(Path(args.plots)):
