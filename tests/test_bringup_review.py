@@ -412,6 +412,38 @@ def _declared(pkg_dir):
     return xml, pip
 
 
+def test_requirements_ros_holds_what_rosdep_does_not_and_the_docs_install_it():
+    """On a ROS installation rosdep gives the ROS packages and the python3-* keys; the rest
+    comes from requirements-ros.txt (which the dev environment includes, so it is one list).
+    docs/ros.md once said requirements-dev.txt, whose ROS wheels would shadow the installation."""
+    import importlib.metadata
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def names(path):
+        lines = (ln.split("#")[0].strip() for ln in path.read_text().splitlines())
+        return {re.split(r"[<>=!~ \[]", ln)[0].lower() for ln in lines if ln and not ln.startswith("-")}
+
+    ros_req = names(root / "requirements-ros.txt")
+    pip_only = {dist for dist, key in PYTHON_DEPS.values() if key is None}
+    pulled = {r.split(";")[0].split("<")[0].split(">")[0].split("=")[0].strip().lower()
+              for d in ros_req for r in importlib.metadata.requires(d) or ()}  # fmt: skip
+    assert pip_only <= ros_req | pulled, pip_only - ros_req - pulled
+    # rosdep's keys are left to rosdep, but numba: python3-numba is missing or too old on some
+    # platforms (the README's pip line always had it)
+    assert not ros_req & {dist for dist, key in PYTHON_DEPS.values() if key is not None} - {"numba"}
+    assert not any(n.startswith("ros-") for n in ros_req)
+    assert "-r requirements-ros.txt" in (root / "requirements-dev.txt").read_text()
+    assert not names(root / "requirements-dev.txt") & ros_req  # listed once
+    for doc in ("README.md", "docs/ros.md"):
+        text = (root / doc).read_text()
+        assert (
+            "requirements-ros.txt" in text and "pip install -r src/ltdm/requirements-dev.txt" not in text
+        ), doc
+
+
 def test_every_import_of_a_package_is_declared_in_its_package_xml_and_setup_py():
     """ltdm_control imported ltdm_sim and mujoco, ltdm_sim std_srvs, ltdm_bringup yaml, numpy
     and (its launch files) launch, launch_ros, ament_index_python, undeclared; ltdm_driver
