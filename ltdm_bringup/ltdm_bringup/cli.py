@@ -295,7 +295,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("sweep", help="the paper's studies, one command each")
+    p = sub.add_parser(
+        "sweep",
+        help="the paper's studies, one command each",
+        description="compare: DDILC and P-type ILC for the iterations, CMC and the nonlinear PID for one "
+        "trial each, on one path; load: closed-loop DDILC under 0, 5, ..., 30 %% of the 2.5 kg rated load; "
+        "replay: DDILC unloaded, then open-loop replays of its iteration k under those loads. One log per "
+        "condition in --out-dir/<study>/, the table printed and written to --out-dir/<study>.md. With N "
+        "iterations (--iterations; run.yaml: 10) of 60 s trials: compare 2N+2 trials, load 7N, replay N+7; "
+        "each about 50 MB of log and 2 s on 2 cores. Shorter: --iterations 5 --set trajectory.duration=10.",
+    )
     common(p)
     p.add_argument("study", choices=("compare", "load", "replay"))
     p.add_argument("--iterations", type=int)

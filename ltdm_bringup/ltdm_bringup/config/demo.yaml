@@ -1,4 +1,4 @@
-# The README's main job: a short real experiment (about 20 s here once .venv exists).
+# The README's main job: a short real experiment (8-17 s on 2 cores once .venv exists).
 # A shortened sine trial (the whole path, traversed in 20 s) and eight DDILC iterations.
 experiment:
   controller: ddilc
