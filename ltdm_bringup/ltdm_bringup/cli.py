@@ -299,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep",
         help="the paper's studies, one command each",
         description="compare: DDILC and P-type ILC for the iterations, CMC and the nonlinear PID for one "
-        "trial each, on one path; load: closed-loop DDILC under 0, 5, ..., 30 %% of the 2.5 kg rated load; "
+        "trial each, on one path; load: closed-loop DDILC under 0, 5, ..., 30 % of the 2.5 kg rated load; "
         "replay: DDILC unloaded, then open-loop replays of its iteration k under those loads. One log per "
         "condition in --out-dir/<study>/, the table printed and written to --out-dir/<study>.md. With N "
         "iterations (--iterations; run.yaml: 10) of 60 s trials: compare 2N+2 trials, load 7N, replay N+7; "
