@@ -8,6 +8,7 @@ import io
 import threading
 
 import pytest
+from conftest import wait_for
 
 from ltdm_bringup import cli, command, up
 
@@ -64,7 +65,7 @@ def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_cont
         status, text = run("send", "iterations 40")
         assert status == 0 and "sent 'iterations 40'" in text, text
         deadline = 60
-        assert _wait(lambda: comp.controller.core.values["experiment.iterations"] == 40, deadline)
+        assert wait_for(lambda: comp.controller.core.values["experiment.iterations"] == 40, deadline)
         status, text = run("pause")
         assert status == 0 and comp.phase == "paused", (text, comp.phase)
         status, text = run("estop")
@@ -78,19 +79,8 @@ def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_cont
         status, text = run("status")
         assert status == 0 and "experiment: paused " in text and "driver: enabled" in text, text
         status, text = run("stop")
-        assert status == 0 and _wait(lambda: comp.phase == "stopped", deadline), (text, comp.phase)
+        assert status == 0 and wait_for(lambda: comp.phase == "stopped", deadline), (text, comp.phase)
     finally:
         stop.set()
         spinner.join(60)
         comp.destroy()
-
-
-def _wait(pred, timeout):
-    import time
-
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
