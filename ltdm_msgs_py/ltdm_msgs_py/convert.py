@@ -625,6 +625,7 @@ class ClockWriter:
 
 #: A builtin_interfaces/Time in CDR: int32 sec, uint32 nanosec.
 _STAMP = struct.Struct("<iI")
+_F8 = np.dtype(np.float64)
 
 
 class _CdrBuilder:
@@ -897,6 +898,8 @@ class CdrWriter:
         self._whats = tuple(whats)
         self._stamp_offset = layout.stamp_offset
         self.finite = bool(finite)
+        # fill's per-block loop: (view, its shape, the block's name for the errors)
+        self._blocks = tuple((v, v.shape, w) for v, w in zip(self._views, self._whats, strict=True))
 
     @classmethod
     def joint_state(
@@ -943,23 +946,37 @@ class CdrWriter:
         Every fill writes the stamp and every block, so a rejected fill (ConversionError)
         leaves nothing behind that a later fill would publish.
         """
-        stamped = self._stamp_offset is not None
-        if stamped and not args:
-            raise ConversionError(f"CdrWriter({self.layout.typename}): a stamp first")
-        blocks = args[1:] if stamped else args
-        views = self._views
-        if len(blocks) != len(views):
+        offset = self._stamp_offset
+        if offset is not None:
+            if not args:
+                raise ConversionError(f"CdrWriter({self.layout.typename}): a stamp first")
+            blocks = args[1:]
+        else:
+            blocks = args
+        spec = self._blocks
+        if len(blocks) != len(spec):
             raise ConversionError(
-                f"CdrWriter({self.layout.typename}): expected {len(views)} arrays, got {len(blocks)}"
+                f"CdrWriter({self.layout.typename}): expected {len(spec)} arrays, got {len(blocks)}"
             )
         finite = self.finite
-        for view, vals, what in zip(views, blocks, self._whats):  # noqa: B905 - lengths checked
-            _put(view, vals, what, finite)
-        if stamped:
+        for (view, shape, what), vals in zip(spec, blocks):  # noqa: B905 - lengths checked
+            # Per-period hot path: a float64 array of the block's shape (finite if it must be:
+            # x.x is finite exactly when every x is) is copied in as _put would; anything else
+            # (a list, another dtype or size, a value to reject) goes through _put's checks.
+            if (
+                type(vals) is np.ndarray
+                and vals.dtype is _F8
+                and vals.shape == shape
+                and (not finite or math.isfinite(vals.dot(vals)))
+            ):
+                view[:] = vals
+            else:
+                _put(view, vals, what, finite)
+        if offset is not None:
             sec, nsec = divmod(int(args[0]), _NS)
             if not -(2**31) <= sec < 2**31:
                 raise ConversionError(f"time {args[0]} ns does not fit builtin_interfaces/Time")
-            _STAMP.pack_into(self._buf, self._stamp_offset, sec, nsec)
+            _STAMP.pack_into(self._buf, offset, sec, nsec)
         return bytes(self._buf)
 
 
