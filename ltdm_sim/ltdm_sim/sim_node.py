@@ -359,7 +359,7 @@ class SimCore:
         except SimError as exc:
             raise ParameterError(f"initial_posture: {exc}") from None
 
-    def check(self, tension, local=None) -> np.ndarray | None:
+    def check(self, tension, local=None, *, local_checked: bool = False) -> np.ndarray | None:
         """Validated command (15,) N, or None (counted as rejected, reason in ``last_error``).
 
         The driver's rule (``ltdm_msgs_py.command.tension_problem``, as
@@ -367,9 +367,11 @@ class SimCore:
         [arm.MIN_TENSION, arm.MAX_TENSION], else the whole command is refused and the previous
         one held (lock-step: not answered; realtime: the latest valid command stays), never
         clipped into range. ``local``: the command's ``ltdm_msgs_py.command.LocalTerm`` or None.
+        ``local_checked``: ``local`` is known to pass ``command.local_term_problem`` (it came from
+        ``convert.RawDecoder.command``, which refuses any other): not checked a second time.
         """
         why = command.tension_problem(tension)
-        if why is None and local is not None:
+        if why is None and local is not None and not local_checked:
             why = command.local_term_problem(*local)
             if why:
                 why = f"tension command: {why}"
@@ -418,22 +420,24 @@ class SimCore:
         self.measurement = dataclasses.replace(self.measurement, t=self.plant.time)
         return self.measurement
 
-    def on_command(self, tension, local=None) -> Measurement | None:
+    def on_command(self, tension, local=None, *, local_checked: bool = False) -> Measurement | None:
         """Lock-step: advance one period with ``tension`` (and its local term); None if invalid.
 
         In every state a valid command is counted and answered; in FAULT (or after a divergence
         in ESTOP) with the held last finite state, one period later (:meth:`_hold`).
+        ``local_checked``: as :meth:`check`'s.
         """
-        t = self.check(tension, local)
+        t = self.check(tension, local, local_checked=local_checked)
         if t is None:
             return None
         self.commands += 1
         self.rejecting = False
         return self._step(t, local)
 
-    def latch(self, tension, now: float, local=None) -> bool:
-        """Realtime: remember ``tension`` (and its local term) as the latest command at ``now`` (s, wall)."""
-        t = self.check(tension, local)
+    def latch(self, tension, now: float, local=None, *, local_checked: bool = False) -> bool:
+        """Realtime: remember ``tension`` (and its local term) as the latest command at ``now`` (s, wall)
+        (``local_checked``: as :meth:`check`'s)."""
+        t = self.check(tension, local, local_checked=local_checked)
         if t is None:
             return False
         self.commands += 1
@@ -701,6 +705,8 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
 
         def _on_command(self, data: bytes) -> None:
             try:
+                # a local term decoded is a valid one (the decoder refuses any other): the core
+                # does not check it again (~10 us of the period)
                 tension, local = self._in_command.decode(data)
             except Exception as exc:  # a malformed message must not kill the sim
                 self.core.note_rejected(str(exc))
@@ -713,13 +719,13 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self.destroy_timer(self._startup)
                     self._startup = None
                 before = self.core.state, self.core.diverged
-                m = self.core.on_command(tension, local)
+                m = self.core.on_command(tension, local, local_checked=True)
                 if m is not None:
                     self._said_divergence(*before)
                     self._publish(m)
                     self._publish_applied()
                     return
-            elif self.core.latch(tension, time.monotonic(), local):
+            elif self.core.latch(tension, time.monotonic(), local, local_checked=True):
                 return
             self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
 
