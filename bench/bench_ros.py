@@ -399,8 +399,8 @@ def lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
 
     from ltdm_bringup import up
 
-    # sim time needed: warm-up + window at the expected rate, with a margin (the trial must not end)
-    duration = max(20.0, 5000 * (seconds + 1.5) / 1000)
+    # sim time needed: warm-up + window at up to 12,000 periods/s (one process reaches ~6,500 /s)
+    duration = max(20.0, 12000 * (seconds + 1.5) / 1000)
     params = _sim_params(log_dir, duration, sets)
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
