@@ -83,7 +83,7 @@ def test_a_bad_local_term_is_refused_with_the_drivers_wording():
 def test_tension_applied_is_what_the_plant_stepped_with_after_its_clip(monkeypatch):
     """Whatever gets past the check (here: a check switched off), the topic says what acted."""
     core = SimCore(SIM_PARAMS.validate({}))
-    monkeypatch.setattr(core, "check", lambda t, local=None: np.asarray(t, dtype=float))
+    monkeypatch.setattr(core, "check", lambda t, local=None, **_: np.asarray(t, dtype=float))
     core.on_command(np.full(15, 1000.0))
     np.testing.assert_array_equal(core.applied, HI)
     np.testing.assert_array_equal(core.applied, core.plant.commanded_tension)
