@@ -303,3 +303,35 @@ def test_the_controller_core_on_a_drivers_state_stamps_by_the_hubs_clock():
     assert core.steps == 7
     with pytest.raises(ControlError, match="ee_source"):
         ControllerCore(ALL_NODE_PARAMS.validate({"direct_driver": True}), model=model, trajectory=traj)
+
+
+def test_the_per_period_check_of_a_local_term_agrees_with_the_full_one():
+    """local_term_problem's one-pass check of three float64 (15,) arrays accepts exactly what
+    its element-by-element check accepts (lists take the latter), at the edges too: a valid
+    term with 0 to 3 values replaced by edge values (bounds, the next float past them, -0.0,
+    the smallest positive float, NaN, inf)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    tiny = np.nextafter(0.0, 1.0)
+    edges = [
+        0.0, -0.0, tiny, -tiny, 1e-3, 5.0, np.nextafter(5.0, 6.0), 1e6, np.nextafter(1e6, 2e6),
+        2.0, np.nextafter(2.0, 0.0), 200.0, np.nextafter(200.0, 201.0), 400.0, 600.0, 600.5,
+        np.nan, np.inf, -np.inf, -1.0,
+    ]  # fmt: skip
+    base = np.concatenate((np.full(15, 100.0), np.full(15, 0.2), np.asarray(arm.MIN_TENSION) + 1.0))
+    change = st.tuples(st.integers(0, 44), st.sampled_from(edges) | st.floats(-10.0, 2e6))
+
+    @settings(max_examples=500, deadline=None)
+    @given(st.lists(change, max_size=3))
+    def agree(changes):
+        x = base.copy()
+        for i, v in changes:
+            x[i] = v
+        k, l0, t1 = x[:15].copy(), x[15:30].copy(), x[30:].copy()
+        fast = command.local_term_problem(k, l0, t1)
+        full = command.local_term_problem(list(k), list(l0), list(t1))
+        assert fast == full, (changes, fast, full)
+
+    agree()
+    assert command.local_term_problem(base[:15].copy(), base[15:30].copy(), base[30:].copy()) is None

@@ -62,6 +62,21 @@ class LocalTerm(NamedTuple):
 def local_term_problem(stiffness, length, sustained) -> str | None:
     """Why ``stiffness`` (15,) N/m, ``length`` (15,) m and ``sustained`` (15,) N are no valid
     local term (the sustained tension within the cable limits), or None."""
+    if (
+        type(stiffness) is np.ndarray
+        and type(length) is np.ndarray
+        and type(sustained) is np.ndarray
+        and stiffness.dtype is _F8
+        and length.dtype is _F8
+        and sustained.dtype is _F8
+        and stiffness.shape == length.shape == sustained.shape == _SHAPE
+    ):
+        # The per-period case, as tension_problem's: the 45 values against their bounds in one
+        # pass (min(x - lo, hi - x) >= 0 exactly when lo <= x <= hi; NaN fails; a length must be
+        # > 0, i.e. >= the smallest positive float).
+        x = np.concatenate((stiffness, length, sustained))
+        if np.minimum(x - _LOCAL_LO, _LOCAL_HI - x).min() >= 0.0:
+            return None
     n = arm.N_MUSCLES
     k = np.asarray(stiffness, dtype=float)
     l0 = np.asarray(length, dtype=float)
@@ -94,6 +109,23 @@ def local_term_problem(stiffness, length, sustained) -> str | None:
 
 _F8 = np.dtype(np.float64)
 _SHAPE = (arm.N_MUSCLES,)
+#: local_term_problem's bounds of (stiffness, length, sustained tension), shape (45,)
+_LOCAL_LO = np.concatenate(
+    (
+        np.zeros(arm.N_MUSCLES),
+        np.full(arm.N_MUSCLES, np.nextafter(0.0, 1.0)),
+        np.asarray(arm.MIN_TENSION, float),
+    )
+)
+_LOCAL_HI = np.concatenate(
+    (
+        np.full(arm.N_MUSCLES, MAX_STIFFNESS),
+        np.full(arm.N_MUSCLES, MAX_LENGTH),
+        np.asarray(arm.MAX_TENSION, float),
+    )
+)
+_LOCAL_LO.setflags(write=False)
+_LOCAL_HI.setflags(write=False)
 
 
 def tension_problem(tension) -> str | None:
