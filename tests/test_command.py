@@ -37,6 +37,7 @@ def test_bad_arguments_exit_2(capsys):
     assert command.main(["start", "now"]) == command.USAGE
     assert command.main(["fly"]) == command.USAGE
     assert command.main(["status", "--timeout", "0"]) == command.USAGE
+    assert command.main(["status", "--timeout", "inf"]) == command.USAGE
     assert cli.main(["command", "start", "now"]) == command.USAGE  # through `ltdm`
 
 
@@ -84,3 +85,29 @@ def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_cont
         stop.set()
         spinner.join(60)
         comp.destroy()
+
+
+def test_send_waits_for_the_controller_not_for_any_listener(ros_context, capsys):
+    """A recorder on the command topic is no controller: the volatile line would be lost."""
+    import rclpy
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import String
+
+    from ltdm_msgs_py import topics
+
+    recorder = rclpy.create_node("a_recorder", context=ros_context)
+    recorder.create_subscription(
+        String, topics.EXPERIMENT_COMMAND.name, lambda m: None, qos_profile(topics.EXPERIMENT_COMMAND.qos)
+    )
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(recorder)
+    spinner = threading.Thread(target=lambda: [ex.spin_once(0.05) for _ in range(60)], daemon=True)
+    spinner.start()
+    try:
+        assert command.main(["send", "start", "--timeout", "1.5"]) == command.NO_ANSWER
+        assert f"{up.CONTROLLER_NODE} does not listen on" in capsys.readouterr().err
+    finally:
+        spinner.join(10)
+        ex.shutdown()
+        recorder.destroy_node()

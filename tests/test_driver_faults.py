@@ -588,9 +588,14 @@ def test_a_hub_that_stays_enabled_after_the_disable_faults(raw):
     hub.feedback(status=wire.STATUS_ENABLED, command_seq=(stop.seq - 1) & 0xFFFFFFFF)  # still on the old one
     now = step_until(core, lambda: core.latest.command_seq != cmd.seq, now)
     assert core.state is State.CONNECTED  # that was right: the stop had not reached the hub yet
-    hub.feedback(status=wire.STATUS_ENABLED, command_seq=stop.seq)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=stop.seq)  # the stop, reported a cycle late
+    now = step_until(core, lambda: core.latest.command_seq == stop.seq, now)
+    assert core.state is State.CONNECTED  # a hub may report its status one cycle late
+    after = [c for c in commands(hub.receive()) if c.seq != stop.seq][-1]
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=after.seq)  # a cycle after the stop: no excuse
     now = step_until(core, lambda: core.state is not State.CONNECTED, now)
     assert core.state is State.FAULT and "does not stop applying setpoints" in core.safety.fault_reason
+    assert f"sent after #{stop.seq}, the first without FLAG_ENABLE" in core.safety.fault_reason
 
 
 def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
@@ -602,8 +607,13 @@ def test_an_estop_the_hub_does_not_latch_cannot_be_reset(raw):
     hub.receive()
     core.estop("operator", now)
     estop = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][0]
-    hub.feedback(status=0, command_seq=estop.seq)  # echoed, yet no STATUS_ESTOP
-    step_until(core, lambda: any("does not report its e-stop latched" in t for t in seen), now)
+    hub.feedback(status=0, command_seq=estop.seq)  # echoed, no STATUS_ESTOP: a cycle late, perhaps
+    now = step_until(core, lambda: core.latest.command_seq == estop.seq, now)
+    assert not seen and core.reset(now)[0]  # a request, while the hub may still report it
+    core.estop("operator again", now)  # (withdraws that request)
+    later = [c for c in commands(hub.receive()) if c.seq != estop.seq][-1]
+    hub.feedback(status=0, command_seq=later.seq)  # a later e-stop command echoed, still none
+    now = step_until(core, lambda: any("does not report its e-stop latched" in t for t in seen), now)
     ok, why = core.reset(now)
     assert not ok and "has not reported it latched" in why and core.state is State.ESTOP
     hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)  # the hub latches after all
@@ -979,18 +989,22 @@ def test_a_command_is_checked_as_it_is_kept():
         validate_tensions(["a"] * 15)
 
 
-def test_timeouts_shorter_than_two_periods_are_refused_with_the_rate():
+def test_timeouts_too_short_for_the_rate_are_refused_with_it():
+    """One lost feedback is 2.5 periods of silence: a feedback timeout under 3 periods would
+    fault on it (max_consecutive_lost meaningless); a command timeout under 2 would make every
+    command stale before the next."""
     from ltdm_driver.core import DriverConfigError
 
+    def config(**safety):
+        return DriverConfig(rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(**safety))
+
     with pytest.raises(
-        DriverConfigError, match=r"feedback_timeout_s=0.005: shorter than two periods at rate_hz=100"
+        DriverConfigError, match=r"feedback_timeout_s=0.025: shorter than 3 periods at rate_hz=100"
     ):
-        DriverConfig(rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(feedback_timeout_s=0.005))
+        config(feedback_timeout_s=0.025)
     with pytest.raises(DriverConfigError, match=r"command_timeout_s=0.01: .*every command would be stale"):
-        DriverConfig(rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(command_timeout_s=0.01))
-    DriverConfig(
-        rate_hz=100.0, late_after_s=0.05, safety=SafetyConfig(command_timeout_s=0.02, feedback_timeout_s=0.02)
-    )
+        config(command_timeout_s=0.01)
+    config(command_timeout_s=0.02, feedback_timeout_s=0.03)
 
 
 def test_refused_in_process_commands_are_said_once_a_second_with_the_count(raw):
@@ -1023,3 +1037,39 @@ def test_no_command_takes_the_number_the_hub_echoes_for_none(raw):
         core.step(now)
     seqs = [c.seq for c in commands(hub.receive(until=lambda got: len(commands(got)) >= 2))]
     assert seqs[:2] == [NO_ECHO - 1, 0]
+
+
+def test_no_second_loop_beside_one_whose_controller_never_returned(in_process):
+    """stop() gives up waiting for a loop blocked in its controller (and sends the safe
+    command); start() then refuses, until that loop has ended, to run a second beside it."""
+    from ltdm_driver import DriverError
+
+    hub, core, hold, release, blocked = in_process
+    hold.set()
+    assert blocked.wait(15.0)
+    core._join_timeout = 0.2
+    core.stop()
+    assert core._stale_thread is not None and core._stale_thread.is_alive()
+    with pytest.raises(DriverError, match="previous cycle thread has not ended"):
+        core.start()
+    hold.clear()
+    release.set()
+    core._stale_thread.join(15.0)
+    core.start()  # that loop is gone: one loop again
+    assert _wait(lambda: core.latest is not None and core.counters["cycles"] > 10)
+
+
+def test_a_command_of_a_controller_detached_while_it_ran_is_dropped(raw):
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    n = core.counters["commands_submitted"]
+
+    def detaching(state):
+        core.controller = None  # as the node's destroy does, from another thread, meanwhile
+        return np.array(arm.MIN_TENSION) + 7.0, None
+
+    core.controller = detaching
+    hub.feedback()
+    _took(core, now)
+    assert core.controller is None and core.counters["commands_submitted"] == n

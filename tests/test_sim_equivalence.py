@@ -179,8 +179,12 @@ def test_the_drivers_parameter_names_and_the_old_ones_as_deprecated_aliases():
     assert same.values["command_timeout_s"] == 0.2
     with pytest.raises(ParameterError, match="disagree: set command_timeout_s only"):
         SimCore(SIM_PARAMS.validate({"command_timeout": 0.2, "command_timeout_s": 0.3}))
-    with pytest.raises(ParameterError, match="diagnostics_period .*below the minimum 0.1"):
-        SimCore(SIM_PARAMS.validate({"diagnostics_period": 20.0}))
+    # every period the alias ever took (up to 60 s) still maps onto a rate the new name takes
+    for period in (20.0, 60.0):
+        slow = SimCore(SIM_PARAMS.validate({"diagnostics_period": period}))
+        assert slow.values["diagnostics_rate_hz"] == pytest.approx(1.0 / period)
+    with pytest.raises(ParameterError, match="diagnostics_period: 61.0 is above the maximum 60.0"):
+        SIM_PARAMS.validate({"diagnostics_period": 61.0})
 
 
 # -- over rclpy/DDS -------------------------------------------------------------------------------------

@@ -9,7 +9,9 @@ A pip-only ROS (rclpy and the messages, no ``ros2``) still needs to start an exp
     ltdm command status                                            the latched states
 
 Each is one short-lived node in a context of its own. Exit status: 0 the service said yes (or
-the line was delivered, or the states were read); 1 it refused (its reason printed); 3 nothing
+the line was delivered, or the states were read; ``reset-estop`` on the driver is a request:
+its answer says it waits for the hub, and ``status`` shows when it is done); 1 it refused (its
+reason printed); 3 nothing
 answered within ``--timeout`` (no node offers the service on this ROS_DOMAIN_ID); 2 bad
 arguments. ROS_AUTOMATIC_DISCOVERY_RANGE and ROS_DOMAIN_ID default as for ``ltdm up``
 (LOCALHOST, 42) unless ``--keep-ros-env``.
@@ -78,8 +80,8 @@ def main(argv: Sequence[str] | None = None, out=None) -> int:
         what = "send needs the line to send" if opts.action == "send" else f"{opts.action} takes no argument"
         print(f"ltdm command: error: {what}", file=sys.stderr)
         return USAGE
-    if not opts.timeout > 0:
-        print(f"ltdm command: error: --timeout {opts.timeout:g}: must be > 0 s", file=sys.stderr)
+    if not 0 < opts.timeout <= 3600:
+        print(f"ltdm command: error: --timeout {opts.timeout:g}: must be within (0, 3600] s", file=sys.stderr)
         return USAGE
     if not opts.keep_ros_env:
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -150,12 +152,18 @@ def _send(node, executor, line: str, timeout: float, out) -> int:
     from ltdm_msgs_py.ros import qos_profile
     from std_msgs.msg import String
 
+    from .up import CONTROLLER_NODE
+
     topic = topics.EXPERIMENT_COMMAND
     pub = node.create_publisher(String, topic.name, qos_profile(topic.qos))
-    if not _spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout):
+
+    def controller_listens() -> bool:  # not any subscriber (a recorder): the line is volatile
+        return any(i.node_name == CONTROLLER_NODE for i in node.get_subscriptions_info_by_topic(topic.name))
+
+    if not _spin_until(executor, controller_listens, timeout):
         print(
-            f"ltdm command: nobody listens on {topic.name} on {_domain()} within {timeout:g} s: is the "
-            "controller running, with the same ROS_DOMAIN_ID?",
+            f"ltdm command: {CONTROLLER_NODE} does not listen on {topic.name} on {_domain()} within "
+            f"{timeout:g} s: is the controller running, with the same ROS_DOMAIN_ID?",
             file=sys.stderr,
         )
         return NO_ANSWER

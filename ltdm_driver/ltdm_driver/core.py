@@ -102,15 +102,17 @@ class DriverConfig:
         if not 10 <= self.success_window <= 100_000:
             raise DriverConfigError(f"success_window={self.success_window}: must be within [10, 100000]")
         period_ms = 1e3 / self.rate_hz
-        for name, what in (
-            ("feedback_timeout_s", "every gap between two feedbacks would fault"),
-            ("command_timeout_s", "every command would be stale before the next one came"),
+        for name, periods, what in (
+            # one feedback lost is 2.5 periods of silence (the fallback cycles run 1.5 periods
+            # after the last feedback's, then every period): a timeout within that faults on it
+            ("feedback_timeout_s", 3, "one lost feedback would fault"),
+            ("command_timeout_s", 2, "every command would be stale before the next one came"),
         ):
             v = getattr(self.safety, name)
-            if v < 2.0 / self.rate_hz:
+            if v < periods / self.rate_hz:
                 raise DriverConfigError(
-                    f"{name}={v:g}: shorter than two periods at rate_hz={self.rate_hz:g} "
-                    f"({2 * period_ms:g} ms): {what}"
+                    f"{name}={v:g}: shorter than {periods} periods at rate_hz={self.rate_hz:g} "
+                    f"({periods * period_ms:g} ms): {what}"
                 )
 
 
@@ -191,7 +193,8 @@ class DriverCore:
     Args:
         config: see :class:`DriverConfig`.
         on_state: called (in the driver thread) with each fresh :class:`ArmState`.
-        on_sent: called (in the driver thread) after each command the cycle sent, with
+        on_sent: called after each command sent (by the cycle, in the driver thread; an e-stop's,
+            stop's or the controller watchdog's from theirs, one call at a time), with
             ``(wall time s, tensions (15,) N, flags)``: what the hub was told (the local term,
             slew limit, holds and clip applied); the tensions array is read-only. A record,
             not a safety function: if it raises, that is counted and said, the arm goes on.
@@ -229,6 +232,9 @@ class DriverCore:
         self._running = threading.Event()
         self._watcher: threading.Thread | None = None  # the controller watchdog (see start)
         self._watch_stop = threading.Event()
+        self._sent_lock = threading.Lock()  # serializes on_sent (see _tell_sent)
+        self._stale_thread: threading.Thread | None = None  # a loop stop() could not join
+        self._join_timeout = 10.0  # how long stop() waits for the loop (s)
         self._controller_since: float | None = None  # when the running controller call began
         self._refusal_said_at = -math.inf  # the last refused in-process command said, and since
         self._refusals_unsaid = 0
@@ -316,6 +322,11 @@ class DriverCore:
         """Open the link and run :meth:`step` at ``rate_hz`` in a background thread."""
         if self._thread is not None:
             raise DriverError("the driver is already running")
+        if self._stale_thread is not None and self._stale_thread.is_alive():
+            raise DriverError(
+                "the driver's previous cycle thread has not ended (its in-process controller has not "
+                "returned): a second loop would run beside it"
+            )
         self.open()
         self._running.set()
         self._watch_stop.clear()
@@ -336,7 +347,9 @@ class DriverCore:
         try:
             if self._thread is not None:
                 self._running.clear()
-                self._thread.join(timeout=10.0)
+                self._thread.join(timeout=self._join_timeout)
+                if self._thread.is_alive():  # blocked in the in-process controller: start() refuses
+                    self._stale_thread = self._thread
                 self._thread = None
             self._watch_stop.set()
             if self._watcher is not None:
@@ -407,8 +420,8 @@ class DriverCore:
         self._controller_since = time.monotonic()
         try:
             out = controller(state)
-            if out is None:
-                return
+            if out is None or self.controller is not controller:
+                return  # nothing, or detached meanwhile: a topic command may be newer than this one
             tensions, local = out
             self._submit(tensions, now, local)
         except DriverError as exc:  # a refused command: counted; the last valid one stays
@@ -565,7 +578,8 @@ class DriverCore:
         if sent is None or self.on_sent is None:
             return
         try:
-            self.on_sent(*sent)
+            with self._sent_lock:  # one at a time: the cycle, an e-stop, stop and the watchdog send
+                self.on_sent(*sent)
         except Exception as exc:  # noqa: BLE001 - a record of what was sent: counted, said, no FAULT
             with self._lock:
                 self.counters["callback_errors"] += 1
@@ -826,9 +840,11 @@ class DriverCore:
     def _check_obedience(self, fb: wire.Feedback, now: float) -> None:
         """Does the hub stop when told? Checked on every feedback that echoes a command.
 
-        Once the hub has echoed a command sent without FLAG_ENABLE (after the last enabled
-        one), it must not report itself enabled: FAULT from CONNECTED, said once otherwise.
-        Once it has echoed the e-stop's first FLAG_ESTOP command, it must report STATUS_ESTOP;
+        Once the hub has echoed a command sent after the first one without FLAG_ENABLE (so its
+        status is at least that command's cycle's, for a hub that reports a cycle late too), or
+        ``command_timeout_s + feedback_timeout_s`` after that command was sent, it must not
+        report itself enabled: FAULT from CONNECTED, said once otherwise. Once it has echoed a
+        command sent after the e-stop's first FLAG_ESTOP command, it must report STATUS_ESTOP;
         until it has, the e-stop cannot be reset, and that is said once.
         """
         sf = self.safety
@@ -836,7 +852,7 @@ class DriverCore:
             self._hub_estop_seen = True
         echoed = fb.command_seq
         if self._stop_seq is not None and not self._stop_reached:
-            if echoed != NO_ECHO and not wire.seq_newer(self._stop_seq, echoed):
+            if echoed != NO_ECHO and wire.seq_newer(echoed, self._stop_seq):
                 self._stop_reached = True
             elif now - self._stop_sent_at > self._obey_within:
                 # A hub whose echo stands still (stuck on its last command) never echoes the
@@ -852,8 +868,8 @@ class DriverCore:
                 )
             else:
                 why = (
-                    f"the hub reports itself enabled on command #{echoed}, sent without FLAG_ENABLE: "
-                    "it does not stop applying setpoints when told"
+                    f"the hub reports itself enabled on command #{echoed}, sent after #{self._stop_seq}, the "
+                    "first without FLAG_ENABLE: it does not stop applying setpoints when told"
                 )
             if sf.state is State.CONNECTED:
                 sf.fault(why, now)
@@ -863,11 +879,11 @@ class DriverCore:
         if sf.state is not State.ESTOP or self._hub_estop_seen or echoed == NO_ECHO:
             return
         if self._estop_seq is not None and not self._estop_reached:
-            self._estop_reached = not wire.seq_newer(self._estop_seq, echoed)
+            self._estop_reached = wire.seq_newer(echoed, self._estop_seq)
             if self._estop_reached:
                 sf.event(
-                    f"the hub does not report its e-stop latched after command #{echoed} (FLAG_ESTOP): "
-                    "the e-stop cannot be reset until it does",
+                    f"the hub does not report its e-stop latched on command #{echoed}, sent after "
+                    f"#{self._estop_seq} (FLAG_ESTOP): the e-stop cannot be reset until it does",
                     now,
                 )
 

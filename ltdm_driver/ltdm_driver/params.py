@@ -64,7 +64,7 @@ DRIVER_PARAMS = ParamSet(
             min=1,
             max=1000,
         ),
-        Param("diagnostics_rate_hz", "double", 2.0, "rate of /diagnostics (Hz)", min=0.1, max=100.0,
+        Param("diagnostics_rate_hz", "double", 2.0, "rate of /diagnostics (Hz)", min=1.0 / 60.0, max=100.0,
               read_only=True),
     )
 )  # fmt: skip

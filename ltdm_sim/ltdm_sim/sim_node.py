@@ -194,7 +194,7 @@ SIM_PARAMS = ParamSet(
             "double",
             2.0,
             "rate of /diagnostics (Hz, wall time; the driver's diagnostics_rate_hz)",
-            min=0.1,
+            min=1.0 / 60.0,  # one a minute: the deprecated diagnostics_period's longest (60 s)
             max=100.0,
             read_only=True,
         ),
