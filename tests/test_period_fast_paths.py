@@ -45,6 +45,8 @@ def test_fill_of_arrays_equals_fill_of_the_same_values_as_lists():
             assert strided == fast
 
 
+# Huge finite values overflow the x.x finiteness test on purpose (they then take the exact one).
+@pytest.mark.filterwarnings("ignore:overflow encountered in dot:RuntimeWarning")
 def test_fill_rejects_as_before_and_leaves_nothing_behind():
     w = convert.CdrWriter.impedance_command()
     ok = (LO + 1.0, np.full(N, 10.0), np.full(N, 0.3), LO + 1.0)
