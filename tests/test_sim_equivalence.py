@@ -335,6 +335,8 @@ def test_old_parameter_names_start_the_sim_with_the_new_ones_set(ros_context):
         sim.destroy_node()
     with pytest.raises(ParameterError, match="disagree"):
         _make_sim(ros_context, command_timeout=0.2, command_timeout_s=0.3)
+    with pytest.raises(ParameterError, match="disagree"):  # the new name given at its default
+        _make_sim(ros_context, command_timeout=0.2, command_timeout_s=0.05)
 
 
 @pytest.mark.ros

@@ -247,9 +247,13 @@ DEPRECATED_PARAMS = {
 }
 
 
-def resolve_deprecated(values: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+def resolve_deprecated(values: dict[str, Any], *, explicit: bool = False) -> tuple[dict[str, Any], list[str]]:
     """Validated SIM_PARAMS ``values`` with each deprecated alias that was set (not 0) moved to
     its new name, and a warning for each (the text names the new parameter and its unit).
+
+    ``explicit``: ``values`` holds only the names the user gave (the node's overrides), so a
+    new name given at its default still disagrees with an alias; otherwise (defaults filled
+    in) a new name at its default counts as not given.
 
     Raises:
         ParameterError: the converted value is outside the new parameter's range, or both
@@ -265,7 +269,8 @@ def resolve_deprecated(values: dict[str, Any]) -> tuple[dict[str, Any], list[str
         except ParameterError as exc:
             raise ParameterError(f"{old} (deprecated, use {new}): {v:g} gives {exc}") from None
         given = out.get(new, SIM_PARAMS[new].default)
-        if given != SIM_PARAMS[new].default and given != value:
+        set_too = new in out if explicit else given != SIM_PARAMS[new].default
+        if set_too and given != value:
             raise ParameterError(f"{old} (deprecated) = {v:g} and {new} = {given:g} disagree: set {new} only")
         out[new], out[old] = value, 0.0
         warnings.append(f"parameter {old} is deprecated: use {new} (here {new} = {value:g} {unit})")
@@ -688,7 +693,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 return
             names = [n for old, (new, _, _) in DEPRECATED_PARAMS.items() for n in (old, new)]
             given = SIM_PARAMS.validate({n: ov[n].value for n in names if n in ov}, partial=True)
-            moved, warnings = resolve_deprecated(given)
+            moved, warnings = resolve_deprecated(given, explicit=True)
             for name, value in moved.items():
                 if name not in given or given[name] != value:
                     ov[name] = Parameter(name, value=value)
