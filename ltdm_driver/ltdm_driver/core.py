@@ -49,7 +49,7 @@ from ltdm_msgs_py import arm, command, wire
 from . import DriverError
 from .clock import HubClock, WallOffset
 from .link import UdpLink
-from .safety import CommandError, SafetyConfig, State, Supervisor, Transition, validate_tensions
+from .safety import CommandError, SafetyConfig, State, Supervisor, Transition, float_copy, validate_tensions
 
 
 class DriverConfigError(DriverError):
@@ -172,14 +172,6 @@ class ArmState:
 _PRETENSION = np.array(arm.MIN_TENSION)
 _PRETENSION.setflags(write=False)
 NO_ECHO = wire.NO_ECHO  #: the echoed command number of a hub that has accepted none
-
-
-def _copy(x):
-    """A float copy of ``x`` (the caller's own if it is not numeric: the check says so)."""
-    try:
-        return np.array(x, dtype=float)
-    except (TypeError, ValueError):
-        return x
 
 
 class DriverCore:
@@ -506,7 +498,7 @@ class DriverCore:
         try:
             t = validate_tensions(tensions)  # a checked copy
             if local is not None:  # copied, then checked (as the tensions)
-                local = command.LocalTerm(*(_copy(x) for x in local))
+                local = command.LocalTerm(*(float_copy(x) for x in local))
                 why = command.local_term_problem(*local)
                 if why:
                     raise CommandError(f"tension command: {why}")

@@ -145,6 +145,15 @@ class Transition:
     reason: str
 
 
+def float_copy(x):
+    """A float64 copy of ``x`` to check and then use; ``x`` itself if it is not numeric (the
+    check then says so)."""
+    try:
+        return np.array(x, dtype=float)
+    except (TypeError, ValueError):
+        return x
+
+
 def validate_tensions(tensions) -> np.ndarray:
     """Check a controller command: 15 finite tensions (N) within [MIN_TENSION, MAX_TENSION].
 
@@ -154,10 +163,7 @@ def validate_tensions(tensions) -> np.ndarray:
     """
     # Copied first, then checked: the caller (a controller in another thread, reusing its
     # output buffer) cannot change what was checked before it is used.
-    try:
-        t = np.array(tensions, dtype=float)
-    except (TypeError, ValueError):
-        t = tensions  # not numeric: tension_problem says so
+    t = float_copy(tensions)
     why = tension_problem(t)
     if why:
         raise CommandError(why)
