@@ -94,3 +94,43 @@ def start_first_trial(session, plant, q_start):
     m = plant.reset(session.q0, keep_time=True)
     session.reset_done()
     return m
+
+
+def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5):
+    """One joint-space sine period around mid-range from rest, on ``model`` (an ``ArmPlant``).
+
+    A ``SimpleNamespace``: ``t`` (n,) s, ``q`` (n, 7) rad, desired muscle lengths ``y`` (n, 15) m
+    and their rates ``yd`` (n, 15) m/s, hand path ``p`` (n, 3) m, ``dt`` s; ``seconds`` long,
+    ``amp`` a fraction of each joint's range, eased in over ``ramp`` s.
+    """
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from ltdm_msgs_py import arm
+
+    dt = arm.CONTROL_PERIOD
+    n = int(round(seconds / dt))
+    t = np.arange(n) * dt
+    span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
+    phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
+    s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / ramp, 0, 1)))[:, None]
+    q = arm.JOINT_MID + s * span * (np.sin(2 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
+    y = np.array([model.muscle_lengths_at(qi) for qi in q])
+    p = np.array([model.ee_pos_at(qi) for qi in q])
+    return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, dt, axis=0), dt=dt)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The sim's ``ArmPlant`` (default config), one per test module (modules may override it)."""
+    pytest.importorskip("mujoco")
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+
+    return ArmPlant(PlantConfig())
+
+
+@pytest.fixture(scope="module")
+def traj(model):
+    """:func:`short_trajectory` of ``model``, one per test module."""
+    return short_trajectory(model)

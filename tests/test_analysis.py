@@ -484,8 +484,8 @@ def test_a_log_that_cannot_be_read_is_still_an_error(runs, tmp_path):
 def test_a_run_shut_down_in_its_first_trial_by_the_controller_is_listed(runs, tmp_path):
     """The controller core's own abandon path (a shutdown mid-trial 0): listed with its reason."""
     pytest.importorskip("mujoco")
+    from conftest import short_trajectory
     from ltdm_sim.plant import ArmPlant, PlantConfig
-    from test_controller_node import short_trajectory
     from test_cut_short_log import _Arm, _recording_core, _running
 
     model = ArmPlant(PlantConfig())

@@ -1,7 +1,6 @@
 """The controller node: measurement assembly, experiment control and a lock-step experiment over rclpy."""
 
 import os
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,29 +21,6 @@ EXPERIMENT = {
     "experiment.return_duration": 0.5,
     "experiment.settle_time": 0.3,
 }
-
-
-def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5):
-    """One joint-space sine period around mid-range from rest, desired lengths and hand path (model)."""
-    n = int(round(seconds / DT))
-    t = np.arange(n) * DT
-    span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
-    phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
-    s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / ramp, 0, 1)))[:, None]
-    q = arm.JOINT_MID + s * span * (np.sin(2 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
-    y = np.array([model.muscle_lengths_at(qi) for qi in q])
-    p = np.array([model.ee_pos_at(qi) for qi in q])
-    return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, DT, axis=0), dt=DT)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ArmPlant(PlantConfig())
-
-
-@pytest.fixture(scope="module")
-def traj(model):
-    return short_trajectory(model)
 
 
 def _meas(m):

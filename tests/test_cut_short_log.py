@@ -22,22 +22,12 @@ from ltdm_control.logread import LogStream, read_log  # noqa: E402
 from ltdm_control.recording import Recorder  # noqa: E402
 from ltdm_control.session import MAX_CATCH_UP  # noqa: E402
 from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
-from test_controller_node import EXPERIMENT, _nodes, short_trajectory  # noqa: E402
+from test_controller_node import EXPERIMENT, _nodes  # noqa: E402
 
 from ltdm_control import ControlError  # noqa: E402
 
 #: Stamps on a wall clock near 1.8e9 s (the driver's), odd ns: kept exactly.
 WALL_NS = 1_800_000_000_123_456_789
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ArmPlant(PlantConfig())
-
-
-@pytest.fixture(scope="module")
-def traj(model):
-    return short_trajectory(model)
 
 
 class _Arm:
