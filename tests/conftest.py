@@ -96,8 +96,8 @@ def start_first_trial(session, plant, q_start):
     return m
 
 
-def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5):
-    """One joint-space sine period around mid-range from rest, on ``model`` (an ``ArmPlant``).
+def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5, cycles=1):
+    """``cycles`` joint-space sine periods around mid-range from rest, on ``model`` (an ``ArmPlant``).
 
     A ``SimpleNamespace``: ``t`` (n,) s, ``q`` (n, 7) rad, desired muscle lengths ``y`` (n, 15) m
     and their rates ``yd`` (n, 15) m/s, hand path ``p`` (n, 3) m, ``dt`` s; ``seconds`` long,
@@ -115,7 +115,7 @@ def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5):
     span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
     phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
     s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / ramp, 0, 1)))[:, None]
-    q = arm.JOINT_MID + s * span * (np.sin(2 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
+    q = arm.JOINT_MID + s * span * (np.sin(2 * cycles * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
     y = np.array([model.muscle_lengths_at(qi) for qi in q])
     p = np.array([model.ee_pos_at(qi) for qi in q])
     return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, dt, axis=0), dt=dt)

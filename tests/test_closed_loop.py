@@ -1,9 +1,8 @@
 """The closed loop on the arm sim: DDILC learns a short sine trial and beats PID and CMC."""
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
+from conftest import short_trajectory
 
 from ltdm_msgs_py import arm
 
@@ -18,24 +17,11 @@ from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
 DT = arm.CONTROL_PERIOD
 
 
-def sine_trajectory(plant, seconds, amp=0.15):
-    """A joint-space sine around mid-range (two periods), desired lengths and hand path from the model."""
-    n = int(round(seconds / DT))
-    t = np.arange(n) * DT
-    span = (arm.JOINT_UPPER - arm.JOINT_LOWER) * amp
-    phase = np.linspace(0.0, np.pi, arm.N_JOINTS)
-    s = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / 0.5, 0, 1)))[:, None]  # smooth start from rest
-    q = arm.JOINT_MID + s * span * (np.sin(4 * np.pi * t[:, None] / seconds + phase) - np.sin(phase))
-    y = np.array([plant.muscle_lengths_at(qi) for qi in q])
-    p = np.array([plant.ee_pos_at(qi) for qi in q])
-    return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, DT, axis=0), dt=DT)
-
-
 @pytest.fixture(scope="module")
 def setup():
     plant = ArmPlant(PlantConfig(dt=DT))
     mp = params_from_config(plant.muscle_lengths_at)
-    return plant, mp, sine_trajectory(plant, 3.0)
+    return plant, mp, short_trajectory(plant, 3.0, amp=0.15, cycles=2)
 
 
 def test_ddilc_falls_across_iterations_and_beats_pid_and_cmc(setup):
