@@ -121,6 +121,11 @@ def short_trajectory(model, seconds=1.0, amp=0.05, ramp=0.5, cycles=1):
     return SimpleNamespace(t=t, q=q, y=y, p=p, yd=np.gradient(y, dt, axis=0), dt=dt)
 
 
+def sine_trajectory(model, seconds, amp=0.15):
+    """Two sine periods of :func:`short_trajectory` in ``seconds``, ``amp`` of each joint's range."""
+    return short_trajectory(model, seconds, amp=amp, cycles=2)
+
+
 @pytest.fixture(scope="module")
 def model():
     """The sim's ``ArmPlant`` (default config), one per test module (modules may override it)."""

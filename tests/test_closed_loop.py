@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import short_trajectory
+from conftest import sine_trajectory
 
 from ltdm_msgs_py import arm
 
@@ -21,7 +21,7 @@ DT = arm.CONTROL_PERIOD
 def setup():
     plant = ArmPlant(PlantConfig(dt=DT))
     mp = params_from_config(plant.muscle_lengths_at)
-    return plant, mp, short_trajectory(plant, 3.0, amp=0.15, cycles=2)
+    return plant, mp, sine_trajectory(plant, 3.0)
 
 
 def test_ddilc_falls_across_iterations_and_beats_pid_and_cmc(setup):

@@ -10,7 +10,7 @@ import hashlib
 
 import numpy as np
 import pytest
-from test_closed_loop import sine_trajectory
+from conftest import sine_trajectory
 
 pytest.importorskip("mujoco")
 from ltdm_control import kernels  # noqa: E402

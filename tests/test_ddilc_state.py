@@ -119,9 +119,9 @@ def test_a_load_during_a_trial_is_what_a_cut_short_end_gives_back():
 def test_a_session_stopped_mid_trial_keeps_the_last_complete_trials_state():
     """On the arm sim: stop() during trial 1 leaves Phi, Xi, u_f as trial 0 ended them."""
     pytest.importorskip("mujoco")
+    from conftest import sine_trajectory
     from ltdm_control.build import build_session, control_model
     from ltdm_sim.plant import ArmPlant, PlantConfig
-    from test_closed_loop import sine_trajectory
     from test_session import drive
 
     model = control_model()

@@ -248,10 +248,10 @@ def test_the_hill_models_stiffness_is_its_tendons_slope_at_the_fiber_length_of_t
 
 def test_the_sessions_sustained_tension_is_the_command_without_the_one_period_lead():
     pytest.importorskip("mujoco")
+    from conftest import sine_trajectory
     from ltdm_control.build import build_session, control_model
     from ltdm_sim.effects import EffectsConfig
     from ltdm_sim.plant import ArmPlant, PlantConfig
-    from test_closed_loop import sine_trajectory
 
     model = control_model()
     traj = sine_trajectory(model, 0.5)
@@ -274,9 +274,9 @@ def test_the_controller_core_on_a_drivers_state_stamps_by_the_hubs_clock():
     pytest.importorskip("mujoco")
     from types import SimpleNamespace
 
+    from conftest import sine_trajectory
     from ltdm_control.build import control_model
     from ltdm_control.controller_node import ALL_NODE_PARAMS, ControllerCore
-    from test_closed_loop import sine_trajectory
 
     from ltdm_control import ControlError
 

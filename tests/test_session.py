@@ -4,8 +4,7 @@ import copy
 
 import numpy as np
 import pytest
-from conftest import start_first_trial
-from test_closed_loop import sine_trajectory
+from conftest import sine_trajectory, start_first_trial
 
 from ltdm_msgs_py import arm
 
