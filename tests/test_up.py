@@ -441,6 +441,58 @@ def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context,
         hub.stop()
 
 
+@pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
+def test_up_arm_a_hub_gone_quiet_pauses_the_experiment_and_the_log_says_why(
+    ros_context, frozen_heap, direct, tmp_path
+):
+    """The hub stops answering mid-trial (unplugged, crashed): the driver's watchdog faults it.
+    In the driver's cycle the controller is called only with fresh feedback, so it never saw
+    the fault: the trial went on 'running', and the log said it ended at the shutdown. Now
+    the controller pauses it (its poll timer reads the driver's state), and the log records
+    the fault and why the trial was cut short."""
+    from ltdm_control.logread import read_log
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    comp = None
+    try:
+        host, port = hub.address
+        params = up.node_parameters(
+            "arm",
+            {"hub_address": f"{host}:{port}", "iterations": "2", "log_dir": str(tmp_path)},
+            # a short way to the trial; the late-feedback guard off (a loaded machine's late
+            # periods must not fault the driver before the hub goes quiet)
+            [
+                "trajectory.duration=20.0",
+                "experiment.return_duration=0.2",
+                "experiment.settle_time=0.0",
+                "ltdm_driver:late_limit=1000",
+            ],
+        )
+        comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
+        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
+        ctl = node.core
+        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
+        assert spin_until(ex, lambda: ctl.hardware == "enabled", 30)
+        with node._lock:
+            ctl.command("start")
+        assert spin_until(ex, lambda: comp.phase == "running", 60), comp.phase
+        hub.stop()
+        assert spin_until(ex, lambda: driver.state is State.FAULT, 30), driver.state
+        assert spin_until(ex, lambda: comp.phase == "paused", 30), (comp.phase, ctl.hardware)
+        assert ctl.hardware == "fault" and ctl.session.controller.iteration == 0
+        path = ctl.recorder.path
+    finally:
+        if comp is not None:
+            comp.destroy()
+        hub.stop()
+    log = read_log(path)
+    assert [s for _, s in log.driver_states][-1] == "fault"
+    (trial,) = log.trials
+    assert trial.complete is False and trial.reason == "driver state 'fault'", trial.reason
+
+
 def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_context, frozen_heap):
     """In the driver's cycle the controller reads the driver's state itself: a DRIVER_STATE
     message that lags it (here a stale 'connected' published by another node after the

@@ -1121,6 +1121,7 @@ def make_node(
             self._monitor_every = int(values["monitor_every"])
             self._answers = 0
             self._direct = bool(values["direct_driver"])
+            self._driver_core = None  # direct_driver: attach_driver's DriverCore
             self.direct_busy = 0  # driver cycles that found the core busy (direct_driver)
             subs = (
                 []
@@ -1183,7 +1184,7 @@ def make_node(
                 self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
 
         def _on_driver_state(self, msg) -> None:
-            if self._direct:  # the driver's own state is read in its cycle: the topic lags it
+            if self._direct:  # the driver's own state is read (cycle, poll timer): the topic lags it
                 return
             with self._lock:
                 if not self._closed:
@@ -1259,6 +1260,11 @@ def make_node(
             if self._closed:
                 return
             with self._lock:
+                if self._driver_core is not None:
+                    # The driver's cycle calls the controller only with a fresh feedback: a hub
+                    # gone quiet (the driver's watchdog faults it) would never reach the
+                    # controller there, and the trial would run on, unpaused and unlogged.
+                    self.core.hardware_state(self._driver_core.state.value)
                 out = self.core.poll()
                 self._answer(out)
             if out is not None:
