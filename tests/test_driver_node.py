@@ -219,13 +219,85 @@ def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context,
         peer.destroy_node()
 
 
+def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd):
+    """The hub dies while the arm is enabled: the driver faults ("no valid feedback"), its
+    channels entry says STALE with the age of the hub's last report (it went on showing that
+    report as OK, "enabled"), the node warns that no hub answers (it did so only before a first
+    answer), and the hardware_id names the hub's address before a hub has answered (it was
+    empty) and the hub's own name after."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from ltdm_driver.driver_node import DriverNode
+    from ltdm_driver.safety import State
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    host, port = hub.address
+    driver = DriverNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("hub_port", value=port),
+            Parameter("diagnostics_rate_hz", value=20.0),
+            Parameter("late_limit", value=1000),
+        ],
+    )
+    peer = Node("ltdm_driver_quiet_peer", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(driver)
+    ex.add_node(peer)
+    got = []
+    peer.create_subscription(
+        DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
+    )
+
+    def entry(name):
+        return next((s for s in got[-1].status if s.name == name), None) if got else None
+
+    seen = []
+
+    def warned():
+        seen.append(capfd.readouterr().err)
+        return "no answer from the hub at" in "".join(seen)
+
+    try:
+        assert spin_until(ex, lambda: driver.core.state is State.CONNECTED, 30)
+        assert driver.core.enable(True)[0]
+        assert spin_until(ex, lambda: driver.core.state is State.ENABLED, 30)
+        n = len(got)
+        assert spin_until(ex, lambda: len(got) > n and entry("ltdm_driver: channels") is not None, 30)
+        channels = entry("ltdm_driver: channels")
+        assert channels.level == DiagnosticStatus.OK and channels.hardware_id == "ltdm-hub-emu"
+        hub.stop()
+        assert spin_until(ex, lambda: driver.core.state is State.FAULT, 30)
+        assert "no valid feedback" in driver.core.safety.fault_reason
+
+        def stale():
+            ch = entry("ltdm_driver: channels")
+            return ch is not None and ch.level == DiagnosticStatus.STALE
+
+        assert spin_until(ex, stale, 30), entry("ltdm_driver: channels")
+        channels = entry("ltdm_driver: channels")
+        assert channels.message.startswith("no feedback for ") and "the hub's last report" in channels.message
+        assert entry("ltdm_driver: link").level == DiagnosticStatus.ERROR
+        assert spin_until(ex, warned, 30), "".join(seen)[-2000:]
+        assert f"{host}:{port}" in "".join(seen)
+    finally:
+        ex.shutdown()
+        driver.destroy_node()
+        peer.destroy_node()
+
+
 def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
     """A wrong address or a hub switched off: the link only says HELLO; the node warns, after
     2 s, with the address and what to check."""
     import socket
 
+    from diagnostic_msgs.msg import DiagnosticArray
     from ltdm_driver.driver_node import DriverNode
+    from ltdm_msgs_py.ros import qos_profile
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     mute = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a port that never answers
@@ -235,8 +307,14 @@ def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
         context=ros_context,
         parameter_overrides=[Parameter("hub_port", value=port), Parameter("diagnostics_rate_hz", value=20.0)],
     )
+    peer = Node("ltdm_driver_mute_peer", context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(driver)
+    ex.add_node(peer)
+    got = []
+    peer.create_subscription(
+        DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
+    )
     seen = []
 
     def warned():
@@ -248,7 +326,11 @@ def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
         text = "".join(seen)
         assert f"127.0.0.1:{port}" in text and "hub_host and hub_port" in text
         assert driver.core.state.value == "disconnected"
+        assert spin_until(ex, lambda: bool(got), 30)
+        (link,) = [s for s in got[-1].status if s.name == "ltdm_driver: link"]
+        assert link.hardware_id == f"127.0.0.1:{port}"  # no hub name yet: its address, never ""
     finally:
         ex.shutdown()
         driver.destroy_node()
+        peer.destroy_node()
         mute.close()

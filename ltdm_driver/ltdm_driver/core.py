@@ -622,6 +622,8 @@ class DriverCore:
             s["hub_id"] = self.hub_id
             s["last_reject_reason"] = self.last_reject_reason
             s["last_event"] = self.safety.events[-1][1] if self.safety.events else ""
+            # s since the latest feedback of this session arrived (inf before the first one)
+            s["feedback_age_s"] = time.monotonic() - self._last_feedback
             return s
 
     def success_rate(self) -> float:

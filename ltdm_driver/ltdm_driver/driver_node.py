@@ -175,16 +175,18 @@ class DriverNode(Node):
         response.success, response.message = self.core.enable(bool(request.data))
         return response
 
-    def _say_disconnected(self, st: State) -> None:
-        """While no hub answers: say so after 2 s, then every 10 s, with what to check (the
-        link says nothing else: HELLO goes out every ``hello_interval_s`` in silence)."""
+    def _say_silent(self, st: State, age: float) -> None:
+        """While no hub answers (none yet: DISCONNECTED; or it went quiet, which faults the
+        driver): say so after 2 s, then every 10 s, with what to check (the link says nothing
+        else: HELLO goes out every ``hello_interval_s`` in silence). ``age``: s since the
+        latest feedback."""
         now = time.monotonic()
-        if st is not State.DISCONNECTED:
+        if st is not State.DISCONNECTED and not age > self.core.config.safety.feedback_timeout_s:
             self._silent_since = None
             return
         if self._silent_since is None:
             self._silent_since = now
-        waited = now - self._silent_since
+        waited = now - self._silent_since if st is State.DISCONNECTED else age
         if waited < 2.0 or now - self._silence_said < 10.0:
             return
         self._silence_said = now
@@ -199,7 +201,11 @@ class DriverNode(Node):
     def _publish_diagnostics(self) -> None:
         s = self.core.stats()
         st = self.core.state
-        self._say_disconnected(st)
+        age = s["feedback_age_s"]
+        self._say_silent(st, age)
+        c = self.core.config
+        # the hub's own name once it has answered; its address before (never an empty id)
+        hw = s["hub_id"] or f"{c.hub_host}:{c.hub_port}"
         level = "ERROR" if st in (State.FAULT, State.ESTOP) else "WARN" if st is State.DISCONNECTED else "OK"
         latest = self.core.latest
         link_values = {
@@ -213,7 +219,7 @@ class DriverNode(Node):
                 "name": "ltdm_driver: link",
                 "level": level,
                 "message": st.value + (f": {s['fault_reason']}" if st in (State.FAULT, State.ESTOP) else ""),
-                "hardware_id": s["hub_id"],
+                "hardware_id": hw,
                 "values": link_values,
             }
         ]
@@ -222,16 +228,20 @@ class DriverNode(Node):
             for i, name in enumerate(arm.MUSCLE_NAMES):
                 bits = int(latest.channel_faults[i])
                 ch[name] = ",".join(wire.flag_names(bits, wire.CHANNEL_FAULT_NAMES)) or "ok"
+            message = ",".join(wire.flag_names(latest.hub_status, wire.STATUS_NAMES)) or "ok"
+            if latest.channel_faults.any() or latest.hub_status & wire.STATUS_FAULT_MASK:
+                channels_level = "ERROR"
+            else:
+                channels_level = "OK"
+            if age > c.safety.feedback_timeout_s:  # the hub's last report, not its state now
+                channels_level = "STALE"
+                message = f"no feedback for {age:.1f} s; the hub's last report: {message}"
             statuses.append(
                 {
                     "name": "ltdm_driver: channels",
-                    "level": (
-                        "ERROR"
-                        if latest.channel_faults.any() or latest.hub_status & wire.STATUS_FAULT_MASK
-                        else "OK"
-                    ),
-                    "message": ",".join(wire.flag_names(latest.hub_status, wire.STATUS_NAMES)) or "ok",
-                    "hardware_id": s["hub_id"],
+                    "level": channels_level,
+                    "message": message,
+                    "hardware_id": hw,
                     "values": ch,
                 }
             )
