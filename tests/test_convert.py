@@ -467,3 +467,30 @@ def test_raw_decoder_fast_path_refuses_trailing_bytes_as_the_full_decoder_does()
         rt = ros_types()
         raw = serialize_message(convert.tension_command_msg(f, types=rt))
         np.testing.assert_array_equal(convert.RawDecoder.tension_command(rt).decode(raw), f)
+
+
+def test_a_command_without_a_layout_is_a_plain_command_of_15_values():
+    """``ros2 topic pub /ltdm/tension_command std_msgs/msg/Float64MultiArray "{data: [...]}"``
+    sends no layout: 15 finite values are a plain command; other sizes, NaN or an offset are
+    refused with what is wrong, by the full decoder and by the raw one."""
+    types = plain_types()
+    f = np.linspace(3.0, 40.0, 15)
+
+    def bare(data, offset=0):
+        layout = types.make("std_msgs/msg/MultiArrayLayout", dim=[], data_offset=offset)
+        return types.make("std_msgs/msg/Float64MultiArray", layout=layout, data=types.float_seq(data))
+
+    t, local = convert.msg_to_command(bare(f))
+    np.testing.assert_array_equal(t, f)
+    assert local is None
+    with pytest.raises(ConversionError, match=r"tension command \(no layout\): expected 15 values, got 14"):
+        convert.msg_to_command(bare(f[:14]))
+    with pytest.raises(ConversionError, match=r"no layout\): value 3 is nan"):
+        convert.msg_to_command(bare(np.where(np.arange(15) == 3, np.nan, f)))
+    with pytest.raises(ConversionError, match="data_offset 2 is not 0"):
+        convert.msg_to_command(bare(f, offset=2))
+    # the raw path the sim and the driver take
+    raw = types.serialize(bare(f), "std_msgs/msg/Float64MultiArray")
+    t, local = convert.RawDecoder.command(types).decode(raw)
+    np.testing.assert_array_equal(t, f)
+    assert local is None

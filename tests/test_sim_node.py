@@ -137,6 +137,13 @@ def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
             )
 
         assert spin_until(ctl.executor, reported, timeout=30.0), "rejection not in /diagnostics"
+        # a command without a layout, as `ros2 topic pub ... "{data: [...]}"` sends it: 15 values
+        # are a plain command (it was refused: "expected a 1-D layout, got 0 dims")
+        bare = ctl.types.make("std_msgs/msg/Float64MultiArray", data=[float(x) for x in cmd + 1.0])
+        ctl.pub.publish(bare)
+        assert spin_until(ctl.executor, lambda: sim.core.commands == before + 1, timeout=30.0)
+        assert sim.core.rejected == 1
+        np.testing.assert_allclose(sim.core.applied, cmd + 1.0)
     finally:
         ctl.close()
         sim.destroy_node()

@@ -343,11 +343,17 @@ def msg_to_command(msg: Any) -> tuple[np.ndarray, command.LocalTerm | None]:
     """TENSION_COMMAND -> (tension (15,) N, its ``command.LocalTerm`` or None).
 
     A plain command (one "muscles" dim of 15) has no local term; a command of
-    :func:`impedance_command_msg`'s layout has one. Anything else, NaN, a negative or huge
-    stiffness, a length that is no cable's, a sustained tension outside the cable limits:
-    ConversionError saying what.
+    :func:`impedance_command_msg`'s layout has one. A message without a layout (no dims, as
+    ``ros2 topic pub ... "{data: [...]}"`` sends it) of exactly 15 values is a plain command
+    too. Anything else, NaN, a negative or huge stiffness, a length that is no cable's, a
+    sustained tension outside the cable limits: ConversionError saying what.
     """
     dims = list(msg.layout.dim)
+    if not dims:
+        if msg.layout.data_offset != 0:
+            raise ConversionError(f"tension command: data_offset {msg.layout.data_offset} is not 0")
+        data = np.array(msg.data, dtype=np.float64)
+        return _vector(data, arm.N_MUSCLES, "tension command (no layout)", finite=True), None
     if len(dims) != 2:
         return msg_to_tension_command(msg), None
     what = "tension command with a local term"
