@@ -339,6 +339,48 @@ def test_replay_refuses_a_path_file_that_changed_since_the_run(tmp_path, capsys)
     assert not (tmp_path / "r1.mcap").exists()
 
 
+def test_replay_with_a_changed_trajectory_names_the_override_not_a_path_file(run_log, tmp_path, capsys):
+    """A replay drives the log's own path: ``--set trajectory.duration=...`` changes it, and the
+    refusal said "has the path file changed or moved since the run?" of a sine."""
+    capsys.readouterr()
+    argv = ["replay", str(run_log), "--iteration", "0", "--set", "trajectory.duration=0.5"]
+    assert main([*argv, "--out", str(tmp_path / "r.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "the override of trajectory.duration (--config, --set) changes it" in err, err
+    assert "path file" not in err and not (tmp_path / "r.mcap").exists()
+
+
+def test_effects_with_a_config_take_the_prototypes_compensation_where_it_sets_none(tmp_path, capsys):
+    """``--effects --config FILE`` set only the preset: without prototype.yaml's compensation
+    the arm fell (234 mm against 41), and the header said nothing. The config's own values win."""
+    from ltdm_bringup.cli import _values, build_parser, split_set_values
+    from ltdm_bringup.runner import load_yaml
+
+    proto = load_yaml(Path(DEMO).with_name("prototype.yaml"))
+    matched = {k: v for k, v in proto.items() if k.startswith(("compensation.", "cmc."))}
+    assert matched["compensation.force_lag_tau"] > 0 and "cmc.kp" in matched
+
+    def values(*argv):
+        return _values(build_parser().parse_args(split_set_values(["run", *argv])))
+
+    v = values("--effects", "--config", DEMO)
+    assert v["sim.effects.preset"] == "prototype"
+    assert {k: v[k] for k in matched} == matched
+    assert v["experiment.iterations"] == load_yaml(DEMO)["experiment.iterations"]  # the rest: the config's
+    own = tmp_path / "own.yaml"
+    own.write_text(Path(DEMO).read_text() + "\ncompensation:\n  predict_time: 0.007\n")
+    v = values("--effects", "--config", str(own), "--set", "cmc.kv=50")
+    assert v["compensation.predict_time"] == 0.007 and v["cmc.kv"] == 50
+    assert v["compensation.force_lag_tau"] == matched["compensation.force_lag_tau"]
+    assert "compensation.force_lag_tau" not in values("--config", DEMO)  # only with --effects
+    # an effect set beside the preset shows in the run's header
+    rc = main(
+        ["run", "--iterations", "1", *SHORT, "--set", "sim.effects.latency_steps=2", "record.enabled=false"]
+    )
+    assert rc == 0
+    assert "effects none + latency_steps=2" in capsys.readouterr().out
+
+
 def test_a_path_files_own_times_count_with_linear_timing(tmp_path):
     from ltdm_control.build import build_trajectory, control_model
 

@@ -44,12 +44,26 @@ def _err(msg: str) -> int:
     return 2
 
 
+#: With --effects and a --config: the keys of prototype.yaml matched to its effects (these
+#: prefixes), which the config's own values override.
+MATCHED_TO_EFFECTS = ("compensation.", "cmc.")
+
+
 def _values(args) -> dict:
+    """The experiment's flat parameters from ``args``: the config (``--config``; else run.yaml,
+    or prototype.yaml with ``--effects``), then ``--controller``, ``--iterations``, ``--effects``,
+    ``--set``. ``--effects`` with a ``--config`` also takes prototype.yaml's compensation and CMC
+    gains (:data:`MATCHED_TO_EFFECTS`) where the config sets none: without them the effects
+    make the arm fall, and the run would not say why."""
     from .runner import load_yaml, parse_overrides
 
-    default = PROTOTYPE_CONFIG if getattr(args, "effects", False) else DEFAULT_CONFIG
+    effects = getattr(args, "effects", False)
+    default = PROTOTYPE_CONFIG if effects else DEFAULT_CONFIG
     path = args.config or (default if default.exists() else None)
     values = load_yaml(path) if path else {}
+    if effects and args.config:
+        matched = {k: v for k, v in load_yaml(PROTOTYPE_CONFIG).items() if k.startswith(MATCHED_TO_EFFECTS)}
+        values = {**matched, **values}
     if getattr(args, "controller", None):
         values["experiment.controller"] = args.controller
     if getattr(args, "iterations", None) is not None:
@@ -99,7 +113,8 @@ def _finish(result, analyze_plots: Path | None = None) -> int:
 def cmd_run(args) -> int:
     from .runner import Progress, make_config, run
 
-    cfg = make_config(_values(args))
+    values = _values(args)
+    cfg = make_config(values)
     c = cfg.control
     _check_recording(args, cfg.record["record.enabled"])
     if args.plots:
@@ -107,7 +122,7 @@ def cmd_run(args) -> int:
     print(
         f"ltdm run: {c['experiment.controller']}, {c['experiment.iterations']} iterations "
         f"of {cfg.control['trajectory.duration'] * cfg.control['trajectory.fraction']:.1f} s, "
-        f"payload {cfg.sim['payload']:.3f} kg, effects {cfg.sim['effects.preset']}",
+        f"payload {cfg.sim['payload']:.3f} kg, effects {_effects_text(values, cfg.sim)}",
         flush=True,
     )
     result = run(
@@ -123,6 +138,16 @@ def cmd_run(args) -> int:
         if plots == result.log_path:  # a log name without .mcap: the folder cannot have its name
             plots = result.log_path.with_name(result.log_path.name + "_plots")
     return _finish(result, plots)
+
+
+def _effects_text(values: dict, sim: dict) -> str:
+    """The effects preset, and each ``sim.effects.*`` the config or --set gave beside it
+    (``none + latency_steps=2``: an effect on although the preset says none)."""
+    given = sorted(
+        k[len("sim.effects.") :] for k in values if k.startswith("sim.effects.") and k != "sim.effects.preset"
+    )
+    extra = ", ".join(f"{k}={sim[f'effects.{k}']}" for k in given)
+    return sim["effects.preset"] + (f" + {extra}" if extra else "")
 
 
 def _check_recording(args, enabled: bool) -> None:
@@ -266,8 +291,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    def common(p):
-        p.add_argument("--config", help=f"YAML config (default: {_shown(DEFAULT_CONFIG)})")
+    def common(p, default=None):
+        if default is None:
+            default = f"{_shown(DEFAULT_CONFIG)}; with --effects {_shown(PROTOTYPE_CONFIG)}"
+        p.add_argument("--config", help=f"YAML config (default: {default})")
         p.add_argument(
             "--set",
             action="append",
@@ -283,7 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--effects",
         action="store_true",
-        help="hardware-like effects on (the prototype preset, with config/prototype.yaml's compensation)",
+        help="hardware-like effects on: the prototype preset, with config/prototype.yaml's "
+        "compensation and CMC gains (without --config: prototype.yaml whole; with one: where it sets none)",
     )
     p.add_argument("--out", help="log file (default: record.dir/<controller>-<time>.mcap)")
     p.add_argument("--plots", help="folder for the PNG plots (default: next to the log)")
@@ -308,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.add_argument("study", choices=("compare", "load", "replay"))
     p.add_argument("--iterations", type=int)
-    p.add_argument("--effects", action="store_true")
+    p.add_argument("--effects", action="store_true", help="as for `ltdm run --effects`")
     p.add_argument("--replay-iteration", type=int, default=None, help="replay: iteration k to replay")
     p.add_argument("--out-dir", default="runs/sweep")
     p.set_defaults(func=cmd_sweep)
@@ -323,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("replay", help="drive the sim open loop with the activations of iteration k")
-    common(p)
+    common(p, default="none: the log's own parameters; a config or --set overrides them")
     p.add_argument("file")
     p.add_argument("--iteration", type=int, required=True)
     g = p.add_mutually_exclusive_group()

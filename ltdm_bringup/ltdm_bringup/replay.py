@@ -117,7 +117,7 @@ def replay(
             f"{needs_log} with record.enabled=false: nothing would be written there "
             "(the plots are drawn from the log)"
         )
-    traj = _checked_trajectory(log, cfg, trials[iteration])
+    traj = _checked_trajectory(log, cfg, trials[iteration], overrides)
     u = np.asarray(trials[iteration].activation, dtype=float)
     missing = ~np.all(np.isfinite(u), axis=1)
     if missing.any():
@@ -142,12 +142,13 @@ def replay(
     )
 
 
-def _checked_trajectory(log, cfg, trial):
+def _checked_trajectory(log, cfg, trial, overrides=None):
     """The trajectory of the log's parameters, if it is the one the trial recorded.
 
     It is rebuilt from the parameters (a path file is read again, relative to the current
     folder): a path file changed or moved since the run would give another desired path, and
-    the replay's errors would be measured against it. BringupError then.
+    the replay's errors would be measured against it. BringupError then, naming the user's
+    ``overrides`` of ``trajectory.*`` (a --config or --set) where there are any.
     """
     from ltdm_control.build import build_trajectory, control_model
     from ltdm_sim.sim_node import plant_config_from_params
@@ -169,8 +170,16 @@ def _checked_trajectory(log, cfg, trial):
             else f"up to {np.abs(recorded[ok] - p[ok]).max() * 1e3:.3f} mm off"
         )
         name = cfg.control.get("trajectory.file") or "the sine's parameters"
+        changed = sorted(k for k in overrides or {} if k.startswith("trajectory."))
+        why = (
+            f"the override{'s' if len(changed) > 1 else ''} of {', '.join(changed)} (--config, --set) "
+            f"change{'' if len(changed) > 1 else 's'} it: a replay drives the log's own path, "
+            "leave the trajectory as it was"
+            if changed
+            else "has the path file changed or moved since the run?"
+        )
         raise BringupError(
             f"{log}: the desired path rebuilt from {name} is not the one iteration {trial.k} "
-            f"recorded ({detail}): has the path file changed or moved since the run?"
+            f"recorded ({detail}): {why}"
         )
     return traj
