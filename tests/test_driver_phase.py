@@ -56,7 +56,8 @@ def link():
 
 def collect(link, n=120):
     """(on time, late): the answer delays (s) of feedbacks the hub sent on time and of those it
-    sent ``LATE`` s late, told apart by their departure against their hub time."""
+    sent ``LATE`` s late, as the hub logged them (not told apart by their departures against
+    their hub times: on a loaded machine the scheduling noise is larger than ``LATE``)."""
     hub, core, probe = link
     since = time.monotonic()
     assert wait_for(lambda: len(probe.answers(hub, since)) >= n, timeout=120.0), (
@@ -66,9 +67,8 @@ def collect(link, n=120):
         hub.counters,
     )
     assert core.state is State.ENABLED, core.stats()
-    left, hub_t, delay = probe.answers(hub, since).T
-    offset = left - hub_t  # the hub's clock against the monotonic one: + LATE for a late one
-    late = offset > offset.min() + 0.5 * LATE
+    _, _, delay, delayed = probe.answers(hub, since).T
+    late = delayed > 0.5
     return delay[~late], delay[late]
 
 

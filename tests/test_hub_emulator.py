@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from ltdm_msgs_py.errors import WireError
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator, HubError, HubFaults, emulator_plant
 
@@ -244,6 +245,9 @@ def test_commands_applied_rejected_stale_foreign(hub, client):
 
 
 def test_command_timeout_holds_pretension(hub, client):
+    """The latest command is applied for ``command_timeout_s`` (0.2 s) after it came, not
+    longer and not shorter: both bounds on the hub's own logs (when the command arrived,
+    when each cycle applied what), which a loaded machine does not shift."""
     client.hello()
     client.command(15.0)
     client.wait(lambda p, a: isinstance(p, wire.Feedback) and np.allclose(p.tension, 15.0))
@@ -251,6 +255,13 @@ def test_command_timeout_holds_pretension(hub, client):
     fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_TIMEOUT)
     assert time.monotonic() - t0 >= 0.15  # the hub's timeout is 0.2 s
     np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+    (rc,) = [r for r in list(hub.received) if r.accepted]
+    after = [(t - rc.t, np.allclose(x, 15.0)) for t, x in list(hub.applied) if t >= rc.t]
+    held = [dt for dt, applied in after if applied]
+    dropped = [dt for dt, applied in after if not applied]
+    assert held and dropped, after
+    timeout = hub.config.command_timeout_s
+    assert max(held) <= timeout < min(dropped), (max(held), min(dropped))
 
 
 def test_estop_latches_until_reset_and_button(hub, client):
@@ -310,8 +321,10 @@ def test_drop_silent_corrupt_duplicate_spoof(hub, client):
     assert hub.address in sources and len(sources) == 2
     spoofed = [p for p, a in got if a != hub.address]
     assert spoofed and all(isinstance(p, wire.Feedback) and p.tension[0] == 999.0 for p in spoofed)
+    dropped = hub.counters.tx_dropped
     hub.set_faults(spoof=0.0, drop=1.0)
-    client.collect(5, timeout=0.1)
+    assert wait_for(lambda: hub.counters.tx_dropped > dropped)  # dropping from here on ...
+    client.collect(1000, timeout=0.2)  # ... and what was sent before it drained
     assert client.collect(3, timeout=0.3) == []
 
 

@@ -247,8 +247,9 @@ class HubEmulator:
         #: tensions (N, shape (15,)) applied in each cycle, newest last (bounded like ``received``).
         self.applied: deque[tuple[float, np.ndarray]] = deque(maxlen=self.config.log_size)
         #: each FEEDBACK datagram as it left (after any injected delay): (time.monotonic s, its
-        #: hub time ns), newest last (bounded like ``received``; duplicates appear twice).
-        self.sent_feedback: deque[tuple[float, int]] = deque(maxlen=self.config.log_size)
+        #: hub time ns, whether a ``delay`` fault held it back), newest last (bounded like
+        #: ``received``; duplicates appear twice).
+        self.sent_feedback: deque[tuple[float, int, bool]] = deque(maxlen=self.config.log_size)
         self._sock: socket.socket | None = None
         self._spoof_sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -599,15 +600,22 @@ class HubEmulator:
         while self._delayed and self._delayed[0][0] <= now:
             _, _, data, addr, hub_ns = heapq.heappop(self._delayed)
             if not self._faults.silent:
-                self._send(data, addr, hub_ns=hub_ns)
+                self._send(data, addr, hub_ns=hub_ns, delayed=True)
 
-    def _send(self, data: bytes, addr, sock: socket.socket | None = None, hub_ns: int | None = None) -> None:
+    def _send(
+        self,
+        data: bytes,
+        addr,
+        sock: socket.socket | None = None,
+        hub_ns: int | None = None,
+        delayed: bool = False,
+    ) -> None:
         try:
             (sock or self._sock).sendto(data, addr)
         except OSError:
             return  # a full buffer or a closed peer: a lost datagram, as on a real link
         if hub_ns is not None:
-            self.sent_feedback.append((time.monotonic(), hub_ns))
+            self.sent_feedback.append((time.monotonic(), hub_ns, delayed))
 
 
 class AnswerProbe:
@@ -650,14 +658,15 @@ class AnswerProbe:
         return self.answers(hub, since)[:, 2]
 
     def answers(self, hub: HubEmulator, since: float = -math.inf) -> np.ndarray:
-        """:meth:`delays` with their feedbacks, shape (n, 3): the feedback's departure
-        (``time.monotonic``, s), its hub time (s) and the answer's delay (s)."""
+        """:meth:`delays` with their feedbacks, shape (n, 4): the feedback's departure
+        (``time.monotonic``, s), its hub time (s), the answer's delay (s) and 1.0 where the
+        hub's ``delay`` fault held the feedback back (else 0.0)."""
         left: dict[int, list[float]] = {}
-        hub_time: dict[float, float] = {}
-        for t, hub_ns in list(hub.sent_feedback):
+        hub_time: dict[float, tuple[float, bool]] = {}
+        for t, hub_ns, delayed in list(hub.sent_feedback):
             if t >= since:
                 left.setdefault(self._code(hub_ns * 1e-9), []).append(t)
-                hub_time[t] = hub_ns * 1e-9
+                hub_time[t] = (hub_ns * 1e-9, delayed)
         out = []
         answered = set()
         for rc in list(hub.received):
@@ -671,8 +680,9 @@ class AnswerProbe:
             if not sent or (code, sent[-1]) in answered:
                 continue  # a repeat of an answered state (a cycle without a new feedback)
             answered.add((code, sent[-1]))
-            out.append((sent[-1], hub_time[sent[-1]], rc.t - sent[-1]))
-        return np.array(out, dtype=float).reshape(-1, 3)
+            hub_t, delayed = hub_time[sent[-1]]
+            out.append((sent[-1], hub_t, rc.t - sent[-1], float(delayed)))
+        return np.array(out, dtype=float).reshape(-1, 4)
 
 
 def emulator_plant(rate_hz: float, effects: str = "none", seed: int = 0) -> Any:
