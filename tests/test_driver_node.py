@@ -180,10 +180,9 @@ def test_driver_node_rejects_invalid_parameters(ros_context):
         DriverNode(context=ros_context, parameter_overrides=[Parameter("hub_port", value=70000)])
 
 
-def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context, hub):
-    """One parameter file for a whole launch may set use_sim_time; the arm has no /clock, so the
-    node's clock stands at 0: /diagnostics runs on the steady clock and is stamped with the
-    wall clock, as the states are."""
+def _driver_with_diagnostics(ctx, port, **params):
+    """A DriverNode on ``port`` with ``params`` and a peer node collecting /diagnostics, spun
+    by one executor: (driver, peer, executor, the DiagnosticArrays received)."""
     from diagnostic_msgs.msg import DiagnosticArray
     from ltdm_driver.driver_node import DriverNode
     from ltdm_msgs_py.ros import qos_profile
@@ -191,22 +190,25 @@ def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context,
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    driver = DriverNode(
-        context=ros_context,
-        parameter_overrides=[
-            Parameter("hub_port", value=hub.address[1]),
-            Parameter("use_sim_time", value=True),
-            Parameter("diagnostics_rate_hz", value=20.0),
-        ],
-    )
-    peer = Node("ltdm_driver_diag_peer", context=ros_context)
-    ex = SingleThreadedExecutor(context=ros_context)
+    overrides = [Parameter("hub_port", value=port), Parameter("diagnostics_rate_hz", value=20.0)]
+    overrides += [Parameter(k, value=v) for k, v in params.items()]
+    driver = DriverNode(context=ctx, parameter_overrides=overrides)
+    peer = Node(f"ltdm_driver_diag_peer_{port}", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(driver)
     ex.add_node(peer)
     got = []
     peer.create_subscription(
         DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
     )
+    return driver, peer, ex, got
+
+
+def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context, hub):
+    """One parameter file for a whole launch may set use_sim_time; the arm has no /clock, so the
+    node's clock stands at 0: /diagnostics runs on the steady clock and is stamped with the
+    wall clock, as the states are."""
+    driver, peer, ex, got = _driver_with_diagnostics(ros_context, hub.address[1], use_sim_time=True)
     try:
         assert driver.get_clock().now().nanoseconds == 0  # sim time, and no /clock
         assert spin_until(ex, lambda: len(got) >= 2, 30)
@@ -225,31 +227,11 @@ def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd
     report as OK, "enabled"), the node warns that no hub answers (it did so only before a first
     answer), and the hardware_id names the hub's address before a hub has answered (it was
     empty) and the hub's own name after."""
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from ltdm_driver.driver_node import DriverNode
+    from diagnostic_msgs.msg import DiagnosticStatus
     from ltdm_driver.safety import State
-    from ltdm_msgs_py.ros import qos_profile
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
 
     host, port = hub.address
-    driver = DriverNode(
-        context=ros_context,
-        parameter_overrides=[
-            Parameter("hub_port", value=port),
-            Parameter("diagnostics_rate_hz", value=20.0),
-            Parameter("late_limit", value=1000),
-        ],
-    )
-    peer = Node("ltdm_driver_quiet_peer", context=ros_context)
-    ex = SingleThreadedExecutor(context=ros_context)
-    ex.add_node(driver)
-    ex.add_node(peer)
-    got = []
-    peer.create_subscription(
-        DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
-    )
+    driver, peer, ex, got = _driver_with_diagnostics(ros_context, port, late_limit=1000)
 
     def entry(name):
         return next((s for s in got[-1].status if s.name == name), None) if got else None
@@ -293,28 +275,10 @@ def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
     2 s, with the address and what to check."""
     import socket
 
-    from diagnostic_msgs.msg import DiagnosticArray
-    from ltdm_driver.driver_node import DriverNode
-    from ltdm_msgs_py.ros import qos_profile
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-
     mute = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a port that never answers
     mute.bind(("127.0.0.1", 0))
     port = mute.getsockname()[1]
-    driver = DriverNode(
-        context=ros_context,
-        parameter_overrides=[Parameter("hub_port", value=port), Parameter("diagnostics_rate_hz", value=20.0)],
-    )
-    peer = Node("ltdm_driver_mute_peer", context=ros_context)
-    ex = SingleThreadedExecutor(context=ros_context)
-    ex.add_node(driver)
-    ex.add_node(peer)
-    got = []
-    peer.create_subscription(
-        DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
-    )
+    driver, peer, ex, got = _driver_with_diagnostics(ros_context, port)
     seen = []
 
     def warned():

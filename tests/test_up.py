@@ -409,12 +409,25 @@ def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ro
         hub.stop()
 
 
+def _enabled_and_started(comp):
+    """Enable ``comp``'s arm, wait until the controller knows it, start the experiment:
+    (controller node, executor, driver core, controller core)."""
+    from ltdm_driver.safety import State
+
+    node, ex, driver = comp.controller, comp.executor, comp.hardware.core
+    ctl = node.core
+    assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
+    assert spin_until(ex, lambda: ctl.hardware == "enabled", 30)
+    with node._lock:
+        ctl.command("start")
+    return node, ex, driver, ctl
+
+
 @pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
 def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context, frozen_heap, direct):
     """The hub's e-stop button mid-experiment: the driver goes to ESTOP (the pretension), and
     the controller pauses, from the driver's own state in its cycle or from the state topic;
     resume is refused until the arm is enabled again. It used to run on, learning from a held arm."""
-    from ltdm_driver.safety import State
     from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
     from ltdm_control import ControlError
@@ -423,12 +436,7 @@ def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context,
     comp = None
     try:
         comp = _arm_on_emulator(ros_context, hub, direct, 2)
-        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
-        ctl = node.core
-        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
-        assert spin_until(ex, lambda: ctl.hardware == "enabled", 30)
-        with node._lock:
-            ctl.command("start")
+        node, ex, driver, ctl = _enabled_and_started(comp)
         assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
         hub.press_estop()
         assert spin_until(ex, lambda: comp.phase == "paused", 30), (comp.phase, ctl.hardware)
@@ -471,12 +479,7 @@ def test_up_arm_a_hub_gone_quiet_pauses_the_experiment_and_the_log_says_why(
             ],
         )
         comp = up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
-        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
-        ctl = node.core
-        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
-        assert spin_until(ex, lambda: ctl.hardware == "enabled", 30)
-        with node._lock:
-            ctl.command("start")
+        node, ex, driver, ctl = _enabled_and_started(comp)
         assert spin_until(ex, lambda: comp.phase == "running", 60), comp.phase
         hub.stop()
         assert spin_until(ex, lambda: driver.state is State.FAULT, 30), driver.state
@@ -497,7 +500,6 @@ def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_co
     """In the driver's cycle the controller reads the driver's state itself: a DRIVER_STATE
     message that lags it (here a stale 'connected' published by another node after the
     experiment started) must not pause the trial."""
-    from ltdm_driver.safety import State
     from ltdm_msgs_py.msgtypes import ros_types
     from ltdm_msgs_py.ros import qos_profile
     from ltdm_sim.hub_emulator import HubConfig, HubEmulator
@@ -508,11 +510,7 @@ def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_co
     comp = probe = None
     try:
         comp = _arm_on_emulator(ros_context, hub, True, 2)
-        node, ex, driver = comp.controller, comp.executor, comp.hardware.core
-        assert spin_until(ex, lambda: (comp._maybe_enable(), driver.state)[1] is State.ENABLED, 30)
-        assert spin_until(ex, lambda: node.core.hardware == "enabled", 30)
-        with node._lock:
-            node.core.command("start")
+        node, ex, driver, _ = _enabled_and_started(comp)
         assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
         T = ros_types()
         probe = __import__("rclpy").create_node("stale_state", context=ros_context)
