@@ -30,6 +30,8 @@ from __future__ import annotations
 import abc
 import functools
 import os
+import zipfile
+import zlib
 from collections.abc import Iterator
 from typing import Any
 
@@ -115,15 +117,48 @@ class Controller(abc.ABC):
 
     def load(self, path: str | os.PathLike) -> None:
         """Read a state written by :meth:`save` (checks the controller kind)."""
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                state = {k: f[k] for k in f.files}
-        except (OSError, ValueError) as exc:
-            raise ControlError(f"{self.name}: cannot read learned state {path}: {exc}") from exc
-        kind = str(state.pop("controller", ""))
+        state = read_state(path, who=self.name)
+        if "controller" not in state:
+            raise ControlError(
+                f"{path}: not a learned state of {self.name!r} (the archive has no 'controller' entry)"
+            )
+        kind = str(state.pop("controller"))
         if kind != self.name:
             raise ControlError(f"{path}: state of controller {kind!r}, not {self.name!r}")
         self.load_state_dict(state)
+
+
+#: The first bytes of a zip archive (an ``.npz`` file) with at least one member.
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def read_state(path: str | os.PathLike, who: str = "") -> dict[str, np.ndarray]:
+    """The named arrays of a learned-state file written by :meth:`Controller.save`.
+
+    Raises:
+        ControlError: naming the file and what is wrong with it (missing, a folder, empty,
+            truncated, not an ``.npz`` archive, an entry numpy cannot read without pickle).
+    """
+    path = os.fspath(path)
+    head = f"{who}: " if who else ""
+    what = f"{head}cannot read learned state {path}"
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(len(_ZIP_MAGIC))
+    except OSError as exc:
+        raise ControlError(f"{what}: {exc.strerror or exc}") from None
+    if not magic:
+        raise ControlError(f"{what}: the file is empty (not an .npz archive)")
+    if magic != _ZIP_MAGIC:
+        raise ControlError(f"{what}: not an .npz archive (another kind of file)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
+        why = "" if str(exc) in ("", "File is not a zip file") else f": {exc}"
+        raise ControlError(f"{what}: not a complete .npz archive (truncated or damaged{why})") from None
+    except (OSError, ValueError) as exc:
+        raise ControlError(f"{what}: {exc}") from None
 
 
 def check_trajectory(trajectory: Any, need: tuple[str, ...] = ("y",)) -> int:

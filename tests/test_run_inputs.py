@@ -1,0 +1,79 @@
+"""What `ltdm run` is given, refused before anything runs with one clear line, and Ctrl-C's
+record: an unreadable learned-state file, a state file in a folder that is not there, a
+folder for the log, Ctrl-C during a trial (recorded as cut short, with the reason), and the
+messages of a log topic of the wrong type and of a path file with a non-finite row."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+from ltdm_bringup.cli import main  # noqa: E402
+from ltdm_bringup.runner import load_yaml  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO = str(REPO / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
+SHORT = ["--config", DEMO, "--set", "trajectory.duration=1.0", "experiment.return_mode=reset"]
+
+
+def _values(**extra):
+    values = load_yaml(DEMO)
+    values.update({"trajectory.duration": 1.0, "experiment.return_mode": "reset"})
+    values.update(extra)
+    return values
+
+
+def _one_error_line(captured) -> str:
+    """The stderr of a refused `ltdm` command (``capsys.readouterr()``): exactly one
+    `ltdm: error:` line (its text)."""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ltdm: error: "), captured.err
+    assert "Traceback" not in captured.err
+    return lines[0].removeprefix("ltdm: error: ")
+
+
+# ----- 1. an unreadable learned-state file ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def good_state(tmp_path_factory):
+    """A learned-state file a 1-iteration run wrote."""
+    path = tmp_path_factory.mktemp("state") / "ddilc.npz"
+    assert (
+        main(["run", "--iterations", "1", *SHORT, f"experiment.state_file={path}", "record.enabled=false"])
+        == 0
+    )
+    assert path.stat().st_size > 1000
+    return path
+
+
+def _npy(path):
+    np.save(path.with_suffix(".npy"), np.arange(3.0))
+    path.with_suffix(".npy").rename(path)
+
+
+@pytest.mark.parametrize(
+    "make, why",
+    [
+        (lambda p, good: p.write_bytes(b""), "the file is empty (not an .npz archive)"),
+        (
+            lambda p, good: p.write_bytes(good.read_bytes()[:1000]),
+            "not a complete .npz archive (truncated or damaged)",
+        ),
+        (lambda p, good: p.write_text("iteration = 3\n"), "not an .npz archive (another kind of file)"),
+        (lambda p, good: _npy(p), "not an .npz archive (another kind of file)"),
+    ],
+    ids=["empty", "truncated", "text", "npy"],
+)
+def test_an_unreadable_state_file_is_one_error_line_naming_it(tmp_path, good_state, capsys, make, why):
+    """Each was a traceback (EOFError, BadZipFile, numpy's 'pickled (object) data'), also in
+    the controller node, which loads the file the same way (build_session)."""
+    path = tmp_path / "state.npz"
+    make(path, good_state)
+    before = path.read_bytes()
+    capsys.readouterr()
+    rc = main(["run", "--iterations", "1", *SHORT, f"experiment.state_file={path}", "record.enabled=false"])
+    assert rc == 2
+    assert _one_error_line(capsys.readouterr()) == f"ddilc: cannot read learned state {path}: {why}"
+    assert path.read_bytes() == before  # nothing lost: the file is as it was
