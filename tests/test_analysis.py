@@ -422,6 +422,26 @@ def test_a_log_without_a_complete_trial_is_listed_not_an_error(runs, tmp_path):
     assert analyze([runs[0], cut]).table().count("== comparison") == 0  # one run left: none
 
 
+def test_a_log_cut_inside_its_first_chunk_is_said_truncated_not_an_early_end(tmp_path):
+    """A copy cut inside the first chunk of samples (``head -c``) keeps the metadata and the
+    driver state before it: it was said "the run ended before its first trial"."""
+    import struct
+
+    full, cut = tmp_path / "full.mcap", tmp_path / "cut.mcap"
+    with Recorder(full, metadata={"controller": "ddilc"}) as rec:
+        rec.write_driver_state(0.0, "enabled")
+        rec.begin_iteration(0, 0.0)
+        _steps(rec, 0.0, 3000)
+        rec.end_iteration(0, 3.0)
+    data = full.read_bytes()
+    pos = 8  # after the magic: records (opcode u8, length u64, body) up to the first chunk
+    while data[pos] != 0x06:
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    cut.write_bytes(data[: pos + 100])
+    ((path, why),) = analyze(cut).incomplete
+    assert path == cut and "the file ends before its first sample: a truncated copy" in why, why
+
+
 def test_logs_without_any_complete_trial_still_give_their_lists(tmp_path):
     """No log with a complete trial: no error; the table lists what each holds, no plots.
     One log was closed before its first measurement (metadata and a driver state only)."""

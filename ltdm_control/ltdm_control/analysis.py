@@ -402,6 +402,11 @@ def _why_unscored(run: RunAnalysis, no_samples: bool) -> str:
         if n == 1:
             return f"no complete trial (k={last.k} cut short: {why})"
         return f"no complete trial ({n} trials cut short; the last, k={last.k}: {why})"
+    if no_samples and run.log.truncated:  # cut short by the file's end, not by the run
+        return (
+            "no complete trial (the file ends before its first sample: a truncated copy, or a run "
+            "killed before its first trial)"
+        )
     if no_samples:
         return "no complete trial (no samples recorded: the run ended before its first trial)"
     return "no complete trial (no trial with samples)"
