@@ -10,7 +10,9 @@ import pytest
 
 pytest.importorskip("mujoco")
 from ltdm_bringup.cli import main  # noqa: E402
-from ltdm_bringup.runner import load_yaml  # noqa: E402
+from ltdm_bringup.runner import load_yaml, make_config, run  # noqa: E402
+
+from ltdm_bringup import BringupError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = str(REPO / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
@@ -77,3 +79,46 @@ def test_an_unreadable_state_file_is_one_error_line_naming_it(tmp_path, good_sta
     assert rc == 2
     assert _one_error_line(capsys.readouterr()) == f"ddilc: cannot read learned state {path}: {why}"
     assert path.read_bytes() == before  # nothing lost: the file is as it was
+
+
+# ----- 3. a learned-state path that cannot be written --------------------------------------------
+
+
+@pytest.mark.parametrize("where", ["no folder", "a file as the folder", "a folder"])
+def test_a_state_path_that_cannot_be_written_is_refused_before_any_trial(tmp_path, capsys, where):
+    """It was refused after a whole trial ('cannot save the learned state ... after 1 iteration')."""
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    path, why = {
+        "no folder": (tmp_path / "nodir" / "x.npz", f": the folder {tmp_path / 'nodir'} does not exist"),
+        "a file as the folder": (tmp_path / "afile" / "x.npz", f": {tmp_path / 'afile'} is not a folder"),
+        "a folder": (tmp_path / "adir", " is a folder: give a file path"),
+    }[where]
+    rc = main(["run", "--iterations", "6", *SHORT, f"experiment.state_file={path}", "record.enabled=false"])
+    assert rc == 2
+    captured = capsys.readouterr()
+    assert "iteration    0" not in captured.out  # no trial ran
+    assert _one_error_line(captured) == f"experiment.state_file {path}{why}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
+def test_a_save_failure_without_recording_does_not_speak_of_a_log(tmp_path):
+    """The state's folder removed during the run: the next save fails, and the message says
+    that nothing was recorded (record.enabled=false), not that 'the log keeps' anything."""
+    folder = tmp_path / "state"
+    folder.mkdir()
+    state = folder / "x.npz"
+    cfg = make_config(_values(**{"experiment.state_file": str(state), "record.enabled": False}))
+    cfg.control["experiment.iterations"] = 3
+
+    def remove_folder(summary):
+        if summary["k"] == 0:
+            state.unlink()
+            folder.rmdir()
+
+    with pytest.raises(BringupError) as err:
+        run(cfg, on_iteration=remove_folder)
+    text = str(err.value)
+    assert text.startswith(f"cannot save the learned state to {state}, experiment stopped: ")
+    assert text.endswith("(after 2 iterations; nothing was recorded: record.enabled=false)")
+    assert "log" not in text

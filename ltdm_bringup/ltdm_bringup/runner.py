@@ -253,6 +253,7 @@ def run(
             first write that failed; the iterations that reached the file stay readable.
     """
     from ltdm_control.build import build_session, control_model
+    from ltdm_control.controller import check_state_target
     from ltdm_control.recording import Recorder
     from ltdm_control.session import drive
     from ltdm_sim.plant import ArmPlant
@@ -278,8 +279,11 @@ def run(
                 on_iteration(payload)
 
     t0 = time.perf_counter()
-    # Everything that can be refused (the trajectory, the controller) is built before the log
+    # A learned-state path that cannot be written is refused before the first trial, then
+    # everything that can be refused (the trajectory, the controller) is built before the log
     # file is created: a refused run leaves no file behind and replaces none.
+    if cfg.control["experiment.state_file"]:
+        check_state_target(cfg.control["experiment.state_file"])
     session = build_session(
         cfg.control, model=model, on_event=on_event, controller=controller, trajectory=trajectory
     )
@@ -326,8 +330,11 @@ def run(
         result.wall_time = time.perf_counter() - t0
     if session is not None and session.error:
         n = len(result.summaries)
+        after = f"after {n} iteration{'' if n == 1 else 's'}"
+        if result.log_path is None:
+            raise BringupError(f"{session.error} ({after}; nothing was recorded: record.enabled=false)")
         raise BringupError(
-            f"{session.error} (after {n} iteration{'' if n == 1 else 's'}; the log keeps those whose "
+            f"{session.error} ({after}; the log keeps those whose "
             "end reached the file before the failure: `ltdm analyze` lists them)"
         )
     if close_error is not None:

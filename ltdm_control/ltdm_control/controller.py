@@ -128,6 +128,28 @@ class Controller(abc.ABC):
         self.load_state_dict(state)
 
 
+def check_state_target(path: str | os.PathLike) -> None:
+    """Refuse, before a run, a learned-state path :meth:`Controller.save` could not write.
+
+    ``save`` writes a temporary file next to ``path``, then renames it over it: the folder must
+    exist and be writable, and ``path`` must not be a folder.
+
+    Raises:
+        ControlError: naming ``experiment.state_file``, the path and what is wrong.
+    """
+    p = os.fspath(path)
+    what = f"experiment.state_file {p}"
+    if os.path.isdir(p):
+        raise ControlError(f"{what} is a folder: give a file path")
+    folder = os.path.dirname(p) or "."
+    if not os.path.exists(folder):
+        raise ControlError(f"{what}: the folder {folder} does not exist")
+    if not os.path.isdir(folder):
+        raise ControlError(f"{what}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ControlError(f"{what}: the folder {folder} is not writable")
+
+
 #: The first bytes of a zip archive (an ``.npz`` file) with at least one member.
 _ZIP_MAGIC = b"PK\x03\x04"
 
