@@ -122,3 +122,21 @@ def test_a_save_failure_without_recording_does_not_speak_of_a_log(tmp_path):
     assert text.startswith(f"cannot save the learned state to {state}, experiment stopped: ")
     assert text.endswith("(after 2 iterations; nothing was recorded: record.enabled=false)")
     assert "log" not in text
+
+
+# ----- 4. a folder given for the log -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_out_an_existing_folder_is_refused_as_a_folder(tmp_path, capsys, overwrite):
+    """It said 'runs exists (pass --set record.overwrite=true ...)', and with that set:
+    'cannot create ...: [Errno 21] Is a directory'."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (runs / "old.mcap").write_bytes(b"kept")
+    rc = main(
+        ["run", "--iterations", "1", "--out", str(runs), *SHORT, f"record.overwrite={str(overwrite).lower()}"]
+    )
+    assert rc == 2
+    assert _one_error_line(capsys.readouterr()) == f"{runs} is a folder: give a file path for the log"
+    assert [p.name for p in runs.iterdir()] == ["old.mcap"] and (runs / "old.mcap").read_bytes() == b"kept"

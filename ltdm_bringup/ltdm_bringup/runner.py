@@ -228,6 +228,15 @@ def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
     return path
 
 
+def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
+    """Refuse a folder where a file is to be written (``--out runs``), before anything runs.
+
+    ``what``: the file, in the message (``"the log"``).
+    """
+    if Path(path).is_dir():
+        raise BringupError(f"{path} is a folder: give a file path for {what}")
+
+
 def run(
     cfg: RunConfig,
     *,
@@ -247,6 +256,9 @@ def run(
 
     Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
     every completed iteration readable, and ``RunResult.interrupted`` is set.
+
+    Before anything runs, a folder given for the log, an existing log (unless
+    ``record.overwrite``) and a learned-state path that cannot be written are refused.
 
     Raises:
         BringupError: the log could not be written (disk full ...): the session stopped at the
@@ -279,17 +291,22 @@ def run(
                 on_iteration(payload)
 
     t0 = time.perf_counter()
-    # A learned-state path that cannot be written is refused before the first trial, then
+    # What is written during the run (the log, the learned state) is checked first, then
     # everything that can be refused (the trajectory, the controller) is built before the log
     # file is created: a refused run leaves no file behind and replaces none.
+    path = None
+    if cfg.record["record.enabled"]:
+        path = Path(log_path) if log_path is not None else default_log_path(cfg)
+        check_file_target(path, "the log")
+        if path.exists() and not cfg.record["record.overwrite"]:
+            raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
     if cfg.control["experiment.state_file"]:
         check_state_target(cfg.control["experiment.state_file"])
     session = build_session(
         cfg.control, model=model, on_event=on_event, controller=controller, trajectory=trajectory
     )
     session.check_start()  # what start() refuses (a state file at experiment.iterations), before the log
-    if cfg.record["record.enabled"]:
-        path = Path(log_path) if log_path is not None else default_log_path(cfg)
+    if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
