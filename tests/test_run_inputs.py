@@ -3,14 +3,22 @@ record: an unreadable learned-state file, a state file in a folder that is not t
 folder for the log, Ctrl-C during a trial (recorded as cut short, with the reason), and the
 messages of a log topic of the wrong type and of a path file with a non-finite row."""
 
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_clean_exit, kill_leftovers
 
 pytest.importorskip("mujoco")
 from ltdm_bringup.cli import main  # noqa: E402
-from ltdm_bringup.runner import load_yaml, make_config, run  # noqa: E402
+from ltdm_bringup.runner import INTERRUPT_REASON, Progress, load_yaml, make_config, run  # noqa: E402
+from ltdm_control.logread import read_log  # noqa: E402
 
 from ltdm_bringup import BringupError  # noqa: E402
 
@@ -140,3 +148,77 @@ def test_out_an_existing_folder_is_refused_as_a_folder(tmp_path, capsys, overwri
     assert rc == 2
     assert _one_error_line(capsys.readouterr()) == f"{runs} is a folder: give a file path for the log"
     assert [p.name for p in runs.iterdir()] == ["old.mcap"] and (runs / "old.mcap").read_bytes() == b"kept"
+
+
+# ----- 2. Ctrl-C records the reason of the trial it cuts short -----------------------------------
+
+
+class _CtrlCAt(Progress):
+    """The progress bar of a user who presses Ctrl-C once trial 0 is ``at`` (0..1) done."""
+
+    def __init__(self, at: float) -> None:
+        super().__init__(stream=open(os.devnull, "w"))  # noqa: SIM115 - closed with the test
+        self.at = at
+
+    def update(self, label: str, fraction: float) -> None:
+        if label == "iteration 0" and fraction >= self.at:
+            raise KeyboardInterrupt
+
+
+def test_ctrl_c_in_a_trial_records_it_cut_short_with_the_reason(tmp_path):
+    log = tmp_path / "cut.mcap"
+    cfg = make_config(_values())
+    progress = _CtrlCAt(0.4)
+    try:
+        result = run(cfg, log_path=log, progress=progress)
+    finally:
+        progress.stream.close()
+    assert result.interrupted and result.where.startswith("iteration 0, running")
+    (trial,) = read_log(log).trials
+    assert (trial.k, trial.complete, trial.reason) == (0, False, INTERRUPT_REASON)
+    assert 0.3 * 1001 < len(trial) < 1001
+
+
+def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
+    """A real `ltdm run`, SIGINT once its progress bar (on a terminal) shows trial 0 running:
+    status 130, and the log says why the trial ended (it said 'the log ends in it')."""
+    import pty
+
+    log = tmp_path / "cut.mcap"
+    master, slave = pty.openpty()
+    args = [sys.executable, "-P", "-m", "ltdm_bringup.cli", "run", "--iterations", "2", "--out", str(log)]
+    args += ["--config", DEMO, "--set", "trajectory.duration=30", "experiment.return_mode=reset"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=slave, cwd=tmp_path)
+    os.close(slave)
+    seen = b""
+    try:
+        deadline = time.monotonic() + 120
+        while b"iteration 0 [" not in seen and time.monotonic() < deadline and proc.poll() is None:
+            ready, _, _ = select.select([master], [], [], 1.0)
+            if ready:
+                seen += os.read(master, 4096)
+        assert b"iteration 0 [" in seen, seen.decode(errors="replace")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+        while True:  # the rest of its stderr
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # EIO: the terminal's other end closed
+                break
+            if not chunk:
+                break
+            seen += chunk
+    finally:
+        kill_leftovers(proc)
+        os.close(master)
+    err = seen.decode(errors="replace")
+    assert_clean_exit(proc, err, 130)
+    assert "interrupted in iteration 0, running" in err
+    assert b"iteration    0" not in out  # cut in its first trial
+    (trial,) = read_log(log).trials
+    assert (trial.k, trial.complete, trial.reason) == (0, False, INTERRUPT_REASON)
+    rc = subprocess.run(
+        [sys.executable, "-P", "-m", "ltdm_bringup.cli", "analyze", str(log)], capture_output=True, text=True
+    )
+    assert "the log ends in it" not in rc.stderr + rc.stdout
+    assert INTERRUPT_REASON in rc.stderr + rc.stdout

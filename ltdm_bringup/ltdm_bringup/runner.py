@@ -31,6 +31,9 @@ from ltdm_msgs_py.params import Param, ParamSet, flatten
 
 from . import BringupError
 
+#: Why a trial that Ctrl-C cuts short ended, as ``ltdm run`` and ``ltdm sweep`` record it.
+INTERRUPT_REASON = "interrupted (Ctrl-C)"
+
 RECORD_PARAMS = ParamSet(
     (
         Param("record.enabled", "bool", True, "record every control step to MCAP"),
@@ -254,7 +257,8 @@ def run(
     segments of ``ltdm_control.session.drive`` off): the same results, slower.
     ``trajectory``: a prebuilt trajectory of these parameters (default: built here).
 
-    Ctrl-C (KeyboardInterrupt) ends the run cleanly: the log is closed with
+    Ctrl-C (KeyboardInterrupt) ends the run cleanly: the session is stopped, a trial in
+    progress recorded as cut short for :data:`INTERRUPT_REASON`, the log is closed with
     every completed iteration readable, and ``RunResult.interrupted`` is set.
 
     Before anything runs, a folder given for the log, an existing log (unless
@@ -335,6 +339,12 @@ def run(
         result.interrupted = True
         if session is not None:
             result.where = f"iteration {session.k}, {session.phase}, sample {session._i} of {session.n}"
+            # As the controller node's shutdown does: a trial in progress goes to the log as cut
+            # short, with the reason (else the log just ends in it, as a killed run's does).
+            try:
+                session.stop(INTERRUPT_REASON)
+            except ControlError as exc:
+                session.error = session.error or f"{INTERRUPT_REASON}: {exc}"
         if progress is not None:
             progress.clear()
     finally:
