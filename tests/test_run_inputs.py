@@ -19,8 +19,12 @@ pytest.importorskip("mujoco")
 from ltdm_bringup.cli import main  # noqa: E402
 from ltdm_bringup.runner import INTERRUPT_REASON, Progress, load_yaml, make_config, run  # noqa: E402
 from ltdm_control.logread import read_log  # noqa: E402
+from ltdm_control.recording import Recorder  # noqa: E402
+from ltdm_control.trajectory import TrajectoryError, load_path  # noqa: E402
 
 from ltdm_bringup import BringupError  # noqa: E402
+from ltdm_control import ControlError  # noqa: E402
+from ltdm_msgs_py import arm, topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = str(REPO / "ltdm_bringup" / "ltdm_bringup" / "config" / "demo.yaml")
@@ -222,3 +226,75 @@ def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
     )
     assert "the log ends in it" not in rc.stderr + rc.stdout
     assert INTERRUPT_REASON in rc.stderr + rc.stdout
+
+
+# ----- 5. messages that name the file and what was expected --------------------------------------
+
+
+def test_a_log_topic_of_the_wrong_type_names_the_file_and_the_expected_type(tmp_path):
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    src, path = tmp_path / "rec.mcap", tmp_path / "wrong.mcap"
+    zeros = {f: np.zeros(7 if f in ("q", "dq") else 15) for f in ("q", "dq", "length", "velocity")}
+    zeros.update({f: np.zeros(15) for f in ("tension", "length_desired", "command", "activation")})
+    zeros.update(ee=np.zeros(3), ee_desired=np.zeros(3))
+    with Recorder(src, metadata={"controller": "ddilc"}) as rec:
+        rec.begin_iteration(0, 0.0)
+        for i in range(20):
+            rec.write_step(i * arm.CONTROL_PERIOD, **zeros)
+        rec.end_iteration(0, 20 * arm.CONTROL_PERIOD)
+    text = b"\x00\x01\x00\x00" + (3).to_bytes(4, "little") + b"hi\x00"  # a std_msgs/String "hi"
+    with open(src, "rb") as fin, open(path, "wb") as fout:
+        reader, w = make_reader(fin), Writer(fout)
+        w.start(profile="ros2", library="test")
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        ids: dict[str, int] = {}
+        for schema, ch, m in reader.iter_messages(log_time_order=False):
+            ee = ch.topic == topics.EE_MEASURED.name
+            if ch.topic not in ids:
+                sid = (
+                    w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+                    if ee
+                    else w.register_schema(schema.name, schema.encoding, schema.data)
+                )
+                ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sid)
+            w.add_message(ids[ch.topic], m.log_time, text if ee else m.data, m.publish_time, m.sequence)
+        w.finish()
+    with pytest.raises(ControlError) as err:
+        read_log(path)
+    assert str(err.value) == (
+        f"{path}: topic {topics.EE_MEASURED.name} has type std_msgs/msg/String, "
+        f"expected {topics.EE_MEASURED.type}"
+    )
+
+
+@pytest.mark.parametrize(
+    "rows, why",
+    [
+        (
+            "0,0.1,0.2,0.3\n0.5,0.1,nan,0.3\n1,0.1,0.2,0.3\n",
+            "row 1 (from 0) has t = 0.5 s, x, y, z = 0.1, nan, 0.3 m",
+        ),
+        (
+            "0,0.1,0.2,0.3\n0.5,0.1,0.2,0.3\ninf,0.1,0.2,0.3\n",
+            "row 2 (from 0) has t = inf s, x, y, z = 0.1, 0.2, 0.3 m",
+        ),
+    ],
+    ids=["nan point", "inf time"],
+)
+def test_a_non_finite_row_of_a_path_file_is_named_with_the_file(tmp_path, rows, why):
+    path = tmp_path / "path.csv"
+    path.write_text("t,x,y,z\n" + rows)
+    with pytest.raises(TrajectoryError) as err:
+        load_path(path)
+    assert str(err.value) == f"path file {path}: times and points must be finite; {why}"
+
+
+def test_a_time_that_does_not_increase_is_named_with_the_file(tmp_path):
+    path = tmp_path / "path.csv"
+    path.write_text("t,x,y,z\n0,0.1,0.2,0.3\n0.5,0.1,0.2,0.3\n0.5,0.1,0.2,0.3\n")
+    with pytest.raises(TrajectoryError) as err:
+        load_path(path)
+    assert str(err.value) == f"path file {path}: times must increase strictly; row 2 (from 0) has t = 0.5 s"

@@ -689,7 +689,9 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
             elif ch.typename == "std_msgs/msg/Float64MultiArray":
                 vals = [_float_array_values(msg, ch.topic)]
             else:
-                raise ControlError(f"topic {ch.topic}: unexpected type {ch.typename}")
+                want = next((t.type for t in topics.RECORDED if t.name == ch.topic), "")
+                expected = f", expected {want}" if want else ""
+                raise ControlError(f"topic {ch.topic} has type {ch.typename}{expected}")
             for i in range(n_blocks):
                 cols[i].append(vals[i])
     except ConversionError as exc:
@@ -987,6 +989,8 @@ class _Assembler:
         except _WidthError as exc:  # some of one size, some of another (another writer joined)
             sizes = " and ".join(str(sh) for sh in sorted(exc.shapes))
             raise self._width_error(topic, f"messages of {sizes} values", width) from None
+        except ControlError as exc:  # a message that does not decode: say in which file
+            raise ControlError(f"{self.path}: {exc}") from None
         self.count(len(ts))
         for p in parts:
             if len(ts) and p[0].shape[1:] != (width,):  # the parts agree (checked there)

@@ -212,12 +212,19 @@ class SampledPath:
             raise TrajectoryError(
                 f"sampled path: expected t (M >= 2,) and p (M, 3), got {t.shape}, {p.shape}"
             )
-        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
-            raise TrajectoryError("sampled path: times and points must be finite")
+        finite = np.isfinite(t) & np.isfinite(p).all(axis=1)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            raise TrajectoryError(
+                f"sampled path: times and points must be finite; row {i} (from 0) has t = {t[i]} s, "
+                f"x, y, z = {', '.join(str(v) for v in p[i])} m"
+            )
         bad = np.flatnonzero(np.diff(t) <= 0)
         if bad.size:
             i = int(bad[0]) + 1
-            raise TrajectoryError(f"sampled path: times must increase strictly; row {i} has t = {t[i]} s")
+            raise TrajectoryError(
+                f"sampled path: times must increase strictly; row {i} (from 0) has t = {t[i]} s"
+            )
         object.__setattr__(self, "t", _ro(t))
         object.__setattr__(self, "p", _ro(p))
 
@@ -273,7 +280,10 @@ def load_path(path: str | Path) -> SampledPath:
     lengths = {k: len(v) for k, v in cols.items()}
     if len(set(lengths.values())) != 1:
         raise TrajectoryError(f"path file {path}: columns of different lengths {lengths}")
-    return SampledPath(np.array(cols["t"]), np.stack([cols["x"], cols["y"], cols["z"]], axis=1))
+    try:
+        return SampledPath(np.array(cols["t"]), np.stack([cols["x"], cols["y"], cols["z"]], axis=1))
+    except TrajectoryError as exc:  # say which file
+        raise TrajectoryError(f"path file {path}: {str(exc).removeprefix('sampled path: ')}") from None
 
 
 # --------------------------------------------------------------------------------------------
