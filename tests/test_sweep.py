@@ -189,6 +189,7 @@ def test_the_table_has_the_mse_and_ddilcs_margin_over_each_row(tmp_path, fake_ru
     # load: against the unloaded DDILC (the fake's error grows as 1 + payload in kg)
     assert main(["sweep", "load", "--iterations", "1", "--out-dir", str(tmp_path), *TINY]) == 0
     lines = (tmp_path / "load.md").read_text().splitlines()
+    assert lines[2].endswith("| MSE mm^2 | vs ddilc-load00pct % |")  # DDILC against DDILC: said so
     vs = [r.split("|")[-2].strip() for r in lines[4 : 4 + len(LOAD_LABELS)]]
     expect = [100 * (1 - 1 / (1 + f * arm.RATED_LOAD)) for f in arm.LOAD_FRACTIONS[1:]]
     assert vs == ["ref", *(f"{v:.1f}" for v in expect)]

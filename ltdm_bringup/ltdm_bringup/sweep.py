@@ -18,8 +18,10 @@ error squared) and "vs DDILC": DDILC's improvement over the row as the paper rep
 (section 5.1-2, "56.1 %" over CMC), ``100 * (1 - mean_DDILC / mean_row)`` (%) of the last
 iterations' mean errors (``ltdm_control.analysis.improvement_pct``), positive where
 DDILC's error is the smaller. The DDILC reference is the study's first DDILC run, ``ref``
-in its row: ``ddilc`` (compare), ``ddilc-load00pct`` (load: the unloaded run's margin over
-each load), ``ddilc-learn`` (replay: the closed loop's margin over each open-loop replay).
+in its row and named in the column's head where it is not plain ``ddilc``: ``ddilc``
+(compare: "vs DDILC %"), ``ddilc-load00pct`` (load: the unloaded run's margin over each
+load, "vs ddilc-load00pct %"), ``ddilc-learn`` (replay: the closed loop's margin over each
+open-loop replay, "vs ddilc-learn %").
 
 Every file a study writes is checked before its first run: a log or a per-condition state
 file (below) that exists (unless ``record.overwrite=true``), a folder in a file's place, or
@@ -49,10 +51,17 @@ from ltdm_msgs_py import arm
 
 from . import BringupError
 
-_HEADER = (
-    "| run | last k | mean mm | rms mm | max mm | mean % | MSE mm^2 | vs DDILC % |",
-    "|---|---|---|---|---|---|---|---|",
-)
+
+def _header(done: list[tuple[str, str, dict]]) -> tuple[str, str]:
+    """The table's head; its last column names the DDILC run it is the margin of (``vs
+    ddilc-load00pct %`` in a load study: DDILC unloaded against each row, DDILC too, which
+    ``ltdm analyze``'s "vs DDILC" column never compares)."""
+    ref = next((label for label, ctrl, _ in done if ctrl == "ddilc"), None)
+    name = "DDILC" if ref in (None, "ddilc") else ref
+    return (
+        f"| run | last k | mean mm | rms mm | max mm | mean % | MSE mm^2 | vs {name} % |",
+        "|---|---|---|---|---|---|---|---|",
+    )
 
 
 def _row(label: str, s: dict, vs_ddilc: str) -> str:
@@ -223,7 +232,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         [
             f"# ltdm sweep {study}",
             "",
-            *_HEADER,
+            *_header(done),
             *_rows(done),
             "",
             *([f"({stopped})", ""] if stopped else []),
