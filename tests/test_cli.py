@@ -79,7 +79,7 @@ def test_repeated_set_options_all_apply(tmp_path, capsys, monkeypatch):
     argv = ["run", "--config", DEMO, "--set", "trajectory.duration=1.0", "--set", "experiment.iterations=1"]
     assert main([*argv, "--set", "record.enabled=false", "ddilc.kp=120"]) == 0
     out = capsys.readouterr().out
-    assert "1 iterations of 1.0 s" in out, out
+    assert "1 iteration of 1.0 s" in out, out
     assert "(1.0 s simulated)" in out and "x real time, set-up included" in out, out
     assert not list(tmp_path.iterdir())
 

@@ -266,12 +266,15 @@ def test_a_controller_swap_while_paused_keeps_recording_after_resume(model, traj
 def test_a_state_file_that_cannot_be_written_stops_with_the_reason_and_the_log_closes(model, traj, tmp_path):
     from ltdm_control.logread import read_log
 
-    state = tmp_path / "no such folder" / "state.npz"
+    folder = tmp_path / "gone"
+    folder.mkdir()
+    state = folder / "state.npz"
     core, plant, m, errors, states = _running_core(
         model,
         traj,
         **{"record.enabled": True, "record.dir": str(tmp_path), "experiment.state_file": str(state)},
     )
+    folder.rmdir()  # after the start's check (a missing folder is refused there): the save fails
     _drive(core, plant, m, lambda c: c.session.phase == "stopped")
     assert core.session.k == 1 and [x["k"] for x in core.session.summaries] == [0]  # learned, counted once
     assert any("cannot save the learned state" in e for e in errors), errors

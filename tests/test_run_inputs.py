@@ -93,6 +93,29 @@ def test_an_unreadable_state_file_is_one_error_line_naming_it(tmp_path, good_sta
     assert path.read_bytes() == before  # nothing lost: the file is as it was
 
 
+def test_the_controller_node_refuses_them_at_start_and_when_set(tmp_path, model, traj):
+    """The controller node's core: a state path in a folder that is not there is refused when
+    the node starts (it failed only after the first trial, at the first save), and an empty
+    state file set at run time is one clear error (was numpy's EOFError text)."""
+    from ltdm_control.controller_node import ControllerCore
+
+    missing = tmp_path / "nodir" / "x.npz"
+    with pytest.raises(ControlError, match=f"the folder {tmp_path / 'nodir'} does not exist"):
+        ControllerCore({"experiment.state_file": str(missing)}, model=model, trajectory=traj)
+    core = ControllerCore({}, model=model, trajectory=traj)
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    with pytest.raises(ControlError, match=r"cannot read learned state .*empty.npz: the file is empty"):
+        core.set_params({"experiment.state_file": str(empty)})
+    assert core.values["experiment.state_file"] == ""  # refused: nothing changed
+    with pytest.raises(ControlError, match="does not exist"):
+        core.set_params({"experiment.state_file": str(missing)})
+    fresh = tmp_path / "fresh.npz"  # a path in a folder that is there: taken
+    core.set_params({"experiment.state_file": str(fresh)})
+    assert core.values["experiment.state_file"] == str(fresh)
+    core.close()
+
+
 # ----- 3. a learned-state path that cannot be written --------------------------------------------
 
 

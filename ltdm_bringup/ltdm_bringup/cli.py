@@ -120,7 +120,8 @@ def cmd_run(args) -> int:
     if args.plots:
         _make_folder(Path(args.plots))  # before the run, not after it
     print(
-        f"ltdm run: {c['experiment.controller']}, {c['experiment.iterations']} iterations "
+        f"ltdm run: {c['experiment.controller']}, {c['experiment.iterations']} "
+        f"iteration{'' if c['experiment.iterations'] == 1 else 's'} "
         f"of {cfg.control['trajectory.duration'] * cfg.control['trajectory.fraction']:.1f} s, "
         f"payload {cfg.sim['payload']:.3f} kg, effects {_effects_text(values, cfg.sim)}",
         flush=True,

@@ -154,8 +154,12 @@ def check_state_target(path: str | os.PathLike) -> None:
 _ZIP_MAGIC = b"PK\x03\x04"
 
 
-def read_state(path: str | os.PathLike, who: str = "") -> dict[str, np.ndarray]:
-    """The named arrays of a learned-state file written by :meth:`Controller.save`.
+def read_state(
+    path: str | os.PathLike, who: str = "", keys: tuple[str, ...] | None = None
+) -> dict[str, np.ndarray]:
+    """The named arrays of a learned-state file written by :meth:`Controller.save` (only
+    those of ``keys`` that it holds, where given: a look at its ``controller`` need not read
+    a per-sample estimate of a hundred megabytes).
 
     Raises:
         ControlError: naming the file and what is wrong with it (missing, a folder, empty,
@@ -175,7 +179,7 @@ def read_state(path: str | os.PathLike, who: str = "") -> dict[str, np.ndarray]:
         raise ControlError(f"{what}: not an .npz archive (another kind of file)")
     try:
         with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+            return {k: f[k] for k in f.files if keys is None or k in keys}
     except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
         why = "" if str(exc) in ("", "File is not a zip file") else f": {exc}"
         raise ControlError(f"{what}: not a complete .npz archive (truncated or damaged{why})") from None

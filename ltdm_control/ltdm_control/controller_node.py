@@ -1008,12 +1008,17 @@ class ControllerCore:
 
 
 def _check_node_values(values: dict[str, Any]) -> None:
-    """What the node cannot do, though the shared parameter spec allows it (ControlError)."""
+    """What the node cannot do, though the shared parameter spec allows it (ControlError);
+    a learned-state path it could not save to, before the first trial (not after it)."""
+    from .controller import check_state_target
+
     if values["experiment.return_mode"] == "reset":
         raise ControlError(
             "experiment.return_mode=reset: the node cannot reset the sim or the arm (only `ltdm run`, "
             "which owns its plant, can); use 'move'"
         )
+    if values["experiment.state_file"]:
+        check_state_target(values["experiment.state_file"])
 
 
 #: What the controllers take; the hand position (ee_pos) is only recorded and scored, and a
@@ -1036,11 +1041,12 @@ def _non_finite(m: Measurement) -> str:
 
 
 def _state_kind(path: str) -> str:
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return str(f["controller"]) if "controller" in f.files else ""
-    except (OSError, ValueError) as exc:
-        raise ControlError(f"cannot read learned state {path}: {exc}") from exc
+    """The controller whose learned state ``path`` holds ('' if it says none); ControlError
+    naming the file for one that cannot be read (empty, truncated, not an .npz archive)."""
+    from .controller import read_state
+
+    state = read_state(path, keys=("controller",))
+    return str(state["controller"]) if "controller" in state else ""
 
 
 def make_node(
