@@ -381,6 +381,26 @@ def test_effects_with_a_config_take_the_prototypes_compensation_where_it_sets_no
     assert "effects none + latency_steps=2" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    "key", ["sim.mode=realtime", "sim.start_enabled=false", "sim.command_timeout_s=0.001"]
+)
+def test_the_sim_nodes_own_parameters_are_refused_by_a_run(run_log, key, capsys):
+    """``sim.mode`` and the other parameters of the sim node's ROS loop were taken by ``ltdm
+    run`` and ignored (the same numbers to the bit); ``ltdm params`` listed them among the
+    experiment's. Now refused, by run, sweep and replay, and listed only as the node's."""
+    capsys.readouterr()
+    assert main(["run", *SHORT, key, "record.enabled=false"]) == 2
+    err = capsys.readouterr().err
+    assert f"bad parameter: {key.split('=')[0]}: the sim node's" in err, err
+    assert main(["replay", str(run_log), "--iteration", "0", "--set", key]) == 2
+    assert "the sim node's" in capsys.readouterr().err
+    assert main(["params"]) == 0
+    listed = capsys.readouterr().out
+    experiment = listed.split("# controller_node")[0]
+    name = key.split("=")[0]
+    assert f"\n{name} " not in experiment and f"\n{name[4:]} " in listed.split("# sim_node")[1]
+
+
 def test_a_path_files_own_times_count_with_linear_timing(tmp_path):
     from ltdm_control.build import build_trajectory, control_model
 
@@ -566,16 +586,16 @@ _NO_ROS = (
 
 def test_params_lists_the_experiment_and_every_nodes_own_parameters():
     """`ltdm params` (without rclpy, as on a machine with no ROS): first the experiment's
-    parameters exactly as before, then a group per node under the names its parameter file
-    takes: the controller node's own (autostart, ee_source, record.payload, ...), the sim
-    node's (no ``sim.`` prefix) and the driver node's, each line with type, range, read-only,
-    default and meaning."""
+    parameters (the plant's ``sim.*`` only, not the sim node's loop), then a group per node
+    under the names its parameter file takes: the controller node's own (autostart,
+    ee_source, record.payload, ...), the sim node's (no ``sim.`` prefix) and the driver
+    node's, each line with type, range, read-only, default and meaning."""
     from ltdm_bringup.cli import _param_line
     from ltdm_bringup.runner import RECORD_PARAMS
     from ltdm_control.build import CONTROL_PARAMS
     from ltdm_control.controller_node import NODE_PARAMS
     from ltdm_driver.params import DRIVER_PARAMS
-    from ltdm_sim.sim_node import SIM_PARAMS
+    from ltdm_sim.sim_node import NODE_ONLY_PARAMS, SIM_PARAMS
 
     r = subprocess.run([sys.executable, "-P", "-c", _NO_ROS], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stderr == "", r.stderr[-2000:]
@@ -595,7 +615,7 @@ def test_params_lists_the_experiment_and_every_nodes_own_parameters():
     ]
     experiment = [
         *(_param_line("", p) for p in CONTROL_PARAMS),
-        *(_param_line("sim.", p) for p in SIM_PARAMS),
+        *(_param_line("sim.", p) for p in SIM_PARAMS if p.name not in NODE_ONLY_PARAMS),  # the plant's
         *(_param_line("", p) for p in RECORD_PARAMS),
     ]
     assert groups["the experiment: ltdm run, sweep, replay"] == experiment

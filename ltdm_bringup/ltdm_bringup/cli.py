@@ -71,7 +71,22 @@ def _values(args) -> dict:
     if getattr(args, "effects", False):
         values["sim.effects.preset"] = "prototype"
     values.update(parse_overrides(args.set or []))
+    _refuse_node_only(values)
     return values
+
+
+def _refuse_node_only(values: dict) -> None:
+    """A ``sim.*`` parameter of the sim node's ROS loop (``sim.mode``, ...) given to a run,
+    sweep or replay, which step the plant themselves: refused (it was taken and ignored)."""
+    from ltdm_sim.sim_node import NODE_ONLY_PARAMS
+
+    given = sorted(k for k in values if k.startswith("sim.") and k[4:] in NODE_ONLY_PARAMS)
+    if given:
+        raise BringupError(
+            f"bad parameter: {', '.join(given)}: the sim node's (`ltdm up sim`, its ROS loop); "
+            "ltdm run, sweep and replay step the plant themselves and do not use "
+            f"{'them' if len(given) > 1 else 'it'}"
+        )
 
 
 def _print_summary(s: dict) -> None:
@@ -192,6 +207,7 @@ def cmd_replay(args) -> int:
     # Only what the user says overrides the log's own parameters (not the default config).
     values = load_yaml(args.config) if args.config else {}
     values.update(parse_overrides(args.set or []))
+    _refuse_node_only(values)
     if args.plots:  # before the replay, not after it (as cmd_run does)
         try:
             record = RECORD_PARAMS.validate({k: v for k, v in values.items() if k.startswith("record.")})
@@ -247,14 +263,16 @@ def param_groups() -> list[tuple[str, str, object]]:
     from ltdm_control.build import CONTROL_PARAMS
     from ltdm_control.controller_node import NODE_PARAMS
     from ltdm_driver.params import DRIVER_PARAMS
-    from ltdm_sim.sim_node import SIM_PARAMS
+    from ltdm_msgs_py.params import ParamSet
+    from ltdm_sim.sim_node import NODE_ONLY_PARAMS, SIM_PARAMS
 
     from .runner import RECORD_PARAMS
     from .up import CONTROLLER_NODE, DRIVER_NODE, SIM_NODE
 
+    plant = ParamSet(tuple(p for p in SIM_PARAMS.params if p.name not in NODE_ONLY_PARAMS))
     return [
         ("# the experiment: ltdm run, sweep, replay (--config FILE, --set NAME=VALUE)", "", CONTROL_PARAMS),
-        ("", "sim.", SIM_PARAMS),
+        ("", "sim.", plant),
         ("", "", RECORD_PARAMS),
         (
             f"# controller_node (node {CONTROLLER_NODE}; ltdm up --set {CONTROLLER_NODE}:NAME=VALUE): "

@@ -238,6 +238,23 @@ SIM_PARAMS = ParamSet(
     + _effect_params()
 )
 
+#: The sim node's own parameters: its ROS loop (mode, enable, timeouts, diagnostics, re-publishing)
+#: and its start posture. ``ltdm run``, ``sweep`` and ``replay`` step the plant themselves and use
+#: only the others (period, substeps, payload, seed, effects.*): they refuse these as ``sim.*``.
+NODE_ONLY_PARAMS = frozenset(
+    {
+        "mode",
+        "start_enabled",
+        "initial_posture",
+        "command_timeout_s",
+        "diagnostics_rate_hz",
+        "command_timeout",
+        "diagnostics_period",
+        "startup_republish",
+        "stall_republish",
+    }
+)
+
 
 #: Deprecated sim parameter -> (the driver's name it became, old value -> new value, the new unit).
 #: An alias left at 0 is not set; one set moves to its new name with a warning (:func:`resolve_deprecated`).
