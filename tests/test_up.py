@@ -89,6 +89,13 @@ def test_launch_files_compile_and_declare_the_same_arguments():
         for a in (*up.LAUNCH_ARGS, up.PROCESSES_ARG):
             assert declared[a.name] == a.default[mode], (mode, a.name)
         src = path.read_text()
+        nodes = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "Node"]
+        # processes:=two: a node that exits (a refused argument, a crash) ends the launch, not
+        # only itself (the other ran on, and the launch with it, until Ctrl-C)
+        assert len(nodes) == 2 and all(
+            any(k.arg == "on_exit" and getattr(k.value.func, "id", "") == "Shutdown" for k in n.keywords)
+            for n in nodes
+        ), mode
         assert f'MODE = "{mode}"' in src and "launch_overrides" in src
         assert "up.one_process(" in src and "up.launch_command(MODE, args, config, executable=ltdm)" in src
         assert up.config_path(mode).exists()

@@ -12,14 +12,15 @@ start the experiment with ``ros2 service call /ltdm/experiment/start std_srvs/sr
 controller is called in the driver's cycle, no DDS between measurement and command (the ROS 2
 counterpart of a ros2_control read-update-write). ``processes:=two`` starts ``driver_node`` and
 ``controller_node`` as separate processes over the topics; on a loaded machine that loop
-misses its periods and does not hold the arm (docs/ros.md, "Real time: the arm path").
+misses its periods and does not hold the arm (docs/ros.md, "Real time: the arm path"); when
+one of them exits the launch shuts the other down.
 """
 
 import os
 
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -44,6 +45,7 @@ def _nodes(context):
             name=up.DRIVER_NODE,
             parameters=[config, over[up.DRIVER_NODE]],
             output="screen",
+            on_exit=Shutdown(reason=f"{up.DRIVER_NODE} exited"),  # not the other node alone, forever
         ),
         Node(
             package="ltdm_control",
@@ -51,6 +53,7 @@ def _nodes(context):
             name=up.CONTROLLER_NODE,
             parameters=[config, over[up.CONTROLLER_NODE]],
             output="screen",
+            on_exit=Shutdown(reason=f"{up.CONTROLLER_NODE} exited"),
         ),
     ]
 

@@ -9,14 +9,15 @@ with the same parameters. An empty argument keeps the YAML value.
 
 ``processes:=one`` (the default) runs both nodes in one process, exactly ``ltdm up sim`` (the
 lock-step loop about twice as fast as across processes, docs/performance.md);
-``processes:=two`` starts ``sim_node`` and ``controller_node`` as separate processes.
+``processes:=two`` starts ``sim_node`` and ``controller_node`` as separate processes; when
+one of them exits (a refused parameter, a crash, Ctrl-C) the launch shuts the other down.
 """
 
 import os
 
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -41,6 +42,7 @@ def _nodes(context):
             name=up.SIM_NODE,
             parameters=[config, over[up.SIM_NODE]],
             output="screen",
+            on_exit=Shutdown(reason=f"{up.SIM_NODE} exited"),  # not the other node alone, forever
         ),
         Node(
             package="ltdm_control",
@@ -48,6 +50,7 @@ def _nodes(context):
             name=up.CONTROLLER_NODE,
             parameters=[config, over[up.CONTROLLER_NODE]],
             output="screen",
+            on_exit=Shutdown(reason=f"{up.CONTROLLER_NODE} exited"),
         ),
     ]
 
