@@ -7,7 +7,8 @@
   <maintainer email="ltdm-arm@example.org">LTDM-Arm maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <exec_depend>rclpy</exec_depend>
+  <!-- 7.1.4 has the EventsExecutor the nodes spin on (before it: the single-threaded one) -->
+  <exec_depend version_gte="7.1.4">rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

@@ -8,7 +8,8 @@
   <license>Apache-2.0</license>
 
   <exec_depend>ltdm_msgs_py</exec_depend>
-  <exec_depend>rclpy</exec_depend>
+  <!-- 7.1.4 has the EventsExecutor the nodes spin on (before it: the single-threaded one) -->
+  <exec_depend version_gte="7.1.4">rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -34,3 +34,38 @@ def test_two_nodes_exchange_joint_state_over_dds(ros_context):
     ex.shutdown()
     pub_node.destroy_node()
     sub_node.destroy_node()
+
+
+def test_an_rclpy_without_the_events_executor_gets_the_single_threaded_one():
+    """Jazzy's rclpy before 7.1.4 has no ``rclpy.experimental`` (the EventsExecutor came in
+    April 2025): the node mains and ``ltdm up`` failed with ModuleNotFoundError. Now they run
+    on the SingleThreadedExecutor and say so once. (The missing module is made missing in a
+    child process: ``sys.modules[name] = None`` is how Python marks an import that fails.)"""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['rclpy.experimental'] = None\n"
+        "import rclpy\n"
+        "from rclpy.executors import SingleThreadedExecutor\n"
+        "from ltdm_msgs_py.ros import is_events_executor, make_executor\n"
+        "ctx = rclpy.context.Context(); rclpy.init(context=ctx)\n"
+        "a, b = make_executor('events', ctx), make_executor('events', ctx)\n"
+        "assert type(a) is SingleThreadedExecutor and not is_events_executor(b), (a, b)\n"
+        "a.shutdown(); b.shutdown(); rclpy.try_shutdown(context=ctx)\n"
+    )
+    r = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("this rclpy has no EventsExecutor") == 1, r.stderr
+
+
+def test_ltdm_up_takes_its_executor_from_LTDM_EXECUTOR_as_the_node_mains_do(monkeypatch):
+    """The launch files' ``processes:=one`` runs ``ltdm up``, which cannot be given
+    ``--executor`` there: the environment variable the node mains read chooses it too."""
+    from ltdm_bringup.up import parse_args
+
+    monkeypatch.setenv("LTDM_EXECUTOR", "single")
+    assert parse_args(["sim"])[0].executor == "single"
+    assert parse_args(["sim", "--executor", "multi"])[0].executor == "multi"
+    monkeypatch.delenv("LTDM_EXECUTOR")
+    assert parse_args(["sim"])[0].executor == "events"

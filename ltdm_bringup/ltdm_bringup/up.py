@@ -440,7 +440,7 @@ class Composition:
         direct: bool = True,
     ) -> None:
         from ltdm_control.controller_node import make_node as make_controller
-        from rclpy.executors import MultiThreadedExecutor
+        from ltdm_msgs_py.ros import is_events_executor, make_executor
         from rclpy.parameter import Parameter
 
         self.direct = bool(direct) and mode == "arm"
@@ -483,17 +483,11 @@ class Composition:
             self.nodes.insert(0, self.hardware)
             # Inside the guard: an executor that cannot be built must still destroy the nodes
             # (on the arm, the driver's destroy sends its last pretension and closes the link).
-            if executor == "events":
-                from rclpy.experimental import EventsExecutor
-
-                self.executor = EventsExecutor(context=context)
+            # (the EventsExecutor, or the single-threaded one on an rclpy without it)
+            kind = "single" if executor == "multi" and threads == 1 else executor
+            self.executor = make_executor(kind, context, threads=threads or 4)
+            if is_events_executor(self.executor):
                 self.controller.state_listeners.append(lambda text: self._wake())
-            elif executor == "single" or threads == 1:
-                from rclpy.executors import SingleThreadedExecutor
-
-                self.executor = SingleThreadedExecutor(context=context)
-            else:
-                self.executor = MultiThreadedExecutor(num_threads=threads or 4, context=context)
             for n in self.nodes:
                 self.executor.add_node(n)
                 self._added.append(n)
@@ -640,8 +634,10 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
     p.add_argument(
         "--executor",
         choices=("events", "single", "multi"),
-        default="events",
-        help="rclpy executor: events (EventsExecutor, fastest), single or multi-threaded",
+        default=os.environ.get("LTDM_EXECUTOR") or "events",
+        help="rclpy executor: events (EventsExecutor, fastest; the single-threaded one where rclpy "
+        "has none), single or multi-threaded (default: $LTDM_EXECUTOR, as the node mains take it, "
+        "else events)",
     )
     p.add_argument(
         "--threads", type=_threads, default=4, help="threads of the multi-threaded executor (at least 1)"

@@ -225,17 +225,36 @@ SPIN_CHECK_PERIOD = 0.05
 EXECUTORS = ("events", "single", "multi")
 
 
-def make_executor(kind: str, context=None):
+#: Said once on stderr when rclpy has no EventsExecutor and the single-threaded one runs instead.
+NO_EVENTS_EXECUTOR = (
+    "ltdm: this rclpy has no EventsExecutor (rclpy.experimental: Jazzy's rclpy 7.1.4 or newer, "
+    "April 2025); using the SingleThreadedExecutor (slower per callback; set LTDM_EXECUTOR=single "
+    "to choose it and silence this)"
+)
+
+
+def make_executor(kind: str, context=None, threads: int | None = None):
     """An rclpy executor: ``"events"`` (rclpy.experimental.EventsExecutor, several times less
-    overhead per callback), ``"single"`` (SingleThreadedExecutor) or ``"multi"`` (MultiThreadedExecutor).
+    overhead per callback), ``"single"`` (SingleThreadedExecutor) or ``"multi"``
+    (MultiThreadedExecutor, ``threads`` threads: rclpy's default if None).
+
+    An rclpy without the EventsExecutor (Jazzy's before 7.1.4) gets the SingleThreadedExecutor
+    for ``"events"``, with :data:`NO_EVENTS_EXECUTOR` on stderr (once per process).
 
     Raises:
         ParameterError: an unknown kind.
     """
     if kind == "events":
-        from rclpy.experimental import EventsExecutor
-
-        return EventsExecutor(context=context)
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            global _said_no_events
+            if not _said_no_events:
+                _said_no_events = True
+                print(NO_EVENTS_EXECUTOR, file=sys.stderr)
+            kind = "single"
+        else:
+            return EventsExecutor(context=context)
     if kind == "single":
         from rclpy.executors import SingleThreadedExecutor
 
@@ -243,8 +262,11 @@ def make_executor(kind: str, context=None):
     if kind == "multi":
         from rclpy.executors import MultiThreadedExecutor
 
-        return MultiThreadedExecutor(context=context)
+        return MultiThreadedExecutor(num_threads=threads, context=context)
     raise ParameterError(f"executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
+
+
+_said_no_events = False
 
 
 class Spinner:
@@ -306,6 +328,11 @@ class Spinner:
         fut = self._future
         if fut is not None and not fut.done():
             fut.set_result(True)
+
+
+def is_events_executor(executor: Any) -> bool:
+    """Whether ``executor`` is rclpy's EventsExecutor (which :class:`Spinner` spins in chunks)."""
+    return _is_events_executor(executor)
 
 
 def _is_events_executor(executor: Any) -> bool:
