@@ -156,6 +156,44 @@ def _add(core, m):
     return core.add("ee", ns, m.ee_pos)
 
 
+def test_a_trial_without_measurements_for_stall_pause_is_paused_with_the_reason(model, traj, tmp_path):
+    """The sim or the driver stops (a driver process that died publishes no fault): the trial
+    stood 'running' for ever. It is paused after ``stall_pause`` s of polls without a
+    measurement, and the log says why; a gap in the polls (an executor that did not spin)
+    counts 0.25 s at most, and a measurement starts the count afresh."""
+    from ltdm_control.logread import read_log
+
+    core, plant, m, errors, states = _running_core(
+        model, traj, **{"stall_pause": 1.0, "record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    dt = 0.0625  # s between polls (binary-exact: 16 of them are 1.0 s to the bit)
+    t = 1000.0
+    core.poll(t)
+    t += 60.0
+    core.poll(t)  # one gap of a minute between two polls: 0.25 s of it counts
+    for _ in range(8):  # 0.5 s more
+        t += dt
+        core.poll(t)
+    assert core.session.phase == "running"  # 0.75 s
+    m = plant.step(core.step(_meas(m)).command)  # a measurement: the count starts again
+    t += dt
+    core.poll(t)  # (the first poll after it starts the count)
+    for _ in range(15):
+        t += dt
+        core.poll(t)
+    assert core.session.phase == "running"  # 0.9375 s
+    t += dt
+    core.poll(t)
+    assert core.session.phase == "paused", core.session.phase
+    assert any("no measurement for 1.0 s (the sim or the driver stopped" in e for e in errors), errors
+    assert any(
+        "iteration 0 paused, not learned from: when measurements come again, 'resume'" in e for e in errors
+    )
+    core.close()
+    (trial,) = read_log(core.logs[-1]).trials
+    assert trial.complete is False and trial.reason == "no measurement for 1.0 s", trial.reason
+
+
 @pytest.mark.parametrize("field", ["muscle_length", "muscle_velocity", "tension", "q", "qd"])
 def test_a_non_finite_measurement_stops_the_trial_answers_pretension_and_poisons_nothing(model, traj, field):
     core, plant, m, errors, states = _running_core(model, traj)

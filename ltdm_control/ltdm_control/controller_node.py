@@ -177,8 +177,22 @@ NODE_PARAMS = ParamSet(
             1e-3,
             10.0,
         ),
+        Param(
+            "stall_pause",
+            "double",
+            5.0,
+            "pause a trial (or the return to its start) after this long (s, wall, while the node "
+            "spins) without a measurement: the sim or the driver stopped, or its messages are lost "
+            "(the lock-step sim re-sends a lost state after its stall_republish, 1 s); 0: never",
+            0.0,
+            600.0,
+        ),
     )
 )
+
+#: ``stall_pause``: the most one interval between two polls counts towards it (s): a node whose
+#: executor did not spin for longer (a test between its spins, a debugger) saw no stall.
+_STALL_POLL_GAP = 0.25
 
 #: Everything the node declares.
 ALL_NODE_PARAMS = CONTROL_PARAMS.merged(NODE_PARAMS)
@@ -446,6 +460,7 @@ class ControllerCore:
             )
         #: Measurements answered (by :meth:`step`, from the topics or ``direct``).
         self.steps = 0
+        self._stall = (0, 0.0, 0.0)  # stall_pause: (steps then, the poll's time s, quiet s so far)
         self._direct_t: float | None = None  # hub time (s) of the last direct state
         self._direct_offset = 0.0
         self._direct_restarted = False
@@ -554,27 +569,55 @@ class ControllerCore:
         self._log_hardware()
         if text == topics.ACTUATED_STATE:
             return
+        if self.session.phase in ("running", "returning"):
+            self._pause_trial(
+                f"driver state {text!r}",
+                f"the arm is no longer driven (driver state {text!r})",
+                "clear the cause, enable the arm, then 'resume'",
+            )
+
+    def _pause_trial(self, reason: str, headline: str, fix: str) -> None:
+        """Pause the trial in progress (or the return to its start) for ``reason`` (the log's
+        cut-short reason); log ``headline`` with what became of it and ``fix``."""
         s = self.session
-        if s.phase in ("running", "returning"):
-            k, phase = s.k, s.phase
-            # (a learning update in progress, trial k complete, is finished first)
-            s.pause(f"driver state {text!r}")
-            fix = "clear the cause, enable the arm, then 'resume'"
-            if s.phase == "paused" and s.k != k:  # only a finished learning update moves k
-                what = (
-                    f"iteration {k} was complete and is learned from; "
-                    f"the return to iteration {s.k} is paused: {fix}"
-                )
-            elif s.phase == "paused" and phase == "running":
-                what = f"iteration {k} paused, not learned from: {fix} repeats it"
-            elif s.phase == "paused":
-                what = f"the return to iteration {k} is paused: {fix}"
-            elif s.phase == "done":
-                what = f"done: the last iteration, {k}, had ended and is learned from"
-            else:
-                what = f"{s.phase}" + (f": {s.error}" if s.error else "")
-            self.log_error(f"the arm is no longer driven (driver state {text!r}): {what}")
-            self._publish_state()
+        k, phase = s.k, s.phase
+        # (a learning update in progress, trial k complete, is finished first)
+        s.pause(reason)
+        if s.phase == "paused" and s.k != k:  # only a finished learning update moves k
+            what = (
+                f"iteration {k} was complete and is learned from; "
+                f"the return to iteration {s.k} is paused: {fix}"
+            )
+        elif s.phase == "paused" and phase == "running":
+            what = f"iteration {k} paused, not learned from: {fix} repeats it"
+        elif s.phase == "paused":
+            what = f"the return to iteration {k} is paused: {fix}"
+        elif s.phase == "done":
+            what = f"done: the last iteration, {k}, had ended and is learned from"
+        else:
+            what = f"{s.phase}" + (f": {s.error}" if s.error else "")
+        self.log_error(f"{headline}: {what}")
+        self._publish_state()
+
+    def _watch_stall(self, now: float) -> None:
+        """``stall_pause``: a trial (or its return) that has had no measurement for that long,
+        counted over the polls (each interval at most :data:`_STALL_POLL_GAP`), is paused: the
+        sim or the driver stopped (a driver process that died publishes no fault), and the trial
+        stood 'running' for ever."""
+        limit = self.values["stall_pause"]
+        steps, last, quiet = self._stall
+        if not limit or self.session.phase not in ("running", "returning") or self.steps != steps:
+            self._stall = (self.steps, now, 0.0)
+            return
+        quiet += min(max(now - last, 0.0), _STALL_POLL_GAP)
+        self._stall = (steps, now, quiet)
+        if quiet >= limit:
+            self._stall = (self.steps, now, 0.0)
+            self._pause_trial(
+                f"no measurement for {quiet:.1f} s",
+                f"no measurement for {quiet:.1f} s (the sim or the driver stopped, or its messages are lost)",
+                "when measurements come again, 'resume'",
+            )
 
     def _log_hardware(self) -> None:
         """Write the driver's state to the open log at the latest measurement's stamp; before
@@ -671,8 +714,10 @@ class ControllerCore:
         return self.step(m)
 
     def poll(self, now: float | None = None) -> Output | None:
-        """Complete a stalled partial measurement (see the module docs); the output if one was."""
+        """Complete a stalled partial measurement (see the module docs); the output if one was.
+        Pause a trial without measurements for ``stall_pause`` s (:meth:`_watch_stall`)."""
         now = time.monotonic() if now is None else now
+        self._watch_stall(now)
         m = self.assembler.poll(now, self.values["measurement_timeout"])
         if m is None:
             self._say_missing(now)
