@@ -270,6 +270,33 @@ def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd
         peer.destroy_node()
 
 
+def test_a_hub_that_answered_but_was_refused_is_not_said_to_be_silent(ros_context, capfd):
+    """A hub at 500 Hz against a driver at 1000 Hz is refused (FAULT at its HELLO_ACK): it
+    answered, so the node must not warn "no answer from the hub ... for inf s" (it did,
+    every 10 s, when the lost-hub warning counted a session that never opened)."""
+    from ltdm_driver.safety import State
+
+    hub = HubEmulator(None, HubConfig(rate_hz=500.0, command_timeout_s=0.2)).start()
+    try:
+        driver, peer, ex, got = _driver_with_diagnostics(ros_context, hub.address[1])
+        try:
+            assert spin_until(ex, lambda: driver.core.state is State.FAULT, 30)
+            assert "500 Hz" in driver.core.safety.fault_reason
+            n = len(got)
+            assert spin_until(ex, lambda: len(got) >= n + 60, 60)  # 3 s of diagnostics at 20 Hz
+            err = capfd.readouterr().err
+            assert "no answer from the hub" not in err and "inf s" not in err, err[-2000:]
+            (link,) = [st for st in got[-1].status if st.name == "ltdm_driver: link"]
+            values = {kv.key: kv.value for kv in link.values}
+            assert values["feedback_age_s"] == "inf"  # no session: nothing was ever fed back
+        finally:
+            ex.shutdown()
+            driver.destroy_node()
+            peer.destroy_node()
+    finally:
+        hub.stop()
+
+
 def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
     """A wrong address or a hub switched off: the link only says HELLO; the node warns, after
     2 s, with the address and what to check."""

@@ -238,6 +238,7 @@ class DriverCore:
         self.hub_id = ""
         self._last_feedback = -math.inf  # arrival of the current session's latest feedback
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
+        self._step_now = 0.0  # the time the latest step() ran at (s, its caller's clock)
         self._last_hello = -math.inf
         #: The controller's latest command and when it came: (tensions (15,) N or None, its
         #: ``command.LocalTerm`` or None, s). One tuple, replaced whole under ``_cmd_lock`` (not
@@ -622,8 +623,9 @@ class DriverCore:
             s["hub_id"] = self.hub_id
             s["last_reject_reason"] = self.last_reject_reason
             s["last_event"] = self.safety.events[-1][1] if self.safety.events else ""
-            # s since the latest feedback of this session arrived (inf before the first one)
-            s["feedback_age_s"] = time.monotonic() - self._last_feedback
+            # s without a feedback, as the watchdog counts it (since this session's latest one,
+            # or since it opened; inf before a session), on the clock of the cycles
+            s["feedback_age_s"] = self._silence(self._step_now)
             return s
 
     def success_rate(self) -> float:
@@ -642,6 +644,7 @@ class DriverCore:
         now = time.monotonic() if now is None else now
         fresh: list[ArmState] = []
         with self._lock:
+            self._step_now = now  # the clock stats() measures the feedback's age on
             self.counters["cycles"] += 1
             self._wall_minus_mono = self.wall_offset.value(now)  # held; follows steps of the wall clock
             associated = self.link.hub_session

@@ -175,13 +175,14 @@ class DriverNode(Node):
         response.success, response.message = self.core.enable(bool(request.data))
         return response
 
-    def _say_silent(self, st: State, age: float) -> None:
-        """While no hub answers (none yet: DISCONNECTED; or it went quiet, which faults the
-        driver): say so after 2 s, then every 10 s, with what to check (the link says nothing
-        else: HELLO goes out every ``hello_interval_s`` in silence). ``age``: s since the
-        latest feedback."""
+    def _say_silent(self, st: State, age: float, session: bool) -> None:
+        """While no hub answers (none yet: DISCONNECTED; or the hub of the open ``session``
+        went quiet, which faults the driver): say so after 2 s, then every 10 s, with what to
+        check (the link says nothing else: HELLO goes out every ``hello_interval_s`` in
+        silence). ``age``: s without a feedback, as the watchdog counts it."""
         now = time.monotonic()
-        if st is not State.DISCONNECTED and not age > self.core.config.safety.feedback_timeout_s:
+        quiet = session and age > self.core.config.safety.feedback_timeout_s
+        if st is not State.DISCONNECTED and not quiet:
             self._silent_since = None
             return
         if self._silent_since is None:
@@ -202,7 +203,7 @@ class DriverNode(Node):
         s = self.core.stats()
         st = self.core.state
         age = s["feedback_age_s"]
-        self._say_silent(st, age)
+        self._say_silent(st, age, bool(s["hub_session"]))
         c = self.core.config
         # the hub's own name once it has answered; its address before (never an empty id)
         hw = s["hub_id"] or f"{c.hub_host}:{c.hub_port}"
