@@ -69,3 +69,7 @@ def test_ltdm_up_takes_its_executor_from_LTDM_EXECUTOR_as_the_node_mains_do(monk
     assert parse_args(["sim", "--executor", "multi"])[0].executor == "multi"
     monkeypatch.delenv("LTDM_EXECUTOR")
     assert parse_args(["sim"])[0].executor == "events"
+    monkeypatch.setenv("LTDM_EXECUTOR", "turbo")  # argparse checks no default: said, naming it
+    with pytest.raises(SystemExit) as exit_:
+        parse_args(["sim"])
+    assert exit_.value.code == 2

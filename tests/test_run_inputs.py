@@ -110,9 +110,14 @@ def test_the_controller_node_refuses_them_at_start_and_when_set(tmp_path, model,
     assert core.values["experiment.state_file"] == ""  # refused: nothing changed
     with pytest.raises(ControlError, match="does not exist"):
         core.set_params({"experiment.state_file": str(missing)})
-    fresh = tmp_path / "fresh.npz"  # a path in a folder that is there: taken
+    folder = tmp_path / "later gone"
+    folder.mkdir()
+    fresh = folder / "fresh.npz"  # a path in a folder that is there: taken
     core.set_params({"experiment.state_file": str(fresh)})
     assert core.values["experiment.state_file"] == str(fresh)
+    folder.rmdir()  # gone later: other changes are not refused for it (its save will say so)
+    core.set_params({"stall_pause": 2.0, "experiment.iterations": 5})
+    assert core.values["stall_pause"] == 2.0 and core.values["experiment.iterations"] == 5
     core.close()
 
 

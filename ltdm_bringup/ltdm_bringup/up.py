@@ -50,6 +50,7 @@ from typing import Any
 import yaml
 from ltdm_msgs_py.errors import LtdmError, ParameterError
 from ltdm_msgs_py.params import ParamSet, flatten
+from ltdm_msgs_py.ros import EXECUTORS
 
 from . import BringupError
 
@@ -450,8 +451,8 @@ class Composition:
         def overrides(node):
             return [Parameter(k, value=v) for k, v in params.get(node, {}).items()]
 
-        if executor not in ("events", "single", "multi"):
-            raise BringupError(f"unknown executor {executor!r} (events, single, multi)")
+        if executor not in EXECUTORS:
+            raise BringupError(f"unknown executor {executor!r} ({', '.join(EXECUTORS)})")
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
             raise BringupError(f"threads={threads!r}: the multi-threaded executor needs at least 1 thread")
         self.mode = mode
@@ -633,7 +634,7 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
     p.add_argument("--enable", action="store_true", help="arm: enable the driver once the hub is connected")
     p.add_argument(
         "--executor",
-        choices=("events", "single", "multi"),
+        choices=EXECUTORS,
         default=os.environ.get("LTDM_EXECUTOR") or "events",
         help="rclpy executor: events (EventsExecutor, fastest; the single-threaded one where rclpy "
         "has none), single or multi-threaded (default: $LTDM_EXECUTOR, as the node mains take it, "
@@ -662,7 +663,10 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
             launch[name] = value
         else:
             rest.append(a)
-    return p.parse_args(rest), launch
+    opts = p.parse_args(rest)
+    if opts.executor not in EXECUTORS:  # argparse checks no default: $LTDM_EXECUTOR's, here
+        p.error(f"LTDM_EXECUTOR={opts.executor}: expected one of {', '.join(EXECUTORS)}")
+    return opts, launch
 
 
 #: ``ltdm up``'s exit statuses (its help's epilog).

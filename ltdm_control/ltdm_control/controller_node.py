@@ -65,7 +65,7 @@ as ``ltdm run``: one MCAP file per experiment (from start to done or stop),
 so ``ltdm analyze`` reads both. A trial cut short is recorded with why ("driver state
 'fault'", "operator command 'pause'", "operator command 'stop'", "shutdown", "measurements
 restarted", the refused measurement's or step's reason, the session's own "no measurement
-for N samples ..."); the log also holds the DRIVER_STATE texts (the state when it opens, then
+for N samples ...", and ``stall_pause``'s "no measurement for N s"); the log also holds the DRIVER_STATE texts (the state when it opens, then
 each change) on that topic, stamped with the latest measurement's stamp (see
 :meth:`ControllerCore.hardware_state`). The learned state is saved after every
 iteration to ``experiment.state_file`` and loaded when the node starts;
@@ -460,7 +460,7 @@ class ControllerCore:
             )
         #: Measurements answered (by :meth:`step`, from the topics or ``direct``).
         self.steps = 0
-        self._stall = (0, 0.0, 0.0)  # stall_pause: (steps then, the poll's time s, quiet s so far)
+        self._stall = (0, None, 0.0)  # stall_pause: (steps then, the last poll's time s, quiet s)
         self._direct_t: float | None = None  # hub time (s) of the last direct state
         self._direct_offset = 0.0
         self._direct_restarted = False
@@ -609,7 +609,7 @@ class ControllerCore:
         if not limit or self.session.phase not in ("running", "returning") or self.steps != steps:
             self._stall = (self.steps, now, 0.0)
             return
-        quiet += min(max(now - last, 0.0), _STALL_POLL_GAP)
+        quiet += 0.0 if last is None else min(max(now - last, 0.0), _STALL_POLL_GAP)
         self._stall = (steps, now, quiet)
         if quiet >= limit:
             self._stall = (self.steps, now, 0.0)
@@ -892,7 +892,7 @@ class ControllerCore:
         diff = {k: v for k, v in new.items() if v != self.values[k]}
         if not diff:
             return
-        _check_node_values(new)
+        _check_node_values(new, state_file="experiment.state_file" in diff)
         s = self.session
         # the hold controller (hold.*) and the compensator live in the session: a new session
         rebuild = [k for k in diff if k.startswith(("compensation.", "hold."))]
@@ -1052,9 +1052,11 @@ class ControllerCore:
             self._publish_state()
 
 
-def _check_node_values(values: dict[str, Any]) -> None:
+def _check_node_values(values: dict[str, Any], state_file: bool = True) -> None:
     """What the node cannot do, though the shared parameter spec allows it (ControlError);
-    a learned-state path it could not save to, before the first trial (not after it)."""
+    with ``state_file`` (at start, and when it is set anew: a folder gone later must not
+    refuse every other change) a learned-state path it could not save to, before the first
+    trial, not after it."""
     from .controller import check_state_target
 
     if values["experiment.return_mode"] == "reset":
@@ -1062,7 +1064,7 @@ def _check_node_values(values: dict[str, Any]) -> None:
             "experiment.return_mode=reset: the node cannot reset the sim or the arm (only `ltdm run`, "
             "which owns its plant, can); use 'move'"
         )
-    if values["experiment.state_file"]:
+    if state_file and values["experiment.state_file"]:
         check_state_target(values["experiment.state_file"])
 
 
