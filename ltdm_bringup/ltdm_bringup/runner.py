@@ -231,6 +231,11 @@ def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
     return path
 
 
+def exists_error(path: str | os.PathLike) -> BringupError:
+    """The refusal of a file that exists, for ``record.overwrite`` false."""
+    return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
+
+
 def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
     """Refuse a folder where a file is to be written (``--out runs``), before anything runs.
 
@@ -303,7 +308,7 @@ def run(
         path = Path(log_path) if log_path is not None else default_log_path(cfg)
         check_file_target(path, "the log")
         if path.exists() and not cfg.record["record.overwrite"]:
-            raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
+            raise exists_error(path)
     if cfg.control["experiment.state_file"]:
         check_state_target(cfg.control["experiment.state_file"])
     session = build_session(
@@ -316,7 +321,7 @@ def run(
         except OSError as exc:
             raise BringupError(f"cannot create the log folder {path.parent}: {exc.strerror}") from None
         if path.exists() and not cfg.record["record.overwrite"]:
-            raise BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
+            raise exists_error(path)
         meta = cfg.as_metadata()
         meta.update(extra_metadata or {})
         recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])

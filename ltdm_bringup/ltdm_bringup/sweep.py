@@ -91,18 +91,15 @@ def _os_message(exc: OSError) -> str:
     return f"{exc.filename or ''}: {exc.strerror}" if exc.strerror else str(exc)
 
 
-def _exists(path: Path) -> BringupError:
-    return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
-
-
 def _check_targets(files: list[Path], table: Path, overwrite: bool) -> None:
     """Refuse, before the first run, what would stop the sweep on its way: a file that
     exists (unless ``overwrite``), a folder in a file's place, a table that cannot be written."""
+    from .runner import check_file_target, exists_error
+
     for path in files:
-        if path.is_dir():
-            raise BringupError(f"{path} is a folder: the sweep writes a file there")
+        check_file_target(path, "the sweep's file")
         if path.exists() and not overwrite:
-            raise _exists(path)
+            raise exists_error(path)
     try:
         with open(table, "a"):  # created if missing, never truncated here: it is written at the end
             pass
@@ -120,7 +117,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     """
     from .cli import _print_summary
     from .replay import replay
-    from .runner import Progress, make_config, run
+    from .runner import Progress, exists_error, make_config, run
 
     if study not in ("compare", "load", "replay"):
         raise BringupError(f"unknown study {study!r} (compare, load, replay)")
@@ -187,7 +184,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
     def one(label: str, ctrl: str, cfg: Any) -> Any:
         path = folder / f"{label}.mcap"
         if path.exists() and not overwrite:  # checked before the first run; made since?
-            raise _exists(path)
+            raise exists_error(path)
         if own_state:  # checked before the first run: here only with record.overwrite=true
             Path(cfg.control["experiment.state_file"]).unlink(missing_ok=True)  # from scratch
         print(f"== {study}: {label}", flush=True)
@@ -209,7 +206,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         for label, kg in loads:
             path = folder / f"replay{k}-{label}.mcap"
             if path.exists() and not overwrite:
-                raise _exists(path)
+                raise exists_error(path)
             print(f"== replay of iteration {k}: {label}", flush=True)
             res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
                          overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
