@@ -65,10 +65,10 @@ as ``ltdm run``: one MCAP file per experiment (from start to done or stop),
 so ``ltdm analyze`` reads both. A trial cut short is recorded with why ("driver state
 'fault'", "operator command 'pause'", "operator command 'stop'", "shutdown", "measurements
 restarted", the refused measurement's or step's reason, the session's own "no measurement
-for N samples ...", and ``stall_pause``'s "no measurement for N s"); the log also holds the DRIVER_STATE texts (the state when it opens, then
-each change) on that topic, stamped with the latest measurement's stamp (see
-:meth:`ControllerCore.hardware_state`). The learned state is saved after every
-iteration to ``experiment.state_file`` and loaded when the node starts;
+for N samples ...", and ``stall_pause``'s "no measurement for N s"); the log also holds the
+DRIVER_STATE texts (the state when it opens, then each change) on that topic, stamped with
+the latest measurement's stamp (see :meth:`ControllerCore.hardware_state`). The learned
+state is saved after every iteration to ``experiment.state_file`` and loaded when the node starts;
 ``reset`` deletes that file (the learned state is forgotten there too).
 
 Time: stamps of the published messages are the measurement's stamp (the sim time from
