@@ -11,6 +11,7 @@ venv="$("$root/scripts/venv" | tail -n 1)"
 ltdm="$venv/bin/ltdm"
 export MPLBACKEND=Agg
 if [ "${1:-run}" = "run" ]; then
+  mkdir -p runs  # each chain's output goes to runs/study-*.log
   (
     "$ltdm" sweep compare --iterations 100 --out-dir runs/study-ideal
     "$ltdm" sweep load --iterations 20 --out-dir runs/study-ideal
