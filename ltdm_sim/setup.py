@@ -1,29 +1,15 @@
 """ament_python package ltdm_sim; also pip-installable without ROS."""
 
-import os
-
 from setuptools import find_packages, setup
 
 package_name = "ltdm_sim"
-here = os.path.dirname(os.path.abspath(__file__))
-
-
-def _tree(folder):
-    """data_files entries installing ``folder`` (recursively) under share/."""
-    entries = []
-    for root, _dirs, files in os.walk(os.path.join(here, folder)):
-        rel = os.path.relpath(root, here)
-        paths = [os.path.join(rel, f) for f in files if not f.endswith(".pyc")]
-        if paths:
-            entries.append((os.path.join("share", package_name, rel), paths))
-    return entries
 
 
 setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={package_name: ["models/*.xml", "config/*.yaml"]},
+    package_data={package_name: ["models/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
