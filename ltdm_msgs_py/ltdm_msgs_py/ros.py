@@ -290,7 +290,7 @@ class Spinner:
             raise ParameterError(f"Spinner: check_period {check_period} s, expected > 0")
         self.executor = executor
         self.check_period = float(check_period)
-        self.events = _is_events_executor(executor)
+        self.events = is_events_executor(executor)
         self._future = None
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
@@ -332,10 +332,6 @@ class Spinner:
 
 def is_events_executor(executor: Any) -> bool:
     """Whether ``executor`` is rclpy's EventsExecutor (which :class:`Spinner` spins in chunks)."""
-    return _is_events_executor(executor)
-
-
-def _is_events_executor(executor: Any) -> bool:
     # rclpy.experimental.EventsExecutor is a factory of a C++ class, not an Executor subclass
     from rclpy.executors import Executor
 
