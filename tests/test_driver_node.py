@@ -243,9 +243,10 @@ def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd
         return "no answer from the hub at" in "".join(seen)
 
     try:
-        assert spin_until(ex, lambda: driver.core.state is State.CONNECTED, 30)
-        assert driver.core.enable(True)[0]
-        assert spin_until(ex, lambda: driver.core.state is State.ENABLED, 30)
+        # CONNECTED comes with the HELLO_ACK; an enable also needs a first feedback (it failed
+        # in CI when asked between the two): ask until the driver accepts it.
+        assert spin_until(ex, lambda: driver.core.enable(True)[0], 30), driver.core.enable(True)
+        assert driver.core.state is State.ENABLED
         n = len(got)
         assert spin_until(ex, lambda: len(got) > n and entry("ltdm_driver: channels") is not None, 30)
         channels = entry("ltdm_driver: channels")
