@@ -70,6 +70,35 @@ def wait_for(pred, timeout=15.0):
     return pred()
 
 
+def enable_when_ready(core, timeout=30.0, wait=None):
+    """Enable a started ``DriverCore`` as soon as it lets itself be enabled; assert it did.
+
+    An enable needs CONNECTED and a fresh feedback (younger than the feedback timeout): a
+    wait for "CONNECTED and a first feedback" and then one ``enable`` failed in CI when the
+    loaded VM let that feedback go stale in between. Set-up is not under test, so a fault
+    before the arm is enabled (the process starved past the feedback watchdog) is reset and
+    the enable asked again; why it never enabled is said if it does not within ``timeout``
+    s. ``wait`` is the polling function (``wait_for`` by default; ``spin_until`` bound to an
+    executor for a core inside a node). Returns the core's state afterwards."""
+    from ltdm_driver.safety import State
+
+    refused = []
+
+    def enabled():
+        if core.state is State.FAULT:
+            refused.append(f"fault: {core.safety.fault_reason}")
+            core.reset()
+        if core.state is State.CONNECTED:
+            ok, why = core.enable(True)
+            if not ok and (not refused or refused[-1] != why):
+                refused.append(why)
+        return core.state is State.ENABLED
+
+    done = (wait or wait_for)(enabled, timeout)
+    assert done, (core.state, refused[-5:], core.stats())
+    return core.state
+
+
 def kill_leftovers(*procs):
     """Kill and reap each subprocess still running (a test's clean-up after a failure)."""
     for p in procs:

@@ -17,6 +17,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import enable_when_ready
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State, Supervisor
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
@@ -374,8 +375,7 @@ def emulated():
     try:
         core.start()
         threading.Thread(target=controller, daemon=True).start()
-        assert _wait(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
-        assert core.enable(True)[0]
+        enable_when_ready(core)
         assert _wait(lambda: core._enable_confirmed), core.stats()
         yield hub, core
     finally:
@@ -791,8 +791,7 @@ def in_process():
     core.controller = controller
     try:
         core.start()
-        assert _wait(lambda: core.state is State.CONNECTED and core.latest is not None), core.stats()
-        assert core.enable(True)[0]
+        enable_when_ready(core)
         assert _wait(lambda: core._enable_confirmed), core.stats()
         yield hub, core, hold, release, blocked
     finally:

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import enable_when_ready, wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
 from ltdm_msgs_py.ros import freeze_startup_heap
@@ -78,22 +78,9 @@ def rig():
     # heap (~70 ms and more, the GIL held) can outlast the 0.1 s command watchdog.
     freeze_startup_heap()
     try:
-        # CONNECTED, and the first feedback in: enable() refuses before it (nothing measured yet).
-        # Set-up is not under test: a fault before the test starts (a loaded machine starving this
-        # process past the feedback watchdog) is reset once feedback flows again, and said if the
-        # rig still never gets ready. The tests' own faults are asserted in the tests.
-        setup_faults = []
-
-        def ready():
-            if core.state is State.FAULT:
-                setup_faults.append(core.safety.fault_reason)
-                core.reset()
-            return core.state is State.CONNECTED and core.latest is not None
-
-        state = lambda: (core.state, core.safety.fault_reason, list(core.safety.events)[-3:])  # noqa: E731
-        assert wait_for(ready, timeout=30.0), (state(), core.latest is None, core.stats(), setup_faults[-3:])
-        ok, msg = core.enable(True)
-        assert ok, msg
+        # Set-up is not under test (a fault before the arm is enabled is reset and the enable
+        # asked again); the tests' own faults are asserted in the tests.
+        enable_when_ready(core)
         yield hub, core, cmdr, states
     finally:
         cmdr.stop()

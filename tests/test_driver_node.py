@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from conftest import enable_when_ready, spin_until
 from ltdm_msgs_py.errors import ParameterError
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
@@ -243,10 +243,9 @@ def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd
         return "no answer from the hub at" in "".join(seen)
 
     try:
-        # CONNECTED comes with the HELLO_ACK; an enable also needs a first feedback (it failed
-        # in CI when asked between the two): ask until the driver accepts it.
-        assert spin_until(ex, lambda: driver.core.enable(True)[0], 30), driver.core.enable(True)
-        assert driver.core.state is State.ENABLED
+        # CONNECTED comes with the HELLO_ACK, an enable needs a fresh feedback too (it failed in
+        # CI when asked between the two)
+        enable_when_ready(driver.core, wait=lambda pred, t: spin_until(ex, pred, t))
         n = len(got)
         assert spin_until(ex, lambda: len(got) > n and entry("ltdm_driver: channels") is not None, 30)
         channels = entry("ltdm_driver: channels")

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import enable_when_ready, wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
 from ltdm_sim.hub_emulator import AnswerProbe, HubConfig, HubEmulator
@@ -45,9 +45,7 @@ def link():
     core.controller = probe
     core.start()
     try:
-        assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None, 30.0), core.stats()
-        ok, why = core.enable(True)
-        assert ok, why
+        enable_when_ready(core)
         yield hub, core, probe
     finally:
         core.close()

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import start_first_trial
+from conftest import enable_when_ready, start_first_trial
 from ltdm_msgs_py.errors import ConversionError
 
 from ltdm_msgs_py import arm, command, convert
@@ -161,8 +161,7 @@ def test_the_driver_sends_the_tension_once_then_the_sustained_one_with_the_stiff
     from test_driver_link import wait_for
 
     hub, core = driver_on_hub
-    ok, msg = core.enable(True)
-    assert ok, msg
+    enable_when_ready(core)
     l0 = np.array(core.latest.muscle_length) - 4e-3  # 4 mm shorter than measured: +20 N
     local = command.LocalTerm(np.full(N, 5e3), l0, LO + 5.0)
     n0 = len(hub.received)
@@ -190,8 +189,7 @@ def test_an_in_process_controller_commands_each_cycle_and_its_failure_stops_the_
         return LO + 3.0 + (len(calls) % 2), None
 
     core.controller = controller
-    ok, msg = core.enable(True)
-    assert ok, msg
+    enable_when_ready(core)
     assert wait_for(lambda: len(calls) > 200, 10.0)
     got = [r.command.tensions for r in list(hub.received)[-50:]]
     assert all(np.allclose(t, LO + 3.0) or np.allclose(t, LO + 4.0) for t in got)
