@@ -70,6 +70,24 @@ def wait_for(pred, timeout=15.0):
     return pred()
 
 
+@pytest.fixture
+def frozen_heap():
+    """As the node mains and ``ltdm up`` do before they spin (``freeze_startup_heap``), here
+    before a test's hub emulator and driver start: a full garbage collection of the suite's
+    heap (the tests before this one) holds the GIL for hundreds of ms; the hub (50-200 ms
+    command time-outs in these tests) or the driver (its feedback watchdog) then fault for a
+    silence that no test is about."""
+    import gc
+
+    from ltdm_msgs_py.ros import freeze_startup_heap
+
+    freeze_startup_heap()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def enable_when_ready(core, timeout=30.0, wait=None):
     """Enable a started ``DriverCore`` as soon as it lets itself be enabled; assert it did.
 

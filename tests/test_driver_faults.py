@@ -360,7 +360,7 @@ def _wait(pred, timeout=15.0):
 
 
 @pytest.fixture
-def emulated():
+def emulated(frozen_heap):
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.05, seed=3)).start()
     core = DriverCore(
         DriverConfig(hub_port=hub.address[1], late_after_s=0.05, safety=SafetyConfig(late_limit=1000))
@@ -384,8 +384,11 @@ def emulated():
         hub.stop()
 
 
-def _enabled_after(hub, t0: float) -> list:
-    return [r for r in list(hub.received) if r.t > t0 and r.command.flags & wire.FLAG_ENABLE]
+def _enabled_since(hub, seq: int) -> list:
+    """The enabled commands the hub received numbered ``seq`` or later: with ``seq`` the core's
+    next number when the test saw its FAULT, those built after it. (Not the hub's arrival
+    times: a command built before the fault may reach a hub thread late on a loaded VM.)"""
+    return [r for r in list(hub.received) if r.command.seq >= seq and r.command.flags & wire.FLAG_ENABLE]
 
 
 def test_commands_that_stop_reaching_the_hub_fault_the_driver(emulated):
@@ -395,10 +398,10 @@ def test_commands_that_stop_reaching_the_hub_fault_the_driver(emulated):
     hub.set_faults(drop_rx=1.0)
     assert _wait(lambda: core.state is State.FAULT), core.stats()
     assert "command_timeout" in core.safety.fault_reason
-    t_fault = time.monotonic()
+    seq_fault = core._seq
     hub.clear_faults()
-    assert _wait(lambda: any(r.t > t_fault for r in list(hub.received)))
-    assert not _enabled_after(hub, t_fault)
+    assert _wait(lambda: any(r.command.seq >= seq_fault for r in list(hub.received)))
+    assert not _enabled_since(hub, seq_fault)
 
 
 def test_failing_sends_fault_the_driver_with_the_os_error(emulated):
@@ -412,10 +415,13 @@ def test_failing_sends_fault_the_driver_with_the_os_error(emulated):
         def __getattr__(self, name):
             return getattr(real, name)
 
+    # 3 refused sends, not the default 20: the hub, no longer reached, faults for its own 50 ms
+    # command time-out too, and a loaded VM's driver may take that long for 20 cycles
+    core.safety.config = replace(core.safety.config, max_send_errors=3)
     core.link._sock = Refusing()
     try:
         assert _wait(lambda: core.state is State.FAULT), core.stats()
-        assert "command sends in a row failed" in core.safety.fault_reason
+        assert "3 command sends in a row failed" in core.safety.fault_reason
         assert "No buffer space" in core.safety.fault_reason
     finally:
         core.link._sock = real
@@ -430,11 +436,11 @@ def test_a_failing_state_callback_faults_and_the_loop_keeps_the_arm_safe(emulate
     core.on_state = broken
     assert _wait(lambda: core.state is State.FAULT), core.stats()
     assert "state callback failed: RuntimeError: publisher gone" in core.safety.fault_reason
-    t_fault = time.monotonic()
+    seq_fault = core._seq
     n = len(hub.received)
     assert _wait(lambda: len(hub.received) > n + 20)  # the loop lives: commands keep coming
     assert core._thread.is_alive() and core.counters["callback_errors"] >= 1
-    assert not _enabled_after(hub, t_fault + 0.01)
+    assert not _enabled_since(hub, seq_fault)
 
 
 def test_a_failing_cycle_faults_and_the_loop_sends_pretension(emulated):
@@ -451,11 +457,11 @@ def test_a_failing_cycle_faults_and_the_loop_sends_pretension(emulated):
     core.link.receive = once_broken
     assert _wait(lambda: core.state is State.FAULT), core.stats()
     assert core.safety.fault_reason == "driver cycle failed: ValueError: injected"
-    t_fault = time.monotonic()
+    seq_fault = core._seq
     n = len(hub.received)
     assert _wait(lambda: len(hub.received) > n + 20)
     assert core._thread.is_alive() and core.counters["cycle_errors"] == 1
-    assert not _enabled_after(hub, t_fault + 0.01)
+    assert not _enabled_since(hub, seq_fault)
 
 
 def test_a_failing_transition_listener_does_not_stop_the_state_machine():
@@ -773,7 +779,7 @@ def test_a_hub_clock_that_stands_still_faults(raw):
 
 
 @pytest.fixture
-def in_process():
+def in_process(frozen_heap):
     """The driver's own loop against the emulator, commanded by an in-process controller that
     blocks while ``hold`` is set (a deadlock, a stuck I/O) until ``release`` is."""
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.05, seed=4)).start()
@@ -822,16 +828,15 @@ def test_a_hung_in_process_controller_faults_the_driver_while_it_hangs(in_proces
     assert _wait(lambda: core.state is State.FAULT), core.stats()
     assert "in-process controller has not returned" in core.safety.fault_reason
     assert "cycle is blocked" in core.safety.fault_reason
-    t_fault = time.monotonic()
-    safe = lambda: any(  # noqa: E731
-        r.t > t_fault - 0.05 and not r.command.flags & wire.FLAG_ENABLE for r in list(hub.received)
-    )
+    seq_fault = core._seq
+    # the hub's latest command is not enabled (the watchdog's pretension), the controller hung
+    safe = lambda: hub.received and not hub.received[-1].command.flags & wire.FLAG_ENABLE  # noqa: E731
     assert _wait(safe) and not release.is_set()
     hold.clear()
     release.set()
     n = len(hub.received)
     assert _wait(lambda: len(hub.received) > n + 20)  # the loop lives on
-    assert not _enabled_after(hub, t_fault + 0.01) and core.state is State.FAULT
+    assert not _enabled_since(hub, seq_fault) and core.state is State.FAULT
 
 
 def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):

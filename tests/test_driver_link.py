@@ -6,7 +6,6 @@ stale command is ever sent. Set LTDM_LONG_RUN=60 for the 60 s clean run.
 
 from __future__ import annotations
 
-import gc
 import os
 import random
 import socket
@@ -18,7 +17,6 @@ import pytest
 from conftest import enable_when_ready, wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
-from ltdm_msgs_py.ros import freeze_startup_heap
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
 from ltdm_msgs_py import arm, wire
@@ -35,6 +33,7 @@ class Commander:
         self.core = core
         self.active = threading.Event()
         self.active.set()
+        self.idle = threading.Event()  # set by the thread once it saw ``active`` clear
         self._stop = threading.Event()
         self.last_submit = -np.inf
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -48,7 +47,15 @@ class Commander:
             if self.active.is_set():
                 self.core.submit_command(self.tensions(time.monotonic()))
                 self.last_submit = time.monotonic()
+            else:
+                self.idle.set()
             self._stop.wait(0.002)
+
+    def pause(self):
+        """Stop submitting; return once a submit under way when asked has finished."""
+        self.idle.clear()
+        self.active.clear()
+        assert self.idle.wait(30.0), "the commander thread did not pause"
 
     def stop(self):
         self._stop.set()
@@ -56,8 +63,10 @@ class Commander:
 
 
 @pytest.fixture
-def rig():
-    hub = HubEmulator(None, HubConfig(command_timeout_s=0.05, seed=11)).start()
+def rig(frozen_heap):
+    # the hub's command time-out well above a loaded VM's stalls: a hub that faults for a
+    # silence of the driver's is another test's (test_driver_faults)
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.3, seed=11)).start()
     core = DriverCore(
         DriverConfig(
             hub_port=hub.address[1],
@@ -74,9 +83,6 @@ def rig():
     core.on_state = states.append
     core.start()
     cmdr = Commander(core)
-    # As driver_node's main does (ros.spin_node): without it, a full GC of the test process's
-    # heap (~70 ms and more, the GIL held) can outlast the 0.1 s command watchdog.
-    freeze_startup_heap()
     try:
         # Set-up is not under test (a fault before the arm is enabled is reset and the enable
         # asked again); the tests' own faults are asserted in the tests.
@@ -86,7 +92,6 @@ def rig():
         cmdr.stop()
         core.close()
         hub.stop()
-        gc.unfreeze()
 
 
 def check_hub_log(hub, core):
@@ -115,8 +120,9 @@ def test_clean_run_at_1khz_without_loss(rig):
     fed = hub.counters.tx_feedback - fed0
     # the command stream followed the hub's cycle: about one command per feedback (a ratio of
     # the same run, not a wall-clock rate: on a starved VM both slow down; at 78 % steal the
-    # driver's cycle took ~0.9 ms and answered 70 % of the feedbacks, some two at once)
-    assert fed > 1000 and sent >= 0.5 * fed, (sent, fed, s)  # enough for the statistics below
+    # driver's cycle took ~0.9 ms and answered 70 % of the feedbacks, some two at once; the bound
+    # leaves room for a VM twice as starved)
+    assert fed > 1000 and sent >= 0.3 * fed, (sent, fed, s)  # enough for the statistics below
     # counted from the start of the run: the rig's set-up (its one full garbage collection, with
     # the link already streaming) is not under test, and a full suite's heap makes it long
     for key in ("lost", "rx_corrupt", "rx_duplicate", "rx_out_of_order", "rx_foreign_source", "hub_restarts"):
@@ -166,7 +172,8 @@ def test_hub_silent_faults_within_timeout_then_recovers_on_reset(rig):
     # Not before the timeout after the last valid feedback (which, on a loaded machine, may
     # have come well before the silence began), and promptly after the silence.
     last_fed = max(t for t in fed if t <= tr.t)
-    assert tr.t - last_fed >= FEEDBACK_TIMEOUT - 0.02, (tr.t - last_fed, tr.t - t_silent)
+    # (slack: ``fed`` is stamped in the callback, after the cycle's own time of that feedback)
+    assert tr.t - last_fed >= FEEDBACK_TIMEOUT - 0.05, (tr.t - last_fed, tr.t - t_silent)
     assert tr.t - t_silent <= FEEDBACK_TIMEOUT + 1.0
     # after the fault no enabled command reaches the hub
     n = len(hub.received)
@@ -186,9 +193,9 @@ def test_hub_silent_faults_within_timeout_then_recovers_on_reset(rig):
 def test_command_watchdog_holds_pretension(rig):
     hub, core, cmdr, states = rig
     assert wait_for(lambda: hub.counters.commands_accepted > 100)
-    cmdr.active.clear()
+    cmdr.pause()
+    last = cmdr.last_submit  # final: a submit in progress when we paused has finished
     assert wait_for(lambda: core.stats()["command_stale"])
-    last = cmdr.last_submit  # final now: a submit in progress when we stopped has finished
     assert core.state is State.ENABLED
     n = len(hub.received)
     assert wait_for(lambda: len(hub.received) > n + 50)

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.ros
 
 
 @pytest.fixture
-def hub():
+def hub(frozen_heap):
     h = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     try:
         yield h

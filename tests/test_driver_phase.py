@@ -31,7 +31,7 @@ LATE = 0.003
 
 
 @pytest.fixture
-def link():
+def link(frozen_heap):
     hub = HubEmulator(None, HubConfig(rate_hz=RATE, seed=5)).start()
     core = DriverCore(
         DriverConfig(

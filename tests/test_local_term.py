@@ -131,7 +131,7 @@ def test_the_sim_applies_the_term_at_its_lengths_exactly_when_in_time():
 
 
 @pytest.fixture
-def driver_on_hub():
+def driver_on_hub(frozen_heap):
     pytest.importorskip("mujoco")
     from ltdm_driver.core import DriverConfig, DriverCore
     from ltdm_driver.safety import SafetyConfig, State

@@ -255,22 +255,6 @@ def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
     assert len(log.complete_trials()) >= 1
 
 
-@pytest.fixture
-def frozen_heap():
-    """As ``ltdm up`` does before it spins (``freeze_startup_heap``), here before the hub starts:
-    a full garbage collection of the suite's heap (the tests before this one) holds the GIL for
-    hundreds of ms, the driver's queued feedback is then stale, and it faults for silence."""
-    import gc
-
-    from ltdm_msgs_py.ros import freeze_startup_heap
-
-    freeze_startup_heap()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
-
-
 def _arm_on_emulator(ros_context, hub, direct, iterations):
     """``ltdm up arm``'s composition (1 s trials, --enable) on the hub emulator ``hub``."""
     host, port = hub.address
