@@ -111,3 +111,43 @@ def test_send_waits_for_the_controller_not_for_any_listener(ros_context, capsys)
         spinner.join(10)
         ex.shutdown()
         recorder.destroy_node()
+
+
+def test_send_refuses_a_controller_it_cannot_reach_and_does_not_say_sent(ros_context, capsys):
+    """A subscription in the controller's name that this command's reliable volatile writer can
+    never match (it asks transient_local durability): the graph shows it, so `send` published
+    the line, ``wait_for_all_acked`` with no reader matched returned at once and it said
+    "sent" for a line nobody got. Now it waits for the match, and says why it never came."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from ltdm_msgs_py import topics
+
+    got = []
+    ctl = rclpy.create_node(up.CONTROLLER_NODE, context=ros_context)
+    qos = QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
+    ctl.create_subscription(String, topics.EXPERIMENT_COMMAND.name, got.append, qos)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(ctl)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            ex.spin_once(0.05)
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        assert command.main(["send", "start", "--timeout", "3"]) == command.NO_ANSWER
+        err = capsys.readouterr().err
+        assert "with a QoS this command cannot reach (reliable, transient_local)" in err, err
+        assert "sent" not in err and not got
+    finally:
+        stop.set()
+        spinner.join(10)
+        ex.shutdown()
+        ctl.destroy_node()

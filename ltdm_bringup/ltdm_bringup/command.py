@@ -157,15 +157,32 @@ def _send(node, executor, line: str, timeout: float, out) -> int:
     topic = topics.EXPERIMENT_COMMAND
     pub = node.create_publisher(String, topic.name, qos_profile(topic.qos))
 
-    def controller_listens() -> bool:  # not any subscriber (a recorder): the line is volatile
-        return any(i.node_name == CONTROLLER_NODE for i in node.get_subscriptions_info_by_topic(topic.name))
+    def listeners():
+        """(the controller's subscriptions this publisher can reach, how many of any node's)."""
+        ok = [i for i in node.get_subscriptions_info_by_topic(topic.name) if _reachable(i.qos_profile)]
+        return [i for i in ok if i.node_name == CONTROLLER_NODE], len(ok)
+
+    def controller_listens() -> bool:
+        """The controller's subscription is in the graph (not any subscriber's, a recorder's: the
+        line is volatile), and this publisher has matched every one it can (the graph may show
+        the controller before the match: a line published then is lost, and
+        ``wait_for_all_acked`` with no reader matched says it arrived)."""
+        controller, reachable = listeners()
+        return bool(controller) and pub.get_subscription_count() >= reachable
 
     if not _spin_until(executor, controller_listens, timeout):
-        print(
-            f"ltdm command: {CONTROLLER_NODE} does not listen on {topic.name} on {_domain()} within "
-            f"{timeout:g} s: is the controller running, with the same ROS_DOMAIN_ID?",
-            file=sys.stderr,
-        )
+        subs = node.get_subscriptions_info_by_topic(topic.name)
+        graph = [i for i in subs if i.node_name == CONTROLLER_NODE]
+        if graph and not listeners()[0]:
+            why = f"subscribes to {topic.name} with a QoS this command cannot reach ({_qos_text(graph[0])})"
+        elif graph:
+            why = f"subscribes to {topic.name} but did not match this command's writer within {timeout:g} s"
+        else:
+            why = (
+                f"does not listen on {topic.name} on {_domain()} within {timeout:g} s: is the controller "
+                "running, with the same ROS_DOMAIN_ID?"
+            )
+        print(f"ltdm command: {CONTROLLER_NODE} {why}", file=sys.stderr)
         return NO_ANSWER
     pub.publish(String(data=line))
     if not pub.wait_for_all_acked(_duration(timeout)):
@@ -177,6 +194,23 @@ def _send(node, executor, line: str, timeout: float, out) -> int:
         file=out,
     )
     return OK
+
+
+def _reachable(qos) -> bool:
+    """Whether a reliable, volatile writer (this command's) can match a subscription asking
+    ``qos`` (an ``rclpy.qos.QoSProfile`` as the graph reports it): not if it asks for the past
+    (transient_local). Reliability cannot stand in the way of a reliable writer; deadline and
+    liveliness are not compared (rclpy's ``qos_check_compatible`` flags every subscription of
+    the graph for those: the graph reports them infinite, a new publisher as the default)."""
+    from rclpy.qos import DurabilityPolicy
+
+    return qos.durability != DurabilityPolicy.TRANSIENT_LOCAL
+
+
+def _qos_text(info) -> str:
+    """A subscription's reliability and durability, as ``ros2 topic info -v`` names them."""
+    q = info.qos_profile
+    return f"{q.reliability.name.lower()}, {q.durability.name.lower()}"
 
 
 def _duration(seconds: float):
