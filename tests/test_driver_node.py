@@ -88,8 +88,15 @@ def test_driver_node_end_to_end(ros_context, hub):
         a = got["applied"][-1]
         assert list(a.name) == list(arm.MUSCLE_NAMES) and len(a.position) == 0 and len(a.velocity) == 0
         np.testing.assert_array_equal(a.effort, arm.MIN_TENSION)
-        res = call(enable, SetBool.Request(data=True))
-        assert res.success, res.message
+        # asked until accepted: the first feedback may have gone stale on a loaded VM meanwhile
+        refused = []
+
+        def enabled():
+            res = call(enable, SetBool.Request(data=True))
+            refused.append(res.message)
+            return res.success
+
+        assert spin_until(ex, enabled, 30), refused[-3:]
 
         target = np.array(arm.MIN_TENSION) + 4.0
         msg = convert.tension_command_msg(target, types=ros_types())
@@ -107,11 +114,12 @@ def test_driver_node_end_to_end(ros_context, hub):
         assert spin_until(ex, arrived, 30), driver.core.stats()
         # what was sent is on TENSION_APPLIED, stamped on the wall clock when sent
         n_applied = len(got["applied"])
-        assert spin_until(
-            ex,
-            lambda: len(got["applied"]) > n_applied and np.allclose(got["applied"][-1].effort, target),
-            30,
-        ), got["applied"][-1].effort if got["applied"] else None
+
+        def applied_target():
+            pub_cmd.publish(msg)  # kept fresh: past the 0.2 s command time-out it is pretension
+            return len(got["applied"]) > n_applied and np.allclose(got["applied"][-1].effort, target)
+
+        assert spin_until(ex, applied_target, 30), got["applied"][-1].effort if got["applied"] else None
         a = got["applied"][-1]
         assert abs(a.header.stamp.sec + a.header.stamp.nanosec * 1e-9 - time.time()) < 5.0
         assert spin_until(ex, lambda: len(got["joints"]) > 3 and len(got["muscles"]) > 3, 30)

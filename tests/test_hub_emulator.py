@@ -125,6 +125,19 @@ class Client:
                 out.append(got)
         return out
 
+    def drain(self):
+        """Discard every datagram already queued on the socket (none waited for); how many."""
+        timeout, n = self.sock.gettimeout(), 0
+        self.sock.setblocking(False)
+        try:
+            while True:
+                self.sock.recvfrom(4096)
+                n += 1
+        except BlockingIOError:
+            return n
+        finally:
+            self.sock.settimeout(timeout)
+
     def close(self):
         self.sock.close()
 
@@ -249,11 +262,11 @@ def test_command_timeout_holds_pretension(hub, client):
     longer and not shorter: both bounds on the hub's own logs (when the command arrived,
     when each cycle applied what), which a loaded machine does not shift."""
     client.hello()
+    t0 = time.monotonic()  # before the command: the hub cannot have had it earlier
     client.command(15.0)
     client.wait(lambda p, a: isinstance(p, wire.Feedback) and np.allclose(p.tension, 15.0))
-    t0 = time.monotonic()
     fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_TIMEOUT)
-    assert time.monotonic() - t0 >= 0.15  # the hub's timeout is 0.2 s
+    assert time.monotonic() - t0 >= 0.2  # the hub's timeout is 0.2 s
     np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
     (rc,) = [r for r in list(hub.received) if r.accepted]
     after = [(t - rc.t, np.allclose(x, 15.0)) for t, x in list(hub.applied) if t >= rc.t]
@@ -311,11 +324,18 @@ def test_drop_silent_corrupt_duplicate_spoof(hub, client):
     hub.set_faults(silent=False, corrupt=1.0)
     got = client.collect(20)
     assert got and all(isinstance(p, WireError) for p, _ in got)
+    # each fault in force, then what was queued before it drained (a client that fell behind
+    # would otherwise read the previous fault's datagrams)
+    n = hub.counters.tx_duplicated
     hub.set_faults(corrupt=0.0, duplicate=1.0)
-    client.collect(10)  # let the queue turn over
+    assert wait_for(lambda: hub.counters.tx_duplicated > n)
+    client.drain()
     seqs = [p.seq for p, _ in client.collect(40) if isinstance(p, wire.Feedback)]
     assert len(seqs) >= 30 and len(set(seqs)) <= len(seqs) // 2 + 1
+    n = hub.counters.tx_spoofed
     hub.set_faults(duplicate=0.0, spoof=1.0)
+    assert wait_for(lambda: hub.counters.tx_spoofed > n)
+    client.drain()
     got = client.collect(40)
     sources = {a for _, a in got}
     assert hub.address in sources and len(sources) == 2

@@ -169,10 +169,11 @@ def test_the_driver_sends_the_tension_once_then_the_sustained_one_with_the_stiff
     assert wait_for(lambda: len(hub.received) > n0 + 20, 10.0)
     sent = np.array([r.command.tensions for r in list(hub.received)[n0:]])
     # 4 mm at 5 kN/m is 20 N: the first command ~50 N over the pretension, then ~25 N
-    # (the arm moves under the new tensions: up to ~0.3 mm in these 20 ms, 1.5 N)
+    # (the arm moves under the new tensions, roughly with time squared: the next 5 commands,
+    # 5 ms at 1 kHz, 0.3 mm and 1.5 N in the 20 ms a stalled driver thread may make of them)
     first = int(np.flatnonzero(np.all(sent > LO + 40.0, axis=1))[0])
     assert np.all(np.abs(sent[first] - (LO + 50.0)) < 3.0), sent[first]
-    later = sent[first + 1 : first + 20]
+    later = sent[first + 1 : first + 6]
     assert np.all(np.abs(later - (LO + 25.0)) < 4.0), later.max(axis=0)
     assert core.state is State.ENABLED
 

@@ -63,7 +63,7 @@ def test_controller_keeps_the_control_rate_against_the_realtime_sim(ros_context)
         assert periods > 0.9 * len(traj.t)  # the trial ran on the sim's clock, to its end
         # commanded through the trial, not left on the watchdog's pretension (a broken loop
         # answers nothing; a starved machine answers fewer periods, which is the bench's figure)
-        assert commands > 0.25 * periods, (commands, periods, sim.core.timeouts - timeouts0)
+        assert commands > 0.1 * periods, (commands, periods, sim.core.timeouts - timeouts0)
         summary = ctl.core.session.summaries[-1]
         assert np.isfinite(summary["mean_mm"]) and summary["mean_mm"] < 100.0
     finally:

@@ -256,11 +256,13 @@ def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
 
 
 def _arm_on_emulator(ros_context, hub, direct, iterations):
-    """``ltdm up arm``'s composition (1 s trials, --enable) on the hub emulator ``hub``."""
+    """``ltdm up arm``'s composition (1 s trials, --enable) on the hub emulator ``hub``, the
+    driver's feedback watchdog and late-feedback guard wider than ``arm.yaml``'s hardware values
+    (0.1 s, 100 late in 1000): a loaded VM's stalls must not fault the driver (and drop
+    ``--enable``) in tests that are not about those guards."""
     host, port = hub.address
-    params = up.node_parameters(
-        "arm", {"hub_address": f"{host}:{port}", "iterations": str(iterations)}, ["trajectory.duration=1.0"]
-    )
+    sets = ["trajectory.duration=1.0", "ltdm_driver:late_limit=1000", "ltdm_driver:feedback_timeout_s=0.5"]
+    params = up.node_parameters("arm", {"hub_address": f"{host}:{port}", "iterations": str(iterations)}, sets)
     return up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
 
 
