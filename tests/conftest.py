@@ -28,6 +28,23 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 import pytest  # noqa: E402
 
 
+def _default_logs():
+    """The files under the working directory's ``ltdm_logs`` (the controller's default
+    ``record.dir``): a set of paths."""
+    root = os.path.join(os.getcwd(), "ltdm_logs")
+    return {os.path.join(d, f) for d, _, files in os.walk(root) for f in files}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_logs_in_the_checkout():
+    """Every test that records gives its log a ``tmp_path``: a test that falls back on the
+    default ``ltdm_logs/`` of the working directory (the checkout, in CI) fails the run."""
+    before = _default_logs()
+    yield
+    new = sorted(_default_logs() - before)
+    assert not new, f"tests wrote logs into the working directory: {new}"
+
+
 @pytest.fixture
 def ros_context():
     """A fresh rclpy context for one test, shut down afterwards.

@@ -255,14 +255,16 @@ def test_up_sim_shuts_down_cleanly_on_ctrl_c(tmp_path):
     assert len(log.complete_trials()) >= 1
 
 
-def _arm_on_emulator(ros_context, hub, direct, iterations):
+def _arm_on_emulator(ros_context, hub, direct, iterations, log_dir):
     """``ltdm up arm``'s composition (1 s trials, --enable) on the hub emulator ``hub``, the
     driver's feedback watchdog and late-feedback guard wider than ``arm.yaml``'s hardware values
     (0.1 s, 100 late in 1000): a loaded VM's stalls must not fault the driver (and drop
-    ``--enable``) in tests that are not about those guards."""
+    ``--enable``) in tests that are not about those guards. Its logs go to ``log_dir`` (the
+    default, ``ltdm_logs`` in the working directory, would fill the checkout)."""
     host, port = hub.address
     sets = ["trajectory.duration=1.0", "ltdm_driver:late_limit=1000", "ltdm_driver:feedback_timeout_s=0.5"]
-    params = up.node_parameters("arm", {"hub_address": f"{host}:{port}", "iterations": str(iterations)}, sets)
+    args = {"hub_address": f"{host}:{port}", "iterations": str(iterations), "log_dir": str(log_dir)}
+    params = up.node_parameters("arm", args, sets)
     return up.Composition("arm", params, context=ros_context, enable=True, direct=direct)
 
 
@@ -276,7 +278,7 @@ def test_up_arm_reaches_the_hub_emulator_and_closes_the_loop(ros_context, tmp_pa
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     comp = None
     try:
-        comp = _arm_on_emulator(ros_context, hub, direct, 1)
+        comp = _arm_on_emulator(ros_context, hub, direct, 1, tmp_path)
         ctl = comp.controller.core
         ex = comp.executor
         assert ctl.values["direct_driver"] is direct
@@ -417,7 +419,9 @@ def _enabled_and_started(comp):
 
 
 @pytest.mark.parametrize("direct", [True, False], ids=["in-process", "via-topics"])
-def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context, frozen_heap, direct):
+def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(
+    ros_context, frozen_heap, direct, tmp_path
+):
     """The hub's e-stop button mid-experiment: the driver goes to ESTOP (the pretension), and
     the controller pauses, from the driver's own state in its cycle or from the state topic;
     resume is refused until the arm is enabled again. It used to run on, learning from a held arm."""
@@ -428,7 +432,7 @@ def test_up_arm_an_estop_at_the_hub_pauses_the_experiment_unlearned(ros_context,
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     comp = None
     try:
-        comp = _arm_on_emulator(ros_context, hub, direct, 2)
+        comp = _arm_on_emulator(ros_context, hub, direct, 2, tmp_path)
         node, ex, driver, ctl = _enabled_and_started(comp)
         assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
         hub.press_estop()
@@ -489,7 +493,7 @@ def test_up_arm_a_hub_gone_quiet_pauses_the_experiment_and_the_log_says_why(
     assert trial.complete is False and trial.reason == "driver state 'fault'", trial.reason
 
 
-def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_context, frozen_heap):
+def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_context, frozen_heap, tmp_path):
     """In the driver's cycle the controller reads the driver's state itself: a DRIVER_STATE
     message that lags it (here a stale 'connected' published by another node after the
     experiment started) must not pause the trial."""
@@ -502,7 +506,7 @@ def test_up_arm_in_process_goes_by_the_drivers_own_state_not_a_late_topic(ros_co
     hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
     comp = probe = None
     try:
-        comp = _arm_on_emulator(ros_context, hub, True, 2)
+        comp = _arm_on_emulator(ros_context, hub, True, 2, tmp_path)
         node, ex, driver, _ = _enabled_and_started(comp)
         assert spin_until(ex, lambda: comp.phase in ("returning", "running"), 30), comp.phase
         T = ros_types()
