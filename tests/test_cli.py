@@ -87,8 +87,9 @@ def test_repeated_set_options_all_apply(tmp_path, capsys, monkeypatch):
 def test_no_recorded_file_is_overwritten_unless_asked(run_log, capsys):
     size = run_log.stat().st_size
     assert main(["run", "--iterations", "1", "--out", str(run_log), *SHORT]) == 2
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert "exists" in err and "--set record.overwrite=true" in err  # the option that exists
+    assert "ltdm run:" not in out, out  # refused before it said what would run
     assert run_log.stat().st_size == size
 
 

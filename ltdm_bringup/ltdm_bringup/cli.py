@@ -126,12 +126,14 @@ def _finish(result, analyze_plots: Path | None = None) -> int:
 
 
 def cmd_run(args) -> int:
-    from .runner import Progress, make_config, run
+    from .runner import Progress, check_log_target, make_config, run
 
     values = _values(args)
     cfg = make_config(values)
     c = cfg.control
     _check_recording(args, cfg.record["record.enabled"])
+    if args.out:
+        check_log_target(cfg, args.out)  # a refused --out before the header that says what runs
     if args.plots:
         _make_folder(Path(args.plots))  # before the run, not after it
     print(

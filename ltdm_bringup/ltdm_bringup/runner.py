@@ -236,6 +236,19 @@ def exists_error(path: str | os.PathLike) -> BringupError:
     return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
 
 
+def check_log_target(cfg: RunConfig, log_path: str | os.PathLike | None = None) -> Path | None:
+    """The log :func:`run` of ``cfg`` writes (``log_path``, or :func:`default_log_path`), or
+    None with recording off; refused (BringupError) as :func:`run` refuses it: a folder in its
+    place, or a file there unless ``record.overwrite``."""
+    if not cfg.record["record.enabled"]:
+        return None
+    path = Path(log_path) if log_path is not None else default_log_path(cfg)
+    check_file_target(path, "the log")
+    if path.exists() and not cfg.record["record.overwrite"]:
+        raise exists_error(path)
+    return path
+
+
 def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
     """Refuse a folder where a file is to be written (``--out runs``), before anything runs.
 
@@ -303,12 +316,7 @@ def run(
     # What is written during the run (the log, the learned state) is checked first, then
     # everything that can be refused (the trajectory, the controller) is built before the log
     # file is created: a refused run leaves no file behind and replaces none.
-    path = None
-    if cfg.record["record.enabled"]:
-        path = Path(log_path) if log_path is not None else default_log_path(cfg)
-        check_file_target(path, "the log")
-        if path.exists() and not cfg.record["record.overwrite"]:
-            raise exists_error(path)
+    path = check_log_target(cfg, log_path)
     if cfg.control["experiment.state_file"]:
         check_state_target(cfg.control["experiment.state_file"])
     session = build_session(
