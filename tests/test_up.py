@@ -220,7 +220,10 @@ def test_node_mains_as_two_processes_from_one_params_file_run_an_experiment(ros_
         probe.destroy_node()
     for p, err in zip(procs, errs, strict=True):
         assert_clean_exit(p, err)
-    assert "running 0" in states and "running 1" in states, states
+    # the probe's reader (latched, keep-last 1) may match the controller's writer after the
+    # first 0.3 s trial (it failed so with ['returning 1', 'running 1', 'done 2']): both trials
+    # are shown by the log's, every period of each
+    assert "done 2" in states, states
     (path,) = logs.glob("*.mcap")
     run = analyze(path).runs[0]
     n = len(build_trajectory({"trajectory.duration": 1.0, "trajectory.fraction": 0.3}, control_model()).t)
