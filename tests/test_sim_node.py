@@ -345,3 +345,128 @@ def test_a_diverged_simulation_faults_instead_of_killing_the_node_and_resets():
     assert core.enable(True)[0]
     m = core.on_command(cmd)
     assert m is not None and np.isfinite(m.q).all() and m.t > again.t and core.state == "enabled"
+
+
+def test_core_is_paced_only_in_a_lockstep_phase_that_moves_nothing():
+    from ltdm_sim.sim_node import PACE_CATCH_UP
+
+    core = SimCore(SIM_PARAMS.validate({}))
+    dt = core.plant.dt
+    assert core.take_step(0.0) and core.take_step(0.0)  # unpaced: every command at once
+    assert core.follow_experiment("done 1", 100.0)
+    # paced: sim time at most one period ahead of the wall clock since "done" came
+    assert core.take_step(100.0) and not core.take_step(100.0)
+    assert not core.take_step(100.0 + 0.5 * dt) and core.take_step(100.0 + 1.5 * dt)
+    assert [core.take_step(100.0 + 4.5 * dt) for _ in range(5)] == [True] * 3 + [False] * 2
+    assert core.follow_experiment("paused 1", 200.0)  # still paced: its count goes on
+    assert [core.take_step(100.0 + 5.5 * dt) for _ in range(2)] == [True, False]
+    # a stall: no more than PACE_CATCH_UP periods are made up at full speed
+    late = [core.take_step(100.0 + 1000.5 * dt) for _ in range(PACE_CATCH_UP + 2)]
+    assert late == [True] * PACE_CATCH_UP + [False] * 2
+    assert not core.follow_experiment("running 2", 300.0) and core.take_step(300.0) and core.take_step(300.0)
+    for text, paced in (
+        ("idle", True),
+        ("paused 1", True),
+        ("done 2", True),
+        ("stopped 0", True),
+        ("returning 3", False),
+        ("running 0", False),
+        ("warming up", False),  # another controller's words: as fast as commands come
+        ("", False),
+    ):
+        assert core.follow_experiment(text, 0.0) is paced and core.paced is paced, text
+    core.follow_experiment("done 2", 0.0)
+    assert core.status()["values"]["paced"] == "true"
+    assert not SimCore(SIM_PARAMS.validate({"idle_real_time": False})).follow_experiment("done 2", 0.0)
+    realtime = SimCore(SIM_PARAMS.validate({"mode": "realtime"}))
+    assert not realtime.follow_experiment("done 2", 0.0) and "paced" not in realtime.status()["values"]
+
+
+@pytest.mark.parametrize("executor", ["single", "events"])
+def test_lockstep_runs_at_most_at_real_time_while_no_trial_moves_the_arm(ros_context, executor):
+    """A controller that answers every state (as controller_node does, holding the pretension
+    after its experiment): once its experiment state says "done", sim time runs no faster than
+    the wall clock (it took a core, as fast as the answers came); "running" again, as fast as
+    they come. The steps are the same throughout: every state is the ROS-free core's
+    for the same commands."""
+    import time
+
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import make_executor, qos_profile
+    from ltdm_sim.sim_node import PACE_CATCH_UP
+
+    T = ros_types()
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.0)
+    ctl = Controller(ros_context)
+    ctl.executor.shutdown()
+    ctl.executor = make_executor(executor, context=ros_context)
+    ctl.executor.add_node(ctl.node)
+    ctl.executor.add_node(sim)
+    state_pub = ctl.node.create_publisher(
+        T.get(topics.EXPERIMENT_STATE.type),
+        topics.EXPERIMENT_STATE.name,
+        qos_profile(topics.EXPERIMENT_STATE.qos),
+    )
+    sent, seen = [], []  # the commands in order; (wall s, sim s) of each state
+    answering = [False]
+
+    def answer(msg):
+        seen.append((time.monotonic(), convert.time_to_sec(msg.header.stamp), np.array(msg.position)))
+        if answering[0]:
+            k = len(sent)
+            cmd = np.array(arm.MIN_TENSION) + 2.0 + np.sin(0.01 * k + np.arange(15))
+            sent.append(cmd)
+            ctl.send(cmd)
+
+    ctl.node.create_subscription(
+        T.get(topics.JOINT_STATES.type),
+        topics.JOINT_STATES.name,
+        answer,
+        qos_profile(topics.JOINT_STATES.qos),
+    )
+
+    def say(text, paced):
+        state_pub.publish(convert.string_msg(text, T))
+        assert spin_until(ctl.executor, lambda: sim.core.paced is paced, timeout=30.0), text
+
+    def run(n):
+        start = len(sent)
+        assert spin_until(ctl.executor, lambda: len(sent) >= start + n, timeout=60.0), (len(sent), start)
+        return len(seen)
+
+    try:
+        assert spin_until(ctl.executor, lambda: sim.count_subscribers(topics.JOINT_STATES.name) > 0)
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+        assert spin_until(ctl.executor, lambda: sim.count_subscribers(topics.EXPERIMENT_STATE.name) > 0)
+        say("running 0", False)
+        answering[0] = True
+        assert spin_until(ctl.executor, lambda: len(sent) > 0, timeout=30.0), "no initial state"
+        run(100)
+        say("done 1", True)
+        first = run(20)  # whatever was under way when "done" arrived has been stepped
+        last = run(300)
+        (w0, s0, _), (w1, s1, _) = seen[first], seen[last - 1]
+        # sim time no further than the wall clock (a loaded machine only makes it slower): at
+        # the state observed first it may be behind by up to PACE_CATCH_UP periods
+        slack = (PACE_CATCH_UP + 1.5) * arm.CONTROL_PERIOD
+        assert s1 - s0 <= (w1 - w0) + slack, (s1 - s0, w1 - w0)
+        assert s1 - s0 >= 250 * arm.CONTROL_PERIOD  # and it went on stepping, one per command
+        say("running 1", False)
+        run(100)
+        answering[0] = False
+        n = len(sent)
+        assert spin_until(
+            ctl.executor, lambda: seen[-1][1] == pytest.approx(n * arm.CONTROL_PERIOD), timeout=30.0
+        )
+        assert sim.core.commands == n
+    finally:
+        ctl.close()
+        sim.destroy_node()
+    # the same steps, paced or not: the ROS-free core's states for the same commands
+    stamps = [t for _, t, _ in seen]
+    assert stamps == sorted(set(stamps)) and len(stamps) == len(sent) + 1, "one state per command, in order"
+    core = SimCore(SIM_PARAMS.validate({}))
+    expected = [core.measurement] + [core.on_command(c) for c in sent]
+    assert [round(t * 1e9) for t in stamps] == [convert.ns_from_sec(m.t) for m in expected]
+    for (_, _, q), m in zip(seen, expected, strict=True):
+        assert np.array_equal(q, m.q)

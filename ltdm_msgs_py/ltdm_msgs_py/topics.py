@@ -67,8 +67,14 @@ EE_MEASURED = Topic(f"{NAMESPACE}/end_effector/measured", "geometry_msgs/msg/Poi
 EE_DESIRED = Topic(f"{NAMESPACE}/end_effector/desired", "geometry_msgs/msg/PointStamped", SENSOR)
 #: Per-trial summary: data = [iteration k, mean, rms, max error (mm), mean %, samples].
 ITERATION = Topic(f"{NAMESPACE}/iteration", "std_msgs/msg/Float64MultiArray", EVENTS)
-#: Experiment state as a string ("idle", "running k", "paused", ...).
+#: Experiment state as a string ("idle", "running k", "paused k", ...): a phase of
+#: :data:`EXPERIMENT_PHASES`, then the iteration k but for "idle".
 EXPERIMENT_STATE = Topic(f"{NAMESPACE}/experiment/state", "std_msgs/msg/String", LATCHED)
+#: The phases EXPERIMENT_STATE names (its first word).
+EXPERIMENT_PHASES = ("idle", "returning", "running", "paused", "done", "stopped")
+#: The phases in which a trial drives the arm (a return to its start, or the trial itself); in
+#: the others the controller holds the pretension.
+MOVING_PHASES = ("returning", "running")
 #: Experiment commands as strings: "start", "pause", "resume", "stop", "reset".
 EXPERIMENT_COMMAND = Topic(f"{NAMESPACE}/experiment/command", "std_msgs/msg/String", EVENTS)
 #: Driver state, one of :data:`DRIVER_STATES` (the sim node publishes the same).

@@ -1,6 +1,7 @@
 """The sim node: the simulated arm on the same topics as the hardware driver.
 
 Subscribes to ``topics.TENSION_COMMAND`` (Float64MultiArray, 15 tensions, N)
+(in lock-step also to the controller's latched ``EXPERIMENT_STATE``, for its pace)
 and publishes ``JOINT_STATES``, ``MUSCLE_STATES`` (position = length m,
 velocity m/s, effort = tension N), ``EE_MEASURED`` and ``DIAGNOSTICS``; in
 lock-step mode also ``CLOCK``.
@@ -16,6 +17,13 @@ Modes:
   time: a controller restarted, or a lost message) re-publishes the latest
   state, so that the loop picks up again instead of waiting forever (checked
   every ``stall_republish / STALL_CHECKS`` s, so within 10 % of it).
+  While the controller's ``EXPERIMENT_STATE`` says that no trial moves the arm
+  (idle, paused, done, stopped: it holds the pretension), a command that
+  would put sim time ahead of the wall clock waits for a wall-clock timer
+  (``idle_real_time``, on by default; :data:`PACE_TICK`): the sim then runs
+  at most at real time, as the arm would, instead of taking a core for
+  nothing after the experiment; the steps and the states are the same, only
+  later (``paced`` on /diagnostics).
 * ``realtime``: a wall-clock timer steps the plant every period with the
   latest command; a command older than ``command_timeout_s`` s falls back to
   the pretension (the hub's watchdog does the same). Stamps are sim time
@@ -101,6 +109,14 @@ MAX_CATCH_UP = 5
 #: ``STALL_CHECK_MIN`` s), so a stall is answered within 1 + 1/STALL_CHECKS of the threshold.
 STALL_CHECKS = 10
 STALL_CHECK_MIN = 1e-3
+#: Lock-step, paced (:meth:`SimCore.follow_experiment`): the wall-clock timer that lets waiting
+#: commands through ticks every ``PACE_TICK`` s (at least one period); sim time may fall behind
+#: the wall clock by up to ``PACE_CATCH_UP`` periods and catch up at full speed (further behind,
+#: a stall, is not made up). Commands go through at once while sim time is not ahead of the
+#: wall clock: in bursts at full speed, then a wait (a timer every period cost more CPU, 72 %
+#: of a core against ~46 % at 1 kHz on the development VM).
+PACE_TICK = 0.005
+PACE_CATCH_UP = 10
 
 _EFFECT_FIELDS = tuple(f for f in dataclasses.fields(EffectsConfig))
 
@@ -226,6 +242,15 @@ SIM_PARAMS = ParamSet(
             read_only=True,
         ),
         Param(
+            "idle_real_time",
+            "bool",
+            True,
+            "lockstep: while the controller's experiment state says no trial moves the arm (idle, "
+            "paused, done, stopped), keep sim time from running ahead of the wall clock (real time) "
+            "instead of stepping as fast as commands come; the same steps and states, later",
+            read_only=True,
+        ),
+        Param(
             "stall_republish",
             "double",
             1.0,
@@ -251,6 +276,7 @@ NODE_ONLY_PARAMS = frozenset(
         "command_timeout",
         "diagnostics_period",
         "startup_republish",
+        "idle_real_time",
         "stall_republish",
     }
 )
@@ -363,6 +389,10 @@ class SimCore:
         self._rt_periods = 0
         #: lock-step: wall time (s) of the latest command or stall re-publish
         self._last_activity = -float("inf")
+        #: lock-step: sim time no further than the wall clock (:meth:`follow_experiment`)
+        self.paced = False
+        self._pace_origin = 0.0
+        self._pace_steps = 0
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
         self.applied = np.array(arm.MIN_TENSION, dtype=float)
         self.applied_t = 0.0
@@ -525,6 +555,43 @@ class SimCore:
         self._last_activity = now
         return True
 
+    def follow_experiment(self, text: str, now: float) -> bool:
+        """Lock-step: the controller's experiment state ``text`` (``topics.EXPERIMENT_STATE``'s,
+        e.g. ``"done 2"``), received at ``now`` (s, wall, monotonic), sets :attr:`paced`, which it
+        returns: True in a phase of ``topics.EXPERIMENT_PHASES`` in which no trial moves the arm
+        (not in ``topics.MOVING_PHASES``), with ``idle_real_time`` set. Paced, a command is stepped
+        only while sim time since ``now`` is not ahead of the wall clock (:meth:`take_step`); the
+        node holds the others for its pace timer. The sim then runs at real time at most (the
+        controller holds the pretension; as fast as commands come, it would take both cores for
+        nothing), with the same steps and states. An unknown text (another controller's) leaves
+        it unpaced."""
+        phase = text.split(" ", 1)[0]
+        paced = bool(
+            self.values["mode"] == "lockstep"
+            and self.values["idle_real_time"]
+            and phase in topics.EXPERIMENT_PHASES
+            and phase not in topics.MOVING_PHASES
+        )
+        if paced and not self.paced:
+            self._pace_origin, self._pace_steps = float(now), 0
+        self.paced = paced
+        return paced
+
+    def take_step(self, now: float) -> bool:
+        """Lock-step: whether a command may be stepped at ``now`` (s, wall, monotonic); a True
+        counts the step. Always unpaced; paced, while the steps since pacing began are no more
+        than the periods begun on the wall clock (sim time at most one period ahead of it). A
+        sim more than :data:`PACE_CATCH_UP` periods behind (a stall) drops the rest of its
+        lag."""
+        if not self.paced:
+            return True
+        begun = int((now - self._pace_origin) / self.plant.dt + 1e-9) + 1
+        self._pace_steps = max(self._pace_steps, begun - PACE_CATCH_UP)
+        if self._pace_steps >= begun:
+            return False
+        self._pace_steps += 1
+        return True
+
     # ----- the driver's safety interface --------------------------------------------------------
     def estop(self, reason: str) -> bool:
         """Latch the e-stop (the pretension from the next period); True if the state changed."""
@@ -623,7 +690,7 @@ class SimCore:
                         "lag_s": f"{self.skipped_periods * self.plant.dt:.6f}",
                     }
                     if self.values["mode"] == "realtime"
-                    else {}
+                    else {"paced": str(self.paced).lower()}
                 ),
             },
         }
@@ -684,6 +751,14 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     values["startup_republish"], self._republish_initial, clock=steady
                 )
                 self.core.note_command_time(time.monotonic())
+                # paced (no trial moves the arm): commands wait for this timer's next tick
+                self._pending: list[tuple[Any, Any]] = []
+                self._pace_timer = None
+                if values["idle_real_time"]:
+                    tick = max(PACE_TICK, self.core.plant.dt)
+                    self._pace_timer = self.create_timer(tick, self._on_pace, clock=steady)
+                    self._pace_timer.cancel()
+                    ros.subscription(self, topics.EXPERIMENT_STATE, self._on_experiment_state, T)
                 stall = values["stall_republish"]
                 if stall > 0:
                     check = max(stall / STALL_CHECKS, min(stall, STALL_CHECK_MIN))
@@ -740,16 +815,39 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
                     self._startup = None
-                before = self.core.state, self.core.diverged
-                m = self.core.on_command(tension, local, local_checked=True)
-                if m is not None:
-                    self._said_divergence(*before)
-                    self._publish(m)
-                    self._publish_applied()
-                    return
-            elif self.core.latch(tension, time.monotonic(), local, local_checked=True):
+                if self._pending or not self.core.take_step(time.monotonic()):
+                    self._pending.append((tension, local))  # paced: stepped at a later tick
+                else:
+                    self._step_lockstep(tension, local)
+            elif not self.core.latch(tension, time.monotonic(), local, local_checked=True):
+                self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
+
+        def _step_lockstep(self, tension, local) -> None:
+            before = self.core.state, self.core.diverged
+            m = self.core.on_command(tension, local, local_checked=True)
+            if m is None:
+                self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
                 return
-            self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
+            self._said_divergence(*before)
+            self._publish(m)
+            self._publish_applied()
+
+        def _on_pace(self) -> None:
+            now = time.monotonic()
+            while self._pending and self.core.take_step(now):
+                self._step_lockstep(*self._pending.pop(0))
+
+        def _on_experiment_state(self, msg) -> None:
+            was = self.core.paced
+            if self.core.follow_experiment(msg.data, time.monotonic()) == was:
+                return
+            if self.core.paced:
+                self._pace_timer.reset()
+            else:  # a trial moves the arm again: what waits goes now, the rest at once
+                self._pace_timer.cancel()
+                self._on_pace()
+            what = "at most real time" if self.core.paced else "as fast as commands come"
+            self.get_logger().info(f"experiment {msg.data!r}: lock-step {what}")
 
         def _on_tick(self) -> None:
             now = time.monotonic()
