@@ -113,8 +113,9 @@ STALL_CHECK_MIN = 1e-3
 #: commands through ticks every ``PACE_TICK`` s (at least one period); sim time may fall behind
 #: the wall clock by up to ``PACE_CATCH_UP`` periods and catch up at full speed (further behind,
 #: a stall, is not made up). Commands go through at once while sim time is not ahead of the
-#: wall clock: in bursts at full speed, then a wait (a timer every period cost more CPU, 72 %
-#: of a core against ~46 % at 1 kHz on the development VM).
+#: wall clock: in bursts at full speed, then a wait; one timer callback per 5 periods, not one
+#: per period (the CPU of the two was the same within the noise on the development VM: 72-77 %
+#: of a core, the controller's posture hold and the plant at 1 kHz).
 PACE_TICK = 0.005
 PACE_CATCH_UP = 10
 
