@@ -319,3 +319,39 @@ def test_link_fuzz_from_hub_and_strangers(rig):
     assert core.state is State.ENABLED, s
     assert all(st.tension.max() < 900.0 for st in states)
     check_hub_log(hub, core)
+
+
+@pytest.mark.parametrize("bad", ["out_of_range", "not_finite"])
+def test_the_last_line_of_defence_before_the_wire(rig, monkeypatch, bad):
+    """The tensions the cycle computed (``command.apply`` of the setpoint, its local term, the
+    slew limit) are never trusted: an upstream bug that made them 2x the cable limit reaches the
+    hub clipped to the limits, one that made them NaN faults the driver with the reason and the
+    pretension goes out instead. Injected into the driver's own ``command`` module only (the
+    hub emulator's plant uses the real one)."""
+    import types
+
+    import ltdm_driver.core as core_module
+
+    hub, core, cmdr, states = rig
+    assert wait_for(lambda: hub.counters.commands_accepted > 50)
+    value = 2.0 * np.asarray(arm.MAX_TENSION) if bad == "out_of_range" else np.full(15, np.nan)
+    broken = types.SimpleNamespace(**vars(core_module.command))
+    broken.apply = lambda *args: value.copy()
+    monkeypatch.setattr(core_module, "command", broken)
+    with core._lock:  # a cycle computes and sends under it: every later command is a broken one
+        seq = core._seq
+    if bad == "out_of_range":
+        assert wait_for(lambda: sum(r.command.seq > seq for r in list(hub.received)) > 50)
+        after = [r.command for r in list(hub.received) if r.command.seq > seq]
+        assert all(c.flags & wire.FLAG_ENABLE for c in after)  # still enabled: a clip, no fault
+        assert all(np.array_equal(c.tensions, arm.MAX_TENSION) for c in after)
+        assert core.state is State.ENABLED
+    else:
+        assert wait_for(lambda: core.state is State.FAULT)
+        assert "driver cycle failed: WireError" in core.safety.fault_reason
+        assert "is not finite" in core.safety.fault_reason, core.safety.fault_reason
+        assert wait_for(lambda: sum(r.command.seq > seq for r in list(hub.received)) > 20)
+        after = [r.command for r in list(hub.received) if r.command.seq > seq]
+        assert all(np.array_equal(c.tensions, arm.MIN_TENSION) for c in after)
+        assert not any(c.flags & wire.FLAG_ENABLE for c in after)
+    check_hub_log(hub, core)
