@@ -90,6 +90,10 @@ def test_core_commands_and_parameter_changes_are_checked(model, traj):
         core.set_params({"experiment.iterations": 0})
     with pytest.raises(ControlError, match="unknown experiment command"):
         core.command("jump")
+    with pytest.raises(ControlError, match="unknown experiment command 'jump'"):
+        core.command("jump high")  # the verb first (it said "'jump' takes 0 argument(s), got 1")
+    with pytest.raises(ControlError, match="'start' takes 0 argument"):
+        core.command("start now")
     with pytest.raises(ControlError, match="takes 1 argument"):
         core.command("controller")
     with pytest.raises(ControlError, match="not an integer"):

@@ -815,6 +815,11 @@ class ControllerCore:
             raise ControlError("empty experiment command")
         verb, args = words[0].lower(), words[1:]
         nargs = {"controller": 1, "iterations": 1}.get(verb, 0)
+        if verb not in topics.EXPERIMENT_VERBS:  # before its arguments: 'bogus foo' is an unknown verb
+            raise ControlError(
+                f"unknown experiment command {verb!r}: start, pause, resume, stop, reset, "
+                "controller <name>, iterations <n>"
+            )
         if len(args) != nargs:
             raise ControlError(f"{verb!r} takes {nargs} argument(s), got {len(args)}: {text!r}")
         s = self.session
@@ -873,11 +878,6 @@ class ControllerCore:
                 raise ControlError(f"iterations: {args[0]!r} is not an integer") from None
             self._set_params({"experiment.iterations": n})
             reply = f"{n} iterations"
-        else:
-            raise ControlError(
-                f"unknown experiment command {verb!r}: start, pause, resume, stop, reset, "
-                "controller <name>, iterations <n>"
-            )
         self._publish_state()
         self.log(reply)
         return reply

@@ -75,8 +75,11 @@ EXPERIMENT_PHASES = ("idle", "returning", "running", "paused", "done", "stopped"
 #: The phases in which a trial drives the arm (a return to its start, or the trial itself); in
 #: the others the controller holds the pretension.
 MOVING_PHASES = ("returning", "running")
-#: Experiment commands as strings: "start", "pause", "resume", "stop", "reset".
+#: Experiment commands as strings: "start", "pause", "resume", "stop", "reset",
+#: "controller <name>", "iterations <n>" (:data:`EXPERIMENT_VERBS`).
 EXPERIMENT_COMMAND = Topic(f"{NAMESPACE}/experiment/command", "std_msgs/msg/String", EVENTS)
+#: The first words EXPERIMENT_COMMAND takes.
+EXPERIMENT_VERBS = ("start", "pause", "resume", "stop", "reset", "controller", "iterations")
 #: Driver state, one of :data:`DRIVER_STATES` (the sim node publishes the same).
 DRIVER_STATE = Topic(f"{NAMESPACE}/driver/state", "std_msgs/msg/String", LATCHED)
 #: The texts DRIVER_STATE carries (``ltdm_driver.safety.State``'s values).
