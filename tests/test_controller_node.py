@@ -116,6 +116,10 @@ def test_core_commands_and_parameter_changes_are_checked(model, traj):
     # between trials (paused) the controller may change; reset works; stop then start makes a new session
     core.command("pause")
     assert states[-1] == "paused 0"
+    # a new path would drop the paused trial and its learning (it did, silently: 'idle')
+    with pytest.raises(ControlError, match=r"trajectory.duration while paused at iteration 0.*stop first"):
+        core.set_params({"trajectory.duration": core.values["trajectory.duration"] + 1.0})
+    assert core.session.phase == "paused" and states[-1] == "paused 0"
     core.command("controller pid")
     assert core.session.controller.name == "pid" and core.values["experiment.controller"] == "pid"
     core.command("reset")

@@ -901,6 +901,13 @@ class ControllerCore:
                 f"cannot change {', '.join(sorted(rebuild))} while paused (the arm is held with them): "
                 "stop first, or change them before the experiment"
             )
+        path = sorted(k for k in diff if k.startswith("trajectory."))
+        if path and s.phase == "paused":
+            raise ControlError(
+                f"cannot change {', '.join(path)} while paused at iteration {s.k} (the paused trial "
+                "and its learning belong to the old path; a new one starts the learning over): stop "
+                "first, then change it"
+            )
         moving = s.phase in ("running", "returning")
         blocked = [k for k in diff if k not in _FREE_WHILE_MOVING and k in CONTROL_PARAMS.by_name]
         if moving and blocked:
