@@ -570,3 +570,26 @@ def test_composition_spin_keeps_its_checks_while_the_lockstep_loop_never_idles(r
         assert done_at == [sim.commands]
     finally:
         comp.destroy()
+
+
+def test_until_done_ends_with_status_2_when_the_autostart_is_refused(ros_context, tmp_path):
+    """A state file at the last iteration: the controller refuses its autostart and holds the
+    arm; ``--until-done`` said nothing and waited for ever (only --timeout ended it). It now
+    ends with 2 and the controller's reason."""
+    state = tmp_path / "ddilc.npz"
+    sets = [s for s in SHORT if s != "--set"] + [f"ltdm_controller:experiment.state_file={state}"]
+    params = up.node_parameters("sim", {"iterations": "1", "log_dir": str(tmp_path)}, sets)
+    comp = up.Composition("sim", params, context=ros_context)
+    try:
+        assert comp.spin(until_done=True, timeout=120) == 0 and comp.phase == "done"
+    finally:
+        comp.destroy()
+    assert state.exists() and comp.controller.core.autostart_refused == ""
+    args = [f"log_dir:={tmp_path}", "iterations:=1", *SHORT, "--set", sets[-1]]
+    res = subprocess.run(
+        _up("sim", *args, "--until-done", "--timeout", "120"),
+        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "ltdm: error: autostart refused: all 1 iterations done" in res.stderr, res.stderr[-2000:]
+    assert "--until-done: nothing to wait for" in res.stderr

@@ -539,7 +539,9 @@ class Composition:
         """Spin until shutdown (or the experiment ends with ``until_done``, or ``timeout`` s wall).
 
         ``stop``: an optional ``threading.Event`` that ends the spinning (set by the signal handler).
-        Returns 0 (done, or shut down by a signal), 1 (stopped), 3 (time-out).
+        Returns 0 (done, or shut down by a signal), 1 (stopped), 2 (``until_done`` and the
+        controller refused its autostart: no experiment will come by itself; the reason in
+        ``controller.core.autostart_refused``), 3 (time-out).
 
         On the EventsExecutor the callbacks run back to back inside one
         ``spin_until_future_complete`` (not one ``spin_once`` per callback: a Python round trip
@@ -558,6 +560,8 @@ class Composition:
                     self._maybe_enable()
                     if until_done and self.phase in ("done", "stopped"):
                         return 0 if self.phase == "done" else 1
+                    if until_done and self.phase == "idle" and self.controller.core.autostart_refused:
+                        return 2
                     if deadline is not None and time.monotonic() > deadline:
                         return 3
         except (KeyboardInterrupt, ExternalShutdownException):
@@ -672,7 +676,8 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
 #: ``ltdm up``'s exit statuses (its help's epilog).
 EXIT_STATUS = (
     "0: ended by SIGINT/SIGTERM, or with --until-done the experiment done; "
-    "1: --until-done and the experiment stopped; 2: bad arguments or parameters, or an error; "
+    "1: --until-done and the experiment stopped; 2: bad arguments or parameters, or an error "
+    "(with --until-done also an autostart the controller refused); "
     "3: --timeout; 130/143: --until-done interrupted by SIGINT/SIGTERM before the experiment was done"
 )
 
@@ -726,6 +731,9 @@ def main_up(argv: Sequence[str] | None = None) -> int:
             where = f"{comp.phase}, iteration {comp.controller.core.session.k}"
             if status == 3:
                 print(f"ltdm up: gave up after --timeout {opts.timeout:g} s ({where})", file=sys.stderr)
+            elif status == 2:
+                why = f"autostart refused: {comp.controller.core.autostart_refused}"
+                print(f"ltdm: error: {why} (--until-done: nothing to wait for)", file=sys.stderr)
             elif status == 0 and stop.is_set() and opts.until_done and comp.phase != "done":
                 status = interrupted_status(stop.signum)
                 name = signal.Signals(stop.signum).name if stop.signum else "a signal"

@@ -475,6 +475,9 @@ class ControllerCore:
             restart_after_ns=int(round(50 * dt * 1e9)),
         )
         self._started_once = False
+        #: Why the autostart was refused ("" unless it was): the arm is held until a start by
+        #: command (``ltdm up --until-done`` ends on it: no experiment will come by itself).
+        self.autostart_refused = ""
         #: The driver's (or sim's) latest DRIVER_STATE text; None until one arrives.
         self.hardware: str | None = None
         #: Whether a DRIVER_STATE is to come (the node: it always runs against a driver or a
@@ -792,6 +795,7 @@ class ControllerCore:
             try:
                 self.command("start")
             except ControlError as exc:
+                self.autostart_refused = str(exc)
                 self.log_error(f"autostart refused: {exc}; holding the posture (start by command)")
         running_before = s.phase == "running"
         f = np.asarray(s.on_measurement(m), dtype=float)
