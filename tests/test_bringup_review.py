@@ -472,3 +472,19 @@ def test_every_import_of_a_package_is_declared_in_its_package_xml_and_setup_py()
     assert not missing, "\n".join(missing)
     driver_xml, _ = _declared(root / "ltdm_driver")
     assert "lifecycle_msgs" not in driver_xml and "lifecycle_msgs" not in _imports(root / "ltdm_driver")
+
+
+def test_a_deprecated_sim_alias_that_disagrees_with_its_new_name_is_refused_before_any_node():
+    """The sim refuses command_timeout and command_timeout_s given with different values; ltdm up
+    and --print-params let it through, and the controller node was up before the sim refused."""
+    from ltdm_bringup import BringupError, up
+
+    bad = ["ltdm_sim:command_timeout=0.1", "ltdm_sim:command_timeout_s=0.2"]
+    with pytest.raises(
+        BringupError, match=r"ltdm_sim: command_timeout \(deprecated\) = 0.1 and command_timeout_s"
+    ):
+        up.node_parameters("sim", sets=bad)
+    alone = up.node_parameters("sim", sets=bad[:1])[up.SIM_NODE]  # the alias alone: the node moves it
+    assert alone["command_timeout"] == 0.1
+    same = up.node_parameters("sim", sets=["ltdm_sim:command_timeout=0.2", "ltdm_sim:command_timeout_s=0.2"])
+    assert same[up.SIM_NODE]["command_timeout_s"] == 0.2

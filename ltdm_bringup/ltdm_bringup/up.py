@@ -397,6 +397,10 @@ def node_parameters(
             raise BringupError(f"{node}: {exc}") from None
         try:
             check_together(node, {**spec.defaults(), **values})
+            if node == SIM_NODE:  # a deprecated alias and its new name, both given, must agree
+                from ltdm_sim.sim_node import resolve_deprecated
+
+                resolve_deprecated(values, explicit=True)
         except LtdmError as exc:
             raise BringupError(f"{node}: {exc}") from None
         if sim_time is not None:
