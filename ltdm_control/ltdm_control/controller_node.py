@@ -117,7 +117,7 @@ NODE_PARAMS = ParamSet(
             "record.name",
             "string",
             "",
-            "file name of the first log ('' = <controller>_<date>-<time>.mcap; later ones get a suffix)",
+            "file name of the first log ('' = <controller>-<date>-<time>.mcap; later ones get a suffix)",
             read_only=True,
         ),
         Param("record.overwrite", "bool", False, "replace an existing log of the same name", read_only=True),
