@@ -18,7 +18,7 @@ Modes:
   state, so that the loop picks up again instead of waiting forever (checked
   every ``stall_republish / STALL_CHECKS`` s, so within 10 % of it).
   While the controller's ``EXPERIMENT_STATE`` says that no trial moves the arm
-  (idle, paused, done, stopped: it holds the pretension), a command that
+  (idle, paused, done, stopped: it holds the arm's posture), a command that
   would put sim time ahead of the wall clock waits for a wall-clock timer
   (``idle_real_time``, on by default; :data:`PACE_TICK`): the sim then runs
   at most at real time, as the arm would, instead of taking a core for
@@ -563,7 +563,7 @@ class SimCore:
         (not in ``topics.MOVING_PHASES``), with ``idle_real_time`` set. Paced, a command is stepped
         only while sim time since ``now`` is not ahead of the wall clock (:meth:`take_step`); the
         node holds the others for its pace timer. The sim then runs at real time at most (the
-        controller holds the pretension; as fast as commands come, it would take both cores for
+        controller holds the posture; as fast as commands come, it would take a core for
         nothing), with the same steps and states. An unknown text (another controller's) leaves
         it unpaced."""
         phase = text.split(" ", 1)[0]
@@ -810,17 +810,18 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self.core.note_rejected(str(exc))
                 self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
                 return
+            now = time.monotonic()
             if self._lockstep:
-                self.core.note_command_time(time.monotonic())
+                self.core.note_command_time(now)
                 if self._startup is not None:
                     self._startup.cancel()
                     self.destroy_timer(self._startup)
                     self._startup = None
-                if self._pending or not self.core.take_step(time.monotonic()):
+                if self._pending or not self.core.take_step(now):
                     self._pending.append((tension, local))  # paced: stepped at a later tick
                 else:
                     self._step_lockstep(tension, local)
-            elif not self.core.latch(tension, time.monotonic(), local, local_checked=True):
+            elif not self.core.latch(tension, now, local, local_checked=True):
                 self.get_logger().warning(self.core.last_error, throttle_duration_sec=1.0)
 
         def _step_lockstep(self, tension, local) -> None:
