@@ -905,10 +905,10 @@ class ControllerCore:
                 f"cannot change {', '.join(sorted(rebuild))} while paused (the arm is held with them): "
                 "stop first, or change them before the experiment"
             )
-        path = sorted(k for k in diff if k.startswith("trajectory."))
-        if path and s.phase == "paused":
+        path_keys = sorted(k for k in diff if k.startswith("trajectory."))
+        if path_keys and s.phase == "paused":
             raise ControlError(
-                f"cannot change {', '.join(path)} while paused at iteration {s.k} (the paused trial "
+                f"cannot change {', '.join(path_keys)} while paused at iteration {s.k} (the paused trial "
                 "and its learning belong to the old path; a new one starts the learning over): stop "
                 "first, then change it"
             )
@@ -920,7 +920,7 @@ class ControllerCore:
                 f"(iteration {s.k}): pause or stop first"
             )
         name = new["experiment.controller"]
-        traj_changed = any(k.startswith("trajectory.") for k in diff)
+        traj_changed = bool(path_keys)
         ctrl_changed = "experiment.controller" in diff
         gains_changed = any(k.startswith(f"{name}.") for k in diff)
         state_file = new["experiment.state_file"]
