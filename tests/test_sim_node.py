@@ -14,11 +14,11 @@ pytestmark = pytest.mark.ros
 class Controller:
     """A test controller node: records everything the sim publishes, sends tension commands."""
 
-    def __init__(self, ctx):
+    def __init__(self, ctx, executor="single"):
+        """``executor``: the kind ``ltdm_msgs_py.ros.make_executor`` takes ("single", "events")."""
         import rclpy
         from ltdm_msgs_py.msgtypes import ros_types
-        from ltdm_msgs_py.ros import qos_profile
-        from rclpy.executors import SingleThreadedExecutor
+        from ltdm_msgs_py.ros import make_executor, qos_profile
 
         T = ros_types()
         self.node = rclpy.create_node("test_controller", context=ctx)
@@ -39,7 +39,7 @@ class Controller:
             qos_profile(topics.TENSION_COMMAND.qos),
         )
         self.types = T
-        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor = make_executor(executor, context=ctx)
         self.executor.add_node(self.node)
 
     def send(self, tension):
@@ -392,15 +392,12 @@ def test_lockstep_runs_at_most_at_real_time_while_no_trial_moves_the_arm(ros_con
     import time
 
     from ltdm_msgs_py.msgtypes import ros_types
-    from ltdm_msgs_py.ros import make_executor, qos_profile
+    from ltdm_msgs_py.ros import qos_profile
     from ltdm_sim.sim_node import PACE_CATCH_UP
 
     T = ros_types()
     sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.0)
-    ctl = Controller(ros_context)
-    ctl.executor.shutdown()
-    ctl.executor = make_executor(executor, context=ros_context)
-    ctl.executor.add_node(ctl.node)
+    ctl = Controller(ros_context, executor)
     ctl.executor.add_node(sim)
     state_pub = ctl.node.create_publisher(
         T.get(topics.EXPERIMENT_STATE.type),
