@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ltdm_driver.core import DriverConfig, DriverConfigError
+from ltdm_driver.core import DriverConfig, DriverConfigError, DriverCore
 from ltdm_driver.link import LinkError, UdpLink
 from ltdm_driver.safety import (
     CommandError,
@@ -86,6 +86,26 @@ def test_the_socket_binds_where_it_can_reach_the_hub():
     assert UdpLink("127.0.0.1", 9).bind_addr == ("127.0.0.1", 0)
     assert UdpLink("192.0.2.7", 9).bind_addr == ("0.0.0.0", 0)  # TEST-NET-1: never routed
     assert UdpLink("192.0.2.7", 9, "127.0.0.1", 5).bind_addr == ("127.0.0.1", 5)  # as asked
+
+
+@pytest.mark.parametrize(
+    ("host", "why"),
+    [
+        ("", "no hub address"),
+        ("  ", "no hub address"),
+        ("0.0.0.0", "not the unicast address of one hub"),  # Linux takes it for this host
+        ("255.255.255.255", "not the unicast address of one hub"),
+        ("224.0.0.1", "not the unicast address of one hub"),
+        ("239.255.0.7", "not the unicast address of one hub"),
+    ],
+)
+def test_a_hub_host_that_is_no_single_hub_is_refused(host, why):
+    """Commands go to one hub: "any", broadcast and multicast addresses are refused before a
+    socket exists (an empty host became 0.0.0.0, which Linux delivers to this machine)."""
+    with pytest.raises(LinkError, match=why):
+        UdpLink(host, 47100)
+    with pytest.raises(DriverError, match=why):
+        DriverCore(DriverConfig(hub_host=host))
 
 
 def test_transitions_are_logged_and_estop_outranks_fault():

@@ -82,10 +82,17 @@ class UdpLink:
             raise LinkError(f"hub_port={hub_port}: not a UDP port")
         if not 0 <= int(bind_port) <= 65535:
             raise LinkError(f"bind_port={bind_port}: not a UDP port")
+        if not hub_host.strip():
+            raise LinkError("hub_host '': no hub address (the empty host would be 0.0.0.0)")
         try:
             self.hub_addr = (socket.gethostbyname(hub_host), int(hub_port))
         except OSError as exc:
             raise LinkError(f"hub_host {hub_host!r}: {exc}") from None
+        ip = ipaddress.ip_address(self.hub_addr[0])
+        if ip.is_unspecified or ip.is_multicast or ip == ipaddress.IPv4Address("255.255.255.255"):
+            # commands must reach one hub: "any" (the Linux kernel takes 0.0.0.0 for this host),
+            # a multicast group or the broadcast address would send them to whoever listens
+            raise LinkError(f"hub_host {hub_host!r} ({ip}): not the unicast address of one hub")
         if not bind_host:
             bind_host = "127.0.0.1" if ipaddress.ip_address(self.hub_addr[0]).is_loopback else "0.0.0.0"
         self.bind_addr = (bind_host, int(bind_port))
