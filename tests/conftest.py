@@ -134,6 +134,26 @@ def enable_when_ready(core, timeout=30.0, wait=None):
     return core.state
 
 
+def reset_estop_when_ready(core, timeout=30.0, wait=None):
+    """Reset a started ``DriverCore``'s e-stop and wait for CONNECTED; assert it came.
+
+    The hub must answer a reset within the time to obey (150 ms by default), or the driver
+    refuses it (no late release nobody asked for): a loaded VM can stall the emulator that
+    long, so a refused reset is asked again, as an operator would. ``wait``: as for
+    :func:`enable_when_ready`."""
+    from ltdm_driver.safety import State
+
+    answers = []
+
+    def connected():
+        if core.state is State.ESTOP and not core.reset_pending:
+            answers.append(core.reset())
+        return core.state is State.CONNECTED
+
+    done = (wait or wait_for)(connected, timeout)
+    assert done, (core.state, answers[-3:], core.safety.events[-3:])
+
+
 def kill_leftovers(*procs):
     """Kill and reap each subprocess still running (a test's clean-up after a failure)."""
     for p in procs:

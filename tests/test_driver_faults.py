@@ -63,10 +63,11 @@ class RawHub:
 
     def ack(
         self, host_session: int, session: int | None = None, *, version: int = 1, rate_hz: int = 1000
-    ) -> None:
+    ) -> bytes:
         s = self.session if session is None else session
-        ack = wire.HelloAck(s, self._seqno(), 0, version, host_session, "raw hub", rate_hz=rate_hz)
-        self.sock.sendto(ack.encode(), self.peer)
+        ack = wire.HelloAck(s, self._seqno(), 0, version, host_session, "raw hub", rate_hz=rate_hz).encode()
+        self.sock.sendto(ack, self.peer)
+        return ack
 
     def feedback(
         self,
@@ -77,7 +78,7 @@ class RawHub:
         motor_pos=None,
         motor_vel=None,
         joint_vel=None,
-    ) -> None:
+    ) -> bytes:
         seq = self._seqno()
         fb = wire.Feedback(
             self.session, seq, command_seq, status, seq * 1_000_000, 0, 0,  # hub time: 1 ms a sample
@@ -86,7 +87,9 @@ class RawHub:
             np.zeros(15) if motor_vel is None else motor_vel,
             np.array(arm.JOINT_MID), np.zeros(7) if joint_vel is None else joint_vel, [0] * 15,
         )  # fmt: skip
-        self.sock.sendto(fb.encode(), self.peer)
+        data = fb.encode()
+        self.sock.sendto(data, self.peer)
+        return data
 
 
 def deliver(core: DriverCore, send, now: float, timeout: float = 10.0) -> None:
@@ -157,7 +160,8 @@ def test_enable_needs_a_feedback_of_the_current_session(raw):
     assert not any(c.flags & wire.FLAG_ENABLE for c in commands(hub.receive()))
     hub.feedback()
     now = step_until(core, lambda: core.latest is not None, now)
-    assert core.enable(True, now) == (True, "enabled")
+    ok, why = core.enable(True, now)
+    assert ok and why == "enabled; the hub must confirm within 150 ms, or the driver faults", why
 
 
 def test_a_restarted_hub_needs_its_own_feedback_before_a_reset(raw):
@@ -1077,3 +1081,172 @@ def test_a_command_of_a_controller_detached_while_it_ran_is_dropped(raw):
     hub.feedback()
     _took(core, now)
     assert core.controller is None and core.counters["commands_submitted"] == n
+
+
+# --- a second driver review (the e-stop's and the reset's time bounds, a disobedient hub's
+# reset, the slew limit at enable, a repeated HELLO_ACK) ------------------------------------------
+
+
+def _bound(core: DriverCore) -> float:
+    """The time a hub has to obey (s): command_timeout_s + feedback_timeout_s."""
+    return core.config.safety.command_timeout_s + core.config.safety.feedback_timeout_s
+
+
+def _latched(hub, core, now):
+    """E-stopped, and the hub has reported the latch: (the first FLAG_ESTOP command, the clock)."""
+    estop, now = _estopped(hub, core, now)
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    return estop, now
+
+
+def test_a_reset_the_hub_never_answers_is_refused_and_not_carried_out_later(raw):
+    """A hub stuck on its last command never echoes the RESET: the reset is bound in time as
+    every other order is (it went on being sent, and the hub's first later answer released
+    the driver, seconds after anyone asked)."""
+    hub, core, now = raw
+    estop, now = _latched(hub, core, now)
+    assert core.reset(now)[0] and core.reset_pending
+    t_reset = now
+    while core.reset_pending:
+        hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)  # still on the e-stop command
+        now = _took(core, now)
+        assert now < t_reset + 1.0
+    events = [t for _, t in core.safety.events]
+    assert "e-stop reset refused: the hub has not answered the reset" in events[-1], events[-1]
+    assert f"(it echoes #{estop.seq})" in events[-1] and now - t_reset > _bound(core)
+    now += 0.001
+    core.step(now)
+    later = commands(hub.receive())[-1]
+    assert later.flags == wire.FLAG_ESTOP  # the e-stop again
+    hub.feedback(status=0, command_seq=later.seq)  # the hub takes commands again, latch cleared
+    now = _took(core, now)
+    assert core.state is State.ESTOP  # nobody asked for a reset now
+    assert not any(c.flags & wire.FLAG_RESET for c in commands(hub.receive()))
+
+
+def test_a_reset_asked_before_a_hub_showed_it_does_not_latch_is_withdrawn(raw):
+    """A reset asked right after the e-stop waits for the latch; once the hub has shown that
+    it does not latch, the request is withdrawn: a latch much later (its own button) must not
+    be released by it."""
+    hub, core, now = raw
+    estop, now = _estopped(hub, core, now)
+    assert core.reset(now)[0]  # a request: the hub has reported nothing yet
+    later = [c for c in commands(hub.receive(until=lambda got: commands(got))) if c.seq != estop.seq]
+    if not later:
+        now += 0.001
+        core.step(now)
+        later = commands(hub.receive())
+    hub.feedback(status=0, command_seq=later[-1].seq)  # an e-stop command echoed, no latch
+    now = step_until(core, lambda: not core.reset_pending, now)
+    said = core.safety.events[-1][1]
+    assert "does not report its e-stop latched" in said and "the reset asked is withdrawn" in said
+    assert not core.reset(now)[0]
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=later[-1].seq)  # much later: the button
+    now = step_until(core, lambda: core._hub_estop_seen, now + 20.0)
+    for _ in range(3):
+        now += 0.001
+        core.step(now)
+    assert all(c.flags == wire.FLAG_ESTOP for c in commands(hub.receive()))
+    assert core.state is State.ESTOP
+
+
+def test_an_estop_the_hub_never_confirms_is_said_after_the_time_to_obey(raw):
+    """A hub that goes on echoing a command from before the e-stop never shows whether it
+    latched: after the time to obey that is said, and no reset is taken until it latches."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    before = commands(hub.receive())[-1]
+    core.estop("operator", now)
+    t0 = now
+    while not any("has not reported its e-stop latched" in t for _, t in core.safety.events):
+        hub.feedback(status=0, command_seq=before.seq)
+        now = _took(core, now)
+        assert now < t0 + 1.0
+    said = core.safety.events[-1][1]
+    assert f"(FLAG_ESTOP; it echoes #{before.seq})" in said and now - t0 > _bound(core), said
+    ok, why = core.reset(now)
+    assert not ok and "has not reported it latched" in why
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=before.seq)  # it latches after all
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    assert core.reset(now)[0]
+
+
+def test_a_fault_reset_and_an_enable_are_refused_while_the_hub_stays_enabled_unasked(raw):
+    """A hub that reports itself enabled on commands without FLAG_ENABLE faults the driver;
+    the reset was taken at once (the next feedback faulted again, and an enable straight after
+    the reset drove that hub, the check then off)."""
+    hub, core, now = raw
+    cmd, now = _enabled_and_confirmed(hub, core, now)
+    assert core.enable(False, now)[0]
+    stop = None
+    while core.state is not State.FAULT:
+        now += 0.001
+        core.step(now)
+        stop = commands(hub.receive())[-1]
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=stop.seq)
+        now = _took(core, now)
+    assert "does not stop applying setpoints" in core.safety.fault_reason
+    ok, why = core.reset(now)
+    assert not ok and "still reports itself enabled" in why and core.state is State.FAULT
+    ok, why = core.enable(True, now)
+    assert not ok and core.state is State.FAULT
+    now += 0.001
+    core.step(now)
+    assert not any(c.flags & wire.FLAG_ENABLE for c in commands(hub.receive()))
+    hub.feedback(status=0, command_seq=stop.seq)  # it stops after all
+    now = _took(core, now)
+    assert core.reset(now) == (True, "fault reset")
+
+
+def test_the_first_enabled_command_ramps_from_what_the_hub_was_told():
+    """The slew limit bounds the setpoint on the wire from the pretension on: it started from
+    the measured tension, so sensors reading 180 N let the first enabled command jump 178 N."""
+    hub = RawHub()
+    safety = SafetyConfig(slew_limit=100.0)
+    core = DriverCore(DriverConfig(hub_port=hub.port, late_after_s=0.005, safety=safety))
+    core.open()
+    try:
+        now = 100.0
+        core.step(now)
+        (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
+        hub.ack(hello.session)
+        now = step_until(core, lambda: core.state is State.CONNECTED, now)
+        hub.feedback(tension=np.full(15, 180.0))
+        now = step_until(core, lambda: core.latest is not None, now)
+        before = commands(hub.receive())[-1]
+        np.testing.assert_array_equal(before.tensions, arm.MIN_TENSION)
+        assert core.enable(True, now)[0]
+        core.submit_command(np.full(15, 180.0), now)
+        now += 0.001
+        core.step(now)
+        (first,) = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ENABLE]
+        np.testing.assert_allclose(first.tensions, np.array(arm.MIN_TENSION) + 100.0 * 0.001, atol=1e-9)
+        assert core.counters["commands_slew_limited"] == 1
+    finally:
+        core.close()
+        hub.close()
+
+
+def test_a_repeated_hello_ack_of_a_live_link_keeps_the_duplicate_filter(raw):
+    """The hub answers every HELLO, and the network may duplicate an ack: while feedback flows
+    a repeat must not restart the numbering, or an old feedback's copy arriving after it is
+    taken for new (the state goes back in time, and the next one counts as a loss)."""
+    hub, core, now = raw
+    ack = hub.ack(core.session)  # a repeat of the session's ack (the first one opened it)
+    old = []
+    for _ in range(3):
+        old.append(hub.feedback())
+        now = _took(core, now, 0.001)
+    st = core.link.stats
+    latest_t, lost, n0 = core.latest.t, st.lost, st.rx_datagrams
+    dropped = st.rx_duplicate + st.rx_out_of_order
+    hub.sock.sendto(ack, hub.peer)  # the same HELLO_ACK again, taken in a cycle of its own
+    now = step_until(core, lambda: st.rx_datagrams >= n0 + 1, now)
+    hub.sock.sendto(old[0], hub.peer)  # then a copy of an old feedback
+    now = step_until(core, lambda: st.rx_datagrams >= n0 + 2, now)
+    assert core.latest.t == latest_t and st.rx_duplicate + st.rx_out_of_order == dropped + 1
+    hub.feedback()
+    now = _took(core, now, 0.001)
+    assert core.latest.t > latest_t and core.link.stats.lost == lost and core.state is State.CONNECTED

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import enable_when_ready, wait_for
+from conftest import enable_when_ready, reset_estop_when_ready, wait_for
 from ltdm_driver.core import DriverConfig, DriverCore
 from ltdm_driver.safety import SafetyConfig, State
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
@@ -223,8 +223,7 @@ def test_estop_latches_and_resets(rig):
     )
     assert wait_for(lambda: core.latest.hub_status & wire.STATUS_ESTOP)
     assert core.enable(True)[0] is False
-    assert core.reset()[0]
-    assert wait_for(lambda: core.state is State.CONNECTED)
+    reset_estop_when_ready(core)
     # the hub's own button
     hub.press_estop()
     assert wait_for(lambda: core.state is State.ESTOP)
@@ -233,8 +232,7 @@ def test_estop_latches_and_resets(rig):
     assert wait_for(lambda: any("refused" in e for _, e in core.safety.events))
     assert core.state is State.ESTOP
     hub.release_estop()
-    assert core.reset()[0]
-    assert wait_for(lambda: core.state is State.CONNECTED)
+    reset_estop_when_ready(core)
 
 
 def test_hub_faults_and_restart(rig):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_clean_exit, kill_leftovers, spin_until
+from conftest import assert_clean_exit, kill_leftovers, reset_estop_when_ready, spin_until
 
 from ltdm_bringup import BringupError, up
 from ltdm_msgs_py import arm, wire
@@ -396,8 +396,9 @@ def test_up_arm_enable_is_dropped_when_the_driver_faults_or_is_estopped_first(ro
         comp._maybe_enable()
         assert not comp.enable  # dropped, with a warning
         hub.release_estop()
-        assert core.reset()[0]
-        assert spin_until(ex, lambda: (comp._maybe_enable(), core.state)[1] is State.CONNECTED, 30)
+        reset_estop_when_ready(
+            core, wait=lambda pred, t: spin_until(ex, lambda: (comp._maybe_enable(), pred())[1], t)
+        )
         n = len(hub.received)
         assert spin_until(ex, lambda: (comp._maybe_enable(), len(hub.received) > n + 200)[1], 30)
         assert core.state is State.CONNECTED  # not enabled behind the operator's back

@@ -279,6 +279,7 @@ class DriverCore:
         self._echo_seq = -1  # the latest echoed command number, and when it last changed (s)
         self._echo_at = -math.inf
         self._estop_seq: int | None = None
+        self._estop_sent_at = -math.inf  # when the e-stop's first FLAG_ESTOP command went out (s)
         self._estop_reached = False
         self._hub_estop_seen = False
         self._disobedience_said = False  # said once per stop (FAULT/ESTOP: an event, not a fault)
@@ -537,13 +538,17 @@ class DriverCore:
             why = self._fault_cause(now)  # what a fault reset would refuse, an enable refuses too
             if why:
                 return False, f"cannot enable: {why}"
-            self._sent = np.clip(self.latest.tension, arm.MIN_TENSION, arm.MAX_TENSION)
+            # The slew limiter ramps from what the hub was last told (the pretension), not from
+            # the measured tension: a sensor offset or a held load must not let the first
+            # enabled command jump past the limit on the wire.
             self._enable_seq = self._seq  # the next command, the first with FLAG_ENABLE
             self._enabled_at = now
             self._enable_confirmed = False
             self._enable_reached = False
             self.safety.transition(State.ENABLED, "enabled on request", now)
-            return True, "enabled"
+            return True, (
+                f"enabled; the hub must confirm within {self._obey_within * 1e3:.0f} ms, or the driver faults"
+            )
 
     def estop(self, reason: str = "e-stop requested", now: float | None = None) -> None:
         """Latch the e-stop (any state); the hub is told at once."""
@@ -609,6 +614,11 @@ class DriverCore:
                 self.safety.transition(State.CONNECTED, "fault reset on request", now)
                 return True, "fault reset"
             return True, f"nothing to reset ({st.value})"
+
+    @property
+    def reset_pending(self) -> bool:
+        """Whether an e-stop reset is asked and neither confirmed nor refused yet."""
+        return self._reset_pending or self._reset_from_seq is not None
 
     def stats(self) -> dict:
         """Link statistics, counters, success rate and state (plain data)."""
@@ -736,6 +746,10 @@ class DriverCore:
             return
         old = self.link.hub_session
         if old == ack.session:
+            if self._silence(now) <= self.config.safety.feedback_timeout_s:
+                # A repeat while feedback flows (a duplicated datagram, a second answer to the
+                # first HELLO): the numbering runs on, and the duplicate filter stays as it is.
+                return
             # The hub answered a HELLO of a quiet link: it is alive. Its sequence numbers are
             # meant to run on within a session, but one that restarted them would otherwise
             # have every feedback dropped as out of order until they pass the old ones.
@@ -797,18 +811,9 @@ class DriverCore:
                 and fb.command_seq != NO_ECHO
                 and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
             ):
-                if fb.status & wire.STATUS_ESTOP:
-                    # A hub may clear its latch a cycle after it echoes the RESET: FLAG_RESET
-                    # goes on for as long as a hub may take to obey, then the reset is refused.
-                    if now - self._reset_sent_at > self._obey_within:
-                        self._reset_from_seq, self._reset_pending = None, False
-                        ms = (now - self._reset_sent_at) * 1e3
-                        sf.event(
-                            f"e-stop reset refused: the hub's e-stop is still active {ms:.0f} ms after "
-                            "the reset (a pressed e-stop button?)",
-                            now,
-                        )
-                else:  # FLAG_RESET goes out only after the hub reported the latch
+                # A hub may clear its latch a cycle after it echoes the RESET: FLAG_RESET goes
+                # on for as long as a hub may take to obey (then _estop_deadlines refuses it).
+                if not fb.status & wire.STATUS_ESTOP:  # FLAG_RESET went out only after the latch
                     self._reset_from_seq, self._reset_pending = None, False
                     self._estop_seq = None
                     sf.transition(State.CONNECTED, "e-stop reset (hub confirms)", now)
@@ -878,11 +883,66 @@ class DriverCore:
         if self._estop_seq is not None and not self._estop_reached:
             self._estop_reached = wire.seq_newer(echoed, self._estop_seq)
             if self._estop_reached:
-                sf.event(
+                self._not_latched(
                     f"the hub does not report its e-stop latched on command #{echoed}, sent after "
-                    f"#{self._estop_seq} (FLAG_ESTOP): the e-stop cannot be reset until it does",
+                    f"#{self._estop_seq} (FLAG_ESTOP)",
                     now,
                 )
+
+    def _not_latched(self, what: str, now: float) -> None:
+        """Say that the hub has not latched the e-stop; a reset asked meanwhile is withdrawn (it
+        would otherwise go out, unasked, whenever the hub latched later)."""
+        withdrawn = self._reset_pending
+        self._reset_from_seq, self._reset_pending = None, False
+        self.safety.event(
+            f"{what}: the e-stop cannot be reset until it does"
+            + ("; the reset asked is withdrawn (ask again then)" if withdrawn else ""),
+            now,
+        )
+
+    def _estop_deadlines(self, now: float) -> None:
+        """While ESTOP, every cycle: what the hub must have done by now, whether or not it echoes.
+
+        Within ``command_timeout_s + feedback_timeout_s`` (:attr:`_obey_within`) of the e-stop's
+        first FLAG_ESTOP command the hub must report its e-stop latched (else that is said, a
+        reset asked meanwhile is withdrawn, and none is taken until it does); of the first
+        FLAG_RESET command, clear its e-stop for one of them (else the reset is refused and
+        FLAG_ESTOP goes out again). A hub stuck on an old command, which never echoes these,
+        is bound by the same times.
+        """
+        bound = self._obey_within
+        latest = self.latest
+        echo = f"#{latest.command_seq}" if latest is not None and latest.command_seq != NO_ECHO else "none"
+        if (
+            not self._hub_estop_seen
+            and not self._estop_reached
+            and self._estop_seq is not None
+            and now - self._estop_sent_at > bound
+        ):
+            self._estop_reached = True
+            ms = (now - self._estop_sent_at) * 1e3
+            self._not_latched(
+                f"the hub has not reported its e-stop latched {ms:.0f} ms after command "
+                f"#{self._estop_seq} (FLAG_ESTOP; it echoes {echo})",
+                now,
+            )
+        if self._reset_from_seq is not None and now - self._reset_sent_at > bound:
+            answered = (
+                latest is not None
+                and latest.command_seq != NO_ECHO
+                and not wire.seq_newer(self._reset_from_seq, latest.command_seq)
+            )
+            ms = (now - self._reset_sent_at) * 1e3
+            first = self._reset_from_seq
+            self._reset_from_seq, self._reset_pending = None, False
+            self.safety.event(
+                f"e-stop reset refused: the hub's e-stop is still active {ms:.0f} ms after the reset "
+                "(a pressed e-stop button?)"
+                if answered
+                else f"e-stop reset refused: the hub has not answered the reset (command #{first} on) "
+                f"within {ms:.0f} ms (it echoes {echo})",
+                now,
+            )
 
     def _not_applying_cause(self, fb: wire.Feedback, now: float) -> str:
         """While ENABLED: the reason if the hub does not apply the commands sent since the enable.
@@ -953,6 +1013,11 @@ class DriverCore:
             return "hub still reports a fault"
         if self._hub_ns_same >= self.config.safety.max_consecutive_lost:
             return f"the hub's clock still stands still ({self._hub_ns_same + 1} feedbacks at one hub time)"
+        if self._stop_reached and latest.hub_status & wire.STATUS_ENABLED:
+            return (
+                f"the hub still reports itself enabled, after command #{self._stop_seq}, the first "
+                "without FLAG_ENABLE: it does not stop applying setpoints when told"
+            )
         return self._sensor_cause(latest)
 
     def _silence(self, now: float) -> float:
@@ -965,6 +1030,8 @@ class DriverCore:
         silent = self._silence(now)
         if sf.state in (State.CONNECTED, State.ENABLED) and silent > cfg.feedback_timeout_s:
             sf.fault(f"no valid feedback for {silent * 1e3:.0f} ms", now)
+        if sf.state is State.ESTOP:
+            self._estop_deadlines(now)
         confirm_within = self._obey_within
         unconfirmed = sf.state is State.ENABLED and not self._enable_confirmed
         if unconfirmed and now - self._enabled_at > confirm_within:
@@ -1033,7 +1100,7 @@ class DriverCore:
         elif self._stop_seq is None:
             self._stop_seq, self._stop_sent_at, self._stop_late = cmd.seq, now, False
         if flags & wire.FLAG_ESTOP and self._estop_seq is None:
-            self._estop_seq = cmd.seq
+            self._estop_seq, self._estop_sent_at = cmd.seq, now
         if self.link.send(cmd, now):
             self._sent_seq = cmd.seq
             self._sent = cmd.tensions

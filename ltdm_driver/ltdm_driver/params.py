@@ -41,7 +41,9 @@ DRIVER_PARAMS = ParamSet(
               min=0, max=1000000, read_only=True),
         Param("late_window", "int", 1000, "feedback packets the late limit looks at", min=1, max=1000000,
               read_only=True),
-        Param("slew_limit", "double", 0.0, "largest tension rate of change (N/s); 0 disables",
+        Param("slew_limit", "double", 0.0,
+              "largest rate of change of the tensions sent to the hub (N/s; from the pretension "
+              "at enable); 0 disables",
               min=0.0, max=1e6, read_only=True),
         Param("min_success_rate", "double", 0.0, "command success rate below this: FAULT (0 disables)",
               min=0.0, max=1.0, read_only=True),

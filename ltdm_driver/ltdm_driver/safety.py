@@ -83,7 +83,9 @@ class SafetyConfig:
         late_limit: more late feedback packets than this within ``late_window`` -> FAULT
             (``late_limit >= late_window`` turns the guard off: it can never trip).
         late_window: number of recent feedback packets the late limit looks at.
-        slew_limit: largest tension rate of change (N/s); 0 disables the limiter.
+        slew_limit: largest rate of change of the tensions sent to the hub (N/s); 0 disables
+            the limiter. It ramps from what the hub was last told (the pretension at enable),
+            never from the measured tension.
         min_success_rate: command success rate below this -> FAULT (0 disables).
         tension_margin: a measured tension below -tension_margin or above its channel's
             MAX_TENSION + tension_margin (N) -> FAULT (a sensor or drive fault).

@@ -539,7 +539,8 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
 
     Checks, in order: header size, magic, version, type, payload length in the
     header, datagram length, CRC-32, a non-zero session id, then reserved bytes
-    and the fields (finite floats, known flags, valid identity).
+    and the fields (finite floats, known flags, valid identity); HELLO, HELLO_ACK and
+    HEARTBEAT: their fields, then their reserved bytes.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError(f"expected bytes, got {type(data).__name__}")
