@@ -588,12 +588,13 @@ def two_process_ping_pong(executor: str, seconds: float) -> float:
         _stop([server])
 
 
-def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
+def two_process_lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
     """Control periods per second of sim_node and controller_node as two processes (as
     ``sim.launch.py`` starts them: the node mains, one params file), a DDILC trial running.
 
     Counted from the sim's own command counter, which its /diagnostics report every 0.25 s:
-    (last - first count) / (wall time between their arrivals) over the window.
+    (last - first count) / (wall time between their arrivals) over the window. ``sets``: more
+    ``node:name=value`` overrides (``ltdm up``'s ``--set``).
     """
     import yaml
     from diagnostic_msgs.msg import DiagnosticArray
@@ -603,7 +604,7 @@ def two_process_lockstep(executor: str, seconds: float, log_dir: str) -> float:
     from ltdm_msgs_py import topics
 
     duration = max(20.0, 5000 * (seconds + 1.5) / 1000)
-    params = _sim_params(log_dir, duration, ["ltdm_sim:diagnostics_rate_hz=4.0"])
+    params = _sim_params(log_dir, duration, ["ltdm_sim:diagnostics_rate_hz=4.0", *sets])
     Path(log_dir).mkdir(parents=True, exist_ok=True)
     params_file = Path(log_dir) / "params.yaml"
     params_file.write_text(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}))
