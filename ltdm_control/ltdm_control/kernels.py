@@ -206,7 +206,7 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
         vs = 1.0 / (dtv * (0.25 + 0.75 * ak))
         vscale[k] = vs
         lm0[k] = lm[k]
-        v = vn_prev[k] * (vscale_prev[k] / vs)
+        v = vn_prev[k] * (vs / vscale_prev[k])  # the last step's fiber-length change
         vn[k] = v
         lmi[k] = max(lm[k] + v / vs, P[MP_LM_MIN, k])
         lo_b[k] = -np.inf

@@ -47,7 +47,15 @@ al. 2013, beta = 0.1):
 
     f_t(eps(l_m)) / cos(alpha) = a f_l(l_m) f_v(v_m) + f_pe(l_m) + beta v_m / v_max
 
-and integrate the fiber length with backward Euler (``v_m = (l_m' - l_m) / dt``). Each
+"Small" next to F0, not next to what a weakly activated fiber makes: the damping takes the
+unloaded shortening speed to 0.72 of Thelen's ``v_max (0.25 + 0.75 a)`` at a = 1, 0.51 at
+a = 0.1 and 0.18 at a = 0.01, and at a = 0.1 and half that speed the fiber's force is 3 % of
+Thelen's ``a f_v`` (the damping's -0.016 F0 all but cancels the active 0.017 F0). The arm's
+trials run at mean activations of about 0.06-0.1, so there the fiber's velocity dependence is
+mostly the damping's (measured by a review, nineteenth session; Millard et al. use the same
+beta). A smaller beta narrows the well-posed step below (dt up to beta / (2.6 v_max)).
+
+We integrate the fiber length with backward Euler (``v_m = (l_m' - l_m) / dt``). Each
 iteration of the solve linearises the tendon and the passive element at the current iterate
 (the tendon strain taken at the *new* measured ``l_mt``), freezes ``f_l`` there, and solves
 ``a f_l f_v(v) + K v = F`` for the fiber velocity *exactly*: on each branch of Thelen's curve
@@ -831,8 +839,9 @@ class HillMuscles:
         vscale = 1.0 / (dt * c.vmax * (0.25 + 0.75 * a))
         damp, lm_min, gamma, tol = self._damp, self._lm_min, c.gamma, c.solve_tol
         pe_g, pe_e = self._pe_g, self._pe_e
-        # Warm start: linearise at the last step's fiber velocity (same normalisation).
-        vn = self._vn_prev * (self._vscale_prev / vscale)
+        # Warm start: linearise at the last step's fiber-length change (vn = dlm * vscale, so
+        # dlm_prev = vn_prev / vscale_prev, at this step's scale).
+        vn = self._vn_prev * (vscale / self._vscale_prev)
         lm = np.maximum(lm0 + vn / vscale, lm_min)
         lo_b = np.full_like(vn, -np.inf)  # bracket of the root in vn
         hi_b = np.full_like(vn, np.inf)
