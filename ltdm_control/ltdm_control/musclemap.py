@@ -4,9 +4,12 @@ The paper writes ``l_mt = L(q) q`` (eq. 12) and ``dl = -L(q) dq`` (eq. 13), with
 "Jacobian" between joint and muscle space. Read literally, eq. 12 and eq. 13 disagree (sign, and
 an affine offset is missing from eq. 12). We keep the content: muscle lengths are a function of
 the joint angles, ``l(q)`` (15,) m, and the map of velocities is its Jacobian
-``R(q) = dl/dq`` (15, 7) m/rad, so ``l_dot = R(q) q_dot``. The paper's ``L(q)`` is ``-R(q)``, and
-the joint torques of cable tensions ``f`` (15,) N are ``tau = -R(q).T f`` (virtual work, eq. 14
-without its null-space term, which does not change the torques of given tensions).
+``R(q) = dl/dq`` (15, 7) m/rad, so ``l_dot = R(q) q_dot``. The paper's ``L(q)`` is ``-R(q)`` by
+eq. 13; the joint torques of cable tensions ``f`` (15,) N are ``tau = -R(q).T f``, from virtual
+work (a pulling cable shortens its muscle: power ``-f . l_dot``), as MuJoCo's tendon actuators
+give them. That is eq. 14 without its null-space term (which does not change the torques of
+given tensions) but with the other sign: with ``L = -R``, eq. 14's ``tau = -L^T F`` would be
+``+R^T f``, so eq. 13 and eq. 14 disagree in sign too.
 
 Two sources:
 
