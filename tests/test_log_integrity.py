@@ -3,7 +3,8 @@
 1. A chunk whose bytes changed (one bit of a measured value, the chunk's size unchanged) is
    refused by ``read_log``: its CRC says so. Uncompressed (``compression=""``, a Recorder
    option) the CRC is the only check; a zstd chunk's decompressor would refuse most damage
-   already.
+   already. Read with ``strict=False`` (as ``LogStream`` and ``ltdm analyze`` do), the chunk is
+   passed over on the CRC's word and the trial it is in cut short (tests/test_log_damage.py).
 2. The footer's summary CRC is what the MCAP spec defines (CRC-32 of the summary section up
    to and including the footer's ``summary_offset_start``): neither ``logread`` nor the mcap
    library checks it, other MCAP tools do.
@@ -79,6 +80,10 @@ def test_a_bit_flipped_in_an_uncompressed_chunk_is_refused(tmp_path):
     bad.write_bytes(bytes(data))
     with pytest.raises(ControlError, match="CRC"):
         read_log(bad)
+    log = read_log(bad, strict=False)
+    (damage,) = log.damaged
+    assert damage.kind == "chunk" and damage.lost and "fails its CRC check" in damage.reason
+    assert [tr.complete for tr in log.trials] == [False, True]  # the flip is in the first chunk: trial 0
 
 
 @pytest.mark.parametrize("compression", ["zstd", ""])

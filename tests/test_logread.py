@@ -114,8 +114,10 @@ def test_stream_holds_about_one_trial_in_memory(tmp_path):
     assert streamed < 5 * per_trial, (streamed / per_trial, whole / per_trial)
 
 
-def test_trials_before_a_corrupt_chunk_are_delivered(tmp_path):
-    """A log whose tail chunk is damaged: the trials before it come out, then a clear error."""
+def test_a_corrupt_chunk_is_passed_over_and_its_trial_cut_short(tmp_path):
+    """A log whose tail chunk is damaged: every trial comes out, the ones it does not touch
+    exact, the one it belongs to cut short saying so (tests/test_log_damage.py has the rest);
+    ``strict``: the trials before it come out, then a clear error."""
     path = tmp_path / "damaged.mcap"
     expected = _write(path, steps=1500, iters=4, chunk_size=64 * 1024)
     data = bytearray(path.read_bytes())
@@ -133,9 +135,17 @@ def test_trials_before_a_corrupt_chunk_are_delivered(tmp_path):
     pos, length = chunks[-2]
     data[pos + 9 + length - 50] ^= 0xFF  # inside the compressed bytes of the next-to-last chunk
     path.write_bytes(bytes(data))
+    stream = LogStream(path)
+    got = list(stream)
+    assert [(tr.k, tr.complete) for tr in got] == [(0, True), (1, True), (2, True), (3, False)]
+    for tr, exp in zip(got[:3], expected, strict=False):
+        _same(tr, *exp)
+    (damage,) = stream.damaged
+    assert (damage.kind, damage.offset, damage.lost) == ("chunk", pos, True)
+    assert got[3].reason == f"log damaged: {damage.text()}" and 0 < len(got[3]) < 1500
     got = []
-    with pytest.raises(ControlError, match="chunk at byte"):
-        for tr in LogStream(path):
+    with pytest.raises(ControlError, match=f"chunk at byte {pos} "):
+        for tr in LogStream(path, strict=True):
             got.append(tr)
     assert len(got) >= 2
     for tr, exp in zip(got, expected, strict=False):

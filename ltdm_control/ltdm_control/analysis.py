@@ -29,7 +29,14 @@ complete trial (a run interrupted, e.g. by Ctrl-C, before its first trial ended,
 its first measurement) is no error: it has a section "no complete trial" with those lists
 (:attr:`Report.unscored`; ``[(path, why)]`` in :attr:`Report.incomplete`, for a warning per
 file), and is left out of the comparison and the plots. Only a log that cannot be read
-(missing, not a log, corrupt, truncated before anything of a run reached it) is an error.
+(missing, not a log, truncated or damaged before anything of a run reached it) is an error.
+
+A damaged log (see ``ltdm_control.logread``: a chunk that fails its CRC, a record whose bytes
+changed) is treated as a truncated one is: what can be read is analysed, the run's header says
+so (``, damaged: 1 chunk lost`` next to ``, truncated``), a line per damage names the record,
+its byte offset, the log time lost and why, and a trial that overlaps lost data is listed cut
+short ("log damaged: ..."), not scored. ``ltdm analyze`` exits 0 for it, as for a truncated
+log; 2 (an error) only when nothing of a run can be read.
 
 Entry point for the ``ltdm analyze`` CLI::
 
@@ -257,6 +264,9 @@ def format_stamp(stamp_ns: int) -> str:
 #: At most this many driver-state changes are listed per run in the table.
 MAX_STATES_LISTED = 12
 
+#: At most this many damaged records are listed per run in the table.
+MAX_DAMAGE_LISTED = 12
+
 
 @dataclass
 class RunAnalysis:
@@ -402,6 +412,8 @@ def _why_unscored(run: RunAnalysis, no_samples: bool) -> str:
         if n == 1:
             return f"no complete trial (k={last.k} cut short: {why})"
         return f"no complete trial ({n} trials cut short; the last, k={last.k}: {why})"
+    if no_samples and any(d.lost for d in run.log.damaged):  # lost to damage, not to the run
+        return "no complete trial (no sample could be read: the file is damaged)"
     if no_samples and run.log.truncated:  # cut short by the file's end, not by the run
         return (
             "no complete trial (the file ends before its first sample: a truncated copy, or a run "
@@ -498,6 +510,35 @@ def _cut_short_lines(run: RunAnalysis) -> list[str]:
     return lines
 
 
+def _damage_note(log: Log) -> str:
+    """What a run's header says of its file's damage (``Log.damaged``): "" for an intact file,
+    ", damaged: 1 chunk, 2 metadata records lost" or ", damaged: nothing lost"."""
+    if not log.damaged:
+        return ""
+    counts: dict[str, int] = {}
+    for d in log.damaged:
+        if d.lost:
+            counts[d.kind] = counts.get(d.kind, 0) + 1
+    if not counts:
+        return ", damaged: nothing lost"
+    parts = []
+    for kind, n in counts.items():
+        one = kind if kind == "chunk" else f"{kind} record"
+        parts.append(f"{n} {one}{'' if n == 1 else 's'}")
+    return f", damaged: {', '.join(parts)} lost"
+
+
+def _damage_lines(run: RunAnalysis) -> list[str]:
+    """The table's lines on the damage of a run's file: one per damaged record (what, where, the
+    log time lost, why), at most MAX_DAMAGE_LISTED."""
+    shown = run.log.damaged[:MAX_DAMAGE_LISTED]
+    lines = [f"   damaged: {d.text()}{'' if d.lost else ' (nothing lost)'}" for d in shown]
+    more = len(run.log.damaged) - len(shown)
+    if more > 0:
+        lines.append(f"   damaged: ... ({more} more)")
+    return lines
+
+
 def _is_ddilc(run: RunAnalysis) -> bool:
     return run.log.experiment.get("controller") == "ddilc"
 
@@ -556,7 +597,7 @@ class Report:
         for run in self.runs:
             lines.append(
                 f"== {run.name}  ({run.log.path}, {len(run.metrics)} iterations"
-                f"{', truncated' if run.log.truncated else ''})"
+                f"{', truncated' if run.log.truncated else ''}{_damage_note(run.log)})"
             )
             lines.append(
                 f"{'k':>5} {'mean mm':>9} {'rms mm':>9} {'max mm':>9} {'mean %':>8} {'MSE mm2':>10}"
@@ -571,13 +612,15 @@ class Report:
             if len(run.metrics) > 1:
                 lines.append(_trend(run.metrics))
             lines.extend(_cut_short_lines(run))
+            lines.extend(_damage_lines(run))
             lines.append("")
         for run in self.unscored:
             lines.append(
-                f"== {run.name}  ({run.log.path}{', truncated' if run.log.truncated else ''}): "
-                f"{run.no_complete_trial}, nothing to tabulate"
+                f"== {run.name}  ({run.log.path}{', truncated' if run.log.truncated else ''}"
+                f"{_damage_note(run.log)}): {run.no_complete_trial}, nothing to tabulate"
             )
             lines.extend(_cut_short_lines(run) or ["   no trial cut short, no driver state recorded"])
+            lines.extend(_damage_lines(run))
             lines.append("")
         if len(self.runs) > 1:
             lines.extend(self._comparison())
@@ -697,9 +740,13 @@ def analyze(
     :attr:`Report.incomplete`, and the table lists its cut-short trials and driver states.
     That holds also when no log has a complete trial.
 
+    A damaged log is read as far as it can be (``logread.LogStream``): the trials that overlap
+    lost data are cut short ("log damaged: ..."), the others scored; the table says what was
+    lost where (:func:`_damage_note`, :func:`_damage_lines`).
+
     Raises:
-        ControlError: a log that cannot be read at all (missing, not a log, truncated before
-            anything of a run reached it, corrupt).
+        ControlError: a log that cannot be read at all (missing, not a log, truncated or
+            damaged before anything of a run reached it).
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]

@@ -27,6 +27,17 @@ Trials are split at the ``running k`` experiment-state messages (ended by the ne
 message, or the log end: then ``complete=False``); with no state messages the whole log is
 one trial k=0.
 
+Damaged files (a flipped or overwritten byte, not only a cut tail): a finished MCAP file is
+read by its summary (the schemas and channels from its copies; every chunk and metadata record
+at the offset and length its index gives), so a damaged record loses only itself; a chunk that
+fails its CRC, size or decompression, or a record that does not parse, is passed over and
+listed in ``LogStream.damaged`` / ``Log.damaged`` (:class:`Damage`: byte offset, kind, the
+log-time range lost, reason), and a trial that overlaps lost data is handed out cut short
+("log damaged: ..."). An unfinished file (no footer: a killed run) is read record by record up
+to its first incomplete record, ``truncated``. No damage is a Python traceback: what cannot
+be passed over is a ControlError naming the file, the record and its byte offset.
+:func:`read_log` is strict by default (ControlError at damage that loses data).
+
 Why a trial was cut short (``Trial.reason``) is read from its ``ltdm_iteration`` metadata
 record (our logs since the reason was recorded; "" for older logs, bags, complete trials and
 a trial the log ends in). The driver-state changes the controller node recorded on
@@ -116,7 +127,9 @@ class Trial:
             a wall-clock run resolves only ~240 ns; join with other recordings on these).
         reason: why the trial was cut short, as recorded ("driver state 'fault'",
             "operator command 'pause'", ...); "" for a complete trial, and for one whose log
-            says no reason (older logs, bags, a log that ends in the trial).
+            says no reason (older logs, bags, a log that ends in the trial). A trial that
+            overlaps data the log lost to damage (see :class:`LogStream`) is cut short with
+            "log damaged: <the damage>" (and "; <the recorded reason>" if there is one).
         start_ns: the stamp (ns) of the trial's start (its "running k" state), or None (a log
             without experiment states).
         end_ns: the stamp (ns) of the state that ended it ("done k", "abandoned k", ...), or
@@ -159,6 +172,9 @@ class Log:
         iterations: (k, complete) of every trial in the log, also those not kept.
         driver_states: the recorded driver-state changes, [(stamp ns, text)] in time order
             (empty if none were recorded: ``ltdm run``, older logs).
+        damaged: the damaged parts of the file passed over, [:class:`Damage`] in file order
+            (empty for an intact file; :func:`read_log` raises at damage that loses data,
+            unless ``strict=False``).
     """
 
     path: Path
@@ -168,6 +184,7 @@ class Log:
     message_count: int = 0
     iterations: list[tuple[int, bool]] = field(default_factory=list)
     driver_states: list[tuple[int, str]] = field(default_factory=list)
+    damaged: list[Damage] = field(default_factory=list)
 
     @property
     def experiment(self) -> dict[str, str]:
@@ -245,13 +262,307 @@ class _Channel:
         return out
 
 
-def _read_str(buf, pos):
-    (n,) = struct.unpack_from("<I", buf, pos)
-    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
-
-
 #: One batch of a source: {topic: pending raw messages}, and the latest log time read (ns).
 Batch = tuple[dict[str, _Channel], int]
+
+
+# ============================================================================= MCAP records
+
+_HEAD = struct.Struct("<BQ")  # a record's opcode and body length (bytes)
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_HH = struct.Struct("<HH")
+_CHUNK_HEAD = struct.Struct("<QQQI")  # message start and end time (ns), uncompressed size, CRC-32
+_MESSAGE_HEAD = struct.Struct("<HIQ")  # channel id, sequence, log time (ns) (publish time follows)
+_FOOTER_BODY = struct.Struct("<QQI")  # summary start, summary offset start, summary CRC-32
+
+#: The kinds of record of the MCAP spec, by opcode (the names the damage reports use).
+_KIND = {
+    0x01: "header",
+    0x02: "footer",
+    0x03: "schema",
+    0x04: "channel",
+    0x05: "message",
+    0x06: "chunk",
+    0x07: "message index",
+    0x08: "chunk index",
+    0x09: "attachment",
+    0x0A: "attachment index",
+    0x0B: "statistics",
+    0x0C: "metadata",
+    0x0D: "metadata index",
+    0x0E: "summary offset",
+    0x0F: "data end",
+}
+
+#: The opcodes of the records the spec has in the data section (the others: the summary's, or none).
+_DATA_SECTION = frozenset((0x01, 0x03, 0x04, 0x05, 0x06, 0x07, 0x09, 0x0C, 0x0F))
+
+#: Chunk compressions this reader decompresses.
+_COMPRESSIONS = ("", "zstd", "lz4")
+
+
+def _kind(op: int) -> str:
+    return _KIND.get(op, f"record (opcode {op:#04x})")
+
+
+class _Bad(Exception):
+    """A record (or a part of one) that does not parse or check; the text says what is wrong."""
+
+
+def _fields(st: struct.Struct, buf, pos: int, end: int) -> tuple:
+    """``st.unpack_from(buf, pos)`` of fields that lie within ``buf[:end]``; else _Bad."""
+    if pos + st.size > end:
+        raise _Bad(f"a field at its byte {pos} runs past its end (byte {end})")
+    return st.unpack_from(buf, pos)
+
+
+def _read_str(buf, pos: int, end: int) -> tuple[str, int]:
+    """The string (u32 byte length, UTF-8 bytes) at ``buf[pos]``, within ``buf[:end]``: (text,
+    the position after it); _Bad if it runs past ``end`` or is not UTF-8."""
+    (n,) = _fields(_U32, buf, pos, end)
+    if pos + 4 + n > end:
+        raise _Bad(f"a string of {n} bytes at its byte {pos} runs past its end (byte {end})")
+    try:
+        return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+    except UnicodeDecodeError as exc:
+        raise _Bad(f"a string at its byte {pos} is not UTF-8 ({exc.reason})") from None
+
+
+def _read_map(buf, pos: int, end: int) -> tuple[dict[str, str], int]:
+    """The string -> string map (u32 byte length, then key, value, ...) at ``buf[pos]``, within
+    ``buf[:end]``: (map, the position after it); _Bad if any part of it does not parse."""
+    (n,) = _fields(_U32, buf, pos, end)
+    p, stop = pos + 4, pos + 4 + n
+    if stop > end:
+        raise _Bad(f"a map of {n} bytes at its byte {pos} runs past its end (byte {end})")
+    out = {}
+    while p < stop:
+        k, p = _read_str(buf, p, stop)
+        v, p = _read_str(buf, p, stop)
+        out[k] = v
+    return out, stop
+
+
+def _metadata_record(buf, end: int) -> tuple[str, dict[str, str]]:
+    """(name, map) of the metadata record ``buf[:end]`` (header included); _Bad unless its name
+    and map fill it exactly."""
+    name, p = _read_str(buf, 9, end)
+    values, p = _read_map(buf, p, end)
+    if p != end:
+        raise _Bad(f"its map ends at its byte {p}, the record at byte {end}")
+    return name, values
+
+
+def _chunk_header(buf, end: int) -> tuple[int, int, int, int, str, int, int]:
+    """(message start ns, message end ns, uncompressed size, CRC-32, compression, payload start,
+    payload size (bytes)) of the chunk record ``buf[:end]`` (header included); _Bad if they do
+    not parse or the payload runs past ``end``."""
+    t0, t1, usize, crc = _fields(_CHUNK_HEAD, buf, 9, end)
+    comp, p = _read_str(buf, 9 + _CHUNK_HEAD.size, end)
+    (csize,) = _fields(_U64, buf, p, end)
+    if p + 8 + csize > end:
+        raise _Bad(f"its compressed size ({csize} bytes) runs past its end (byte {end})")
+    return t0, t1, usize, crc, comp, p + 8, csize
+
+
+def _decompress(payload, comp: str, usize: int, crc: int):
+    """The records of a chunk: its ``payload`` (bytes-like) decompressed (``comp``: "zstd",
+    "lz4" or "" for none), checked against its uncompressed size ``usize`` (bytes) and its
+    CRC-32 ``crc`` (0: none recorded); _Bad saying which check fails."""
+    try:
+        if comp == "zstd":
+            import zstandard
+
+            raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+        elif comp == "lz4":
+            import lz4.frame
+
+            raw = lz4.frame.decompress(bytes(payload))
+        elif comp == "":
+            raw = payload
+        else:
+            raise _Bad(f"unknown compression {comp!r} (zstd, lz4 or none)")
+    except _Bad:
+        raise
+    except Exception as exc:  # the decompressors' own errors (and a damaged size's MemoryError)
+        raise _Bad(f"does not decompress ({comp}: {exc})") from None
+    if len(raw) != usize:
+        raise _Bad(f"fails its size check (its records are {len(raw)} bytes, {usize} recorded)")
+    if crc:
+        got = zlib.crc32(raw)
+        if got != crc:
+            raise _Bad(f"fails its CRC check (CRC-32 {got:#010x} of its records, {crc:#010x} recorded)")
+    return raw
+
+
+def _when(ns: int) -> str:
+    """A log time (ns) for people: "t = 12.345 s", or the UTC date and time (ms) of a wall-clock
+    time (from 1e9 s on, as ``analysis.format_stamp``)."""
+    if ns >= 10**18:
+        import datetime
+
+        sec, rest = divmod(int(ns), 1_000_000_000)
+        d = datetime.datetime.fromtimestamp(sec, tz=datetime.timezone.utc)
+        return f"{d:%Y-%m-%d %H:%M:%S}.{rest // 1_000_000:03d} UTC"
+    return f"t = {ns * 1e-9:.3f} s"
+
+
+@dataclass
+class Damage:
+    """A damaged part of an MCAP log, passed over while reading it (see :class:`LogStream`).
+
+    Attributes:
+        offset: byte offset in the file of the damaged record.
+        kind: what it is ("chunk", "metadata", "channel", "schema", "header", "message",
+            "message index", "summary", "footer", "statistics", "record" for bytes that are no
+            record the reader can tell).
+        reason: what is wrong ("fails its CRC check (...)", "its length field (...) runs past
+            byte N", ...).
+        start_ns, end_ns: the log-time range (ns, both included) of the messages lost with it:
+            a chunk's from the summary's chunk index; without one (an unfinished file), from
+            the latest message read before it to the first of the next chunk read (and the
+            chunk's own header where that is usable); ``end_ns`` None: to the end of the log
+            (no chunk was read after it); both None when no messages were lost (a metadata
+            record) or the time is not known.
+        lost: False when nothing was lost: a copy stood in (the summary's copy of a channel,
+            the chunk index's offset and length of a chunk whose opcode or length field is
+            damaged) and every byte that matters was checked and read.
+    """
+
+    offset: int
+    kind: str
+    reason: str
+    start_ns: int | None = None
+    end_ns: int | None = None
+    lost: bool = True
+
+    def text(self) -> str:
+        """One line for people: "chunk at byte 1234 (t = 3.302 s to t = 4.105 s): fails ..."."""
+        when = ""
+        if self.start_ns is not None:
+            upto = _when(self.end_ns) if self.end_ns is not None else "the log's end"
+            when = f" ({_when(self.start_ns)} to {upto})"
+        return f"{self.kind} at byte {self.offset}{when}: {self.reason}"
+
+
+@dataclass
+class _ChunkIndex:
+    """A Chunk Index record of the summary: message start / end time (ns), the chunk record's
+    offset and length (bytes, header included), the length of its message indexes after it,
+    its compression and compressed / uncompressed size (bytes)."""
+
+    t0: int
+    t1: int
+    offset: int
+    length: int
+    index_length: int
+    compression: str
+    csize: int
+    usize: int
+
+    @property
+    def payload(self) -> int:
+        """Where the compressed records start in the chunk record (bytes from its start)."""
+        return 9 + _CHUNK_HEAD.size + 4 + len(self.compression.encode()) + 8
+
+
+@dataclass
+class _Summary:
+    """What the summary section of a finished file says (``usable`` False: not to be trusted,
+    e.g. it fails its CRC; then only ``data_end`` is set).
+
+    ``data_end``: where the data section ends (byte). ``schemas`` / ``channels``: the summary's
+    copies of those records (whole records, header included) by id. ``chunks`` /
+    ``metadata``: the Chunk Index records, the Metadata Index records ((offset, length,
+    name)), in file order. ``counts``: the Statistics' message count per channel id (None: no
+    Statistics). ``complete``: the indexes cover every chunk, metadata record and channel of
+    the file (as far as the Statistics tell).
+    """
+
+    data_end: int
+    usable: bool = False
+    schemas: dict[int, bytes] = field(default_factory=dict)
+    channels: dict[int, bytes] = field(default_factory=dict)
+    chunks: list[_ChunkIndex] = field(default_factory=list)
+    metadata: list[tuple[int, int, str]] = field(default_factory=list)
+    counts: dict[int, int] | None = None
+    complete: bool = False
+
+
+def _parse_summary(buf, end: int, data_end: int) -> _Summary:
+    """The summary records ``buf[:end]`` (those before the summary offsets), of a file whose
+    data section ends at byte ``data_end``; _Bad if any of them does not parse or an index does
+    not fit the data section."""
+    s = _Summary(data_end=data_end, usable=True)
+    stats = None
+    pos = 0
+    while pos < end:
+        op, length = _fields(_HEAD, buf, pos, end)
+        stop = pos + 9 + length
+        if stop > end:
+            raise _Bad(f"its {_kind(op)} record at its byte {pos} runs past its end")
+        rec = bytes(buf[pos:stop])
+        n = len(rec)
+        if op == 0x03:
+            (sid,) = _fields(_U16, rec, 9, n)
+            _read_str(rec, 11, n)
+            s.schemas[sid] = rec
+        elif op == 0x04:
+            cid, _sid = _fields(_HH, rec, 9, n)
+            _, p = _read_str(rec, 13, n)
+            _, p = _read_str(rec, p, n)
+            _read_map(rec, p, n)
+            s.channels[cid] = rec
+        elif op == 0x08:
+            t0, t1, offset, clen = _fields(struct.Struct("<QQQQ"), rec, 9, n)
+            (mlen,) = _fields(_U32, rec, 41, n)
+            p = 45 + mlen
+            (ilen,) = _fields(_U64, rec, p, n)
+            comp, p = _read_str(rec, p + 8, n)
+            csize, usize = _fields(struct.Struct("<QQ"), rec, p, n)
+            ci = _ChunkIndex(t0, t1, offset, clen, ilen, comp, csize, usize)
+            if ci.payload + csize != clen:
+                raise _Bad(f"the chunk index of byte {offset} has a chunk length that its sizes do not fill")
+            s.chunks.append(ci)
+        elif op == 0x0D:
+            offset, mlen = _fields(struct.Struct("<QQ"), rec, 9, n)
+            name, _ = _read_str(rec, 25, n)
+            s.metadata.append((offset, mlen, name))
+        elif op == 0x0B:
+            stats = _fields(struct.Struct("<QHIIII"), rec, 9, n)
+            (mlen,) = _fields(_U32, rec, 9 + 26 + 16, n)
+            p, stop_map = 9 + 26 + 16 + 4, 9 + 26 + 16 + 4 + mlen
+            if stop_map > n:
+                raise _Bad("its statistics' channel counts run past their record")
+            s.counts = {}
+            pair = struct.Struct("<HQ")
+            while p < stop_map:
+                cid, count = _fields(pair, rec, p, stop_map)
+                s.counts[cid] = count
+                p += pair.size
+        pos = stop
+    s.chunks.sort(key=lambda c: c.offset)
+    s.metadata.sort()
+    # the indexed records lie in the data section, one after another
+    spans = sorted([(c.offset, c.length) for c in s.chunks] + [(o, n) for o, n, _ in s.metadata])
+    prev = 8
+    for offset, length in spans:
+        if offset < prev or length < 9 or offset + length > data_end:
+            raise _Bad(
+                f"an index says a record of {length} bytes is at byte {offset}: not in the data section"
+            )
+        prev = offset + length
+    if stats is not None:
+        _n, _schemas, n_channels, _att, n_metadata, n_chunks = stats
+        s.complete = (
+            bool(s.chunks and s.channels)
+            and n_chunks == len(s.chunks)
+            and n_metadata == len(s.metadata)
+            and n_channels <= len(s.channels)
+        )
+    else:  # (a file that indexes its chunks indexes them all)
+        s.complete = bool(s.chunks and s.channels)
+    return s
 
 
 def _has_footer(fh, size: int) -> bool:
@@ -287,125 +598,386 @@ def _ends_trial(k: int, state: str) -> bool:
 
 
 class _McapSource:
-    """Sequential MCAP reader that tolerates a truncated tail.
+    """MCAP reader: by the summary's indexes where the file is finished, else record by record.
 
-    Yields one :data:`Batch` per chunk (and per ``BAG_BATCH`` unchunked messages);
-    fills :attr:`metadata` as it passes metadata records.
+    A finished file (a footer, and a summary section that passes its CRC) is read by its
+    summary: the schemas and channels are the summary's copies (a data-section copy that
+    differs is damage, and passed over), every chunk and metadata record is read at the offset
+    and length its index gives (so a damaged opcode or length field loses nothing), and the
+    records between the indexed ones are read one after another up to the next indexed one
+    (a record that runs past it, or past the data section, is damage: the rest of that stretch
+    is passed over). A file whose footer is there but whose summary is not usable is read
+    record by record up to its footer; what runs past that is damage. An unfinished file (no
+    footer: a killed run) is read record by record up to the first record that runs past the
+    file's end (``truncated``), as it always was.
+
+    A chunk that fails its CRC, size or decompression, and any record that does not parse, is
+    passed over and listed in :attr:`damaged` (:class:`Damage`); ``strict``: ControlError at
+    the first damage that loses data instead. Yields one :data:`Batch` per chunk (and per
+    ``BAG_BATCH`` unchunked messages); fills :attr:`metadata` as it passes metadata records.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, strict: bool = False):
         self.path = path
+        self.strict = strict
         self.schemas: dict[int, str] = {}
         self.channels: dict[int, _Channel] = {}
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.damaged: list[Damage] = []
         self.profile = ""
         self._latest = 0
         self._loose = 0
+        self._seen: dict[int, int] = {}  # messages read per channel id (all channels)
+        self._copies: dict[int, dict[int, bytes]] = {}  # opcode -> id -> the summary's record
+        self._open: list[tuple[Damage, int | None]] = []  # lost, their end not known yet
+        self._chunked = False  # chunks seen (or indexed): a loose message is then damage
 
+    # ------------------------------------------------------------------ the passes
     def batches(self) -> Iterator[Batch]:
         # Plain reads, record by record (not mmap): the resident memory stays one chunk.
         with open(self.path, "rb") as fh:
             n = os.fstat(fh.fileno()).st_size
             if fh.read(8) != MAGIC:
                 raise ControlError(f"{self.path}: not an MCAP file")
-            pos, ended = 8, False
-            while pos < n:
-                if pos + 9 > n:
-                    self.truncated = True
-                    break
-                op, length = struct.unpack("<BQ", fh.read(9))
-                if pos + 9 + length > n:
-                    self.truncated = True
-                    break
-                if op == 0x0F:
-                    # DataEnd: the summary section and the footer must follow, else the
-                    # writer did not finish (what came before it is complete, though)
-                    ended = _has_footer(fh, n)
-                    break
-                body = fh.read(length)
-                if op == 0x06:
-                    self._chunk(body, 0, length, pos)
-                    yield self._pending()
-                else:
-                    self._record(op, body, 0, length)
-                    if self._loose >= BAG_BATCH:
-                        yield self._pending()
-                pos += 9 + length
-            if not ended:
-                self.truncated = True
+            summary = self._summary(fh, n)
+            if summary is None:  # unfinished: up to the first record past the end
+                yield from self._walk(fh, 8, n, bounded=False)
+                self.truncated = True  # (a DataEnd without the footer: the writer did not finish)
+            elif summary.usable:
+                yield from self._indexed(fh, summary)
+            else:
+                yield from self._walk(fh, 8, summary.data_end, bounded=True)
+            self._open = []  # lost up to the log's end
             yield self._pending()
 
+    def _summary(self, fh, n: int) -> _Summary | None:
+        """The summary of a finished file (``usable`` False if it cannot be trusted: damage
+        noted), None for an unfinished one (no footer)."""
+        if not _has_footer(fh, n):
+            return None
+        foot = n - len(MAGIC) - 9 - 20
+        fh.seek(foot + 9)
+        start, offsets, crc = _FOOTER_BODY.unpack(fh.read(_FOOTER_BODY.size))
+        without = _Summary(data_end=foot)
+        if start == 0:  # finished without a summary section
+            return without
+        if not 8 <= start <= foot or not (offsets == 0 or start <= offsets <= foot):
+            self._damage(
+                foot,
+                "footer",
+                f"its summary offsets ({start}, {offsets}) are not in the file: read without the summary",
+                lost=False,
+            )
+            return without
+        fh.seek(start)
+        blob = fh.read(foot + 9 + 16 - start)  # the summary, and the footer up to its CRC
+        if crc and zlib.crc32(blob) != crc:
+            self._damage(
+                start, "summary", "the summary section fails its CRC check: read without it", lost=False
+            )
+            return without
+        try:
+            s = _parse_summary(blob, (offsets or foot) - start, data_end=start)
+        except (_Bad, struct.error) as exc:
+            self._damage(
+                start, "summary", f"the summary section does not parse ({exc}): read without it", lost=False
+            )
+            return without
+        return s
+
+    def _indexed(self, fh, s: _Summary) -> Iterator[Batch]:
+        """The data section of a finished file by its summary ``s`` (see the class)."""
+        self._copies = {0x03: s.schemas, 0x04: s.channels}
+        self._chunked = bool(s.chunks)
+        for rec in s.schemas.values():
+            self._record(0x03, rec, 9, len(rec))
+        for rec in s.channels.values():
+            self._record(0x04, rec, 9, len(rec))
+        items = sorted(
+            [(c.offset, c) for c in s.chunks] + [(m[0], m) for m in s.metadata], key=lambda x: x[0]
+        )
+        pos = 8
+        for i, (offset, item) in enumerate(items):
+            if offset > pos:
+                yield from self._walk(fh, pos, offset, bounded=True, spare=s.complete)
+            if isinstance(item, _ChunkIndex):
+                self._indexed_chunk(fh, item)
+                yield self._pending()
+                pos = offset + item.length
+                nxt = items[i + 1][0] if i + 1 < len(items) else s.data_end
+                if pos + item.index_length <= nxt:  # its message indexes: not needed
+                    pos += item.index_length
+            else:
+                self._indexed_metadata(fh, *item)
+                pos = offset + item[1]
+        if pos < s.data_end:
+            yield from self._walk(fh, pos, s.data_end, bounded=True, spare=s.complete)
+        self._check_counts(s)
+
+    def _walk(self, fh, pos: int, end: int, bounded: bool, spare: bool = False) -> Iterator[Batch]:
+        """The records in [pos, end) one after another, up to a DataEnd record.
+
+        ``bounded``: ``end`` is a record boundary (the next indexed record, the end of a
+        finished file's data section): a record past it is damage, and the rest is passed
+        over; else ``end`` is the end of an unfinished file: a record past it is the truncation.
+        ``spare``: the summary's copies and indexes stand in for what is in [pos, end) (damage
+        there loses nothing).
+
+        After bytes that are no record of the data section (an opcode of none, a message index
+        whose lengths disagree: a damaged length field before them, most likely) the walk is
+        out of step: it takes nothing but a chunk that passes its checks (which puts it back in
+        step) and metadata records that parse exactly, and notes no further damage until then
+        (the first note's time range runs to that chunk).
+        """
+        fh.seek(pos)
+        synced = True
+        while pos < end:
+            if pos + 9 > end:
+                if not bounded:
+                    self.truncated = True
+                elif synced:
+                    why = f"the {end - pos} bytes before byte {end} are no record"
+                    self._lost_here(pos, "record", why, spare)
+                return
+            op, length = _HEAD.unpack(fh.read(9))
+            stop = pos + 9 + length
+            if stop > end:
+                if not bounded:
+                    self.truncated = True
+                elif synced:
+                    why = f"its length field ({length} bytes) runs past byte {end}: passed over to there"
+                    self._lost_here(pos, _kind(op), why, spare)
+                return
+            if op == 0x0F:  # DataEnd: the summary section follows
+                return
+            if op == 0x05 and self._chunked:  # chunked files have no loose messages
+                if synced:
+                    why = "a message outside the chunks of a chunked file (a damaged record?): passed over"
+                    self._damage(pos, "message", why, lost=False)
+                fh.seek(stop)
+            elif op == 0x06 or op in (0x01, 0x03, 0x04, 0x05, 0x0C):
+                if synced or op in (0x06, 0x0C):
+                    fh.seek(pos)
+                    data = fh.read(9 + length)
+                    if op == 0x06:
+                        self._chunked = True
+                        synced = self._chunk(data, pos, spare, quiet=not synced) or synced
+                        yield self._pending()
+                    else:
+                        self._top_record(op, data, pos, spare, quiet=not synced)
+                        if self._loose >= BAG_BATCH:
+                            yield self._pending()
+                else:
+                    fh.seek(stop)
+            elif op == 0x07:  # a message index: only its framing is checked
+                head = fh.read(6) if length >= 6 else b""
+                if len(head) < 6 or _U32.unpack_from(head, 2)[0] != length - 6 or (length - 6) % 16:
+                    if synced:
+                        why = "its length fields disagree (a damaged record?)"
+                        self._lost_here(pos, "message index", why, spare)
+                    synced = False
+                fh.seek(stop)
+            elif op not in _DATA_SECTION and op < 0x80:  # (0x80-0xFF: private records, passed over)
+                if synced:
+                    why = f"its opcode {op:#04x} is no data-section record's: passed over"
+                    self._lost_here(pos, "record", why, spare)
+                synced = False
+                fh.seek(stop)
+            else:
+                fh.seek(stop)
+            pos = stop
+
+    # ------------------------------------------------------------------ records
     def _pending(self) -> Batch:
         self._loose = 0
         return {ch.topic: ch.take() for ch in self.channels.values() if ch}, self._latest
 
-    def _record(self, op, buf, body, length):
-        if op == 0x01:
-            self.profile, _ = _read_str(buf, body)
-        elif op == 0x03:
-            (sid,) = struct.unpack_from("<H", buf, body)
-            name, _ = _read_str(buf, body + 2)
-            self.schemas[sid] = name
-        elif op == 0x04:
-            cid, sid = struct.unpack_from("<HH", buf, body)
-            topic, p = _read_str(buf, body + 4)
-            enc, _ = _read_str(buf, p)
-            if cid not in self.channels and enc == "cdr":
-                self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
-        elif op == 0x05:
-            cid, _seq, t = struct.unpack_from("<HIQ", buf, body)
+    def _record(self, op, buf, body, end):
+        """Take the record whose body is ``buf[body:end]``; _Bad (or struct.error) if it does
+        not parse."""
+        if op == 0x05:
+            if end - body < 22:
+                raise _Bad(f"a message record of {end - body} bytes is shorter than its header")
+            cid, _seq, t = _MESSAGE_HEAD.unpack_from(buf, body)
             self._latest = max(self._latest, t)
+            self._seen[cid] = self._seen.get(cid, 0) + 1
             ch = self.channels.get(cid)
             if ch is not None:
-                ch.singles.append((t, bytes(buf[body + 22 : body + length])))
+                ch.singles.append((t, bytes(buf[body + 22 : end])))
                 self._loose += 1
+        elif op == 0x01:
+            self.profile, _ = _read_str(buf, body, end)
+        elif op == 0x03:
+            (sid,) = _fields(_U16, buf, body, end)
+            name, _ = _read_str(buf, body + 2, end)
+            self.schemas.setdefault(sid, name)
+        elif op == 0x04:
+            cid, sid = _fields(_HH, buf, body, end)
+            topic, p = _read_str(buf, body + 4, end)
+            enc, p = _read_str(buf, p, end)
+            _read_map(buf, p, end)
+            if cid not in self.channels and enc == "cdr":
+                self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
         elif op == 0x0C:
-            name, p = _read_str(buf, body)
-            (mlen,) = struct.unpack_from("<I", buf, p)
-            p, end, d = p + 4, p + 4 + mlen, {}
-            while p < end:
-                k, p = _read_str(buf, p)
-                v, p = _read_str(buf, p)
-                d[k] = v
-            self.metadata.setdefault(name, []).append(d)
+            name, values = _metadata_record(buf, end)
+            self.metadata.setdefault(name, []).append(values)
 
-    def _chunk(self, data, body, length, at):
-        """The chunk record whose body starts at ``data[body]`` (the record at file byte ``at``)."""
-        _t0, t1, usize, crc = struct.unpack_from("<QQQI", data, body)
-        comp, p = _read_str(data, body + 28)
-        (csize,) = struct.unpack_from("<Q", data, p)
-        # zstd reads straight from the record's bytes (a slice would copy them)
-        raw = memoryview(data)[p + 8 : p + 8 + csize] if comp == "zstd" else data[p + 8 : p + 8 + csize]
+    def _top_record(self, op: int, data: bytes, at: int, spare: bool, quiet: bool = False) -> None:
+        """A record outside chunks (header included in ``data``), at file byte ``at``; ``quiet``:
+        note no damage (the walk is out of step)."""
+        copies = self._copies.get(op)
+        if copies and len(data) >= 11:
+            (rid,) = _U16.unpack_from(data, 9)
+            copy = copies.get(rid)
+            if copy is not None:  # the summary's copy is the one read
+                if copy != data:
+                    self._damage(
+                        at,
+                        _kind(op),
+                        f"differs from the summary's copy of {_kind(op)} {rid}, which is used",
+                        lost=False,
+                    )
+                return
         try:
-            if comp == "zstd":
-                import zstandard
+            self._record(op, data, 9, len(data))
+        except (_Bad, struct.error) as exc:
+            why = f"does not parse ({exc}): passed over"
+            if quiet:
+                pass
+            elif op == 0x05:
+                self._lost_here(at, "message", why, False)
+            elif op == 0x04 and not spare:  # every message of the channel is lost: the whole log
+                self._damage(at, "channel", why, 0, None)
+            else:  # a header's profile is not used; a schema's name only names the type
+                self._damage(at, _kind(op), why, lost=op == 0x0C or (op == 0x03 and not spare))
 
-                raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
-            elif comp == "lz4":
-                import lz4.frame
+    def _indexed_metadata(self, fh, offset: int, length: int, name: str) -> None:
+        """The metadata record its index says is ``length`` bytes (header included) at byte
+        ``offset``, named ``name``."""
+        fh.seek(offset)
+        data = fh.read(length)
+        notes = []
+        op, body = _HEAD.unpack_from(data, 0)
+        if op != 0x0C:
+            notes.append(f"its opcode is {op:#04x}, not 0x0c (metadata)")
+        if body != length - 9:
+            notes.append(f"its length field says {body} bytes, its metadata index {length - 9}")
+        try:
+            got, values = _metadata_record(data, length)
+        except (_Bad, struct.error) as exc:
+            self._damage(offset, "metadata", f"{name!r}: {'; '.join([*notes, str(exc)])}: passed over")
+            return
+        if got != name:
+            notes.append(f"its name reads {got!r}, its metadata index says {name!r}")
+        self.metadata.setdefault(name, []).append(values)
+        if notes:
+            self._damage(
+                offset, "metadata", f"{name!r}: {'; '.join(notes)}: read by its metadata index", lost=False
+            )
 
-                raw = lz4.frame.decompress(raw)
-            elif comp != "":
-                raise ControlError(f"{self.path}: unknown chunk compression {comp!r}")
-        except ControlError:
-            raise
-        except Exception as exc:
-            raise ControlError(f"{self.path}: corrupt chunk at byte {at}: {exc}") from None
-        if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
-            raise ControlError(f"{self.path}: chunk at byte {at} fails its size/CRC check")
-        self._records(bytes(raw))
-        self._latest = max(self._latest, t1)
+    def _indexed_chunk(self, fh, ci: _ChunkIndex) -> None:
+        """The chunk its chunk index ``ci`` locates, read by the index's offset, length, sizes
+        and compression (the chunk's own header fields are only compared with them)."""
+        if ci.compression not in _COMPRESSIONS:
+            raise ControlError(
+                f"{self.path}: chunk at byte {ci.offset}: unknown chunk compression {ci.compression!r}"
+                " (zstd, lz4 or none)"
+            )
+        fh.seek(ci.offset)
+        data = fh.read(ci.length)
+        notes = []
+        op, body = _HEAD.unpack_from(data, 0)
+        if op != 0x06:
+            notes.append(f"its opcode is {op:#04x}, not 0x06 (chunk)")
+        if body != ci.length - 9:
+            notes.append(f"its length field says {body} bytes, its chunk index {ci.length - 9}")
+        t0, t1, usize, crc = _CHUNK_HEAD.unpack_from(data, 9)
+        try:
+            _, _, _, _, comp, p, csize = _chunk_header(data, ci.length)
+            if (comp, p, csize) != (ci.compression, ci.payload, ci.csize):
+                notes.append("its compression or compressed size differs from its chunk index's")
+        except _Bad as exc:
+            notes.append(f"its header does not parse ({exc})")
+        if usize != ci.usize:
+            notes.append(f"its uncompressed size field says {usize}, its chunk index {ci.usize}")
+        if (t0, t1) != (ci.t0, ci.t1):
+            notes.append("its time range differs from its chunk index's")
+        payload = memoryview(data)[ci.payload : ci.payload + ci.csize]
+        if self._take_chunk(payload, ci.compression, ci.usize, crc, ci.offset, (ci.t0, ci.t1), notes):
+            if notes:
+                self._damage(ci.offset, "chunk", f"{'; '.join(notes)}: read by its chunk index", lost=False)
+
+    def _chunk(self, data: bytes, at: int, spare: bool = False, quiet: bool = False) -> bool:
+        """The chunk record ``data`` (header included) at file byte ``at``, found by walking;
+        whether it was read (else damage noted, unless ``quiet``). ``spare``: the chunk indexes
+        list every chunk written, so one that does not read is none of them (nothing lost)."""
+        try:
+            t0, t1, usize, crc, comp, p, csize = _chunk_header(data, len(data))
+            payload = memoryview(data)[p : p + csize]
+        except _Bad as exc:
+            t0 = t1 = usize = crc = comp = payload = None
+            why = f"its header does not parse ({exc})"
+        if payload is not None:
+            if self._take_chunk(payload, comp, usize, crc, at, (t0, t1), None, quiet or spare):
+                return True
+            why = "it does not read"
+        if spare and not quiet:
+            self._damage(at, "record", f"a chunk no chunk index lists, and {why}: passed over", lost=False)
+        elif not quiet and t0 is None:
+            times = _CHUNK_HEAD.unpack_from(data, 9)[:2] if len(data) >= 9 + _CHUNK_HEAD.size else None
+            self._lost_chunk(at, why, times)
+        return False
+
+    def _take_chunk(self, payload, comp, usize, crc, at, times, notes: list[str] | None, quiet=False) -> bool:
+        """Decompress, check and take one chunk's records; False (damage noted unless ``quiet``)
+        if it fails.
+
+        ``times``: its message start and end (ns); ``notes``: None for a chunk found by walking
+        (its times from its own header, not to be trusted), else what is wrong with its header
+        (it was located by the summary's chunk index, whose times are exact).
+        """
+        try:
+            raw = _decompress(payload, comp, usize, crc)
+            self._take_records(bytes(raw))
+        except _Bad as exc:
+            if quiet:
+                pass
+            elif notes is None:
+                self._lost_chunk(at, str(exc), times)
+            else:
+                self._latest = max(self._latest, times[1])
+                self._damage(at, "chunk", "; ".join([*notes, str(exc)]) + ": passed over", *times)
+            return False
+        self._latest = max(self._latest, times[1])
+        for d, t1 in self._open:  # lost chunks up to this one
+            d.end_ns = max(times[0] - 1, t1 if t1 is not None else 0, d.start_ns)
+        self._open = []
+        return True
+
+    def _take_records(self, raw: bytes) -> None:
+        """The records of a chunk, all or none (_Bad if one does not parse)."""
+        marks = [(ch, len(ch.blocks), len(ch.singles)) for ch in self.channels.values()]
+        seen, latest = dict(self._seen), self._latest
+        try:
+            self._records(raw)
+        except (_Bad, struct.error) as exc:
+            for ch, n_blocks, n_singles in marks:
+                del ch.blocks[n_blocks:], ch.singles[n_singles:]
+            self._seen, self._latest = seen, latest
+            raise _Bad(f"its records do not parse ({exc})") from None
 
     def _records(self, buf: bytes) -> None:
         arr = np.frombuffer(buf, dtype=np.uint8)
         n, pos = len(buf), 0
         last: dict[tuple[int, int], int] = {}
         while pos < n:
-            op, length = struct.unpack_from("<BQ", buf, pos)
+            op, length = _HEAD.unpack_from(buf, pos)
             body = pos + 9
+            if body + length > n:
+                raise _Bad(f"a {_kind(op)} record at byte {pos} of its records runs past their end")
             if op == 0x05:
-                cid = struct.unpack_from("<H", buf, body)[0]
+                cid = _U16.unpack_from(buf, body)[0]
                 key = (cid, length)
                 prev = last.get(key)
                 last[key] = pos
@@ -415,7 +987,7 @@ class _McapSource:
                         pos += jumped
                         last.clear()
                         continue
-            self._record(op, buf, body, length)
+            self._record(op, buf, body, body + length)
             pos = body + length
         self._loose = 0
 
@@ -426,10 +998,10 @@ class _McapSource:
         # Structure of one period: (offset, channel, length) of each record.
         recs, p = [], start
         while p < pos:
-            op, length = struct.unpack_from("<BQ", buf, p)
+            op, length = _HEAD.unpack_from(buf, p)
             if op != 0x05:
                 return 0
-            recs.append((p - start, struct.unpack_from("<H", buf, p + 9)[0], length))
+            recs.append((p - start, _U16.unpack_from(buf, p + 9)[0], length))
             p += 9 + length
         struct_cols = np.concatenate([np.arange(o, o + 11) for o, _, _ in recs])
         reps = (n - pos) // period
@@ -447,6 +1019,7 @@ class _McapSource:
             o, a = _column_bounds(block)
         good = len(block)
         for off, cid, length in recs:
+            self._seen[cid] = self._seen.get(cid, 0) + good
             ch = self.channels.get(cid)
             if ch is None:
                 continue
@@ -454,6 +1027,54 @@ class _McapSource:
             cols = slice(off + 31, off + 9 + length)
             ch.blocks.append((ts, block[:, cols], (o[cols], a[cols])))
         return good * period
+
+    # ------------------------------------------------------------------ damage
+    def _damage(self, offset, kind, reason, start=None, end=None, lost=True) -> Damage:
+        """Note damage (see :class:`Damage`); ControlError instead if ``strict`` and data are lost."""
+        d = Damage(int(offset), kind, reason, start, end, lost)
+        self.damaged.append(d)
+        if self.strict and lost:
+            raise ControlError(f"{self.path}: {d.text()}")
+        return d
+
+    def _lost_chunk(self, at: int, reason: str, times: tuple[int, int] | None) -> None:
+        """A chunk found by walking that cannot be read: lost from after the latest message read
+        (or its own header's start, if earlier) to before the next chunk read (or its header's
+        end, if later)."""
+        start, t1 = self._after_latest(), None
+        if times is not None and times[0] <= times[1]:
+            start, t1 = min(start, times[0]), times[1]
+        self._open.append((self._damage(at, "chunk", reason + ": passed over", start), t1))
+
+    def _lost_here(self, at: int, kind: str, reason: str, spare: bool) -> None:
+        """Bytes from ``at`` on that cannot be read: nothing lost if ``spare``, else what was
+        logged after the latest message read, up to the next chunk read."""
+        if spare:
+            self._damage(at, kind, reason, lost=False)
+        else:
+            self._open.append((self._damage(at, kind, reason, self._after_latest()), None))
+
+    def _after_latest(self) -> int:
+        """Where lost data may start (ns): after the latest message read (0 if none was)."""
+        return self._latest + 1 if self._latest else 0
+
+    def _check_counts(self, s: _Summary) -> None:
+        """After a whole pass by the summary: the messages read per channel against its Statistics
+        (not when chunks were lost: those are counted there)."""
+        if s.counts is None or any(d.lost and d.kind == "chunk" for d in self.damaged):
+            return
+        diff = {
+            cid: (n, self._seen.get(cid, 0)) for cid, n in s.counts.items() if self._seen.get(cid, 0) != n
+        }
+        if diff:
+            fewer = any(got < n for n, got in diff.values())
+            what = ", ".join(f"channel {cid}: {got} of {n}" for cid, (n, got) in sorted(diff.items())[:4])
+            self._damage(
+                s.data_end,
+                "statistics",
+                f"the messages read are not those the summary counts ({what})",
+                lost=fewer,
+            )
 
 
 class _BagSource:
@@ -463,6 +1084,7 @@ class _BagSource:
         self.path = path
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.damaged: list[Damage] = []  # (rosbags raises at a damaged file)
 
     def batches(self) -> Iterator[Batch]:
         from rosbags.rosbag2 import Reader
@@ -821,11 +1443,22 @@ class LogStream:
     """The trials of a log, read in one pass with one trial in memory at a time.
 
     Iterate to get :class:`Trial` objects in order (each iteration re-reads the
-    file); :attr:`metadata`, :attr:`truncated`, :attr:`message_count`,
+    file); :attr:`metadata`, :attr:`truncated`, :attr:`damaged`, :attr:`message_count`,
     :attr:`iterations` and :attr:`driver_states` (the recorded driver-state changes,
     [(stamp ns, text)] in time order) describe what the last pass has read so far (all of
     the log once it ends). Our Recorder writes the experiment metadata before any message,
     so :attr:`experiment` is there when the first trial is.
+
+    A damaged MCAP file (a flipped or overwritten byte; see :class:`_McapSource`) is read as
+    far as it can be: a finished file by its summary's indexes, so that every chunk and
+    metadata record the damage did not touch is read. What was passed over is listed in
+    :attr:`damaged` (:class:`Damage`: byte offset, kind, log-time range, reason). A trial whose
+    span overlaps data lost there (a chunk that fails its CRC, size or decompression) is
+    handed out cut short (``complete=False``) with the reason "log damaged: <the damage>"
+    (and the recorded reason after it, if any); the trials elsewhere are read as if the file
+    were intact. An experiment state ("running k", "done k") lost with a chunk is put back from
+    the trial's ``ltdm_iteration`` metadata record, so the trial it started or ended is still
+    found (and handed out cut short).
 
     Args:
         path: an MCAP file written by the Recorder or ``ros2 bag record``, a rosbag2
@@ -835,10 +1468,12 @@ class LogStream:
             (their span is needed) but not assembled. Every run of a wanted k is handed
             out, also one cut short (``complete=False``); the pass ends once each wanted
             k has had a complete run (a cut-short run of k is usually repeated later).
+        strict: raise ControlError at the first damage that loses data (a chunk that fails
+            its CRC, a metadata record that does not parse, ...) instead of passing it over.
 
     Raises (when iterated):
-        ControlError: missing file, not a log (foreign file), corrupt chunk, missing
-            topics, messages of the wrong size.
+        ControlError: missing file, not a log (foreign file), missing topics, messages of
+            the wrong size; damage, if ``strict``.
     """
 
     def __init__(
@@ -847,12 +1482,15 @@ class LogStream:
         *,
         require: Collection[topics.Topic] = (topics.EE_MEASURED, topics.EE_DESIRED),
         only: Collection[int] | None = None,
+        strict: bool = False,
     ):
         self.path = Path(path)
         self.require = tuple(require)
         self.only = None if only is None else {int(k) for k in only}
+        self.strict = bool(strict)
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.damaged: list[Damage] = []
         self.message_count = 0
         self.iterations: list[tuple[int, bool]] = []
         self.driver_states: list[tuple[int, str]] = []
@@ -872,6 +1510,7 @@ class LogStream:
             message_count=self.message_count,
             iterations=self.iterations,
             driver_states=list(self.driver_states),
+            damaged=list(self.damaged),
         )
 
     def _source(self):
@@ -883,7 +1522,7 @@ class LogStream:
             with open(path, "rb") as fh:
                 head = fh.read(8)
         if head == MAGIC:
-            return _McapSource(path)
+            return _McapSource(path, strict=self.strict)
         if path.is_dir() or path.suffix == ".db3":
             return _BagSource(path)
         raise ControlError(f"{path}: neither an MCAP file nor a rosbag2 bag")
@@ -894,7 +1533,8 @@ class LogStream:
         self.message_count = 0
         self.iterations = []
         self.truncated = False
-        asm = _Assembler(self.path, self.only, self._count, src.metadata)
+        self.damaged = src.damaged  # filled as the pass reads
+        asm = _Assembler(self.path, self.only, self._count, src.metadata, src.damaged)
         self.driver_states = asm.driver_states  # filled as the pass reads them
         checked = False
         wanted = None if self.only is None else set(self.only)
@@ -925,6 +1565,10 @@ class LogStream:
         missing = [t.name for t in self.require if not asm.seen(t.name)]
         if missing:
             cut = " (the file is truncated: cut before any of them reached it)" if self.truncated else ""
+            lost = [d for d in self.damaged if d.lost]
+            if lost:
+                more = f", and {len(lost) - 1} more" if len(lost) > 1 else ""
+                cut += f" (the file is damaged: {lost[0].text()}{more})"
             raise ControlError(f"{self.path}: no messages on {', '.join(missing)}{cut}")
 
 
@@ -937,9 +1581,12 @@ class _Assembler:
         only: set[int] | None,
         count: Callable[[int], None],
         metadata: dict[str, list[dict[str, str]]] | None = None,
+        damaged: list[Damage] | None = None,
     ):
         self.path, self.only, self.count = path, only, count
         self.metadata = metadata if metadata is not None else {}  # the source's, filled as it reads
+        self.damaged = damaged if damaged is not None else []  # the source's, filled as it reads
+        self._handed_t1: int | None = None  # the end (ns) of the last span handed out
         self._reasons: dict[tuple[int, int], str] = {}  # (k, start ns) -> reason, of cut-short trials
         self._n_iteration_records = 0  # ltdm_iteration records already put into _reasons
         self.driver_states: list[tuple[int, str]] = []
@@ -1085,14 +1732,20 @@ class _Assembler:
 
     def ready(self, latest: int | None) -> Iterator[Trial]:
         """Trials whose data is all in: ended at least HOLD_MARGIN_NS before ``latest`` (None: log end)."""
+        lost = self._lost() if self.damaged else []
+        if lost:
+            self._restore_states(lost)
         spans = self._spans(final=latest is None)
         for k, t0, t1, complete, start_ns, end_ns in spans[self.n_spans_done :]:
             if latest is not None and latest < t1 + HOLD_MARGIN_NS:
                 break
             self.n_spans_done += 1
+            self._handed_t1 = t1 if self._handed_t1 is None else max(self._handed_t1, t1)
+            hit = [d for d, lo, hi in lost if lo < t1 and (hi is None or hi >= t0)]
+            complete = complete and not hit
             self.iterations.append((k, complete))
             if self.only is None or k in self.only:
-                yield self._trial(k, t0, t1, complete, start_ns, end_ns)
+                yield self._trial(k, t0, t1, complete, start_ns, end_ns, hit)
             self._forget(t1)
         if latest is not None:
             pending = spans[self.n_spans_done :]
@@ -1102,6 +1755,41 @@ class _Assembler:
                 nxt = [self.events[-1][0]]
             if nxt:
                 self._forget(min(nxt))
+
+    def _lost(self) -> list[tuple[Damage, int, int | None]]:
+        """The damage that lost data of a known time: (damage, first ns, last ns or None: to the
+        log's end), on the trials' time axis (a bag's log times mapped as its experiment states)."""
+        out = []
+        for d in self.damaged:
+            if d.lost and d.start_ns is not None:
+                hi = None if d.end_ns is None else self.latest_stamp(d.end_ns)
+                out.append((d, self.latest_stamp(d.start_ns), hi))
+        return out
+
+    def _restore_states(self, lost: list[tuple[Damage, int, int | None]]) -> None:
+        """Put back the experiment states lost with damaged data: the "running k" and "done k" /
+        "abandoned k" that a trial's ``ltdm_iteration`` metadata record places in a lost time
+        range and that are not among the states read (never before a span already handed out)."""
+        recs = self.metadata.get("ltdm_iteration", ())
+        if not recs:
+            return
+        have = set(self.events)
+        added = False
+        for rec in recs:
+            try:
+                k, s, e = int(rec["k"]), int(rec["start_ns"]), int(rec["end_ns"])
+            except (KeyError, ValueError):
+                continue
+            end_word = "done" if rec.get("complete") == "True" else "abandoned"
+            for t, text in ((s, f"running {k}"), (e, f"{end_word} {k}")):
+                if (t, text) in have or (self._handed_t1 is not None and t < self._handed_t1):
+                    continue
+                if any(lo <= t and (hi is None or t <= hi) for _, lo, hi in lost):
+                    self.events.append((t, text))
+                    have.add((t, text))
+                    added = True
+        if added:
+            self.events.sort(key=lambda ev: ev[0])
 
     def _forget(self, cut: int) -> None:
         self.ee.drop_before(cut, keep_last=False)
@@ -1128,7 +1816,14 @@ class _Assembler:
         return self._reasons.get((k, start_ns), "")
 
     def _trial(
-        self, k: int, t0: int, t1: int, complete: bool, start_ns: int | None = None, end_ns: int | None = None
+        self,
+        k: int,
+        t0: int,
+        t1: int,
+        complete: bool,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+        damage: Sequence[Damage] = (),
     ) -> Trial:
         ee_t, (ee,) = self.ee.arrays()
         if not len(ee_t):
@@ -1163,6 +1858,9 @@ class _Assembler:
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
         summary = self.summaries.get(k) if complete else None
         reason = "" if complete else self._reason(k, start_ns)
+        if damage:  # the log lost some of this trial's data
+            more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
+            reason = f"log damaged: {damage[0].text()}{more}" + (f"; {reason}" if reason else "")
         return Trial(
             k=k,
             complete=complete,
@@ -1197,14 +1895,22 @@ def read_log(
     *,
     require: Collection[topics.Topic] = (topics.EE_MEASURED, topics.EE_DESIRED),
     only: Collection[int] | None = None,
+    strict: bool = True,
 ) -> Log:
     """Read a log into memory: every trial (or those in ``only``), see :class:`LogStream`.
 
     A 100-iteration x 60 s log needs ~15 GB this way; iterate a :class:`LogStream`
     instead to hold one trial at a time.
 
+    ``strict`` (the default, unlike :class:`LogStream`'s): damage that loses data (a chunk that
+    fails its CRC, size or decompression, a metadata record that does not parse, ...) is a
+    ControlError naming the file, the record and its byte offset; damage a copy stood in for
+    (listed in ``Log.damaged`` with ``lost=False``) is not. ``strict=False``: read what can be
+    read, as :class:`LogStream` does (``Log.damaged``, the trials there cut short).
+
     Raises:
-        ControlError: missing file, not a log (foreign file), corrupt chunk, missing topics.
+        ControlError: missing file, not a log (foreign file), damage (if ``strict``), missing
+            topics.
     """
-    stream = LogStream(path, require=require, only=only)
+    stream = LogStream(path, require=require, only=only, strict=strict)
     return stream.as_log(list(stream))
