@@ -145,6 +145,38 @@ def test_pause_abandons_the_trial_without_learning_and_resume_repeats_it(world):
     assert s.k == 0 and s.summaries == []
 
 
+@pytest.mark.parametrize("controller", ["ddilc", "cmc", "pid", "pilc"])
+def test_a_trial_cut_short_does_not_count_for_any_controller(world, tmp_path, controller):
+    """A paused trial is repeated: k and the controller's iteration stay together, so is the
+    state file's count (CMC and the PID counted the paused trial: the next session started a
+    trial later, and a restart from the file skipped one)."""
+    model, traj = world
+    state = tmp_path / f"{controller}.npz"
+    values = {
+        "experiment.controller": controller,
+        "experiment.iterations": 3,
+        "experiment.return_mode": "reset",
+        "experiment.state_file": str(state),
+    }
+    s = build_session(values, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(traj.q[0])
+
+    def pause_midway(steps, sess):
+        if sess.phase == "running" and sess.progress > 0.5:
+            sess.pause()
+            return False
+        return None
+
+    m, _ = drive(s, plant, m, on_step=pause_midway)
+    assert s.phase == "paused" and s.k == 0 and s.controller.iteration == 0
+    s.resume()
+    m, _ = drive(s, plant, m, on_step=lambda steps, sess: False if sess.k == 1 else None)
+    assert s.k == 1 and s.controller.iteration == 1 and [p["k"] for p in s.summaries] == [0]
+    again = build_session(values, model=model, trajectory=traj)  # a restart from the state file
+    assert again.k == 1 and again.controller.iteration == 1
+
+
 def test_stop_and_bad_values(world):
     model, traj = world
     s = build_session({"experiment.iterations": 2}, model=model, trajectory=traj)

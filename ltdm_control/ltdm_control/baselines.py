@@ -134,9 +134,13 @@ class NonlinearPid(Controller):
         u = self.muscles.activation_for_tension(f, np.asarray(measurement.muscle_length))
         return np.clip(u, self.p["u_floor"], 1.0)
 
-    def end_trial(self) -> dict[str, Any]:
-        self.iteration += 1
-        return {"iteration": self.iteration - 1, "integrator_norm": float(np.linalg.norm(self.integ))}
+    def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
+        """Close trial ``k``; ``n_steps`` given: a trial cut short after them, which does not
+        count (the next trial is ``k`` again), as for the learning controllers."""
+        k = self.iteration
+        if n_steps is None:
+            self.iteration += 1
+        return {"iteration": k, "integrator_norm": float(np.linalg.norm(self.integ))}
 
 
 class Cmc(Controller):
@@ -226,9 +230,12 @@ class Cmc(Controller):
             self.u = self.static_optimisation(tau, q, np.asarray(measurement.muscle_length))
         return self.u
 
-    def end_trial(self) -> dict[str, Any]:
-        self.iteration += 1
-        return {"iteration": self.iteration - 1, "last_residual_Nm": self.residual}
+    def end_trial(self, n_steps: int | None = None) -> dict[str, Any]:
+        """Close trial ``k``; ``n_steps`` given: cut short, not counted (see NonlinearPid)."""
+        k = self.iteration
+        if n_steps is None:
+            self.iteration += 1
+        return {"iteration": k, "last_residual_Nm": self.residual}
 
 
 class PTypeIlc(Controller):

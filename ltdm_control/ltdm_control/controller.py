@@ -73,7 +73,13 @@ class Controller(abc.ABC):
 
     @abc.abstractmethod
     def end_trial(self) -> dict[str, Any]:
-        """Close the trial: learning update and per-trial statistics."""
+        """Close the trial: learning update and per-trial statistics.
+
+        The session calls ``end_trial(n_steps=n)`` for a trial cut short after ``n`` samples
+        (a pause, a stop, a lost trial) where the method takes ``n_steps``: such a trial must
+        change no learned state and not count (``iteration`` stays, the trial is repeated).
+        Every controller of :data:`~ltdm_control.session.CONTROLLERS` takes it.
+        """
 
     def end_trial_steps(self) -> Iterator[None]:
         """:meth:`end_trial` in pieces: a generator whose ``return`` value is its statistics.
