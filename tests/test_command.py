@@ -5,6 +5,8 @@ spun in a thread of this process; each ``ltdm command`` is its own node in its o
 """
 
 import io
+import os
+import sys
 import threading
 
 import pytest
@@ -41,7 +43,7 @@ def test_bad_arguments_exit_2(capsys):
     assert cli.main(["command", "start", "now"]) == command.USAGE  # through `ltdm`
 
 
-def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_context, tmp_path):
+def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_context, tmp_path, monkeypatch):
     params = up.node_parameters(
         "sim",
         {"iterations": "50", "log_dir": str(tmp_path)},
@@ -59,6 +61,14 @@ def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_cont
     try:
         status, text = run("status")
         assert status == 0 and "experiment: idle" in text and "driver: enabled" in text, text
+        # `ltdm command status | true`: the reader gone, the status of a SIGPIPE'd command, no
+        # traceback (`command` has a parser of its own, outside ltdm's handler: it exited 1)
+        r, w = os.pipe()
+        os.close(r)
+        with open(w, "w", buffering=1) as gone:
+            monkeypatch.setattr(sys, "stdout", gone)
+            assert cli.main(["command", "status", "--timeout", "30"]) == 141
+            monkeypatch.undo()
         status, text = run("start")
         assert status == 0 and text.startswith("started: iteration 0 of 50"), text
         status, text = run("start")  # the controller refuses: the reason, status 1

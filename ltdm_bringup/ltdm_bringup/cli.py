@@ -429,17 +429,20 @@ def split_set_values(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["up"] and any(a in ("-h", "--help") for a in argv[1:]):
-        from .up import main_up  # its own parser: `ltdm up -h` lists its options
-
-        return main_up(argv[1:])
-    if argv[:1] == ["command"]:
-        from .command import main as main_command  # its own parser and exit statuses
-
-        return main_command(argv[1:])
-    args = build_parser().parse_args(split_set_values(argv))
     try:
-        return int(args.func(args) or 0)
+        if argv[:1] == ["up"] and any(a in ("-h", "--help") for a in argv[1:]):
+            from .up import main_up  # its own parser: `ltdm up -h` lists its options
+
+            rc = main_up(argv[1:])
+        elif argv[:1] == ["command"]:
+            from .command import main as main_command  # its own parser and exit statuses
+
+            rc = main_command(argv[1:])
+        else:
+            args = build_parser().parse_args(split_set_values(argv))
+            rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, not at the interpreter's exit: a reader gone is said below
+        return rc
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
