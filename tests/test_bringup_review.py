@@ -235,6 +235,21 @@ def test_print_params_refuses_what_the_node_would_refuse(ros_context, capsys, mo
         make(context=ros_context, parameter_overrides=overrides)
 
 
+def test_a_log_folder_that_cannot_be_used_is_refused_before_any_node_starts(tmp_path, capsys):
+    """A file where the logs' folder should be passed --print-params, and the start then took
+    both nodes down with a traceback (FileExistsError in the controller's service callback)."""
+    from ltdm_bringup import BringupError, up
+
+    f = tmp_path / "a_file"
+    f.write_text("not a folder")
+    assert up.main_up(["sim", f"log_dir:={f}", "--print-params"]) == 2
+    err = capsys.readouterr().err
+    assert f"ltdm: error: ltdm_controller: record.dir {f}: not a folder (a file is there)" in err
+    with pytest.raises(BringupError, match="cannot be created"):
+        up.node_parameters("sim", {"log_dir": str(f / "logs")})
+    assert up.node_parameters("sim", {"log_dir": str(tmp_path / "new" / "logs")})  # created at start
+
+
 # ----------------------------------------------------------------------------- hub_address
 
 

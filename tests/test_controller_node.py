@@ -287,6 +287,24 @@ def test_a_single_late_message_is_no_restart():
     assert a.restarts == 0 and a.late == 1 and a.done_ns == 1000
 
 
+def test_a_log_folder_gone_since_the_node_started_refuses_the_start_and_stops(model, traj, tmp_path):
+    """The start's log cannot be opened: the start is refused with the reason and nothing runs
+    unrecorded (it raised FileExistsError out of the service callback, taking the node down)."""
+    folder = tmp_path / "logs"
+    errors = []
+    core = ControllerCore(
+        {**EXPERIMENT, "record.enabled": True, "record.dir": str(folder)},
+        model=model, trajectory=traj, log_error=errors.append,
+    )  # fmt: skip
+    folder.write_text("a file now")
+    with pytest.raises(ControlError, match=f"cannot record to record.dir {folder}: .*experiment stopped at"):
+        core.command("start")
+    assert core.session.phase == "stopped" and core.recorder is None and not core.logs
+    folder.unlink()
+    assert core.command("start").startswith("started")  # the folder can be made again
+    assert core.recorder is not None and core.logs[0].parent == folder
+
+
 def test_a_controller_swap_while_paused_keeps_recording_after_resume(model, traj, tmp_path):
     from ltdm_control.logread import read_log
 

@@ -838,7 +838,7 @@ class ControllerCore:
             if s.phase == "stopped":
                 self.session = s = self._build_session(controller=s.controller)
             s.start()
-            self._open_recorder()
+            self._open_recorder_or_stop()
             self._started_once = True
             reply = f"started: iteration {s.k} of {s.iterations}"
         elif verb == "pause":
@@ -856,7 +856,7 @@ class ControllerCore:
             if s.phase == "done":
                 reply = f"done: all {s.iterations} iterations (lowered while paused)"
             else:
-                self._open_recorder()  # closed by a controller change while paused
+                self._open_recorder_or_stop()  # closed by a controller change while paused
                 reply = f"resumed: iteration {s.k}"
         elif verb == "stop":
             if s.finished:
@@ -867,7 +867,7 @@ class ControllerCore:
             s.reset_learning()
             self._close_recorder()  # one learning run per log: the next trial 0 starts a new one
             if s.phase in ("running", "returning"):  # ... which comes without a start: open it now
-                self._open_recorder()
+                self._open_recorder_or_stop()
             state_file = self.values["experiment.state_file"]
             if state_file and os.path.exists(state_file):
                 os.remove(state_file)  # forgotten there too: a restart must not bring it back
@@ -1013,7 +1013,10 @@ class ControllerCore:
         from .recording import Recorder
 
         folder = Path(os.path.expanduser(self.values["record.dir"]))
-        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # checked at start; gone or replaced since
+            raise ControlError(f"cannot record to record.dir {self.values['record.dir']}: {exc}") from None
         ctrl = self.values["experiment.controller"]
         name = self.values["record.name"] if not self.logs else ""
         if name:
@@ -1039,6 +1042,17 @@ class ControllerCore:
         self.logs.append(path)
         self.log(f"recording to {path}")
         self._log_hardware()  # the state the log starts in
+
+    def _open_recorder_or_stop(self) -> None:
+        """:meth:`_open_recorder` as the experiment starts again: a log that cannot be opened
+        stops it (no trial runs unrecorded) and the command is refused with the reason."""
+        try:
+            self._open_recorder()
+        except ControlError as exc:
+            if self.session.phase in ("running", "returning"):
+                self.session.stop(f"no log: {exc}")
+                self._publish_state()
+            raise ControlError(f"{exc}: experiment stopped at iteration {self.session.k}") from None
 
     def _close_recorder(self) -> None:
         rec, self.recorder = self.recorder, None
@@ -1069,6 +1083,7 @@ def _check_node_values(values: dict[str, Any], state_file: bool = True) -> None:
     refuse every other change) a learned-state path it could not save to, before the first
     trial, not after it."""
     from .controller import check_state_target
+    from .recording import check_log_folder
 
     if values["experiment.return_mode"] == "reset":
         raise ControlError(
@@ -1077,6 +1092,8 @@ def _check_node_values(values: dict[str, Any], state_file: bool = True) -> None:
         )
     if state_file and values["experiment.state_file"]:
         check_state_target(values["experiment.state_file"])
+    if state_file and values["record.enabled"]:  # (read-only: checked with the state file, at start)
+        check_log_folder(values["record.dir"])
 
 
 #: What the controllers take; the hand position (ee_pos) is only recorded and scored, and a

@@ -162,6 +162,33 @@ def code_version() -> str:
 # ----------------------------------------------------------------------------- MCAP primitives
 
 
+def check_log_folder(folder: str | os.PathLike, what: str = "record.dir") -> None:
+    """Refuse, before a run, a log folder the recorder could not write to.
+
+    The folder may be missing (it is then created, so its nearest existing parent must be a
+    writable folder); if it exists it must be a writable folder. ``~`` is expanded.
+
+    Raises:
+        ControlError: naming ``what``, the path and what is wrong.
+    """
+    given = os.fspath(folder)
+    p = Path(os.path.expanduser(given))
+    head = f"{what} {given}"
+    if p.exists():
+        if not p.is_dir():
+            raise ControlError(f"{head}: not a folder (a file is there)")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise ControlError(f"{head}: the folder is not writable")
+        return
+    parent = p.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ControlError(f"{head}: cannot be created ({parent} is not a folder)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ControlError(f"{head}: cannot be created ({parent} is not writable)")
+
+
 def _s(text: str) -> bytes:
     raw = text.encode()
     return struct.pack("<I", len(raw)) + raw
