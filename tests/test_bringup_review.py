@@ -235,6 +235,29 @@ def test_print_params_refuses_what_the_node_would_refuse(ros_context, capsys, mo
         make(context=ros_context, parameter_overrides=overrides)
 
 
+@pytest.mark.ros
+def test_a_run_time_value_is_coerced_as_a_parameter_file_value_is(ros_context):
+    """`ros2 param set /ltdm_controller ddilc.kp 200` (an integer for a double) was refused with
+    rclpy's "Wrong parameter type" though the same value in a parameter file, or `ltdm run
+    --set`, is taken; a value out of range is still refused (in rclpy's words, before ours)."""
+    from ltdm_control.controller_node import make_node
+    from rclpy.parameter import Parameter
+
+    node = make_node(context=ros_context)
+    try:
+        (r,) = node.set_parameters([Parameter("ddilc.kp", value=200)])
+        assert r.successful, r.reason
+        assert node.get_parameter("ddilc.kp").value == 200.0
+        assert node.get_parameter("ddilc.kp").type_ is Parameter.Type.DOUBLE
+        assert node.core.values["ddilc.kp"] == 200.0
+        (r,) = node.set_parameters([Parameter("ddilc.kp", value="fast")])
+        assert not r.successful and node.get_parameter("ddilc.kp").value == 200.0
+        (r,) = node.set_parameters([Parameter("ddilc.beta", value=1.0)])  # its range ends at 0
+        assert not r.successful and "ddilc.beta" in r.reason
+    finally:
+        node.destroy_node()
+
+
 def test_a_log_folder_that_cannot_be_used_is_refused_before_any_node_starts(tmp_path, capsys):
     """A file where the logs' folder should be passed --print-params, and the start then took
     both nodes down with a traceback (FileExistsError in the controller's service callback)."""

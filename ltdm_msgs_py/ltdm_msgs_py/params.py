@@ -4,7 +4,9 @@ The idea of generate_parameter_library, without the tool: each node (and the
 ``ltdm run`` runner) declares one :class:`ParamSet` of :class:`Param`; the node
 turns it into rclpy ParameterDescriptors (``ltdm_msgs_py.ros.declare_params``),
 and the runner validates YAML/command-line values with the same
-:meth:`ParamSet.validate`, so both reject the same values with the same reason.
+:meth:`ParamSet.validate`, so both reject the same values with the same reason (but for a
+run-time change outside a declared range: rclpy's descriptor check refuses it first, in its
+own words).
 """
 
 from __future__ import annotations

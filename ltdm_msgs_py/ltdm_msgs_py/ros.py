@@ -118,6 +118,50 @@ def param_callback(paramset: ParamSet, on_change: Callable[[dict[str, Any]], Non
     return callback
 
 
+def _ros_types():
+    """Our spec types -> rclpy's ``Parameter.Type``."""
+    from rclpy.parameter import Parameter
+
+    return {
+        "bool": Parameter.Type.BOOL,
+        "int": Parameter.Type.INTEGER,
+        "double": Parameter.Type.DOUBLE,
+        "string": Parameter.Type.STRING,
+        "double_array": Parameter.Type.DOUBLE_ARRAY,
+        "string_array": Parameter.Type.STRING_ARRAY,
+    }
+
+
+def coerce_callback(paramset: ParamSet):
+    """An ``add_pre_set_parameters_callback`` callback: a run-time value of another type than
+    its parameter's (``10`` for a double, ``"true"`` for a bool) becomes the value the spec
+    coerces it to, as :func:`declare_params` does for overrides at start and
+    :meth:`ParamSet.validate` for the runner (rclpy refused ``ros2 param set ... 10`` for a
+    double with "Wrong parameter type"). A value the spec refuses passes unchanged: rclpy's
+    type check and :func:`param_callback` refuse it.
+
+    Returns:
+        callable(list[rclpy.parameter.Parameter]) -> list[rclpy.parameter.Parameter].
+    """
+    from rclpy.parameter import Parameter
+
+    types = _ros_types()
+
+    def callback(params):
+        out = []
+        for prm in params:
+            spec = paramset.by_name.get(prm.name)
+            if spec is not None and prm.type_ not in (types[spec.type], Parameter.Type.NOT_SET):
+                try:
+                    prm = Parameter(prm.name, types[spec.type], spec.validate(prm.value))
+                except (ParameterError, TypeError, ValueError):
+                    pass  # refused below, with the reason
+            out.append(prm)
+        return out
+
+    return callback
+
+
 #: Parameters rclpy's Node declares itself (Jazzy: the TimeSource, the TypeDescriptionService).
 RCLPY_PARAMS = ("use_sim_time", "start_type_description_service")
 
@@ -139,7 +183,10 @@ def declare_params(
 
     An override of another type than the parameter's (``10`` for a double, ``2.0`` for an int,
     ``"true"`` for a bool) is coerced as :meth:`ParamSet.validate` coerces it for the runner,
-    so a parameter file means the same to a node and to ``ltdm run``.
+    so a parameter file means the same to a node and to ``ltdm run``; so is a change at run
+    time (:func:`coerce_callback`: ``ros2 param set /ltdm_controller trajectory.duration 10``).
+    A run-time value outside a declared range is refused by rclpy's own descriptor check, before
+    :func:`param_callback` sees it: the same values are refused, in rclpy's words.
 
     Every override the node got (its own sections of ``--params-file``: its name, ``/**``,
     ``/*``; ``-p``; ``parameter_overrides``) must then name a declared parameter: one of
@@ -157,14 +204,7 @@ def declare_params(
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.parameter import Parameter
 
-    ros_type = {
-        "bool": Parameter.Type.BOOL,
-        "int": Parameter.Type.INTEGER,
-        "double": Parameter.Type.DOUBLE,
-        "string": Parameter.Type.STRING,
-        "double_array": Parameter.Type.DOUBLE_ARRAY,
-        "string_array": Parameter.Type.STRING_ARRAY,
-    }
+    ros_type = _ros_types()
     # The overrides rclpy read from the command line and parameter files (launch files, YAML).
     # A YAML ``duration: 10`` is an INTEGER that rclpy refuses for a DOUBLE parameter; the runner
     # (``ParamSet.validate``) coerces it. The node does the same: an override of another type is
@@ -177,6 +217,7 @@ def declare_params(
             on_change(values)
 
     node.add_on_set_parameters_callback(param_callback(paramset, changed))
+    node.add_pre_set_parameters_callback(coerce_callback(paramset))
     values = {}
     for p in paramset:
         default = p.default
