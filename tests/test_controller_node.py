@@ -305,6 +305,19 @@ def test_a_log_folder_gone_since_the_node_started_refuses_the_start_and_stops(mo
     assert core.recorder is not None and core.logs[0].parent == folder
 
 
+def test_a_start_refused_after_a_stop_leaves_the_stopped_state(model, traj):
+    """A start after a stop builds a fresh session: one that then refused to start had already
+    replaced the stopped one ("stopped 1" became "idle", with nothing started)."""
+    core, plant, m, errors, states = _running_core(model, traj, **{"experiment.iterations": 2})
+    _drive(core, plant, m, lambda c: c.session.k == 1)
+    core.command("stop")
+    assert core.session.phase == "stopped" and states[-1] == "stopped 1"
+    core.command("iterations 1")  # trial 0 is learned: nothing left to run
+    with pytest.raises(ControlError, match="iteration"):
+        core.command("start")
+    assert core.session.phase == "stopped" and core.state_text == "stopped 1" and states[-1] == "stopped 1"
+
+
 def test_a_controller_swap_while_paused_keeps_recording_after_resume(model, traj, tmp_path):
     from ltdm_control.logread import read_log
 

@@ -835,9 +835,12 @@ class ControllerCore:
                 raise ControlError(f"already {s.phase} (iteration {s.k})")
             if s.phase == "paused":
                 raise ControlError(f"paused at iteration {s.k}: resume, or stop first")
-            if s.phase == "stopped":
-                self.session = s = self._build_session(controller=s.controller)
-            s.start()
+            if s.phase == "stopped":  # a fresh session on the stopped one's controller...
+                fresh = self._build_session(controller=s.controller)
+                fresh.start()  # ... that replaces it only once it starts: a refused start
+                self.session = s = fresh  # leaves "stopped k" as it was, not "idle"
+            else:
+                s.start()
             self._open_recorder_or_stop()
             self._started_once = True
             reply = f"started: iteration {s.k} of {s.iterations}"
