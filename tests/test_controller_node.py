@@ -287,6 +287,45 @@ def test_a_single_late_message_is_no_restart():
     assert a.restarts == 0 and a.late == 1 and a.done_ns == 1000
 
 
+def test_a_stray_part_stamped_far_ahead_is_not_completed_from_old_parts():
+    """One JointState stamped 10 s ahead (another clock): the poll completed it from the old
+    muscles and hand, answered it, and every real measurement after it was a restart that
+    stopped the experiment. A lost message (a part of the period before) is still completed."""
+    a = MeasurementAssembler(restart_after_ns=50_000_000)
+    q, qd, mus, ee = _parts(1)
+    for k in range(1, 4):
+        ns = k * 1_000_000
+        for part, data in (("joints", (q, qd)), ("muscles", mus), ("ee", ee)):
+            out = a.add(part, ns, data, now=0.001 * k)
+    assert out is not None and a.done_ns == 3_000_000
+    a.add("joints", 10_000_000_000, (q, qd), now=0.004)  # the stray
+    assert a.poll(now=1.0, timeout=0.2) is None and a.filled == 0
+    for part, data in (("joints", (q, qd)), ("muscles", mus), ("ee", ee)):
+        out = a.add(part, 4_000_000, data, now=1.0)
+    assert out is not None and out.stamp_ns == 4_000_000 and a.restarts == 0
+    a.add("joints", 5_000_000, (q, qd), now=1.001)  # its muscles and hand are lost
+    a.add("muscles", 5_000_000, mus, now=1.001)
+    out = a.poll(now=1.5, timeout=0.2)
+    assert out is not None and out.stamp_ns == 5_000_000 and a.filled == 1
+
+
+def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(model, traj):
+    """ee_source=model: the hand comes from forward kinematics of the measured angles, which
+    raised on a NaN before the step's check could refuse the measurement (the node died)."""
+    errors = []
+    core = ControllerCore(
+        {**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
+    )
+    m = _meas(ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID)))
+    q = np.array(m.q)
+    q[3] = np.nan
+    core.add("joints", m.stamp_ns, (q, m.qd))
+    out = core.add("muscles", m.stamp_ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    assert out is not None
+    np.testing.assert_array_equal(out.command, arm.MIN_TENSION)
+    assert core.refused == 1 and "q not finite" in errors[0]
+
+
 def test_a_log_folder_gone_since_the_node_started_refuses_the_start_and_stops(model, traj, tmp_path):
     """The start's log cannot be opened: the start is refused with the reason and nothing runs
     unrecorded (it raised FileExistsError out of the service callback, taking the node down)."""

@@ -273,6 +273,7 @@ class MeasurementAssembler:
         self._pending: dict[int, dict[str, Any]] = {}
         self._first_seen: dict[int, float] = {}
         self._last: dict[str, Any] = {}
+        self._last_ns: dict[str, int] = {}  # the stamp of each part's latest value
         self.done_ns = -1
         self.assembled = 0
         self.filled = 0
@@ -291,6 +292,7 @@ class MeasurementAssembler:
         if stamp_ns == self.done_ns and stamp_ns not in self._pending:
             self.repeats += 1  # the lock-step sim still waits: our answer was lost (not yet matched)
         self._last[part] = data
+        self._last_ns[part] = stamp_ns
         got = self._pending.setdefault(stamp_ns, {})
         self._first_seen.setdefault(stamp_ns, now)
         got[part] = data
@@ -317,23 +319,34 @@ class MeasurementAssembler:
         self._first_seen.clear()
         self.done_ns = -1
         self._last = dict(got)
+        self._last_ns = dict.fromkeys(got, stamp_ns)
         return self._emit(stamp_ns, got, now)
 
     def poll(self, now: float, timeout: float) -> Measurement | None:
-        """The newest pending measurement, completed from the last values, if it waited > ``timeout`` s."""
-        if not self._pending:
-            return None
-        newest = max(self._pending)
-        if now - self._first_seen[newest] < timeout:
-            return None
-        got = dict(self._pending[newest])
-        for part in self.parts:
-            if part not in got:
-                if part not in self._last:
-                    return None  # never seen this part: nothing to complete it with
-                got[part] = self._last[part]
-        self.filled += 1
-        return self._emit(newest, got, now)
+        """The newest pending measurement that waited > ``timeout`` s, completed from the last
+        values of its missing parts, if those are recent: stamped at most ``restart_after_ns``
+        before it (a lost message). A part stamped far from the others (a stray message of
+        another clock, a wall-clock stamp among sim-time ones) is never completed from old
+        parts: answered, it made every real measurement after it look like a restart."""
+        for stamp in sorted(self._pending, reverse=True):
+            got = dict(self._pending[stamp])
+            for part in self.parts:
+                if part not in got:
+                    if part not in self._last:
+                        return None  # never seen this part: nothing to complete it with
+                    if stamp - self._last_ns[part] > self.restart_after_ns:
+                        break  # only long before this stamp: not a lost message of its period
+                    got[part] = self._last[part]
+            else:  # the newest that old parts can complete: once it has waited long enough
+                if now - self._first_seen[stamp] < timeout:
+                    return None
+                self.filled += 1
+                return self._emit(stamp, got, now)
+        return None
+
+    def latest_stamps(self) -> dict[str, int]:
+        """The stamp (ns) of each part's latest value, by part (what a mismatch shows)."""
+        return dict(self._last_ns)
 
     def never_seen(self) -> tuple[str, ...]:
         """The parts not received even once (each measurement waits for them in vain)."""
@@ -353,7 +366,15 @@ class MeasurementAssembler:
         self.assembled += 1
         q, qd = got["joints"]
         length, velocity, tension = got["muscles"]
-        ee = got["ee"] if "ee" in self.parts else np.asarray(self.ee_of(q), dtype=float)
+        if "ee" in self.parts:
+            ee = got["ee"]
+        else:  # the model's hand; none for joint angles it cannot place (the step refuses them)
+            ee = np.full(3, np.nan)
+            if np.isfinite(np.asarray(q, dtype=float)).all():
+                try:
+                    ee = np.asarray(self.ee_of(q), dtype=float)
+                except LtdmError:
+                    pass
         return Measurement(stamp_ns * 1e-9, q, qd, length, velocity, tension, ee, stamp_ns)
 
 
@@ -662,7 +683,8 @@ class ControllerCore:
         """The measurements' clock went back: a restarted sim or driver. A trial cannot go on."""
         why = (
             f"the measurements restarted at t = {m.t:.3f} s "
-            "(the sim or driver restarted, or its clock stepped back)"
+            "(the sim or driver restarted, or its clock stepped back, or its stamps do not advance: "
+            "each period needs a stamp of its own)"
         )
         s = self.session
         if s.phase in ("running", "returning"):
@@ -1080,6 +1102,11 @@ class ControllerCore:
             self._publish_state()
 
 
+def _stamps_text(stamps: dict[str, int]) -> str:
+    """``{"joints": ns, ...}`` as "joints 1.000020000 s, ..." (what a stamp mismatch shows)."""
+    return ", ".join(f"{part} {ns * 1e-9:.9f} s" for part, ns in stamps.items()) or "none"
+
+
 def _check_node_values(values: dict[str, Any], state_file: bool = True) -> None:
     """What the node cannot do, though the shared parameter spec allows it (ControlError);
     with ``state_file`` (at start, and when it is set anew: a folder gone later must not
@@ -1354,7 +1381,9 @@ def make_node(
             if out is not None:
                 self.get_logger().warning(
                     "measurement completed from old parts after a lost message "
-                    f"({self.core.assembler.filled} so far)",
+                    f"({self.core.assembler.filled} so far; the parts' latest stamps: "
+                    f"{_stamps_text(self.core.assembler.latest_stamps())}: the parts of one period "
+                    "are matched by their exact header stamp)",
                     throttle_duration_sec=1.0,
                 )
 
