@@ -326,6 +326,19 @@ def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(mod
     assert core.refused == 1 and "q not finite" in errors[0]
 
 
+def test_a_huge_experiment_command_is_refused_without_echoing_it(model, traj):
+    """A 1 MB String on /ltdm/experiment/command gave a 2 MB warning line per message (its text
+    echoed twice); the refusal now says how long it was and shows its start only."""
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    with pytest.raises(ControlError, match="of 1000000 characters: at most 1000") as exc:
+        core.command("x" * 1_000_000)
+    assert len(str(exc.value)) < 200
+    with pytest.raises(ControlError, match="unknown experiment command") as exc:
+        core.command("y" * 900)
+    assert len(str(exc.value)) < 200 and "(900 characters)" in str(exc.value)
+    assert core.session.phase == "idle"
+
+
 def test_a_log_folder_gone_since_the_node_started_refuses_the_start_and_stops(model, traj, tmp_path):
     """The start's log cannot be opened: the start is refused with the reason and nothing runs
     unrecorded (it raised FileExistsError out of the service callback, taking the node down)."""

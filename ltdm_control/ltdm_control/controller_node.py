@@ -836,6 +836,11 @@ class ControllerCore:
     # ----- experiment commands ------------------------------------------------------------------------
     def command(self, text: str) -> str:
         """Run an experiment command; the reply text. ControlError (with the reason) if refused."""
+        if len(text) > MAX_COMMAND_LENGTH:  # no command is that long; its text is not echoed
+            raise ControlError(
+                f"experiment command of {len(text)} characters: at most {MAX_COMMAND_LENGTH} "
+                f"({shorten(text)})"
+            )
         words = text.strip().split()
         if not words:
             raise ControlError("empty experiment command")
@@ -843,7 +848,7 @@ class ControllerCore:
         nargs = {"controller": 1, "iterations": 1}.get(verb, 0)
         if verb not in topics.EXPERIMENT_VERBS:  # before its arguments: 'bogus foo' is an unknown verb
             raise ControlError(
-                f"unknown experiment command {verb!r}: start, pause, resume, stop, reset, "
+                f"unknown experiment command {shorten(verb)!r}: start, pause, resume, stop, reset, "
                 "controller <name>, iterations <n>"
             )
         if len(args) != nargs:
@@ -1102,6 +1107,15 @@ class ControllerCore:
             self._publish_state()
 
 
+#: Longest experiment command taken (characters): the longest real one is a few dozen.
+MAX_COMMAND_LENGTH = 1000
+
+
+def shorten(text: str, limit: int = 60) -> str:
+    """``text`` for a message: at most ``limit`` characters, then how long it was."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _stamps_text(stamps: dict[str, int]) -> str:
     """``{"joints": ns, ...}`` as "joints 1.000020000 s, ..." (what a stamp mismatch shows)."""
     return ", ".join(f"{part} {ns * 1e-9:.9f} s" for part, ns in stamps.items()) or "none"
@@ -1292,7 +1306,7 @@ def make_node(
                 with self._lock:
                     self.core.command(msg.data)
             except LtdmError as exc:
-                self.get_logger().warning(f"experiment command {msg.data!r} refused: {exc}")
+                self.get_logger().warning(f"experiment command {shorten(msg.data)!r} refused: {exc}")
 
         def _on_driver_state(self, msg) -> None:
             if self._direct:  # the driver's own state is read (cycle, poll timer): the topic lags it
