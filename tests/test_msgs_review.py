@@ -5,6 +5,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from ltdm_msgs_py.errors import ConversionError, ParameterError
 from ltdm_msgs_py.msgtypes import plain_types, ros_types
 from ltdm_msgs_py.params import Param, ParamSet
@@ -238,3 +239,26 @@ def test_the_driver_state_names_are_the_drivers_and_the_sims():
     text = Path(sim_node.__file__).read_text()
     used = set(re.findall(r'_set_state\("(\w+)"', text)) | set(re.findall(r'self\.state = "(\w+)"', text))
     assert used and used <= set(topics.DRIVER_STATES), used
+
+
+@pytest.mark.ros
+def test_a_second_publisher_on_a_command_topic_is_counted(ros_context):
+    """Two controllers commanding one arm interleave with no error anywhere (the sim steps on
+    each, the driver applies the newest): the nodes count the publishers and say it."""
+    import rclpy
+    from ltdm_msgs_py.ros import PublisherWatch
+    from std_msgs.msg import Float64MultiArray
+
+    node = rclpy.create_node("watch_test", context=ros_context)
+    a = rclpy.create_node("watch_test_a", context=ros_context)
+    b = rclpy.create_node("watch_test_b", context=ros_context)
+    try:
+        watch = PublisherWatch(node, "/ltdm_watch_test/command")
+        assert watch.check() == 0
+        a.create_publisher(Float64MultiArray, "/ltdm_watch_test/command", 1)
+        assert wait_for(lambda: watch.check() == 1)
+        b.create_publisher(Float64MultiArray, "/ltdm_watch_test/command", 1)
+        assert wait_for(lambda: watch.check() == 2) and watch.count == 2
+    finally:
+        for n in (node, a, b):
+            n.destroy_node()

@@ -1,5 +1,7 @@
 """The sim node over real rclpy/DDS: lock-step answers, realtime fallback, parameter checks."""
 
+import time
+
 import numpy as np
 import pytest
 from conftest import spin_until
@@ -467,3 +469,30 @@ def test_lockstep_runs_at_most_at_real_time_while_no_trial_moves_the_arm(ros_con
     assert [round(t * 1e9) for t in stamps] == [convert.ns_from_sec(m.t) for m in expected]
     for (_, _, q), m in zip(seen, expected, strict=True):
         assert np.array_equal(q, m.q)
+
+
+def test_commands_faster_than_the_paced_sim_steps_do_not_queue_up(ros_context):
+    """Paced (no trial moves the arm), a publisher faster than real time (a second controller)
+    filled a queue without bound: the last command reached the plant over a second late. At
+    most PACE_CATCH_UP wait; older ones are dropped, counted and said; the newest is stepped."""
+    from ltdm_sim.sim_node import PACE_CATCH_UP
+
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.0)
+    try:
+        sim.core.follow_experiment("done 3", time.monotonic())
+        assert sim.core.paced
+        writer = convert.CdrWriter.tension_command()
+        commands = [np.array(arm.MIN_TENSION) + 1.0 + 0.01 * k for k in range(5 * PACE_CATCH_UP)]
+        for c in commands:  # as the subscription hands them over, back to back
+            sim._on_command(writer.fill(c))
+        assert len(sim._pending) <= PACE_CATCH_UP
+        assert sim.core.paced_dropped >= 4 * PACE_CATCH_UP - 1
+        assert sim.core.status()["values"]["paced_dropped"] == sim.core.paced_dropped
+        deadline = time.monotonic() + 30.0
+        while sim._pending and time.monotonic() < deadline:  # the pace timer's work, by hand
+            sim._on_pace()
+            time.sleep(0.001)
+        assert not sim._pending
+        np.testing.assert_allclose(sim.core.applied, commands[-1])  # the newest one last
+    finally:
+        sim.destroy_node()

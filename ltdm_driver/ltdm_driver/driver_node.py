@@ -37,7 +37,7 @@ import time
 
 from ltdm_msgs_py.errors import LtdmError
 from ltdm_msgs_py.msgtypes import ros_types
-from ltdm_msgs_py.ros import declare_params, qos_profile
+from ltdm_msgs_py.ros import PublisherWatch, declare_params, qos_profile
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
@@ -93,6 +93,7 @@ class DriverNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._silent_since: float | None = None  # since when no hub answers (monotonic s)
         self._silence_said = -float("inf")
+        self._commanders = PublisherWatch(self, topics.TENSION_COMMAND.name, "tension commands")
         self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics, clock=steady)
         self._publish_state_text(self.core.state.value)
         self.core.start()
@@ -200,6 +201,7 @@ class DriverNode(Node):
         )
 
     def _publish_diagnostics(self) -> None:
+        self._commanders.check()
         s = self.core.stats()
         st = self.core.state
         age = s["feedback_age_s"]

@@ -162,6 +162,39 @@ def coerce_callback(paramset: ParamSet):
     return callback
 
 
+class PublisherWatch:
+    """Says when more than one node publishes on a topic only one should (the tension command).
+
+    Two controllers commanding one arm interleave their commands with no error anywhere: the
+    lock-step sim steps on each, the driver applies the newest, so neither runs what either
+    controller meant. :meth:`check` (from a node's diagnostics timer) warns through the node's
+    logger when the count of publishers on ``topic`` rises above one, and says when it is one
+    again; :attr:`count` is the latest count.
+    """
+
+    def __init__(self, node, topic: str, what: str = "commands") -> None:
+        self.node, self.topic, self.what = node, topic, what
+        self.count = 0
+
+    def check(self) -> int:
+        """Count the publishers now; say a change to or from more than one. The count."""
+        try:
+            n = self.node.count_publishers(self.topic)
+        except Exception:  # noqa: BLE001 - the context is going down
+            return self.count
+        if n != self.count:
+            log = self.node.get_logger()
+            if n > 1:
+                log.warning(
+                    f"{n} publishers on {self.topic}: their {self.what} interleave (a second controller, "
+                    "or a test publisher left running?); only one node should command the arm"
+                )
+            elif self.count > 1:
+                log.info(f"{self.topic}: {n} publisher{'' if n == 1 else 's'} again")
+            self.count = n
+        return n
+
+
 #: Parameters rclpy's Node declares itself (Jazzy: the TimeSource, the TypeDescriptionService).
 RCLPY_PARAMS = ("use_sim_time", "start_type_description_service")
 

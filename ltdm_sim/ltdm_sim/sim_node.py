@@ -392,6 +392,8 @@ class SimCore:
         self._last_activity = -float("inf")
         #: lock-step: sim time no further than the wall clock (:meth:`follow_experiment`)
         self.paced = False
+        #: lock-step, paced: commands dropped because more came than the paced sim steps
+        self.paced_dropped = 0
         self._pace_origin = 0.0
         self._pace_steps = 0
         #: the tensions (15,) N of the latest step and the plant time (s) it started at
@@ -691,7 +693,7 @@ class SimCore:
                         "lag_s": f"{self.skipped_periods * self.plant.dt:.6f}",
                     }
                     if self.values["mode"] == "realtime"
-                    else {"paced": str(self.paced).lower()}
+                    else {"paced": str(self.paced).lower(), "paced_dropped": self.paced_dropped}
                 ),
             },
         }
@@ -745,6 +747,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             # node's clock follows /clock, which the lock-step sim itself only advances when
             # a command comes, and nobody publishes in realtime mode; timers on it never fire.
             steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self._commanders = ros.PublisherWatch(self, topics.TENSION_COMMAND.name, "tension commands")
             self.create_timer(1.0 / values["diagnostics_rate_hz"], self._publish_diagnostics, clock=steady)
             self._stall_timer = None
             if self._lockstep:
@@ -819,6 +822,18 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._startup = None
                 if self._pending or not self.core.take_step(now):
                     self._pending.append((tension, local))  # paced: stepped at a later tick
+                    if len(self._pending) > PACE_CATCH_UP:
+                        # commands faster than real time while paced (a controller answers one
+                        # state with one command: a second publisher?): the newest ones count,
+                        # as the QoS promises; the dropped are said, not queued for ever
+                        del self._pending[0]
+                        self.core.paced_dropped += 1
+                        self.get_logger().warning(
+                            f"{self.core.paced_dropped} commands dropped: they came faster than the "
+                            "paced sim steps (real time while no trial moves the arm); "
+                            f"{self._commanders.count} publisher(s) on {topics.TENSION_COMMAND.name}",
+                            throttle_duration_sec=5.0,
+                        )
                 else:
                     self._step_lockstep(tension, local)
             elif not self.core.latch(tension, now, local, local_checked=True):
@@ -916,6 +931,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                 self._publish(self.core.measurement)
 
         def _publish_diagnostics(self) -> None:
+            self._commanders.check()
             self._pub_diag.publish(
                 convert.diagnostic_array_msg(self.core.plant.time, [self.core.status()], types=self._types)
             )
