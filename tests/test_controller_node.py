@@ -307,6 +307,27 @@ def test_a_stray_part_stamped_far_ahead_is_not_completed_from_old_parts():
     a.add("muscles", 5_000_000, mus, now=1.001)
     out = a.poll(now=1.5, timeout=0.2)
     assert out is not None and out.stamp_ns == 5_000_000 and a.filled == 1
+    assert np.array_equal(out.q, q)  # the real joints, not the stray's
+
+
+def test_a_stray_part_just_ahead_does_not_stall_a_lock_step_loop():
+    """A stray JointState 200 ms ahead, and a lock-step source that steps only when answered:
+    once its stamps came within reach of the stray, the stray was completed from old parts,
+    answered, and every real stamp after it dropped as late (the loop stood still)."""
+    a = MeasurementAssembler(restart_after_ns=50_000_000)
+    q, qd, mus, ee = _parts(1)
+    stray_q = np.full(7, 9.9)
+    a.add("joints", 200_000_000, (stray_q, qd), now=0.0)
+    now, answered = 0.0, []
+    for k in range(1, 400):  # 1 ms a period; the source sends period k once k-1 is answered
+        ns = k * 1_000_000
+        for part, data in (("joints", (q, qd)), ("muscles", mus), ("ee", ee)):
+            out = a.add(part, ns, data, now)
+        assert out is not None, f"period {k} not answered"
+        answered.append(out.stamp_ns)
+        now += 0.3  # a slow machine: every poll finds everything pending for long
+        assert a.poll(now, timeout=0.2) is None
+    assert answered == [k * 1_000_000 for k in range(1, 400)] and a.restarts == 0 and a.late == 0
 
 
 def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(model, traj):

@@ -324,24 +324,35 @@ class MeasurementAssembler:
 
     def poll(self, now: float, timeout: float) -> Measurement | None:
         """The newest pending measurement that waited > ``timeout`` s, completed from the last
-        values of its missing parts, if those are recent: stamped at most ``restart_after_ns``
-        before it (a lost message). A part stamped far from the others (a stray message of
-        another clock, a wall-clock stamp among sim-time ones) is never completed from old
-        parts: answered, it made every real measurement after it look like a restart."""
+        values of its missing parts (a lost message), if it is no stray.
+
+        A stray is a part stamped apart from its own series (another clock's stamp, a
+        wall-clock stamp among sim-time ones): the part's later messages came with older
+        stamps. It is forgotten, never answered: answered, it made every real measurement
+        after it late or a restart. A missing part is completed only from a value stamped
+        within ``restart_after_ns`` of the stamp, either side (never from a stray's value).
+        """
+        if not self._pending or now - min(self._first_seen.values()) < timeout:
+            return None
         for stamp in sorted(self._pending, reverse=True):
-            got = dict(self._pending[stamp])
+            got = self._pending[stamp]
+            if any(self._last_ns[part] < stamp for part in got):
+                self._forget(stamp)  # its parts' own series went back below it: a stray
+                self.dropped += 1
+                continue
+            full = dict(got)
             for part in self.parts:
-                if part not in got:
+                if part not in full:
                     if part not in self._last:
                         return None  # never seen this part: nothing to complete it with
-                    if stamp - self._last_ns[part] > self.restart_after_ns:
-                        break  # only long before this stamp: not a lost message of its period
-                    got[part] = self._last[part]
+                    if abs(stamp - self._last_ns[part]) > self.restart_after_ns:
+                        break  # not a lost message of this period
+                    full[part] = self._last[part]
             else:  # the newest that old parts can complete: once it has waited long enough
                 if now - self._first_seen[stamp] < timeout:
                     return None
                 self.filled += 1
-                return self._emit(stamp, got, now)
+                return self._emit(stamp, full, now)
         return None
 
     def latest_stamps(self) -> dict[str, int]:
@@ -368,13 +379,11 @@ class MeasurementAssembler:
         length, velocity, tension = got["muscles"]
         if "ee" in self.parts:
             ee = got["ee"]
-        else:  # the model's hand; none for joint angles it cannot place (the step refuses them)
-            ee = np.full(3, np.nan)
-            if np.isfinite(np.asarray(q, dtype=float)).all():
-                try:
-                    ee = np.asarray(self.ee_of(q), dtype=float)
-                except LtdmError:
-                    pass
+        else:
+            try:
+                ee = np.asarray(self.ee_of(q), dtype=float)
+            except LtdmError:  # joint angles it cannot place (NaN): no hand; the step refuses them
+                ee = np.full(3, np.nan)
         return Measurement(stamp_ns * 1e-9, q, qd, length, velocity, tension, ee, stamp_ns)
 
 
