@@ -228,8 +228,13 @@ def test_estop_latches_and_resets(rig):
     hub.press_estop()
     assert wait_for(lambda: core.state is State.ESTOP)
     assert "hub reports e-stop" in core.safety.fault_reason
+
+    def pressed():  # refusals for a latch still active (the helper above may have said others)
+        return sum("refused: the hub's e-stop is still active" in e for _, e in core.safety.events)
+
+    before = pressed()
     core.reset()
-    assert wait_for(lambda: any("refused" in e for _, e in core.safety.events))
+    assert wait_for(lambda: pressed() > before)
     assert core.state is State.ESTOP
     hub.release_estop()
     reset_estop_when_ready(core)

@@ -476,7 +476,7 @@ def _regions(lay):
 
 
 def test_single_byte_changes_are_a_control_error_or_a_faithful_read(logs, tmp_path):
-    """300 seeded single-byte changes over a finished log's non-payload regions, 100 over an
+    """300 seeded single-byte changes over a finished log's non-payload regions, 75 over an
     unfinished copy: each gives a ControlError or a read; a finished file's complete trials are
     then the intact file's, exactly."""
     path, data, lay, _decoded = logs["zstd"]
