@@ -330,6 +330,26 @@ def test_a_stray_part_just_ahead_does_not_stall_a_lock_step_loop():
     assert answered == [k * 1_000_000 for k in range(1, 400)] and a.restarts == 0 and a.late == 0
 
 
+def test_a_second_hand_source_on_another_clock_does_not_stall_a_lock_step_loop():
+    """A hand sensor stamping on the wall clock beside the lock-step sim's hand (sim time), on
+    the same topic: its lone parts filled the pending slots, each new real stamp was evicted
+    as the oldest, and the sim waited for ever. Strays go first now."""
+    a = MeasurementAssembler(restart_after_ns=50_000_000, max_pending=8)
+    q, qd, mus, ee = _parts(1)
+    wall = 1_798_000_000_000_000_000
+    now = 0.0
+    for k in range(1, 300):
+        if k % 3 == 0:  # the sensor, at a third of the sim's rate
+            assert a.add("ee", wall + k * 33_000_000, np.zeros(3), now) is None
+        ns = k * 1_000_000
+        for part, data in (("joints", (q, qd)), ("muscles", mus), ("ee", ee)):
+            out = a.add(part, ns, data, now)
+        assert out is not None and out.stamp_ns == ns, f"period {k} not answered"
+        now += 0.001
+        a.poll(now, timeout=0.2)
+    assert a.restarts == 0 and a.late == 0
+
+
 def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(model, traj):
     """ee_source=model: the hand comes from forward kinematics of the measured angles, which
     raised on a NaN before the step's check could refuse the measurement (the node died)."""

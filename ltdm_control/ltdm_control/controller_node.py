@@ -297,8 +297,10 @@ class MeasurementAssembler:
         self._first_seen.setdefault(stamp_ns, now)
         got[part] = data
         while len(self._pending) > self.max_pending:
-            oldest = min(self._pending)
-            self._forget(oldest)
+            # the stamp farthest from this part's: the oldest when stamps reorder a little, a
+            # stray of another clock (far ahead) before any real one
+            far = max(self._pending, key=lambda s: abs(s - stamp_ns))
+            self._forget(far)
             self.dropped += 1
         if len(got) == len(self.parts):
             return self._emit(stamp_ns, got, now)
