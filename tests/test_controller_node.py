@@ -348,6 +348,11 @@ def test_a_second_hand_source_on_another_clock_does_not_stall_a_lock_step_loop()
         now += 0.001
         a.poll(now, timeout=0.2)
     assert a.restarts == 0 and a.late == 0
+    a.add("ee", wall + 10**9, np.zeros(3), now)  # the sensor, then the sim's hand of 300 is lost
+    a.add("joints", 300_000_000, (q, qd), now)
+    a.add("muscles", 300_000_000, mus, now)
+    out = a.poll(now + 0.5, timeout=0.2)  # completed from the sim's last hand, not the sensor's
+    assert out is not None and out.stamp_ns == 300_000_000 and np.array_equal(out.ee_pos, ee)
 
 
 def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(model, traj):

@@ -291,8 +291,10 @@ class MeasurementAssembler:
             return None
         if stamp_ns == self.done_ns and stamp_ns not in self._pending:
             self.repeats += 1  # the lock-step sim still waits: our answer was lost (not yet matched)
-        self._last[part] = data
-        self._last_ns[part] = stamp_ns
+        if self.done_ns < 0 or stamp_ns - self.done_ns <= self.restart_after_ns:
+            # what a lost message is completed from: never a stray's (far ahead of the answers)
+            self._last[part] = data
+            self._last_ns[part] = stamp_ns
         got = self._pending.setdefault(stamp_ns, {})
         self._first_seen.setdefault(stamp_ns, now)
         got[part] = data
@@ -338,7 +340,7 @@ class MeasurementAssembler:
             return None
         for stamp in sorted(self._pending, reverse=True):
             got = self._pending[stamp]
-            if any(self._last_ns[part] < stamp for part in got):
+            if any(self._last_ns.get(part, stamp) < stamp for part in got):
                 self._forget(stamp)  # its parts' own series went back below it: a stray
                 self.dropped += 1
                 continue
@@ -1270,6 +1272,18 @@ def make_node(
                 subs.append((topics.EE_MEASURED, self._on_sensor_ee))
             for topic, cb in subs:
                 ros.subscription(self, topic, cb, T, raw=True)
+            # one source per state topic: a second one (a hand sensor beside the sim's hand, on
+            # another clock) overwrites the first's messages in the depth-1 queue, and its
+            # periods then wait to be completed or re-sent
+            self._sources = [
+                ros.PublisherWatch(
+                    self,
+                    topic.name,
+                    "states",
+                    "only one node should publish them (ee_source: sensor for a hand sensor)",
+                )
+                for topic, _ in subs
+            ]
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
             ros.subscription(self, topics.DRIVER_STATE, self._on_driver_state, T)
             from std_srvs.srv import Trigger
@@ -1395,6 +1409,8 @@ def make_node(
         def _on_poll(self) -> None:
             if self._closed:
                 return
+            for watch in self._sources:
+                watch.check()
             with self._lock:
                 if self._driver_core is not None:
                     # The driver's cycle calls the controller only with a fresh feedback: a hub

@@ -162,6 +162,12 @@ def coerce_callback(paramset: ParamSet):
     return callback
 
 
+#: What :class:`PublisherWatch` advises by default (the tension command's).
+ONE_COMMANDER = (
+    "only one node should command the arm (a second controller, or a test publisher left running?)"
+)
+
+
 class PublisherWatch:
     """Says when more than one node publishes on a topic only one should (the tension command).
 
@@ -172,8 +178,14 @@ class PublisherWatch:
     again; :attr:`count` is the latest count.
     """
 
-    def __init__(self, node, topic: str, what: str = "commands") -> None:
-        self.node, self.topic, self.what = node, topic, what
+    def __init__(
+        self,
+        node,
+        topic: str,
+        what: str = "commands",
+        advice: str = ONE_COMMANDER,
+    ) -> None:
+        self.node, self.topic, self.what, self.advice = node, topic, what, advice
         self.count = 0
 
     def check(self) -> int:
@@ -185,10 +197,7 @@ class PublisherWatch:
         if n != self.count:
             log = self.node.get_logger()
             if n > 1:
-                log.warning(
-                    f"{n} publishers on {self.topic}: their {self.what} interleave (a second controller, "
-                    "or a test publisher left running?); only one node should command the arm"
-                )
+                log.warning(f"{n} publishers on {self.topic}: their {self.what} interleave; {self.advice}")
             elif self.count > 1:
                 log.info(f"{self.topic}: {n} publisher{'' if n == 1 else 's'} again")
             self.count = n
