@@ -285,9 +285,9 @@ def test_consecutive_loss_faults():
         # CONNECTED comes with the HELLO_ACK, before the first feedback: a gap is only seen
         # against a feedback received before it
         assert wait_for(lambda: core.state is State.CONNECTED and core.latest is not None)
-        seq0 = hub._seq
+        seq0 = hub._fb_seq
         hub.set_faults(drop=1.0)
-        assert wait_for(lambda: hub._seq > seq0 + 60)
+        assert wait_for(lambda: hub._fb_seq > seq0 + 60)
         hub.clear_faults()
         assert wait_for(lambda: core.state is State.FAULT)
         assert "consecutive feedback packets lost" in core.safety.fault_reason

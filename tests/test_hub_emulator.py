@@ -419,3 +419,62 @@ def test_a_command_numbered_like_the_no_echo_is_dropped(hub, client):
     fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.rx_errors > 0)
     assert np.allclose(fb.tension, 10.0) and fb.command_seq != wire.NO_ECHO
     assert hub.counters.rx_invalid == n + 1
+
+
+def test_heartbeats_from_anyone_leave_the_feedback_numbering_consecutive(hub, client):
+    """HEARTBEATs and HELLO_ACKs took numbers from the FEEDBACK counter: a burst of 25 from a
+    stranger made the driver count 25 feedbacks lost in a row (its fault limit is 20)."""
+    client.hello()
+    client.command(12.0)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stranger.bind(("127.0.0.1", 0))
+        client.drain()
+        first = client.wait(lambda p, a: isinstance(p, wire.Feedback))  # from here on, all kept
+        for k in range(25):
+            stranger.sendto(wire.Heartbeat(777, k, 0, 0, 0).encode(), hub.address)
+        client.send(wire.Hello(client.session, client._seq(), 0, 1, 1))  # a HELLO_ACK in between
+        got = client.collect(60)
+    finally:
+        stranger.close()
+    assert any(isinstance(p, wire.HelloAck) for p, _ in got)
+    seqs = [first.seq] + [p.seq for p, _ in got if isinstance(p, wire.Feedback)]
+    assert len(seqs) > 20 and np.all(np.diff(seqs) == 1), seqs
+
+
+def test_the_estop_latch_survives_a_restart_and_a_short_press(hub, client):
+    """Only FLAG_RESET clears the latch: a restart cleared it (an enable-only command to the
+    new session then drove the arm), and a press shorter than a cycle was never latched."""
+    client.hello()
+    client.command(12.0, flags=wire.FLAG_ESTOP)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    old = hub.session
+    hub.restart()
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.session != old)
+    client.hello()
+    client.command(25.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert fb.status & wire.STATUS_ESTOP and not fb.status & wire.STATUS_ENABLED
+    np.testing.assert_allclose(fb.tension, arm.MIN_TENSION)
+    client.command(12.0, flags=wire.FLAG_RESET)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
+    hub.press_estop()
+    hub.release_estop()  # before the hub's next cycle
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+
+
+def test_silent_silences_the_spoofer_and_a_hello_forgets_the_rejection(hub, client):
+    client.hello()
+    client.command(9999.0)  # out of range: COMMAND_REJECTED
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_REJECTED)
+    client.hello()  # forgets the last command, and what it said of it
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == 0xFFFFFFFF)
+    assert not fb.status & wire.STATUS_COMMAND_REJECTED
+    hub.set_faults(silent=True, spoof=1.0)
+    c0 = hub.counters.cycles
+    assert wait_for(lambda: hub.counters.cycles > c0 + 5)  # cycles run, silent ones
+    client.drain()  # what was sent before the switch
+    c1 = hub.counters.cycles
+    got = client.collect(1, timeout=0.3)
+    assert hub.counters.cycles > c1 and got == []  # nothing at all, the forged ones neither
+    assert hub.counters.tx_spoofed == 0

@@ -271,13 +271,15 @@ class HubEmulator:
         while self.session in (0, old):
             self.session = _SYSRAND.randrange(1, 2**32)
         self.counters.sessions.append(self.session)
-        self._seq = 0
+        self._seq = 0  # HELLO_ACK and HEARTBEAT
+        self._fb_seq = 0  # FEEDBACK, consecutive: a gap is a lost one to the host
         self._host_session: int | None = None
         self._client: tuple[str, int] | None = getattr(self, "_client", None)
         self._last_cmd: wire.Command | None = None
         self._last_cmd_time = -1.0
         self._rejected = False
-        self._estop_latched = False
+        # the e-stop latch survives a restart (only FLAG_RESET clears it)
+        self._estop_latched = getattr(self, "_estop_latched", False)
         self._n_rx_valid = 0
         self._n_rx_errors = 0
 
@@ -308,8 +310,10 @@ class HubEmulator:
         self._faults = HubFaults()
 
     def press_estop(self) -> None:
-        """Press the emulated e-stop button: the hub latches its e-stop."""
+        """Press the emulated e-stop button: the hub latches its e-stop (at once: a press
+        shorter than a cycle latches too)."""
         self._estop_button = True
+        self._estop_latched = True
 
     def release_estop(self) -> None:
         """Release the button (the latch still needs a FLAG_RESET command)."""
@@ -423,6 +427,7 @@ class HubEmulator:
                 self._host_session = pkt.session
                 self._client = addr
                 self._last_cmd = None
+                self._rejected = False  # (it said that of the command forgotten now)
             ack = wire.HelloAck(
                 self.session,
                 self._next_seq(),
@@ -515,7 +520,7 @@ class HubEmulator:
         self._emit(fb.encode(), self._client, fb.hub_time_ns)
         self.counters.tx_feedback += 1
         f = self._faults
-        if f.spoof and self._rng.random() < f.spoof:
+        if f.spoof and not f.silent and self._rng.random() < f.spoof:
             forged = replace(
                 fb,
                 seq=(fb.seq + 1) & 0xFFFFFFFF,
@@ -531,7 +536,7 @@ class HubEmulator:
         cf = self._faults.channel_faults
         return wire.Feedback(
             session=self.session,
-            seq=self._next_seq(),
+            seq=self._next_fb_seq(),
             command_seq=cmd.seq if cmd is not None else 0xFFFFFFFF,
             status=status,
             hub_time_ns=self._hub_ns(m),
@@ -548,6 +553,11 @@ class HubEmulator:
     def _next_seq(self) -> int:
         s = self._seq
         self._seq = (s + 1) & 0xFFFFFFFF
+        return s
+
+    def _next_fb_seq(self) -> int:
+        s = self._fb_seq
+        self._fb_seq = (s + 1) & 0xFFFFFFFF
         return s
 
     def _hub_ns(self, m=None) -> int:
