@@ -478,3 +478,25 @@ def test_silent_silences_the_spoofer_and_a_hello_forgets_the_rejection(hub, clie
     got = client.collect(1, timeout=0.3)
     assert hub.counters.cycles > c1 and got == []  # nothing at all, the forged ones neither
     assert hub.counters.tx_spoofed == 0
+
+
+def test_feedback_carries_the_measured_lengths_with_their_noise():
+    """The hub sent the plant's motor angles from before the length noise: the driver's lengths
+    were noiseless where the sim node's, for the same effects, were not."""
+    pytest.importorskip("mujoco")
+    from dataclasses import replace as with_
+
+    from ltdm_sim.effects import EffectsConfig
+    from ltdm_sim.plant import ArmPlant
+
+    base = emulator_plant(1000.0, "prototype", seed=3)
+    noisy = with_(base.config.effects, length_noise_std=1e-4)
+    assert noisy != EffectsConfig()
+    plant = ArmPlant(with_(base.config, effects=noisy))
+    hub = HubEmulator(plant, HubConfig())
+    m = plant.step(np.array(arm.MIN_TENSION))
+    fb = hub._feedback(m, 0, None)
+    lengths, _ = wire.length_from_motor(fb.motor_pos)
+    np.testing.assert_allclose(lengths, m.muscle_length, atol=1e-12)
+    clean, _ = wire.length_from_motor(m.motor_pos)
+    assert np.abs(clean - m.muscle_length).max() > 1e-5  # the noise is there, and it is sent

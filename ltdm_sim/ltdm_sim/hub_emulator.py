@@ -531,8 +531,10 @@ class HubEmulator:
             self.counters.tx_spoofed += 1
 
     def _feedback(self, m, status: int, cmd: wire.Command | None) -> wire.Feedback:
+        # the motor angles of the measured lengths: the plant's encoder model (quantised) with
+        # its length noise, which on the arm is the encoders' (the driver's lengths are then the
+        # sim node's; the plant's motor_pos is before that noise)
         motor_pos, motor_vel = wire.motor_from_length(m.muscle_length, m.muscle_velocity)
-        motor_pos = getattr(m, "motor_pos", motor_pos)  # the plant's encoder model, if it has one
         cf = self._faults.channel_faults
         return wire.Feedback(
             session=self.session,
