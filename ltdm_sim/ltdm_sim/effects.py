@@ -10,7 +10,12 @@ Command path (applied in this order, once per control period):
    (the UDP/EtherCAT round trip); until then the pretension is applied.
 2. motor force-loop lag: the motor-side tension follows the command as a
    first-order lag with time constant ``force_lag_tau`` (s), discretised
-   exactly for a command held over one period.
+   exactly for a command held over one period. The plant then holds the lag's end-of-period
+   value over the whole period (it applies one tension a period), so the force arrives a
+   little early: the effective delay of a 5 ms lag is 4.5 ms at 1 kHz, 2.9 ms at 200 Hz
+   and 1.6 ms at 100 Hz (an effects review; the tables of docs/robustness.md were made at
+   1 kHz). ``latency_steps`` counts periods, not seconds: the prototype's 2 periods are
+   2 ms at 1 kHz, 20 ms at 100 Hz.
 3. sheath friction (capstan): the tension that reaches the joint is
    ``T_joint = T_motor * exp(mu_phi * tanh(v / friction_v0))`` with v the
    muscle's lengthening velocity (m/s). A shortening cable (v < 0, the motor
