@@ -129,16 +129,21 @@ def _estopped(hub, core, now):
     return [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ESTOP][-1], now
 
 
+def _connect(hub: RawHub, core: DriverCore, now: float) -> float:
+    """The core's HELLO, the hub's ack, stepped until CONNECTED: the clock."""
+    core.step(now)
+    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
+    hub.ack(hello.session)
+    return step_until(core, lambda: core.state is State.CONNECTED, now)
+
+
 @pytest.fixture
 def raw():
     hub = RawHub()
     core = DriverCore(DriverConfig(hub_port=hub.port, late_after_s=0.005))
     core.open()
     now = 100.0
-    core.step(now)  # HELLO
-    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
-    hub.ack(hello.session)
-    now = step_until(core, lambda: core.state is State.CONNECTED, now)
+    now = _connect(hub, core, now)
     try:
         yield hub, core, now
     finally:
@@ -317,10 +322,7 @@ def test_a_reset_after_a_late_feedback_fault_starts_the_window_afresh():
     core.open()
     try:
         now = 10.0
-        core.step(now)
-        (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
-        hub.ack(hello.session)
-        now = step_until(core, lambda: core.state is State.CONNECTED, now)
+        now = _connect(hub, core, now)
         for _ in range(4):  # 20 ms apart: 3 late > limit 2
             hub.feedback()
             now = step_until(
@@ -880,11 +882,17 @@ def test_a_reset_asked_before_a_hub_restart_does_not_release_the_new_hub(raw):
     step_until(core, lambda: core.state is State.CONNECTED, now)
 
 
+def _answered(hub, core, sent, status, until):
+    """The hub answers command ``sent[0]`` (``sent`` = (command, clock)) with ``status``; the
+    core steps until ``until()``: (the command, the clock)."""
+    cmd, now = sent
+    hub.feedback(status=status, command_seq=cmd.seq)
+    return cmd, step_until(core, until, now)
+
+
 def _enabled_and_confirmed(hub, core, now):
-    cmd, now = _enable_and_first_command(hub, core, now)
-    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
-    now = step_until(core, lambda: core._enable_confirmed, now)
-    return cmd, now
+    sent = _enable_and_first_command(hub, core, now)
+    return _answered(hub, core, sent, wire.STATUS_ENABLED, lambda: core._enable_confirmed)
 
 
 def test_a_hub_whose_echo_stands_still_after_the_disable_faults(raw):
@@ -1094,10 +1102,7 @@ def _bound(core: DriverCore) -> float:
 
 def _latched(hub, core, now):
     """E-stopped, and the hub has reported the latch: (the first FLAG_ESTOP command, the clock)."""
-    estop, now = _estopped(hub, core, now)
-    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
-    now = step_until(core, lambda: core._hub_estop_seen, now)
-    return estop, now
+    return _answered(hub, core, _estopped(hub, core, now), wire.STATUS_ESTOP, lambda: core._hub_estop_seen)
 
 
 def test_a_reset_the_hub_never_answers_is_refused_and_not_carried_out_later(raw):
@@ -1209,10 +1214,7 @@ def test_the_first_enabled_command_ramps_from_what_the_hub_was_told():
     core.open()
     try:
         now = 100.0
-        core.step(now)
-        (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)]
-        hub.ack(hello.session)
-        now = step_until(core, lambda: core.state is State.CONNECTED, now)
+        now = _connect(hub, core, now)
         hub.feedback(tension=np.full(15, 180.0))
         now = step_until(core, lambda: core.latest is not None, now)
         before = commands(hub.receive())[-1]
