@@ -391,7 +391,6 @@ def test_lockstep_runs_at_most_at_real_time_while_no_trial_moves_the_arm(ros_con
     the wall clock (it took a core, as fast as the answers came); "running" again, as fast as
     they come. The steps are the same throughout: every state is the ROS-free core's
     for the same commands."""
-    import time
 
     from ltdm_msgs_py.msgtypes import ros_types
     from ltdm_msgs_py.ros import qos_profile

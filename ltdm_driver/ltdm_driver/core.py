@@ -174,6 +174,11 @@ _PRETENSION.setflags(write=False)
 NO_ECHO = wire.NO_ECHO  #: the echoed command number of a hub that has accepted none
 
 
+def _echo_text(echoed: int) -> str:
+    """An echoed command number for a message: "#N", or "none" for NO_ECHO."""
+    return "none" if echoed == NO_ECHO else f"#{echoed}"
+
+
 class DriverCore:
     """Link + safety. See the module docs for one cycle.
 
@@ -808,8 +813,7 @@ class DriverCore:
             if (
                 self._reset_from_seq is not None
                 and self._hub_estop_seen  # this session latched, and FLAG_RESET went to it
-                and fb.command_seq != NO_ECHO
-                and not wire.seq_newer(self._reset_from_seq, fb.command_seq)
+                and self._echoes_reset(fb.command_seq)
             ):
                 # A hub may clear its latch a cycle after it echoes the RESET: FLAG_RESET goes
                 # on for as long as a hub may take to obey (then _estop_deadlines refuses it).
@@ -912,7 +916,7 @@ class DriverCore:
         """
         bound = self._obey_within
         latest = self.latest
-        echo = f"#{latest.command_seq}" if latest is not None and latest.command_seq != NO_ECHO else "none"
+        echoed = latest.command_seq if latest is not None else NO_ECHO
         if (
             not self._hub_estop_seen
             and not self._estop_reached
@@ -923,15 +927,11 @@ class DriverCore:
             ms = (now - self._estop_sent_at) * 1e3
             self._not_latched(
                 f"the hub has not reported its e-stop latched {ms:.0f} ms after command "
-                f"#{self._estop_seq} (FLAG_ESTOP; it echoes {echo})",
+                f"#{self._estop_seq} (FLAG_ESTOP; it echoes {_echo_text(echoed)})",
                 now,
             )
         if self._reset_from_seq is not None and now - self._reset_sent_at > bound:
-            answered = (
-                latest is not None
-                and latest.command_seq != NO_ECHO
-                and not wire.seq_newer(self._reset_from_seq, latest.command_seq)
-            )
+            answered = self._echoes_reset(echoed)
             ms = (now - self._reset_sent_at) * 1e3
             first = self._reset_from_seq
             self._reset_from_seq, self._reset_pending = None, False
@@ -940,9 +940,13 @@ class DriverCore:
                 "(a pressed e-stop button?)"
                 if answered
                 else f"e-stop reset refused: the hub has not answered the reset (command #{first} on) "
-                f"within {ms:.0f} ms (it echoes {echo})",
+                f"within {ms:.0f} ms (it echoes {_echo_text(echoed)})",
                 now,
             )
+
+    def _echoes_reset(self, echoed: int) -> bool:
+        """Whether the echoed command number ``echoed`` is one of the reset's FLAG_RESET commands."""
+        return echoed != NO_ECHO and not wire.seq_newer(self._reset_from_seq, echoed)
 
     def _not_applying_cause(self, fb: wire.Feedback, now: float) -> str:
         """While ENABLED: the reason if the hub does not apply the commands sent since the enable.
