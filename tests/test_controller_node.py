@@ -787,6 +787,54 @@ def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
         node.destroy_node()
 
 
+def test_a_hand_position_in_another_frame_is_not_taken_over_dds(ros_context, model, traj):
+    """A hand sensor publishing in its own frame (a mocap 'world') is refused, not taken as if
+    it were in the arm's base frame; the base frame's position is taken."""
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from ltdm_control.controller_node import make_node
+    from ltdm_msgs_py.errors import ConversionError
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    node = make_node(
+        context=ros_context,
+        parameter_overrides=[Parameter("ee_source", value="sensor")],
+        model=model,
+        trajectory=traj,
+        node_name="ltdm_controller_frame",
+    )
+    src = rclpy.create_node("hand_sensor", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(src)
+    T = ros_types()
+    pub = src.create_publisher(PointStamped, topics.EE_MEASURED.name, qos_profile(topics.EE_MEASURED.qos))
+    try:
+        world = convert.point_stamped_msg(1.0, [1.0, 2.0, 3.0], frame_id="world", types=T)
+        base = convert.point_stamped_msg(1.0, [0.4, 0.5, 0.6], types=T)
+
+        def sent(msg, until):
+            def once():
+                pub.publish(msg)
+                return until()
+
+            return spin_until(ex, once)
+
+        assert sent(world, lambda: node._in_ee.slow_hits >= 5), "the foreign-frame hand never arrived"
+        assert np.isnan(node.core._sensor_ee[0]).all()  # refused, every time
+        assert sent(base, lambda: not np.isnan(node.core._sensor_ee[0]).any())
+        np.testing.assert_array_equal(node.core._sensor_ee[0], [0.4, 0.5, 0.6])
+        with pytest.raises(ConversionError, match="frame 'world', expected 'ltdm_base'"):
+            node._in_ee.decode(convert.serialize(world))
+    finally:
+        ex.shutdown()
+        src.destroy_node()
+        node.destroy_node()
+
+
 def test_a_learning_reset_between_trials_keeps_recording(model, traj, tmp_path):
     """`reset` while the arm returns closes the log (one learning run per log) and opens the next:
     the next trial 0 comes without a `start`, and used to run unrecorded."""

@@ -1255,7 +1255,7 @@ def make_node(
             self._out_eed = convert.CdrWriter.point_stamped()
             self._in_joints = convert.RawDecoder.joints(T)
             self._in_muscles = convert.RawDecoder.muscles(T)
-            self._in_ee = convert.RawDecoder.point_stamped(T)
+            self._in_ee = convert.RawDecoder.point_stamped(T, frame_id=topics.BASE_FRAME)
             self._monitor_every = int(values["monitor_every"])
             self._answers = 0
             self._direct = bool(values["direct_driver"])
@@ -1391,7 +1391,7 @@ def make_node(
                 return
             try:
                 stamp_ns, p = self._in_ee.decode(data)
-            except LtdmError as exc:  # only bytes that are no PointStamped at all
+            except LtdmError as exc:  # bytes that are no PointStamped, or a point in another frame
                 self.get_logger().warning(f"hand position ignored: {exc}", throttle_duration_sec=1.0)
                 return
             with self._lock:

@@ -1119,10 +1119,20 @@ class RawDecoder:
         return cls._joint_state(arm.MUSCLE_NAMES, (3, 2, 1), types)
 
     @classmethod
-    def point_stamped(cls, types: TypeProvider | None = None) -> RawDecoder:
-        """PointStamped -> (stamp ns, xyz (3,)), as :func:`point_stamped_to_numpy`."""
+    def point_stamped(cls, types: TypeProvider | None = None, *, frame_id: str | None = None) -> RawDecoder:
+        """PointStamped -> (stamp ns, xyz (3,)), as :func:`point_stamped_to_numpy`.
+
+        ``frame_id``: if given, a point in another frame is refused (ConversionError naming
+        both frames): a position taken as if it were in that frame would be wrong by the
+        transform between them."""
 
         def slow(msg):
+            got = msg.header.frame_id
+            if frame_id is not None and got != frame_id:
+                raise ConversionError(
+                    f"PointStamped in frame {got!r}, expected {frame_id!r} "
+                    "(the arm's base frame: transform it there first, e.g. with tf2)"
+                )
             return time_to_ns(msg.header.stamp), point_stamped_to_numpy(msg)[1]
 
         readers = [CdrReader(FixedLayout.point_stamped(BASE_FRAME))]
