@@ -32,6 +32,8 @@ closes its log (a trial in progress is recorded as abandoned), the driver
 sends its last pretension command, then rclpy shuts down. ``--until-done``
 returns when the experiment is done (exit status 0) or stopped (1); interrupted by a
 signal before it is done, with 130 (SIGINT) or 143 (SIGTERM). :data:`EXIT_STATUS` lists them.
+A paused experiment (a stall, a driver fault, a pause command: the controller logs why) is
+waited for, as it can be resumed (``ltdm command resume``); ``--timeout`` bounds the wait.
 """
 
 from __future__ import annotations
@@ -636,7 +638,9 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, dict[str, str]]
     p.add_argument(
         "--until-done",
         action="store_true",
-        help="exit when the experiment is done (0) or stopped (1); a signal before: 130 or 143",
+        help="exit when the experiment is done (0) or stopped (1); a paused one (a stall, a fault, "
+        "'ltdm command pause') is waited for, to be resumed: bound the wait with --timeout; a signal "
+        "before: 130 or 143",
     )
     p.add_argument("--timeout", type=float, help="give up after this many seconds (exit status 3)")
     p.add_argument("--enable", action="store_true", help="arm: enable the driver once the hub is connected")
