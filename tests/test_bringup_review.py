@@ -254,6 +254,11 @@ def test_a_run_time_value_is_coerced_as_a_parameter_file_value_is(ros_context):
         assert not r.successful and node.get_parameter("ddilc.kp").value == 200.0
         (r,) = node.set_parameters([Parameter("ddilc.beta", value=1.0)])  # its range ends at 0
         assert not r.successful and "ddilc.beta" in r.reason
+        # an integer out of range is refused for its range, not its type (a params review)
+        for name, value in (("ddilc.kp", 100000), ("measurement_timeout", 0)):
+            (r,) = node.set_parameters([Parameter(name, value=value)])
+            assert not r.successful and "range" in r.reason and "type" not in r.reason.lower(), r.reason
+        assert node.get_parameter("ddilc.kp").value == 200.0
     finally:
         node.destroy_node()
 

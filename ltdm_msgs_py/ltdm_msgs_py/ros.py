@@ -137,8 +137,12 @@ def coerce_callback(paramset: ParamSet):
     its parameter's (``10`` for a double, ``"true"`` for a bool) becomes the value the spec
     coerces it to, as :func:`declare_params` does for overrides at start and
     :meth:`ParamSet.validate` for the runner (rclpy refused ``ros2 param set ... 10`` for a
-    double with "Wrong parameter type"). A value the spec refuses passes unchanged: rclpy's
-    type check and :func:`param_callback` refuse it.
+    double with "Wrong parameter type"). Only the type is changed here (:meth:`Param.coerce`):
+    a value that has the wrong type and is out of range too (``payload 6``) reaches rclpy's
+    range check and :func:`param_callback` as its parameter's type, and is refused for its
+    range, not for its type (a params review: "expected 'Type.DOUBLE' got 'Type.INTEGER'" made
+    integers look refused). A value the spec cannot coerce (``'abc'`` for a double) passes
+    unchanged, and rclpy refuses its type.
 
     Returns:
         callable(list[rclpy.parameter.Parameter]) -> list[rclpy.parameter.Parameter].
@@ -153,7 +157,7 @@ def coerce_callback(paramset: ParamSet):
             spec = paramset.by_name.get(prm.name)
             if spec is not None and prm.type_ not in (types[spec.type], Parameter.Type.NOT_SET):
                 try:
-                    prm = Parameter(prm.name, types[spec.type], spec.validate(prm.value))
+                    prm = Parameter(prm.name, types[spec.type], spec.coerce(prm.value))
                 except (ParameterError, TypeError, ValueError):
                     pass  # refused below, with the reason
             out.append(prm)
