@@ -787,6 +787,26 @@ def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
         node.destroy_node()
 
 
+def test_a_run_time_measurement_timeout_re_times_the_poll_as_at_start(ros_context, model, traj):
+    """The poll (which completes a measurement after a lost part, and counts stall_pause) ran at
+    the start's period after a run-time change: a 0.01 s time-out was kept up to 50 ms late."""
+    from ltdm_control.controller_node import make_node, poll_period
+    from rclpy.parameter import Parameter
+
+    node = make_node(context=ros_context, model=model, trajectory=traj, node_name="ltdm_controller_poll")
+    try:
+        assert node._poll_timer.timer_period_ns == round(
+            poll_period(node.core.values["measurement_timeout"]) * 1e9
+        )
+        (r,) = node.set_parameters([Parameter("measurement_timeout", value=0.01)])
+        assert r.successful, r.reason
+        assert node._poll_timer.timer_period_ns == 5_000_000 and poll_period(0.01) == 0.005
+        (r,) = node.set_parameters([Parameter("measurement_timeout", value=-1.0)])  # refused: unchanged
+        assert not r.successful and node._poll_timer.timer_period_ns == 5_000_000
+    finally:
+        node.destroy_node()
+
+
 def test_a_hand_position_in_another_frame_is_not_taken_over_dds(ros_context, model, traj):
     """A hand sensor publishing in its own frame (a mocap 'world') is refused, not taken as if
     it were in the arm's base frame; the base frame's position is taken."""

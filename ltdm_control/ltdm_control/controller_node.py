@@ -1124,6 +1124,12 @@ class ControllerCore:
 MAX_COMMAND_LENGTH = 1000
 
 
+def poll_period(measurement_timeout: float) -> float:
+    """The node's poll period (s) for a ``measurement_timeout`` (s): twice per time-out, at
+    least every 50 ms (the stall watch, ``stall_pause``, counts on it too)."""
+    return min(0.05, float(measurement_timeout) / 2)
+
+
 def shorten(text: str, limit: int = 60) -> str:
     """``text`` for a message: at most ``limit`` characters, then how long it was."""
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
@@ -1297,8 +1303,9 @@ def make_node(
             ):
                 self.create_service(Trigger, name, lambda req, resp, verb=verb: self._srv(verb, resp))
             steady = Clock(clock_type=ClockType.STEADY_TIME)
-            period = min(0.05, values["measurement_timeout"] / 2)
-            self.create_timer(period, self._on_poll, clock=steady)
+            self._poll_timer = self.create_timer(
+                poll_period(values["measurement_timeout"]), self._on_poll, clock=steady
+            )
             n = values["experiment.iterations"]
             start = (
                 "starts at the first measurement (autostart)"
@@ -1315,6 +1322,8 @@ def make_node(
         def _on_params(self, changed: dict[str, Any]) -> None:
             with self._lock:
                 self.core.set_params(changed)  # ControlError rejects the change with its reason
+            if "measurement_timeout" in changed:  # the poll that completes and pauses, re-timed
+                self._poll_timer.timer_period_ns = int(poll_period(changed["measurement_timeout"]) * 1e9)
 
         def _set_via_ros(self, changed: dict[str, Any]) -> None:
             # A command's parameter change goes through rclpy: the same checks (_on_params), and
