@@ -42,10 +42,9 @@ def test_force_lag_inverse_makes_the_sims_motor_deliver_the_wanted_tension():
     wanted = 40.0 + 20.0 * np.sin(2 * np.pi * 5.0 * t)[:, None] * np.linspace(0.5, 1.0, N)[None]
     delivered = np.empty_like(wanted)
     plain = np.empty_like(wanted)
-    zero = np.zeros(N)
     for i, w in enumerate(wanted):
-        delivered[i] = eff.command_to_joint_tension(comp.command(w), zero)
-        plain[i] = eff_plain.command_to_joint_tension(w, zero)
+        delivered[i] = eff.command_to_motor_tension(comp.command(w))
+        plain[i] = eff_plain.command_to_motor_tension(w)
     # Exact inverse: what the motor delivers is what was wanted (from the first step on).
     np.testing.assert_allclose(delivered, wanted, rtol=0, atol=1e-9)
     # Without it the 5 ms lag costs ~9 degrees of phase at 5 Hz: ~ 2 pi f tau A = 3 N of error.
@@ -58,7 +57,6 @@ def test_lead_is_bounded_clipped_to_the_cable_limits_and_does_not_wind_up():
     eff = Effects(EffectsConfig(force_lag_tau=0.005), DT, seed=0)
     comp.reset(eff.motor_tension)
     step = np.full(N, 200.0)
-    zero = np.zeros(N)
     cmds = []
     for _ in range(60):
         c = comp.command(step)
@@ -66,7 +64,7 @@ def test_lead_is_bounded_clipped_to_the_cable_limits_and_does_not_wind_up():
             np.all(c - step <= 30.0 + 1e-12) and np.all(c >= arm.MIN_TENSION) and np.all(c <= arm.MAX_TENSION)
         )
         cmds.append(c)
-        eff.command_to_joint_tension(c, zero)
+        eff.command_to_motor_tension(c)
     assert cmds[0][0] == pytest.approx(230.0)  # the lead saturates on a big step
     # The model follows the command actually sent, so it agrees with the motor: no wind-up,
     # no overshoot once the step is reached.

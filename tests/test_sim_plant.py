@@ -66,7 +66,6 @@ def test_bad_config_is_rejected(kwargs, match):
         ({"force_lag_tau": float("nan")}, "force_lag_tau"),
         ({"latency_steps": 1.5}, "latency_steps"),
         ({"latency_steps": -1}, "latency_steps"),
-        ({"friction_v0": 0.0}, "friction_v0"),
         ({"friction_mu_phi": 5.0}, "friction_mu_phi"),
     ],
 )
@@ -75,6 +74,8 @@ def test_bad_effects_are_rejected(kwargs, match):
         EffectsConfig(**kwargs)
     with pytest.raises(SimError, match="unknown effects"):
         EffectsConfig.from_mapping({"no_such_effect": 1.0})
+    with pytest.raises(SimError, match="friction_v0 is no more.*frictionloss"):  # the old smooth law's band
+        EffectsConfig.from_mapping({"friction_v0": 0.002})
 
 
 def test_bad_commands_and_postures_are_rejected(plant):
@@ -247,8 +248,6 @@ def test_effects_are_off_by_default_and_the_prototype_turns_them_all_on():
     off = EffectsConfig()
     proto = EffectsConfig.prototype()
     for f in dataclasses.fields(EffectsConfig):
-        if f.name == "friction_v0":
-            continue
         assert getattr(off, f.name) == 0, f.name
         assert getattr(proto, f.name) > 0, f.name
 
@@ -277,45 +276,74 @@ def test_force_lag_is_first_order_with_its_time_constant():
     np.testing.assert_allclose(p.applied_tension, m.tension)  # no friction: all of it reaches the joint
 
 
-def _friction_plant(mu_phi, v0):
+def _friction_plant(mu_phi):
     """A plant with sheath friction at mid-range; the elbow flexor, its antagonist, holding tensions."""
-    p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi, friction_v0=v0)))
+    p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi)))
     p.reset()
     i = arm.MUSCLES.index(next(m for m in arm.MUSCLES if m.name == "elbow_flexor"))
     return p, i, arm.antagonists(i)[0], holding_tensions(p, arm.JOINT_MID)
 
 
 def test_sheath_friction_loses_tension_when_reeling_in_and_adds_when_paid_out():
-    mu_phi, v0 = 0.2, 0.002
-    p, i, ant, cmd = _friction_plant(mu_phi, v0)
+    mu_phi = 0.2
+    p, i, ant, cmd = _friction_plant(mu_phi)
     cmd[i] += 100.0
-    m = run(p, cmd, 20)  # the flexor reels in, the extensor is paid out
-    v_before = m.muscle_velocity
+    run(p, cmd, 20)  # the flexor reels in, the extensor is paid out
     m = p.step(cmd)
     applied = p.applied_tension
-    assert v_before[i] < -5 * v0 and v_before[ant] > 5 * v0
-    np.testing.assert_allclose(applied, m.tension * np.exp(mu_phi * np.tanh(v_before / v0)), rtol=1e-9)
-    assert applied[i] < m.tension[i] * math.exp(-0.9 * mu_phi)  # loss when shortening
-    assert applied[ant] > m.tension[ant] * math.exp(0.9 * mu_phi)  # gain when lengthening
+    assert m.muscle_velocity[i] < -0.01 and m.muscle_velocity[ant] > 0.01  # both cables slide
+    # sliding: the capstan's exp(-+mu phi) of the motor-side tension, exactly
+    np.testing.assert_allclose(applied[i], m.tension[i] * math.exp(-mu_phi), rtol=1e-9)
+    np.testing.assert_allclose(applied[ant], m.tension[ant] * math.exp(mu_phi), rtol=1e-9)
+    others = [k for k in range(arm.N_MUSCLES) if k not in (i, ant)]
+    lo, hi = m.tension * math.exp(-mu_phi), m.tension * math.exp(mu_phi)
+    assert (applied[others] >= lo[others] - 1e-9).all() and (applied[others] <= hi[others] + 1e-9).all()
 
 
 def test_sheath_friction_may_raise_a_paid_out_cable_above_its_motor_limit_at_the_joint():
     """The motor's command is clipped to max_tension; the capstan gain of a paid-out cable comes
     on top of it at the joint, and MuJoCo's ctrlrange must not cut that off."""
-    mu_phi, v0 = 0.5, 0.002
-    p, i, ant, cmd = _friction_plant(mu_phi, v0)
-    cmd[i] = arm.MAX_TENSION[i]  # the flexor pulls hard: the extensor is paid out...
-    cmd[ant] = arm.MAX_TENSION[ant]  # ... at its motor's limit
-    run(p, cmd * 0.9, 5)
-    v = p.step(cmd).muscle_velocity
+    mu_phi = 0.5
+    p, i, ant, cmd = _friction_plant(mu_phi)
+    cmd[i] = arm.MAX_TENSION[i]
+    cmd[ant] = arm.MAX_TENSION[ant]  # the extensor at its motor's limit...
     m = p.step(cmd)
-    assert v[ant] > 5 * v0, v[ant]
+    j = arm.MUSCLES[ant].joint
+    p.data.qvel[j] = 2.0 * np.sign(p.moment_arms_at(p.true_q)[ant, j])  # ... paid out by the arm's swing
+    mujoco.mj_step1(p.model, p.data)
+    m = p.step(cmd)
+    assert m.muscle_velocity[ant] > 0.01, m.muscle_velocity[ant]
     applied = p.applied_tension
-    assert applied[ant] > 1.2 * arm.MAX_TENSION[ant]
-    np.testing.assert_allclose(
-        applied[ant], m.tension[ant] * np.exp(mu_phi * np.tanh(v[ant] / v0)), rtol=1e-9
-    )
-    np.testing.assert_array_equal(applied, p.data.actuator_force)
+    top = arm.MAX_TENSION[ant]
+    # the actuator applies cosh(mu phi) of the motor's limit, not cut off at it...
+    np.testing.assert_allclose(p.data.actuator_force, m.tension * math.cosh(mu_phi), rtol=1e-12)
+    assert p.data.actuator_force[ant] > 1.1 * top
+    # ... and the friction of a cable being pulled out adds to it, at most to exp(mu phi)
+    assert p.data.actuator_force[ant] < applied[ant] <= top * math.exp(mu_phi) + 1e-9
+
+
+@pytest.mark.parametrize("joint", ["forearm_pronation", "shoulder_rotation", "wrist_flexion"])
+def test_sheath_friction_holds_a_co_contracted_joint_still_instead_of_chattering(joint):
+    """A physics review: the old smooth friction law (exp(mu phi tanh(v / v0)) on the period
+    before's velocity) was an explicit damper of T mu phi / v0 inside its band, and a light roll
+    joint held under 40 N of co-contraction chattered, its velocity flipping sign every period.
+    Static friction in MuJoCo's solver holds it: the kick dies out, faster than without friction."""
+    j = arm.JOINT_NAMES.index(joint)
+    pair = list(arm.muscles_of_joint(j))
+    rms = {}
+    for mu_phi in (0.0, 0.15):
+        p = ArmPlant(PlantConfig(effects=EffectsConfig(friction_mu_phi=mu_phi)))
+        p.reset()
+        cmd = np.array(arm.MIN_TENSION, dtype=float)
+        cmd[pair] = 40.0
+        p.data.qvel[j] = 0.05  # a small kick
+        mujoco.mj_step1(p.model, p.data)
+        qd = np.array([p.step(cmd).qd[j] for _ in range(1000)])[-200:]
+        rms[mu_phi] = float(np.sqrt(np.mean(qd**2)))
+        if mu_phi:
+            flips = np.count_nonzero(np.diff(np.sign(qd)) != 0)
+            assert flips < 10, f"{joint}: the velocity changed sign {flips} times in 200 periods"
+    assert rms[0.15] < rms[0.0], rms
 
 
 def test_sensor_noise_has_the_configured_spread_and_the_bias_is_fixed():

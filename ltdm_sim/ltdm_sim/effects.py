@@ -16,13 +16,20 @@ Command path (applied in this order, once per control period):
    and 1.6 ms at 100 Hz (an effects review; the tables of docs/robustness.md were made at
    1 kHz). ``latency_steps`` counts periods, not seconds: the prototype's 2 periods are
    2 ms at 1 kHz, 20 ms at 100 Hz.
-3. sheath friction (capstan): the tension that reaches the joint is
-   ``T_joint = T_motor * exp(mu_phi * tanh(v / friction_v0))`` with v the
-   muscle's lengthening velocity (m/s). A shortening cable (v < 0, the motor
-   reels in) loses up to ``1 - exp(-mu_phi)`` of its tension on the way; a
-   cable pulled out by the arm (v > 0) arrives with more. The tanh smooths the
-   static band of width ~``friction_v0``. This makes a direction-dependent
-   loss, i.e. a hysteresis loop in tension vs. length.
+3. sheath friction (capstan): Coulomb friction of each cable in its sheath, by
+   MuJoCo's tendon ``frictionloss``. A sliding cable's joint-side tension is
+   ``T_motor * exp(-mu_phi)`` while it shortens (v < 0, the motor reels in: up to
+   ``1 - exp(-mu_phi)`` of its tension lost on the way) and ``T_motor * exp(mu_phi)``
+   while the arm pulls it out (v > 0); a cable at rest is held anywhere between the
+   two (static friction). MuJoCo applies ``T_motor * cosh(mu_phi)`` through the
+   actuator and a friction loss of up to ``T_motor * sinh(mu_phi)`` through its
+   constraint solver, updated every period from the motor tension
+   (:meth:`Effects.sheath`). The solver treats the friction implicitly, so it is stable
+   at any tension: an earlier smooth law, ``exp(mu_phi * tanh(v / v0))`` with v of the
+   period before, acted as an explicit damper of ``T mu_phi / v0`` inside its band and
+   made the light roll joints chatter, the velocity flipping sign every period, when
+   held under 20-40 N of co-contraction (a physics review). This makes a
+   direction-dependent loss, a hysteresis loop in tension vs. length.
 
 Sensor path: the tension sensor sits at the motor end (it measures
 ``T_motor``, not what reaches the joint), plus Gaussian noise; joint angles
@@ -49,6 +56,8 @@ from . import SimError
 #: Largest capstan exponent mu*phi of the cable sheaths that EffectsConfig accepts: a paid-out
 #: cable's joint-side tension is at most exp(MAX_FRICTION_MU_PHI) times the motor's.
 MAX_FRICTION_MU_PHI = 2.0
+#: Longest command latency EffectsConfig accepts (control periods).
+MAX_LATENCY_STEPS = 1000
 
 
 @dataclass(frozen=True)
@@ -69,7 +78,6 @@ class EffectsConfig:
         force_lag_tau: motor force-loop time constant (s); 0: no lag.
         friction_mu_phi: capstan exponent mu*phi of the cable sheath
             (friction coefficient times wrap angle, dimensionless); 0: off.
-        friction_v0: velocity scale of the static band (m/s), > 0.
         latency_steps: command latency in control periods (>= 0).
     """
 
@@ -84,20 +92,18 @@ class EffectsConfig:
     ee_noise_std: float = 0.0
     force_lag_tau: float = 0.0
     friction_mu_phi: float = 0.0
-    friction_v0: float = 0.002
     latency_steps: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "latency_steps":
-                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= 1000:
-                    raise SimError(f"effects.latency_steps must be an integer in [0, 1000], got {v!r}")
+                top = MAX_LATENCY_STEPS
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= top:
+                    raise SimError(f"effects.latency_steps must be an integer in [0, {top}], got {v!r}")
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise SimError(f"effects.{f.name} must be a finite number >= 0, got {v!r}")
-        if self.friction_v0 <= 0:
-            raise SimError(f"effects.friction_v0 must be > 0 m/s, got {self.friction_v0!r}")
         if self.friction_mu_phi > MAX_FRICTION_MU_PHI:
             mu_phi, top = self.friction_mu_phi, MAX_FRICTION_MU_PHI
             raise SimError(f"effects.friction_mu_phi {mu_phi} is implausibly large (> {top:g})")
@@ -132,7 +138,6 @@ class EffectsConfig:
             ee_noise_std=3e-4,
             force_lag_tau=0.005,
             friction_mu_phi=0.15,
-            friction_v0=0.002,
             latency_steps=2,
         )
 
@@ -141,6 +146,11 @@ class EffectsConfig:
         """Build from a mapping of field names (unknown names raise SimError)."""
         known = {f.name for f in fields(cls)}
         unknown = set(values) - known
+        if "friction_v0" in unknown:
+            raise SimError(
+                "effects.friction_v0 is no more: the sheath friction is MuJoCo's tendon frictionloss, "
+                "true static friction solved implicitly, with no velocity band to set (leave it out)"
+            )
         if unknown:
             raise SimError(f"unknown effects: {', '.join(sorted(unknown))}")
         return cls(**dict(values))
@@ -168,7 +178,11 @@ class Effects:
         self._queue = np.empty((c.latency_steps + 1, arm.N_MUSCLES))
         #: True when every effect is off: the plant then skips this class on its hot path
         #: (:meth:`plain_command` and plain copies of the sensors give the same numbers).
-        self.plain = all(getattr(c, f.name) == 0 for f in fields(c) if f.name != "friction_v0")
+        self.plain = all(getattr(c, f.name) == 0 for f in fields(c))
+        #: Sheath friction on: the plant applies :meth:`sheath`'s split of the motor tension.
+        self.friction = c.friction_mu_phi > 0
+        self._cosh = math.cosh(c.friction_mu_phi)
+        self._sinh = math.sinh(c.friction_mu_phi)
         self.reset()
 
     def reset(self, reseed: bool = True) -> None:
@@ -190,16 +204,16 @@ class Effects:
                 self.angle_bias = self.rng.normal(0.0, c.angle_bias_std, arm.N_JOINTS)
 
     # -- command path -------------------------------------------------------------------------
-    def command_to_joint_tension(self, cmd: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """One control period of the command path.
+    def command_to_motor_tension(self, cmd: np.ndarray) -> np.ndarray:
+        """One control period of the latency and the force loop.
 
         Args:
             cmd: commanded tension (N), shape (15,), already clipped.
-            velocity: current muscle lengthening velocities (m/s), shape (15,).
 
         Returns:
-            The tension applied at the joint end of each cable (N), shape (15,)
-            (a new array). ``self.motor_tension`` holds the motor-side tension.
+            ``self.motor_tension`` (N), shape (15,), updated in place (not a copy): the motor-side
+            tension, which is what reaches the joints unless the sheaths take their share
+            (:attr:`friction`, :meth:`sheath`).
         """
         c = self.config
         if c.latency_steps:
@@ -208,12 +222,18 @@ class Effects:
             cmd = self._queue[self._head]  # the oldest entry: latency_steps periods ago
         mt = self.motor_tension
         mt += self._lag_gain * (cmd - mt)
-        if c.friction_mu_phi > 0:
-            return mt * np.exp(c.friction_mu_phi * np.tanh(velocity / c.friction_v0))
-        return mt.copy()
+        return mt
+
+    def sheath(self, motor_tension: np.ndarray, ctrl: np.ndarray, frictionloss: np.ndarray) -> None:
+        """Split the motor tension (N, (15,)) into what MuJoCo applies, in place: the actuator's
+        ``ctrl`` = T cosh(mu_phi) and the tendon's ``frictionloss`` = T sinh(mu_phi) (N, (15,)
+        each), so that a sliding cable pulls T exp(-+mu_phi) at the joint and one at rest is
+        held in between (the module docs)."""
+        np.multiply(motor_tension, self._cosh, out=ctrl)
+        np.multiply(motor_tension, self._sinh, out=frictionloss)
 
     def plain_command(self, cmd: np.ndarray) -> np.ndarray:
-        """:meth:`command_to_joint_tension` when every effect is off (``self.plain``), same numbers.
+        """:meth:`command_to_motor_tension` when every effect is off (``self.plain``), same numbers.
 
         Returns ``self.motor_tension`` itself (updated in place), not a copy.
         """

@@ -62,15 +62,20 @@ Actuation: one ``<general>`` actuator per tendon with ``gear="-1"``: ctrl is
 the cable tension at the joint (N) and a positive ctrl shortens the tendon
 (joint torque ``-R(q)^T f``, with R = dl/dq). ``ctrlrange`` is ``0`` to
 ``max_tension * exp(MAX_FRICTION_MU_PHI)``: the plant clips the motor's command
-to ``max_tension`` itself, and sheath friction (``ltdm_sim.effects``) may raise
-a paid-out cable's joint-side tension above it, which MuJoCo must not cut off.
+to ``max_tension`` itself, and with sheath friction (``ltdm_sim.effects``) the
+actuator applies ``cosh(mu_phi)`` times it (the tendon's friction loss, up to
+``sinh(mu_phi)`` times it, coming on top for a paid-out cable), which MuJoCo must
+not cut off.
 
 Contacts are disabled (the arm moves in free space; limits are joint limits).
 Constraint islands are disabled too: the arm is one kinematic tree, so there is
 one island and finding it every step only costs time (~5 % of a step, same results).
-Gravity is -z. Integrator ``implicitfast``: joint damping and the actuator
-forces' velocity dependence are treated implicitly, which keeps the light
-roll joints stable at the default 0.5 ms physics step.
+Gravity is -z. Integrator ``implicitfast`` (a physics review: the same numbers
+as ``Euler`` here, bit for bit: both treat the joint damping implicitly, and the
+actuators have no velocity dependence; the sheath friction is a constraint, which
+the solver treats implicitly with either). The default physics step is 0.5 ms;
+the review measured a closed-loop DDILC figure 13 % lower in its second trial
+with 8 steps per period instead of 2 (docs/science.md, "The physics step").
 """
 
 from __future__ import annotations

@@ -142,6 +142,8 @@ class Measurement:
 
 _F8 = np.dtype(np.float64)
 _CMD_SHAPE = (arm.N_MUSCLES,)
+#: MuJoCo's constraint type of a tendon's friction loss (the sheath friction's rows).
+_FRICTION_TENDON = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON)
 
 
 def _as_vector(x, n: int, what: str) -> np.ndarray:
@@ -247,6 +249,8 @@ class ArmPlant:
         # The spool radius as an array: the same division, without converting a scalar per call.
         self._spool_radius = np.full(arm.N_MUSCLES, arm.SPOOL_RADIUS)
         self._kernel_view: PlantKernelView | None = None
+        #: Sheath friction: the joint-side tensions of the last period (:attr:`applied_tension`).
+        self._joint_tension = np.array(arm.MIN_TENSION, dtype=float)
         self._set_payload(c.payload)
         self.reset()
 
@@ -291,8 +295,11 @@ class ArmPlant:
         """Tensions that reached the joints in the last period (N), shape (15,), a copy.
 
         The actuator forces MuJoCo applied (``actuator_force``, after its ``ctrlrange``),
-        so what the joints got, not only what was asked.
+        so what the joints got, not only what was asked; with sheath friction, less the
+        friction force its solver applied on each tendon (of the period's last physics step).
         """
+        if self.effects.friction:
+            return self._joint_tension.copy()
         return self.data.actuator_force.copy()
 
     @property
@@ -335,6 +342,9 @@ class ArmPlant:
         self.data.ctrl[:] = arm.MIN_TENSION
         self._cmd[:] = arm.MIN_TENSION
         self.effects.reset(reseed=not keep_time)
+        if self.effects.friction:  # the pretension, through the sheaths (a cable at rest)
+            self.effects.sheath(self.effects.motor_tension, self.data.ctrl, self.model.tendon_frictionloss)
+            self._joint_tension[:] = arm.MIN_TENSION
         self._steps = self._steps + 1 if keep_time else 0
         mujoco.mj_step1(self.model, self.data)
         return self._measure()
@@ -366,13 +376,17 @@ class ArmPlant:
         np.minimum(np.maximum(x, self._no_tension, out=cmd), self._max, out=cmd)
         m, d, fx = self.model, self.data, self.effects
         if fx.plain:
-            applied = fx.plain_command(cmd)
+            self._ctrl[:] = fx.plain_command(cmd)
+        elif fx.friction:
+            fx.sheath(fx.command_to_motor_tension(cmd), self._ctrl, m.tendon_frictionloss)
+            self._friction_rows_now()
         else:
-            applied = fx.command_to_joint_tension(cmd, self._ten_velocity)
-        self._ctrl[:] = applied
+            self._ctrl[:] = fx.command_to_motor_tension(cmd)
         mujoco.mj_step2(m, d)
         if self._substeps > 1:
             mujoco.mj_step(m, d, self._substeps - 1)  # nstep, positional: a keyword costs ~0.4 us
+        if fx.friction:
+            self._read_joint_tension()
         mujoco.mj_step1(m, d)
         qvel = self._qvel
         # |qvel|^2 finite <=> all finite (the exact test only when it is not, e.g. an overflow).
@@ -381,6 +395,25 @@ class ArmPlant:
             raise self.diverged_error()
         self._steps += 1
         return self._measure()
+
+    def _friction_rows_now(self) -> None:
+        """Sheath friction: give this period's friction bounds (``model.tendon_frictionloss``, just
+        set) to the constraint rows the last ``mj_step1`` built with the previous period's, so
+        that the period's first physics step uses them too (later steps build their own)."""
+        d = self.data
+        rows = np.flatnonzero(d.efc_type[: d.nefc] == _FRICTION_TENDON)
+        d.efc_frictionloss[rows] = self.model.tendon_frictionloss[d.efc_id[rows]]
+
+    def _read_joint_tension(self) -> None:
+        """Sheath friction: the joint-side tensions (N, (15,)) of the physics step just done,
+        the actuator forces less each tendon's friction force (MuJoCo's ``efc_force`` of its
+        friction row, in the tendon's lengthening direction), before ``mj_step1`` builds the
+        next rows."""
+        d = self.data
+        rows = np.flatnonzero(d.efc_type[: d.nefc] == _FRICTION_TENDON)
+        jt = self._joint_tension
+        jt[:] = d.actuator_force
+        jt[d.efc_id[rows]] -= d.efc_force[rows]
 
     def diverged_error(self) -> SimError:
         """The error of :meth:`step` when a period ends with non-finite velocities or bad accelerations."""

@@ -99,7 +99,7 @@ from ltdm_msgs_py.params import Param, ParamSet
 from ltdm_msgs_py import arm, command, topics
 
 from . import SimError
-from .effects import EffectsConfig
+from .effects import MAX_FRICTION_MU_PHI, MAX_LATENCY_STEPS, EffectsConfig
 from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig
 
 #: Realtime: the most periods one timer tick steps to catch up with the wall clock; a sim
@@ -133,6 +133,8 @@ def _effect_params() -> tuple[Param, ...]:
             read_only=True,
         )
     ]
+    # the largest values EffectsConfig takes, declared too (ros2 param describe, ltdm params)
+    tops = {"latency_steps": MAX_LATENCY_STEPS, "friction_mu_phi": MAX_FRICTION_MU_PHI}
     for f in _EFFECT_FIELDS:
         kind = "int" if f.name == "latency_steps" else "double"
         out.append(
@@ -142,6 +144,7 @@ def _effect_params() -> tuple[Param, ...]:
                 -1 if kind == "int" else -1.0,
                 f"override of EffectsConfig.{f.name} (SI units, see ltdm_sim.effects); -1: preset value",
                 min=-1,
+                max=tops.get(f.name),
                 read_only=True,
             )
         )
