@@ -285,3 +285,26 @@ def test_the_normalised_step_moves_xi_where_the_default_eta_cannot(backend):
 
     assert moved({}) < 1e-12
     assert moved({"xi_eta_n": 1e-3}) > 1e-3
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_a_clipped_derivative_kick_keeps_the_p_action_with_the_law_state_kept(backend):
+    """A DDILC review: a muscle 10 mm too long from sample 1 on. The P action owed is
+    -kp e = +1.5 (full excitation); the derivative kick at sample 1 (+61.5) is clipped, and
+    with the law's state back-calculated from the clip the next step's counter-step (-60)
+    drives the muscle to the floor and keeps it there. "law_state" keeps the PD's sum."""
+    if backend == "numba":
+        pytest.importorskip("numba")
+    from ltdm_control.ddilc import DdilcCore
+
+    got = {}
+    for mode in ("back_calculate", "law_state"):
+        c = DdilcCore(2, 1e-3, {"saturation": mode}, backend=backend)
+        c.begin_trial(np.full((50, 2), 0.30), np.full((50, 2), 0.1))
+        u = c.step(0, np.array([0.30, 0.30]))
+        for i in range(1, 50):
+            u = c.step(i, np.array([0.31, 0.30]))
+        got[mode] = u.copy()
+    floor = DdilcCore(2, 1e-3, {}, backend="numpy").p["u_floor"]
+    np.testing.assert_allclose(got["law_state"], [1.0, 0.1])  # saturated the right way
+    np.testing.assert_allclose(got["back_calculate"], [floor, 0.1])  # the default, as documented

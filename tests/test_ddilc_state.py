@@ -376,12 +376,12 @@ def test_the_fixed_point_predicts_the_feedforward_increment_in_both_backends(tot
     a.begin_trial(yd)
     y = plant.step(a.step(0, y))
     for i in range(1, len(yd) - 1):
-        ub_before, u_f = a._ub.copy(), a.u_f[i] - a.u_f[i - 1]
+        ub_before, u_f = a._ub_law.copy(), a.u_f[i] - a.u_f[i - 1]  # the law's own state
         u = a.step(i, y)
         xi1, xir = a.xi[:, :m], a.xi[:, m:]
         pred = yd[i + 1] - yd[i] - (a.phi @ u_f if total else 0.0)
         dub = np.linalg.solve(np.eye(m) + xi1 @ a.phi, xi1 @ pred + xir @ a._hist[: m * (a.blocks - 1)])
-        if 0.0 < u.min() and u.max() < 1.0:  # not saturated: u = u_b + u_f exactly
+        if 0.0 < u.min() and u.max() < 1.0:  # not saturated: u = u_b,law + u_f exactly
             np.testing.assert_allclose(u, ub_before + dub + a.u_f[i], rtol=0, atol=1e-12)
             checked += 1
         y = plant.step(u)

@@ -205,6 +205,7 @@ def _run_ddilc(params, backend, trials=3, n=1200):
         {"window": 3, "xi_random": 0.2, "absorb_feedback": False, "kd": 0.0},
         {"phi_c2": 1e-3, "phi_a": 1.5, "u_floor": 0.1},  # Phi resets and saturation fire
         {"xi_eta_n": 0.05, "xi_off_bound": 2.0},  # the normalised Xi step: Xi moves
+        {"u_floor": 0.1, "kd": 0.01, "saturation": "law_state"},  # the law runs on unclipped
     ],
 )
 def test_ddilc_kernel_matches_numpy_reference(params):

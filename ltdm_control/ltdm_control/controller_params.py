@@ -112,6 +112,15 @@ DDILC_PARAMS = ParamSet(
                 choices=("total", "feedback"),
             ),
             Param(
+                "saturation",
+                "string",
+                "back_calculate",
+                "at a clipped u: 'back_calculate' the law's state from the clip (u_b = u - u_f; "
+                "loses a clipped derivative kick's P action) or 'law_state' (the law's incremental "
+                "state runs on unclipped; the PD keeps its action; the default gains saturate then)",
+                choices=("back_calculate", "law_state"),
+            ),
+            Param(
                 "causality",
                 "string",
                 "lag",

@@ -94,10 +94,25 @@ How this module reads the points where the paper's notation slips
   learning diverges (30 % load, ideal sim); 0.3 bounds it (docs/results.md, 3b).
 * Sign. More excitation shortens a muscle: dy/du < 0 on the diagonal. So
   beta < 0, Phi0 < 0 and the diagonal of Xi_1 < 0.
-* Saturation and anti-windup (Table 1, sat(u)): u is clipped to
-  [u_floor, 1]; u_b is then back-calculated as u - u_f so it never winds up
-  beyond what the saturation lets through; u_f is clipped to [u_floor, 1]
-  after every learning update.
+* Saturation (Table 1, sat(u)): u is clipped to [u_floor, 1]; the feedback
+  applied, u_b = u - u_f, is what Phi's estimate (eq. 22) pairs with the outputs
+  and what the learning absorbs; u_f is clipped to [u_floor, 1] after every
+  learning update. ``saturation`` says what the law's own incremental state does:
+  ``"back_calculate"`` (the default, every result so far) goes on from u_b, which
+  keeps a clipped derivative kick's counter-step and so loses P action: a muscle
+  10 mm too long from one sample on goes to the floor instead of to full excitation
+  (a DDILC review, twentieth session); in effect the feedback is weaker while it
+  saturates. ``"law_state"`` lets the law's state run on unclipped, so that its
+  increments keep the PD they add up to (-kp e - kd de/dt plus a constant; no
+  integral to wind up while Xi holds still). With the default gains (tuned under
+  back-calculation) the PD then saturates some muscle at nearly every step: 5 s
+  trials 6.5, 4.5, 3.9, 3.3 mm (99 % to 75 % of the steps saturated) against 18.4,
+  5.2, 3.2, 2.5 mm; 10 s trials 4.4, 3.8, 4.2, 4.2, 4.1 against 15.6, 3.4, 2.4,
+  1.2, 0.72 mm. Gains for it are not worked out (docs/science.md).
+  The "constant" is kp e(0): u_b(0) = 0 and de(0) = 0, so the feedback does not act
+  on an error a trial starts with (the feed-forward does, from the next trial on);
+  with ``return_mode: reset`` a trial starts on its path, but a move-mode return
+  that ends away from the start leaves that error to the learning.
 * Co-contraction. An antagonist pair's lengths move oppositely with the joint,
   so y sees only the difference of their pulls, never their common level. The
   common level is set by the floor u_floor and by the start of u_f: the
@@ -539,6 +554,7 @@ class DdilcCore:
             (K.DP_ETA_N, "xi_eta_n"), (K.DP_XI_EPS, "xi_eps"),
         ):  # fmt: skip
             prm[slot] = p[name]
+        prm[K.DP_LAW_STATE] = 1.0 if p["saturation"] == "law_state" else 0.0
         self._k_prm = prm
 
     def _initial_xi(self):
@@ -635,6 +651,7 @@ class DdilcCore:
         self._u_prev = np.zeros(m)
         self._du = np.zeros(m)
         self._ub = np.zeros(m)
+        self._ub_law = np.zeros(m)
         self._dub = np.zeros(m)
         self.phi_resets = 0
         #: Steps whose command was clipped (Table 1's sat(u)), of the commands applied.
@@ -775,16 +792,20 @@ class DdilcCore:
             else:
                 self._reg = hist.copy()
                 dub = self.xi @ hist
-            ub = self._ub + dub
+            ub_law = self._ub_law + dub
         else:
-            ub = np.zeros(m)
+            ub_law = np.zeros(m)
         uf = self.u_f[i]
-        u = ub + uf
+        u = ub_law + uf
+        ub = ub_law
         lo = p["u_floor"]
         if u.min() < lo or u.max() > 1.0:
             self.saturated += 1
             u = np.clip(u, lo, 1.0)
-            ub = u - uf  # anti-windup: back-calculate the feedback state
+            ub = u - uf  # the feedback applied
+            if self.p["saturation"] == "back_calculate":  # the law goes on from it
+                ub_law = ub
+        self._ub_law = ub_law
         self._dub = ub - self._ub
         # The whole input increment du(t) = u(t) - u(t-1); at t = 0, u(-1) is unknown (what ran
         # before the trial is not this law's), so none: the first Phi update changes nothing.

@@ -295,12 +295,14 @@ def muscle_step(u, l_mt, v_mt, a, lm, vn_prev, vscale_prev, tension, P, S, W, pe
 # ------------------------------------------------------------------------------------------------
 
 #: Entries of the parameter vector of :func:`ddilc_step`.
-DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR, DP_ETA_N, DP_XI_EPS = range(10)
-DP_SIZE = 10
+DP_RHO, DP_MU, DP_C1, DP_C2, DP_A, DP_ETA, DP_LAM, DP_FLOOR, DP_ETA_N, DP_XI_EPS, DP_LAW_STATE = range(11)
+DP_SIZE = 11
 #: Rows of the state array (DS_ROWS, m) of :func:`ddilc_step`: the state carried from step to
-#: step, then the step's work rows (e, u_b, Phi's residual, Xi's gradient, du_b; no allocations).
+#: step, then the step's work rows (e, u_b, Phi's residual, Xi's gradient, du_b; no allocations),
+#: then the feedback law's own state, unclipped (``DdilcCore._ub_law``; DS_UB is the applied u_b).
 DS_E_PREV, DS_Y_PREV, DS_U_PREV, DS_DU, DS_UB, DS_DUB, _DW_E, _DW_UB, _DW_RESID, _DW_G, _DW_DUB = range(11)
-DS_ROWS = 11
+DS_UB_LAW = 11
+DS_ROWS = 12
 
 
 @_njit
@@ -451,17 +453,21 @@ def ddilc_step(i, y, yd, u_f, phi, phi_init, xi, xi_lo, xi_hi, hist, reg, st, lo
                     acc += xi[r, c] * hist[c]
                 dub[r] = acc
         for r in range(m):
-            ub[r] = st[DS_UB, r] + dub[r]
+            ub[r] = st[DS_UB_LAW, r] + dub[r]
     lo = prm[DP_FLOOR]
     sat = 0
+    law_state = prm[DP_LAW_STATE] != 0.0
     for r in range(m):
+        st[DS_UB_LAW, r] = ub[r]  # saturation "law_state": the law's own state, unclipped
         u[r] = ub[r] + u_f[i, r]
         if u[r] < lo or u[r] > 1.0:
             sat = 1
     if sat:
         for r in range(m):
             u[r] = min(max(u[r], lo), 1.0)
-            ub[r] = u[r] - u_f[i, r]
+            ub[r] = u[r] - u_f[i, r]  # the feedback applied
+            if not law_state:  # "back_calculate": the law goes on from the feedback applied
+                st[DS_UB_LAW, r] = ub[r]
     for r in range(m):
         st[DS_DUB, r] = ub[r] - st[DS_UB, r]
         # u(-1) is unknown (the trial's first sample): no increment, so Phi's first update is none.
