@@ -211,6 +211,28 @@ def test_ctrl_c_in_a_trial_records_it_cut_short_with_the_reason(tmp_path):
     assert 0.3 * 1001 < len(trial) < 1001
 
 
+def test_ctrl_c_while_a_trial_ends_is_held_until_it_is_learned_and_logged(tmp_path):
+    """A real SIGINT while trial 0's end is recorded and learned from (here from the run's own
+    iteration callback, inside that end): it failed with "end_trial without begin_trial", exit 2,
+    "after 0 iterations" for a trial the log holds complete. Now it is held until the trial's end
+    is over, then interrupts the next trial, which is recorded cut short."""
+    log = tmp_path / "end.mcap"
+    cfg = make_config(_values())
+    seen = []
+
+    def on_iteration(summary):
+        seen.append(summary["k"])
+        os.kill(os.getpid(), signal.SIGINT)  # Python runs the handler at once, inside the trial's end
+
+    result = run(cfg, log_path=log, on_iteration=on_iteration)
+    assert result.interrupted and seen == [0] and len(result.summaries) == 1
+    assert result.where.startswith("iteration 1, ")
+    trials = read_log(log).trials
+    assert [(t.k, t.complete) for t in trials][:1] == [(0, True)]
+    assert all(t.reason == INTERRUPT_REASON for t in trials[1:] if not t.complete)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+
+
 def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
     """A real `ltdm run`, SIGINT once its progress bar (on a terminal) shows trial 0 running:
     status 130, and the log says why the trial ended (it said 'the log ends in it')."""

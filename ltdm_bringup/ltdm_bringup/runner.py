@@ -258,6 +258,49 @@ def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
         raise BringupError(f"{path} is a folder: give a file path for {what}")
 
 
+class _HeldInterrupt:
+    """Ctrl-C (SIGINT) while ``session`` ends a trial (records it, learns from it, saves the
+    state file) is held until that is over, then raised at the loop's next ``on_every``: raised
+    inside it, the stop that follows found the controller's trial closed and failed ("end_trial
+    without begin_trial", exit 2 and "after 0 iterations" for a trial the log holds complete; a
+    README review). Elsewhere it is raised at once, as Python's own handler does. Only in the
+    main thread (where signal handlers run), else a no-op.
+    """
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+        self.held = False
+        self._old: Any = None
+
+    def _handler(self, signum, frame) -> None:
+        if self.session.ending_trial:
+            self.held = True
+            return
+        raise KeyboardInterrupt
+
+    def raise_if_held(self) -> None:
+        if self.held and not self.session.ending_trial:
+            self.held = False
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> _HeldInterrupt:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+        if exc[0] is None and not self.session.finished:
+            self.raise_if_held()  # the loop ended another way with the trial (not done): it counts
+
+
 def run(
     cfg: RunConfig,
     *,
@@ -338,15 +381,15 @@ def run(
     try:
         m = plant.reset(np.asarray(session.q0))
         session.start()
+        held = _HeldInterrupt(session)
 
-        show = None
-        if progress is not None:
+        def show(steps: int) -> None:
+            held.raise_if_held()
+            if progress is not None and session.phase == "running":
+                progress.update(f"iteration {session.k}", session.progress)
 
-            def show(steps: int) -> None:
-                if session.phase == "running":
-                    progress.update(f"iteration {session.k}", session.progress)
-
-        _, result.steps = drive(session, plant, m, every=200, on_every=show, compiled=compiled)
+        with held:
+            _, result.steps = drive(session, plant, m, every=200, on_every=show, compiled=compiled)
         result.sim_time = result.steps * plant_cfg.dt
     except KeyboardInterrupt:
         result.interrupted = True
