@@ -78,10 +78,11 @@ class RawHub:
         motor_pos=None,
         motor_vel=None,
         joint_vel=None,
+        commands_received: int = 0,
     ) -> bytes:
         seq = self._seqno()
         fb = wire.Feedback(
-            self.session, seq, command_seq, status, seq * 1_000_000, 0, 0,  # hub time: 1 ms a sample
+            self.session, seq, command_seq, status, seq * 1_000_000, commands_received, 0,  # 1 ms a sample
             np.array(arm.MIN_TENSION) if tension is None else np.asarray(tension, float),
             np.zeros(15) if motor_pos is None else motor_pos,
             np.zeros(15) if motor_vel is None else motor_vel,
@@ -662,12 +663,25 @@ def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
 @pytest.mark.parametrize(
     ("field", "value", "why"),
     [
-        ("motor_pos", -1e4, "muscle length of"),
+        (
+            "motor_pos",
+            -1e4,
+            f"muscle length of {arm.MUSCLE_NAMES[2]} is 100.213 m (motor encoder), outside (0, 5] m",
+        ),
+        (
+            "motor_pos",
+            1e4,
+            f"muscle length of {arm.MUSCLE_NAMES[2]} is -99.7872 m (motor encoder), outside (0, 5] m",
+        ),
         ("motor_vel", 1e6, "muscle velocity of"),
         ("joint_vel", 1e4, "joint velocity of"),
     ],
 )
 def test_absurd_encoder_values_fault_before_the_local_term_uses_them(raw, field, value, why):
+    """Encoder values no arm can give (a muscle length past MAX_LENGTH or not positive: the
+    motor angle far out either way; a muscle or joint speed past its bound) are a sensor
+    fault: FAULT, with the value, before the local term acts on them. The negative length
+    had no case: a guard that checked only the upper bound passed."""
     hub, core, now = raw
     hub.feedback()
     now = step_until(core, lambda: core.latest is not None, now)
@@ -679,6 +693,75 @@ def test_absurd_encoder_values_fault_before_the_local_term_uses_them(raw, field,
     now = step_until(core, lambda: core.state is not State.ENABLED, now)
     assert core.state is State.FAULT and why in core.safety.fault_reason, core.safety.fault_reason
     assert not core.reset(now)[0]  # the latest feedback still says so
+
+
+def _success_rate_core(hub: RawHub, floor: float, window: int = 10) -> DriverCore:
+    """An opened core for ``hub`` with ``min_success_rate=floor`` over ``window`` feedbacks."""
+    core = DriverCore(
+        DriverConfig(
+            hub_port=hub.port,
+            late_after_s=0.005,
+            success_window=window,
+            safety=SafetyConfig(min_success_rate=floor),
+        )
+    )
+    core.open()
+    return core
+
+
+def test_a_hub_that_reports_too_few_commands_received_faults_once_the_window_is_full():
+    """Feedback flows, but the hub's count of the commands it received stands still (they are
+    lost on the way): with min_success_rate set, the driver faults with the rate, once its
+    window (success_window feedbacks) is full and not on the first few feedbacks (a guard that
+    never fired passed every test)."""
+    hub = RawHub()
+    window = 10
+    core = _success_rate_core(hub, 0.5, window)
+    try:
+        now = _connect(hub, core, 100.0)
+        hub.receive()
+        for i in range(window):
+            assert core.state is State.CONNECTED, (i, core.safety.fault_reason)
+            hub.feedback(commands_received=7)  # the same count in every feedback
+            now = _took(core, now, 0.001)  # one command sent a cycle
+            hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got))
+        assert core.state is State.FAULT, core.stats()
+        assert core.safety.fault_reason == "command success rate 0.000 below 0.5"
+        # a reset starts the window afresh: the old samples do not fault again at once
+        assert core.reset(now) == (True, "fault reset")
+        for i in range(window):
+            assert core.state is State.CONNECTED, (i, core.safety.fault_reason)
+            hub.feedback(commands_received=7)
+            now = _took(core, now, 0.001)
+            hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got))
+        assert core.state is State.FAULT and "command success rate 0.000" in core.safety.fault_reason
+    finally:
+        core.close()
+        hub.close()
+
+
+def test_a_hub_that_reports_every_command_received_is_no_success_rate_fault():
+    """The same guard against a hub whose count follows the commands it got: no fault over
+    several windows at a floor of 0.99 (the rate is the count's growth over the commands sent
+    across the window: 1.0 here). Guards against a guard that faults a healthy hub (the
+    window's ends mixed up, the comparison turned round), which would stop every run that
+    sets min_success_rate."""
+    hub = RawHub()
+    window = 10
+    core = _success_rate_core(hub, 0.99, window)
+    try:
+        now = _connect(hub, core, 100.0)
+        received = len(commands(hub.receive()))
+        for _ in range(3 * window):
+            hub.feedback(commands_received=received)
+            now = _took(core, now, 0.001)
+            got = hub.receive(until=lambda got: any(isinstance(p, wire.Command) for p in got))
+            received += len(commands(got))
+        assert core.state is State.CONNECTED, core.safety.fault_reason
+        assert core.success_rate() == 1.0
+    finally:
+        core.close()
+        hub.close()
 
 
 def test_a_hub_at_another_rate_is_refused_with_the_rates():

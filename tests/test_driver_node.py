@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import select
+import socket
+import threading
 import time
 
 import numpy as np
 import pytest
 from conftest import enable_when_ready, spin_until
-from ltdm_msgs_py.errors import ParameterError
+from ltdm_msgs_py.errors import ParameterError, WireError
 from ltdm_sim.hub_emulator import HubConfig, HubEmulator
 
 from ltdm_msgs_py import arm, convert, topics, wire
@@ -178,6 +181,154 @@ def test_driver_node_end_to_end(ros_context, hub):
         ex.shutdown()
         driver.destroy_node()
         peer.destroy_node()
+
+
+class ScriptedHub:
+    """A hub on 127.0.0.1 whose measurements are known: it answers HELLO with a HELLO_ACK (a
+    1 kHz hub), then sends a FEEDBACK every ms (its own thread's cadence), sample ``k`` from row
+    ``k % rows`` of a table of random, distinct, plausible values. Every field of every row
+    differs from the others' and from the other fields' (a swapped or zeroed field matches no
+    row). Motor angles are the table's muscle lengths on the arm table's spool
+    (``length = MUSCLE_LENGTH_AT_ZERO - SPOOL_RADIUS * motor_pos``), worked out here, not
+    by the wire module."""
+
+    SESSION = 0x5C417ED
+
+    def __init__(self, rows: int = 400, seed: int = 11) -> None:
+        rng = np.random.default_rng(seed)
+        lo, hi = np.asarray(arm.JOINT_LOWER), np.asarray(arm.JOINT_UPPER)
+        self.q = np.asarray(arm.JOINT_MID) + rng.uniform(-0.25, 0.25, (rows, arm.N_JOINTS)) * (hi - lo)
+        self.qd = rng.uniform(-1.0, 1.0, (rows, arm.N_JOINTS))
+        at_zero = np.asarray(arm.MUSCLE_LENGTH_AT_ZERO)
+        self.length = at_zero + rng.uniform(-0.03, 0.03, (rows, arm.N_MUSCLES))
+        self.length_rate = rng.uniform(-0.5, 0.5, (rows, arm.N_MUSCLES))
+        self.tension = rng.uniform(
+            np.asarray(arm.MIN_TENSION), np.asarray(arm.MAX_TENSION), (rows, arm.N_MUSCLES)
+        )
+        self.motor_pos = (at_zero - self.length) / arm.SPOOL_RADIUS
+        self.motor_vel = -self.length_rate / arm.SPOOL_RADIUS
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.n_sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> ScriptedHub:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+        self.sock.close()
+
+    def _run(self) -> None:
+        period = 1e-3
+        t0 = time.monotonic_ns()
+        peer, seq, echo, n_commands = None, 0, 0xFFFFFFFF, 0
+        due = time.monotonic()
+        while not self._stop.is_set():
+            if select.select([self.sock], [], [], max(0.0, due - time.monotonic()))[0]:
+                data, addr = self.sock.recvfrom(4096)
+                try:
+                    pkt = wire.decode(data)
+                except WireError:
+                    continue
+                if isinstance(pkt, wire.Hello):
+                    peer = addr
+                    ack = wire.HelloAck(
+                        self.SESSION, seq, time.monotonic_ns() - t0, 1, pkt.session, "scripted hub"
+                    )
+                    seq += 1
+                    self.sock.sendto(ack.encode(), addr)
+                elif isinstance(pkt, wire.Command):
+                    echo, n_commands = pkt.seq, n_commands + 1
+                continue
+            due = max(due + period, time.monotonic() - 5 * period)  # no long burst after a stall
+            if peer is None:
+                continue
+            i = self.n_sent % len(self.q)
+            fb = wire.Feedback(
+                self.SESSION, seq, echo, 0, time.monotonic_ns() - t0, n_commands, 0,
+                self.tension[i], self.motor_pos[i], self.motor_vel[i], self.q[i], self.qd[i],
+                np.zeros(arm.N_MUSCLES, np.uint16),
+            )  # fmt: skip
+            seq += 1
+            self.sock.sendto(fb.encode(), peer)
+            self.n_sent += 1
+
+
+def _row(table: np.ndarray, values) -> tuple[int, float]:
+    """The row of ``table`` nearest ``values`` and the largest difference to it."""
+    err = np.abs(table - np.asarray(values)).max(axis=1)
+    k = int(np.argmin(err))
+    return k, float(err[k])
+
+
+def test_driver_node_publishes_the_hubs_measurements(ros_context, frozen_heap):
+    """JOINT_STATES carry each feedback's joint angles (position, rad) and velocities (velocity,
+    rad/s), MUSCLE_STATES its muscle lengths (position, m: the motor angles on the spool),
+    their rates (velocity, m/s) and its tensions (effort, N), each message one sample's. The
+    other tests looked at names and lengths only: q and qd swapped, tensions or muscle
+    velocities zeroed, all went out unnoticed to the controller."""
+    from ltdm_driver.driver_node import DriverNode
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    hub = ScriptedHub().start()
+    try:
+        driver = DriverNode(
+            context=ros_context,
+            parameter_overrides=[
+                Parameter("hub_port", value=hub.port),
+                Parameter("feedback_timeout_s", value=0.5),
+                Parameter("late_limit", value=1000),
+                Parameter("publish_every", value=1),
+            ],
+        )
+        peer = Node("ltdm_driver_values_peer", context=ros_context)
+        ex = SingleThreadedExecutor(context=ros_context)
+        ex.add_node(driver)
+        ex.add_node(peer)
+        try:
+            joints, muscles = [], []
+            sensor = qos_profile(topics.SENSOR)
+            peer.create_subscription(JointState, topics.JOINT_STATES.name, joints.append, sensor)
+            peer.create_subscription(JointState, topics.MUSCLE_STATES.name, muscles.append, sensor)
+            assert spin_until(ex, lambda: len(joints) >= 50 and len(muscles) >= 50, 30), (
+                len(joints),
+                len(muscles),
+                hub.n_sent,
+                driver.core.stats(),
+            )
+            for m in joints:
+                k, err = _row(hub.q, m.position)
+                assert err < 1e-9, (
+                    f"joint positions {list(m.position)} are no sample's angles (off by {err:g})"
+                )
+                np.testing.assert_allclose(m.velocity, hub.qd[k], rtol=0, atol=1e-9, err_msg="joint velocity")
+                assert len(m.effort) == 0
+            for m in muscles:
+                k, err = _row(hub.length, m.position)
+                assert err < 1e-9, (
+                    f"muscle positions {list(m.position)} are no sample's lengths (off by {err:g})"
+                )
+                np.testing.assert_allclose(
+                    m.velocity, hub.length_rate[k], rtol=0, atol=1e-9, err_msg="muscle velocity"
+                )
+                np.testing.assert_allclose(m.effort, hub.tension[k], rtol=0, atol=1e-9, err_msg="tension")
+            # many samples, not one repeated (rows are all different)
+            assert len({_row(hub.q, m.position)[0] for m in joints}) > 10
+        finally:
+            ex.shutdown()
+            driver.destroy_node()
+            peer.destroy_node()
+    finally:
+        hub.stop()
 
 
 def test_driver_node_rejects_invalid_parameters(ros_context):
