@@ -531,3 +531,67 @@ def test_a_deprecated_sim_alias_that_disagrees_with_its_new_name_is_refused_befo
     assert alone["command_timeout"] == 0.1
     same = up.node_parameters("sim", sets=["ltdm_sim:command_timeout=0.2", "ltdm_sim:command_timeout_s=0.2"])
     assert same[up.SIM_NODE]["command_timeout_s"] == 0.2
+
+
+# ----------------------------------------------------------------------------- a params review
+
+
+def test_print_params_refuses_what_the_nodes_would_refuse(capsys, tmp_path):
+    """--print-params printed a DDILC law the controller refuses (phi_c1 >= phi_c2), a posture
+    outside the joint ranges and a trajectory file with kind 'sine'; its output, fed to the
+    nodes as --params-file (docs/ros.md), then failed there."""
+    from ltdm_bringup import up
+
+    posture = "[1.9, 1.9, 1.9, 1.9, 1.9, 1.9, 1.9]"
+    for setting, why in (
+        ("ltdm_controller:ddilc.phi_c1=0.5", "must be below ddilc.phi_c2"),
+        (f"ltdm_sim:initial_posture={posture}", "outside the joint ranges at shoulder_flexion"),
+        ("ltdm_controller:trajectory.kind=file", "trajectory.file is empty"),
+    ):
+        assert up.main_up(["sim", "--set", setting, "--print-params"]) == 2, setting
+        assert why in capsys.readouterr().err, setting
+    # another controller's ddilc.* is checked when it is switched to, as the node does
+    assert up.main_up(["sim", "--set", "ltdm_controller:experiment.controller=pid",
+                       "--set", "ltdm_controller:ddilc.phi_c1=0.5", "--print-params"]) == 0  # fmt: skip
+    capsys.readouterr()
+
+
+def test_ltdm_up_passes_rclpys_own_parameters_and_refuses_the_arms_options_in_sim(capsys, tmp_path):
+    """A file with start_type_description_service (which every node takes) was refused by
+    `ltdm up`; `ltdm up sim --enable --via-topics` started without a word; a mistyped name got
+    no suggestion (ltdm run's --set gives one)."""
+    import yaml
+
+    from ltdm_bringup import up
+
+    f = tmp_path / "p.yaml"
+    f.write_text(
+        yaml.safe_dump({"ltdm_controller": {"ros__parameters": {"start_type_description_service": False}}})
+    )
+    params = up.node_parameters("sim", {}, [], up.config_path("sim"))
+    assert "start_type_description_service" not in params["ltdm_controller"]
+    assert up.main_up(["sim", "--params-file", str(f), "--print-params"]) == 0
+    out = yaml.safe_load(capsys.readouterr().out)
+    assert out["ltdm_controller"]["ros__parameters"]["start_type_description_service"] is False
+    for opt in ("--enable", "--via-topics"):
+        assert up.main_up(["sim", opt, "--print-params"]) == 2
+        assert f"ltdm: error: {opt}: for 'ltdm up arm'" in capsys.readouterr().err
+    assert up.main_up(["sim", "--set", "ltdm_controller:ddilc.bta=1", "--print-params"]) == 2
+    assert "unknown parameter 'ddilc.bta' (did you mean ddilc.beta?)" in capsys.readouterr().err
+
+
+def test_ltdm_run_names_a_sim_value_the_plant_refuses_as_its_config_does(capsys, tmp_path):
+    """A value each spec takes but the plant refuses was said without its sim. prefix
+    ("effects.tension_noise_std"), where the spec's own errors say "sim.effects..."; and
+    `ltdm params` did not say how many values an array takes."""
+    from ltdm_bringup import cli
+
+    assert (
+        cli.main(["run", "--set", "sim.effects.tension_noise_std=-0.5", "--out", str(tmp_path / "x.mcap")])
+        == 2
+    )
+    assert "bad parameter: sim.effects.tension_noise_std" in capsys.readouterr().err
+    assert cli.main(["params"]) == 0
+    assert (
+        "initial_posture (double_array [-2.0, 2.0], exactly 7 values (read-only))" in capsys.readouterr().out
+    )

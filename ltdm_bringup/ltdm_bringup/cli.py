@@ -249,6 +249,8 @@ def _param_line(prefix: str, p) -> str:
         rng = f" [{p.min}, {p.max}]"
     if p.choices:
         rng = f" {{{'|'.join(p.choices)}}}"
+    if p.length is not None:
+        rng += f", exactly {p.length} values"
     ro = " (read-only)" if p.read_only else ""
     return f"{prefix}{p.name} ({p.type}{rng}{ro}) = {p.default!r}: {p.description}"
 

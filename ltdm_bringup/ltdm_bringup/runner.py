@@ -340,8 +340,8 @@ def run(
 
     try:
         plant_cfg = plant_config_from_params(cfg.sim)
-    except ParameterError as exc:
-        raise BringupError(f"bad parameter: {exc}") from None
+    except ParameterError as exc:  # named as the config names it (sim.effects...), as _validate_sim does
+        raise BringupError(f"bad parameter: sim.{exc}") from None
     plant = ArmPlant(plant_cfg)
     model = control_model(dt=plant_cfg.dt)
     result = RunResult()

@@ -52,7 +52,7 @@ from typing import Any
 import yaml
 from ltdm_msgs_py.errors import LtdmError, ParameterError
 from ltdm_msgs_py.params import ParamSet, flatten
-from ltdm_msgs_py.ros import EXECUTORS
+from ltdm_msgs_py.ros import EXECUTORS, RCLPY_PARAMS
 
 from . import BringupError
 
@@ -327,7 +327,7 @@ def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet])
                 raise BringupError(f"--set {item!r}: no node {node!r} in '{mode}' ({', '.join(out)})")
             targets = [node]
         else:
-            targets = [n for n in out if name in sets_of[n].by_name or name == "use_sim_time"]
+            targets = [n for n in out if name in sets_of[n].by_name or name in RCLPY_PARAMS]
             if not targets:
                 raise BringupError(f"--set {item!r}: no node of '{mode}' has a parameter {name!r}")
         for n in targets:
@@ -352,9 +352,14 @@ def check_together(node: str, values: Mapping[str, Any]) -> None:
 
         plant_config_from_params(dict(values))
     elif node == CONTROLLER_NODE:
+        from ltdm_control.build import check_trajectory_source
         from ltdm_control.controller_node import _check_node_values
+        from ltdm_control.ddilc import ddilc_values
 
         _check_node_values(dict(values))
+        check_trajectory_source(values)
+        if values["experiment.controller"] == "ddilc":  # (another's ddilc.* is checked on a switch)
+            ddilc_values({k[len("ddilc.") :]: v for k, v in values.items() if k.startswith("ddilc.")})
 
 
 #: Node parameters only the composition sets (:class:`Composition`'s ``direct``), never a
@@ -393,6 +398,9 @@ def node_parameters(
                 "controller would wait for states that never come"
             )
         sim_time = merged.pop("use_sim_time", None)
+        # rclpy's own parameters pass as the nodes take them (a params review: a file with
+        # start_type_description_service, which every node accepts, was refused here)
+        own = {k: merged.pop(k) for k in RCLPY_PARAMS if k in merged}
         try:
             values = spec.validate(merged, partial=True)
         except ParameterError as exc:
@@ -409,6 +417,8 @@ def node_parameters(
             if not isinstance(sim_time, bool):
                 sim_time = _bool(f"{node}.use_sim_time", str(sim_time))
             values["use_sim_time"] = sim_time
+        for k, v in own.items():
+            values[k] = v if isinstance(v, bool) else _bool(f"{node}.{k}", str(v))
         out[node] = values
     return out
 
@@ -704,6 +714,15 @@ def main_up(argv: Sequence[str] | None = None) -> int:
         opts, launch = parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+    if opts.mode == "sim":  # the arm's options, refused as hub_address:= is
+        given = [o for o, on in (("--enable", opts.enable), ("--via-topics", opts.via_topics)) if on]
+        if given:
+            print(
+                f"ltdm: error: {' and '.join(given)}: for 'ltdm up arm' (the driver); the sim starts enabled "
+                "(its start_enabled parameter), and its controller always takes its topics",
+                file=sys.stderr,
+            )
+            return 2
     try:
         params = node_parameters(opts.mode, launch, opts.set, opts.params_file)
     except LtdmError as exc:

@@ -99,6 +99,19 @@ def build_compensator(values: dict[str, Any], dt: float = arm.CONTROL_PERIOD) ->
     return Compensator.from_params(validate(values), dt)
 
 
+def check_trajectory_source(v: dict[str, Any]) -> None:
+    """``trajectory.kind`` and ``trajectory.file`` agree (ControlError otherwise): a file only
+    with kind 'file', and kind 'file' only with a file (whether it reads is for the build)."""
+    if v["trajectory.kind"] == "file":
+        if not v["trajectory.file"]:
+            raise ControlError("trajectory.kind is 'file' but trajectory.file is empty")
+    elif v["trajectory.file"]:
+        raise ControlError(
+            f"trajectory.file is {v['trajectory.file']!r} but trajectory.kind is 'sine': "
+            "set trajectory.kind=file to follow it (or clear trajectory.file)"
+        )
+
+
 def build_trajectory(values: dict[str, Any], model: Any) -> Any:
     """The desired path of a trial, converted to joint angles and muscle lengths.
 
@@ -110,16 +123,10 @@ def build_trajectory(values: dict[str, Any], model: Any) -> Any:
 
     v = validate(values)
     duration = v["trajectory.duration"]
+    check_trajectory_source(v)
     if v["trajectory.kind"] == "file":
-        if not v["trajectory.file"]:
-            raise ControlError("trajectory.kind is 'file' but trajectory.file is empty")
         path = tr.load_path(v["trajectory.file"])
     else:
-        if v["trajectory.file"]:
-            raise ControlError(
-                f"trajectory.file is {v['trajectory.file']!r} but trajectory.kind is 'sine': "
-                "set trajectory.kind=file to follow it (or clear trajectory.file)"
-            )
         path = tr.default_sine(
             wavelength=v["trajectory.period"],
             amplitude=v["trajectory.amplitude"],

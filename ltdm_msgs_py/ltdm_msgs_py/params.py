@@ -11,6 +11,7 @@ own words).
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -141,7 +142,9 @@ class ParamSet:
         try:
             return self.by_name[name]
         except KeyError:
-            raise ParameterError(f"unknown parameter {name!r}") from None
+            near = difflib.get_close_matches(str(name), list(self.by_name), n=1)
+            hint = f" (did you mean {near[0]}?)" if near else ""
+            raise ParameterError(f"unknown parameter {name!r}{hint}") from None
 
     def defaults(self) -> dict[str, Any]:
         """Every parameter's default, by name (lists as copies: changing one leaves the spec)."""

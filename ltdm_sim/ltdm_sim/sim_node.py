@@ -343,7 +343,13 @@ def effects_from_params(values: dict[str, Any]) -> EffectsConfig:
 
 
 def plant_config_from_params(values: dict[str, Any]) -> PlantConfig:
-    """PlantConfig from validated sim parameters (raises ParameterError with the reason)."""
+    """PlantConfig from validated sim parameters (raises ParameterError with the reason,
+    also for an ``initial_posture`` outside the joint ranges, which the plant's reset refuses)."""
+    q0 = np.asarray(values["initial_posture"], dtype=float)
+    out = (q0 < arm.JOINT_LOWER - 1e-9) | (q0 > arm.JOINT_UPPER + 1e-9)
+    if out.any():
+        names = ", ".join(arm.JOINT_NAMES[i] for i in np.flatnonzero(out))
+        raise ParameterError(f"initial_posture: q0 outside the joint ranges at {names}: {q0}")
     try:
         return PlantConfig(
             dt=float(values["period"]),
