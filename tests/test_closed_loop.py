@@ -56,10 +56,10 @@ def test_on_the_papers_sine_path_ddilc_learns_past_pid_and_cmc():
     model = control_model()
     traj = build_trajectory({"trajectory.duration": 3.0}, model)
 
-    def run(controller, iterations):
+    def run(controller, iterations, extra=None):
         s = build_session(
             {"experiment.controller": controller, "experiment.iterations": iterations,
-             "experiment.return_mode": "reset"},
+             "experiment.return_mode": "reset", **(extra or {})},
             model=model,
             trajectory=traj,
         )  # fmt: skip
@@ -69,6 +69,14 @@ def test_on_the_papers_sine_path_ddilc_learns_past_pid_and_cmc():
         return [r["mean_mm"] for r in s.summaries]
 
     ddilc = run("ddilc", 5)
+    # The learning rule itself (eq. 25), without the feedback's absorption: it learns alone
+    # (a tests review: zeroing its term passed, the absorption doing all the learning), and
+    # with beta = 0 the trials repeat exactly, so the fall is the rule's.
+    alone = run("ddilc", 4, {"ddilc.absorb_feedback": False})
+    none = run("ddilc", 3, {"ddilc.absorb_feedback": False, "ddilc.beta": 0.0, "ddilc.q_cutoff": 0.0})
+    print(f"paper path, 3 s: eq. 25 alone {[round(e, 2) for e in alone]} mm, beta = 0 {none} mm")
+    assert all(b < a for a, b in zip(alone, alone[1:], strict=False)) and alone[-1] < 0.7 * alone[0], alone
+    assert none == pytest.approx([alone[0]] * 3, rel=1e-9), none
     pid, cmc = run("pid", 1)[0], run("cmc", 1)[0]
     print(f"paper path, 3 s: DDILC {[round(e, 2) for e in ddilc]} mm, PID {pid:.2f} mm, CMC {cmc:.2f} mm")
     assert all(b < a for a, b in zip(ddilc, ddilc[1:], strict=False)), ddilc
