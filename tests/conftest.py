@@ -15,8 +15,44 @@ import sys
 _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _root]
 
+
+def _claim_domain() -> int:
+    """A DDS domain in 10-99 that no other test run on this machine holds: each run takes an
+    exclusive lock on a file per domain (held until the process ends; the kernel drops it on any
+    exit) and tries the next domain when one is taken. A random pick alone let two concurrent runs
+    share a domain about one time in 90 (a tests review: one run then sent ``start`` to the other's
+    experiment). 42, the default of ``ltdm up`` and ``ltdm command``, is left out: a user's running
+    nodes are no test's. Benchmarks pick outside 10-99 (bench/bench_ros.py)."""
+    ids = [i for i in range(10, 100) if i != 42]
+    start = random.Random(os.getpid()).randrange(len(ids))
+    for k in range(len(ids)):
+        i = ids[(start + k) % len(ids)]
+        if _lock_domain(i):
+            return i
+    return ids[start]  # every one taken (88 runs at once): share, as before
+
+
+def _lock_domain(i: int) -> bool:
+    """Hold domain ``i``'s lock for this process's life; False if another run holds it."""
+    import fcntl
+    import tempfile
+
+    f = open(os.path.join(tempfile.gettempdir(), f"ltdm-test-domain-{i}.lock"), "a")  # noqa: SIM115
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        return False
+    _DOMAIN_LOCKS.append(f)  # kept open: the lock lasts as long as this run
+    return True
+
+
+_DOMAIN_LOCKS: list = []
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(10, 99)))
+if not os.environ.get("ROS_DOMAIN_ID", "").strip():
+    os.environ["ROS_DOMAIN_ID"] = str(_claim_domain())
+elif os.environ["ROS_DOMAIN_ID"].strip().isdigit():  # the user's: kept from the runs that claim
+    _lock_domain(int(os.environ["ROS_DOMAIN_ID"]))
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 # Ctrl-C as from a terminal: a test run started in the background (`cmd &` without job control,

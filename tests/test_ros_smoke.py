@@ -73,3 +73,26 @@ def test_ltdm_up_takes_its_executor_from_LTDM_EXECUTOR_as_the_node_mains_do(monk
     with pytest.raises(SystemExit) as exit_:
         parse_args(["sim"])
     assert exit_.value.code == 2
+
+
+def test_a_second_test_run_claims_another_dds_domain_than_this_one():
+    """Each run locks the domain it takes (tests/conftest.py): a random pick alone let two
+    concurrent runs share one about one time in 90, and one run's tests commanded the other's
+    nodes. A second run started now (this run holds its lock) must take another, never 42."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    env = {k: v for k, v in os.environ.items() if k != "ROS_DOMAIN_ID"}
+    code = "import os, sys; sys.path.insert(0, '.'); import conftest; print(os.environ['ROS_DOMAIN_ID'])"
+    got = {
+        subprocess.run(
+            [sys.executable, "-P", "-c", code], cwd=here, env=env, capture_output=True, text=True, check=True,
+            timeout=60,
+        ).stdout.strip()
+        for _ in range(3)
+    }  # fmt: skip
+    mine = os.environ["ROS_DOMAIN_ID"]
+    assert mine not in got and "42" not in got and all(10 <= int(d) <= 99 for d in got), (mine, got)
