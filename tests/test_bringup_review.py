@@ -595,3 +595,22 @@ def test_ltdm_run_names_a_sim_value_the_plant_refuses_as_its_config_does(capsys,
     assert (
         "initial_posture (double_array [-2.0, 2.0], exactly 7 values (read-only))" in capsys.readouterr().out
     )
+
+
+def test_a_params_file_reads_as_rcl_reads_it_for_the_nodes(capsys, tmp_path):
+    """rcl takes a plain y/n as a bool and refuses a list mixing integers and floats; PyYAML took
+    'y' as text and the mixed list as numbers, so `ltdm up` accepted what the node given the same
+    file refused (one with a traceback from rclpy.init; a params review)."""
+    from ltdm_bringup import BringupError, up
+
+    f = tmp_path / "p.yaml"
+    f.write_text("ltdm_controller:\n  ros__parameters:\n    record:\n      name: y\n")
+    with pytest.raises(BringupError, match="record.name: expected a string, got True"):
+        up.node_parameters("sim", {}, [], f)
+    f.write_text(
+        "ltdm_sim:\n  ros__parameters:\n    initial_posture: [0, 0.55, 0.55, 0.785, 0.785, 0.0, 0.0]\n"
+    )
+    with pytest.raises(BringupError, match="initial_posture: .* mixes integers and floats"):
+        up.node_parameters("sim", {}, [], f)
+    f.write_text("ltdm_controller:\n  ros__parameters:\n    record:\n      name: 'y'\n")  # quoted: text
+    assert up.node_parameters("sim", {}, [], f)["ltdm_controller"]["record.name"] == "y"

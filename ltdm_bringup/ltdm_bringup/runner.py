@@ -87,20 +87,26 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
 
 @functools.cache
 def yaml_loader() -> type:
-    """PyYAML's SafeLoader without timestamps: ``2024-01-01`` stays that text, at any depth.
-
-    A date-like log name is a string to rcl's parameter parser, and to ``--set`` here.
+    """PyYAML's SafeLoader read as rcl's parameter parser reads YAML: without timestamps
+    (``2024-01-01`` stays that text, at any depth: a date-like log name is a string to rcl,
+    and to ``--set`` here), and with a plain ``y``/``Y``/``n``/``N`` a bool, as rcl takes it
+    (PyYAML took the text: ``record.name: y`` was a name to ``ltdm up`` and a bool, refused,
+    to the node given the same file; a params review).
     """
+    import re
+
     import yaml
 
-    class NoDatesLoader(yaml.SafeLoader):
+    class RclLikeLoader(yaml.SafeLoader):
         pass
 
-    NoDatesLoader.yaml_implicit_resolvers = {
+    RclLikeLoader.yaml_implicit_resolvers = {
         first: [(tag, rx) for tag, rx in resolvers if tag != "tag:yaml.org,2002:timestamp"]
         for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
     }
-    return NoDatesLoader
+    RclLikeLoader.add_implicit_resolver("tag:ltdm,yn", re.compile(r"^(?:y|Y|n|N)$"), list("yYnN"))
+    RclLikeLoader.add_constructor("tag:ltdm,yn", lambda loader, node: loader.construct_scalar(node) in "yY")
+    return RclLikeLoader
 
 
 def parse_scalar(text: str) -> Any:

@@ -178,6 +178,11 @@ def _section_matches(pattern: Sequence[str], name: Sequence[str]) -> bool:
     return bool(name) and head in ("*", name[0]) and _section_matches(rest, name[1:])
 
 
+def _mixes_ints_and_floats(items: list) -> bool:
+    kinds = {type(v) for v in items if not isinstance(v, bool)}
+    return int in kinds and float in kinds
+
+
 def load_params_file(path: str | os.PathLike, nodes: Sequence[str]) -> dict[str, dict[str, Any]]:
     """A ROS params file (``<node>: {ros__parameters: {...}}``) -> node -> {dotted name: value}
     for each of ``nodes`` (in the root namespace, as ``ltdm up`` starts them).
@@ -217,6 +222,13 @@ def load_params_file(path: str | os.PathLike, nodes: Sequence[str]) -> dict[str,
             )
             raise BringupError(f"parameter file {path}: section {section!r} is {where}")
         values = flatten(body.get("ros__parameters") or {})
+        for name, value in values.items():
+            if isinstance(value, list) and _mixes_ints_and_floats(value):
+                raise BringupError(
+                    f"parameter file {path}: {section}: {name}: {value} mixes integers and floats, which "
+                    "rcl refuses for the node ('Sequence should be of same type'): write every number "
+                    "with a decimal point (0.0)"
+                )
         for n in targets:
             out[n].update(values)
     return out
