@@ -578,7 +578,11 @@ def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_rig
     """`ros2 bag record` logs receive times: on the wall clock (without --use-sim-time), while the
     lock-step sim stamps its messages with sim time running 4x faster; with --use-sim-time, later
     than the stamp by the delivery latency. The experiment states and the headerless command
-    land on the stamp axis at the sample they were sent for."""
+    land on the stamp axis at the sample they were sent for. As the controller node sends them:
+    its summary and next state only after the learning update, ``hold`` periods after the trial's
+    last sample (the arm held meanwhile, the desired point still sent); the trial is its summary's
+    ``samples`` from its start. (Without the summary, the state ends the trial: see
+    test_bag_trial_ends.py.)"""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     types = plain_types()
@@ -589,11 +593,17 @@ def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_rig
         return int(wall0 + stamp * rate + 300_000 + extra_us * 1000)  # + 0.3 ms latency
 
     path = tmp_path / "bag"
-    n, expected = 200, {}
+    n, hold, expected = 200, 17, {}
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         c = {
             tp.name: w.add_connection(tp.name, tp.type, typestore=types.store)
-            for tp in (topics.EE_MEASURED, topics.EE_DESIRED, topics.TENSION_COMMAND, topics.EXPERIMENT_STATE)
+            for tp in (
+                topics.EE_MEASURED,
+                topics.EE_DESIRED,
+                topics.TENSION_COMMAND,
+                topics.EXPERIMENT_STATE,
+                topics.ITERATION,
+            )
         }
 
         def put(topic, stamp, extra_us, msg):
@@ -601,18 +611,21 @@ def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_rig
 
         t = 0
         for k in range(2):
-            for i in range(2 * n):  # the return phase, then the trial
+            for i in range(2 * n + hold):  # the return phase, the trial, the learning update's hold
                 t += 1_000_000
                 put(topics.EE_MEASURED, t, 0, convert.point_stamped_msg(t, np.full(3, t * 1e-12), ns=True))
-                put(topics.EE_DESIRED, t, 1, convert.point_stamped_msg(t, np.zeros(3), ns=True))
                 # the controller's state, while it answers the sample t, before the command
                 if i == n:
                     put(topics.EXPERIMENT_STATE, t, 20, convert.string_msg(f"running {k}"))
-                if i == 2 * n - 1:
+                if i == 2 * n + hold - 1:  # the update done: the summary, then the next state
+                    row = np.array([k, 1.0, 1.0, 1.0, 0.1, n], dtype=float)
+                    put(topics.ITERATION, t, 10, convert.float_array_msg(row, "iteration", 6, types=types))
                     put(topics.EXPERIMENT_STATE, t, 20, convert.string_msg(f"returning {k + 1}"))
                 cmd = np.full(15, 3.0 + (t // 1_000_000) % 100)
                 put(topics.TENSION_COMMAND, t, 40, convert.tension_command_msg(cmd))
-                if i >= n:
+                if i >= n:  # the desired point: from the trial's first answer to the state's
+                    put(topics.EE_DESIRED, t, 41, convert.point_stamped_msg(t, np.zeros(3), ns=True))
+                if n <= i < 2 * n:
                     expected.setdefault(k, []).append((t, cmd))
     log = read_log(path)
     assert log.iterations == [(0, True), (1, True)]
@@ -621,6 +634,7 @@ def test_bag_log_times_on_another_clock_than_the_stamps_still_cut_the_trials_rig
         assert len(tr) == n, (tr.k, len(tr))
         np.testing.assert_allclose(tr.t, [t * 1e-9 for t, _ in rows], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(tr.command, np.array([cmd for _, cmd in rows]))
+        assert tr.end_ns == rows[-1][0] and tr.summary["samples"] == n
 
 
 def test_a_log_cut_before_its_first_chunk_says_so(tmp_path, log_file):

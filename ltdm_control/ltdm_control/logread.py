@@ -25,7 +25,12 @@ not score the start against the previous trial's end point). The measured states
 muscles) are held across a trial's start like anywhere else: the arm's state goes on.
 Trials are split at the ``running k`` experiment-state messages (ended by the next state
 message, or the log end: then ``complete=False``); with no state messages the whole log is
-one trial k=0.
+one trial k=0. In a bag of the controller node's topics (no Recorder "done k"), that next state
+("returning k+1", "done k+1") comes only after the learning update, which the node spreads over
+the control periods after the trial while it holds the arm: a trial whose /ltdm/iteration
+summary is in the bag ends at its summary's ``samples``-th measurement instead (the trial the
+node's own log has), and is complete whatever state followed (a pause during the update is
+"paused k+1"). Without a summary (a trial cut short, a bag without the topic) the state ends it.
 
 Damaged files (a flipped or overwritten byte, not only a cut tail): a finished MCAP file is
 read by its summary (the schemas and channels from its copies; every chunk and metadata record
@@ -122,7 +127,7 @@ class Trial:
             length_desired, command, activation and ee_desired are NaN from the trial's
             start until the trial's own first message of each (``PER_TRIAL``: never held
             from before the trial); the measured states are held from before it.
-        summary: the recorded /ltdm/iteration summary {field: value}, or None.
+        summary: the recorded /ltdm/iteration summary {field: value} of this run of k, or None.
         stamp_ns: the samples' stamps (ns), (N,) int64: ``t`` exactly (``t`` near 1.8e9 s on
             a wall-clock run resolves only ~240 ns; join with other recordings on these).
         reason: why the trial was cut short, as recorded ("driver state 'fault'",
@@ -133,7 +138,9 @@ class Trial:
         start_ns: the stamp (ns) of the trial's start (its "running k" state), or None (a log
             without experiment states).
         end_ns: the stamp (ns) of the state that ended it ("done k", "abandoned k", ...), or
-            None when the log ends in the trial (or has no experiment states).
+            None when the log ends in the trial (or has no experiment states). Of a bag's trial
+            ended by its summary: the stamp of its last measurement (the controller's state came
+            later, after its learning update), where the node's own log has its "done k".
     """
 
     k: int
@@ -1598,6 +1605,9 @@ class _Assembler:
         self.ee = _Series(1)
         self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
         self.summaries: dict[int, dict[str, float]] = {}
+        # (stamp ns, k, summary) of every summary read, in time order: a trial's own summary is
+        # the one of its k between its start and the state after its end (a k repeats)
+        self.timed_summaries: list[tuple[int, int, dict[str, float]]] = []
         self.events: list[tuple[int, str]] = []
         self.n_spans_done = 0  # spans (trials) already handed out or skipped
         self.iterations: list[tuple[int, bool]] = []
@@ -1669,9 +1679,12 @@ class _Assembler:
                 self.series[topic.name][0].add(ts, vals)
         ch = batch.get(topics.ITERATION.name)
         if ch:
-            _, (parts,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
-            for row in np.concatenate(parts):
-                self.summaries[int(row[0])] = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
+            ts, (parts,) = self._decode(ch, topics.ITERATION, 1, len(SUMMARY_FIELDS))
+            for ti, row in zip(self._to_stamps(ts), np.concatenate(parts), strict=True):
+                summary = dict(zip(SUMMARY_FIELDS, map(float, row), strict=True))
+                self.summaries[int(row[0])] = summary
+                self.timed_summaries.append((int(ti), int(row[0]), summary))
+            self.timed_summaries.sort(key=lambda e: e[0])
         ch = batch.get(topics.EXPERIMENT_STATE.name)
         if ch:
             new = []
@@ -1706,17 +1719,16 @@ class _Assembler:
             return latest
         return int(self._to_stamps(np.array([latest], np.int64))[0])
 
-    def _spans(self, final: bool) -> list[tuple[int, int, int, bool, int | None, int | None]]:
+    def _spans(self, final: bool) -> list[_Span]:
         # A trial ends at the next experiment state; it is complete only if that state says it
-        # ran to its end (see _ends_trial), not if it was paused, stopped or abandoned.
-        """(k, t0, t1, complete, start state ns, end state ns) of every trial whose end is
-        known (all if ``final``): its samples are those stamped in [t0, t1) ns; the stamps of
-        the states that start ("running k") and end it, None where there is none (a log without
-        states; the log ends in the trial)."""
+        # ran to its end (see _ends_trial), not if it was paused, stopped or abandoned. Where
+        # that state is the controller's (a bag), the trial's summary may end it earlier: see
+        # _cut.
+        """The :class:`_Span` of every trial whose end state is known (all if ``final``)."""
         starts = [(i, t, s) for i, (t, s) in enumerate(self.events) if s.startswith("running ")]
         t_end = self.last_ee + 1 if self.last_ee is not None else 0
         if not starts:
-            return [(0, self.first_ee or 0, t_end, True, None, None)] if final else []
+            return [_Span(0, self.first_ee or 0, t_end, True, None, None)] if final else []
         spans = []
         for i, t, s in starts:
             try:
@@ -1725,10 +1737,63 @@ class _Assembler:
                 raise ControlError(f"experiment state {s!r} is not 'running <k>'") from None
             if i + 1 < len(self.events):
                 t_next, s_next = self.events[i + 1]
-                spans.append((k, t, t_next + 1, _ends_trial(k, s_next), t, t_next))
+                after = self.events[i + 2][0] if i + 2 < len(self.events) else None
+                spans.append(_Span(k, t, t_next + 1, _ends_trial(k, s_next), t, t_next, s_next, after))
             elif final:
-                spans.append((k, t, t_end, False, t, None))
+                spans.append(_Span(k, t, t_end, False, t, None))
         return spans
+
+    def _summary_of(self, sp: _Span) -> dict[str, float] | None:
+        """The summary of trial ``sp`` (None if none was read): the first of its k stamped from
+        its start up to the experiment state after the one that ended it (the controller sends
+        it just before that end state; a recorder may receive the two in either order)."""
+        if sp.end_ns is None:
+            return None
+        hi = max(sp.after, sp.t1) if sp.after is not None else None
+        first = bisect.bisect_left(self.timed_summaries, sp.t0, key=lambda e: e[0])
+        for ts, k, summary in self.timed_summaries[first:]:
+            if hi is not None and ts >= hi:
+                break
+            if k == sp.k:
+                return summary
+        return None
+
+    def _cut(self, sp: _Span, summary: dict[str, float]) -> int | None:
+        """The stamp (ns) of the last measurement of trial ``sp`` by its ``summary``, where the
+        state that ended it came later than that (None: the end state's span stands).
+
+        The controller node (a bag of its topics) sends the summary and its next state
+        ("returning k+1", "done k+1") only after the learning update, which it spreads over
+        later control periods while it holds the arm (``spread_learning``): the hold's samples
+        come before that state. The trial is its ``samples`` measurements from its start: the
+        finite hand positions stamped from its "running k" on, and the desired hand positions
+        (stamped by the controller with the measurement it answered) where they are on the hand
+        positions' stamps, so that a hand message the bag lost still counts (a desired one it
+        lost, too); a hand position that is not finite is not counted (the summary leaves it
+        out). Desired points on other stamps (a separate hand sensor, ``ee_source: sensor``)
+        are counted alone. Fewer than ``samples`` measurements in the span (lost messages):
+        None.
+        """
+        n = summary.get("samples", float("nan"))
+        if not np.isfinite(n) or n < 1:
+            return None
+        n = int(round(n))
+        ee_t, (ee,) = self.ee.arrays()
+        lo, hi = np.searchsorted(ee_t, (sp.t0, sp.t1), side="left")
+        t = ee_t[lo:hi]
+        ok = np.isfinite(ee[lo:hi]).all(axis=1) if len(t) else np.zeros(0, bool)
+        hand, lost = t[ok], t[~ok]
+        d = self.series[topics.EE_DESIRED.name][0].stamps()
+        d = d[np.searchsorted(d, sp.t0, side="left") : np.searchsorted(d, sp.t1, side="left")]
+        if not len(d):
+            stamps = np.unique(hand)
+        elif len(hand) and np.isin(d, t).mean() >= 0.5:  # on the hand's stamps
+            stamps = np.setdiff1d(np.union1d(hand, d), lost)
+        else:
+            stamps = np.unique(d)
+        if len(stamps) < n:
+            return None
+        return int(stamps[n - 1])
 
     def ready(self, latest: int | None) -> Iterator[Trial]:
         """Trials whose data is all in: ended at least HOLD_MARGIN_NS before ``latest`` (None: log end)."""
@@ -1736,21 +1801,32 @@ class _Assembler:
         if lost:
             self._restore_states(lost)
         spans = self._spans(final=latest is None)
-        for k, t0, t1, complete, start_ns, end_ns in spans[self.n_spans_done :]:
-            if latest is not None and latest < t1 + HOLD_MARGIN_NS:
+        for sp in spans[self.n_spans_done :]:
+            k, t0, t1, complete, start_ns, end_ns = sp.k, sp.t0, sp.t1, sp.complete, sp.start_ns, sp.end_ns
+            if latest is not None and latest < t1 + HOLD_MARGIN_NS:  # (its summary is in then)
                 break
             self.n_spans_done += 1
             self._handed_t1 = t1 if self._handed_t1 is None else max(self._handed_t1, t1)
+            summary = self._summary_of(sp)
+            # Our Recorder's "done k" / "abandoned k" is the trial's end (at its last sample).
+            # After the controller's state (a bag), a summary says the trial ran to its end and
+            # was learned from, whatever the state: a pause during the update is "paused k+1".
+            word, _, num = (sp.end_state or "").partition(" ")
+            by_state = word in ("done", "abandoned") and num == str(k)
+            complete = complete or (summary is not None and not by_state)
             hit = [d for d, lo, hi in lost if lo < t1 and (hi is None or hi >= t0)]
             complete = complete and not hit
             self.iterations.append((k, complete))
             if self.only is None or k in self.only:
-                yield self._trial(k, t0, t1, complete, start_ns, end_ns, hit)
+                cut = self._cut(sp, summary) if summary is not None and not by_state else None
+                if cut is not None:  # its end, as the controller's own log has it
+                    t1, end_ns = cut + 1, cut
+                yield self._trial(k, t0, t1, complete, start_ns, end_ns, hit, summary)
             self._forget(t1)
         if latest is not None:
             pending = spans[self.n_spans_done :]
             # data before the next trial's start is never needed again
-            nxt = [sp[1] for sp in pending]
+            nxt = [sp.t0 for sp in pending]
             if not nxt and self.events and self.events[-1][1].startswith("running "):
                 nxt = [self.events[-1][0]]
             if nxt:
@@ -1824,6 +1900,7 @@ class _Assembler:
         start_ns: int | None = None,
         end_ns: int | None = None,
         damage: Sequence[Damage] = (),
+        summary: dict[str, float] | None = None,
     ) -> Trial:
         ee_t, (ee,) = self.ee.arrays()
         if not len(ee_t):
@@ -1856,7 +1933,10 @@ class _Assembler:
                     col[idx < first] = np.nan
                 out[nm] = col
         # the summary of k belongs to the run of k that completed (a cut-short run has none)
-        summary = self.summaries.get(k) if complete else None
+        if complete and summary is None:
+            summary = self.summaries.get(k)
+        elif not complete:
+            summary = None
         reason = "" if complete else self._reason(k, start_ns)
         if damage:  # the log lost some of this trial's data
             more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
@@ -1872,6 +1952,26 @@ class _Assembler:
             end_ns=end_ns,
             **out,
         )
+
+
+@dataclass
+class _Span:
+    """A trial's place in the log: its samples are those stamped in [t0, t1) ns.
+
+    ``start_ns`` / ``end_ns``: the stamps of the states that start ("running k") and end it,
+    None where there is none (a log without states; the log ends in the trial); ``end_state``
+    the text of the one that ended it, ``after`` the stamp of the state after that one (None:
+    none yet).
+    """
+
+    k: int
+    t0: int
+    t1: int
+    complete: bool
+    start_ns: int | None
+    end_ns: int | None
+    end_state: str | None = None
+    after: int | None = None
 
 
 def _same_stamps(ts: np.ndarray, t: np.ndarray, increasing: bool) -> int | None:

@@ -1,0 +1,276 @@
+"""A bag of the live nodes' topics ends each trial where the controller's own log does.
+
+The controller node spreads DDILC's learning update over the control periods after a trial
+while it holds the arm (``spread_learning``), and only then sends the trial's /ltdm/iteration
+summary and its next state ("returning k+1", "done k+1"). A bag of its topics (``ros2 bag
+record``: topics only, no ltdm metadata) put the trial's end at that state: the hold's ~15
+samples were scored with the trial. The reader ends a trial that has its summary at the
+summary's ``samples``-th measurement.
+
+The bags here are written from a real :class:`ControllerCore` on the sim plant, message by
+message as the lock-step sim and the node publish them (the same CDR bytes, in the same order),
+with the receive times a recorder logs; the node's own MCAP log of the same run is the reference.
+"""
+
+import numpy as np
+import pytest
+from ltdm_msgs_py.msgtypes import plain_types
+
+from ltdm_msgs_py import arm, convert, topics
+
+pytest.importorskip("mujoco")
+from ltdm_control.analysis import analyze  # noqa: E402
+from ltdm_control.controller_node import ControllerCore, Measurement  # noqa: E402
+from ltdm_control.logread import LogStream, read_log  # noqa: E402
+from ltdm_sim.plant import ArmPlant, PlantConfig  # noqa: E402
+
+#: 3 trials of the 1 s test path, 0.5 s return, 0.3 s longest settle (test_controller_node's).
+EXPERIMENT = {
+    "experiment.iterations": 3,
+    "experiment.return_duration": 0.5,
+    "experiment.settle_time": 0.3,
+}
+BASE_NS = 1_000_000_000  # the sim's stamps: 1 s + sim time
+SIM_LATENCY_NS = 300_000  # the sim's messages reach the recorder 0.3 ms after their stamp
+CTL_LATENCY_NS = 400_000  # the controller's answer, 0.4 ms (+ 10 us per message) after it
+WALL0 = 1_765_000_000 * 10**9
+#: The fields a bag has as the node's log: length_desired is not on the node's topics.
+FIELDS = ("ee", "ee_desired", "q", "dq", "length", "velocity", "tension", "command", "activation")
+
+
+class _LiveRun:
+    """A ControllerCore on the sim plant, recording its own log, and what the lock-step sim and
+    the controller node publish in this run: ``pubs`` [(receive time ns on the sim clock, topic,
+    CDR bytes, answer no. or None)] in the order a recorder gets them."""
+
+    def __init__(self, model, traj, log_dir):
+        self.types = plain_types()
+        self.pubs = []
+        self.now, self.j, self.answers = BASE_NS - 1_000_000, 0, 0
+        self.hold_steps = []  # control periods of each learning update (the arm held meanwhile)
+        self.core = ControllerCore(
+            {**EXPERIMENT, "record.enabled": True, "record.dir": str(log_dir)},
+            model=model,
+            trajectory=traj,
+            on_state=self._state,
+            on_iteration=self._iteration,
+        )
+        self.plant = ArmPlant(PlantConfig())
+        self.m = self.plant.reset(np.asarray(arm.JOINT_MID))
+        self.w = {
+            "joints": convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2),
+            "muscles": convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3),
+            "point": convert.CdrWriter.point_stamped(),
+            "cmd": convert.CdrWriter.impedance_command(),
+            "act": convert.CdrWriter.tension_command(),
+        }
+
+    def _ctl(self, topic, data, answer=None):
+        """A message of the controller node, sent while it answers the measurement ``now``."""
+        self.pubs.append((self.now + CTL_LATENCY_NS + 10_000 * self.j, topic.name, data, answer))
+        self.j += 1
+
+    def _state(self, text):
+        self._ctl(topics.EXPERIMENT_STATE, self.types.serialize(convert.string_msg(text, self.types)))
+
+    def _iteration(self, row):
+        msg = convert.float_array_msg(row, "iteration", len(row), finite=False, types=self.types)
+        self._ctl(topics.ITERATION, self.types.serialize(msg))
+
+    def step(self):
+        """One lock-step period: the sim's measurement out, the controller's answer."""
+        m, w = self.m, self.w
+        ns = BASE_NS + int(round(m.t * 1e9))
+        self.now, self.j = ns, 0
+        for i, (topic, data) in enumerate(
+            (
+                (topics.JOINT_STATES, w["joints"].fill(ns, m.q, m.qd)),
+                (topics.MUSCLE_STATES, w["muscles"].fill(ns, m.muscle_length, m.muscle_velocity, m.tension)),
+                (topics.EE_MEASURED, w["point"].fill(ns, m.ee_pos)),
+            )
+        ):
+            self.pubs.append((ns + SIM_LATENCY_NS + 1000 * i, topic.name, data, None))
+        meas = Measurement(ns * 1e-9, m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos, ns)
+        learning = self.core.session._learning is not None
+        out = self.core.step(meas)  # the summary and the state (if any) go out in here
+        if learning:
+            self.hold_steps[-1] += 1
+        elif self.core.session._learning is not None:
+            self.hold_steps.append(0)
+        self._ctl(topics.TENSION_COMMAND, self.w["cmd"].fill(out.command, *out.local))
+        self.answers += 1  # as the node's _monitor: activation and desired point every n-th answer
+        self._ctl(topics.ACTIVATION, self.w["act"].fill(out.activation), self.answers)
+        if out.ee_desired is not None:
+            self._ctl(topics.EE_DESIRED, self.w["point"].fill(ns, out.ee_desired), self.answers)
+        self.m = self.plant.step(out.command)
+
+    def drive(self, until, limit=30000):
+        for _ in range(limit):
+            if until(self.core.session):
+                return
+            self.step()
+        raise AssertionError(f"never reached: {self.core.session.phase} {self.core.session.k}")
+
+    def steps(self, n):
+        for _ in range(n):
+            self.step()
+
+
+def _bag(run, path, *, rate=0.25, wall0=WALL0, storage="mcap", monitor_every=1, drop=None):
+    """A rosbags bag of ``run.pubs``: log time = ``wall0`` + receive time x ``rate`` (0.25: a
+    wall clock, the sim 4x faster than real time; 1.0 and wall0 0: ``--use-sim-time``).
+
+    ``drop(topic, stamp ns of the answered measurement)``: True to lose that message.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    store = run.types.store
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns = {}
+        for recv, topic, data, answer in run.pubs:
+            if answer is not None and answer % monitor_every:
+                continue
+            stamp = recv - (recv - BASE_NS) % 1_000_000  # the period it belongs to
+            if drop is not None and drop(topic, stamp):
+                continue
+            if topic not in conns:
+                tp = next(t for t in (*topics.RECORDED, topics.EXPERIMENT_STATE) if t.name == topic)
+                conns[topic] = w.add_connection(topic, tp.type, typestore=store)
+            w.write(conns[topic], wall0 + int(recv * rate), data)
+    return path
+
+
+@pytest.fixture(scope="module")
+def live(model, traj, tmp_path_factory):
+    """The run: trial 0; trial 1 paused at its sample 300 and repeated; the repeat paused during
+    its learning update (so its next state is "paused 2"), resumed; trial 2; done."""
+    run = _LiveRun(model, traj, tmp_path_factory.mktemp("node"))
+    core = run.core
+    core.command("start")
+    run.drive(lambda s: s.phase == "running" and s.k == 1 and s.sample >= 300)
+    core.command("pause")
+    run.steps(20)
+    core.command("resume")
+    run.drive(lambda s: s._learning is not None and s.k == 1)
+    run.steps(3)
+    core.command("pause")  # during the update: it is finished at once, the trial counted
+    assert core.session.phase == "paused" and core.session.k == 2
+    run.steps(20)
+    core.command("resume")
+    run.drive(lambda s: s.phase == "done")
+    run.steps(30)
+    core.close()
+    (log,) = core.logs
+    node = read_log(log)
+    assert node.iterations == [(0, True), (1, False), (1, True), (2, True)]
+    n = len(traj.t)
+    assert [len(tr) for tr in node.trials] == [n, 301, n, n]
+    assert len(run.hold_steps) == 3 and min(run.hold_steps[0], run.hold_steps[2]) >= 10, run.hold_steps
+    return run, log, node
+
+
+def _states(bag):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as r:
+        conns = [c for c in r.connections if c.topic == topics.EXPERIMENT_STATE.name]
+        return [r.deserialize(raw, c.msgtype).data for c, _, raw in r.messages(connections=conns)]
+
+
+def _metrics(path):
+    return [(m.k, m.samples, m.mean_mm, m.rms_mm, m.max_mm) for m in analyze([path]).runs[0].metrics]
+
+
+@pytest.mark.parametrize(
+    ("rate", "wall0", "storage"),
+    [(0.25, WALL0, "mcap"), (1.0, 0, "mcap"), (0.25, WALL0, "sqlite3")],
+    ids=["wall-clock log times", "sim-time log times", "sqlite3"],
+)
+def test_a_bag_of_the_live_topics_has_the_trials_of_the_nodes_own_log(live, tmp_path, rate, wall0, storage):
+    """Every trial of the bag is the node log's: the same samples (the learning update's hold
+    after a complete trial is not in it), stamps, values, start and end, summary; `ltdm analyze`
+    prints the same numbers. The repeat of trial 1, followed by "paused 2" (paused during its
+    learning update), is complete as the node's log has it."""
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag", rate=rate, wall0=wall0, storage=storage)
+    states = _states(bag)
+    assert states[:2] == ["idle", "returning 0"] and "paused 2" in states and states[-1] == "done 3"
+    got = read_log(bag)
+    assert [(tr.k, len(tr)) for tr in got.trials] == [(tr.k, len(tr)) for tr in node.trials]
+    assert got.iterations == node.iterations
+    for a, b in zip(node.trials, got.trials, strict=True):
+        assert b.complete == a.complete
+        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
+        assert (b.start_ns, b.end_ns) == (a.start_ns, a.end_ns)
+        assert b.summary == a.summary
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"k={a.k} {f}")
+    assert _metrics(bag) == _metrics(log)
+    # one trial at a time, as `ltdm analyze` reads: the same
+    stream = LogStream(bag)
+    assert [(tr.k, tr.complete, len(tr)) for tr in stream] == [(t.k, t.complete, len(t)) for t in node.trials]
+
+
+def test_read_in_small_batches_the_trials_are_the_same(live, tmp_path, monkeypatch):
+    """The bag read a few hundred messages at a time (a summary, its state and the samples
+    before them in different batches): the same trials."""
+    import ltdm_control.logread as logread
+
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag")
+    monkeypatch.setattr(logread, "BAG_BATCH", 337)
+    got = [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in LogStream(bag)]
+    assert got == [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in node.trials]
+
+
+def test_lost_hand_and_desired_messages_do_not_move_the_trials_end(live, tmp_path):
+    """Best-effort topics: the bag lost the hand position of a few samples of trial 0 (its last
+    among them) and the desired point of others. The trial's measurements are counted on both:
+    it still ends at its last sample, with the samples the bag has."""
+    run, log, node = live
+    tr0 = node.trials[0]
+    s = tr0.stamp_ns
+    no_hand = {int(s[5]), int(s[500]), int(s[-1])}
+    no_desired = {int(s[6]), int(s[700]), int(s[-2])}
+
+    def drop(topic, stamp):
+        return (topic == topics.EE_MEASURED.name and stamp in no_hand) or (
+            topic == topics.EE_DESIRED.name and stamp in no_desired
+        )
+
+    got = read_log(_bag(run, tmp_path / "lossy", drop=drop))
+    assert got.iterations == node.iterations
+    b = got.trials[0]
+    keep = ~np.isin(s, list(no_hand))
+    np.testing.assert_array_equal(b.stamp_ns, s[keep])
+    assert (b.start_ns, b.end_ns) == (tr0.start_ns, tr0.end_ns)
+    np.testing.assert_array_equal(b.ee, tr0.ee[keep])
+    for a, c in zip(node.trials[1:], got.trials[1:], strict=True):
+        np.testing.assert_array_equal(c.stamp_ns, a.stamp_ns)
+
+
+def test_thinned_desired_points_still_end_the_trials_at_their_last_sample(live, tmp_path):
+    """``monitor_every:=10``: the desired points of every 10th answer only (the count is the hand
+    positions')."""
+    run, log, node = live
+    got = read_log(_bag(run, tmp_path / "thin", monitor_every=10))
+    assert got.iterations == node.iterations
+    for a, b in zip(node.trials, got.trials, strict=True):
+        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
+        assert b.end_ns == a.end_ns and b.summary == a.summary
+        np.testing.assert_array_equal(b.ee, a.ee)
+
+
+def test_without_the_summaries_the_state_ends_the_trial_as_before(live, tmp_path):
+    """A bag without /ltdm/iteration: nothing says where a trial ended before the controller's
+    state, so the state ends it (the hold's samples in it), and the trial before "paused 2" reads
+    as cut short (as the state says)."""
+    run, log, node = live
+    got = read_log(_bag(run, tmp_path / "bare", drop=lambda topic, _: topic == topics.ITERATION.name))
+    assert got.iterations == [(0, True), (1, False), (1, False), (2, True)]
+    holds = run.hold_steps
+    extra = [holds[0], 0, holds[1], holds[2]]  # the state after each, that many periods later
+    for a, b, more in zip(node.trials, got.trials, extra, strict=True):
+        assert len(b) == len(a) + more, (a.k, len(a), len(b), more)
+        np.testing.assert_array_equal(b.stamp_ns[: len(a)], a.stamp_ns)
