@@ -77,6 +77,9 @@ def test_an_experiment_started_paused_estopped_and_reset_from_the_shell(ros_cont
         assert status == 0 and "sent 'iterations 40'" in text, text
         deadline = 60
         assert wait_for(lambda: comp.controller.core.values["experiment.iterations"] == 40, deadline)
+        status, text = run("send", "iterations", "45")  # unquoted, as a shell splits it
+        assert status == 0 and "sent 'iterations 45'" in text, text
+        assert wait_for(lambda: comp.controller.core.values["experiment.iterations"] == 45, deadline)
         status, text = run("pause")
         assert status == 0 and comp.phase == "paused", (text, comp.phase)
         status, text = run("estop")

@@ -354,22 +354,31 @@ def build_parser() -> argparse.ArgumentParser:
         "replay: DDILC unloaded, then open-loop replays of its iteration k under those loads. One log per "
         "condition in --out-dir/<study>/, the table printed and written to --out-dir/<study>.md. With N "
         "iterations (--iterations; run.yaml: 10) of 60 s trials: compare 2N+2 trials, load 7N, replay N+7; "
-        "each about 50 MB of log and 2 s on 2 cores. Shorter: --iterations 5 --set trajectory.duration=10.",
+        "each about 50 MB of log; a DDILC or P-type ILC trial takes about 2 s on 2 cores (compiled), "
+        "compare's CMC and PID trials, step by step, tens of seconds (CMC up to ~1.5 min). Shorter: "
+        "--iterations 5 --set trajectory.duration=10.",
     )
     common(p)
     p.add_argument("study", choices=("compare", "load", "replay"))
     p.add_argument("--iterations", type=int)
     p.add_argument("--effects", action="store_true", help="as for `ltdm run --effects`")
     p.add_argument("--replay-iteration", type=int, default=None, help="replay: iteration k to replay")
-    p.add_argument("--out-dir", default="runs/sweep")
+    p.add_argument(
+        "--out-dir", default="runs/sweep", help="where the logs and tables go (default runs/sweep)"
+    )
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser(
         "analyze",
         help="tables (and, of trials cut short, when and why) and plots from logs (ours, or ros2 bag "
         "record MCAP/sqlite3)",
+        description="Per-iteration error tables (mean, rms, max in mm, % of the arm) of each log, the "
+        "trials cut short with when and why, the driver's state changes and any damage, and with --plots "
+        "PNG plots. Takes this suite's MCAP logs (ltdm run, ltdm up, sweeps) and rosbag2 bags of its "
+        "topics from `ros2 bag record`: a .mcap file, or a bag folder (metadata.yaml with mcap or sqlite3 "
+        "files). A truncated or damaged log keeps the trials it has, and says so.",
     )
-    p.add_argument("files", nargs="+")
+    p.add_argument("files", nargs="+", help="logs: .mcap files or rosbag2 bag folders")
     p.add_argument("--plots", help="write PNG plots into this folder")
     p.set_defaults(func=cmd_analyze)
 

@@ -53,7 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
         "2 bad arguments",
     )
     p.add_argument("action", choices=ACTIONS)
-    p.add_argument("line", nargs="?", help="send: the command line (e.g. 'iterations 20', 'controller cmc')")
+    p.add_argument(
+        "line",
+        nargs="*",
+        help="send: the command line, quoted or not (e.g. iterations 20, controller cmc)",
+    )
     p.add_argument(
         "--timeout",
         type=float,
@@ -76,6 +80,7 @@ def main(argv: Sequence[str] | None = None, out=None) -> int:
         opts = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as exc:
         return int(exc.code or 0)
+    opts.line = " ".join(opts.line) if opts.line else None  # `send iterations 5`, unquoted, too
     if (opts.action == "send") != (opts.line is not None):
         what = "send needs the line to send" if opts.action == "send" else f"{opts.action} takes no argument"
         print(f"ltdm command: error: {what}", file=sys.stderr)
