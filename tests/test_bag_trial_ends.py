@@ -274,3 +274,18 @@ def test_without_the_summaries_the_state_ends_the_trial_as_before(live, tmp_path
     for a, b, more in zip(node.trials, got.trials, extra, strict=True):
         assert len(b) == len(a) + more, (a.k, len(a), len(b), more)
         np.testing.assert_array_equal(b.stamp_ns[: len(a)], a.stamp_ns)
+
+
+def test_analyze_says_a_bags_muscle_error_is_not_recorded_instead_of_nan(live, tmp_path, capsys):
+    """The node publishes no desired muscle lengths, so a bag of its topics has none: the table's
+    muscle column said "nan" for every trial (an MCAP review); the node's own log has them."""
+    from ltdm_bringup.cli import main
+
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag")
+    assert main(["analyze", str(bag)]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln[:5].strip().isdigit()]
+    assert rows and all("not recorded" in ln and "nan" not in ln for ln in rows), rows
+    assert main(["analyze", str(log)]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln[:5].strip().isdigit()]
+    assert rows and not any("not recorded" in ln for ln in rows), rows

@@ -160,7 +160,13 @@ def test_foreign_and_truncated_files_are_rejected_clearly(run_log, tmp_path, cap
     folder = tmp_path / "not_a_bag"
     folder.mkdir()
     assert main(["analyze", str(folder)]) == 2
-    assert f"ltdm: error: {folder}: not a rosbag2 bag" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"ltdm: error: {folder}: not a rosbag2 bag: {folder / 'metadata.yaml'} is missing" in err
+    assert f"ros2 bag reindex {folder}" in err  # (rosbags' words were "Expected metadata file '.'")
+    lone = folder / "bag_0.db3"
+    lone.write_bytes(b"")
+    assert main(["analyze", str(lone)]) == 2
+    assert "is missing (a .db3 is read as its folder's bag)" in capsys.readouterr().err
 
 
 def test_a_reader_that_goes_away_ends_the_command_quietly():

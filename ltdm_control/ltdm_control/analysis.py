@@ -604,10 +604,16 @@ class Report:
                 f" {'muscle rms mm':>14} {'samples':>8}"
             )
             for m in run.metrics:
-                mus = float(np.sqrt(m.muscle_mse_mm2)) if np.isfinite(m.muscle_mse_mm2) else float("nan")
+                # not finite: no desired lengths (a bag of the node's topics has none: the node
+                # publishes no /ltdm/muscle_states/desired), said so, not "nan"
+                mus = (
+                    f"{np.sqrt(m.muscle_mse_mm2):>14.4f}"
+                    if np.isfinite(m.muscle_mse_mm2)
+                    else f"{'not recorded':>14}"
+                )
                 lines.append(
                     f"{m.k:>5d} {m.mean_mm:>9.3f} {m.rms_mm:>9.3f} {m.max_mm:>9.3f} {m.mean_pct:>8.3f}"
-                    f" {m.mse_mm2:>10.3f} {mus:>14.4f} {m.samples:>8d}"
+                    f" {m.mse_mm2:>10.3f} {mus} {m.samples:>8d}"
                 )
             if len(run.metrics) > 1:
                 lines.append(_trend(run.metrics))

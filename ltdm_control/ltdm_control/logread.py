@@ -1112,10 +1112,15 @@ class _BagSource:
                 yield {k: ch.take() for k, ch in chans.items() if ch}, latest
         except ReaderError as exc:
             raise ControlError(f"{self.path}: not a readable rosbag2 bag: {exc}") from None
-        except FileNotFoundError as exc:  # a folder without metadata.yaml: rosbags' own words
-            raise ControlError(
-                f"{self.path}: not a rosbag2 bag (a folder with metadata.yaml) nor an MCAP file: {exc}"
-            ) from None
+        except FileNotFoundError as exc:
+            meta = target / "metadata.yaml"
+            if target.is_dir() and not meta.exists():  # rosbags says "Expected metadata file '.'"
+                lone = " (a .db3 is read as its folder's bag)" if self.path.suffix == ".db3" else ""
+                raise ControlError(
+                    f"{self.path}: not a rosbag2 bag: {meta} is missing{lone}; "
+                    f"`ros2 bag reindex {target}` writes it, or give an MCAP file"
+                ) from None
+            raise ControlError(f"{self.path}: not a readable rosbag2 bag: {exc}") from None
 
 
 # ============================================================================= decoding
