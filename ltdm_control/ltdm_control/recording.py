@@ -1,7 +1,8 @@
 """MCAP recording of experiments (rosbag2-compatible) and reading logs back fast.
 
 Writing: :class:`Recorder` writes one MCAP file per run, profile "ros2",
-``ros2msg`` schemas in rosbag2's format, CDR messages, channel metadata
+``ros2msg`` schemas in the form rosbag2 specifies (its docs/message_definition_encoding.md;
+not byte for byte the text its recorder writes, see :func:`message_definition`), CDR messages, channel metadata
 ``offered_qos_profiles`` (rosbag2 Jazzy YAML) and ``topic_type_hash`` (RIHS01),
 and MCAP metadata records with the experiment's parameters and code version.
 It is its own small MCAP writer (the format is simple) because the hot path
@@ -127,10 +128,15 @@ def qos_yaml(spec: topics.QosSpec) -> str:
 
 
 def message_definition(typename: str) -> str:
-    """The complete ``ros2msg`` definition of ``typename`` as rosbag2 writes it.
+    """The complete ``ros2msg`` definition of ``typename``, in the form rosbag2 specifies.
 
     The top-level .msg first, then each dependency after a line of 80 '=' and
-    ``MSG: pkg/msg/Name`` (rosbag2's docs/message_definition_encoding.md).
+    ``MSG: pkg/msg/Name`` (rosbag2's docs/message_definition_encoding.md). The fields are
+    those of the .msg files, from rosbags' type store: every reader decodes them alike. The
+    text is not byte for byte what ``ros2 bag record`` (Jazzy) writes, which copies the .msg
+    files with their comments, names dependencies as the fields spell them (``MSG:
+    std_msgs/Header``) and orders them alphabetically (an MCAP review): a tool that compares
+    schemas as text sees two versions of one type when it merges our log with such a bag.
     """
     text, _ = plain_types().store.generate_msgdef(typename, ros_version=2)
     out = []
