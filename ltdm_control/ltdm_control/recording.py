@@ -2,8 +2,8 @@
 
 Writing: :class:`Recorder` writes one MCAP file per run, profile "ros2",
 ``ros2msg`` schemas in the form rosbag2 specifies (its docs/message_definition_encoding.md;
-not byte for byte the text its recorder writes, see :func:`message_definition`), CDR messages, channel metadata
-``offered_qos_profiles`` (rosbag2 Jazzy YAML) and ``topic_type_hash`` (RIHS01),
+not byte for byte the text its recorder writes, see :func:`message_definition`), CDR messages,
+channel metadata ``offered_qos_profiles`` (rosbag2 Jazzy YAML) and ``topic_type_hash`` (RIHS01),
 and MCAP metadata records with the experiment's parameters and code version.
 It is its own small MCAP writer (the format is simple) because the hot path
 matters: :meth:`Recorder.write_step` only copies the step's values into a
