@@ -67,7 +67,11 @@ class DriverConfig:
         rate_hz: command rate (Hz), up to 1000.
         hello_interval_s: period of HELLO while no session is open (s).
         late_after_s: a feedback gap longer than this counts as late (s).
-        success_window: commands over which the success rate is computed.
+        success_window: feedbacks over which the success rate is computed (a sample per
+            feedback: the commands sent by then, and the count of commands received it reports;
+            the rate is over the commands sent between the window's first and last; one command
+            a period, as many commands). Checked in cycles that took a feedback; a window in
+            which no command was sent has no rate (nan), and no fault.
         safety: limits and watchdogs (:class:`~ltdm_driver.safety.SafetyConfig`).
     """
 
