@@ -272,28 +272,19 @@ def test_driver_node_publishes_the_hubs_measurements(ros_context, frozen_heap):
     their rates (velocity, m/s) and its tensions (effort, N), each message one sample's. The
     other tests looked at names and lengths only: q and qd swapped, tensions or muscle
     velocities zeroed, all went out unnoticed to the controller."""
-    from ltdm_driver.driver_node import DriverNode
     from ltdm_msgs_py.ros import qos_profile
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
 
     hub = ScriptedHub().start()
     try:
-        driver = DriverNode(
-            context=ros_context,
-            parameter_overrides=[
-                Parameter("hub_port", value=hub.port),
-                Parameter("feedback_timeout_s", value=0.5),
-                Parameter("late_limit", value=1000),
-                Parameter("publish_every", value=1),
-            ],
+        driver, peer, ex = _driver_and_peer(
+            ros_context,
+            hub.port,
+            "ltdm_driver_values_peer",
+            feedback_timeout_s=0.5,
+            late_limit=1000,
+            publish_every=1,
         )
-        peer = Node("ltdm_driver_values_peer", context=ros_context)
-        ex = SingleThreadedExecutor(context=ros_context)
-        ex.add_node(driver)
-        ex.add_node(peer)
         try:
             joints, muscles = [], []
             sensor = qos_profile(topics.SENSOR)
@@ -339,23 +330,31 @@ def test_driver_node_rejects_invalid_parameters(ros_context):
         DriverNode(context=ros_context, parameter_overrides=[Parameter("hub_port", value=70000)])
 
 
-def _driver_with_diagnostics(ctx, port, **params):
-    """A DriverNode on ``port`` with ``params`` and a peer node collecting /diagnostics, spun
-    by one executor: (driver, peer, executor, the DiagnosticArrays received)."""
-    from diagnostic_msgs.msg import DiagnosticArray
+def _driver_and_peer(ctx, port, peer_name, **params):
+    """A DriverNode on hub port ``port`` with parameters ``params`` and a peer node, spun by one
+    single-threaded executor: (driver, peer, executor)."""
     from ltdm_driver.driver_node import DriverNode
-    from ltdm_msgs_py.ros import qos_profile
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    overrides = [Parameter("hub_port", value=port), Parameter("diagnostics_rate_hz", value=20.0)]
-    overrides += [Parameter(k, value=v) for k, v in params.items()]
+    overrides = [Parameter("hub_port", value=port)] + [Parameter(k, value=v) for k, v in params.items()]
     driver = DriverNode(context=ctx, parameter_overrides=overrides)
-    peer = Node(f"ltdm_driver_diag_peer_{port}", context=ctx)
+    peer = Node(peer_name, context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(driver)
     ex.add_node(peer)
+    return driver, peer, ex
+
+
+def _driver_with_diagnostics(ctx, port, **params):
+    """A DriverNode on ``port`` with ``params`` and a peer node collecting /diagnostics, spun
+    by one executor: (driver, peer, executor, the DiagnosticArrays received)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from ltdm_msgs_py.ros import qos_profile
+
+    params.setdefault("diagnostics_rate_hz", 20.0)
+    driver, peer, ex = _driver_and_peer(ctx, port, f"ltdm_driver_diag_peer_{port}", **params)
     got = []
     peer.create_subscription(
         DiagnosticArray, topics.DIAGNOSTICS.name, got.append, qos_profile(topics.DIAGNOSTICS.qos)
