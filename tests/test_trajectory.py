@@ -1,6 +1,8 @@
 """Desired trajectories (ltdm_control.trajectory): the paper's sine path, files, scaling,
 IK and muscle-space conversion, rejection of bad paths."""
 
+import re
+
 import numpy as np
 import pytest
 import yaml
@@ -140,12 +142,16 @@ def test_a_point_beyond_the_arms_length_is_refused_before_any_ik():
     """A path leaving the workspace was found out by the CLIK of every sample, on two grids
     (tens of seconds for a 60 s path); it is refused at once, naming the sample."""
     far = T.SinePath((0.9, 0.0, -0.3), (1, 0, 0), (0, 1, 0))  # starts 0.95 m out, ends beyond
-    with pytest.raises(T.TrajectoryError, match=r"sample \d+ .* out of the arm's reach: 0\.98\d+ m") as info:
+    with pytest.raises(
+        T.TrajectoryError,
+        match=r"sample \d+ .* out of the arm's reach: 0\.98\d+ m from the shoulder, 0\.\d+ mm beyond",
+    ) as info:
         T.build(far, duration=60.0, dt=1e-3)
     k = int(str(info.value).split()[1])
     p = far.positions(T.quintic(np.array([(k - 1) * 1e-3, k * 1e-3]) / 60.0))
     d = np.linalg.norm(p - K.SHOULDER, axis=1)
-    assert d[0] <= K.REACH < d[1]  # the first sample beyond it
+    tol = K.IKConfig().tol  # a straight arm's own point is reached: the bound is REACH + tol
+    assert d[0] <= K.REACH + tol < d[1]  # the first sample beyond it
     Q = np.random.default_rng(1).uniform(arm.JOINT_LOWER - 2, arm.JOINT_UPPER + 2, (5000, 7))
     assert np.linalg.norm(K.fk_batch(Q) - K.SHOULDER, axis=1).max() <= K.REACH  # a true bound
 
@@ -211,7 +217,7 @@ def test_path_from_files(tmp_path):
         T.load_path(bad)
     missing = tmp_path / "missing.csv"
     missing.write_text("t,x,y\n0,1,2\n1,1,2\n")
-    with pytest.raises(T.TrajectoryError, match="columns"):
+    with pytest.raises(T.TrajectoryError, match="the header 't,x,y' has no column z"):
         T.load_path(missing)
     with pytest.raises(T.TrajectoryError, match="cannot read"):
         T.load_path(tmp_path / "nope.csv")
@@ -229,3 +235,53 @@ def test_the_joints_rest_where_the_hand_rests(duration):
     prefix = T.build(duration=duration, dt=1e-3, t_end=duration / 2)
     m = len(prefix) - 10  # (the spline of the CLIK grid differs near the prefix's own end)
     np.testing.assert_allclose(prefix.q[:m], tr.q[:m], atol=1e-6)  # the fade is the whole path's
+
+
+def test_a_reachable_line_of_a_short_trial_builds_and_a_straight_arms_point_is_in_reach():
+    """A trajectory review: the CLIK's joint-limit term works at a rate of its own, so a
+    reachable straight line refused at 5 s (shoulder flexion drifting off its 0.4 rad range) built
+    at 60 s; it is now retried with the term scaled to the path's speed. And the point a straight
+    arm reaches inside the ranges was refused as out of reach, by 1e-16 m."""
+    p0, b = K.fk(arm.JOINT_MID), np.array([0.194, -0.524, -0.703])
+    s = np.linspace(0, 1, 30)[:, None]
+    line = T.SampledPath(np.linspace(0, 1, 30), p0 + s * (b - p0))
+    tr = T.build(line, 5.0, 0.001)
+    assert np.linalg.norm(K.fk_batch(tr.q) - tr.p, axis=1).max() <= K.IKConfig().tol
+    assert np.all((tr.q >= arm.JOINT_LOWER) & (tr.q <= arm.JOINT_UPPER))
+    q = np.array(arm.JOINT_MID, dtype=float)
+    q[arm.JOINT_NAMES.index("elbow_flexion")] = 0.0  # straight, at the elbow's stop
+    straight = T.SampledPath(np.array([0.0, 1.0]), np.array([K.fk(q), K.fk(q)]))
+    T.build(straight, 1.0, 0.01, q0=q)  # not "out of the arm's reach"
+
+
+@pytest.mark.parametrize(
+    ("text", "why"),
+    [
+        ("t,x,y,z\n0,0.1,0.2,0.3\n90,,0.1,0.2\n", "line 3, column x: is empty"),
+        ("t,x,y,z\n0,0.1,0.2,0.3\n1,0.1,0.2\n", "line 3, column z: is empty"),
+        ("t,x,y,z\n0,abc,0.2,0.3\n", "line 2, column x: 'abc' is not a number"),
+        ("t;x;y;z\n0;0.1;0.2;0.3\n", "line 1: the header 't;x;y;z' has no column t, x, y, z"),
+        ("time,x,y,z\n0,0.1,0.2,0.3\n", "the header 'time,x,y,z' has no column t"),
+        ("# only a comment\n", "empty"),
+    ],
+)
+def test_a_bad_path_file_is_refused_naming_its_line_and_column(tmp_path, text, why):
+    """A trajectory review: a bad cell, a short row or a wrong header said only "('t')" or
+    "could not convert string to float: ''", without the line, the column or the header found."""
+    f = tmp_path / "path.csv"
+    f.write_text(text)
+    with pytest.raises(T.TrajectoryError, match=re.escape(why)):
+        T.load_path(f)
+
+
+def test_a_spreadsheets_path_file_loads_and_one_in_mm_is_said_to_be(tmp_path):
+    """A UTF-8 byte-order mark, a comment line, spaces and capitals in the header load; a path
+    in mm is out of reach, and the error says the coordinates may be in mm."""
+    f = tmp_path / "path.csv"
+    f.write_text("\ufeff# made by a spreadsheet\n T , X , Y , Z \n0, 0.5, 0.0, -0.5\n1, 0.5, 0.05, -0.5\n")
+    path = T.load_path(f)
+    np.testing.assert_allclose(path.positions(np.array([1.0])), [[0.5, 0.05, -0.5]])
+    mm = tmp_path / "mm.csv"
+    mm.write_text("t,x,y,z\n0,500,0,-500\n1,500,50,-500\n")
+    with pytest.raises(T.TrajectoryError, match=r"are the coordinates in mm\?"):
+        T.build(T.load_path(mm), 1.0, 0.01)

@@ -25,6 +25,7 @@ traverses it faster); ``t_end < duration`` keeps a prefix of it.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -245,6 +246,37 @@ class SampledPath:
         return self._spline()(tt, 1) * ((self.t[-1] - self.t[0]) * np.asarray(sdot, dtype=float))[:, None]
 
 
+def _csv_columns(path: Path, text: str) -> dict[str, list[float]]:
+    """The t, x, y, z columns of a CSV path file, or TrajectoryError naming the row and column.
+
+    A leading byte-order mark (a spreadsheet's UTF-8 export), lines starting with ``#``, blank
+    lines and spaces around the header's names and the cells are allowed; the separator is ``,``.
+    """
+    lines = [(i + 1, ln) for i, ln in enumerate(text.removeprefix("\ufeff").splitlines())]
+    lines = [(i, ln) for i, ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise TrajectoryError(f"path file {path}: empty (expected a header t,x,y,z and rows)")
+    (head_no, head), body = lines[0], lines[1:]
+    names = [c.strip().lower() for c in next(csv.reader([head]))]
+    missing = [k for k in "txyz" if k not in names]
+    if missing:
+        raise TrajectoryError(
+            f"path file {path}: line {head_no}: the header {head.strip()!r} has no column "
+            f"{', '.join(missing)} (expected t,x,y,z separated by commas: s and m)"
+        )
+    at = {k: names.index(k) for k in "txyz"}
+    cols: dict[str, list[float]] = {k: [] for k in "txyz"}
+    for no, row in ((no, next(csv.reader([ln]))) for no, ln in body):
+        for k, c in at.items():
+            cell = row[c].strip() if c < len(row) else ""
+            try:
+                cols[k].append(float(cell))
+            except ValueError:
+                what = f"{cell!r} is not a number" if cell else "is empty"
+                raise TrajectoryError(f"path file {path}: line {no}, column {k}: {what}") from None
+    return cols
+
+
 def load_path(path: str | Path) -> SampledPath:
     """A :class:`SampledPath` from a CSV (header ``t,x,y,z``) or YAML file (``{t: [...], x: [...], ...}``
     or a list of ``{t, x, y, z}``). Units: s and m.
@@ -273,8 +305,7 @@ def load_path(path: str | Path) -> SampledPath:
             else:
                 raise TrajectoryError(f"path file {path}: expected a mapping or a list of rows")
         else:
-            rows = list(csv.DictReader(line for line in text.splitlines() if line.strip()))
-            cols = {k: [float(r[k]) for r in rows] for k in "txyz"}
+            cols = _csv_columns(path, text)
     except (KeyError, TypeError, ValueError) as exc:
         raise TrajectoryError(f"path file {path}: needs numeric columns t, x, y, z ({exc})") from exc
     lengths = {k: len(v) for k, v in cols.items()}
@@ -365,12 +396,15 @@ def build(
     # Beyond the arm's length from the shoulder no posture reaches: said at once (the CLIK of a
     # 60 s path that leaves the workspace takes tens of seconds to find it out).
     dist = np.linalg.norm(p - K.SHOULDER, axis=1)
-    far = np.flatnonzero(dist > K.REACH)
+    far = np.flatnonzero(dist > K.REACH + ik.tol)  # (a straight arm's own point is in reach)
     if far.size:
         k = int(far[0])
+        hint = " (are the coordinates in mm? the path's are m)" if np.abs(p).max() > 2.0 else ""
         raise TrajectoryError(
             f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m) is out of the arm's "
-            f"reach: {dist[k]:.4f} m from the shoulder, the arm reaches {K.REACH:.4f} m"
+            f"reach: {dist[k]:.4f} m from the shoulder, {(dist[k] - K.REACH) * 1e3:.3f} mm beyond the "
+            f"{K.REACH:.4f} m the arm reaches ({far.size} samples out, the farthest "
+            f"{(dist.max() - K.REACH) * 1e3:.1f} mm){hint}"
         )
     if q0 is None:
         try:
@@ -383,6 +417,9 @@ def build(
     peak = float(np.linalg.norm(path.velocities(*timing(t_all)), axis=1).max())
 
     def solve(h: float) -> tuple[np.ndarray, np.ndarray]:
+        return solve_with(h, ik)
+
+    def solve_with(h: float, ik: K.IKConfig) -> tuple[np.ndarray, np.ndarray]:
         """CLIK at a step of about ``h`` s, then a cubic spline of the joint path at ``dt``."""
         step = int(round(h / dt))
         if step >= 1:  # every step-th control sample
@@ -406,16 +443,39 @@ def build(
     for h in (ik_dt, dt, arm.CONTROL_PERIOD if dt > 2 * arm.CONTROL_PERIOD else None):
         if h is not None:
             grids.setdefault(int(round(h / dt)) or h, h)
+    first_error = None
     for i, h in enumerate(grids.values()):
         q, qd = solve(h)
         try:
             _check(t, p, q, ik)
             break
-        except TrajectoryError:
-            if i == len(grids) - 1:
-                raise
+        except TrajectoryError as exc:
+            first_error = first_error or exc
+            if i < len(grids) - 1:
+                continue
+            # The null-space term keeps the joints off their stops at a rate of its own, while a
+            # shorter trial moves them faster: a reachable path of a few seconds could drift out
+            # of a short range (shoulder flexion's 0.4 rad; a review). Once more with it scaled
+            # to the path's speed against a 60 s trial's; a path that builds without it is as before.
+            boost = max(1.0, REFERENCE_DURATION / duration) * NULL_RETRY_GAIN
+            ik_strong = dataclasses.replace(ik, k_null=ik.k_null * boost)
+            q, qd = solve_with(h, ik_strong)
+            try:
+                _check(t, p, q, ik)
+            except TrajectoryError:
+                raise TrajectoryError(
+                    f"{first_error} (the IK's posture drifted out of the range, also with its joint-limit "
+                    f"term {boost:.3g}x stronger: the point itself may be reachable; a longer "
+                    "trajectory.duration gives the IK more time to keep the joints inside)"
+                ) from None
     y, yd = mmap.path(q, qd)
     return Trajectory(t=t, p=p, q=q, qd=qd, y=y, yd=yd, dt=float(dt))
+
+
+#: The trial the IK's null-space gain is meant for (s): the paper's 60 s.
+REFERENCE_DURATION = 60.0
+#: The retry's null-space gain on top of the speed scaling.
+NULL_RETRY_GAIN = 2.0
 
 
 def _check(t, p, q, ik: K.IKConfig) -> None:
@@ -429,8 +489,9 @@ def _check(t, p, q, ik: K.IKConfig) -> None:
     where = f"sample {k} (t = {t[k]:.4f} s, point {np.round(p[k], 6).tolist()} m)"
     if outside[k]:
         j = int(np.flatnonzero((q[k] < lo - 1e-12) | (q[k] > hi + 1e-12))[0])
+        by = max(lo[j] - q[k, j], q[k, j] - hi[j])
         raise TrajectoryError(
             f"{where} leaves the range of {arm.JOINT_NAMES[j]}: "
-            f"{q[k, j]:.4f} rad not in [{lo[j]:.4f}, {hi[j]:.4f}]"
+            f"{q[k, j]:.6f} rad not in [{lo[j]:.4f}, {hi[j]:.4f}] (by {by * 1e3:.3f} mrad)"
         )
     raise TrajectoryError(f"{where} is not reachable inside the joint ranges: IK error {err[k] * 1e3:.3f} mm")
