@@ -515,6 +515,23 @@ def test_resume_after_lowering_the_iterations_ends_the_experiment(model, traj):
     assert "done" in reply and core.session.phase == "done" and states[-1] == "done 1"
 
 
+def test_a_log_opens_without_a_git_subprocess_once_the_core_is_built(model, traj, tmp_path):
+    """A concurrency review: on the arm the log opens in the driver's 1 kHz cycle (an autostart
+    there), and the Recorder asked `git describe` each time (~25 ms; with zstandard's first
+    import the cycle stalled 37-57 ms and the driver faulted). The core asks it as it is built."""
+    from ltdm_control import recording
+
+    recording.code_version.cache_clear()
+    core, plant, m, _, states = _running_core(
+        model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}
+    )
+    try:
+        assert core.recorder is not None
+        assert recording.code_version.cache_info().misses == 1  # asked when built, not again
+    finally:
+        core.close()
+
+
 def test_reset_starts_a_new_log_and_close_says_the_final_state(model, traj, tmp_path):
     core, plant, m, _, states = _running_core(
         model, traj, **{"record.enabled": True, "record.dir": str(tmp_path)}

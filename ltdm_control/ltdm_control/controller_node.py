@@ -527,7 +527,10 @@ class ControllerCore:
             # long enough for a driver in this process to miss its cycles (the hub faulted).
             from ltdm_msgs_py.msgtypes import plain_types
 
+            from .recording import prepare
+
             plain_types()
+            prepare()  # the same for the code version (a git subprocess) and the compressor
         self.session = self._build_session(controller=None)
         self.state_text = ""
         self._publish_state()

@@ -57,6 +57,7 @@ record`` on the same topics, MCAP or sqlite3, single file or bag folder.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import queue
@@ -103,7 +104,13 @@ _INF_DURATION = {"sec": 9223372036, "nsec": 854775807}  # rclpy's "infinite" Dur
 
 
 def fixed_layouts() -> dict[str, FixedLayout]:
-    """The fixed CDR layout of each recorded topic that has one (topic name -> layout)."""
+    """The fixed CDR layout of each recorded topic that has one (topic name -> layout); a new
+    dict of the layouts built once per process (read-only; ~5 ms to build)."""
+    return dict(_fixed_layouts())
+
+
+@functools.cache
+def _fixed_layouts() -> dict[str, FixedLayout]:
     return {
         topics.JOINT_STATES.name: FixedLayout.joint_state(arm.JOINT_NAMES, fields=2),
         topics.MUSCLE_STATES.name: FixedLayout.joint_state(arm.MUSCLE_NAMES, fields=3),
@@ -148,8 +155,14 @@ def message_definition(typename: str) -> str:
     return "\n".join(out).rstrip("\n") + "\n"
 
 
+@functools.cache
 def code_version() -> str:
-    """``git describe --always --dirty`` of this source tree, or the package version."""
+    """``git describe --always --dirty`` of this source tree, or the package version.
+
+    Asked once per process (the code that runs is the code imported): a ``git`` subprocess is
+    ~25 ms, and the controller node on the arm opens its log from the driver's 1 kHz cycle (a
+    concurrency review: the first trial's start blocked the cycle 37-57 ms, and the driver
+    faulted). :func:`prepare` asks it ahead."""
     try:
         out = subprocess.run(
             ["git", "describe", "--always", "--dirty", "--tags"],
@@ -163,6 +176,19 @@ def code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     return "ltdm_control (no git)"
+
+
+def prepare(compression: str = "zstd") -> None:
+    """Do ahead what opening the first :class:`Recorder` would do once per process: the code
+    version (a ``git`` subprocess), the compressor's import (zstandard's is ~0.2 s) and the
+    fixed layouts. The controller node calls it as it starts, so that a log opened in the
+    driver's cycle (``direct_driver``) costs milliseconds."""
+    code_version()
+    _fixed_layouts()
+    if compression == "zstd":
+        import zstandard  # noqa: F401
+    elif compression == "lz4":
+        import lz4.frame  # noqa: F401
 
 
 # ----------------------------------------------------------------------------- MCAP primitives
