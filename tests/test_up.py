@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_clean_exit, kill_leftovers, reset_estop_when_ready, spin_until
+from conftest import assert_clean_exit, kill_leftovers, reset_estop_when_ready, spin_until, wait_for
 
 from ltdm_bringup import BringupError, up
 from ltdm_msgs_py import arm, wire
@@ -594,3 +594,64 @@ def test_until_done_ends_with_status_2_when_the_autostart_is_refused(ros_context
     assert res.returncode == 2, res.stderr[-2000:]
     assert "ltdm: error: autostart refused: all 1 iterations done" in res.stderr, res.stderr[-2000:]
     assert "--until-done: nothing to wait for" in res.stderr
+
+
+def test_a_second_ctrl_c_while_the_controller_closes_still_takes_the_driver_down(
+    ros_context, tmp_path, frozen_heap, monkeypatch
+):
+    """A concurrency review: a KeyboardInterrupt (the second Ctrl-C) out of the controller's
+    destroy skipped the driver's: the arm stayed enabled, the driver's cycle sending its last
+    command with FLAG_ENABLE. Every node is destroyed now, and the interrupt raised after."""
+    from ltdm_driver.safety import State
+    from ltdm_sim.hub_emulator import HubConfig, HubEmulator
+
+    hub = HubEmulator(None, HubConfig(command_timeout_s=0.2)).start()
+    try:
+        comp = _arm_on_emulator(ros_context, hub, True, 1, tmp_path)
+        ex = comp.executor
+        assert spin_until(
+            ex, lambda: (comp._maybe_enable(), comp.hardware.core.state)[1] is State.ENABLED, 30
+        )
+
+        def second_ctrl_c():
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(comp.controller, "destroy_node", second_ctrl_c)
+        driver = comp.hardware.core
+        with pytest.raises(KeyboardInterrupt):
+            comp.destroy()
+        assert driver.state is not State.ENABLED and comp.nodes == []
+        # the hub's last command is without FLAG_ENABLE, as a clean stop sends, and the driver's
+        # cycle has stopped (its thread joined: nothing more is sent)
+        assert wait_for(lambda: not hub.received[-1].command.flags & wire.FLAG_ENABLE), hub.received[-1]
+        assert driver._thread is None or not driver._thread.is_alive()
+    finally:
+        hub.stop()
+
+
+def test_destroy_waits_for_a_callback_the_multi_threaded_executor_runs(ros_context, tmp_path):
+    """rclpy's MultiThreadedExecutor.shutdown returned at once (this rclpy): a callback still
+    running then used its node after destroy_node. destroy() waits for it."""
+    import threading
+
+    params = up.node_parameters(
+        "sim", {"iterations": "1", "log_dir": str(tmp_path)}, ["trajectory.duration=1.0"]
+    )
+    comp = up.Composition("sim", params, context=ros_context, executor="multi", threads=2)
+    started, finished = threading.Event(), threading.Event()
+
+    def slow():
+        if started.is_set():
+            return
+        started.set()
+        time.sleep(0.5)  # a callback that takes a while (the thing under test, not a wait)
+        comp.hardware.get_name()  # its node is still there
+        finished.set()
+
+    comp.hardware.create_timer(0.01, slow)
+    spinner = threading.Thread(target=comp.executor.spin, daemon=True)
+    spinner.start()
+    assert started.wait(30)
+    comp.destroy()
+    assert finished.is_set()
+    spinner.join(10)

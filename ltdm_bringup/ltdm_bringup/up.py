@@ -507,9 +507,9 @@ class Composition:
                 from ltdm_driver.driver_node import DriverNode
 
                 self.hardware = DriverNode(context=context, parameter_overrides=overrides(DRIVER_NODE))
-                if self.direct:
-                    self.controller.attach_driver(self.hardware.core)
-            self.nodes.insert(0, self.hardware)
+            self.nodes.insert(0, self.hardware)  # at once: an interrupt now still destroys it
+            if mode != "sim" and self.direct:
+                self.controller.attach_driver(self.hardware.core)
             # Inside the guard: an executor that cannot be built must still destroy the nodes
             # (on the arm, the driver's destroy sends its last pretension and closes the link).
             # (the EventsExecutor, or the single-threaded one on an rclpy without it)
@@ -605,20 +605,41 @@ class Composition:
             spinner.wake()
 
     def destroy(self) -> None:
-        """Stop the executor, then destroy the nodes (controller first: it closes its log)."""
+        """Stop the executor, then destroy the nodes (controller first: it closes its log).
+
+        Every node is destroyed whatever the one before it raised, a KeyboardInterrupt too (a
+        second Ctrl-C while the controller closed its log skipped the driver's destroy: the arm
+        stayed enabled on the driver's last command; a concurrency review); the first such
+        interrupt is raised again at the end. With the multi-threaded executor, callbacks still
+        running are waited for (its ``shutdown`` returned at once, on this rclpy, and a callback
+        could run on a node already destroyed)."""
+        interrupted: BaseException | None = None
         ex = getattr(self, "executor", None)
         if ex is not None:
-            for n in getattr(self, "_added", self.nodes):
-                ex.remove_node(n)
-            self._added = []
-            ex.shutdown(timeout_sec=5.0)
+            try:
+                for n in getattr(self, "_added", self.nodes):
+                    ex.remove_node(n)
+                self._added = []
+                ex.shutdown(timeout_sec=5.0)
+                pool = getattr(ex, "_executor", None)  # MultiThreadedExecutor's thread pool
+                if pool is not None and hasattr(pool, "shutdown"):
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    deadline = time.monotonic() + 5.0  # a hung callback must not hang the exit
+                    for t in list(getattr(pool, "_threads", ())):
+                        t.join(max(0.0, deadline - time.monotonic()))
+            except BaseException as exc:  # noqa: BLE001 - the nodes are destroyed all the same
+                interrupted = exc
             self.executor = None
         for n in reversed(self.nodes):
             try:
                 n.destroy_node()
             except Exception as exc:  # noqa: BLE001 - keep shutting the others down
                 print(f"ltdm up: destroying {n.get_name()}: {exc}", file=sys.stderr)
+            except BaseException as exc:  # a second Ctrl-C: the others (the driver) still go down
+                interrupted = interrupted or exc
         self.nodes = []
+        if interrupted is not None:
+            raise interrupted
 
 
 def _global_ok() -> bool:
