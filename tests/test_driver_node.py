@@ -178,9 +178,7 @@ def test_driver_node_end_to_end(ros_context, hub):
         assert not res.success and "estop" in res.message
         assert spin_until(ex, lambda: hub.received[-1].command.flags & wire.FLAG_ESTOP, 30)
     finally:
-        ex.shutdown()
-        driver.destroy_node()
-        peer.destroy_node()
+        _shut_down(ex, driver, peer)
 
 
 class ScriptedHub:
@@ -315,9 +313,7 @@ def test_driver_node_publishes_the_hubs_measurements(ros_context, frozen_heap):
             # many samples, not one repeated (rows are all different)
             assert len({_row(hub.q, m.position)[0] for m in joints}) > 10
         finally:
-            ex.shutdown()
-            driver.destroy_node()
-            peer.destroy_node()
+            _shut_down(ex, driver, peer)
     finally:
         hub.stop()
 
@@ -328,6 +324,13 @@ def test_driver_node_rejects_invalid_parameters(ros_context):
 
     with pytest.raises(ParameterError, match="hub_port"):
         DriverNode(context=ros_context, parameter_overrides=[Parameter("hub_port", value=70000)])
+
+
+def _shut_down(ex, *nodes) -> None:
+    """Stop ``ex``, then destroy ``nodes`` (the driver first: its stop sends the last pretension)."""
+    ex.shutdown()
+    for n in nodes:
+        n.destroy_node()
 
 
 def _driver_and_peer(ctx, port, peer_name, **params):
@@ -374,9 +377,7 @@ def test_driver_node_diagnostics_run_with_use_sim_time_and_no_clock(ros_context,
         assert abs(stamp - time.time()) < 5.0
         assert any(s.name == "ltdm_driver: link" for s in got[-1].status)
     finally:
-        ex.shutdown()
-        driver.destroy_node()
-        peer.destroy_node()
+        _shut_down(ex, driver, peer)
 
 
 def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd):
@@ -423,9 +424,7 @@ def test_driver_node_diagnostics_when_the_hub_goes_quiet(ros_context, hub, capfd
         assert spin_until(ex, warned, 30), "".join(seen)[-2000:]
         assert f"{host}:{port}" in "".join(seen)
     finally:
-        ex.shutdown()
-        driver.destroy_node()
-        peer.destroy_node()
+        _shut_down(ex, driver, peer)
 
 
 def test_a_hub_that_answered_but_was_refused_is_not_said_to_be_silent(ros_context, capfd):
@@ -448,9 +447,7 @@ def test_a_hub_that_answered_but_was_refused_is_not_said_to_be_silent(ros_contex
             values = {kv.key: kv.value for kv in link.values}
             assert values["feedback_age_s"] == "inf"  # no session: nothing was ever fed back
         finally:
-            ex.shutdown()
-            driver.destroy_node()
-            peer.destroy_node()
+            _shut_down(ex, driver, peer)
     finally:
         hub.stop()
 
@@ -479,7 +476,5 @@ def test_driver_node_says_when_no_hub_answers(ros_context, capfd):
         (link,) = [s for s in got[-1].status if s.name == "ltdm_driver: link"]
         assert link.hardware_id == f"127.0.0.1:{port}"  # no hub name yet: its address, never ""
     finally:
-        ex.shutdown()
-        driver.destroy_node()
-        peer.destroy_node()
+        _shut_down(ex, driver, peer)
         mute.close()
