@@ -412,10 +412,10 @@ PYTHON_DEPS = {
     "matplotlib": ("matplotlib", "python3-matplotlib"),
     "numba": ("numba", "python3-numba"),
     "llvmlite": ("numba", "python3-numba"),  # numba's own, at the version numba pins
-    "mujoco": ("mujoco", None),
+    "mujoco": ("mujoco", "python3-mujoco-pip"),  # rosdep's pip keys (a packaging review)
     "mcap": ("mcap", None),
     "mcap_ros2": ("mcap-ros2-support", None),
-    "rosbags": ("rosbags", None),
+    "rosbags": ("rosbags", "python3-rosbags-pip"),
     "lz4": ("lz4", None),
     "zstandard": ("zstandard", None),
 }
@@ -474,9 +474,13 @@ def test_requirements_ros_holds_what_rosdep_does_not_and_the_docs_install_it():
     pulled = {r.split(";")[0].split("<")[0].split(">")[0].split("=")[0].strip().lower()
               for d in ros_req for r in importlib.metadata.requires(d) or ()}  # fmt: skip
     assert pip_only <= ros_req | pulled, pip_only - ros_req - pulled
-    # rosdep's keys are left to rosdep, but numba: python3-numba is missing or too old on some
-    # platforms (the README's pip line always had it)
-    assert not ros_req & {dist for dist, key in PYTHON_DEPS.values() if key is not None} - {"numba"}
+    # rosdep's keys are left to rosdep, but numba (python3-numba is missing or too old on some
+    # platforms: the README's pip line always had it) and rosdep's pip keys (the same pip
+    # install, which a PEP 668 system refuses: the README's venv takes requirements-ros.txt)
+    apt = {dist for dist, key in PYTHON_DEPS.values() if key is not None and not key.endswith("-pip")}
+    assert not ros_req & apt - {"numba"}
+    # what the recorder imports itself is listed, not only pulled in by mcap (a packaging review)
+    assert {"zstandard", "lz4"} <= ros_req
     assert not any(n.startswith("ros-") for n in ros_req)
     assert "-r requirements-ros.txt" in (root / "requirements-dev.txt").read_text()
     assert not names(root / "requirements-dev.txt") & ros_req  # listed once

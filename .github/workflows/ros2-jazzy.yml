@@ -20,13 +20,13 @@ jobs:
         run: |
           apt-get update
           apt-get install -y python3-pip python3-pytest python3-hypothesis python3-scipy python3-matplotlib python3-yaml
-          pip3 install --break-system-packages mujoco mcap mcap-ros2-support rosbags pytest-timeout
+          pip3 install --break-system-packages mujoco mcap mcap-ros2-support rosbags zstandard lz4 pytest-timeout
       - name: rosdep, colcon build
         shell: bash
         run: |
           source /opt/ros/jazzy/setup.bash
           rosdep update
-          rosdep install --from-paths src --ignore-src -y --skip-keys "python3-mujoco"
+          rosdep install --from-paths src --ignore-src -y --skip-keys "python3-mujoco-pip python3-rosbags-pip"  # the pip line above has them
           colcon build --symlink-install --event-handlers console_direct+
       - name: colcon test (the node tests over real DDS)
         shell: bash
