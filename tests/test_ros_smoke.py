@@ -96,3 +96,25 @@ def test_a_second_test_run_claims_another_dds_domain_than_this_one():
     }  # fmt: skip
     mine = os.environ["ROS_DOMAIN_ID"]
     assert mine not in got and "42" not in got and all(10 <= int(d) <= 99 for d in got), (mine, got)
+
+
+def test_a_second_sigint_right_after_the_first_is_one_ctrl_c_and_a_later_one_interrupts():
+    """`ros2 launch` run non-interactively forwards its group's SIGINT: each node got two at once,
+    and the second raised KeyboardInterrupt inside a callback (FATAL tracebacks; a packaging
+    review). One within the grace is the same Ctrl-C; one after it still interrupts at once."""
+    import os
+    import signal
+    import time
+
+    from ltdm_msgs_py.ros import stop_on_signals
+
+    with stop_on_signals(grace=0.2) as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)  # the forwarded one: ignored
+        assert stop.is_set() and stop.signum == signal.SIGINT
+        deadline = time.monotonic() + 0.3
+        while time.monotonic() < deadline:  # past the grace (the behaviour under test)
+            pass
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs here, at the latest

@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -434,24 +435,29 @@ class StopEvent(threading.Event):
 
 
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[StopEvent]:
+def stop_on_signals(grace: float = 1.0) -> Iterator[StopEvent]:
     """Our own SIGINT/SIGTERM handlers for the ``with`` block; yields the event they set
     (a :class:`StopEvent`: its ``signum`` says which signal came first).
 
     The first SIGINT or SIGTERM only sets the event, so no ``KeyboardInterrupt`` can land
     inside a callback (a log half-written, a command half-sent) and the spin loop ends
-    where it checks the event; a second SIGINT interrupts at once. Use it with
+    where it checks the event; a second SIGINT interrupts at once, unless it comes within
+    ``grace`` s of the first: ``ros2 launch`` run non-interactively forwards the SIGINT its
+    process group got, so each node gets two at once (a packaging review: FATAL tracebacks from
+    inside callbacks at every such Ctrl-C). Use it with
     ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``: rclpy's own handler
     shuts the context down from its signal thread, which races the node's clean-up
     (``rcl_shutdown already called``). The previous handlers come back on exit.
     """
     stop = StopEvent()
+    first = [0.0]
 
     def on_signal(signum: int, frame: Any) -> None:
         if stop.is_set():
-            if signum == signal.SIGINT:
+            if signum == signal.SIGINT and time.monotonic() - first[0] > grace:
                 raise KeyboardInterrupt
             return
+        first[0] = time.monotonic()
         stop.signum = signum
         stop.set()
 
