@@ -76,3 +76,37 @@ def test_colcon_build_installs_every_package_the_ros_way(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert "hub_host: 10.0.0.2" in out.stdout
+    # The installed sim node starts from the install space alone (its model, its parameters)
+    # and stops cleanly on Ctrl-C (a packaging review: only files and --print-params were checked).
+    import signal
+    import threading
+
+    from conftest import assert_clean_exit, kill_leftovers
+
+    proc = subprocess.Popen(
+        [sys.executable, str(inst / "ltdm_sim" / "lib" / "ltdm_sim" / "sim_node")],
+        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    lines, up_said = [], threading.Event()
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if "LTDM-Arm sim up" in line:
+                up_said.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert up_said.wait(120), "".join(lines)[-3000:]
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        reader.join(10)
+    finally:
+        kill_leftovers(proc)
+    assert_clean_exit(proc, "".join(lines))
+    where = subprocess.run(
+        [sys.executable, "-c", "import ltdm_sim.model as m; print(m.__file__)"],
+        capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path,
+    ).stdout  # fmt: skip
+    assert where.startswith(str(inst)), where  # the installed package ran, not the checkout's
