@@ -25,8 +25,10 @@ pilc:
   q_cutoff: 1.0          # Hz, the same Q-filter for the P-type ILC baseline
 cmc:
   # Twice the default bandwidth (40 rad/s): with this chain's compensation (its length
-  # predictor damps the fast loop) it holds, and tracks at 2.90 mm against 7.08 mm at the
+  # predictor damps the fast loop) it holds, and tracks at 6.08 mm against 11.27 mm at the
   # defaults (400, 40), which the ideal sim needs (there 1600/80 wobbles: docs/results.md).
+  # (Twentieth session, with the sheath's static friction; 2.90 against 7.08 mm with the
+  # old smooth friction law.)
   kp: 1600.0             # 1/s^2
   kv: 80.0               # 1/s
 compensation:
