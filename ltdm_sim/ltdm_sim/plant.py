@@ -251,6 +251,7 @@ class ArmPlant:
         self._kernel_view: PlantKernelView | None = None
         #: Sheath friction: the joint-side tensions of the last period (:attr:`applied_tension`).
         self._joint_tension = np.array(arm.MIN_TENSION, dtype=float)
+        self._fric_rows: slice | None = None  # the friction rows, once found (_friction_rows)
         self._set_payload(c.payload)
         self.reset()
 
@@ -396,13 +397,34 @@ class ArmPlant:
         self._steps += 1
         return self._measure()
 
+    def _friction_rows(self) -> slice | np.ndarray:
+        """Sheath friction: the constraint rows of the tendons' friction loss, in tendon order.
+
+        MuJoCo builds the friction rows before the limits (and there are no equality constraints
+        or contacts here), so they are one run of rows in tendon order, the same every period:
+        found once and kept as a slice while its ends are still friction rows (a few array reads
+        instead of a search, ~15 us a period). Otherwise the rows found now (fancy index)."""
+        d, fr, n = self.data, self._fric_rows, self.model.ntendon
+        if fr is not None and d.nefc >= fr.stop and d.efc_type[fr.start] == _FRICTION_TENDON:
+            if d.efc_type[fr.stop - 1] == _FRICTION_TENDON and d.efc_id[fr.start] == 0:
+                return fr
+        rows = np.flatnonzero(d.efc_type[: d.nefc] == _FRICTION_TENDON)
+        if len(rows) == n and rows[-1] - rows[0] == n - 1 and (d.efc_id[rows] == np.arange(n)).all():
+            self._fric_rows = slice(int(rows[0]), int(rows[-1]) + 1)
+            return self._fric_rows
+        self._fric_rows = None
+        return rows
+
     def _friction_rows_now(self) -> None:
         """Sheath friction: give this period's friction bounds (``model.tendon_frictionloss``, just
         set) to the constraint rows the last ``mj_step1`` built with the previous period's, so
         that the period's first physics step uses them too (later steps build their own)."""
         d = self.data
-        rows = np.flatnonzero(d.efc_type[: d.nefc] == _FRICTION_TENDON)
-        d.efc_frictionloss[rows] = self.model.tendon_frictionloss[d.efc_id[rows]]
+        rows = self._friction_rows()
+        if isinstance(rows, slice):
+            d.efc_frictionloss[rows] = self.model.tendon_frictionloss
+        else:
+            d.efc_frictionloss[rows] = self.model.tendon_frictionloss[d.efc_id[rows]]
 
     def _read_joint_tension(self) -> None:
         """Sheath friction: the joint-side tensions (N, (15,)) of the physics step just done,
@@ -410,10 +432,13 @@ class ArmPlant:
         friction row, in the tendon's lengthening direction), before ``mj_step1`` builds the
         next rows."""
         d = self.data
-        rows = np.flatnonzero(d.efc_type[: d.nefc] == _FRICTION_TENDON)
+        rows = self._friction_rows()
         jt = self._joint_tension
         jt[:] = d.actuator_force
-        jt[d.efc_id[rows]] -= d.efc_force[rows]
+        if isinstance(rows, slice):
+            jt -= d.efc_force[rows]
+        else:
+            jt[d.efc_id[rows]] -= d.efc_force[rows]
 
     def diverged_error(self) -> SimError:
         """The error of :meth:`step` when a period ends with non-finite velocities or bad accelerations."""
