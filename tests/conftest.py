@@ -37,7 +37,10 @@ def _lock_domain(i: int) -> bool:
     import fcntl
     import tempfile
 
-    f = open(os.path.join(tempfile.gettempdir(), f"ltdm-test-domain-{i}.lock"), "a")  # noqa: SIM115
+    try:  # another user's lock file cannot be opened: taken, as far as this run can tell
+        f = open(os.path.join(tempfile.gettempdir(), f"ltdm-test-domain-{i}.lock"), "a")  # noqa: SIM115
+    except OSError:
+        return False
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
