@@ -56,6 +56,8 @@ from . import SimError
 #: Largest capstan exponent mu*phi of the cable sheaths that EffectsConfig accepts: a paid-out
 #: cable's joint-side tension is at most exp(MAX_FRICTION_MU_PHI) times the motor's.
 MAX_FRICTION_MU_PHI = 2.0
+#: Least tendon friction loss the sheath split gives (N): keeps every tendon's constraint row.
+_MIN_FRICTION_LOSS = 1e-9
 #: Longest command latency EffectsConfig accepts (control periods).
 MAX_LATENCY_STEPS = 1000
 
@@ -231,6 +233,9 @@ class Effects:
         held in between (the module docs)."""
         np.multiply(motor_tension, self._cosh, out=ctrl)
         np.multiply(motor_tension, self._sinh, out=frictionloss)
+        # never 0: MuJoCo leaves a tendon without friction loss out of its constraint rows, and
+        # a cable at 0 N would then have none in the next period's first physics step
+        np.maximum(frictionloss, _MIN_FRICTION_LOSS, out=frictionloss)
 
     def plain_command(self, cmd: np.ndarray) -> np.ndarray:
         """:meth:`command_to_motor_tension` when every effect is off (``self.plain``), same numbers.
