@@ -146,6 +146,16 @@ _CMD_SHAPE = (arm.N_MUSCLES,)
 _FRICTION_TENDON = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON)
 
 
+def posture_problem(q: np.ndarray) -> str:
+    """Why joint angles ``q`` (7,) rad are no start posture ("" if they are one): outside the
+    joint ranges (by more than 1e-9 rad), naming the joints."""
+    bad = (q < arm.JOINT_LOWER - 1e-9) | (q > arm.JOINT_UPPER + 1e-9)
+    if not bad.any():
+        return ""
+    names = ", ".join(arm.JOINT_NAMES[i] for i in np.flatnonzero(bad))
+    return f"q0 outside the joint ranges at {names}: {q}"
+
+
 def _as_vector(x, n: int, what: str) -> np.ndarray:
     try:
         v = np.asarray(x, dtype=float)
@@ -225,8 +235,6 @@ class ArmPlant:
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
         self._ee = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
-        self._lower = arm.JOINT_LOWER
-        self._upper = arm.JOINT_UPPER
         self._max = arm.MAX_TENSION
         self._payload = 0.0
         self.effects = Effects(c.effects, self._dt, c.seed)
@@ -333,10 +341,9 @@ class ArmPlant:
             SimError: ``q0`` of the wrong shape, not finite or outside the joint ranges.
         """
         q = np.array(arm.JOINT_MID) if q0 is None else _as_vector(q0, arm.N_JOINTS, "q0")
-        bad = (q < self._lower - 1e-9) | (q > self._upper + 1e-9)
-        if bad.any():
-            names = [arm.JOINT_NAMES[i] for i in np.flatnonzero(bad)]
-            raise SimError(f"q0 outside the joint ranges at {', '.join(names)}: {q}")
+        why = posture_problem(q)
+        if why:
+            raise SimError(why)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = q
         self.data.qvel[:] = 0.0

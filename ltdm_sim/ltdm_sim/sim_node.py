@@ -100,7 +100,7 @@ from ltdm_msgs_py import arm, command, topics
 
 from . import SimError
 from .effects import MAX_FRICTION_MU_PHI, MAX_LATENCY_STEPS, EffectsConfig
-from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig
+from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig, posture_problem
 
 #: Realtime: the most periods one timer tick steps to catch up with the wall clock; a sim
 #: further behind (a stall) skips the rest, counted (``overruns``, ``skipped_periods``).
@@ -345,11 +345,9 @@ def effects_from_params(values: dict[str, Any]) -> EffectsConfig:
 def plant_config_from_params(values: dict[str, Any]) -> PlantConfig:
     """PlantConfig from validated sim parameters (raises ParameterError with the reason,
     also for an ``initial_posture`` outside the joint ranges, which the plant's reset refuses)."""
-    q0 = np.asarray(values["initial_posture"], dtype=float)
-    out = (q0 < arm.JOINT_LOWER - 1e-9) | (q0 > arm.JOINT_UPPER + 1e-9)
-    if out.any():
-        names = ", ".join(arm.JOINT_NAMES[i] for i in np.flatnonzero(out))
-        raise ParameterError(f"initial_posture: q0 outside the joint ranges at {names}: {q0}")
+    why = posture_problem(np.asarray(values["initial_posture"], dtype=float))
+    if why:
+        raise ParameterError(f"initial_posture: {why}")
     try:
         return PlantConfig(
             dt=float(values["period"]),
