@@ -265,27 +265,28 @@ def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
 
 
 class _HeldInterrupt:
-    """Ctrl-C (SIGINT) while ``session`` ends a trial (records it, learns from it, saves the
-    state file) is held until that is over, then raised at the loop's next ``on_every``: raised
-    inside it, the stop that follows found the controller's trial closed and failed ("end_trial
-    without begin_trial", exit 2 and "after 0 iterations" for a trial the log holds complete; a
-    README review). Elsewhere it is raised at once, as Python's own handler does. Only in the
-    main thread (where signal handlers run), else a no-op.
+    """Ctrl-C (SIGINT) while the loop runs is held until the loop's next ``on_every`` (every 200
+    control steps, always between whole steps: never inside a trial's end, its learning update,
+    a log write or a state file's save), then raised there. Raised inside a trial's end, the
+    stop that followed found the controller's trial closed and failed ("end_trial without
+    begin_trial", exit 2 and "after 0 iterations" for a trial the log holds complete; a README
+    review). A second Ctrl-C while one is held is raised at once (a loop that no longer reaches
+    ``on_every``). Only in the main thread (where signal handlers run), else a no-op.
     """
 
     def __init__(self, session: Any) -> None:
         self.session = session
         self.held = False
         self._old: Any = None
+        self._installed = False
 
     def _handler(self, signum, frame) -> None:
-        if self.session.ending_trial:
-            self.held = True
-            return
-        raise KeyboardInterrupt
+        if self.held:
+            raise KeyboardInterrupt
+        self.held = True
 
     def raise_if_held(self) -> None:
-        if self.held and not self.session.ending_trial:
+        if self.held:
             self.held = False
             raise KeyboardInterrupt
 
@@ -295,16 +296,17 @@ class _HeldInterrupt:
 
         if threading.current_thread() is threading.main_thread():
             self._old = signal.signal(signal.SIGINT, self._handler)
+            self._installed = True
         return self
 
     def __exit__(self, *exc) -> None:
         import signal
 
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
+        if self._installed:
+            signal.signal(signal.SIGINT, self._old if self._old is not None else signal.SIG_DFL)
+            self._installed = False
         if exc[0] is None and not self.session.finished:
-            self.raise_if_held()  # the loop ended another way with the trial (not done): it counts
+            self.raise_if_held()  # the loop ended another way (not done): the interrupt counts
 
 
 def run(

@@ -208,9 +208,6 @@ class ExperimentSession:
     ) -> None:
         self.p = EXPERIMENT_PARAMS.validate(params or {})
         self.spread_learning = bool(spread_learning)
-        #: True while a complete trial's end is recorded and its learning update runs (in one
-        #: piece; a spread update runs over later periods, and :meth:`stop` finishes it first).
-        self.ending_trial = False
         #: (update pieces, the trial's summary) while a spread learning update runs, else None
         self._learning: tuple[Any, dict] | None = None
         self.controller = controller
@@ -586,16 +583,6 @@ class ExperimentSession:
         return f
 
     def _end_trial(self, m: Any) -> None:
-        # :attr:`ending_trial` while the trial's end is recorded and learned from, so that an
-        # owner can hold an interrupt until the learned state and the log agree again (``ltdm
-        # run``'s Ctrl-C at a trial's last sample found the controller's trial already closed).
-        self.ending_trial = True
-        try:
-            self._end_trial_now(m)
-        finally:
-            self.ending_trial = False
-
-    def _end_trial_now(self, m: Any) -> None:
         d = self._p_d - self._ee
         err_mm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]) * 1e3
         ok = np.isfinite(err_mm)
