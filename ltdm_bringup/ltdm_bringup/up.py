@@ -409,9 +409,8 @@ def node_parameters(
                 "and with no driver in the process (sim, a controller_node of its own) the "
                 "controller would wait for states that never come"
             )
-        sim_time = merged.pop("use_sim_time", None)
-        # rclpy's own parameters pass as the nodes take them (a params review: a file with
-        # start_type_description_service, which every node accepts, was refused here)
+        # rclpy's own parameters (use_sim_time ...) pass as the nodes take them (a params review:
+        # a file with start_type_description_service, which every node accepts, was refused)
         own = {k: merged.pop(k) for k in RCLPY_PARAMS if k in merged}
         try:
             values = spec.validate(merged, partial=True)
@@ -425,10 +424,6 @@ def node_parameters(
                 resolve_deprecated(values, explicit=True)
         except LtdmError as exc:
             raise BringupError(f"{node}: {exc}") from None
-        if sim_time is not None:
-            if not isinstance(sim_time, bool):
-                sim_time = _bool(f"{node}.use_sim_time", str(sim_time))
-            values["use_sim_time"] = sim_time
         for k, v in own.items():
             values[k] = v if isinstance(v, bool) else _bool(f"{node}.{k}", str(v))
         out[node] = values
