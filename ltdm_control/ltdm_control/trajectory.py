@@ -416,10 +416,7 @@ def build(
     t_all = np.linspace(0.0, duration, max(int(math.ceil(duration / dt)), 1) + 1)
     peak = float(np.linalg.norm(path.velocities(*timing(t_all)), axis=1).max())
 
-    def solve(h: float) -> tuple[np.ndarray, np.ndarray]:
-        return solve_with(h, ik)
-
-    def solve_with(h: float, ik: K.IKConfig) -> tuple[np.ndarray, np.ndarray]:
+    def solve(h: float, ik: K.IKConfig = ik) -> tuple[np.ndarray, np.ndarray]:
         """CLIK at a step of about ``h`` s, then a cubic spline of the joint path at ``dt``."""
         step = int(round(h / dt))
         if step >= 1:  # every step-th control sample
@@ -443,33 +440,37 @@ def build(
     for h in (ik_dt, dt, arm.CONTROL_PERIOD if dt > 2 * arm.CONTROL_PERIOD else None):
         if h is not None:
             grids.setdefault(int(round(h / dt)) or h, h)
-    first_error = None
     for i, h in enumerate(grids.values()):
         q, qd = solve(h)
         try:
             _check(t, p, q, ik)
             break
         except TrajectoryError as exc:
-            first_error = first_error or exc
             if i < len(grids) - 1:
                 continue
+            if not isinstance(exc, _RangeError):  # unreachable, not a posture gone astray
+                raise
             # The null-space term keeps the joints off their stops at a rate of its own, while a
             # shorter trial moves them faster: a reachable path of a few seconds could drift out
             # of a short range (shoulder flexion's 0.4 rad; a review). Once more with it scaled
             # to the path's speed against a 60 s trial's; a path that builds without it is as before.
             boost = max(1.0, REFERENCE_DURATION / duration) * NULL_RETRY_GAIN
             ik_strong = dataclasses.replace(ik, k_null=ik.k_null * boost)
-            q, qd = solve_with(h, ik_strong)
+            q, qd = solve(h, ik_strong)
             try:
                 _check(t, p, q, ik)
             except TrajectoryError:
                 raise TrajectoryError(
-                    f"{first_error} (the IK's posture drifted out of the range, also with its joint-limit "
+                    f"{exc} (the IK's posture drifted out of the range, also with its joint-limit "
                     f"term {boost:.3g}x stronger: the point itself may be reachable; a longer "
                     "trajectory.duration gives the IK more time to keep the joints inside)"
                 ) from None
     y, yd = mmap.path(q, qd)
     return Trajectory(t=t, p=p, q=q, qd=qd, y=y, yd=yd, dt=float(dt))
+
+
+class _RangeError(TrajectoryError):
+    """:func:`_check`'s "leaves the range of" (the IK's posture, not the point, may be at fault)."""
 
 
 #: The trial the IK's null-space gain is meant for (s): the paper's 60 s.
@@ -490,7 +491,7 @@ def _check(t, p, q, ik: K.IKConfig) -> None:
     if outside[k]:
         j = int(np.flatnonzero((q[k] < lo - 1e-12) | (q[k] > hi + 1e-12))[0])
         by = max(lo[j] - q[k, j], q[k, j] - hi[j])
-        raise TrajectoryError(
+        raise _RangeError(
             f"{where} leaves the range of {arm.JOINT_NAMES[j]}: "
             f"{q[k, j]:.6f} rad not in [{lo[j]:.4f}, {hi[j]:.4f}] (by {by * 1e3:.3f} mrad)"
         )
