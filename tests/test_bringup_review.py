@@ -618,3 +618,24 @@ def test_a_params_file_reads_as_rcl_reads_it_for_the_nodes(capsys, tmp_path):
         up.node_parameters("sim", {}, [], f)
     f.write_text("ltdm_controller:\n  ros__parameters:\n    record:\n      name: 'y'\n")  # quoted: text
     assert up.node_parameters("sim", {}, [], f)["ltdm_controller"]["record.name"] == "y"
+
+
+def test_a_removed_sim_parameter_is_refused_with_its_reason_on_every_path(ros_context, capsys, tmp_path):
+    """effects.friction_v0 went with the smooth friction law (twentieth session); an old config
+    giving it was offered "did you mean effects.friction_mu_phi?", the friction's strength."""
+    from ltdm_msgs_py.errors import ParameterError
+    from ltdm_sim.sim_node import SIM_PARAMS, make_node
+    from rclpy.parameter import Parameter
+
+    from ltdm_bringup import cli, up
+
+    why = "effects.friction_v0 is no more: the sheath friction is MuJoCo's tendon friction loss"
+    with pytest.raises(ParameterError, match=why):
+        SIM_PARAMS.validate({"effects.friction_v0": 0.002}, partial=True)
+    assert cli.main(["run", "--set", "sim.effects.friction_v0=0.002", "--out", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "bad parameter: sim.effects.friction_v0 is no more" in err and "did you mean" not in err
+    with pytest.raises(ParameterError, match=why):
+        make_node(context=ros_context, parameter_overrides=[Parameter("effects.friction_v0", value=0.002)])
+    assert up.main_up(["sim", "--set", "ltdm_sim:effects.friction_v0=0.002", "--print-params"]) == 2
+    assert why in capsys.readouterr().err

@@ -74,7 +74,9 @@ def test_bad_effects_are_rejected(kwargs, match):
         EffectsConfig(**kwargs)
     with pytest.raises(SimError, match="unknown effects"):
         EffectsConfig.from_mapping({"no_such_effect": 1.0})
-    with pytest.raises(SimError, match="friction_v0 is no more.*frictionloss"):  # the old smooth law's band
+    with pytest.raises(
+        SimError, match="friction_v0 is no more: the sheath friction is MuJoCo.s tendon friction loss"
+    ):  # the old smooth law's band
         EffectsConfig.from_mapping({"friction_v0": 0.002})
 
 

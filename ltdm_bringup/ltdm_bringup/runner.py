@@ -150,6 +150,9 @@ def make_config(values: dict[str, Any]) -> RunConfig:
     control, sim, record = {}, {}, {}
     for key, value in values.items():
         if key not in known:
+            gone = key.startswith("sim.") and SIM_PARAMS.removed_message(key[4:], key)
+            if gone:
+                raise BringupError(f"bad parameter: {gone}")
             near = difflib.get_close_matches(key, known, n=1)
             hint = f" (did you mean {near[0]}?)" if near else " (`ltdm params` lists them)"
             raise BringupError(f"bad parameter: unknown parameter {key!r}{hint}")

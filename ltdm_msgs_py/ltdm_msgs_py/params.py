@@ -124,9 +124,15 @@ class Param:
 
 @dataclass(frozen=True)
 class ParamSet:
-    """An ordered, named collection of parameters."""
+    """An ordered, named collection of parameters.
+
+    ``removed``: names the set had once -> why they are gone and what to do instead; such a
+    name is refused with that reason (:meth:`removed_message`), not as a typo of the nearest
+    name (a removed ``effects.friction_v0`` was offered "did you mean effects.friction_mu_phi?").
+    """
 
     params: tuple[Param, ...]
+    removed: Mapping[str, str] = field(default_factory=dict, compare=False)
     by_name: dict[str, Param] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -138,10 +144,17 @@ class ParamSet:
     def __iter__(self):
         return iter(self.params)
 
+    def removed_message(self, name: str, shown: str | None = None) -> str:
+        """The refusal of the removed ``name`` (as ``shown``, e.g. with a prefix), or ""."""
+        why = self.removed.get(name)
+        return f"{shown or name} is no more: {why}" if why else ""
+
     def __getitem__(self, name: str) -> Param:
         try:
             return self.by_name[name]
         except KeyError:
+            if name in self.removed:
+                raise ParameterError(self.removed_message(name)) from None
             near = difflib.get_close_matches(str(name), list(self.by_name), n=1)
             hint = f" (did you mean {near[0]}?)" if near else ""
             raise ParameterError(f"unknown parameter {name!r}{hint}") from None
@@ -163,10 +176,11 @@ class ParamSet:
 
     def merged(self, *others: ParamSet) -> ParamSet:
         """This set followed by the parameters of ``others``."""
-        params = list(self.params)
+        params, removed = list(self.params), dict(self.removed)
         for o in others:
             params.extend(o.params)
-        return ParamSet(tuple(params))
+            removed.update(o.removed)
+        return ParamSet(tuple(params), removed)
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

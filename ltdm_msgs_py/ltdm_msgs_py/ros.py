@@ -286,6 +286,9 @@ def declare_params(
     later = tuple(later)
     known = {*RCLPY_PARAMS, *later}
     unknown = sorted(k for k in overrides if k not in known and not node.has_parameter(k))
+    gone = [paramset.removed_message(k) for k in unknown if k in paramset.removed]
+    if gone:
+        raise ParameterError(f"{node.get_fully_qualified_name()}: {'; '.join(gone)}")
     if unknown:
         raise ParameterError(_unknown_message(node, unknown, [*paramset.by_name, *RCLPY_PARAMS, *later]))
     declared.append(True)

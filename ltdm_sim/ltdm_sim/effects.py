@@ -56,6 +56,15 @@ from . import SimError
 #: Largest capstan exponent mu*phi of the cable sheaths that EffectsConfig accepts: a paid-out
 #: cable's joint-side tension is at most exp(MAX_FRICTION_MU_PHI) times the motor's.
 MAX_FRICTION_MU_PHI = 2.0
+#: Effects there were once -> why they are gone (refused with the reason, here and by the
+#: sim node's parameters, ``ltdm_sim.sim_node.REMOVED_EFFECTS``).
+REMOVED = {
+    "friction_v0": (
+        "the sheath friction is MuJoCo's tendon friction loss since the twentieth session, true "
+        "static friction solved implicitly, with no velocity band to set (leave it out; "
+        "effects.friction_mu_phi is the friction's strength, not its band)"
+    ),
+}
 #: Least tendon friction loss the sheath split gives (N): keeps every tendon's constraint row.
 _MIN_FRICTION_LOSS = 1e-9
 #: Longest command latency EffectsConfig accepts (control periods).
@@ -148,11 +157,9 @@ class EffectsConfig:
         """Build from a mapping of field names (unknown names raise SimError)."""
         known = {f.name for f in fields(cls)}
         unknown = set(values) - known
-        if "friction_v0" in unknown:
-            raise SimError(
-                "effects.friction_v0 is no more: the sheath friction is MuJoCo's tendon frictionloss, "
-                "true static friction solved implicitly, with no velocity band to set (leave it out)"
-            )
+        gone = sorted(unknown & set(REMOVED))
+        if gone:
+            raise SimError("; ".join(f"effects.{name} is no more: {REMOVED[name]}" for name in gone))
         if unknown:
             raise SimError(f"unknown effects: {', '.join(sorted(unknown))}")
         return cls(**dict(values))

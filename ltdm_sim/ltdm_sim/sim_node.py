@@ -99,7 +99,7 @@ from ltdm_msgs_py.params import Param, ParamSet
 from ltdm_msgs_py import arm, command, topics
 
 from . import SimError
-from .effects import MAX_FRICTION_MU_PHI, MAX_LATENCY_STEPS, EffectsConfig
+from .effects import MAX_FRICTION_MU_PHI, MAX_LATENCY_STEPS, REMOVED, EffectsConfig
 from .plant import MAX_PAYLOAD, MAX_PERIOD, ArmPlant, Measurement, PlantConfig, posture_problem
 
 #: Realtime: the most periods one timer tick steps to catch up with the wall clock; a sim
@@ -120,6 +120,10 @@ PACE_TICK = 0.005
 PACE_CATCH_UP = 10
 
 _EFFECT_FIELDS = tuple(f for f in dataclasses.fields(EffectsConfig))
+
+
+#: Effects parameters there were once, and why they are gone (refused with this reason).
+REMOVED_EFFECTS = {f"effects.{name}": why for name, why in REMOVED.items()}
 
 
 def _effect_params() -> tuple[Param, ...]:
@@ -264,7 +268,8 @@ SIM_PARAMS = ParamSet(
             read_only=True,
         ),
     )
-    + _effect_params()
+    + _effect_params(),
+    removed=REMOVED_EFFECTS,
 )
 
 #: The sim node's own parameters: its ROS loop (mode, enable, timeouts, diagnostics, re-publishing)
