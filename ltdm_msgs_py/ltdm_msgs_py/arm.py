@@ -145,6 +145,9 @@ N_MUSCLES = len(MUSCLES)
 
 JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in JOINTS)
 MUSCLE_NAMES: tuple[str, ...] = tuple(m.name for m in MUSCLES)
+#: The hand position's three entries in a measurement message (``topics.MEASUREMENT``): x, y, z
+#: of the hand in the base frame (m), after the joints and the muscles.
+HAND_NAMES: tuple[str, ...] = ("hand_x", "hand_y", "hand_z")
 
 #: Joint limits (rad), shape (7,).
 JOINT_LOWER = _readonly([j.lower for j in JOINTS])
@@ -209,7 +212,7 @@ def _check_table() -> None:
         sides = {MUSCLES[i].side for i in muscles_of_joint(j)}
         if sides != {-1, 1}:
             raise AssertionError(f"joint {JOINTS[j].name} lacks an antagonistic pair")
-    if len(set(MUSCLE_NAMES)) != N_MUSCLES or len(set(JOINT_NAMES)) != N_JOINTS:
+    if len({*JOINT_NAMES, *MUSCLE_NAMES, *HAND_NAMES}) != N_JOINTS + N_MUSCLES + len(HAND_NAMES):
         raise AssertionError("duplicate names in the arm table")
 
 

@@ -258,6 +258,70 @@ def msg_to_muscles(msg: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]
     return joint_state_to_arrays(msg, arm.MUSCLE_NAMES)
 
 
+#: MEASUREMENT's names without a hand (the driver's) and with it (the sim's).
+MEASUREMENT_NAMES: tuple[str, ...] = (*arm.JOINT_NAMES, *arm.MUSCLE_NAMES)
+MEASUREMENT_NAMES_HAND: tuple[str, ...] = (*MEASUREMENT_NAMES, *arm.HAND_NAMES)
+# where each part sits in MEASUREMENT's arrays
+_MJ = slice(0, arm.N_JOINTS)
+_MM = slice(arm.N_JOINTS, arm.N_JOINTS + arm.N_MUSCLES)
+_MH = slice(len(MEASUREMENT_NAMES), len(MEASUREMENT_NAMES_HAND))
+
+
+def measurement_msg(
+    t: float | int,
+    q: Any,
+    dq: Any,
+    length: Any,
+    velocity: Any,
+    tension: Any,
+    hand: Any = None,
+    *,
+    types: TypeProvider | None = None,
+    ns: bool = False,
+) -> Any:
+    """MEASUREMENT: one JointState of a period's whole state (``topics.MEASUREMENT``).
+
+    Args:
+        t: stamp, float s (int ns if ``ns``).
+        q, dq: (7,) rad, rad/s. length, velocity, tension: (15,) m, m/s, N.
+        hand: (3,) m in the base frame, or None (no hand entries: the driver's message).
+    NaN is allowed in every value (measured data); the entries nobody measures are NaN.
+    """
+    names = MEASUREMENT_NAMES if hand is None else MEASUREMENT_NAMES_HAND
+    n = len(names)
+    p, v, e = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    for view, vals, what in (
+        (p[_MJ], q, "q"),
+        (v[_MJ], dq, "dq"),
+        (p[_MM], length, "muscle length"),
+        (v[_MM], velocity, "muscle velocity"),
+        (e[_MM], tension, "tension"),
+        *(() if hand is None else ((p[_MH], hand, "hand"),)),
+    ):
+        _put(view, vals, f"measurement {what}", False)
+    return joint_state_msg(t, names, p, v, e, types=types, ns=ns)
+
+
+def msg_to_measurement(msg: Any) -> tuple[float, np.ndarray, ...]:
+    """MEASUREMENT -> (t s, q (7,), dq (7,), length (15,), velocity (15,), tension (15,),
+    hand (3,) or None): the names checked (the 22 of joints and muscles, or the 25 with the
+    hand's); an empty velocity or effort decodes to NaN, as in :func:`joint_state_to_arrays`."""
+    got = len(msg.name)
+    names = MEASUREMENT_NAMES_HAND if got == len(MEASUREMENT_NAMES_HAND) else MEASUREMENT_NAMES
+    if got not in (len(MEASUREMENT_NAMES), len(MEASUREMENT_NAMES_HAND)):
+        raise ConversionError(
+            f"measurement: {got} names, expected {len(MEASUREMENT_NAMES)} (the joints, then the "
+            f"muscles) or {len(MEASUREMENT_NAMES_HAND)} (then {', '.join(arm.HAND_NAMES)})"
+        )
+    t, p, v, e = joint_state_to_arrays(msg, names)
+    return t, *_measurement_parts(p, v, e)
+
+
+def _measurement_parts(p: np.ndarray, v: np.ndarray, e: np.ndarray) -> tuple[np.ndarray | None, ...]:
+    hand = p[_MH] if p.shape[0] == len(MEASUREMENT_NAMES_HAND) else None
+    return p[_MJ], v[_MJ], p[_MM], v[_MM], e[_MM], hand
+
+
 def float_array_msg(
     values: Any,
     label: str = "muscles",
@@ -979,11 +1043,52 @@ class CdrWriter:
             else:
                 _put(view, vals, what, finite)
         if offset is not None:
-            sec, nsec = divmod(int(args[0]), _NS)
-            if not -(2**31) <= sec < 2**31:
-                raise ConversionError(f"time {args[0]} ns does not fit builtin_interfaces/Time")
-            _STAMP.pack_into(self._buf, offset, sec, nsec)
+            _pack_stamp(self._buf, offset, args[0])
         return bytes(self._buf)
+
+
+def _pack_stamp(buf: bytearray, offset: int, stamp_ns: int) -> None:
+    sec, nsec = divmod(int(stamp_ns), _NS)
+    if not -(2**31) <= sec < 2**31:
+        raise ConversionError(f"time {stamp_ns} ns does not fit builtin_interfaces/Time")
+    _STAMP.pack_into(buf, offset, sec, nsec)
+
+
+class MeasurementWriter:
+    """MEASUREMENT's CDR bytes in one preallocated buffer (as :class:`CdrWriter`), for the
+    driver's and the sim's per-period publish: :meth:`fill` writes the parts into their places
+    (the entries nobody measures stay NaN) and returns the bytes.
+
+    Args:
+        hand: with the hand's three entries (the sim) or without (the driver).
+    """
+
+    def __init__(self, hand: bool) -> None:
+        self.names = MEASUREMENT_NAMES_HAND if hand else MEASUREMENT_NAMES
+        self.hand = bool(hand)
+        self._writer = CdrWriter.joint_state(self.names, 3)
+        p, v, e = self._writer._views
+        v[:] = e[:] = np.nan
+        p[_MH] = np.nan
+        parts = [(p[_MJ], "q"), (v[_MJ], "dq"), (p[_MM], "muscle length")]
+        parts += [(v[_MM], "muscle velocity"), (e[_MM], "tension")]
+        if hand:
+            parts.append((p[_MH], "hand"))
+        self._parts = tuple((view, f"measurement {what}") for view, what in parts)
+
+    def fill(self, stamp_ns: int, q, dq, length, velocity, tension, hand=None) -> bytes:
+        """CDR bytes of the measurement stamped ``stamp_ns`` (int ns): q, dq (7,) rad, rad/s;
+        length, velocity, tension (15,) m, m/s, N; hand (3,) m if this writer has a hand, else
+        None. Sizes are checked (ConversionError); NaN is allowed (measured data)."""
+        if (hand is None) == self.hand:
+            due = "a hand position (3,) is due" if self.hand else "this one has no hand entries"
+            raise ConversionError(f"MeasurementWriter: {due}")
+        values = (q, dq, length, velocity, tension, hand) if self.hand else (q, dq, length, velocity, tension)
+        for (view, what), vals in zip(self._parts, values):  # noqa: B905 - lengths match
+            _put(view, vals, what, False)
+        w = self._writer
+        _pack_stamp(w._buf, w._stamp_offset, stamp_ns)
+        return bytes(w._buf)
 
 
 #: Trailing bytes a serialized message may carry beyond its layout's size, exclusive.
@@ -1117,6 +1222,24 @@ class RawDecoder:
         """MUSCLE_STATES -> (stamp ns, length, velocity, tension), as :func:`msg_to_muscles`
         (an empty velocity or tension: the shared read-only NaN array, as in :meth:`joints`)."""
         return cls._joint_state(arm.MUSCLE_NAMES, (3, 2, 1), types)
+
+    @classmethod
+    def measurement(cls, types: TypeProvider | None = None) -> RawDecoder:
+        """MEASUREMENT -> (stamp ns, q, dq, length, velocity, tension, hand (3,) or None), as
+        :func:`msg_to_measurement` (the arrays are views into the caller's own copy)."""
+
+        def fast(stamp, blocks):
+            return (stamp, *_measurement_parts(*blocks))
+
+        def slow(msg):
+            _, *parts = msg_to_measurement(msg)
+            return (time_to_ns(msg.header.stamp), *parts)
+
+        readers = [
+            CdrReader(FixedLayout.joint_state(names, BASE_FRAME, 3))
+            for names in (MEASUREMENT_NAMES_HAND, MEASUREMENT_NAMES)
+        ]
+        return cls("sensor_msgs/msg/JointState", readers, fast, slow, types)
 
     @classmethod
     def point_stamped(cls, types: TypeProvider | None = None, *, frame_id: str | None = None) -> RawDecoder:

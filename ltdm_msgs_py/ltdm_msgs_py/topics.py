@@ -54,6 +54,17 @@ NAMESPACE = "/ltdm"
 
 JOINT_STATES = Topic(f"{NAMESPACE}/joint_states", "sensor_msgs/msg/JointState", SENSOR)
 MUSCLE_STATES = Topic(f"{NAMESPACE}/muscle_states", "sensor_msgs/msg/JointState", SENSOR)
+#: The whole measured state of one control period in one message (sensor_msgs/JointState),
+#: what a controller takes: JOINT_STATES', MUSCLE_STATES' and (the sim's) EE_MEASURED's values
+#: under one stamp, so that nothing has to be matched by stamp and one message a period wakes
+#: the controller (in a lock-step loop each message more on the way is a DDS hop more per
+#: period: docs/performance.md). Names: ``arm.JOINT_NAMES``, ``arm.MUSCLE_NAMES``, then,
+#: where the hand is measured (the sim; the driver has no hand sensor), ``arm.HAND_NAMES``.
+#: position: q (rad), muscle length (m), hand (m, BASE_FRAME); velocity: dq (rad/s), muscle
+#: velocity (m/s), NaN for the hand; effort: NaN for the joints (no torque sensors), tension
+#: (N), NaN for the hand. The driver and the sim publish it first of a period's states, the
+#: separate topics after it (rviz, bags and other tools read those).
+MEASUREMENT = Topic(f"{NAMESPACE}/measurement", "sensor_msgs/msg/JointState", SENSOR)
 TENSION_COMMAND = Topic(f"{NAMESPACE}/tension_command", "std_msgs/msg/Float64MultiArray", COMMAND)
 #: What the lower level was told to pull, per period (sensor_msgs/JointState of the 15 muscles,
 #: effort only, N): the driver's tensions as sent to the hub (the command after its local term,
