@@ -284,13 +284,15 @@ def test_driver_node_publishes_the_hubs_measurements(ros_context, frozen_heap):
             publish_every=1,
         )
         try:
-            joints, muscles = [], []
+            joints, muscles, measurement = [], [], []
             sensor = qos_profile(topics.SENSOR)
             peer.create_subscription(JointState, topics.JOINT_STATES.name, joints.append, sensor)
             peer.create_subscription(JointState, topics.MUSCLE_STATES.name, muscles.append, sensor)
-            assert spin_until(ex, lambda: len(joints) >= 50 and len(muscles) >= 50, 30), (
+            peer.create_subscription(JointState, topics.MEASUREMENT.name, measurement.append, sensor)
+            assert spin_until(ex, lambda: min(len(joints), len(muscles), len(measurement)) >= 50, 30), (
                 len(joints),
                 len(muscles),
+                len(measurement),
                 hub.n_sent,
                 driver.core.stats(),
             )
@@ -310,8 +312,32 @@ def test_driver_node_publishes_the_hubs_measurements(ros_context, frozen_heap):
                     m.velocity, hub.length_rate[k], rtol=0, atol=1e-9, err_msg="muscle velocity"
                 )
                 np.testing.assert_allclose(m.effort, hub.tension[k], rtol=0, atol=1e-9, err_msg="tension")
+            # MEASUREMENT: each message one sample's joints and muscles together (no hand entries:
+            # the hub has no hand sensor), and the same sample as the two topics of its stamp
+            by_stamp = {convert.time_to_ns(m.header.stamp): m for m in joints}
+            matched = 0
+            for m in measurement:
+                assert list(m.name) == [*arm.JOINT_NAMES, *arm.MUSCLE_NAMES]
+                _, q, dq, length, velocity, tension, hand = convert.msg_to_measurement(m)
+                assert hand is None and np.isnan(np.asarray(m.effort)[:7]).all()
+                k, err = _row(hub.q, q)
+                assert err < 1e-9, f"measurement joints {list(q)} are no sample's angles (off by {err:g})"
+                np.testing.assert_allclose(dq, hub.qd[k], rtol=0, atol=1e-9, err_msg="measurement dq")
+                np.testing.assert_allclose(
+                    length, hub.length[k], rtol=0, atol=1e-9, err_msg="measurement length"
+                )
+                np.testing.assert_allclose(
+                    velocity, hub.length_rate[k], rtol=0, atol=1e-9, err_msg="velocity"
+                )
+                np.testing.assert_allclose(tension, hub.tension[k], rtol=0, atol=1e-9, err_msg="tension")
+                j = by_stamp.get(convert.time_to_ns(m.header.stamp))
+                if j is not None:
+                    np.testing.assert_array_equal(q, j.position)
+                    matched += 1
+            assert matched > 10
             # many samples, not one repeated (rows are all different)
             assert len({_row(hub.q, m.position)[0] for m in joints}) > 10
+            assert len({_row(hub.q, convert.msg_to_measurement(m)[1])[0] for m in measurement}) > 10
         finally:
             _shut_down(ex, driver, peer)
     finally:

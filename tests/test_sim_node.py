@@ -25,8 +25,9 @@ class Controller:
         T = ros_types()
         self.node = rclpy.create_node("test_controller", context=ctx)
         self.joints, self.muscles, self.clock, self.ee, self.diag = [], [], [], [], []
-        self.applied = []
+        self.applied, self.measurement = [], []
         for topic, sink in (
+            (topics.MEASUREMENT, self.measurement),
             (topics.TENSION_APPLIED, self.applied),
             (topics.JOINT_STATES, self.joints),
             (topics.MUSCLE_STATES, self.muscles),
@@ -112,6 +113,30 @@ def test_lockstep_answers_each_command_with_exactly_one_state(ros_context):
         _, length, _, tension = convert.msg_to_muscles(ctl.muscles[-1])
         np.testing.assert_allclose(tension, cmd)  # ideal plant: measured tension = command
         assert np.isfinite(length).all()
+        # MEASUREMENT: one per period too, first of them, and the same values as the three topics
+        assert spin_until(ctl.executor, lambda: n_commands in stamps(ctl.measurement), timeout=30.0)
+        assert [s for s in stamps(ctl.measurement) if s > 0] == expected
+        assert spin_until(ctl.executor, lambda: n_commands in stamps(ctl.ee), timeout=30.0)
+
+        def by_stamp(msgs):
+            return {convert.time_to_ns(m.header.stamp): m for m in msgs}
+
+        joints, muscles, hands = by_stamp(ctl.joints), by_stamp(ctl.muscles), by_stamp(ctl.ee)
+        measurements = by_stamp(ctl.measurement)
+        assert set(measurements) == set(joints) == set(muscles) == set(hands)
+        for ns, meas in measurements.items():
+            j, mu, ee = joints[ns], muscles[ns], hands[ns]
+            assert list(meas.name) == [*arm.JOINT_NAMES, *arm.MUSCLE_NAMES, *arm.HAND_NAMES]
+            _, q, dq, ln, vel, ten, hand = convert.msg_to_measurement(meas)
+            np.testing.assert_array_equal(q, j.position)
+            np.testing.assert_array_equal(dq, j.velocity)
+            np.testing.assert_array_equal(ln, mu.position)
+            np.testing.assert_array_equal(vel, mu.velocity)
+            np.testing.assert_array_equal(ten, mu.effort)
+            np.testing.assert_array_equal(hand, convert.point_stamped_to_numpy(ee)[1])
+            # what nobody measures is NaN: the joints' torques, the hand's velocity and force
+            assert np.isnan(np.asarray(meas.effort)[[*range(7), 22, 23, 24]]).all()
+            assert np.isnan(np.asarray(meas.velocity)[22:]).all()
         n_states = len(ctl.joints)
         # /clock follows the state; no extra state appears while no command comes
         final = n_commands * arm.CONTROL_PERIOD
@@ -484,8 +509,12 @@ def test_commands_faster_than_the_paced_sim_steps_do_not_queue_up(ros_context):
         commands = [np.array(arm.MIN_TENSION) + 1.0 + 0.01 * k for k in range(5 * PACE_CATCH_UP)]
         for c in commands:  # as the subscription hands them over, back to back
             sim._on_command(writer.fill(c))
-        assert len(sim._pending) <= PACE_CATCH_UP
-        assert sim.core.paced_dropped >= 4 * PACE_CATCH_UP - 1
+        # the first is stepped at once, and any other while the wall clock has begun a period
+        # for it (a slow first publish: more than one); from the first held on, all wait
+        stepped = sim.core.commands
+        assert 1 <= stepped and len(sim._pending) == PACE_CATCH_UP
+        assert sim.core.paced_dropped == len(commands) - stepped - PACE_CATCH_UP
+        assert sim.core.paced_dropped >= len(commands) // 2  # a burst does not queue up
         assert sim.core.status()["values"]["paced_dropped"] == sim.core.paced_dropped
         deadline = time.monotonic() + 30.0
         while sim._pending and time.monotonic() < deadline:  # the pace timer's work, by hand

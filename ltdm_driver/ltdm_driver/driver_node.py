@@ -2,7 +2,8 @@
 
 Topics (ltdm_msgs_py.topics, the same as the sim node's):
 
-* publishes JOINT_STATES (7 joints: rad, rad/s), MUSCLE_STATES (15 muscles:
+* publishes MEASUREMENT (the sample's joints and muscles in one message, what the
+  controller takes; no hand entries), then JOINT_STATES (7 joints: rad, rad/s), MUSCLE_STATES (15 muscles:
   position = length m, velocity m/s, effort = tension N), stamped with the sample's time
   (the hub's clock mapped onto the host's wall clock, :class:`~ltdm_driver.clock.HubClock`;
   not the arrival, which jitters with the host's scheduling), TENSION_APPLIED (the tensions
@@ -70,10 +71,12 @@ class DriverNode(Node):
             on_sent=self._on_sent,
         )
         self._n_sent = 0
+        self._out_measurement = convert.MeasurementWriter(hand=False)
         self._out_joints = convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2)
         self._out_muscles = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
         self._out_applied = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, ("effort",))
         sensor = qos_profile(topics.SENSOR)
+        self._pub_measurement = self.create_publisher(JointState, topics.MEASUREMENT.name, sensor)
         self._pub_joints = self.create_publisher(JointState, topics.JOINT_STATES.name, sensor)
         self._pub_muscles = self.create_publisher(JointState, topics.MUSCLE_STATES.name, sensor)
         self._pub_applied = self.create_publisher(JointState, topics.TENSION_APPLIED.name, sensor)
@@ -118,7 +121,11 @@ class DriverNode(Node):
         if self._n_states % self._publish_every:
             return
         stamp = int(s.wall * 1e9)  # the sample's time (the hub's clock on the host's), not its arrival
-        # CDR bytes from preallocated buffers: the driver's cycle pays for these publishes
+        # CDR bytes from preallocated buffers: the driver's cycle pays for these publishes; the
+        # measurement first (the controller's), the separate topics after it
+        self._pub_measurement.publish(
+            self._out_measurement.fill(stamp, s.q, s.qd, s.muscle_length, s.muscle_velocity, s.tension)
+        )
         self._pub_joints.publish(self._out_joints.fill(stamp, s.q, s.qd))
         self._pub_muscles.publish(
             self._out_muscles.fill(stamp, s.muscle_length, s.muscle_velocity, s.tension)

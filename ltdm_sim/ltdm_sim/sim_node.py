@@ -2,9 +2,11 @@
 
 Subscribes to ``topics.TENSION_COMMAND`` (Float64MultiArray, 15 tensions, N)
 (in lock-step also to the controller's latched ``EXPERIMENT_STATE``, for its pace)
-and publishes ``JOINT_STATES``, ``MUSCLE_STATES`` (position = length m,
-velocity m/s, effort = tension N), ``EE_MEASURED`` and ``DIAGNOSTICS``; in
-lock-step mode also ``CLOCK``.
+and publishes ``MEASUREMENT`` (the period's whole state in one message, with the hand;
+what the controller takes), then ``JOINT_STATES``, ``MUSCLE_STATES`` (position = length m,
+velocity m/s, effort = tension N), ``EE_MEASURED`` (the same values, for rviz, bags and
+other tools) and ``DIAGNOSTICS``; in lock-step mode also ``CLOCK``, right after the
+measurement.
 
 Modes:
 
@@ -728,6 +730,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             values = declare_params(self, SIM_PARAMS, self._on_params)
             self.core = SimCore(values)
             T = self._types
+            self._pub_measurement = ros.publisher(self, topics.MEASUREMENT, T)
             self._pub_joints = ros.publisher(self, topics.JOINT_STATES, T)
             self._pub_muscles = ros.publisher(self, topics.MUSCLE_STATES, T)
             self._pub_ee = ros.publisher(self, topics.EE_MEASURED, T)
@@ -750,6 +753,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             # objects; the same messages on the topics), through one preallocated buffer per topic.
             self._in_command = convert.RawDecoder.command(T)
             ros.subscription(self, topics.TENSION_COMMAND, self._on_command, T, raw=True)
+            self._out_measurement = convert.MeasurementWriter(hand=True)
             self._out_clock = convert.CdrWriter.clock()
             self._out_joints = convert.CdrWriter.joint_state(arm.JOINT_NAMES, 2)
             self._out_muscles = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
@@ -950,6 +954,13 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
 
         def _publish(self, m: Measurement) -> None:
             ns = convert.ns_from_sec(m.t)
+            # The measurement first: it is what the controller waits for (in lock-step the loop's
+            # period), and the publishes after it run while the controller computes.
+            self._pub_measurement.publish(
+                self._out_measurement.fill(
+                    ns, m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos
+                )
+            )
             if self._pub_clock is not None:
                 self._pub_clock.publish(self._out_clock.fill(ns))
             self._pub_joints.publish(self._out_joints.fill(ns, m.q, m.qd))
