@@ -156,12 +156,16 @@ def _running_core(model, traj, **values):
     return core, plant, m, errors, states
 
 
-def _add(core, m):
-    """``m`` as the three messages the node takes; the output, if the measurement completed."""
-    ns = int(round(m.t * 1e9))
+def _add(core, m, ns=None):
+    """``m`` as the node takes it, stamped ``ns`` (default: its own time): one MEASUREMENT
+    (``state_input = measurement``) or the three messages; the output, if it completed."""
+    ns = int(round(m.t * 1e9)) if ns is None else ns
+    hand = m.ee_pos if core.values["ee_source"] == "topic" else None
+    if core.assembler.parts == ("state",):
+        return core.add("state", ns, (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, hand))
     core.add("joints", ns, (m.q, m.qd))
-    core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
-    return core.add("ee", ns, m.ee_pos)
+    out = core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    return core.add("ee", ns, hand) if hand is not None else out
 
 
 def test_a_trial_without_measurements_for_stall_pause_is_paused_with_the_reason(model, traj, tmp_path):
@@ -239,17 +243,29 @@ def test_a_lost_hand_position_is_recorded_not_refused_and_left_out_of_the_scores
     assert np.isfinite(summary["mean_mm"]) and summary["samples"] == core.session.n - n_lost
 
 
-def test_a_separate_hand_sensor_gives_each_measurement_its_latest_fresh_position(model, traj):
-    core = ControllerCore({**EXPERIMENT, "ee_source": "sensor"}, model=model, trajectory=traj)
-    assert core.assembler.parts == ("joints", "muscles")
+@pytest.mark.parametrize(
+    ("state_input", "parts"), [("measurement", ("state",)), ("topics", ("joints", "muscles"))]
+)
+def test_a_separate_hand_sensor_gives_each_measurement_its_latest_fresh_position(
+    model, traj, state_input, parts
+):
+    core = ControllerCore(
+        {**EXPERIMENT, "ee_source": "sensor", "state_input": state_input}, model=model, trajectory=traj
+    )
+    assert core.assembler.parts == parts
     m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
-    ns = int(round(m.t * 1e9))
-    core.add("joints", ns, (m.q, m.qd))
-    out = core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    out = _add(core, m)
     assert np.isfinite(out.command).all() and core.refused == 0  # no hand position yet: no matter
     p = np.array([0.1, 0.2, 0.3])
     core.sensor_ee(p)  # just now
     assert np.array_equal(core.assembler.ee_of(m.q), p)
+    ns = int(round(m.t * 1e9)) + 1_000_000
+    if state_input == "measurement":  # the message's own hand entries (the sim's): not taken
+        state = (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, np.array([9.0, 9.0, 9.0]))
+        assert core.add("state", ns, state) is not None
+    else:
+        assert _add(core, m, ns) is not None
+    np.testing.assert_array_equal(core._last_m.ee_pos, p)
     core.sensor_ee(p, now=0.0)  # received long ago: the sensor lost the hand
     assert np.isnan(core.assembler.ee_of(m.q)).all()
 
@@ -358,18 +374,21 @@ def test_a_second_hand_source_on_another_clock_does_not_stall_a_lock_step_loop()
 def test_a_non_finite_joint_angle_with_the_models_hand_is_refused_not_raised(model, traj):
     """ee_source=model: the hand comes from forward kinematics of the measured angles, which
     raised on a NaN before the step's check could refuse the measurement (the node died)."""
-    errors = []
-    core = ControllerCore(
-        {**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
-    )
-    m = _meas(ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID)))
-    q = np.array(m.q)
-    q[3] = np.nan
-    core.add("joints", m.stamp_ns, (q, m.qd))
-    out = core.add("muscles", m.stamp_ns, (m.muscle_length, m.muscle_velocity, m.tension))
-    assert out is not None
-    np.testing.assert_array_equal(out.command, arm.MIN_TENSION)
-    assert core.refused == 1 and "q not finite" in errors[0]
+    for state_input in ("measurement", "topics"):
+        errors = []
+        core = ControllerCore(
+            {**EXPERIMENT, "ee_source": "model", "state_input": state_input},
+            model=model,
+            trajectory=traj,
+            log_error=errors.append,
+        )
+        m = _meas(ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID)))
+        q = np.array(m.q)
+        q[3] = np.nan
+        out = _add(core, Measurement(**{**m.__dict__, "q": q}))
+        assert out is not None
+        np.testing.assert_array_equal(out.command, arm.MIN_TENSION)
+        assert core.refused == 1 and "q not finite" in errors[0]
 
 
 def test_a_huge_experiment_command_is_refused_without_echoing_it(model, traj):
@@ -757,6 +776,27 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
             n.destroy_node()
 
 
+def test_the_separate_state_topics_run_the_same_experiment_as_the_measurement(ros_context, model, traj):
+    """``state_input: topics`` (JOINT_STATES, MUSCLE_STATES and EE_MEASURED, matched by their
+    stamps, for a source that publishes only those) against the sim: the ROS-free run's numbers,
+    as the default MEASUREMENT gives them (the test above)."""
+    params = dict(EXPERIMENT, **{"autostart": True, "experiment.iterations": 2, "state_input": "topics"})
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    try:
+        assert ctl.core.assembler.parts == ("joints", "muscles", "ee")
+        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
+        rows = np.array([np.asarray(m.data) for m in op.iterations])
+        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
+        assert ctl.core.assembler.filled == 0 and ctl.core.assembler.repeats == 0
+        # one command per measurement: the sim advanced exactly once per assembled one
+        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+    finally:
+        ex.shutdown()
+        for n in (ctl, sim, op.node):
+            n.destroy_node()
+
+
 def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
     from ltdm_control.controller_node import make_node
     from ltdm_msgs_py.errors import ParameterError
@@ -997,9 +1037,7 @@ def test_a_wall_clock_run_is_logged_with_the_topics_exact_stamps(model, traj, tm
             break
         ns = base + int(round(m.t * 1e9))
         sent.append(ns)
-        core.add("joints", ns, (m.q, m.qd))
-        core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
-        m = plant.step(core.add("ee", ns, m.ee_pos).command)
+        m = plant.step(_add(core, m, ns).command)
     core.close()
     (path,) = core.logs
     assert any(round((ns * 1e-9) * 1e9) != ns for ns in sent)  # the float path would lose them
@@ -1165,7 +1203,8 @@ def test_a_hand_position_that_never_comes_is_said_with_the_fix(model, traj):
     keep coming, none complete, none answered; the controller says why and what to set,
     at once and then every 10 s, not at every poll."""
     errors = []
-    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj, log_error=errors.append)
+    values = {**EXPERIMENT, "state_input": "topics"}
+    core = ControllerCore(values, model=model, trajectory=traj, log_error=errors.append)
     assert core.values["ee_source"] == "topic"
     m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
     for k in range(40):  # fewer than the start of a lock-step loop may lose: nothing said
@@ -1184,8 +1223,31 @@ def test_a_hand_position_that_never_comes_is_said_with_the_fix(model, traj):
     core.poll(now=112.0)
     assert len(errors) == 2
     hand = ControllerCore(
-        {**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
+        {**values, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
     )
     ns = int(round(m.t * 1e9))
     hand.add("joints", ns, (m.q, m.qd))
     assert hand.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension)) is not None
+
+
+def test_a_measurement_without_the_hand_is_refused_with_the_fix_under_ee_source_topic(model, traj):
+    """The driver's MEASUREMENT has no hand entries: with ee_source 'topic' (the sim's
+    setting) the controller cannot score it, and says what to set; it changes nothing (the
+    next measurement is answered as if the refused one never came). With ee_source 'model'
+    the same message is answered, its hand the forward kinematics of its joints."""
+    m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
+    ns = int(round(m.t * 1e9))
+    state = (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, None)
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    assert core.assembler.parts == ("state",) and core.values["ee_source"] == "topic"
+    with pytest.raises(
+        ControlError, match=r"no hand entries \(hand_x, hand_y, hand_z.*set ee_source to 'model'"
+    ):
+        core.add("state", ns, state)
+    assert core.assembler.done_ns == -1 and core.steps == 0
+    assert core.add("state", ns, (*state[:5], m.ee_pos)) is not None and core.steps == 1
+    fk = ControllerCore({**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj)
+    assert fk.add("state", ns, state) is not None
+    np.testing.assert_allclose(fk._last_m.ee_pos, model.ee_pos_at(m.q), rtol=0, atol=0)
+    with pytest.raises(ControlError, match="alone"):
+        MeasurementAssembler(("state", "ee"))

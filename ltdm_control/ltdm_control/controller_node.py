@@ -6,10 +6,13 @@ same :data:`~ltdm_control.build.CONTROL_PARAMS` that ``ltdm run`` uses.
 
 Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the same):
 
-* subscribes JOINT_STATES (7: rad, rad/s), MUSCLE_STATES (15: length m,
-  velocity m/s, tension N) and, with ``ee_source = topic`` or ``sensor``,
-  EE_MEASURED (m). ``topic``: part of the measurement, matched by stamp (the sim
-  stamps it like the joint states). ``sensor``: a separate hand sensor (a camera,
+* subscribes MEASUREMENT (``state_input = measurement``, the default: a period's joints,
+  muscles and, from the sim, hand in one message) or JOINT_STATES (7: rad, rad/s),
+  MUSCLE_STATES (15: length m, velocity m/s, tension N) and, with ``ee_source = topic``,
+  EE_MEASURED (``state_input = topics``: the parts matched by their stamps); with
+  ``ee_source = sensor`` also EE_MEASURED. ``topic``: the hand position that comes with the
+  states (MEASUREMENT's hand entries, or EE_MEASURED stamped like the joint states, as the
+  sim publishes both). ``sensor``: a separate hand sensor (a camera,
   motion capture) on its own rate and clock; each measurement takes its latest
   position received within ``measurement_timeout`` s (wall), else NaN (a lost
   marker: recorded, and left out of the error metrics). The driver has no
@@ -131,10 +134,22 @@ NODE_PARAMS = ParamSet(
         ),
         Param("autostart", "bool", False, "start the experiment at the first measurement", read_only=True),
         Param(
+            "state_input",
+            "string",
+            "measurement",
+            "where the states come from: 'measurement' (MEASUREMENT, one message a period with "
+            "every part, as the driver and the sim publish it) or 'topics' (JOINT_STATES, "
+            "MUSCLE_STATES and, with ee_source 'topic', EE_MEASURED, matched by their stamps: for "
+            "a source that publishes only those)",
+            choices=("measurement", "topics"),
+            read_only=True,
+        ),
+        Param(
             "ee_source",
             "string",
             "topic",
-            "hand position: 'topic' (EE_MEASURED stamped like the joint states, as the sim does), "
+            "hand position: 'topic' (the states' own: MEASUREMENT's hand entries, or with "
+            "state_input 'topics' EE_MEASURED stamped like the joint states, as the sim does), "
             "'sensor' (EE_MEASURED from a separate sensor: the latest one, if received within "
             "measurement_timeout s) or 'model' (forward kinematics of the measured joints)",
             choices=("topic", "sensor", "model"),
@@ -198,8 +213,11 @@ _STALL_POLL_GAP = 0.25
 ALL_NODE_PARAMS = CONTROL_PARAMS.merged(NODE_PARAMS)
 
 _PARTS_TOPIC = ("joints", "muscles", "ee")
+#: ``state_input = measurement``: one part, the whole state
+_PARTS_MEASUREMENT = ("state",)
 #: the topic of each part, for the messages
 _PART_TOPICS = {
+    "state": topics.MEASUREMENT.name,
     "joints": topics.JOINT_STATES.name,
     "muscles": topics.MUSCLE_STATES.name,
     "ee": topics.EE_MEASURED.name,
@@ -207,6 +225,10 @@ _PART_TOPICS = {
 #: measurements dropped before a part never received is said (a lock-step start may lose a few)
 _MISSING_AFTER = 50
 _PARTS_MODEL = ("joints", "muscles")
+_NO_HAND = (
+    f"it has no hand entries ({', '.join(arm.HAND_NAMES)}; the driver has no hand sensor), "
+    "and ee_source 'topic' takes the hand from it: set ee_source to 'model' or 'sensor'"
+)
 
 
 @dataclass(frozen=True)
@@ -233,11 +255,16 @@ class MeasurementAssembler:
     """Matches the parts of one measurement by stamp (no rclpy).
 
     Parts: ``"joints"`` -> (q, qd), ``"muscles"`` -> (length, velocity,
-    tension), ``"ee"`` -> (3,) position, each with a stamp in ns.
+    tension), ``"ee"`` -> (3,) position, each with a stamp in ns; or ``"state"`` alone ->
+    (q, qd, length, velocity, tension, hand (3,) or None), a whole measurement in one message
+    (MEASUREMENT), which completes at once (the rest of the matching still applies: late,
+    repeated and restarted stamps).
 
     Args:
         parts: the parts a measurement needs.
-        ee_of: ``ee_of(q) -> (3,)`` when "ee" is not a part (forward kinematics).
+        ee_of: ``ee_of(q) -> (3,)`` for the hand position when "ee" is not a part (forward
+            kinematics, a sensor's latest); with "state", if given, instead of the message's
+            hand, and if not, the message must have one.
         max_pending: stamps kept waiting for their other parts (reordering).
         repeat_after: a stamp already answered that comes again this long (s, wall) after the
             answer is answered once more: a lock-step sim re-sends its state while it waits
@@ -259,8 +286,10 @@ class MeasurementAssembler:
         repeat_after: float = 0.2,
         restart_after_ns: int = 50_000_000,
     ) -> None:
-        if "ee" not in parts and ee_of is None:
+        if "ee" not in parts and "state" not in parts and ee_of is None:
             raise ControlError("MeasurementAssembler: without an 'ee' part, give ee_of(q)")
+        if "state" in parts and len(parts) != 1:
+            raise ControlError("MeasurementAssembler: a 'state' is the whole measurement, alone")
         self.parts = tuple(parts)
         self.ee_of = ee_of
         self.max_pending = int(max_pending)
@@ -284,6 +313,8 @@ class MeasurementAssembler:
         """Add one part at wall time ``now`` (s); the measurement if it is now complete."""
         if part not in self.parts:
             raise ControlError(f"unknown measurement part {part!r}")
+        if part == "state" and data[5] is None and self.ee_of is None:
+            raise ControlError(_NO_HAND)
         if stamp_ns <= self.done_ns - self.restart_after_ns:
             return self._old_part(part, stamp_ns, data, now)
         if stamp_ns < self.done_ns or (stamp_ns == self.done_ns and now - self._done_at < self.repeat_after):
@@ -379,11 +410,15 @@ class MeasurementAssembler:
         self.done_ns = stamp_ns
         self._done_at = now
         self.assembled += 1
-        q, qd = got["joints"]
-        length, velocity, tension = got["muscles"]
-        if "ee" in self.parts:
-            ee = got["ee"]
+        if "state" in got:
+            q, qd, length, velocity, tension, ee = got["state"]
+            if self.ee_of is not None:
+                ee = None  # the hand from ee_of (the model, a sensor), not the message's
         else:
+            q, qd = got["joints"]
+            length, velocity, tension = got["muscles"]
+            ee = got.get("ee")
+        if ee is None:
             try:
                 ee = np.asarray(self.ee_of(q), dtype=float)
             except LtdmError:  # joint angles it cannot place (NaN): no hand; the step refuses them
@@ -498,13 +533,18 @@ class ControllerCore:
         self._direct_t: float | None = None  # hub time (s) of the last direct state
         self._direct_offset = 0.0
         self._direct_restarted = False
-        parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
+        if self.values["state_input"] == "measurement":
+            parts = _PARTS_MEASUREMENT
+        else:
+            parts = _PARTS_TOPIC if source == "topic" else _PARTS_MODEL
+        # the hand: the states' own ('topic'), else from a sensor or the model
+        ee_of = {"sensor": self._latest_sensor_ee, "model": self.model.ee_pos_at}.get(source)
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
         self._sensor_ee = (np.full(3, np.nan), -float("inf"))  # latest sensor position, wall time
         self._missing_said = -float("inf")  # when a part never received was last said (s, monotonic)
         self.assembler = MeasurementAssembler(
             parts,
-            ee_of=self._latest_sensor_ee if source == "sensor" else self.model.ee_pos_at,
+            ee_of=ee_of,
             repeat_after=self.values["measurement_timeout"],
             restart_after_ns=int(round(50 * dt * 1e9)),
         )
@@ -1262,6 +1302,7 @@ def make_node(
             self._out_plain = convert.CdrWriter.tension_command()
             self._out_act = convert.CdrWriter.tension_command()
             self._out_eed = convert.CdrWriter.point_stamped()
+            self._in_state = convert.RawDecoder.measurement(T)
             self._in_joints = convert.RawDecoder.joints(T)
             self._in_muscles = convert.RawDecoder.muscles(T)
             self._in_ee = convert.RawDecoder.point_stamped(T, frame_id=topics.BASE_FRAME)
@@ -1270,14 +1311,15 @@ def make_node(
             self._direct = bool(values["direct_driver"])
             self._driver_core = None  # direct_driver: attach_driver's DriverCore
             self.direct_busy = 0  # driver cycles that found the core busy (direct_driver)
-            subs = (
-                []
-                if self._direct
-                else [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
-            )
-            if values["ee_source"] == "topic":
-                subs.append((topics.EE_MEASURED, self._on_ee))
-            elif values["ee_source"] == "sensor":
+            if self._direct:
+                subs = []
+            elif values["state_input"] == "measurement":
+                subs = [(topics.MEASUREMENT, self._on_measurement)]
+            else:
+                subs = [(topics.JOINT_STATES, self._on_joints), (topics.MUSCLE_STATES, self._on_muscles)]
+                if values["ee_source"] == "topic":
+                    subs.append((topics.EE_MEASURED, self._on_ee))
+            if values["ee_source"] == "sensor":
                 subs.append((topics.EE_MEASURED, self._on_sensor_ee))
             for topic, cb in subs:
                 ros.subscription(self, topic, cb, T, raw=True)
@@ -1374,6 +1416,20 @@ def make_node(
                 return self._pub_cmd.get_subscription_count() > 0
             except Exception:  # noqa: BLE001 - the context is going down
                 return False
+
+        def _on_measurement(self, data: bytes) -> None:
+            if not self._listened():
+                return
+            try:
+                stamp_ns, *state = self._in_state.decode(data)
+            except LtdmError as exc:
+                self.get_logger().warning(f"measurement ignored: {exc}", throttle_duration_sec=1.0)
+                return
+            if state[5] is None and self.core.assembler.ee_of is None:
+                self.get_logger().warning(f"measurement ignored: {_NO_HAND}", throttle_duration_sec=1.0)
+                return
+            with self._lock:
+                self._answer(self.core.add("state", stamp_ns, state))
 
         def _on_joints(self, data: bytes) -> None:
             if not self._listened():
