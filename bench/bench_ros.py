@@ -10,19 +10,22 @@ after a warm-up. Rows (per executor):
 
 * **bare ping-pong** (the baseline): two nodes, a ``Float64MultiArray`` of 15 each way,
   reliable keep-last-1; 2 publishes and 2 takes per round trip;
-* **skeleton** (7 + 5 rclpy messages): the lock-step loop's traffic without its computation: the
+* **skeleton** (7 + 5 rclpy messages): the lock-step loop's traffic of the first sessions, before
+  MEASUREMENT, without its computation: the
   "sim" answers each command with /clock, JointState (7), JointState (15) and PointStamped,
   the "controller" takes them (and /clock, as ``use_sim_time`` does) and answers the
   complete set with command, activation and desired hand position: 7 publishes and 5 takes
   per period, as rclpy message objects (``ltdm_msgs_py.convert``'s reusable writers), every
   topic reliable: how the nodes carried their messages before they took and sent CDR bytes;
-* **same-message ping-pong** (the fair baseline of the lock-step loop): the same 7 publishes
-  and 5 takes, on the loop's message types and QoS (``ltdm_msgs_py.topics``: states and /clock
-  best effort, the command reliable), carried the way the nodes carry them: published as CDR
-  bytes (``convert.CdrWriter``) and taken raw and decoded to arrays (``convert.RawDecoder``),
-  /clock taken as a message (as rclpy's ``use_sim_time`` time source takes it). Everything the
-  loop must do to move its numbers, nothing of its computation; the issue's "within 2x of a
-  ping-pong" is read against this row (the bare ping-pong moves 2 messages, not 12);
+* **same-message ping-pong** (the fair baseline of the lock-step loop): the loop's messages on
+  its types and QoS (``ltdm_msgs_py.topics``: states and /clock best effort, the command
+  reliable): the "sim" publishes MEASUREMENT, /clock, joints, muscles and hand, the
+  "controller" takes MEASUREMENT and /clock and answers with command, activation and desired
+  hand (8 publishes, 3 takes), carried the way the nodes carry them: published as CDR bytes
+  (``convert.CdrWriter``, ``convert.MeasurementWriter``) and taken raw and decoded to arrays
+  (``convert.RawDecoder``), /clock taken as a message (as rclpy's ``use_sim_time`` time
+  source takes it). Everything the loop must do to move its numbers, nothing of its
+  computation (the bare ping-pong moves 2 messages, not 11);
 * **lock-step loop**: ``ltdm_bringup.up.Composition("sim", ...)`` with the ``sim.yaml``
   configuration (DDILC running a trial, MCAP recording on), periods/s = commands the sim
   received per wall second while the trial runs;
@@ -216,20 +219,24 @@ def bare_ping_pong(executor: str, seconds: float) -> float:
             ex.shutdown()
 
 
-def _period_handlers(clock, joints, muscles, ee, cmd, act, ee_desired):
+def _period_handlers(clock, joints, muscles, ee, cmd, act, ee_desired, measurement=None):
     """The lock-step traffic of one period without computation, for (publisher, writer) pairs.
 
     Returns ``(state, on_command, on_part)``: ``on_command(msg)`` is the sim's side (publish
-    clock, joints, muscles and hand for the next period); ``on_part(name, stamp_ns)`` is the
-    controller's, counting a period in ``state["periods"]`` once "joints", "muscles" and "ee"
-    of one stamp are in, then publishing command, activation and desired hand.
+    the measurement if given, then clock, joints, muscles and hand for the next period);
+    ``on_part(name, stamp_ns)`` is the controller's, counting a period in ``state["periods"]``
+    once "joints", "muscles" and "ee" of one stamp are in (with a measurement: once "state"
+    is), then publishing command, activation and desired hand.
     """
     z7, z15, z3 = np.zeros(7), np.zeros(15), np.zeros(3)
     state = {"k": 0, "periods": 0, "got": {}}
+    need = 1 if measurement is not None else 3
 
     def on_command(msg):
         state["k"] += 1
         ns = state["k"] * 1_000_000
+        if measurement is not None:
+            measurement[0].publish(measurement[1].fill(ns, z7, z7, z15, z15, z15, z3))
         clock[0].publish(clock[1].fill(ns))
         joints[0].publish(joints[1].fill(ns, z7, z7))
         muscles[0].publish(muscles[1].fill(ns, z15, z15, z15))
@@ -238,7 +245,7 @@ def _period_handlers(clock, joints, muscles, ee, cmd, act, ee_desired):
     def on_part(name, ns):
         got = state["got"].setdefault(ns, set())
         got.add(name)
-        if len(got) == 3:
+        if len(got) == need:
             del state["got"][ns]
             state["periods"] += 1
             cmd[0].publish(cmd[1].fill(arm.MIN_TENSION))
@@ -334,6 +341,7 @@ def same_messages(executor: str, seconds: float) -> float:
         def pub(node, typ, name, topic):
             return node.create_publisher(typ, f"bench/same/{name}", qos_profile(topic.qos))
 
+        p_meas = pub(sim, JointState, "measurement", topics.MEASUREMENT)
         p_clock = pub(sim, Clock, "clock", topics.CLOCK)
         p_js = pub(sim, JointState, "joints", topics.JOINT_STATES)
         p_ms = pub(sim, JointState, "muscles", topics.MUSCLE_STATES)
@@ -346,34 +354,31 @@ def same_messages(executor: str, seconds: float) -> float:
         w_ms = convert.CdrWriter.joint_state(arm.MUSCLE_NAMES, 3)
         w_cmd, w_act = convert.CdrWriter.tension_command(), convert.CdrWriter.tension_command()
         w_eed = convert.CdrWriter.point_stamped()
+        w_meas = convert.MeasurementWriter(hand=True)
         d_cmd = convert.RawDecoder.tension_command(T)
-        decoders = {
-            "joints": convert.RawDecoder.joints(T),
-            "muscles": convert.RawDecoder.muscles(T),
-            "ee": convert.RawDecoder.point_stamped(T),
-        }
+        d_meas = convert.RawDecoder.measurement(T)
         state, on_sim_command, on_part = _period_handlers(
             (p_clock, w_clock), (p_js, w_js), (p_ms, w_ms), (p_ee, w_ee), (p_cmd, w_cmd), (p_act, w_act),
-            (p_eed, w_eed),
+            (p_eed, w_eed), (p_meas, w_meas),
         )  # fmt: skip
 
         def on_command(data):
             d_cmd.decode(data)
             on_sim_command(data)
 
-        def part(name):
-            decode = decoders[name].decode
-            return lambda data: on_part(name, decode(data)[0])
-
         def sub(node, typ, name, topic, cb, raw=True):
             node.create_subscription(typ, f"bench/same/{name}", cb, qos_profile(topic.qos), raw=raw)
 
         sub(sim, Float64MultiArray, "command", topics.TENSION_COMMAND, on_command)
         sub(ctl, Clock, "clock", topics.CLOCK, lambda m: None, raw=False)
-        sub(ctl, JointState, "joints", topics.JOINT_STATES, part("joints"))
-        sub(ctl, JointState, "muscles", topics.MUSCLE_STATES, part("muscles"))
-        sub(ctl, PointStamped, "ee", topics.EE_MEASURED, part("ee"))
-        pubs = (p_cmd, p_js, p_ms, p_ee, p_clock)
+        sub(
+            ctl,
+            JointState,
+            "measurement",
+            topics.MEASUREMENT,
+            lambda data: on_part("state", d_meas.decode(data)[0]),
+        )
+        pubs = (p_cmd, p_meas, p_clock)
         kick = lambda: p_cmd.publish(w_cmd.fill(arm.MIN_TENSION))  # noqa: E731
         return _spin_periods(executor, c, state, seconds, pubs, kick)
 
@@ -440,10 +445,8 @@ def ros_free(n: int, log_dir: str) -> float:
     count, t0 = 0, None
     try:
         while count < n:
-            ns = int(round(m.t * 1e9))
-            ctl.add("joints", ns, (m.q, m.qd))
-            ctl.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
-            out = ctl.add("ee", ns, m.ee_pos)
+            ns = int(round(m.t * 1e9))  # one MEASUREMENT, as the node takes it
+            out = ctl.add("state", ns, (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos))
             if out is not None:
                 cmd = out.command
             m = sim.on_command(cmd)

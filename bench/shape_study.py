@@ -1,6 +1,10 @@
 """Study (issue 8): would one state message per period bring the two-process lock-step loop
 within 2x of the bare rclpy ping-pong?
 
+(The nineteenth session's question. Since the twenty-first the nodes do take one state
+message per period, ``topics.MEASUREMENT``: the "lock-step loop" rows below are that layout,
+and the synthetic "topics" row is the one they left.)
+
     .venv/bin/python -P bench/shape_study.py [--rounds 3] [--seconds 3]
 
 Not a benchmark of the nodes: synthetic two-process loops with the nodes' message types,
