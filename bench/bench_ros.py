@@ -723,7 +723,7 @@ def report(executor: str, r: dict[str, float], free: float | None = None) -> lis
     if same is not None:
         same = max(same, r.get("same_messages_after", same))
         lines.append(
-            f"[{executor}] same-message ping-pong (7 + 5)  {same:9,.0f} /s  "
+            f"[{executor}] same-message ping-pong (8 + 3)  {same:9,.0f} /s  "
             f"period {base / same:5.2f}x the ping-pong's  (the loop's messages, carried as the nodes do)"
         )
     lines.append(

@@ -442,7 +442,7 @@ def ros_lockstep(table: Table, seconds: float, tmp: Path) -> None:
         same = max(r["same_messages"], r["same_messages_after"])
         ss = f"{same:,.0f} /s"
         table.add(
-            f"ROS [{kind}] same-message ping-pong, CDR bytes as the nodes (7 pub, 5 take)", ss, bs,
+            f"ROS [{kind}] same-message ping-pong, CDR bytes as the nodes (8 pub, 3 take)", ss, bs,
             base / same, "(period ratio)",
         )  # fmt: skip
         table.add(
