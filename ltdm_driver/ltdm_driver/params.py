@@ -62,7 +62,8 @@ DRIVER_PARAMS = ParamSet(
             "publish_every",
             "int",
             1,
-            "publish joint/muscle states every n-th feedback, and the tensions applied every n-th command",
+            "publish the measurement and the joint/muscle states every n-th feedback, and the tensions "
+            "applied every n-th command",
             min=1,
             max=1000,
         ),
