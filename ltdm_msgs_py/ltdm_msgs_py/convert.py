@@ -1074,7 +1074,7 @@ class MeasurementWriter:
         parts += [(v[_MM], "muscle velocity"), (e[_MM], "tension")]
         if hand:
             parts.append((p[_MH], "hand"))
-        self._parts = tuple((view, f"measurement {what}") for view, what in parts)
+        self._parts = tuple((view, view.shape, f"measurement {what}") for view, what in parts)
 
     def fill(self, stamp_ns: int, q, dq, length, velocity, tension, hand=None) -> bytes:
         """CDR bytes of the measurement stamped ``stamp_ns`` (int ns): q, dq (7,) rad, rad/s;
@@ -1084,8 +1084,13 @@ class MeasurementWriter:
             due = "a hand position (3,) is due" if self.hand else "this one has no hand entries"
             raise ConversionError(f"MeasurementWriter: {due}")
         values = (q, dq, length, velocity, tension, hand) if self.hand else (q, dq, length, velocity, tension)
-        for (view, what), vals in zip(self._parts, values):  # noqa: B905 - lengths match
-            _put(view, vals, what, False)
+        for (view, shape, what), vals in zip(self._parts, values):  # noqa: B905 - lengths match
+            # the driver's and the sim's per-period path: a float64 array of the part's shape is
+            # copied in as _put would; anything else goes through _put's checks
+            if type(vals) is np.ndarray and vals.dtype is _F8 and vals.shape == shape:
+                view[:] = vals
+            else:
+                _put(view, vals, what, False)
         w = self._writer
         _pack_stamp(w._buf, w._stamp_offset, stamp_ns)
         return bytes(w._buf)
