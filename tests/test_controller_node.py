@@ -280,18 +280,112 @@ def test_measurements_without_velocities_are_refused_with_one_error_per_second(m
     assert core.refused == 50 and len(errors) == 1 and "muscle_velocity not finite" in errors[0]
 
 
-def test_a_restarted_sim_is_answered_and_the_trial_stopped(model, traj):
-    core, plant, m, errors, states = _running_core(model, traj)
+@pytest.mark.parametrize("state_input", ["measurement", "topics"])
+def test_a_restarted_sim_is_answered_and_the_trial_stopped(model, traj, state_input):
+    core, plant, m, errors, states = _running_core(model, traj, state_input=state_input)
     for _ in range(100):  # through the assembler, as the node feeds it
         m = plant.step(_add(core, m).command)
     assert core.session.phase == "running"
     m0 = plant.reset(np.asarray(arm.JOINT_MID))  # the sim restarted: stamps from 0 again
     assert m0.t < m.t - 0.05
     out = _add(core, m0)
+    if state_input == "measurement":
+        # one whole message from the past could be a stray: held until the next continues it
+        # (the restarted lock-step sim re-sends its first state until it is answered)
+        assert out is None and core.assembler.restarts == 0 and core.session.phase == "running"
+        out = _add(core, m0)
     assert out is not None and np.isfinite(out.command).all()  # answered: the loop goes on
     assert core.assembler.restarts == 1 and core.session.phase == "stopped"
     assert any("restarted" in e and "experiment stopped" in e for e in errors)
     assert _add(core, plant.step(out.command)) is not None  # and the next period too
+
+
+def _whole(ns, k=1.0):
+    """A whole measurement (MEASUREMENT's parts) stamped ``ns``, its values marked by ``k``."""
+    q, qd, (length, velocity, tension), ee = _parts(k)
+    return ns, (q, qd, length, velocity, tension, ee)
+
+
+def test_a_stray_whole_measurement_is_never_answered_and_a_restart_or_a_gap_costs_one():
+    """In MEASUREMENT every message is a whole measurement, so one stamped apart from its
+    series (ros2 topic pub with a stamp of 0, another clock's) had no other parts to wait for:
+    answered at once, it stopped a running trial as a restart, or, a little ahead, made every
+    real stamp after it late (the lock-step loop stood still). It is held now, and answered
+    only once the next message continues it."""
+    ms = 1_000_000
+    a = MeasurementAssembler(("state",), restart_after_ns=50 * ms)
+    now = [0.0]
+
+    def add(ns, k=1.0):
+        now[0] += 0.001
+        return a.add("state", *_whole(ns, k), now[0])
+
+    for k in range(100, 111):
+        assert add(k * ms).stamp_ns == k * ms  # the series, answered period by period
+    for stray in (0, 1_800_000_000 * 10**9, 105 * ms, 170 * ms):  # behind, another clock, far ahead
+        assert add(stray, 9.0) is None
+        m = add(111 * ms)  # the series goes on: the stray is forgotten, no restart
+        assert m is not None and m.stamp_ns == 111 * ms and np.array_equal(m.q, np.full(7, 0.1))
+        a.done_ns = 110 * ms  # (the next round answers 111 again)
+    assert a.restarts == 0 and a.strays == 0
+    # a stray a little ahead is answered (it looks like the series), then left behind: the real
+    # series confirms itself below it, and goes on
+    assert add(111 * ms).stamp_ns == 111 * ms
+    assert add(130 * ms, 9.0).stamp_ns == 130 * ms
+    assert add(112 * ms) is None  # behind the last answer, alone so far
+    m = add(113 * ms)
+    assert m.stamp_ns == 113 * ms and a.strays == 1 and a.restarts == 0
+    assert add(114 * ms).stamp_ns == 114 * ms
+    # a restart: the first message of the new series is held, the second (a re-send) counts
+    assert add(0) is None and a.restarts == 0
+    m = add(0)
+    assert m.stamp_ns == 0 and a.restarts == 1
+    assert add(1 * ms).stamp_ns == 1 * ms
+    # a gap in the stamps (a driver after the hub was silent 2 s): one message held
+    assert add(2001 * ms) is None
+    assert add(2002 * ms).stamp_ns == 2002 * ms and a.restarts == 1
+    # repeats: a duplicate at once is ignored, a re-send after repeat_after answered again
+    late = a.late
+    assert add(2002 * ms) is None and a.late == late + 1
+    now[0] += a.repeat_after
+    assert add(2002 * ms).stamp_ns == 2002 * ms and a.repeats == 1
+    assert a.poll(now[0] + 10.0, 0.2) is None and a.filled == 0  # nothing is ever pending
+
+
+def test_a_stray_measurement_neither_stops_nor_stalls_a_running_trial(model, traj):
+    """Through the core as the node feeds it: a message stamped 0 (it stopped the trial as a
+    restart) and one a little ahead (it made every real stamp late) come between the real ones;
+    the trial runs on, and the one answered ahead is said."""
+    core, plant, m, errors, _ = _running_core(model, traj)
+    assert core.assembler.parts == ("state",)
+    k0 = core.session._i
+    command = arm.MIN_TENSION
+    for i in range(60):
+        if i == 10:
+            assert _add(core, m, ns=0) is None  # ros2 topic pub --once, the header left at 0
+        if i == 30:  # a little ahead: answered (the lock-step sim steps with that command too)
+            command = _add(core, m, ns=int(round(m.t * 1e9)) + 20_000_000).command
+            m = plant.step(command)
+        out = _add(core, m)
+        assert (out is None) == (i == 30)  # the series below it: held once, then confirmed
+        command = command if out is None else out.command
+        m = plant.step(command)
+    assert core.session.phase == "running" and core.assembler.restarts == 0
+    assert core.assembler.strays == 1 and core.session._i >= k0 + 55
+    (text,) = errors
+    assert "was a stray" in text and topics.MEASUREMENT.name in text
+
+
+def test_the_core_refuses_a_read_only_parameter_as_rclpy_does(model, traj):
+    """ControllerCore.set_params took state_input or ee_source and changed nothing they
+    govern (the assembler and the subscriptions are built at start-up): refused, named."""
+    core = ControllerCore(EXPERIMENT, model=model, trajectory=traj)
+    for name, value in (("state_input", "topics"), ("ee_source", "model"), ("record.enabled", True)):
+        with pytest.raises(ControlError, match=f"{name}: read-only, set when the node starts"):
+            core.set_params({name: value})
+    assert core.values["state_input"] == "measurement" and core.assembler.parts == ("state",)
+    core.set_params({"experiment.iterations": 5})  # the others as before
+    assert core.values["experiment.iterations"] == 5
 
 
 def test_a_single_late_message_is_no_restart():
@@ -703,7 +797,8 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
         mean = rows[:, 1]
         print("mean end-effector error per iteration over ROS (mm):", np.round(mean, 2))
         assert mean[-1] < mean[0] and mean[1] < mean[0], mean
-        assert ctl.core.assembler.filled == 0 and ctl.core.assembler.repeats == 0
+        asm = ctl.core.assembler
+        assert asm.parts == ("state",) and asm.repeats == asm.restarts == asm.strays == 0
         # one command per measurement: the sim advanced exactly once per assembled measurement
         assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
         assert len(op.desired) > 0
@@ -909,6 +1004,59 @@ def test_a_hand_position_in_another_frame_is_not_taken_over_dds(ros_context, mod
     finally:
         ex.shutdown()
         src.destroy_node()
+        node.destroy_node()
+
+
+def test_the_drivers_measurement_without_a_hand_is_not_answered_under_ee_source_topic(
+    ros_context, model, traj
+):
+    """The driver's MEASUREMENT (22 names, no hand entries) to a controller left at ee_source
+    'topic': each is refused with the fix (a warning; the callback must not raise), nothing is
+    commanded; the sim's (with the hand) is answered by the same node."""
+    import rclpy
+    from ltdm_control.controller_node import make_node
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+    from rclpy.executors import SingleThreadedExecutor
+
+    node = make_node(context=ros_context, model=model, trajectory=traj, node_name="ltdm_controller_nohand")
+    driver = rclpy.create_node("fake_driver", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(driver)
+    T = ros_types()
+    commands = []
+    state = driver.create_publisher(
+        T.get("std_msgs/msg/String"), topics.DRIVER_STATE.name, qos_profile(topics.DRIVER_STATE.qos)
+    )
+    meas = driver.create_publisher(
+        T.get(topics.MEASUREMENT.type), topics.MEASUREMENT.name, qos_profile(topics.MEASUREMENT.qos)
+    )
+    driver.create_subscription(
+        T.get(topics.TENSION_COMMAND.type), topics.TENSION_COMMAND.name, commands.append,
+        qos_profile(topics.TENSION_COMMAND.qos),
+    )  # fmt: skip
+    try:
+        state.publish(convert.string_msg("enabled", T))
+        assert spin_until(ex, lambda: node.core.hardware == "enabled" and node._listened(), timeout=30.0)
+        m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
+        parts = (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension)
+        k = [0]
+
+        def sent(hand, until):
+            def once():
+                k[0] += 1
+                meas.publish(convert.measurement_msg(k[0] * 1_000_000, *parts, hand, types=T, ns=True))
+                return until()
+
+            return spin_until(ex, once, timeout=30.0)
+
+        assert sent(None, lambda: node._in_state.fast_hits >= 5), "the driver's measurement never arrived"
+        assert node.core.steps == 0 and node.core.assembler.done_ns == -1
+        assert sent(m.ee_pos, lambda: node.core.steps >= 1 and commands)  # with the hand: answered
+    finally:
+        ex.shutdown()
+        driver.destroy_node()
         node.destroy_node()
 
 

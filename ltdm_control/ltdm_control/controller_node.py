@@ -35,9 +35,9 @@ Topics (``ltdm_msgs_py.topics``; the sim node and the driver node publish the sa
   ``resume``, ``stop``, ``reset``, ``controller <name>``, ``iterations <n>``)
   and the std_srvs/Trigger services ``topics.SRV_EXPERIMENT_*``.
 
-One measurement per control period: the three messages carrying the same
-stamp (the sim stamps them with its sim time, the driver with one clock
-reading per feedback packet) are assembled by :class:`MeasurementAssembler`.
+One measurement per control period: MEASUREMENT, or with ``state_input = topics`` the
+three messages carrying the same stamp (the sim stamps them with its sim time, the driver
+with one clock reading per feedback packet), assembled by :class:`MeasurementAssembler`.
 
 Lost messages and stale commands (states are best effort):
 
@@ -48,7 +48,9 @@ Lost messages and stale commands (states are best effort):
   is dropped unanswered; no command goes out, and the sim's or the hub's
   command watchdog falls back to the pretension if the gap lasts;
 * in lock-step the sim waits for a command before it sends the next state,
-  so a lost part would stall the loop: after ``measurement_timeout`` s (wall
+  so a lost message stalls the loop. A lost MEASUREMENT is a whole measurement: the loop
+  goes on when the sim re-sends it (its ``stall_republish``, 1 s), nothing answered from
+  stale values. With ``state_input = topics``, after ``measurement_timeout`` s (wall
   time) a partial measurement is completed with the last received value of
   each missing part (counted in ``filled``), a fresh command computed from
   it. Nothing is sent when no part of a new measurement arrived at all.
@@ -188,7 +190,8 @@ NODE_PARAMS = ParamSet(
             "double",
             0.2,
             "wall time (s) after which a partial measurement is completed with the last values of "
-            "its missing parts (a lost message in lock-step)",
+            "its missing parts (state_input 'topics': a lost message in lock-step), and after which "
+            "an answered stamp that comes again is answered again (the lock-step sim's re-send)",
             1e-3,
             10.0,
         ),
@@ -257,8 +260,15 @@ class MeasurementAssembler:
     Parts: ``"joints"`` -> (q, qd), ``"muscles"`` -> (length, velocity,
     tension), ``"ee"`` -> (3,) position, each with a stamp in ns; or ``"state"`` alone ->
     (q, qd, length, velocity, tension, hand (3,) or None), a whole measurement in one message
-    (MEASUREMENT), which completes at once (the rest of the matching still applies: late,
-    repeated and restarted stamps).
+    (MEASUREMENT). A whole message has no other parts to show that it belongs to its series:
+    one that leaves the series (stamped behind the last answer, or more than
+    ``restart_after_ns`` ahead of it) is held, and answered only once the next message
+    continues it (stamped the same or later, within ``restart_after_ns``): a stray alone
+    (``ros2 topic pub`` with a stamp of 0, another clock's) is never answered, a restart or a
+    gap in the stamps costs one message, and a stray answered ahead of the series is left
+    behind once the series confirms itself below it (:attr:`strays`). Repeats are as with
+    parts; nothing is ever pending, so :meth:`poll` completes nothing (a lost message in
+    lock-step waits for the sim's re-send).
 
     Args:
         parts: the parts a measurement needs.
@@ -296,6 +306,9 @@ class MeasurementAssembler:
         self.repeat_after = float(repeat_after)
         self.restart_after_ns = int(restart_after_ns)
         self.restarts = 0
+        #: Whole measurements answered ahead of their series that the series then left behind.
+        self.strays = 0
+        self._prev_ns: int | None = None  # the stamp of the previous whole measurement received
         self._old: dict[int, dict[str, Any]] = {}  # parts stamped far before done_ns (a restart?)
         self._done_at = -float("inf")
         self.repeats = 0
@@ -313,8 +326,10 @@ class MeasurementAssembler:
         """Add one part at wall time ``now`` (s); the measurement if it is now complete."""
         if part not in self.parts:
             raise ControlError(f"unknown measurement part {part!r}")
-        if part == "state" and data[5] is None and self.ee_of is None:
-            raise ControlError(_NO_HAND)
+        if part == "state":
+            if data[5] is None and self.ee_of is None:
+                raise ControlError(_NO_HAND)
+            return self._add_whole(stamp_ns, data, now)
         if stamp_ns <= self.done_ns - self.restart_after_ns:
             return self._old_part(part, stamp_ns, data, now)
         if stamp_ns < self.done_ns or (stamp_ns == self.done_ns and now - self._done_at < self.repeat_after):
@@ -338,6 +353,29 @@ class MeasurementAssembler:
         if len(got) == len(self.parts):
             return self._emit(stamp_ns, got, now)
         return None
+
+    def _add_whole(self, stamp_ns: int, data: Any, now: float) -> Measurement | None:
+        """A whole measurement ("state"): see the class docs."""
+        prev, self._prev_ns = self._prev_ns, stamp_ns
+        self._last["state"], self._last_ns["state"] = data, stamp_ns
+        done, window = self.done_ns, self.restart_after_ns
+        got = {"state": data}
+        if done < 0 or done < stamp_ns <= done + window:  # the first, or the series going on
+            return self._emit(stamp_ns, got, now)
+        if stamp_ns == done:
+            if now - self._done_at < self.repeat_after:
+                self.late += 1  # a duplicate of the answered one
+                return None
+            self.repeats += 1  # the lock-step sim still waits: our answer was lost
+            return self._emit(stamp_ns, got, now)
+        if prev is None or not 0 <= stamp_ns - prev <= window:
+            self.late += 1  # off the series, alone so far: held until the next one continues it
+            return None
+        if stamp_ns <= done - window:
+            self.restarts += 1  # a whole series from the past: the source restarted
+        elif stamp_ns < done:
+            self.strays += 1  # the series goes on below the last answer: that one was a stray
+        return self._emit(stamp_ns, got, now)  # (or, far ahead and confirmed: a gap in the stamps)
 
     def _old_part(self, part: str, stamp_ns: int, data: Any, now: float) -> Measurement | None:
         """A part stamped long before the last answer: late, unless its measurement completes."""
@@ -727,12 +765,18 @@ class ControllerCore:
     def add(self, part: str, stamp_ns: int, data: Any, now: float | None = None) -> Output | None:
         """One message's part (see :class:`MeasurementAssembler`); the output if a measurement completed."""
         asm = self.assembler
-        restarts = asm.restarts
+        restarts, strays, answered = asm.restarts, asm.strays, asm.done_ns
         m = asm.add(part, stamp_ns, data, time.monotonic() if now is None else now)
         if m is None:
             return None
         if asm.restarts != restarts:
             self._source_restarted(m)
+        elif asm.strays != strays:
+            self.log_error(
+                f"the measurement answered last (t = {answered * 1e-9:.3f} s) was a stray: the "
+                f"measurements go on at t = {m.t:.3f} s, below it (a second publisher on "
+                f"{topics.MEASUREMENT.name}, on the same clock?); one command went to it"
+            )
         return self.step(m)
 
     def _source_restarted(self, m: Measurement) -> None:
@@ -982,6 +1026,9 @@ class ControllerCore:
         diff = {k: v for k, v in new.items() if v != self.values[k]}
         if not diff:
             return
+        fixed = sorted(k for k in diff if ALL_NODE_PARAMS.by_name[k].read_only)
+        if fixed:  # (rclpy refuses these itself; the core's own users get the same answer)
+            raise ControlError(f"{', '.join(fixed)}: read-only, set when the node starts")
         _check_node_values(new, state_file="experiment.state_file" in diff)
         s = self.session
         # the hold controller (hold.*) and the compensator live in the session: a new session
