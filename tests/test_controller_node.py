@@ -1,6 +1,7 @@
 """The controller node: measurement assembly, experiment control and a lock-step experiment over rclpy."""
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -156,16 +157,17 @@ def _running_core(model, traj, **values):
     return core, plant, m, errors, states
 
 
-def _add(core, m, ns=None):
-    """``m`` as the node takes it, stamped ``ns`` (default: its own time): one MEASUREMENT
-    (``state_input = measurement``) or the three messages; the output, if it completed."""
+def _add(core, m, ns=None, now=None):
+    """``m`` as the node takes it, stamped ``ns`` (default: its own time), at wall time ``now``
+    (s, monotonic; default: now): one MEASUREMENT (``state_input = measurement``) or the three
+    messages; the output, if it completed."""
     ns = int(round(m.t * 1e9)) if ns is None else ns
     hand = m.ee_pos if core.values["ee_source"] == "topic" else None
     if core.assembler.parts == ("state",):
-        return core.add("state", ns, (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, hand))
-    core.add("joints", ns, (m.q, m.qd))
-    out = core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
-    return core.add("ee", ns, hand) if hand is not None else out
+        return core.add("state", ns, (m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, hand), now)
+    core.add("joints", ns, (m.q, m.qd), now)
+    out = core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension), now)
+    return core.add("ee", ns, hand, now) if hand is not None else out
 
 
 def test_a_trial_without_measurements_for_stall_pause_is_paused_with_the_reason(model, traj, tmp_path):
@@ -290,10 +292,11 @@ def test_a_restarted_sim_is_answered_and_the_trial_stopped(model, traj, state_in
     assert m0.t < m.t - 0.05
     out = _add(core, m0)
     if state_input == "measurement":
-        # one whole message from the past could be a stray: held until the next continues it
-        # (the restarted lock-step sim re-sends its first state until it is answered)
+        # one whole message from the past could be a stray: held until the series answered
+        # last has been quiet a while and the next continues it (the restarted lock-step sim
+        # re-sends its first state every startup_republish, 0.2 s, until it is answered)
         assert out is None and core.assembler.restarts == 0 and core.session.phase == "running"
-        out = _add(core, m0)
+        out = _add(core, m0, now=time.monotonic() + core.assembler.repeat_after)
     assert out is not None and np.isfinite(out.command).all()  # answered: the loop goes on
     assert core.assembler.restarts == 1 and core.session.phase == "stopped"
     assert any("restarted" in e and "experiment stopped" in e for e in errors)
@@ -306,74 +309,88 @@ def _whole(ns, k=1.0):
     return ns, (q, qd, length, velocity, tension, ee)
 
 
-def test_a_stray_whole_measurement_is_never_answered_and_a_restart_or_a_gap_costs_one():
+def test_a_stray_whole_measurement_is_never_answered_and_a_new_series_is_taken_when_the_old_is_quiet():
     """In MEASUREMENT every message is a whole measurement, so one stamped apart from its
-    series (ros2 topic pub with a stamp of 0, another clock's) had no other parts to wait for:
-    answered at once, it stopped a running trial as a restart, or, a little ahead, made every
-    real stamp after it late (the lock-step loop stood still). It is held now, and answered
-    only once the next message continues it."""
+    series (ros2 topic pub with a stamp of 0, another clock's, one a little ahead) had no other
+    parts to wait for: answered at once, it stopped a running trial as a restart, or made every
+    real stamp after it late (the lock-step loop stood still), or, a little ahead, moved the
+    trial's samples by its offset. It is held now, however often it comes while the series
+    goes on; a new series is taken once the old one is quiet and it continues itself."""
     ms = 1_000_000
-    a = MeasurementAssembler(("state",), restart_after_ns=50 * ms)
+    a = MeasurementAssembler(("state",), restart_after_ns=50 * ms, repeat_after=0.2)
     now = [0.0]
 
-    def add(ns, k=1.0):
-        now[0] += 0.001
+    def add(ns, k=1.0, wait=0.001):
+        now[0] += wait
         return a.add("state", *_whole(ns, k), now[0])
 
     for k in range(100, 111):
         assert add(k * ms).stamp_ns == k * ms  # the series, answered period by period
-    for stray in (0, 1_800_000_000 * 10**9, 105 * ms, 170 * ms):  # behind, another clock, far ahead
-        assert add(stray, 9.0) is None
-        m = add(111 * ms)  # the series goes on: the stray is forgotten, no restart
-        assert m is not None and m.stamp_ns == 111 * ms and np.array_equal(m.q, np.full(7, 0.1))
-        a.done_ns = 110 * ms  # (the next round answers 111 again)
-    assert a.restarts == 0 and a.strays == 0
-    # a stray a little ahead is answered (it looks like the series), then left behind: the real
-    # series confirms itself below it, and goes on
-    assert add(111 * ms).stamp_ns == 111 * ms
-    assert add(130 * ms, 9.0).stamp_ns == 130 * ms
-    assert add(112 * ms) is None  # behind the last answer, alone so far
-    m = add(113 * ms)
-    assert m.stamp_ns == 113 * ms and a.strays == 1 and a.restarts == 0
-    assert add(114 * ms).stamp_ns == 114 * ms
-    # a restart: the first message of the new series is held, the second (a re-send) counts
+    series = 111
+    for stray in (0, 0, 1_800_000_000 * 10**9, 105 * ms, 113 * ms, 130 * ms, 170 * ms):
+        assert add(stray, 9.0) is None  # behind, again, another clock, a little and far ahead
+        m = add(series * ms)  # the series goes on: the stray is forgotten, no restart
+        assert m is not None and m.stamp_ns == series * ms and np.array_equal(m.q, np.full(7, 0.1))
+        series += 1
+    assert a.restarts == 0 and a.held_in_row == 0
+    # lost messages (a realtime source): two of the series' steps ahead is the series; more is
+    # held once, and the next message, continuing it, is answered
+    assert add((series + 1) * ms).stamp_ns == (series + 1) * ms
+    assert add((series + 6) * ms) is None
+    assert add((series + 7) * ms).stamp_ns == (series + 7) * ms
+    series += 8
+    assert add(series * ms).stamp_ns == series * ms
+    # a restart: held while the old series might go on; taken once it has been quiet
     assert add(0) is None and a.restarts == 0
-    m = add(0)
+    assert add(0, wait=0.05) is None  # not quiet yet
+    m = add(0, wait=0.2)  # the restarted lock-step sim's re-send, 0.2 s later
     assert m.stamp_ns == 0 and a.restarts == 1
     assert add(1 * ms).stamp_ns == 1 * ms
     # a gap in the stamps (a driver after the hub was silent 2 s): one message held
-    assert add(2001 * ms) is None
+    assert add(2001 * ms, wait=2.0) is None
     assert add(2002 * ms).stamp_ns == 2002 * ms and a.restarts == 1
     # repeats: a duplicate at once is ignored, a re-send after repeat_after answered again
     late = a.late
     assert add(2002 * ms) is None and a.late == late + 1
-    now[0] += a.repeat_after
-    assert add(2002 * ms).stamp_ns == 2002 * ms and a.repeats == 1
+    assert add(2002 * ms, wait=a.repeat_after).stamp_ns == 2002 * ms and a.repeats == 1
     assert a.poll(now[0] + 10.0, 0.2) is None and a.filled == 0  # nothing is ever pending
+    # a series sparser than restart_after_ns (the driver's publish_every above 50) is held
+    sparse = MeasurementAssembler(("state",), restart_after_ns=50 * ms)
+    answered = [sparse.add("state", *_whole(k * 60 * ms), k * 0.06) for k in range(20)]
+    assert answered[0] is not None and not any(answered[1:]) and sparse.held_in_row == 19
 
 
 def test_a_stray_measurement_neither_stops_nor_stalls_a_running_trial(model, traj):
     """Through the core as the node feeds it: a message stamped 0 (it stopped the trial as a
-    restart) and one a little ahead (it made every real stamp late) come between the real ones;
-    the trial runs on, and the one answered ahead is said."""
+    restart) and two a little ahead (they made every real stamp late, or shifted the trial's
+    samples) come between the real ones: none is answered, every real one is, in step."""
     core, plant, m, errors, _ = _running_core(model, traj)
     assert core.assembler.parts == ("state",)
-    k0 = core.session._i
-    command = arm.MIN_TENSION
+    i0 = core.session._i
     for i in range(60):
         if i == 10:
             assert _add(core, m, ns=0) is None  # ros2 topic pub --once, the header left at 0
-        if i == 30:  # a little ahead: answered (the lock-step sim steps with that command too)
-            command = _add(core, m, ns=int(round(m.t * 1e9)) + 20_000_000).command
-            m = plant.step(command)
-        out = _add(core, m)
-        assert (out is None) == (i == 30)  # the series below it: held once, then confirmed
-        command = command if out is None else out.command
-        m = plant.step(command)
+        if i in (30, 40):
+            assert _add(core, m, ns=int(round(m.t * 1e9)) + 20_000_000) is None
+        m = plant.step(_add(core, m).command)
     assert core.session.phase == "running" and core.assembler.restarts == 0
-    assert core.assembler.strays == 1 and core.session._i >= k0 + 55
+    assert core.session._i == i0 + 60 and not errors  # one sample per real period, none skipped
+
+
+def test_measurements_held_in_a_row_are_said_with_the_likely_causes(model, traj):
+    """A driver publishing every 60th feedback (publish_every 60): each message more than 50
+    periods after the last, none continues the series, none is answered; the controller says
+    it (the session's stall_pause said 'no measurement' while they kept coming)."""
+    errors = []
+    core = ControllerCore(
+        {**EXPERIMENT, "ee_source": "model"}, model=model, trajectory=traj, log_error=errors.append
+    )
+    m = ArmPlant(PlantConfig()).reset(np.asarray(arm.JOINT_MID))
+    outs = [_add(core, m, ns=k * 60_000_000, now=k * 0.06) for k in range(60)]
+    assert outs[0] is not None and not any(outs[1:])
     (text,) = errors
-    assert "was a stray" in text and topics.MEASUREMENT.name in text
+    assert "50 measurements in a row not answered" in text and "publish_every" in text
+    assert topics.MEASUREMENT.name in text
 
 
 def test_the_core_refuses_a_read_only_parameter_as_rclpy_does(model, traj):
@@ -798,7 +815,7 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
         print("mean end-effector error per iteration over ROS (mm):", np.round(mean, 2))
         assert mean[-1] < mean[0] and mean[1] < mean[0], mean
         asm = ctl.core.assembler
-        assert asm.parts == ("state",) and asm.repeats == asm.restarts == asm.strays == 0
+        assert asm.parts == ("state",) and asm.repeats == asm.restarts == asm.held_in_row == 0
         # one command per measurement: the sim advanced exactly once per assembled measurement
         assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
         assert len(op.desired) > 0

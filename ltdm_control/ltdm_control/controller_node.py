@@ -228,6 +228,8 @@ _PART_TOPICS = {
 #: measurements dropped before a part never received is said (a lock-step start may lose a few)
 _MISSING_AFTER = 50
 _PARTS_MODEL = ("joints", "muscles")
+#: whole measurements held in a row before it is said (a lock-step restart holds one)
+_HELD_SAID = 50
 _NO_HAND = (
     f"it has no hand entries ({', '.join(arm.HAND_NAMES)}; the driver has no hand sensor), "
     "and ee_source 'topic' takes the hand from it: set ee_source to 'model' or 'sensor'"
@@ -260,15 +262,20 @@ class MeasurementAssembler:
     Parts: ``"joints"`` -> (q, qd), ``"muscles"`` -> (length, velocity,
     tension), ``"ee"`` -> (3,) position, each with a stamp in ns; or ``"state"`` alone ->
     (q, qd, length, velocity, tension, hand (3,) or None), a whole measurement in one message
-    (MEASUREMENT). A whole message has no other parts to show that it belongs to its series:
-    one that leaves the series (stamped behind the last answer, or more than
-    ``restart_after_ns`` ahead of it) is held, and answered only once the next message
-    continues it (stamped the same or later, within ``restart_after_ns``): a stray alone
-    (``ros2 topic pub`` with a stamp of 0, another clock's) is never answered, a restart or a
-    gap in the stamps costs one message, and a stray answered ahead of the series is left
-    behind once the series confirms itself below it (:attr:`strays`). Repeats are as with
-    parts; nothing is ever pending, so :meth:`poll` completes nothing (a lost message in
-    lock-step waits for the sim's re-send).
+    (MEASUREMENT). A whole message has no other parts to show that it belongs to its series,
+    so it is answered only if it continues the series: stamped after the last answer by at
+    most two of the series' steps (the lock-step sim's is one period), or after a message held
+    as off the series by at most that (lost messages; the source's clock stepped ahead). Any
+    other is held (``late``, :attr:`held_in_row`): a stray (``ros2 topic pub`` with a stamp of
+    0, another clock's, one a little ahead) is never answered while the series goes on, unless
+    a second follows it at once, one step on, within ``restart_after_ns`` ahead (which is what
+    a clock stepping ahead looks like). A new series (a restart, its stamps back:
+    :attr:`restarts`; or a gap in the stamps, a hub silent a while) is taken once the one
+    answered last has been quiet for ``repeat_after`` s of wall time and its next message
+    continues it (the restarted lock-step sim re-sends its first state until answered). A
+    series whose step exceeds ``restart_after_ns`` is never answered (the driver's
+    ``publish_every`` above 50). Repeats are as with parts; nothing is ever pending, so
+    :meth:`poll` completes nothing (a lost message in lock-step waits for the sim's re-send).
 
     Args:
         parts: the parts a measurement needs.
@@ -306,9 +313,10 @@ class MeasurementAssembler:
         self.repeat_after = float(repeat_after)
         self.restart_after_ns = int(restart_after_ns)
         self.restarts = 0
-        #: Whole measurements answered ahead of their series that the series then left behind.
-        self.strays = 0
+        #: Whole measurements held off their series since the last one answered.
+        self.held_in_row = 0
         self._prev_ns: int | None = None  # the stamp of the previous whole measurement received
+        self._step_ns: int | None = None  # the series' last step between answers (ns)
         self._old: dict[int, dict[str, Any]] = {}  # parts stamped far before done_ns (a restart?)
         self._done_at = -float("inf")
         self.repeats = 0
@@ -360,22 +368,41 @@ class MeasurementAssembler:
         self._last["state"], self._last_ns["state"] = data, stamp_ns
         done, window = self.done_ns, self.restart_after_ns
         got = {"state": data}
-        if done < 0 or done < stamp_ns <= done + window:  # the first, or the series going on
-            return self._emit(stamp_ns, got, now)
+        # how far ahead the series' next stamp may be: two of its steps (a lost message)
+        ahead = window if self._step_ns is None else min(window, 2 * self._step_ns)
+        if done < 0:  # the first
+            return self._answer_whole(stamp_ns, got, now)
         if stamp_ns == done:
             if now - self._done_at < self.repeat_after:
                 self.late += 1  # a duplicate of the answered one
                 return None
             self.repeats += 1  # the lock-step sim still waits: our answer was lost
-            return self._emit(stamp_ns, got, now)
-        if prev is None or not 0 <= stamp_ns - prev <= window:
-            self.late += 1  # off the series, alone so far: held until the next one continues it
-            return None
-        if stamp_ns <= done - window:
-            self.restarts += 1  # a whole series from the past: the source restarted
-        elif stamp_ns < done:
-            self.strays += 1  # the series goes on below the last answer: that one was a stray
-        return self._emit(stamp_ns, got, now)  # (or, far ahead and confirmed: a gap in the stamps)
+            return self._answer_whole(stamp_ns, got, now)
+        if done < stamp_ns <= done + ahead:  # the series going on
+            return self._answer_whole(stamp_ns, got, now)
+        follows = prev is not None and 0 <= stamp_ns - prev <= ahead
+        if follows and done < prev <= done + window and prev < stamp_ns:
+            # the series went on past a message held as off it (lost messages, its clock
+            # stepped ahead): the step from the held one is the series' own
+            return self._answer_whole(stamp_ns, got, now)
+        quiet = now - self._done_at >= self.repeat_after
+        if quiet and prev is not None and 0 <= stamp_ns - prev <= window:
+            # the series answered last has gone quiet and a new one continues itself: a
+            # restart (stamps back), or a gap in the stamps (a hub silent a while)
+            if stamp_ns < done:
+                self.restarts += 1
+            self._step_ns = None
+            return self._answer_whole(stamp_ns, got, now)
+        self.late += 1  # off the series: held (a stray, or the first of a new series)
+        self.held_in_row += 1
+        return None
+
+    def _answer_whole(self, stamp_ns: int, got: dict[str, Any], now: float) -> Measurement:
+        done = self.done_ns
+        if 0 <= done < stamp_ns:
+            self._step_ns = stamp_ns - done
+        self.held_in_row = 0
+        return self._emit(stamp_ns, got, now)
 
     def _old_part(self, part: str, stamp_ns: int, data: Any, now: float) -> Measurement | None:
         """A part stamped long before the last answer: late, unless its measurement completes."""
@@ -580,6 +607,7 @@ class ControllerCore:
         dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
         self._sensor_ee = (np.full(3, np.nan), -float("inf"))  # latest sensor position, wall time
         self._missing_said = -float("inf")  # when a part never received was last said (s, monotonic)
+        self._held_said = -float("inf")  # when measurements held off the series were last said
         self.assembler = MeasurementAssembler(
             parts,
             ee_of=ee_of,
@@ -765,18 +793,21 @@ class ControllerCore:
     def add(self, part: str, stamp_ns: int, data: Any, now: float | None = None) -> Output | None:
         """One message's part (see :class:`MeasurementAssembler`); the output if a measurement completed."""
         asm = self.assembler
-        restarts, strays, answered = asm.restarts, asm.strays, asm.done_ns
+        restarts = asm.restarts
         m = asm.add(part, stamp_ns, data, time.monotonic() if now is None else now)
         if m is None:
+            if asm.held_in_row >= _HELD_SAID and time.monotonic() - self._held_said > 10.0:
+                self._held_said = time.monotonic()
+                self.log_error(
+                    f"{asm.held_in_row} measurements in a row not answered: stamped off the series "
+                    f"of the last one answered (t = {asm.done_ns * 1e-9:.3f} s; the latest t = "
+                    f"{stamp_ns * 1e-9:.3f} s). A second publisher on {topics.MEASUREMENT.name}, "
+                    "or a source whose messages are more than 50 periods apart (the driver's "
+                    "publish_every)?"
+                )
             return None
         if asm.restarts != restarts:
             self._source_restarted(m)
-        elif asm.strays != strays:
-            self.log_error(
-                f"the measurement answered last (t = {answered * 1e-9:.3f} s) was a stray: the "
-                f"measurements go on at t = {m.t:.3f} s, below it (a second publisher on "
-                f"{topics.MEASUREMENT.name}, on the same clock?); one command went to it"
-            )
         return self.step(m)
 
     def _source_restarted(self, m: Measurement) -> None:
