@@ -290,16 +290,20 @@ def measurement_msg(
     names = MEASUREMENT_NAMES if hand is None else MEASUREMENT_NAMES_HAND
     n = len(names)
     p, v, e = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
-    for view, vals, what in (
-        (p[_MJ], q, "q"),
-        (v[_MJ], dq, "dq"),
-        (p[_MM], length, "muscle length"),
-        (v[_MM], velocity, "muscle velocity"),
-        (e[_MM], tension, "tension"),
-        *(() if hand is None else ((p[_MH], hand, "hand"),)),
-    ):
-        _put(view, vals, f"measurement {what}", False)
+    values = (q, dq, length, velocity, tension) + (() if hand is None else (hand,))
+    for (view, what), vals in zip(_measurement_slots(p, v, e, hand is not None), values, strict=True):
+        _put(view, vals, what, False)
     return joint_state_msg(t, names, p, v, e, types=types, ns=ns)
+
+
+def _measurement_slots(p: np.ndarray, v: np.ndarray, e: np.ndarray, hand: bool) -> list:
+    """Where MEASUREMENT's parts go in its position, velocity and effort arrays: (view, name)
+    of q, dq, muscle length, velocity, tension and (``hand``) the hand, in that order."""
+    slots = [(p[_MJ], "q"), (v[_MJ], "dq"), (p[_MM], "muscle length")]
+    slots += [(v[_MM], "muscle velocity"), (e[_MM], "tension")]
+    if hand:
+        slots.append((p[_MH], "hand"))
+    return [(view, f"measurement {what}") for view, what in slots]
 
 
 def msg_to_measurement(msg: Any) -> tuple[float, np.ndarray, ...]:
@@ -1070,11 +1074,7 @@ class MeasurementWriter:
         p, v, e = self._writer._views
         v[:] = e[:] = np.nan
         p[_MH] = np.nan
-        parts = [(p[_MJ], "q"), (v[_MJ], "dq"), (p[_MM], "muscle length")]
-        parts += [(v[_MM], "muscle velocity"), (e[_MM], "tension")]
-        if hand:
-            parts.append((p[_MH], "hand"))
-        self._parts = tuple((view, view.shape, f"measurement {what}") for view, what in parts)
+        self._parts = tuple((view, view.shape, what) for view, what in _measurement_slots(p, v, e, hand))
 
     def fill(self, stamp_ns: int, q, dq, length, velocity, tension, hand=None) -> bytes:
         """CDR bytes of the measurement stamped ``stamp_ns`` (int ns): q, dq (7,) rad, rad/s;
