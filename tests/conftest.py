@@ -99,6 +99,21 @@ def ros_context():
         rclpy.try_shutdown(context=ctx)
 
 
+#: The message providers the conversion tests run on: rosbags' dataclasses, rclpy's classes.
+PROVIDERS = ["plain", "ros"]
+
+
+def types_of(kind: str):
+    """The TypeProvider of ``kind`` (one of :data:`PROVIDERS`); the test is skipped for "ros"
+    where rclpy is missing."""
+    from ltdm_msgs_py.msgtypes import plain_types, ros_types
+
+    if kind == "ros":
+        pytest.importorskip("rclpy")
+        return ros_types()
+    return plain_types()
+
+
 def spin_until(executor, predicate, timeout=30.0):
     """Spin ``executor`` until ``predicate()`` is true; return whether it became true.
 

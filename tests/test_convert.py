@@ -4,21 +4,14 @@ import importlib.util
 
 import numpy as np
 import pytest
+from conftest import PROVIDERS, types_of
 from ltdm_msgs_py.errors import ConversionError, ParameterError
 from ltdm_msgs_py.msgtypes import plain_types, provider_of, ros_types
 from ltdm_msgs_py.params import Param, ParamSet
 
 from ltdm_msgs_py import arm, convert
 
-PROVIDERS = ["plain", "ros"]
 RNG = np.random.default_rng(7)
-
-
-def _types(kind):
-    if kind == "ros":
-        pytest.importorskip("rclpy")
-        return ros_types()
-    return plain_types()
 
 
 def _both_cdr(build):
@@ -39,7 +32,7 @@ def _equal_but_padding(layout, ros_bytes, exact):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_time_round_trips_and_negative_times_follow_ros(kind):
-    types = _types(kind)
+    types = types_of(kind)
     for ns in (0, 1, 999_999_999, 1_000_000_000, 123_456_789_012, -1, -1_700_000_000):
         msg = convert.time_msg(ns, types, ns=True)
         assert 0 <= msg.nanosec < 1_000_000_000
@@ -60,7 +53,7 @@ def test_time_round_trips_and_negative_times_follow_ros(kind):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_muscle_state_round_trip_through_cdr(kind):
-    types = _types(kind)
+    types = types_of(kind)
     x = RNG.normal(size=(3, arm.N_MUSCLES))
     x[1, 4] = np.nan  # measured data may hold NaN (sensor dropout)
     msg = convert.muscles_msg(7.001, *x, types=types)
@@ -75,7 +68,7 @@ def test_muscle_state_round_trip_through_cdr(kind):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_joint_state_names_and_lengths_are_checked(kind):
-    types = _types(kind)
+    types = types_of(kind)
     q = np.linspace(0, 0.3, arm.N_JOINTS)
     msg = convert.joints_msg(0.0, q, types=types)
     _, q2, dq, tau = convert.msg_to_joints(msg)
@@ -99,7 +92,7 @@ def test_joint_state_names_and_lengths_are_checked(kind):
 @pytest.mark.parametrize("kind", PROVIDERS)
 @pytest.mark.parametrize("n", [14, 16])
 def test_wrong_sized_command_is_rejected_both_ways(kind, n):
-    types = _types(kind)
+    types = types_of(kind)
     with pytest.raises(ConversionError, match=f"expected 15 values, got {n}"):
         convert.tension_command_msg(np.ones(n), types=types)
     # A foreign publisher's wrong-sized (but self-consistent) message is refused on decode.
@@ -111,7 +104,7 @@ def test_wrong_sized_command_is_rejected_both_ways(kind, n):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_command_layout_label_and_nan_checked(kind):
-    types = _types(kind)
+    types = types_of(kind)
     f = np.linspace(2, 100, 15)
     msg = types.deserialize(
         types.serialize(convert.tension_command_msg(f, types=types)), "std_msgs/msg/Float64MultiArray"
@@ -140,7 +133,7 @@ def test_command_layout_label_and_nan_checked(kind):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_point_and_diagnostics(kind):
-    types = _types(kind)
+    types = types_of(kind)
     p = np.array([0.1, -0.2, -0.9])
     msg = types.deserialize(
         types.serialize(convert.point_stamped_msg(1.5, p, types=types)), "geometry_msgs/msg/PointStamped"
@@ -429,7 +422,7 @@ def test_a_number_too_large_for_a_double_is_a_parameter_error():
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_odd_messages_give_conversion_errors(kind):
-    types = _types(kind)
+    types = types_of(kind)
     f = np.linspace(2, 100, 15)
     strided = convert.tension_command_msg(f, types=types)
     strided.layout.dim[0].stride = 99

@@ -6,20 +6,13 @@ dataclasses), over many reuses of one writer (a stale value would show up as a m
 
 import numpy as np
 import pytest
+from conftest import PROVIDERS, types_of
 from ltdm_msgs_py.errors import ConversionError
 from ltdm_msgs_py.msgtypes import plain_types, ros_types
 
 from ltdm_msgs_py import arm, convert, topics
 
-PROVIDERS = ["plain", "ros"]
 NAMES = [*arm.JOINT_NAMES, *arm.MUSCLE_NAMES]
-
-
-def _types(kind):
-    if kind == "ros":
-        pytest.importorskip("rclpy")
-        return ros_types()
-    return plain_types()
 
 
 def _state(rng, hand=True):
@@ -71,7 +64,7 @@ def test_the_writer_equals_the_builder_over_many_fills(hand):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_the_raw_decoder_equals_the_converter_on_both_layouts(kind):
-    types = _types(kind)
+    types = types_of(kind)
     rng = np.random.default_rng(12)
     dec = convert.RawDecoder.measurement(types)
     for hand in (True, False, True):
@@ -90,7 +83,7 @@ def test_the_raw_decoder_equals_the_converter_on_both_layouts(kind):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_other_layouts_decode_through_the_converter_and_bad_ones_say_why(kind):
-    types = _types(kind)
+    types = types_of(kind)
     ser = types.serialize
     dec = convert.RawDecoder.measurement(types)
     p = np.arange(22.0)

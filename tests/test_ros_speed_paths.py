@@ -6,20 +6,11 @@ after many reuses of the same writer (a stale value would show up as a mismatch)
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from conftest import PROVIDERS, spin_until, types_of
 from ltdm_msgs_py.errors import ConversionError, ParameterError
 from ltdm_msgs_py.msgtypes import plain_types, ros_types
 
 from ltdm_msgs_py import arm, convert, ros
-
-PROVIDERS = ["plain", "ros"]
-
-
-def _types(kind):
-    if kind == "ros":
-        pytest.importorskip("rclpy")
-        return ros_types()
-    return plain_types()
 
 
 def _stamps(rng, n):
@@ -39,7 +30,7 @@ def _same(types, fast, slow, nan=False):
     ("names", "fields"), [(arm.JOINT_NAMES, 2), (arm.MUSCLE_NAMES, 3), (arm.JOINT_NAMES, 1)]
 )
 def test_joint_state_writer_equals_builder_over_many_fills(kind, names, fields):
-    types = _types(kind)
+    types = types_of(kind)
     rng = np.random.default_rng(3)
     w = convert.JointStateWriter(names, fields, types=types)
     n = len(names)
@@ -59,7 +50,7 @@ def test_joint_state_writer_equals_builder_over_many_fills(kind, names, fields):
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_float_array_writer_equals_builder_and_rejects_bad_commands_unchanged(kind):
-    types = _types(kind)
+    types = types_of(kind)
     rng = np.random.default_rng(4)
     w = convert.tension_command_writer(types)
     last = None
@@ -92,7 +83,7 @@ def test_float_array_writer_equals_builder_and_rejects_bad_commands_unchanged(ki
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_point_and_clock_writers_equal_builders(kind):
-    types = _types(kind)
+    types = types_of(kind)
     rng = np.random.default_rng(5)
     wp, wc = convert.PointStampedWriter(types=types), convert.ClockWriter(types)
     for ns in _stamps(rng, 30):
@@ -335,7 +326,7 @@ def _garbled_padding(layout, data: bytes, rng) -> bytes:
 
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_raw_decoders_equal_the_converters(kind):
-    types = _types(kind)
+    types = types_of(kind)
     rng = np.random.default_rng(7)
     cases = [
         (convert.RawDecoder.joints(types), convert.msg_to_joints, arm.JOINT_NAMES, (2, 3, 1)),
@@ -389,7 +380,7 @@ def _error(fn, *args):
 @pytest.mark.parametrize("kind", PROVIDERS)
 def test_raw_decoders_fall_back_to_the_converters_on_other_layouts(kind):
     """Other names, frames, sizes or NaN commands: the full converter's result, or its error."""
-    types = _types(kind)
+    types = types_of(kind)
     ser = types.serialize
     joints = convert.RawDecoder.joints(types)
     q = np.arange(7.0)
