@@ -591,13 +591,15 @@ def two_process_ping_pong(executor: str, seconds: float) -> float:
         _stop([server])
 
 
-def two_process_lockstep(executor: str, seconds: float, log_dir: str, sets=()) -> float:
+def two_process_lockstep(executor: str, seconds: float, log_dir: str, sets=(), child=None) -> float:
     """Control periods per second of sim_node and controller_node as two processes (as
     ``sim.launch.py`` starts them: the node mains, one params file), a DDILC trial running.
 
     Counted from the sim's own command counter, which its /diagnostics report every 0.25 s:
     (last - first count) / (wall time between their arrivals) over the window. ``sets``: more
-    ``node:name=value`` overrides (``ltdm up``'s ``--set``).
+    ``node:name=value`` overrides (``ltdm up``'s ``--set``). ``child``: ``module -> argv
+    prefix`` of a script that runs the node main (``period_breakdown.py``'s tracing), instead
+    of ``-m module``.
     """
     import yaml
     from diagnostic_msgs.msg import DiagnosticArray
@@ -612,8 +614,9 @@ def two_process_lockstep(executor: str, seconds: float, log_dir: str, sets=()) -
     params_file = Path(log_dir) / "params.yaml"
     params_file.write_text(yaml.safe_dump({n: {"ros__parameters": v} for n, v in params.items()}))
     env = dict(os.environ, LTDM_EXECUTOR=executor)
+    ros_args = ["--ros-args", "--params-file", str(params_file)]
     procs = [
-        _popen(["-m", module, "--ros-args", "--params-file", str(params_file)], env)
+        _popen([*(child(module) if child else ["-m", module]), *ros_args], env)
         for module in ("ltdm_sim.sim_node", "ltdm_control.controller_node")
     ]
     try:
