@@ -261,10 +261,12 @@ def msg_to_muscles(msg: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]
 #: MEASUREMENT's names without a hand (the driver's) and with it (the sim's).
 MEASUREMENT_NAMES: tuple[str, ...] = (*arm.JOINT_NAMES, *arm.MUSCLE_NAMES)
 MEASUREMENT_NAMES_HAND: tuple[str, ...] = (*MEASUREMENT_NAMES, *arm.HAND_NAMES)
-# where each part sits in MEASUREMENT's arrays
-_MJ = slice(0, arm.N_JOINTS)
-_MM = slice(arm.N_JOINTS, arm.N_JOINTS + arm.N_MUSCLES)
-_MH = slice(len(MEASUREMENT_NAMES), len(MEASUREMENT_NAMES_HAND))
+#: Where each part sits in MEASUREMENT's position, velocity and effort arrays: the joints
+#: (q, dq; no effort), the muscles (length, velocity, tension), the hand (position only).
+MEASUREMENT_JOINTS = slice(0, arm.N_JOINTS)
+MEASUREMENT_MUSCLES = slice(arm.N_JOINTS, arm.N_JOINTS + arm.N_MUSCLES)
+MEASUREMENT_HAND = slice(len(MEASUREMENT_NAMES), len(MEASUREMENT_NAMES_HAND))
+_MJ, _MM, _MH = MEASUREMENT_JOINTS, MEASUREMENT_MUSCLES, MEASUREMENT_HAND
 
 
 def measurement_msg(
