@@ -63,6 +63,7 @@ class _LiveRun:
             "point": convert.CdrWriter.point_stamped(),
             "cmd": convert.CdrWriter.impedance_command(),
             "act": convert.CdrWriter.tension_command(),
+            "measurement": convert.MeasurementWriter(hand=True),
         }
 
     def _ctl(self, topic, data, answer=None):
@@ -82,6 +83,9 @@ class _LiveRun:
         m, w = self.m, self.w
         ns = BASE_NS + int(round(m.t * 1e9))
         self.now, self.j = ns, 0
+        # the sim's one state message first (a bag of the separate topics leaves it out: _bag)
+        meas = w["measurement"].fill(ns, m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos)
+        self.pubs.append((ns + SIM_LATENCY_NS - 500, topics.MEASUREMENT.name, meas, None))
         for i, (topic, data) in enumerate(
             (
                 (topics.JOINT_STATES, w["joints"].fill(ns, m.q, m.qd)),
@@ -116,26 +120,47 @@ class _LiveRun:
             self.step()
 
 
-def _bag(run, path, *, rate=0.25, wall0=WALL0, storage="mcap", monitor_every=1, drop=None):
+#: The sim's state topics: the separate ones and the one measurement.
+_SEPARATE = (topics.JOINT_STATES.name, topics.MUSCLE_STATES.name, topics.EE_MEASURED.name)
+#: What a bag has of them (``_bag``'s ``states``): topic -> kept; "driver": the measurement
+#: without the hand (the driver's layout) and the hand on its own topic.
+_STATES = {
+    "topics": set(_SEPARATE),
+    "measurement": {topics.MEASUREMENT.name},
+    "both": {*_SEPARATE, topics.MEASUREMENT.name},
+    "driver": {topics.MEASUREMENT.name, topics.EE_MEASURED.name},
+}
+
+
+def _bag(run, path, *, rate=0.25, wall0=WALL0, storage="mcap", monitor_every=1, drop=None, states="topics"):
     """A rosbags bag of ``run.pubs``: log time = ``wall0`` + receive time x ``rate`` (0.25: a
     wall clock, the sim 4x faster than real time; 1.0 and wall0 0: ``--use-sim-time``).
 
     ``drop(topic, stamp ns of the answered measurement)``: True to lose that message.
+    ``states``: which of the sim's state topics it recorded (:data:`_STATES`).
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     store = run.types.store
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    kept = _STATES[states]
+    handless = convert.MeasurementWriter(hand=False)
+    decode = convert.RawDecoder.measurement()
     with Writer(path, version=9, storage_plugin=plugin) as w:
         conns = {}
         for recv, topic, data, answer in run.pubs:
             if answer is not None and answer % monitor_every:
                 continue
+            if topic in (*_SEPARATE, topics.MEASUREMENT.name) and topic not in kept:
+                continue
+            if topic == topics.MEASUREMENT.name and states == "driver":
+                data = handless.fill(*decode.decode(data)[:-1])
             stamp = recv - (recv - BASE_NS) % 1_000_000  # the period it belongs to
             if drop is not None and drop(topic, stamp):
                 continue
             if topic not in conns:
-                tp = next(t for t in (*topics.RECORDED, topics.EXPERIMENT_STATE) if t.name == topic)
+                known = (*topics.RECORDED, topics.EXPERIMENT_STATE, topics.MEASUREMENT)
+                tp = next(t for t in known if t.name == topic)
                 conns[topic] = w.add_connection(topic, tp.type, typestore=store)
             w.write(conns[topic], wall0 + int(recv * rate), data)
     return path
@@ -210,6 +235,72 @@ def test_a_bag_of_the_live_topics_has_the_trials_of_the_nodes_own_log(live, tmp_
     # one trial at a time, as `ltdm analyze` reads: the same
     stream = LogStream(bag)
     assert [(tr.k, tr.complete, len(tr)) for tr in stream] == [(t.k, t.complete, len(t)) for t in node.trials]
+
+
+def _same_trials(got, node):
+    assert [(tr.k, len(tr)) for tr in got.trials] == [(tr.k, len(tr)) for tr in node.trials]
+    assert got.iterations == node.iterations
+    for a, b in zip(node.trials, got.trials, strict=True):
+        assert b.complete == a.complete
+        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
+        assert (b.start_ns, b.end_ns) == (a.start_ns, a.end_ns)
+        assert b.summary == a.summary
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"k={a.k} {f}")
+
+
+@pytest.mark.parametrize("states", ["measurement", "both", "driver"])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_of_the_one_measurement_topic_has_the_same_trials(live, tmp_path, states, storage):
+    """A bag with /ltdm/measurement instead of the separate joint, muscle and hand topics (what
+    the controller takes; the sim's layout with the hand), with both (the separate topics are
+    read, nothing twice), or the driver's layout (no hand) with the hand on /ltdm/ee: the node
+    log's trials, and `ltdm analyze`'s numbers. Also read in small batches."""
+    import ltdm_control.logread as logread
+
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag", storage=storage, states=states)
+    got = read_log(bag)
+    _same_trials(got, node)
+    assert _metrics(bag) == _metrics(log)
+    if storage == "mcap":  # the bag's MCAP file on its own: this package's MCAP reader
+        _same_trials(read_log(next(bag.glob("*.mcap"))), node)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(logread, "BAG_BATCH", 337)
+        streamed = [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in LogStream(bag)]
+    assert streamed == [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in node.trials]
+
+
+def test_the_measurement_is_read_on_the_fast_layouts_and_the_slow_path_agrees(live, tmp_path, monkeypatch):
+    """The sim's measurement bytes fit the reader's fixed layouts (no message decoded one by
+    one), and the per-message decoder, which other layouts get, gives the same trials."""
+    import ltdm_control.logread as logread
+
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag", states="measurement")
+    slow, calls = logread._decode_slow, []
+
+    def counted(ch, rows, *args):
+        calls.append(ch.topic)
+        return slow(ch, rows, *args)
+
+    monkeypatch.setattr(logread, "_decode_slow", counted)
+    read_log(bag)
+    assert topics.MEASUREMENT.name not in calls
+    monkeypatch.setattr(logread, "_decode_fixed", lambda *args: None)
+    _same_trials(read_log(bag), node)
+    assert topics.MEASUREMENT.name in calls
+
+
+def test_a_measurement_bag_that_lost_the_hand_entries_says_so(live, tmp_path):
+    """The driver's layout and no /ltdm/ee: no hand position anywhere, and the reader says which
+    topic it wants (not a trial of NaN)."""
+    from ltdm_control import ControlError
+
+    run, log, node = live
+    bag = _bag(run, tmp_path / "bag", states="driver", drop=lambda topic, _: topic == topics.EE_MEASURED.name)
+    with pytest.raises(ControlError, match=topics.EE_MEASURED.name):
+        read_log(bag)
 
 
 def test_read_in_small_batches_the_trials_are_the_same(live, tmp_path, monkeypatch):

@@ -13,7 +13,10 @@ straight from the CDR bytes; a run of identical record structures in a chunk (th
 Recorder's control steps) is decoded as one block; anything else falls back to a
 per-message decode with full checks. The tension command may also come in the controller
 node's impedance layout (``command_stiffness``: 60 values, see ``docs/ros.md``); the
-trial's ``command`` is then its tension row.
+trial's ``command`` is then its tension row. A bag without the separate joint and muscle state
+topics is read from ``topics.MEASUREMENT`` instead (its joints, muscles and, the sim's, the
+hand; the driver's has no hand, which then comes from ``topics.EE_MEASURED``); which of the
+two is decided by the first batch that has either, the separate topics if it has both.
 
 Alignment: the time base of a trial is the measured end-effector stamps; every other
 topic is aligned to it by zero-order hold on its header stamp (log time for
@@ -63,7 +66,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from ltdm_msgs_py.convert import FixedLayout
+from ltdm_msgs_py.convert import (
+    MEASUREMENT_HAND,
+    MEASUREMENT_JOINTS,
+    MEASUREMENT_MUSCLES,
+    MEASUREMENT_NAMES,
+    MEASUREMENT_NAMES_HAND,
+    FixedLayout,
+)
 from ltdm_msgs_py.errors import ConversionError
 from ltdm_msgs_py.msgtypes import plain_types
 
@@ -88,6 +98,14 @@ _SERIES = (
     (topics.TENSION_COMMAND, 1, arm.N_MUSCLES, ("command",)),
     (topics.ACTIVATION, 1, arm.N_MUSCLES, ("activation",)),
 )
+
+#: The one state message a period of the sim and the driver (topics.MEASUREMENT): read where a
+#: log has it but not the separate joint and muscle states (a bag of only the topics the
+#: controller takes); its layouts, with the hand (the sim's, 25 names) or without (22).
+_MEASUREMENT_LAYOUTS = tuple(
+    FixedLayout.joint_state(names, fields=3) for names in (MEASUREMENT_NAMES_HAND, MEASUREMENT_NAMES)
+)
+_MEASUREMENT_WIDTHS = (len(MEASUREMENT_NAMES_HAND), len(MEASUREMENT_NAMES))
 
 #: Series of the controller's own output in a trial: not held across a trial's start
 #: (NaN until the trial's first message of the topic), see the module docstring.
@@ -1101,7 +1119,7 @@ class _BagSource:
         try:
             with Reader(target) as reader:
                 chans = {c.topic: _Channel(c.topic, c.msgtype) for c in reader.connections}
-                names = {t.name for t in (*LOG_TOPICS, *EVENT_TOPICS)}
+                names = {t.name for t in (*LOG_TOPICS, *EVENT_TOPICS, topics.MEASUREMENT)}
                 wanted = [c for c in reader.connections if c.topic in names]
                 n, latest = 0, 0
                 for conn, t, raw in reader.messages(connections=wanted):
@@ -1312,7 +1330,11 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
     try:
         for row in rows:
             msg = convert.deserialize(row.tobytes(), ch.typename, types)
-            if ch.typename == "sensor_msgs/msg/JointState":
+            if ch.typename == "sensor_msgs/msg/JointState" and ch.topic == topics.MEASUREMENT.name:
+                convert.msg_to_measurement(msg)  # its names checked (22 or 25), with its error
+                _t, *vals = convert.joint_state_to_arrays(msg, MEASUREMENT_NAMES_HAND[: len(msg.name)])
+                stamps.append(convert.time_to_ns(msg.header.stamp))
+            elif ch.typename == "sensor_msgs/msg/JointState":
                 names = arm.JOINT_NAMES if ch.topic == topics.JOINT_STATES.name else arm.MUSCLE_NAMES
                 _t, *vals = convert.joint_state_to_arrays(msg, names)
                 stamps.append(convert.time_to_ns(msg.header.stamp))
@@ -1607,6 +1629,12 @@ class _Assembler:
             name: tuple(_FastLayout(x) for x in (lay, *_ALT_LAYOUTS.get(name, ())))
             for name, lay in fixed.items()
         }
+        self.layouts[topics.MEASUREMENT.name] = tuple(_FastLayout(x) for x in _MEASUREMENT_LAYOUTS)
+        # Where the joint and muscle states come from: "topics" (the separate topics) or
+        # "measurement", decided by the first batch with either (both: the separate topics,
+        # which a bag records beside the measurement); None before.
+        self.state_source: str | None = None
+        self._hand_from_measurement = False  # the measurement had the hand: /ltdm/ee is not read
         self.ee = _Series(1)
         self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
         self.summaries: dict[int, dict[str, float]] = {}
@@ -1644,8 +1672,11 @@ class _Assembler:
         i = np.searchsorted(self._ee_log, log_t, side="right") - 1
         return self._ee_stamp[np.clip(i, 0, None)]
 
-    def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width: int, log_times=None):
-        """(stamps (M,) ns, [parts of each block: [(m_i, width), ...]]), see :func:`_decode_parts`."""
+    def _decode(self, ch: _Channel, topic: topics.Topic, n_blocks: int, width, log_times=None):
+        """(stamps (M,) ns, [parts of each block: [(m_i, width), ...]]), see :func:`_decode_parts`.
+
+        ``width``: the values per block, or a tuple of the widths allowed (one per channel)."""
+        widths = width if isinstance(width, tuple) else (width,)
         try:
             ts, parts = _decode_parts(ch, self.layouts.get(topic.name, ()), n_blocks, log_times)
         except _WidthError as exc:  # some of one size, some of another (another writer joined)
@@ -1655,27 +1686,61 @@ class _Assembler:
             raise ControlError(f"{self.path}: {exc}") from None
         self.count(len(ts))
         for p in parts:
-            if len(ts) and p[0].shape[1:] != (width,):  # the parts agree (checked there)
+            if len(ts) and p[0].shape[1:] not in [(w,) for w in widths]:  # the parts agree (checked there)
                 raise self._width_error(topic, f"{p[0].shape[1:]} values per message", width)
         return ts, parts
 
-    def _width_error(self, topic: topics.Topic, what: str, width: int) -> ControlError:
+    def _width_error(self, topic: topics.Topic, what: str, width) -> ControlError:
+        expected = " or ".join(map(str, width)) if isinstance(width, tuple) else width
         return ControlError(
-            f"{self.path}: {topic.name} has {what}, expected {width}{_ALT_NOTE.get(topic.name, '')}"
+            f"{self.path}: {topic.name} has {what}, expected {expected}{_ALT_NOTE.get(topic.name, '')}"
         )
+
+    def _add_ee(self, ts: np.ndarray, vals: list[list[np.ndarray]], log_times: np.ndarray) -> None:
+        self._note_ee_clock(ts, log_times)
+        self.ee.add(ts, vals)
+        if len(ts):
+            self.first_ee = int(ts[0]) if self.first_ee is None else min(self.first_ee, int(ts[0]))
+            self.last_ee = int(ts[-1]) if self.last_ee is None else max(self.last_ee, int(ts[-1]))
+
+    def _add_measurement(self, ch: _Channel) -> bool:
+        """The joint and muscle states (and the sim's hand) of a MEASUREMENT channel; True if it
+        had the hand (then it is the hand's series)."""
+        logs: list = []
+        ts, (pos, vel, eff) = self._decode(ch, topics.MEASUREMENT, 3, _MEASUREMENT_WIDTHS, logs)
+        if not len(ts):
+            return False
+
+        def cols(parts, where):
+            return [p[:, where] for p in parts]
+
+        j, m = MEASUREMENT_JOINTS, MEASUREMENT_MUSCLES
+        self.series[topics.JOINT_STATES.name][0].add(ts, [cols(pos, j), cols(vel, j)])
+        self.series[topics.MUSCLE_STATES.name][0].add(ts, [cols(pos, m), cols(vel, m), cols(eff, m)])
+        if pos[0].shape[1] != len(MEASUREMENT_NAMES_HAND):
+            return False
+        self._add_ee(ts, [cols(pos, MEASUREMENT_HAND)], logs[0])
+        return True
 
     def add(self, batch: dict[str, _Channel]) -> None:
         """Decode one batch of raw messages into the series, summaries and events."""
+        if self.state_source is None:
+            if batch.get(topics.JOINT_STATES.name) or batch.get(topics.MUSCLE_STATES.name):
+                self.state_source = "topics"
+            elif batch.get(topics.MEASUREMENT.name):
+                self.state_source = "measurement"
+        from_measurement = self.state_source == "measurement"
+        if from_measurement and batch.get(topics.MEASUREMENT.name):
+            if self._add_measurement(batch[topics.MEASUREMENT.name]):
+                self._hand_from_measurement = True
         ch = batch.get(topics.EE_MEASURED.name)
-        if ch:
+        if ch and not self._hand_from_measurement:  # the sim's hand once, not from both
             logs: list = []
             ts, vals = self._decode(ch, topics.EE_MEASURED, 1, 3, logs)
-            self._note_ee_clock(ts, logs[0])
-            self.ee.add(ts, vals)
-            if len(ts):
-                self.first_ee = int(ts[0]) if self.first_ee is None else min(self.first_ee, int(ts[0]))
-                self.last_ee = int(ts[-1]) if self.last_ee is None else max(self.last_ee, int(ts[-1]))
+            self._add_ee(ts, vals, logs[0])
         for topic, nb, width, _names in _SERIES:
+            if from_measurement and topic in (topics.JOINT_STATES, topics.MUSCLE_STATES):
+                continue  # from the measurement (the same values, when a bag has both)
             ch = batch.get(topic.name)
             if ch:
                 ts, vals = self._decode(ch, topic, nb, width)
