@@ -254,8 +254,9 @@ def _same_trials(got, node):
 def test_a_bag_of_the_one_measurement_topic_has_the_same_trials(live, tmp_path, states, storage):
     """A bag with /ltdm/measurement instead of the separate joint, muscle and hand topics (what
     the controller takes; the sim's layout with the hand), with both (the separate topics are
-    read, nothing twice), or the driver's layout (no hand) with the hand on /ltdm/ee: the node
-    log's trials, and `ltdm analyze`'s numbers. Also read in small batches."""
+    read, nothing twice), or the driver's layout (no hand) with the hand on
+    /ltdm/end_effector/measured: the node log's trials, and `ltdm analyze`'s numbers. Also
+    read in small batches."""
     import ltdm_control.logread as logread
 
     run, log, node = live
@@ -293,8 +294,8 @@ def test_the_measurement_is_read_on_the_fast_layouts_and_the_slow_path_agrees(li
 
 
 def test_a_measurement_bag_that_lost_the_hand_entries_says_so(live, tmp_path):
-    """The driver's layout and no /ltdm/ee: no hand position anywhere, and the reader says which
-    topic it wants (not a trial of NaN)."""
+    """The driver's layout and no /ltdm/end_effector/measured: no hand position anywhere, and
+    the reader says which topic it wants (not a trial of NaN)."""
     from ltdm_control import ControlError
 
     run, log, node = live
