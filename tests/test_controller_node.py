@@ -909,6 +909,52 @@ def test_the_separate_state_topics_run_the_same_experiment_as_the_measurement(ro
             n.destroy_node()
 
 
+class _LosingDecoder:
+    """The controller's measurement decoder, losing every ``every``-th message (up to ``most``)
+    as a best-effort topic can: the node takes it as a message that does not decode."""
+
+    def __init__(self, inner, every, most):
+        self.inner, self.every, self.most = inner, every, most
+        self.n, self.lost, self.seen = 0, [], []
+
+    def decode(self, data):
+        from ltdm_msgs_py.errors import ConversionError
+
+        self.n += 1
+        got = self.inner.decode(data)
+        if self.n % self.every == 0 and len(self.lost) < self.most:
+            self.lost.append(got[0])
+            raise ConversionError("lost on the way (the test)")
+        self.seen.append(got[0])
+        return got
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_lost_measurements_in_lock_step_cost_a_re_send_not_the_numbers(ros_context, model, traj):
+    """A lost /ltdm/measurement stalls the lock-step loop (the sim waits for a command) until the
+    sim re-sends its state (``stall_republish``, default 0.2 s); the controller answers the
+    re-sent one, and the run's numbers are the ROS-free run's: nothing was answered twice or
+    from stale values."""
+    params = dict(EXPERIMENT, **{"autostart": True, "experiment.iterations": 2})
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    losing = ctl._in_state = _LosingDecoder(ctl._in_state, every=701, most=4)
+    try:
+        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
+        assert len(losing.lost) == 4, losing.lost
+        assert all(stamp in losing.seen for stamp in losing.lost)  # each came again: the re-send
+        rows = np.array([np.asarray(m.data) for m in op.iterations])
+        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
+        assert ctl.core.assembler.repeats == 0
+        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+    finally:
+        ex.shutdown()
+        for n in (ctl, sim, op.node):
+            n.destroy_node()
+
+
 def test_bad_parameters_are_rejected_with_reasons(ros_context, model, traj):
     from ltdm_control.controller_node import make_node
     from ltdm_msgs_py.errors import ParameterError

@@ -49,7 +49,7 @@ Lost messages and stale commands (states are best effort):
   command watchdog falls back to the pretension if the gap lasts;
 * in lock-step the sim waits for a command before it sends the next state,
   so a lost message stalls the loop. A lost MEASUREMENT is a whole measurement: the loop
-  goes on when the sim re-sends it (its ``stall_republish``, 1 s), nothing answered from
+  goes on when the sim re-sends it (its ``stall_republish``, 0.2 s), nothing answered from
   stale values. With ``state_input = topics``, after ``measurement_timeout`` s (wall
   time) a partial measurement is completed with the last received value of
   each missing part (counted in ``filled``), a fresh command computed from
@@ -201,7 +201,7 @@ NODE_PARAMS = ParamSet(
             5.0,
             "pause a trial (or the return to its start) after this long (s, wall, while the node "
             "spins) without a measurement: the sim or the driver stopped, or its messages are lost "
-            "(the lock-step sim re-sends a lost state after its stall_republish, 1 s); 0: never",
+            "(the lock-step sim re-sends a lost state after its stall_republish, 0.2 s); 0: never",
             0.0,
             600.0,
         ),

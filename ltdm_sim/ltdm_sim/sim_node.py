@@ -263,7 +263,7 @@ SIM_PARAMS = ParamSet(
         Param(
             "stall_republish",
             "double",
-            1.0,
+            0.2,
             "lockstep: re-publish the latest state after this long (s, wall) without a command (0: never)",
             min=0.0,
             max=60.0,
