@@ -207,6 +207,19 @@ def _metrics(path):
     return [(m.k, m.samples, m.mean_mm, m.rms_mm, m.max_mm) for m in analyze([path]).runs[0].metrics]
 
 
+def _same_trials(got, node):
+    """The trials of ``got`` (a Log) are the node log's: samples, stamps, values, start and end, summary."""
+    assert [(tr.k, len(tr)) for tr in got.trials] == [(tr.k, len(tr)) for tr in node.trials]
+    assert got.iterations == node.iterations
+    for a, b in zip(node.trials, got.trials, strict=True):
+        assert b.complete == a.complete
+        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
+        assert (b.start_ns, b.end_ns) == (a.start_ns, a.end_ns)
+        assert b.summary == a.summary
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"k={a.k} {f}")
+
+
 @pytest.mark.parametrize(
     ("rate", "wall0", "storage"),
     [(0.25, WALL0, "mcap"), (1.0, 0, "mcap"), (0.25, WALL0, "sqlite3")],
@@ -221,32 +234,11 @@ def test_a_bag_of_the_live_topics_has_the_trials_of_the_nodes_own_log(live, tmp_
     bag = _bag(run, tmp_path / "bag", rate=rate, wall0=wall0, storage=storage)
     states = _states(bag)
     assert states[:2] == ["idle", "returning 0"] and "paused 2" in states and states[-1] == "done 3"
-    got = read_log(bag)
-    assert [(tr.k, len(tr)) for tr in got.trials] == [(tr.k, len(tr)) for tr in node.trials]
-    assert got.iterations == node.iterations
-    for a, b in zip(node.trials, got.trials, strict=True):
-        assert b.complete == a.complete
-        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
-        assert (b.start_ns, b.end_ns) == (a.start_ns, a.end_ns)
-        assert b.summary == a.summary
-        for f in FIELDS:
-            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"k={a.k} {f}")
+    _same_trials(read_log(bag), node)
     assert _metrics(bag) == _metrics(log)
     # one trial at a time, as `ltdm analyze` reads: the same
     stream = LogStream(bag)
     assert [(tr.k, tr.complete, len(tr)) for tr in stream] == [(t.k, t.complete, len(t)) for t in node.trials]
-
-
-def _same_trials(got, node):
-    assert [(tr.k, len(tr)) for tr in got.trials] == [(tr.k, len(tr)) for tr in node.trials]
-    assert got.iterations == node.iterations
-    for a, b in zip(node.trials, got.trials, strict=True):
-        assert b.complete == a.complete
-        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
-        assert (b.start_ns, b.end_ns) == (a.start_ns, a.end_ns)
-        assert b.summary == a.summary
-        for f in FIELDS:
-            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f"k={a.k} {f}")
 
 
 @pytest.mark.parametrize("states", ["measurement", "both", "driver"])
