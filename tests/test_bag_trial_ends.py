@@ -137,13 +137,14 @@ def _bag(run, path, *, rate=0.25, wall0=WALL0, storage="mcap", monitor_every=1, 
     wall clock, the sim 4x faster than real time; 1.0 and wall0 0: ``--use-sim-time``).
 
     ``drop(topic, stamp ns of the answered measurement)``: True to lose that message.
-    ``states``: which of the sim's state topics it recorded (:data:`_STATES`).
+    ``states``: which of the sim's state topics it recorded (a key of :data:`_STATES`, or the
+    topic names).
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     store = run.types.store
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
-    kept = _STATES[states]
+    kept = _STATES[states] if isinstance(states, str) else set(states)
     handless = convert.MeasurementWriter(hand=False)
     decode = convert.RawDecoder.measurement()
     with Writer(path, version=9, storage_plugin=plugin) as w:
@@ -262,6 +263,102 @@ def test_a_bag_of_the_one_measurement_topic_has_the_same_trials(live, tmp_path, 
         mp.setattr(logread, "BAG_BATCH", 337)
         streamed = [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in LogStream(bag)]
     assert streamed == [(tr.k, tr.complete, tr.end_ns, len(tr)) for tr in node.trials]
+
+
+_MEAS = topics.MEASUREMENT.name
+
+
+def _period(stamp):
+    return (stamp - BASE_NS) // 1_000_000
+
+
+#: Bags whose every period is in the measurement or the separate topics (or both), but not
+#: all in either: (states, drop(topic, stamp)).
+_PATCHED = {
+    "the measurement started later": (
+        "both",
+        lambda t, s: t == _MEAS and _period(s) < 1500,
+    ),
+    "the separate topics started later": ("both", lambda t, s: t in _SEPARATE and _period(s) < 1500),
+    "no separate states, the measurement's hand started later": (
+        {_MEAS, topics.JOINT_STATES.name, topics.MUSCLE_STATES.name, topics.EE_MEASURED.name},
+        lambda t, s: (t == _MEAS and _period(s) < 1500) or (t in _SEPARATE[:2] and _period(s) >= 1500),
+    ),
+    "each lost some, not the same": (
+        "both",
+        lambda t, s: (t == _MEAS and _period(s) % 10 == 3) or (t in _SEPARATE and _period(s) % 10 == 7),
+    ),
+    "no muscle states": ({_MEAS, topics.JOINT_STATES.name, topics.EE_MEASURED.name}, None),
+}
+
+
+@pytest.mark.parametrize("case", list(_PATCHED))
+@pytest.mark.parametrize("batch", [50_000, 337])
+def test_a_period_missing_from_one_state_source_is_read_from_the_other(
+    live, tmp_path, monkeypatch, case, batch
+):
+    """A bag with /ltdm/measurement beside the separate state topics, where one of them started
+    later (a recorder's discovery), lost messages (best effort) or was not recorded: every
+    period comes from whichever has it, the separate topic's where both do; the node log's
+    trials, whatever the batch boundaries."""
+    import ltdm_control.logread as logread
+
+    run, log, node = live
+    states, drop = _PATCHED[case]
+    bag = _bag(run, tmp_path / "bag", states=states, drop=drop)
+    monkeypatch.setattr(logread, "BAG_BATCH", batch)
+    _same_trials(read_log(bag), node)
+    if batch == 337:
+        assert _metrics(bag) == _metrics(log)
+
+
+@pytest.mark.parametrize("batch", [50_000, 337])
+def test_hand_positions_the_measurement_lost_come_from_the_hand_topic(live, tmp_path, monkeypatch, batch):
+    """The measurement (best effort) lost every tenth period, /ltdm/end_effector/measured none:
+    every hand sample is read, so the trials have all their samples (the states of the lost
+    periods are held from the period before: nothing else has them)."""
+    import ltdm_control.logread as logread
+
+    run, log, node = live
+    bag = _bag(
+        run,
+        tmp_path / "bag",
+        states={_MEAS, topics.EE_MEASURED.name},
+        drop=lambda t, s: t == _MEAS and _period(s) % 10 == 3,
+    )
+    monkeypatch.setattr(logread, "BAG_BATCH", batch)
+    got = read_log(bag)
+    assert [(tr.k, tr.complete) for tr in got.trials] == [(t.k, t.complete) for t in node.trials]
+    for a, b in zip(node.trials, got.trials, strict=True):
+        np.testing.assert_array_equal(b.stamp_ns, a.stamp_ns)
+        np.testing.assert_array_equal(b.ee, a.ee)
+    assert _metrics(bag) == _metrics(log)
+
+
+def test_a_state_topic_of_another_type_is_named_not_a_traceback(live, tmp_path):
+    """/ltdm/measurement or /ltdm/joint_states recorded with another message type: a
+    ControlError naming the topic, its type and the one expected."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from ltdm_control import ControlError
+
+    run, log, node = live
+    store = run.types.store
+    point = convert.CdrWriter.point_stamped().fill(BASE_NS, np.zeros(3))
+    array = run.types.serialize(convert.float_array_msg(np.zeros(25), "x", 25, types=run.types))
+    for topic, typename, data in (
+        (topics.MEASUREMENT.name, "std_msgs/msg/Float64MultiArray", array),
+        (topics.MEASUREMENT.name, "geometry_msgs/msg/PointStamped", point),
+        (topics.JOINT_STATES.name, "geometry_msgs/msg/PointStamped", point),
+        (topics.MUSCLE_STATES.name, "std_msgs/msg/Float64MultiArray", array),
+    ):
+        path = tmp_path / f"{topic.replace('/', '_')}-{typename.replace('/', '_')}"
+        with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            c = w.add_connection(topic, typename, typestore=store)
+            w.write(c, 1, data)
+        want = next(t.type for t in (topics.MEASUREMENT, *topics.RECORDED) if t.name == topic)
+        with pytest.raises(ControlError, match=f"{topic} has type {typename}, expected {want}"):
+            read_log(path, require=())
 
 
 def test_the_measurement_is_read_on_the_fast_layouts_and_the_slow_path_agrees(live, tmp_path, monkeypatch):

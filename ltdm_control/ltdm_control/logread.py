@@ -13,10 +13,12 @@ straight from the CDR bytes; a run of identical record structures in a chunk (th
 Recorder's control steps) is decoded as one block; anything else falls back to a
 per-message decode with full checks. The tension command may also come in the controller
 node's impedance layout (``command_stiffness``: 60 values, see ``docs/ros.md``); the
-trial's ``command`` is then its tension row. A bag without the separate joint and muscle state
-topics is read from ``topics.MEASUREMENT`` instead (its joints, muscles and, the sim's, the
-hand; the driver's has no hand, which then comes from ``topics.EE_MEASURED``); which of the
-two is decided by the first batch that has either, the separate topics if it has both.
+trial's ``command`` is then its tension row. The joint and muscle states and the hand are also
+read from ``topics.MEASUREMENT`` (a bag of what the controller takes; the sim's has the hand,
+the driver's none): a period the separate topics (``JOINT_STATES``, ``MUSCLE_STATES``,
+``EE_MEASURED``) do not have is taken from the measurement, so that a bag with both, one of
+which started later or lost messages, has every period once (the separate topic's where both
+do: the same values).
 
 Alignment: the time base of a trial is the measured end-effector stamps; every other
 topic is aligned to it by zero-order hold on its header stamp (log time for
@@ -106,6 +108,9 @@ _MEASUREMENT_LAYOUTS = tuple(
     FixedLayout.joint_state(names, fields=3) for names in (MEASUREMENT_NAMES_HAND, MEASUREMENT_NAMES)
 )
 _MEASUREMENT_WIDTHS = (len(MEASUREMENT_NAMES_HAND), len(MEASUREMENT_NAMES))
+
+#: The message type of each topic the reader decodes (another type is refused, named).
+_TOPIC_TYPES = {t.name: t.type for t in (*LOG_TOPICS, *EVENT_TOPICS, topics.MEASUREMENT)}
 
 #: Series of the controller's own output in a trial: not held across a trial's start
 #: (NaN until the trial's first message of the topic), see the module docstring.
@@ -1325,6 +1330,9 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
     """
     from ltdm_msgs_py import convert
 
+    want = _TOPIC_TYPES.get(ch.topic)
+    if want is not None and ch.typename != want:  # (a wrong type's fields would be misread)
+        raise ControlError(f"topic {ch.topic} has type {ch.typename}, expected {want}")
     types = plain_types()
     stamps, cols = [], [[] for _ in range(n_blocks)]
     try:
@@ -1345,7 +1353,6 @@ def _decode_slow(ch: _Channel, rows: np.ndarray, log_t: np.ndarray, n_blocks: in
             elif ch.typename == "std_msgs/msg/Float64MultiArray":
                 vals = [_float_array_values(msg, ch.topic)]
             else:
-                want = next((t.type for t in topics.RECORDED if t.name == ch.topic), "")
                 expected = f", expected {want}" if want else ""
                 raise ControlError(f"topic {ch.topic} has type {ch.typename}{expected}")
             for i in range(n_blocks):
@@ -1442,6 +1449,10 @@ class _Series:
             if start >= hi:
                 break
         return np.concatenate(parts)
+
+    def clear(self) -> None:
+        """Forget every row (``seen`` stays)."""
+        self.ts, self.vals, self._ordered = [], [[] for _ in self.vals], True
 
     def drop_before(self, cut: int, keep_last: bool) -> None:
         """Forget rows stamped before ``cut`` ns (all but the last of them if ``keep_last``)."""
@@ -1630,11 +1641,15 @@ class _Assembler:
             for name, lay in fixed.items()
         }
         self.layouts[topics.MEASUREMENT.name] = tuple(_FastLayout(x) for x in _MEASUREMENT_LAYOUTS)
-        # Where the joint and muscle states come from: "topics" (the separate topics) or
-        # "measurement", decided by the first batch with either (both: the separate topics,
-        # which a bag records beside the measurement); None before.
-        self.state_source: str | None = None
-        self._hand_from_measurement = False  # the measurement had the hand: /ltdm/ee is not read
+        # The joint and muscle states and the hand read from MEASUREMENT, held apart until
+        # ready() merges them into their topics' series where those have no row of the stamp
+        # (a bag with both has each period twice; one that lost some of either, or started
+        # one of them later, has each period once after the merge)
+        self.from_measurement = {
+            topics.JOINT_STATES.name: _Series(2),
+            topics.MUSCLE_STATES.name: _Series(3),
+            topics.EE_MEASURED.name: _Series(1),
+        }
         self.ee = _Series(1)
         self.series = {topic.name: (_Series(nb), width, names) for topic, nb, width, names in _SERIES}
         self.summaries: dict[int, dict[str, float]] = {}
@@ -1656,6 +1671,9 @@ class _Assembler:
         self._ee_stamp = np.zeros(0, np.int64)
 
     def seen(self, topic: str) -> bool:
+        held = self.from_measurement.get(topic)
+        if held is not None and held.seen:
+            return True
         if topic == topics.EE_MEASURED.name:
             return self.ee.seen
         if topic in self.series:
@@ -1696,51 +1714,71 @@ class _Assembler:
             f"{self.path}: {topic.name} has {what}, expected {expected}{_ALT_NOTE.get(topic.name, '')}"
         )
 
-    def _add_ee(self, ts: np.ndarray, vals: list[list[np.ndarray]], log_times: np.ndarray) -> None:
-        self._note_ee_clock(ts, log_times)
-        self.ee.add(ts, vals)
-        if len(ts):
-            self.first_ee = int(ts[0]) if self.first_ee is None else min(self.first_ee, int(ts[0]))
-            self.last_ee = int(ts[-1]) if self.last_ee is None else max(self.last_ee, int(ts[-1]))
-
-    def _add_measurement(self, ch: _Channel) -> bool:
-        """The joint and muscle states (and the sim's hand) of a MEASUREMENT channel; True if it
-        had the hand (then it is the hand's series)."""
+    def _add_measurement(self, ch: _Channel, hands: list) -> None:
+        """The joint and muscle states (and the sim's hand) of a MEASUREMENT channel, into
+        :attr:`from_measurement`; the hand's (stamps, log times) appended to ``hands``."""
         logs: list = []
         ts, (pos, vel, eff) = self._decode(ch, topics.MEASUREMENT, 3, _MEASUREMENT_WIDTHS, logs)
         if not len(ts):
-            return False
+            return
 
         def cols(parts, where):
             return [p[:, where] for p in parts]
 
-        j, m = MEASUREMENT_JOINTS, MEASUREMENT_MUSCLES
-        self.series[topics.JOINT_STATES.name][0].add(ts, [cols(pos, j), cols(vel, j)])
-        self.series[topics.MUSCLE_STATES.name][0].add(ts, [cols(pos, m), cols(vel, m), cols(eff, m)])
-        if pos[0].shape[1] != len(MEASUREMENT_NAMES_HAND):
-            return False
-        self._add_ee(ts, [cols(pos, MEASUREMENT_HAND)], logs[0])
-        return True
+        j, m, into = MEASUREMENT_JOINTS, MEASUREMENT_MUSCLES, self.from_measurement
+        into[topics.JOINT_STATES.name].add(ts, [cols(pos, j), cols(vel, j)])
+        into[topics.MUSCLE_STATES.name].add(ts, [cols(pos, m), cols(vel, m), cols(eff, m)])
+        if pos[0].shape[1] == len(MEASUREMENT_NAMES_HAND):
+            into[topics.EE_MEASURED.name].add(ts, [cols(pos, MEASUREMENT_HAND)])
+            hands.append((ts, logs[0]))
+
+    def _note_hands(self, hands: list) -> None:
+        """This batch's hand messages, (stamps, log times) of either topic: the log-time mapping
+        and the first and last hand stamps."""
+        ts = np.concatenate([t for t, _ in hands])
+        if not len(ts):
+            return
+        self._note_ee_clock(ts, np.concatenate([lt for _, lt in hands]))
+        lo, hi = int(ts.min()), int(ts.max())
+        self.first_ee = lo if self.first_ee is None else min(self.first_ee, lo)
+        self.last_ee = hi if self.last_ee is None else max(self.last_ee, hi)
+
+    def _merge_measurement(self, upto: int | None) -> None:
+        """Move the rows of :attr:`from_measurement` stamped before ``upto`` ns (all: None) into
+        their topics' series, but for stamps those already have (the separate topic's row is
+        kept: the same values where a bag has both)."""
+        for name, held in self.from_measurement.items():
+            if not held.ts:
+                continue
+            ts, vals = held.arrays()
+            n = len(ts) if upto is None else int(np.searchsorted(ts, upto, side="left"))
+            if not n:
+                continue
+            into = self.ee if name == topics.EE_MEASURED.name else self.series[name][0]
+            have = into.stamps()
+            keep = ~np.isin(ts[:n], have) if len(have) else np.ones(n, bool)
+            if keep.any():
+                into.add(ts[:n][keep], [[v[:n][keep]] for v in vals])
+            if n == len(ts):
+                held.clear()
+            else:
+                held.drop_before(int(ts[n]), keep_last=False)
 
     def add(self, batch: dict[str, _Channel]) -> None:
         """Decode one batch of raw messages into the series, summaries and events."""
-        if self.state_source is None:
-            if batch.get(topics.JOINT_STATES.name) or batch.get(topics.MUSCLE_STATES.name):
-                self.state_source = "topics"
-            elif batch.get(topics.MEASUREMENT.name):
-                self.state_source = "measurement"
-        from_measurement = self.state_source == "measurement"
-        if from_measurement and batch.get(topics.MEASUREMENT.name):
-            if self._add_measurement(batch[topics.MEASUREMENT.name]):
-                self._hand_from_measurement = True
+        hands: list = []
+        ch = batch.get(topics.MEASUREMENT.name)
+        if ch:
+            self._add_measurement(ch, hands)
         ch = batch.get(topics.EE_MEASURED.name)
-        if ch and not self._hand_from_measurement:  # the sim's hand once, not from both
+        if ch:
             logs: list = []
             ts, vals = self._decode(ch, topics.EE_MEASURED, 1, 3, logs)
-            self._add_ee(ts, vals, logs[0])
+            self.ee.add(ts, vals)
+            hands.append((ts, logs[0]))
+        if hands:
+            self._note_hands(hands)
         for topic, nb, width, _names in _SERIES:
-            if from_measurement and topic in (topics.JOINT_STATES, topics.MUSCLE_STATES):
-                continue  # from the measurement (the same values, when a bag has both)
             ch = batch.get(topic.name)
             if ch:
                 ts, vals = self._decode(ch, topic, nb, width)
@@ -1867,6 +1905,9 @@ class _Assembler:
 
     def ready(self, latest: int | None) -> Iterator[Trial]:
         """Trials whose data is all in: ended at least HOLD_MARGIN_NS before ``latest`` (None: log end)."""
+        # rows of the measurement up to HOLD_MARGIN_NS before the latest: their topics' rows
+        # of the same periods are in by then, as a trial's data is when it is handed out
+        self._merge_measurement(None if latest is None else latest - HOLD_MARGIN_NS)
         lost = self._lost() if self.damaged else []
         if lost:
             self._restore_states(lost)
