@@ -660,6 +660,37 @@ def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
     now = step_until(core, lambda: core.state is State.CONNECTED, now)
 
 
+@pytest.mark.parametrize("answered", [False, True], ids=["reset asked", "reset sent, not answered"])
+def test_stopping_the_driver_during_an_estop_reset_keeps_the_hub_latched(raw, answered):
+    """The driver stops while a reset of the e-stop is asked (or its FLAG_RESET is out but not
+    answered): its last command is FLAG_ESTOP, never FLAG_RESET, and the withdrawal is said. A
+    reset that went out with the last command would clear the hub's latch with nobody left to
+    see it (the driver's last word "estop"; the next driver would find the hub unlatched)."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    hub.receive()
+    core.estop("operator", now)
+    now += 0.001
+    core.step(now)
+    sent = commands(hub.receive())
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=sent[-1].seq)  # latched
+    now = step_until(core, lambda: core._hub_estop_seen, now)
+    hub.receive()
+    ok, why = core.reset(now)
+    assert ok, why
+    if answered:
+        now += 0.001
+        core.step(now)
+        assert any(c.flags & wire.FLAG_RESET for c in commands(hub.receive()))
+    core.stop()
+    last = commands(hub.receive(timeout=2.0))
+    assert last and last[-1].flags == wire.FLAG_ESTOP, [c.flags for c in last]
+    assert not any(c.flags & wire.FLAG_RESET for c in last)
+    assert any("reset asked is withdrawn" in e for _, e in core.safety.events), core.safety.events
+    assert core.state is State.ESTOP
+
+
 @pytest.mark.parametrize(
     ("field", "value", "why"),
     [

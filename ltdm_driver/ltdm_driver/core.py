@@ -363,6 +363,11 @@ class DriverCore:
             with self._lock:
                 if self.safety.state is State.ENABLED:
                     self.safety.transition(State.CONNECTED, "driver stopped", now)
+                if self._reset_pending or self._reset_from_seq is not None:
+                    # the last command keeps the hub's e-stop latched (FLAG_ESTOP): a reset asked
+                    # (or sent, unanswered) must not clear it once nobody is left to see it
+                    self._reset_from_seq, self._reset_pending = None, False
+                    self.safety.event("driver stopped: the e-stop reset asked is withdrawn", now)
                 sent = self._send_outside_cycle(now)
             self._tell_sent(sent, now)
 
