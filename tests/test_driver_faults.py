@@ -660,6 +660,23 @@ def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
     now = step_until(core, lambda: core.state is State.CONNECTED, now)
 
 
+def test_the_feedback_age_grows_while_the_cycle_stalls(raw):
+    """The diagnostics' feedback age (``stats()``) goes on growing while no cycle runs (its
+    thread blocked in a callback or the in-process controller), instead of standing at the
+    age the last cycle saw: a stalled driver must not read as one with fresh feedback."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    fresh = core.stats()["feedback_age_s"]
+    assert fresh < 0.05, fresh
+    deadline = time.monotonic() + 10.0
+    while core.stats()["feedback_age_s"] < fresh + 0.3:  # no step meanwhile
+        assert time.monotonic() < deadline, core.stats()["feedback_age_s"]
+        time.sleep(0.01)
+    core.step(now + 0.001)  # the cycle's clock again (the test's)
+    assert core.stats()["feedback_age_s"] < fresh + 0.05
+
+
 @pytest.mark.parametrize("answered", [False, True], ids=["reset asked", "reset sent, not answered"])
 def test_stopping_the_driver_during_an_estop_reset_keeps_the_hub_latched(raw, answered):
     """The driver stops while a reset of the e-stop is asked (or its FLAG_RESET is out but not

@@ -248,6 +248,7 @@ class DriverCore:
         self._last_feedback = -math.inf  # arrival of the current session's latest feedback
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._step_now = 0.0  # the time the latest step() ran at (s, its caller's clock)
+        self._step_wall: float | None = None  # ... and on time.monotonic() (None: no step yet)
         self._last_hello = -math.inf
         #: The controller's latest command and when it came: (tensions (15,) N or None, its
         #: ``command.LocalTerm`` or None, s). One tuple, replaced whole under ``_cmd_lock`` (not
@@ -648,8 +649,11 @@ class DriverCore:
             s["last_reject_reason"] = self.last_reject_reason
             s["last_event"] = self.safety.events[-1][1] if self.safety.events else ""
             # s without a feedback, as the watchdog counts it (since this session's latest one,
-            # or since it opened; inf before a session), on the clock of the cycles
-            s["feedback_age_s"] = self._silence(self._step_now)
+            # or since it opened; inf before a session), on the clock of the cycles, plus the
+            # wall time since the latest cycle ran: a cycle that stalls (its thread blocked in a
+            # callback or the in-process controller) shows the feedback ageing, not fresh
+            since = 0.0 if self._step_wall is None else max(0.0, time.monotonic() - self._step_wall)
+            s["feedback_age_s"] = self._silence(self._step_now) + since
             return s
 
     def success_rate(self) -> float:
@@ -669,6 +673,7 @@ class DriverCore:
         fresh: list[ArmState] = []
         with self._lock:
             self._step_now = now  # the clock stats() measures the feedback's age on
+            self._step_wall = time.monotonic()
             self.counters["cycles"] += 1
             self._wall_minus_mono = self.wall_offset.value(now)  # held; follows steps of the wall clock
             associated = self.link.hub_session
