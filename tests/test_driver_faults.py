@@ -241,6 +241,45 @@ def test_a_hub_that_does_not_apply_the_enabled_commands_faults(raw, status, why)
     assert core.state is State.FAULT and why in core.safety.fault_reason, core.safety.fault_reason
 
 
+def test_an_in_process_command_that_took_longer_than_the_command_time_out_is_not_applied(raw):
+    """An in-process controller that returns after more than ``command_timeout_s`` computed its
+    command from a state that old: it is counted as a time-out and said, not sent (the last
+    command ages on to pretension, as a late topic command's would)."""
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    limit = core.config.safety.command_timeout_s
+    newer = np.array(arm.MIN_TENSION) + 9.0
+
+    def slow(state):
+        time.sleep(limit + 0.02)  # the slow controller under test, not a wait
+        return newer, None
+
+    core.controller = slow
+    before = core.counters["command_timeouts"]
+    now = step_until(core, lambda: core.counters["command_timeouts"] > before, now)
+    core.controller = None
+    assert any("its command is stale, not applied" in e for _, e in core.safety.events)
+    assert not any(np.array_equal(c.tensions, newer) for c in commands(hub.receive(timeout=0.5)))
+
+
+def test_a_hub_time_out_after_the_drivers_own_stall_says_so(raw):
+    """The hub reports a command time-out right after a cycle of this driver came more than
+    ``command_timeout_s`` after the one before (its thread was held up): the fault says that
+    the driver sent nothing meanwhile, not that the hub does not apply its commands."""
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core._echo_at > 0, now)
+    now += core.config.safety.command_timeout_s + 0.02  # the next cycle, late
+    core.step(now)
+    sent = commands(hub.receive())
+    hub.feedback(status=wire.STATUS_COMMAND_TIMEOUT, command_seq=sent[-1].seq)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    assert core.state is State.FAULT
+    assert "this driver's cycle sent none for 70 ms" in core.safety.fault_reason, core.safety.fault_reason
+
+
 def test_a_hub_that_never_reports_itself_enabled_faults_after_the_time_to_obey(raw):
     hub, core, now = raw
     cmd, now = _enable_and_first_command(hub, core, now)

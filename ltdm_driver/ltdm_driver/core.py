@@ -18,7 +18,10 @@ Thread safety: ``submit_command``, ``enable``, ``estop`` and ``reset`` may be
 called from any thread; they take the same lock as ``step``, which releases it while an
 in-process controller runs (step 3): a slow or hung controller holds up no e-stop, and
 the controller watchdog (a thread of :meth:`DriverCore.start`) FAULTs and sends
-pretension if it has not returned within ``feedback_timeout_s``.
+pretension if it has not returned within ``feedback_timeout_s``. A command it returns after
+more than ``command_timeout_s`` is stale (computed from a state that old): counted as a command
+time-out, said, and not applied. A hub that then reports a command time-out is told apart
+from one that does not apply the commands: the fault says the driver's cycle sent none.
 
 A hub must obey within ``command_timeout_s + feedback_timeout_s``: report itself enabled
 on the enabled commands, stop reporting it after the first command without FLAG_ENABLE
@@ -249,6 +252,8 @@ class DriverCore:
         self._watch_from = -math.inf  # the feedback watchdog counts from the later of the two
         self._step_now = 0.0  # the time the latest step() ran at (s, its caller's clock)
         self._step_wall: float | None = None  # ... and on time.monotonic() (None: no step yet)
+        # the latest gap between cycles longer than command_timeout_s: (s, the cycle after it)
+        self._own_gap: tuple[float, float] | None = None
         self._last_hello = -math.inf
         #: The controller's latest command and when it came: (tensions (15,) N or None, its
         #: ``command.LocalTerm`` or None, s). One tuple, replaced whole under ``_cmd_lock`` (not
@@ -426,11 +431,22 @@ class DriverCore:
         Called without the cycle's lock; ``_controller_since`` (monotonic s) is set while it
         runs, for the controller watchdog.
         """
-        self._controller_since = time.monotonic()
+        self._controller_since = since = time.monotonic()
         try:
             out = controller(state)
             if out is None or self.controller is not controller:
                 return  # nothing, or detached meanwhile: a topic command may be newer than this one
+            took = time.monotonic() - since
+            limit = self.config.safety.command_timeout_s
+            if took > limit:  # computed from a state that old: not applied (the last one ages on)
+                with self._lock:
+                    self.counters["command_timeouts"] += 1
+                    self.safety.event(
+                        f"the in-process controller took {took * 1e3:.0f} ms (command_timeout_s "
+                        f"{limit * 1e3:.0f} ms): its command is stale, not applied",
+                        now,
+                    )
+                return
             tensions, local = out
             self._submit(tensions, now, local)
         except DriverError as exc:  # a refused command: counted; the last valid one stays
@@ -672,6 +688,9 @@ class DriverCore:
         now = time.monotonic() if now is None else now
         fresh: list[ArmState] = []
         with self._lock:
+            gap = now - self._step_now if self._step_wall is not None else 0.0
+            if gap > self.config.safety.command_timeout_s:  # this driver sent nothing meanwhile
+                self._own_gap = (gap, now)
             self._step_now = now  # the clock stats() measures the feedback's age on
             self._step_wall = time.monotonic()
             self.counters["cycles"] += 1
@@ -979,6 +998,12 @@ class DriverCore:
         bad = fb.status & (wire.STATUS_COMMAND_TIMEOUT | wire.STATUS_COMMAND_REJECTED)
         if bad:
             names = ", ".join(wire.flag_names(bad, wire.STATUS_NAMES))
+            gap = self._own_gap
+            if bad & wire.STATUS_COMMAND_TIMEOUT and gap is not None and now - gap[1] <= self._obey_within:
+                return (
+                    f"the hub timed out waiting for commands ({names}): this driver's cycle sent none "
+                    f"for {gap[0] * 1e3:.0f} ms (held up by the in-process controller or a callback)"
+                )
             return f"the hub does not apply the driver's commands ({names})"
         still = now - max(self._echo_at, self._enabled_at)
         if still > self._obey_within and echoed != self._sent_seq:
