@@ -79,10 +79,12 @@ class RawHub:
         motor_vel=None,
         joint_vel=None,
         commands_received: int = 0,
+        hub_time_ns: int | None = None,
     ) -> bytes:
         seq = self._seqno()
+        hub_ns = seq * 1_000_000 if hub_time_ns is None else hub_time_ns  # 1 ms a sample
         fb = wire.Feedback(
-            self.session, seq, command_seq, status, seq * 1_000_000, commands_received, 0,  # 1 ms a sample
+            self.session, seq, command_seq, status, hub_ns, commands_received, 0,
             np.array(arm.MIN_TENSION) if tension is None else np.asarray(tension, float),
             np.zeros(15) if motor_pos is None else motor_pos,
             np.zeros(15) if motor_vel is None else motor_vel,
@@ -697,6 +699,23 @@ def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
     assert reset, "no FLAG_RESET after the hub reported the latch"
     hub.feedback(status=0, command_seq=reset[0].seq)  # cleared
     now = step_until(core, lambda: core.state is State.CONNECTED, now)
+
+
+def test_a_hub_clock_that_steps_back_a_little_gives_no_stamp_back_and_is_said(raw):
+    """hub_time_ns must advance; a hub whose clock steps back by less than a restart (50 ms)
+    would stamp its next states before the ones already given out (the link has dropped
+    reordered feedback by its number, so this is the clock). The states' stamps never go
+    back, and the step back is counted and said."""
+    hub, core, now = raw
+    stamps = []
+    for t_ms in (200, 201, 202, 190, 191, 203):
+        hub.feedback(hub_time_ns=t_ms * 1_000_000)
+        now = step_until(core, lambda t=t_ms: core.latest is not None and core.latest.t == t * 1e-3, now)
+        stamps.append(core.latest.stamp)
+    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps  # noqa: B905
+    assert core.counters["hub_clock_backsteps"] == 2
+    said = [e for _, e in core.safety.events if "the hub's clock went back" in e]
+    assert len(said) == 1 and "went back by 12.000 ms" in said[0], said  # once a second
 
 
 def test_the_feedback_age_grows_while_the_cycle_stalls(raw):

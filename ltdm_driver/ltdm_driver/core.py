@@ -299,6 +299,8 @@ class DriverCore:
         self._hub_estop_seen = False
         self._disobedience_said = False  # said once per stop (FAULT/ESTOP: an event, not a fault)
         self._refused_version: int | None = None  # the last protocol version refusal said
+        self._last_mono_stamp = -math.inf  # the latest state's stamp on the monotonic clock (s)
+        self._backstep_said = -math.inf
         self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
         self._hub_ns_same = 0
         self._hello_error = ""  # the last failed HELLO send said
@@ -310,6 +312,7 @@ class DriverCore:
             "commands_slew_limited": 0,
             "command_timeouts": 0,
             "hub_restarts": 0,
+            "hub_clock_backsteps": 0,
             "cycles": 0,
             "overruns": 0,
             "callback_errors": 0,
@@ -819,7 +822,23 @@ class DriverCore:
 
     def _on_feedback(self, fb: wire.Feedback, now: float) -> ArmState:
         t_hub = fb.hub_time_ns * 1e-9
-        state = ArmState.from_feedback(fb, now, self.clock.stamp(t_hub, now) + self._wall_minus_mono)
+        mono = self.clock.stamp(t_hub, now)
+        if mono < self._last_mono_stamp:
+            # The hub's clock went back by less than a restart (the link has dropped reordered
+            # feedback by its number): a sample's time must not go back, so it gets the last one's
+            self.counters["hub_clock_backsteps"] += 1
+            if now - self._backstep_said >= 1.0:
+                self._backstep_said = now
+                back = (self._hub_ns_last - fb.hub_time_ns) * 1e-6 if self._hub_ns_last >= 0 else math.nan
+                self.safety.event(
+                    f"the hub's clock went back by {back:.3f} ms (hub_time_ns must advance; "
+                    f"{self.counters['hub_clock_backsteps']} so far): the sample is stamped at the "
+                    "previous one's time",
+                    now,
+                )
+            mono = self._last_mono_stamp
+        self._last_mono_stamp = mono
+        state = ArmState.from_feedback(fb, now, mono + self._wall_minus_mono)
         self.latest = state
         self._last_feedback = now
         if fb.command_seq != self._echo_seq:  # when the hub's echo last moved

@@ -30,7 +30,8 @@ rate below ``min_success_rate``; a measured tension outside
 [-``tension_margin``, MAX_TENSION + ``tension_margin``]; absurd encoder values (muscle
 lengths outside (0, ``command.MAX_LENGTH``], muscle or joint speeds beyond
 ``max_muscle_velocity`` / ``max_joint_velocity``); a hub clock that stands still
-(``max_consecutive_lost`` feedbacks in a row at one hub time); in CONNECTED, a hub that reports
+(``max_consecutive_lost`` repeats in a row of one hub time: that many samples missing from
+the hub's time); in CONNECTED, a hub that reports
 itself enabled on a command sent without FLAG_ENABLE; while ENABLED, a hub that does not
 apply the enabled commands (it reports a command time-out or a rejected command, or does
 not report itself enabled, for a command sent since the enable; or confirms none within
