@@ -442,6 +442,23 @@ def test_heartbeats_from_anyone_leave_the_feedback_numbering_consecutive(hub, cl
     assert len(seqs) > 20 and np.all(np.diff(seqs) == 1), seqs
 
 
+def test_a_heartbeat_says_what_the_hub_applies(hub, client):
+    """A HEARTBEAT answered while the hub applies enabled commands says ENABLED, as its
+    FEEDBACKs do (it said 0); once the commands stop, COMMAND_TIMEOUT."""
+
+    def heartbeat():
+        client.send(wire.Heartbeat(client.session, client._seq(), 0, 0, 0))
+        return client.wait(lambda p, a: isinstance(p, wire.Heartbeat))
+
+    client.hello()
+    client.command(12.0)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    assert heartbeat().status & wire.STATUS_ENABLED
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_TIMEOUT)
+    hb = heartbeat()
+    assert hb.status & wire.STATUS_COMMAND_TIMEOUT and not hb.status & wire.STATUS_ENABLED
+
+
 def test_the_estop_latch_survives_a_restart_and_a_short_press(hub, client):
     """Only FLAG_RESET clears the latch: a restart cleared it (an enable-only command to the
     new session then drove the arm), and a press shorter than a cycle was never latched."""
@@ -478,6 +495,30 @@ def test_silent_silences_the_spoofer_and_a_hello_forgets_the_rejection(hub, clie
     got = client.collect(1, timeout=0.3)
     assert hub.counters.cycles > c1 and got == []  # nothing at all, the forged ones neither
     assert hub.counters.tx_spoofed == 0
+
+
+def test_a_repeated_hello_of_the_same_host_keeps_older_commands_stale(hub, client):
+    """A host whose link went quiet says HELLO again in the same session: a command numbered
+    before the last one accepted (delayed, duplicated or replayed) is still stale after it, so
+    a superseded RESET cannot clear the e-stop latch. A new session starts the numbering afresh."""
+    client.hello()
+    client.command(12.0, flags=wire.FLAG_ESTOP)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    old_reset = wire.Command(client.session, client.seq - 1, 0, wire.FLAG_RESET, np.full(15, 2.0))
+    client.command(12.0, flags=wire.FLAG_ESTOP)
+    latest = client.seq
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == latest)
+    client.hello()  # the same session again
+    client.send(old_reset)  # numbered before the last accepted one
+    client.command(12.0, flags=0)  # a newer one, to see that the old one was handled first
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert fb.status & wire.STATUS_ESTOP  # still latched
+    assert [r.reason for r in hub.received if r.command.seq == old_reset.seq][-1] == "stale"
+    client.session += 1  # a restarted host: its numbers start again
+    client.seq = 0
+    client.hello()
+    client.command(12.0, flags=wire.FLAG_RESET)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
 
 
 def test_feedback_carries_the_measured_lengths_with_their_noise():

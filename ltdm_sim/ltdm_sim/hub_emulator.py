@@ -276,6 +276,8 @@ class HubEmulator:
         self._host_session: int | None = None
         self._client: tuple[str, int] | None = getattr(self, "_client", None)
         self._last_cmd: wire.Command | None = None
+        self._seq_floor: int | None = None  # the last accepted number kept over a repeated HELLO
+        self._cycle_status = 0  # the status of the latest cycle's FEEDBACK
         self._last_cmd_time = -1.0
         self._rejected = False
         # the e-stop latch survives a restart (only FLAG_RESET clears it)
@@ -424,6 +426,14 @@ class HubEmulator:
             ours = wire.PROTOCOL_VERSION
             version = ours if pkt.version_min <= ours <= pkt.version_max else 0
             if version:
+                if pkt.session == self._host_session and addr == self._client:
+                    # the same host again (its link went quiet): its commands go on numbering,
+                    # so one older than the last accepted stays stale (a delayed or duplicated
+                    # datagram from before this HELLO, a superseded RESET, must not be taken)
+                    if self._last_cmd is not None:
+                        self._seq_floor = self._last_cmd.seq
+                else:
+                    self._seq_floor = None
                 self._host_session = pkt.session
                 self._client = addr
                 self._last_cmd = None
@@ -441,7 +451,8 @@ class HubEmulator:
             self._emit(ack.encode(), addr)
         elif isinstance(pkt, wire.Heartbeat):
             self.counters.heartbeats += 1
-            hb = wire.Heartbeat(self.session, self._next_seq(), self._hub_ns(), self._status(), pkt.seq)
+            status = self._heartbeat_status()
+            hb = wire.Heartbeat(self.session, self._next_seq(), self._hub_ns(), status, pkt.seq)
             self._emit(hb.encode(), addr)
         else:  # a hub never accepts FEEDBACK or HELLO_ACK
             self.counters.rx_invalid += 1
@@ -456,7 +467,9 @@ class HubEmulator:
             reason = "reserved sequence number"
             self.counters.rx_invalid += 1
             self._n_rx_errors = (self._n_rx_errors + 1) & 0xFFFFFFFF
-        elif self._last_cmd is not None and not wire.seq_newer(cmd.seq, self._last_cmd.seq):
+        elif (last := self._last_cmd.seq if self._last_cmd is not None else self._seq_floor) is not None and (
+            not wire.seq_newer(cmd.seq, last)
+        ):
             reason = "stale"
             self.counters.commands_stale += 1
         elif (cmd.tensions < arm.MIN_TENSION - 1e-9).any() or (cmd.tensions > arm.MAX_TENSION + 1e-9).any():
@@ -489,6 +502,16 @@ class HubEmulator:
             s |= wire.STATUS_COMMAND_REJECTED
         return s
 
+    def _heartbeat_status(self) -> int:
+        """A HEARTBEAT's status: the hub's now, with what its latest cycle applied (ENABLED, or
+        COMMAND_TIMEOUT), as a FEEDBACK of that cycle said it (ENABLED not beside an e-stop or
+        fault that came since)."""
+        s = self._status()
+        applied = self._cycle_status & (wire.STATUS_ENABLED | wire.STATUS_COMMAND_TIMEOUT)
+        if s & (wire.STATUS_ESTOP | wire.STATUS_FAULT_MASK):
+            applied &= ~wire.STATUS_ENABLED
+        return s | applied
+
     def _cycle(self, now: float) -> None:
         if self._estop_button:
             self._estop_latched = True
@@ -510,6 +533,7 @@ class HubEmulator:
             self.counters.pretension_cycles += 1
             if not fresh:
                 status |= wire.STATUS_COMMAND_TIMEOUT
+        self._cycle_status = status
         m = self.plant.step(tension)
         self.measurement = m
         self.applied.append((now, tension))
