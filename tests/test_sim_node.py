@@ -283,6 +283,79 @@ def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
         sim.destroy_node()
 
 
+def test_a_refused_first_command_does_not_end_the_initial_states_re_publish(ros_context):
+    """A command the sim refuses (a stray `ros2 topic pub` of 0 N) before any valid one: the
+    initial state is still re-published, so a controller that starts later gets a state to
+    answer (it ended the re-publish, and nothing was published until a valid command)."""
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.2)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+    try:
+        assert spin_until(ctl.executor, lambda: len(ctl.joints) > 0, timeout=30.0)
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+        ctl.send(np.zeros(arm.N_MUSCLES))  # below the pretension: refused
+        assert spin_until(ctl.executor, lambda: sim.core.rejected == 1, timeout=30.0)
+        n = len(ctl.joints)
+        assert spin_until(ctl.executor, lambda: len(ctl.joints) >= n + 3, timeout=30.0), "none re-published"
+        assert sim.core.commands == 0 and sim._startup is not None
+        ctl.send(np.array(arm.MIN_TENSION) + 5.0)  # the first valid one ends it
+        assert spin_until(ctl.executor, lambda: sim.core.commands == 1 and sim._startup is None, timeout=30.0)
+    finally:
+        ctl.close()
+        sim.destroy_node()
+
+
+def test_realtime_refuses_a_command_time_out_shorter_than_two_periods(ros_context):
+    """Realtime: at ``period`` >= ``command_timeout_s`` every answer is stale at the next step
+    (the pretension, every period): refused at start and at run time, as the driver refuses it."""
+    from rclpy.parameter import Parameter
+
+    with pytest.raises(ParameterError, match="command_timeout_s=0.05: shorter than 2 periods"):
+        SimCore(SIM_PARAMS.validate({"mode": "realtime", "period": 0.05, "substeps": 50}))
+    SimCore(SIM_PARAMS.validate({"mode": "lockstep", "period": 0.05, "substeps": 50}))  # waits: fine
+    sim = _make_sim(ros_context, mode="realtime", period=0.01, substeps=10)
+    try:
+        res = sim.set_parameters([Parameter("command_timeout_s", value=0.015)])[0]
+        assert not res.successful and "shorter than 2 periods" in res.reason, res.reason
+        assert sim.core.values["command_timeout_s"] == 0.05
+        assert sim.set_parameters([Parameter("command_timeout_s", value=0.02)])[0].successful
+        assert sim.core.values["command_timeout_s"] == 0.02
+    finally:
+        sim.destroy_node()
+
+
+def test_realtime_time_starts_at_the_first_spin_not_at_construction(ros_context):
+    """A realtime sim built some time before it is spun (a launch building other nodes first)
+    did not stall: its clock starts at its first tick, so that wait is no overrun, no skipped
+    periods and no lag on /diagnostics."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    sim = _make_sim(ros_context, mode="realtime")
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(sim)
+    try:
+        time.sleep(0.3)  # the delay under test (built, not yet spun)
+        assert spin_until(ex, lambda: sim.core.plant.time >= 0.1, timeout=30.0)
+        # (a loaded machine may make a real stall of a few periods; the wait was 300)
+        assert sim.core.skipped_periods < 100, sim.core.status()
+    finally:
+        ex.shutdown()
+        sim.destroy_node()
+
+
+def test_realtime_counts_a_stale_pretension_as_the_driver_does():
+    """A latched command that goes stale while enabled counts one time-out whatever it was (the
+    pretension too: the driver counts it), and once, not every period after."""
+    core = SimCore(SIM_PARAMS.validate({"mode": "realtime"}))
+    timeout = core.values["command_timeout_s"]
+    for cmd in (np.array(arm.MIN_TENSION), np.array(arm.MIN_TENSION) + 10.0):
+        before = core.timeouts
+        assert core.latch(cmd, 10.0)
+        for k in range(1, 100):
+            core.tick(10.0 + k * timeout / 10)
+        assert core.timeouts == before + 1
+
+
 def test_core_has_the_drivers_states_and_steps_the_pretension_unless_enabled():
     core = SimCore(SIM_PARAMS.validate({}))
     high = np.array(arm.MIN_TENSION) + 20.0

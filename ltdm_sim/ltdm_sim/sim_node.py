@@ -211,7 +211,7 @@ SIM_PARAMS = ParamSet(
             "double",
             0.05,
             "realtime mode: a command older than this (s) falls back to the pretension (the driver's "
-            "command_timeout_s)",
+            "command_timeout_s); at least 2 periods",
             min=1e-3,
             max=10.0,
         ),
@@ -331,6 +331,21 @@ def resolve_deprecated(values: dict[str, Any], *, explicit: bool = False) -> tup
     return out, warnings
 
 
+def check_command_timeout(values: dict[str, Any]) -> None:
+    """ParameterError if, in realtime mode, ``command_timeout_s`` is shorter than two periods:
+    the controller's answer to one period's state would be stale at the next period's step (a
+    period at or past the time-out steps the pretension every time), as the driver refuses
+    (``ltdm_driver.core.DriverConfig``). Lock-step waits for each command: no time-out there."""
+    if values.get("mode", "lockstep") != "realtime":
+        return
+    period, timeout = float(values["period"]), float(values["command_timeout_s"])
+    if timeout < 2 * period:
+        raise ParameterError(
+            f"command_timeout_s={timeout:g}: shorter than 2 periods at period={period:g} s "
+            f"({2e3 * period:g} ms): every command would be stale before the next one came"
+        )
+
+
 def effects_from_params(values: dict[str, Any]) -> EffectsConfig:
     """EffectsConfig from the ``effects.*`` parameter values (preset, then overrides)."""
     base = (
@@ -382,6 +397,7 @@ class SimCore:
 
     def __init__(self, values: dict[str, Any]) -> None:
         values, self.deprecations = resolve_deprecated(values)
+        check_command_timeout(values)
         self.values = dict(values)
         self.plant = ArmPlant(plant_config_from_params(values))
         self.commands = 0
@@ -395,6 +411,7 @@ class SimCore:
         self._latest_local = None
         self._latest_first = True
         self._latest_time = -float("inf")
+        self._latest_stale = False  # the latest command went stale (counted in timeouts once)
         #: realtime: overruns (ticks that found the sim more than MAX_CATCH_UP periods behind
         #: the wall clock), the periods skipped then, and the periods stepped late (caught up)
         self.overruns = 0
@@ -513,6 +530,7 @@ class SimCore:
         self.rejecting = False
         self._latest, self._latest_local, self._latest_time = t, local, now
         self._latest_first = True
+        self._latest_stale = False
         return True
 
     def tick(self, now: float) -> Measurement | None:
@@ -521,9 +539,11 @@ class SimCore:
         :attr:`timeouts` while enabled, as the driver counts ``command_timeouts``). In FAULT
         the held last finite state, one period later (:meth:`_hold`)."""
         if now - self._latest_time > self.values["command_timeout_s"]:
-            stale = self._latest_time > -float("inf") and not np.array_equal(self._latest, arm.MIN_TENSION)
-            if stale and self.state == "enabled":
+            # a command that goes stale while enabled counts once, whatever it was (the
+            # pretension too), as the driver counts its command_timeouts
+            if self._latest_time > -float("inf") and not self._latest_stale and self.state == "enabled":
                 self.timeouts += 1
+            self._latest_stale = True
             self._latest = np.array(arm.MIN_TENSION, dtype=float)
             self._latest_local = None
         first, self._latest_first = self._latest_first, False
@@ -785,8 +805,7 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
                     self._stall_timer = self.create_timer(check, self._republish_stalled, clock=steady)
                 self._publish(self.core.measurement)
             else:
-                self._startup = None
-                self.core.start_clock(time.monotonic())
+                self._startup = None  # (the realtime clock starts at the first tick: core.due)
                 self.create_timer(self.core.plant.dt, self._on_tick, clock=steady)
             self.get_logger().info(f"LTDM-Arm sim up: {values['mode']}, period {self.core.plant.dt} s")
 
@@ -816,9 +835,9 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
         def _on_params(self, changed: dict[str, Any]) -> None:
             if "payload" in changed:
                 self.core.set_payload(changed["payload"])
-            for name in ("command_timeout_s",):
-                if name in changed:
-                    self.core.values[name] = changed[name]
+            if "command_timeout_s" in changed:
+                check_command_timeout({**self.core.values, **changed})  # refused with its reason
+                self.core.values["command_timeout_s"] = changed["command_timeout_s"]
 
         def _on_command(self, data: bytes) -> None:
             try:
@@ -832,10 +851,6 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             now = time.monotonic()
             if self._lockstep:
                 self.core.note_command_time(now)
-                if self._startup is not None:
-                    self._startup.cancel()
-                    self.destroy_timer(self._startup)
-                    self._startup = None
                 if self._pending or not self.core.take_step(now):
                     self._pending.append((tension, local))  # paced: stepped at a later tick
                     if len(self._pending) > PACE_CATCH_UP:
@@ -939,8 +954,14 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
             self._pub_applied.publish(self._out_applied.fill(convert.ns_from_sec(c.applied_t), c.applied))
 
         def _republish_initial(self) -> None:
+            # until a command is accepted (a refused one, say a stray `ros2 topic pub` before the
+            # controller starts, must not end it: the stall re-publish starts only after one)
             if self.core.commands == 0:
                 self._publish(self.core.measurement)
+            elif self._startup is not None:
+                self._startup.cancel()
+                self.destroy_timer(self._startup)
+                self._startup = None
 
         def _republish_stalled(self) -> None:
             if self.core.stall_due(time.monotonic()):
