@@ -689,6 +689,41 @@ def run_core(model, traj, values, steps_limit=20000):
     return np.array(rows)
 
 
+def test_a_learning_update_that_fails_is_not_counted_as_learned(model, traj, tmp_path, monkeypatch):
+    """The spread learning update after trial 0 fails in one of its pieces: the session stops
+    with the reason, trial 0 is not counted (k stays 0, no /ltdm/iteration summary) and the
+    state file is not written. (A stop finished the dead update: it counted the trial as
+    learned, sent its summary and saved the unchanged state as iteration 1.)"""
+    from ltdm_control.ddilc import DdilcController
+
+    from ltdm_control import ControlError
+
+    real = DdilcController.end_trial_steps
+
+    def failing(self, *args, **kwargs):  # the real update's first piece, then an error
+        yield next(real(self, *args, **kwargs))
+        raise ControlError("the update failed (the test)")
+
+    monkeypatch.setattr(DdilcController, "end_trial_steps", failing)
+    rows, states, errors = [], [], []
+    state_file = tmp_path / "state.npz"
+    values = {**EXPERIMENT, "autostart": True, "experiment.state_file": str(state_file)}
+    core = ControllerCore(
+        values, model=model, trajectory=traj, on_state=states.append, on_iteration=rows.append,
+        log_error=errors.append,
+    )  # fmt: skip
+    assert core.session.spread_learning
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    for _ in range(20000):
+        if core.session.phase == "stopped":
+            break
+        m = plant.step(core.step(_meas(m)).command)
+    assert core.session.phase == "stopped" and states[-1] == "stopped 0", states[-3:]
+    assert core.session.k == 0 and rows == [] and not state_file.exists()
+    assert any("the update failed" in e for e in errors), errors
+
+
 def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, tmp_path):
     """The log's file descriptor made read-only under the recorder during trial 1 (a real EBADF
     from the OS on the next write). Trial 1's chunk is written by the writer thread after its end,

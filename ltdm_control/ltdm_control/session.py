@@ -627,6 +627,14 @@ class ExperimentSession:
         except StopIteration as done:
             self._learning = None
             self._trial_learned(summary, done.value)
+        except BaseException:
+            # The update failed: the trial (recorded complete) is not learned, counted or saved.
+            # The session stops here, the arm held: a stop after this must neither finish the
+            # dead update (and count the trial as learned) nor abandon the trial a second time.
+            self._learning = None
+            self._hold_here = True
+            self._set_phase("stopped")
+            raise
         return f
 
     def _finish_learning(self) -> None:
