@@ -724,6 +724,18 @@ def test_a_learning_update_that_fails_is_not_counted_as_learned(model, traj, tmp
     assert any("the update failed" in e for e in errors), errors
 
 
+@pytest.mark.parametrize("controller", ["ddilc", "pilc"])
+def test_a_q_filter_at_or_past_nyquist_is_refused_before_the_first_trial(model, traj, controller):
+    """A Q-filter cut-off within the spec's range (up to 500 Hz) but not below the control
+    period's Nyquist frequency: refused when the controller is prepared (the node's start),
+    not in the learning update after a whole trial."""
+    from ltdm_control import ControlError
+
+    values = {**EXPERIMENT, "experiment.controller": controller, f"{controller}.q_cutoff": 500.0}
+    with pytest.raises(ControlError, match="Q-filter cut-off 500 Hz is not below the Nyquist frequency"):
+        ControllerCore(values, model=model, trajectory=traj)
+
+
 def test_core_stops_with_the_reason_when_its_log_cannot_be_written(model, traj, tmp_path):
     """The log's file descriptor made read-only under the recorder during trial 1 (a real EBADF
     from the OS on the next write). Trial 1's chunk is written by the writer thread after its end,

@@ -34,7 +34,7 @@ from ltdm_msgs_py.params import ParameterError
 from ltdm_msgs_py import arm
 
 from . import ControlError
-from .controller import Controller, TorqueDistributor, check_trajectory, drain, fill_gap
+from .controller import Controller, TorqueDistributor, check_q_cutoff, check_trajectory, drain, fill_gap
 from .controller_params import CMC_PARAMS, PID_PARAMS, PILC_PARAMS, section
 from .ddilc import (
     FINGERPRINT_KEYS,
@@ -282,6 +282,7 @@ class PTypeIlc(Controller):
     def prepare(self, trajectory: Any) -> None:
         """Check a loaded state against ``trajectory`` and hash it, before the trial's first period."""
         check_trajectory(trajectory, ("y",))
+        check_q_cutoff(self.p["q_cutoff"], float(trajectory.dt))  # not after a whole trial
         self._check_loaded(trajectory)
         self._fingerprint(trajectory)
 

@@ -261,12 +261,23 @@ def zero_phase_lowpass(x: np.ndarray, cutoff: float, dt: float, order: int = 2) 
     x = np.asarray(x, dtype=float)
     if cutoff <= 0:
         return x.copy()
+    check_q_cutoff(cutoff, dt)
     nyq = 0.5 / dt
-    if cutoff >= nyq:
-        raise ControlError(f"Q-filter cut-off {cutoff} Hz is not below the Nyquist frequency {nyq} Hz")
     sos = _butter_sos(int(order), float(cutoff / nyq)).copy()  # scipy wants it writable
     padlen = min(x.shape[0] - 1, 3 * (2 * order + 1) * 10)
     return sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+def check_q_cutoff(cutoff: float, dt: float) -> None:
+    """ControlError unless a Q-filter cut-off ``cutoff`` (Hz; <= 0: none) is below the Nyquist
+    frequency of the sample period ``dt`` (s). Learning controllers check it when they are
+    prepared for a trajectory, not first in the update after a whole trial."""
+    nyq = 0.5 / dt
+    if cutoff > 0 and cutoff >= nyq:
+        raise ControlError(
+            f"Q-filter cut-off {cutoff:g} Hz is not below the Nyquist frequency {nyq:g} Hz "
+            f"of the {dt * 1e3:g} ms control period"
+        )
 
 
 class TorqueDistributor:

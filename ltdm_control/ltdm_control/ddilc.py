@@ -152,7 +152,7 @@ import numpy as np
 from ltdm_msgs_py.params import ParameterError
 
 from . import ControlError, kernels
-from .controller import Controller, check_trajectory, drain, zero_phase_lowpass
+from .controller import Controller, check_q_cutoff, check_trajectory, drain, zero_phase_lowpass
 from .controller_params import DDILC_PARAMS, section
 
 _F8 = np.dtype(np.float64)
@@ -1097,6 +1097,7 @@ class DdilcController(Controller):
         import scipy.signal  # noqa: F401 - the learning update's filter; ~0.8 s on first import
 
         check_trajectory(trajectory, ("y",))
+        check_q_cutoff(ddilc_values(self.params)["q_cutoff"], float(trajectory.dt))  # not after a trial
         self._check_loaded(trajectory)
         self._fingerprint(trajectory)  # for the saves after its trials
         core = self._ensure_core(float(trajectory.dt))
