@@ -724,6 +724,29 @@ def test_a_learning_update_that_fails_is_not_counted_as_learned(model, traj, tmp
     assert any("the update failed" in e for e in errors), errors
 
 
+def test_a_new_path_and_its_state_file_set_together_load_the_file_and_keep_it(model, tmp_path):
+    """One change of the trajectory and of the state file (rclpy sets them atomically): the
+    file, learned on that path, is loaded as it is when they are set one at a time, and the
+    next trial goes on from it; it was reset (k = 0) and then overwritten by a fresh start."""
+    state_file = tmp_path / "A.npz"
+    base = {**EXPERIMENT, "experiment.iterations": 1, "autostart": True}
+    learner = ControllerCore(
+        {**base, "trajectory.duration": 1.0, "experiment.state_file": str(state_file)}, model=model
+    )
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    for _ in range(20000):
+        if learner.session.phase == "done":
+            break
+        m = plant.step(learner.step(_meas(m)).command)
+    learner.close()
+    assert int(np.load(state_file)["iteration"]) == 1
+    core = ControllerCore({**base, "trajectory.duration": 0.5, "autostart": False}, model=model)
+    core.set_params({"trajectory.duration": 1.0, "experiment.state_file": str(state_file)})
+    assert core.session.k == 1 and int(core.session.controller.iteration) == 1
+    assert int(np.load(state_file)["iteration"]) == 1
+
+
 @pytest.mark.parametrize("controller", ["ddilc", "pilc"])
 def test_a_q_filter_at_or_past_nyquist_is_refused_before_the_first_trial(model, traj, controller):
     """A Q-filter cut-off within the spec's range (up to 500 Hz) but not below the control

@@ -1129,7 +1129,10 @@ class ControllerCore:
                 if traj_changed or s.phase == "stopped" or rebuild:
                     self._close_recorder()
                     self.session = self._build_session(controller=ctrl, trajectory=traj)
-                    if traj_changed:  # the learned signals belong to the old path
+                    # the learned signals belong to the old path; but an existing state file was
+                    # loaded by the build, and checked against the new path: that learning stays
+                    # (reset, the first trial would overwrite the file with a fresh start)
+                    if traj_changed and not (state_file and os.path.exists(state_file)):
                         self.session.controller.reset_learning()
                         self.session.k = 0
                 else:
