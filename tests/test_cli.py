@@ -487,6 +487,16 @@ def test_log_names_get_their_suffix_and_never_collide(tmp_path):
     assert second != first and second.name.startswith(first.stem)
 
 
+def test_a_record_dir_under_home_is_the_home_folder_as_the_node_takes_it(tmp_path, monkeypatch):
+    """``record.dir=~/runs``: ``ltdm run`` wrote ``./~/runs/`` in the working directory, the
+    controller node ``$HOME/runs``; both now the latter."""
+    from ltdm_bringup.runner import default_log_path, make_config
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    cfg = make_config({"record.dir": "~/runs", "record.name": "x"})
+    assert default_log_path(cfg) == tmp_path / "home" / "runs" / "x.mcap"
+
+
 def test_set_values_that_yaml_reads_as_dates_stay_names():
     from ltdm_bringup.runner import make_config, parse_overrides
 

@@ -229,7 +229,7 @@ def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
 
     A dated name that is taken (two runs in the same second) gets ``_1``, ``_2`` ...
     """
-    folder = Path(cfg.record["record.dir"])
+    folder = Path(cfg.record["record.dir"]).expanduser()  # "~/runs", as the controller node takes it
     name = cfg.record["record.name"]
     if name:
         return folder / (name if name.endswith(".mcap") else f"{name}.mcap")
