@@ -747,6 +747,23 @@ def test_a_new_path_and_its_state_file_set_together_load_the_file_and_keep_it(mo
     assert int(np.load(state_file)["iteration"]) == 1
 
 
+def test_measurements_at_another_period_than_control_period_are_said(model):
+    """The controller at 1 ms, measurements every 2 ms (a sim at another period, not told): it
+    says so, with both periods and what to set, at most every 30 s; at its own period, nothing."""
+    errors = []
+    core = ControllerCore(dict(EXPERIMENT), model=model, log_error=errors.append)
+    state = (np.zeros(7), np.zeros(7), np.full(15, 0.3), np.zeros(15), np.full(15, 20.0), np.zeros(3))
+    for k in range(5):
+        core.add("state", 1_000_000_000 + k * 1_000_000, state, now=1.0 + k * 1e-3)
+    assert not [e for e in errors if "control_period" in e]
+    for k in range(6, 30, 2):
+        core.add("state", 1_000_000_000 + k * 1_000_000, state, now=1.0 + k * 1e-3)
+    said = [e for e in errors if "control_period" in e]
+    assert len(said) == 1 and "every 2.000 ms, but control_period is 1.000 ms" in said[0], said
+    with pytest.raises(Exception, match="control_period=0.002 s, but the model given steps 0.001 s"):
+        ControllerCore({**EXPERIMENT, "control_period": 0.002}, model=model)
+
+
 @pytest.mark.parametrize("controller", ["ddilc", "pilc"])
 def test_a_q_filter_at_or_past_nyquist_is_refused_before_the_first_trial(model, traj, controller):
     """A Q-filter cut-off within the spec's range (up to 500 Hz) but not below the control

@@ -573,6 +573,40 @@ def test_composition_spin_keeps_its_checks_while_the_lockstep_loop_never_idles(r
         comp.destroy()
 
 
+def test_the_controller_runs_at_the_sims_period_and_a_conflicting_one_is_refused(ros_context, tmp_path):
+    """``period`` of the sim (or the driver's ``rate_hz``) sets the controller's
+    ``control_period``: at 2 ms the trial has one sample per 2 ms of the path, each measurement
+    one period (it ran the 1 ms path: every measurement a late period, half the samples
+    skipped). A control_period given otherwise is refused with both numbers."""
+    from ltdm_control.analysis import analyze
+
+    period = 0.002
+    params = up.node_parameters(
+        "sim",
+        {"iterations": "1", "log_dir": str(tmp_path)},
+        [f"ltdm_sim:period={period}", "ltdm_sim:substeps=4", "trajectory.duration=1.0",
+         "trajectory.fraction=0.3", "experiment.return_duration=0.2"],
+    )  # fmt: skip
+    assert params[up.CONTROLLER_NODE]["control_period"] == period
+    arm_params = up.node_parameters("arm", {}, ["ltdm_driver:rate_hz=500"])
+    assert arm_params[up.CONTROLLER_NODE]["control_period"] == pytest.approx(0.002)
+    with pytest.raises(BringupError, match="control_period=0.001 s, but the ltdm_sim's period is 0.002 s"):
+        up.node_parameters(
+            "sim", {}, [f"ltdm_sim:period={period}", "ltdm_sim:substeps=4", "control_period=0.001"]
+        )
+    comp = up.Composition("sim", params, context=ros_context)
+    try:
+        assert comp.controller.core.session.dt == period
+        assert comp.spin(until_done=True, timeout=240) == 0 and comp.phase == "done"
+        session = comp.controller.core.session
+        assert session.skipped == 0
+    finally:
+        comp.destroy()
+    (log,) = tmp_path.glob("*.mcap")
+    (m,) = analyze(log).runs[0].metrics
+    assert m.samples == int(round(0.3 * 1.0 / period)) + 1  # the path's 30 %, one sample a period
+
+
 def test_until_done_ends_with_status_2_when_the_autostart_is_refused(ros_context, tmp_path):
     """A state file at the last iteration: the controller refuses its autostart and holds the
     arm; ``--until-done`` said nothing and waited for ever (only --timeout ended it). It now

@@ -38,6 +38,9 @@ def _nodes(context):
         cmd = up.launch_command(MODE, args, config, executable=ltdm)
         return [ExecuteProcess(cmd=cmd, name="ltdm_up_arm", output="screen")]
     over = up.launch_overrides(MODE, args)
+    # the controller at the hardware node's period, from the same YAML and arguments (as ltdm up)
+    period = up.node_parameters(MODE, args, params_file=config)[up.CONTROLLER_NODE]["control_period"]
+    over[up.CONTROLLER_NODE]["control_period"] = period
     return [
         Node(
             package="ltdm_driver",

@@ -427,7 +427,28 @@ def node_parameters(
         for k, v in own.items():
             values[k] = v if isinstance(v, bool) else _bool(f"{node}.{k}", str(v))
         out[node] = values
+    sync_control_period(mode, out)
     return out
+
+
+def sync_control_period(mode: str, params: dict[str, dict[str, Any]]) -> None:
+    """Set the controller's ``control_period`` to the hardware node's period (the sim's
+    ``period``, the driver's ``1 / rate_hz``), in ``params`` (:func:`node_parameters`' form);
+    BringupError if it was given as another value. The controller's trajectory, muscles and
+    learning run at it: at another period than the measurements', a trial runs at the wrong
+    speed (each measurement a late period, or several a period)."""
+    hw = SIM_NODE if mode == "sim" else DRIVER_NODE
+    values = {**paramsets(mode)[hw].defaults(), **params.get(hw, {})}
+    period = float(values["period"]) if mode == "sim" else 1.0 / float(values["rate_hz"])
+    ctl = params.setdefault(CONTROLLER_NODE, {})
+    given = ctl.get("control_period")
+    if given is not None and abs(float(given) - period) > 1e-9 * period:
+        what = f"{hw}'s period" if mode == "sim" else f"1 / {hw}'s rate_hz"
+        raise BringupError(
+            f"{CONTROLLER_NODE}: control_period={given:g} s, but the {what} is {period:g} s: the "
+            "controller must run at the measurements' period (leave control_period unset: it is set)"
+        )
+    ctl["control_period"] = period
 
 
 # ----------------------------------------------------------------------------- composition

@@ -134,6 +134,16 @@ NODE_PARAMS = ParamSet(
             0.0,
             10.0,
         ),
+        Param(
+            "control_period",
+            "double",
+            arm.CONTROL_PERIOD,
+            "the measurements' period (s): the sim's period, the driver's 1/rate_hz; the trajectory, "
+            "the muscles and the learning run at it (ltdm up sets it from the sim or the driver)",
+            1e-4,
+            0.1,
+            read_only=True,
+        ),
         Param("autostart", "bool", False, "start the experiment at the first measurement", read_only=True),
         Param(
             "state_input",
@@ -579,7 +589,12 @@ class ControllerCore:
         self._set_params = set_params or self.set_params
         self.refused = 0  # measurements not controlled (non-finite, or the step failed)
         self._refusal = ("", -float("inf"))  # the last reason logged, and when (s, monotonic)
-        self.model = model if model is not None else control_model()
+        period = self.values["control_period"]
+        self.model = model if model is not None else control_model(dt=period)
+        model_dt = float(getattr(self.model, "dt", arm.CONTROL_PERIOD))
+        if abs(model_dt - period) > 1e-12:
+            raise ControlError(f"control_period={period:g} s, but the model given steps {model_dt:g} s")
+        self._period_said = -float("inf")  # when a mismatch of the measurements' period was said
         self._fixed_trajectory = trajectory
         self.on_state = on_state or (lambda text: None)
         self.on_iteration = on_iteration or (lambda v: None)
@@ -808,7 +823,24 @@ class ControllerCore:
             return None
         if asm.restarts != restarts:
             self._source_restarted(m)
+        self._check_period(asm._step_ns)
         return self.step(m)
+
+    def _check_period(self, step_ns: int | None) -> None:
+        """Say (at most every 30 s) when the measurements come at another period than
+        ``control_period``: the trajectory, the muscles and the learning would run at the wrong
+        speed (each measurement a late period, or several a period)."""
+        if step_ns is None:
+            return
+        period = self.values["control_period"]
+        if abs(step_ns * 1e-9 - period) <= 0.25 * period or time.monotonic() - self._period_said < 30.0:
+            return
+        self._period_said = time.monotonic()
+        self.log_error(
+            f"the measurements come every {step_ns * 1e-6:.3f} ms, but control_period is "
+            f"{period * 1e3:.3f} ms: set ltdm_controller's control_period to the sim's period (the "
+            "driver's 1/rate_hz; ltdm up does), or the driver's publish_every to 1"
+        )
 
     def _source_restarted(self, m: Measurement) -> None:
         """The measurements' clock went back: a restarted sim or driver. A trial cannot go on."""
