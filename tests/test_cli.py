@@ -575,6 +575,39 @@ def test_a_controller_node_log_replays_like_a_run_log(run_log, tmp_path, capsys)
     assert not (tmp_path / "never.mcap").exists()
 
 
+def test_a_controller_node_log_at_another_control_period_replays_at_it(tmp_path):
+    """A node log made at 2 ms (``control_period``, the sim's period) replays at 2 ms: the log
+    records the period, and the trajectory rebuilt at it is the one the trial recorded (at the
+    default 1 ms it was refused as a changed path file)."""
+    from ltdm_bringup.replay import replay
+    from ltdm_control.build import control_model
+    from ltdm_control.controller_node import ControllerCore, Measurement
+    from ltdm_control.logread import read_log
+    from ltdm_sim.plant import ArmPlant, PlantConfig
+
+    period = 0.002
+    values = {
+        "experiment.iterations": 1, "experiment.return_duration": 0.3, "experiment.settle_time": 0.2,
+        "autostart": True, "control_period": period, "trajectory.duration": 1.0,
+        "trajectory.fraction": 0.3, "record.enabled": True, "record.dir": str(tmp_path),
+        "record.name": "node",
+    }  # fmt: skip
+    core = ControllerCore(values, model=control_model(dt=period))
+    plant = ArmPlant(PlantConfig(dt=period, substeps=4))
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    for _ in range(20000):
+        if core.session.phase == "done":
+            break
+        ns = int(round(m.t * 1e9))
+        meas = Measurement(m.t, m.q, m.qd, m.muscle_length, m.muscle_velocity, m.tension, m.ee_pos, ns)
+        m = plant.step(core.step(meas).command)
+    core.close()
+    log = tmp_path / "node.mcap"
+    assert float(read_log(log).experiment["control_period"]) == period
+    res = replay(log, 0, out=str(tmp_path / "replay.mcap"))
+    assert res.summaries and res.summaries[0]["samples"] == int(round(0.3 / period)) + 1
+
+
 def test_a_replay_of_an_iteration_with_missing_activations_says_where(run_log, tmp_path):
     """A bag that lost /ltdm/activation messages reads them as NaN (not the previous trial's):
     the replay says how many samples have none, instead of replaying something else."""

@@ -694,17 +694,15 @@ def test_a_learning_update_that_fails_is_not_counted_as_learned(model, traj, tmp
     with the reason, trial 0 is not counted (k stays 0, no /ltdm/iteration summary) and the
     state file is not written. (A stop finished the dead update: it counted the trial as
     learned, sent its summary and saved the unchanged state as iteration 1.)"""
-    from ltdm_control.ddilc import DdilcController
+    import ltdm_control.ddilc as ddilc_module
 
     from ltdm_control import ControlError
 
-    real = DdilcController.end_trial_steps
-
-    def failing(self, *args, **kwargs):  # the real update's first piece, then an error
-        yield next(real(self, *args, **kwargs))
+    def failing(*args, **kwargs):  # the feed-forward update: a piece, then an error
+        yield
         raise ControlError("the update failed (the test)")
 
-    monkeypatch.setattr(DdilcController, "end_trial_steps", failing)
+    monkeypatch.setattr(ddilc_module, "feedforward_update_steps", failing)
     rows, states, errors = [], [], []
     state_file = tmp_path / "state.npz"
     values = {**EXPERIMENT, "autostart": True, "experiment.state_file": str(state_file)}
@@ -714,14 +712,15 @@ def test_a_learning_update_that_fails_is_not_counted_as_learned(model, traj, tmp
     )  # fmt: skip
     assert core.session.spread_learning
     plant = ArmPlant(PlantConfig())
-    m = plant.reset(np.asarray(arm.JOINT_MID))
-    for _ in range(20000):
-        if core.session.phase == "stopped":
-            break
-        m = plant.step(core.step(_meas(m)).command)
+    _drive(core, plant, plant.reset(np.asarray(arm.JOINT_MID)), lambda c: c.session.phase == "stopped")
     assert core.session.phase == "stopped" and states[-1] == "stopped 0", states[-3:]
     assert core.session.k == 0 and rows == [] and not state_file.exists()
     assert any("the update failed" in e for e in errors), errors
+    # nothing learned from the trial: Phi and Xi are back at the trial's start, as a cut-short
+    # trial's (the first trial starts them at their seeds)
+    ddilc = core.session.controller.core
+    np.testing.assert_array_equal(ddilc.phi, ddilc.phi_init)
+    np.testing.assert_array_equal(ddilc.xi, ddilc.xi_init)
 
 
 def test_a_new_path_and_its_state_file_set_together_load_the_file_and_keep_it(model, tmp_path):
@@ -734,11 +733,7 @@ def test_a_new_path_and_its_state_file_set_together_load_the_file_and_keep_it(mo
         {**base, "trajectory.duration": 1.0, "experiment.state_file": str(state_file)}, model=model
     )
     plant = ArmPlant(PlantConfig())
-    m = plant.reset(np.asarray(arm.JOINT_MID))
-    for _ in range(20000):
-        if learner.session.phase == "done":
-            break
-        m = plant.step(learner.step(_meas(m)).command)
+    _drive(learner, plant, plant.reset(np.asarray(arm.JOINT_MID)), lambda c: c.session.phase == "done")
     learner.close()
     assert int(np.load(state_file)["iteration"]) == 1
     core = ControllerCore({**base, "trajectory.duration": 0.5, "autostart": False}, model=model)
@@ -747,17 +742,25 @@ def test_a_new_path_and_its_state_file_set_together_load_the_file_and_keep_it(mo
     assert int(np.load(state_file)["iteration"]) == 1
 
 
-def test_measurements_at_another_period_than_control_period_are_said(model):
+@pytest.mark.parametrize("state_input", ["measurement", "topics"])
+def test_measurements_at_another_period_than_control_period_are_said(model, state_input):
     """The controller at 1 ms, measurements every 2 ms (a sim at another period, not told): it
-    says so, with both periods and what to set, at most every 30 s; at its own period, nothing."""
+    says so, with both periods and what to set, once (at most every 30 s), on either state
+    input; at its own period with one message lost (one double step), nothing."""
     errors = []
-    core = ControllerCore(dict(EXPERIMENT), model=model, log_error=errors.append)
-    state = (np.zeros(7), np.zeros(7), np.full(15, 0.3), np.zeros(15), np.full(15, 20.0), np.zeros(3))
-    for k in range(5):
-        core.add("state", 1_000_000_000 + k * 1_000_000, state, now=1.0 + k * 1e-3)
-    assert not [e for e in errors if "control_period" in e]
-    for k in range(6, 30, 2):
-        core.add("state", 1_000_000_000 + k * 1_000_000, state, now=1.0 + k * 1e-3)
+    core = ControllerCore(
+        {**EXPERIMENT, "state_input": state_input}, model=model, log_error=errors.append
+    )  # fmt: skip
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+
+    def feed(ks):
+        for k in ks:
+            _add(core, m, 1_000_000_000 + k * 1_000_000, now=1.0 + k * 1e-3)
+
+    feed([*range(10), *range(11, 30)])  # 1 ms, with stamp 10 lost
+    assert not [e for e in errors if "control_period" in e], errors
+    feed(range(30, 80, 2))
     said = [e for e in errors if "control_period" in e]
     assert len(said) == 1 and "every 2.000 ms, but control_period is 1.000 ms" in said[0], said
     with pytest.raises(Exception, match="control_period=0.002 s, but the model given steps 0.001 s"):
@@ -996,6 +999,52 @@ def test_the_separate_state_topics_run_the_same_experiment_as_the_measurement(ro
             n.destroy_node()
 
 
+def test_a_slow_step_in_lock_step_is_answered_once_whatever_the_sims_re_send(ros_context, model, traj):
+    """One control step takes longer than the sim's stall re-send (0.45 s against 0.2 s; a disk
+    sync, a loaded core), the sim spinning on its own thread as in its own process: the re-sent
+    state, queued meanwhile, is a duplicate of the one just answered (a lost answer only
+    ``measurement_timeout`` after the answer went out, not after the state came). One command
+    per state: the ROS-free run's numbers (it was answered twice: the sim stepped twice)."""
+    import threading
+
+    from ltdm_sim.sim_node import make_node as make_sim
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    params = dict(EXPERIMENT, **{"autostart": True, "experiment.iterations": 2})
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    ex.remove_node(sim)
+    sim.destroy_node()
+    overrides = [Parameter("startup_republish", value=0.05), Parameter("stall_republish", value=0.2)]
+    sim = make_sim(context=ros_context, parameter_overrides=overrides)
+    real, calls = ctl.core.step, [0]
+
+    def slow(m):
+        calls[0] += 1
+        if calls[0] == 700:
+            time.sleep(0.45)  # the slow step under test, not a wait
+        return real(m)
+
+    ctl.core.step = slow
+    sim_ex = SingleThreadedExecutor(context=ros_context)
+    sim_ex.add_node(sim)
+    spinner = threading.Thread(target=sim_ex.spin, daemon=True)
+    spinner.start()
+    try:
+        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
+        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
+        assert calls[0] > 700 and ctl.core.assembler.repeats == 0
+        rows = np.array([np.asarray(m.data) for m in op.iterations])
+        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
+        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+    finally:
+        ex.shutdown()
+        sim_ex.shutdown()
+        spinner.join(timeout=10.0)
+        for n in (ctl, sim, op.node):
+            n.destroy_node()
+
+
 class _LosingDecoder:
     """The controller's measurement decoder, losing every ``every``-th message (up to ``most``)
     as a best-effort topic can: the node takes it as a message that does not decode."""
@@ -1021,7 +1070,7 @@ class _LosingDecoder:
 
 def test_lost_measurements_in_lock_step_cost_a_re_send_not_the_numbers(ros_context, model, traj):
     """A lost /ltdm/measurement stalls the lock-step loop (the sim waits for a command) until the
-    sim re-sends its state (``stall_republish``, default 0.2 s); the controller answers the
+    sim re-sends its state (``stall_republish``, default 0.5 s); the controller answers the
     re-sent one, and the run's numbers are the ROS-free run's: nothing was answered twice or
     from stale values."""
     params = dict(EXPERIMENT, **{"autostart": True, "experiment.iterations": 2})

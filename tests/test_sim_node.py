@@ -1,5 +1,6 @@
 """The sim node over real rclpy/DDS: lock-step answers, realtime fallback, parameter checks."""
 
+import contextlib
 import time
 
 import numpy as np
@@ -259,14 +260,25 @@ def test_realtime_applies_the_latest_command_and_falls_back_to_pretension(ros_co
         sim.destroy_node()
 
 
-def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
-    """A controller that restarts (or a lost message) finds the latest state again, same stamp."""
+@contextlib.contextmanager
+def _lockstep_pair(ros_context):
+    """A lock-step sim (start-up re-publish 0.05 s, stall re-publish 0.2 s) and a test
+    controller on one executor, once the first state came and the command topic matched."""
     sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.2)
     ctl = Controller(ros_context)
     ctl.executor.add_node(sim)
     try:
         assert spin_until(ctl.executor, lambda: len(ctl.joints) > 0, timeout=30.0)
         assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+        yield sim, ctl
+    finally:
+        ctl.close()
+        sim.destroy_node()
+
+
+def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
+    """A controller that restarts (or a lost message) finds the latest state again, same stamp."""
+    with _lockstep_pair(ros_context) as (sim, ctl):
         ctl.send(np.array(arm.MIN_TENSION) + 5.0)
         first = arm.CONTROL_PERIOD
 
@@ -278,21 +290,13 @@ def test_lockstep_republishes_the_latest_state_after_a_stall(ros_context):
         # no command now: the same state comes again, and the sim does not advance
         assert spin_until(ctl.executor, lambda: stamps().count(first) > n, timeout=30.0)
         assert max(stamps()) == first and sim.core.commands == 1
-    finally:
-        ctl.close()
-        sim.destroy_node()
 
 
 def test_a_refused_first_command_does_not_end_the_initial_states_re_publish(ros_context):
     """A command the sim refuses (a stray `ros2 topic pub` of 0 N) before any valid one: the
     initial state is still re-published, so a controller that starts later gets a state to
     answer (it ended the re-publish, and nothing was published until a valid command)."""
-    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.2)
-    ctl = Controller(ros_context)
-    ctl.executor.add_node(sim)
-    try:
-        assert spin_until(ctl.executor, lambda: len(ctl.joints) > 0, timeout=30.0)
-        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.TENSION_COMMAND.name) > 0)
+    with _lockstep_pair(ros_context) as (sim, ctl):
         ctl.send(np.zeros(arm.N_MUSCLES))  # below the pretension: refused
         assert spin_until(ctl.executor, lambda: sim.core.rejected == 1, timeout=30.0)
         n = len(ctl.joints)
@@ -300,9 +304,6 @@ def test_a_refused_first_command_does_not_end_the_initial_states_re_publish(ros_
         assert sim.core.commands == 0 and sim._startup is not None
         ctl.send(np.array(arm.MIN_TENSION) + 5.0)  # the first valid one ends it
         assert spin_until(ctl.executor, lambda: sim.core.commands == 1 and sim._startup is None, timeout=30.0)
-    finally:
-        ctl.close()
-        sim.destroy_node()
 
 
 def test_realtime_refuses_a_command_time_out_shorter_than_two_periods(ros_context):
@@ -318,6 +319,10 @@ def test_realtime_refuses_a_command_time_out_shorter_than_two_periods(ros_contex
         res = sim.set_parameters([Parameter("command_timeout_s", value=0.015)])[0]
         assert not res.successful and "shorter than 2 periods" in res.reason, res.reason
         assert sim.core.values["command_timeout_s"] == 0.05
+        # refused with a payload in the same (atomic) change: the payload is not applied either
+        both = [Parameter("payload", value=0.5), Parameter("command_timeout_s", value=0.015)]
+        assert not sim.set_parameters_atomically(both).successful
+        assert sim.core.values["payload"] == 0.0 and sim.get_parameter("payload").value == 0.0
         assert sim.set_parameters([Parameter("command_timeout_s", value=0.02)])[0].successful
         assert sim.core.values["command_timeout_s"] == 0.02
     finally:

@@ -49,7 +49,7 @@ Lost messages and stale commands (states are best effort):
   command watchdog falls back to the pretension if the gap lasts;
 * in lock-step the sim waits for a command before it sends the next state,
   so a lost message stalls the loop. A lost MEASUREMENT is a whole measurement: the loop
-  goes on when the sim re-sends it (its ``stall_republish``, 0.2 s), nothing answered from
+  goes on when the sim re-sends it (its ``stall_republish``, 0.5 s), nothing answered from
   stale values. With ``state_input = topics``, after ``measurement_timeout`` s (wall
   time) a partial measurement is completed with the last received value of
   each missing part (counted in ``filled``), a fresh command computed from
@@ -211,7 +211,7 @@ NODE_PARAMS = ParamSet(
             5.0,
             "pause a trial (or the return to its start) after this long (s, wall, while the node "
             "spins) without a measurement: the sim or the driver stopped, or its messages are lost "
-            "(the lock-step sim re-sends a lost state after its stall_republish, 0.2 s); 0: never",
+            "(the lock-step sim re-sends a lost state after its stall_republish, 0.5 s); 0: never",
             0.0,
             600.0,
         ),
@@ -240,6 +240,8 @@ _MISSING_AFTER = 50
 _PARTS_MODEL = ("joints", "muscles")
 #: whole measurements held in a row before it is said (a lock-step restart holds one)
 _HELD_SAID = 50
+#: Answered steps in a row off ``control_period`` before the mismatch is said.
+_PERIOD_SAID_AFTER = 10
 _NO_HAND = (
     f"it has no hand entries ({', '.join(arm.HAND_NAMES)}; the driver has no hand sensor), "
     "and ee_source 'topic' takes the hand from it: set ee_source to 'model' or 'sensor'"
@@ -473,6 +475,11 @@ class MeasurementAssembler:
         """The parts not received even once (each measurement waits for them in vain)."""
         return tuple(p for p in self.parts if p not in self._last)
 
+    def answered(self, now: float) -> None:
+        """The answer to the measurement emitted last went out at ``now`` (s, wall): a repeat of
+        its stamp is a lost answer only ``repeat_after`` after this (default: after the emit)."""
+        self._done_at = now
+
     def _forget(self, stamp_ns: int) -> None:
         self._pending.pop(stamp_ns, None)
         self._first_seen.pop(stamp_ns, None)
@@ -595,6 +602,8 @@ class ControllerCore:
         if abs(model_dt - period) > 1e-12:
             raise ControlError(f"control_period={period:g} s, but the model given steps {model_dt:g} s")
         self._period_said = -float("inf")  # when a mismatch of the measurements' period was said
+        self._period_last_ns: int | None = None  # the stamp answered last (ns)
+        self._period_off = 0  # answered steps in a row not one control_period long
         self._fixed_trajectory = trajectory
         self.on_state = on_state or (lambda text: None)
         self.on_iteration = on_iteration or (lambda v: None)
@@ -823,17 +832,29 @@ class ControllerCore:
             return None
         if asm.restarts != restarts:
             self._source_restarted(m)
-        self._check_period(asm._step_ns)
-        return self.step(m)
+        self._check_period(asm.done_ns)
+        out = self.step(m)
+        if now is None:
+            # a re-sent stamp counts as a lost answer only this long after the answer went out,
+            # not after the measurement came: a slow step (a disk sync) must not answer twice
+            asm.answered(time.monotonic())
+        return out
 
-    def _check_period(self, step_ns: int | None) -> None:
+    def _check_period(self, stamp_ns: int) -> None:
         """Say (at most every 30 s) when the measurements come at another period than
-        ``control_period``: the trajectory, the muscles and the learning would run at the wrong
-        speed (each measurement a late period, or several a period)."""
-        if step_ns is None:
+        ``control_period``, one step after another (:data:`_PERIOD_SAID_AFTER` in a row; a lost
+        message's double step alone is not that): the trajectory, the muscles and the learning
+        would run at the wrong speed (each measurement a late period, or several a period)."""
+        prev, self._period_last_ns = self._period_last_ns, stamp_ns
+        if prev is None:
             return
         period = self.values["control_period"]
-        if abs(step_ns * 1e-9 - period) <= 0.25 * period or time.monotonic() - self._period_said < 30.0:
+        if abs((stamp_ns - prev) * 1e-9 - period) <= 0.25 * period:
+            self._period_off = 0
+            return
+        self._period_off += 1
+        step_ns = stamp_ns - prev
+        if self._period_off < _PERIOD_SAID_AFTER or time.monotonic() - self._period_said < 30.0:
             return
         self._period_said = time.monotonic()
         self.log_error(
@@ -1234,6 +1255,7 @@ class ControllerCore:
             "ee_source": self.values["ee_source"],
             # under the key `ltdm run` writes them, so `ltdm replay` rebuilds the node's trajectory
             "control_params": self._control_values(),
+            "control_period": self.values["control_period"],  # (s) the replay's sim.period
         }
         self.recorder = Recorder(path, meta, overwrite=self.values["record.overwrite"])
         self.session.recorder = self.recorder

@@ -907,10 +907,15 @@ class DdilcCore:
                 u_b = self.ub_log if gain == 1.0 else gain * self.ub_log
             args = (self.u_f, self.e_log, p["beta"], p["lead"])
             kw = dict(u_b=u_b, q_cutoff=p["q_cutoff"], q_order=p["q_order"], dt=self.dt, lower=p["u_floor"])
-            if pieces:
-                self.u_f = yield from feedforward_update_steps(*args, upper=1.0, **kw)
-            else:
-                self.u_f = feedforward_update(*args, upper=1.0, **kw)
+            try:
+                if pieces:
+                    self.u_f = yield from feedforward_update_steps(*args, upper=1.0, **kw)
+                else:
+                    self.u_f = feedforward_update(*args, upper=1.0, **kw)
+            except Exception:
+                # a failed update learns nothing from the trial, as a cut-short one (Phi, Xi back)
+                self._restore_start()
+                raise
             self.iteration += 1
         return stats
 

@@ -263,8 +263,9 @@ SIM_PARAMS = ParamSet(
         Param(
             "stall_republish",
             "double",
-            0.2,
-            "lockstep: re-publish the latest state after this long (s, wall) without a command (0: never)",
+            0.5,
+            "lockstep: re-publish the latest state after this long (s, wall) without a command (0: never; "
+            "above the controller's measurement_timeout, 0.2 s, which completes a lost part first)",
             min=0.0,
             max=60.0,
             read_only=True,
@@ -833,10 +834,11 @@ def make_node(*, context=None, parameter_overrides=None, node_name: str = "ltdm_
 
         # -- callbacks ------------------------------------------------------------------------
         def _on_params(self, changed: dict[str, Any]) -> None:
+            if "command_timeout_s" in changed:  # checked first: a refusal changes nothing
+                check_command_timeout({**self.core.values, **changed})  # refused with its reason
             if "payload" in changed:
                 self.core.set_payload(changed["payload"])
             if "command_timeout_s" in changed:
-                check_command_timeout({**self.core.values, **changed})  # refused with its reason
                 self.core.values["command_timeout_s"] = changed["command_timeout_s"]
 
         def _on_command(self, data: bytes) -> None:
