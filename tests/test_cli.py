@@ -593,7 +593,7 @@ def test_a_controller_node_log_at_another_control_period_replays_at_it(tmp_path)
         "record.name": "node",
     }  # fmt: skip
     core = ControllerCore(values, model=control_model(dt=period))
-    plant = ArmPlant(PlantConfig(dt=period, substeps=4))
+    plant = ArmPlant(PlantConfig(dt=period))  # the sim node's default substeps, as the replay's
     m = plant.reset(np.asarray(arm.JOINT_MID))
     for _ in range(20000):
         if core.session.phase == "done":

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from conftest import spin_until, wait_for
 
 from ltdm_msgs_py import arm, convert, topics
 
@@ -1043,6 +1043,32 @@ def test_a_slow_step_in_lock_step_is_answered_once_whatever_the_sims_re_send(ros
         spinner.join(timeout=10.0)
         for n in (ctl, sim, op.node):
             n.destroy_node()
+
+
+def test_a_measurement_completed_by_the_poll_counts_its_repeat_from_its_answer(model, traj, monkeypatch):
+    """``state_input: topics``, a part lost, the measurement completed by the poll (after
+    ``measurement_timeout``, 0.2 s) and its step slow (0.35 s): the re-send of that state
+    right after the answer is a duplicate of it, not a lost answer (counted from the poll's
+    emit, 0.55 s earlier, it was answered again: in lock-step the sim stepped twice)."""
+    values = {**EXPERIMENT, "state_input": "topics", "autostart": False}
+    core = ControllerCore(values, model=model, trajectory=traj)
+    plant = ArmPlant(PlantConfig())
+    m = plant.reset(np.asarray(arm.JOINT_MID))
+    assert _add(core, m, 1_000_000_000) is not None  # a first whole one
+    ns = 1_001_000_000
+    core.add("muscles", ns, (m.muscle_length, m.muscle_velocity, m.tension))
+    core.add("ee", ns, m.ee_pos)  # the joints lost
+    real = core.step
+
+    def slow(mm):
+        time.sleep(0.35)  # the slow step under test, not a wait
+        return real(mm)
+
+    monkeypatch.setattr(core, "step", slow)
+    assert wait_for(lambda: core.poll() is not None, timeout=10.0)  # completed and answered
+    monkeypatch.setattr(core, "step", real)
+    before = core.assembler.repeats
+    assert _add(core, m, ns) is None and core.assembler.repeats == before  # the re-send
 
 
 class _LosingDecoder:

@@ -590,7 +590,15 @@ def test_the_controller_runs_at_the_sims_period_and_a_conflicting_one_is_refused
     assert params[up.CONTROLLER_NODE]["control_period"] == period
     arm_params = up.node_parameters("arm", {}, ["ltdm_driver:rate_hz=500"])
     assert arm_params[up.CONTROLLER_NODE]["control_period"] == pytest.approx(0.002)
-    with pytest.raises(BringupError, match="control_period=0.001 s, but the ltdm_sim's period is 0.002 s"):
+    # over the topics the driver's states come every publish_every-th cycle; in its cycle, every one
+    every = up.node_parameters("arm", {}, ["ltdm_driver:publish_every=4"])
+    assert every[up.CONTROLLER_NODE]["control_period"] == pytest.approx(0.004)
+    up.sync_control_period("arm", every, direct=True)
+    assert every[up.CONTROLLER_NODE]["control_period"] == pytest.approx(0.001)
+    slow = ["ltdm_driver:rate_hz=8", "ltdm_driver:command_timeout_s=1.0", "ltdm_driver:late_after_s=0.5"]
+    with pytest.raises(BringupError, match="rate_hz gives control_period 0.125 s: .*above the maximum"):
+        up.node_parameters("arm", {}, [*slow, "ltdm_driver:feedback_timeout_s=1.0"])
+    with pytest.raises(BringupError, match="control_period=0.001 s .*, but the ltdm_sim's period is 0.002 s"):
         up.node_parameters(
             "sim", {}, [f"ltdm_sim:period={period}", "ltdm_sim:substeps=4", "control_period=0.001"]
         )

@@ -100,16 +100,12 @@ def replay(
     values = dict(control)
     values.update({f"sim.{k}": v for k, v in sim.items()})
     if not sim and "control_period" in exp:
-        # a controller node's log: the control period it ran at (the sim's then), with the
-        # default physics step (the node does not know the sim's substeps)
-        from ltdm_sim.model import DEFAULT_TIMESTEP
-
+        # a controller node's log: the control period it ran at (the sim's then), with the sim
+        # node's default substeps (the node does not know the sim's: --set sim.substeps=N)
         try:
-            period = float(exp["control_period"])
+            values["sim.period"] = float(exp["control_period"])
         except ValueError:
             raise BringupError(f"{log}: unreadable control_period {exp['control_period']!r}") from None
-        values["sim.period"] = period
-        values["sim.substeps"] = max(1, round(period / DEFAULT_TIMESTEP))
     values.update(overrides or {})
     values["experiment.iterations"] = 1
     values["experiment.return_mode"] = "reset"

@@ -431,24 +431,37 @@ def node_parameters(
     return out
 
 
-def sync_control_period(mode: str, params: dict[str, dict[str, Any]]) -> None:
-    """Set the controller's ``control_period`` to the hardware node's period (the sim's
-    ``period``, the driver's ``1 / rate_hz``), in ``params`` (:func:`node_parameters`' form);
-    BringupError if it was given as another value. The controller's trajectory, muscles and
-    learning run at it: at another period than the measurements', a trial runs at the wrong
-    speed (each measurement a late period, or several a period)."""
+def sync_control_period(mode: str, params: dict[str, dict[str, Any]], *, direct: bool = False) -> None:
+    """Set the controller's ``control_period`` to the period of its measurements, in
+    ``params`` (:func:`node_parameters`' form): the sim's ``period``; the driver's
+    ``publish_every / rate_hz`` over the topics, ``1 / rate_hz`` with ``direct`` (the
+    controller in the driver's cycle, every cycle; then it is set whatever was given).
+    BringupError if another value was given (a parameter file, ``--set``), or if the period is
+    outside the parameter's range. The controller's trajectory, muscles and learning run at
+    it: at another period than the measurements', a trial runs at the wrong speed."""
     hw = SIM_NODE if mode == "sim" else DRIVER_NODE
     values = {**paramsets(mode)[hw].defaults(), **params.get(hw, {})}
-    period = float(values["period"]) if mode == "sim" else 1.0 / float(values["rate_hz"])
+    if mode == "sim":
+        period, what = float(values["period"]), f"{hw}'s period"
+    elif direct:
+        period, what = 1.0 / float(values["rate_hz"]), f"1 / {hw}'s rate_hz (in its cycle)"
+    else:
+        every = int(values["publish_every"])
+        period = every / float(values["rate_hz"])
+        what = f"{hw}'s publish_every / rate_hz" if every > 1 else f"1 / {hw}'s rate_hz"
     ctl = params.setdefault(CONTROLLER_NODE, {})
     given = ctl.get("control_period")
-    if given is not None and abs(float(given) - period) > 1e-9 * period:
-        what = f"{hw}'s period" if mode == "sim" else f"1 / {hw}'s rate_hz"
+    if not direct and given is not None and abs(float(given) - period) > 1e-9 * period:
         raise BringupError(
-            f"{CONTROLLER_NODE}: control_period={given:g} s, but the {what} is {period:g} s: the "
-            "controller must run at the measurements' period (leave control_period unset: it is set)"
+            f"{CONTROLLER_NODE}: control_period={given:g} s (from a parameter file or --set), but "
+            f"the {what} is {period:g} s: they must agree (remove control_period: ltdm up "
+            "derives it from the hardware node)"
         )
-    ctl["control_period"] = period
+    try:
+        ctl["control_period"] = paramsets(mode)[CONTROLLER_NODE]["control_period"].validate(period)
+    except ParameterError as exc:
+        why = f"{CONTROLLER_NODE}: the {what} gives control_period {period:g} s: {exc}"
+        raise BringupError(why) from None
 
 
 # ----------------------------------------------------------------------------- composition
@@ -491,6 +504,7 @@ class Composition:
         self.direct = bool(direct) and mode == "arm"
         if self.direct:
             params = {**params, CONTROLLER_NODE: {**params.get(CONTROLLER_NODE, {}), "direct_driver": True}}
+            sync_control_period(mode, params, direct=True)  # every cycle, whatever publish_every
 
         def overrides(node):
             return [Parameter(k, value=v) for k, v in params.get(node, {}).items()]

@@ -858,9 +858,10 @@ class ControllerCore:
             return
         self._period_said = time.monotonic()
         self.log_error(
-            f"the measurements come every {step_ns * 1e-6:.3f} ms, but control_period is "
-            f"{period * 1e3:.3f} ms: set ltdm_controller's control_period to the sim's period (the "
-            "driver's 1/rate_hz; ltdm up does), or the driver's publish_every to 1"
+            f"the measurements answered come every {step_ns * 1e-6:.3f} ms, but control_period is "
+            f"{period * 1e3:.3f} ms: either the source's period is another (set control_period to "
+            "the sim's period, or the driver's publish_every / rate_hz; ltdm up does), or this "
+            "controller cannot keep up with its source (each answer is to the newest measurement)"
         )
 
     def _source_restarted(self, m: Measurement) -> None:
@@ -925,13 +926,18 @@ class ControllerCore:
     def poll(self, now: float | None = None) -> Output | None:
         """Complete a stalled partial measurement (see the module docs); the output if one was.
         Pause a trial without measurements for ``stall_pause`` s (:meth:`_watch_stall`)."""
+        given = now
         now = time.monotonic() if now is None else now
         self._watch_stall(now)
         m = self.assembler.poll(now, self.values["measurement_timeout"])
         if m is None:
             self._say_missing(now)
             return None
-        return self.step(m)
+        self._check_period(self.assembler.done_ns)
+        out = self.step(m)
+        if given is None:  # as add: a repeat is a lost answer only after this answer went out
+            self.assembler.answered(time.monotonic())
+        return out
 
     def _say_missing(self, now: float) -> None:
         """Say (at once, then every 10 s) that measurements keep coming without a part that never
