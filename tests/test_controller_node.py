@@ -978,6 +978,18 @@ def test_lockstep_experiment_learns_records_and_matches_the_ros_free_run(ros_con
             n.destroy_node()
 
 
+def _as_the_ros_free_run(ex, op, ctl, sim, model, traj, params):
+    """Once the experiment is done: the summaries the node sent are the ROS-free run's, no
+    stamp was answered twice, and the sim advanced exactly once per measurement answered."""
+    n = params["experiment.iterations"]
+    assert spin_until(ex, lambda: op.state() == f"done {n}", timeout=240.0), f"state {op.state()}"
+    assert spin_until(ex, lambda: len(op.iterations) == n, timeout=30.0)
+    rows = np.array([np.asarray(m.data) for m in op.iterations])
+    np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
+    assert ctl.core.assembler.repeats == 0
+    assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+
+
 def test_the_separate_state_topics_run_the_same_experiment_as_the_measurement(ros_context, model, traj):
     """``state_input: topics`` (JOINT_STATES, MUSCLE_STATES and EE_MEASURED, matched by their
     stamps, for a source that publishes only those) against the sim: the ROS-free run's numbers,
@@ -986,13 +998,8 @@ def test_the_separate_state_topics_run_the_same_experiment_as_the_measurement(ro
     ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
     try:
         assert ctl.core.assembler.parts == ("joints", "muscles", "ee")
-        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
-        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
-        rows = np.array([np.asarray(m.data) for m in op.iterations])
-        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
-        assert ctl.core.assembler.filled == 0 and ctl.core.assembler.repeats == 0
-        # one command per measurement: the sim advanced exactly once per assembled one
-        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+        _as_the_ros_free_run(ex, op, ctl, sim, model, traj, params)
+        assert ctl.core.assembler.filled == 0
     finally:
         ex.shutdown()
         for n in (ctl, sim, op.node):
@@ -1031,12 +1038,8 @@ def test_a_slow_step_in_lock_step_is_answered_once_whatever_the_sims_re_send(ros
     spinner = threading.Thread(target=sim_ex.spin, daemon=True)
     spinner.start()
     try:
-        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
-        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
-        assert calls[0] > 700 and ctl.core.assembler.repeats == 0
-        rows = np.array([np.asarray(m.data) for m in op.iterations])
-        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
-        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
+        _as_the_ros_free_run(ex, op, ctl, sim, model, traj, params)
+        assert calls[0] > 700
     finally:
         ex.shutdown()
         sim_ex.shutdown()
@@ -1103,14 +1106,9 @@ def test_lost_measurements_in_lock_step_cost_a_re_send_not_the_numbers(ros_conte
     ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
     losing = ctl._in_state = _LosingDecoder(ctl._in_state, every=701, most=4)
     try:
-        assert spin_until(ex, lambda: op.state() == "done 2", timeout=240.0), f"state {op.state()}"
-        assert spin_until(ex, lambda: len(op.iterations) == 2, timeout=30.0)
+        _as_the_ros_free_run(ex, op, ctl, sim, model, traj, params)
         assert len(losing.lost) == 4, losing.lost
         assert all(stamp in losing.seen for stamp in losing.lost)  # each came again: the re-send
-        rows = np.array([np.asarray(m.data) for m in op.iterations])
-        np.testing.assert_allclose(rows, run_core(model, traj, params), rtol=1e-9, atol=1e-9)
-        assert ctl.core.assembler.repeats == 0
-        assert spin_until(ex, lambda: sim.core.commands == ctl.core.assembler.assembled, timeout=30.0)
     finally:
         ex.shutdown()
         for n in (ctl, sim, op.node):
