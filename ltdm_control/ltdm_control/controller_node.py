@@ -138,8 +138,9 @@ NODE_PARAMS = ParamSet(
             "control_period",
             "double",
             arm.CONTROL_PERIOD,
-            "the measurements' period (s): the sim's period, the driver's 1/rate_hz; the trajectory, "
-            "the muscles and the learning run at it (ltdm up sets it from the sim or the driver)",
+            "the measurements' period (s): the sim's period, the driver's publish_every / rate_hz "
+            "(1 / rate_hz in its cycle); the trajectory, the muscles and the learning run at it "
+            "(ltdm up and the launch files set it from the sim or the driver)",
             1e-4,
             0.1,
             read_only=True,
