@@ -833,12 +833,18 @@ class ControllerCore:
             return None
         if asm.restarts != restarts:
             self._source_restarted(m)
-        self._check_period(asm.done_ns)
+        return self._step_emitted(m, timed=now is None)
+
+    def _step_emitted(self, m: Measurement, timed: bool) -> Output:
+        """:meth:`step` for the measurement the assembler emitted last (from :meth:`add` or
+        :meth:`poll`), its period checked. ``timed`` (the callers' ``now`` not given): the
+        answer's time is told to the assembler, so that a re-sent stamp counts as a lost answer
+        only ``measurement_timeout`` after the answer went out, not after the measurement came
+        (a slow step, a disk sync, must not answer twice)."""
+        self._check_period(self.assembler.done_ns)
         out = self.step(m)
-        if now is None:
-            # a re-sent stamp counts as a lost answer only this long after the answer went out,
-            # not after the measurement came: a slow step (a disk sync) must not answer twice
-            asm.answered(time.monotonic())
+        if timed:
+            self.assembler.answered(time.monotonic())
         return out
 
     def _check_period(self, stamp_ns: int) -> None:
@@ -934,11 +940,7 @@ class ControllerCore:
         if m is None:
             self._say_missing(now)
             return None
-        self._check_period(self.assembler.done_ns)
-        out = self.step(m)
-        if given is None:  # as add: a repeat is a lost answer only after this answer went out
-            self.assembler.answered(time.monotonic())
-        return out
+        return self._step_emitted(m, timed=given is None)
 
     def _say_missing(self, now: float) -> None:
         """Say (at once, then every 10 s) that measurements keep coming without a part that never

@@ -101,9 +101,9 @@ _SERIES = (
     (topics.ACTIVATION, 1, arm.N_MUSCLES, ("activation",)),
 )
 
-#: The one state message a period of the sim and the driver (topics.MEASUREMENT): read where a
-#: log has it but not the separate joint and muscle states (a bag of only the topics the
-#: controller takes); its layouts, with the hand (the sim's, 25 names) or without (22).
+#: The one state message a period of the sim and the driver (topics.MEASUREMENT): its periods
+#: the separate state topics lack are read from it (:meth:`_Assembler._merge_measurement`); its
+#: layouts, with the hand (the sim's, 25 names) or without (the driver's, 22).
 _MEASUREMENT_LAYOUTS = tuple(
     FixedLayout.joint_state(names, fields=3) for names in (MEASUREMENT_NAMES_HAND, MEASUREMENT_NAMES)
 )
@@ -1759,10 +1759,10 @@ class _Assembler:
             keep = ~np.isin(ts[:n], have) if len(have) else np.ones(n, bool)
             if keep.any():
                 into.add(ts[:n][keep], [[v[:n][keep]] for v in vals])
-            if n == len(ts):
+            if upto is None:
                 held.clear()
             else:
-                held.drop_before(int(ts[n]), keep_last=False)
+                held.drop_before(upto, keep_last=False)
 
     def add(self, batch: dict[str, _Channel]) -> None:
         """Decode one batch of raw messages into the series, summaries and events."""
