@@ -358,3 +358,23 @@ def test_the_last_line_of_defence_before_the_wire(rig, monkeypatch, bad):
         assert all(np.array_equal(c.tensions, arm.MIN_TENSION) for c in after)
         assert not any(c.flags & wire.FLAG_ENABLE for c in after)
     check_hub_log(hub, core)
+
+
+def test_an_oversized_datagram_from_the_hub_is_dropped_with_its_real_length():
+    """A datagram longer than the old 4096-byte receive buffer was cut at 4096 and reported as
+    "oversized datagram of 4096 bytes": the real length is said now."""
+    from ltdm_driver.link import UdpLink
+
+    fake_hub = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fake_hub.bind(("127.0.0.1", 0))
+    link = UdpLink("127.0.0.1", fake_hub.getsockname()[1])
+    link.open()
+    try:
+        arrays = [np.zeros(n) for n in (15, 15, 15, 7, 7)]
+        good = wire.Feedback(7, 1, 0, 0, 0, 0, 0, *arrays, [0] * 15).encode()
+        fake_hub.sendto(good + bytes(5000 - len(good)), link.local_address)
+        assert wait_for(lambda: link.receive(time.monotonic()) is not None and link.stats.rx_corrupt == 1)
+        assert "oversized datagram of 5000 bytes" in link.stats.last_error, link.stats.last_error
+    finally:
+        link.close()
+        fake_hub.close()

@@ -162,8 +162,8 @@ def test_the_spec_states_the_arms_numbers_as_the_code_has_them():
         (lambda d: recrc(d[:6] + struct.pack("<H", 100) + d[8:]), "payload of 100 bytes"),
         (lambda d: d[:-4] + bytes(4), "CRC mismatch"),
         (lambda d: d[:40] + bytes([d[40] ^ 1]) + d[41:], "CRC mismatch"),
-        (lambda d: recrc(d[:32] + struct.pack("<d", float("nan")) + d[40:]), "not finite"),
-        (lambda d: recrc(d[:48] + struct.pack("<d", float("inf")) + d[56:]), "not finite"),
+        (lambda d: recrc(d[:32] + struct.pack("<d", float("nan")) + d[40:]), r"tensions\[0\]=nan is not"),
+        (lambda d: recrc(d[:48] + struct.pack("<d", float("inf")) + d[56:]), r"tensions\[2\]=inf is not"),
         (lambda d: recrc(d[:24] + struct.pack("<I", 1 << 9) + d[28:]), "unknown flag bits"),
         (lambda d: recrc(d[:8] + bytes(4) + d[12:]), "session id 0"),
         # the documented order: reserved bytes, then finite floats, then flags
@@ -181,15 +181,23 @@ def test_command_rejections(mutate, message):
         wire.decode(mutate(sample_command().encode()))
 
 
-def test_feedback_rejects_non_finite_everywhere():
+def test_feedback_rejects_non_finite_everywhere_and_names_the_field():
     good = sample_feedback().encode()
     first_float = wire.HEADER_SIZE + 24
-    for k in range(3 * 15 + 2 * 7):
+    names = [(f, i) for f, n in (("tension", 15), ("motor_pos", 15), ("motor_vel", 15)) for i in range(n)]
+    names += [(f, i) for f in ("joint_pos", "joint_vel") for i in range(7)]
+    assert len(names) == 3 * 15 + 2 * 7
+    for k, (field, i) in enumerate(names):
         for bad in (float("nan"), float("-inf")):
             off = first_float + 8 * k
             data = recrc(good[:off] + struct.pack("<d", bad) + good[off + 8 :])
-            with pytest.raises(WireError, match="not finite"):
+            with pytest.raises(WireError, match=rf"^Feedback: {field}\[{i}\]={bad} is not finite$"):
                 wire.decode(data)
+    two = bytearray(good)
+    struct.pack_into("<d", two, first_float + 8 * 3, float("nan"))
+    struct.pack_into("<d", two, first_float + 8 * 46, float("inf"))
+    with pytest.raises(WireError, match=r"tension\[3\]=nan, joint_pos\[1\]=inf are not finite"):
+        wire.decode(recrc(bytes(two)))
 
 
 def test_other_rejections():

@@ -211,7 +211,7 @@ class UdpLink:
         st = self.stats
         for _ in range(MAX_DATAGRAMS_PER_RECEIVE):
             try:
-                data, addr = self._sock.recvfrom(4096)
+                data, addr = self._sock.recvfrom(wire.MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ICMP port unreachable surfaced as ECONNREFUSED

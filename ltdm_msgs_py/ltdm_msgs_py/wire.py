@@ -115,6 +115,9 @@ _U32 = 0xFFFFFFFF
 #: FEEDBACK.command_seq of a hub that has accepted no command of this host yet; never the
 #: number of a command (the host skips it; a hub drops a command that carries it)
 NO_ECHO = 0xFFFFFFFF
+#: A receive buffer (bytes) that holds any UDP datagram, so that an oversized one is dropped
+#: with its real length said (a smaller buffer cuts it silently at its own size).
+MAX_DATAGRAM = 65536
 _U64 = 0xFFFFFFFFFFFFFFFF
 _F64 = np.dtype("<f8")
 _U16 = np.dtype("<u2")
@@ -355,6 +358,24 @@ class Command(_Packet):
 
 
 _FB_FLOATS = 3 * N_MUSCLES + 2 * N_JOINTS
+#: The FEEDBACK's float64 fields in their order: (name, length).
+_FB_FLOAT_FIELDS = (
+    ("tension", N_MUSCLES),
+    ("motor_pos", N_MUSCLES),
+    ("motor_vel", N_MUSCLES),
+    ("joint_pos", N_JOINTS),
+    ("joint_vel", N_JOINTS),
+)
+_CMD_FLOAT_FIELDS = (("tensions", N_MUSCLES),)
+
+
+def _field_at(fields: tuple[tuple[str, int], ...], k: int) -> str:
+    """``name[i]`` of float number ``k`` of a packet's ``fields`` ((name, length) in order)."""
+    for name, n in fields:
+        if k < n:
+            return f"{name}[{k}]"
+        k -= n
+    raise AssertionError("float index outside the fields")  # pragma: no cover - the callers' counts
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,13 +420,7 @@ class Feedback(_Packet):
         for name in ("seq", "command_seq", "status", "commands_received", "rx_errors"):
             _check_uint(name, getattr(self, name), 32)
         _check_uint("hub_time_ns", self.hub_time_ns, 64)
-        for name, n in (
-            ("tension", N_MUSCLES),
-            ("motor_pos", N_MUSCLES),
-            ("motor_vel", N_MUSCLES),
-            ("joint_pos", N_JOINTS),
-            ("joint_vel", N_JOINTS),
-        ):
+        for name, n in _FB_FLOAT_FIELDS:
             object.__setattr__(self, name, _check_array(name, getattr(self, name), n, _F64))
         raw = self.channel_faults
         try:
@@ -499,11 +514,13 @@ def encode(packet: _Packet) -> bytes:
     return _finish(header + payload)
 
 
-def _floats(data, offset: int, count: int, what: str) -> np.ndarray:
+def _floats(data, offset: int, count: int, what: str, fields: tuple[tuple[str, int], ...]) -> np.ndarray:
+    """The ``count`` float64 at ``offset``: the fields ``(name, length)`` one after another."""
     arr = np.frombuffer(data, dtype=_F64, count=count, offset=offset)
     if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr))[0])
-        raise WireError(f"{what}: float #{bad} is {arr[bad]} (not finite)")
+        bad = np.flatnonzero(~np.isfinite(arr))
+        said = ", ".join(f"{_field_at(fields, int(k))}={arr[k]}" for k in bad)
+        raise WireError(f"{what}: {said} {'is' if len(bad) == 1 else 'are'} not finite")
     if arr.flags.writeable:  # a bytearray/memoryview source: copy so the packet owns its data
         arr = arr.copy()
         arr.setflags(write=False)
@@ -563,7 +580,7 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
         cseq, status, t_ns, n_rx, n_err = _FB_HEAD.unpack_from(data, HEADER_SIZE)
         if data[total - CRC_SIZE - 2 : total - CRC_SIZE] != b"\0\0":
             raise WireError("Feedback: reserved bytes are not zero")
-        floats = _floats(data, _FB_FLOAT_OFF, _FB_FLOATS, "feedback")
+        floats = _floats(data, _FB_FLOAT_OFF, _FB_FLOATS, "Feedback", _FB_FLOAT_FIELDS)
         faults = np.frombuffer(data, dtype=_U16, count=N_MUSCLES, offset=_FB_U16_OFF)
         if faults.flags.writeable:
             faults = faults.copy()
@@ -589,7 +606,7 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
         t_ns, flags = _CMD_HEAD.unpack_from(data, HEADER_SIZE)
         if data[_CMD_FLOAT_OFF - 4 : _CMD_FLOAT_OFF] != b"\0\0\0\0":
             raise WireError("Command: reserved bytes are not zero")
-        tensions = _floats(data, _CMD_FLOAT_OFF, N_MUSCLES, "command tensions")
+        tensions = _floats(data, _CMD_FLOAT_OFF, N_MUSCLES, "Command", _CMD_FLOAT_FIELDS)
         if flags & ~COMMAND_FLAGS_MASK:
             raise WireError(f"Command: unknown flag bits 0x{flags & ~COMMAND_FLAGS_MASK:x}")
         return _new(Command, session=session, seq=seq, host_time_ns=t_ns, flags=flags, tensions=tensions)
