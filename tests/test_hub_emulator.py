@@ -521,6 +521,35 @@ def test_a_repeated_hello_of_the_same_host_keeps_older_commands_stale(hub, clien
     client.wait(lambda p, a: isinstance(p, wire.Feedback) and not p.status & wire.STATUS_ESTOP)
 
 
+def test_a_command_numbered_before_the_hosts_hello_is_stale(hub, client):
+    """The host numbers HELLOs and COMMANDs from one counter, so a command at or before the
+    HELLO's number was sent before it. The commands that superseded a RESET can be lost with
+    the link (why the host says HELLO again): the RESET arriving late after the HELLO must not
+    clear the latch. Nor may a first HELLO's (or a restarted host's) predecessors be taken."""
+    client.hello()
+    client.command(12.0, flags=wire.FLAG_ESTOP)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ESTOP)
+    delayed_reset = wire.Command(client.session, client._seq(), 0, wire.FLAG_RESET, np.full(15, 2.0))
+    client.seq += 7  # its successors (ESTOP commands) lost with the link
+    client.hello()  # the same session again
+    client.send(delayed_reset)  # newer than the last accepted, older than the HELLO
+    client.command(12.0, flags=wire.FLAG_ESTOP)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert fb.status & wire.STATUS_ESTOP  # still latched
+    assert [r.reason for r in hub.received if r.command.seq == delayed_reset.seq] == ["stale"]
+    # a restarted host (a new session): an enabled command numbered before its first HELLO
+    client.session += 1
+    client.seq = 20
+    early = wire.Command(client.session, 5, 0, wire.FLAG_ENABLE, np.full(15, 40.0))
+    client.hello()
+    client.send(early)
+    client.command(12.0, flags=wire.FLAG_RESET)
+    client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.command_seq == client.seq)
+    assert [r.reason for r in hub.received if r.command.session == client.session and r.command.seq == 5] == [
+        "stale"
+    ]
+
+
 def test_feedback_carries_the_measured_lengths_with_their_noise():
     """The hub sent the plant's motor angles from before the length noise: the driver's lengths
     were noiseless where the sim node's, for the same effects, were not."""

@@ -400,7 +400,7 @@ class HubEmulator:
     def _drain(self, sock: socket.socket) -> None:
         while True:
             try:
-                data, addr = sock.recvfrom(4096)
+                data, addr = sock.recvfrom(wire.MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -426,14 +426,17 @@ class HubEmulator:
             ours = wire.PROTOCOL_VERSION
             version = ours if pkt.version_min <= ours <= pkt.version_max else 0
             if version:
+                # The host numbers HELLOs and COMMANDs from one counter: a command numbered at or
+                # before this HELLO was sent before it (delayed, duplicated or replayed, such as
+                # a superseded RESET whose successors were lost with the link) and stays stale.
+                # The same host again (its link went quiet) keeps the newer of that and the
+                # floor it had (a HELLO delayed behind newer commands lowers nothing).
+                floor = pkt.seq
                 if pkt.session == self._host_session and addr == self._client:
-                    # the same host again (its link went quiet): its commands go on numbering,
-                    # so one older than the last accepted stays stale (a delayed or duplicated
-                    # datagram from before this HELLO, a superseded RESET, must not be taken)
-                    if self._last_cmd is not None:
-                        self._seq_floor = self._last_cmd.seq
-                else:
-                    self._seq_floor = None
+                    for prev in (self._seq_floor, self._last_cmd.seq if self._last_cmd is not None else None):
+                        if prev is not None and wire.seq_newer(prev, floor):
+                            floor = prev
+                self._seq_floor = floor
                 self._host_session = pkt.session
                 self._client = addr
                 self._last_cmd = None
