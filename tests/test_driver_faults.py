@@ -614,6 +614,59 @@ def test_a_hub_that_clears_its_estop_a_cycle_after_the_reset_echo_is_reset(raw):
     assert core.state is State.CONNECTED
 
 
+def test_an_echo_the_driver_never_sent_confirms_no_estop_reset(raw):
+    """A feedback echoing a command number newer than any sent (a hub answering someone else,
+    a made-up echo) with the e-stop clear is no answer to the reset: the driver stays in ESTOP
+    and says why; the real reset's echo then resets it."""
+    hub, core, now = raw
+    estop, now = _estopped(hub, core, now)
+    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
+    now = _took(core, now, 0.001)
+    assert core.reset(now)[0]
+    now += 0.001
+    core.step(now)
+    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    hub.feedback(status=0, command_seq=(reset.seq + 1000) & 0xFFFFFFFF)
+    now = _took(core, now, 0.001)
+    assert core.state is State.ESTOP
+    assert core.stats()["bad_echoes"] == 1
+    said = [t for _, t in core.safety.events if "never sent" in t]
+    assert said and f"#{(reset.seq + 1000) & 0xFFFFFFFF}" in said[0] and "not taken as an answer" in said[0]
+    again = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    hub.feedback(status=0, command_seq=again.seq)
+    now = _took(core, now, 0.001)
+    assert core.state is State.CONNECTED
+
+
+@pytest.mark.parametrize("case", ["never_sent", "backwards"])
+def test_an_enabled_hub_whose_echo_is_not_of_the_latest_commands_faults(raw, case):
+    """While ENABLED the echo must be a command this driver sent, and must never go back: a
+    hub that steps back through older commands applies old setpoints (only a stuck echo was
+    caught before, after 150 ms)."""
+    hub, core, now = raw
+    cmd, now = _enable_and_first_command(hub, core, now)
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
+    now = step_until(core, lambda: core._enable_confirmed, now)
+    sent = [cmd]
+    for _ in range(5):
+        core.submit_command(np.array(arm.MIN_TENSION) + 5.0, now)
+        now += 0.001
+        core.step(now)
+        sent += [c for c in commands(hub.receive()) if c.flags & wire.FLAG_ENABLE]
+        hub.feedback(status=wire.STATUS_ENABLED, command_seq=sent[-1].seq)
+    now = _took(core, now, 0.001)
+    assert core.state is State.ENABLED, core.safety.fault_reason
+    bad = (sent[-1].seq + 3) & 0xFFFFFFFF if case == "never_sent" else sent[1].seq
+    hub.feedback(status=wire.STATUS_ENABLED, command_seq=bad)
+    now = step_until(core, lambda: core.state is not State.ENABLED, now)
+    why = core.safety.fault_reason
+    assert core.state is State.FAULT
+    assert (
+        ("never sent" in why) if case == "never_sent" else (f"went back from command #{sent[-1].seq}" in why)
+    )
+    assert core.stats()["bad_echoes"] == 1
+
+
 def test_the_enable_guard_still_works_after_the_command_numbers_wrap(raw):
     """Once the hub has echoed an enabled command, the guard no longer compares sequence numbers:
     after 2**31 commands (25 days at 1 kHz) it would otherwise take every echo for an old one."""
@@ -621,7 +674,8 @@ def test_the_enable_guard_still_works_after_the_command_numbers_wrap(raw):
     cmd, now = _enable_and_first_command(hub, core, now)
     hub.feedback(status=wire.STATUS_ENABLED, command_seq=cmd.seq)
     now = step_until(core, lambda: core._enable_confirmed, now)
-    core._seq = (core._seq + 2**31 + 10) & 0xFFFFFFFF  # 25 days of commands later
+    core._seq = (core._seq + 2**31 + 10) & 0xFFFFFFFF  # 25 days of commands later...
+    core._echo_high = (core._seq - 1) & 0xFFFFFFFF  # ... the hub's echo following them all along
     now += 0.001
     core.step(now)
     latest = commands(hub.receive())[-1]

@@ -293,6 +293,9 @@ class DriverCore:
         self._sent_seq = -1  # the number of the latest command sent
         self._echo_seq = -1  # the latest echoed command number, and when it last changed (s)
         self._echo_at = -math.inf
+        #: the newest echo of this hub association (None: none yet): an echo never goes back
+        self._echo_high: int | None = None
+        self._bad_echo_said = -math.inf  # when a bad echo was last said outside CONNECTED/ENABLED
         self._estop_seq: int | None = None
         self._estop_sent_at = -math.inf  # when the e-stop's first FLAG_ESTOP command went out (s)
         self._estop_reached = False
@@ -313,6 +316,7 @@ class DriverCore:
             "command_timeouts": 0,
             "hub_restarts": 0,
             "hub_clock_backsteps": 0,
+            "bad_echoes": 0,
             "cycles": 0,
             "overruns": 0,
             "callback_errors": 0,
@@ -795,12 +799,14 @@ class DriverCore:
             # meant to run on within a session, but one that restarted them would otherwise
             # have every feedback dropped as out of order until they pass the old ones.
             self.link.associate(ack.session)
+            self._echo_high = None
             self.safety.event(f"hub session {ack.session:#x} confirmed", now)
             return
         if old is not None:  # a new session while one was open: the hub restarted
             self.counters["hub_restarts"] += 1
             self.safety.fault(f"hub restarted (session {old:#x} -> {ack.session:#x})", now)
         self.link.associate(ack.session)
+        self._echo_high = None
         self.clock.reset()
         self.hub_id = ack.hub_id
         # Nothing the previous session reported holds for this one: enable() and reset() wait
@@ -860,10 +866,12 @@ class DriverCore:
                 )
         else:
             self._hub_ns_last, self._hub_ns_same = fb.hub_time_ns, 0
+        echo_ok = self._check_echo(fb.command_seq, now)
         self._check_obedience(fb, now)
         if sf.state is State.ESTOP:
             if (
-                self._reset_from_seq is not None
+                echo_ok  # a made-up echo confirms no reset
+                and self._reset_from_seq is not None
                 and self._hub_estop_seen  # this session latched, and FLAG_RESET went to it
                 and self._echoes_reset(fb.command_seq)
             ):
@@ -995,6 +1003,38 @@ class DriverCore:
                 f"within {ms:.0f} ms (it echoes {_echo_text(echoed)})",
                 now,
             )
+
+    def _check_echo(self, echoed: int, now: float) -> bool:
+        """Whether the hub's echo ``echoed`` can be one of this driver's commands; if not, FAULT
+        from CONNECTED/ENABLED (said at most once a second otherwise) and False.
+
+        A hub echoes the latest command it accepted: never one newer than the latest this
+        driver sent (a number it never used, or a hub answering another host), and never one
+        older than an echo it gave before in the same association (a hub applying old
+        setpoints again). Feedback reaches this point in its own order (the link drops
+        duplicates and reordered ones), and a HELLO only makes the hub echo 0xFFFFFFFF.
+        """
+        if echoed == NO_ECHO:
+            return True
+        why = ""
+        high = self._echo_high
+        if self._sent_seq < 0 or wire.seq_newer(echoed, self._sent_seq):
+            latest = f"#{self._sent_seq}" if self._sent_seq >= 0 else "none yet"
+            why = f"the hub echoes command #{echoed}, which this driver never sent (the latest: {latest})"
+        elif high is not None and wire.seq_newer(high, echoed):
+            why = f"the hub's echo went back from command #{high} to #{echoed}: it takes an old command again"
+        if not why:
+            self._echo_high = echoed
+            return True
+        self.counters["bad_echoes"] += 1
+        sf = self.safety
+        if sf.state in (State.CONNECTED, State.ENABLED):
+            sf.fault(why, now)
+        elif now - self._bad_echo_said >= 1.0:
+            self._bad_echo_said = now
+            n = self.counters["bad_echoes"]
+            sf.event(f"{why} ({n} such feedbacks so far; not taken as an answer)", now)
+        return False
 
     def _echoes_reset(self, echoed: int) -> bool:
         """Whether the echoed command number ``echoed`` is one of the reset's FLAG_RESET commands."""
