@@ -772,6 +772,23 @@ def test_a_hub_clock_that_steps_back_a_little_gives_no_stamp_back_and_is_said(ra
     assert len(said) == 1 and "went back by 12.000 ms" in said[0], said  # once a second
 
 
+def test_a_hub_clock_that_jumps_within_its_session_is_counted_and_said(raw):
+    """A hub clock that glitches 5 s ahead and comes back, or steps back 2 s for good, within
+    one session restarted the stamps' mapping silently (no event, no counter): now both are
+    counted and said, and the stamps still never go back."""
+    hub, core, now = raw
+    stamps = []
+    for t_ms in (200, 201, 5201, 202, 203, 204):
+        hub.feedback(hub_time_ns=t_ms * 1_000_000)
+        now = step_until(core, lambda t=t_ms: core.latest is not None and core.latest.t == t * 1e-3, now)
+        stamps.append(core.latest.stamp)
+    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps  # noqa: B905
+    assert core.stats()["hub_clock_restarts"] == 1
+    said = [e for _, e in core.safety.events if "within session" in e]
+    assert len(said) == 1 and "went back by 4.999 s" in said[0], said
+    assert core.state is State.CONNECTED
+
+
 def test_the_feedback_age_grows_while_the_cycle_stalls(raw):
     """The diagnostics' feedback age (``stats()``) goes on growing while no cycle runs (its
     thread blocked in a callback or the in-process controller), instead of standing at the

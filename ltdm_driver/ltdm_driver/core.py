@@ -304,6 +304,7 @@ class DriverCore:
         self._refused_version: int | None = None  # the last protocol version refusal said
         self._last_mono_stamp = -math.inf  # the latest state's stamp on the monotonic clock (s)
         self._backstep_said = -math.inf
+        self._clock_restart_said = -math.inf  # when a hub clock's step back past a restart was said
         self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
         self._hub_ns_same = 0
         self._hello_error = ""  # the last failed HELLO send said
@@ -316,6 +317,7 @@ class DriverCore:
             "command_timeouts": 0,
             "hub_restarts": 0,
             "hub_clock_backsteps": 0,
+            "hub_clock_restarts": 0,
             "bad_echoes": 0,
             "cycles": 0,
             "overruns": 0,
@@ -828,7 +830,21 @@ class DriverCore:
 
     def _on_feedback(self, fb: wire.Feedback, now: float) -> ArmState:
         t_hub = fb.hub_time_ns * 1e-9
+        restarts = self.clock.restarts
         mono = self.clock.stamp(t_hub, now)
+        if self.clock.restarts != restarts:
+            # Back by more than a restart within one session (hub_time_ns must advance): the
+            # stamps start afresh from the arrivals (they still never go back, below).
+            self.counters["hub_clock_restarts"] += 1
+            if now - self._clock_restart_said >= 1.0:
+                self._clock_restart_said = now
+                back = (self._hub_ns_last - fb.hub_time_ns) * 1e-9 if self._hub_ns_last >= 0 else math.nan
+                self.safety.event(
+                    f"the hub's clock went back by {back:.3f} s within session {fb.session:#x} "
+                    f"(hub_time_ns must advance; {self.counters['hub_clock_restarts']} so far): its "
+                    "samples are stamped afresh from their arrival",
+                    now,
+                )
         if mono < self._last_mono_stamp:
             # The hub's clock went back by less than a restart (the link has dropped reordered
             # feedback by its number): a sample's time must not go back, so it gets the last one's
