@@ -982,13 +982,14 @@ def test_a_hub_without_a_common_protocol_version_is_said_once():
 
 def test_a_hub_that_restarts_its_numbering_in_a_session_is_followed_after_a_hello(raw):
     """Sequence numbers run on within a session; if a hub restarts them anyway, its feedback
-    is dropped as out of order until the link is quiet and the hub answers a HELLO."""
+    is dropped as out of order until the link is quiet and the hub answers a HELLO. Then one
+    numbered anew is taken by its hub time, later than the last one's, and an old feedback
+    replayed or delayed past the silence is not (it was taken as the newest state)."""
     hub, core, now = raw
-    for _ in range(5):
-        hub.feedback()
+    old = [hub.feedback() for _ in range(5)]  # hub times 0..4 ms
     now = step_until(core, lambda: core.link.stats.rx_valid >= 6, now)
-    hub._seq = 0  # the hub starts counting afresh, in the same session
-    hub.feedback()
+    hub._seq = 0  # the hub starts counting afresh, in the same session (its clock runs on)
+    hub.feedback(hub_time_ns=10_000_000)
     now = step_until(core, lambda: core.link.stats.rx_out_of_order >= 1, now)
     quiet = core.config.safety.feedback_timeout_s
     now += 1.5 * quiet
@@ -996,9 +997,16 @@ def test_a_hub_that_restarts_its_numbering_in_a_session_is_followed_after_a_hell
     (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)][-1:]
     hub.ack(hello.session)
     now = step_until(core, lambda: any("confirmed" in t for _, t in core.safety.events), now)
+    latest_t, n0, dropped = core.latest.t, core.link.stats.rx_datagrams, core.link.stats.rx_out_of_order
+    hub.sock.sendto(old[1], hub.peer)  # an old feedback (hub time 1 ms) arriving late
+    now = step_until(core, lambda: core.link.stats.rx_datagrams > n0, now)
+    assert core.latest.t == latest_t and core.link.stats.rx_out_of_order == dropped + 1
     before = core.link.stats.rx_valid
-    hub.feedback()
+    hub.feedback(hub_time_ns=200_000_000)  # numbered 1, after the 4 of the numbering before
     now = step_until(core, lambda: core.link.stats.rx_valid > before, now)
+    assert core.latest.t == 0.2
+    hub.feedback(hub_time_ns=201_000_000)  # and the numbering goes on from it
+    now = step_until(core, lambda: core.latest.t == 0.201, now)
     assert core.reset(now) == (True, "fault reset")
 
 

@@ -798,9 +798,9 @@ class DriverCore:
                 # first HELLO): the numbering runs on, and the duplicate filter stays as it is.
                 return
             # The hub answered a HELLO of a quiet link: it is alive. Its sequence numbers are
-            # meant to run on within a session, but one that restarted them would otherwise
-            # have every feedback dropped as out of order until they pass the old ones.
-            self.link.associate(ack.session)
+            # meant to run on within a session; one that restarted them is taken by its hub
+            # time, and an old feedback replayed or delayed past the silence is not.
+            self.link.associate(ack.session, resume=True)
             self._echo_high = None
             self.safety.event(f"hub session {ack.session:#x} confirmed", now)
             return

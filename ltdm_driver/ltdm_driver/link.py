@@ -101,6 +101,8 @@ class UdpLink:
         self.stats = LinkStats()
         self.hub_session: int | None = None
         self._last_seq: int | None = None
+        self._last_hub_ns: int | None = None  # hub_time_ns of the last feedback accepted
+        self._resumed = False  # associate(resume=True), no feedback accepted since
         self._last_arrival: float | None = None
         self._sent_at = np.full(_RING, np.nan)  # send time of command seq % _RING
         self._sent_seq = np.full(_RING, -1, dtype=np.int64)
@@ -160,10 +162,21 @@ class UdpLink:
 
     # ----- session ---------------------------------------------------------------------------------------
 
-    def associate(self, hub_session: int) -> None:
-        """Accept feedback of this hub session from now on (sequence numbering restarts)."""
+    def associate(self, hub_session: int, resume: bool = False) -> None:
+        """Accept feedback of this hub session from now on (sequence numbering restarts).
+
+        ``resume``: the same session again, confirmed after a quiet link. Its numbers are meant
+        to run on, but a hub that restarted them must not have every feedback dropped until
+        they pass the old ones: a feedback numbered at or before the last one accepted is
+        taken only if its hub time is later than that one's (a replayed or delayed old
+        feedback is not), and the numbering goes on from it.
+        """
+        resume = resume and hub_session == self.hub_session and self._last_hub_ns is not None
         self.hub_session = hub_session
-        self._last_seq = None
+        self._resumed = resume
+        if not resume:
+            self._last_seq = None
+            self._last_hub_ns = None
         self._last_arrival = None
         self._last_echo = None
 
@@ -238,13 +251,13 @@ class UdpLink:
                     if d == 0:
                         st.rx_duplicate += 1
                         continue
-                    if d < 0:
+                    if d < 0 and not (self._resumed and pkt.hub_time_ns > self._last_hub_ns):
                         st.rx_out_of_order += 1
                         continue
-                    gap = d - 1
+                    gap = max(d - 1, 0)  # (a resumed hub's numbers started again: no count)
                     st.lost += gap
                     st.max_gap = max(st.max_gap, gap)
-                self._last_seq = pkt.seq
+                self._last_seq, self._last_hub_ns, self._resumed = pkt.seq, pkt.hub_time_ns, False
                 self.worst_gap = max(self.worst_gap, gap)
                 if self._last_arrival is not None:
                     dt = now - self._last_arrival
