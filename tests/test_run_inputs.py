@@ -17,7 +17,14 @@ from conftest import assert_clean_exit, kill_leftovers
 
 pytest.importorskip("mujoco")
 from ltdm_bringup.cli import main  # noqa: E402
-from ltdm_bringup.runner import INTERRUPT_REASON, Progress, load_yaml, make_config, run  # noqa: E402
+from ltdm_bringup.runner import (  # noqa: E402
+    INTERRUPT_REASON,
+    TERMINATE_REASON,
+    Progress,
+    load_yaml,
+    make_config,
+    run,
+)
 from ltdm_control.logread import read_log  # noqa: E402
 from ltdm_control.recording import Recorder  # noqa: E402
 from ltdm_control.trajectory import TrajectoryError, load_path  # noqa: E402
@@ -233,9 +240,17 @@ def test_ctrl_c_while_a_trial_ends_is_held_until_it_is_learned_and_logged(tmp_pa
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
 
 
-def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
+@pytest.mark.parametrize(
+    "signum, status, said, reason",
+    [
+        (signal.SIGINT, 130, "interrupted", INTERRUPT_REASON),
+        (signal.SIGTERM, 143, "terminated", TERMINATE_REASON),
+    ],
+)
+def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path, signum, status, said, reason):
     """A real `ltdm run`, SIGINT once its progress bar (on a terminal) shows trial 0 running:
-    status 130, and the log says why the trial ended (it said 'the log ends in it')."""
+    status 130, and the log says why the trial ended (it said 'the log ends in it'). SIGTERM
+    (`timeout`, a job scheduler) the same, 143: it killed the run, its log left unfinished."""
     import pty
 
     log = tmp_path / "cut.mcap"
@@ -252,7 +267,7 @@ def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
             if ready:
                 seen += os.read(master, 4096)
         assert b"iteration 0 [" in seen, seen.decode(errors="replace")
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         out, _ = proc.communicate(timeout=120)
         while True:  # the rest of its stderr
             try:
@@ -266,16 +281,18 @@ def test_ctrl_c_on_ltdm_run_records_the_reason_and_analyze_says_it(tmp_path):
         kill_leftovers(proc)
         os.close(master)
     err = seen.decode(errors="replace")
-    assert_clean_exit(proc, err, 130)
-    assert "interrupted in iteration 0, running" in err
+    assert_clean_exit(proc, err, status)
+    assert f"{said} in iteration 0, running" in err
     assert b"iteration    0" not in out  # cut in its first trial
-    (trial,) = read_log(log).trials
-    assert (trial.k, trial.complete, trial.reason) == (0, False, INTERRUPT_REASON)
+    got = read_log(log)
+    assert not got.truncated  # summary and footer written: not a killed run's log
+    (trial,) = got.trials
+    assert (trial.k, trial.complete, trial.reason) == (0, False, reason)
     rc = subprocess.run(
         [sys.executable, "-P", "-m", "ltdm_bringup.cli", "analyze", str(log)], capture_output=True, text=True
     )
     assert "the log ends in it" not in rc.stderr + rc.stdout
-    assert INTERRUPT_REASON in rc.stderr + rc.stdout
+    assert reason in rc.stderr + rc.stdout
 
 
 # ----- 5. messages that name the file and what was expected --------------------------------------

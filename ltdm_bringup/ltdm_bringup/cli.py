@@ -12,19 +12,21 @@
 
 Errors (missing or bad files, values out of range, unreachable paths) print
 one line ``ltdm: error: ...`` and exit with status 2; Ctrl-C ends a run
-cleanly (status 130) and says where it stopped.
+cleanly (status 130; SIGTERM the same, 143) and says where it stopped.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from ltdm_msgs_py.errors import LtdmError
 
-from . import BringupError
+from . import BringupError, interrupt_status, raise_terminated
 
 DEFAULT_CONFIG = Path(__file__).with_name("config") / "run.yaml"
 #: With --effects and no --config: the prototype's effects and the compensation matched to them.
@@ -107,8 +109,8 @@ def _finish(result, analyze_plots: Path | None = None) -> int:
             if result.log_path is not None
             else "nothing was recorded (record.enabled=false)"
         )
-        print(f"interrupted{where}; {kept}", file=sys.stderr)
-        return 130
+        print(f"{'terminated' if result.terminated else 'interrupted'}{where}; {kept}", file=sys.stderr)
+        return 143 if result.terminated else 130
     if result.log_path is not None and result.summaries:
         report = analyze([result.log_path])
         print()
@@ -440,6 +442,11 @@ def split_set_values(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (``timeout``, a job scheduler) ends a command as Ctrl-C does: cleanly, with a
+        # finished log (its default action kills the process, and a log ends mid-chunk). ``ltdm
+        # up`` and a run's loop put their own handlers on meanwhile.
+        signal.signal(signal.SIGTERM, raise_terminated)
     try:
         if argv[:1] == ["up"] and any(a in ("-h", "--help") for a in argv[1:]):
             from .up import main_up  # its own parser: `ltdm up -h` lists its options
@@ -454,9 +461,10 @@ def main(argv: list[str] | None = None) -> int:
             rc = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at the interpreter's exit: a reader gone is said below
         return rc
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        status = interrupt_status(exc)
+        print("terminated" if status == 143 else "interrupted", file=sys.stderr)
+        return status
     except BrokenPipeError:
         # The reader went away (`ltdm params | head`): as a command killed by SIGPIPE does, stop
         # quietly; stdout goes to /dev/null so that the interpreter's last flush cannot fail.

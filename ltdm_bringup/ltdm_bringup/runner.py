@@ -29,10 +29,13 @@ import numpy as np
 from ltdm_msgs_py.errors import ParameterError
 from ltdm_msgs_py.params import Param, ParamSet, flatten
 
-from . import BringupError
+from . import BringupError, Terminated
 
 #: Why a trial that Ctrl-C cuts short ended, as ``ltdm run`` and ``ltdm sweep`` record it.
 INTERRUPT_REASON = "interrupted (Ctrl-C)"
+#: Why a trial that SIGTERM cuts short ended (``timeout``, a job scheduler, ``docker stop``).
+TERMINATE_REASON = "terminated (SIGTERM)"
+
 
 RECORD_PARAMS = ParamSet(
     (
@@ -191,6 +194,8 @@ class RunResult:
     summaries: list[dict] = field(default_factory=list)
     log_path: Path | None = None
     interrupted: bool = False
+    #: Interrupted by SIGTERM (:class:`Terminated`), not Ctrl-C.
+    terminated: bool = False
     where: str = ""
     wall_time: float = 0.0
     steps: int = 0
@@ -268,46 +273,52 @@ def check_file_target(path: str | os.PathLike, what: str = "the file") -> None:
 
 
 class _HeldInterrupt:
-    """Ctrl-C (SIGINT) while the loop runs is held until the loop's next ``on_every`` (every 200
-    control steps, always between whole steps: never inside a trial's end, its learning update,
-    a log write or a state file's save), then raised there. Raised inside a trial's end, the
-    stop that followed found the controller's trial closed and failed ("end_trial without
-    begin_trial", exit 2 and "after 0 iterations" for a trial the log holds complete; a README
-    review). A second Ctrl-C while one is held is raised at once (a loop that no longer reaches
-    ``on_every``). Only in the main thread (where signal handlers run), else a no-op.
+    """Ctrl-C (SIGINT) or SIGTERM while the loop runs is held until the loop's next ``on_every``
+    (every 200 control steps, always between whole steps: never inside a trial's end, its
+    learning update, a log write or a state file's save), then raised there (KeyboardInterrupt,
+    :class:`Terminated` for SIGTERM). Raised inside a trial's end, the stop that followed found
+    the controller's trial closed and failed ("end_trial without begin_trial", exit 2 and
+    "after 0 iterations" for a trial the log holds complete; a README review). A second signal
+    while one is held is raised at once (a loop that no longer reaches ``on_every``). Only in
+    the main thread (where signal handlers run), else a no-op.
     """
 
     def __init__(self, session: Any) -> None:
         self.session = session
-        self.held = False
-        self._old: Any = None
-        self._installed = False
+        self.held: int | None = None  # the signal held
+        self._old: dict[int, Any] = {}
+
+    @staticmethod
+    def _error(signum: int) -> KeyboardInterrupt:
+        import signal
+
+        return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
     def _handler(self, signum, frame) -> None:
-        if self.held:
-            raise KeyboardInterrupt
-        self.held = True
+        if self.held is not None:
+            raise self._error(signum)
+        self.held = signum
 
     def raise_if_held(self) -> None:
-        if self.held:
-            self.held = False
-            raise KeyboardInterrupt
+        if self.held is not None:
+            signum, self.held = self.held, None
+            raise self._error(signum)
 
     def __enter__(self) -> _HeldInterrupt:
         import signal
         import threading
 
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-            self._installed = True
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._old[signum] = signal.signal(signum, self._handler)
         return self
 
     def __exit__(self, *exc) -> None:
         import signal
 
-        if self._installed:
-            signal.signal(signal.SIGINT, self._old if self._old is not None else signal.SIG_DFL)
-            self._installed = False
+        for signum, old in self._old.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
+        self._old.clear()
         if exc[0] is None and not self.session.finished:
             self.raise_if_held()  # the loop ended another way (not done): the interrupt counts
 
@@ -402,16 +413,18 @@ def run(
         with held:
             _, result.steps = drive(session, plant, m, every=200, on_every=show, compiled=compiled)
         result.sim_time = result.steps * plant_cfg.dt
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         result.interrupted = True
+        result.terminated = isinstance(exc, Terminated)
+        reason = TERMINATE_REASON if result.terminated else INTERRUPT_REASON
         if session is not None:
             result.where = f"iteration {session.k}, {session.phase}, sample {session._i} of {session.n}"
             # As the controller node's shutdown does: a trial in progress goes to the log as cut
             # short, with the reason (else the log just ends in it, as a killed run's does).
             try:
-                session.stop(INTERRUPT_REASON)
-            except ControlError as exc:
-                session.error = session.error or f"{INTERRUPT_REASON}: {exc}"
+                session.stop(reason)
+            except ControlError as err:
+                session.error = session.error or f"{reason}: {err}"
         if progress is not None:
             progress.clear()
     finally:

@@ -28,7 +28,7 @@ file (below) that exists (unless ``record.overwrite=true``), a folder in a file'
 a table that cannot be written refuses the sweep before anything runs. An error during a
 run (a log that cannot be written, a refused learned state, an unreachable path) or Ctrl-C
 ends the sweep with the finished conditions' table printed and written: exit status 2 with
-the error, or 130.
+the error, or 130 (143 for SIGTERM).
 
 Every condition learns from scratch. ``experiment.state_file`` set (to any path) gives each
 closed-loop condition a state file of its own, ``out_dir/<study>/<label>.npz`` next to its
@@ -49,7 +49,7 @@ from ltdm_msgs_py.errors import LtdmError
 
 from ltdm_msgs_py import arm
 
-from . import BringupError
+from . import BringupError, Terminated, interrupt_status
 
 
 def _header(done: list[tuple[str, str, dict]]) -> tuple[str, str]:
@@ -108,7 +108,8 @@ def _check_targets(files: list[Path], table: Path, overwrite: bool) -> None:
 
 
 def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration: int | None = None) -> int:
-    """Run one study; print and write its table. Returns the exit status (0, or 130 on Ctrl-C).
+    """Run one study; print and write its table. Returns the exit status (0, or 130 on Ctrl-C, 143
+    on SIGTERM).
 
     Raises:
         BringupError: the study refused before its first run (a bad value, a log that
@@ -190,7 +191,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         print(f"== {study}: {label}", flush=True)
         res = run(cfg, log_path=path, on_iteration=_print_summary, progress=Progress())
         if res.interrupted:
-            raise KeyboardInterrupt
+            raise Terminated if res.terminated else KeyboardInterrupt
         done.append((label, ctrl, res.summaries[-1]))
         return res
 
@@ -211,16 +212,19 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
             res = replay(base.log_path, k, payload=kg, out=str(path), on_iteration=_print_summary,
                          overrides={"record.overwrite": overwrite}, loaded=learned)  # fmt: skip
             if res.interrupted:
-                raise KeyboardInterrupt
+                raise Terminated if res.terminated else KeyboardInterrupt
             done.append((f"replay{k}-{label}", "replay", res.summaries[-1]))
 
     interrupted = error = ""
+    status = 130
     try:
         studies()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         # The finished conditions still get their table; the cut one keeps its log (every
         # completed iteration readable), which a rerun will not overwrite unasked.
-        interrupted = f"interrupted after {len(done)} condition(s); the one running then kept its log"
+        status = interrupt_status(exc)
+        how = "terminated" if status == 143 else "interrupted"
+        interrupted = f"{how} after {len(done)} condition(s); the one running then kept its log"
     except (LtdmError, OSError) as exc:
         # An error, the same: the finished conditions' results are not thrown away.
         error = str(exc) if isinstance(exc, LtdmError) else _os_message(exc)
@@ -247,7 +251,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         print(f"ltdm sweep {study}: {interrupted}", file=sys.stderr)
         if write_error:
             print(f"ltdm: error: {write_error}", file=sys.stderr)
-        return 130
+        return status
     if error:
         table_note = ", their table above" if done else ""
         error = f"ltdm sweep {study} stopped after {len(done)} condition(s){table_note}: {error}"
