@@ -674,3 +674,31 @@ def test_steps_and_trial_records_given_in_seconds_get_the_same_nearest_ns(tmp_pa
     assert steps == want
     assert steps[::3] == states[::2]  # each trial's first step is at its start, to the ns
     assert any(round(t * 1e9) != n for t, n in zip(ts, want, strict=True))  # where the old rule was off
+
+
+@pytest.mark.parametrize("replaced", [False, True])
+def test_a_log_moved_while_it_is_written_gets_its_own_summary_crc(tmp_path, replaced):
+    """close() read the summary back *by the log's path* for the footer's CRC: a log moved (or
+    its folder renamed) mid-run failed with "No such file" although every write had succeeded,
+    and another file made at the old path gave the footer a CRC over that file's bytes, so the
+    finished log read as damaged. The CRC now comes from the bytes written."""
+    from mcap.reader import make_reader
+
+    path, moved = tmp_path / "run.mcap", tmp_path / "moved.mcap"
+    rng = np.random.default_rng(3)
+    with Recorder(path, metadata={"test": "moved"}) as rec:
+        rec.begin_iteration(0, 0.0)
+        for i in range(200):
+            rec.write_step(i * arm.CONTROL_PERIOD, **_step(rng))
+        os.rename(path, moved)
+        if replaced:
+            path.write_bytes(b"another file at the old path " * 4000)
+        rec.end_iteration(0, 200 * arm.CONTROL_PERIOD, summary=_summary(0))
+    log = read_log(moved)
+    assert not log.truncated and not log.damaged, log.damaged
+    (trial,) = log.trials
+    assert trial.complete and len(trial.t) == 200
+    with open(moved, "rb") as f:  # an independent reader, checking the CRCs
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_summary() is not None
+        assert sum(1 for _ in reader.iter_messages()) > 200

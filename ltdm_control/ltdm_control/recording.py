@@ -830,11 +830,18 @@ class Recorder:
         self._write(_record(0x0F, struct.pack("<I", 0)))  # DataEnd (no data CRC)
         summary_start = self._pos
         groups = []
+        # The summary's bytes as written, for the footer's CRC (never read back by the path: the
+        # file may have been moved or replaced since it was opened).
+        summary: list[bytes] = []
+
+        def put(data: bytes) -> None:
+            summary.append(data)
+            self._write(data)
 
         def group(op, records):
             if records:
                 start = self._pos
-                self._write(b"".join(records))
+                put(b"".join(records))
                 groups.append((op, start, self._pos - start))
 
         group(0x03, self._schema_records)
@@ -854,13 +861,10 @@ class Recorder:
         group(0x08, self._chunk_indexes)
         group(0x0D, self._metadata_indexes)
         offsets_start = self._pos
-        self._write(b"".join(_record(0x0E, struct.pack("<BQQ", op, s, n)) for op, s, n in groups))
-        self._f.flush()
+        put(b"".join(_record(0x0E, struct.pack("<BQQ", op, s, n)) for op, s, n in groups))
         # Footer CRC covers the summary section through summary_offset_start.
         head = struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start)
-        with open(self.path, "rb") as fh:
-            fh.seek(summary_start)
-            crc = zlib.crc32(head, zlib.crc32(fh.read(self._pos - summary_start)))
+        crc = zlib.crc32(head, zlib.crc32(b"".join(summary)))
         self._write(head + struct.pack("<I", crc) + MAGIC)
 
     def __enter__(self) -> Recorder:
