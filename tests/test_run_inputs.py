@@ -365,3 +365,33 @@ def test_a_time_that_does_not_increase_is_named_with_the_file(tmp_path):
     with pytest.raises(TrajectoryError) as err:
         load_path(path)
     assert str(err.value) == f"path file {path}: times must increase strictly; row 2 (from 0) has t = 0.5 s"
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_dated_log_name_taken_since_it_was_chosen_goes_to_the_next_free_one(tmp_path, overwrite):
+    """Two `ltdm run` started in the same second chose the same dated name (checked, then created
+    later): the second failed after its set-up, advising record.overwrite=true, which would
+    have replaced the other run's log. A dated name taken meanwhile moves on to ``_1``, ``_2``
+    and never replaces the file there, overwrite or not; a name the user gave still refuses."""
+    from ltdm_bringup.runner import _open_recorder, default_log_path
+
+    cfg = make_config(
+        _values(**{"record.dir": str(tmp_path), "record.overwrite": overwrite, "record.name": ""})
+    )
+    path = default_log_path(cfg)
+    path.write_bytes(b"the other run's log")
+    path.with_name(f"{path.stem}_1.mcap").write_bytes(b"a third run's log")
+    rec, got = _open_recorder(cfg, path, {"test": "race"}, dated=True)
+    rec.close()
+    assert got == path.with_name(f"{path.stem}_2.mcap")
+    assert path.read_bytes() == b"the other run's log"
+    assert got.read_bytes()[:8] == b"\x89MCAP0\r\n"  # this run's log, begun
+    mine = tmp_path / "mine.mcap"
+    mine.write_bytes(b"the user's own file")
+    if overwrite:
+        rec, got = _open_recorder(cfg, mine, {}, dated=False)
+        rec.close()
+        assert got == mine and mine.read_bytes() != b"the user's own file"
+    else:
+        with pytest.raises(BringupError, match="exists .pass --set record.overwrite=true"):
+            _open_recorder(cfg, mine, {}, dated=False)

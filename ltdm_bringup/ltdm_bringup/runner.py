@@ -245,6 +245,31 @@ def default_log_path(cfg: RunConfig, suffix: str = "") -> Path:
     return path
 
 
+def _open_recorder(cfg: RunConfig, path: Path, metadata: dict, dated: bool) -> tuple[Any, Path]:
+    """The run's Recorder on ``path`` (created exclusively unless ``record.overwrite``), and its path.
+
+    ``dated``: ``path`` is :func:`default_log_path`'s new dated name, not the user's: a run
+    started in the same second that took it since (its check and this creation are apart) makes
+    this one the next free ``_1``, ``_2`` ... instead of failing (with advice to overwrite a log
+    that is not the user's to overwrite).
+    """
+    from ltdm_control.recording import Recorder
+
+    from ltdm_control import ControlError
+
+    overwrite = cfg.record["record.overwrite"] and not dated  # a dated name is never another's log
+    if not dated and path.exists() and not overwrite:
+        raise exists_error(path)
+    stem, n = path.stem, 1
+    while True:
+        try:
+            return Recorder(path, metadata=metadata, overwrite=overwrite), path
+        except ControlError:
+            if not (dated and path.exists()):  # not the race: the Recorder's own reason
+                raise
+        path, n = path.with_name(f"{stem}_{n}.mcap"), n + 1
+
+
 def exists_error(path: str | os.PathLike) -> BringupError:
     """The refusal of a file that exists, for ``record.overwrite`` false."""
     return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
@@ -353,7 +378,6 @@ def run(
     """
     from ltdm_control.build import build_session, control_model
     from ltdm_control.controller import check_state_target
-    from ltdm_control.recording import Recorder
     from ltdm_control.session import drive
     from ltdm_sim.plant import ArmPlant
     from ltdm_sim.sim_node import plant_config_from_params
@@ -393,11 +417,11 @@ def run(
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise BringupError(f"cannot create the log folder {path.parent}: {exc.strerror}") from None
-        if path.exists() and not cfg.record["record.overwrite"]:
-            raise exists_error(path)
         meta = cfg.as_metadata()
         meta.update(extra_metadata or {})
-        recorder = Recorder(path, metadata=meta, overwrite=cfg.record["record.overwrite"])
+        recorder, path = _open_recorder(
+            cfg, path, meta, dated=log_path is None and not cfg.record["record.name"]
+        )
         session.recorder = recorder
         result.log_path = path
     try:
