@@ -31,6 +31,9 @@ def test_without_nodes_it_says_what_is_missing_and_exits_3(capsys):
     assert "no node offers /ltdm/experiment/start" in err and "ROS_DOMAIN_ID=" in err
     assert command.main(["status", "--timeout", "0.5"]) == command.NO_ANSWER
     assert "no experiment or driver state" in capsys.readouterr().err
+    # an option between the action and the line (it was "unrecognized arguments: iterations 2")
+    assert command.main(["send", "--timeout", "0.5", "iterations 2"]) == command.NO_ANSWER
+    assert "unrecognized" not in capsys.readouterr().err
 
 
 def test_bad_arguments_exit_2(capsys):

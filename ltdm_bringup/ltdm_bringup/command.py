@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None, out=None) -> int:
     """``ltdm command ...``; returns the exit status. ``out``: where the answer goes (stdout)."""
     out = out or sys.stdout
     try:
-        opts = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+        opts = build_parser().parse_intermixed_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as exc:
         return int(exc.code or 0)
     opts.line = " ".join(opts.line) if opts.line else None  # `send iterations 5`, unquoted, too
