@@ -309,3 +309,50 @@ def test_an_estopped_sim_over_ros_is_logged_with_its_reason_and_the_driver_state
     assert stamps[0] <= trial.start_ns and stamps[1] == trial.end_ns  # on the log's (sim) time axis
     driver, experiment, _, _ = _mcap_read(path)
     assert driver == log.driver_states and experiment == ["running 0", "abandoned 0"]
+
+
+def test_a_second_experiment_in_the_domain_pauses_the_trial_and_holds_the_start(
+    ros_context, model, traj, tmp_path
+):
+    """A second `ltdm up sim` in the same ROS domain fed this controller its measurements and
+    this sim its commands: trial 0 came out at 27 mm instead of 18, was scored complete and
+    learned from, and nothing said why. A second publisher on /ltdm/measurement (or on the
+    tension command) now pauses the trial, not learned from, with the reason in the log;
+    start and resume are refused while it lasts, and resume works once it is gone."""
+    from ltdm_msgs_py.msgtypes import ros_types
+    from ltdm_msgs_py.ros import qos_profile
+
+    params = dict(EXPERIMENT, **{"autostart": True, "record.enabled": True, "record.dir": str(tmp_path)})
+    ctl, sim, op, ex = _nodes(ros_context, model, traj, **params)
+    import rclpy
+
+    other = rclpy.create_node("test_other_sim", context=ros_context)
+    ex.add_node(other)
+    try:
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=120.0), f"state {op.state()}"
+        T = ros_types()
+        rogue = other.create_publisher(
+            T.get(topics.MEASUREMENT.type), topics.MEASUREMENT.name, qos_profile(topics.MEASUREMENT.qos)
+        )
+        assert spin_until(ex, lambda: op.state() == "paused 0", timeout=60.0), f"state {op.state()}"
+        assert ctl.core.conflict == f"2 publishers on {topics.MEASUREMENT.name}"
+        refused = op.call(ex, "resume")
+        assert not refused.success and "2 publishers on" in refused.message, refused.message
+        other.destroy_publisher(rogue)
+        assert spin_until(ex, lambda: ctl.core.conflict == "", timeout=60.0)
+        resumed = op.call(ex, "resume")
+        assert resumed.success, resumed.message
+        assert spin_until(ex, lambda: op.state() == "running 0", timeout=120.0), f"state {op.state()}"
+    finally:
+        ex.shutdown()
+        for n in (ctl, sim, op.node, other):
+            n.destroy_node()
+    (path,) = ctl.core.logs
+    trials = read_log(path).trials
+    assert (trials[0].k, trials[0].complete, trials[0].reason) == (
+        0,
+        False,
+        f"2 publishers on {topics.MEASUREMENT.name}",
+    )
+    report = analyze([path]).table()
+    assert f"2 publishers on {topics.MEASUREMENT.name}" in report

@@ -606,6 +606,8 @@ class ControllerCore:
         self._period_last_ns: int | None = None  # the stamp answered last (ns)
         self._period_off = 0  # answered steps in a row not one control_period long
         self._fixed_trajectory = trajectory
+        #: A second publisher where only one should be (:meth:`publishers_conflict`), "" if none.
+        self.conflict = ""
         self.on_state = on_state or (lambda text: None)
         self.on_iteration = on_iteration or (lambda v: None)
         self.log = log or (lambda text: None)
@@ -805,8 +807,40 @@ class ControllerCore:
         except LtdmError as exc:  # the log's own failure stops the session at its next step
             self.log_error(f"could not record the driver state in the log: {exc}")
 
+    def publishers_conflict(self, reason: str, why: str = "") -> None:
+        """Another node publishes on a topic that only this experiment's sim or driver, or this
+        controller, should: ``reason`` says which (short: the log's cut-short reason, e.g. "2
+        publishers on /ltdm/measurement"), ``why`` what it means; "" when that is over.
+
+        A second experiment started in the same ROS domain feeds this controller its
+        measurements and its sim this controller's commands: nothing fails, and the trial
+        running then is spoiled yet scored and learned from. So a trial in progress (or the
+        return to its start) is paused, not learned from, and the reason logged; ``start`` and
+        ``resume`` are refused, and ``autostart`` waits, while it lasts (as for an arm that is
+        not enabled, :meth:`hardware_state`).
+        """
+        before, self.conflict = self.conflict, str(reason)
+        if not reason:
+            if before:
+                self.log(
+                    f"one publisher again where there were more ({before}): 'resume' or 'start' can go on"
+                )
+            return
+        if reason == before:
+            return
+        if self.session.phase in ("running", "returning"):
+            self._pause_trial(
+                reason, f"{reason}{': ' + why if why else ''}", "when it is the only one again, 'resume'"
+            )
+        else:
+            self.log_error(
+                f"{reason}{': ' + why if why else ''}: no trial starts until it is the only one again"
+            )
+
     def _not_actuated(self) -> str:
         """Why the arm cannot run a trial now ('' if it can, or its state is unknown)."""
+        if self.conflict:
+            return f"{self.conflict} (another experiment in this ROS domain?): stop it first"
         hw = self.hardware
         if hw == topics.ACTUATED_STATE or (hw is None and not self.hardware_expected):
             return ""
@@ -1479,6 +1513,13 @@ def make_node(
                 )
                 for topic, _ in subs
             ]
+            # the commands of this controller, which publishes on the topic itself (not in the
+            # driver's cycle): another controller's interleave with them
+            self._commanders = (
+                None
+                if self._direct
+                else ros.PublisherWatch(self, topics.TENSION_COMMAND.name, "tension commands")
+            )
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
             ros.subscription(self, topics.DRIVER_STATE, self._on_driver_state, T)
             from std_srvs.srv import Trigger
@@ -1621,9 +1662,14 @@ def make_node(
         def _on_poll(self) -> None:
             if self._closed:
                 return
-            for watch in self._sources:
-                watch.check()
+            watches = self._sources + ([self._commanders] if self._commanders is not None else [])
+            conflicts = [f"{n} publishers on {w.topic}" for w in watches if (n := w.check()) > 1]
             with self._lock:
+                self.core.publishers_conflict(
+                    "; ".join(conflicts),
+                    "another sim, driver or controller in this ROS domain (ROS_DOMAIN_ID); their messages "
+                    "interleave with this experiment's",
+                )
                 if self._driver_core is not None:
                     # The driver's cycle calls the controller only with a fresh feedback: a hub
                     # gone quiet (the driver's watchdog faults it) would never reach the
