@@ -14,7 +14,6 @@ All three are validated before anything runs.
 
 from __future__ import annotations
 
-import difflib
 import functools
 import json
 import os
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 from ltdm_msgs_py.errors import ParameterError
-from ltdm_msgs_py.params import Param, ParamSet, flatten
+from ltdm_msgs_py.params import Param, ParamSet, did_you_mean, flatten
 
 from . import BringupError, Terminated
 
@@ -156,8 +155,7 @@ def make_config(values: dict[str, Any]) -> RunConfig:
             gone = key.startswith("sim.") and SIM_PARAMS.removed_message(key[4:], key)
             if gone:
                 raise BringupError(f"bad parameter: {gone}")
-            near = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {near[0]}?)" if near else " (`ltdm params` lists them)"
+            hint = did_you_mean(key, known) or " (`ltdm params` lists them)"
             raise BringupError(f"bad parameter: unknown parameter {key!r}{hint}")
         if key.startswith("sim."):
             sim[key[4:]] = value

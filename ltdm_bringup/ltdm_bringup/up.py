@@ -51,7 +51,7 @@ from typing import Any
 
 import yaml
 from ltdm_msgs_py.errors import LtdmError, ParameterError
-from ltdm_msgs_py.params import ParamSet, flatten
+from ltdm_msgs_py.params import ParamSet, did_you_mean, flatten
 from ltdm_msgs_py.ros import EXECUTORS, RCLPY_PARAMS
 
 from . import BringupError
@@ -341,7 +341,10 @@ def _set_overrides(mode: str, sets: Sequence[str], sets_of: dict[str, ParamSet])
         else:
             targets = [n for n in out if name in sets_of[n].by_name or name in RCLPY_PARAMS]
             if not targets:
-                raise BringupError(f"--set {item!r}: no node of '{mode}' has a parameter {name!r}")
+                names = [p for n in out for p in sets_of[n].by_name]
+                raise BringupError(
+                    f"--set {item!r}: no node of '{mode}' has a parameter {name!r}{did_you_mean(name, names)}"
+                )
         for n in targets:
             out[n][name] = parsed
     return out

@@ -122,6 +122,12 @@ class Param:
         return v
 
 
+def did_you_mean(name: str, names: Iterable[str]) -> str:
+    """`` (did you mean X?)`` for the nearest of ``names`` to the unknown ``name``, or ""."""
+    near = difflib.get_close_matches(str(name), list(names), n=1)
+    return f" (did you mean {near[0]}?)" if near else ""
+
+
 @dataclass(frozen=True)
 class ParamSet:
     """An ordered, named collection of parameters.
@@ -155,9 +161,7 @@ class ParamSet:
         except KeyError:
             if name in self.removed:
                 raise ParameterError(self.removed_message(name)) from None
-            near = difflib.get_close_matches(str(name), list(self.by_name), n=1)
-            hint = f" (did you mean {near[0]}?)" if near else ""
-            raise ParameterError(f"unknown parameter {name!r}{hint}") from None
+            raise ParameterError(f"unknown parameter {name!r}{did_you_mean(name, self.by_name)}") from None
 
     def defaults(self) -> dict[str, Any]:
         """Every parameter's default, by name (lists as copies: changing one leaves the spec)."""

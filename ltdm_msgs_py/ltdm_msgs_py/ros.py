@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from .errors import LtdmError, ParameterError
-from .params import ParamSet
+from .params import ParamSet, did_you_mean
 from .topics import QosSpec
 
 _INT64 = (-(2**63), 2**63 - 1)
@@ -297,11 +297,9 @@ def declare_params(
 
 def _unknown_message(node, unknown: list[str], names: list[str]) -> str:
     """``node``'s refusal of the overrides ``unknown``, with the nearest of ``names`` for each."""
-    import difflib
 
     def hint(name):
-        near = difflib.get_close_matches(name, names, n=1)
-        return f"{name} (did you mean {near[0]}?)" if near else name
+        return f"{name}{did_you_mean(name, names)}"
 
     return (
         f"{node.get_fully_qualified_name()}: unknown parameter(s) {', '.join(hint(k) for k in unknown)}"
