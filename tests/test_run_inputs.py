@@ -395,3 +395,16 @@ def test_a_dated_log_name_taken_since_it_was_chosen_goes_to_the_next_free_one(tm
     else:
         with pytest.raises(BringupError, match="exists .pass --set record.overwrite=true"):
             _open_recorder(cfg, mine, {}, dated=False)
+
+
+def test_a_ros_parameter_file_given_to_ltdm_run_says_where_it_belongs(capsys):
+    """`ltdm run --config config/sim.yaml` said "unknown parameter
+    'ltdm_sim.ros__parameters.mode'": the file is a node parameter file, for ltdm up."""
+    sim_yaml = str(REPO / "ltdm_bringup" / "ltdm_bringup" / "config" / "sim.yaml")
+    with pytest.raises(BringupError, match=r"is a ROS parameter file \(its nodes ltdm_sim, ltdm_controller"):
+        load_yaml(sim_yaml)
+    from ltdm_bringup import cli
+
+    assert cli.main(["run", "--config", sim_yaml]) == 2
+    line = _one_error_line(capsys.readouterr())
+    assert "ltdm up --params-file" in line and "ros__parameters." not in line

@@ -84,6 +84,13 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
         raise BringupError(f"config {p} is not valid YAML{at}: {why}") from None
     if not isinstance(data, dict):
         raise BringupError(f"config {p}: expected a mapping at the top level")
+    nodes = [k for k, v in data.items() if isinstance(v, dict) and "ros__parameters" in v]
+    if nodes:  # `ltdm run --config config/sim.yaml`
+        raise BringupError(
+            f"config {p} is a ROS parameter file (its nodes {', '.join(map(str, nodes))} have "
+            "ros__parameters): give it to `ltdm up --params-file`, or the nodes' --params-file; "
+            "`ltdm run --config` takes a run config such as ltdm_bringup/ltdm_bringup/config/run.yaml"
+        )
     return flatten(data)
 
 
