@@ -35,12 +35,28 @@ def test_main_starts_publishes_and_stops_on_signal(module, topic, sig, ros_conte
         stderr=subprocess.PIPE,
         text=True,
     )
+    from rcl_interfaces.msg import Log
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
     probe = rclpy.create_node("main_probe", context=ros_context)
+    # Its own start-up line on /rosout says that this process's node is up (its signal handlers
+    # on): a publisher on the topic alone may be a participant of an earlier test still in the
+    # graph (a SIGINT before the handlers killed the process, status -2).
+    said = []
+    rosout = QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
+    probe.create_subscription(Log, "/rosout", said.append, rosout)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(probe)
     try:
         up = spin_until(
-            ex, lambda: probe.count_publishers(topic) > 0 or proc.poll() is not None, timeout=120.0
+            ex,
+            lambda: (
+                (probe.count_publishers(topic) > 0 and any(" up" in m.msg or " on " in m.msg for m in said))
+                or proc.poll() is not None
+            ),
+            timeout=120.0,
         )
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert up, f"{module} never published {topic}"
