@@ -181,6 +181,43 @@ def test_driver_node_end_to_end(ros_context, hub):
         _shut_down(ex, driver, peer)
 
 
+def test_the_drivers_estop_topic_ignores_false_and_latches_on_true(ros_context, hub):
+    """/ltdm/estop carries a Bool: only ``data=True`` is an e-stop. A ``False`` (a panel that
+    publishes its button's state, released) leaves the arm enabled and tells the hub nothing
+    of an e-stop; a ``True`` after it then e-stops, so the subscription did take the ``False``."""
+    from ltdm_driver.safety import State
+    from ltdm_msgs_py.ros import qos_profile
+    from std_msgs.msg import Bool
+    from std_srvs.srv import SetBool
+
+    driver, peer, ex = _driver_and_peer(
+        ros_context, hub.address[1], "ltdm_driver_estop_peer", feedback_timeout_s=0.5, late_limit=1000
+    )
+    try:
+        heard = []
+        qos = qos_profile(topics.ESTOP.qos)
+        peer.create_subscription(Bool, topics.ESTOP.name, lambda m: heard.append(m.data), qos)
+        pub_estop = peer.create_publisher(Bool, topics.ESTOP.name, qos)
+        enable = peer.create_client(SetBool, topics.SRV_ENABLE[0])
+        enable_when_ready(driver.core, wait=lambda pred, timeout: spin_until(ex, pred, timeout))
+        assert spin_until(ex, lambda: peer.count_subscribers(topics.ESTOP.name) > 1, 30)
+        seq0 = hub.received[-1].command.seq
+        pub_estop.publish(Bool(data=False))
+        assert spin_until(ex, lambda: heard == [False], 30), heard
+        # a round trip through the driver's executor after the False was delivered: taken by now
+        assert spin_until(ex, enable.service_is_ready, 30)
+        fut = enable.call_async(SetBool.Request(data=True))
+        assert spin_until(ex, fut.done, 30)
+        assert fut.result().success, fut.result().message
+        assert driver.core.state is State.ENABLED, driver.core.safety.events[-3:]
+        assert not any(r.command.flags & wire.FLAG_ESTOP for r in hub.received if r.command.seq > seq0)
+        pub_estop.publish(Bool(data=True))
+        assert spin_until(ex, lambda: driver.core.state is State.ESTOP, 30)
+        assert spin_until(ex, lambda: hub.received[-1].command.flags & wire.FLAG_ESTOP, 30)
+    finally:
+        _shut_down(ex, driver, peer)
+
+
 class ScriptedHub:
     """A hub on 127.0.0.1 whose measurements are known: it answers HELLO with a HELLO_ACK (a
     1 kHz hub), then sends a FEEDBACK every ms (its own thread's cadence), sample ``k`` from row

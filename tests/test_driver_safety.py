@@ -149,6 +149,11 @@ def test_slew_limiter():
     assert limited and np.allclose(out, 11.0)
     out, limited = sv.slew(np.full(15, 10.5), prev, 0.01)
     assert not limited and np.allclose(out, 10.5)
+    # falling as rising: a drop to 0 N from 10 N is limited to 1 N in 10 ms, not a jump
+    out, limited = sv.slew(np.full(15, 0.0), prev, 0.01)
+    assert limited and np.allclose(out, 9.0)
+    out, limited = sv.slew(np.full(15, 9.5), prev, 0.01)
+    assert not limited and np.allclose(out, 9.5)
     off = Supervisor(SafetyConfig())
     out, limited = off.slew(np.full(15, 500.0), prev, 0.001)
     assert not limited and np.allclose(out, 500.0)

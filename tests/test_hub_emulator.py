@@ -257,6 +257,27 @@ def test_commands_applied_rejected_stale_foreign(hub, client):
     client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.rx_errors == 1)
 
 
+def test_a_command_below_the_pretension_on_one_channel_is_rejected(hub, client):
+    """The hub's range check has a lower bound as well as an upper one: a command with one
+    channel below ``arm.MIN_TENSION`` (a slack cable the winch would let run) is refused as
+    "out of range" and said in the feedback (STATUS_COMMAND_REJECTED); the previous command is
+    still applied."""
+    client.hello()
+    client.command(10.0)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_ENABLED)
+    good_seq = fb.command_seq
+    low = np.full(15, 10.0)
+    low[4] = 0.5
+    assert low[4] < arm.MIN_TENSION[4]
+    client.command(low)
+    fb = client.wait(lambda p, a: isinstance(p, wire.Feedback) and p.status & wire.STATUS_COMMAND_REJECTED)
+    assert fb.command_seq == good_seq
+    np.testing.assert_allclose(fb.tension, 10.0)
+    refused = [(r.reason, r.command.tensions[4]) for r in list(hub.received) if not r.accepted]
+    assert refused == [("out of range", 0.5)], refused
+    assert hub.counters.commands_rejected == 1 and hub.counters.commands_accepted == 1
+
+
 def test_command_timeout_holds_pretension(hub, client):
     """The latest command is applied for ``command_timeout_s`` (0.2 s) after it came, not
     longer and not shorter: both bounds on the hub's own logs (when the command arrived,

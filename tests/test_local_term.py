@@ -11,7 +11,7 @@ import pytest
 from conftest import enable_when_ready, start_first_trial
 from ltdm_msgs_py.errors import ConversionError
 
-from ltdm_msgs_py import arm, command, convert
+from ltdm_msgs_py import arm, command, convert, wire
 
 N = arm.N_MUSCLES
 LO, HI = np.array(arm.MIN_TENSION), np.array(arm.MAX_TENSION)
@@ -334,3 +334,39 @@ def test_the_per_period_check_of_a_local_term_agrees_with_the_full_one():
 
     agree()
     assert command.local_term_problem(base[:15].copy(), base[15:30].copy(), base[30:].copy()) is None
+
+
+def test_a_stale_command_with_a_local_term_leaves_exactly_the_pretension(driver_on_hub):
+    """The driver's command watchdog: once the controller's command is older than
+    ``command_timeout_s`` the hub is sent exactly ``arm.MIN_TENSION``, still enabled, and not the
+    stale command's local term (its sustained tension corrected by its stiffness) applied to
+    the pretension: a controller that stopped must not go on pulling through the muscles'
+    stiffness at lengths it no longer watches."""
+    from ltdm_driver.safety import State
+    from test_driver_link import wait_for
+
+    hub, core = driver_on_hub
+    enable_when_ready(core)
+    l0 = np.array(core.latest.muscle_length) - 4e-3  # 4 mm shorter than measured: +20 N
+    local = command.LocalTerm(np.full(N, 5e3), l0, LO + 10.0)
+    seq0 = hub.received[-1].command.seq
+
+    def enabled_after(seq):  # by sequence number: the hub's log keeps its latest 1000 only
+        got = [r.command for r in list(hub.received)]
+        return [c for c in got if c.seq > seq and c.flags & wire.FLAG_ENABLE]
+
+    def pretension(c):
+        return np.array_equal(c.tensions, LO)
+
+    core.submit_command(LO + 10.0, local=local)  # once: the driver's 0.5 s time-out then passes
+    # the term was applied (the sustained tension and ~20 N of stiffness), then the pretension
+    assert wait_for(lambda: any(np.all(c.tensions > LO + 20.0) for c in enabled_after(seq0)), 10.0)
+    assert wait_for(lambda: any(pretension(c) for c in enabled_after(seq0)), 10.0), (
+        core.counters["command_timeouts"],
+        hub.received[-1].command.tensions,
+    )
+    first = next(c.seq for c in enabled_after(seq0) if pretension(c))
+    assert wait_for(lambda: len(enabled_after(first)) >= 50, 10.0)
+    held = enabled_after(first)
+    assert all(pretension(c) for c in held), next(c.tensions for c in held if not pretension(c))
+    assert core.counters["command_timeouts"] == 1 and core.state is State.ENABLED

@@ -361,6 +361,28 @@ def test_realtime_counts_a_stale_pretension_as_the_driver_does():
         assert core.timeouts == before + 1
 
 
+def test_realtime_a_stale_command_with_a_local_term_steps_exactly_the_pretension():
+    """Realtime, as the driver's command watchdog: a latched command with a local term that goes
+    stale is replaced by the pretension, its local term dropped with it; kept, the sim would go
+    on applying the term's sustained tension corrected by its stiffness (not the pretension)
+    for as long as the controller stays silent."""
+    from ltdm_msgs_py import command
+
+    core = SimCore(SIM_PARAMS.validate({"mode": "realtime"}))
+    timeout = core.values["command_timeout_s"]
+    lo = np.array(arm.MIN_TENSION)
+    l0 = np.array(core.measurement.muscle_length) - 4e-3  # 4 mm shorter than measured: +20 N
+    local = command.LocalTerm(np.full(15, 5000.0), l0, lo + 10.0)
+    assert core.latch(lo + 10.0, 10.0, local)
+    core.tick(10.0)
+    core.tick(10.0 + timeout / 2)  # in time: the sustained tension and its stiffness
+    assert np.all(core.applied > lo + 20.0), core.applied - lo
+    for k in range(1, 20):  # stale: the pretension, exactly, every period after
+        core.tick(10.0 + timeout * (1.0 + k / 10))
+        np.testing.assert_array_equal(core.applied, lo)
+    assert core.timeouts == 1 and core.state == "enabled"
+
+
 def test_core_has_the_drivers_states_and_steps_the_pretension_unless_enabled():
     core = SimCore(SIM_PARAMS.validate({}))
     high = np.array(arm.MIN_TENSION) + 20.0
@@ -419,6 +441,47 @@ def test_the_sim_takes_the_drivers_estop_topic_and_services(ros_context):
         res = call(enable, SetBool.Request(data=True))
         assert res.success and res.message == "enabled"
         assert spin_until(ctl.executor, lambda: states[-1] == "enabled", timeout=30.0), states
+    finally:
+        ctl.close()
+        sim.destroy_node()
+
+
+def test_the_sims_estop_topic_ignores_false_and_latches_on_true(ros_context):
+    """/ltdm/estop carries a Bool: only ``data=True`` is an e-stop. A ``False`` (a panel that
+    publishes its button's state, released) leaves the sim enabled; a ``True`` after it then
+    e-stops, so the subscription did take the ``False``."""
+    from ltdm_msgs_py.ros import qos_profile
+    from std_msgs.msg import Bool, String
+    from std_srvs.srv import SetBool
+
+    sim = _make_sim(ros_context, startup_republish=0.05, stall_republish=0.0)
+    ctl = Controller(ros_context)
+    ctl.executor.add_node(sim)
+    states, heard = [], []
+    ctl.node.create_subscription(
+        String,
+        topics.DRIVER_STATE.name,
+        lambda m: states.append(m.data),
+        qos_profile(topics.DRIVER_STATE.qos),
+    )
+    qos = qos_profile(topics.ESTOP.qos)
+    ctl.node.create_subscription(Bool, topics.ESTOP.name, lambda m: heard.append(m.data), qos)
+    estop_pub = ctl.node.create_publisher(Bool, topics.ESTOP.name, qos)
+    enable = ctl.node.create_client(SetBool, topics.SRV_ENABLE[0])
+    try:
+        assert spin_until(ctl.executor, lambda: states and states[-1] == "enabled", timeout=30.0), states
+        assert spin_until(ctl.executor, lambda: ctl.node.count_subscribers(topics.ESTOP.name) > 1)
+        estop_pub.publish(Bool(data=False))
+        assert spin_until(ctl.executor, lambda: heard == [False], timeout=30.0), heard
+        # a round trip through the sim's executor after the False was delivered: taken by now
+        assert enable.wait_for_service(timeout_sec=30.0)
+        future = enable.call_async(SetBool.Request(data=True))
+        assert spin_until(ctl.executor, future.done, timeout=30.0)
+        assert future.result().success, future.result().message
+        assert sim.core.state == "enabled" and "estop" not in states, states
+        estop_pub.publish(Bool(data=True))
+        assert spin_until(ctl.executor, lambda: states[-1] == "estop", timeout=30.0), states
+        assert sim.core.state == "estop"
     finally:
         ctl.close()
         sim.destroy_node()
