@@ -44,8 +44,15 @@ fails its CRC, size or decompression, or a record that does not parse, is passed
 listed in ``LogStream.damaged`` / ``Log.damaged`` (:class:`Damage`: byte offset, kind, the
 log-time range lost, reason), and a trial that overlaps lost data is handed out cut short
 ("log damaged: ..."). An unfinished file (no footer: a killed run) is read record by record up
-to its first incomplete record, ``truncated``. No damage is a Python traceback: what cannot
-be passed over is a ControlError naming the file, the record and its byte offset.
+to its first incomplete record, ``truncated``; each record's length field is checked against
+its own inner sizes (a chunk's compressed size, a metadata record's name and map, a message
+index's entries), so a damaged length is read past (nothing lost), and a walk that lost its step
+scans forward to the next record that checks: the bytes in between are damage ("log damaged
+... from byte N to M"), never a truncation that drops the trials after them. A damaged message
+index loses nothing (it holds no data) when a record that checks follows it. A file cut in a
+chunk keeps the whole records of the chunk's part it has (zstd, uncompressed), and
+``Log.truncation`` says where it was cut and what was lost. No damage is a Python traceback:
+what cannot be passed over is a ControlError naming the file, the record and its byte offset.
 :func:`read_log` is strict by default (ControlError at damage that loses data).
 
 Why a trial was cut short (``Trial.reason``) is read from its ``ltdm_iteration`` metadata
@@ -61,6 +68,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import os
+import re
 import struct
 import zlib
 from collections.abc import Callable, Collection, Iterator, Sequence
@@ -205,6 +213,10 @@ class Log:
         damaged: the damaged parts of the file passed over, [:class:`Damage`] in file order
             (empty for an intact file; :func:`read_log` raises at damage that loses data,
             unless ``strict=False``).
+        truncation: where an unfinished file was cut in the middle of a record and what of it
+            was lost ("truncated at byte N, in a chunk from t = ... s to t = ... s (...): its
+            messages up to t = ... s read, those after lost"); "" if it was not (cut between
+            records, in a message index, or not truncated).
     """
 
     path: Path
@@ -215,6 +227,7 @@ class Log:
     iterations: list[tuple[int, bool]] = field(default_factory=list)
     driver_states: list[tuple[int, str]] = field(default_factory=list)
     damaged: list[Damage] = field(default_factory=list)
+    truncation: str = ""
 
     @property
     def experiment(self) -> dict[str, str]:
@@ -329,6 +342,70 @@ _DATA_SECTION = frozenset((0x01, 0x03, 0x04, 0x05, 0x06, 0x07, 0x09, 0x0C, 0x0F)
 
 #: Chunk compressions this reader decompresses.
 _COMPRESSIONS = ("", "zstd", "lz4")
+
+
+#: The inner sizes of the records that have them, after the opcode and length (what the walk of
+#: a file checks a record's length field against): a byte count of fixed fields, "s" a u32 byte
+#: length and that many bytes (a string, a map, a message index's entries), "q" the same with a
+#: u64 length (a chunk's records, an attachment's data).
+_SHAPES = {
+    0x01: ("s", "s"),  # header: profile, library
+    0x03: (2, "s", "s", "s"),  # schema: id, name, encoding, data
+    0x04: (4, "s", "s", "s"),  # channel: id, schema id, topic, message encoding, metadata
+    0x06: (28, "s", "q"),  # chunk: message times, uncompressed size, CRC, compression, records
+    0x07: (2, "s"),  # message index: channel id, entries
+    0x09: (16, "s", "s", "q", 4),  # attachment: times, name, media type, data, CRC
+    0x0C: ("s", "s"),  # metadata: name, map
+    0x0F: (4,),  # data end: the data section's CRC
+}
+
+#: What the damage notes call those sizes.
+_SIZES = {
+    0x01: "strings",
+    0x03: "fields",
+    0x04: "fields",
+    0x06: "header's sizes",
+    0x07: "entries",
+    0x09: "fields",
+    0x0C: "name and map",
+    0x0F: "CRC",
+}
+
+#: Where a record may start, for the scan of a walk out of step (candidates only, each then
+#: checked with the record after it): a chunk (zstd, lz4 or uncompressed) or a metadata record
+#: or message index of less than 4 GiB, a DataEnd.
+_SYNC = re.compile(
+    rb"(?=\x06.{4}\x00{4}.{28}(?:\x04\x00{3}zstd|\x03\x00{3}lz4|\x00{4})|[\x07\x0c].{4}\x00{4}|\x0f\x04\x00{7})",
+    re.DOTALL,
+)
+
+#: The scan reads the file this many bytes at a time.
+_SCAN_BLOCK = 1 << 20
+
+
+def _past(length: int, end: int) -> str:
+    """The damage note of a length field that runs past ``end``."""
+    return f"its length field ({length} bytes) runs past byte {end}"
+
+
+def _mismatch(note: str) -> str:
+    """The first part of a walk's note on a record whose length field and own sizes disagree
+    ("its length field says N bytes, its name and map M"), without what it was read by."""
+    return note.rsplit(": read by ", 1)[0]
+
+
+def _whole_records(raw) -> tuple[int, int]:
+    """(bytes, latest message log time ns or 0) of the whole records at the start of ``raw``
+    (the part of a chunk's records a cut file still has)."""
+    pos, last, n = 0, 0, len(raw)
+    while pos + 9 <= n:
+        op, length = _HEAD.unpack_from(raw, pos)
+        if pos + 9 + length > n:
+            break
+        if op == 0x05 and length >= 22:
+            last = max(last, _U64.unpack_from(raw, pos + 9 + 6)[0])
+        pos += 9 + length
+    return pos, last
 
 
 def _kind(op: int) -> str:
@@ -638,8 +715,10 @@ class _McapSource:
     (a record that runs past it, or past the data section, is damage: the rest of that stretch
     is passed over). A file whose footer is there but whose summary is not usable is read
     record by record up to its footer; what runs past that is damage. An unfinished file (no
-    footer: a killed run) is read record by record up to the first record that runs past the
-    file's end (``truncated``), as it always was.
+    footer: a killed run) is read record by record up to the first record that checks and runs
+    past the file's end (``truncated``; :attr:`truncation` says what of a record cut there was
+    lost); a length field that disagrees with its record's own sizes, or a walk out of step, is
+    damage, read past (see :meth:`_walk`).
 
     A chunk that fails its CRC, size or decompression, and any record that does not parse, is
     passed over and listed in :attr:`damaged` (:class:`Damage`); ``strict``: ControlError at
@@ -654,8 +733,10 @@ class _McapSource:
         self.channels: dict[int, _Channel] = {}
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.truncation = ""  # where an unfinished file was cut in a record, and what was lost
         self.damaged: list[Damage] = []
         self.profile = ""
+        self._size = 0
         self._latest = 0
         self._loose = 0
         self._seen: dict[int, int] = {}  # messages read per channel id (all channels)
@@ -667,7 +748,7 @@ class _McapSource:
     def batches(self) -> Iterator[Batch]:
         # Plain reads, record by record (not mmap): the resident memory stays one chunk.
         with open(self.path, "rb") as fh:
-            n = os.fstat(fh.fileno()).st_size
+            n = self._size = os.fstat(fh.fileno()).st_size
             if fh.read(8) != MAGIC:
                 raise ControlError(f"{self.path}: not an MCAP file")
             summary = self._summary(fh, n)
@@ -749,74 +830,332 @@ class _McapSource:
         """The records in [pos, end) one after another, up to a DataEnd record.
 
         ``bounded``: ``end`` is a record boundary (the next indexed record, the end of a
-        finished file's data section): a record past it is damage, and the rest is passed
-        over; else ``end`` is the end of an unfinished file: a record past it is the truncation.
-        ``spare``: the summary's copies and indexes stand in for what is in [pos, end) (damage
-        there loses nothing).
+        finished file's data section): a record past it is damage; else ``end`` is the end of
+        an unfinished file: a record that checks and runs past it is where the file was cut
+        (:meth:`_cut_in`). ``spare``: the summary's copies and indexes stand in for what is in
+        [pos, end) (damage there loses nothing).
 
-        After bytes that are no record of the data section (an opcode of none, a message index
-        whose lengths disagree: a damaged length field before them, most likely) the walk is
-        out of step: it takes nothing but a chunk that passes its checks (which puts it back in
-        step) and metadata records that parse exactly, and notes no further damage until then
-        (the first note's time range runs to that chunk).
+        Each record with inner sizes (a chunk's compressed size, a metadata record's name and
+        map, a message index's entries, ...: ``_SHAPES``) is checked against its length field.
+        Where the two disagree one of them is damaged: the walk goes on at the end of the one
+        where a record that checks starts (:meth:`_pick`; the inner sizes' first), and notes
+        what it did (nothing lost if the record then reads). A record that leads to no such
+        place (garbage lengths, an opcode of none, a damaged length of a record without inner
+        sizes) puts the walk out of step: :meth:`_resync` scans forward for the next record
+        that checks and notes the bytes in between as damage ("from byte N to M"). Why: an
+        unfinished file (a killed run) has no index to stand in, and one damaged length field
+        must not make the rest of the log vanish as a "truncation"; the file is called cut
+        only at a record that checks, or where nothing that checks follows.
         """
-        fh.seek(pos)
-        synced = True
-        while pos < end:
+        while pos is not None and pos < end:
             if pos + 9 > end:
                 if not bounded:
-                    self.truncated = True
-                elif synced:
+                    self.truncated = True  # (in a record's opcode and length: nothing known lost)
+                else:
                     why = f"the {end - pos} bytes before byte {end} are no record"
                     self._lost_here(pos, "record", why, spare)
                 return
+            fh.seek(pos)
             op, length = _HEAD.unpack(fh.read(9))
             stop = pos + 9 + length
-            if stop > end:
-                if not bounded:
-                    self.truncated = True
-                elif synced:
-                    why = f"its length field ({length} bytes) runs past byte {end}: passed over to there"
-                    self._lost_here(pos, _kind(op), why, spare)
-                return
-            if op == 0x0F:  # DataEnd: the summary section follows
-                return
-            if op == 0x05 and self._chunked:  # chunked files have no loose messages
-                if synced:
-                    why = "a message outside the chunks of a chunked file (a damaged record?): passed over"
-                    self._damage(pos, "message", why, lost=False)
-                fh.seek(stop)
-            elif op == 0x06 or op in (0x01, 0x03, 0x04, 0x05, 0x0C):
-                if synced or op in (0x06, 0x0C):
+            if op not in _SHAPES or (op == 0x0F and length != 4):
+                if op == 0x05 and not self._chunked:  # a loose message: nothing to check it by
+                    if stop > end and not bounded:
+                        self._cut_at(pos, end, "message", "it is lost")
+                        return
+                    if stop > end:
+                        pos = self._resync(fh, pos, end, bounded, spare, "message", _past(length, end))
+                        continue
                     fh.seek(pos)
-                    data = fh.read(9 + length)
-                    if op == 0x06:
-                        self._chunked = True
-                        synced = self._chunk(data, pos, spare, quiet=not synced) or synced
+                    self._top_record(op, fh.read(9 + length), pos, spare)
+                    if self._loose >= BAG_BATCH:
                         yield self._pending()
-                    else:
-                        self._top_record(op, data, pos, spare, quiet=not synced)
-                        if self._loose >= BAG_BATCH:
-                            yield self._pending()
+                    pos = stop
                 else:
-                    fh.seek(stop)
-            elif op == 0x07:  # a message index: only its framing is checked
-                head = fh.read(6) if length >= 6 else b""
-                if len(head) < 6 or _U32.unpack_from(head, 2)[0] != length - 6 or (length - 6) % 16:
-                    if synced:
-                        why = "its length fields disagree (a damaged record?)"
-                        self._lost_here(pos, "message index", why, spare)
-                    synced = False
-                fh.seek(stop)
-            elif op not in _DATA_SECTION and op < 0x80:  # (0x80-0xFF: private records, passed over)
-                if synced:
-                    why = f"its opcode {op:#04x} is no data-section record's: passed over"
-                    self._lost_here(pos, "record", why, spare)
-                synced = False
-                fh.seek(stop)
+                    pos = self._odd(fh, op, pos, stop, end, bounded, spare)
+                continue
+            own = self._extent(fh, op, pos)
+            if op == 0x0F and own == stop:  # DataEnd: the summary section follows
+                return
+            nxt = stop if own == stop else self._pick(fh, (own, stop), end, bounded)
+            if nxt is None:  # neither its length field nor its own sizes lead to a record
+                sizes = f"its {_SIZES[op]} ({own - pos - 9})"
+                why = f"its length field ({length} bytes) and {sizes} lead to no record"
+                pos = self._resync(fh, pos, end, bounded, spare, _kind(op), why)
+                continue
+            if nxt > end:
+                if not bounded:
+                    yield from self._cut_in(fh, op, pos, end)
+                    return
+                pos = self._resync(fh, pos, end, bounded, spare, _kind(op), _past(length, end))
+                continue
+            note = ""  # which of the two is damaged, and which the record was read by
+            if nxt != stop:
+                note = (
+                    f"its length field says {length} bytes, its {_SIZES[op]} {own - pos - 9}: read by those"
+                )
+            elif own != stop:
+                note = f"its {_SIZES[op]} say {own - pos - 9} bytes, its length field {length}: read by that"
+            if op == 0x07:
+                if (nxt - pos - 15) % 16 or self._is_chunk(fh, pos, nxt):
+                    pos = self._odd(fh, op, pos, nxt, end, bounded, spare)
+                    continue
+                if note:  # (a record that checks starts at nxt: the walk is in step)
+                    why = f"{_mismatch(note)}: passed over to byte {nxt} (it holds no data: nothing lost)"
+                    self._damage(pos, "message index", why, lost=False)
+            elif op == 0x06:
+                self._chunked = True
+                fh.seek(pos)
+                self._chunk(fh.read(nxt - pos), pos, spare, note)
+                yield self._pending()
             else:
-                fh.seek(stop)
-            pos = stop
+                fh.seek(pos)
+                self._top_record(op, fh.read(nxt - pos), pos, spare, note)
+                if self._loose >= BAG_BATCH:
+                    yield self._pending()
+            pos = nxt
+
+    def _odd(self, fh, op: int, pos: int, stop: int, end: int, bounded: bool, spare: bool) -> int | None:
+        """A record the walk cannot take as it is, at byte ``pos`` (its length field says it
+        ends at ``stop``): a private record (opcode 0x80-0xFF), an opcode of none, a message in
+        a chunked file, a DataEnd or message index whose sizes are wrong; where the walk goes on
+        (None: nowhere, the walk ends).
+
+        In step (a record that checks starts at ``stop``) its body tells what it was: a chunk
+        whose opcode is damaged (lost: no index to read it by), a message index's (nothing
+        lost: it holds no data), a metadata record's (lost, named), else an unknown record
+        (lost; in a chunked file no messages with it: they are all in chunks, and the chunks
+        around it are in step). Out of step: :meth:`_resync`.
+        """
+        length = stop - pos - 9
+        if op >= 0x80:
+            what = f"a private record (opcode {op:#04x})"
+        elif op == 0x05:
+            what = "a message outside the chunks of a chunked file (a damaged record?)"
+        elif op == 0x07:
+            what = "its length fields disagree (a damaged record?)"
+        elif op == 0x0F:
+            what = f"a data end record of {length} bytes (4 in the spec)"
+        else:
+            what = f"its opcode {op:#04x} is no data-section record's"
+        if not (stop <= end and self._checks_at(fh, stop, end, bounded)):
+            why = f"{what}, and its length field ({length} bytes) leads to no record"
+            kind = _kind(op) if op != 0x0F else "record"
+            if stop > end and not bounded and op >= 0x80:  # a private record cut by the file's end?
+                q = self._scan(fh, pos + 1, end, bounded)
+                if q is None:  # (nothing after it checks: the cut)
+                    self._cut_at(pos, end, kind, "it is lost")
+                    return None
+                return self._resync(fh, pos, end, bounded, spare, kind, why, q)
+            return self._resync(fh, pos, end, bounded, spare, kind, why)
+        if op >= 0x80:  # (private records: passed over)
+            return stop
+        if op == 0x05:
+            self._damage(pos, "message", what + ": passed over", lost=False)
+            return stop
+        if self._is_chunk(fh, pos, stop):
+            fh.seek(pos + 9)
+            times = _CHUNK_HEAD.unpack(fh.read(_CHUNK_HEAD.size))[:2]
+            if spare:
+                why = f"{what}; its body is a chunk's that no chunk index lists: passed over"
+                self._damage(pos, "chunk", why, lost=False)
+            else:
+                self._lost_chunk(pos, f"{what}; its body is a chunk's (no index to read it by)", times)
+            return stop
+        if self._extent(fh, 0x07, pos) == stop and length >= 6 and (length - 6) % 16 == 0:
+            why = f"{what}; its body is a message index's: passed over (it holds no data: nothing lost)"
+            self._damage(pos, "message index", why, lost=False)
+            return stop
+        meta = None
+        if self._extent(fh, 0x0C, pos) == stop:
+            fh.seek(pos)
+            try:
+                meta, _ = _metadata_record(fh.read(9 + length), 9 + length)
+            except (_Bad, struct.error):
+                pass
+        if meta is not None:
+            self._damage(
+                pos,
+                "metadata",
+                f"{what}; its body is the metadata record {meta!r}: passed over",
+                lost=not spare,
+            )
+        elif self._chunked and not spare:  # in step: what it was is lost, not a chunk
+            self._damage(
+                pos, "record", f"{what}: passed over (no chunk is lost with it: the walk is in step after it)"
+            )
+        else:
+            self._lost_here(pos, "record", f"{what}: passed over", spare)
+        return stop
+
+    def _resync(
+        self,
+        fh,
+        pos: int,
+        end: int,
+        bounded: bool,
+        spare: bool,
+        kind: str,
+        why: str,
+        found: int | None = None,
+    ) -> int | None:
+        """The walk is out of step at byte ``pos`` (a ``kind`` record, ``why``): where it goes
+        on, the next record that checks after ``pos`` (:meth:`_scan`), the bytes in between
+        noted as damage (lost: from after the latest message read to the next chunk read).
+        None when nothing up to ``end`` checks: damaged to ``end`` (in an unfinished file, to
+        its end: damage, not a truncation, as the walk lost its step before it). ``found``: that
+        next record, if already scanned for."""
+        q = found if found is not None else self._scan(fh, pos + 1, end, bounded)
+        if q is None:
+            if not bounded:
+                self.truncated = True  # (no footer: it is unfinished as well)
+            upto = f"to byte {end}" + ("" if bounded else ", the file's end")
+            self._lost_here(
+                pos, kind, f"{why}: log damaged from byte {pos} {upto} (no record checks after it)", spare
+            )
+            return None
+        self._lost_here(
+            pos, kind, f"{why}: log damaged from byte {pos} to {q}, the next record that checks", spare
+        )
+        return q
+
+    def _pick(self, fh, stops: tuple[int, int], end: int, bounded: bool) -> int | None:
+        """Of the two ends a record may have (its own sizes', its length field's), the first one
+        at which a record that checks starts (or ``end``); in an unfinished file its own sizes'
+        end if that is past the file's (the file was cut in it); else None."""
+        for q in stops:
+            if q <= end and self._checks_at(fh, q, end, bounded):
+                return q
+        if not bounded and stops[0] > end:
+            return stops[0]
+        return None
+
+    def _extent(self, fh, op: int, pos: int) -> int:
+        """Where the record at byte ``pos`` ends by its own inner sizes (``_SHAPES[op]``), not
+        by its length field; past the file's end if they run past it."""
+        p = pos + 9
+        for f in _SHAPES[op]:
+            if isinstance(f, int):
+                p += f
+                continue
+            st = _U32 if f == "s" else _U64
+            fh.seek(p)
+            raw = fh.read(st.size)
+            if len(raw) < st.size:
+                return max(p, self._size) + 1
+            p += st.size + st.unpack(raw)[0]
+        return p
+
+    def _is_chunk(self, fh, pos: int, stop: int) -> bool:
+        """Whether the bytes at ``pos`` are the body of a chunk record that ends at ``stop``: its
+        sizes end there and its compression is one this reader knows."""
+        if self._extent(fh, 0x06, pos) != stop:
+            return False
+        fh.seek(pos + 9 + _CHUNK_HEAD.size)
+        raw = fh.read(8)
+        n = _U32.unpack_from(raw)[0] if len(raw) >= 4 else -1
+        return 0 <= n <= 4 and raw[4 : 4 + n].decode("latin-1") in _COMPRESSIONS
+
+    def _checks_at(self, fh, q: int, end: int, bounded: bool, deep: bool = False) -> bool:
+        """Whether a record that checks starts at byte ``q`` (or ``q`` is ``end``): a chunk of a
+        known compression, a metadata record, a message index, a schema, channel, header or
+        attachment whose inner sizes end where its length field says, a DataEnd; a message only
+        in an unchunked file (it has nothing to check). ``deep``: and so does the next one
+        (for a place found by scanning). In an unfinished file a record that runs past its end
+        checks (the cut)."""
+        if q == end:
+            return True
+        if q + 9 > end:
+            return not bounded and q < end
+        fh.seek(q)
+        op, length = _HEAD.unpack(fh.read(9))
+        stop = q + 9 + length
+        if op == 0x05:
+            ok = not self._chunked and not deep and length >= 22
+        elif op == 0x06:
+            ok = self._is_chunk(fh, q, stop)
+        elif op in _SHAPES:
+            ok = self._extent(fh, op, q) == stop
+            ok = ok and (op != 0x07 or (length - 6) % 16 == 0) and (op != 0x0F or length == 4)
+        else:
+            ok = False
+        if not ok:
+            return False
+        if stop > end:
+            return not bounded
+        return not deep or self._checks_at(fh, stop, end, bounded)
+
+    def _scan(self, fh, start: int, end: int, bounded: bool) -> int | None:
+        """The first byte in [start, end) at which a record that checks starts and is followed
+        by one (a chunk, a metadata record, a message index or a DataEnd: ``_SYNC`` finds the
+        candidates), None if there is none."""
+        p = start
+        while p < end:
+            fh.seek(p)
+            buf = fh.read(min(_SCAN_BLOCK + 64, end - p))
+            for m in _SYNC.finditer(buf):
+                if m.start() >= _SCAN_BLOCK:
+                    break
+                if self._checks_at(fh, p + m.start(), end, bounded, deep=True):
+                    return p + m.start()
+            p += _SCAN_BLOCK
+        return None
+
+    def _cut_at(self, pos: int, end: int, kind: str, lost: str) -> None:
+        """The unfinished file ends at byte ``end`` in the ``kind`` record at byte ``pos``: it is
+        truncated there, and :attr:`truncation` says so (``lost``: what of the record is)."""
+        self.truncated = True
+        self.truncation = f"truncated at byte {end}, in a {kind} record at byte {pos}: {lost}"
+
+    def _cut_in(self, fh, op: int, pos: int, end: int) -> Iterator[Batch]:
+        """The record at byte ``pos`` (one that checks) runs past the unfinished file's end:
+        the file was cut in it. Of a chunk (a truncated copy, a full disk) the whole records
+        its compressed part gives are read (zstd by a streaming decompressor; uncompressed as
+        they are; lz4 not), and :attr:`truncation` says where the file was cut and what of the
+        chunk is lost."""
+        if op == 0x07:
+            self.truncated = True  # (a message index holds no data: nothing lost)
+            return
+        if op != 0x06:
+            self._cut_at(pos, end, _kind(op), "it is lost")
+            return
+        fh.seek(pos)
+        data = fh.read(end - pos)
+        (length,) = _U64.unpack_from(data, 1)
+        self.truncated = True
+        where = f"truncated at byte {end}, in a chunk at byte {pos}"
+        try:
+            t0, t1, _usize, _crc = _fields(_CHUNK_HEAD, data, 9, len(data))
+            comp, p = _read_str(data, 9 + _CHUNK_HEAD.size, len(data))
+            _fields(_U64, data, p, len(data))
+        except _Bad:
+            self.truncation = f"{where}, in its header: its messages are lost"
+            return
+        where = f"truncated at byte {end}, in a chunk from {_when(t0)} to {_when(t1)} (at byte {pos}"
+        where += f", {end - pos} of its {9 + length} bytes)"
+        raw = b""
+        try:
+            if comp == "zstd":
+                import zstandard
+
+                raw = zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data[p + 8 :]))
+            elif comp == "":
+                raw = data[p + 8 :]
+        except Exception:  # the decompressor's own errors: the part in the file is damaged too
+            raw = b""
+        n, last = _whole_records(raw)
+        if n:
+            try:
+                self._take_records(bytes(raw[:n]))
+            except _Bad:
+                n = 0
+        if not n or not last:
+            self.truncation = f"{where}: its messages are lost"
+            return
+        self._latest = max(self._latest, last)
+        self._close_open(t0)
+        self.truncation = f"{where}: its messages up to {_when(last)} read, those after lost"
+        yield self._pending()
 
     # ------------------------------------------------------------------ records
     def _pending(self) -> Batch:
@@ -853,9 +1192,10 @@ class _McapSource:
             name, values = _metadata_record(buf, end)
             self.metadata.setdefault(name, []).append(values)
 
-    def _top_record(self, op: int, data: bytes, at: int, spare: bool, quiet: bool = False) -> None:
-        """A record outside chunks (header included in ``data``), at file byte ``at``; ``quiet``:
-        note no damage (the walk is out of step)."""
+    def _top_record(self, op: int, data: bytes, at: int, spare: bool, note: str = "") -> None:
+        """A record outside chunks (header included in ``data``), at file byte ``at``; ``note``:
+        what is wrong with its length field (it was read by its own sizes, or the other way
+        round), noted if the record then reads (nothing lost), said with the damage if not."""
         copies = self._copies.get(op)
         if copies and len(data) >= 11:
             (rid,) = _U16.unpack_from(data, 9)
@@ -872,15 +1212,16 @@ class _McapSource:
         try:
             self._record(op, data, 9, len(data))
         except (_Bad, struct.error) as exc:
-            why = f"does not parse ({exc}): passed over"
-            if quiet:
-                pass
-            elif op == 0x05:
+            why = (f"{_mismatch(note)}; " if note else "") + f"does not parse ({exc}): passed over"
+            if op == 0x05:
                 self._lost_here(at, "message", why, False)
             elif op == 0x04 and not spare:  # every message of the channel is lost: the whole log
                 self._damage(at, "channel", why, 0, None)
             else:  # a header's profile is not used; a schema's name only names the type
                 self._damage(at, _kind(op), why, lost=op == 0x0C or (op == 0x03 and not spare))
+            return
+        if note:
+            self._damage(at, _kind(op), note, lost=False)
 
     def _indexed_metadata(self, fh, offset: int, length: int, name: str) -> None:
         """The metadata record its index says is ``length`` bytes (header included) at byte
@@ -938,28 +1279,38 @@ class _McapSource:
             if notes:
                 self._damage(ci.offset, "chunk", f"{'; '.join(notes)}: read by its chunk index", lost=False)
 
-    def _chunk(self, data: bytes, at: int, spare: bool = False, quiet: bool = False) -> bool:
+    def _chunk(self, data: bytes, at: int, spare: bool = False, note: str = "") -> bool:
         """The chunk record ``data`` (header included) at file byte ``at``, found by walking;
-        whether it was read (else damage noted, unless ``quiet``). ``spare``: the chunk indexes
-        list every chunk written, so one that does not read is none of them (nothing lost)."""
+        whether it was read (else damage noted). Its records are the bytes after its compressed
+        size field up to the end of ``data`` (the walk has checked that end against its length
+        field and its compressed size: ``note`` says what was wrong, noted if the chunk then
+        reads, nothing lost). ``spare``: the chunk indexes list every chunk written, so one
+        that does not read is none of them (nothing lost)."""
+        prefix = f"{_mismatch(note)}; " if note else ""
         try:
-            t0, t1, usize, crc, comp, p, csize = _chunk_header(data, len(data))
-            payload = memoryview(data)[p : p + csize]
+            t0, t1, usize, crc = _fields(_CHUNK_HEAD, data, 9, len(data))
+            comp, p = _read_str(data, 9 + _CHUNK_HEAD.size, len(data))
+            _fields(_U64, data, p, len(data))
+            payload = memoryview(data)[p + 8 :]
         except _Bad as exc:
             t0 = t1 = usize = crc = comp = payload = None
             why = f"its header does not parse ({exc})"
         if payload is not None:
-            if self._take_chunk(payload, comp, usize, crc, at, (t0, t1), None, quiet or spare):
+            if self._take_chunk(payload, comp, usize, crc, at, (t0, t1), None, spare, prefix):
+                if note:
+                    self._damage(at, "chunk", note, lost=False)
                 return True
             why = "it does not read"
-        if spare and not quiet:
+        if spare:
             self._damage(at, "record", f"a chunk no chunk index lists, and {why}: passed over", lost=False)
-        elif not quiet and t0 is None:
+        elif t0 is None:
             times = _CHUNK_HEAD.unpack_from(data, 9)[:2] if len(data) >= 9 + _CHUNK_HEAD.size else None
-            self._lost_chunk(at, why, times)
+            self._lost_chunk(at, prefix + why, times)
         return False
 
-    def _take_chunk(self, payload, comp, usize, crc, at, times, notes: list[str] | None, quiet=False) -> bool:
+    def _take_chunk(
+        self, payload, comp, usize, crc, at, times, notes: list[str] | None, quiet=False, prefix=""
+    ) -> bool:
         """Decompress, check and take one chunk's records; False (damage noted unless ``quiet``)
         if it fails.
 
@@ -974,16 +1325,21 @@ class _McapSource:
             if quiet:
                 pass
             elif notes is None:
-                self._lost_chunk(at, str(exc), times)
+                self._lost_chunk(at, prefix + str(exc), times)
             else:
                 self._latest = max(self._latest, times[1])
                 self._damage(at, "chunk", "; ".join([*notes, str(exc)]) + ": passed over", *times)
             return False
         self._latest = max(self._latest, times[1])
-        for d, t1 in self._open:  # lost chunks up to this one
-            d.end_ns = max(times[0] - 1, t1 if t1 is not None else 0, d.start_ns)
-        self._open = []
+        self._close_open(times[0])
         return True
+
+    def _close_open(self, t0: int) -> None:
+        """A chunk whose messages start at ``t0`` (ns) was read: the data lost before it (whose
+        end was not known) ends before ``t0``."""
+        for d, t1 in self._open:
+            d.end_ns = max(t0 - 1, t1 if t1 is not None else 0, d.start_ns)
+        self._open = []
 
     def _take_records(self, raw: bytes) -> None:
         """The records of a chunk, all or none (_Bad if one does not parse)."""
@@ -1114,6 +1470,7 @@ class _BagSource:
         self.path = path
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.truncation = ""
         self.damaged: list[Damage] = []  # (rosbags raises at a damaged file)
 
     def batches(self) -> Iterator[Batch]:
@@ -1535,6 +1892,7 @@ class LogStream:
         self.strict = bool(strict)
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self.truncated = False
+        self.truncation = ""
         self.damaged: list[Damage] = []
         self.message_count = 0
         self.iterations: list[tuple[int, bool]] = []
@@ -1556,6 +1914,7 @@ class LogStream:
             iterations=self.iterations,
             driver_states=list(self.driver_states),
             damaged=list(self.damaged),
+            truncation=self.truncation,
         )
 
     def _source(self):
@@ -1578,6 +1937,7 @@ class LogStream:
         self.message_count = 0
         self.iterations = []
         self.truncated = False
+        self.truncation = ""
         self.damaged = src.damaged  # filled as the pass reads
         asm = _Assembler(self.path, self.only, self._count, src.metadata, src.damaged)
         self.driver_states = asm.driver_states  # filled as the pass reads them
@@ -1601,6 +1961,7 @@ class LogStream:
             yield from asm.ready(None)
         finally:
             self.truncated = self.truncated or src.truncated
+            self.truncation = src.truncation
             self.iterations = list(asm.iterations)
 
     def _count(self, n: int) -> None:
@@ -1925,7 +2286,10 @@ class _Assembler:
             word, _, num = (sp.end_state or "").partition(" ")
             by_state = word in ("done", "abandoned") and num == str(k)
             complete = complete or (summary is not None and not by_state)
-            hit = [d for d, lo, hi in lost if lo < t1 and (hi is None or hi >= t0)]
+            # (a trial of a log without experiment states (start_ns None) is the whole log: data
+            # lost before its first sample is its too, e.g. a lost first chunk with "running 0")
+            whole = start_ns is None
+            hit = [d for d, lo, hi in lost if lo < t1 and (hi is None or hi >= t0 or whole)]
             complete = complete and not hit
             self.iterations.append((k, complete))
             if self.only is None or k in self.only:
