@@ -69,7 +69,7 @@ def replay(
     """Replay iteration ``iteration`` of ``log`` open loop; returns the runner's RunResult.
 
     ``loaded``: the log already read by ``read_log`` (several replays of one log read it once),
-    e.g. ``read_log(log, only={iteration})`` to hold just that trial. ``needs_log``: the
+    e.g. ``read_log(log, only={iteration}, strict=False)`` to hold just that trial. ``needs_log``: the
     caller's options that need the replay's log (e.g. "--out"): refused, before the replay
     runs, if the configuration turns recording off.
     """
@@ -77,11 +77,15 @@ def replay(
 
     from .runner import Progress, default_log_path, make_config, run
 
-    lg = loaded if loaded is not None else read_log(log, only={iteration})
+    # not strict: a log damaged elsewhere still replays an iteration it has whole (a trial the
+    # damage touched is cut short, "log damaged: ...", so it is no complete iteration here)
+    lg = loaded if loaded is not None else read_log(log, only={iteration}, strict=False)
     trials = {t.k: t for t in lg.complete_trials()}
     if iteration not in trials:
         have = ", ".join(str(k) for k, done in lg.iterations if done) or "none"
-        raise BringupError(f"{log}: no complete iteration {iteration} (complete: {have})")
+        cut = [t.reason for t in lg.trials if t.k == iteration and t.reason]
+        why = f": it was cut short ({cut[-1]})" if cut else ""
+        raise BringupError(f"{log}: no complete iteration {iteration}{why} (complete: {have})")
     exp = lg.experiment
     # controller_node logs before 2026-12 kept the same values under "parameters", and no sim_params
     key = "control_params" if "control_params" in exp else "parameters"

@@ -203,7 +203,7 @@ def sweep(study: str, values: dict[str, Any], out_dir: Path, *, replay_iteration
         k = base.summaries[-1]["k"] if replay_iteration is None else replay_iteration
         from ltdm_control.logread import read_log
 
-        learned = read_log(base.log_path, only={k})  # once for all the loads, that trial only
+        learned = read_log(base.log_path, only={k}, strict=False)  # once for all the loads, that trial only
         for label, kg in loads:
             path = folder / f"replay{k}-{label}.mcap"
             if path.exists() and not overwrite:

@@ -521,21 +521,33 @@ def _damage_note(log: Log) -> str:
             counts[d.kind] = counts.get(d.kind, 0) + 1
     if not counts:
         return ", damaged: nothing lost"
-    parts = []
-    for kind, n in counts.items():
-        one = kind if kind == "chunk" else f"{kind} record"
-        parts.append(f"{n} {one}{'' if n == 1 else 's'}")
+    parts = [_count_of(kind, n) for kind, n in counts.items()]
     return f", damaged: {', '.join(parts)} lost"
+
+
+def _count_of(kind: str, n: int) -> str:
+    """``n`` damaged records of ``kind`` (``Damage.kind``) for the run's header: "1 chunk",
+    "2 metadata records", "1 record (opcode 0xd7)" (a kind that already says "record" is not
+    made a "record record")."""
+    s = "" if n == 1 else "s"
+    if kind == "chunk":
+        return f"{n} chunk{s}"
+    if kind == "record" or kind.startswith("record "):
+        return f"{n} record{s}{kind[len('record') :]}"
+    return f"{n} {kind} record{s}"
 
 
 def _damage_lines(run: RunAnalysis) -> list[str]:
     """The table's lines on the damage of a run's file: one per damaged record (what, where, the
-    log time lost, why), at most MAX_DAMAGE_LISTED."""
+    log time lost, why), at most MAX_DAMAGE_LISTED; and where an unfinished file was cut in a
+    record, what was lost there (``Log.truncation``: the header's ", truncated" does not say)."""
     shown = run.log.damaged[:MAX_DAMAGE_LISTED]
     lines = [f"   damaged: {d.text()}{'' if d.lost else ' (nothing lost)'}" for d in shown]
     more = len(run.log.damaged) - len(shown)
     if more > 0:
         lines.append(f"   damaged: ... ({more} more)")
+    if run.log.truncation:  # where the file was cut in a record, and what of it was lost
+        lines.append(f"   {run.log.truncation}")
     return lines
 
 
