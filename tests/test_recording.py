@@ -1,5 +1,6 @@
 """MCAP recording read back by independent readers; rosbag2 bags; crash safety; refusal of bad files."""
 
+import json
 import os
 import signal
 import subprocess
@@ -702,3 +703,36 @@ def test_a_log_moved_while_it_is_written_gets_its_own_summary_crc(tmp_path, repl
         reader = make_reader(f, validate_crcs=True)
         assert reader.get_summary() is not None
         assert sum(1 for _ in reader.iter_messages()) > 200
+
+
+@pytest.mark.parametrize("finished", [True, False])
+def test_a_changed_byte_in_a_metadata_record_is_damage_not_another_parameter(tmp_path, finished):
+    """MCAP gives metadata records no CRC: a byte changed in the run's parameters ("payload": 0.0
+    read as 2.0) read back without a word, and `ltdm replay` would have run the other payload.
+    Each record the Recorder writes has its crc32 entry now; the reader checks it, says the
+    record is damaged and does not use it (independent readers see one more string entry)."""
+    from mcap.reader import make_reader
+
+    with Recorder(tmp_path / "params.mcap", metadata={"sim_params": {"payload": 0.0}, "note": "x"}) as rec:
+        rec.begin_iteration(0, 0.0)
+        for i in range(50):
+            rec.write_step(i * arm.CONTROL_PERIOD, **_step(np.random.default_rng(1)))
+        rec.end_iteration(0, 50 * arm.CONTROL_PERIOD, summary=_summary(0))
+    path = tmp_path / "params.mcap"
+    good = read_log(path)
+    assert not good.damaged and json.loads(good.experiment["sim_params"]) == {"payload": 0.0}
+    with open(path, "rb") as f:
+        (meta,) = [r for r in make_reader(f).iter_metadata() if r.name == "ltdm_experiment"]
+    assert set(meta.metadata) >= {"sim_params", "note", "crc32"}
+    data = bytearray(path.read_bytes())
+    if not finished:  # a killed run's file: no summary, no footer
+        data = data[: data.rindex(b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00")]
+    at = data.index(b'"payload": 0.0')
+    data[at + len(b'"payload": ')] = ord("2")
+    path.write_bytes(bytes(data))
+    bad = read_log(path, strict=False)
+    assert "sim_params" not in bad.experiment  # not the changed value
+    (hit,) = [d for d in bad.damaged if d.kind == "metadata"]
+    assert "crc32" in hit.text() and "does not match" in hit.text(), hit.text()
+    (trial,) = bad.trials
+    assert trial.complete  # the data itself is intact

@@ -90,7 +90,16 @@ from ltdm_msgs_py.msgtypes import plain_types
 from ltdm_msgs_py import arm, command, topics
 
 from . import ControlError
-from .recording import EVENT_TOPICS, LOG_TOPICS, MAGIC, MUSCLE_DESIRED, SUMMARY_FIELDS, fixed_layouts
+from .recording import (
+    EVENT_TOPICS,
+    LOG_TOPICS,
+    MAGIC,
+    METADATA_CRC,
+    MUSCLE_DESIRED,
+    SUMMARY_FIELDS,
+    fixed_layouts,
+    metadata_crc,
+)
 
 #: A trial is handed out once the log's time has run this far past its end (ns), so
 #: messages stamped before the end but written a little later (bag recorders) are in.
@@ -452,11 +461,15 @@ def _read_map(buf, pos: int, end: int) -> tuple[dict[str, str], int]:
 
 def _metadata_record(buf, end: int) -> tuple[str, dict[str, str]]:
     """(name, map) of the metadata record ``buf[:end]`` (header included); _Bad unless its name
-    and map fill it exactly."""
+    and map fill it exactly, and its :data:`~ltdm_control.recording.METADATA_CRC` entry (where
+    it has one: logs before 2026-12-25 have none) matches them. The map is returned without it."""
     name, p = _read_str(buf, 9, end)
     values, p = _read_map(buf, p, end)
     if p != end:
         raise _Bad(f"its map ends at its byte {p}, the record at byte {end}")
+    crc = values.pop(METADATA_CRC, None)
+    if crc is not None and crc != metadata_crc(name, values):
+        raise _Bad(f"its {METADATA_CRC} {crc} does not match its name and entries (a changed byte)")
     return name, values
 
 

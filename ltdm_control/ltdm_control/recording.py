@@ -231,6 +231,19 @@ def _map(d: Mapping[str, str]) -> bytes:
     return struct.pack("<I", len(body)) + body
 
 
+#: The entry of every metadata record the Recorder writes that holds the CRC-32 (8 hex digits)
+#: of its name and other entries (:func:`metadata_crc`): a changed byte in a run's parameters
+#: (``ltdm replay`` runs them again) is found, as a chunk's CRC finds one in the data.
+METADATA_CRC = "crc32"
+
+
+def metadata_crc(name: str, values: Mapping[str, str]) -> str:
+    """The CRC-32 (8 lowercase hex digits) of a metadata record's ``name`` and ``values`` (its
+    entries other than :data:`METADATA_CRC`), over their JSON in key order (UTF-8)."""
+    entries = sorted((k, v) for k, v in values.items() if k != METADATA_CRC)
+    return f"{zlib.crc32(json.dumps([name, entries]).encode()):08x}"
+
+
 def _record(op: int, body: bytes) -> bytes:
     return struct.pack("<BQ", op, len(body)) + body
 
@@ -542,10 +555,15 @@ class Recorder:
         self.write_raw(topic, _stamp_ns(t, t_ns), serialize(msg))
 
     def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
-        """Write an MCAP metadata record (outside chunks; string values)."""
+        """Write an MCAP metadata record (outside chunks; string values), with its
+        :data:`METADATA_CRC` entry (MCAP gives metadata records no CRC of their own)."""
         self._check_open()
         self.flush_chunk()
-        rec = _record(0x0C, _s(name) + _map({k: str(v) for k, v in values.items()}))
+        strings = {k: str(v) for k, v in values.items()}
+        if METADATA_CRC in strings:
+            raise ControlError(f"write_metadata {name!r}: {METADATA_CRC!r} is the record's own entry")
+        strings[METADATA_CRC] = metadata_crc(name, strings)
+        rec = _record(0x0C, _s(name) + _map(strings))
         self._io(self._write_metadata_record, name, rec)
 
     def _write_metadata_record(self, name: str, rec: bytes) -> None:
