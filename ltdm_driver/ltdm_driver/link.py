@@ -59,6 +59,12 @@ class LinkStats:
     last_error: str = ""
 
 
+#: After a resumed association (:meth:`UdpLink.associate`), a feedback numbered more than this
+#: many before the last one accepted is a hub that numbers afresh, not an old datagram (1 s of
+#: feedback at 1 kHz: far older than any the network holds back).
+RENUMBERED_AFTER = 1000
+
+
 class UdpLink:
     """UDP socket to the hub.
 
@@ -168,8 +174,11 @@ class UdpLink:
         ``resume``: the same session again, confirmed after a quiet link. Its numbers are meant
         to run on, but a hub that restarted them must not have every feedback dropped until
         they pass the old ones: a feedback numbered at or before the last one accepted is
-        taken only if its hub time is later than that one's (a replayed or delayed old
-        feedback is not), and the numbering goes on from it.
+        taken if its hub time is later than that one's (a hub that renumbered, its clock
+        running on), or if its number is more than :data:`RENUMBERED_AFTER` back (a hub that
+        rebooted, clock and numbers from 0, its session id kept); a replayed or delayed old
+        feedback, a few hundred back at an older hub time, is not. The numbering goes on from
+        the one taken.
         """
         resume = resume and hub_session == self.hub_session and self._last_hub_ns is not None
         self.hub_session = hub_session
@@ -251,7 +260,9 @@ class UdpLink:
                     if d == 0:
                         st.rx_duplicate += 1
                         continue
-                    if d < 0 and not (self._resumed and pkt.hub_time_ns > self._last_hub_ns):
+                    if d < 0 and not (
+                        self._resumed and (pkt.hub_time_ns > self._last_hub_ns or d < -RENUMBERED_AFTER)
+                    ):
                         st.rx_out_of_order += 1
                         continue
                     gap = max(d - 1, 0)  # (a resumed hub's numbers started again: no count)
