@@ -638,6 +638,23 @@ def test_an_echo_the_driver_never_sent_confirms_no_estop_reset(raw):
     assert core.state is State.CONNECTED
 
 
+def test_a_hub_a_cycle_late_echoing_the_previous_hosts_command_first_is_no_fault(raw):
+    """A hub that reports its status a cycle late (the spec lets it) still echoes the previous
+    host's last command in its first feedback to a new driver: a number this driver never
+    sent, which faulted it as soon as it connected. Until the hub has echoed none or one of
+    this association's commands, such an echo is no answer and no fault; then the check holds."""
+    hub, core, now = raw
+    hub.feedback(command_seq=585)  # the previous host's last command
+    now = step_until(core, lambda: core.latest is not None, now)
+    assert core.state is State.CONNECTED and core.stats()["bad_echoes"] == 0
+    hub.feedback()  # it forgot it (0xFFFFFFFF)
+    now = _took(core, now, 0.001)
+    hub.feedback(command_seq=585)  # from now on, a number never sent is a fault
+    now = step_until(core, lambda: core.state is not State.CONNECTED, now)
+    assert core.state is State.FAULT and "never sent" in core.safety.fault_reason
+    assert core.stats()["bad_echoes"] == 1
+
+
 @pytest.mark.parametrize("case", ["never_sent", "backwards"])
 def test_an_enabled_hub_whose_echo_is_not_of_the_latest_commands_faults(raw, case):
     """While ENABLED the echo must be a command this driver sent, and must never go back: a
@@ -1007,6 +1024,28 @@ def test_a_hub_that_restarts_its_numbering_in_a_session_is_followed_after_a_hell
     assert core.latest.t == 0.2
     hub.feedback(hub_time_ns=201_000_000)  # and the numbering goes on from it
     now = step_until(core, lambda: core.latest.t == 0.201, now)
+    assert core.reset(now) == (True, "fault reset")
+
+
+def test_a_hub_that_rebooted_keeping_its_session_id_is_followed_after_a_hello(raw):
+    """A hub that rebooted but kept its session id numbers its feedback from 0 again on a clock
+    from 0: after the quiet link and its HELLO_ACK, that feedback is taken (the older-hub-time
+    guard against a replayed feedback left the driver in FAULT for hours, every feedback
+    dropped as out of order until the new numbers passed the old ones)."""
+    hub, core, now = raw
+    hub._seq = 1_000_000  # 1000 s of feedback at 1 kHz
+    for i in range(5):
+        hub.feedback(hub_time_ns=(1_000_000 + i) * 1_000_000)
+    now = step_until(core, lambda: core.link.stats.rx_valid >= 6, now)
+    hub._seq = 0
+    now += 1.5 * core.config.safety.feedback_timeout_s
+    core.step(now)  # FAULT, and a HELLO
+    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)][-1:]
+    hub.ack(hello.session)
+    now = step_until(core, lambda: any("confirmed" in t for _, t in core.safety.events), now)
+    for i in range(1, 6):
+        hub.feedback(hub_time_ns=i * 1_000_000)  # the rebooted clock
+    now = step_until(core, lambda: core.latest.t == 0.005, now)
     assert core.reset(now) == (True, "fault reset")
 
 

@@ -295,6 +295,9 @@ class DriverCore:
         self._echo_at = -math.inf
         #: the newest echo of this hub association (None: none yet): an echo never goes back
         self._echo_high: int | None = None
+        #: a new association's first command number, until the hub echoes none or one of this
+        #: association's (None then): before that an echo may still be the previous host's
+        self._echo_from: int | None = None
         self._bad_echo_said = -math.inf  # when a bad echo was last said outside CONNECTED/ENABLED
         self._estop_seq: int | None = None
         self._estop_sent_at = -math.inf  # when the e-stop's first FLAG_ESTOP command went out (s)
@@ -809,6 +812,7 @@ class DriverCore:
             self.safety.fault(f"hub restarted (session {old:#x} -> {ack.session:#x})", now)
         self.link.associate(ack.session)
         self._echo_high = None
+        self._echo_from = self._seq  # this association's commands are numbered from here
         self.clock.reset()
         self.hub_id = ack.hub_id
         # Nothing the previous session reported holds for this one: enable() and reset() wait
@@ -1028,10 +1032,21 @@ class DriverCore:
         driver sent (a number it never used, or a hub answering another host), and never one
         older than an echo it gave before in the same association (a hub applying old
         setpoints again). Feedback reaches this point in its own order (the link drops
-        duplicates and reordered ones), and a HELLO only makes the hub echo 0xFFFFFFFF.
+        duplicates and reordered ones), and a HELLO only makes the hub echo 0xFFFFFFFF. Until
+        a new association's hub has echoed 0xFFFFFFFF or one of its commands, an echo that is
+        neither is no answer but no fault either (a hub that reports a cycle late still
+        echoes the previous host's command once).
         """
         if echoed == NO_ECHO:
+            self._echo_from = None
             return True
+        start = self._echo_from
+        if start is not None:
+            if wire.seq_newer(start, echoed) or wire.seq_newer(echoed, self._sent_seq) or self._sent_seq < 0:
+                # A hub that reports its status a cycle late still echoes the previous host's last
+                # command in its first feedback to this one: no answer yet, and no fault.
+                return False
+            self._echo_from = None
         why = ""
         high = self._echo_high
         if self._sent_seq < 0 or wire.seq_newer(echoed, self._sent_seq):
