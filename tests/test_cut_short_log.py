@@ -328,6 +328,8 @@ def test_a_second_experiment_in_the_domain_pauses_the_trial_and_holds_the_start(
 
     other = rclpy.create_node("test_other_sim", context=ros_context)
     ex.add_node(other)
+    said, log_error = [], ctl.core.log_error
+    ctl.core.log_error = lambda text: said.append(text) or log_error(text)
     try:
         assert spin_until(ex, lambda: op.state() == "running 0", timeout=120.0), f"state {op.state()}"
         T = ros_types()
@@ -336,6 +338,8 @@ def test_a_second_experiment_in_the_domain_pauses_the_trial_and_holds_the_start(
         )
         assert spin_until(ex, lambda: op.state() == "paused 0", timeout=60.0), f"state {op.state()}"
         assert ctl.core.conflict == f"2 publishers on {topics.MEASUREMENT.name}"
+        (paused,) = [t for t in said if "2 publishers on" in t]
+        assert "publishing nodes ltdm_sim, test_other_sim" in paused and "iteration 0 paused" in paused
         refused = op.call(ex, "resume")
         assert not refused.success and "2 publishers on" in refused.message, refused.message
         other.destroy_publisher(rogue)

@@ -1515,6 +1515,7 @@ def make_node(
             ]
             # the commands of this controller, which publishes on the topic itself (not in the
             # driver's cycle): another controller's interleave with them
+            self._crowded_said = None  # the topic whose publishers were last named in a conflict
             self._commanders = (
                 None
                 if self._direct
@@ -1663,12 +1664,21 @@ def make_node(
             if self._closed:
                 return
             watches = self._sources + ([self._commanders] if self._commanders is not None else [])
-            conflicts = [f"{n} publishers on {w.topic}" for w in watches if (n := w.check()) > 1]
+            crowded = [(w, n) for w in watches if (n := w.check()) > 1]
+            why = ""
+            if crowded and crowded[0][0].topic != self._crowded_said:
+                self._crowded_said = crowded[0][0].topic  # the graph is asked once per conflict
+                nodes = sorted(i.node_name for i in self.get_publishers_info_by_topic(crowded[0][0].topic))
+                why = (
+                    f"publishing nodes {', '.join(nodes)}: another sim, driver or controller in this ROS "
+                    "domain (ROS_DOMAIN_ID), whose messages interleave with this experiment's, or one that "
+                    "restarted (a killed node stays in the DDS graph until its lease ends, ~20 s)"
+                )
+            elif not crowded:
+                self._crowded_said = None
             with self._lock:
                 self.core.publishers_conflict(
-                    "; ".join(conflicts),
-                    "another sim, driver or controller in this ROS domain (ROS_DOMAIN_ID); their messages "
-                    "interleave with this experiment's",
+                    "; ".join(f"{n} publishers on {w.topic}" for w, n in crowded), why
                 )
                 if self._driver_core is not None:
                     # The driver's cycle calls the controller only with a fresh feedback: a hub
