@@ -710,3 +710,25 @@ def test_launch_argument_descriptions_say_what_ltdm_up_accepts(mode):
         assert got[a.name] == a.description, (mode, a.name)
     assert "unused" not in got["hub_address"]
     assert "refused in sim" in got["hub_address"]
+
+
+def test_a_signal_inside_an_extension_import_is_taken_as_the_signal():
+    """SIGTERM while `import mujoco` initialised its C extension came out as "ImportError:
+    initialization failed" with a traceback and status 1: the interrupt in the chain counts."""
+    from ltdm_bringup.cli import _interrupt_in
+
+    from ltdm_bringup import Terminated, interrupt_status
+
+    def failed_import(signal_exc):
+        try:
+            try:
+                raise signal_exc
+            except KeyboardInterrupt:
+                raise ImportError("initialization failed") from None  # the context is kept
+        except ImportError as exc:
+            return exc
+
+    got = _interrupt_in(failed_import(Terminated()))
+    assert isinstance(got, Terminated) and interrupt_status(got) == 143
+    assert interrupt_status(_interrupt_in(failed_import(KeyboardInterrupt()))) == 130
+    assert _interrupt_in(ImportError("no module named x")) is None

@@ -440,6 +440,18 @@ def split_set_values(argv: list[str]) -> list[str]:
     return out
 
 
+def _interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (or :class:`~ltdm_bringup.Terminated`) in ``exc``'s chain of
+    causes and contexts, or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if threading.current_thread() is threading.main_thread():
@@ -463,6 +475,15 @@ def main(argv: list[str] | None = None) -> int:
         return rc
     except KeyboardInterrupt as exc:
         status = interrupt_status(exc)
+        print("terminated" if status == 143 else "interrupted", file=sys.stderr)
+        return status
+    except ImportError as exc:
+        # A signal while a C extension initialises (``import mujoco`` at start-up) comes out as
+        # "ImportError: initialization failed", the KeyboardInterrupt in its context.
+        signal_exc = _interrupt_in(exc)
+        if signal_exc is None:
+            raise
+        status = interrupt_status(signal_exc)
         print("terminated" if status == 143 else "interrupted", file=sys.stderr)
         return status
     except BrokenPipeError:
