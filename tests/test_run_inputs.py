@@ -384,6 +384,9 @@ def test_a_dated_log_name_taken_since_it_was_chosen_goes_to_the_next_free_one(tm
     rec, got = _open_recorder(cfg, path, {"test": "race"}, dated=True)
     rec.close()
     assert got == path.with_name(f"{path.stem}_2.mcap")
+    rec, again = _open_recorder(cfg, path.with_name(f"{path.stem}_1.mcap"), {}, dated=True)  # _1 taken
+    rec.close()
+    assert again == path.with_name(f"{path.stem}_3.mcap")  # not ..._1_1
     assert path.read_bytes() == b"the other run's log"
     assert got.read_bytes()[:8] == b"\x89MCAP0\r\n"  # this run's log, begun
     mine = tmp_path / "mine.mcap"

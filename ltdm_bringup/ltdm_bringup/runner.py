@@ -265,7 +265,11 @@ def _open_recorder(cfg: RunConfig, path: Path, metadata: dict, dated: bool) -> t
     overwrite = cfg.record["record.overwrite"] and not dated  # a dated name is never another's log
     if not dated and path.exists() and not overwrite:
         raise exists_error(path)
-    stem, n = path.stem, 1
+    # the dated stem and the number after it (default_log_path may have given ``<stem>_1``)
+    stem, _, number = path.stem.rpartition("_")
+    if not (dated and number.isdigit()):
+        stem, number = path.stem, "0"
+    n = int(number) + 1
     while True:
         try:
             return Recorder(path, metadata=metadata, overwrite=overwrite), path
