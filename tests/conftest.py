@@ -277,3 +277,28 @@ def model():
 def traj(model):
     """:func:`short_trajectory` of ``model``, one per test module."""
     return short_trajectory(model)
+
+
+def write_random_log(path, *, trials, steps, chunk_size, t0, seed, compression="zstd", metadata=None):
+    """A finished Recorder log at ``path``: ``trials`` trials of ``steps`` control steps of random
+    values, trial k starting at ``t0 * k`` s, in chunks of ``chunk_size`` uncompressed bytes."""
+    import numpy as np
+    from ltdm_control.recording import Recorder
+
+    from ltdm_msgs_py import arm
+
+    rng = np.random.default_rng(seed)
+    meta = {"controller": "ddilc"} if metadata is None else metadata
+    with Recorder(path, metadata=meta, compression=compression, chunk_size=chunk_size) as rec:
+        for k in range(trials):
+            rec.begin_iteration(k, t0 * k)
+            for i in range(steps):
+                rec.write_step(
+                    t0 * k + i * arm.CONTROL_PERIOD,
+                    q=rng.uniform(0, 1, 7), dq=rng.normal(size=7), length=rng.uniform(0.2, 0.4, 15),
+                    velocity=rng.normal(size=15), tension=rng.uniform(2, 300, 15),
+                    length_desired=rng.uniform(0.2, 0.4, 15), command=rng.uniform(2, 300, 15),
+                    activation=rng.uniform(0, 1, 15), ee=rng.normal(size=3), ee_desired=rng.normal(size=3),
+                )  # fmt: skip
+            summary = dict(iteration=k, mean_mm=k + 1.0, rms_mm=1, max_mm=2, mean_pct=0, samples=steps)
+            rec.end_iteration(k, t0 * k + steps * arm.CONTROL_PERIOD, summary=summary)

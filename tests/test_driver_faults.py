@@ -596,15 +596,20 @@ def test_safety_events_reach_the_owner_and_the_stats(raw):
     assert commands(hub.receive())[-1].flags == wire.FLAG_ESTOP  # refused: the e-stop again
 
 
-def test_a_hub_that_clears_its_estop_a_cycle_after_the_reset_echo_is_reset(raw):
-    hub, core, now = raw
+def _reset_sent(hub, core, now):
+    """An e-stop the hub latched and echoed, then the reset asked: its FLAG_RESET command, the clock."""
     estop, now = _estopped(hub, core, now)
     hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
     now = _took(core, now, 0.001)
     assert core.reset(now)[0]
     now += 0.001
     core.step(now)
-    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    return [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1], now
+
+
+def test_a_hub_that_clears_its_estop_a_cycle_after_the_reset_echo_is_reset(raw):
+    hub, core, now = raw
+    reset, now = _reset_sent(hub, core, now)
     hub.feedback(status=wire.STATUS_ESTOP, command_seq=reset.seq)  # echoed, still latched
     now = _took(core, now, 0.001)
     assert core.state is State.ESTOP and not any("refused" in t for _, t in core.safety.events)
@@ -619,13 +624,7 @@ def test_an_echo_the_driver_never_sent_confirms_no_estop_reset(raw):
     a made-up echo) with the e-stop clear is no answer to the reset: the driver stays in ESTOP
     and says why; the real reset's echo then resets it."""
     hub, core, now = raw
-    estop, now = _estopped(hub, core, now)
-    hub.feedback(status=wire.STATUS_ESTOP, command_seq=estop.seq)
-    now = _took(core, now, 0.001)
-    assert core.reset(now)[0]
-    now += 0.001
-    core.step(now)
-    reset = [c for c in commands(hub.receive()) if c.flags & wire.FLAG_RESET][-1]
+    reset, now = _reset_sent(hub, core, now)
     hub.feedback(status=0, command_seq=(reset.seq + 1000) & 0xFFFFFFFF)
     now = _took(core, now, 0.001)
     assert core.state is State.ESTOP

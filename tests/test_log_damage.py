@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import write_random_log
 from ltdm_control.analysis import analyze
 from ltdm_control.logread import Damage, LogStream, read_log
 from ltdm_control.recording import Recorder
@@ -39,21 +40,16 @@ T0 = 10.0  # s between trial starts
 
 def _write(path, compression="zstd"):
     """A finished Recorder log of TRIALS trials of STEPS steps (random values)."""
-    rng = np.random.default_rng(7)
-    meta = {"controller": "ddilc", "model": "test"}
-    with Recorder(path, metadata=meta, compression=compression, chunk_size=CHUNK) as rec:
-        for k in range(TRIALS):
-            rec.begin_iteration(k, T0 * k)
-            for i in range(STEPS):
-                rec.write_step(
-                    T0 * k + i * arm.CONTROL_PERIOD,
-                    q=rng.uniform(0, 1, 7), dq=rng.normal(size=7), length=rng.uniform(0.2, 0.4, 15),
-                    velocity=rng.normal(size=15), tension=rng.uniform(2, 300, 15),
-                    length_desired=rng.uniform(0.2, 0.4, 15), command=rng.uniform(2, 300, 15),
-                    activation=rng.uniform(0, 1, 15), ee=rng.normal(size=3), ee_desired=rng.normal(size=3),
-                )  # fmt: skip
-            summary = dict(iteration=k, mean_mm=k + 1.0, rms_mm=1, max_mm=2, mean_pct=0, samples=STEPS)
-            rec.end_iteration(k, T0 * k + STEPS * arm.CONTROL_PERIOD, summary=summary)
+    write_random_log(
+        path,
+        trials=TRIALS,
+        steps=STEPS,
+        chunk_size=CHUNK,
+        t0=T0,
+        seed=7,
+        compression=compression,
+        metadata={"controller": "ddilc", "model": "test"},
+    )
 
 
 @dataclass

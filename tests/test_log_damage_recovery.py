@@ -21,11 +21,9 @@ import struct
 
 import numpy as np
 import pytest
+from conftest import write_random_log
 from ltdm_control.analysis import analyze
 from ltdm_control.logread import LogStream, read_log
-from ltdm_control.recording import Recorder
-
-from ltdm_msgs_py import arm
 
 TRIALS, STEPS = 2, 1000
 CHUNK = 1024 * 1024  # uncompressed bytes: ~3 chunks per trial, each of several zstd blocks
@@ -46,20 +44,17 @@ def logs(tmp_path_factory):
 
 
 def _write(path, compression):
-    rng = np.random.default_rng(3)
-    with Recorder(path, metadata={"controller": "ddilc"}, compression=compression, chunk_size=CHUNK) as rec:
-        for k in range(TRIALS):
-            rec.begin_iteration(k, T0 * k)
-            for i in range(STEPS):
-                rec.write_step(
-                    T0 * k + i * arm.CONTROL_PERIOD,
-                    q=rng.uniform(0, 1, 7), dq=rng.normal(size=7), length=rng.uniform(0.2, 0.4, 15),
-                    velocity=rng.normal(size=15), tension=rng.uniform(2, 300, 15),
-                    length_desired=rng.uniform(0.2, 0.4, 15), command=rng.uniform(2, 300, 15),
-                    activation=rng.uniform(0, 1, 15), ee=rng.normal(size=3), ee_desired=rng.normal(size=3),
-                )  # fmt: skip
-            summary = dict(iteration=k, mean_mm=k + 1.0, rms_mm=1, max_mm=2, mean_pct=0, samples=STEPS)
-            rec.end_iteration(k, T0 * k + STEPS * arm.CONTROL_PERIOD, summary=summary)
+    """A finished Recorder log of TRIALS trials of STEPS steps (random values)."""
+    write_random_log(
+        path,
+        trials=TRIALS,
+        steps=STEPS,
+        chunk_size=CHUNK,
+        t0=T0,
+        seed=3,
+        compression=compression,
+        metadata={"controller": "ddilc"},
+    )
 
 
 def _records(data):

@@ -306,8 +306,7 @@ class DriverCore:
         self._disobedience_said = False  # said once per stop (FAULT/ESTOP: an event, not a fault)
         self._refused_version: int | None = None  # the last protocol version refusal said
         self._last_mono_stamp = -math.inf  # the latest state's stamp on the monotonic clock (s)
-        self._backstep_said = -math.inf
-        self._clock_restart_said = -math.inf  # when a hub clock's step back past a restart was said
+        self._clock_said: dict[str, float] = {}  # when a step back of the hub's clock was said, by counter
         self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
         self._hub_ns_same = 0
         self._hello_error = ""  # the last failed HELLO send said
@@ -839,29 +838,21 @@ class DriverCore:
         if self.clock.restarts != restarts:
             # Back by more than a restart within one session (hub_time_ns must advance): the
             # stamps start afresh from the arrivals (they still never go back, below).
-            self.counters["hub_clock_restarts"] += 1
-            if now - self._clock_restart_said >= 1.0:
-                self._clock_restart_said = now
-                back = (self._hub_ns_last - fb.hub_time_ns) * 1e-9 if self._hub_ns_last >= 0 else math.nan
-                self.safety.event(
-                    f"the hub's clock went back by {back:.3f} s within session {fb.session:#x} "
-                    f"(hub_time_ns must advance; {self.counters['hub_clock_restarts']} so far): its "
-                    "samples are stamped afresh from their arrival",
-                    now,
-                )
+            self._clock_went_back(
+                "hub_clock_restarts", fb, now, f"{{:.3f}} s within session {fb.session:#x}", 1e-9,
+                "its samples are stamped afresh from their arrival",
+            )  # fmt: skip
         if mono < self._last_mono_stamp:
             # The hub's clock went back by less than a restart (the link has dropped reordered
             # feedback by its number): a sample's time must not go back, so it gets the last one's
-            self.counters["hub_clock_backsteps"] += 1
-            if now - self._backstep_said >= 1.0:
-                self._backstep_said = now
-                back = (self._hub_ns_last - fb.hub_time_ns) * 1e-6 if self._hub_ns_last >= 0 else math.nan
-                self.safety.event(
-                    f"the hub's clock went back by {back:.3f} ms (hub_time_ns must advance; "
-                    f"{self.counters['hub_clock_backsteps']} so far): the sample is stamped at the "
-                    "previous one's time",
-                    now,
-                )
+            self._clock_went_back(
+                "hub_clock_backsteps",
+                fb,
+                now,
+                "{:.3f} ms",
+                1e-6,
+                "the sample is stamped at the previous one's time",
+            )
             mono = self._last_mono_stamp
         self._last_mono_stamp = mono
         state = ArmState.from_feedback(fb, now, mono + self._wall_minus_mono)
@@ -1023,6 +1014,22 @@ class DriverCore:
                 f"within {ms:.0f} ms (it echoes {_echo_text(echoed)})",
                 now,
             )
+
+    def _clock_went_back(
+        self, counter: str, fb: wire.Feedback, now: float, by: str, unit: float, then: str
+    ) -> None:
+        """Count in ``counter`` a feedback whose hub time is before the last one's, and say it at
+        most once a second per counter: by how much (``by``, a format of the step back in units of
+        ``unit`` s) and what became of the stamps (``then``)."""
+        n = self.counters[counter] = self.counters[counter] + 1
+        if now - self._clock_said.get(counter, -math.inf) < 1.0:
+            return
+        self._clock_said[counter] = now
+        back = (self._hub_ns_last - fb.hub_time_ns) * unit if self._hub_ns_last >= 0 else math.nan
+        self.safety.event(
+            f"the hub's clock went back by {by.format(back)} (hub_time_ns must advance; {n} so far): {then}",
+            now,
+        )
 
     def _check_echo(self, echoed: int, now: float) -> bool:
         """Whether the hub's echo ``echoed`` can be one of this driver's commands; if not, FAULT
