@@ -771,18 +771,24 @@ def test_a_reset_asked_before_the_hub_latched_waits_for_the_latch(raw):
     now = step_until(core, lambda: core.state is State.CONNECTED, now)
 
 
+def _stamps_never_go_back(hub, core, now, hub_times_ms):
+    """Feedback at each of ``hub_times_ms`` in turn, each taken; the states' stamps never go back."""
+    stamps = []
+    for t_ms in hub_times_ms:
+        hub.feedback(hub_time_ns=t_ms * 1_000_000)
+        now = step_until(core, lambda t=t_ms: core.latest is not None and core.latest.t == t * 1e-3, now)
+        stamps.append(core.latest.stamp)
+    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps  # noqa: B905
+    return now
+
+
 def test_a_hub_clock_that_steps_back_a_little_gives_no_stamp_back_and_is_said(raw):
     """hub_time_ns must advance; a hub whose clock steps back by less than a restart (50 ms)
     would stamp its next states before the ones already given out (the link has dropped
     reordered feedback by its number, so this is the clock). The states' stamps never go
     back, and the step back is counted and said."""
     hub, core, now = raw
-    stamps = []
-    for t_ms in (200, 201, 202, 190, 191, 203):
-        hub.feedback(hub_time_ns=t_ms * 1_000_000)
-        now = step_until(core, lambda t=t_ms: core.latest is not None and core.latest.t == t * 1e-3, now)
-        stamps.append(core.latest.stamp)
-    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps  # noqa: B905
+    _stamps_never_go_back(hub, core, now, (200, 201, 202, 190, 191, 203))
     assert core.counters["hub_clock_backsteps"] == 2
     said = [e for _, e in core.safety.events if "the hub's clock went back" in e]
     assert len(said) == 1 and "went back by 12.000 ms" in said[0], said  # once a second
@@ -793,12 +799,7 @@ def test_a_hub_clock_that_jumps_within_its_session_is_counted_and_said(raw):
     one session restarted the stamps' mapping silently (no event, no counter): now both are
     counted and said, and the stamps still never go back."""
     hub, core, now = raw
-    stamps = []
-    for t_ms in (200, 201, 5201, 202, 203, 204):
-        hub.feedback(hub_time_ns=t_ms * 1_000_000)
-        now = step_until(core, lambda t=t_ms: core.latest is not None and core.latest.t == t * 1e-3, now)
-        stamps.append(core.latest.stamp)
-    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps  # noqa: B905
+    _stamps_never_go_back(hub, core, now, (200, 201, 5201, 202, 203, 204))
     assert core.stats()["hub_clock_restarts"] == 1
     said = [e for _, e in core.safety.events if "within session" in e]
     assert len(said) == 1 and "went back by 4.999 s" in said[0], said

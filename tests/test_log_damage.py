@@ -38,17 +38,13 @@ CHUNK = 32 * 1024  # uncompressed bytes: ~16 steps, so ~7 chunks per trial
 T0 = 10.0  # s between trial starts
 
 
+_LOG = dict(trials=TRIALS, steps=STEPS, chunk_size=CHUNK, t0=T0)
+
+
 def _write(path, compression="zstd"):
     """A finished Recorder log of TRIALS trials of STEPS steps (random values)."""
     write_random_log(
-        path,
-        trials=TRIALS,
-        steps=STEPS,
-        chunk_size=CHUNK,
-        t0=T0,
-        seed=7,
-        compression=compression,
-        metadata={"controller": "ddilc", "model": "test"},
+        path, compression=compression, **_LOG, seed=7, metadata={"controller": "ddilc", "model": "test"}
     )
 
 

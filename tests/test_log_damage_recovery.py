@@ -43,18 +43,12 @@ def logs(tmp_path_factory):
     return out
 
 
+_LOG = dict(trials=TRIALS, steps=STEPS, chunk_size=CHUNK, t0=T0)
+
+
 def _write(path, compression):
     """A finished Recorder log of TRIALS trials of STEPS steps (random values)."""
-    write_random_log(
-        path,
-        trials=TRIALS,
-        steps=STEPS,
-        chunk_size=CHUNK,
-        t0=T0,
-        seed=3,
-        compression=compression,
-        metadata={"controller": "ddilc"},
-    )
+    write_random_log(path, compression=compression, **_LOG, seed=3, metadata={"controller": "ddilc"})
 
 
 def _records(data):
