@@ -172,6 +172,32 @@ def test_a_damaged_message_index_in_an_unfinished_log_loses_nothing(logs, tmp_pa
     assert len(read_log(path).complete_trials()) == TRIALS
 
 
+@pytest.mark.parametrize("trial", [0, 1])
+def test_a_size_that_runs_past_the_end_with_records_after_it_is_damage_not_the_cut(logs, tmp_path, trial):
+    """A message index of an unfinished log whose length field and entries' size are both
+    damaged (one byte deleted in a review's case), the entries' size running past the file's
+    end: that was taken as the cut, so every later trial silently vanished. Records that check
+    after it make it damage.
+    (The trial the damaged index is in is still marked cut short: the bytes a resync passes
+    over count as lost, even where they were only a message index; a known leftover.)"""
+    data, recs, intact = logs["zstd"]
+    small = {p for p, op, n in recs if op == 0x07 and n < 64}  # an index of one entry (a 31-byte record)
+    at = next(p for p in _of_trial(recs, trial, 0x07) if p in small)
+    blob = bytearray(data[: recs[-1][0]])
+    blob[at + 1 : at + 9] = struct.pack("<Q", 1 << 56)  # its length field
+    blob[at + 11 : at + 15] = struct.pack("<I", 0x80000006)  # its entries' size (after the channel id)
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(blob))
+    log = read_log(path, strict=False)
+    assert [t.k for t in log.trials] == list(range(TRIALS)), log.damaged
+    for t in log.trials:
+        assert len(t) == len(intact[t.k])  # every sample read
+        if t.k != trial:
+            assert t.complete
+            _same(t, intact[t.k])
+    assert log.truncation == "" and [d.offset for d in log.damaged] == [at], log.damaged
+
+
 # ------------------------------------------------------------------ 3. cut in a chunk
 
 
