@@ -75,7 +75,7 @@ def replay(
     """
     from ltdm_control.logread import read_log
 
-    from .runner import Progress, default_log_path, make_config, run
+    from .runner import Progress, make_config, run
 
     # not strict: a log damaged elsewhere still replays an iteration it has whole (a trial the
     # damage touched is cut short, "log damaged: ...", so it is no complete iteration here)
@@ -139,13 +139,11 @@ def replay(
             "/ltdm/activation): there is nothing to replay there"
         )
     ctrl = OpenLoopReplay(u)
-    path = (
-        Path(out) if out else default_log_path(cfg, suffix=f"-replay{iteration}-{cfg.sim['payload']:.3f}kg")
-    )
     return run(
         cfg,
         controller=ctrl,
-        log_path=path,
+        log_path=Path(out) if out else None,  # else a dated name, taken as run() takes one
+        log_suffix=f"-replay{iteration}-{cfg.sim['payload']:.3f}kg",
         on_iteration=on_iteration,
         progress=Progress(),
         extra_metadata={"replay_of": str(log), "replay_iteration": str(iteration), "controller": "replay"},

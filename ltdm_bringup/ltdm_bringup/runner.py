@@ -284,13 +284,15 @@ def exists_error(path: str | os.PathLike) -> BringupError:
     return BringupError(f"{path} exists (pass --set record.overwrite=true to replace it)")
 
 
-def check_log_target(cfg: RunConfig, log_path: str | os.PathLike | None = None) -> Path | None:
+def check_log_target(
+    cfg: RunConfig, log_path: str | os.PathLike | None = None, suffix: str = ""
+) -> Path | None:
     """The log :func:`run` of ``cfg`` writes (``log_path``, or :func:`default_log_path`), or
     None with recording off; refused (BringupError) as :func:`run` refuses it: a folder in its
     place, or a file there unless ``record.overwrite``."""
     if not cfg.record["record.enabled"]:
         return None
-    path = Path(log_path) if log_path is not None else default_log_path(cfg)
+    path = Path(log_path) if log_path is not None else default_log_path(cfg, suffix)
     check_file_target(path, "the log")
     if path.exists() and not cfg.record["record.overwrite"]:
         raise exists_error(path)
@@ -367,8 +369,12 @@ def run(
     extra_metadata: dict[str, Any] | None = None,
     compiled: bool = True,
     trajectory: Any = None,
+    log_suffix: str = "",
 ) -> RunResult:
     """Run the configured experiment on the sim plant; return summaries and the log's path.
+
+    ``log_path``: the log (default :func:`default_log_path`, with ``log_suffix`` after the
+    controller's name in a dated name, e.g. ``ltdm replay``'s "-replay5-0.000kg").
 
     ``compiled=False`` runs every step through the Python session and plant (the compiled
     segments of ``ltdm_control.session.drive`` off): the same results, slower.
@@ -414,7 +420,7 @@ def run(
     # What is written during the run (the log, the learned state) is checked first, then
     # everything that can be refused (the trajectory, the controller) is built before the log
     # file is created: a refused run leaves no file behind and replaces none.
-    path = check_log_target(cfg, log_path)
+    path = check_log_target(cfg, log_path, log_suffix)
     if cfg.control["experiment.state_file"]:
         check_state_target(cfg.control["experiment.state_file"])
     session = build_session(
