@@ -293,12 +293,11 @@ class DriverCore:
         self._sent_seq = -1  # the number of the latest command sent
         self._echo_seq = -1  # the latest echoed command number, and when it last changed (s)
         self._echo_at = -math.inf
-        #: the newest echo of this hub association (None: none yet): an echo never goes back
+        #: the newest echo of this hub session (None: none yet): an echo never goes back
         self._echo_high: int | None = None
         #: a new association's first command number, until the hub echoes none or one of this
         #: association's (None then): before that an echo may still be the previous host's
         self._echo_from: int | None = None
-        self._bad_echo_said = -math.inf  # when a bad echo was last said outside CONNECTED/ENABLED
         self._estop_seq: int | None = None
         self._estop_sent_at = -math.inf  # when the e-stop's first FLAG_ESTOP command went out (s)
         self._estop_reached = False
@@ -306,7 +305,7 @@ class DriverCore:
         self._disobedience_said = False  # said once per stop (FAULT/ESTOP: an event, not a fault)
         self._refused_version: int | None = None  # the last protocol version refusal said
         self._last_mono_stamp = -math.inf  # the latest state's stamp on the monotonic clock (s)
-        self._clock_said: dict[str, float] = {}  # when a step back of the hub's clock was said, by counter
+        self._said_at: dict[str, float] = {}  # when a rare event counted in counters[k] was last said
         self._hub_ns_last = -1  # the latest feedback's hub time (ns), and how many in a row had it
         self._hub_ns_same = 0
         self._hello_error = ""  # the last failed HELLO send said
@@ -802,8 +801,7 @@ class DriverCore:
             # The hub answered a HELLO of a quiet link: it is alive. Its sequence numbers are
             # meant to run on within a session; one that restarted them is taken by its hub
             # time, and an old feedback replayed or delayed past the silence is not.
-            self.link.associate(ack.session, resume=True)
-            self._echo_high = None
+            self.link.associate(ack.session, resume=True)  # (its echoes go on: never back)
             self.safety.event(f"hub session {ack.session:#x} confirmed", now)
             return
         if old is not None:  # a new session while one was open: the hub restarted
@@ -1022,14 +1020,21 @@ class DriverCore:
         most once a second per counter: by how much (``by``, a format of the step back in units of
         ``unit`` s) and what became of the stamps (``then``)."""
         n = self.counters[counter] = self.counters[counter] + 1
-        if now - self._clock_said.get(counter, -math.inf) < 1.0:
+        if not self._say_now(counter, now):
             return
-        self._clock_said[counter] = now
         back = (self._hub_ns_last - fb.hub_time_ns) * unit if self._hub_ns_last >= 0 else math.nan
         self.safety.event(
             f"the hub's clock went back by {by.format(back)} (hub_time_ns must advance; {n} so far): {then}",
             now,
         )
+
+    def _say_now(self, counter: str, now: float) -> bool:
+        """Whether an event counted in ``counters[counter]`` is to be said now: at most once a
+        second per counter (the time is taken when it is)."""
+        if now - self._said_at.get(counter, -math.inf) < 1.0:
+            return False
+        self._said_at[counter] = now
+        return True
 
     def _check_echo(self, echoed: int, now: float) -> bool:
         """Whether the hub's echo ``echoed`` can be one of this driver's commands; if not, FAULT
@@ -1037,8 +1042,9 @@ class DriverCore:
 
         A hub echoes the latest command it accepted: never one newer than the latest this
         driver sent (a number it never used, or a hub answering another host), and never one
-        older than an echo it gave before in the same association (a hub applying old
-        setpoints again). Feedback reaches this point in its own order (the link drops
+        older than an echo it gave before in the same hub session, a resumed link's too (a hub
+        applying old setpoints again: after the HELLO of a quiet link it echoes none, then only
+        commands sent since). Feedback reaches this point in its own order (the link drops
         duplicates and reordered ones), and a HELLO only makes the hub echo 0xFFFFFFFF. Until
         a new association's hub has echoed 0xFFFFFFFF or one of its commands, an echo that is
         neither is no answer but no fault either (a hub that reports a cycle late still
@@ -1047,29 +1053,28 @@ class DriverCore:
         if echoed == NO_ECHO:
             self._echo_from = None
             return True
+        never_sent = self._sent_seq < 0 or wire.seq_newer(echoed, self._sent_seq)
         start = self._echo_from
         if start is not None:
-            if wire.seq_newer(start, echoed) or wire.seq_newer(echoed, self._sent_seq) or self._sent_seq < 0:
+            if never_sent or wire.seq_newer(start, echoed):
                 # A hub that reports its status a cycle late still echoes the previous host's last
                 # command in its first feedback to this one: no answer yet, and no fault.
                 return False
             self._echo_from = None
-        why = ""
         high = self._echo_high
-        if self._sent_seq < 0 or wire.seq_newer(echoed, self._sent_seq):
+        if never_sent:
             latest = f"#{self._sent_seq}" if self._sent_seq >= 0 else "none yet"
             why = f"the hub echoes command #{echoed}, which this driver never sent (the latest: {latest})"
         elif high is not None and wire.seq_newer(high, echoed):
             why = f"the hub's echo went back from command #{high} to #{echoed}: it takes an old command again"
-        if not why:
+        else:
             self._echo_high = echoed
             return True
         self.counters["bad_echoes"] += 1
         sf = self.safety
         if sf.state in (State.CONNECTED, State.ENABLED):
             sf.fault(why, now)
-        elif now - self._bad_echo_said >= 1.0:
-            self._bad_echo_said = now
+        elif self._say_now("bad_echoes", now):
             n = self.counters["bad_echoes"]
             sf.event(f"{why} ({n} such feedbacks so far; not taken as an answer)", now)
         return False
