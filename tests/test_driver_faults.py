@@ -654,6 +654,30 @@ def test_a_hub_a_cycle_late_echoing_the_previous_hosts_command_first_is_no_fault
     assert core.stats()["bad_echoes"] == 1
 
 
+def test_an_echo_going_back_across_a_quiet_links_hello_is_still_caught(raw):
+    """After the HELLO of a quiet link (the same session) a hub echoes none, then only commands
+    sent since: an echo older than one it gave before the silence is a hub taking an old
+    command again, and is said (the driver is in FAULT from the silence), not forgotten."""
+    hub, core, now = raw
+    hub.feedback()
+    now = step_until(core, lambda: core.latest is not None, now)
+    for _ in range(3):
+        now += 0.001
+        core.step(now)
+    sent = commands(hub.receive())
+    hub.feedback(command_seq=sent[-1].seq)
+    now = _took(core, now, 0.001)
+    assert core.state is State.CONNECTED
+    now += 1.5 * core.config.safety.feedback_timeout_s
+    core.step(now)  # the silence: FAULT, and a HELLO
+    (hello,) = [p for p in hub.receive() if isinstance(p, wire.Hello)][-1:]
+    hub.ack(hello.session)
+    now = step_until(core, lambda: any("confirmed" in t for _, t in core.safety.events), now)
+    hub.feedback(command_seq=sent[0].seq)  # older than the echo before the silence
+    now = step_until(core, lambda: core.stats()["bad_echoes"] == 1, now)
+    assert any(f"went back from command #{sent[-1].seq}" in t for _, t in core.safety.events)
+
+
 @pytest.mark.parametrize("case", ["never_sent", "backwards"])
 def test_an_enabled_hub_whose_echo_is_not_of_the_latest_commands_faults(raw, case):
     """While ENABLED the echo must be a command this driver sent, and must never go back: a
