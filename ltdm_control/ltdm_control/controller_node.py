@@ -828,14 +828,11 @@ class ControllerCore:
             return
         if reason == before:
             return
+        said = f"{reason}: {why}" if why else reason
         if self.session.phase in ("running", "returning"):
-            self._pause_trial(
-                reason, f"{reason}{': ' + why if why else ''}", "when it is the only one again, 'resume'"
-            )
+            self._pause_trial(reason, said, "when it is the only one again, 'resume'")
         else:
-            self.log_error(
-                f"{reason}{': ' + why if why else ''}: no trial starts until it is the only one again"
-            )
+            self.log_error(f"{said}: no trial starts until it is the only one again")
 
     def _not_actuated(self) -> str:
         """Why the arm cannot run a trial now ('' if it can, or its state is unknown)."""
@@ -1515,12 +1512,12 @@ def make_node(
             ]
             # the commands of this controller, which publishes on the topic itself (not in the
             # driver's cycle): another controller's interleave with them
-            self._crowded_said = None  # the topic whose publishers were last named in a conflict
-            self._commanders = (
-                None
+            commanders = (
+                []
                 if self._direct
-                else ros.PublisherWatch(self, topics.TENSION_COMMAND.name, "tension commands")
+                else [ros.PublisherWatch(self, topics.TENSION_COMMAND.name, "tension commands")]
             )
+            self._watches = self._sources + commanders
             ros.subscription(self, topics.EXPERIMENT_COMMAND, self._on_command, T)
             ros.subscription(self, topics.DRIVER_STATE, self._on_driver_state, T)
             from std_srvs.srv import Trigger
@@ -1663,23 +1660,20 @@ def make_node(
         def _on_poll(self) -> None:
             if self._closed:
                 return
-            watches = self._sources + ([self._commanders] if self._commanders is not None else [])
-            crowded = [(w, n) for w in watches if (n := w.check()) > 1]
-            why = ""
-            if crowded and crowded[0][0].topic != self._crowded_said:
-                self._crowded_said = crowded[0][0].topic  # the graph is asked once per conflict
-                nodes = sorted(i.node_name for i in self.get_publishers_info_by_topic(crowded[0][0].topic))
-                why = (
-                    f"publishing nodes {', '.join(nodes)}: another sim, driver or controller in this ROS "
-                    "domain (ROS_DOMAIN_ID), whose messages interleave with this experiment's, or one that "
-                    "restarted (a killed node stays in the DDS graph until its lease ends, ~20 s)"
-                )
-            elif not crowded:
-                self._crowded_said = None
+            crowded = [(w.topic, n) for w in self._watches if (n := w.check()) > 1]
+            reason = "; ".join(f"{n} publishers on {topic}" for topic, n in crowded)
+            if reason != self.core.conflict:  # (the graph is asked only when it changes)
+                why = ""
+                if crowded:
+                    nodes = sorted(i.node_name for i in self.get_publishers_info_by_topic(crowded[0][0]))
+                    why = (
+                        f"publishing nodes {', '.join(nodes)}: another sim, driver or controller in this ROS "
+                        "domain (ROS_DOMAIN_ID), whose messages interleave with this experiment's, or one "
+                        "that restarted (a killed node stays in the DDS graph until its lease ends, ~20 s)"
+                    )
+                with self._lock:
+                    self.core.publishers_conflict(reason, why)
             with self._lock:
-                self.core.publishers_conflict(
-                    "; ".join(f"{n} publishers on {w.topic}" for w, n in crowded), why
-                )
                 if self._driver_core is not None:
                     # The driver's cycle calls the controller only with a fresh feedback: a hub
                     # gone quiet (the driver's watchdog faults it) would never reach the
