@@ -473,13 +473,9 @@ def main(argv: list[str] | None = None) -> int:
             rc = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at the interpreter's exit: a reader gone is said below
         return rc
-    except KeyboardInterrupt as exc:
-        status = interrupt_status(exc)
-        print("terminated" if status == 143 else "interrupted", file=sys.stderr)
-        return status
-    except ImportError as exc:
-        # A signal while a C extension initialises (``import mujoco`` at start-up) comes out as
-        # "ImportError: initialization failed", the KeyboardInterrupt in its context.
+    except (KeyboardInterrupt, ImportError) as exc:
+        # (a signal while a C extension initialises, ``import mujoco`` at start-up, comes out as
+        # "ImportError: initialization failed", the KeyboardInterrupt in its context)
         signal_exc = _interrupt_in(exc)
         if signal_exc is None:
             raise

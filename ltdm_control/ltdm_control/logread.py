@@ -347,7 +347,6 @@ _KIND = {
 }
 
 #: The opcodes of the records the spec has in the data section (the others: the summary's, or none).
-_DATA_SECTION = frozenset((0x01, 0x03, 0x04, 0x05, 0x06, 0x07, 0x09, 0x0C, 0x0F))
 
 #: Chunk compressions this reader decompresses.
 _COMPRESSIONS = ("", "zstd", "lz4")

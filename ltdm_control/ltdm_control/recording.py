@@ -848,12 +848,13 @@ class Recorder:
         self._write(_record(0x0F, struct.pack("<I", 0)))  # DataEnd (no data CRC)
         summary_start = self._pos
         groups = []
-        # The summary's bytes as written, for the footer's CRC (never read back by the path: the
-        # file may have been moved or replaced since it was opened).
-        summary: list[bytes] = []
+        # The footer's CRC of the summary's bytes as they are written (never read back by the
+        # path: the file may have been moved or replaced since it was opened).
+        crc = 0
 
         def put(data: bytes) -> None:
-            summary.append(data)
+            nonlocal crc
+            crc = zlib.crc32(data, crc)
             self._write(data)
 
         def group(op, records):
@@ -882,8 +883,7 @@ class Recorder:
         put(b"".join(_record(0x0E, struct.pack("<BQQ", op, s, n)) for op, s, n in groups))
         # Footer CRC covers the summary section through summary_offset_start.
         head = struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start)
-        crc = zlib.crc32(head, zlib.crc32(b"".join(summary)))
-        self._write(head + struct.pack("<I", crc) + MAGIC)
+        self._write(head + struct.pack("<I", zlib.crc32(head, crc)) + MAGIC)
 
     def __enter__(self) -> Recorder:
         return self

@@ -297,12 +297,9 @@ def declare_params(
 
 def _unknown_message(node, unknown: list[str], names: list[str]) -> str:
     """``node``'s refusal of the overrides ``unknown``, with the nearest of ``names`` for each."""
-
-    def hint(name):
-        return f"{name}{did_you_mean(name, names)}"
-
+    hinted = ", ".join(f"{k}{did_you_mean(k, names)}" for k in unknown)
     return (
-        f"{node.get_fully_qualified_name()}: unknown parameter(s) {', '.join(hint(k) for k in unknown)}"
+        f"{node.get_fully_qualified_name()}: unknown parameter(s) {hinted}"
         " (a typo in the parameter file or -p? `ros2 param list` lists the node's parameters)"
     )
 

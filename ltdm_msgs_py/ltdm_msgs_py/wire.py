@@ -514,9 +514,9 @@ def encode(packet: _Packet) -> bytes:
     return _finish(header + payload)
 
 
-def _floats(data, offset: int, count: int, what: str, fields: tuple[tuple[str, int], ...]) -> np.ndarray:
-    """The ``count`` float64 at ``offset``: the fields ``(name, length)`` one after another."""
-    arr = np.frombuffer(data, dtype=_F64, count=count, offset=offset)
+def _floats(data, offset: int, what: str, fields: tuple[tuple[str, int], ...]) -> np.ndarray:
+    """The float64 at ``offset``: the fields ``(name, length)`` one after another."""
+    arr = np.frombuffer(data, dtype=_F64, count=sum(n for _, n in fields), offset=offset)
     if not np.isfinite(arr).all():
         bad = np.flatnonzero(~np.isfinite(arr))
         said = ", ".join(f"{_field_at(fields, int(k))}={arr[k]}" for k in bad)
@@ -580,7 +580,7 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
         cseq, status, t_ns, n_rx, n_err = _FB_HEAD.unpack_from(data, HEADER_SIZE)
         if data[total - CRC_SIZE - 2 : total - CRC_SIZE] != b"\0\0":
             raise WireError("Feedback: reserved bytes are not zero")
-        floats = _floats(data, _FB_FLOAT_OFF, _FB_FLOATS, "Feedback", _FB_FLOAT_FIELDS)
+        floats = _floats(data, _FB_FLOAT_OFF, "Feedback", _FB_FLOAT_FIELDS)
         faults = np.frombuffer(data, dtype=_U16, count=N_MUSCLES, offset=_FB_U16_OFF)
         if faults.flags.writeable:
             faults = faults.copy()
@@ -606,7 +606,7 @@ def decode(data: bytes | bytearray | memoryview) -> _Packet:
         t_ns, flags = _CMD_HEAD.unpack_from(data, HEADER_SIZE)
         if data[_CMD_FLOAT_OFF - 4 : _CMD_FLOAT_OFF] != b"\0\0\0\0":
             raise WireError("Command: reserved bytes are not zero")
-        tensions = _floats(data, _CMD_FLOAT_OFF, N_MUSCLES, "Command", _CMD_FLOAT_FIELDS)
+        tensions = _floats(data, _CMD_FLOAT_OFF, "Command", _CMD_FLOAT_FIELDS)
         if flags & ~COMMAND_FLAGS_MASK:
             raise WireError(f"Command: unknown flag bits 0x{flags & ~COMMAND_FLAGS_MASK:x}")
         return _new(Command, session=session, seq=seq, host_time_ns=t_ns, flags=flags, tensions=tensions)
