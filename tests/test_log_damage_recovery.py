@@ -25,6 +25,8 @@ from conftest import write_random_log
 from ltdm_control.analysis import analyze
 from ltdm_control.logread import LogStream, read_log
 
+from ltdm_control import ControlError
+
 TRIALS, STEPS = 2, 1000
 CHUNK = 1024 * 1024  # uncompressed bytes: ~3 chunks per trial, each of several zstd blocks
 T0 = 5.0  # s between trial starts
@@ -196,6 +198,35 @@ def test_a_size_that_runs_past_the_end_with_records_after_it_is_damage_not_the_c
             assert t.complete
             _same(t, intact[t.k])
     assert log.truncation == "" and [d.offset for d in log.damaged] == [at], log.damaged
+
+
+def _channel_at(data, recs, topic):
+    """The byte offset of the channel record on ``topic`` in the data section."""
+    for pos, op, _n in recs:
+        if op == 0x04:
+            (n,) = struct.unpack_from("<I", data, pos + 13)
+            if data[pos + 17 : pos + 17 + n].decode() == topic:
+                return pos
+    raise AssertionError(f"no channel on {topic}")
+
+
+@pytest.mark.parametrize("damage", ["topic", "id"])
+def test_a_damaged_channel_record_in_an_unfinished_log_is_said_not_dropped_silently(logs, tmp_path, damage):
+    """A flipped bit in a channel's topic name, or its id changed, parses cleanly: every message
+    of that channel was dropped without a word (the experiment state's: the trials merged into
+    one 'complete' trial). A Recorder log's channel on a topic none of its own, or messages on
+    an id no channel declares, is damage now: the trials from there on are cut short."""
+    data, recs, _intact = logs["zstd"]
+    at = _channel_at(data, recs, "/ltdm/experiment/state")
+    where = at + 17 + 6 if damage == "topic" else at + 9  # a letter of its topic; its id's low byte
+    path = _unfinished(tmp_path, data, recs, [(where, 0x10)])
+    log = read_log(path, strict=False)
+    assert log.trials and not any(t.complete for t in log.trials), [(t.k, t.complete) for t in log.trials]
+    (d,) = [d for d in log.damaged if d.kind == "channel"]
+    assert d.lost and d.end_ns is None
+    assert ("none of its topics" if damage == "topic" else "which no channel record declares") in d.reason
+    with pytest.raises(ControlError, match="channel"):
+        read_log(path)
 
 
 # ------------------------------------------------------------------ 3. cut in a chunk

@@ -92,6 +92,7 @@ from ltdm_msgs_py import arm, command, topics
 from . import ControlError
 from .recording import (
     EVENT_TOPICS,
+    LIBRARY,
     LOG_TOPICS,
     MAGIC,
     METADATA_CRC,
@@ -752,6 +753,9 @@ class _McapSource:
         self._latest = 0
         self._loose = 0
         self._seen: dict[int, int] = {}  # messages read per channel id (all channels)
+        self._declared: set[int] = set()  # the channel ids of the channel records read (any encoding)
+        self._orphans: set[int] = set()  # channel ids with messages but no channel record, said
+        self._ours = False  # a Recorder log (its header's library): its channels are known
         self._copies: dict[int, dict[int, bytes]] = {}  # opcode -> id -> the summary's record
         self._open: list[tuple[Damage, int | None]] = []  # lost, their end not known yet
         self._chunked = False  # chunks seen (or indexed): a loose message is then damage
@@ -1190,7 +1194,8 @@ class _McapSource:
                 ch.singles.append((t, bytes(buf[body + 22 : end])))
                 self._loose += 1
         elif op == 0x01:
-            self.profile, _ = _read_str(buf, body, end)
+            self.profile, p = _read_str(buf, body, end)
+            self._ours = _read_str(buf, p, end)[0] == LIBRARY
         elif op == 0x03:
             (sid,) = _fields(_U16, buf, body, end)
             name, _ = _read_str(buf, body + 2, end)
@@ -1200,6 +1205,7 @@ class _McapSource:
             topic, p = _read_str(buf, body + 4, end)
             enc, p = _read_str(buf, p, end)
             _read_map(buf, p, end)
+            self._declared.add(cid)
             if cid not in self.channels and enc == "cdr":
                 self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
         elif op == 0x0C:
@@ -1346,7 +1352,32 @@ class _McapSource:
             return False
         self._latest = max(self._latest, times[1])
         self._close_open(times[0])
+        self._check_orphans(at, times[0])
         return True
+
+    def _check_orphans(self, at: int, t0: int) -> None:
+        """Messages on a channel id no channel record declares (once per id): its channel record
+        is damaged (its id changed, or it was lost), and every message on it is lost from the
+        chunk at byte ``at`` (messages from ``t0`` ns) on: said, not dropped without a word."""
+        for cid in sorted(self._seen.keys() - self._declared - self._orphans):
+            self._orphans.add(cid)
+            why = (
+                f"{self._seen[cid]} message(s) on channel id {cid} in the chunk at this byte, which no "
+                "channel record declares (a damaged or lost channel record): its messages are lost"
+            )
+            self._damage(at, "channel", why, t0, None)
+        if not self._ours:
+            return
+        for cid in sorted(self._seen.keys() - self._orphans):  # a Recorder log's: only its topics
+            ch = self.channels.get(cid)
+            if ch is not None and ch.topic not in _TOPIC_TYPES:
+                self._orphans.add(cid)
+                why = (
+                    f"channel {cid} of this Recorder log (its messages in the chunk at this byte on) is on "
+                    f"{ch.topic!r}, none of its topics (a damaged channel record): those of the topic it was "
+                    "are lost"
+                )
+                self._damage(at, "channel", why, t0, None)
 
     def _close_open(self, t0: int) -> None:
         """A chunk whose messages start at ``t0`` (ns) was read: the data lost before it (whose

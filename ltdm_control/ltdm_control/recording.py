@@ -231,6 +231,10 @@ def _map(d: Mapping[str, str]) -> bytes:
     return struct.pack("<I", len(body)) + body
 
 
+#: The MCAP header's library of a Recorder log (its channels are then only :data:`LOG_TOPICS`'
+#: and :data:`EVENT_TOPICS`').
+LIBRARY = "ltdm_control recording"
+
 #: The entry of every metadata record the Recorder writes that holds the CRC-32 (8 hex digits)
 #: of its name and other entries (:func:`metadata_crc`): a changed byte in a run's parameters
 #: (``ltdm replay`` runs them again) is found, as a chunk's CRC finds one in the data.
@@ -418,7 +422,7 @@ class Recorder:
         self._jobs: queue.Queue | None = None  # the writer thread's work (None: write inline)
         self._io_error: BaseException | None = None
         self._reset_chunk()
-        self._io(self._write, MAGIC + _record(0x01, _s("ros2") + _s("ltdm_control recording")))
+        self._io(self._write, MAGIC + _record(0x01, _s("ros2") + _s(LIBRARY)))
         self._layouts = fixed_layouts()
         for topic in LOG_TOPICS:
             self.channel(topic)
