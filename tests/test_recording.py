@@ -736,3 +736,14 @@ def test_a_changed_byte_in_a_metadata_record_is_damage_not_another_parameter(tmp
     assert "crc32" in hit.text() and "does not match" in hit.text(), hit.text()
     (trial,) = bad.trials
     assert trial.complete  # the data itself is intact
+    # the key itself changed (crc32 -> crc3x): read unchecked as an old log's record, it took
+    # the next changed digit for a parameter; an ltdm-log 2 file has the key in every record
+    renamed = bytearray(path.read_bytes())
+    renamed[at + len(b'"payload": ')] = ord("0")  # the value back, then the key's last letter
+    key = renamed.index(b"crc32", renamed.index(b"ltdm_experiment"))
+    renamed[key + 4] = ord("x")
+    path.write_bytes(bytes(renamed))
+    bad = read_log(path, strict=False)
+    assert "sim_params" not in bad.experiment and "crc3x" not in bad.experiment
+    (hit,) = [d for d in bad.damaged if d.kind == "metadata"]
+    assert "it has no crc32 entry, which every record of an ltdm-log 2 log has" in hit.text(), hit.text()

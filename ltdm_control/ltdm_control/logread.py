@@ -93,6 +93,7 @@ from . import ControlError
 from .recording import (
     EVENT_TOPICS,
     LIBRARY,
+    LOG_FORMAT,
     LOG_TOPICS,
     MAGIC,
     METADATA_CRC,
@@ -459,15 +460,21 @@ def _read_map(buf, pos: int, end: int) -> tuple[dict[str, str], int]:
     return out, stop
 
 
-def _metadata_record(buf, end: int) -> tuple[str, dict[str, str]]:
+def _metadata_record(buf, end: int, crc_required: bool = False) -> tuple[str, dict[str, str]]:
     """(name, map) of the metadata record ``buf[:end]`` (header included); _Bad unless its name
-    and map fill it exactly, and its :data:`~ltdm_control.recording.METADATA_CRC` entry (where
-    it has one: logs before 2026-12-25 have none) matches them. The map is returned without it."""
+    and map fill it exactly, and its :data:`~ltdm_control.recording.METADATA_CRC` entry matches
+    them. ``crc_required``: the file is an ``ltdm-log 2`` (its "ltdm_code" record says so), in
+    which every record has that entry; else one without it is an older log's, taken as it is.
+    The map is returned without the entry."""
     name, p = _read_str(buf, 9, end)
     values, p = _read_map(buf, p, end)
     if p != end:
         raise _Bad(f"its map ends at its byte {p}, the record at byte {end}")
     crc = values.pop(METADATA_CRC, None)
+    if crc is None and (crc_required or (name == "ltdm_code" and values.get("format") == LOG_FORMAT)):
+        raise _Bad(
+            f"it has no {METADATA_CRC} entry, which every record of an {LOG_FORMAT} log has (a changed byte)"
+        )
     if crc is not None and crc != metadata_crc(name, values):
         raise _Bad(f"its {METADATA_CRC} {crc} does not match its name and entries (a changed byte)")
     return name, values
@@ -1209,7 +1216,7 @@ class _McapSource:
             if cid not in self.channels and enc == "cdr":
                 self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
         elif op == 0x0C:
-            name, values = _metadata_record(buf, end)
+            name, values = _metadata_record(buf, end, self._crc_required())
             self.metadata.setdefault(name, []).append(values)
 
     def _top_record(self, op: int, data: bytes, at: int, spare: bool, note: str = "") -> None:
@@ -1255,7 +1262,7 @@ class _McapSource:
         if body != length - 9:
             notes.append(f"its length field says {body} bytes, its metadata index {length - 9}")
         try:
-            got, values = _metadata_record(data, length)
+            got, values = _metadata_record(data, length, self._crc_required())
         except (_Bad, struct.error) as exc:
             self._damage(offset, "metadata", f"{name!r}: {'; '.join([*notes, str(exc)])}: passed over")
             return
@@ -1354,6 +1361,10 @@ class _McapSource:
         self._close_open(times[0])
         self._check_orphans(at, times[0])
         return True
+
+    def _crc_required(self) -> bool:
+        """Whether the metadata records are all to have their crc32 entry (an ``ltdm-log 2``)."""
+        return any(v.get("format") == LOG_FORMAT for v in self.metadata.get("ltdm_code", ()))
 
     def _check_orphans(self, at: int, t0: int) -> None:
         """Messages on a channel id no channel record declares (once per id): its channel record

@@ -235,6 +235,11 @@ def _map(d: Mapping[str, str]) -> bytes:
 #: and :data:`EVENT_TOPICS`').
 LIBRARY = "ltdm_control recording"
 
+#: The log format the "ltdm_code" record names: "ltdm-log 2" logs have :data:`METADATA_CRC` in
+#: every metadata record (a record of one without it is damage: its key was changed); "ltdm-log
+#: 1" logs (before 2026-12-25) have none.
+LOG_FORMAT = "ltdm-log 2"
+
 #: The entry of every metadata record the Recorder writes that holds the CRC-32 (8 hex digits)
 #: of its name and other entries (:func:`metadata_crc`): a changed byte in a run's parameters
 #: (``ltdm replay`` runs them again) is found, as a chunk's CRC finds one in the data.
@@ -442,8 +447,9 @@ class Recorder:
             k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
             for k, v in (metadata or {}).items()
         }
+        # ltdm_code first: its format tells a reader that every record after it has its crc32
+        self.write_metadata("ltdm_code", {"version": code_version(), "format": LOG_FORMAT})
         self.write_metadata("ltdm_experiment", meta)
-        self.write_metadata("ltdm_code", {"version": code_version(), "format": "ltdm-log 1"})
         self._io(self._f.flush)
         # From here on every file write goes through _io: queued to the writer thread, or inline.
         if background:
