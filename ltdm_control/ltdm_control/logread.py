@@ -900,11 +900,11 @@ class _McapSource:
             own = self._extent(fh, op, pos)
             if op == 0x0F and own == stop:  # DataEnd: the summary section follows
                 return
-            nxt = stop if own == stop else self._pick(fh, pos, (own, stop), end, bounded)
+            nxt, found = (stop, None) if own == stop else self._pick(fh, pos, (own, stop), end, bounded)
             if nxt is None:  # neither its length field nor its own sizes lead to a record
                 sizes = f"its {_SIZES[op]} ({own - pos - 9})"
                 why = f"its length field ({length} bytes) and {sizes} lead to no record"
-                pos = self._resync(fh, pos, end, bounded, spare, _kind(op), why)
+                pos = self._resync(fh, pos, end, bounded, spare, _kind(op), why, found)
                 continue
             if nxt > end:
                 if not bounded:
@@ -1042,18 +1042,22 @@ class _McapSource:
         )
         return q
 
-    def _pick(self, fh, pos: int, stops: tuple[int, int], end: int, bounded: bool) -> int | None:
+    def _pick(
+        self, fh, pos: int, stops: tuple[int, int], end: int, bounded: bool
+    ) -> tuple[int | None, int | None]:
         """Of the two ends the record at byte ``pos`` may have (its own sizes', its length
         field's), the first one at which a record that checks starts (or ``end``); in an
         unfinished file its own sizes' end if that is past the file's and no record that checks
         follows anywhere after ``pos`` (the file was cut in it: a damaged size that merely runs
-        past the end, with valid records after it, is damage, not the cut); else None."""
+        past the end, with valid records after it, is damage, not the cut); else None. With it,
+        the record that checks after ``pos`` if that was scanned for (for :meth:`_resync`)."""
         for q in stops:
             if q <= end and self._checks_at(fh, q, end, bounded):
-                return q
-        if not bounded and stops[0] > end and self._scan(fh, pos + 1, end, bounded) is None:
-            return stops[0]
-        return None
+                return q, None
+        if not bounded and stops[0] > end:
+            found = self._scan(fh, pos + 1, end, bounded)
+            return (stops[0] if found is None else None), found
+        return None, None
 
     def _extent(self, fh, op: int, pos: int) -> int:
         """Where the record at byte ``pos`` ends by its own inner sizes (``_SHAPES[op]``), not
